@@ -47,6 +47,15 @@ class PumpState:
     capture_time_s: float
 
 
+@dataclass(frozen=True, slots=True)
+class MouthPose:
+    """A detected sampling point (the lips' centre) and insertion direction, world frame."""
+
+    point_m: np.ndarray  # (3,)
+    axis: np.ndarray  # (3,) unit vector into the mouth
+    capture_time_s: float
+
+
 class Camera(Protocol):
     def latest(self) -> TactileFrame | None:
         """The newest frame, never blocking; None until the first frame arrives."""
@@ -80,4 +89,10 @@ class Pumps(Protocol):
 
     def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:
         """Send new setpoints (the pump firmware regulates and enforces its own ceiling)."""
+        ...
+
+
+class MouthLocator(Protocol):
+    def locate(self, time_s: float) -> MouthPose | None:
+        """The newest detection, never blocking; None while nothing has been detected."""
         ...

@@ -1,0 +1,170 @@
+"""Tactile image renderer: what the sensor camera sees of the concave silicone film.
+
+The film is lit by an RGB strip (a smooth colour gradient across it), darkens towards its rim
+(vignetting of the concave film and the lens), and sits inside a dark housing: only the circular
+sensing area shows film. When the swab's rear end presses the film, a contact blob appears: a
+disc that darkens the film (the pressed silicone scatters less light back to the camera) with a
+slightly darker rim ring (the film's bend around the swab end), anti-aliased over ~1 px so its
+centre and radius are defined to sub-pixel precision. The truth radius is the 50 % coverage
+contour of the disc.
+
+Speed is the design constraint (the stepped simulation renders 60 frames per simulated second
+at >= 20x real time): every expensive image is built once in ``__init__``, including a bank of
+noise-added backgrounds. Per frame we only pick a background (never the same one twice in a row,
+so a static scene never produces two identical frames, which perception would call frozen), apply
+the lighting drift in one OpenCV call and shade a small patch around the blob.
+
+Limits: the sensor noise is drawn from a bank of ``noise_bank_size`` patterns, so it is not
+independent from frame to frame; the drift is a global gain/offset (no spatial change of the
+lighting); the blob is a disc (no ellipse from an oblique swab).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from swabd.config import ConfigError, param
+
+
+@dataclass(frozen=True, slots=True)
+class BlobTruth:
+    """The contact blob the renderer draws (image pixels, u right, v down)."""
+
+    x_px: float  # blob centre, image u (right)
+    y_px: float  # blob centre, image v (down)
+    r_px: float  # blob radius (50 % coverage contour)
+
+
+@dataclass(frozen=True, slots=True)
+class RendererSettings:
+    """[sim.renderer]: appearance of the simulated tactile image."""
+
+    image_width_px: int = param("image width", min=16, max=4096)
+    image_height_px: int = param("image height", min=16, max=4096)
+    sensing_centre_px: tuple[float, ...] = param("sensing-area centre (u, v)", length=2)
+    sensing_radius_px: float = param("sensing-area radius", min=4.0, max=4096.0)
+    sensing_edge_width_px: float = param("softness of the film/housing edge", min=0.1, max=50.0)
+    housing_bgr: tuple[float, ...] = param(
+        "colour of the housing outside the sensing area", min=0.0, max=255.0, length=3
+    )
+    film_start_bgr: tuple[float, ...] = param(
+        "film colour at the start of the RGB-strip gradient", min=0.0, max=255.0, length=3
+    )
+    film_end_bgr: tuple[float, ...] = param(
+        "film colour at the end of the RGB-strip gradient", min=0.0, max=255.0, length=3
+    )
+    gradient_angle_deg: float = param("direction of the gradient in the image", min=-360, max=360)
+    vignetting_fraction: float = param("brightness lost at the sensing rim", min=0.0, max=0.9)
+    noise_std_levels: float = param("per-pixel sensor noise (std, grey levels)", min=0, max=50)
+    noise_bank_size: int = param("number of precomputed noisy backgrounds", min=2, max=64)
+    drift_gain_amplitude: float = param("lighting gain drift amplitude", min=0.0, max=0.5)
+    drift_gain_period_s: float = param("lighting gain drift period", min=0.1, max=1e6)
+    drift_offset_amplitude_levels: float = param("lighting offset drift", min=0.0, max=50.0)
+    drift_offset_period_s: float = param("lighting offset drift period", min=0.1, max=1e6)
+    blob_darkening_fraction: float = param("film darkening inside the blob", min=-1.0, max=0.95)
+    blob_ring_darkening_fraction: float = param("extra darkening at the rim", min=-1.0, max=0.95)
+    blob_ring_width_px: float = param("rim ring width (capped at 15 % of r)", min=0.1, max=50)
+    blob_edge_width_px: float = param("anti-aliasing width of the blob edge", min=0.2, max=10.0)
+
+    def validate(self) -> None:
+        cu, cv = self.sensing_centre_px
+        if not (0.0 <= cu < self.image_width_px and 0.0 <= cv < self.image_height_px):
+            raise ConfigError(
+                f"sensing_centre_px = {list(self.sensing_centre_px)}: must lie inside the "
+                f"{self.image_width_px}x{self.image_height_px} image"
+            )
+        darkest = self.blob_darkening_fraction + self.blob_ring_darkening_fraction
+        if not -1.0 <= darkest <= 0.95:
+            raise ConfigError(
+                f"blob_darkening_fraction + blob_ring_darkening_fraction = {darkest}: "
+                "must be within [-1, 0.95]"
+            )
+
+
+class TactileRenderer:
+    """Renders sensor images of the film, with or without a contact blob."""
+
+    def __init__(self, settings: RendererSettings, rng: np.random.Generator) -> None:
+        self.settings = settings
+        self._rng = rng
+        s = settings
+        h, w = s.image_height_px, s.image_width_px
+        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+        self._u = u  # kept for the per-frame blob patch (views, no allocation)
+        self._v = v
+        cu, cv = s.sensing_centre_px
+        du, dv = u - np.float32(cu), v - np.float32(cv)
+        dist = np.sqrt(du * du + dv * dv)
+        radius = np.float32(s.sensing_radius_px)
+        # RGB strip: a linear colour gradient across the sensing area.
+        a = math.radians(s.gradient_angle_deg)
+        t = np.clip((du * math.cos(a) + dv * math.sin(a)) / (2.0 * radius) + 0.5, 0.0, 1.0)
+        start = np.asarray(s.film_start_bgr, np.float32)
+        end = np.asarray(s.film_end_bgr, np.float32)
+        film = start + t[..., None] * (end - start)
+        # Concave film + lens: brightness falls off quadratically towards the rim.
+        film *= (1.0 - s.vignetting_fraction * np.minimum(dist / radius, 1.0) ** 2)[..., None]
+        # The sensing area's soft edge blends into the dark housing.
+        self._film_alpha = np.clip((radius - dist) / s.sensing_edge_width_px + 0.5, 0.0, 1.0)
+        alpha = self._film_alpha[..., None]
+        background = alpha * film + (1.0 - alpha) * np.asarray(s.housing_bgr, np.float32)
+        self.background = background  # float32, noise-free; for tests and tools
+        self._bank = []
+        for _ in range(s.noise_bank_size):
+            noise = rng.standard_normal(background.shape, dtype=np.float32)
+            noisy = background + np.float32(s.noise_std_levels) * noise
+            self._bank.append(np.clip(np.rint(noisy), 0, 255).astype(np.uint8))
+        self._last_index = -1
+        self._gain_phase = float(rng.uniform(0.0, 2.0 * math.pi))
+        self._offset_phase = float(rng.uniform(0.0, 2.0 * math.pi))
+
+    def drift(self, time_s: float) -> tuple[float, float]:
+        """The global lighting (gain, offset in grey levels) at ``time_s``."""
+        s = self.settings
+        gain = 1.0 + s.drift_gain_amplitude * math.sin(
+            2.0 * math.pi * time_s / s.drift_gain_period_s + self._gain_phase
+        )
+        offset = s.drift_offset_amplitude_levels * math.sin(
+            2.0 * math.pi * time_s / s.drift_offset_period_s + self._offset_phase
+        )
+        return gain, offset
+
+    def render(self, blob: BlobTruth | None, time_s: float) -> np.ndarray:
+        """One BGR uint8 image (a new array) of the film at ``time_s``."""
+        n = len(self._bank)
+        # Never the same noise pattern twice in a row: a static scene must still change.
+        index = int(self._rng.integers(n)) if self._last_index < 0 else (
+            (self._last_index + 1 + int(self._rng.integers(n - 1))) % n
+        )
+        self._last_index = index
+        gain, offset = self.drift(time_s)
+        image = cv2.convertScaleAbs(self._bank[index], alpha=gain, beta=offset)
+        if blob is not None and blob.r_px > 0.0:
+            self._draw_blob(image, blob)
+        return image
+
+    def _draw_blob(self, image: np.ndarray, blob: BlobTruth) -> None:
+        s = self.settings
+        h, w = image.shape[:2]
+        reach = blob.r_px + 2.0 * s.blob_edge_width_px + 1.0
+        x0, x1 = max(int(math.floor(blob.x_px - reach)), 0), min(int(blob.x_px + reach) + 2, w)
+        y0, y1 = max(int(math.floor(blob.y_px - reach)), 0), min(int(blob.y_px + reach) + 2, h)
+        if x0 >= x1 or y0 >= y1:
+            return
+        du = self._u[y0:y1, x0:x1] - np.float32(blob.x_px)
+        dv = self._v[y0:y1, x0:x1] - np.float32(blob.y_px)
+        d = np.sqrt(du * du + dv * dv)
+        r = np.float32(blob.r_px)
+        coverage = np.clip((r - d) * np.float32(1.0 / s.blob_edge_width_px) + 0.5, 0.0, 1.0)
+        ring_w = np.float32(min(s.blob_ring_width_px, 0.15 * blob.r_px))
+        ring = np.exp(-2.0 * ((d - (r - ring_w)) / ring_w) ** 2)  # sigma = ring_w / 2
+        shade = s.blob_darkening_fraction + s.blob_ring_darkening_fraction * ring
+        factor = 1.0 - coverage * self._film_alpha[y0:y1, x0:x1] * shade
+        patch = image[y0:y1, x0:x1].astype(np.float32)
+        patch *= factor[..., None]
+        np.clip(patch, 0.0, 255.0, out=patch)
+        image[y0:y1, x0:x1] = np.rint(patch)

@@ -1,0 +1,39 @@
+"""[sim]: every setting of the simulator, one nested frozen dataclass per subsection.
+
+Each nested class lives in the module that uses it; this module only composes them. There is
+no seed here: seeds come from the caller (an episode's generator), so one configuration serves
+every Monte-Carlo run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from swabd.config import param
+
+from .devices import ArmSettings, CameraSettings, PumpSettings
+from .patient import PatientSettings
+from .renderer import RendererSettings
+from .rig import RigSettings
+from .swab import FilmSettings, GripperSettings, SensorOpticsSettings, SwabSettings
+from .throat import ThroatSettings
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """[sim]"""
+
+    physics_dt_s: float = param("physics substep (contact, arm, pumps)", min=1e-4, max=0.01)
+    contact_max_iterations: int = param("Newton iterations per substep, at most", min=1, max=50)
+    contact_tolerance_n: float = param("force balance accepted as equilibrium", min=1e-9, max=0.01)
+    renderer: RendererSettings = param("tactile image appearance")
+    swab: SwabSettings = param("swab geometry")
+    gripper: GripperSettings = param("pneumatic fingers")
+    film: FilmSettings = param("sensor film mechanics")
+    sensor_optics: SensorOpticsSettings = param("film -> image mapping")
+    throat: ThroatSettings = param("tissue geometry and contact")
+    patient: PatientSettings = param("patient randomisation ranges")
+    arm: ArmSettings = param("simulated arm")
+    pumps: PumpSettings = param("simulated pumps")
+    camera: CameraSettings = param("simulated sensor camera timing")
+    rig: RigSettings = param("force-gauge calibration rig")

@@ -1,0 +1,235 @@
+"""Swab, gripper and sensor-film mechanics (quasi-static): tip force <-> tip deflection <-> blob.
+
+The swab is a rigid stick held at its grip point by two soft pneumatic fingers. Its rear end
+rests on the sensor film with a small preload. Everything here is in the tool frame
+(docs/architecture.md): z along the swab towards the tip, x the device's left, y its up.
+
+* Lateral: a tip force F bends the swab about the grip point (rotational compliance of the
+  fingers). Measured as tip force vs tip offset d at 19 kPa the paper fits a quadratic
+  (hardening), ``F = k1*d + k2*d^2``; here radially (the two fingers are modelled as isotropic),
+  stiffness proportional to gripper pressure (paper, Fig. "relationship" A). The rear end moves
+  opposite to the tip by the lever ratio a/b.
+* Axial: a push on the tip moves the swab back by delta: the finger pads shear (stiffness
+  proportional to pressure, saturating at the axial holding force, beyond which the swab slips
+  in the grip and stays slipped) and the rear end indents the film (hardening) on top of the
+  preload. The blob radius grows with the total indentation (contact-area model
+  ``r^2 = r0^2 + c*delta_total``).
+* Below the seating pressure the fingers do not hold the swab: it carries no load and is not
+  on the film (no blob).
+
+Limits: the shaft is rigid (a real shaft bends ~4 mm at 0.35 N, an order below the pivot
+rotation the paper measures); gravity and the swab's inertia are neglected (~1 g); lateral and
+axial are uncoupled; the film has no lateral friction on the rear end.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from swabd.config import ConfigError, param
+
+
+@dataclass(frozen=True)
+class SwabSettings:
+    """[sim.swab]: the swab's geometry."""
+
+    length_mm: float = param("total length of the swab, rear end to tip", min=50.0, max=300.0)
+    rear_lever_mm: float = param("grip point to rear end (on the film), a", min=1.0, max=100.0)
+
+    def validate(self) -> None:
+        if self.rear_lever_mm >= self.length_mm / 2.0:
+            raise ConfigError(f"rear_lever_mm = {self.rear_lever_mm}: must be < length_mm / 2")
+
+    @property
+    def front_lever_m(self) -> float:
+        """b: grip point to tip."""
+        return (self.length_mm - self.rear_lever_mm) * 1e-3
+
+    @property
+    def rear_lever_m(self) -> float:
+        return self.rear_lever_mm * 1e-3
+
+
+@dataclass(frozen=True)
+class GripperSettings:
+    """[sim.gripper]: the two pneumatic fingers holding the swab."""
+
+    reference_pressure_kpa: float = param("pressure of the paper's fit", min=1.0, max=40.0)
+    lateral_k1_n_per_mm: float = param("linear term of F(d) at the reference", min=1e-5, max=1.0)
+    lateral_k2_n_per_mm2: float = param("quadratic term of F(d) at the reference", min=0, max=1)
+    seating_pressure_kpa: float = param("below this the swab is loose", min=0.0, max=30.0)
+    axial_shear_stiffness_n_per_mm: float = param(
+        "finger-pad shear stiffness along the swab at the reference pressure", min=0.0, max=10.0
+    )
+    axial_hold_n_per_kpa: float = param(
+        "axial holding (friction) force per kPa of gripper pressure", min=0.0, max=1.0
+    )
+
+
+@dataclass(frozen=True)
+class FilmSettings:
+    """[sim.film]: the sensor film under the swab's rear end."""
+
+    preload_n: float = param("rear-end force on the film with the tip free", min=0.0, max=0.5)
+    k1_n_per_mm: float = param("linear indentation stiffness", min=1e-3, max=10.0)
+    k2_n_per_mm2: float = param("quadratic (hardening) indentation stiffness", min=0.0, max=10.0)
+    contact_radius0_mm: float = param("contact radius extrapolated to zero indentation", min=0.1)
+    contact_growth_mm: float = param("c in r^2 = r0^2 + c*delta", min=0.0, max=100.0)
+    min_vacuum_kpa: float = param(
+        "vacuum needed to hold the film in shape (no usable blob without it)", min=0.0, max=20.0
+    )
+
+
+def _quadratic_inverse(k1: float, k2: float, force: float) -> float:
+    """The d >= 0 with k1*d + k2*d^2 = force (force >= 0)."""
+    if k2 <= 0.0:
+        return force / k1
+    return 2.0 * force / (k1 + math.sqrt(k1 * k1 + 4.0 * k2 * force))
+
+
+class SwabMechanics:
+    """The swab's quasi-static compliance at the current gripper pressure (SI units).
+
+    ``set_pressure`` is called whenever the gripper pressure changes; the lateral and axial
+    laws are then evaluated with plain floats (the physics loop calls them several times per
+    substep).
+    """
+
+    def __init__(self, swab: SwabSettings, gripper: GripperSettings, film: FilmSettings) -> None:
+        self.a_m = swab.rear_lever_m
+        self.b_m = swab.front_lever_m
+        self.lever_ratio = self.a_m / self.b_m
+        self._gripper = gripper
+        self._k1_ref = gripper.lateral_k1_n_per_mm * 1e3  # N/m
+        self._k2_ref = gripper.lateral_k2_n_per_mm2 * 1e6  # N/m^2
+        self._kf1 = film.k1_n_per_mm * 1e3
+        self._kf2 = film.k2_n_per_mm2 * 1e6
+        self.preload_n = film.preload_n
+        self.preload_indentation_m = _quadratic_inverse(self._kf1, self._kf2, film.preload_n)
+        self._r0_sq = (film.contact_radius0_mm * 1e-3) ** 2
+        self._c = film.contact_growth_mm * 1e-3
+        self.min_vacuum_kpa = film.min_vacuum_kpa
+        self.slip_m = 0.0  # permanent axial slip of the swab in the grip (positive: pushed back)
+        self.seated = False
+        self.k1 = self.k2 = self.k_shear = self.hold_n = 0.0
+        self.rest_delta_m = 0.0
+        self.set_pressure(0.0)
+
+    def set_pressure(self, gripper_kpa: float) -> None:
+        """Scale the finger stiffness with pressure (paper: force ~ linear in pressure)."""
+        g = self._gripper
+        seated = gripper_kpa >= g.seating_pressure_kpa and gripper_kpa > 0.0
+        if not seated:
+            self.slip_m = 0.0  # a loose swab re-seats against the film when gripped again
+        self.seated = seated
+        scale = gripper_kpa / g.reference_pressure_kpa if seated else 0.0
+        self.k1 = self._k1_ref * scale
+        self.k2 = self._k2_ref * scale
+        self.k_shear = g.axial_shear_stiffness_n_per_mm * 1e3 * scale
+        self.hold_n = g.axial_hold_n_per_kpa * gripper_kpa if seated else 0.0
+        self.rest_delta_m = self._rest_delta() if self.slip_m != 0.0 else 0.0
+
+    # --- lateral ------------------------------------------------------------------------
+    def lateral_force(self, deflection_m: float) -> tuple[float, float]:
+        """Tip force magnitude (N) for a radial tip deflection, and its derivative (N/m)."""
+        return (
+            (self.k1 + self.k2 * deflection_m) * deflection_m,
+            self.k1 + 2.0 * self.k2 * deflection_m,
+        )
+
+    def lateral_deflection(self, force_n: float) -> float:
+        """Inverse of :meth:`lateral_force` (m)."""
+        return _quadratic_inverse(self.k1, self.k2, force_n) if self.k1 > 0.0 else 0.0
+
+    # --- axial --------------------------------------------------------------------------
+    def film_force(self, indentation_m: float) -> tuple[float, float]:
+        """Film reaction (N) at a total indentation and its derivative; zero once lifted."""
+        if indentation_m <= 0.0:
+            return 0.0, 0.0
+        return (
+            (self._kf1 + self._kf2 * indentation_m) * indentation_m,
+            self._kf1 + 2.0 * self._kf2 * indentation_m,
+        )
+
+    def axial_resistance(self, delta_m: float) -> tuple[float, float, bool]:
+        """Force (N) resisting a backward swab displacement delta, its slope, shear saturated.
+
+        At delta = rest_delta the resistance is zero (the preload is internal).
+        """
+        f_film, k_film = self.film_force(self.preload_indentation_m + delta_m)
+        shear = self.k_shear * (delta_m - self.slip_m)
+        saturated = abs(shear) > self.hold_n
+        if saturated:
+            shear = math.copysign(self.hold_n, shear)
+            return f_film - self.preload_n + shear, k_film, True
+        return f_film - self.preload_n + shear, k_film + self.k_shear, False
+
+    def commit_axial(self, delta_m: float) -> None:
+        """After a converged step: let the swab slip if the pads' shear exceeded the hold."""
+        if self.k_shear <= 0.0:
+            return
+        shear = self.k_shear * (delta_m - self.slip_m)
+        if abs(shear) > self.hold_n:
+            self.slip_m = delta_m - math.copysign(self.hold_n, shear) / self.k_shear
+            self.rest_delta_m = self._rest_delta()
+
+    def _rest_delta(self) -> float:
+        """Axial displacement with the tip free (non-zero only after a slip)."""
+        d = 0.0
+        for _ in range(30):
+            f, k = self.axial_resistance(d)[:2]
+            if k <= 0.0:
+                break
+            step = f / k
+            d -= step
+            if abs(step) < 1e-12:
+                break
+        return d
+
+    # --- film contact -------------------------------------------------------------------
+    def rear_end_offset_m(self, tip_dx_m: float, tip_dy_m: float) -> tuple[float, float]:
+        """Rear-end displacement on the film (tool x, y) for a lateral tip deflection."""
+        return -self.lever_ratio * tip_dx_m, -self.lever_ratio * tip_dy_m
+
+    def contact_radius_m(self, delta_m: float) -> float | None:
+        """Radius of the rear end's contact patch; None if the rear end is off the film."""
+        total = self.preload_indentation_m + delta_m
+        if not self.seated or total <= 0.0:
+            return None
+        return math.sqrt(self._r0_sq + self._c * total)
+
+
+@dataclass(frozen=True)
+class SensorOpticsSettings:
+    """[sim.sensor_optics]: rear-end position on the film -> blob in the camera image."""
+
+    px_per_mm: float = param("image scale at the film", min=0.5, max=100.0)
+    mount_rotation_deg: float = param(
+        "camera rotation about the sensor axis (the core calibrates it, never reads it)",
+        min=-360.0,
+        max=360.0,
+    )
+    mirror_v: bool = param("flip the image v axis (v points down, tool y up)")
+    blob_jitter_px: float = param("per-frame blob centre jitter (std) at factor 1", min=0.0)
+    drift_std_px: float = param("stationary std of the slow rest-blob drift at factor 1", min=0)
+    drift_time_constant_s: float = param("correlation time of that drift", min=0.1, max=1e6)
+
+
+class SensorOptics:
+    """Maps tool-frame rear-end offsets (m) to image pixels: scale, rotation, v flip."""
+
+    def __init__(self, settings: SensorOpticsSettings, centre_px: tuple[float, ...]) -> None:
+        s = settings.px_per_mm * 1e3
+        th = math.radians(settings.mount_rotation_deg)
+        flip = -1.0 if settings.mirror_v else 1.0
+        self.px_per_m = s
+        self._m = (s * math.cos(th), -s * math.sin(th), flip * s * math.sin(th), flip * s * math.cos(th))
+        self.centre_u, self.centre_v = float(centre_px[0]), float(centre_px[1])
+
+    def to_image(self, dx_m: float, dy_m: float) -> tuple[float, float]:
+        m = self._m
+        return (
+            self.centre_u + m[0] * dx_m + m[1] * dy_m,
+            self.centre_v + m[2] * dx_m + m[3] * dy_m,
+        )

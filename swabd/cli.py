@@ -1,0 +1,72 @@
+"""The `swabd` command.
+
+Every subcommand takes ``--config PATH`` (default ``./config.toml``). Bad input never ends in
+a traceback: configuration and data errors print one line naming what is wrong and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from swabd.config import ConfigError, load
+
+
+def _add_config(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default="config.toml", help="configuration file (TOML)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="swabd", description="Visuo-tactile throat-swab sampling controller"
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("sim", help="run seeded samplings against the simulated patient")
+    _add_config(sim)
+    sim.add_argument("--episodes", type=int, default=1, help="number of episodes (default 1)")
+    sim.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
+    sim.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
+    sim.add_argument("--json", action="store_true", help="last stdout line: one JSON summary")
+
+    cal = sub.add_parser("calibrate", help="fit the force calibration on the simulated rig")
+    _add_config(cal)
+    cal.add_argument("--seed", type=int, default=7, help="rig seed (default 7)")
+    cal.add_argument("--out", help="output file (default: force.calibration_file)")
+
+    check = sub.add_parser("check-config", help="validate the configuration and exit")
+    _add_config(check)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "check-config":
+            load(args.config)
+            print(f"{args.config}: ok")
+            return 0
+        if args.command == "sim":
+            from swabd.simulate import run_cli
+
+            return run_cli(load(args.config), args.episodes, args.seed, args.jobs, args.json)
+        if args.command == "calibrate":
+            from swabd.calibrate import run_cli as calibrate_cli
+
+            return calibrate_cli(load(args.config), args.seed, args.out)
+    except ConfigError as exc:
+        print(f"swabd: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # data files (calibration, reference) name themselves
+        print(f"swabd: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(json.dumps({"interrupted": True}) if getattr(args, "json", False) else "")
+        return 130
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

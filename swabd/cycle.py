@@ -1,0 +1,340 @@
+"""One control cycle: sense, perceive, decide, guard, smooth, act, record.
+
+The cycle is driven by whoever calls :meth:`Cycle.step` with the cycle time: the stepped
+simulation clock or the real-time loop. It never reads a clock for control (only
+``perf_counter_ns`` to account its own compute time) and never blocks: the hal devices hand
+over their newest samples without waiting.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from swabd.avf import AvfController, AvfOutput
+from swabd.config import Config, param
+from swabd.force import ForceCalibration
+from swabd.hal import Arm, ArmState, Camera, MouthLocator, Pumps, PumpState
+from swabd.motion import PoseSmoother, SmoothedCommand, VelocitySmoother
+from swabd.perception import Percept, Perception
+from swabd.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
+from swabd.sequencer import Decision, Mode, Phase, Sequencer, SequencerInputs
+from swabd.transforms import rotvec_to_matrix
+
+STAGES = ("sense", "perceive", "decide", "guard", "smooth", "act", "record")
+CONTACT_PHASES = (Phase.INSERT, Phase.SAMPLE)
+_NAN3 = np.full(3, math.nan)
+_ZERO3 = np.zeros(3)
+
+
+@dataclass(frozen=True)
+class CycleSettings:
+    period_s: float = param("nominal control period (125 Hz)", min=0.001, max=0.1)
+
+
+@dataclass(frozen=True, slots=True)
+class CycleRecord:
+    """Everything one cycle consumed and produced (the log and the evaluation read it)."""
+
+    cycle: int
+    time_s: float
+    decision: Decision
+    percept: Percept
+    arm: ArmState | None
+    pumps: PumpState | None
+    tip_insertion_m: np.ndarray | None
+    avf: AvfOutput | None
+    verdict: SafetyVerdict
+    fault: str  # latched fault reason ("" none)
+    command: SmoothedCommand
+    stage_ns: tuple[int, ...]  # compute time per stage, in STAGES order
+
+
+class Cycle:
+    def __init__(
+        self,
+        config: Config,
+        camera: Camera,
+        arm: Arm,
+        pumps: Pumps,
+        locator: MouthLocator,
+        calibration: ForceCalibration,
+        camera_settings: dict[str, float | str],
+    ) -> None:
+        self.config = config
+        self.period_s = config.cycle.period_s
+        self.camera, self.arm, self.pumps, self.locator = camera, arm, pumps, locator
+        self.perception = Perception(config.tactile, config.force, calibration, camera_settings)
+        self.avf = AvfController(config.avf)
+        self.velocity_smoother = VelocitySmoother(config.motion, self.period_s)
+        self.pose_smoother = PoseSmoother(config.motion, self.period_s)
+        self.safety = SafetySupervisor(config.safety)
+        self.sequencer = Sequencer(config.sequencer, calibration.offset_for_force_px)
+        # INSERT runs at insert_speed: the admittance steady state is xd = f_o / D.
+        self.sequencer.set_insert_force(
+            config.avf.damping_n_s_per_m[2] * config.sequencer.insert_speed_mps
+        )
+        self.cycle_index = 0
+        self._tip_offset = np.array([0.0, 0.0, config.sequencer.tip_offset_m])
+        self._last_time_s = math.nan
+        self._last_mode = Mode.STOP
+        self._pose_target: np.ndarray | None = None
+        self._pose_rotvec: np.ndarray | None = None
+        self._pose_speed = math.nan
+        self._motion_finished = False
+        self._motion_error = ""
+        self._pump_setpoint: tuple[float, float] | None = None
+        self._capture = ""
+        self._residual = math.inf
+        self._avf_stale = True  # the AVF must be (re)initialised before its next step
+        self._command: SmoothedCommand | None = None
+        self._rotvec_cache: np.ndarray | None = None
+        self._rotation_cache = np.eye(3)
+        self.deadline_misses = 0  # consecutive; set by the real-time loop
+
+    # -- operator --------------------------------------------------------------------------
+    def start(self) -> bool:
+        if not self.sequencer.start():
+            return False
+        self.arm.enable()
+        return True
+
+    def abort(self, reason: str = "") -> None:
+        self.sequencer.abort(reason)
+
+    def reset(self) -> bool:
+        if not self.sequencer.reset():
+            return False
+        self.safety.reset()
+        return True
+
+    # -- the cycle -------------------------------------------------------------------------
+    def step(self, time_s: float) -> CycleRecord:
+        clock = time.perf_counter_ns
+        t0 = clock()
+        # 1. sense: newest samples, never blocking
+        frame = self.camera.latest()
+        arm = self.arm.state()
+        pumps = self.pumps.state()
+        t1 = clock()
+        # 2. perceive
+        percept = self.perception.step(time_s, frame, self._capture)
+        tip = self._tip_in_insertion_frame(arm)
+        t2 = clock()
+        # 3. decide: the sequencer, then the AVF controller in admittance mode
+        decision = self.sequencer.step(self._sequencer_inputs(time_s, arm, pumps, percept, tip))
+        self._capture = decision.capture
+        dt_s = self.period_s if math.isnan(self._last_time_s) else time_s - self._last_time_s
+        self._last_time_s = time_s
+        avf, velocity_target = self._decide_velocity(decision, percept, arm, tip, dt_s)
+        t3 = clock()
+        # 4. guard
+        verdict = self.safety.check(self._safety_inputs(time_s, arm, pumps, percept, tip))
+        mode = decision.mode
+        if verdict.fault:
+            self.sequencer.fault(verdict.fault)
+            mode = Mode.STOP  # brake now; SAFE_RETRACT starts next cycle
+        if self.sequencer.fault_reason and mode is Mode.ADMITTANCE:
+            mode = Mode.STOP
+        if verdict.backoff and mode is Mode.ADMITTANCE and self.sequencer.frame is not None:
+            # Soft limit: move along the force on the tip (away from the tissue).
+            backoff = verdict.backoff_direction * self.config.safety.backoff_speed_mps
+            velocity_target = self.sequencer.frame.vector_to_world(backoff)
+            self._residual = math.inf
+            self._avf_stale = True  # re-initialise the AVF once the limit clears
+        speed_limit = min(decision.speed_limit_mps, verdict.speed_limit_mps)
+        t4 = clock()
+        # 5. smooth
+        command = self._smooth(mode, decision, arm, velocity_target, speed_limit)
+        t5 = clock()
+        # 6. act
+        if mode is Mode.POSITION:
+            self.arm.command_pose(command.position_m, command.rotvec_rad)
+        else:
+            self.arm.command_velocity(command.velocity_mps)
+        setpoint = (decision.gripper_kpa, decision.sensor_kpa)
+        if setpoint != self._pump_setpoint:
+            self.pumps.set_pressures(*setpoint)
+            self._pump_setpoint = setpoint
+        t6 = clock()
+        # 7. record
+        record = CycleRecord(
+            cycle=self.cycle_index,
+            time_s=time_s,
+            decision=decision,
+            percept=percept,
+            arm=arm,
+            pumps=pumps,
+            tip_insertion_m=tip,
+            avf=avf,
+            verdict=verdict,
+            fault=self.sequencer.fault_reason,
+            command=command,
+            stage_ns=(t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, clock() - t6),
+        )
+        self.cycle_index += 1
+        return record
+
+    # -- stages ----------------------------------------------------------------------------
+    def _tip_in_insertion_frame(self, arm: ArmState | None) -> np.ndarray | None:
+        frame = self.sequencer.frame
+        if frame is None or arm is None:
+            return None
+        if self._rotvec_cache is None or not np.array_equal(self._rotvec_cache, arm.rotvec_rad):
+            self._rotvec_cache = arm.rotvec_rad.copy()
+            self._rotation_cache = rotvec_to_matrix(arm.rotvec_rad)
+        return frame.to_frame(arm.position_m + self._rotation_cache @ self._tip_offset)
+
+    def _sequencer_inputs(
+        self,
+        time_s: float,
+        arm: ArmState | None,
+        pumps: PumpState | None,
+        percept: Percept,
+        tip: np.ndarray | None,
+    ) -> SequencerInputs:
+        mouth = self.locator.locate(time_s) if self.sequencer.phase is Phase.LOCATE else None
+        return SequencerInputs(
+            time_s=time_s,
+            arm_position_m=None if arm is None else arm.position_m,
+            arm_rotvec_rad=None if arm is None else arm.rotvec_rad,
+            gripper_kpa=math.nan if pumps is None else pumps.gripper_kpa,
+            sensor_kpa=math.nan if pumps is None else pumps.sensor_kpa,
+            reference_ready=percept.reference_ready,
+            zero_ready=percept.zero_ready,
+            zero_error=percept.zero_error,
+            zero_centre_offset_px=percept.zero_centre_offset_px,
+            force_tool_n=percept.force.force_n,
+            tip_insertion_m=tip,
+            motion_finished=self._motion_finished,
+            motion_target_m=self._pose_target,
+            residual_n=self._residual,
+            mouth=mouth,
+        )
+
+    def _decide_velocity(
+        self,
+        decision: Decision,
+        percept: Percept,
+        arm: ArmState | None,
+        tip: np.ndarray | None,
+        dt_s: float,
+    ) -> tuple[AvfOutput | None, np.ndarray]:
+        frame = self.sequencer.frame
+        usable = (
+            decision.mode is Mode.ADMITTANCE
+            and frame is not None
+            and tip is not None
+            and arm is not None
+            # no tactile error to act on: hold still; the supervisor decides if it is a fault
+            and bool(np.all(np.isfinite(percept.tactile_px)))
+        )
+        if not usable:
+            self._residual = math.inf
+            self._avf_stale = True
+            return None, _ZERO3
+        assert frame is not None and tip is not None and arm is not None
+        velocity_insertion = frame.vector_to_frame(arm.velocity_mps)
+        if decision.restart_admittance or self._avf_stale:
+            self._avf_stale = False
+            # bumpless: springs and dampers balanced at the current state; f_o then pushes
+            self.avf.reset(tip, velocity_insertion, decision.anchor_m, _ZERO3)
+        error = percept.tactile_px - decision.desired_tactile_px
+        out = self.avf.step(
+            error,
+            decision.force_offset_n,
+            decision.force_offset_n,  # u(n): the desired virtual force is the offset f_o
+            tip,
+            decision.anchor_m,
+            dt_s,
+        )
+        self._residual = out.residual
+        return out, frame.vector_to_world(out.velocity_mps)
+
+    def _smooth(
+        self,
+        mode: Mode,
+        decision: Decision,
+        arm: ArmState | None,
+        velocity_target: np.ndarray,
+        speed_limit: float,
+    ) -> SmoothedCommand:
+        previous = self._command
+        if mode is Mode.POSITION:
+            assert decision.pose_target_m is not None and decision.rotvec_target_rad is not None
+            if self._last_mode is not Mode.POSITION:
+                position = previous.position_m if previous is not None else None
+                if arm is not None:
+                    position = arm.position_m
+                velocity = previous.velocity_mps if previous is not None else _ZERO3
+                acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
+                rotvec = arm.rotvec_rad if arm is not None else decision.rotvec_target_rad
+                assert position is not None
+                self.pose_smoother.reset(position, rotvec, velocity, acceleration)
+                self._pose_target = None
+            if (
+                self._pose_target is None
+                or not np.array_equal(self._pose_target, decision.pose_target_m)
+                or not np.array_equal(self._pose_rotvec, decision.rotvec_target_rad)
+                or self._pose_speed != speed_limit
+            ):
+                self.pose_smoother.set_target(
+                    decision.pose_target_m, decision.rotvec_target_rad, speed_limit
+                )
+                self._pose_target = decision.pose_target_m.copy()
+                self._pose_rotvec = decision.rotvec_target_rad.copy()
+                self._pose_speed = speed_limit
+            command = self.pose_smoother.update()
+            self._motion_finished = command.finished
+        else:
+            if self._last_mode is Mode.POSITION or previous is None:
+                position = arm.position_m if arm is not None else _ZERO3
+                velocity = previous.velocity_mps if previous is not None else _ZERO3
+                acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
+                self.velocity_smoother.reset(position, velocity, acceleration)
+            target = velocity_target if mode is Mode.ADMITTANCE else _ZERO3
+            command = self.velocity_smoother.update(target, speed_limit)
+            self._motion_finished = False
+            self._pose_target = None
+        if command.error and not self._motion_error:
+            self._motion_error = command.error
+        self._last_mode = mode
+        self._command = command
+        return command
+
+    def _safety_inputs(
+        self,
+        time_s: float,
+        arm: ArmState | None,
+        pumps: PumpState | None,
+        percept: Percept,
+        tip: np.ndarray | None,
+    ) -> SafetyInputs:
+        phase = self.sequencer.phase
+        gripped = percept.zero_ready and phase not in (Phase.IDLE, Phase.PREPARE, Phase.GRIP)
+        return SafetyInputs(
+            time_s=time_s,
+            prepared=percept.reference_ready and phase is not Phase.IDLE,
+            gripped=gripped,
+            in_contact_phase=phase in CONTACT_PHASES,
+            frame_time_s=percept.frame_time_s,
+            invalid_frames=percept.invalid_frames,
+            force_tool_n=percept.force.force_n,
+            force_magnitude_n=percept.force.magnitude_n,
+            force_over_range=percept.force.over_range_axes,
+            arm_time_s=math.nan if arm is None else arm.capture_time_s,
+            arm_speed_mps=0.0 if arm is None else float(np.linalg.norm(arm.velocity_mps)),
+            pump_time_s=math.nan if pumps is None else pumps.capture_time_s,
+            gripper_kpa=math.nan if pumps is None else pumps.gripper_kpa,
+            sensor_kpa=math.nan if pumps is None else pumps.sensor_kpa,
+            tip_insertion_m=tip,
+            motion_error=self._take_motion_error(),
+            deadline_misses=self.deadline_misses,
+        )
+
+    def _take_motion_error(self) -> str:
+        error, self._motion_error = self._motion_error, ""
+        return error

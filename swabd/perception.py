@@ -1,0 +1,137 @@
+"""Perceive: tactile frame -> blob -> filtered blob -> tactile offset -> contact force.
+
+Composes the pieces of :mod:`swabd.tactile` and :mod:`swabd.force` for one cycle, and runs
+the two captures the sequencer asks for (the bare-film reference, the zero-force blob).
+Extraction runs only on a *new* frame; the Kalman filter runs every cycle and predicts
+between frames.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from swabd.force import ForceCalibration, ForceEstimate, ForceSettings
+from swabd.hal import TactileFrame
+from swabd.tactile import (
+    BlobFilter,
+    BlobMeasurement,
+    ContactExtractor,
+    ContactStatus,
+    FilteredBlob,
+    ReferenceBuilder,
+    ReferenceFrame,
+    TactileSettings,
+    ZeroBlob,
+    ZeroBlobBuilder,
+)
+
+_NAN3 = np.full(3, math.nan)
+NO_FORCE = ForceEstimate(_NAN3, math.nan, False, "")
+
+
+@dataclass(frozen=True, slots=True)
+class Percept:
+    measurement: BlobMeasurement | None  # extracted this cycle (new frame), else None
+    blob: FilteredBlob
+    frame_time_s: float  # capture time of the newest frame seen (NaN: none yet)
+    invalid_frames: int  # consecutive INVALID frames
+    tactile_px: np.ndarray  # (3,) t, tool frame (NaN until gripped / when the blob is lost)
+    force: ForceEstimate  # NaN until gripped / when the blob is lost
+    reference_ready: bool
+    zero_ready: bool
+    zero_error: str
+    zero_centre_offset_px: float
+
+
+class Perception:
+    def __init__(
+        self,
+        tactile: TactileSettings,
+        force: ForceSettings,
+        calibration: ForceCalibration,
+        camera_settings: dict[str, float | str],
+    ) -> None:
+        self.tactile_settings = tactile
+        self.force_settings = force
+        self.calibration = calibration
+        self.camera_settings = camera_settings
+        self.blob_filter = BlobFilter(tactile)
+        self.reference: ReferenceFrame | None = None
+        self.extractor: ContactExtractor | None = None
+        self.zero: ZeroBlob | None = None
+        self._reference_builder: ReferenceBuilder | None = None
+        self._zero_builder: ZeroBlobBuilder | None = None
+        self._zero_error = ""
+        self._last_sequence = -1
+        self._frame_time_s = math.nan
+        self._invalid_frames = 0
+
+    def set_reference(self, reference: ReferenceFrame) -> None:
+        self.reference = reference
+        self.extractor = ContactExtractor(self.tactile_settings, reference)
+
+    def step(self, time_s: float, frame: TactileFrame | None, capture: str) -> Percept:
+        measurement = None
+        if frame is not None and frame.sequence != self._last_sequence:
+            self._last_sequence = frame.sequence
+            self._frame_time_s = frame.capture_time_s
+            if capture == "reference" and self.reference is None:
+                self._capture_reference(frame)
+            elif self.extractor is not None:
+                measurement = self.extractor.extract(frame)
+                invalid = measurement.status is ContactStatus.INVALID
+                self._invalid_frames = self._invalid_frames + 1 if invalid else 0
+                if capture == "zero" and self.zero is None:
+                    self._capture_zero(measurement)
+        blob = self.blob_filter.step(time_s, measurement)
+        tactile, force = self._force(blob)
+        return Percept(
+            measurement=measurement,
+            blob=blob,
+            frame_time_s=self._frame_time_s,
+            invalid_frames=self._invalid_frames,
+            tactile_px=tactile,
+            force=force,
+            reference_ready=self.reference is not None,
+            zero_ready=self.zero is not None,
+            zero_error=self._zero_error,
+            zero_centre_offset_px=self._zero_centre_offset_px(),
+        )
+
+    def _capture_reference(self, frame: TactileFrame) -> None:
+        if self._reference_builder is None:
+            self._reference_builder = ReferenceBuilder(self.tactile_settings)
+        if self._reference_builder.add(frame):
+            self.set_reference(self._reference_builder.result(self.camera_settings))
+            self._reference_builder = None
+
+    def _capture_zero(self, measurement: BlobMeasurement) -> None:
+        if self._zero_builder is None:
+            self._zero_builder = ZeroBlobBuilder(self.tactile_settings)
+        if measurement.status is not ContactStatus.CONTACT:
+            return
+        if self._zero_builder.add(measurement):
+            reason = self._zero_builder.unstable_reason()
+            if reason:
+                self._zero_error = reason
+            else:
+                self.zero = self._zero_builder.result()
+            self._zero_builder = None
+
+    def _zero_centre_offset_px(self) -> float:
+        if self.zero is None:
+            return math.nan
+        cx, cy = self.tactile_settings.sensing_centre_px
+        return math.hypot(self.zero.x_px - cx, self.zero.y_px - cy)
+
+    def _force(self, blob: FilteredBlob) -> tuple[np.ndarray, ForceEstimate]:
+        zero = self.zero
+        if zero is None or not blob.valid:
+            return _NAN3, NO_FORCE
+        t = self.calibration.tactile_offset_px(
+            blob.x_px, blob.y_px, blob.r_px, (zero.x_px, zero.y_px, zero.r_px)
+        )
+        return t, self.calibration.estimate(t, self.force_settings.range_margin_px)

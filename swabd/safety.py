@@ -1,0 +1,185 @@
+"""The safety supervisor: checks every input and every command, every cycle.
+
+Two kinds of reaction:
+
+* **limit** (not latched): the estimated contact force is above the soft limit, so the command
+  is replaced by a back-off along the force on the tip (away from the tissue) for this cycle.
+* **fault** (latched until an operator reset): anything else out of bounds — the hard force
+  limit, an over-range force estimate, stale or invalid inputs, a pressure out of its band,
+  the tip outside its workspace, the arm faster than allowed, Ruckig errors, deadline misses.
+  The sequencer then retracts (SAFE_RETRACT) and holds (HOLD). The first fault's one-line
+  reason is kept; later ones are counted but do not overwrite it.
+
+Which checks apply depends on what the task has established: pressures and the tactile
+channel once the sensor is prepared and the swab gripped, the workspace once the insertion
+frame is known. Nothing here reads a clock: ages are computed from the cycle time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from swabd.config import ConfigError, param
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    soft_force_limit_n: float = param("above this the command backs off the tissue", min=0.05)
+    hard_force_limit_n: float = param("above this the sampling aborts and retracts", min=0.05)
+    backoff_speed_mps: float = param("back-off speed while above the soft limit", min=0.0)
+    max_frame_age_periods: float = param(
+        "tactile frame age limit, in nominal camera periods", min=1.0, max=20.0
+    )
+    camera_period_s: float = param("nominal camera frame period", min=0.001, max=0.1)
+    max_invalid_frames: int = param(
+        "consecutive invalid tactile frames tolerated in contact phases", min=0, max=100
+    )
+    max_arm_age_s: float = param("arm feedback age limit", min=0.001, max=1.0)
+    max_pump_age_s: float = param("pump telemetry age limit", min=0.005, max=2.0)
+    gripper_band_kpa: tuple[float, ...] = param(
+        "allowed gripper pressure once gripped [min, max]", length=2
+    )
+    sensor_band_kpa: tuple[float, ...] = param(
+        "allowed sensor vacuum once prepared [min, max] (negative gauge)", length=2
+    )
+    max_depth_m: float = param("deepest allowed tip position beyond the lips", min=0.0)
+    max_lateral_m: float = param("largest allowed tip distance from the insertion axis", min=0.0)
+    min_depth_m: float = param("tip may not be further out than this (negative: outside)")
+    speed_limit_outside_mps: float = param("tool speed limit with the tip outside the mouth")
+    speed_limit_inside_mps: float = param("tool speed limit with the tip inside the mouth")
+    speed_tolerance: float = param(
+        "measured speed may exceed the limit by this factor before a fault", min=1.0, max=3.0
+    )
+    max_consecutive_deadline_misses: int = param("consecutive missed cycles -> fault", min=1)
+
+    def validate(self) -> None:
+        if self.hard_force_limit_n <= self.soft_force_limit_n:
+            raise ConfigError("hard_force_limit_n must be above soft_force_limit_n")
+        for name in ("gripper_band_kpa", "sensor_band_kpa"):
+            lo, hi = getattr(self, name)
+            if lo >= hi:
+                raise ConfigError(f"{name} = [{lo}, {hi}]: min must be below max")
+        if self.speed_limit_inside_mps > self.speed_limit_outside_mps:
+            raise ConfigError("speed_limit_inside_mps must not exceed speed_limit_outside_mps")
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyInputs:
+    """What the supervisor looks at; None/NaN where a quantity is not yet established."""
+
+    time_s: float
+    prepared: bool  # sensor vacuum settled and the bare-film reference captured
+    gripped: bool  # swab gripped and the zero-force blob captured
+    in_contact_phase: bool  # INSERT / SAMPLE: the tactile channel is the safety channel
+    frame_time_s: float  # capture time of the newest frame (NaN: none yet)
+    invalid_frames: int  # consecutive invalid tactile frames
+    force_tool_n: np.ndarray  # (3,) estimated force on the tip
+    force_magnitude_n: float
+    force_over_range: str  # axes over range, "" when fine
+    arm_time_s: float
+    arm_speed_mps: float
+    pump_time_s: float
+    gripper_kpa: float
+    sensor_kpa: float
+    tip_insertion_m: np.ndarray | None  # nominal tip in the insertion frame, once located
+    motion_error: str
+    deadline_misses: int  # consecutive
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyVerdict:
+    fault: str  # "" when none; the one-line reason of this cycle's new fault
+    backoff: bool
+    backoff_direction: np.ndarray  # (3,) unit, tool frame, or zeros
+    speed_limit_mps: float
+
+
+class SafetySupervisor:
+    def __init__(self, settings: SafetySettings) -> None:
+        self.settings = settings
+        self.latched = ""  # first fault reason, until reset()
+        self.fault_count = 0
+        self.backoff_cycles = 0
+        self.peak_force_n = 0.0
+        self._zero3 = np.zeros(3)
+
+    def reset(self) -> None:
+        """Operator reset: clear the latch (the sequencer decides what may move next)."""
+        self.latched = ""
+        self.backoff_cycles = 0
+
+    def speed_limit(self, tip_insertion_m: np.ndarray | None) -> float:
+        s = self.settings
+        inside = tip_insertion_m is not None and float(tip_insertion_m[2]) > 0.0
+        return s.speed_limit_inside_mps if inside else s.speed_limit_outside_mps
+
+    def check(self, x: SafetyInputs) -> SafetyVerdict:
+        limit = self.speed_limit(x.tip_insertion_m)
+        reason = self._first_fault(x, limit)
+        if reason:
+            self.fault_count += 1
+            if not self.latched:
+                self.latched = reason
+            else:
+                reason = ""  # already latched: report the first one only
+        backoff = False
+        direction = self._zero3
+        if x.gripped and x.force_magnitude_n > self.settings.soft_force_limit_n:
+            backoff = True
+            self.backoff_cycles += 1
+            direction = x.force_tool_n / x.force_magnitude_n
+        if x.gripped and math.isfinite(x.force_magnitude_n):
+            self.peak_force_n = max(self.peak_force_n, x.force_magnitude_n)
+        return SafetyVerdict(reason, backoff, direction, limit)
+
+    def _first_fault(self, x: SafetyInputs, speed_limit: float) -> str:
+        s = self.settings
+        t = x.time_s
+        if x.motion_error:
+            return f"motion: {x.motion_error}"
+        if x.deadline_misses >= s.max_consecutive_deadline_misses:
+            return f"{x.deadline_misses} consecutive deadline misses"
+        arm_age = t - x.arm_time_s
+        if not arm_age <= s.max_arm_age_s:  # also catches NaN (no feedback yet)
+            return f"arm feedback stale: age {arm_age * 1e3:.1f} ms > {s.max_arm_age_s * 1e3:.1f} ms"
+        if x.arm_speed_mps > speed_limit * s.speed_tolerance:
+            return f"arm speed {x.arm_speed_mps * 1e3:.1f} mm/s above limit {speed_limit * 1e3:.1f}"
+        pump_age = t - x.pump_time_s
+        if not pump_age <= s.max_pump_age_s:
+            return f"pump telemetry stale: age {pump_age * 1e3:.0f} ms > {s.max_pump_age_s * 1e3:.0f} ms"
+        if x.prepared:
+            frame_age = t - x.frame_time_s
+            max_age = s.max_frame_age_periods * s.camera_period_s
+            if not frame_age <= max_age:
+                return f"tactile frame stale: age {frame_age * 1e3:.1f} ms > {max_age * 1e3:.1f} ms"
+            lo, hi = s.sensor_band_kpa
+            if not lo <= x.sensor_kpa <= hi:
+                return f"sensor vacuum {x.sensor_kpa:.2f} kPa outside [{lo}, {hi}]"
+        if x.gripped:
+            lo, hi = s.gripper_band_kpa
+            if not lo <= x.gripper_kpa <= hi:
+                return f"gripper pressure {x.gripper_kpa:.2f} kPa outside [{lo}, {hi}]"
+            if not math.isfinite(x.force_magnitude_n):
+                return "contact force estimate unavailable: no valid tactile blob"
+            if x.force_over_range:
+                return f"force estimate over calibrated range on axis {x.force_over_range}"
+            if not x.force_magnitude_n <= s.hard_force_limit_n:
+                return (
+                    f"contact force {x.force_magnitude_n:.3f} N above hard limit "
+                    f"{s.hard_force_limit_n} N"
+                )
+        if x.in_contact_phase and x.invalid_frames > s.max_invalid_frames:
+            return f"{x.invalid_frames} consecutive invalid tactile frames"
+        if x.tip_insertion_m is not None:
+            tip = x.tip_insertion_m
+            lateral = math.hypot(float(tip[0]), float(tip[1]))
+            if tip[2] > s.max_depth_m:
+                return f"tip depth {tip[2] * 1e3:.1f} mm beyond {s.max_depth_m * 1e3:.1f} mm"
+            if tip[2] > 0.0 and lateral > s.max_lateral_m:
+                return f"tip {lateral * 1e3:.1f} mm off axis > {s.max_lateral_m * 1e3:.1f} mm"
+            if tip[2] < s.min_depth_m:
+                return f"tip {tip[2] * 1e3:.1f} mm out of the workspace (min {s.min_depth_m})"
+        return ""

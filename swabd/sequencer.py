@@ -1,0 +1,591 @@
+"""The sampling task (DESIGN.md section 4) as an explicit state machine.
+
+IDLE -> PREPARE -> GRIP -> LOCATE -> APPROACH -> INSERT -> SAMPLE -> RETRACT -> DONE;
+any fault -> SAFE_RETRACT -> HOLD, latched until an operator reset (back to IDLE). A restart
+never resumes motion by itself: the sequencer starts in IDLE and moves only on `start()`.
+
+Every cycle the sequencer turns what perception and the arm report into a :class:`Decision`:
+the controller mode, the pump setpoints, a pose target (position mode) or the admittance
+references (desired tactile offset t_d, virtual-force offset f_o, anchor x_d) in the insertion
+frame. It owns no controller state; the cycle runs the AVF controller and the smoothers.
+
+Completion rules (each one a testable predicate, documented in docs/sampling.md):
+
+* PREPARE: sensor vacuum inside its band for ``settle_s``, then the bare-film reference.
+* GRIP: gripper pressure inside its band for ``settle_s``, then the zero-force blob
+  (N contact frames, spread below the limit, centre near the sensing-area centre).
+* APPROACH: the pose smoother reports its target reached and the arm is within tolerance.
+* INSERT: the estimated axial force on the tip reaches ``touch_force_n`` (the posterior wall);
+  the tip deeper than ``max_insert_depth_m`` without a touch is a fault.
+* SAMPLE, per area (patient's left, right, middle = posterior wall):
+  TRANSFER (position mode to the area's start point) -> PRESS (admittance towards the wall
+  until the normal force is within ``force_tolerance_n`` of the target and the admittance
+  residual of Algorithm 1 is below ``residual_epsilon`` for ``settle_s``) -> STROKES (the
+  anchor slides along the wall between +-``stroke_amplitude_m``; a stroke is one traverse from
+  one end to the other, and counts when the tool has reached the end and the mean normal
+  force over the traverse was inside the force band) -> RELEASE (admittance to zero force until
+  the force is below ``release_force_n``).
+* RETRACT: back along the axis to the stand-off, position mode.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swabd.config import ConfigError, param
+from swabd.hal import MouthPose
+from swabd.transforms import InsertionFrame, insertion_frame
+
+
+class Phase(enum.Enum):
+    IDLE = "idle"
+    PREPARE = "prepare"
+    GRIP = "grip"
+    LOCATE = "locate"
+    APPROACH = "approach"
+    INSERT = "insert"
+    SAMPLE = "sample"
+    RETRACT = "retract"
+    DONE = "done"
+    SAFE_RETRACT = "safe_retract"
+    HOLD = "hold"
+
+
+class Mode(enum.Enum):
+    STOP = "stop"  # hold position (brake)
+    POSITION = "position"  # Cartesian pose target through the pose smoother
+    ADMITTANCE = "admittance"  # AVF velocity through the velocity smoother
+
+
+class Step(enum.Enum):
+    """Sub-steps of SAMPLE for one area."""
+
+    TRANSFER = "transfer"
+    PRESS = "press"
+    STROKES = "strokes"
+    RELEASE = "release"
+
+
+#: Sampling areas: contact normal axis in the insertion frame (0 x, 1 y, 2 z), the sign of the
+#: wall's direction along it, and the axis the strokes slide along.
+AREAS = {
+    "left": (0, -1.0, 1),  # patient's left wall is at -x (docs/architecture.md)
+    "right": (0, +1.0, 1),
+    "middle": (2, +1.0, 0),  # posterior wall, strokes left-right
+}
+
+
+@dataclass(frozen=True)
+class SequencerSettings:
+    sensor_vacuum_kpa: float = param("sensor vacuum setpoint (negative gauge)", max=0.0)
+    gripper_kpa: float = param("gripper pressure while holding the swab (paper: 19)", min=0.0)
+    pressure_tolerance_kpa: float = param("settled when within this of the setpoint", min=0.0)
+    settle_s: float = param("pressures and contact must stay settled this long", min=0.0)
+    max_zero_centre_offset_px: float = param(
+        "zero-force blob must be this close to the sensing-area centre (swab centred)", min=0.0
+    )
+    tip_offset_m: float = param("swab tip ahead of the tool centre point along tool z", min=0.0)
+    standoff_m: float = param("tip distance in front of the lips at the end of APPROACH")
+    approach_speed_mps: float = param("tool speed for APPROACH and RETRACT", min=0.0)
+    approach_tolerance_m: float = param("APPROACH done when the tool is this close", min=0.0)
+    insert_speed_mps: float = param("admittance speed along the axis during INSERT", min=0.0)
+    touch_force_n: float = param("axial force that marks the posterior wall", min=0.0)
+    max_insert_depth_m: float = param("no wall by this tip depth -> fault", min=0.0)
+    areas: tuple[str, ...] = param("sampling areas in order (left, right, middle)")
+    wall_backoff_m: float = param("side-wall sampling depth: this far in front of the touch")
+    middle_backoff_m: float = param("start of middle sampling: this far in front of the touch")
+    target_force_n: float = param("contact force to hold while sampling", min=0.0)
+    force_band_n: tuple[float, ...] = param("a stroke counts if its mean force is in", length=2)
+    force_tolerance_n: float = param("PRESS settled when within this of the target", min=0.0)
+    residual_epsilon: float = param("Algorithm 1's admittance residual threshold, N", min=0.0)
+    direction_force_n: float = param("virtual-force offset f_o towards the wall, N", min=0.0)
+    strokes_per_area: int = param("the paper's L: rubbing strokes per area", min=1, max=20)
+    stroke_amplitude_m: float = param("strokes slide +- this along the wall", min=0.0)
+    stroke_speed_mps: float = param("anchor speed along the wall during strokes", min=0.0)
+    stroke_reach_tolerance_m: float = param("a stroke end is reached within this", min=0.0)
+    release_force_n: float = param("RELEASE done below this force", min=0.0)
+    transfer_speed_mps: float = param("tool speed of position moves inside the mouth", min=0.0)
+    phase_timeout_s: float = param("any phase or area step longer than this -> fault", min=0.1)
+    locate_max_age_s: float = param("a mouth detection older than this is not used", min=0.0)
+
+    def validate(self) -> None:
+        for area in self.areas:
+            if area not in AREAS:
+                raise ConfigError(f"areas: {area!r} is not one of {', '.join(AREAS)}")
+        lo, hi = self.force_band_n
+        if not lo < self.target_force_n < hi:
+            raise ConfigError("target_force_n must lie inside force_band_n")
+
+
+@dataclass(frozen=True, slots=True)
+class SequencerInputs:
+    time_s: float
+    arm_position_m: np.ndarray | None  # tool centre point, world
+    arm_rotvec_rad: np.ndarray | None
+    gripper_kpa: float  # NaN when no telemetry
+    sensor_kpa: float
+    reference_ready: bool
+    zero_ready: bool
+    zero_error: str  # "" or why the zero blob could not be captured
+    zero_centre_offset_px: float
+    force_tool_n: np.ndarray  # (3,) estimated force on the tip
+    tip_insertion_m: np.ndarray | None  # nominal tip position in the insertion frame
+    motion_finished: bool  # the pose smoother reached motion_target_m
+    motion_target_m: np.ndarray | None  # the pose smoother's current target (world)
+    residual_n: float  # AVF admittance residual (Algorithm 1)
+    mouth: MouthPose | None
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    phase: Phase
+    mode: Mode
+    gripper_kpa: float
+    sensor_kpa: float
+    capture: str  # "", "reference" or "zero": what perception should capture now
+    pose_target_m: np.ndarray | None  # world, position mode
+    rotvec_target_rad: np.ndarray | None
+    speed_limit_mps: float
+    desired_tactile_px: np.ndarray  # t_d, insertion frame
+    force_offset_n: np.ndarray  # f_o
+    anchor_m: np.ndarray  # x_d, insertion frame (nominal tip)
+    restart_admittance: bool  # bumpless (re)initialisation of the AVF this cycle
+    area: str
+    step: str
+    stroke: int
+    event: str  # one-line description of a transition made this cycle, else ""
+
+
+@dataclass
+class AreaResult:
+    name: str
+    strokes: int = 0
+    force_sum_n: float = 0.0
+    force_samples: int = 0
+    stroke_means_n: list[float] = field(default_factory=list)
+
+    @property
+    def mean_force_n(self) -> float:
+        return self.force_sum_n / self.force_samples if self.force_samples else math.nan
+
+
+class Sequencer:
+    """The sampling task. `offset_for_force` maps a normal force to its tactile offset (px)."""
+
+    def __init__(self, settings: SequencerSettings, offset_for_force: OffsetForForce) -> None:
+        self.s = settings
+        self._offset_for_force = offset_for_force
+        self.phase = Phase.IDLE
+        self.fault_reason = ""
+        self.frame: InsertionFrame | None = None
+        self.results: list[AreaResult] = []
+        self._zero3 = np.zeros(3)
+        self._clear_task()
+
+    # -- operator --------------------------------------------------------------------------
+    def start(self) -> bool:
+        if self.phase is not Phase.IDLE:
+            return False
+        self._enter(Phase.PREPARE, math.nan)
+        return True
+
+    def abort(self, reason: str) -> None:
+        self.fault(f"operator abort: {reason}" if reason else "operator abort")
+
+    def fault(self, reason: str) -> None:
+        """Latch a fault; the next decision retracts. Later faults keep the first reason."""
+        if not self.fault_reason:
+            self.fault_reason = reason
+        if self.phase not in (Phase.SAFE_RETRACT, Phase.HOLD, Phase.IDLE, Phase.DONE):
+            self._pending = Phase.SAFE_RETRACT
+        elif self.phase in (Phase.IDLE, Phase.DONE):
+            self._pending = Phase.HOLD
+
+    def reset(self) -> bool:
+        """Operator reset from HOLD (or DONE): back to IDLE, nothing moves until start()."""
+        if self.phase not in (Phase.HOLD, Phase.DONE):
+            return False
+        self.fault_reason = ""
+        self.phase = Phase.IDLE
+        self._clear_task()
+        return True
+
+    # -- per cycle -------------------------------------------------------------------------
+    def step(self, x: SequencerInputs) -> Decision:
+        self._event = ""
+        self._restart = False
+        if self._pending is not None:
+            self._enter(self._pending, x.time_s)
+            self._pending = None
+        if math.isnan(self._phase_start_s):
+            self._phase_start_s = x.time_s
+            self._step_start_s = x.time_s
+        handler = getattr(self, f"_do_{self.phase.value}")
+        return handler(x)
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _clear_task(self) -> None:
+        self._pending: Phase | None = None
+        self._phase_start_s = math.nan
+        self._step_start_s = math.nan
+        self._settled_since = math.nan
+        self._event = ""
+        self._restart = False
+        self._area_index = 0
+        self._step = Step.TRANSFER
+        self._stroke_end = 1.0
+        self._stroke_anchor = 0.0
+        self._stroke_force_sum = 0.0
+        self._stroke_samples = 0
+        self._touch_depth_m = math.nan
+        self._retract_target: np.ndarray | None = None
+        self._vacuum_settled = False
+        self._last_time_s = math.nan
+        self.results = []
+
+    def _enter(self, phase: Phase, time_s: float) -> None:
+        self._event = f"{self.phase.value} -> {phase.value}"
+        self.phase = phase
+        self._phase_start_s = time_s
+        self._step_start_s = time_s
+        self._settled_since = math.nan
+        if phase in (Phase.INSERT,):
+            self._restart = True
+
+    @staticmethod
+    def _reached(x: SequencerInputs, target: tuple[np.ndarray, np.ndarray]) -> bool:
+        """The pose smoother has finished *this* target (not a previous one)."""
+        return (
+            x.motion_finished
+            and x.motion_target_m is not None
+            and bool(np.allclose(x.motion_target_m, target[0], atol=1e-9))
+        )
+
+    def _timed_out(self, x: SequencerInputs) -> bool:
+        return x.time_s - self._step_start_s > self.s.phase_timeout_s
+
+    def _settled(self, condition: bool, time_s: float) -> bool:
+        """True once `condition` has held continuously for settle_s."""
+        if not condition:
+            self._settled_since = math.nan
+            return False
+        if math.isnan(self._settled_since):
+            self._settled_since = time_s
+        return time_s - self._settled_since >= self.s.settle_s
+
+    def _decision(
+        self,
+        mode: Mode,
+        *,
+        gripper_kpa: float = 0.0,
+        capture: str = "",
+        pose: tuple[np.ndarray, np.ndarray] | None = None,
+        speed_mps: float = 0.0,
+        t_d: np.ndarray | None = None,
+        f_o: np.ndarray | None = None,
+        anchor: np.ndarray | None = None,
+    ) -> Decision:
+        area = self.s.areas[self._area_index] if self.phase is Phase.SAMPLE else ""
+        result = self.results[-1] if self.results and self.phase is Phase.SAMPLE else None
+        return Decision(
+            phase=self.phase,
+            mode=mode,
+            gripper_kpa=gripper_kpa,
+            sensor_kpa=self.s.sensor_vacuum_kpa if self.phase is not Phase.IDLE else 0.0,
+            capture=capture,
+            pose_target_m=None if pose is None else pose[0],
+            rotvec_target_rad=None if pose is None else pose[1],
+            speed_limit_mps=speed_mps,
+            desired_tactile_px=self._zero3 if t_d is None else t_d,
+            force_offset_n=self._zero3 if f_o is None else f_o,
+            anchor_m=self._zero3 if anchor is None else anchor,
+            restart_admittance=self._restart,
+            area=area,
+            step=self._step.value if self.phase is Phase.SAMPLE else "",
+            stroke=result.strokes if result is not None else 0,
+            event=self._event,
+        )
+
+    def _fail(self, x: SequencerInputs, reason: str) -> Decision:
+        self.fault(reason)
+        self._enter(Phase.SAFE_RETRACT, x.time_s)
+        self._pending = None
+        return self._do_safe_retract(x)
+
+    # -- phases ----------------------------------------------------------------------------
+    def _do_idle(self, x: SequencerInputs) -> Decision:
+        return self._decision(Mode.STOP)
+
+    def _do_prepare(self, x: SequencerInputs) -> Decision:
+        if self._timed_out(x):
+            return self._fail(x, "PREPARE timed out: sensor vacuum or reference not ready")
+        if not self._vacuum_settled:
+            settled = abs(x.sensor_kpa - self.s.sensor_vacuum_kpa) <= self.s.pressure_tolerance_kpa
+            self._vacuum_settled = self._settled(settled, x.time_s)
+            return self._decision(Mode.STOP)
+        if x.reference_ready:
+            self._enter(Phase.GRIP, x.time_s)
+            return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
+        return self._decision(Mode.STOP, capture="reference")
+
+    def _do_grip(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if self._timed_out(x):
+            return self._fail(x, "GRIP timed out: gripper pressure or zero blob not ready")
+        if x.zero_error:
+            return self._fail(x, f"GRIP: {x.zero_error}")
+        settled = abs(x.gripper_kpa - g) <= self.s.pressure_tolerance_kpa
+        if not self._settled(settled, x.time_s):
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        if not x.zero_ready:
+            return self._decision(Mode.STOP, gripper_kpa=g, capture="zero")
+        if x.zero_centre_offset_px > self.s.max_zero_centre_offset_px:
+            return self._fail(
+                x,
+                f"GRIP: swab off-centre by {x.zero_centre_offset_px:.1f} px "
+                f"(max {self.s.max_zero_centre_offset_px})",
+            )
+        self._enter(Phase.LOCATE, x.time_s)
+        return self._decision(Mode.STOP, gripper_kpa=g)
+
+    def _do_locate(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if self._timed_out(x):
+            return self._fail(x, "LOCATE timed out: no mouth detection")
+        mouth = x.mouth
+        if mouth is None or x.time_s - mouth.capture_time_s > self.s.locate_max_age_s:
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        self.frame = insertion_frame(mouth.point_m, mouth.axis)
+        self._enter(Phase.APPROACH, x.time_s)
+        return self._do_approach(x)
+
+    def _tool_pose_for_tip(self, tip_insertion_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World TCP pose that puts the nominal tip at `tip_insertion_m`, tool along the axis."""
+        assert self.frame is not None
+        tcp = tip_insertion_m - np.array([0.0, 0.0, self.s.tip_offset_m])
+        return self.frame.to_world(tcp), self.frame.rotvec
+
+    def _do_approach(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if self._timed_out(x):
+            return self._fail(x, "APPROACH timed out")
+        target = self._tool_pose_for_tip(np.array([0.0, 0.0, -self.s.standoff_m]))
+        if self._reached(x, target) and x.arm_position_m is not None:
+            error = float(np.linalg.norm(x.arm_position_m - target[0]))
+            if error <= self.s.approach_tolerance_m:
+                self._enter(Phase.INSERT, x.time_s)
+                return self._do_insert(x)
+        return self._decision(
+            Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.approach_speed_mps
+        )
+
+    def _do_insert(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        tip = x.tip_insertion_m
+        if tip is None:
+            return self._fail(x, "INSERT: no arm state")
+        if self._timed_out(x):
+            return self._fail(x, "INSERT timed out before touching the posterior wall")
+        if tip[2] > self.s.max_insert_depth_m:
+            return self._fail(
+                x, f"INSERT: no posterior wall within {self.s.max_insert_depth_m * 1e3:.0f} mm"
+            )
+        # force on the tip from the wall points out of the mouth (-z)
+        if -float(x.force_tool_n[2]) >= self.s.touch_force_n:
+            self._touch_depth_m = float(tip[2])
+            self._enter(Phase.SAMPLE, x.time_s)
+            self._begin_area(x.time_s)
+            return self._do_sample(x)
+        anchor = np.array([0.0, 0.0, float(tip[2])])  # centred on the axis, free along it
+        f_o = np.array([0.0, 0.0, self._insert_force_n])
+        return self._decision(
+            Mode.ADMITTANCE,
+            gripper_kpa=g,
+            speed_mps=self.s.insert_speed_mps,
+            t_d=self._zero3,
+            f_o=f_o,
+            anchor=anchor,
+        )
+
+    #: set by the cycle from the AVF damping so INSERT runs at insert_speed_mps
+    _insert_force_n = 0.0
+
+    def set_insert_force(self, force_n: float) -> None:
+        self._insert_force_n = force_n
+
+    # -- SAMPLE ----------------------------------------------------------------------------
+    def _begin_area(self, time_s: float) -> None:
+        self._step = Step.TRANSFER
+        self._step_start_s = time_s
+        self._settled_since = math.nan
+        self.results.append(AreaResult(self.s.areas[self._area_index]))
+
+    def _area_start(self, area: str) -> np.ndarray:
+        depth = self._touch_depth_m - (
+            self.s.middle_backoff_m if area == "middle" else self.s.wall_backoff_m
+        )
+        return np.array([0.0, 0.0, depth])
+
+    def _next_step(self, step: Step, time_s: float) -> None:
+        self._event = f"{self.s.areas[self._area_index]}: {self._step.value} -> {step.value}"
+        self._step = step
+        self._step_start_s = time_s
+        self._settled_since = math.nan
+        if step in (Step.PRESS, Step.RELEASE):
+            self._restart = True
+
+    def _do_sample(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        tip = x.tip_insertion_m
+        if tip is None:
+            return self._fail(x, "SAMPLE: no arm state")
+        if self._timed_out(x):
+            area = self.s.areas[self._area_index]
+            return self._fail(x, f"SAMPLE {area}: {self._step.value} timed out")
+        area = self.s.areas[self._area_index]
+        normal, sign, slide = AREAS[area]
+        start = self._area_start(area)
+        result = self.results[-1]
+        # force on the tip from the wall points away from the wall: -sign along the normal
+        normal_force = -sign * float(x.force_tool_n[normal])
+        target_offset = self._offset_for_force(normal, -sign * self.s.target_force_n)
+
+        if self._step is Step.TRANSFER:
+            pose = self._tool_pose_for_tip(start)
+            if not self._reached(x, pose):
+                return self._decision(
+                    Mode.POSITION, gripper_kpa=g, pose=pose, speed_mps=self.s.transfer_speed_mps
+                )
+            self._next_step(Step.PRESS, x.time_s)
+
+        if self._step is Step.RELEASE:
+            if self._settled(abs(normal_force) < self.s.release_force_n, x.time_s):
+                return self._finish_area(x)
+            anchor = tip.copy()
+            anchor[slide] = start[slide] + self._stroke_anchor
+            return self._admittance(g, self._zero3, self._zero3, anchor)
+
+        t_d = np.zeros(3)
+        t_d[normal] = target_offset
+        f_o = np.zeros(3)
+        f_o[normal] = sign * self.s.direction_force_n
+        anchor = start.copy()
+        anchor[normal] = tip[normal]  # the normal axis is purely force-controlled
+
+        if self._step is Step.PRESS:
+            ok = (
+                abs(normal_force - self.s.target_force_n) <= self.s.force_tolerance_n
+                and x.residual_n < self.s.residual_epsilon
+            )
+            if self._settled(ok, x.time_s):
+                self._next_step(Step.STROKES, x.time_s)
+                self._stroke_anchor = 0.0
+                self._stroke_end = 1.0
+                self._stroke_force_sum = 0.0
+                self._stroke_samples = 0
+            return self._admittance(g, t_d, f_o, anchor)
+
+        # STROKES: the anchor slides towards the current end at stroke speed
+        end = self._stroke_end * self.s.stroke_amplitude_m
+        step = self.s.stroke_speed_mps * self._dt(x)
+        delta = end - self._stroke_anchor
+        self._stroke_anchor += max(-step, min(step, delta))
+        anchor[slide] = start[slide] + self._stroke_anchor
+        self._stroke_force_sum += normal_force
+        self._stroke_samples += 1
+        result.force_sum_n += normal_force
+        result.force_samples += 1
+        reached = abs(float(tip[slide]) - (start[slide] + end)) <= self.s.stroke_reach_tolerance_m
+        if self._stroke_anchor == end and reached:
+            mean = self._stroke_force_sum / max(1, self._stroke_samples)
+            lo, hi = self.s.force_band_n
+            if lo <= mean <= hi:
+                result.strokes += 1
+                result.stroke_means_n.append(mean)
+            self._stroke_end = -self._stroke_end
+            self._stroke_force_sum = 0.0
+            self._stroke_samples = 0
+            self._step_start_s = x.time_s  # each stroke has its own timeout
+            if result.strokes >= self.s.strokes_per_area:
+                self._next_step(Step.RELEASE, x.time_s)
+        return self._admittance(g, t_d, f_o, anchor)
+
+    def _dt(self, x: SequencerInputs) -> float:
+        """Time since the previous cycle (0 on the first), bounded like the AVF's Δt."""
+        last = self._last_time_s
+        self._last_time_s = x.time_s
+        return 0.0 if math.isnan(last) else max(0.0, min(0.05, x.time_s - last))
+
+    def _admittance(
+        self, g: float, t_d: np.ndarray, f_o: np.ndarray, anchor: np.ndarray
+    ) -> Decision:
+        return self._decision(
+            Mode.ADMITTANCE,
+            gripper_kpa=g,
+            speed_mps=self.s.transfer_speed_mps,
+            t_d=t_d,
+            f_o=f_o,
+            anchor=anchor,
+        )
+
+    def _finish_area(self, x: SequencerInputs) -> Decision:
+        self._area_index += 1
+        if self._area_index >= len(self.s.areas):
+            self._area_index -= 1
+            self._enter(Phase.RETRACT, x.time_s)
+            return self._do_retract(x)
+        self._begin_area(x.time_s)
+        self._event = f"next area {self.s.areas[self._area_index]}"
+        return self._do_sample(x)
+
+    # -- leaving ---------------------------------------------------------------------------
+    def _out_of_mouth_target(self, x: SequencerInputs) -> tuple[np.ndarray, np.ndarray] | None:
+        if self.frame is None or x.tip_insertion_m is None:
+            return None
+        if self._retract_target is None:
+            # straight back along the axis from where the tip is, to the stand-off
+            self._retract_target = np.array([0.0, 0.0, -self.s.standoff_m])
+        return self._tool_pose_for_tip(self._retract_target)
+
+    def _do_retract(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if self._timed_out(x):
+            return self._fail(x, "RETRACT timed out")
+        target = self._out_of_mouth_target(x)
+        if target is None:
+            return self._fail(x, "RETRACT: no arm state")
+        if self._reached(x, target):
+            self._enter(Phase.DONE, x.time_s)
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        return self._decision(
+            Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.transfer_speed_mps
+        )
+
+    def _do_done(self, x: SequencerInputs) -> Decision:
+        return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
+
+    def _do_safe_retract(self, x: SequencerInputs) -> Decision:
+        # Keep holding the swab: dropping it in the throat is worse than any fault.
+        g = self.s.gripper_kpa if x.gripper_kpa > 0.5 * self.s.gripper_kpa else 0.0
+        target = self._out_of_mouth_target(x)
+        inside = x.tip_insertion_m is not None and float(x.tip_insertion_m[2]) > -1e-3
+        if target is None or not inside or self._reached(x, target):
+            self._enter(Phase.HOLD, x.time_s)
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        return self._decision(
+            Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.transfer_speed_mps
+        )
+
+    def _do_hold(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa if x.gripper_kpa > 0.5 * self.s.gripper_kpa else 0.0
+        return self._decision(Mode.STOP, gripper_kpa=g)
+
+
+class OffsetForForce:
+    """Protocol-like callable type: (axis, signed force N) -> tactile offset px."""
+
+    def __call__(self, axis: int, force_n: float) -> float: ...

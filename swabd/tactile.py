@@ -1,0 +1,613 @@
+"""Contact perception: the blob the swab's rear end makes on the sensor film.
+
+Pipeline (one call per new camera frame, budget ~0.2 ms at 640x480):
+
+1. **validity** — size and dtype against the reference; black (mean grey too low), saturated
+   (too many 255 samples), frozen (bit-identical to the previous frame on the coarse grid:
+   a live camera's noise never repeats exactly). Checks run on a coarse sample, so a frozen
+   stream is caught even if only unsampled pixels change — acceptable, real noise is everywhere.
+2. **coarse detection** on every ``coarse_step_px``-th pixel: the frame/reference ratio, a global
+   lighting gain from its median over the sensing area (robust to the blob, which covers a few
+   percent of it), a relative-change threshold inside the eroded sensing mask, the largest
+   connected component. No morphological opening: the threshold sits far above the noise, and
+   opening at 1/4 resolution would erase blobs of radius < 2 coarse pixels; the largest
+   component and the minimum area reject specks instead.
+3. **refinement** at full resolution in a small window around the coarse blob: a local gain from
+   the window's border (it absorbs the offset part of the drift and the lighting gradient), the
+   relative change ``rel``, the blob's contrast ``c`` from its centre, then a soft coverage
+   ``w = clip((rel - d) / (c - 2 d), 0, 1)`` (50 % at ``c / 2``: the edge of an anti-aliased
+   disc; ``d`` a dead zone that stops noise from biasing the sums) whose moments give the
+   sub-pixel centre and the area, hence the radius ``sqrt(area / pi)``.
+
+A blob reaching into the band the mask margin removes is reported INVALID ('blob clipped by
+sensing edge'): its centre and radius would be biased, and a wrong force is worse than none.
+
+The Kalman filter (:class:`BlobFilter`) keeps its state at the capture time of the last accepted
+measurement and extrapolates the output to the cycle time, so camera latency is compensated and
+the 125 Hz cycle gets a prediction between camera frames.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from swabd.config import ConfigError, param
+from swabd.hal import TactileFrame
+
+NAN = float("nan")
+
+
+@dataclass(frozen=True, slots=True)
+class TactileSettings:
+    """[tactile]: contact extraction, reference frame, zero blob and Kalman filter."""
+
+    image_width_px: int = param("expected image width", min=16, max=4096)
+    image_height_px: int = param("expected image height", min=16, max=4096)
+    sensing_centre_px: tuple[float, ...] = param("sensing-area centre (u, v)", length=2)
+    sensing_radius_px: float = param("sensing-area radius", min=4.0, max=4096.0)
+    mask_margin_px: float = param("sensing-area erosion before detection", min=0.0, max=200.0)
+    coarse_step_px: int = param("subsampling of the coarse detection", min=1, max=16)
+    polarity: str = param("how the film changes where pressed", choices=("darker", "brighter"))
+    threshold_fraction: float = param("relative change that counts as contact", min=0.01, max=1)
+    dead_zone_fraction: float = param("relative change treated as noise", min=0.0, max=0.5)
+    min_blob_area_px2: float = param("smallest blob accepted as contact", min=1.0, max=1e6)
+    refine_margin_px: int = param("refinement window beyond the coarse blob", min=1, max=100)
+    black_max_mean_level: float = param("mean grey below which a frame is black", min=0, max=255)
+    saturated_max_fraction: float = param("fraction of 255 samples allowed", min=0.0, max=1.0)
+    reference_frames: int = param("frames averaged into the reference", min=1, max=1000)
+    zero_blob_samples: int = param("measurements averaged into the zero blob", min=1, max=10000)
+    zero_blob_max_std_px: float = param("zero blob std above which it is unstable", min=0, max=50)
+    filter_meas_std_xy_px: float = param("measurement noise of the centre", min=1e-4, max=50)
+    filter_meas_std_r_px: float = param("measurement noise of the radius", min=1e-4, max=50)
+    filter_accel_psd_xy_px2_s3: float = param("process noise of the centre", min=1e-6, max=1e9)
+    filter_accel_psd_r_px2_s3: float = param("process noise of the radius", min=1e-6, max=1e9)
+    filter_init_vel_std_px_s: float = param("velocity std at (re)initialisation", min=0, max=1e5)
+    filter_gate_chi2: float = param("Mahalanobis gate (chi-square, 3 dof)", min=0.1, max=1e6)
+    filter_max_gated: int = param("consecutive gated measurements before re-init", min=1, max=100)
+    filter_valid_max_age_s: float = param("max age of the last good measurement", min=0, max=10)
+
+    def validate(self) -> None:
+        cu, cv = self.sensing_centre_px
+        if not (0.0 <= cu < self.image_width_px and 0.0 <= cv < self.image_height_px):
+            raise ConfigError(
+                f"sensing_centre_px = {list(self.sensing_centre_px)}: must lie inside the "
+                f"{self.image_width_px}x{self.image_height_px} image"
+            )
+        if self.mask_margin_px >= self.sensing_radius_px:
+            raise ConfigError(
+                f"mask_margin_px = {self.mask_margin_px}: must be < sensing_radius_px"
+            )
+        if 2.0 * self.dead_zone_fraction >= self.threshold_fraction:
+            raise ConfigError(
+                f"dead_zone_fraction = {self.dead_zone_fraction}: must be < threshold_fraction / 2"
+            )
+
+
+class ContactStatus(enum.Enum):
+    CONTACT = "contact"
+    NO_CONTACT = "no_contact"
+    INVALID = "invalid"
+
+
+@dataclass(frozen=True, slots=True)
+class BlobMeasurement:
+    """One frame's blob. x/y/r are NaN unless CONTACT; ``reason`` is set only when INVALID.
+
+    ``contrast`` is the blob's relative change divided by the detection threshold (1 = just at
+    threshold; 0 when there is no blob).
+    """
+
+    status: ContactStatus
+    x_px: float
+    y_px: float
+    r_px: float
+    area_px: float
+    contrast: float
+    reason: str
+    frame_sequence: int
+    capture_time_s: float
+
+
+def _no_blob(status: ContactStatus, frame: TactileFrame, reason: str = "") -> BlobMeasurement:
+    return BlobMeasurement(status, NAN, NAN, NAN, 0.0, 0.0, reason, frame.sequence,
+                           frame.capture_time_s)
+
+
+def _format_reason(image: np.ndarray, width: int, height: int) -> str:
+    """Why the array cannot be a frame of this camera, or ''."""
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or (
+        image.shape[2] != 3
+    ):
+        return "not uint8 BGR"
+    if image.shape[0] != height or image.shape[1] != width:
+        return f"wrong size {image.shape[1]}x{image.shape[0]}"
+    return ""
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference frame
+
+
+@dataclass(frozen=True)
+class ReferenceFrame:
+    """The bare film (no contact): float32 BGR average of N frames, with the camera settings
+    it was taken with, so a reference is never silently reused under other exposure/gain."""
+
+    image: np.ndarray  # float32 H x W x 3
+    camera_settings: dict[str, float | str]
+
+    @property
+    def width_px(self) -> int:
+        return int(self.image.shape[1])
+
+    @property
+    def height_px(self) -> int:
+        return int(self.image.shape[0])
+
+    def save(self, path: str | Path) -> None:
+        """Write an .npz (no pickles, so loading an untrusted file is safe)."""
+        np.savez(
+            Path(path),
+            format_version=np.array(1),
+            image=self.image.astype(np.float32, copy=False),
+            camera_settings=np.array(json.dumps(self.camera_settings, sort_keys=True)),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> ReferenceFrame:
+        """Read a file written by :meth:`save`; anything else raises ValueError naming it."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                version = int(data["format_version"])
+                image = np.array(data["image"])
+                settings = json.loads(str(data["camera_settings"]))
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, TypeError) as exc:
+            raise ValueError(f"{path}: not a readable reference frame file ({exc})") from None
+        if version != 1:
+            raise ValueError(f"{path}: reference frame format version {version} not supported")
+        if image.dtype != np.float32 or image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(f"{path}: reference image must be float32 HxWx3, got "
+                             f"{image.dtype} {image.shape}")
+        if not isinstance(settings, dict):
+            raise ValueError(f"{path}: camera_settings must be a table")
+        return cls(image=image, camera_settings=settings)
+
+
+class ReferenceBuilder:
+    """Averages N valid bare-film frames into a :class:`ReferenceFrame`."""
+
+    def __init__(self, settings: TactileSettings) -> None:
+        self.settings = settings
+        self._sum = np.zeros((settings.image_height_px, settings.image_width_px, 3), np.float64)
+        self._count = 0
+        self._previous: np.ndarray | None = None
+        self.rejected = 0
+        self.last_reason = ""
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    @property
+    def complete(self) -> bool:
+        return self._count >= self.settings.reference_frames
+
+    def add(self, frame: TactileFrame) -> bool:
+        """Add one frame (invalid ones are counted in ``rejected``); True once N collected."""
+        if self.complete:
+            return True
+        s = self.settings
+        image = frame.image
+        reason = _format_reason(image, s.image_width_px, s.image_height_px)
+        if not reason:
+            step = s.coarse_step_px
+            sample = image[::step, ::step]
+            if float(sample.mean()) < s.black_max_mean_level:
+                reason = "black frame"
+            elif np.count_nonzero(sample == 255) > s.saturated_max_fraction * sample.size:
+                reason = "saturated frame"
+            elif self._previous is not None and np.array_equal(sample, self._previous):
+                reason = "frozen frame"
+            else:
+                self._previous = sample.copy()
+        if reason:
+            self.rejected += 1
+            self.last_reason = reason
+            return False
+        cv2.accumulate(image, self._sum)
+        self._count += 1
+        return self.complete
+
+    def result(self, camera_settings: dict[str, float | str]) -> ReferenceFrame:
+        if not self.complete:
+            raise RuntimeError(
+                f"reference incomplete: {self._count}/{self.settings.reference_frames} frames"
+            )
+        image = (self._sum / self._count).astype(np.float32)
+        return ReferenceFrame(image=image, camera_settings=dict(camera_settings))
+
+
+# ---------------------------------------------------------------------------------------------
+# Contact extraction
+
+
+class ContactExtractor:
+    """Finds the contact blob in a frame, relative to the bare-film reference."""
+
+    def __init__(self, settings: TactileSettings, reference: ReferenceFrame) -> None:
+        s = settings
+        if reference.width_px != s.image_width_px or reference.height_px != s.image_height_px:
+            raise ValueError(
+                f"reference is {reference.width_px}x{reference.height_px}, tactile settings "
+                f"expect {s.image_width_px}x{s.image_height_px}"
+            )
+        self.settings = settings
+        self.reference = reference
+        h, w = s.image_height_px, s.image_width_px
+        step = s.coarse_step_px
+        self._sign = 1.0 if s.polarity == "darker" else -1.0
+        # Full resolution: the reference in grey (same weights as the frames' cvtColor) and its
+        # inverse, floored at 1 level so a dark reference pixel cannot blow the ratio up.
+        ref_grey = cv2.cvtColor(reference.image.astype(np.float32), cv2.COLOR_BGR2GRAY)
+        self._inv_ref = (1.0 / np.maximum(ref_grey, 1.0)).astype(np.float32)
+        cu, cv = s.sensing_centre_px
+        v, u = np.mgrid[0:h, 0:w]
+        dist = np.hypot(u - cu, v - cv)
+        inner = s.sensing_radius_px - s.mask_margin_px
+        self._mask = (dist <= inner).astype(np.float32)  # eroded sensing area
+        self._band = ((dist > inner) & (dist <= s.sensing_radius_px)).astype(np.uint8)
+        # Coarse grid: every step-th pixel, exactly frame[::step, ::step].
+        self._coarse_shape = (len(range(0, h, step)), len(range(0, w, step)))
+        ch, cw = self._coarse_shape
+        self._inv_ref_c = np.ascontiguousarray(self._inv_ref[::step, ::step])
+        self._mask_c = (np.ascontiguousarray(self._mask[::step, ::step]) > 0).astype(np.uint8)
+        self._mask_c255 = self._mask_c * np.uint8(255)
+        flat = np.flatnonzero(self._mask_c)
+        if flat.size < 16:
+            raise ValueError("sensing area too small for detection")
+        # Gain samples: at most ~1000 coarse pixels spread over the sensing area.
+        self._gain_idx = flat[:: max(1, flat.size // 1000)]
+        self._sample = [np.empty((ch, cw, 3), np.uint8), np.empty((ch, cw, 3), np.uint8)]
+        self._which = 0
+        self._have_previous = False
+        self._grey_c = np.empty((ch, cw), np.uint8)
+        # cv2.resize(INTER_NEAREST) is ~5x faster than copying a strided view, but samples
+        # exactly frame[::step, ::step] only for some sizes: probe once, fall back otherwise.
+        probe = np.arange(h * w * 3, dtype=np.uint32).reshape(h, w, 3) % 251
+        probe = probe.astype(np.uint8)
+        resized = cv2.resize(probe, (cw, ch), interpolation=cv2.INTER_NEAREST)
+        self._use_resize = bool(np.array_equal(resized, probe[::step, ::step]))
+        self._ratio_c = np.empty((ch, cw), np.float32)
+        self._blob_c = np.empty((ch, cw), np.uint8)
+
+    def extract(self, frame: TactileFrame) -> BlobMeasurement:
+        """The blob in ``frame`` (INVALID frames never yield CONTACT)."""
+        s = self.settings
+        image = frame.image
+        reason = _format_reason(image, s.image_width_px, s.image_height_px)
+        if reason:
+            return _no_blob(ContactStatus.INVALID, frame, reason)
+        step = s.coarse_step_px
+        # -- validity on the coarse sample (two buffers: this frame's and the previous one)
+        sample = self._sample[self._which]
+        previous = self._sample[1 - self._which]
+        if self._use_resize:
+            cv2.resize(image, sample.shape[1::-1], dst=sample, interpolation=cv2.INTER_NEAREST)
+        else:
+            np.copyto(sample, image[::step, ::step])
+        grey = cv2.cvtColor(sample, cv2.COLOR_BGR2GRAY, dst=self._grey_c)
+        if self._have_previous and np.array_equal(sample, previous):
+            return _no_blob(ContactStatus.INVALID, frame, "frozen frame")
+        self._which = 1 - self._which
+        self._have_previous = True
+        if cv2.mean(grey, mask=self._mask_c)[0] < s.black_max_mean_level:
+            return _no_blob(ContactStatus.INVALID, frame, "black frame")
+        if np.count_nonzero(sample == 255) > s.saturated_max_fraction * sample.size:
+            return _no_blob(ContactStatus.INVALID, frame, "saturated frame")
+        # -- coarse detection: frame/reference ratio, global gain, relative threshold
+        ratio = cv2.multiply(grey, self._inv_ref_c, dst=self._ratio_c, dtype=cv2.CV_32F)
+        gains = ratio.ravel()[self._gain_idx]
+        mid = gains.size // 2
+        gain = float(np.partition(gains, mid)[mid])
+        if gain <= 0.0:
+            return _no_blob(ContactStatus.INVALID, frame, "black frame")
+        if self._sign > 0:
+            limit = gain * (1.0 - s.threshold_fraction)
+            cv2.compare(ratio, limit, cv2.CMP_LT, dst=self._blob_c)
+        else:
+            limit = gain * (1.0 + s.threshold_fraction)
+            cv2.compare(ratio, limit, cv2.CMP_GT, dst=self._blob_c)
+        blob_c = cv2.bitwise_and(self._blob_c, self._mask_c255, dst=self._blob_c)
+        if cv2.countNonZero(blob_c) == 0:
+            return _no_blob(ContactStatus.NO_CONTACT, frame)
+        n, labels = cv2.connectedComponents(blob_c, connectivity=8, ltype=cv2.CV_16U)
+        if n > 2:
+            sizes = np.bincount(labels.ravel(), minlength=n)
+            sizes[0] = 0
+            component = (labels == int(np.argmax(sizes))).astype(np.uint8)
+        else:
+            component = blob_c
+        bx, by, bw, bh = cv2.boundingRect(component)
+        if cv2.countNonZero(component) * step * step < 0.25 * s.min_blob_area_px2:
+            return _no_blob(ContactStatus.NO_CONTACT, frame)
+        return self._refine(frame, gain, bx, by, bw, bh)
+
+    def _refine(
+        self, frame: TactileFrame, gain: float, bx: int, by: int, bw: int, bh: int
+    ) -> BlobMeasurement:
+        """Sub-pixel centre and radius from a full-resolution window around the coarse blob."""
+        s = self.settings
+        image = frame.image
+        step = s.coarse_step_px
+        h, w = image.shape[:2]
+        pad = s.refine_margin_px + step
+        x0, y0 = max(bx * step - pad, 0), max(by * step - pad, 0)
+        x1, y1 = min((bx + bw - 1) * step + pad + 1, w), min((by + bh - 1) * step + pad + 1, h)
+        grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+        ratio = cv2.multiply(grey, self._inv_ref[y0:y1, x0:x1], dtype=cv2.CV_32F)
+        mask = self._mask[y0:y1, x0:x1]
+        # Local gain from the window's border, where there is film but no blob.
+        border = np.concatenate((ratio[0], ratio[-1], ratio[1:-1, 0], ratio[1:-1, -1]))
+        inside = np.concatenate((mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1])) > 0
+        if np.count_nonzero(inside) >= 16:
+            local = border[inside]
+            mid = local.size // 2
+            gain = float(np.partition(local, mid)[mid])
+        # rel: relative change, positive where the film is pressed (either polarity).
+        rel = ratio * np.float32(-self._sign / gain)
+        rel += np.float32(self._sign)
+        # Blob contrast: median over the centre of the coarse blob (inside any rim shading).
+        cx_c = (bx + 0.5 * (bw - 1)) * step - x0
+        cy_c = (by + 0.5 * (bh - 1)) * step - y0
+        half = max(1, int(0.0875 * step * (bw + bh)))  # ~ 0.35 of the coarse radius
+        core = rel[
+            max(int(cy_c) - half, 0) : int(cy_c) + half + 1,
+            max(int(cx_c) - half, 0) : int(cx_c) + half + 1,
+        ]
+        core = core.ravel()
+        contrast = float(np.partition(core, core.size // 2)[core.size // 2])
+        if contrast < s.threshold_fraction:
+            return _no_blob(ContactStatus.NO_CONTACT, frame)
+        dead = s.dead_zone_fraction
+        weight = rel - np.float32(dead)
+        weight *= np.float32(1.0 / (contrast - 2.0 * dead))
+        np.clip(weight, 0.0, 1.0, out=weight)
+        # A blob reaching the removed edge band would be biased: refuse it.
+        edge = self._band[y0:y1, x0:x1]
+        if np.any(edge) and np.any((rel > s.threshold_fraction) & (edge > 0)):
+            return _no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
+        weight *= mask
+        moments = cv2.moments(weight)
+        area = moments["m00"]
+        if area < s.min_blob_area_px2:
+            return _no_blob(ContactStatus.NO_CONTACT, frame)
+        return BlobMeasurement(
+            status=ContactStatus.CONTACT,
+            x_px=x0 + moments["m10"] / area,
+            y_px=y0 + moments["m01"] / area,
+            r_px=math.sqrt(area / math.pi),
+            area_px=area,
+            contrast=contrast / s.threshold_fraction,
+            reason="",
+            frame_sequence=frame.sequence,
+            capture_time_s=frame.capture_time_s,
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Zero blob
+
+
+@dataclass(frozen=True, slots=True)
+class ZeroBlob:
+    """The zero-force blob (swab gripped, tip free); forces are offsets from it."""
+
+    x_px: float
+    y_px: float
+    r_px: float
+
+
+class ZeroBlobBuilder:
+    """Averages N CONTACT measurements into a :class:`ZeroBlob` and checks their spread.
+
+    Non-contact measurements are ignored (counted in ``ignored``): the sequencer decides how
+    long it waits. ``unstable_reason()`` is '' or the text for the fault 'zero blob unstable'.
+    """
+
+    def __init__(self, settings: TactileSettings) -> None:
+        self.settings = settings
+        self._samples = np.empty((settings.zero_blob_samples, 3), np.float64)
+        self._count = 0
+        self.ignored = 0
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    @property
+    def complete(self) -> bool:
+        return self._count >= self.settings.zero_blob_samples
+
+    def add(self, m: BlobMeasurement) -> bool:
+        """Add one measurement; True once N CONTACT measurements are collected."""
+        if self.complete:
+            return True
+        if m.status is not ContactStatus.CONTACT:
+            self.ignored += 1
+            return False
+        self._samples[self._count] = (m.x_px, m.y_px, m.r_px)
+        self._count += 1
+        return self.complete
+
+    def std_px(self) -> tuple[float, float, float]:
+        """Sample standard deviation of x, y, r over the collected measurements."""
+        if self._count < 2:
+            return (0.0, 0.0, 0.0)
+        std = self._samples[: self._count].std(axis=0, ddof=1)
+        return (float(std[0]), float(std[1]), float(std[2]))
+
+    def unstable_reason(self) -> str:
+        limit = self.settings.zero_blob_max_std_px
+        for name, value in zip(("x", "y", "r"), self.std_px(), strict=True):
+            if value > limit:
+                return f"zero blob unstable: std {name} {value:.2f} px > {limit:.2f} px"
+        return ""
+
+    def result(self) -> ZeroBlob:
+        if not self.complete:
+            raise RuntimeError(
+                f"zero blob incomplete: {self._count}/{self.settings.zero_blob_samples}"
+            )
+        mean = self._samples.mean(axis=0)
+        return ZeroBlob(float(mean[0]), float(mean[1]), float(mean[2]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Kalman filter
+
+
+@dataclass(frozen=True, slots=True)
+class FilteredBlob:
+    """The filtered blob at the cycle time (held, not NaN, once initialised; NaN before)."""
+
+    x_px: float
+    y_px: float
+    r_px: float
+    vx_px_s: float
+    vy_px_s: float
+    vr_px_s: float
+    valid: bool
+    measurement_age_s: float  # time since the last accepted measurement's capture (inf: none)
+    gated: bool  # the last CONTACT measurement was rejected as an outlier
+    status: ContactStatus  # of the last measurement (INVALID before any)
+
+
+class BlobFilter:
+    """Constant-velocity Kalman filter on (x, y, r), stepped every control cycle.
+
+    The filter's state lives at the capture time of the last accepted measurement; each step
+    extrapolates it to the cycle time (camera latency compensated, predictions between frames).
+    Rules:
+    - first CONTACT (or the first after a NO_CONTACT): re-initialise at the measurement;
+    - CONTACT: predict to its capture time, gate by Mahalanobis distance (chi-square, 3 dof),
+      update; after ``filter_max_gated`` consecutive gated measurements re-initialise at the
+      newest, so a real jump is followed;
+    - NO_CONTACT: valid=False at once (the swab left the film; the next contact is a new one);
+    - INVALID: no update; valid while the last accepted measurement is younger than
+      ``filter_valid_max_age_s`` (extrapolation stops at that age).
+    """
+
+    def __init__(self, settings: TactileSettings) -> None:
+        self.settings = settings
+        s = settings
+        kf = KalmanFilter(dim_x=6, dim_z=3)
+        kf.H = np.hstack((np.eye(3), np.zeros((3, 3))))
+        kf.R = np.diag([s.filter_meas_std_xy_px**2] * 2 + [s.filter_meas_std_r_px**2])
+        kf.Q = np.zeros((6, 6))
+        self._kf = kf
+        self._psd = np.array([s.filter_accel_psd_xy_px2_s3] * 2 + [s.filter_accel_psd_r_px2_s3])
+        self._initialised = False
+        self._state_time_s = 0.0  # the time the state x, P refers to
+        self._accepted_time_s = 0.0  # capture time of the last accepted measurement
+        self._last_sequence: int | None = None
+        self._gated_count = 0
+        self._gated = False
+        self._status = ContactStatus.INVALID
+        self._in_contact = False
+        self._diag = np.arange(3)
+
+    def _reset(self, z: np.ndarray, time_s: float) -> None:
+        s = self.settings
+        kf = self._kf
+        kf.x = np.concatenate((z, np.zeros(3))).reshape(6, 1)
+        kf.P = np.diag(
+            [s.filter_meas_std_xy_px**2] * 2
+            + [s.filter_meas_std_r_px**2]
+            + [s.filter_init_vel_std_px_s**2] * 3
+        )
+        self._state_time_s = time_s
+        self._accepted_time_s = time_s
+        self._initialised = True
+        self._gated_count = 0
+
+    def _predict(self, dt: float) -> None:
+        """Advance the state by ``dt`` (F and Q rewritten in place for this dt)."""
+        if dt <= 0.0:
+            return
+        kf = self._kf
+        d, q = self._diag, self._psd
+        kf.F[d, d + 3] = dt
+        # Continuous white-noise acceleration, discretised for dt.
+        kf.Q[d, d] = q * dt**3 / 3.0
+        kf.Q[d, d + 3] = q * dt**2 / 2.0
+        kf.Q[d + 3, d] = q * dt**2 / 2.0
+        kf.Q[d + 3, d + 3] = q * dt
+        kf.predict()
+
+    def _accept(self, m: BlobMeasurement) -> None:
+        s = self.settings
+        z = np.array([m.x_px, m.y_px, m.r_px])
+        if not self._initialised or not self._in_contact:
+            self._reset(z, m.capture_time_s)
+            self._gated = False
+            return
+        if m.capture_time_s < self._state_time_s:
+            return  # out of order: older than the state
+        self._predict(m.capture_time_s - self._state_time_s)
+        self._state_time_s = m.capture_time_s
+        kf = self._kf
+        innovation = z - kf.x[:3, 0]
+        covariance = kf.P[:3, :3] + kf.R
+        d2 = float(innovation @ np.linalg.solve(covariance, innovation))
+        if d2 > s.filter_gate_chi2:
+            self._gated_count += 1
+            self._gated = True
+            if self._gated_count >= s.filter_max_gated:
+                self._reset(z, m.capture_time_s)
+            return
+        self._gated_count = 0
+        self._gated = False
+        self._accepted_time_s = m.capture_time_s
+        kf.update(z.reshape(3, 1))
+
+    def step(self, time_s: float, measurement: BlobMeasurement | None) -> FilteredBlob:
+        """Advance to ``time_s``; ``measurement`` is the new frame's blob or None."""
+        if measurement is not None and measurement.frame_sequence != self._last_sequence:
+            self._last_sequence = measurement.frame_sequence
+            self._status = measurement.status
+            if measurement.status is ContactStatus.CONTACT:
+                self._accept(measurement)
+                self._in_contact = True
+            elif measurement.status is ContactStatus.NO_CONTACT:
+                self._in_contact = False
+        if not self._initialised:
+            return FilteredBlob(NAN, NAN, NAN, 0.0, 0.0, 0.0, False, math.inf, self._gated,
+                                self._status)
+        age = time_s - self._accepted_time_s
+        max_age = self.settings.filter_valid_max_age_s
+        valid = self._in_contact and age <= max_age
+        # Extrapolate from the state's time, but never beyond the validity age.
+        horizon = min(max(time_s - self._state_time_s, 0.0), max_age)
+        x = self._kf.x[:, 0]
+        return FilteredBlob(
+            x_px=float(x[0] + x[3] * horizon),
+            y_px=float(x[1] + x[4] * horizon),
+            r_px=float(x[2] + x[5] * horizon),
+            vx_px_s=float(x[3]),
+            vy_px_s=float(x[4]),
+            vr_px_s=float(x[5]),
+            valid=valid,
+            measurement_age_s=age,
+            gated=self._gated,
+            status=self._status,
+        )

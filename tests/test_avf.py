@@ -1,0 +1,214 @@
+"""AVF controller (swabd/avf.py): eq. 3-6 by hand, bounds, bumpless start, a toy closed loop."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swabd.avf import AvfController, AvfSettings
+from swabd.config import ConfigError, parse_section
+
+CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
+ZERO = np.zeros(3)
+
+
+def settings(**overrides: object) -> AvfSettings:
+    """Round numbers that make the hand computation easy (all axes alike)."""
+    raw: dict[str, object] = {
+        "gain_n_per_px": [0.5, 0.5, 0.5],
+        "w1_initial": [1.0, 1.0, 1.0],
+        "w2_initial": [0.1, 0.1, 0.1],
+        "w3_initial": [0.2, 0.2, 0.2],
+        "w1_bounds": [0.0, 10.0],
+        "w2_bounds": [0.0, 10.0],
+        "w3_bounds": [0.0, 10.0],
+        "w1_learning_rate_per_n2_px": [0.01, 0.01, 0.01],
+        "w2_learning_rate_per_n2_px": [0.02, 0.02, 0.02],
+        "w3_learning_rate_per_n2_px": [0.03, 0.03, 0.03],
+        "force_limit_n": [10.0, 10.0, 10.0],
+        "mass_kg": [2.0, 2.0, 2.0],
+        "damping_n_s_per_m": [4.0, 4.0, 4.0],
+        "stiffness_n_per_m": [1.0, 1.0, 1.0],
+        "dt_min_s": 0.001,
+        "dt_max_s": 0.02,
+    }
+    raw.update(overrides)
+    return parse_section(AvfSettings, raw, "avf")
+
+
+def configured() -> AvfSettings:
+    raw = tomllib.loads(CONFIG.read_text(encoding="utf-8"))
+    return parse_section(AvfSettings, raw["avf"], "avf")
+
+
+def vec(x: float) -> np.ndarray:
+    return np.array([x, 0.0, 0.0])
+
+
+def run_two_steps(ctrl: AvfController):
+    ctrl.reset(ZERO, ZERO, ZERO, ZERO)
+    out1 = ctrl.step(vec(2.0), ZERO, vec(1.0), ZERO, ZERO, 0.01)
+    out2 = ctrl.step(vec(3.0), vec(0.2), vec(1.0), vec(0.01), ZERO, 0.01)
+    return out1, out2
+
+
+def test_config_section_parses() -> None:
+    s = configured()
+    assert s.dt_min_s < 0.008 < s.dt_max_s
+
+
+def test_hand_computed_steps() -> None:
+    ctrl = AvfController(settings())
+    out1, out2 = run_two_steps(ctrl)
+    # Step 1: history starts at e(0): z1 = z3 = 0, z2 = 2; eq. 4 sees f(0) = 0 -> w unchanged.
+    # eq. 3: p = 0.5 * 0.1 * 2 = 0.1; eq. 5: xdd = 0.1 / 2 = 0.05; eq. 6: xd = 0.05 * 0.01.
+    assert out1.virtual_force_n == pytest.approx([0.1, 0, 0])
+    assert out1.acceleration_mps2 == pytest.approx([0.05, 0, 0])
+    assert out1.velocity_mps == pytest.approx([0.0005, 0, 0])
+    assert out1.weights[:, 0] == pytest.approx([1.0, 0.1, 0.2])
+    # Step 2: z = (1, 3, 3 - 4 + 2 = 1); (u - f(1)) f(1) = 0.9 * 0.1 = 0.09.
+    # eq. 4: w1 = 1 + 0.01*0.09*1, w2 = 0.1 + 0.02*0.09*3, w3 = 0.2 + 0.03*0.09*1.
+    assert out2.weights[:, 0] == pytest.approx([1.0009, 0.1054, 0.2027])
+    # eq. 3: p = 0.1 + 0.5 (1.0009 + 0.1054*3 + 0.2027) = 0.8599; f = f_o + p = 1.0599.
+    assert out2.virtual_force_n == pytest.approx([1.0599, 0, 0])
+    # eq. 5: xdd = (1.0599 - 4*0.0005 - 1*0.01) / 2 = 0.52395; eq. 6: xd = 0.0005 + 0.0052395.
+    assert out2.acceleration_mps2 == pytest.approx([0.52395, 0, 0])
+    assert out2.velocity_mps == pytest.approx([0.0057395, 0, 0])
+    # Residual returned: ||f - S (x - x_d)|| = 1.0599 - 0.01; the paper's form is zero.
+    assert out2.residual == pytest.approx(1.0499)
+    assert out2.paper_residual == pytest.approx(0.0, abs=1e-12)
+    assert not out2.weights_clamped and not out2.force_saturated
+    # Step 3, measured dt 0.5 s clamped to 0.02 s: z = (-0.5, 2.5, 2.5 - 6 + 2 = -1.5).
+    out3 = ctrl.step(vec(2.5), vec(0.2), vec(1.0), vec(0.02), ZERO, 0.5)
+    g = (1.0 - 1.0599) * 1.0599
+    w = [1.0009 + 0.01 * g * -0.5, 0.1054 + 0.02 * g * 2.5, 0.2027 + 0.03 * g * -1.5]
+    f = 0.2 + 0.8599 + 0.5 * (w[0] * -0.5 + w[1] * 2.5 + w[2] * -1.5)
+    xdd = (f - 4.0 * 0.0057395 - 1.0 * 0.02) / 2.0
+    assert out3.dt_s == 0.02
+    assert out3.weights[:, 0] == pytest.approx(w)
+    assert out3.virtual_force_n[0] == pytest.approx(f)
+    assert out3.acceleration_mps2[0] == pytest.approx(xdd)
+    assert out3.velocity_mps[0] == pytest.approx(0.0057395 + xdd * 0.02)
+
+
+def test_output_does_not_alias_state() -> None:
+    ctrl = AvfController(settings())
+    out1, _ = run_two_steps(ctrl)
+    assert out1.virtual_force_n == pytest.approx([0.1, 0, 0])
+    assert out1.weights[:, 0] == pytest.approx([1.0, 0.1, 0.2])
+
+
+def test_weights_clamped_at_bounds_and_reported() -> None:
+    ctrl = AvfController(settings(w1_bounds=[0.9, 1.0001], w2_bounds=[0.0, 0.104]))
+    out1, out2 = run_two_steps(ctrl)
+    assert not out1.weights_clamped
+    assert out2.weights_clamped
+    assert out2.weights[:, 0] == pytest.approx([1.0001, 0.104, 0.2027])
+    expected = np.zeros((3, 3), dtype=bool)
+    expected[0, 0] = expected[1, 0] = True
+    np.testing.assert_array_equal(out2.weights_at_bound, expected)
+
+
+def test_force_saturates_and_pid_part_does_not_wind_up() -> None:
+    ctrl = AvfController(settings(force_limit_n=[0.5, 0.5, 0.5]))
+    _, out2 = run_two_steps(ctrl)
+    assert out2.force_saturated
+    assert out2.virtual_force_n == pytest.approx([0.5, 0, 0])
+    # Anti-windup: p = 0.5 - f_o = 0.3, so dropping f_o to 0 with a steady error gives
+    # f = 0.3 + K w2 e (+ the small z3 term), well inside the bound, at once.
+    out3 = ctrl.step(vec(3.0), ZERO, vec(0.5), vec(0.01), ZERO, 0.01)
+    assert not out3.force_saturated
+    w = out3.weights[:, 0]
+    assert out3.virtual_force_n[0] == pytest.approx(0.3 + 0.5 * (w[1] * 3.0 + w[2] * -1.0))
+
+
+def test_dt_is_clamped() -> None:
+    ctrl = AvfController(settings())
+    ctrl.reset(ZERO, ZERO, ZERO, ZERO)
+    assert ctrl.step(vec(1.0), ZERO, ZERO, ZERO, ZERO, 0.0).dt_s == 0.001
+    assert ctrl.step(vec(1.0), ZERO, ZERO, ZERO, ZERO, 1.0).dt_s == 0.02
+    assert ctrl.step(vec(1.0), ZERO, ZERO, ZERO, ZERO, 0.008).dt_s == 0.008
+
+
+@pytest.mark.parametrize("error", [0.0, 7.0])
+def test_bumpless_reset_gives_zero_acceleration(error: float) -> None:
+    # With w2 = 0 nothing acts on the first step (z1 = z3 = 0), whatever the error.
+    ctrl = AvfController(settings(w2_initial=[0.0, 0.0, 0.0]))
+    x = np.array([0.01, -0.02, 0.005])
+    xd = np.array([0.003, -0.001, 0.002])
+    x_d = np.array([0.0, 0.01, 0.0])
+    f_o = np.array([0.3, 0.0, -0.1])
+    ctrl.reset(x, xd, x_d, f_o)
+    out = ctrl.step(np.full(3, error), f_o, ZERO, x, x_d, 0.008)
+    assert out.acceleration_mps2 == pytest.approx(np.zeros(3), abs=1e-12)
+    assert out.velocity_mps == pytest.approx(xd)
+    # The offset still moves f immediately (eq. 2).
+    out = ctrl.step(np.full(3, error), f_o + vec(0.4), ZERO, x, x_d, 0.008)
+    assert out.acceleration_mps2[0] == pytest.approx(0.4 / 2.0)
+
+
+def test_non_finite_input_raises_without_touching_state() -> None:
+    ctrl = AvfController(settings())
+    ctrl.reset(ZERO, ZERO, ZERO, ZERO)
+    ctrl.step(vec(2.0), ZERO, vec(1.0), ZERO, ZERO, 0.01)
+    with pytest.raises(ValueError):
+        ctrl.step(vec(math.nan), ZERO, vec(1.0), ZERO, ZERO, 0.01)
+    out = ctrl.step(vec(3.0), vec(0.2), vec(1.0), vec(0.01), ZERO, 0.01)
+    assert out.virtual_force_n == pytest.approx([1.0599, 0, 0])
+
+
+def test_invalid_settings_rejected() -> None:
+    with pytest.raises(ConfigError, match="within w1_bounds"):
+        settings(w1_bounds=[1.5, 2.0])
+    with pytest.raises(ConfigError, match="diverge"):
+        settings(damping_n_s_per_m=[400.0, 4.0, 4.0])
+
+
+def simulate_wall(
+    s: AvfSettings, px_per_m: float, target_m: float, seconds: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Toy lateral plant: tactile x = -gain * penetration beyond a wall 10 mm away.
+
+    The camera holds each sample for a 60 fps frame and the arm follows the commanded velocity
+    with a 30 ms first-order lag and a 20 mm/s speed cap. Returns penetration and error traces.
+    """
+    dt, wall, lag, v_max = 0.008, 0.01, 0.03, 0.02
+    ctrl = AvfController(s)
+    x, v = np.zeros(3), np.zeros(3)
+    ctrl.reset(x, v, ZERO, ZERO)
+    t_desired = -px_per_m * target_m
+    next_frame, tactile = 0.0, 0.0
+    depth, err = [], []
+    for n in range(int(seconds / dt)):
+        if n * dt >= next_frame:
+            tactile = -px_per_m * max(x[0] - wall, 0.0)
+            next_frame += 1.0 / 60.0
+        e = vec(tactile - t_desired)
+        out = ctrl.step(e, ZERO, ZERO, x.copy(), ZERO, dt)
+        cmd = out.velocity_mps
+        speed = float(np.linalg.norm(cmd))
+        if speed > v_max:
+            cmd = cmd * (v_max / speed)
+        v += (cmd - v) * (dt / lag)
+        x += v * dt
+        depth.append(max(x[0] - wall, 0.0))
+        err.append(e[0])
+    return np.array(depth), np.array(err)
+
+
+@pytest.mark.parametrize("px_per_mm", [1.0, 2.0])
+def test_toy_closed_loop_converges_without_overshoot(px_per_mm: float) -> None:
+    target = 0.030  # 30 mm past first touch: ~0.2 N on the compliant swab
+    depth, err = simulate_wall(configured(), px_per_mm * 1000.0, target, seconds=8.0)
+    assert abs(err[-1]) < 0.5  # px
+    assert abs(depth[-1] - target) < 0.0005
+    assert depth.max() < target * 1.03  # contact force overshoot stays within ~3 %
+
+    def force(d: float) -> float:
+        return 0.0042 * d * 1e3 + 7.9e-5 * (d * 1e3) ** 2
+
+    assert force(depth.max()) < 0.35  # never the soft limit

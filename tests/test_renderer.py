@@ -1,0 +1,105 @@
+"""hal_sim/renderer.py: the simulated tactile image."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
+from swabd.config import ConfigError, parse_section
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def settings() -> RendererSettings:
+    raw = tomllib.loads((ROOT / "config.toml").read_text(encoding="utf-8"))
+    return parse_section(RendererSettings, raw["sim"]["renderer"], "sim.renderer")
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return image.astype(np.float64).mean(axis=2)
+
+
+def test_config_section_parses(settings: RendererSettings) -> None:
+    assert settings.image_width_px == 640 and settings.image_height_px == 480
+
+
+def test_sensing_centre_outside_image_is_a_config_error(settings: RendererSettings) -> None:
+    raw = tomllib.loads((ROOT / "config.toml").read_text(encoding="utf-8"))["sim"]["renderer"]
+    raw["sensing_centre_px"] = [700.0, 240.0]
+    with pytest.raises(ConfigError, match="sensing_centre_px"):
+        parse_section(RendererSettings, raw, "sim.renderer")
+
+
+def test_shape_dtype_from_settings(settings: RendererSettings) -> None:
+    small = dataclasses.replace(
+        settings, image_width_px=320, image_height_px=240, sensing_centre_px=(160.0, 120.0),
+        sensing_radius_px=100.0,
+    )
+    image = TactileRenderer(small, np.random.default_rng(0)).render(None, 0.0)
+    assert image.shape == (240, 320, 3) and image.dtype == np.uint8
+
+
+def test_deterministic_for_a_seed(settings: RendererSettings) -> None:
+    blob = BlobTruth(300.3, 250.7, 20.0)
+    a = TactileRenderer(settings, np.random.default_rng(5))
+    b = TactileRenderer(settings, np.random.default_rng(5))
+    for k in range(5):
+        assert np.array_equal(a.render(blob, k / 60), b.render(blob, k / 60))
+    c = TactileRenderer(settings, np.random.default_rng(6))
+    assert not np.array_equal(a.render(blob, 1.0), c.render(blob, 1.0))
+
+
+def test_new_array_each_call_and_never_identical(settings: RendererSettings) -> None:
+    renderer = TactileRenderer(settings, np.random.default_rng(1))
+    blob = BlobTruth(320.0, 240.0, 15.0)
+    first = renderer.render(blob, 0.0)
+    for _ in range(20):  # a static scene still changes (noise): no false 'frozen frame'
+        second = renderer.render(blob, 0.0)
+        assert second is not first and not np.array_equal(first, second)
+        first = second
+
+
+def test_blob_visible_at_truth(settings: RendererSettings) -> None:
+    renderer = TactileRenderer(settings, np.random.default_rng(2))
+    blob = BlobTruth(250.0, 300.0, 18.0)
+    bare = _grey(renderer.render(None, 0.0))
+    pressed = _grey(renderer.render(blob, 0.0))
+    darker = bare - pressed
+    v, u = np.mgrid[0 : bare.shape[0], 0 : bare.shape[1]]
+    d = np.hypot(u - blob.x_px, v - blob.y_px)
+    assert darker[d < blob.r_px - 2].mean() > 20.0  # clearly visible
+    assert abs(darker[d > blob.r_px + 2].mean()) < 0.5  # untouched elsewhere
+    weights = np.clip(darker, 0, None) * (d < blob.r_px + 4)
+    cx = (weights * u).sum() / weights.sum()
+    cy = (weights * v).sum() / weights.sum()
+    assert abs(cx - blob.x_px) < 0.3 and abs(cy - blob.y_px) < 0.3
+
+
+def test_housing_dark_outside_sensing_area(settings: RendererSettings) -> None:
+    image = _grey(TactileRenderer(settings, np.random.default_rng(3)).render(None, 0.0))
+    cu, cv = settings.sensing_centre_px
+    assert image[int(cv), int(cu)] > 80.0
+    assert image[5, 5] < 30.0
+
+
+def test_drift_changes_brightness_smoothly(settings: RendererSettings) -> None:
+    renderer = TactileRenderer(settings, np.random.default_rng(4))
+    quarter = settings.drift_gain_period_s / 4.0
+    means = [_grey(renderer.render(None, t)).mean() for t in np.arange(0.0, 4) * quarter]
+    assert max(means) - min(means) > 2.0  # drift is visible over a period
+    gains = [renderer.drift(t)[0] for t in np.linspace(0.0, 1.0, 61)]
+    assert max(abs(a - b) for a, b in zip(gains, gains[1:], strict=False)) < 1e-3  # smooth
+
+
+def test_no_drift_when_amplitudes_zero(settings: RendererSettings) -> None:
+    still = dataclasses.replace(
+        settings, drift_gain_amplitude=0.0, drift_offset_amplitude_levels=0.0
+    )
+    renderer = TactileRenderer(still, np.random.default_rng(4))
+    assert renderer.drift(3.0) == (1.0, 0.0)

@@ -1,0 +1,125 @@
+"""The supervisor's trips: each limit faults (latched, first reason kept) or backs off."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swabd.config import ConfigError, parse_section
+from swabd.safety import SafetyInputs, SafetySettings, SafetySupervisor
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def settings() -> SafetySettings:
+    raw = tomllib.loads((ROOT / "config.toml").read_text())
+    return parse_section(SafetySettings, raw["safety"], "safety")
+
+
+def healthy(**change: object) -> SafetyInputs:
+    base = SafetyInputs(
+        time_s=10.0,
+        prepared=True,
+        gripped=True,
+        in_contact_phase=True,
+        frame_time_s=9.99,
+        invalid_frames=0,
+        force_tool_n=np.array([0.0, 0.0, -0.1]),
+        force_magnitude_n=0.1,
+        force_over_range="",
+        arm_time_s=9.995,
+        arm_speed_mps=0.005,
+        pump_time_s=9.99,
+        gripper_kpa=19.0,
+        sensor_kpa=-5.0,
+        tip_insertion_m=np.array([0.0, 0.0, 0.05]),
+        motion_error="",
+        deadline_misses=0,
+    )
+    return dataclasses.replace(base, **change)
+
+
+def test_healthy_inputs_pass(settings: SafetySettings) -> None:
+    verdict = SafetySupervisor(settings).check(healthy())
+    assert verdict.fault == "" and not verdict.backoff
+
+
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        ({"force_magnitude_n": 0.6, "force_tool_n": np.array([0.6, 0, 0])}, "hard limit"),
+        ({"force_over_range": "x"}, "over calibrated range"),
+        ({"force_magnitude_n": math.nan, "force_tool_n": np.full(3, math.nan)}, "unavailable"),
+        ({"frame_time_s": 9.5}, "tactile frame stale"),
+        ({"frame_time_s": math.nan}, "tactile frame stale"),
+        ({"arm_time_s": 9.0}, "arm feedback stale"),
+        ({"pump_time_s": 8.0}, "pump telemetry stale"),
+        ({"gripper_kpa": 5.0}, "gripper pressure"),
+        ({"sensor_kpa": 0.0}, "sensor vacuum"),
+        ({"tip_insertion_m": np.array([0.0, 0.0, 0.2])}, "tip depth"),
+        ({"tip_insertion_m": np.array([0.07, 0.0, 0.05])}, "off axis"),
+        ({"arm_speed_mps": 0.5}, "arm speed"),
+        ({"invalid_frames": 50}, "invalid tactile frames"),
+        ({"motion_error": "ruckig: error"}, "motion"),
+        ({"deadline_misses": 100}, "deadline misses"),
+    ],
+)
+def test_each_limit_faults(settings: SafetySettings, change: dict, words: str) -> None:
+    supervisor = SafetySupervisor(settings)
+    verdict = supervisor.check(healthy(**change))
+    assert words in verdict.fault
+    assert supervisor.latched == verdict.fault
+
+
+def test_fault_latches_first_reason_until_reset(settings: SafetySettings) -> None:
+    supervisor = SafetySupervisor(settings)
+    first = supervisor.check(healthy(gripper_kpa=5.0)).fault
+    second = supervisor.check(healthy(sensor_kpa=0.0))
+    assert second.fault == ""  # already latched: reported once
+    assert supervisor.latched == first and supervisor.fault_count == 2
+    assert supervisor.check(healthy()).fault == "" and supervisor.latched == first
+    supervisor.reset()
+    assert supervisor.latched == ""
+
+
+def test_soft_limit_backs_off_along_the_tip_force(settings: SafetySettings) -> None:
+    force = settings.soft_force_limit_n + 0.02
+    verdict = SafetySupervisor(settings).check(
+        healthy(force_tool_n=np.array([force, 0.0, 0.0]), force_magnitude_n=force)
+    )
+    assert verdict.fault == ""
+    assert verdict.backoff
+    assert np.allclose(verdict.backoff_direction, [1.0, 0.0, 0.0])
+
+
+def test_checks_follow_what_is_established(settings: SafetySettings) -> None:
+    before = healthy(
+        prepared=False,
+        gripped=False,
+        in_contact_phase=False,
+        frame_time_s=math.nan,
+        gripper_kpa=0.0,
+        force_magnitude_n=math.nan,
+        tip_insertion_m=None,
+    )
+    assert SafetySupervisor(settings).check(before).fault == ""
+
+
+def test_speed_limit_is_lower_inside_the_mouth(settings: SafetySettings) -> None:
+    supervisor = SafetySupervisor(settings)
+    inside = supervisor.check(healthy()).speed_limit_mps
+    outside = supervisor.check(healthy(tip_insertion_m=np.array([0, 0, -0.05]))).speed_limit_mps
+    assert inside < outside
+
+
+def test_inconsistent_limits_are_a_config_error(settings: SafetySettings) -> None:
+    raw = tomllib.loads((ROOT / "config.toml").read_text())["safety"]
+    raw["hard_force_limit_n"] = raw["soft_force_limit_n"]
+    with pytest.raises(ConfigError, match="hard_force_limit_n"):
+        parse_section(SafetySettings, raw, "safety")
