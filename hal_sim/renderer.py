@@ -137,8 +137,10 @@ class TactileRenderer:
         """One BGR uint8 image (a new array) of the film at ``time_s``."""
         n = len(self._bank)
         # Never the same noise pattern twice in a row: a static scene must still change.
-        index = int(self._rng.integers(n)) if self._last_index < 0 else (
-            (self._last_index + 1 + int(self._rng.integers(n - 1))) % n
+        index = (
+            int(self._rng.integers(n))
+            if self._last_index < 0
+            else ((self._last_index + 1 + int(self._rng.integers(n - 1))) % n)
         )
         self._last_index = index
         gain, offset = self.drift(time_s)
@@ -151,8 +153,8 @@ class TactileRenderer:
         s = self.settings
         h, w = image.shape[:2]
         reach = blob.r_px + 2.0 * s.blob_edge_width_px + 1.0
-        x0, x1 = max(int(math.floor(blob.x_px - reach)), 0), min(int(blob.x_px + reach) + 2, w)
-        y0, y1 = max(int(math.floor(blob.y_px - reach)), 0), min(int(blob.y_px + reach) + 2, h)
+        x0, x1 = max(math.floor(blob.x_px - reach), 0), min(int(blob.x_px + reach) + 2, w)
+        y0, y1 = max(math.floor(blob.y_px - reach), 0), min(int(blob.y_px + reach) + 2, h)
         if x0 >= x1 or y0 >= y1:
             return
         du = self._u[y0:y1, x0:x1] - np.float32(blob.x_px)

@@ -118,55 +118,41 @@ class AvfOutput:
 
 
 class AvfController:
-    """Adaptive virtual-force controller; all arrays preallocated, one :meth:`step` per cycle."""
+    """Adaptive virtual-force controller; one :meth:`step` per cycle.
+
+    The state is three axes of plain floats: at this size a per-axis Python loop costs a few
+    microseconds where the equivalent ~30 numpy calls on 3-vectors cost ~20 us.
+    """
 
     def __init__(self, settings: AvfSettings) -> None:
         self.settings = settings
         s = settings
-        self._k = np.array(s.gain_n_per_px, dtype=float)
-        self._w0 = np.array([s.w1_initial, s.w2_initial, s.w3_initial], dtype=float)
-        self._w_lo = np.array(
-            [[s.w1_bounds[0]] * 3, [s.w2_bounds[0]] * 3, [s.w3_bounds[0]] * 3], dtype=float
+        self._k = tuple(s.gain_n_per_px)
+        self._w0 = (tuple(s.w1_initial), tuple(s.w2_initial), tuple(s.w3_initial))
+        self._w_lo = (s.w1_bounds[0], s.w2_bounds[0], s.w3_bounds[0])
+        self._w_hi = (s.w1_bounds[1], s.w2_bounds[1], s.w3_bounds[1])
+        self._v = (
+            tuple(s.w1_learning_rate_per_n2_px),
+            tuple(s.w2_learning_rate_per_n2_px),
+            tuple(s.w3_learning_rate_per_n2_px),
         )
-        self._w_hi = np.array(
-            [[s.w1_bounds[1]] * 3, [s.w2_bounds[1]] * 3, [s.w3_bounds[1]] * 3], dtype=float
-        )
-        self._v = np.array(
-            [
-                s.w1_learning_rate_per_n2_px,
-                s.w2_learning_rate_per_n2_px,
-                s.w3_learning_rate_per_n2_px,
-            ],
-            dtype=float,
-        )
-        self._f_max = np.array(s.force_limit_n, dtype=float)
-        self._f_min = -self._f_max
-        self._m = np.array(s.mass_kg, dtype=float)
-        self._d = np.array(s.damping_n_s_per_m, dtype=float)
-        self._s = np.array(s.stiffness_n_per_m, dtype=float)
-        # State.
-        self._w = self._w0.copy()
-        self._p = np.zeros(3)  # PID part of f: f = f_o + p
-        self._f = np.zeros(3)  # f(n-1)
-        self._xd = np.zeros(3)  # xd(n): the velocity commanded last step
-        self._e1 = np.zeros(3)  # e(n-1)
-        self._e2 = np.zeros(3)  # e(n-2)
+        self._f_max = tuple(s.force_limit_n)
+        self._m = tuple(s.mass_kg)
+        self._d = tuple(s.damping_n_s_per_m)
+        self._s = tuple(s.stiffness_n_per_m)
+        # State (index: axis x, y, z; weights [i][axis] for w1, w2, w3).
+        self._w = [list(row) for row in self._w0]
+        self._p = [0.0, 0.0, 0.0]  # PID part of f: f = f_o + p
+        self._f = [0.0, 0.0, 0.0]  # f(n-1)
+        self._xd = [0.0, 0.0, 0.0]  # xd(n): the velocity commanded last step
+        self._e1 = [0.0, 0.0, 0.0]  # e(n-1)
+        self._e2 = [0.0, 0.0, 0.0]  # e(n-2)
         self._fresh = True
-        # Scratch.
-        self._z = np.zeros((3, 3))  # rows z1, z2, z3
-        self._g = np.zeros(3)  # (u - f(n-1)) f(n-1)
-        self._w_new = np.zeros((3, 3))
-        self._spring = np.zeros(3)
-        self._xdd = np.zeros(3)
-        self._tmp = np.zeros(3)
-        self._tmp2 = np.zeros(3)
-        self._mask = np.zeros((3, 3), dtype=bool)
-        self._sat = np.zeros(3, dtype=bool)
 
     @property
     def virtual_force_n(self) -> np.ndarray:
-        """The last virtual force f (copy)."""
-        return self._f.copy()
+        """The last virtual force f (a copy)."""
+        return np.array(self._f)
 
     def reset(
         self,
@@ -181,15 +167,13 @@ class AvfController:
         is chosen so that f = D xd + S (x - x_d), i.e. xdd = 0 at this state: the commanded
         velocity continues where the previous controller left it.
         """
-        self._w[:] = self._w0
-        self._xd[:] = velocity_mps
-        np.subtract(position_m, desired_position_m, out=self._spring)
-        np.multiply(self._s, self._spring, out=self._f)
-        np.multiply(self._d, self._xd, out=self._tmp)
-        self._f += self._tmp
-        np.subtract(self._f, f_offset_n, out=self._p)
-        self._e1[:] = 0.0
-        self._e2[:] = 0.0
+        self._w = [list(row) for row in self._w0]
+        for a in range(3):
+            xd = float(velocity_mps[a])
+            f = self._d[a] * xd + self._s[a] * (float(position_m[a]) - float(desired_position_m[a]))
+            self._xd[a] = xd
+            self._f[a] = f
+            self._p[a] = f - float(f_offset_n[a])
         self._fresh = True
 
     def step(
@@ -206,87 +190,73 @@ class AvfController:
         Raises ValueError (before touching any state) if an input is not finite: the caller
         must not feed an invalid tactile error; the safety supervisor owns that case.
         """
+        e_n = error_px.tolist()
+        f_o = f_offset_n.tolist()
+        u = desired_output_n.tolist()
+        x = position_m.tolist()
+        x_d = desired_position_m.tolist()
         # One finiteness test for all inputs (inf - inf is nan, so a sum catches every case).
-        total = (
-            sum(error_px.tolist())
-            + sum(f_offset_n.tolist())
-            + sum(desired_output_n.tolist())
-            + sum(position_m.tolist())
-            + sum(desired_position_m.tolist())
-            + dt_s
-        )
-        if not math.isfinite(total):
+        if not math.isfinite(sum(e_n) + sum(f_o) + sum(u) + sum(x) + sum(x_d) + dt_s):
             raise ValueError("AVF step: non-finite input")
         s = self.settings
         dt = min(max(dt_s, s.dt_min_s), s.dt_max_s)
-        e, e1, e2, z = error_px, self._e1, self._e2, self._z
         if self._fresh:  # no history yet: e(n-1) = e(n-2) = e(n), so z1 = z3 = 0
-            e1[:] = e
-            e2[:] = e
+            self._e1 = list(e_n)
+            self._e2 = list(e_n)
             self._fresh = False
-        # z1 = e(n) - e(n-1), z2 = e(n), z3 = e(n) - 2 e(n-1) + e(n-2)
-        np.subtract(e, e1, out=z[0])
-        z[1] = e
-        np.subtract(z[0], e1, out=z[2])
-        z[2] += e2
-        # eq. 4: w_i(n) = w_i(n-1) + v_i ⊙ (u(n) - f(n-1)) ⊙ f(n-1) ⊙ z_i(n), then our bounds
-        f = self._f
-        np.subtract(desired_output_n, f, out=self._g)
-        self._g *= f
-        w_new = self._w_new
-        np.multiply(self._v, z, out=w_new)
-        w_new *= self._g
-        w_new += self._w
-        np.minimum(w_new, self._w_hi, out=self._w)
-        np.maximum(self._w, self._w_lo, out=self._w)
-        np.not_equal(w_new, self._w, out=self._mask)
-        weights_clamped = bool(self._mask.any())
-        # eq. 3 (on the PID part): p(n) = p(n-1) + K ⊙ Σ_i w_i(n) ⊙ z_i(n)
-        np.multiply(self._w, z, out=w_new)
-        np.add(w_new[0], w_new[1], out=self._tmp)
-        self._tmp += w_new[2]
-        self._tmp *= self._k
-        self._p += self._tmp
-        # eq. 2: f(n) = f_o(n) + p(n), bounded; anti-windup keeps p consistent with the bound
-        np.add(f_offset_n, self._p, out=self._tmp)
-        np.minimum(self._tmp, self._f_max, out=f)
-        np.maximum(f, self._f_min, out=f)
-        force_saturated = bool(np.not_equal(f, self._tmp, out=self._sat).any())
-        if force_saturated:
-            np.subtract(f, f_offset_n, out=self._p)
-        # eq. 5: xdd(n) = M^-1 (f(n) - D xd(n) - S (x(n) - x_d))
-        spring = self._spring
-        np.subtract(position_m, desired_position_m, out=spring)
-        spring *= self._s
-        xdd = self._xdd
-        np.multiply(self._d, self._xd, out=xdd)
-        xdd += spring
-        np.subtract(f, xdd, out=xdd)
-        xdd /= self._m
-        # Residuals (before xd advances, so they use xd(n) as written in Algorithm 1).
-        np.multiply(self._m, xdd, out=self._tmp)
-        np.multiply(self._d, self._xd, out=self._tmp2)
-        self._tmp += self._tmp2
-        self._tmp += spring
-        self._tmp -= f
-        paper_residual = math.hypot(*self._tmp.tolist())
-        np.subtract(f, spring, out=self._tmp)
-        residual = math.hypot(*self._tmp.tolist())
-        # eq. 6: xd(n+1) = xd(n) + xdd(n) Δt
-        np.multiply(xdd, dt, out=self._tmp)
-        self._xd += self._tmp
-        # Shift the error history.
-        e2[:] = e1
-        e1[:] = e
+        w, v, lo, hi = self._w, self._v, self._w_lo, self._w_hi
+        at_bound = [[False] * 3, [False] * 3, [False] * 3]
+        weights_clamped = force_saturated = False
+        f_out, xdd_out = [0.0] * 3, [0.0] * 3
+        paper_sq = residual_sq = 0.0
+        for a in range(3):
+            e, e1, e2 = e_n[a], self._e1[a], self._e2[a]
+            z = (e - e1, e, e - 2.0 * e1 + e2)  # z1, z2, z3
+            f_prev = self._f[a]
+            # eq. 4: w_i(n) = w_i(n-1) + v_i (u(n) - f(n-1)) f(n-1) z_i(n), then our bounds
+            g = (u[a] - f_prev) * f_prev
+            acc = 0.0
+            for i in range(3):
+                wi = w[i][a] + v[i][a] * g * z[i]
+                if wi < lo[i] or wi > hi[i]:
+                    wi = min(max(wi, lo[i]), hi[i])
+                    at_bound[i][a] = weights_clamped = True
+                w[i][a] = wi
+                acc += wi * z[i]
+            # eq. 3 (on the PID part): p(n) = p(n-1) + K Σ_i w_i(n) z_i(n)
+            p = self._p[a] + self._k[a] * acc
+            # eq. 2: f(n) = f_o(n) + p(n), bounded; anti-windup keeps p consistent with it
+            f = f_o[a] + p
+            f_max = self._f_max[a]
+            if f > f_max or f < -f_max:
+                f = f_max if f > 0.0 else -f_max
+                p = f - f_o[a]
+                force_saturated = True
+            # eq. 5: xdd(n) = M^-1 (f(n) - D xd(n) - S (x(n) - x_d))
+            xd = self._xd[a]
+            spring = self._s[a] * (x[a] - x_d[a])
+            xdd = (f - (self._d[a] * xd + spring)) / self._m[a]
+            # Residuals with xd(n), as Algorithm 1 writes them (see module doc).
+            paper = self._m[a] * xdd + self._d[a] * xd + spring - f
+            paper_sq += paper * paper
+            residual_sq += (f - spring) ** 2
+            # eq. 6: xd(n+1) = xd(n) + xdd(n) Δt
+            self._xd[a] = xd + xdd * dt
+            self._p[a] = p
+            self._f[a] = f
+            f_out[a] = f
+            xdd_out[a] = xdd
+        self._e2 = self._e1
+        self._e1 = e_n
         return AvfOutput(
-            virtual_force_n=f.copy(),
-            acceleration_mps2=xdd.copy(),
-            velocity_mps=self._xd.copy(),
-            residual=residual,
-            paper_residual=paper_residual,
-            weights=self._w.copy(),
+            virtual_force_n=np.array(f_out),
+            acceleration_mps2=np.array(xdd_out),
+            velocity_mps=np.array(self._xd),
+            residual=math.sqrt(residual_sq),
+            paper_residual=math.sqrt(paper_sq),
+            weights=np.array(w),
             weights_clamped=weights_clamped,
-            weights_at_bound=self._mask.copy(),
+            weights_at_bound=np.array(at_bound),
             force_saturated=force_saturated,
             dt_s=dt,
         )

@@ -256,13 +256,14 @@ class Sequencer:
         if phase in (Phase.INSERT,):
             self._restart = True
 
-    @staticmethod
-    def _reached(x: SequencerInputs, target: tuple[np.ndarray, np.ndarray]) -> bool:
-        """The pose smoother has finished *this* target (not a previous one)."""
+    def _reached(self, x: SequencerInputs, target: tuple[np.ndarray, np.ndarray]) -> bool:
+        """The pose smoother has finished *this* target and the arm is there."""
         return (
             x.motion_finished
             and x.motion_target_m is not None
+            and x.arm_position_m is not None
             and bool(np.allclose(x.motion_target_m, target[0], atol=1e-9))
+            and float(np.linalg.norm(x.arm_position_m - target[0])) <= self.s.approach_tolerance_m
         )
 
     def _timed_out(self, x: SequencerInputs) -> bool:
@@ -374,11 +375,9 @@ class Sequencer:
         if self._timed_out(x):
             return self._fail(x, "APPROACH timed out")
         target = self._tool_pose_for_tip(np.array([0.0, 0.0, -self.s.standoff_m]))
-        if self._reached(x, target) and x.arm_position_m is not None:
-            error = float(np.linalg.norm(x.arm_position_m - target[0]))
-            if error <= self.s.approach_tolerance_m:
-                self._enter(Phase.INSERT, x.time_s)
-                return self._do_insert(x)
+        if self._reached(x, target):
+            self._enter(Phase.INSERT, x.time_s)
+            return self._do_insert(x)
         return self._decision(
             Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.approach_speed_mps
         )

@@ -118,14 +118,18 @@ class BlobMeasurement:
 
 
 def _no_blob(status: ContactStatus, frame: TactileFrame, reason: str = "") -> BlobMeasurement:
-    return BlobMeasurement(status, NAN, NAN, NAN, 0.0, 0.0, reason, frame.sequence,
-                           frame.capture_time_s)
+    return BlobMeasurement(
+        status, NAN, NAN, NAN, 0.0, 0.0, reason, frame.sequence, frame.capture_time_s
+    )
 
 
 def _format_reason(image: np.ndarray, width: int, height: int) -> str:
     """Why the array cannot be a frame of this camera, or ''."""
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or (
-        image.shape[2] != 3
+    if (
+        not isinstance(image, np.ndarray)
+        or image.dtype != np.uint8
+        or image.ndim != 3
+        or (image.shape[2] != 3)
     ):
         return "not uint8 BGR"
     if image.shape[0] != height or image.shape[1] != width:
@@ -176,8 +180,9 @@ class ReferenceFrame:
         if version != 1:
             raise ValueError(f"{path}: reference frame format version {version} not supported")
         if image.dtype != np.float32 or image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(f"{path}: reference image must be float32 HxWx3, got "
-                             f"{image.dtype} {image.shape}")
+            raise ValueError(
+                f"{path}: reference image must be float32 HxWx3, got {image.dtype} {image.shape}"
+            )
         if not isinstance(settings, dict):
             raise ValueError(f"{path}: camera_settings must be a table")
         return cls(image=image, camera_settings=settings)
@@ -591,8 +596,9 @@ class BlobFilter:
             elif measurement.status is ContactStatus.NO_CONTACT:
                 self._in_contact = False
         if not self._initialised:
-            return FilteredBlob(NAN, NAN, NAN, 0.0, 0.0, 0.0, False, math.inf, self._gated,
-                                self._status)
+            return FilteredBlob(
+                NAN, NAN, NAN, 0.0, 0.0, 0.0, False, math.inf, self._gated, self._status
+            )
         age = time_s - self._accepted_time_s
         max_age = self.settings.filter_valid_max_age_s
         valid = self._in_contact and age <= max_age

@@ -54,7 +54,7 @@ def main(frames: int = 2000) -> None:
     reach = tactile.sensing_radius_px - tactile.mask_margin_px
     t_render, t_extract, t_filter = [], [], []
     err_c, err_r, statuses = [], [], {s: 0 for s in ContactStatus}
-    for i in range(frames):
+    for _ in range(frames):
         seq += 1
         t = seq / fps
         r = 8.0 + 16.0 * (1.0 + math.sin(0.7 * t))  # 8..40 px
@@ -74,7 +74,6 @@ def main(frames: int = 2000) -> None:
         if m.status is ContactStatus.CONTACT:
             err_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px))
             err_r.append(abs(m.r_px - truth.r_px))
-        del i
     print(f"{frames} frames {rset.image_width_px}x{rset.image_height_px}, blob r 8-40 px")
     _stats("render", t_render)
     _stats("extract", t_extract)

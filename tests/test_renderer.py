@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import tomllib
 from pathlib import Path
 
@@ -38,7 +39,10 @@ def test_sensing_centre_outside_image_is_a_config_error(settings: RendererSettin
 
 def test_shape_dtype_from_settings(settings: RendererSettings) -> None:
     small = dataclasses.replace(
-        settings, image_width_px=320, image_height_px=240, sensing_centre_px=(160.0, 120.0),
+        settings,
+        image_width_px=320,
+        image_height_px=240,
+        sensing_centre_px=(160.0, 120.0),
         sensing_radius_px=100.0,
     )
     image = TactileRenderer(small, np.random.default_rng(0)).render(None, 0.0)
@@ -94,7 +98,7 @@ def test_drift_changes_brightness_smoothly(settings: RendererSettings) -> None:
     means = [_grey(renderer.render(None, t)).mean() for t in np.arange(0.0, 4) * quarter]
     assert max(means) - min(means) > 2.0  # drift is visible over a period
     gains = [renderer.drift(t)[0] for t in np.linspace(0.0, 1.0, 61)]
-    assert max(abs(a - b) for a, b in zip(gains, gains[1:], strict=False)) < 1e-3  # smooth
+    assert max(abs(a - b) for a, b in itertools.pairwise(gains)) < 1e-3  # smooth
 
 
 def test_no_drift_when_amplitudes_zero(settings: RendererSettings) -> None:

@@ -275,17 +275,17 @@ def test_reference_corrupt_file_names_it(reference: ReferenceFrame, tmp_path: Pa
     reference.save(path)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 3])  # truncated
-    with pytest.raises(ValueError, match="reference.npz"):
+    with pytest.raises(ValueError, match=r"reference\.npz"):
         ReferenceFrame.load(path)
     garbage = tmp_path / "garbage.npz"
     garbage.write_bytes(b"not a zip at all")
-    with pytest.raises(ValueError, match="garbage.npz"):
+    with pytest.raises(ValueError, match=r"garbage\.npz"):
         ReferenceFrame.load(garbage)
-    with pytest.raises(ValueError, match="missing.npz"):
+    with pytest.raises(ValueError, match=r"missing\.npz"):
         ReferenceFrame.load(tmp_path / "missing.npz")
     other = tmp_path / "other.npz"
     np.savez(other, something=np.zeros(3))
-    with pytest.raises(ValueError, match="other.npz"):
+    with pytest.raises(ValueError, match=r"other\.npz"):
         ReferenceFrame.load(other)
 
 
@@ -308,8 +308,10 @@ def test_zero_blob_mean(settings: TactileSettings) -> None:
     n = settings.zero_blob_samples
     assert not builder.add(_status(ContactStatus.NO_CONTACT))
     assert builder.ignored == 1
-    done = [builder.add(_contact(*(np.array([300, 250, 20]) + rng.normal(0, 0.05, 3))))
-            for _ in range(n)]
+    done = [
+        builder.add(_contact(*(np.array([300, 250, 20]) + rng.normal(0, 0.05, 3))))
+        for _ in range(n)
+    ]
     assert done[-1] and not any(done[:-1])
     zero = builder.result()
     assert isinstance(zero, ZeroBlob)
@@ -474,8 +476,11 @@ def test_filter_on_rendered_frames(
         truth_at = lambda s: BlobTruth(320 + 50 * math.cos(s), 240 + 50 * math.sin(s), 20.0)  # noqa: E731
         if t >= next_frame:
             camera.sequence += 1
-            frame = TactileFrame(camera.renderer.render(truth_at(next_frame), next_frame),
-                                 camera.sequence, next_frame)
+            frame = TactileFrame(
+                camera.renderer.render(truth_at(next_frame), next_frame),
+                camera.sequence,
+                next_frame,
+            )
             m = extractor.extract(frame)
             next_frame += frame_period
         out = kf.step(t, m)

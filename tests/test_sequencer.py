@@ -1,0 +1,253 @@
+"""The sampling task's transitions and completion rules, driven by scripted inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swabd.config import ConfigError, parse_section
+from swabd.hal import MouthPose
+from swabd.sequencer import Mode, Phase, Sequencer, SequencerInputs, SequencerSettings, Step
+
+ROOT = Path(__file__).resolve().parents[1]
+DT = 0.008
+
+
+@pytest.fixture
+def settings() -> SequencerSettings:
+    raw = tomllib.loads((ROOT / "config.toml").read_text())
+    return parse_section(SequencerSettings, raw["sequencer"], "sequencer")
+
+
+def offset_for_force(axis: int, force_n: float) -> float:
+    return 100.0 * force_n  # 1 px per 0.01 N
+
+
+def inputs(t: float, **change: object) -> SequencerInputs:
+    base = SequencerInputs(
+        time_s=t,
+        arm_position_m=np.array([0.2, 0.0, 0.3]),
+        arm_rotvec_rad=np.zeros(3),
+        gripper_kpa=0.0,
+        sensor_kpa=0.0,
+        reference_ready=False,
+        zero_ready=False,
+        zero_error="",
+        zero_centre_offset_px=math.nan,
+        force_tool_n=np.full(3, math.nan),
+        tip_insertion_m=None,
+        motion_finished=False,
+        motion_target_m=None,
+        residual_n=math.inf,
+        mouth=None,
+    )
+    return dataclasses.replace(base, **change)
+
+
+class Script:
+    """Runs the sequencer cycle by cycle with a mutable picture of the world."""
+
+    def __init__(self, settings: SequencerSettings) -> None:
+        self.seq = Sequencer(settings, offset_for_force)
+        self.t = 0.0
+        self.state: dict[str, object] = {}
+        self.last = None
+
+    def run(self, cycles: int = 1):
+        for _ in range(cycles):
+            self.last = self.seq.step(inputs(self.t, **self.state))
+            self.t += DT
+        return self.last
+
+    def run_until(self, phase: Phase, limit_s: float = 5.0):
+        end = self.t + limit_s
+        while self.seq.phase is not phase and self.t < end:
+            self.run()
+        assert self.seq.phase is phase, f"stuck in {self.seq.phase} waiting for {phase}"
+        return self.last
+
+
+def prepared_gripped_located(script: Script) -> None:
+    script.seq.start()
+    script.state.update(sensor_kpa=-5.0)
+    decision = script.run_until(Phase.PREPARE, 0.1)
+    for _ in range(40):
+        decision = script.run()
+        if decision.capture == "reference":
+            break
+    assert decision.capture == "reference"
+    script.state.update(reference_ready=True)
+    script.run_until(Phase.GRIP)
+    assert script.last.gripper_kpa == pytest.approx(19.0)
+    script.state.update(gripper_kpa=19.0)
+    for _ in range(40):
+        if script.run().capture == "zero":
+            break
+    script.state.update(zero_ready=True, zero_centre_offset_px=3.0)
+    script.state.update(force_tool_n=np.zeros(3))
+    script.run_until(Phase.LOCATE)
+    mouth = MouthPose(np.array([0.45, 0.0, 0.3]), np.array([1.0, 0.0, 0.0]), script.t)
+    script.state.update(mouth=mouth)
+    script.run_until(Phase.APPROACH)
+
+
+def test_idle_until_start_and_never_moves(settings: SequencerSettings) -> None:
+    script = Script(settings)
+    decision = script.run(50)
+    assert script.seq.phase is Phase.IDLE and decision.mode is Mode.STOP
+    assert decision.gripper_kpa == 0.0 and decision.sensor_kpa == 0.0
+
+
+def test_prepare_waits_for_vacuum_before_reference(settings: SequencerSettings) -> None:
+    script = Script(settings)
+    script.seq.start()
+    script.state.update(sensor_kpa=-1.0)  # not settled
+    assert all(script.run().capture == "" for _ in range(100))
+    script.state.update(sensor_kpa=-5.0)
+    captures = [script.run().capture for _ in range(int(settings.settle_s / DT) + 3)]
+    assert captures[0] == "" and captures[-1] == "reference"
+
+
+def test_full_pre_sampling_sequence(settings: SequencerSettings) -> None:
+    script = Script(settings)
+    prepared_gripped_located(script)
+    decision = script.run()
+    assert decision.mode is Mode.POSITION
+    frame = script.seq.frame
+    assert frame is not None
+    # the target puts the nominal tip at the stand-off in front of the lips, tool along the axis
+    tip = frame.to_frame(decision.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
+    assert np.allclose(tip, [0.0, 0.0, -settings.standoff_m])
+    script.state.update(
+        motion_finished=True,
+        motion_target_m=decision.pose_target_m,
+        arm_position_m=decision.pose_target_m,
+        tip_insertion_m=np.array([0.0, 0.0, -settings.standoff_m]),
+    )
+    decision = script.run()
+    assert script.seq.phase is Phase.INSERT
+    assert decision.mode is Mode.ADMITTANCE and decision.restart_admittance
+
+
+def test_insert_touch_then_left_area_press(settings: SequencerSettings) -> None:
+    script = Script(settings)
+    prepared_gripped_located(script)
+    target = script.run().pose_target_m
+    script.state.update(
+        motion_finished=True, motion_target_m=target, arm_position_m=target,
+        tip_insertion_m=np.array([0.0, 0.0, 0.05]),
+    )
+    script.run()
+    assert script.seq.phase is Phase.INSERT
+    script.state.update(force_tool_n=np.array([0.0, 0.0, -0.1]), motion_finished=False)
+    decision = script.run()
+    assert script.seq.phase is Phase.SAMPLE and decision.area == "left"
+    assert decision.step == Step.TRANSFER.value and decision.mode is Mode.POSITION
+    # area start: on the axis, wall_backoff in front of the touch depth
+    start = script.seq.frame.to_frame(decision.pose_target_m)[2] + settings.tip_offset_m
+    assert start == pytest.approx(0.05 - settings.wall_backoff_m)
+    script.state.update(
+        motion_finished=True,
+        motion_target_m=decision.pose_target_m,
+        arm_position_m=decision.pose_target_m,
+    )
+    decision = script.run()
+    assert decision.step == Step.PRESS.value and decision.mode is Mode.ADMITTANCE
+    # the left wall is at -x: push towards -x, desired force on the tip towards +x
+    assert decision.force_offset_n[0] < 0
+    assert decision.desired_tactile_px[0] == pytest.approx(100.0 * settings.target_force_n)
+
+
+def test_strokes_count_only_in_band_and_then_release(settings: SequencerSettings) -> None:
+    script = Script(settings)
+    prepared_gripped_located(script)
+    target = script.run().pose_target_m
+    script.state.update(
+        motion_finished=True,
+        motion_target_m=target,
+        arm_position_m=target,
+        tip_insertion_m=np.array([0.0, 0.0, 0.05]),
+    )
+    script.run()
+    script.state.update(force_tool_n=np.array([0.0, 0.0, -0.1]), motion_finished=False)
+    decision = script.run()
+    script.state.update(
+        motion_finished=True,
+        motion_target_m=decision.pose_target_m,
+        arm_position_m=decision.pose_target_m,
+    )
+    script.run()  # PRESS
+    force = np.array([settings.target_force_n, 0.0, 0.0])  # on the tip, from the left wall
+    script.state.update(force_tool_n=force, residual_n=0.0)
+    for _ in range(200):
+        decision = script.run()
+        if decision.step == Step.STROKES.value:
+            break
+    assert decision.step == Step.STROKES.value
+    # the tool follows the anchor exactly
+    strokes_seen = []
+    for _ in range(3000):
+        tip = decision.anchor_m.copy()
+        script.state.update(tip_insertion_m=tip)
+        decision = script.run()
+        strokes_seen.append(decision.stroke)
+        if decision.step != Step.STROKES.value:
+            break
+    assert decision.step == Step.RELEASE.value
+    result = script.seq.results[0]
+    assert result.strokes == settings.strokes_per_area
+    assert result.mean_force_n == pytest.approx(settings.target_force_n)
+
+
+def test_fault_retracts_then_holds_until_reset(settings: SequencerSettings) -> None:
+    script = Script(settings)
+    prepared_gripped_located(script)
+    script.state.update(tip_insertion_m=np.array([0.0, 0.0, 0.05]))
+    script.seq.fault("test: injected")
+    decision = script.run()
+    assert script.seq.phase is Phase.SAFE_RETRACT and decision.mode is Mode.POSITION
+    assert decision.gripper_kpa == pytest.approx(19.0)  # never drop the swab in the throat
+    script.seq.fault("second")
+    assert script.seq.fault_reason == "test: injected"
+    script.state.update(motion_finished=True, motion_target_m=decision.pose_target_m)
+    script.run()
+    assert script.seq.phase is Phase.SAFE_RETRACT  # smoother done, but the arm is not there
+    script.state.update(arm_position_m=decision.pose_target_m)
+    script.run()
+    assert script.seq.phase is Phase.HOLD
+    assert script.run(100).mode is Mode.STOP
+    assert script.seq.start() is False  # latched: no restart without reset
+    assert script.seq.reset() is True and script.seq.phase is Phase.IDLE
+    assert script.run().mode is Mode.STOP  # and nothing moves until start()
+
+
+def test_insert_without_wall_faults(settings: SequencerSettings) -> None:
+    script = Script(settings)
+    prepared_gripped_located(script)
+    target = script.run().pose_target_m
+    script.state.update(
+        motion_finished=True, motion_target_m=target, arm_position_m=target,
+        tip_insertion_m=np.zeros(3),
+    )
+    script.run()
+    assert script.seq.phase is Phase.INSERT
+    depth = settings.max_insert_depth_m + 0.001
+    script.state.update(
+        tip_insertion_m=np.array([0.0, 0.0, depth]),
+        arm_position_m=target + np.array([depth + settings.standoff_m, 0.0, 0.0]),
+    )
+    script.run()
+    assert script.seq.phase is Phase.SAFE_RETRACT
+    assert "no posterior wall" in script.seq.fault_reason
+
+
+def test_unknown_area_is_a_config_error() -> None:
+    raw = tomllib.loads((ROOT / "config.toml").read_text())["sequencer"]
+    raw["areas"] = ["left", "uvula"]
+    with pytest.raises(ConfigError, match="'uvula' is not one of"):
+        parse_section(SequencerSettings, raw, "sequencer")
