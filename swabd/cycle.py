@@ -73,10 +73,8 @@ class Cycle:
         self.pose_smoother = PoseSmoother(config.motion, self.period_s)
         self.safety = SafetySupervisor(config.safety)
         self.sequencer = Sequencer(config.sequencer, calibration.offset_for_force_px)
-        # INSERT runs at insert_speed: the admittance steady state is xd = f_o / D.
-        self.sequencer.set_insert_force(
-            config.avf.damping_n_s_per_m[2] * config.sequencer.insert_speed_mps
-        )
+        # a feed-forward velocity v becomes the virtual force D ⊙ v (admittance steady state)
+        self._damping = np.array(config.avf.damping_n_s_per_m)
         self.cycle_index = 0
         self._tip_offset = np.array([0.0, 0.0, config.sequencer.tip_offset_m])
         self._last_time_s = math.nan
@@ -243,10 +241,11 @@ class Cycle:
             # bumpless: springs and dampers balanced at the current state; f_o then pushes
             self.avf.reset(tip, velocity_insertion, decision.anchor_m, _ZERO3)
         error = percept.tactile_px - decision.desired_tactile_px
+        f_offset = decision.force_offset_n + self._damping * decision.feedforward_mps
         out = self.avf.step(
             error,
-            decision.force_offset_n,
-            decision.force_offset_n,  # u(n): the desired virtual force is the offset f_o
+            f_offset,
+            f_offset,  # u(n): the desired virtual force is the offset f_o
             tip,
             decision.anchor_m,
             dt_s,

@@ -83,10 +83,13 @@ class ForceCalibration:
         self, x_px: float, y_px: float, r_px: float, zero: tuple[float, float, float]
     ) -> np.ndarray:
         """The tactile coordinate t (tool frame, px) of a blob relative to the zero blob."""
-        du, dv = x_px - zero[0], y_px - zero[1]
+        return self.tactile_from_offset(x_px - zero[0], y_px - zero[1], r_px - zero[2])
+
+    def tactile_from_offset(self, du_px: float, dv_px: float, dr_px: float) -> np.ndarray:
+        """t from the blob's image offset (du, dv) and radius change dr."""
         m = self.image_to_tool
         return np.array(
-            [m[0, 0] * du + m[0, 1] * dv, m[1, 0] * du + m[1, 1] * dv, -(r_px - zero[2])]
+            [m[0, 0] * du_px + m[0, 1] * dv_px, m[1, 0] * du_px + m[1, 1] * dv_px, -dr_px]
         )
 
     def estimate(self, t_px: np.ndarray, margin_px: float) -> ForceEstimate:

@@ -93,6 +93,8 @@ class SequencerSettings:
     approach_speed_mps: float = param("tool speed for APPROACH and RETRACT", min=0.0)
     approach_tolerance_m: float = param("APPROACH done when the tool is this close", min=0.0)
     insert_speed_mps: float = param("admittance speed along the axis during INSERT", min=0.0)
+    insert_slow_depth_m: float = param("from this tip depth INSERT slows down", min=0.0)
+    insert_slow_speed_mps: float = param("INSERT speed where the wall may be", min=0.0)
     touch_force_n: float = param("axial force that marks the posterior wall", min=0.0)
     max_insert_depth_m: float = param("no wall by this tip depth -> fault", min=0.0)
     areas: tuple[str, ...] = param("sampling areas in order (left, right, middle)")
@@ -152,6 +154,7 @@ class Decision:
     speed_limit_mps: float
     desired_tactile_px: np.ndarray  # t_d, insertion frame
     force_offset_n: np.ndarray  # f_o
+    feedforward_mps: np.ndarray  # velocity the admittance should run at (the cycle adds D ⊙ it)
     anchor_m: np.ndarray  # x_d, insertion frame (nominal tip)
     restart_admittance: bool  # bumpless (re)initialisation of the AVF this cycle
     area: str
@@ -289,6 +292,7 @@ class Sequencer:
         t_d: np.ndarray | None = None,
         f_o: np.ndarray | None = None,
         anchor: np.ndarray | None = None,
+        feedforward: np.ndarray | None = None,
     ) -> Decision:
         area = self.s.areas[self._area_index] if self.phase is Phase.SAMPLE else ""
         result = self.results[-1] if self.results and self.phase is Phase.SAMPLE else None
@@ -303,6 +307,7 @@ class Sequencer:
             speed_limit_mps=speed_mps,
             desired_tactile_px=self._zero3 if t_d is None else t_d,
             force_offset_n=self._zero3 if f_o is None else f_o,
+            feedforward_mps=self._zero3 if feedforward is None else feedforward,
             anchor_m=self._zero3 if anchor is None else anchor,
             restart_admittance=self._restart,
             area=area,
@@ -400,21 +405,17 @@ class Sequencer:
             self._begin_area(x.time_s)
             return self._do_sample(x)
         anchor = np.array([0.0, 0.0, float(tip[2])])  # centred on the axis, free along it
-        f_o = np.array([0.0, 0.0, self._insert_force_n])
+        # fast through the mouth, slow where the posterior wall may be (gentle touch)
+        slow = tip[2] >= self.s.insert_slow_depth_m
+        speed = self.s.insert_slow_speed_mps if slow else self.s.insert_speed_mps
         return self._decision(
             Mode.ADMITTANCE,
             gripper_kpa=g,
-            speed_mps=self.s.insert_speed_mps,
+            speed_mps=self.s.transfer_speed_mps,
             t_d=self._zero3,
-            f_o=f_o,
             anchor=anchor,
+            feedforward=np.array([0.0, 0.0, speed]),
         )
-
-    #: set by the cycle from the AVF damping so INSERT runs at insert_speed_mps
-    _insert_force_n = 0.0
-
-    def set_insert_force(self, force_n: float) -> None:
-        self._insert_force_n = force_n
 
     # -- SAMPLE ----------------------------------------------------------------------------
     def _begin_area(self, time_s: float) -> None:
@@ -488,12 +489,18 @@ class Sequencer:
                 self._stroke_samples = 0
             return self._admittance(g, t_d, f_o, anchor)
 
-        # STROKES: the anchor slides towards the current end at stroke speed
+        # STROKES: the anchor slides towards the current end at stroke speed, the admittance
+        # runs at the anchor's velocity (feedforward) and the spring S removes the lag
         end = self._stroke_end * self.s.stroke_amplitude_m
-        step = self.s.stroke_speed_mps * self._dt(x)
+        dt = self._dt(x)
+        step = self.s.stroke_speed_mps * dt
         delta = end - self._stroke_anchor
-        self._stroke_anchor += max(-step, min(step, delta))
+        moved = max(-step, min(step, delta))
+        self._stroke_anchor += moved
         anchor[slide] = start[slide] + self._stroke_anchor
+        feedforward = np.zeros(3)
+        if dt > 0.0:
+            feedforward[slide] = moved / dt
         self._stroke_force_sum += normal_force
         self._stroke_samples += 1
         result.force_sum_n += normal_force
@@ -511,7 +518,7 @@ class Sequencer:
             self._step_start_s = x.time_s  # each stroke has its own timeout
             if result.strokes >= self.s.strokes_per_area:
                 self._next_step(Step.RELEASE, x.time_s)
-        return self._admittance(g, t_d, f_o, anchor)
+        return self._admittance(g, t_d, f_o, anchor, feedforward)
 
     def _dt(self, x: SequencerInputs) -> float:
         """Time since the previous cycle (0 on the first), bounded like the AVF's Δt."""
@@ -520,7 +527,12 @@ class Sequencer:
         return 0.0 if math.isnan(last) else max(0.0, min(0.05, x.time_s - last))
 
     def _admittance(
-        self, g: float, t_d: np.ndarray, f_o: np.ndarray, anchor: np.ndarray
+        self,
+        g: float,
+        t_d: np.ndarray,
+        f_o: np.ndarray,
+        anchor: np.ndarray,
+        feedforward: np.ndarray | None = None,
     ) -> Decision:
         return self._decision(
             Mode.ADMITTANCE,
@@ -529,6 +541,7 @@ class Sequencer:
             t_d=t_d,
             f_o=f_o,
             anchor=anchor,
+            feedforward=feedforward,
         )
 
     def _finish_area(self, x: SequencerInputs) -> Decision:

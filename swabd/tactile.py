@@ -247,7 +247,12 @@ class ReferenceBuilder:
 
 
 class ContactExtractor:
-    """Finds the contact blob in a frame, relative to the bare-film reference."""
+    """Finds the contact blob in a frame, relative to the bare-film reference.
+
+    Keeps per-call buffers and the previous frame's sample (frozen detection): one instance per
+    camera, called from one thread. Whether the reference's ``camera_settings`` still match the
+    camera is the caller's check (a reference under another exposure is wrong everywhere).
+    """
 
     def __init__(self, settings: TactileSettings, reference: ReferenceFrame) -> None:
         s = settings
@@ -269,6 +274,7 @@ class ContactExtractor:
         v, u = np.mgrid[0:h, 0:w]
         dist = np.hypot(u - cu, v - cv)
         inner = s.sensing_radius_px - s.mask_margin_px
+        self._inner_radius_px = inner
         self._mask = (dist <= inner).astype(np.float32)  # eroded sensing area
         self._band = ((dist > inner) & (dist <= s.sensing_radius_px)).astype(np.uint8)
         # Coarse grid: every step-th pixel, exactly frame[::step, ::step].
@@ -285,6 +291,7 @@ class ContactExtractor:
         self._sample = [np.empty((ch, cw, 3), np.uint8), np.empty((ch, cw, 3), np.uint8)]
         self._which = 0
         self._have_previous = False
+        self._last: BlobMeasurement | None = None
         self._grey_c = np.empty((ch, cw), np.uint8)
         # cv2.resize(INTER_NEAREST) is ~5x faster than copying a strided view, but samples
         # exactly frame[::step, ::step] only for some sizes: probe once, fall back otherwise.
@@ -296,7 +303,22 @@ class ContactExtractor:
         self._blob_c = np.empty((ch, cw), np.uint8)
 
     def extract(self, frame: TactileFrame) -> BlobMeasurement:
-        """The blob in ``frame`` (INVALID frames never yield CONTACT)."""
+        """The blob in ``frame`` (INVALID frames never yield CONTACT).
+
+        The same frame again (same sequence and capture time) returns the cached measurement;
+        a *new* frame whose pixels equal the previous one is INVALID 'frozen frame'.
+        """
+        last = self._last
+        if (
+            last is not None
+            and last.frame_sequence == frame.sequence
+            and last.capture_time_s == frame.capture_time_s
+        ):
+            return last
+        self._last = m = self._extract(frame)
+        return m
+
+    def _extract(self, frame: TactileFrame) -> BlobMeasurement:
         s = self.settings
         image = frame.image
         reason = _format_reason(image, s.image_width_px, s.image_height_px)
@@ -343,6 +365,8 @@ class ContactExtractor:
         else:
             component = blob_c
         bx, by, bw, bh = cv2.boundingRect(component)
+        # The coarse count is a rough area (edge samples are all-or-nothing): only reject what
+        # is clearly too small here; the exact area check follows the refinement.
         if cv2.countNonZero(component) * step * step < 0.25 * s.min_blob_area_px2:
             return _no_blob(ContactStatus.NO_CONTACT, frame)
         return self._refine(frame, gain, bx, by, bw, bh)
@@ -360,38 +384,46 @@ class ContactExtractor:
         x1, y1 = min((bx + bw - 1) * step + pad + 1, w), min((by + bh - 1) * step + pad + 1, h)
         grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
         ratio = cv2.multiply(grey, self._inv_ref[y0:y1, x0:x1], dtype=cv2.CV_32F)
-        mask = self._mask[y0:y1, x0:x1]
+        # Is the whole window inside the eroded sensing area? (Then no mask is needed.)
+        cu, cv = s.sensing_centre_px
+        far_u, far_v = max(abs(x0 - cu), abs(x1 - 1 - cu)), max(abs(y0 - cv), abs(y1 - 1 - cv))
+        inside = math.hypot(far_u, far_v) <= self._inner_radius_px
         # Local gain from the window's border, where there is film but no blob.
         border = np.concatenate((ratio[0], ratio[-1], ratio[1:-1, 0], ratio[1:-1, -1]))
-        inside = np.concatenate((mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1])) > 0
-        if np.count_nonzero(inside) >= 16:
-            local = border[inside]
-            mid = local.size // 2
-            gain = float(np.partition(local, mid)[mid])
-        # rel: relative change, positive where the film is pressed (either polarity).
-        rel = ratio * np.float32(-self._sign / gain)
-        rel += np.float32(self._sign)
-        # Blob contrast: median over the centre of the coarse blob (inside any rim shading).
-        cx_c = (bx + 0.5 * (bw - 1)) * step - x0
-        cy_c = (by + 0.5 * (bh - 1)) * step - y0
+        if not inside:
+            mask = self._mask[y0:y1, x0:x1]
+            ok = np.concatenate((mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1])) > 0
+            border = border[ok]
+        if border.size >= 16:
+            gain = float(np.partition(border, border.size // 2)[border.size // 2])
+        # Blob contrast c: relative change at the centre of the coarse blob (inside any rim
+        # shading); the median commutes with the monotonic ratio -> relative change map.
+        cx_c = int((bx + 0.5 * (bw - 1)) * step) - x0
+        cy_c = int((by + 0.5 * (bh - 1)) * step) - y0
         half = max(1, int(0.0875 * step * (bw + bh)))  # ~ 0.35 of the coarse radius
-        core = rel[
-            max(int(cy_c) - half, 0) : int(cy_c) + half + 1,
-            max(int(cx_c) - half, 0) : int(cx_c) + half + 1,
-        ]
+        core = ratio[max(cy_c - half, 0) : cy_c + half + 1, max(cx_c - half, 0) : cx_c + half + 1]
         core = core.ravel()
-        contrast = float(np.partition(core, core.size // 2)[core.size // 2])
+        sign = self._sign
+        contrast = sign * (1.0 - float(np.partition(core, core.size // 2)[core.size // 2]) / gain)
         if contrast < s.threshold_fraction:
             return _no_blob(ContactStatus.NO_CONTACT, frame)
+        if not inside:
+            # A blob reaching the removed edge band would be biased: refuse it.
+            edge = self._band[y0:y1, x0:x1]
+            limit = gain * (1.0 - sign * s.threshold_fraction)
+            pressed = ratio < limit if sign > 0 else ratio > limit
+            if np.any(pressed & (edge > 0)):
+                return _no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
+        # Soft coverage w = clip((rel - d) / (c - 2d), 0, 1), rel = sign * (1 - ratio / gain),
+        # written as one affine map of the ratio.
         dead = s.dead_zone_fraction
-        weight = rel - np.float32(dead)
-        weight *= np.float32(1.0 / (contrast - 2.0 * dead))
-        np.clip(weight, 0.0, 1.0, out=weight)
-        # A blob reaching the removed edge band would be biased: refuse it.
-        edge = self._band[y0:y1, x0:x1]
-        if np.any(edge) and np.any((rel > s.threshold_fraction) & (edge > 0)):
-            return _no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
-        weight *= mask
+        span = contrast - 2.0 * dead
+        weight = ratio * np.float32(-sign / (gain * span))
+        weight += np.float32((sign - dead) / span)
+        np.maximum(weight, 0.0, out=weight)
+        np.minimum(weight, 1.0, out=weight)
+        if not inside:
+            weight *= mask
         moments = cv2.moments(weight)
         area = moments["m00"]
         if area < s.min_blob_area_px2:

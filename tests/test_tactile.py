@@ -216,6 +216,42 @@ def test_frozen_frame_invalid(
     )
 
 
+def test_same_frame_again_returns_cached_measurement(
+    settings: TactileSettings, camera: Camera, reference: ReferenceFrame
+) -> None:
+    extractor = ContactExtractor(settings, reference)
+    frame = camera.frame(BlobTruth(320.0, 240.0, 20.0))
+    assert extractor.extract(frame) is extractor.extract(frame)
+
+
+def test_largest_of_two_blobs_is_the_contact(
+    settings: TactileSettings, camera: Camera, reference: ReferenceFrame
+) -> None:
+    extractor = ContactExtractor(settings, reference)
+    image = camera.frame(BlobTruth(250.0, 200.0, 25.0)).image
+    small = camera.renderer.render(BlobTruth(400.0, 300.0, 9.0), camera.sequence / FPS)
+    image[280:320, 380:420] = small[280:320, 380:420]
+    m = extractor.extract(_frame(image))
+    assert m.status is ContactStatus.CONTACT
+    assert abs(m.x_px - 250.0) < 0.5 and abs(m.r_px - 25.0) < 1.0
+
+
+def test_brighter_polarity(settings: TactileSettings, renderer_settings: RendererSettings) -> None:
+    """A film that brightens where pressed (another silicone/lighting) works the same way."""
+    bright = dataclasses.replace(
+        renderer_settings, blob_darkening_fraction=-0.3, blob_ring_darkening_fraction=-0.1
+    )
+    tactile = dataclasses.replace(settings, polarity="brighter")
+    camera = Camera(bright, seed=5)
+    extractor = ContactExtractor(tactile, _reference(tactile, camera))
+    truth = BlobTruth(350.4, 260.8, 17.0)
+    m = extractor.extract(camera.frame(truth))
+    assert m.status is ContactStatus.CONTACT
+    assert math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px) < 0.5
+    assert abs(m.r_px - truth.r_px) < 1.0
+    assert extractor.extract(camera.frame(None)).status is ContactStatus.NO_CONTACT
+
+
 def test_extractor_rejects_reference_of_other_size(settings: TactileSettings) -> None:
     small = ReferenceFrame(np.zeros((240, 320, 3), np.float32), {})
     with pytest.raises(ValueError, match="320x240"):

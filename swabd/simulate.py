@@ -1,0 +1,309 @@
+"""`swabd sim`: seeded samplings against simulated patients, in stepped simulated time.
+
+Each episode draws a patient from its own seed, builds the simulated world and devices, and
+drives the *same* :class:`swabd.cycle.Cycle` the daemon runs, with a stepped clock: advance
+the world to t, run one cycle at t, t += period. Nothing here feeds the controller anything
+but the hal devices; the simulator's truth is read only to score the episode.
+
+Scoring (the issue's definitions):
+
+* success: DONE with no fault, every area sampled for its L strokes, and each area's mean
+  *true* contact force while stroking inside the force band;
+* force estimate error: |f_est - f_true| (vector norm, tool frame) over cycles whose true
+  contact force is 0.05-0.35 N;
+* blob-centre error: per new frame with contact, measured vs the renderer's truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+import sys
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from swabd.config import Config
+from swabd.cycle import Cycle, CycleRecord
+from swabd.force import ForceCalibration
+from swabd.sequencer import Phase, Step
+from swabd.tactile import ContactStatus
+
+FORCE_EVAL_RANGE_N = (0.05, 0.35)
+MAX_EPISODE_S = 60.0
+
+
+@dataclass
+class EpisodeResult:
+    episode: int
+    seed: int
+    success: bool
+    phase: str
+    fault: str
+    fault_kind: str
+    duration_s: float
+    peak_force_n: float
+    mean_sampling_force_n: float
+    area_forces_n: dict[str, float]
+    area_strokes: dict[str, int]
+    force_errors_n: list[float] = field(repr=False)
+    blob_errors_px: list[float] = field(repr=False)
+    sim_time_s: float
+    wall_time_s: float
+    cycle_compute_s: list[float] = field(repr=False)
+
+
+def fault_kind(reason: str) -> str:
+    """A short, stable category of a fault reason, for counting."""
+    if not reason:
+        return ""
+    head = reason.split(":")[0] if ":" in reason else reason
+    words = [w for w in head.replace("-", " ").split() if not any(c.isdigit() for c in w)]
+    return "_".join(words[:4]).lower()
+
+
+def load_calibration(config: Config) -> ForceCalibration:
+    path = Path(config.force.calibration_file)
+    if not path.is_absolute():
+        path = config.path.resolve().parent / path
+    return ForceCalibration.load(path)
+
+
+def camera_settings(config: Config) -> dict[str, float | str]:
+    r = config.sim.renderer
+    return {"source": "hal_sim", "width_px": r.width_px, "height_px": r.height_px}
+
+
+class Episode:
+    """One simulated sampling: world, devices, locator and the cycle, on a stepped clock."""
+
+    def __init__(self, config: Config, calibration: ForceCalibration, seed: int, index: int):
+        from hal_sim.devices import make_devices
+        from hal_sim.locator import SimMouthLocator
+        from hal_sim.patient import random_patient
+        from hal_sim.world import SimWorld
+
+        self.config = config
+        self.seed, self.index = seed, index
+        rng = np.random.default_rng([seed, index])
+        self.patient = random_patient(config.sim, rng)
+        self.world = SimWorld(config.sim, self.patient, rng)
+        self.devices = make_devices(self.world, rng)
+        self.locator = SimMouthLocator(self.world, config.sim.locator, rng)
+        self.cycle = Cycle(
+            config,
+            self.devices.camera,
+            self.devices.arm,
+            self.devices.pumps,
+            self.locator,
+            calibration,
+            camera_settings(config),
+        )
+        self.period_s = config.cycle.period_s
+
+    def run(self, on_record=None) -> EpisodeResult:
+        world, cycle = self.world, self.cycle
+        cycle.start()
+        peak = 0.0
+        force_errors: list[float] = []
+        blob_errors: list[float] = []
+        compute: list[float] = []
+        sampling_force_sum, sampling_samples = 0.0, 0
+        area_sums: dict[str, list[float]] = {}
+        lo, hi = FORCE_EVAL_RANGE_N
+        wall0 = time.perf_counter()
+        t = 0.0
+        record: CycleRecord | None = None
+        for k in range(int(MAX_EPISODE_S / self.period_s)):
+            t = k * self.period_s
+            world.advance(t)
+            record = cycle.step(t)
+            compute.append(sum(record.stage_ns) * 1e-9)
+            true_force = world.contact_force_magnitude_n
+            peak = max(peak, true_force)
+            measurement = record.percept.measurement
+            if measurement is not None and measurement.status is ContactStatus.CONTACT:
+                truth = self.devices.camera.latest_truth()
+                if truth is not None:
+                    blob_errors.append(
+                        math.hypot(measurement.x_px - truth.x_px, measurement.y_px - truth.y_px)
+                    )
+            estimate = record.percept.force
+            if lo <= true_force <= hi and math.isfinite(estimate.magnitude_n):
+                error = estimate.force_n - world.contact_force_tool_n
+                force_errors.append(float(np.linalg.norm(error)))
+            decision = record.decision
+            if decision.phase is Phase.SAMPLE and decision.step == Step.STROKES.value:
+                sampling_force_sum += true_force
+                sampling_samples += 1
+                area_sums.setdefault(decision.area, [0.0, 0])
+                area_sums[decision.area][0] += true_force
+                area_sums[decision.area][1] += 1
+            if on_record is not None:
+                on_record(record, world)
+            if decision.phase in (Phase.DONE, Phase.HOLD):
+                break
+        wall = time.perf_counter() - wall0
+        assert record is not None
+        sequencer = cycle.sequencer
+        if sequencer.phase not in (Phase.DONE, Phase.HOLD) and not sequencer.fault_reason:
+            sequencer.fault(f"episode timeout: still in {sequencer.phase.value} at {t:.1f} s")
+        fault = sequencer.fault_reason
+        area_forces = {a: s / n for a, (s, n) in area_sums.items() if n}
+        area_strokes = {r.name: r.strokes for r in sequencer.results}
+        band_lo, band_hi = self.config.sequencer.force_band_n
+        success = (
+            sequencer.phase is Phase.DONE
+            and not fault
+            and all(
+                area_strokes.get(a, 0) >= self.config.sequencer.strokes_per_area
+                and band_lo <= area_forces.get(a, math.nan) <= band_hi
+                for a in self.config.sequencer.areas
+            )
+        )
+        return EpisodeResult(
+            episode=self.index,
+            seed=self.seed,
+            success=success,
+            phase=sequencer.phase.value,
+            fault=fault,
+            fault_kind=fault_kind(fault),
+            duration_s=record.time_s,
+            peak_force_n=peak,
+            mean_sampling_force_n=(
+                sampling_force_sum / sampling_samples if sampling_samples else math.nan
+            ),
+            area_forces_n=area_forces,
+            area_strokes=area_strokes,
+            force_errors_n=force_errors,
+            blob_errors_px=blob_errors,
+            sim_time_s=record.time_s,
+            wall_time_s=wall,
+            cycle_compute_s=compute,
+        )
+
+
+def _run_one(args: tuple[Config, ForceCalibration, int, int]) -> EpisodeResult:
+    config, calibration, seed, index = args
+    return Episode(config, calibration, seed, index).run()
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+def summarise(results: list[EpisodeResult]) -> dict[str, object]:
+    durations = [r.duration_s for r in results if r.success] or [r.duration_s for r in results]
+    force_errors = [e for r in results for e in r.force_errors_n]
+    blob_errors = [e for r in results for e in r.blob_errors_px]
+    compute = [c for r in results for c in r.cycle_compute_s]
+    sampling = [r.mean_sampling_force_n for r in results if math.isfinite(r.mean_sampling_force_n)]
+    successes = sum(r.success for r in results)
+    faults = Counter(r.fault_kind for r in results if r.fault_kind)
+
+    def clean(x: float) -> float | None:
+        return round(x, 6) if math.isfinite(x) else None
+
+    return {
+        "episodes": len(results),
+        "successes": successes,
+        "success_rate": clean(successes / len(results)),
+        "peak_force_n": clean(max(r.peak_force_n for r in results)),
+        "mean_sampling_force_n": clean(statistics.fmean(sampling) if sampling else math.nan),
+        "duration_s": {
+            "median": clean(statistics.median(durations)),
+            "max": clean(max(durations)),
+        },
+        "force_estimate_mae_n": clean(statistics.fmean(force_errors) if force_errors else math.nan),
+        "blob_centre_error_px": clean(_percentile(blob_errors, 50)),
+        "realtime_factor": clean(
+            sum(r.sim_time_s for r in results) / sum(r.wall_time_s for r in results)
+        ),
+        "cycle_compute_ms": {
+            "median": clean(_percentile(compute, 50) * 1e3),
+            "p99": clean(_percentile(compute, 99) * 1e3),
+        },
+        "faults": dict(sorted(faults.items())),
+    }
+
+
+def run_episodes(
+    config: Config, episodes: int, seed: int, jobs: int, progress=None
+) -> list[EpisodeResult]:
+    calibration = load_calibration(config)
+    tasks = [(config, calibration, seed, i) for i in range(episodes)]
+    jobs = jobs or (os.cpu_count() or 1)
+    if jobs <= 1 or episodes <= 1:
+        results = []
+        for task in tasks:
+            results.append(_run_one(task))
+            if progress:
+                progress(results[-1])
+        return results
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        results = []
+        for result in pool.map(_run_one, tasks, chunksize=1):
+            results.append(result)
+            if progress:
+                progress(result)
+    return results
+
+
+def _episode_line(r: EpisodeResult) -> str:
+    areas = " ".join(
+        f"{a}={r.area_forces_n.get(a, math.nan):.3f}N×{r.area_strokes.get(a, 0)}"
+        for a in r.area_strokes
+    )
+    status = "ok  " if r.success else "FAIL"
+    why = f"  fault: {r.fault}" if r.fault else ""
+    return (
+        f"episode {r.episode:4d} {status} {r.phase:<12} {r.duration_s:6.2f} s  "
+        f"peak {r.peak_force_n:.3f} N  {areas}{why}"
+    )
+
+
+def run_cli(config: Config, episodes: int, seed: int, jobs: int, as_json: bool) -> int:
+    if episodes < 1:
+        print("swabd: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    verbose = not as_json or episodes <= 20
+
+    def progress(result: EpisodeResult) -> None:
+        if verbose:
+            print(_episode_line(result), flush=True)
+
+    results = run_episodes(config, episodes, seed, jobs, progress)
+    summary = summarise(results)
+    if as_json:
+        print(json.dumps(summary, allow_nan=False))
+    else:
+        print(_human_summary(summary))
+    return 0 if summary["successes"] == summary["episodes"] else 1
+
+
+def _human_summary(s: dict[str, object]) -> str:
+    d = s["duration_s"]
+    c = s["cycle_compute_ms"]
+    assert isinstance(d, dict) and isinstance(c, dict)
+    lines = [
+        f"episodes            {s['episodes']}  (successes {s['successes']}, "
+        f"rate {s['success_rate']})",
+        f"peak contact force  {s['peak_force_n']} N",
+        f"mean sampling force {s['mean_sampling_force_n']} N",
+        f"duration            median {d['median']} s, max {d['max']} s",
+        f"force estimate MAE  {s['force_estimate_mae_n']} N",
+        f"blob centre error   {s['blob_centre_error_px']} px (median)",
+        f"cycle compute       median {c['median']} ms, p99 {c['p99']} ms",
+        f"real-time factor    {s['realtime_factor']}x",
+        f"faults              {s['faults'] or 'none'}",
+    ]
+    return "\n".join(lines)
+
+
+__all__ = ["Episode", "EpisodeResult", "asdict", "run_cli", "run_episodes", "summarise"]
