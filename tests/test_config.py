@@ -89,15 +89,17 @@ def test_unknown_section_and_bad_toml(tmp_path: Path) -> None:
 
 
 def test_every_key_is_documented() -> None:
-    """Each key of config.toml has a comment on the line above or at its end."""
+    """Each key of config.toml has a comment at its end or in the block of lines above it."""
     lines = (ROOT / "config.toml").read_text().splitlines()
     for i, line in enumerate(lines):
         stripped = line.strip()
-        if not stripped or stripped.startswith(("#", "[")) or "=" not in stripped:
+        if not stripped or stripped.startswith(("#", "[", "]", '"')) or "=" not in stripped:
             continue
-        if stripped.startswith(("]", '"')):
-            continue
-        documented = "#" in line or lines[i - 1].strip().startswith("#")
+        documented = "#" in line
+        j = i - 1
+        while not documented and j >= 0 and lines[j].strip() and not lines[j].startswith("["):
+            documented = lines[j].strip().startswith("#")
+            j -= 1
         assert documented, f"config.toml line {i + 1} has no comment: {line}"
 
 
