@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +21,10 @@ from swabd.config import param
 from swabd.hal import TactileFrame
 
 from .renderer import BlobTruth, TactileRenderer
+from .swab import SensorOptics, SwabMechanics
+
+if TYPE_CHECKING:
+    from .settings import SimSettings
 
 AXES = ("x", "y", "z")
 
@@ -45,10 +50,8 @@ class RigReading:
 class CalibrationRig:
     """Applies known tip loads to a gripped swab and photographs the film."""
 
-    def __init__(self, settings: object, rng: np.random.Generator) -> None:
-        from .swab import SensorOptics, SwabMechanics
-
-        s = settings  # SimSettings (typed loosely to avoid an import cycle)
+    def __init__(self, settings: SimSettings, rng: np.random.Generator) -> None:
+        s = settings
         self._s = s
         self._rng = rng
         self.swab = SwabMechanics(s.swab, s.gripper, s.film)

@@ -21,19 +21,19 @@ from .throat import ThroatSettings
 
 @dataclass(frozen=True)
 class SimSettings:
-    """[sim]"""
+    """[sim] (nested tables carry no bounds of their own: a plain annotation)."""
 
     physics_dt_s: float = param("physics substep (contact, arm, pumps)", min=1e-4, max=0.01)
     contact_max_iterations: int = param("Newton iterations per substep, at most", min=1, max=50)
     contact_tolerance_n: float = param("force balance accepted as equilibrium", min=1e-9, max=0.01)
-    renderer: RendererSettings = param("tactile image appearance")
-    swab: SwabSettings = param("swab geometry")
-    gripper: GripperSettings = param("pneumatic fingers")
-    film: FilmSettings = param("sensor film mechanics")
-    sensor_optics: SensorOpticsSettings = param("film -> image mapping")
-    throat: ThroatSettings = param("tissue geometry and contact")
-    patient: PatientSettings = param("patient randomisation ranges")
-    arm: ArmSettings = param("simulated arm")
-    pumps: PumpSettings = param("simulated pumps")
-    camera: CameraSettings = param("simulated sensor camera timing")
-    rig: RigSettings = param("force-gauge calibration rig")
+    renderer: RendererSettings  # tactile image appearance
+    swab: SwabSettings  # swab geometry
+    gripper: GripperSettings  # pneumatic fingers
+    film: FilmSettings  # sensor film mechanics
+    sensor_optics: SensorOpticsSettings  # film -> image mapping
+    throat: ThroatSettings  # tissue geometry and contact
+    patient: PatientSettings  # patient randomisation ranges
+    arm: ArmSettings  # simulated arm
+    pumps: PumpSettings  # simulated pumps
+    camera: CameraSettings  # simulated sensor camera timing
+    rig: RigSettings  # force-gauge calibration rig

@@ -224,7 +224,12 @@ class SensorOptics:
         th = math.radians(settings.mount_rotation_deg)
         flip = -1.0 if settings.mirror_v else 1.0
         self.px_per_m = s
-        self._m = (s * math.cos(th), -s * math.sin(th), flip * s * math.sin(th), flip * s * math.cos(th))
+        self._m = (
+            s * math.cos(th),
+            -s * math.sin(th),
+            flip * s * math.sin(th),
+            flip * s * math.cos(th),
+        )
         self.centre_u, self.centre_v = float(centre_px[0]), float(centre_px[1])
 
     def to_image(self, dx_m: float, dy_m: float) -> tuple[float, float]:

@@ -13,6 +13,10 @@
 4. arm feedback, pump telemetry and camera captures due in the substep are recorded (the blob
    truth is interpolated to the exact capture instant).
 
+Limit: the force laws have kinks (contact on/off, stick/slip, box corners); in violent motion
+into a corner Newton can stall there, and the best iterate is kept and counted in
+``contact_nonconverged`` (zero in ordinary sampling motion; report it in evaluations).
+
 Everything in the hot path is plain Python floats (no numpy calls, no arrays): a free-space
 substep costs a few microseconds, a contact substep a few tens. Truth for evaluation is
 exposed as properties; the core must only ever use the devices in ``hal_sim.devices``.
@@ -33,7 +37,8 @@ from .settings import SimSettings
 from .swab import SensorOptics, SwabMechanics
 from .throat import SURFACES, Throat
 
-_NO_ANCHOR = None
+#: largest Newton step of the tip deflection per iteration (trust region), m
+_MAX_STEP_M = 0.003
 
 
 class NormalStream:
@@ -241,14 +246,21 @@ class SimWorld:
         res = self._residual(p0, u, dt)
         norm = res[0] ** 2 + res[1] ** 2 + res[2] ** 2
         it = 0
+        best = (norm, u, res)
         while norm > self._tol_sq:
             if it >= self._max_it:
+                # Kinks (contact on/off, stick/slip, box corners) can stall Newton in extreme
+                # motion: keep the best iterate, count it (evaluation reports it).
                 self.contact_nonconverged += 1
+                norm, u, res = best
                 break
             it += 1
             du = _solve3(res[3], -res[0], -res[1], -res[2])
-            scale = 1.0
-            for _ in range(6):
+            # trust region: the tangential stiffness of a sliding contact is tiny, so a raw
+            # Newton step can leap onto another surface; then halve until |G| decreases
+            step_sq = du[0] * du[0] + du[1] * du[1] + du[2] * du[2]
+            scale = 1.0 if step_sq <= _MAX_STEP_M**2 else _MAX_STEP_M / math.sqrt(step_sq)
+            for _ in range(10):
                 trial = (u[0] + scale * du[0], u[1] + scale * du[1], u[2] + scale * du[2])
                 res_t = self._residual(p0, trial, dt)
                 norm_t = res_t[0] ** 2 + res_t[1] ** 2 + res_t[2] ** 2
@@ -256,6 +268,8 @@ class SimWorld:
                     break
                 scale *= 0.5
             u, res, norm = trial, res_t, norm_t
+            if norm < best[0]:
+                best = (norm, u, res)
         # commit the converged step
         _, _, _, _, details, lat, delta, force = res
         self._u = list(u)
@@ -524,9 +538,7 @@ class SimWorld:
     @property
     def surface_forces_throat_n(self) -> dict[str, np.ndarray]:
         """Force of each touching surface on the tip (throat frame)."""
-        return {
-            SURFACES[i]: np.array(f) for i, f in enumerate(self._surface_force) if any(f)
-        }
+        return {SURFACES[i]: np.array(f) for i, f in enumerate(self._surface_force) if any(f)}
 
     @property
     def contact_surfaces(self) -> tuple[str, ...]:

@@ -72,7 +72,7 @@ def test_config_section_parses_and_rejects_bad_values(settings: SimSettings) -> 
     assert settings.physics_dt_s > 0
     raw = tomllib.loads(CONFIG.read_text(encoding="utf-8"))["sim"]
     raw["gripper"]["seating_pressure_kpa"] = -1.0
-    with pytest.raises(ConfigError, match="sim.gripper.seating_pressure_kpa"):
+    with pytest.raises(ConfigError, match=r"sim\.gripper\.seating_pressure_kpa"):
         parse_section(SimSettings, raw, "sim")
 
 
@@ -142,7 +142,9 @@ def test_blob_moves_opposite_the_tip_by_the_lever_ratio(settings) -> None:
         blob = world.blob_truth()
         rear = inverse_optics(settings, blob.x_px - rest.x_px, blob.y_px - rest.y_px)
         tip = world.tip_deflection_tool_m
-        ratio = settings.swab.rear_lever_mm / (settings.swab.length_mm - settings.swab.rear_lever_mm)
+        ratio = settings.swab.rear_lever_mm / (
+            settings.swab.length_mm - settings.swab.rear_lever_mm
+        )
         assert abs(tip[0]) > 0.01
         assert rear[0] == pytest.approx(-ratio * tip[0], rel=1e-6)
         assert rear[1] == pytest.approx(-ratio * tip[1], abs=1e-9)
@@ -167,7 +169,9 @@ def test_blob_stays_inside_the_sensing_area_up_to_half_a_newton(settings) -> Non
         for sx in (-off, off):
             for sy in (-off, off):
                 u, v = optics.to_image(sx + rx, sy + ry)
-                worst = max(worst, math.hypot(u - r.sensing_centre_px[0], v - r.sensing_centre_px[1]))
+                worst = max(
+                    worst, math.hypot(u - r.sensing_centre_px[0], v - r.sensing_centre_px[1])
+                )
     assert worst + radius_px + drift < r.sensing_radius_px
 
 
@@ -193,7 +197,11 @@ def test_contact_equilibrium_is_consistent_and_stable(settings, factor: float) -
     world = gripped_world(settings, patient)
     k = settings.throat.tissue_stiffness_n_per_mm * 1e3 * factor
     w, depth = patient.wall_half_width_m, patient.throat_depth_m
-    cases = [(0.0, 0.0, depth + 0.004), (w + 0.03, 0.0, depth - 0.01), (w + 0.03, 0.0, depth + 0.003)]
+    cases = [
+        (0.0, 0.0, depth + 0.004),
+        (w + 0.03, 0.0, depth - 0.01),
+        (w + 0.03, 0.0, depth + 0.003),
+    ]
     for target in cases:
         place_rigid_tip(world, target)
         settle(world, 1.0)
@@ -228,7 +236,9 @@ def test_stiff_tissue_survives_a_violent_entry(settings) -> None:
     assert np.all(np.isfinite(world.contact_force_tool_n))
     settle(world, 1.0)
     assert world.contact_nonconverged == 0
-    np.testing.assert_allclose(swab_force_from_deflection(world), world.contact_force_tool_n, atol=2e-6)
+    np.testing.assert_allclose(
+        swab_force_from_deflection(world), world.contact_force_tool_n, atol=2e-6
+    )
 
 
 @pytest.mark.parametrize("direction", [1.0, -1.0])
@@ -243,7 +253,9 @@ def test_friction_opposes_sliding_and_respects_coulomb(settings, direction: floa
     speed = 0.01 * direction
     tangential = []
     for _ in range(100):
-        world.arm.position[:] = [float(p + speed * 0.008 * u) for p, u in zip(world.arm.position, up, strict=True)]
+        world.arm.position[:] = [
+            float(p + speed * 0.008 * u) for p, u in zip(world.arm.position, up, strict=True)
+        ]
         settle(world, 0.008)
         f = world.contact_force_throat_n
         tangential.append((f[1], -f[2]))
