@@ -10,13 +10,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from swabd.config import param
 from swabd.hal import MouthPose
 
-from .world import SimWorld
+if TYPE_CHECKING:
+    from .world import SimWorld
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,9 @@
 A patient is drawn once per episode from the ranges in ``[sim.patient]`` with the caller's
 generator, so an episode is reproducible from its seed. Nominal placement: the patient sits in
 front of the arm facing it, the mouth at ``mouth_nominal_world_m``; for zero tilt the insertion
-axis (throat z) is world +x, the patient's left (throat x) is world +y and up (throat y) is
-world +z. The head may be tilted about the throat's x axis (nodding) and y axis (turning).
+axis (throat z) is world +x, the patient's right (throat x) is world +y (the patient faces
+-x) and up (throat y) is world +z. The head may be tilted about the throat's x axis (nodding)
+and y axis (turning).
 """
 
 from __future__ import annotations

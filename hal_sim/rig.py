@@ -64,6 +64,10 @@ class CalibrationRig:
         self._sequence = 0
         self._time_s = 0.0
 
+    def bare_film(self) -> TactileFrame:
+        """A frame of the film with no swab on it (the reference is taken from these)."""
+        return self._frame(None)
+
     def apply_force(self, axis: str, force_n: float) -> RigReading:
         """Load the tip with ``force_n`` along tool ``axis`` (signed; z < 0 pushes it back)."""
         return self._reading(axis, force_n)
@@ -98,12 +102,15 @@ class CalibrationRig:
                 v + j * float(self._rng.standard_normal()),
                 radius * self._optics.px_per_m,
             )
+        frame = self._frame(blob)
+        gauge = force_n + self._s.rig.gauge_noise_n * float(self._rng.standard_normal())
+        return RigReading(frame=frame, axis=axis, gauge_force_n=gauge)
+
+    def _frame(self, blob: BlobTruth | None) -> TactileFrame:
         self._time_s += self._s.rig.reading_interval_s
         self._sequence += 1
         image = self._renderer.render(blob, self._time_s)
-        frame = TactileFrame(image=image, sequence=self._sequence, capture_time_s=self._time_s)
-        gauge = force_n + self._s.rig.gauge_noise_n * float(self._rng.standard_normal())
-        return RigReading(frame=frame, axis=axis, gauge_force_n=gauge)
+        return TactileFrame(image=image, sequence=self._sequence, capture_time_s=self._time_s)
 
     def _axial_delta(self, push_n: float) -> float:
         """Backward displacement at which the swab resists ``push_n`` (Newton, monotone)."""

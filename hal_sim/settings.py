@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from swabd.config import param
 
 from .devices import ArmSettings, CameraSettings, PumpSettings
+from .locator import LocatorSettings
 from .patient import PatientSettings
 from .renderer import RendererSettings
 from .rig import RigSettings
@@ -37,3 +38,4 @@ class SimSettings:
     pumps: PumpSettings  # simulated pumps
     camera: CameraSettings  # simulated sensor camera timing
     rig: RigSettings  # force-gauge calibration rig
+    locator: LocatorSettings  # simulated mouth detection

@@ -1,14 +1,14 @@
 """Mouth and throat tissue: geometry and penalty contact of the swab TIP with each surface.
 
 Throat frame (docs/architecture.md): origin at the lips' centre, z along the insertion axis
-into the mouth, x the patient's left, y up. Metres inside the code.
+into the mouth, y up, x = y × z: the patient's right. Metres inside the code.
 
 Surfaces (each a half-space or box corner, so penetration and normal are a few float ops):
 
 * ``teeth``: the lips/teeth slab 0 <= z <= lip depth, open inside an ellipse (half-width,
   half-height); outside it the tip meets the face (from the front) or the ellipse's rim.
 * ``tongue`` (y = tongue height < 0) and ``palate`` (y = palate height > 0) behind the teeth.
-* ``left`` / ``right``: the pharyngeal walls (tonsillar pillars) at x = +-w over the last
+* ``right`` / ``left``: the pharyngeal walls (tonsillar pillars) at x = +w / -w over the last
   ``pillar_length`` before the posterior wall; their front faces are part of the box.
 * ``posterior``: the posterior pharyngeal wall, the plane z = D.
 
@@ -28,7 +28,8 @@ from dataclasses import dataclass
 
 from swabd.config import param
 
-SURFACES: tuple[str, ...] = ("teeth", "tongue", "palate", "left", "right", "posterior")
+#: index 3 is the wall at x = +w (the patient's right), index 4 the one at x = -w (left)
+SURFACES: tuple[str, ...] = ("teeth", "tongue", "palate", "right", "left", "posterior")
 
 
 @dataclass(frozen=True)

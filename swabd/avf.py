@@ -16,8 +16,12 @@ first, then force):
    bounds and report which ones hit a bound.
 3. eq. 3 on the PID part ``p``: ``p(n) = p(n-1) + K sum_i w_i(n) z_i(n)``;
    ``f(n) = f_o(n) + p(n)`` (so a new offset ``f_o`` moves ``f`` at once, as eq. 2 says).
-   ``f`` is bounded per axis; when it saturates, ``p`` is set back to ``f(n) - f_o(n)``, which
-   is the classic anti-windup of the incremental (velocity-form) PID.
+   ``f`` is bounded per axis. While it is at the bound, the integral increment ``K w2 z2`` may
+   only fill the room left up to the bound (conditional integration), but ``p`` keeps its
+   proportional part: resetting ``p`` to the bound (the textbook velocity-form anti-windup)
+   would forget the proportional action accumulated during saturation, and the force would
+   then leave the bound far too early and creep to the target on the integral alone. ``p``
+   itself is kept within ``PID_LIMIT`` times the bound.
 4. eq. 5 ``xdd(n) = M^-1 (f(n) - D xd(n) - S (x(n) - x_d))`` and eq. 6
    ``xd(n+1) = xd(n) + xdd(n) dt`` with the measured dt clamped to the configured range.
 
@@ -41,6 +45,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from swabd.config import ConfigError, param
+
+#: |p| may exceed the force bound by this factor (proportional action held during saturation)
+PID_LIMIT = 6.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,6 +82,9 @@ class AvfSettings:
     )
     stiffness_n_per_m: tuple[float, ...] = param(
         "S in eq. 5 (diagonal)", min=0.0, max=10000.0, length=3
+    )
+    error_deadband_px: tuple[float, ...] = param(
+        "tactile error dead band (x, y, z), applied by the cycle before eq. 3-4", length=3
     )
     dt_min_s: float = param("lower clamp of the measured step", min=0.0001, max=0.1)
     dt_max_s: float = param("upper clamp of the measured step", min=0.0001, max=0.1)
@@ -160,18 +170,24 @@ class AvfController:
         velocity_mps: np.ndarray,
         desired_position_m: np.ndarray,
         f_offset_n: np.ndarray,
+        pid_force_n: np.ndarray | None = None,
     ) -> None:
-        """Start bumplessly from the current state (e.g. when leaving the position controller).
+        """Start from the current state (e.g. when leaving the position controller).
 
-        Weights return to their initial values, the error history is cleared, and the PID part
-        is chosen so that f = D xd + S (x - x_d), i.e. xdd = 0 at this state: the commanded
-        velocity continues where the previous controller left it.
+        Weights return to their initial values, the error history is cleared and xd(n) is the
+        current velocity, so the commanded velocity has no step. The PID part p starts at
+        ``pid_force_n``; None chooses it so that f = D xd + S (x - x_d), i.e. xdd = 0 at this
+        state. Note that in the incremental form p persists until a tactile error changes it,
+        so a non-zero start acts as a constant force bias: the cycle starts from p = 0 and lets
+        the smoother's jerk limit absorb the change of acceleration.
         """
         self._w = [list(row) for row in self._w0]
         for a in range(3):
             xd = float(velocity_mps[a])
             f = self._d[a] * xd + self._s[a] * (float(position_m[a]) - float(desired_position_m[a]))
             self._xd[a] = xd
+            if pid_force_n is not None:
+                f = float(f_offset_n[a]) + float(pid_force_n[a])
             self._f[a] = f
             self._p[a] = f - float(f_offset_n[a])
         self._fresh = True
@@ -184,8 +200,13 @@ class AvfController:
         position_m: np.ndarray,
         desired_position_m: np.ndarray,
         dt_s: float,
+        integrate: bool = True,
     ) -> AvfOutput:
         """One control step: eq. 4, eq. 3, eq. 5, eq. 6 in that order (see module doc).
+
+        ``integrate=False`` drops the integral increment (w2 z2) this step: the caller holds
+        the integral while the tip travels through free space towards a wall, where a
+        persistent error would otherwise wind it up and overshoot the force on contact.
 
         Raises ValueError (before touching any state) if an input is not finite: the caller
         must not feed an invalid tactile error; the safety supervisor owns that case.
@@ -215,23 +236,31 @@ class AvfController:
             f_prev = self._f[a]
             # eq. 4: w_i(n) = w_i(n-1) + v_i (u(n) - f(n-1)) f(n-1) z_i(n), then our bounds
             g = (u[a] - f_prev) * f_prev
-            acc = 0.0
             for i in range(3):
                 wi = w[i][a] + v[i][a] * g * z[i]
                 if wi < lo[i] or wi > hi[i]:
                     wi = min(max(wi, lo[i]), hi[i])
                     at_bound[i][a] = weights_clamped = True
                 w[i][a] = wi
-                acc += wi * z[i]
-            # eq. 3 (on the PID part): p(n) = p(n-1) + K Σ_i w_i(n) z_i(n)
-            p = self._p[a] + self._k[a] * acc
-            # eq. 2: f(n) = f_o(n) + p(n), bounded; anti-windup keeps p consistent with it
+            # eq. 3 (on the PID part): p(n) = p(n-1) + K Σ_i w_i(n) z_i(n), split into the
+            # proportional + derivative increment and the integral increment (w2 z2)
+            k = self._k[a]
+            p_pd = self._p[a] + k * (w[0][a] * z[0] + w[2][a] * z[2])
+            integral = k * w[1][a] * z[1] if integrate else 0.0
+            p = p_pd + integral
+            # eq. 2: f(n) = f_o(n) + p(n), bounded
             f = f_o[a] + p
             f_max = self._f_max[a]
             if f > f_max or f < -f_max:
-                f = f_max if f > 0.0 else -f_max
-                p = f - f_o[a]
                 force_saturated = True
+                sign = 1.0 if f > 0.0 else -1.0
+                if integral * sign > 0.0:
+                    # conditional integration: the integral may only fill the room left up to
+                    # the bound, never wind up beyond it
+                    room = sign * (sign * f_max - f_o[a] - p_pd)
+                    integral = sign * max(0.0, min(sign * integral, room))
+                p = min(max(p_pd + integral, -PID_LIMIT * f_max), PID_LIMIT * f_max)
+                f = min(max(f_o[a] + p, -f_max), f_max)
             # eq. 5: xdd(n) = M^-1 (f(n) - D xd(n) - S (x(n) - x_d))
             xd = self._xd[a]
             spring = self._s[a] * (x[a] - x_d[a])

@@ -116,7 +116,8 @@ def run_cli(config: Config, seed: int, out: str | None) -> int:
         )
     print(
         f"  held-out check over {VALIDATION_RANGE_N[0]}-{VALIDATION_RANGE_N[1]} N: "
-        f"mean abs error {report.validation_mae_n:.4f} N, max {report.validation_max_error_n:.4f} N "
+        f"mean abs error {report.validation_mae_n:.4f} N, "
+        f"max {report.validation_max_error_n:.4f} N "
         f"({report.validation_samples} readings)"
     )
     return 0

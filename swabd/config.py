@@ -44,8 +44,8 @@ class ConfigError(ValueError):
 def param(
     doc: str = "",
     *,
-    min: float | None = None,  # noqa: A002 - reads like the config docs
-    max: float | None = None,  # noqa: A002
+    min: float | None = None,
+    max: float | None = None,
     choices: tuple[str, ...] | None = None,
     length: int | None = None,
 ) -> Any:

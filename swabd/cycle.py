@@ -75,6 +75,8 @@ class Cycle:
         self.sequencer = Sequencer(config.sequencer, calibration.offset_for_force_px)
         # a feed-forward velocity v becomes the virtual force D ⊙ v (admittance steady state)
         self._damping = np.array(config.avf.damping_n_s_per_m)
+        self._deadband = np.array(config.avf.error_deadband_px)
+        self._p_gain = np.array(config.avf.gain_n_per_px) * np.array(config.avf.w1_initial)
         self.cycle_index = 0
         self._tip_offset = np.array([0.0, 0.0, config.sequencer.tip_offset_m])
         self._last_time_s = math.nan
@@ -94,11 +96,21 @@ class Cycle:
         self.deadline_misses = 0  # consecutive; set by the real-time loop
 
     # -- operator --------------------------------------------------------------------------
-    def start(self) -> bool:
+    def start(self, time_s: float) -> str:
+        """Begin a sampling; returns "" or why it cannot start (inputs missing or stale)."""
+        s = self.config.safety
+        arm, pumps, frame = self.arm.state(), self.pumps.state(), self.camera.latest()
+        if arm is None or not time_s - arm.capture_time_s <= s.max_arm_age_s:
+            return "cannot start: no fresh arm feedback"
+        if pumps is None or not time_s - pumps.capture_time_s <= s.max_pump_age_s:
+            return "cannot start: no fresh pump telemetry"
+        frame_limit_s = s.max_frame_age_periods * s.camera_period_s
+        if frame is None or not time_s - frame.capture_time_s <= frame_limit_s:
+            return "cannot start: no fresh tactile frame"
         if not self.sequencer.start():
-            return False
+            return f"cannot start: sequencer is in {self.sequencer.phase.value}"
         self.arm.enable()
-        return True
+        return ""
 
     def abort(self, reason: str = "") -> None:
         self.sequencer.abort(reason)
@@ -235,13 +247,22 @@ class Cycle:
             self._avf_stale = True
             return None, _ZERO3
         assert frame is not None and tip is not None and arm is not None
-        velocity_insertion = frame.vector_to_frame(arm.velocity_mps)
+        # dead band: a free swab's zero blob drifts by a pixel or so, and the integral of the
+        # incremental PID would turn that bias into a steady creep of the arm
+        error = percept.tactile_px - decision.desired_tactile_px
+        magnitude = np.maximum(np.abs(error) - self._deadband, 0.0)
+        error = np.copysign(magnitude, error)
+        f_offset = decision.force_offset_n + self._damping * decision.feedforward_mps
         if decision.restart_admittance or self._avf_stale:
             self._avf_stale = False
-            # bumpless: springs and dampers balanced at the current state; f_o then pushes
-            self.avf.reset(tip, velocity_insertion, decision.anchor_m, _ZERO3)
-        error = percept.tactile_px - decision.desired_tactile_px
-        f_offset = decision.force_offset_n + self._damping * decision.feedforward_mps
+            # Start from the current velocity, with the PID part of a positional PID whose
+            # integral is empty: p = K w1 e. The incremental form only adds changes of the
+            # error, so starting from p = 0 would measure the proportional action from the
+            # first error instead of from zero error (see AvfController.reset).
+            velocity_insertion = frame.vector_to_frame(arm.velocity_mps)
+            self.avf.reset(
+                tip, velocity_insertion, decision.anchor_m, f_offset, self._p_gain * error
+            )
         out = self.avf.step(
             error,
             f_offset,
@@ -249,6 +270,7 @@ class Cycle:
             tip,
             decision.anchor_m,
             dt_s,
+            integrate=decision.integrate,
         )
         self._residual = out.residual
         return out, frame.vector_to_world(out.velocity_mps)
@@ -316,6 +338,7 @@ class Cycle:
         gripped = percept.zero_ready and phase not in (Phase.IDLE, Phase.PREPARE, Phase.GRIP)
         return SafetyInputs(
             time_s=time_s,
+            active=phase is not Phase.IDLE,
             prepared=percept.reference_ready and phase is not Phase.IDLE,
             gripped=gripped,
             in_contact_phase=phase in CONTACT_PHASES,

@@ -68,6 +68,7 @@ class Perception:
         self._last_sequence = -1
         self._frame_time_s = math.nan
         self._invalid_frames = 0
+        self._over_range = ""
 
     def set_reference(self, reference: ReferenceFrame) -> None:
         self.reference = reference
@@ -87,6 +88,8 @@ class Perception:
                 if capture == "zero" and self.zero is None:
                     self._capture_zero(measurement)
         blob = self.blob_filter.step(time_s, measurement)
+        if measurement is not None:
+            self._over_range = self._measured_over_range(measurement)
         tactile, force = self._force(blob)
         return Percept(
             measurement=measurement,
@@ -127,6 +130,21 @@ class Perception:
         cx, cy = self.tactile_settings.sensing_centre_px
         return math.hypot(self.zero.x_px - cx, self.zero.y_px - cy)
 
+    def _measured_over_range(self, m: BlobMeasurement) -> str:
+        """Calibration range check on what the camera saw, not on the filter's prediction.
+
+        Between frames the constant-velocity filter extrapolates; when a contact ends
+        abruptly it briefly predicts past the zero blob. That is an estimate, not a reading
+        outside the calibrated range, so the range is judged on the newest measurement.
+        """
+        zero = self.zero
+        if zero is None or m.status is not ContactStatus.CONTACT:
+            return ""
+        t = self.calibration.tactile_offset_px(
+            m.x_px, m.y_px, m.r_px, (zero.x_px, zero.y_px, zero.r_px)
+        )
+        return self.calibration.estimate(t, self.force_settings.range_margin_px).over_range_axes
+
     def _force(self, blob: FilteredBlob) -> tuple[np.ndarray, ForceEstimate]:
         zero = self.zero
         if zero is None or not blob.valid:
@@ -134,4 +152,6 @@ class Perception:
         t = self.calibration.tactile_offset_px(
             blob.x_px, blob.y_px, blob.r_px, (zero.x_px, zero.y_px, zero.r_px)
         )
-        return t, self.calibration.estimate(t, self.force_settings.range_margin_px)
+        estimate = self.calibration.estimate(t, self.force_settings.range_margin_px)
+        over = self._over_range
+        return t, ForceEstimate(estimate.force_n, estimate.magnitude_n, bool(over), over)

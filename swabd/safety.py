@@ -71,6 +71,7 @@ class SafetyInputs:
     """What the supervisor looks at; None/NaN where a quantity is not yet established."""
 
     time_s: float
+    active: bool  # a task is running (not IDLE): inputs must be fresh from now on
     prepared: bool  # sensor vacuum settled and the bare-film reference captured
     gripped: bool  # swab gripped and the zero-force blob captured
     in_contact_phase: bool  # INSERT / SAMPLE: the tactile channel is the safety channel
@@ -140,16 +141,21 @@ class SafetySupervisor:
         t = x.time_s
         if x.motion_error:
             return f"motion: {x.motion_error}"
+        if not x.active:
+            return ""  # idle: nothing moves; start() checks the inputs before a task begins
         if x.deadline_misses >= s.max_consecutive_deadline_misses:
             return f"{x.deadline_misses} consecutive deadline misses"
         arm_age = t - x.arm_time_s
         if not arm_age <= s.max_arm_age_s:  # also catches NaN (no feedback yet)
-            return f"arm feedback stale: age {arm_age * 1e3:.1f} ms > {s.max_arm_age_s * 1e3:.1f} ms"
+            return (
+                f"arm feedback stale: age {arm_age * 1e3:.1f} ms > {s.max_arm_age_s * 1e3:.1f} ms"
+            )
         if x.arm_speed_mps > speed_limit * s.speed_tolerance:
             return f"arm speed {x.arm_speed_mps * 1e3:.1f} mm/s above limit {speed_limit * 1e3:.1f}"
         pump_age = t - x.pump_time_s
         if not pump_age <= s.max_pump_age_s:
-            return f"pump telemetry stale: age {pump_age * 1e3:.0f} ms > {s.max_pump_age_s * 1e3:.0f} ms"
+            limit_ms = s.max_pump_age_s * 1e3
+            return f"pump telemetry stale: age {pump_age * 1e3:.0f} ms > {limit_ms:.0f} ms"
         if x.prepared:
             frame_age = t - x.frame_time_s
             max_age = s.max_frame_age_periods * s.camera_period_s

@@ -23,8 +23,9 @@ Completion rules (each one a testable predicate, documented in docs/sampling.md)
   residual of Algorithm 1 is below ``residual_epsilon`` for ``settle_s``) -> STROKES (the
   anchor slides along the wall between +-``stroke_amplitude_m``; a stroke is one traverse from
   one end to the other, and counts when the tool has reached the end and the mean normal
-  force over the traverse was inside the force band) -> RELEASE (admittance to zero force until
-  the force is below ``release_force_n``).
+  force over the traverse was inside the force band). The next area's TRANSFER (or RETRACT)
+  then leaves the wall in position mode: its target is on the axis, away from every wall, so
+  the contact force only falls on the way.
 * RETRACT: back along the axis to the stand-off, position mode.
 """
 
@@ -67,7 +68,6 @@ class Step(enum.Enum):
     TRANSFER = "transfer"
     PRESS = "press"
     STROKES = "strokes"
-    RELEASE = "release"
 
 
 #: Sampling areas: contact normal axis in the insertion frame (0 x, 1 y, 2 z), the sign of the
@@ -109,7 +109,6 @@ class SequencerSettings:
     stroke_amplitude_m: float = param("strokes slide +- this along the wall", min=0.0)
     stroke_speed_mps: float = param("anchor speed along the wall during strokes", min=0.0)
     stroke_reach_tolerance_m: float = param("a stroke end is reached within this", min=0.0)
-    release_force_n: float = param("RELEASE done below this force", min=0.0)
     transfer_speed_mps: float = param("tool speed of position moves inside the mouth", min=0.0)
     phase_timeout_s: float = param("any phase or area step longer than this -> fault", min=0.1)
     locate_max_age_s: float = param("a mouth detection older than this is not used", min=0.0)
@@ -157,6 +156,7 @@ class Decision:
     feedforward_mps: np.ndarray  # velocity the admittance should run at (the cycle adds D ⊙ it)
     anchor_m: np.ndarray  # x_d, insertion frame (nominal tip)
     restart_admittance: bool  # bumpless (re)initialisation of the AVF this cycle
+    integrate: bool  # the AVF's integral acts (held while travelling towards a wall)
     area: str
     step: str
     stroke: int
@@ -293,6 +293,7 @@ class Sequencer:
         f_o: np.ndarray | None = None,
         anchor: np.ndarray | None = None,
         feedforward: np.ndarray | None = None,
+        integrate: bool = True,
     ) -> Decision:
         area = self.s.areas[self._area_index] if self.phase is Phase.SAMPLE else ""
         result = self.results[-1] if self.results and self.phase is Phase.SAMPLE else None
@@ -310,6 +311,7 @@ class Sequencer:
             feedforward_mps=self._zero3 if feedforward is None else feedforward,
             anchor_m=self._zero3 if anchor is None else anchor,
             restart_admittance=self._restart,
+            integrate=integrate,
             area=area,
             step=self._step.value if self.phase is Phase.SAMPLE else "",
             stroke=result.strokes if result is not None else 0,
@@ -435,7 +437,7 @@ class Sequencer:
         self._step = step
         self._step_start_s = time_s
         self._settled_since = math.nan
-        if step in (Step.PRESS, Step.RELEASE):
+        if step is Step.PRESS:
             self._restart = True
 
     def _do_sample(self, x: SequencerInputs) -> Decision:
@@ -462,13 +464,6 @@ class Sequencer:
                 )
             self._next_step(Step.PRESS, x.time_s)
 
-        if self._step is Step.RELEASE:
-            if self._settled(abs(normal_force) < self.s.release_force_n, x.time_s):
-                return self._finish_area(x)
-            anchor = tip.copy()
-            anchor[slide] = start[slide] + self._stroke_anchor
-            return self._admittance(g, self._zero3, self._zero3, anchor)
-
         t_d = np.zeros(3)
         t_d[normal] = target_offset
         f_o = np.zeros(3)
@@ -487,7 +482,9 @@ class Sequencer:
                 self._stroke_end = 1.0
                 self._stroke_force_sum = 0.0
                 self._stroke_samples = 0
-            return self._admittance(g, t_d, f_o, anchor)
+            # hold the integral until the wall is felt: no windup during the free travel
+            touching = normal_force >= self.s.touch_force_n
+            return self._admittance(g, t_d, f_o, anchor, integrate=touching)
 
         # STROKES: the anchor slides towards the current end at stroke speed, the admittance
         # runs at the anchor's velocity (feedforward) and the spring S removes the lag
@@ -517,7 +514,7 @@ class Sequencer:
             self._stroke_samples = 0
             self._step_start_s = x.time_s  # each stroke has its own timeout
             if result.strokes >= self.s.strokes_per_area:
-                self._next_step(Step.RELEASE, x.time_s)
+                return self._finish_area(x)
         return self._admittance(g, t_d, f_o, anchor, feedforward)
 
     def _dt(self, x: SequencerInputs) -> float:
@@ -533,6 +530,7 @@ class Sequencer:
         f_o: np.ndarray,
         anchor: np.ndarray,
         feedforward: np.ndarray | None = None,
+        integrate: bool = True,
     ) -> Decision:
         return self._decision(
             Mode.ADMITTANCE,
@@ -542,6 +540,7 @@ class Sequencer:
             f_o=f_o,
             anchor=anchor,
             feedforward=feedforward,
+            integrate=integrate,
         )
 
     def _finish_area(self, x: SequencerInputs) -> Decision:

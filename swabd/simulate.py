@@ -37,6 +37,7 @@ from swabd.tactile import ContactStatus
 
 FORCE_EVAL_RANGE_N = (0.05, 0.35)
 MAX_EPISODE_S = 60.0
+WARM_UP_S = 0.2  # devices streaming before the start command (the sampling is timed from it)
 
 
 @dataclass
@@ -47,7 +48,8 @@ class EpisodeResult:
     phase: str
     fault: str
     fault_kind: str
-    duration_s: float
+    duration_s: float  # sampling: from leaving the initial pose (APPROACH) to DONE
+    task_duration_s: float  # from start, including PREPARE and GRIP
     peak_force_n: float
     mean_sampling_force_n: float
     area_forces_n: dict[str, float]
@@ -77,7 +79,7 @@ def load_calibration(config: Config) -> ForceCalibration:
 
 def camera_settings(config: Config) -> dict[str, float | str]:
     r = config.sim.renderer
-    return {"source": "hal_sim", "width_px": r.width_px, "height_px": r.height_px}
+    return {"source": "hal_sim", "width_px": r.image_width_px, "height_px": r.image_height_px}
 
 
 class Episode:
@@ -109,7 +111,6 @@ class Episode:
 
     def run(self, on_record=None) -> EpisodeResult:
         world, cycle = self.world, self.cycle
-        cycle.start()
         peak = 0.0
         force_errors: list[float] = []
         blob_errors: list[float] = []
@@ -120,9 +121,19 @@ class Episode:
         wall0 = time.perf_counter()
         t = 0.0
         record: CycleRecord | None = None
+        started = False
+        start_time = WARM_UP_S
+        approach_time = math.nan
         for k in range(int(MAX_EPISODE_S / self.period_s)):
             t = k * self.period_s
             world.advance(t)
+            if not started and t >= WARM_UP_S:
+                # like the daemon: devices are checked first, then the operator starts
+                refusal = cycle.start(t)
+                if refusal:
+                    cycle.sequencer.fault(refusal)
+                started = True
+                start_time = t
             record = cycle.step(t)
             compute.append(sum(record.stage_ns) * 1e-9)
             true_force = world.contact_force_magnitude_n
@@ -139,6 +150,8 @@ class Episode:
                 error = estimate.force_n - world.contact_force_tool_n
                 force_errors.append(float(np.linalg.norm(error)))
             decision = record.decision
+            if decision.phase is Phase.APPROACH and math.isnan(approach_time):
+                approach_time = t
             if decision.phase is Phase.SAMPLE and decision.step == Step.STROKES.value:
                 sampling_force_sum += true_force
                 sampling_samples += 1
@@ -174,7 +187,8 @@ class Episode:
             phase=sequencer.phase.value,
             fault=fault,
             fault_kind=fault_kind(fault),
-            duration_s=record.time_s,
+            duration_s=record.time_s - (start_time if math.isnan(approach_time) else approach_time),
+            task_duration_s=record.time_s - start_time,
             peak_force_n=peak,
             mean_sampling_force_n=(
                 sampling_force_sum / sampling_samples if sampling_samples else math.nan
@@ -199,7 +213,9 @@ def _percentile(values: list[float], q: float) -> float:
 
 
 def summarise(results: list[EpisodeResult]) -> dict[str, object]:
-    durations = [r.duration_s for r in results if r.success] or [r.duration_s for r in results]
+    scored = [r for r in results if r.success] or results
+    durations = [r.duration_s for r in scored]
+    task_durations = [r.task_duration_s for r in scored]
     force_errors = [e for r in results for e in r.force_errors_n]
     blob_errors = [e for r in results for e in r.blob_errors_px]
     compute = [c for r in results for c in r.cycle_compute_s]
@@ -219,6 +235,10 @@ def summarise(results: list[EpisodeResult]) -> dict[str, object]:
         "duration_s": {
             "median": clean(statistics.median(durations)),
             "max": clean(max(durations)),
+        },
+        "task_duration_s": {
+            "median": clean(statistics.median(task_durations)),
+            "max": clean(max(task_durations)),
         },
         "force_estimate_mae_n": clean(statistics.fmean(force_errors) if force_errors else math.nan),
         "blob_centre_error_px": clean(_percentile(blob_errors, 50)),
@@ -288,15 +308,15 @@ def run_cli(config: Config, episodes: int, seed: int, jobs: int, as_json: bool) 
 
 
 def _human_summary(s: dict[str, object]) -> str:
-    d = s["duration_s"]
-    c = s["cycle_compute_ms"]
-    assert isinstance(d, dict) and isinstance(c, dict)
+    d, td, c = s["duration_s"], s["task_duration_s"], s["cycle_compute_ms"]
+    assert isinstance(d, dict) and isinstance(td, dict) and isinstance(c, dict)
     lines = [
         f"episodes            {s['episodes']}  (successes {s['successes']}, "
         f"rate {s['success_rate']})",
         f"peak contact force  {s['peak_force_n']} N",
         f"mean sampling force {s['mean_sampling_force_n']} N",
-        f"duration            median {d['median']} s, max {d['max']} s",
+        f"sampling duration   median {d['median']} s, max {d['max']} s (APPROACH to DONE)",
+        f"task duration       median {td['median']} s, max {td['max']} s (from start)",
         f"force estimate MAE  {s['force_estimate_mae_n']} N",
         f"blob centre error   {s['blob_centre_error_px']} px (median)",
         f"cycle compute       median {c['median']} ms, p99 {c['p99']} ms",

@@ -33,6 +33,7 @@ def settings(**overrides: object) -> AvfSettings:
         "mass_kg": [2.0, 2.0, 2.0],
         "damping_n_s_per_m": [4.0, 4.0, 4.0],
         "stiffness_n_per_m": [1.0, 1.0, 1.0],
+        "error_deadband_px": [0.0, 0.0, 0.0],
         "dt_min_s": 0.001,
         "dt_max_s": 0.02,
     }
@@ -113,17 +114,43 @@ def test_weights_clamped_at_bounds_and_reported() -> None:
     np.testing.assert_array_equal(out2.weights_at_bound, expected)
 
 
+def pi_only(**overrides: object) -> AvfSettings:
+    """K = 0.5, w1 = 1, w2 = 0.1, no derivative and no learning."""
+    base: dict[str, object] = {
+        "force_limit_n": [0.5, 0.5, 0.5],
+        "w3_initial": [0.0, 0.0, 0.0],
+        "w1_learning_rate_per_n2_px": [0.0, 0.0, 0.0],
+        "w2_learning_rate_per_n2_px": [0.0, 0.0, 0.0],
+        "w3_learning_rate_per_n2_px": [0.0, 0.0, 0.0],
+    }
+    return settings(**{**base, **overrides})
+
+
 def test_force_saturates_and_pid_part_does_not_wind_up() -> None:
-    ctrl = AvfController(settings(force_limit_n=[0.5, 0.5, 0.5]))
-    _, out2 = run_two_steps(ctrl)
-    assert out2.force_saturated
-    assert out2.virtual_force_n == pytest.approx([0.5, 0, 0])
-    # Anti-windup: p = 0.5 - f_o = 0.3, so dropping f_o to 0 with a steady error gives
-    # f = 0.3 + K w2 e (+ the small z3 term), well inside the bound, at once.
-    out3 = ctrl.step(vec(3.0), ZERO, vec(0.5), vec(0.01), ZERO, 0.01)
-    assert not out3.force_saturated
-    w = out3.weights[:, 0]
-    assert out3.virtual_force_n[0] == pytest.approx(0.3 + 0.5 * (w[1] * 3.0 + w[2] * -1.0))
+    # a steady error of 4 px adds K w2 e = 0.2 N of integral per step
+    ctrl = AvfController(pi_only())
+    ctrl.reset(ZERO, ZERO, ZERO, ZERO, ZERO)
+    forces = [ctrl.step(vec(4.0), ZERO, ZERO, ZERO, ZERO, 0.01) for _ in range(10)]
+    assert [round(float(o.virtual_force_n[0]), 6) for o in forces[:3]] == [0.2, 0.4, 0.5]
+    assert forces[2].force_saturated and forces[-1].force_saturated
+    assert all(o.virtual_force_n[0] == pytest.approx(0.5) for o in forces[2:])
+    # No windup: the integral stopped at the bound, so when the error drops by 2 px the
+    # proportional step (-K w1 2 = -1.0) and this step's integral (+0.1) act at once.
+    out = ctrl.step(vec(2.0), ZERO, ZERO, ZERO, ZERO, 0.01)
+    assert out.virtual_force_n[0] == pytest.approx(-0.4)
+    assert not out.force_saturated
+
+
+def test_proportional_action_is_kept_through_saturation() -> None:
+    ctrl = AvfController(pi_only(w2_initial=[0.0, 0.0, 0.0]))
+    ctrl.reset(ZERO, ZERO, ZERO, ZERO, ZERO)
+    ctrl.step(vec(0.0), ZERO, ZERO, ZERO, ZERO, 0.01)
+    ctrl.step(vec(0.0), ZERO, ZERO, ZERO, ZERO, 0.01)
+    big = ctrl.step(vec(6.0), ZERO, ZERO, ZERO, ZERO, 0.01)  # p = K w1 6 = 3 N, f at 0.5
+    assert big.force_saturated and big.virtual_force_n[0] == pytest.approx(0.5)
+    # the error halves: a positional P would still be at 1.5 N, so the force stays bounded
+    half = ctrl.step(vec(3.0), ZERO, ZERO, ZERO, ZERO, 0.01)
+    assert half.virtual_force_n[0] == pytest.approx(0.5)
 
 
 def test_dt_is_clamped() -> None:
@@ -174,12 +201,13 @@ def simulate_wall(
     """Toy lateral plant: tactile x = -gain * penetration beyond a wall 10 mm away.
 
     The camera holds each sample for a 60 fps frame and the arm follows the commanded velocity
-    with a 30 ms first-order lag and a 20 mm/s speed cap. Returns penetration and error traces.
+    with a 30 ms first-order lag and the in-mouth 50 mm/s speed cap. Returns penetration and
+    error traces.
     """
-    dt, wall, lag, v_max = 0.008, 0.01, 0.03, 0.02
+    dt, wall, lag, v_max = 0.008, 0.01, 0.03, 0.05
     ctrl = AvfController(s)
     x, v = np.zeros(3), np.zeros(3)
-    ctrl.reset(x, v, ZERO, ZERO)
+    ctrl.reset(x, v, x, ZERO)
     t_desired = -px_per_m * target_m
     next_frame, tactile = 0.0, 0.0
     depth, err = [], []
@@ -188,7 +216,8 @@ def simulate_wall(
             tactile = -px_per_m * max(x[0] - wall, 0.0)
             next_frame += 1.0 / 60.0
         e = vec(tactile - t_desired)
-        out = ctrl.step(e, ZERO, ZERO, x.copy(), ZERO, dt)
+        # along a contact normal the anchor follows the tool (as the sequencer sets it)
+        out = ctrl.step(e, ZERO, ZERO, x.copy(), x.copy(), dt)
         cmd = out.velocity_mps
         speed = float(np.linalg.norm(cmd))
         if speed > v_max:

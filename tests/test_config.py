@@ -26,7 +26,7 @@ class Example:
     mode: str = param("a mode", choices=("a", "b"))
     limits_kpa: tuple[float, ...] = param("two limits", length=2)
     enabled: bool = param("a flag")
-    inner: Inner = param("a table")
+    inner: Inner = param("a table")  # noqa: RUF009 - a field(), not a shared default
 
 
 GOOD = {"count": 3, "mode": "a", "limits_kpa": [1, 2.5], "enabled": True, "inner": {"gain_n": 1}}
@@ -65,7 +65,7 @@ def test_errors_name_key_value_and_rule(change: dict, message: str) -> None:
 def test_missing_key_is_an_error() -> None:
     raw = dict(GOOD)
     del raw["mode"]
-    with pytest.raises(ConfigError, match="ex.mode: missing"):
+    with pytest.raises(ConfigError, match=r"ex\.mode: missing"):
         parse_section(Example, raw, "ex")
 
 

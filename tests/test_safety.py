@@ -25,6 +25,7 @@ def settings() -> SafetySettings:
 def healthy(**change: object) -> SafetyInputs:
     base = SafetyInputs(
         time_s=10.0,
+        active=True,
         prepared=True,
         gripped=True,
         in_contact_phase=True,
@@ -63,7 +64,7 @@ def test_healthy_inputs_pass(settings: SafetySettings) -> None:
         ({"gripper_kpa": 5.0}, "gripper pressure"),
         ({"sensor_kpa": 0.0}, "sensor vacuum"),
         ({"tip_insertion_m": np.array([0.0, 0.0, 0.2])}, "tip depth"),
-        ({"tip_insertion_m": np.array([0.07, 0.0, 0.05])}, "off axis"),
+        ({"tip_insertion_m": np.array([0.08, 0.0, 0.05])}, "off axis"),
         ({"arm_speed_mps": 0.5}, "arm speed"),
         ({"invalid_frames": 50}, "invalid tactile frames"),
         ({"motion_error": "ruckig: error"}, "motion"),
@@ -109,6 +110,11 @@ def test_checks_follow_what_is_established(settings: SafetySettings) -> None:
         tip_insertion_m=None,
     )
     assert SafetySupervisor(settings).check(before).fault == ""
+
+
+def test_idle_does_not_fault_on_missing_inputs(settings: SafetySettings) -> None:
+    idle = healthy(active=False, arm_time_s=math.nan, pump_time_s=math.nan, prepared=False)
+    assert SafetySupervisor(settings).check(idle).fault == ""
 
 
 def test_speed_limit_is_lower_inside_the_mouth(settings: SafetySettings) -> None:

@@ -139,7 +139,9 @@ def test_insert_touch_then_left_area_press(settings: SequencerSettings) -> None:
     prepared_gripped_located(script)
     target = script.run().pose_target_m
     script.state.update(
-        motion_finished=True, motion_target_m=target, arm_position_m=target,
+        motion_finished=True,
+        motion_target_m=target,
+        arm_position_m=target,
         tip_insertion_m=np.array([0.0, 0.0, 0.05]),
     )
     script.run()
@@ -163,7 +165,7 @@ def test_insert_touch_then_left_area_press(settings: SequencerSettings) -> None:
     assert decision.desired_tactile_px[0] == pytest.approx(100.0 * settings.target_force_n)
 
 
-def test_strokes_count_only_in_band_and_then_release(settings: SequencerSettings) -> None:
+def test_strokes_count_then_the_next_area_begins(settings: SequencerSettings) -> None:
     script = Script(settings)
     prepared_gripped_located(script)
     target = script.run().pose_target_m
@@ -189,7 +191,8 @@ def test_strokes_count_only_in_band_and_then_release(settings: SequencerSettings
         if decision.step == Step.STROKES.value:
             break
     assert decision.step == Step.STROKES.value
-    # the tool follows the anchor exactly
+    # the tool follows the anchor exactly (admittance: the pose smoother holds no target)
+    script.state.update(motion_finished=False, motion_target_m=None)
     strokes_seen = []
     for _ in range(3000):
         tip = decision.anchor_m.copy()
@@ -198,7 +201,8 @@ def test_strokes_count_only_in_band_and_then_release(settings: SequencerSettings
         strokes_seen.append(decision.stroke)
         if decision.step != Step.STROKES.value:
             break
-    assert decision.step == Step.RELEASE.value
+    assert decision.area == "right" and decision.step == Step.TRANSFER.value
+    assert decision.mode is Mode.POSITION  # leaves the wall towards the axis
     result = script.seq.results[0]
     assert result.strokes == settings.strokes_per_area
     assert result.mean_force_n == pytest.approx(settings.target_force_n)
@@ -231,7 +235,9 @@ def test_insert_without_wall_faults(settings: SequencerSettings) -> None:
     prepared_gripped_located(script)
     target = script.run().pose_target_m
     script.state.update(
-        motion_finished=True, motion_target_m=target, arm_position_m=target,
+        motion_finished=True,
+        motion_target_m=target,
+        arm_position_m=target,
         tip_insertion_m=np.zeros(3),
     )
     script.run()

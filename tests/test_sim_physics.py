@@ -108,16 +108,16 @@ def test_axial_hold_exceeds_2n_above_16kpa_then_slips(settings) -> None:
 
 
 def test_world_lateral_force_deflection_is_the_paper_law(settings) -> None:
-    """Press the tip against the left pharyngeal wall: F(d) at the tip is the paper's law."""
+    """Press the tip against the right pharyngeal wall (+x): F(d) at the tip is the paper's law."""
     patient = quiet_patient(settings)
     world = gripped_world(settings, patient)
     w = patient.wall_half_width_m
     place_rigid_tip(world, (w + 0.040, 0.0, patient.throat_depth_m - 0.015))
     settle(world, 1.0)
-    assert world.contact_surfaces == ("left",)
+    assert world.contact_surfaces == ("right",)
     f = world.contact_force_tool_n
     d_mm = -world.tip_deflection_tool_m[0] * 1e3
-    assert f[0] < 0.0  # the wall pushes the tip towards the patient's right
+    assert f[0] < 0.0  # the wall pushes the tip towards the patient's left
     assert -f[0] == pytest.approx(0.0042 * d_mm + 7.9e-5 * d_mm**2, rel=1e-4)
 
 
@@ -219,8 +219,8 @@ def test_contact_equilibrium_is_consistent_and_stable(settings, factor: float) -
         # at rest the normal force of each surface is k * its penetration
         tip = world.tip_position_throat_m
         for name, f in surfaces.items():
-            pen = {"posterior": tip[2] - depth, "left": tip[0] - w}[name]
-            normal = {"posterior": -f[2], "left": -f[0]}[name]
+            pen = {"posterior": tip[2] - depth, "right": tip[0] - w}[name]
+            normal = {"posterior": -f[2], "right": -f[0]}[name]
             assert normal == pytest.approx(k * pen, rel=1e-4)
     assert world.contact_nonconverged == 0
 
