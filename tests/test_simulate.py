@@ -1,0 +1,76 @@
+"""End to end: seeded samplings in stepped time through the real perception and control code."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from swabd.config import load
+from swabd.simulate import Episode, load_calibration, summarise
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load(ROOT / "config.toml")
+
+
+@pytest.fixture(scope="module")
+def episode_result(config):
+    return Episode(config, load_calibration(config), seed=1, index=0).run()
+
+
+def test_a_full_sampling_succeeds(config, episode_result) -> None:
+    r = episode_result
+    assert r.success, r.fault
+    assert r.phase == "done" and r.fault == ""
+    lo, hi = config.sequencer.force_band_n
+    for area in config.sequencer.areas:
+        assert r.area_strokes[area] == config.sequencer.strokes_per_area
+        assert lo <= r.area_forces_n[area] <= hi
+    assert r.peak_force_n <= config.safety.soft_force_limit_n
+
+
+def test_perception_tracks_the_simulator_truth(episode_result) -> None:
+    summary = summarise([episode_result])
+    assert summary["force_estimate_mae_n"] < 0.02
+    assert summary["blob_centre_error_px"] < 0.5
+
+
+def test_episodes_are_deterministic(config, episode_result) -> None:
+    again = Episode(config, load_calibration(config), seed=1, index=0).run()
+    assert again.duration_s == episode_result.duration_s
+    assert again.peak_force_n == episode_result.peak_force_n
+    assert again.force_errors_n == episode_result.force_errors_n
+
+
+def test_cli_json_summary_is_the_last_line() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "swabd.cli", "sim", "--episodes", "1", "--seed", "3", "--json"],
+        capture_output=True,
+        text=True,
+        check=False,
+        cwd=ROOT,
+    )
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    for key in (
+        "episodes",
+        "successes",
+        "success_rate",
+        "peak_force_n",
+        "mean_sampling_force_n",
+        "duration_s",
+        "force_estimate_mae_n",
+        "blob_centre_error_px",
+        "realtime_factor",
+        "faults",
+    ):
+        assert key in summary
+    assert set(summary["duration_s"]) == {"median", "max"}
+    assert summary["episodes"] == 1
