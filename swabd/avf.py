@@ -46,8 +46,9 @@ import numpy as np
 
 from swabd.config import ConfigError, param
 
-#: |p| may exceed the force bound by this factor (proportional action held during saturation)
-PID_LIMIT = 6.0
+#: |p| may exceed the force bound by this factor: the proportional action held during saturation
+#: reaches K w1 e for errors of up to ~80 px (a swab moving from one wall to the other)
+PID_LIMIT = 12.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -258,7 +258,8 @@ class Cycle:
             # Start from the current velocity, with the PID part of a positional PID whose
             # integral is empty: p = K w1 e. The incremental form only adds changes of the
             # error, so starting from p = 0 would measure the proportional action from the
-            # first error instead of from zero error (see AvfController.reset).
+            # first error instead of from zero error, and the error present at the switch
+            # would stay behind as a constant force bias (docs/control.md).
             velocity_insertion = frame.vector_to_frame(arm.velocity_mps)
             self.avf.reset(
                 tip, velocity_insertion, decision.anchor_m, f_offset, self._p_gain * error

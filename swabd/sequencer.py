@@ -18,7 +18,8 @@ Completion rules (each one a testable predicate, documented in docs/sampling.md)
 * INSERT: the estimated axial force on the tip reaches ``touch_force_n`` (the posterior wall);
   the tip deeper than ``max_insert_depth_m`` without a touch is a fault.
 * SAMPLE, per area (patient's left, right, middle = posterior wall):
-  TRANSFER (position mode to the area's start point) -> PRESS (admittance towards the wall
+  TRANSFER (position mode to the area's start point; skipped between the two side walls,
+  which share it: there the direction changes in admittance mode) -> PRESS (admittance towards the wall
   until the normal force is within ``force_tolerance_n`` of the target and the admittance
   residual of Algorithm 1 is below ``residual_epsilon`` for ``settle_s``) -> STROKES (the
   anchor slides along the wall between +-``stroke_amplitude_m``; a stroke is one traverse from
@@ -421,10 +422,22 @@ class Sequencer:
 
     # -- SAMPLE ----------------------------------------------------------------------------
     def _begin_area(self, time_s: float) -> None:
-        self._step = Step.TRANSFER
+        """Start the current area: TRANSFER first, unless it starts where the last one did.
+
+        Between the two side walls (same depth) the direction change is made in admittance
+        mode, as the paper's Algorithm 1 changes the virtual force to the next direction: the
+        new desired tactile offset pulls the swab off one wall and across to the other.
+        """
+        area = self.s.areas[self._area_index]
+        previous = self.s.areas[self._area_index - 1] if self._area_index > 0 else None
+        same_start = previous is not None and np.array_equal(
+            self._area_start(previous), self._area_start(area)
+        )
+        self._step = Step.PRESS if same_start else Step.TRANSFER
+        self._restart = same_start
         self._step_start_s = time_s
         self._settled_since = math.nan
-        self.results.append(AreaResult(self.s.areas[self._area_index]))
+        self.results.append(AreaResult(area))
 
     def _area_start(self, area: str) -> np.ndarray:
         depth = self._touch_depth_m - (
@@ -472,6 +485,9 @@ class Sequencer:
         anchor[normal] = tip[normal]  # the normal axis is purely force-controlled
 
         if self._step is Step.PRESS:
+            # the posterior wall is stiff axially (film and tissue in series): approach it at
+            # the gentle speed INSERT uses where the wall may be
+            speed = self.s.insert_slow_speed_mps if normal == 2 else self.s.transfer_speed_mps
             ok = (
                 abs(normal_force - self.s.target_force_n) <= self.s.force_tolerance_n
                 and x.residual_n < self.s.residual_epsilon
@@ -484,7 +500,7 @@ class Sequencer:
                 self._stroke_samples = 0
             # hold the integral until the wall is felt: no windup during the free travel
             touching = normal_force >= self.s.touch_force_n
-            return self._admittance(g, t_d, f_o, anchor, integrate=touching)
+            return self._admittance(g, t_d, f_o, anchor, integrate=touching, speed_mps=speed)
 
         # STROKES: the anchor slides towards the current end at stroke speed, the admittance
         # runs at the anchor's velocity (feedforward) and the spring S removes the lag
@@ -531,11 +547,12 @@ class Sequencer:
         anchor: np.ndarray,
         feedforward: np.ndarray | None = None,
         integrate: bool = True,
+        speed_mps: float | None = None,
     ) -> Decision:
         return self._decision(
             Mode.ADMITTANCE,
             gripper_kpa=g,
-            speed_mps=self.s.transfer_speed_mps,
+            speed_mps=self.s.transfer_speed_mps if speed_mps is None else speed_mps,
             t_d=t_d,
             f_o=f_o,
             anchor=anchor,

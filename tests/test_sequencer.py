@@ -201,8 +201,11 @@ def test_strokes_count_then_the_next_area_begins(settings: SequencerSettings) ->
         strokes_seen.append(decision.stroke)
         if decision.step != Step.STROKES.value:
             break
-    assert decision.area == "right" and decision.step == Step.TRANSFER.value
-    assert decision.mode is Mode.POSITION  # leaves the wall towards the axis
+    # the right wall shares the left's start point: the direction changes in admittance mode
+    # (Algorithm 1 changes the virtual force), re-initialised, pulling towards the other wall
+    assert decision.area == "right" and decision.step == Step.PRESS.value
+    assert decision.mode is Mode.ADMITTANCE and decision.restart_admittance
+    assert decision.desired_tactile_px[0] == pytest.approx(-100.0 * settings.target_force_n)
     result = script.seq.results[0]
     assert result.strokes == settings.strokes_per_area
     assert result.mean_force_n == pytest.approx(settings.target_force_n)
