@@ -19,14 +19,14 @@ Completion rules (each one a testable predicate, documented in docs/sampling.md)
   the tip deeper than ``max_insert_depth_m`` without a touch is a fault.
 * SAMPLE, per area (patient's left, right, middle = posterior wall):
   TRANSFER (position mode to the area's start point; skipped between the two side walls,
-  which share it: there the direction changes in admittance mode) -> PRESS (admittance towards the wall
-  until the normal force is within ``force_tolerance_n`` of the target and the admittance
-  residual of Algorithm 1 is below ``residual_epsilon`` for ``settle_s``) -> STROKES (the
-  anchor slides along the wall between +-``stroke_amplitude_m``; a stroke is one traverse from
-  one end to the other, and counts when the tool has reached the end and the mean normal
-  force over the traverse was inside the force band). The next area's TRANSFER (or RETRACT)
-  then leaves the wall in position mode: its target is on the axis, away from every wall, so
-  the contact force only falls on the way.
+  which share it: there the direction changes in admittance mode, as Algorithm 1 changes the
+  virtual force) -> PRESS (admittance towards the wall until the normal force is within
+  ``force_tolerance_n`` of the target and the admittance residual of Algorithm 1 is below
+  ``residual_epsilon``, both for ``settle_s``) -> STROKES (the anchor slides along the wall
+  between +-``stroke_amplitude_m``; a stroke is one traverse from one end to the other, and
+  counts when the tool has reached the end and the mean normal force over the traverse was
+  inside the force band). A TRANSFER or the RETRACT leaves the wall in position mode: its
+  target is on the axis, away from every wall, so the contact force only falls on the way.
 * RETRACT: back along the axis to the stand-off, position mode.
 """
 

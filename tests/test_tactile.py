@@ -43,6 +43,14 @@ def settings() -> TactileSettings:
 
 
 @pytest.fixture(scope="module")
+def smoothing(settings: TactileSettings) -> TactileSettings:
+    """The filter at a smoothing tuning (the shipped one favours following contact onsets)."""
+    return dataclasses.replace(
+        settings, filter_accel_psd_xy_px2_s3=200.0, filter_accel_psd_r_px2_s3=200.0
+    )
+
+
+@pytest.fixture(scope="module")
 def renderer_settings() -> RendererSettings:
     return parse_section(RendererSettings, _raw()["sim"]["renderer"], "sim.renderer")
 
@@ -386,7 +394,8 @@ def test_zero_blob_from_rendered_frames_is_stable(
 CYCLE_S = 0.008
 
 
-def test_filter_converges_to_constant_blob(settings: TactileSettings) -> None:
+def test_filter_converges_to_constant_blob(smoothing: TactileSettings) -> None:
+    settings = smoothing
     kf = BlobFilter(settings)
     rng = np.random.default_rng(2)
     out = kf.step(0.0, None)
@@ -411,9 +420,10 @@ def test_filter_converges_to_constant_blob(settings: TactileSettings) -> None:
     assert out.measurement_age_s == pytest.approx(0.01 + CYCLE_S, abs=1e-9)
 
 
-def test_filter_predicts_moving_blob_between_frames(settings: TactileSettings) -> None:
+def test_filter_predicts_moving_blob_between_frames(smoothing: TactileSettings) -> None:
     """Camera at 30 fps, 25 ms latency, blob moving 20 px/s: the filtered value at the cycle
     time is closer to the truth than the last measurement held."""
+    settings = smoothing
     kf = BlobFilter(settings)
     rng = np.random.default_rng(3)
     speed, latency, period = 20.0, 0.025, 1.0 / 30.0
