@@ -69,23 +69,75 @@ def _braking_message(what: str, detail: str) -> str:
     return f"ruckig {what}: {detail.strip()}; braking"
 
 
-class VelocitySmoother:
-    """Velocity-interface Ruckig over the three linear axes."""
+class _RuckigSmoother:
+    """What both smoothers share: one Ruckig, its buffers, the sticky error, braking."""
 
-    def __init__(self, settings: MotionSettings, dt_s: float, dofs: int = 3) -> None:
-        self.settings = settings
-        self._dofs = dofs
+    def __init__(self, dofs: int, dt_s: float) -> None:
         self._ruckig = Ruckig(dofs, dt_s)
         self._inp = InputParameter(dofs)
         self._out = OutputParameter(dofs)
+        self._zero = [0.0] * dofs
+        self._error = ""
+        self._good: tuple[list[float], list[float], list[float]] = (
+            self._zero,
+            self._zero,
+            self._zero,
+        )
+
+    @property
+    def error(self) -> str:
+        """The sticky error ('' when fine)."""
+        return self._error
+
+    def _remember(self) -> None:
+        inp = self._inp
+        self._good = (inp.current_position, inp.current_velocity, inp.current_acceleration)
+
+    def _advance(self) -> bool | None:
+        """One Ruckig update: finished (bool), or None with the sticky error set."""
+        try:
+            result = self._ruckig.update(self._inp, self._out)
+        except Exception as exc:  # every Ruckig failure means brake
+            self._error = _braking_message("exception", str(exc))
+            return None
+        if result not in _OK:
+            self._error = _braking_message("result", result.name)
+            return None
+        self._out.pass_to_input(self._inp)
+        self._remember()
+        return result == Result.Finished
+
+    def _brake_step(self) -> None:
+        """Jerk-limited stop from the last good state (velocity interface, target zero); a
+        hard zero velocity if even that fails."""
+        inp = self._inp
+        inp.current_position, inp.current_velocity, inp.current_acceleration = self._good
+        inp.target_velocity = self._zero
+        try:
+            result = self._ruckig.update(inp, self._out)
+        except Exception:
+            result = Result.Error
+        if result in _OK:
+            self._out.pass_to_input(inp)
+            self._remember()
+        else:  # cannot even brake smoothly: hold the last good position
+            inp.current_velocity = self._zero
+            inp.current_acceleration = self._zero
+
+
+class VelocitySmoother(_RuckigSmoother):
+    """Velocity-interface Ruckig over the three linear axes."""
+
+    def __init__(self, settings: MotionSettings, dt_s: float, dofs: int = 3) -> None:
+        super().__init__(dofs, dt_s)
+        self.settings = settings
+        self._dofs = dofs
         inp = self._inp
         inp.control_interface = ControlInterface.Velocity
         inp.synchronization = Synchronization.Phase
         inp.max_velocity = [settings.max_linear_velocity_mps] * dofs
         inp.max_acceleration = [settings.max_linear_acceleration_mps2] * dofs
         inp.max_jerk = [settings.max_linear_jerk_mps3] * dofs
-        self._zero = [0.0] * dofs
-        self._error = ""
         self._rotvec = np.full(3, math.nan)
         self.reset(np.zeros(dofs), np.zeros(dofs), np.zeros(dofs))
 
@@ -99,18 +151,9 @@ class VelocitySmoother:
         inp.current_acceleration = [float(v) for v in acceleration_mps2]
         inp.target_velocity = list(inp.current_velocity)
         inp.target_acceleration = self._zero
-        self._good = (
-            inp.current_position,
-            inp.current_velocity,
-            inp.current_acceleration,
-        )
+        self._remember()
         self._error = ""
         self._ruckig.reset()
-
-    @property
-    def error(self) -> str:
-        """The sticky error ('' when fine)."""
-        return self._error
 
     def update(self, target_velocity_mps: np.ndarray, speed_limit_mps: float) -> SmoothedCommand:
         """One cycle towards ``target_velocity_mps`` scaled to ``speed_limit_mps``."""
@@ -135,39 +178,10 @@ class VelocitySmoother:
 
     def _step(self) -> bool:
         """Ruckig update; returns finished, or sets the sticky error."""
-        try:
-            result = self._ruckig.update(self._inp, self._out)
-        except Exception as exc:  # every Ruckig failure means brake
-            self._error = _braking_message("exception", str(exc))
-            return False
-        if result not in _OK:
-            self._error = _braking_message("result", result.name)
-            return False
-        self._out.pass_to_input(self._inp)
-        self._good = (
-            self._inp.current_position,
-            self._inp.current_velocity,
-            self._inp.current_acceleration,
-        )
-        return result == Result.Finished
+        return bool(self._advance())
 
     def _brake(self) -> SmoothedCommand:
-        """Jerk-limited stop from the last good state; a hard zero if even that fails."""
-        inp = self._inp
-        error = self._error
-        inp.current_position, inp.current_velocity, inp.current_acceleration = self._good
-        inp.target_velocity = self._zero
-        try:
-            result = self._ruckig.update(inp, self._out)
-        except Exception:
-            result = Result.Error
-        if result in _OK:
-            self._out.pass_to_input(inp)
-            self._good = (inp.current_position, inp.current_velocity, inp.current_acceleration)
-        else:  # cannot even brake smoothly: hold the last good position
-            inp.current_velocity = self._zero
-            inp.current_acceleration = self._zero
-        self._error = error
+        self._brake_step()
         return self._command(False)
 
     def _command(self, finished: bool) -> SmoothedCommand:
@@ -182,15 +196,13 @@ class VelocitySmoother:
         )
 
 
-class PoseSmoother:
+class PoseSmoother(_RuckigSmoother):
     """Position-interface Ruckig over x, y, z and the rotation vector (6 DoF)."""
 
     def __init__(self, settings: MotionSettings, dt_s: float) -> None:
+        super().__init__(6, dt_s)
         self.settings = settings
         s = settings
-        self._ruckig = Ruckig(6, dt_s)
-        self._inp = InputParameter(6)
-        self._out = OutputParameter(6)
         inp = self._inp
         inp.control_interface = ControlInterface.Position
         inp.synchronization = Synchronization.Phase
@@ -200,15 +212,8 @@ class PoseSmoother:
             s.max_angular_acceleration_radps2
         ] * 3
         inp.max_jerk = [s.max_linear_jerk_mps3] * 3 + [s.max_angular_jerk_radps3] * 3
-        self._zero6 = [0.0] * 6
-        self._error = ""
         self._braking = False
         self.reset(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
-
-    @property
-    def error(self) -> str:
-        """The sticky error ('' when fine)."""
-        return self._error
 
     def reset(
         self,
@@ -228,9 +233,9 @@ class PoseSmoother:
         inp.current_velocity = [float(v) for v in velocity_mps] + [0.0, 0.0, 0.0]
         inp.current_acceleration = [float(v) for v in acceleration_mps2] + [0.0, 0.0, 0.0]
         inp.target_position = pose
-        inp.target_velocity = self._zero6
-        inp.target_acceleration = self._zero6
-        self._good = (inp.current_position, inp.current_velocity, inp.current_acceleration)
+        inp.target_velocity = self._zero
+        inp.target_acceleration = self._zero
+        self._remember()
         self._error = ""
         self._braking = False
         self._ruckig.reset()
@@ -263,34 +268,14 @@ class PoseSmoother:
 
     def update(self) -> SmoothedCommand:
         """One cycle along the trajectory; ``finished`` once the target is reached."""
-        inp = self._inp
         if not self._braking:
-            try:
-                result = self._ruckig.update(inp, self._out)
-            except Exception as exc:  # every Ruckig failure means brake
-                result = None
-                self._error = _braking_message("exception", str(exc))
-            if result in _OK:
-                self._out.pass_to_input(inp)
-                self._good = (inp.current_position, inp.current_velocity, inp.current_acceleration)
-                return self._command(result == Result.Finished)
-            if result is not None:
-                self._error = _braking_message("result", result.name)
+            finished = self._advance()
+            if finished is not None:
+                return self._command(finished)
             self._braking = True
-            inp.control_interface = ControlInterface.Velocity
-            inp.target_velocity = self._zero6
-            inp.target_acceleration = self._zero6
-            inp.current_position, inp.current_velocity, inp.current_acceleration = self._good
-        try:
-            result = self._ruckig.update(inp, self._out)
-        except Exception:
-            result = Result.Error
-        if result in _OK:
-            self._out.pass_to_input(inp)
-            self._good = (inp.current_position, inp.current_velocity, inp.current_acceleration)
-        else:  # cannot even brake smoothly: hold the last good pose
-            inp.current_velocity = self._zero6
-            inp.current_acceleration = self._zero6
+            self._inp.control_interface = ControlInterface.Velocity
+            self._inp.target_acceleration = self._zero
+        self._brake_step()
         return self._command(False)
 
     def _command(self, finished: bool) -> SmoothedCommand:
