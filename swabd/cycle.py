@@ -251,7 +251,7 @@ class Cycle:
         # incremental PID would turn that bias into a steady creep of the arm
         error = percept.tactile_px - decision.desired_tactile_px
         magnitude = np.maximum(np.abs(error) - self._deadband, 0.0)
-        error = np.copysign(magnitude, error)
+        error = np.copysign(magnitude, error) * decision.compliant
         f_offset = decision.force_offset_n + self._damping * decision.feedforward_mps
         if decision.restart_admittance or self._avf_stale:
             self._avf_stale = False

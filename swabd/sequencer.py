@@ -158,6 +158,7 @@ class Decision:
     anchor_m: np.ndarray  # x_d, insertion frame (nominal tip)
     restart_admittance: bool  # bumpless (re)initialisation of the AVF this cycle
     integrate: bool  # the AVF's integral acts (held while travelling towards a wall)
+    compliant: tuple[bool, bool, bool]  # axes on which the tactile error acts (x, y, z)
     area: str
     step: str
     stroke: int
@@ -295,6 +296,7 @@ class Sequencer:
         anchor: np.ndarray | None = None,
         feedforward: np.ndarray | None = None,
         integrate: bool = True,
+        compliant: tuple[bool, bool, bool] = (True, True, True),
     ) -> Decision:
         area = self.s.areas[self._area_index] if self.phase is Phase.SAMPLE else ""
         result = self.results[-1] if self.results and self.phase is Phase.SAMPLE else None
@@ -313,6 +315,7 @@ class Sequencer:
             anchor_m=self._zero3 if anchor is None else anchor,
             restart_admittance=self._restart,
             integrate=integrate,
+            compliant=compliant,
             area=area,
             step=self._step.value if self.phase is Phase.SAMPLE else "",
             stroke=result.strokes if result is not None else 0,
@@ -485,9 +488,6 @@ class Sequencer:
         anchor[normal] = tip[normal]  # the normal axis is purely force-controlled
 
         if self._step is Step.PRESS:
-            # the posterior wall is stiff axially (film and tissue in series): approach it at
-            # the gentle speed INSERT uses where the wall may be
-            speed = self.s.insert_slow_speed_mps if normal == 2 else self.s.transfer_speed_mps
             ok = (
                 abs(normal_force - self.s.target_force_n) <= self.s.force_tolerance_n
                 and x.residual_n < self.s.residual_epsilon
@@ -500,7 +500,7 @@ class Sequencer:
                 self._stroke_samples = 0
             # hold the integral until the wall is felt: no windup during the free travel
             touching = normal_force >= self.s.touch_force_n
-            return self._admittance(g, t_d, f_o, anchor, integrate=touching, speed_mps=speed)
+            return self._admittance(g, t_d, f_o, anchor, integrate=touching)
 
         # STROKES: the anchor slides towards the current end at stroke speed, the admittance
         # runs at the anchor's velocity (feedforward) and the spring S removes the lag
@@ -514,6 +514,10 @@ class Sequencer:
         feedforward = np.zeros(3)
         if dt > 0.0:
             feedforward[slide] = moved / dt
+        # Hybrid force/position control: force along the normal, position along the wall.
+        # Friction deflects the swab along the stroke; complying with it would stall the
+        # stroke on a high-friction wall (the tip sticks and the swab bends instead).
+        compliant = (slide != 0, slide != 1, slide != 2)
         self._stroke_force_sum += normal_force
         self._stroke_samples += 1
         result.force_sum_n += normal_force
@@ -531,7 +535,7 @@ class Sequencer:
             self._step_start_s = x.time_s  # each stroke has its own timeout
             if result.strokes >= self.s.strokes_per_area:
                 return self._finish_area(x)
-        return self._admittance(g, t_d, f_o, anchor, feedforward)
+        return self._admittance(g, t_d, f_o, anchor, feedforward, compliant=compliant)
 
     def _dt(self, x: SequencerInputs) -> float:
         """Time since the previous cycle (0 on the first), bounded like the AVF's Δt."""
@@ -547,17 +551,18 @@ class Sequencer:
         anchor: np.ndarray,
         feedforward: np.ndarray | None = None,
         integrate: bool = True,
-        speed_mps: float | None = None,
+        compliant: tuple[bool, bool, bool] = (True, True, True),
     ) -> Decision:
         return self._decision(
             Mode.ADMITTANCE,
             gripper_kpa=g,
-            speed_mps=self.s.transfer_speed_mps if speed_mps is None else speed_mps,
+            speed_mps=self.s.transfer_speed_mps,
             t_d=t_d,
             f_o=f_o,
             anchor=anchor,
             feedforward=feedforward,
             integrate=integrate,
+            compliant=compliant,
         )
 
     def _finish_area(self, x: SequencerInputs) -> Decision:

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from swabd.config import Config
+from swabd.config import Config, ConfigError
 from swabd.cycle import Cycle, CycleRecord
 from swabd.force import ForceCalibration
 from swabd.sequencer import Phase, Step
@@ -70,6 +70,22 @@ def fault_kind(reason: str) -> str:
     return "_".join(words[:4]).lower()
 
 
+#: keys the simulated camera and the perception must agree on (the simulator renders the
+#: sensor that [tactile] describes)
+SHARED_GEOMETRY = ("image_width_px", "image_height_px", "sensing_centre_px", "sensing_radius_px")
+
+
+def check_sim_matches_device(config: Config) -> None:
+    """The renderer draws the sensor perception expects; a mismatch is a config error."""
+    for key in SHARED_GEOMETRY:
+        device, rendered = getattr(config.tactile, key), getattr(config.sim.renderer, key)
+        if device != rendered:
+            raise ConfigError(
+                f"{config.path}: sim.renderer.{key} = {rendered!r} differs from "
+                f"tactile.{key} = {device!r}: the simulator must render the configured sensor"
+            )
+
+
 def load_calibration(config: Config) -> ForceCalibration:
     path = Path(config.force.calibration_file)
     if not path.is_absolute():
@@ -91,6 +107,7 @@ class Episode:
         from hal_sim.patient import random_patient
         from hal_sim.world import SimWorld
 
+        check_sim_matches_device(config)
         self.config = config
         self.seed, self.index = seed, index
         rng = np.random.default_rng([seed, index])
