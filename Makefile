@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CONFIG ?= config.toml
 
-.PHONY: sim test lint format bench clean
+.PHONY: sim test lint format bench clean node-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,9 +14,25 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 sim: $(STAMP)
-	$(BIN)/swabd sim --config $(CONFIG) --episodes 1 --seed 1
+	$(BIN)/swabd sim --config $(CONFIG) --episodes 1 --seed 1 --log logs/sim.mcap
+
+# npm packages for the Node.js MCAP reader test (tests/test_log_node.py): installed locally into
+# tests/node/node_modules when node and npm exist; never fails the build (the test then skips).
+NODE_STAMP := tests/node/node_modules/.installed
+
+$(NODE_STAMP): tests/node/package.json
+	@if command -v node >/dev/null 2>&1 && command -v npm >/dev/null 2>&1; then \
+		npm install --prefix tests/node --no-audit --no-fund --loglevel=error \
+			&& touch $(NODE_STAMP) \
+			|| echo "npm install failed: the Node.js MCAP test will be skipped"; \
+	else \
+		echo "node/npm not found: the Node.js MCAP test will be skipped"; \
+	fi
+
+node-deps: $(NODE_STAMP)
 
 test: $(STAMP)
+	-@$(MAKE) --no-print-directory node-deps
 	$(BIN)/ruff check swabd drivers hal_sim tests
 	$(BIN)/ruff format --check swabd drivers hal_sim tests
 	$(BIN)/pytest

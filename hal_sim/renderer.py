@@ -94,8 +94,10 @@ class TactileRenderer:
         s = settings
         h, w = s.image_height_px, s.image_width_px
         v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-        self._u = u  # kept for the per-frame blob patch (views, no allocation)
-        self._v = v
+        # pixel coordinates for the per-frame blob patch: one row of u, one column of v
+        # (the patch broadcasts them; same float32 values as slicing the full grids)
+        self._u_row = u[0].copy()
+        self._v_col = v[:, :1].copy()
         cu, cv = s.sensing_centre_px
         du, dv = u - np.float32(cu), v - np.float32(cv)
         dist = np.sqrt(du * du + dv * dv)
@@ -157,16 +159,38 @@ class TactileRenderer:
         y0, y1 = max(math.floor(blob.y_px - reach), 0), min(int(blob.y_px + reach) + 2, h)
         if x0 >= x1 or y0 >= y1:
             return
-        du = self._u[y0:y1, x0:x1] - np.float32(blob.x_px)
-        dv = self._v[y0:y1, x0:x1] - np.float32(blob.y_px)
-        d = np.sqrt(du * du + dv * dv)
+        # Float32 throughout, in the same order of operations as the plain formulas in the
+        # comments (so the pixels are bit-identical), but computed in place in two buffers:
+        # the patch is small and the numpy call overhead, not the arithmetic, is the cost.
+        du = self._u_row[x0:x1] - np.float32(blob.x_px)
+        dv = self._v_col[y0:y1] - np.float32(blob.y_px)
+        d = du * du + dv * dv  # broadcast (rows, cols)
+        np.sqrt(d, out=d)
         r = np.float32(blob.r_px)
-        coverage = np.clip((r - d) * np.float32(1.0 / s.blob_edge_width_px) + 0.5, 0.0, 1.0)
+        # coverage = clip((r - d) / edge_width + 0.5, 0, 1)
+        coverage = np.subtract(r, d)
+        coverage *= np.float32(1.0 / s.blob_edge_width_px)
+        coverage += 0.5
+        np.clip(coverage, 0.0, 1.0, out=coverage)
+        # ring = exp(-2 ((d - (r - ring_w)) / ring_w)^2), sigma = ring_w / 2
         ring_w = np.float32(min(s.blob_ring_width_px, 0.15 * blob.r_px))
-        ring = np.exp(-2.0 * ((d - (r - ring_w)) / ring_w) ** 2)  # sigma = ring_w / 2
-        shade = s.blob_darkening_fraction + s.blob_ring_darkening_fraction * ring
-        factor = 1.0 - coverage * self._film_alpha[y0:y1, x0:x1] * shade
+        ring = d
+        ring -= r - ring_w
+        ring /= ring_w
+        np.square(ring, out=ring)
+        ring *= -2.0
+        np.exp(ring, out=ring)
+        # shade = darkening + ring_darkening * ring
+        shade = ring
+        shade *= s.blob_ring_darkening_fraction
+        shade += s.blob_darkening_fraction
+        # factor = 1 - coverage * film_alpha * shade
+        factor = coverage
+        factor *= self._film_alpha[y0:y1, x0:x1]
+        factor *= shade
+        np.subtract(1.0, factor, out=factor)
         patch = image[y0:y1, x0:x1].astype(np.float32)
         patch *= factor[..., None]
         np.clip(patch, 0.0, 255.0, out=patch)
-        image[y0:y1, x0:x1] = np.rint(patch)
+        np.rint(patch, out=patch)
+        image[y0:y1, x0:x1] = patch

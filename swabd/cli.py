@@ -30,6 +30,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
     sim.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
     sim.add_argument("--json", action="store_true", help="last stdout line: one JSON summary")
+    sim.add_argument("--log", help="write an MCAP log (one file per episode)")
 
     cal = sub.add_parser("calibrate", help="fit the force calibration on the simulated rig")
     _add_config(cal)
@@ -38,6 +39,15 @@ def _parser() -> argparse.ArgumentParser:
 
     check = sub.add_parser("check-config", help="validate the configuration and exit")
     _add_config(check)
+
+    log = sub.add_parser("log", help="read MCAP logs: info, plot, export, replay, recover")
+    log_sub = log.add_subparsers(
+        dest="log_command", required=True, metavar="{info,plot,export,replay,recover}"
+    )
+    from swabd.log.tools import add_parsers as add_log_tools  # info, plot, export
+
+    add_log_tools(log_sub, _add_config)
+    # replay and recover: added here by their own modules (swabd.log.replay, swabd.log.recover)
     return parser
 
 
@@ -51,11 +61,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "sim":
             from swabd.simulate import run_cli
 
-            return run_cli(load(args.config), args.episodes, args.seed, args.jobs, args.json)
+            return run_cli(
+                load(args.config), args.episodes, args.seed, args.jobs, args.json, args.log
+            )
         if args.command == "calibrate":
             from swabd.calibrate import run_cli as calibrate_cli
 
             return calibrate_cli(load(args.config), args.seed, args.out)
+        if args.command == "log" and args.log_command in ("info", "plot", "export"):
+            from swabd.log.tools import run_cli as log_tools_cli
+
+            return log_tools_cli(args)
     except ConfigError as exc:
         print(f"swabd: {exc}", file=sys.stderr)
         return 2

@@ -34,6 +34,7 @@ SECTIONS: dict[str, str] = {
     "sequencer": "swabd.sequencer:SequencerSettings",
     "safety": "swabd.safety:SafetySettings",
     "sim": "hal_sim.settings:SimSettings",
+    "log": "swabd.log.writer:LogSettings",
 }
 
 

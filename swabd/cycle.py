@@ -17,11 +17,21 @@ import numpy as np
 from swabd.avf import AvfController, AvfOutput
 from swabd.config import Config, param
 from swabd.force import ForceCalibration
-from swabd.hal import Arm, ArmState, Camera, MouthLocator, Pumps, PumpState
+from swabd.hal import (
+    Arm,
+    ArmState,
+    Camera,
+    MouthLocator,
+    MouthPose,
+    Pumps,
+    PumpState,
+    TactileFrame,
+)
 from swabd.motion import PoseSmoother, SmoothedCommand, VelocitySmoother
 from swabd.perception import Percept, Perception
 from swabd.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
 from swabd.sequencer import Decision, Mode, Phase, Sequencer, SequencerInputs
+from swabd.tactile import ZeroBlob
 from swabd.transforms import rotvec_to_matrix
 
 STAGES = ("sense", "perceive", "decide", "guard", "smooth", "act", "record")
@@ -51,6 +61,10 @@ class CycleRecord:
     fault: str  # latched fault reason ("" none)
     command: SmoothedCommand
     stage_ns: tuple[int, ...]  # compute time per stage, in STAGES order
+    zero: ZeroBlob | None  # the zero-force blob once captured (a replay input)
+    mouth: MouthPose | None  # the mouth detection consumed this cycle (LOCATE)
+    deadline_misses: int  # consecutive, as the real-time loop reported them
+    frame: TactileFrame | None  # the frame that arrived this cycle (for the image log), or None
 
 
 class Cycle:
@@ -94,6 +108,7 @@ class Cycle:
         self._rotvec_cache: np.ndarray | None = None
         self._rotation_cache = np.eye(3)
         self.deadline_misses = 0  # consecutive; set by the real-time loop
+        self._logged_frame = -1
 
     # -- operator --------------------------------------------------------------------------
     def start(self, time_s: float) -> str:
@@ -135,7 +150,8 @@ class Cycle:
         tip = self._tip_in_insertion_frame(arm)
         t2 = clock()
         # 3. decide: the sequencer, then the AVF controller in admittance mode
-        decision = self.sequencer.step(self._sequencer_inputs(time_s, arm, pumps, percept, tip))
+        inputs = self._sequencer_inputs(time_s, arm, pumps, percept, tip)
+        decision = self.sequencer.step(inputs)
         self._capture = decision.capture
         dt_s = self.period_s if math.isnan(self._last_time_s) else time_s - self._last_time_s
         self._last_time_s = time_s
@@ -184,7 +200,13 @@ class Cycle:
             fault=self.sequencer.fault_reason,
             command=command,
             stage_ns=(t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, clock() - t6),
+            zero=self.perception.zero,
+            mouth=inputs.mouth,
+            deadline_misses=self.deadline_misses,
+            frame=frame if frame is not None and frame.sequence != self._logged_frame else None,
         )
+        if frame is not None:
+            self._logged_frame = frame.sequence
         self.cycle_index += 1
         return record
 

@@ -87,20 +87,20 @@ class ForceCalibration:
 
     def tactile_from_offset(self, du_px: float, dv_px: float, dr_px: float) -> np.ndarray:
         """t from the blob's image offset (du, dv) and radius change dr."""
-        m = self.image_to_tool
-        return np.array(
-            [m[0, 0] * du_px + m[0, 1] * dv_px, m[1, 0] * du_px + m[1, 1] * dv_px, -dr_px]
-        )
+        # Python floats: the same IEEE arithmetic as numpy scalars, at a fraction of the cost
+        (m00, m01), (m10, m11) = self.image_to_tool.tolist()
+        return np.array([m00 * du_px + m01 * dv_px, m10 * du_px + m11 * dv_px, -dr_px])
 
     def estimate(self, t_px: np.ndarray, margin_px: float) -> ForceEstimate:
-        force = np.empty(3)
+        values = []
         bad = ""
-        for i, axis in enumerate(self.axes):
-            t = float(t_px[i])
-            force[i] = axis.force_n(t)
+        for i, (axis, t) in enumerate(zip(self.axes, np.asarray(t_px).tolist(), strict=True)):
+            values.append(axis.force_n(t))
             if not (axis.t_min_px - margin_px <= t <= axis.t_max_px + margin_px):
                 bad += AXES[i]
-        return ForceEstimate(force, float(np.linalg.norm(force)), bool(bad), bad)
+        force = np.array(values)
+        # what np.linalg.norm computes for a vector (sqrt of the dot), without its overhead
+        return ForceEstimate(force, math.sqrt(force.dot(force)), bool(bad), bad)
 
     def offset_for_force_px(self, axis: int, force_n: float) -> float:
         return self.axes[axis].offset_px(force_n)

@@ -86,11 +86,13 @@ def check_sim_matches_device(config: Config) -> None:
             )
 
 
-def load_calibration(config: Config) -> ForceCalibration:
+def calibration_file(config: Config) -> Path:
     path = Path(config.force.calibration_file)
-    if not path.is_absolute():
-        path = config.path.resolve().parent / path
-    return ForceCalibration.load(path)
+    return path if path.is_absolute() else config.path.resolve().parent / path
+
+
+def load_calibration(config: Config) -> ForceCalibration:
+    return ForceCalibration.load(calibration_file(config))
 
 
 def camera_settings(config: Config) -> dict[str, float | str]:
@@ -220,9 +222,39 @@ class Episode:
         )
 
 
-def _run_one(args: tuple[Config, ForceCalibration, int, int]) -> EpisodeResult:
-    config, calibration, seed, index = args
-    return Episode(config, calibration, seed, index).run()
+def episode_log_path(log: Path, index: int, episodes: int) -> Path:
+    """One file per episode: PATH itself for a single episode, PATH-eNNNN.mcap otherwise."""
+    if episodes == 1:
+        return log
+    return log.with_name(f"{log.stem}-e{index:04d}{log.suffix or '.mcap'}")
+
+
+def _run_one(args: tuple[Config, ForceCalibration, int, int, Path | None]) -> EpisodeResult:
+    config, calibration, seed, index, log_path = args
+    episode = Episode(config, calibration, seed, index)
+    if log_path is None:
+        return episode.run()
+    from swabd.log.cycle_logger import CycleLogger
+    from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
+
+    refusal = check_disk_budget(log_path, config.log)
+    if refusal:
+        raise ValueError(f"{log_path}: {refusal}; not starting")
+    metadata = default_metadata(
+        config_path=config.path,
+        calibration_path=calibration_file(config),
+        session={"command": "swabd sim", "seed": seed, "episode": index},
+    )
+    writer = LogWriter(log_path, config.log, metadata, overwrite=True)
+    writer.start()
+    limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)
+    logger = CycleLogger(writer, time.time_ns(), limits)
+    try:
+        return episode.run(lambda record, _world: logger.record(record))
+    finally:
+        writer.finish()
+        if writer.error:
+            print(f"swabd: {log_path}: {writer.error}", file=sys.stderr)
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -271,10 +303,18 @@ def summarise(results: list[EpisodeResult]) -> dict[str, object]:
 
 
 def run_episodes(
-    config: Config, episodes: int, seed: int, jobs: int, progress=None
+    config: Config,
+    episodes: int,
+    seed: int,
+    jobs: int,
+    progress=None,
+    log: Path | None = None,
 ) -> list[EpisodeResult]:
     calibration = load_calibration(config)
-    tasks = [(config, calibration, seed, i) for i in range(episodes)]
+    tasks = [
+        (config, calibration, seed, i, None if log is None else episode_log_path(log, i, episodes))
+        for i in range(episodes)
+    ]
     jobs = jobs or (os.cpu_count() or 1)
     if jobs <= 1 or episodes <= 1:
         results = []
@@ -305,7 +345,9 @@ def _episode_line(r: EpisodeResult) -> str:
     )
 
 
-def run_cli(config: Config, episodes: int, seed: int, jobs: int, as_json: bool) -> int:
+def run_cli(
+    config: Config, episodes: int, seed: int, jobs: int, as_json: bool, log: str | None = None
+) -> int:
     if episodes < 1:
         print("swabd: --episodes must be >= 1", file=sys.stderr)
         return 2
@@ -315,12 +357,19 @@ def run_cli(config: Config, episodes: int, seed: int, jobs: int, as_json: bool) 
         if verbose:
             print(_episode_line(result), flush=True)
 
-    results = run_episodes(config, episodes, seed, jobs, progress)
+    log_path = None if log is None else Path(log)
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+    results = run_episodes(config, episodes, seed, jobs, progress, log_path)
     summary = summarise(results)
     if as_json:
         print(json.dumps(summary, allow_nan=False))
     else:
         print(_human_summary(summary))
+        if log_path is not None:
+            first = episode_log_path(log_path, 0, episodes)
+            more = f" (and {episodes - 1} more beside it)" if episodes > 1 else ""
+            print(f"log                 {first}{more}")
     return 0 if summary["successes"] == summary["episodes"] else 1
 
 

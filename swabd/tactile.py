@@ -289,6 +289,7 @@ class ContactExtractor:
         # Gain samples: at most ~1000 coarse pixels spread over the sensing area.
         self._gain_idx = flat[:: max(1, flat.size // 1000)]
         self._sample = [np.empty((ch, cw, 3), np.uint8), np.empty((ch, cw, 3), np.uint8)]
+        self._sample_flat = [a.reshape(ch, cw * 3) for a in self._sample]  # views
         self._which = 0
         self._have_previous = False
         self._last: BlobMeasurement | None = None
@@ -327,19 +328,25 @@ class ContactExtractor:
         step = s.coarse_step_px
         # -- validity on the coarse sample (two buffers: this frame's and the previous one)
         sample = self._sample[self._which]
-        previous = self._sample[1 - self._which]
         if self._use_resize:
             cv2.resize(image, sample.shape[1::-1], dst=sample, interpolation=cv2.INTER_NEAREST)
         else:
             np.copyto(sample, image[::step, ::step])
         grey = cv2.cvtColor(sample, cv2.COLOR_BGR2GRAY, dst=self._grey_c)
-        if self._have_previous and np.array_equal(sample, previous):
+        # Same answers as np.array_equal / np.count_nonzero(sample == 255), in one pass each
+        # without temporaries: the largest absolute difference, and the count only when some
+        # sample is saturated at all (the channels as one wide single-channel image).
+        flat, flat_previous = self._sample_flat[self._which], self._sample_flat[1 - self._which]
+        if self._have_previous and cv2.norm(flat, flat_previous, cv2.NORM_INF) == 0.0:
             return _no_blob(ContactStatus.INVALID, frame, "frozen frame")
         self._which = 1 - self._which
         self._have_previous = True
         if cv2.mean(grey, mask=self._mask_c)[0] < s.black_max_mean_level:
             return _no_blob(ContactStatus.INVALID, frame, "black frame")
-        if np.count_nonzero(sample == 255) > s.saturated_max_fraction * sample.size:
+        if cv2.minMaxLoc(flat)[1] >= 255.0 and (
+            cv2.countNonZero(cv2.compare(flat, 255, cv2.CMP_EQ))
+            > s.saturated_max_fraction * sample.size
+        ):
             return _no_blob(ContactStatus.INVALID, frame, "saturated frame")
         # -- coarse detection: frame/reference ratio, global gain, relative threshold
         ratio = cv2.multiply(grey, self._inv_ref_c, dst=self._ratio_c, dtype=cv2.CV_32F)
@@ -552,7 +559,7 @@ class BlobFilter:
         kf.R = np.diag([s.filter_meas_std_xy_px**2] * 2 + [s.filter_meas_std_r_px**2])
         kf.Q = np.zeros((6, 6))
         self._kf = kf
-        self._psd = np.array([s.filter_accel_psd_xy_px2_s3] * 2 + [s.filter_accel_psd_r_px2_s3])
+        self._psd = (s.filter_accel_psd_xy_px2_s3,) * 2 + (s.filter_accel_psd_r_px2_s3,)
         self._initialised = False
         self._state_time_s = 0.0  # the time the state x, P refers to
         self._accepted_time_s = 0.0  # capture time of the last accepted measurement
@@ -561,7 +568,7 @@ class BlobFilter:
         self._gated = False
         self._status = ContactStatus.INVALID
         self._in_contact = False
-        self._diag = np.arange(3)
+        self._x_list: list[float] = []  # kf.x as floats, refreshed when the state changes
 
     def _reset(self, z: np.ndarray, time_s: float) -> None:
         s = self.settings
@@ -576,19 +583,22 @@ class BlobFilter:
         self._accepted_time_s = time_s
         self._initialised = True
         self._gated_count = 0
+        self._x_list = kf.x[:, 0].tolist()
 
     def _predict(self, dt: float) -> None:
         """Advance the state by ``dt`` (F and Q rewritten in place for this dt)."""
         if dt <= 0.0:
             return
         kf = self._kf
-        d, q = self._diag, self._psd
-        kf.F[d, d + 3] = dt
-        # Continuous white-noise acceleration, discretised for dt.
-        kf.Q[d, d] = q * dt**3 / 3.0
-        kf.Q[d, d + 3] = q * dt**2 / 2.0
-        kf.Q[d + 3, d] = q * dt**2 / 2.0
-        kf.Q[d + 3, d + 3] = q * dt
+        f, big_q = kf.F, kf.Q
+        # Continuous white-noise acceleration, discretised for dt. Scalar stores: 12 of them
+        # cost less than the four fancy-indexed array assignments they replace (same values).
+        dt2, dt3 = dt**2, dt**3
+        for i, q in enumerate(self._psd):
+            f[i, i + 3] = dt
+            big_q[i, i] = q * dt3 / 3.0
+            big_q[i, i + 3] = big_q[i + 3, i] = q * dt2 / 2.0
+            big_q[i + 3, i + 3] = q * dt
         kf.predict()
 
     def _accept(self, m: BlobMeasurement) -> None:
@@ -603,6 +613,7 @@ class BlobFilter:
         self._predict(m.capture_time_s - self._state_time_s)
         self._state_time_s = m.capture_time_s
         kf = self._kf
+        self._x_list = kf.x[:, 0].tolist()
         innovation = z - kf.x[:3, 0]
         covariance = kf.P[:3, :3] + kf.R
         d2 = float(innovation @ np.linalg.solve(covariance, innovation))
@@ -616,6 +627,7 @@ class BlobFilter:
         self._gated = False
         self._accepted_time_s = m.capture_time_s
         kf.update(z.reshape(3, 1))
+        self._x_list = kf.x[:, 0].tolist()
 
     def step(self, time_s: float, measurement: BlobMeasurement | None) -> FilteredBlob:
         """Advance to ``time_s``; ``measurement`` is the new frame's blob or None."""
@@ -636,14 +648,15 @@ class BlobFilter:
         valid = self._in_contact and age <= max_age
         # Extrapolate from the state's time, but never beyond the validity age.
         horizon = min(max(time_s - self._state_time_s, 0.0), max_age)
-        x = self._kf.x[:, 0]
+        # Python floats (the same IEEE doubles as numpy's scalars, without their overhead)
+        x = self._x_list
         return FilteredBlob(
-            x_px=float(x[0] + x[3] * horizon),
-            y_px=float(x[1] + x[4] * horizon),
-            r_px=float(x[2] + x[5] * horizon),
-            vx_px_s=float(x[3]),
-            vy_px_s=float(x[4]),
-            vr_px_s=float(x[5]),
+            x_px=x[0] + x[3] * horizon,
+            y_px=x[1] + x[4] * horizon,
+            r_px=x[2] + x[5] * horizon,
+            vx_px_s=x[3],
+            vy_px_s=x[4],
+            vr_px_s=x[5],
             valid=valid,
             measurement_age_s=age,
             gated=self._gated,

@@ -1,0 +1,43 @@
+"""Hands each cycle's record to the one log writer: what every command that runs the cycle uses.
+
+Per cycle: the flat ``swabd.Cycle`` message, the arm pose, the tactile image when a new frame
+arrived (the writer rate-limits and encodes it in its own thread), and ``foxglove.Log``
+events for phase transitions, faults and soft-limit back-offs. Building the flat dict is the
+only work done in the cycle's thread; nothing here serialises, compresses or touches disk.
+"""
+
+from __future__ import annotations
+
+from swabd.cycle import CycleRecord
+from swabd.log.cycle_record import cycle_message
+from swabd.log.writer import ERROR, INFO, WARNING, LogWriter
+
+
+class CycleLogger:
+    def __init__(self, writer: LogWriter, start_epoch_ns: int, limits_n: tuple[float, float]):
+        self.writer = writer
+        self.start_epoch_ns = start_epoch_ns  # log_time = this + the cycle clock
+        self.limits_n = limits_n
+        self._backoff = False
+
+    def log_time_ns(self, time_s: float) -> int:
+        return self.start_epoch_ns + round(time_s * 1e9)
+
+    def record(self, r: CycleRecord) -> None:
+        w = self.writer
+        t_ns = self.log_time_ns(r.time_s)
+        seq = r.cycle
+        w.log("/swabd/cycle", t_ns, seq, cycle_message(r, w.dropped, self.limits_n))
+        if r.arm is not None:
+            w.pose(t_ns, seq, r.arm.position_m, r.arm.rotvec_rad)
+        if r.frame is not None:
+            w.image(t_ns, seq, r.frame.image)
+        d = r.decision
+        if d.event:
+            w.event(t_ns, INFO, f"{d.phase.value}: {d.event}")
+        if r.verdict.fault:
+            w.event(t_ns, ERROR, f"fault: {r.verdict.fault}")
+        if r.verdict.backoff != self._backoff:
+            self._backoff = r.verdict.backoff
+            state = "above the soft force limit: backing off" if self._backoff else "back in range"
+            w.event(t_ns, WARNING, f"contact force {state} ({r.percept.force.magnitude_n:.3f} N)")
