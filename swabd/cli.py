@@ -47,7 +47,10 @@ def _parser() -> argparse.ArgumentParser:
     from swabd.log.tools import add_parsers as add_log_tools  # info, plot, export
 
     add_log_tools(log_sub, _add_config)
-    # replay and recover: added here by their own modules (swabd.log.replay, swabd.log.recover)
+    from swabd.log import recover, replay
+
+    for module in (replay, recover):
+        _add_config(module.add_parser(log_sub))
     return parser
 
 
@@ -72,6 +75,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             from swabd.log.tools import run_cli as log_tools_cli
 
             return log_tools_cli(args)
+        if args.command == "log":
+            from swabd.log import recover, replay
+
+            tool = {"replay": replay, "recover": recover}[args.log_command]
+            return tool.run_cli(args)
     except ConfigError as exc:
         print(f"swabd: {exc}", file=sys.stderr)
         return 2

@@ -164,11 +164,17 @@ class Config:
 def load(path: str | Path, sections: tuple[str, ...] | None = None) -> Config:
     """Read and validate ``path``. ``sections`` restricts which sections are parsed."""
     path = Path(path)
-    prefix = f"{path}: "
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError(f"{prefix}cannot read: {exc.strerror}") from None
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    return loads(text, path, sections)
+
+
+def loads(text: str, path: str | Path, sections: tuple[str, ...] | None = None) -> Config:
+    """Validate configuration ``text``; ``path`` names it in errors (e.g. a log's copy)."""
+    path = Path(path)
+    prefix = f"{path}: "
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -134,7 +134,16 @@ class ForceCalibration:
     @classmethod
     def load(cls, path: str | Path) -> ForceCalibration:
         try:
-            data = json.loads(Path(path).read_text(encoding="utf-8"))
+            text = Path(path).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read force calibration: {exc.strerror}") from None
+        return cls.loads(text, path)
+
+    @classmethod
+    def loads(cls, text: str, path: str | Path) -> ForceCalibration:
+        """Parse calibration JSON ``text``; ``path`` names it in errors."""
+        try:
+            data = json.loads(text)
             if data.get("format") != "swabd-force-calibration/1":
                 raise ValueError(f"unknown format {data.get('format')!r}")
             matrix = np.array(data["image_to_tool"], dtype=float)
@@ -152,8 +161,6 @@ class ForceCalibration:
             return cls(
                 matrix, axes, float(data["gripper_kpa"]), int(data["samples"]), data["source"]
             )
-        except OSError as exc:
-            raise ValueError(f"{path}: cannot read force calibration: {exc.strerror}") from None
         except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
             raise ValueError(f"{path}: invalid force calibration: {exc}") from None
 

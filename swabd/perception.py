@@ -75,21 +75,31 @@ class Perception:
         self.extractor = ContactExtractor(self.tactile_settings, reference)
 
     def step(self, time_s: float, frame: TactileFrame | None, capture: str) -> Percept:
-        measurement = None
-        if frame is not None and frame.sequence != self._last_sequence:
-            self._last_sequence = frame.sequence
-            self._frame_time_s = frame.capture_time_s
-            if capture == "reference" and self.reference is None:
-                self._capture_reference(frame)
-            elif self.extractor is not None:
-                measurement = self.extractor.extract(frame)
-                invalid = measurement.status is ContactStatus.INVALID
-                self._invalid_frames = self._invalid_frames + 1 if invalid else 0
-                if capture == "zero" and self.zero is None:
-                    self._capture_zero(measurement)
-        blob = self.blob_filter.step(time_s, measurement)
+        return self.perceive(time_s, self.measure(frame, capture), capture)
+
+    def measure(self, frame: TactileFrame | None, capture: str) -> BlobMeasurement | None:
+        """Pixels -> blob, for a new frame only; runs the bare-film reference capture.
+
+        This is the part ``swabd log replay`` skips: the log holds its output.
+        """
+        if frame is None or frame.sequence == self._last_sequence:
+            return None
+        self._last_sequence = frame.sequence
+        self._frame_time_s = frame.capture_time_s
+        if capture == "reference" and self.reference is None:
+            self._capture_reference(frame)
+            return None
+        return None if self.extractor is None else self.extractor.extract(frame)
+
+    def perceive(self, time_s: float, measurement: BlobMeasurement | None, capture: str) -> Percept:
+        """Blob -> filtered blob -> tactile offset -> force; runs the zero-blob capture."""
         if measurement is not None:
+            invalid = measurement.status is ContactStatus.INVALID
+            self._invalid_frames = self._invalid_frames + 1 if invalid else 0
+            if capture == "zero" and self.zero is None:
+                self._capture_zero(measurement)
             self._over_range = self._measured_over_range(measurement)
+        blob = self.blob_filter.step(time_s, measurement)
         tactile, force = self._force(blob)
         return Percept(
             measurement=measurement,

@@ -1,0 +1,272 @@
+"""`swabd log replay FILE`: run the logged inputs through the cycle code again and compare.
+
+The cycle record carries every input the cycle consumed from perception's output onward: the
+blob measurement of each new frame, whether the bare-film reference was ready, the arm and
+pump samples, the mouth detection, the clock and the deadline-miss count. Replay rebuilds the
+configuration and the force calibration from the log's own metadata, feeds those inputs to a
+:class:`swabd.cycle.Cycle` (the same code, with replay devices behind the hal interfaces and
+the pixel stage of perception replaced by the logged measurements), and compares every field
+of every cycle record it produces with the logged one. For a ``swabd sim`` log the largest
+difference must be exactly zero: a log then doubles as a regression test.
+
+Compute timings (``t_*_us``) and the writer's drop count are not outputs of the control law
+and are not compared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from swabd.config import ConfigError, loads
+from swabd.cycle import Cycle
+from swabd.force import ForceCalibration
+from swabd.hal import ArmState, MouthPose, PumpState, TactileFrame
+from swabd.log.cycle_record import cycle_message
+from swabd.log.tools import LogError, LogReader
+from swabd.log.writer import TOPIC_CYCLE
+from swabd.perception import Perception
+from swabd.sequencer import Phase
+from swabd.tactile import BlobMeasurement, ContactStatus
+
+NOT_COMPARED_PREFIXES = ("t_",)
+NOT_COMPARED = {"dropped_records"}
+
+
+def _f(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
+def _vec(m: dict[str, Any], *names: str) -> np.ndarray:
+    return np.array([_f(m[n]) for n in names])
+
+
+class LoggedInputs:
+    """The logged message of the cycle being replayed, as the hal types the cycle reads."""
+
+    def __init__(self) -> None:
+        self.m: dict[str, Any] = {}
+
+    def arm(self) -> ArmState | None:
+        m = self.m
+        if m["arm_time_s"] is None:
+            return None
+        return ArmState(
+            position_m=_vec(m, "arm_x_m", "arm_y_m", "arm_z_m"),
+            rotvec_rad=_vec(m, "arm_rx_rad", "arm_ry_rad", "arm_rz_rad"),
+            velocity_mps=_vec(m, "arm_vx_mps", "arm_vy_mps", "arm_vz_mps"),
+            enabled=bool(m["arm_enabled"]),
+            capture_time_s=float(m["arm_time_s"]),
+        )
+
+    def pumps(self) -> PumpState | None:
+        m = self.m
+        if m["pump_time_s"] is None:
+            return None
+        return PumpState(_f(m["gripper_kpa"]), _f(m["sensor_kpa"]), float(m["pump_time_s"]))
+
+    def mouth(self) -> MouthPose | None:
+        m = self.m
+        if m["mouth_time_s"] is None:
+            return None
+        return MouthPose(
+            _vec(m, "mouth_x_m", "mouth_y_m", "mouth_z_m"),
+            _vec(m, "mouth_ax", "mouth_ay", "mouth_az"),
+            float(m["mouth_time_s"]),
+        )
+
+    def measurement(self) -> BlobMeasurement | None:
+        m = self.m
+        if not m["frame_new"]:
+            return None
+        return BlobMeasurement(
+            status=ContactStatus(m["meas_status"]),
+            x_px=_f(m["meas_x_px"]),
+            y_px=_f(m["meas_y_px"]),
+            r_px=_f(m["meas_r_px"]),
+            area_px=_f(m["meas_area_px2"]),
+            contrast=_f(m["meas_contrast"]),
+            reason=m["meas_reason"],
+            frame_sequence=int(m["meas_frame_seq"]),
+            capture_time_s=_f(m["meas_capture_time_s"]),
+        )
+
+
+class _Device:
+    """Arm, pumps, camera and locator of a replay: logged samples in, commands ignored."""
+
+    def __init__(self, inputs: LoggedInputs) -> None:
+        self.inputs = inputs
+
+    def state(self) -> Any:
+        raise NotImplementedError  # pragma: no cover - overridden
+
+
+class ReplayArm(_Device):
+    def state(self) -> ArmState | None:
+        return self.inputs.arm()
+
+    def enable(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def command_velocity(self, velocity_mps: np.ndarray) -> None:
+        pass
+
+    def command_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
+        pass
+
+
+class ReplayPumps(_Device):
+    def state(self) -> PumpState | None:
+        return self.inputs.pumps()
+
+    def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:
+        pass
+
+
+class ReplayCamera(_Device):
+    """Only the newest frame's time (the start check reads it); no pixels are replayed."""
+
+    _no_pixels = np.zeros((0, 0, 3), dtype=np.uint8)
+
+    def latest(self) -> TactileFrame | None:
+        time_s = self.inputs.m["frame_time_s"]
+        return None if time_s is None else TactileFrame(self._no_pixels, -1, float(time_s))
+
+
+class ReplayLocator(_Device):
+    def locate(self, time_s: float) -> MouthPose | None:
+        return self.inputs.mouth()
+
+
+_REFERENCE_FROM_LOG = object()  # the reference was captured from pixels in the logged run
+
+
+class ReplayPerception(Perception):
+    """Perception from its logged output onward: the measurement replaces the pixel stage."""
+
+    def __init__(self, base: Perception, inputs: LoggedInputs) -> None:
+        super().__init__(
+            base.tactile_settings, base.force_settings, base.calibration, base.camera_settings
+        )
+        self.inputs = inputs
+
+    def measure(self, frame: TactileFrame | None, capture: str) -> BlobMeasurement | None:
+        m = self.inputs.m
+        self._frame_time_s = _f(m["frame_time_s"])
+        if m["reference_ready"] and self.reference is None:
+            self.reference = _REFERENCE_FROM_LOG  # type: ignore[assignment]
+        return self.inputs.measurement()
+
+
+@dataclass
+class ReplayReport:
+    cycles: int
+    fields: int
+    max_difference: float
+    worst_field: str
+    worst_cycle: int
+    mismatches: dict[str, int] = field(default_factory=dict)  # non-numeric fields that differ
+
+    @property
+    def identical(self) -> bool:
+        return self.max_difference == 0.0 and not self.mismatches
+
+
+def _compare(logged: dict, replayed: dict, cycle: int, report: ReplayReport) -> None:
+    for key, a in logged.items():
+        if key in NOT_COMPARED or key.startswith(NOT_COMPARED_PREFIXES):
+            continue
+        b = replayed.get(key)
+        numeric = isinstance(a, int | float) and not isinstance(a, bool)
+        if numeric and isinstance(b, int | float) and not isinstance(b, bool):
+            diff = abs(float(a) - float(b))
+            if diff > report.max_difference:
+                report.max_difference, report.worst_field, report.worst_cycle = diff, key, cycle
+        elif a != b:
+            report.mismatches[key] = report.mismatches.get(key, 0) + 1
+
+
+def replay(path: str) -> ReplayReport:
+    reader = LogReader(path)
+    toml = reader.metadata.get("config", {}).get("toml")
+    calibration_json = reader.metadata.get("calibration", {}).get("json")
+    if toml is None or calibration_json is None:
+        raise LogError(f"{path}: no config/calibration metadata: cannot rebuild the cycle")
+    try:
+        config = loads(toml, f"{path} [config metadata]")
+    except ConfigError as exc:
+        raise LogError(str(exc)) from None
+    calibration = ForceCalibration.loads(calibration_json, f"{path} [calibration metadata]")
+    inputs = LoggedInputs()
+    cycle = Cycle(
+        config,
+        ReplayCamera(inputs),
+        ReplayArm(inputs),
+        ReplayPumps(inputs),
+        ReplayLocator(inputs),
+        calibration,
+        {},
+    )
+    cycle.perception = ReplayPerception(cycle.perception, inputs)
+    limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)
+    report = ReplayReport(0, 0, 0.0, "", -1)
+    for message in reader.messages([TOPIC_CYCLE]):
+        logged = message.json()
+        inputs.m = logged
+        time_s = float(logged["time_s"])
+        if logged["phase"] != Phase.IDLE.value and cycle.sequencer.phase is Phase.IDLE:
+            refusal = cycle.start(time_s)  # the operator's start, as in the logged run
+            if refusal:
+                cycle.sequencer.fault(refusal)
+        cycle.deadline_misses = int(logged["deadline_misses"])
+        record = cycle.step(time_s)
+        replayed = cycle_message(record, int(logged["dropped_records"]), limits)
+        _compare(logged, replayed, report.cycles, report)
+        report.cycles += 1
+        report.fields = len(logged)
+    if reader.warning:
+        raise LogError(reader.warning)
+    return report
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "replay", help="re-run the logged inputs through the cycle and compare the outputs"
+    )
+    parser.add_argument("file", help="the MCAP log")
+    parser.add_argument("--json", action="store_true", help="last line: one JSON report")
+    return parser
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    report = replay(args.file)
+    result = {
+        "cycles": report.cycles,
+        "fields_per_cycle": report.fields,
+        "max_difference": report.max_difference,
+        "worst_field": report.worst_field or None,
+        "worst_cycle": report.worst_cycle if report.worst_cycle >= 0 else None,
+        "mismatched_fields": report.mismatches,
+        "identical": report.identical,
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        verdict = "bit-identical" if report.identical else "DIFFERENT"
+        print(f"replayed {report.cycles} cycles x {report.fields} fields: {verdict}")
+        print(f"largest numeric difference {report.max_difference:g}", end="")
+        if report.worst_field:
+            print(f" ({report.worst_field} at cycle {report.worst_cycle})", end="")
+        print()
+        for key, count in sorted(report.mismatches.items()):
+            print(f"  {key}: differs in {count} cycles")
+    return 0 if report.identical else 1

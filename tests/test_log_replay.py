@@ -1,0 +1,103 @@
+"""`swabd log replay`: a simulated sampling's log replays bit-identically through the cycle."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from swabd.config import load
+from swabd.log.replay import replay
+from swabd.log.tools import LogError
+from swabd.simulate import _run_one, load_calibration
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    config = load(ROOT / "config.toml")
+    path = tmp_path_factory.mktemp("replay") / "episode.mcap"
+    result = _run_one((config, load_calibration(config), 5, 0, path))
+    assert result.success, result.fault
+    return path
+
+
+def test_sim_log_replays_bit_identically(sim_log: Path) -> None:
+    report = replay(str(sim_log))
+    assert report.cycles > 1000
+    assert report.identical, (report.max_difference, report.worst_field, report.mismatches)
+    assert report.max_difference == 0.0
+
+
+def rewrite(source: Path, target: Path, edit_metadata=None, edit_message=None) -> None:
+    """Copy a log, optionally changing a metadata record or the cycle messages."""
+    with open(source, "rb") as f_in, open(target, "wb") as f_out:
+        reader = make_reader(f_in)
+        writer = Writer(f_out)
+        writer.start("swabd-test", "rewrite")
+        channels: dict[int, int] = {}
+        summary = reader.get_summary()
+        assert summary is not None
+        schema_ids = {
+            sid: writer.register_schema(s.name, s.encoding, s.data)
+            for sid, s in summary.schemas.items()
+        }
+        for cid, ch in summary.channels.items():
+            channels[cid] = writer.register_channel(
+                ch.topic, ch.message_encoding, schema_ids[ch.schema_id]
+            )
+        for record in reader.iter_metadata():
+            data = dict(record.metadata)
+            if edit_metadata is not None:
+                data = edit_metadata(record.name, data)
+            writer.add_metadata(record.name, data)
+        for _schema, channel, message in reader.iter_messages():
+            data = message.data
+            if edit_message is not None and channel.topic == "/swabd/cycle":
+                data = edit_message(message.sequence, data)
+            writer.add_message(
+                channels[channel.id],
+                message.log_time,
+                data,
+                message.publish_time,
+                message.sequence,
+            )
+        writer.finish()
+
+
+def test_replay_sees_a_changed_controller(sim_log: Path, tmp_path: Path) -> None:
+    def softer_gain(name: str, data: dict[str, str]) -> dict[str, str]:
+        if name == "config":
+            data["toml"] = data["toml"].replace(
+                "gain_n_per_px = [0.5, 0.5, 0.3]", "gain_n_per_px = [0.45, 0.5, 0.3]"
+            )
+        return data
+
+    changed = tmp_path / "changed.mcap"
+    rewrite(sim_log, changed, edit_metadata=softer_gain)
+    report = replay(str(changed))
+    assert not report.identical
+    assert report.max_difference > 0.0
+
+
+def test_log_without_metadata_is_a_clear_error(sim_log: Path, tmp_path: Path) -> None:
+    bare = tmp_path / "bare.mcap"
+    rewrite(sim_log, bare, edit_metadata=lambda name, data: {"note": "stripped"})
+    with pytest.raises((LogError, ValueError)):
+        replay(str(bare))
+
+
+def test_cli_replay_reports_identical(sim_log: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "swabd.cli", "log", "replay", str(sim_log)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "bit-identical" in result.stdout
