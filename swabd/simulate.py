@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import statistics
 import sys
 import time
@@ -332,6 +333,21 @@ def run_episodes(
     return results
 
 
+def recover_unfinished(directory: Path) -> None:
+    """The start-up scan: logs left unfinished (SIGKILL, power loss) become valid files."""
+    from swabd.log.recover import find_unfinished, recover
+
+    for path in find_unfinished(directory):
+        try:
+            print(recover(path).summary(), file=sys.stderr)
+        except ValueError as exc:  # unreadable: say so, keep going
+            print(f"swabd: {exc}", file=sys.stderr)
+
+
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def _episode_line(r: EpisodeResult) -> str:
     areas = " ".join(
         f"{a}={r.area_forces_n.get(a, math.nan):.3f}N×{r.area_strokes.get(a, 0)}"
@@ -360,6 +376,9 @@ def run_cli(
     log_path = None if log is None else Path(log)
     if log_path is not None:
         log_path.parent.mkdir(parents=True, exist_ok=True)
+        recover_unfinished(log_path.parent)
+    # SIGTERM ends the run like Ctrl-C: every open log is finished on the way out
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     results = run_episodes(config, episodes, seed, jobs, progress, log_path)
     summary = summarise(results)
     if as_json:

@@ -10,21 +10,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from swabd.config import load
 from swabd.log.replay import replay
 from swabd.log.tools import LogError
-from swabd.simulate import _run_one, load_calibration
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def sim_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    config = load(ROOT / "config.toml")
-    path = tmp_path_factory.mktemp("replay") / "episode.mcap"
-    result = _run_one((config, load_calibration(config), 5, 0, path))
-    assert result.success, result.fault
-    return path
 
 
 def test_sim_log_replays_bit_identically(sim_log: Path) -> None:

@@ -2,11 +2,14 @@
 
 Per cycle: the flat ``swabd.Cycle`` message, the arm pose, the tactile image when a new frame
 arrived (the writer rate-limits and encodes it in its own thread), and ``foxglove.Log``
-events for phase transitions, faults and soft-limit back-offs. Building the flat dict is the
-only work done in the cycle's thread; nothing here serialises, compresses or touches disk.
+events for phase transitions, faults and soft-limit back-offs. The flat dict is built by the
+writer thread from the (immutable) record; nothing here serialises, compresses or touches
+disk.
 """
 
 from __future__ import annotations
+
+from functools import partial
 
 from swabd.cycle import CycleRecord
 from swabd.log.cycle_record import cycle_message
@@ -27,7 +30,8 @@ class CycleLogger:
         w = self.writer
         t_ns = self.log_time_ns(r.time_s)
         seq = r.cycle
-        w.log("/swabd/cycle", t_ns, seq, cycle_message(r, w.dropped, self.limits_n))
+        # flattened in the writer thread: the record and everything it holds are immutable
+        w.log("/swabd/cycle", t_ns, seq, partial(cycle_message, r, w.dropped, self.limits_n))
         if r.arm is not None:
             w.pose(t_ns, seq, r.arm.position_m, r.arm.rotvec_rad)
         if r.frame is not None:

@@ -245,8 +245,16 @@ class LogWriter:
 
     # ---- producer side: called by the control cycle -----------------------------------
 
-    def log(self, topic: str, log_time_ns: int, sequence: int, message: dict[str, Any]) -> None:
-        """Enqueue ``message`` (a dict, not copied: do not change it afterwards) on ``topic``."""
+    def log(
+        self,
+        topic: str,
+        log_time_ns: int,
+        sequence: int,
+        message: dict[str, Any] | Callable[[], dict[str, Any]],
+    ) -> None:
+        """Enqueue ``message`` on ``topic``: a dict (not copied: do not change it afterwards),
+        or a zero-argument callable the writer thread calls to build it (over data that must
+        not change afterwards either)."""
         if self._closed:
             return
         queue = self._queue
@@ -398,7 +406,9 @@ class LogWriter:
         kind, topic, log_time_ns, sequence, payload = record
         try:
             if kind == _MESSAGE:
-                message = payload
+                # a zero-argument callable is built here, in the writer thread: the cycle
+                # hands over its immutable record instead of flattening it itself
+                message = payload() if callable(payload) else payload
                 if (
                     topic != TOPIC_CYCLE
                     and isinstance(message, dict)
@@ -413,7 +423,7 @@ class LogWriter:
             else:
                 level, text = payload
                 data = dumps(self._log_message(log_time_ns, level, text))
-        except (TypeError, ValueError) as exc:
+        except Exception as exc:  # a record that cannot be built or serialised is dropped
             self._dropped += 1
             if topic not in self._bad_topics:
                 self._bad_topics.add(topic)

@@ -1,0 +1,114 @@
+"""A real simulated sampling's log: what `swabd log info` and an independent reader see."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from swabd.log.tools import info
+
+NODE_READER = Path(__file__).resolve().parent / "node" / "read.mjs"
+
+
+def test_info_summarises_the_sampling(sim_log_run) -> None:
+    path, result = sim_log_run
+    summary, warning = info(path)
+    assert warning is None
+    assert summary["status"] == "finished" and summary["indexed"]
+    topics = {t["topic"]: t for t in summary["topics"]}
+    cycles = topics["/swabd/cycle"]["count"]
+    assert cycles == pytest.approx(result.sim_time_s / 0.008, abs=2)
+    assert topics["/swabd/cycle"]["rate_hz"] == pytest.approx(125.0, rel=0.01)
+    assert topics["/swabd/tactile_image"]["rate_hz"] == pytest.approx(10.0, rel=0.05)
+    assert topics["/swabd/arm_pose"]["count"] > 0 and topics["/swabd/log"]["count"] > 10
+    phases = [p["phase"] for p in summary["phases"]]
+    assert phases[0] == "idle" and phases[-1] == "done"
+    assert {"prepare", "grip", "approach", "insert", "sample", "retract"} <= set(phases)
+    assert summary["peak_force_n"] <= 0.35
+    assert summary["faults"] == [] and summary["dropped_records"] == 0
+
+
+def test_independent_reader_validates_every_message(sim_log) -> None:
+    """The same file through @mcap/core + ajv (tests/node), when Node.js is installed."""
+    from tests.test_log_node import _skip_reason, read_with_node
+
+    reason = _skip_reason()
+    if reason:
+        pytest.skip(reason)
+    summary = read_with_node(sim_log)
+    assert summary["ok"], summary["errors"]
+    assert all(c["invalid"] == 0 for c in summary["channels"].values())
+    assert summary["log_time_ordered"] and summary["statistics_match"]
+    assert {"config", "calibration", "software", "host", "session"} <= set(summary["metadata"])
+
+
+def test_plot_and_export_run_on_the_sampling(sim_log, tmp_path: Path) -> None:
+    png = tmp_path / "plot.png"
+    base = [sys.executable, "-m", "swabd.cli", "log"]
+    done = subprocess.run([*base, "plot", str(sim_log), "-o", str(png)], capture_output=True)
+    assert done.returncode == 0, done.stderr
+    assert png.stat().st_size > 20_000
+    out = tmp_path / "cycle.jsonl"
+    done = subprocess.run(
+        [*base, "export", str(sim_log), "--topic", "/swabd/cycle", "--jsonl", "-o", str(out)],
+        capture_output=True,
+    )
+    assert done.returncode == 0, done.stderr
+    rows = out.read_text().splitlines()
+    assert json.loads(rows[0])["phase"] == "idle" and json.loads(rows[-1])["phase"] == "done"
+
+
+def test_sigterm_finishes_the_log(tmp_path: Path) -> None:
+    """SIGTERM during `swabd sim --log`: the file is finished (footer, index), not left open."""
+    import signal
+    import time
+
+    from swabd.log.recover import is_complete
+
+    path = tmp_path / "term.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "swabd.cli", "sim", "--episodes", "1", "--log", str(path)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    deadline = time.monotonic() + 30.0
+    while not (path.exists() and path.stat().st_size > 100_000):  # logging is under way
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 128 + signal.SIGTERM
+    assert is_complete(path)
+    summary, warning = info(path)
+    assert warning is None and summary["status"] == "finished"
+    assert summary["messages"] > 100
+
+
+def test_unfinished_logs_are_recovered_at_the_next_start(sim_log, tmp_path: Path) -> None:
+    cut = tmp_path / "killed.mcap"
+    data = sim_log.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])  # what SIGKILL / power loss leaves behind
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "swabd.cli",
+            "sim",
+            "--episodes",
+            "1",
+            "--log",
+            str(tmp_path / "next.mcap"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert done.returncode == 0, done.stderr
+    assert "killed.mcap: unfinished" in done.stderr
+    recovered = tmp_path / "killed.recovered.mcap"
+    summary, _ = info(recovered)
+    assert summary["status"] == "recovered" and summary["messages"] > 100
