@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from swabd.log.tools import PHASES
+
 PERIOD_S = 0.008
 START_NS = 1_700_000_000 * 1_000_000_000
 IMAGE_EVERY = 25  # cycles: 5 Hz
@@ -30,19 +32,7 @@ SOFT_LIMIT_N = 0.35
 HARD_LIMIT_N = 0.5
 FAULT_REASON = "hard_force_limit"
 
-PHASE_ORDER = [
-    "idle",
-    "prepare",
-    "grip",
-    "locate",
-    "approach",
-    "insert",
-    "sample",
-    "retract",
-    "done",
-    "safe_retract",
-    "hold",
-]
+PHASE_ORDER = list(PHASES)
 #: (phase, cycles) of the nominal run: 4.2 s
 NOMINAL = [
     ("idle", 25),

@@ -96,6 +96,20 @@ def prepared_gripped_located(script: Script) -> None:
     script.run_until(Phase.APPROACH)
 
 
+def arrive(script: Script, target: np.ndarray, **more: object) -> None:
+    """The pose smoother has finished ``target`` and the arm stands there."""
+    script.state.update(motion_finished=True, motion_target_m=target, arm_position_m=target, **more)
+
+
+def insert_and_touch(script: Script):
+    """From APPROACH: reach the stand-off, insert, touch the posterior wall at 50 mm."""
+    arrive(script, script.run().pose_target_m, tip_insertion_m=np.array([0.0, 0.0, 0.05]))
+    script.run()
+    assert script.seq.phase is Phase.INSERT
+    script.state.update(force_tool_n=np.array([0.0, 0.0, -0.1]), motion_finished=False)
+    return script.run()
+
+
 def test_idle_until_start_and_never_moves(settings: SequencerSettings) -> None:
     script = Script(settings)
     decision = script.run(50)
@@ -137,27 +151,13 @@ def test_full_pre_sampling_sequence(settings: SequencerSettings) -> None:
 def test_insert_touch_then_left_area_press(settings: SequencerSettings) -> None:
     script = Script(settings)
     prepared_gripped_located(script)
-    target = script.run().pose_target_m
-    script.state.update(
-        motion_finished=True,
-        motion_target_m=target,
-        arm_position_m=target,
-        tip_insertion_m=np.array([0.0, 0.0, 0.05]),
-    )
-    script.run()
-    assert script.seq.phase is Phase.INSERT
-    script.state.update(force_tool_n=np.array([0.0, 0.0, -0.1]), motion_finished=False)
-    decision = script.run()
+    decision = insert_and_touch(script)
     assert script.seq.phase is Phase.SAMPLE and decision.area == "left"
     assert decision.step == Step.TRANSFER.value and decision.mode is Mode.POSITION
     # area start: on the axis, wall_backoff in front of the touch depth
     start = script.seq.frame.to_frame(decision.pose_target_m)[2] + settings.tip_offset_m
     assert start == pytest.approx(0.05 - settings.wall_backoff_m)
-    script.state.update(
-        motion_finished=True,
-        motion_target_m=decision.pose_target_m,
-        arm_position_m=decision.pose_target_m,
-    )
+    arrive(script, decision.pose_target_m)
     decision = script.run()
     assert decision.step == Step.PRESS.value and decision.mode is Mode.ADMITTANCE
     # the left wall is at -x: push towards -x, desired force on the tip towards +x
@@ -168,21 +168,8 @@ def test_insert_touch_then_left_area_press(settings: SequencerSettings) -> None:
 def test_strokes_count_then_the_next_area_begins(settings: SequencerSettings) -> None:
     script = Script(settings)
     prepared_gripped_located(script)
-    target = script.run().pose_target_m
-    script.state.update(
-        motion_finished=True,
-        motion_target_m=target,
-        arm_position_m=target,
-        tip_insertion_m=np.array([0.0, 0.0, 0.05]),
-    )
-    script.run()
-    script.state.update(force_tool_n=np.array([0.0, 0.0, -0.1]), motion_finished=False)
-    decision = script.run()
-    script.state.update(
-        motion_finished=True,
-        motion_target_m=decision.pose_target_m,
-        arm_position_m=decision.pose_target_m,
-    )
+    decision = insert_and_touch(script)
+    arrive(script, decision.pose_target_m)
     script.run()  # PRESS
     force = np.array([settings.target_force_n, 0.0, 0.0])  # on the tip, from the left wall
     script.state.update(force_tool_n=force, residual_n=0.0)

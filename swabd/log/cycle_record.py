@@ -17,7 +17,7 @@ import numpy as np
 from swabd.cycle import STAGES, CycleRecord
 from swabd.sequencer import Phase
 
-PHASES = tuple(p.value for p in Phase)
+PHASES = tuple(phase.value for phase in Phase)
 AXES = ("x", "y", "z")
 
 

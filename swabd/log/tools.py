@@ -51,6 +51,8 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
+from swabd.sequencer import Phase
+
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_RECORD = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
 
@@ -63,19 +65,7 @@ LOG_LEVELS = {0: "UNKNOWN", 1: "DEBUG", 2: "INFO", 3: "WARNING", 4: "ERROR", 5: 
 ERROR_LEVEL = 4
 
 #: the phase order of docs/logging.md (``phase_index``); also the colour order of the plot
-PHASES = (
-    "idle",
-    "prepare",
-    "grip",
-    "locate",
-    "approach",
-    "insert",
-    "sample",
-    "retract",
-    "done",
-    "safe_retract",
-    "hold",
-)
+PHASES = tuple(phase.value for phase in Phase)
 
 
 class LogError(ValueError):

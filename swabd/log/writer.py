@@ -255,16 +255,7 @@ class LogWriter:
         """Enqueue ``message`` on ``topic``: a dict (not copied: do not change it afterwards),
         or a zero-argument callable the writer thread calls to build it (over data that must
         not change afterwards either)."""
-        if self._closed:
-            return
-        queue = self._queue
-        if len(queue) >= self._capacity:
-            try:
-                queue.popleft()
-                self._dropped += 1
-            except IndexError:  # the writer thread emptied it meanwhile
-                pass
-        queue.append((_MESSAGE, topic, log_time_ns, sequence, message))
+        self._enqueue((_MESSAGE, topic, log_time_ns, sequence, message))
 
     def image(self, log_time_ns: int, sequence: int, bgr: np.ndarray) -> bool:
         """Enqueue a tactile frame (BGR uint8, not copied) if one is due at ``image_rate_hz``.
