@@ -154,6 +154,12 @@ class Config:
         except KeyError:
             raise AttributeError(name) from None
 
+    def replace(self, name: str, **changes: Any) -> Config:
+        """A copy with fields of section ``name`` changed (for tests and tools)."""
+        sections = dict(self._sections)
+        sections[name] = dataclasses.replace(sections[name], **changes)
+        return Config(self.path, self.raw, sections)
+
     def __getstate__(self) -> dict[str, Any]:
         return self.__dict__
 

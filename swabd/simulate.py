@@ -246,7 +246,8 @@ def _run_one(args: tuple[Config, ForceCalibration, int, int, Path | None]) -> Ep
         calibration_path=calibration_file(config),
         session={"command": "swabd sim", "seed": seed, "episode": index},
     )
-    writer = LogWriter(log_path, config.log, metadata, overwrite=True)
+    # stepped time has no deadline: a full queue waits for the writer, nothing is dropped
+    writer = LogWriter(log_path, config.log, metadata, overwrite=True, block_when_full=True)
     writer.start()
     limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)
     logger = CycleLogger(writer, time.time_ns(), limits)

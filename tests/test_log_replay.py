@@ -88,3 +88,23 @@ def test_cli_replay_reports_identical(sim_log: Path) -> None:
     )
     assert result.returncode == 0, result.stderr
     assert "bit-identical" in result.stdout
+
+
+def test_replay_from_pixels_with_lossless_frames(tmp_path: Path) -> None:
+    """With lossless frames logged, replay re-runs extraction too: still bit-identical."""
+    from swabd.config import load
+    from swabd.simulate import _run_one, load_calibration
+
+    config = load(Path(__file__).resolve().parents[1] / "config.toml")
+    config = config.replace("log", lossless_frames=True)
+    path = tmp_path / "lossless.mcap"
+    assert _run_one((config, load_calibration(config), 6, 0, path)).success
+    # the first 700 cycles cover the reference capture, the zero blob, approach and insert
+    report = replay(str(path), from_pixels=True, max_cycles=700)
+    assert report.cycles == 700
+    assert report.identical, (report.max_difference, report.worst_field, report.mismatches)
+
+
+def test_from_pixels_needs_lossless_frames(sim_log: Path) -> None:
+    with pytest.raises(LogError, match="no lossless frames"):
+        replay(str(sim_log), from_pixels=True)

@@ -60,6 +60,7 @@ def make_settings(**changes: object) -> LogSettings:
         min_free_disk_bytes=0,
         reserve_free_disk_bytes=0,
         fsync=False,
+        lossless_frames=False,
     )
     return dataclasses.replace(base, **changes)
 

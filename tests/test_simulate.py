@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from swabd.config import Config, ConfigError, load
+from swabd.config import ConfigError, load
 from swabd.simulate import Episode, check_sim_matches_device, load_calibration, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,16 +78,7 @@ def test_cli_json_summary_is_the_last_line() -> None:
 
 
 def test_simulator_must_render_the_configured_sensor(config) -> None:
-    sim = dataclasses.replace(
-        config.sim,
-        renderer=dataclasses.replace(config.sim.renderer, sensing_radius_px=150.0),
-    )
-    broken = copy_config(config, sim=sim)
+    renderer = dataclasses.replace(config.sim.renderer, sensing_radius_px=150.0)
+    broken = config.replace("sim", renderer=renderer)
     with pytest.raises(ConfigError, match=r"sim\.renderer\.sensing_radius_px"):
         check_sim_matches_device(broken)
-
-
-def copy_config(config, **sections):
-    merged = {name: getattr(config, name) for name in ("tactile", "sim")}
-    merged.update(sections)
-    return Config(config.path, config.raw, merged)

@@ -21,6 +21,7 @@ class CycleLogger:
         self.writer = writer
         self.start_epoch_ns = start_epoch_ns  # log_time = this + the cycle clock
         self.limits_n = limits_n
+        self.lossless_frames = writer.settings.lossless_frames
         self._backoff = False
 
     def log_time_ns(self, time_s: float) -> int:
@@ -36,6 +37,8 @@ class CycleLogger:
             w.pose(t_ns, seq, r.arm.position_m, r.arm.rotvec_rad)
         if r.frame is not None:
             w.image(t_ns, seq, r.frame.image)
+            if self.lossless_frames:
+                w.frame(t_ns, r.frame.sequence, r.frame.capture_time_s, r.frame.image)
         d = r.decision
         if d.event:
             w.event(t_ns, INFO, f"{d.phase.value}: {d.event}")

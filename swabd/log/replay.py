@@ -16,11 +16,13 @@ and are not compared.
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from swabd.config import ConfigError, loads
@@ -29,7 +31,7 @@ from swabd.force import ForceCalibration
 from swabd.hal import ArmState, MouthPose, PumpState, TactileFrame
 from swabd.log.cycle_record import cycle_message
 from swabd.log.tools import LogError, LogReader
-from swabd.log.writer import TOPIC_CYCLE
+from swabd.log.writer import TOPIC_CYCLE, TOPIC_FRAME
 from swabd.perception import Perception
 from swabd.sequencer import Phase
 from swabd.tactile import BlobMeasurement, ContactStatus
@@ -142,6 +144,33 @@ class ReplayCamera(_Device):
         return None if time_s is None else TactileFrame(self._no_pixels, -1, float(time_s))
 
 
+class PixelCamera(_Device):
+    """The logged lossless frames (``--from-pixels``): the newest one at each cycle, decoded."""
+
+    def __init__(self, inputs: LoggedInputs) -> None:
+        super().__init__(inputs)
+        self._frames: dict[float, tuple[int, str]] = {}  # capture time -> (sequence, base64)
+        self._current: TactileFrame | None = None
+
+    def add(self, message: dict[str, Any]) -> None:
+        self._frames[float(message["capture_time_s"])] = (message["sequence"], message["data"])
+
+    def latest(self) -> TactileFrame | None:
+        time_s = self.inputs.m["frame_time_s"]
+        if time_s is None:
+            return None
+        if self._current is None or self._current.capture_time_s != time_s:
+            if time_s not in self._frames:
+                raise LogError(f"no lossless frame captured at {time_s} s in the log")
+            sequence, data = self._frames[time_s]
+            image = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
+            self._current = TactileFrame(image, int(sequence), float(time_s))
+            # frames older than the one in use are never asked for again
+            for old in [t for t in self._frames if t < time_s]:
+                del self._frames[old]
+        return self._current
+
+
 class ReplayLocator(_Device):
     def locate(self, time_s: float) -> MouthPose | None:
         return self.inputs.mouth()
@@ -195,7 +224,9 @@ def _compare(logged: dict, replayed: dict, cycle: int, report: ReplayReport) -> 
             report.mismatches[key] = report.mismatches.get(key, 0) + 1
 
 
-def replay(path: str) -> ReplayReport:
+def replay(path: str, from_pixels: bool = False, max_cycles: int = 0) -> ReplayReport:
+    """Replay ``path``; ``from_pixels`` also re-runs the pixel stage from the lossless frames;
+    ``max_cycles`` > 0 stops after that many cycles."""
     reader = LogReader(path)
     toml = reader.metadata.get("config", {}).get("toml")
     calibration_json = reader.metadata.get("calibration", {}).get("json")
@@ -207,20 +238,24 @@ def replay(path: str) -> ReplayReport:
         raise LogError(str(exc)) from None
     calibration = ForceCalibration.loads(calibration_json, f"{path} [calibration metadata]")
     inputs = LoggedInputs()
+    camera = PixelCamera(inputs) if from_pixels else ReplayCamera(inputs)
+    if from_pixels and not reader.counts.get(TOPIC_FRAME):
+        raise LogError(f"{path}: no lossless frames (log with [log] lossless_frames = true)")
     cycle = Cycle(
         config,
-        ReplayCamera(inputs),
+        camera,
         ReplayArm(inputs),
         ReplayPumps(inputs),
         ReplayLocator(inputs),
         calibration,
         {},
     )
-    cycle.perception = ReplayPerception(cycle.perception, inputs)
+    if not from_pixels:
+        cycle.perception = ReplayPerception(cycle.perception, inputs)
     limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)
     report = ReplayReport(0, 0, 0.0, "", -1)
-    for message in reader.messages([TOPIC_CYCLE]):
-        logged = message.json()
+
+    def run(logged: dict[str, Any]) -> None:
         inputs.m = logged
         time_s = float(logged["time_s"])
         if logged["phase"] != Phase.IDLE.value and cycle.sequencer.phase is Phase.IDLE:
@@ -233,6 +268,26 @@ def replay(path: str) -> ReplayReport:
         _compare(logged, replayed, report.cycles, report)
         report.cycles += 1
         report.fields = len(logged)
+
+    # A cycle's frame is logged at the cycle's own log time: run a cycle once every message of
+    # its log time has been read, whatever their order within that time.
+    topics = [TOPIC_CYCLE, TOPIC_FRAME] if from_pixels else [TOPIC_CYCLE]
+    group_ns, pending = None, []
+    for message in reader.messages(topics):
+        if max_cycles and report.cycles >= max_cycles:
+            pending = []
+            break
+        if message.log_time_ns != group_ns:
+            for logged in pending:
+                run(logged)
+            group_ns, pending = message.log_time_ns, []
+        if message.topic == TOPIC_FRAME:
+            assert isinstance(camera, PixelCamera)
+            camera.add(message.json())
+        else:
+            pending.append(message.json())
+    for logged in pending:
+        run(logged)
     if reader.warning:
         raise LogError(reader.warning)
     return report
@@ -244,11 +299,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     parser.add_argument("file", help="the MCAP log")
     parser.add_argument("--json", action="store_true", help="last line: one JSON report")
+    parser.add_argument(
+        "--from-pixels",
+        action="store_true",
+        help="also re-run contact extraction on the logged lossless frames",
+    )
+    parser.add_argument("--cycles", type=int, default=0, help="stop after N cycles (0: all)")
     return parser
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    report = replay(args.file)
+    report = replay(args.file, from_pixels=args.from_pixels, max_cycles=args.cycles)
     result = {
         "cycles": report.cycles,
         "fields_per_cycle": report.fields,

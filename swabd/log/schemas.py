@@ -217,3 +217,20 @@ CYCLE_FIELDS: dict[str, str] = {
 def schema_bytes(schema: dict[str, Any]) -> bytes:
     """The schema as the bytes stored in the MCAP Schema record (``encoding = "jsonschema"``)."""
     return json.dumps(schema, separators=(",", ":")).encode()
+
+
+#: A lossless tactile frame (``/swabd/tactile_frame``): the camera's sequence number and
+#: capture time on the cycle's clock, exactly as perception saw them, and the PNG bytes.
+TACTILE_FRAME: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "swabd.TactileFrame",
+    "type": "object",
+    "properties": {
+        "sequence": {"type": "integer"},
+        "capture_time_s": {"type": "number"},
+        "format": {"type": "string", "enum": ["png"]},
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+    "required": ["sequence", "capture_time_s", "format", "data"],
+    "additionalProperties": False,
+}

@@ -54,6 +54,7 @@ TOPIC_CYCLE = "/swabd/cycle"
 TOPIC_IMAGE = "/swabd/tactile_image"
 TOPIC_LOG = "/swabd/log"
 TOPIC_POSE = "/swabd/arm_pose"
+TOPIC_FRAME = "/swabd/tactile_frame"  # every frame, lossless (PNG), when lossless_frames is set
 
 IMAGE_FRAME_ID = "tactile_camera"
 POSE_FRAME_ID = "base"
@@ -66,7 +67,7 @@ _DROP_REPORT_INTERVAL_S = 1.0
 _FLUSH_MARGIN_S = 0.05  # flushes start this much before flush_interval_s is up
 
 # record kinds in the queue
-_MESSAGE, _IMAGE, _POSE, _EVENT = 0, 1, 2, 3
+_MESSAGE, _IMAGE, _POSE, _EVENT, _FRAME = 0, 1, 2, 3, 4
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,7 @@ class LogSettings:
     min_free_disk_bytes: int = param("free space needed to start motion", min=0)
     reserve_free_disk_bytes: int = param("logging stops below this free space", min=0)
     fsync: bool = param("fsync the file at every flush (power loss)")
+    lossless_frames: bool = param("log every tactile frame as PNG (replay from pixels)")
 
     def validate(self) -> None:
         if self.reserve_free_disk_bytes > self.min_free_disk_bytes:
@@ -186,7 +188,9 @@ class LogWriter:
     -> "number"/"integer"/"boolean"/"string") defines ``swabd.Cycle``; default
     :data:`swabd.log.schemas.CYCLE_FIELDS`; a cycle record must have exactly these fields
     (the schema has ``additionalProperties: false``). An existing file is never overwritten
-    unless ``overwrite`` is set (``start()`` raises ``FileExistsError``).
+    unless ``overwrite`` is set (``start()`` raises ``FileExistsError``). ``block_when_full``
+    makes a full queue wait for the writer instead of dropping: for a cycle driven by a stepped
+    simulation clock, which has no deadline to keep; never for the real-time loop.
 
     ``log``, ``image``, ``pose`` and ``event`` never block and may be called before
     ``start()`` (records wait in the queue) and after ``finish()`` (ignored). They are meant
@@ -202,6 +206,7 @@ class LogWriter:
         *,
         cycle_fields: dict[str, str] | None = None,
         overwrite: bool = False,
+        block_when_full: bool = False,
     ) -> None:
         for name, record in metadata.items():
             bad = [k for k, v in record.items() if not isinstance(k, str) or not isinstance(v, str)]
@@ -210,6 +215,7 @@ class LogWriter:
         self.path = Path(path)
         self.settings = settings
         self._overwrite = overwrite
+        self._block_when_full = block_when_full
         self._metadata = {name: dict(record) for name, record in metadata.items()}
         fields = schemas.CYCLE_FIELDS if cycle_fields is None else cycle_fields
         self._topics: dict[str, tuple[str, dict[str, Any]]] = {
@@ -218,6 +224,8 @@ class LogWriter:
             TOPIC_LOG: ("foxglove.Log", schemas.LOG),
             TOPIC_POSE: ("foxglove.PoseInFrame", schemas.POSE_IN_FRAME),
         }
+        if settings.lossless_frames:
+            self._topics[TOPIC_FRAME] = ("swabd.TactileFrame", schemas.TACTILE_FRAME)
         self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
         self._capacity = settings.queue_capacity_records
         self._dropped = 0
@@ -276,6 +284,13 @@ class LogWriter:
         self._enqueue((_IMAGE, TOPIC_IMAGE, log_time_ns, sequence, bgr))
         return True
 
+    def frame(
+        self, log_time_ns: int, sequence: int, capture_time_s: float, bgr: np.ndarray
+    ) -> None:
+        """Enqueue one tactile frame for lossless logging (PNG-encoded in the writer thread):
+        every frame, so ``swabd log replay --from-pixels`` can run perception from pixels."""
+        self._enqueue((_FRAME, TOPIC_FRAME, log_time_ns, sequence, (capture_time_s, bgr)))
+
     def pose(self, log_time_ns: int, sequence: int, position_m: Any, rotvec_rad: Any) -> None:
         """Enqueue the arm's measured tool pose (base frame; orientation as a rotation vector,
         converted to a quaternion in the writer thread). Pass tuples or fresh arrays."""
@@ -289,6 +304,11 @@ class LogWriter:
         if self._closed:
             return
         queue = self._queue
+        if self._block_when_full:
+            # stepped simulation: no deadline to keep, so wait for the writer instead of
+            # dropping (never in the real-time loop)
+            while len(queue) >= self._capacity and self._thread is not None and not self._stop:
+                time.sleep(_POLL_S / 10)
         if len(queue) >= self._capacity:
             try:
                 queue.popleft()
@@ -411,6 +431,8 @@ class LogWriter:
                 data = dumps(self._image_message(log_time_ns, payload))
             elif kind == _POSE:
                 data = dumps(self._pose_message(log_time_ns, *payload))
+            elif kind == _FRAME:
+                data = dumps(self._frame_message(sequence, *payload))
             else:
                 level, text = payload
                 data = dumps(self._log_message(log_time_ns, level, text))
@@ -453,6 +475,20 @@ class LogWriter:
             "frame_id": IMAGE_FRAME_ID,
             "data": base64.b64encode(jpeg.tobytes()).decode("ascii"),
             "format": "jpeg",
+        }
+
+    @staticmethod
+    def _frame_message(sequence: int, capture_time_s: float, bgr: np.ndarray) -> dict[str, Any]:
+        import cv2
+
+        ok, png = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise ValueError(f"PNG encoding failed for an image of shape {bgr.shape}")
+        return {
+            "sequence": int(sequence),
+            "capture_time_s": float(capture_time_s),
+            "format": "png",
+            "data": base64.b64encode(png.tobytes()).decode("ascii"),
         }
 
     @staticmethod
