@@ -37,6 +37,13 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--seed", type=int, default=7, help="rig seed (default 7)")
     cal.add_argument("--out", help="output file (default: force.calibration_file)")
 
+    bench = sub.add_parser("bench", help="benchmarks that print numbers")
+    _add_config(bench)
+    bench.add_argument("what", choices=("cycle",), help="cycle: the cycle's compute time")
+    bench.add_argument("--cycles", type=int, default=5000, help="at least this many cycles")
+    bench.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
+    bench.add_argument("--json", action="store_true", help="only the JSON line")
+
     check = sub.add_parser("check-config", help="validate the configuration and exit")
     _add_config(check)
 
@@ -67,6 +74,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run_cli(
                 load(args.config), args.episodes, args.seed, args.jobs, args.json, args.log
             )
+        if args.command == "bench":
+            from swabd.bench import run_cli as bench_cli
+
+            return bench_cli(load(args.config), args.what, args.cycles, args.seed, args.json)
         if args.command == "calibrate":
             from swabd.calibrate import run_cli as calibrate_cli
 

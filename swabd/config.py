@@ -27,6 +27,7 @@ T = TypeVar("T")
 #: module is imported only when its section is parsed).
 SECTIONS: dict[str, str] = {
     "cycle": "swabd.cycle:CycleSettings",
+    "loop": "swabd.loop:LoopSettings",
     "tactile": "swabd.tactile:TactileSettings",
     "force": "swabd.force:ForceSettings",
     "avf": "swabd.avf:AvfSettings",

@@ -129,7 +129,9 @@ class Episode:
         )
         self.period_s = config.cycle.period_s
 
-    def run(self, on_record=None) -> EpisodeResult:
+    def run(self, on_record=None, prerender: bool = False) -> EpisodeResult:
+        """Run the episode; ``prerender`` renders each frame before the cycle asks for it, so
+        the cycle's own compute time can be measured without the simulator's rendering."""
         world, cycle = self.world, self.cycle
         peak = 0.0
         force_errors: list[float] = []
@@ -154,6 +156,8 @@ class Episode:
                     cycle.sequencer.fault(refusal)
                 started = True
                 start_time = t
+            if prerender:
+                self.devices.camera.latest()
             record = cycle.step(t)
             compute.append(sum(record.stage_ns) * 1e-9)
             true_force = world.contact_force_magnitude_n

@@ -1,0 +1,99 @@
+"""The real-time scheduler's logic on a fake clock (no wall-clock thresholds)."""
+
+from __future__ import annotations
+
+import itertools
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from swabd.config import parse_section
+from swabd.loop import LoopSettings, RealTimeLoop, RunningStats, SteppedClock
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def settings() -> LoopSettings:
+    raw = tomllib.loads((ROOT / "config.toml").read_text())["loop"]
+    return parse_section(LoopSettings, raw, "loop")
+
+
+class FakeClock:
+    """Time advances only when the loop sleeps, spins (1 us per read) or the body works."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+        self.sleeps: list[float] = []
+
+    def __call__(self) -> float:
+        self.now += 1e-6
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        self.now += seconds + 50e-6  # the kernel wakes a little late
+
+
+def test_deadlines_are_absolute_and_met(settings: LoopSettings) -> None:
+    clock = FakeClock()
+    loop = RealTimeLoop(0.008, settings, clock, clock.sleep)
+    times: list[float] = []
+
+    def body(time_s: float, dt_s: float) -> bool:
+        times.append(time_s)
+        clock.now += 0.0003  # 0.3 ms of work
+        return True
+
+    stats = loop.run(body, cycles=100)
+    assert stats.cycles == 100 and stats.missed_deadlines == 0
+    steps = [b - a for a, b in itertools.pairwise(times)]
+    assert all(s == pytest.approx(0.008, abs=1e-12) for s in steps)  # no drift
+    # woken early by the spin margin, then spun to the deadline: lateness of a few us
+    assert stats.period_error_us.max < 20.0
+
+
+def test_overruns_skip_missed_cycles_and_are_counted(settings: LoopSettings) -> None:
+    clock = FakeClock()
+    loop = RealTimeLoop(0.008, settings, clock, clock.sleep)
+    times: list[float] = []
+    dts: list[float] = []
+
+    def body(time_s: float, dt_s: float) -> bool:
+        times.append(time_s)
+        dts.append(dt_s)
+        if len(times) == 10:
+            clock.now += 0.030  # one cycle takes 30 ms: deadlines 11..13 are gone
+        return True
+
+    stats = loop.run(body, cycles=20)
+    assert stats.missed_deadlines == 3
+    gap = times[10] - times[9]
+    assert gap == pytest.approx(4 * 0.008, abs=1e-9)  # skipped, never caught up
+    assert max(dts) == settings.dt_max_s  # the integrators see a clamped step
+
+
+def test_body_can_stop_the_loop(settings: LoopSettings) -> None:
+    clock = FakeClock()
+    loop = RealTimeLoop(0.008, settings, clock, clock.sleep)
+    stats = loop.run(lambda t, dt: False)
+    assert stats.cycles == 1
+
+
+def test_stepped_clock_is_the_same_contract() -> None:
+    times: list[float] = []
+    SteppedClock(0.008).run(lambda t, dt: times.append(t) or len(times) < 5)
+    assert times == pytest.approx([0.0, 0.008, 0.016, 0.024, 0.032])
+
+
+def test_running_stats_are_fixed_size_percentiles() -> None:
+    stats = RunningStats(max_us=1000.0, bin_us=1.0)
+    size = len(stats.bins)
+    for v in range(1, 1001):
+        stats.add(float(v))
+    stats.add(5000.0)  # beyond the histogram: counted in the last bin, max kept exactly
+    assert len(stats.bins) == size
+    assert stats.percentile(50) == pytest.approx(501, abs=2)
+    assert stats.percentile(99) == pytest.approx(991, abs=2)
+    assert stats.max == 5000.0 and stats.count == 1001
