@@ -14,6 +14,7 @@ from swabd.config import param
 from .devices import ArmSettings, CameraSettings, PumpSettings
 from .locator import LocatorSettings
 from .patient import PatientSettings
+from .pump_mcu import PumpMcuSettings
 from .renderer import RendererSettings
 from .rig import RigSettings
 from .swab import FilmSettings, GripperSettings, SensorOpticsSettings, SwabSettings
@@ -36,6 +37,7 @@ class SimSettings:
     patient: PatientSettings  # patient randomisation ranges
     arm: ArmSettings  # simulated arm
     pumps: PumpSettings  # simulated pumps
+    pump_mcu: PumpMcuSettings  # pump firmware emulator (serial protocol side)
     camera: CameraSettings  # simulated sensor camera timing
     rig: RigSettings  # force-gauge calibration rig
     locator: LocatorSettings  # simulated mouth detection

@@ -36,6 +36,9 @@ SECTIONS: dict[str, str] = {
     "safety": "swabd.safety:SafetySettings",
     "sim": "hal_sim.settings:SimSettings",
     "log": "swabd.log.writer:LogSettings",
+    "pumps": "drivers.pumps:PumpLinkSettings",
+    "camera": "drivers.camera:CameraSettings",
+    "arm": "drivers.piper:PiperSettings",
 }
 
 

@@ -1,0 +1,425 @@
+"""``swabd.hal.Arm`` for the AgileX Piper over CAN (python-can). docs/piper_can.md has the protocol.
+
+One reader thread owns ``bus.recv(timeout=receive_timeout_s)``; it decodes end-pose feedback
+into a timestamped :class:`~swabd.hal.ArmState` held in a latest-value slot, keeps per-frame
+receive rates, counts error frames and malformed frames, and watches ``bus.state``. The
+cycle thread calls the command methods; each sends a few frames with a short send timeout and
+never waits for the arm. Nothing here blocks the caller for longer than a send timeout per
+frame.
+
+Pose assembly: the arm sends one measured pose as three frames 0x2A2 (X, Y), 0x2A3 (Z, RX),
+0x2A4 (RY, RZ), in that order, back to back. A pose is accepted only when the three arrive in
+order with no other pose frame between them and within ``pose_assembly_window_s`` of the
+first; otherwise the partial pose is dropped and counted (``stats()["poses_dropped"]``), so a
+state never mixes values from two samples. The state's ``capture_time_s`` is the host clock
+when the first frame (0x2A2) arrived.
+
+Velocity: the Piper has no Cartesian velocity interface. ``command_velocity`` integrates the
+commanded velocity over the time since the previous command (clamped to two command periods)
+onto the last commanded target, clips the result to the workspace and to ``max_target_lead_m``
+from the measured position, and streams it as an end-pose target (MOVE P by default).
+
+Stop semantics: ``stop()`` holds the current pose - it streams the newest *measured* pose as
+the target (0x151 + 0x152-0x154); the motors stay powered. ``emergency_stop()`` sends the
+arm's quick emergency stop (0x150 byte 0 = 0x01), which latches on the arm until a resume
+(0x150 byte 0 = 0x02, sent by ``enable()``). ``disable()`` (0x471 flag 0x01) cuts motor power:
+the real arm then sags under gravity, so it is for a supported, parked arm only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from swabd.config import ConfigError, param
+from swabd.hal import ArmState
+from swabd.transforms import matrix_to_rotvec, rotvec_to_matrix
+
+from . import piper_protocol as pp
+
+_RATE_SAMPLES = 64  # reception times kept per frame id for rates()
+_BUS_STATE_CHECK_S = 0.2
+
+
+@dataclass(frozen=True)
+class PiperSettings:
+    """[arm]: the Piper driver."""
+
+    interface: str = param("python-can interface", choices=("virtual", "slcan", "socketcan"))
+    channel: str = param("python-can channel: virtual name, serial port or can0")
+    bitrate_bps: int = param("CAN bit rate (the Piper uses 1 Mbit/s)", min=10_000, max=1_000_000)
+    slcan_open_delay_s: float = param("wait after opening an slcan adapter", min=0.0, max=5.0)
+    receive_timeout_s: float = param("reader thread's recv timeout", min=1e-3, max=0.5)
+    feedback_timeout_s: float = param("no frame / no pose for this long is a fault", min=5e-3)
+    send_timeout_s: float = param("per-frame send timeout", min=0.0, max=0.05)
+    max_consecutive_send_errors: int = param("failed sends in a row that fault", min=1)
+    pose_assembly_window_s: float = param("0x2A2 -> 0x2A4 of one pose within", min=1e-4, max=0.05)
+    velocity_filter_time_constant_s: float = param("low-pass of the velocity", min=0.0, max=1.0)
+    command_rate_hz: float = param("rate of command_velocity calls", min=1.0, max=1000.0)
+    move_mode: str = param("MOVE mode for end-pose targets", choices=("p", "l", "cpv"))
+    speed_percent: int = param("the arm's own speed scale (0x151 byte 2)", min=1, max=100)
+    max_speed_mps: float = param("command_velocity speed clip", min=1e-3, max=2.0)
+    max_target_lead_m: float = param("target never further than this from measured", min=1e-3)
+    workspace_min_m: tuple[float, ...] = param("commanded TCP box, lower corner", length=3)
+    workspace_max_m: tuple[float, ...] = param("commanded TCP box, upper corner", length=3)
+
+    def validate(self) -> None:
+        for i in range(3):
+            if not self.workspace_min_m[i] < self.workspace_max_m[i]:
+                raise ConfigError(
+                    f"workspace_min_m[{i}] = {self.workspace_min_m[i]}: must be < workspace_max_m"
+                )
+        if self.feedback_timeout_s <= self.receive_timeout_s:
+            raise ConfigError(
+                f"feedback_timeout_s = {self.feedback_timeout_s}: must be > receive_timeout_s"
+            )
+
+
+_MOVE_MODES = {"p": pp.MOVE_P, "l": pp.MOVE_L, "cpv": pp.MOVE_CPV}
+
+
+def open_bus(settings: PiperSettings) -> can.BusABC:
+    """The python-can bus named by the settings, filtered to the frames the driver reads."""
+    filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in pp.FEEDBACK_NAMES]
+    kwargs: dict[str, object] = {}
+    if settings.interface == "slcan":
+        kwargs["sleep_after_open"] = settings.slcan_open_delay_s
+    return can.Bus(
+        interface=settings.interface,
+        channel=settings.channel,
+        bitrate=settings.bitrate_bps,
+        can_filters=filters,
+        **kwargs,
+    )
+
+
+class PiperArm:
+    """The Piper as a ``swabd.hal.Arm``. ``clock`` timestamps feedback and paces commands."""
+
+    def __init__(
+        self,
+        settings: PiperSettings,
+        bus: can.BusABC | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.s = settings
+        self._clock = clock
+        self._owns_bus = bus is None
+        self._bus = bus if bus is not None else open_bus(settings)
+        self._lock = threading.Lock()
+        self._state: ArmState | None = None
+        self._arm_status: pp.ArmStatus | None = None
+        self._drivers_enabled = [False] * 6
+        self._times: dict[int, deque[float]] = {
+            i: deque(maxlen=_RATE_SAMPLES) for i in pp.FEEDBACK_NAMES
+        }
+        self._pose_times: deque[float] = deque(maxlen=_RATE_SAMPLES)
+        self._counts = {
+            "frames": 0,
+            "error_frames": 0,
+            "bad_frames": 0,
+            "other_frames": 0,
+            "poses": 0,
+            "poses_dropped": 0,
+            "frames_sent": 0,
+            "send_errors": 0,
+        }
+        self._consecutive_send_errors = 0
+        self._last_send_error = ""
+        self._bus_state = can.BusState.ACTIVE
+        self._reader_error = ""
+        now = clock()
+        self._started_s = now
+        self._last_frame_s = now
+        self._last_pose_s = now
+        # pose assembly
+        self._partial: list[float] = []
+        self._partial_next = 0
+        self._partial_t = 0.0
+        self._prev_pose: tuple[float, np.ndarray] | None = None
+        self._velocity = np.zeros(3)
+        # command side (cycle thread only)
+        self._move_mode = _MOVE_MODES[settings.move_mode]
+        self._target_p: np.ndarray | None = None
+        self._target_r: np.ndarray | None = None  # rotvec
+        self._last_command_s: float | None = None
+        self._estop_sent = False
+        self._lo = np.array(settings.workspace_min_m, dtype=float)
+        self._hi = np.array(settings.workspace_max_m, dtype=float)
+        self._running = True
+        self._thread = threading.Thread(target=self._reader, name="piper-reader", daemon=True)
+        self._thread.start()
+
+    # --- hal.Arm ----------------------------------------------------------------------
+    def state(self) -> ArmState | None:
+        return self._state
+
+    def enable(self) -> None:
+        """Resume from a latched emergency stop if needed, power the motors, select CAN mode."""
+        status = self._arm_status
+        if self._estop_sent or (
+            status is not None and status.arm_status == pp.ARM_STATUS_EMERGENCY_STOP
+        ):
+            self._send(pp.pack_motion_ctrl_1(pp.EMERGENCY_RESUME))
+            self._estop_sent = False
+        self._send(pp.pack_motor_enable(True))
+        self._send(self._mode_frame())
+        self._reset_targets()
+
+    def stop(self) -> None:
+        """Hold the newest measured pose (motors stay powered); velocity streaming restarts
+        from there."""
+        state = self._state
+        if state is not None:
+            self._target_p = state.position_m.copy()
+            self._target_r = state.rotvec_rad.copy()
+        if self._target_p is not None and self._target_r is not None:
+            self._send_pose(self._target_p, self._target_r)
+        self._last_command_s = None
+
+    def emergency_stop(self) -> None:
+        """The arm's quick emergency stop (0x150 = 0x01); latched until ``enable()``."""
+        self._send(pp.pack_motion_ctrl_1(pp.EMERGENCY_STOP))
+        self._estop_sent = True
+        self._reset_targets()
+
+    def disable(self) -> None:
+        """Motor power off (0x471 flag 0x01). The real arm sags: park it first."""
+        self._send(pp.pack_motor_enable(False))
+        self._reset_targets()
+
+    def command_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
+        p = np.asarray(position_m, dtype=float)
+        r = np.asarray(rotvec_rad, dtype=float)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(r))):
+            raise ValueError(f"command_pose: non-finite pose {p!r} {r!r}")
+        self._target_p = np.clip(p, self._lo, self._hi)
+        self._target_r = r.copy()
+        self._last_command_s = self._clock()
+        self._send_pose(self._target_p, self._target_r)
+
+    def command_velocity(self, velocity_mps: np.ndarray) -> None:
+        v = np.asarray(velocity_mps, dtype=float)
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"command_velocity: non-finite velocity {v!r}")
+        speed = float(np.linalg.norm(v))
+        if speed > self.s.max_speed_mps:
+            v = v * (self.s.max_speed_mps / speed)
+        now = self._clock()
+        state = self._state
+        if self._target_p is None or self._target_r is None:
+            if state is None:
+                return  # nothing to integrate from: no feedback yet
+            self._target_p = state.position_m.copy()
+            self._target_r = state.rotvec_rad.copy()
+            dt = 0.0
+        else:
+            last = self._last_command_s if self._last_command_s is not None else now
+            dt = min(max(now - last, 0.0), 2.0 / self.s.command_rate_hz)
+        target = np.clip(self._target_p + v * dt, self._lo, self._hi)
+        if state is not None:  # never run away from the measured arm
+            lead = target - state.position_m
+            n = float(np.linalg.norm(lead))
+            if n > self.s.max_target_lead_m:
+                target = state.position_m + lead * (self.s.max_target_lead_m / n)
+        self._target_p = target
+        self._last_command_s = now
+        self._send_pose(target, self._target_r)
+
+    # --- diagnostics ------------------------------------------------------------------
+    def link_fault(self) -> str | None:
+        """A one-line reason when the link is not healthy, else None."""
+        now = self._clock()
+        if self._reader_error:
+            return f"arm CAN reader stopped: {self._reader_error}"
+        if self._bus_state == can.BusState.ERROR:
+            return "arm CAN bus is in error state (bus off)"
+        quiet = now - self._last_frame_s
+        if quiet > self.s.feedback_timeout_s:
+            limit = self.s.feedback_timeout_s
+            return f"arm CAN bus dead: no frame for {quiet:.3f} s (limit {limit} s)"
+        quiet = now - self._last_pose_s
+        if quiet > self.s.feedback_timeout_s:
+            return f"arm end-pose feedback lost: none for {quiet:.3f} s"
+        if self._consecutive_send_errors >= self.s.max_consecutive_send_errors:
+            return (
+                f"arm CAN send failing: {self._consecutive_send_errors} in a row "
+                f"({self._last_send_error})"
+            )
+        status = self._arm_status
+        if status is not None and status.arm_status != pp.ARM_STATUS_NORMAL:
+            name = pp.ARM_STATUS_NAMES.get(status.arm_status, f"0x{status.arm_status:02X}")
+            return f"arm reports {name} (err_code 0x{status.err_code:04X})"
+        return None
+
+    def rates(self) -> dict[str, float]:
+        """Receive rate per feedback frame (Hz, over the last few dozen frames) and of
+        assembled poses ("pose"); 0 for a frame not seen within feedback_timeout_s."""
+        now = self._clock()
+        with self._lock:
+            series = {pp.FEEDBACK_NAMES[i]: list(t) for i, t in self._times.items()}
+            series["pose"] = list(self._pose_times)
+        out = {}
+        for name, t in series.items():
+            if len(t) < 2 or now - t[-1] > self.s.feedback_timeout_s:
+                out[name] = 0.0
+            else:
+                out[name] = (len(t) - 1) / (t[-1] - t[0]) if t[-1] > t[0] else 0.0
+        return out
+
+    def stats(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    def arm_status(self) -> pp.ArmStatus | None:
+        return self._arm_status
+
+    @property
+    def bus_state(self) -> can.BusState:
+        return self._bus_state
+
+    def close(self) -> None:
+        self._running = False
+        self._thread.join(timeout=1.0 + self.s.receive_timeout_s)
+        if self._owns_bus:
+            self._bus.shutdown()
+
+    def __enter__(self) -> PiperArm:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- sending ----------------------------------------------------------------------
+    def _mode_frame(self) -> can.Message:
+        return pp.pack_motion_ctrl_2(
+            pp.MotionCtrl2(pp.CTRL_MODE_CAN, self._move_mode, self.s.speed_percent)
+        )
+
+    def _reset_targets(self) -> None:
+        self._target_p = None
+        self._target_r = None
+        self._last_command_s = None
+
+    def _send_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
+        rx, ry, rz = pp.matrix_to_euler(rotvec_to_matrix(rotvec_rad))
+        pose = pp.EndPose(
+            float(position_m[0]), float(position_m[1]), float(position_m[2]), rx, ry, rz
+        )
+        self._send(self._mode_frame())
+        for frame in pp.pack_end_pose_ctrl(pose):
+            self._send(frame)
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self._bus.send(msg, timeout=self.s.send_timeout_s)
+        except (can.CanError, OSError, ValueError) as exc:
+            with self._lock:
+                self._counts["send_errors"] += 1
+            self._consecutive_send_errors += 1
+            self._last_send_error = f"0x{msg.arbitration_id:03X}: {exc}"
+            return
+        self._consecutive_send_errors = 0
+        with self._lock:
+            self._counts["frames_sent"] += 1
+
+    # --- reader thread ----------------------------------------------------------------
+    def _reader(self) -> None:
+        next_state_check = 0.0
+        try:
+            while self._running:
+                msg = self._bus.recv(timeout=self.s.receive_timeout_s)
+                now = self._clock()
+                if now >= next_state_check:
+                    next_state_check = now + _BUS_STATE_CHECK_S
+                    self._check_bus_state()
+                if msg is not None:
+                    self._on_frame(msg, now)
+        except Exception as exc:
+            self._reader_error = f"{type(exc).__name__}: {exc}"
+
+    def _check_bus_state(self) -> None:
+        # an interface without state reporting stays ACTIVE
+        with contextlib.suppress(NotImplementedError, can.CanError, OSError):
+            self._bus_state = self._bus.state
+
+    def _on_frame(self, msg: can.Message, now: float) -> None:
+        if msg.is_error_frame:
+            with self._lock:
+                self._counts["error_frames"] += 1
+            return
+        fid = msg.arbitration_id
+        times = self._times.get(fid)
+        with self._lock:
+            self._counts["frames"] += 1
+            if times is None or msg.is_extended_id:
+                self._counts["other_frames"] += 1
+                return
+            times.append(now)
+        self._last_frame_s = now
+        try:
+            if fid in pp.END_POSE_FEEDBACK_IDS:
+                self._on_pose_part(msg, now)
+            elif fid == pp.ID_ARM_STATUS:
+                self._arm_status = pp.unpack_arm_status(msg)
+            else:
+                d = pp.unpack_driver_low_speed(msg)
+                self._drivers_enabled[d.joint - 1] = d.enabled
+        except pp.FrameError:
+            with self._lock:
+                self._counts["bad_frames"] += 1
+
+    def _on_pose_part(self, msg: can.Message, now: float) -> None:
+        index, a, b = pp.unpack_end_pose_part(msg, pp.END_POSE_FEEDBACK_IDS)
+        if index == 0:
+            if self._partial_next != 0:
+                self._drop_partial()
+            self._partial = [a, b]
+            self._partial_t = now
+            self._partial_next = 1
+            return
+        if index != self._partial_next or now - self._partial_t > self.s.pose_assembly_window_s:
+            self._drop_partial()
+            return
+        self._partial += [a, b]
+        if index == 1:
+            self._partial_next = 2
+            return
+        self._partial_next = 0
+        x, y, z, rx, ry, rz = self._partial
+        self._publish(self._partial_t, np.array((x, y, z)), (rx, ry, rz))
+
+    def _drop_partial(self) -> None:
+        self._partial_next = 0
+        with self._lock:
+            self._counts["poses_dropped"] += 1
+
+    def _publish(self, t: float, position: np.ndarray, euler: tuple[float, float, float]) -> None:
+        rotvec = matrix_to_rotvec(np.array(pp.euler_to_matrix(*euler)))
+        prev = self._prev_pose
+        if prev is not None and t > prev[0]:
+            dt = t - prev[0]
+            raw = (position - prev[1]) / dt
+            tau = self.s.velocity_filter_time_constant_s
+            alpha = 1.0 if tau <= 0.0 else 1.0 - math.exp(-dt / tau)
+            self._velocity = self._velocity + alpha * (raw - self._velocity)
+        self._prev_pose = (t, position)
+        self._state = ArmState(
+            position_m=position,
+            rotvec_rad=rotvec,
+            velocity_mps=self._velocity.copy(),
+            enabled=all(self._drivers_enabled),
+            capture_time_s=t,
+        )
+        self._last_pose_s = self._clock()  # reception of the completing frame
+        with self._lock:
+            self._counts["poses"] += 1
+            self._pose_times.append(t)

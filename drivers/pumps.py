@@ -1,0 +1,402 @@
+"""The pump microcontroller over a serial port: ``swabd.hal.Pumps`` on ``docs/pump_protocol.md``.
+
+Two threads own the port: ``pumps-rx`` reads bytes, splits them on 0x00, decodes strictly
+(malformed frames are counted per kind in :meth:`SerialPumps.stats` and skipped) and publishes
+the newest telemetry; ``pumps-tx`` is the only writer: commands (one in flight, resent after
+``ack_timeout_s`` up to ``max_retries`` times), and a HEARTBEAT whenever nothing else was sent
+for ``heartbeat_interval_s``.
+
+The control cycle never waits on the link: :meth:`state` returns an immutable ``PumpState``
+published by a single reference assignment, and :meth:`set_pressures` puts the setpoint into a
+small queue (a waiting setpoint is replaced, not queued behind) and wakes the writer. A
+non-blocking write from the caller would be the other choice; it was rejected because a
+partial write on a full OS buffer would leave half a frame for the next writer to finish and
+the retry timing would then live in the cycle.
+
+``PumpState.capture_time_s`` is the host's clock (``clock``, monotonic by default) when the
+read that completed the frame returned: it lags the MCU's measurement by the UART time of the
+frame (~2 ms at 115200 baud) plus OS latency, and is never corrected by the MCU's own clock
+(which is reported in :meth:`telemetry` for diagnosis).
+
+Limits: no reconnect: a port error is reported by :meth:`link_fault` and the driver must be
+rebuilt. On open the driver sends RESET_FAULT (the MCU latches HOST_TIMEOUT whenever no host
+is talking, including at its boot); latched MCU faults after that are reported and cleared only
+by :meth:`reset_fault`. :meth:`close` does not vent: call :meth:`vent` first to release the
+gripper at once, otherwise the MCU vents by itself after its host timeout.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import serial
+
+from drivers import pump_protocol as proto
+from swabd.config import param
+from swabd.hal import PumpState
+
+
+@dataclass(frozen=True)
+class PumpLinkSettings:
+    """[pumps]: the serial link to the pump microcontroller."""
+
+    port: str = param("serial device path; empty: the caller passes the port")
+    baud_rate: int = param("UART rate, bit/s", min=1200, max=4_000_000)
+    heartbeat_interval_s: float = param("HEARTBEAT after this much silence", min=0.002, max=1.0)
+    telemetry_timeout_s: float = param("telemetry older than this is a fault", min=0.005, max=5)
+    ack_timeout_s: float = param("resend a command not ACKed within", min=0.001, max=2.0)
+    max_retries: int = param("resends before a link fault", min=0, max=100)
+    gripper_ceiling_kpa: float = param("host-side setpoint clip", min=0.1, max=300.0)
+    vacuum_limit_kpa: float = param("host-side deepest vacuum setpoint (< 0)", min=-300, max=-0.1)
+    read_timeout_s: float = param("reader wakes at least this often", min=0.001, max=1.0)
+    command_queue_capacity: int = param("commands waiting behind the one in flight", min=1)
+
+
+@dataclass(frozen=True, slots=True)
+class PumpTelemetry:
+    """The newest TELEMETRY frame in full (diagnosis, logging)."""
+
+    sequence: int
+    mcu_time_ms: int
+    gripper_kpa: float
+    sensor_kpa: float
+    gripper_setpoint_kpa: float
+    sensor_setpoint_kpa: float
+    flags: proto.Flags
+    capture_time_s: float  # host clock at reception
+
+
+@dataclass(slots=True)
+class _Pending:
+    sequence: int
+    message: proto.Message
+    data: bytes
+    deadline_s: float
+    attempts: int
+
+
+_FLAG_REASONS = (
+    (proto.Flags.OVERPRESSURE_VENTED, "MCU vented: measured pressure above its trip level"),
+    (proto.Flags.HOST_TIMEOUT_VENTED, "MCU vented: host timeout"),
+    (proto.Flags.FAULT, "MCU fault"),
+)
+
+
+def _name(message: proto.Message) -> str:
+    return proto._TYPE_OF[type(message)].name
+
+
+class SerialPumps:
+    """``swabd.hal.Pumps`` over pyserial. ``port``: a device path (default: settings.port) or
+    an already-open serial-like object (``read(n)``, ``write(b)``; not closed by us)."""
+
+    def __init__(
+        self,
+        settings: PumpLinkSettings,
+        port: str | Any | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.settings = settings
+        target = settings.port if port is None else port
+        if isinstance(target, str):
+            if not target:
+                raise ValueError("pumps.port is empty and no port was given")
+            self._ser = serial.Serial(
+                target,
+                settings.baud_rate,
+                timeout=settings.read_timeout_s,
+                write_timeout=settings.ack_timeout_s,
+                exclusive=True,
+            )
+            self._owns_port = True
+        else:
+            self._ser = target
+            self._owns_port = False
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._closing = threading.Event()
+        self._ready = threading.Event()
+        self._decoder = proto.FrameDecoder(accept=proto.MCU_TO_HOST)
+        # A random start: a restarted host does not repeat the previous session's sequence.
+        self._seq = random.randrange(0x10000)
+        self._queue: deque[proto.Message] = deque()
+        self._inflight: _Pending | None = None
+        self._started = False
+        self._paused = False
+        self._state: PumpState | None = None
+        self._telemetry: PumpTelemetry | None = None
+        self._last_rx_seq: int | None = None
+        self._opened_s = clock()
+        self._last_tx_s = -math.inf
+        self._port_fault = ""
+        self._write_fault = ""
+        self._ack_fault = ""
+        self._nack_fault = ""
+        self._counts: dict[str, int] = dict.fromkeys(
+            (
+                "rx_frames",
+                "telemetry",
+                "acks",
+                "nacks",
+                "unexpected_acks",
+                "sequence_gaps",
+                "tx_frames",
+                "heartbeats",
+                "commands",
+                "retries",
+                "ack_failures",
+                "superseded",
+                "queue_overflow",
+                "clipped",
+                "write_timeouts",
+            ),
+            0,
+        )
+        for kind in proto.ERROR_KINDS:
+            self._counts[f"error_{kind}"] = 0
+        self._enqueue(proto.ResetFault())
+        self._rx = threading.Thread(target=self._rx_loop, name="pumps-rx", daemon=True)
+        self._tx = threading.Thread(target=self._tx_loop, name="pumps-tx", daemon=True)
+        self._rx.start()
+        self._tx.start()
+
+    # --- swabd.hal.Pumps -----------------------------------------------------------------
+    def state(self) -> PumpState | None:
+        return self._state
+
+    def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:
+        """Queue new setpoints, clipped to [0, gripper_ceiling_kpa] and [vacuum_limit_kpa, 0].
+        Never blocks; NaN or infinity raise ValueError (a caller bug, never sent)."""
+        if not (math.isfinite(gripper_kpa) and math.isfinite(sensor_kpa)):
+            raise ValueError(f"pump setpoints must be finite: {gripper_kpa}, {sensor_kpa}")
+        s = self.settings
+        g = min(max(float(gripper_kpa), 0.0), s.gripper_ceiling_kpa)
+        v = max(min(float(sensor_kpa), 0.0), s.vacuum_limit_kpa)
+        if g != gripper_kpa or v != sensor_kpa:
+            with self._lock:
+                self._counts["clipped"] += 1
+        self._enqueue(proto.Setpoint(g, v))
+
+    # --- more than the Protocol ----------------------------------------------------------
+    def vent(self) -> None:
+        """Pumps off and vent valves open now (a later setpoint closes them)."""
+        self._enqueue(proto.Vent())
+
+    def reset_fault(self) -> None:
+        """Clear the MCU's latched faults (the operator's reset)."""
+        self._enqueue(proto.ResetFault())
+
+    def telemetry(self) -> PumpTelemetry | None:
+        return self._telemetry
+
+    def wait_ready(self, timeout_s: float) -> str:
+        """Startup check (blocks; not for the cycle): wait for telemetry after the MCU has
+        acknowledged the opening RESET_FAULT. Returns '' or the reason it is not ready."""
+        if self._ready.wait(timeout_s):
+            return self.link_fault()
+        return self.link_fault() or f"pump MCU not ready within {timeout_s:.2f} s"
+
+    def link_fault(self) -> str:
+        """'' while the link is healthy, else a one-line reason (most fundamental first)."""
+        if self._port_fault:
+            return self._port_fault
+        timeout = self.settings.telemetry_timeout_s
+        now = self._clock()
+        tel = self._telemetry
+        if tel is None:
+            waited = now - self._opened_s
+            if waited > timeout:
+                return f"no pump telemetry since the port was opened {waited * 1e3:.0f} ms ago"
+            return ""
+        age = now - tel.capture_time_s
+        if age > timeout:
+            return f"pump telemetry stale: age {age * 1e3:.0f} ms > {timeout * 1e3:.0f} ms"
+        if self._started:
+            for flag, reason in _FLAG_REASONS:
+                if tel.flags & flag:
+                    return f"{reason} (latched until reset_fault)"
+        return self._ack_fault or self._nack_fault or self._write_fault
+
+    def stats(self) -> dict[str, int]:
+        """Counters: frames, errors per kind (``error_crc``, ...), retries, drops."""
+        with self._lock:
+            counts = dict(self._counts)
+        counts["errors_total"] = sum(counts[f"error_{k}"] for k in proto.ERROR_KINDS)
+        return counts
+
+    def pause_transmit(self, paused: bool) -> None:
+        """Fault injection: stop (or resume) every write, heartbeats included (a hung host)."""
+        with self._lock:
+            self._paused = paused
+        self._wake.set()
+
+    def close(self) -> None:
+        """Stop both threads, then close the port if we opened it. Idempotent."""
+        self._closing.set()
+        self._wake.set()
+        for thread in (self._tx, self._rx):
+            if thread.is_alive() and thread is not threading.current_thread():
+                thread.join(timeout=2.0)
+        if self._owns_port:
+            self._ser.close()
+
+    def __enter__(self) -> SerialPumps:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- writer --------------------------------------------------------------------------
+    def _enqueue(self, message: proto.Message) -> None:
+        with self._lock:
+            q = self._queue
+            if isinstance(message, proto.Setpoint) and q and isinstance(q[-1], proto.Setpoint):
+                q[-1] = message
+                self._counts["superseded"] += 1
+            else:
+                if len(q) >= self.settings.command_queue_capacity:
+                    q.popleft()
+                    self._counts["queue_overflow"] += 1
+                q.append(message)
+        self._wake.set()
+
+    def _next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFFFF
+        return self._seq
+
+    def _tx_loop(self) -> None:
+        s = self.settings
+        self._write(proto.DELIMITER)  # end any partial frame in the MCU's buffer
+        while not self._closing.is_set():
+            now = self._clock()
+            out: list[bytes] = []
+            with self._lock:
+                wait = s.heartbeat_interval_s
+                if not self._paused and not self._port_fault:
+                    self._schedule(now, out)
+                    wait = s.heartbeat_interval_s - (now - self._last_tx_s)
+                    if self._inflight is not None:
+                        wait = min(wait, self._inflight.deadline_s - now)
+            for data in out:
+                self._write(data)
+            self._wake.wait(max(wait, 1e-4))
+            self._wake.clear()
+
+    def _schedule(self, now: float, out: list[bytes]) -> None:
+        """Under the lock: what to send now (retry, next command, heartbeat)."""
+        s, p = self.settings, self._inflight
+        if p is not None and now >= p.deadline_s:
+            if p.attempts <= s.max_retries:
+                p.attempts += 1
+                p.deadline_s = now + s.ack_timeout_s
+                out.append(p.data)
+                self._counts["retries"] += 1
+            else:
+                self._ack_fault = (
+                    f"pump {_name(p.message)} seq {p.sequence} unacknowledged after "
+                    f"{s.max_retries} retries"
+                )
+                self._counts["ack_failures"] += 1
+                self._inflight = None
+        if self._inflight is None and self._queue:
+            message = self._queue.popleft()
+            seq = self._next_seq()
+            data = proto.encode(message, seq)
+            self._inflight = _Pending(seq, message, data, now + s.ack_timeout_s, 1)
+            out.append(data)
+            self._counts["commands"] += 1
+        if not out and now - self._last_tx_s >= s.heartbeat_interval_s:
+            out.append(proto.encode(proto.Heartbeat(), self._next_seq()))
+            self._counts["heartbeats"] += 1
+        if out:
+            self._last_tx_s = now
+            self._counts["tx_frames"] += len(out)
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self._ser.write(data)
+            self._write_fault = ""
+        except serial.SerialTimeoutException:
+            with self._lock:
+                self._counts["write_timeouts"] += 1
+            self._write_fault = "pump serial write timed out"
+        except (serial.SerialException, OSError) as exc:
+            self._set_port_fault(f"pump serial write failed: {exc}")
+
+    def _set_port_fault(self, reason: str) -> None:
+        if not self._closing.is_set() and not self._port_fault:
+            self._port_fault = reason
+
+    # --- reader --------------------------------------------------------------------------
+    def _rx_loop(self) -> None:
+        ser = self._ser
+        while not self._closing.is_set():
+            try:
+                data = ser.read(getattr(ser, "in_waiting", 0) or 1)
+            except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+                # TypeError/AttributeError: pyserial's fd vanished under a concurrent close.
+                self._set_port_fault(f"pump serial read failed: {exc}")
+                return
+            if not data:
+                continue
+            now = self._clock()
+            for item in self._decoder.feed(data):
+                self._handle(item, now)
+
+    def _handle(self, item: proto.Frame | proto.FrameError, now: float) -> None:
+        with self._lock:
+            if isinstance(item, proto.FrameError):
+                self._counts[f"error_{item.kind}"] += 1
+                return
+            counts = self._counts
+            counts["rx_frames"] += 1
+            if self._last_rx_seq is not None:
+                counts["sequence_gaps"] += (item.sequence - self._last_rx_seq - 1) & 0xFFFF
+            self._last_rx_seq = item.sequence
+            msg = item.message
+            if isinstance(msg, proto.Telemetry):
+                counts["telemetry"] += 1
+                self._telemetry = PumpTelemetry(
+                    item.sequence,
+                    msg.mcu_time_ms,
+                    msg.gripper_kpa,
+                    msg.sensor_kpa,
+                    msg.gripper_setpoint_kpa,
+                    msg.sensor_setpoint_kpa,
+                    msg.flags,
+                    now,
+                )
+                self._state = PumpState(msg.gripper_kpa, msg.sensor_kpa, now)
+                if self._started:
+                    self._ready.set()
+                return
+            assert isinstance(msg, proto.Ack | proto.Nack)
+            p = self._inflight
+            if p is None or msg.acked_sequence != p.sequence:
+                counts["unexpected_acks"] += 1  # e.g. the answer to a retry of an acked command
+                return
+            self._inflight = None
+            self._ack_fault = ""
+            self._started = True  # the MCU has processed the opening RESET_FAULT (or lost it)
+            if isinstance(msg, proto.Ack):
+                counts["acks"] += 1
+                if isinstance(p.message, proto.Setpoint):
+                    self._nack_fault = ""
+            else:
+                counts["nacks"] += 1
+                detail = ""
+                if isinstance(p.message, proto.Setpoint):
+                    detail = f" ({p.message.gripper_kpa:.2f}, {p.message.sensor_kpa:.2f} kPa)"
+                self._nack_fault = (
+                    f"pump MCU rejected {_name(p.message)} seq {p.sequence}{detail}: "
+                    f"{msg.reason.name}"
+                )
+        self._wake.set()

@@ -1,0 +1,406 @@
+"""The AgileX Piper emulated on a python-can bus, driving the simulator's ``ArmModel``.
+
+``PiperEmulator(arm_settings, bus)`` runs one thread in real time (monotonic clock). It reads
+the control frames the host sends (0x150 emergency stop / resume, 0x151 modes, 0x152-0x154
+end-pose target, 0x471 motor enable), steps an :class:`~hal_sim.devices.ArmModel` in 2 ms
+substeps, and sends what the real arm sends: end-pose feedback 0x2A2-0x2A4 at
+``feedback_rate_hz`` of [sim.arm] (three frames back to back from one sample), arm status
+0x2A1 and low-speed driver info 0x261-0x266 (whose bit 6 says "driver enabled") every
+``status_every`` feedback periods. The frame layouts are drivers/piper_protocol.py.
+
+What the arm accepts (as the real one): an end-pose target is applied only when all three
+frames 0x152, 0x153, 0x154 arrived in that order, the motors are enabled, the last 0x151 chose
+CAN control (0x01) with MOVE P, MOVE L or MOVE CPV, and no emergency stop is latched.
+Emergency stop (0x150 = 0x01) holds the current position and latches (status 0x01) until a
+resume (0x150 = 0x02). Disable (0x471 flag 0x01) freezes the model. Limits of the emulation:
+the real arm's emergency stop is a damped stop and its disable drops the arm; the speed
+percentage of 0x151 is ignored (the model's own speed limit applies); the transport delay is
+the bus's, so [sim.arm] command_delay_s is not added.
+
+Transports: any python-can bus, e.g. ``can.Bus(interface="virtual", channel=...)`` in-process.
+Across processes, :func:`open_slcan_pty` makes a pseudo-terminal whose far end
+(``SlcanPty.device``) python-can's ``slcan`` interface opens, while :class:`LawicelEndpoint`
+(a ``can.BusABC``) speaks the LAWICEL ASCII protocol on the near end for the emulator.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import math
+import os
+import select
+import threading
+import time
+import tty
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers import piper_protocol as pp
+
+from .devices import ArmModel, ArmSettings
+
+_SUBSTEP_S = 0.002
+
+
+class PiperEmulator:
+    """The Piper's controller on ``bus``; ``start()`` / ``stop()`` the real-time thread."""
+
+    def __init__(
+        self,
+        settings: ArmSettings,
+        bus: can.BusABC,
+        *,
+        status_every: int = 10,
+        seed: int = 0,
+    ) -> None:
+        self.s = settings
+        self.bus = bus
+        self.model = ArmModel(settings)
+        self._status_every = status_every
+        self._rng = np.random.default_rng(seed)
+        self._period = 1.0 / settings.feedback_rate_hz
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._t0 = 0.0
+        self._model_t = 0.0
+        self.ctrl_mode = pp.CTRL_MODE_STANDBY
+        self.move_mode = pp.MOVE_P
+        self.estop = False
+        self._pose_parts: dict[int, tuple[float, float]] = {}
+        self._pose_next = 0
+        self._target_position: tuple[float, float, float] | None = None
+        self.counts = {"received": 0, "rejected": 0, "bad": 0, "sent": 0, "send_errors": 0}
+        self.error = ""
+
+    # --- lifecycle --------------------------------------------------------------------
+    def start(self) -> PiperEmulator:
+        self._t0 = time.monotonic() - self._model_t
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name="piper-emulator", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread (the bus stays open: the host sees a silent bus)."""
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def __enter__(self) -> PiperEmulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def true_pose(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(position m, rotvec rad, enabled) of the model now (tests and evaluation)."""
+        with self._lock:
+            m = self.model
+            return np.array(m.position), m.rotvec.copy(), m.enabled
+
+    # --- thread -----------------------------------------------------------------------
+    def _now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def _run(self) -> None:
+        tick = 0
+        next_feedback = self._now()
+        try:
+            while self._running:
+                timeout = next_feedback - self._now()
+                if timeout > 0.0:
+                    msg = self.bus.recv(timeout=timeout)
+                    if msg is not None:
+                        with self._lock:
+                            self._on_frame(msg)
+                    continue
+                now = self._now()
+                with self._lock:
+                    self._advance(now)
+                    frames = self._feedback_frames(tick)
+                for frame in frames:
+                    self._send(frame)
+                tick += 1
+                next_feedback += self._period
+                if now - next_feedback > 5 * self._period:  # fell far behind: skip, don't burst
+                    next_feedback = now + self._period
+        except Exception as exc:
+            self.error = f"{type(exc).__name__}: {exc}"
+            self._running = False
+
+    def _advance(self, now: float) -> None:
+        while self._model_t < now:
+            dt = min(_SUBSTEP_S, now - self._model_t)
+            self._model_t += dt
+            self.model.step(self._model_t, dt)
+
+    def _send(self, frame: can.Message) -> None:
+        try:
+            self.bus.send(frame, timeout=0.005)
+            self.counts["sent"] += 1
+        except (can.CanError, OSError):
+            self.counts["send_errors"] += 1
+
+    # --- frames out -------------------------------------------------------------------
+    def _feedback_frames(self, tick: int) -> list[can.Message]:
+        m = self.model
+        noise = self.s.feedback_position_noise_m
+        p = np.array(m.position)
+        if noise > 0.0:
+            p = p + self._rng.normal(0.0, noise, 3)
+        rx, ry, rz = pp.matrix_to_euler(m.rotation)
+        frames = list(pp.pack_end_pose_feedback(pp.EndPose(p[0], p[1], p[2], rx, ry, rz)))
+        if tick % self._status_every == 0:
+            status = pp.ARM_STATUS_EMERGENCY_STOP if self.estop else pp.ARM_STATUS_NORMAL
+            target = self._target_position
+            reached = target is None or math.dist(target, m.position) < 1e-3
+            frames.append(
+                pp.pack_arm_status(
+                    pp.ArmStatus(
+                        ctrl_mode=self.ctrl_mode,
+                        arm_status=status,
+                        mode_feed=self.move_mode,
+                        teach_status=0,
+                        motion_status=pp.MOTION_REACHED if reached else pp.MOTION_NOT_REACHED,
+                        trajectory_num=0,
+                        err_code=0,
+                    )
+                )
+            )
+            foc = pp.FOC_DRIVER_ENABLED_BIT if m.enabled else 0
+            for joint in range(1, 7):
+                frames.append(
+                    pp.pack_driver_low_speed(pp.DriverLowSpeed(joint, 240, 35, 30, foc, 200))
+                )
+        return frames
+
+    # --- frames in --------------------------------------------------------------------
+    def _on_frame(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_extended_id:
+            return
+        self.counts["received"] += 1
+        fid = msg.arbitration_id
+        try:
+            if fid == pp.ID_MOTOR_ENABLE:
+                motor, enable = pp.unpack_motor_enable(msg)
+                if motor in (pp.MOTOR_ALL, 0xFF):
+                    self._set_enabled(enable)
+            elif fid == pp.ID_MOTION_CTRL_1:
+                e = pp.unpack_motion_ctrl_1(msg)
+                if e == pp.EMERGENCY_STOP:
+                    self.estop = True
+                    self._target_position = None
+                    self.model.queue(self._model_t, "stop", None)
+                elif e == pp.EMERGENCY_RESUME:
+                    self.estop = False
+            elif fid == pp.ID_MOTION_CTRL_2:
+                m = pp.unpack_motion_ctrl_2(msg)
+                self.ctrl_mode, self.move_mode = m.ctrl_mode, m.move_mode
+            elif fid in pp.END_POSE_CTRL_IDS:
+                self._on_pose_part(msg)
+        except pp.FrameError:
+            self.counts["bad"] += 1
+
+    def _set_enabled(self, enable: bool) -> None:
+        self._target_position = None
+        if enable:
+            self.model.queue(self._model_t, "enable", None)
+        else:
+            self.model.queue(self._model_t, "stop", None)
+            self.model.step(self._model_t, 0.0)  # apply the stop now
+            self.model.enabled = False
+
+    def _on_pose_part(self, msg: can.Message) -> None:
+        index, a, b = pp.unpack_end_pose_part(msg, pp.END_POSE_CTRL_IDS)
+        if index == 0:
+            self._pose_parts = {0: (a, b)}
+            self._pose_next = 1
+            return
+        if index != self._pose_next:
+            self._pose_parts = {}
+            self._pose_next = 0
+            self.counts["rejected"] += 1
+            return
+        self._pose_parts[index] = (a, b)
+        self._pose_next = index + 1 if index < 2 else 0
+        if index < 2:
+            return
+        (x, y), (z, rx), (ry, rz) = self._pose_parts[0], self._pose_parts[1], self._pose_parts[2]
+        accepted = (
+            self.model.enabled
+            and not self.estop
+            and self.ctrl_mode == pp.CTRL_MODE_CAN
+            and self.move_mode in (pp.MOVE_P, pp.MOVE_L, pp.MOVE_CPV)
+        )
+        if not accepted:
+            self.counts["rejected"] += 1
+            return
+        rotation = np.array(pp.euler_to_matrix(rx, ry, rz))
+        self._target_position = (x, y, z)
+        self.model.queue(self._model_t, "pose", ((x, y, z), rotation))
+
+
+# --- slcan over a pseudo-terminal -----------------------------------------------------------
+@dataclass
+class SlcanPty:
+    """A pseudo-terminal pair: python-can's slcan opens ``device``; the emulator owns ``fd``."""
+
+    fd: int  # the near (master) end
+    slave_fd: int  # kept open so the pty survives the client closing and reopening
+    device: str  # path of the far end, e.g. /dev/pts/7
+
+    def close(self) -> None:
+        for fd in (self.fd, self.slave_fd):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+def open_slcan_pty() -> SlcanPty:
+    master, slave = os.openpty()
+    tty.setraw(slave)  # no echo, no line editing, before the client configures it
+    os.set_blocking(master, False)
+    return SlcanPty(master, slave, os.ttyname(slave))
+
+
+class LawicelEndpoint(can.BusABC):
+    """The adapter side of LAWICEL / slcan on a pty master fd, as a python-can bus.
+
+    Understands what python-can's slcan interface sends: ``O``/``L`` open, ``C`` close,
+    ``S0``-``S8`` and ``sXXYY`` bit rates (and the empty data-bit-rate command), ``V``/``v``
+    version, ``N`` serial number, ``F`` status flags, ``t``/``T``/``r``/``R`` frames. Answers
+    ``\\r`` (OK), ``z\\r``/``Z\\r`` after a transmitted frame, ``\\a`` for anything else.
+    Received frames are delivered only while the channel is open; frames sent are written as
+    ``tIIILDD..\\r`` (or ``T`` for extended ids), and dropped (counted) if the pty is full.
+    """
+
+    def __init__(self, pty: SlcanPty, **kwargs: Any) -> None:
+        self._pty = pty
+        self._fd = pty.fd
+        self._buf = bytearray()
+        self._rx: list[can.Message] = []
+        self.is_open = False
+        self.bitrate_command = ""
+        self.dropped = 0
+        self.commands: list[str] = []  # every non-frame command seen (diagnostics)
+        super().__init__(channel=pty.device, **kwargs)
+
+    def _write(self, data: bytes) -> bool:
+        try:
+            os.write(self._fd, data)
+            return True
+        except BlockingIOError:
+            self.dropped += 1
+            return False
+        except OSError as exc:
+            if exc.errno in (errno.EIO, errno.EAGAIN):
+                self.dropped += 1
+                return False
+            raise
+
+    def _handle(self, line: str) -> None:
+        if not line:
+            self._write(b"\r")
+            return
+        kind = line[0]
+        if kind in "tTrR":
+            msg = self._parse_frame(line)
+            if msg is None:
+                self._write(b"\a")
+                return
+            if self.is_open:
+                self._rx.append(msg)
+            self._write(b"Z\r" if kind in "TR" else b"z\r")
+            return
+        self.commands.append(line)
+        if kind in "OL":
+            self.is_open = True
+            self._write(b"\r")
+        elif kind == "C":
+            self.is_open = False
+            self._write(b"\r")
+        elif kind in "sS" or kind == "Y":
+            self.bitrate_command = line
+            self._write(b"\r")
+        elif kind in "Vv":
+            self._write(b"V1013\r")
+        elif kind == "N":
+            self._write(b"NSWAB\r")
+        elif kind == "F":
+            self._write(b"F00\r")
+        else:
+            self._write(b"\a")
+
+    @staticmethod
+    def _parse_frame(line: str) -> can.Message | None:
+        try:
+            extended = line[0] in "TR"
+            remote = line[0] in "rR"
+            n = 8 if extended else 3
+            arb = int(line[1 : 1 + n], 16)
+            dlc = int(line[1 + n])
+            if dlc > 8:
+                return None
+            data = b"" if remote else bytes.fromhex(line[2 + n : 2 + n + 2 * dlc])
+            if not remote and len(data) != dlc:
+                return None
+        except (ValueError, IndexError):
+            return None
+        return can.Message(
+            arbitration_id=arb,
+            is_extended_id=extended,
+            is_remote_frame=remote,
+            dlc=dlc,
+            data=data,
+            timestamp=time.time(),
+        )
+
+    def _pump(self, timeout: float | None) -> None:
+        try:
+            ready, _, _ = select.select([self._fd], [], [], timeout)
+        except (OSError, ValueError):
+            return
+        if not ready:
+            return
+        try:
+            chunk = os.read(self._fd, 4096)
+        except (BlockingIOError, OSError):
+            return
+        self._buf += chunk
+        while True:
+            i = self._buf.find(b"\r")
+            if i < 0:
+                break
+            line = self._buf[:i].decode("ascii", errors="replace")
+            del self._buf[: i + 1]
+            self._handle(line)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._rx:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            self._pump(left)
+            if not self._rx and deadline is not None and time.monotonic() >= deadline:
+                return None, False
+        return self._rx.pop(0), False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not self.is_open:
+            return  # a closed adapter puts nothing on the host's side
+        if msg.is_extended_id:
+            head = f"T{msg.arbitration_id:08X}{msg.dlc:d}"
+        else:
+            head = f"t{msg.arbitration_id:03X}{msg.dlc:d}"
+        self._write((head + bytes(msg.data).hex().upper() + "\r").encode("ascii"))
+
+    def poll(self, timeout: float = 0.0) -> None:
+        """Process pending commands (e.g. the host's ``O``) without waiting for a frame."""
+        self._pump(timeout)
+
+    def shutdown(self) -> None:
+        super().shutdown()

@@ -1,0 +1,331 @@
+"""drivers/piper.py against hal_sim/piper_emulator.py: python-can virtual bus and slcan on a pty.
+
+Real time on a shared machine: the timing assertions are loose (what a user would notice, not
+benchmarks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from drivers import piper_protocol as pp
+from drivers.piper import PiperArm, PiperSettings
+from hal_sim.devices import ArmSettings
+from hal_sim.piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
+from swabd.config import load
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load(ROOT / "config.toml", sections=("arm", "sim"))
+
+
+@pytest.fixture
+def sim_arm(cfg) -> ArmSettings:
+    return cfg.sim.arm
+
+
+def virtual_settings(cfg, channel: str) -> PiperSettings:
+    return dataclasses.replace(cfg.arm, interface="virtual", channel=channel)
+
+
+@pytest.fixture
+def link(cfg, sim_arm) -> Iterator[tuple[PiperArm, PiperEmulator]]:
+    channel = f"swabd-test-{uuid.uuid4().hex}"
+    emu_bus = can.Bus(interface="virtual", channel=channel)
+    arm_bus = can.Bus(interface="virtual", channel=channel)
+    emulator = PiperEmulator(sim_arm, emu_bus, seed=3).start()
+    arm = PiperArm(virtual_settings(cfg, channel), bus=arm_bus)
+    try:
+        wait_for(lambda: arm.state() is not None, 1.0)
+        yield arm, emulator
+    finally:
+        emulator.stop()
+        arm.close()
+        arm_bus.shutdown()
+        emu_bus.shutdown()
+        assert emulator.error == ""
+
+
+def wait_for(predicate, timeout_s: float, period_s: float = 0.005) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return bool(predicate())
+
+
+def stream(arm: PiperArm, seconds: float, command) -> None:
+    """Call ``command()`` at ~125 Hz for ``seconds`` (the cycle's pattern)."""
+    t_end = time.monotonic() + seconds
+    next_t = time.monotonic()
+    while next_t < t_end:
+        command()
+        next_t += 0.008
+        time.sleep(max(0.0, next_t - time.monotonic()))
+
+
+def test_feedback_arrives_at_its_rate_fresh_and_consistent(link, sim_arm):
+    arm, emulator = link
+    time.sleep(0.4)
+    rates = arm.rates()
+    assert rates["pose"] == pytest.approx(sim_arm.feedback_rate_hz, rel=0.3)
+    for name in ("end_pose_1", "end_pose_2", "end_pose_3"):
+        assert rates[name] == pytest.approx(sim_arm.feedback_rate_hz, rel=0.3)
+    assert rates["arm_status"] > 0.0 and rates["driver_low_speed_6"] > 0.0
+    state = arm.state()
+    assert time.monotonic() - state.capture_time_s < 0.05
+    position, rotvec, enabled = emulator.true_pose()
+    assert state.position_m == pytest.approx(position, abs=5e-4)  # noise 0.05 mm
+    assert state.rotvec_rad == pytest.approx(rotvec, abs=1e-4)
+    assert np.linalg.norm(state.velocity_mps) < 0.02
+    assert state.enabled is False and enabled is False
+    assert arm.link_fault() is None
+    stats = arm.stats()
+    assert stats["poses"] > 50 and stats["poses_dropped"] == 0 and stats["bad_frames"] == 0
+
+
+def test_command_pose_moves_the_enabled_arm_to_the_target(link):
+    arm, emulator = link
+    arm.enable()
+    assert wait_for(lambda: arm.state().enabled, 0.5)
+    start = arm.state()
+    # a step (not smoothed as the cycle would): the model's accel limit overshoots, then settles
+    target = start.position_m + np.array([0.015, -0.01, 0.005])
+    stream(arm, 0.8, lambda: arm.command_pose(target, start.rotvec_rad))
+    assert emulator.true_pose()[0] == pytest.approx(target, abs=1e-3)
+    assert arm.state().position_m == pytest.approx(target, abs=1e-3)
+    assert arm.link_fault() is None
+
+
+def test_command_pose_changes_orientation(link):
+    arm, emulator = link
+    arm.enable()
+    wait_for(lambda: arm.state().enabled, 0.5)
+    start = arm.state()
+    tilt = np.array([0.0, 0.0, 0.15])  # 8.6 deg about world z
+    from swabd.transforms import matrix_to_rotvec, rotvec_to_matrix
+
+    target_r = matrix_to_rotvec(rotvec_to_matrix(tilt) @ rotvec_to_matrix(start.rotvec_rad))
+    stream(arm, 0.4, lambda: arm.command_pose(start.position_m, target_r))
+    assert emulator.true_pose()[1] == pytest.approx(target_r, abs=2e-3)
+    assert arm.state().rotvec_rad == pytest.approx(target_r, abs=2e-3)
+
+
+def test_command_velocity_moves_at_the_commanded_velocity(link):
+    arm, _ = link
+    arm.enable()
+    wait_for(lambda: arm.state().enabled, 0.5)
+    v = np.array([0.0, 0.05, -0.02])
+    stream(arm, 0.2, lambda: arm.command_velocity(v))  # past the lag
+    s0 = arm.state()
+    stream(arm, 0.5, lambda: arm.command_velocity(v))
+    s1 = arm.state()
+    measured = (s1.position_m - s0.position_m) / (s1.capture_time_s - s0.capture_time_s)
+    assert measured == pytest.approx(v, abs=0.1 * np.linalg.norm(v))
+    assert s1.velocity_mps == pytest.approx(v, abs=0.02)
+    # stop holds where the arm is
+    arm.stop()
+    time.sleep(0.2)
+    held = arm.state().position_m
+    stream(arm, 0.2, arm.stop)
+    assert arm.state().position_m == pytest.approx(held, abs=1e-3)
+
+
+def test_disabled_arm_does_not_move(link):
+    arm, emulator = link
+    start = arm.state()
+    target = start.position_m + np.array([0.05, 0.0, 0.0])
+    stream(arm, 0.3, lambda: arm.command_pose(target, start.rotvec_rad))
+    assert emulator.true_pose()[0] == pytest.approx(start.position_m, abs=5e-4)
+    assert emulator.counts["rejected"] > 10
+    assert arm.state().enabled is False
+    # enabled, moving, then disabled: it stays where it was
+    arm.enable()
+    wait_for(lambda: arm.state().enabled, 0.5)
+    stream(arm, 0.1, lambda: arm.command_pose(target, start.rotvec_rad))
+    arm.disable()
+    assert wait_for(lambda: not arm.state().enabled, 0.5)
+    frozen = emulator.true_pose()[0]
+    stream(arm, 0.2, lambda: arm.command_pose(target, start.rotvec_rad))
+    assert emulator.true_pose()[0] == pytest.approx(frozen, abs=1e-6)
+
+
+def test_emergency_stop_latches_until_enable(link):
+    arm, emulator = link
+    arm.enable()
+    wait_for(lambda: arm.state().enabled, 0.5)
+    start = arm.state()
+    arm.emergency_stop()
+    assert wait_for(lambda: arm.link_fault() is not None, 0.5)
+    assert "emergency stop" in arm.link_fault()
+    target = start.position_m + np.array([0.015, 0.0, 0.0])
+    stream(arm, 0.2, lambda: arm.command_pose(target, start.rotvec_rad))
+    assert emulator.true_pose()[0] == pytest.approx(start.position_m, abs=5e-4)
+    arm.enable()  # resume + enable
+    assert wait_for(lambda: arm.link_fault() is None, 0.5)
+    stream(arm, 0.8, lambda: arm.command_pose(target, start.rotvec_rad))
+    assert emulator.true_pose()[0] == pytest.approx(target, abs=1e-3)
+
+
+def test_stopped_emulator_is_reported_as_a_dead_bus(link, cfg):
+    arm, emulator = link
+    assert arm.link_fault() is None
+    emulator.stop()
+    stopped = time.monotonic()
+    assert wait_for(lambda: arm.link_fault() is not None, 1.0, period_s=0.001)
+    noticed = time.monotonic() - stopped
+    assert "dead" in arm.link_fault()
+    # within the configured timeout (plus generous scheduling slack on a shared machine)
+    assert noticed < cfg.arm.feedback_timeout_s + 0.1
+    assert arm.rates()["pose"] == 0.0
+
+
+def pose_frame(arb: int, a: int, b: int) -> can.Message:
+    import struct
+
+    return can.Message(arbitration_id=arb, is_extended_id=False, data=struct.pack(">ii", a, b))
+
+
+def test_pose_frames_are_assembled_only_in_order_and_never_mixed(cfg):
+    channel = f"swabd-test-{uuid.uuid4().hex}"
+    tx = can.Bus(interface="virtual", channel=channel)
+    rx = can.Bus(interface="virtual", channel=channel)
+    arm = PiperArm(virtual_settings(cfg, channel), bus=rx)
+    try:
+        # 0x2A2 and 0x2A3 of sample A, then a new 0x2A2 of sample B: A is dropped
+        tx.send(pose_frame(0x2A2, 100_000, 0))
+        tx.send(pose_frame(0x2A3, 200_000, 0))
+        tx.send(pose_frame(0x2A2, 300_000, 1000))
+        tx.send(pose_frame(0x2A3, 400_000, 0))
+        tx.send(pose_frame(0x2A4, 0, 0))
+        # out of order: 0x2A4 without its predecessors
+        tx.send(pose_frame(0x2A4, 0, 0))
+        # a short frame and an error frame are counted, not decoded
+        tx.send(can.Message(arbitration_id=0x2A2, is_extended_id=False, data=bytes(4)))
+        tx.send(can.Message(is_error_frame=True, arbitration_id=0x20000004, is_extended_id=True))
+        assert wait_for(lambda: arm.stats()["error_frames"] == 1, 1.0)
+        state = arm.state()
+        assert state.position_m == pytest.approx([0.3, 0.001, 0.4])
+        stats = arm.stats()
+        assert stats["poses"] == 1
+        assert stats["poses_dropped"] == 2
+        assert stats["bad_frames"] == 1
+    finally:
+        arm.close()
+        rx.shutdown()
+        tx.shutdown()
+
+
+class FailingBus(can.BusABC):
+    """A bus whose transmit queue is always full and that never receives."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="failing")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("transmit buffer full")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        time.sleep(timeout or 0.0)
+        return None, False
+
+
+def test_send_errors_are_counted_and_reported_without_blocking(cfg):
+    bus = FailingBus()
+    arm = PiperArm(virtual_settings(cfg, "unused"), bus=bus)
+    try:
+        t0 = time.monotonic()
+        arm.enable()
+        arm.command_pose(np.array([0.3, 0.0, 0.3]), np.zeros(3))
+        assert time.monotonic() - t0 < 0.5
+        assert arm.stats()["send_errors"] >= 3
+        # no feedback either: the dead-bus reason takes precedence once the timeout passed
+        fault = arm.link_fault()
+        assert fault is not None and ("send failing" in fault or "dead" in fault)
+        time.sleep(cfg.arm.feedback_timeout_s * 1.5)
+        assert "dead" in arm.link_fault()
+    finally:
+        arm.close()
+        bus.shutdown()
+
+
+def test_non_finite_commands_are_refused(link):
+    arm, _ = link
+    with pytest.raises(ValueError):
+        arm.command_pose(np.array([np.nan, 0.0, 0.3]), np.zeros(3))
+    with pytest.raises(ValueError):
+        arm.command_velocity(np.array([0.0, np.inf, 0.0]))
+
+
+def test_slcan_over_a_pty_round_trip(cfg, sim_arm):
+    pytest.importorskip("serial", reason="pyserial is needed by python-can's slcan interface")
+    try:
+        from can.interfaces.slcan import slcanBus  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        pytest.skip(f"python-can slcan interface unavailable: {exc}")
+    pty = open_slcan_pty()
+    endpoint = LawicelEndpoint(pty)
+    emulator = PiperEmulator(sim_arm, endpoint, seed=4).start()
+    settings = dataclasses.replace(cfg.arm, interface="slcan", channel=pty.device)
+    arm = PiperArm(settings)  # opens can.Bus(interface="slcan") itself
+    try:
+        assert wait_for(lambda: arm.state() is not None, 2.0), "no feedback over slcan"
+        assert endpoint.is_open and "S8" in endpoint.commands  # 1 Mbit/s, then O
+        time.sleep(0.2)
+        assert arm.rates()["pose"] > 0.0  # the rate itself depends on the machine's load
+        assert arm.stats()["poses"] > 10
+        arm.enable()
+        assert wait_for(lambda: arm.state().enabled, 1.0)
+        start = arm.state()
+        target = start.position_m + np.array([0.01, 0.0, -0.005])
+        stream(arm, 0.8, lambda: arm.command_pose(target, start.rotvec_rad))
+        assert emulator.true_pose()[0] == pytest.approx(target, abs=1e-3)
+        assert arm.state().position_m == pytest.approx(target, abs=1e-3)
+        assert arm.link_fault() is None
+    finally:
+        arm.close()
+        emulator.stop()
+        endpoint.shutdown()
+        pty.close()
+    assert emulator.error == ""
+
+
+def test_lawicel_endpoint_answers_what_python_can_sends():
+    pty = open_slcan_pty()
+    endpoint = LawicelEndpoint(pty)
+    import os
+
+    host = os.open(pty.device, os.O_RDWR | os.O_NOCTTY)
+    try:
+        os.write(host, b"C\rS8\r\rO\rV\rt1518" + b"0100320000000000" + b"\rX\r")
+        received = []
+        deadline = time.monotonic() + 1.0
+        while not received and time.monotonic() < deadline:
+            msg = endpoint.recv(timeout=0.05)
+            if msg is not None:
+                received.append(msg)
+        assert received[0].arbitration_id == 0x151
+        assert bytes(received[0].data) == bytes.fromhex("0100320000000000")
+        endpoint.poll(0.05)
+        time.sleep(0.05)
+        replies = os.read(host, 1024)
+        assert replies == b"\r\r\r\rV1013\rz\r\a"
+        endpoint.send(pp.pack_motion_ctrl_1(pp.EMERGENCY_STOP))
+        time.sleep(0.05)
+        assert os.read(host, 1024) == b"t15080100000000000000\r"
+    finally:
+        os.close(host)
+        endpoint.shutdown()
+        pty.close()

@@ -1,0 +1,355 @@
+"""The pump link end to end: drivers/pumps.py against hal_sim/pump_mcu.py over a real pty.
+
+Timing is only used to wait (generous timeouts); rates are checked on the MCU's own clock.
+The pump time constants are shortened so convergence takes a fraction of a second.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import serial
+
+from drivers import pump_protocol as proto
+from drivers.pumps import PumpLinkSettings, SerialPumps
+from hal_sim.pump_mcu import PumpMcu, open_pty_pair
+from swabd.config import load
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = load(ROOT / "config.toml", sections=("sim", "pumps"))
+SIM_PUMPS = dataclasses.replace(
+    CONFIG.sim.pumps, gripper_time_constant_s=0.05, sensor_time_constant_s=0.06
+)
+MCU = CONFIG.sim.pump_mcu
+LINK: PumpLinkSettings = CONFIG.pumps
+F = proto.Flags
+
+
+def wait_for(predicate: Callable[[], object], timeout_s: float = 3.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.002)
+    return bool(predicate())
+
+
+@pytest.fixture
+def mcu() -> Iterator[tuple[PumpMcu, str]]:
+    path, fd = open_pty_pair()
+    emulator = PumpMcu(SIM_PUMPS, MCU, fd, seed=3).start()
+    yield emulator, path
+    emulator.close()
+
+
+def connect(path: str, **changes: object) -> SerialPumps:
+    driver = SerialPumps(dataclasses.replace(LINK, **changes), path)
+    assert driver.wait_ready(2.0) == ""
+    return driver
+
+
+@pytest.fixture
+def link(mcu: tuple[PumpMcu, str]) -> Iterator[tuple[PumpMcu, SerialPumps]]:
+    emulator, path = mcu
+    driver = connect(path)
+    yield emulator, driver
+    driver.close()
+
+
+def test_telemetry_streams_at_its_rate_and_state_is_fresh(link) -> None:
+    _, driver = link
+    seen: dict[int, int] = {}
+
+    def collect() -> bool:
+        t = driver.telemetry()
+        if t is not None:
+            seen[t.sequence] = t.mcu_time_ms
+        return len(seen) >= 15
+
+    assert wait_for(collect)
+    times = sorted(seen.values())
+    period_ms = 1000.0 / SIM_PUMPS.telemetry_rate_hz
+    assert statistics.median(b - a for a, b in itertools.pairwise(times)) == (
+        pytest.approx(period_ms, abs=1.0)
+    )
+    state = driver.state()
+    assert state is not None
+    assert time.monotonic() - state.capture_time_s <= LINK.telemetry_timeout_s
+    stats = driver.stats()
+    assert stats["errors_total"] == 0 and stats["sequence_gaps"] == 0
+    assert driver.link_fault() == ""
+
+
+def test_setpoint_is_acked_and_pressures_converge(link) -> None:
+    emulator, driver = link
+    acks = driver.stats()["acks"]
+    driver.set_pressures(19.0, -5.0)
+    assert wait_for(lambda: driver.stats()["acks"] == acks + 1)
+    assert emulator.status().gripper_setpoint_kpa == pytest.approx(19.0)
+    tol = 4 * SIM_PUMPS.noise_kpa + 0.05
+
+    def converged() -> bool:
+        s = driver.state()
+        return abs(s.gripper_kpa - 19.0) < tol and abs(s.sensor_kpa + 5.0) < tol
+
+    assert wait_for(converged)
+    t = driver.telemetry()
+    assert (t.gripper_setpoint_kpa, t.sensor_setpoint_kpa) == (19.0, -5.0)
+    assert t.flags == F(0)
+    assert driver.link_fault() == ""
+    assert driver.stats()["retries"] == 0
+
+
+def test_host_clips_setpoints_to_its_own_limits(link) -> None:
+    emulator, driver = link
+    driver.set_pressures(80.0, -30.0)
+    assert wait_for(lambda: emulator.status().gripper_setpoint_kpa > 0)
+    status = emulator.status()
+    assert status.gripper_setpoint_kpa == LINK.gripper_ceiling_kpa
+    assert status.sensor_setpoint_kpa == LINK.vacuum_limit_kpa
+    assert driver.stats()["clipped"] == 1
+    with pytest.raises(ValueError):
+        driver.set_pressures(float("nan"), 0.0)
+
+
+def test_setpoint_above_the_mcu_ceiling_is_nacked_and_reported(mcu) -> None:
+    emulator, path = mcu
+    driver = connect(path, gripper_ceiling_kpa=60.0)  # a host misconfigured above firmware
+    try:
+        driver.set_pressures(50.0, -5.0)
+        assert wait_for(lambda: driver.stats()["nacks"] == 1)
+        assert "ABOVE_CEILING" in driver.link_fault()
+        assert wait_for(lambda: driver.telemetry().flags & F.CEILING_HIT)
+        assert emulator.status().gripper_setpoint_kpa == 0.0  # the previous setpoint stays
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: driver.link_fault() == "" and not driver.telemetry().flags)
+    finally:
+        driver.close()
+
+
+@pytest.mark.parametrize("silence", ["pause", "close"])
+def test_silent_host_makes_the_mcu_vent(mcu, silence: str) -> None:
+    emulator, path = mcu
+    driver = connect(path)
+    driver.set_pressures(19.0, -5.0)
+    assert wait_for(lambda: emulator.status().gripper_kpa > 10.0)
+    if silence == "pause":
+        driver.pause_transmit(True)
+    else:
+        driver.close()
+    assert wait_for(lambda: emulator.status().flags & F.HOST_TIMEOUT_VENTED, MCU.host_timeout_s + 1)
+    status = emulator.status()
+    assert status.host_silent_s > MCU.host_timeout_s
+    assert status.flags & F.VENTING
+    assert (status.gripper_setpoint_kpa, status.sensor_setpoint_kpa) == (0.0, 0.0)
+    assert wait_for(lambda: abs(emulator.status().gripper_kpa) < 1.0)
+    if silence == "close":
+        return
+    # The host is back: the vent stays latched and setpoints are refused until a reset.
+    driver.pause_transmit(False)
+    try:
+        assert wait_for(lambda: "host timeout" in driver.link_fault())
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: driver.stats()["nacks"] == 1)
+        assert emulator.status().gripper_setpoint_kpa == 0.0
+        driver.reset_fault()
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: emulator.status().gripper_setpoint_kpa == 19.0)
+        assert wait_for(lambda: driver.link_fault() == "")
+    finally:
+        driver.close()
+
+
+def test_measured_overpressure_trips_the_vent(link) -> None:
+    emulator, driver = link
+    driver.set_pressures(19.0, -5.0)
+    assert wait_for(lambda: emulator.status().gripper_setpoint_kpa == 19.0)
+    emulator.inject(gripper_kpa=MCU.overpressure_trip_kpa + 5.0)  # a stuck valve
+    assert wait_for(lambda: "trip level" in driver.link_fault())
+    assert wait_for(lambda: driver.state().gripper_kpa < 1.0)
+    assert emulator.stats()["trips"] == 1
+
+
+def test_corrupt_bytes_are_counted_and_the_link_survives(mcu) -> None:
+    emulator, path = mcu
+    port = serial.Serial(path, LINK.baud_rate, timeout=LINK.read_timeout_s)
+    driver = SerialPumps(LINK, port)  # an open port: the test can write into it as well
+    try:
+        assert driver.wait_ready(2.0) == ""
+        good = proto.encode(proto.Telemetry(1, 1.0, -1.0, 0.0, 0.0, F(0)), 9)
+        flipped = bytearray(proto.cobs.decode(good[:-1]))
+        flipped[7] ^= 0x10
+        noise = (
+            proto.stuff(bytes(flipped))  # crc
+            + b"\x05\x01\x00"  # cobs
+            + b"\x02\x07\x00"  # short
+            + b"\x01" * 300
+            + b"\x00"  # oversize
+        )
+        emulator.inject_bytes(noise)
+        port.write(b"\x00" + noise)  # and the other direction, into the MCU
+        assert wait_for(lambda: driver.stats()["errors_total"] >= 4)
+        stats = driver.stats()
+        for kind in ("crc", "cobs", "short", "oversize"):
+            assert stats[f"error_{kind}"] == 1, kind
+        assert wait_for(lambda: emulator.stats()["error_crc"] >= 1)
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: emulator.status().gripper_setpoint_kpa == 19.0)
+        telemetry = driver.stats()["telemetry"]
+        assert wait_for(lambda: driver.stats()["telemetry"] > telemetry + 5)
+        assert driver.link_fault() == ""
+    finally:
+        driver.close()
+        port.close()
+
+
+def test_hung_mcu_is_reported_as_stale_telemetry(link) -> None:
+    emulator, driver = link
+    emulator.stop()  # the firmware hangs; the port stays open
+    assert wait_for(lambda: driver.link_fault() != "", LINK.telemetry_timeout_s + 1.0)
+    assert "pump telemetry stale" in driver.link_fault()
+    assert time.monotonic() - driver.state().capture_time_s > LINK.telemetry_timeout_s
+
+
+def test_killed_emulator_process_is_a_link_fault() -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hal_sim.pump_mcu", "--config", str(ROOT / "config.toml")],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env=env,
+    )
+    try:
+        path = proc.stdout.readline().strip()
+        assert path.startswith("/dev/")
+        driver = SerialPumps(LINK, path)
+        try:
+            assert driver.wait_ready(3.0) == ""
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(5)
+            assert wait_for(lambda: driver.link_fault() != "", LINK.telemetry_timeout_s + 1.0)
+            fault = driver.link_fault()
+            assert "stale" in fault or "read failed" in fault, fault
+        finally:
+            driver.close()
+    finally:
+        proc.kill()
+        proc.wait(5)
+        proc.stdout.close()
+
+
+# --- host driver against a scripted MCU: retries and give-up ----------------------------
+class ScriptedPort:
+    """A serial-like object: telemetry every read, ACKs only for the listed attempts."""
+
+    def __init__(self, ack_attempts: set[int]) -> None:
+        self.ack_attempts = ack_attempts
+        self.commands: list[proto.Frame] = []
+        self._replies: list[bytes] = []
+        self._decoder = proto.FrameDecoder(accept=proto.HOST_TO_MCU)
+        self._lock = threading.Lock()
+        self._seq = 0
+
+    def write(self, data: bytes) -> int:
+        for frame in self._decoder.feed(data):
+            assert isinstance(frame, proto.Frame)
+            if isinstance(frame.message, proto.Heartbeat):
+                continue
+            with self._lock:
+                self.commands.append(frame)
+                if len(self.commands) in self.ack_attempts:
+                    self._replies.append(self._frame(proto.Ack(frame.sequence, proto.AckResult.OK)))
+        return len(data)
+
+    def _frame(self, msg: proto.Message) -> bytes:
+        self._seq += 1
+        return proto.encode(msg, self._seq)
+
+    def read(self, n: int) -> bytes:
+        time.sleep(0.005)
+        with self._lock:
+            out = b"".join(self._replies) + self._frame(
+                proto.Telemetry(0, 0.0, 0.0, 0.0, 0.0, F(0))
+            )
+            self._replies.clear()
+        return out
+
+
+def test_unacked_command_is_resent_then_reported() -> None:
+    port = ScriptedPort(ack_attempts={1})  # the opening RESET_FAULT only
+    driver = SerialPumps(LINK, port)
+    try:
+        assert driver.wait_ready(2.0) == ""
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: "unacknowledged" in driver.link_fault())
+        setpoints = [f for f in port.commands if isinstance(f.message, proto.Setpoint)]
+        assert len(setpoints) == 1 + LINK.max_retries
+        assert len({f.sequence for f in setpoints}) == 1  # a resend keeps its sequence
+        assert driver.stats()["retries"] == LINK.max_retries
+        # The next command that gets through clears the fault.
+        port.ack_attempts.add(len(port.commands) + 1)
+        driver.set_pressures(18.0, -5.0)
+        assert wait_for(lambda: driver.link_fault() == "")
+    finally:
+        driver.close()
+
+
+def test_lost_ack_is_recovered_by_a_retry() -> None:
+    port = ScriptedPort(ack_attempts={1, 3})  # the first send of the setpoint is lost
+    driver = SerialPumps(LINK, port)
+    try:
+        assert driver.wait_ready(2.0) == ""
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: driver.stats()["acks"] == 2)
+        assert driver.stats()["retries"] == 1
+        assert driver.link_fault() == ""
+    finally:
+        driver.close()
+
+
+def test_mcu_answers_a_repeated_sequence_without_applying_it_twice(mcu) -> None:
+    emulator, path = mcu
+    with serial.Serial(path, LINK.baud_rate, timeout=0.05) as port:
+        decoder = proto.FrameDecoder(accept=proto.MCU_TO_HOST)
+        replies: list[proto.Message] = []
+
+        def send_and_wait(msg: proto.Message, seq: int) -> proto.Message:
+            port.write(proto.encode(msg, seq))
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end:
+                for f in decoder.feed(port.read(256)):
+                    if isinstance(f, proto.Frame) and isinstance(f.message, proto.Ack | proto.Nack):
+                        replies.append(f.message)
+                        if f.message.acked_sequence == seq:
+                            return f.message
+            raise AssertionError("no reply")
+
+        assert send_and_wait(proto.ResetFault(), 100) == proto.Ack(100, proto.AckResult.OK)
+        assert send_and_wait(proto.Setpoint(10.0, -2.0), 101) == proto.Ack(101, proto.AckResult.OK)
+        assert send_and_wait(proto.Setpoint(10.0, -2.0), 101) == proto.Ack(
+            101, proto.AckResult.DUPLICATE
+        )
+        assert send_and_wait(proto.Setpoint(10.0, -20.0), 102) == proto.Nack(
+            102, proto.NackReason.BEYOND_VACUUM_LIMIT
+        )
+        assert send_and_wait(proto.Setpoint(-1.0, -2.0), 103) == proto.Nack(
+            103, proto.NackReason.OUT_OF_RANGE
+        )
+        bad = proto.stuff(proto.raw_frame(proto.MsgType.TELEMETRY, 104, bytes(14)))
+        port.write(bad)
+        assert send_and_wait(proto.Vent(), 105) == proto.Ack(105, proto.AckResult.OK)
+        assert proto.Nack(104, proto.NackReason.MALFORMED) in replies  # wrong direction
+        assert emulator.stats()["duplicates"] == 1
+        assert emulator.status().flags & F.VENTING
