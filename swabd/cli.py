@@ -37,6 +37,10 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--seed", type=int, default=7, help="rig seed (default 7)")
     cal.add_argument("--out", help="output file (default: force.calibration_file)")
 
+    run = sub.add_parser("run", help="the daemon: real drivers, the 125 Hz loop, the operator")
+    _add_config(run)
+    run.add_argument("--devices", help="device paths from `hal_sim serve` (JSON file)")
+
     bench = sub.add_parser("bench", help="benchmarks that print numbers")
     _add_config(bench)
     bench.add_argument("what", choices=("cycle",), help="cycle: the cycle's compute time")
@@ -74,6 +78,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run_cli(
                 load(args.config), args.episodes, args.seed, args.jobs, args.json, args.log
             )
+        if args.command == "run":
+            from swabd.daemon import run_cli as daemon_cli
+
+            return daemon_cli(load(args.config), args.devices)
         if args.command == "bench":
             from swabd.bench import run_cli as bench_cli
 

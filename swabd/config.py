@@ -28,6 +28,7 @@ T = TypeVar("T")
 SECTIONS: dict[str, str] = {
     "cycle": "swabd.cycle:CycleSettings",
     "loop": "swabd.loop:LoopSettings",
+    "daemon": "swabd.daemon:DaemonSettings",
     "tactile": "swabd.tactile:TactileSettings",
     "force": "swabd.force:ForceSettings",
     "avf": "swabd.avf:AvfSettings",
