@@ -43,7 +43,10 @@ def _parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks that print numbers")
     _add_config(bench)
-    bench.add_argument("what", choices=("cycle",), help="cycle: the cycle's compute time")
+    bench.add_argument(
+        "what", choices=("cycle", "loop"), help="cycle: compute time; loop: period error"
+    )
+    bench.add_argument("--seconds", type=float, default=10.0, help="loop: seconds per run")
     bench.add_argument("--cycles", type=int, default=5000, help="at least this many cycles")
     bench.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
     bench.add_argument("--json", action="store_true", help="only the JSON line")
@@ -85,7 +88,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "bench":
             from swabd.bench import run_cli as bench_cli
 
-            return bench_cli(load(args.config), args.what, args.cycles, args.seed, args.json)
+            return bench_cli(
+                load(args.config), args.what, args.cycles, args.seed, args.json, args.seconds
+            )
         if args.command == "calibrate":
             from swabd.calibrate import run_cli as calibrate_cli
 
