@@ -33,6 +33,7 @@ import select
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -56,14 +57,24 @@ class PiperEmulator:
         *,
         status_every: int = 10,
         seed: int = 0,
+        model: ArmModel | None = None,
+        lock: threading.Lock | threading.RLock | None = None,
+        model_time: Callable[[], float] | None = None,
     ) -> None:
+        """``model``: drive an EXTERNAL ``ArmModel`` (e.g. ``SimWorld.arm``) that its owner
+        steps; commands are then queued at ``model_time()`` (the owner's clock, called with
+        ``lock`` held, so it must not take ``lock`` itself) and the emulator never integrates
+        the model. ``lock``: the lock the owner holds while stepping the model."""
+        if (model is None) != (model_time is None):
+            raise ValueError("PiperEmulator: model and model_time go together")
         self.s = settings
         self.bus = bus
-        self.model = ArmModel(settings)
+        self.model = model if model is not None else ArmModel(settings)
+        self._model_time = model_time
         self._status_every = status_every
         self._rng = np.random.default_rng(seed)
         self._period = 1.0 / settings.feedback_rate_hz
-        self._lock = threading.Lock()
+        self._lock = lock if lock is not None else threading.Lock()
         self._thread: threading.Thread | None = None
         self._running = False
         self._t0 = 0.0
@@ -118,6 +129,8 @@ class PiperEmulator:
                     msg = self.bus.recv(timeout=timeout)
                     if msg is not None:
                         with self._lock:
+                            if self._model_time is not None:
+                                self._model_t = self._model_time()
                             self._on_frame(msg)
                     continue
                 now = self._now()
@@ -135,6 +148,9 @@ class PiperEmulator:
             self._running = False
 
     def _advance(self, now: float) -> None:
+        if self._model_time is not None:  # an external model is stepped by its owner
+            self._model_t = self._model_time()
+            return
         while self._model_t < now:
             dt = min(_SUBSTEP_S, now - self._model_t)
             self._model_t += dt

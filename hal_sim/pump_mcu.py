@@ -100,7 +100,17 @@ class PumpMcu:
         *,
         seed: int = 0,
         clock: Callable[[], float] = time.monotonic,
+        model: PumpModel | None = None,
+        lock: threading.Lock | threading.RLock | None = None,
+        model_time: Callable[[], float] | None = None,
     ) -> None:
+        """``model``: drive an EXTERNAL ``PumpModel`` (e.g. ``SimWorld.pumps``) that its owner
+        steps; the MCU then only applies setpoints (queued at ``model_time()``, the owner's
+        clock, called with ``lock`` held, so it must not take ``lock`` itself), the vent and
+        the stuck-valve hooks, and never integrates the model. ``lock``: the lock the owner
+        holds while stepping the model (used as this MCU's own lock)."""
+        if (model is None) != (model_time is None):
+            raise ValueError("PumpMcu: model and model_time go together")
         if settings.overpressure_trip_kpa <= pumps.gripper_ceiling_kpa:
             raise ConfigError(
                 f"sim.pump_mcu.overpressure_trip_kpa = {settings.overpressure_trip_kpa}: must be "
@@ -122,9 +132,11 @@ class PumpMcu:
         self._fd: int | None = fd
         self._clock = clock
         self._rng = random.Random(seed)
-        self._model = PumpModel(pumps)
+        self._external = model is not None
+        self._model = model if model is not None else PumpModel(pumps)
+        self._model_time = model_time
         self._decoder = proto.FrameDecoder(accept=proto.HOST_TO_MCU)
-        self._lock = threading.Lock()
+        self._lock = lock if lock is not None else threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = clock()
@@ -265,7 +277,8 @@ class PumpMcu:
         dt = now - self._last_step
         self._last_step = now
         m = self._model
-        m.step(now - self._t0, dt)
+        if not self._external:  # an external model is stepped by its owner
+            m.step(now - self._t0, dt)
         if self._venting:
             decay = math.exp(-dt / self.settings.vent_time_constant_s)
             m.gripper_kpa *= decay
@@ -298,7 +311,8 @@ class PumpMcu:
     def _apply(self, gripper_kpa: float, sensor_kpa: float) -> None:
         """A new setpoint in force now (the model's queue with no delay: the pty is the
         transport)."""
-        t = self._last_step - self._t0
+        external = self._model_time
+        t = external() if external is not None else self._last_step - self._t0
         self._model.queue(t, gripper_kpa, sensor_kpa)
         self._model.step(t, 0.0)
 

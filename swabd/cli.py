@@ -51,6 +51,12 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
     bench.add_argument("--json", action="store_true", help="only the JSON line")
 
+    ctl = sub.add_parser("ctl", help="operator commands to the running daemon")
+    _add_config(ctl)
+    ctl.add_argument("cmd", choices=("status", "start", "abort", "reset"), help="the command")
+    ctl.add_argument("--reason", help="one line recorded with the command")
+    ctl.add_argument("--json", action="store_true", help="print the reply as JSON")
+
     check = sub.add_parser("check-config", help="validate the configuration and exit")
     _add_config(check)
 
@@ -75,6 +81,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             load(args.config)
             print(f"{args.config}: ok")
             return 0
+        if args.command == "ctl":
+            from swabd.control import run_cli as ctl_cli
+
+            settings = load(args.config, sections=("control",)).control
+            return ctl_cli(settings, args.cmd, args.reason, args.json)
         if args.command == "sim":
             from swabd.simulate import run_cli
 

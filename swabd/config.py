@@ -40,6 +40,7 @@ SECTIONS: dict[str, str] = {
     "pumps": "drivers.pumps:PumpLinkSettings",
     "camera": "drivers.camera:CameraSettings",
     "arm": "drivers.piper:PiperSettings",
+    "control": "swabd.control:ControlSettings",
 }
 
 

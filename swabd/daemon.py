@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import queue
 import signal
 import sys
 import time
@@ -28,8 +27,10 @@ from pathlib import Path
 from typing import Any
 
 from swabd.config import Config, ConfigError, param
+from swabd.control import CommandQueue, ControlError, ControlServer
 from swabd.cycle import Cycle
 from swabd.loop import RealTimeLoop, prepare_process
+from swabd.notify import Notifier
 from swabd.sequencer import Phase
 
 RESTING = (Phase.IDLE, Phase.DONE, Phase.HOLD)  # phases in which nothing moves
@@ -45,33 +46,20 @@ class DaemonSettings:
     stop_timeout_s: float = param("SIGTERM: longest safe retract before giving up", min=0.1)
 
 
-class Operator:
-    """Commands from the control socket, polled by the loop without blocking."""
-
-    def __init__(self) -> None:
-        self.requests: queue.SimpleQueue[tuple[str, str, queue.SimpleQueue]] = queue.SimpleQueue()
-
-    def submit(self, cmd: str, reason: str = "", timeout_s: float = 1.0) -> dict[str, Any]:
-        """Called from the control server's thread: queue a command, wait for the loop."""
-        reply: queue.SimpleQueue = queue.SimpleQueue()
-        self.requests.put((cmd, reason, reply))
-        try:
-            return reply.get(timeout=timeout_s)
-        except queue.Empty:
-            return {"ok": False, "error": "the control loop did not answer in time"}
-
-
 class Daemon:
     def __init__(self, config: Config, devices: dict[str, str] | None = None) -> None:
         self.config = config
         self.devices = devices or {}
-        self.operator = Operator()
+        self.commands = CommandQueue(config.control, status=self._status)
         self.stop_requested = False
-        self.notifier = _notifier()
+        self.notifier = Notifier.from_env(unset_environment=True)
         self._phase: Phase | None = None
-        self._watchdog_period_s = self.notifier.watchdog_interval_s() if self.notifier else 0.0
-        self._last_ping = -math.inf
         self._stop_since = math.nan
+        self._latest_status: dict[str, Any] = {"ok": True, "phase": "starting", "fault": ""}
+
+    def _status(self) -> dict[str, Any]:
+        """`ctl status`, answered from the control thread: a whole dict the loop replaces."""
+        return dict(self._latest_status)
 
     # -- start-up -------------------------------------------------------------------------
     def build(self) -> None:
@@ -163,24 +151,18 @@ class Daemon:
         phase = record.decision.phase
         if phase is not self._phase:
             self._phase = phase
-            if self.notifier:
-                self.notifier.status(
-                    f"phase {phase.value}" + (f": {record.fault}" if record.fault else "")
-                )
-        healthy = self.loop.stats.consecutive_misses == 0 and not _stale(record)
-        due = self._watchdog_period_s > 0 and time_s - self._last_ping >= self._watchdog_period_s
-        if healthy and self.notifier and due:
-            self.notifier.watchdog()
-            self._last_ping = time_s
+            fault = f": {record.fault}" if record.fault else ""
+            self.notifier.status(f"phase {phase.value}{fault}")
+            self._latest_status = {"ok": True, "phase": phase.value, "fault": record.fault}
+        if self.loop.stats.consecutive_misses == 0 and not _stale(record):
+            self.notifier.watchdog_tick(time_s)  # only while the cycle is healthy
         # keep running until a requested stop finds the arm holding outside the mouth
         return not (self.stop_requested and cycle.sequencer.phase in RESTING)
 
     def _serve_operator(self, time_s: float) -> None:
-        try:
-            cmd, reason, reply = self.operator.requests.get_nowait()
-        except queue.Empty:
-            return
-        reply.put(self.command(cmd, reason, time_s))
+        request = self.commands.poll()  # never blocks
+        if request is not None:
+            request.reply(self.command(request.cmd, request.reason, time_s))
 
     def command(self, cmd: str, reason: str, time_s: float) -> dict[str, Any]:
         seq = self.cycle.sequencer
@@ -211,17 +193,24 @@ class Daemon:
             print("swabd: real-time scheduling required by [loop] but not granted", file=sys.stderr)
             return 1
         self.open_log()
+        try:
+            server = ControlServer(self.config.control, self.commands.submit)
+            server.start()
+        except ControlError as exc:
+            print(f"swabd: {exc}", file=sys.stderr)
+            self.writer.finish()
+            return 2
         signal.signal(signal.SIGTERM, self._on_sigterm)
         signal.signal(signal.SIGINT, self._on_sigterm)
         self.loop = RealTimeLoop(self.config.cycle.period_s, self.config.loop)
-        if self.notifier:
-            self.notifier.ready(f"ready; log {self.log_path}")
+        self._latest_status = {"ok": True, "phase": "idle", "fault": ""}
+        self.notifier.ready(f"idle: waiting for operator; log {self.log_path}")
         print(f"ready; log {self.log_path}", flush=True)
         try:
             self.loop.run(self.body)
         finally:
-            if self.notifier:
-                self.notifier.stopping()
+            self.notifier.stopping("stopping")
+            server.close()
             self.writer.finish()
             for device in (self.arm, self.pumps, self.camera):
                 device.close()
@@ -253,14 +242,6 @@ def _locator(url: str):
 class _NoLocator:
     def locate(self, time_s: float):
         return None
-
-
-def _notifier():
-    try:
-        from swabd.notify import Notifier
-    except ImportError:  # pragma: no cover - notify ships with swabd
-        return None
-    return Notifier.from_env()
 
 
 def run_cli(config: Config, devices_file: str | None) -> int:

@@ -1,0 +1,137 @@
+"""``swabd.hal.MouthLocator`` from an HTTP JSON endpoint (``hal_sim serve``'s ``/mouth``).
+
+The endpoint answers ``GET`` with ``{"point_m": [x, y, z], "axis": [x, y, z]}`` in the world
+(arm base) frame. A background thread does every fetch; :meth:`locate` only returns the
+newest cached :class:`~swabd.hal.MouthPose` and never blocks on I/O.
+
+Freshness: the pose's ``capture_time_s`` is ``clock()`` when its fetch completed (the clock the
+cycle runs on), and the sequencer drops detections older than ``locate_max_age_s``. So the
+thread keeps fetching every ``refresh_s`` while :meth:`locate` is being called (like a
+detector running while LOCATE asks for it) and goes idle ``idle_s`` after the last call. One
+fetch is made at construction, so a wrong URL shows in :meth:`fault` before any motion.
+
+Limits: no authentication, loopback use only; a failed fetch is retried at the refresh period
+(the last good pose stays cached and ages out through its timestamp).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import urllib.request
+from collections.abc import Callable
+
+import numpy as np
+
+from swabd.hal import MouthPose
+
+
+def parse_mouth(payload: object) -> tuple[np.ndarray, np.ndarray]:
+    """(point_m, unit axis) from the endpoint's JSON; ValueError if malformed."""
+    if not isinstance(payload, dict):
+        raise ValueError("mouth: not a JSON object")
+    out = []
+    for key in ("point_m", "axis"):
+        value = payload.get(key)
+        if not isinstance(value, list) or len(value) != 3:
+            raise ValueError(f"mouth: {key!r} must be a list of 3 numbers")
+        try:
+            vec = np.array([float(v) for v in value])
+        except (TypeError, ValueError):
+            raise ValueError(f"mouth: {key!r} must be a list of 3 numbers") from None
+        if not np.all(np.isfinite(vec)):
+            raise ValueError(f"mouth: {key!r} is not finite")
+        out.append(vec)
+    point, axis = out
+    norm = float(np.linalg.norm(axis))
+    if not norm > 1e-9:
+        raise ValueError("mouth: 'axis' has zero length")
+    return point, axis / norm
+
+
+class HttpMouthLocator:
+    """The mouth detection served at ``url``; see the module docstring."""
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        timeout_s: float = 1.0,
+        refresh_s: float = 0.1,
+        idle_s: float = 1.0,
+    ) -> None:
+        self.url = url
+        self._clock = clock
+        self._timeout_s = timeout_s
+        self._refresh_s = refresh_s
+        self._idle_s = idle_s
+        self._pose: MouthPose | None = None
+        self._fault = "locator: no detection fetched yet"
+        self._last_request = clock()
+        self._wake = threading.Event()
+        self._closed = threading.Event()
+        self._fetched = threading.Event()
+        self.fetches = 0
+        self.failures = 0
+        self._wake.set()
+        self._thread = threading.Thread(target=self._run, name="locator-http", daemon=True)
+        self._thread.start()
+
+    # --- hal.MouthLocator ---------------------------------------------------------------
+    def locate(self, time_s: float) -> MouthPose | None:
+        self._last_request = self._clock()
+        if not self._wake.is_set():
+            self._wake.set()
+        return self._pose
+
+    # --- status -------------------------------------------------------------------------
+    def fault(self) -> str:
+        """'' when the last fetch succeeded, else why it failed."""
+        return self._fault
+
+    def wait_ready(self, timeout_s: float) -> str:
+        """Wait for the first fetch to finish; '' if it succeeded, else the fault."""
+        self._fetched.wait(timeout_s)
+        return self._fault if self._pose is None or self._fault else ""
+
+    def close(self) -> None:
+        self._closed.set()
+        self._wake.set()
+        self._thread.join(timeout=self._timeout_s + 1.0)
+
+    def __enter__(self) -> HttpMouthLocator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- thread -------------------------------------------------------------------------
+    def _fetch(self) -> None:
+        try:
+            with urllib.request.urlopen(self.url, timeout=self._timeout_s) as reply:
+                payload = json.loads(reply.read().decode("utf-8"))
+            point, axis = parse_mouth(payload)
+        except (OSError, ValueError) as exc:  # URLError, timeouts, JSON errors are these
+            self.failures += 1
+            self._fault = f"locator: {self.url}: {exc}"
+            return
+        self.fetches += 1
+        self._pose = MouthPose(point, axis, self._clock())
+        self._fault = ""
+
+    def _run(self) -> None:
+        while not self._closed.is_set():
+            self._wake.wait()
+            if self._closed.is_set():
+                return
+            if self._clock() - self._last_request > self._idle_s:
+                self._wake.clear()  # nobody is asking: sleep until locate() is called
+                if self._clock() - self._last_request <= self._idle_s:
+                    self._wake.set()  # a request raced the clear
+                continue
+            self._fetch()
+            self._fetched.set()
+            if self._closed.wait(self._refresh_s):
+                return

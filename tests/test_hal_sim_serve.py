@@ -1,0 +1,251 @@
+"""``hal_sim serve`` against the REAL drivers across a process boundary (ptys, loopback HTTP).
+
+One server subprocess for the module (``python -m hal_sim serve``); every driver connects to
+the paths it prints. Behaviour only, generous timeouts (shared, noisy machines).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.camera import OpenCvCamera
+from drivers.locator_http import HttpMouthLocator, parse_mouth
+from drivers.piper import PiperArm
+from drivers.pumps import SerialPumps
+from hal_sim.serve import start_serve
+from swabd.config import load
+from swabd.tactile import ContactExtractor, ContactStatus, ReferenceBuilder
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG_PATH = ROOT / "config.toml"
+SEED = 7
+WAIT_S = 8.0  # generous: only reached when something is broken
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load(CONFIG_PATH, sections=("sim", "camera", "pumps", "arm", "tactile", "sequencer"))
+
+
+def wait_for(predicate: Callable[[], object], timeout_s: float = WAIT_S) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return bool(predicate())
+
+
+def start_process(*extra: str) -> tuple[subprocess.Popen, dict]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hal_sim", "serve", "--config", str(CONFIG_PATH), *extra],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None
+    paths_line = proc.stdout.readline()
+    ready = proc.stdout.readline()
+    if ready.strip() != "ready":
+        proc.kill()
+        _, err = proc.communicate(timeout=5)
+        pytest.fail(f"hal_sim serve did not start: {paths_line!r} {ready!r} {err}")
+    return proc, json.loads(paths_line)
+
+
+def stop_process(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> int:
+    proc.send_signal(sig)
+    try:
+        return proc.wait(timeout=5.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory) -> Iterator[dict]:
+    paths_file = tmp_path_factory.mktemp("serve") / "paths.json"
+    proc, paths = start_process("--seed", str(SEED), "--paths-file", str(paths_file))
+    try:
+        assert json.loads(paths_file.read_text()) == paths
+        yield paths
+    finally:
+        assert stop_process(proc) == 0
+
+
+def get_json(url: str) -> dict:
+    with urllib.request.urlopen(url, timeout=2.0) as reply:
+        return json.loads(reply.read())
+
+
+def test_paths_name_every_device(server) -> None:
+    assert server["arm_interface"] == "slcan"
+    assert server["pumps_port"].startswith("/dev/pts/")
+    assert server["arm_channel"].startswith("/dev/pts/")
+    assert os.path.exists(server["pumps_port"]) and os.path.exists(server["arm_channel"])
+    for key in ("camera_source", "locator_url", "truth_url"):
+        assert server[key].startswith("http://127.0.0.1:"), key
+    truth = get_json(server["truth_url"])
+    assert truth["time_s"] > 0.0 and truth["world_error"] == ""
+
+
+def test_grip_reaches_setpoint_and_the_blob_appears_in_the_stream(server, config) -> None:
+    cam_settings = dataclasses.replace(config.camera, source=server["camera_source"])
+    tactile = dataclasses.replace(config.tactile, reference_frames=10)
+    seq = config.sequencer
+    with (
+        OpenCvCamera(cam_settings) as camera,
+        SerialPumps(config.pumps, server["pumps_port"]) as pumps,
+    ):
+        # camera: frames of the configured size at roughly the configured rate
+        assert wait_for(lambda: camera.latest() is not None and camera.latest().sequence >= 30)
+        frame = camera.latest()
+        assert frame.image.shape == (cam_settings.height_px, cam_settings.width_px, 3)
+        first, t_first = camera.latest().sequence, time.monotonic()
+        time.sleep(1.0)
+        rate = (camera.latest().sequence - first) / (time.monotonic() - t_first)
+        assert 0.5 * cam_settings.fps < rate < 1.5 * cam_settings.fps, rate
+        # bare-film reference before gripping (the world has no blob: pumps at 0)
+        builder = ReferenceBuilder(tactile)
+        fed = [-1]
+        assert wait_for(lambda: _feed(builder, camera, fed)), builder.last_reason
+        extractor = ContactExtractor(tactile, builder.result({"source": "hal_sim serve"}))
+        assert extractor.extract(camera.latest()).status is not ContactStatus.CONTACT
+        # pumps: telemetry, then grip at 19 kPa with the film vacuum
+        assert pumps.wait_ready(WAIT_S) == ""
+        assert wait_for(lambda: pumps.state() is not None)
+        pumps.set_pressures(seq.gripper_kpa, seq.sensor_vacuum_kpa)
+        tol = seq.pressure_tolerance_kpa
+        assert wait_for(
+            lambda: (
+                abs(pumps.state().gripper_kpa - seq.gripper_kpa) < tol
+                and abs(pumps.state().sensor_kpa - seq.sensor_vacuum_kpa) < tol
+            )
+        ), pumps.state()
+        # the world's true pressure is the one the MCU reports (telemetry = truth + noise)
+        assert wait_for(
+            lambda: abs(get_json(server["truth_url"])["gripper_kpa"] - seq.gripper_kpa) < tol
+        )
+        truth = get_json(server["truth_url"])
+        assert truth["swab_seated"] and truth["blob"] is not None
+        # the rendered blob is found against the bare reference
+        found: list = []
+
+        def contact() -> bool:
+            m = extractor.extract(camera.latest())
+            found.append(m)
+            return m.status is ContactStatus.CONTACT
+
+        assert wait_for(contact), found[-1]
+        bx, by, br = get_json(server["truth_url"])["blob"]
+        m = found[-1]
+        assert math.hypot(m.x_px - bx, m.y_px - by) < 3.0 and abs(m.r_px - br) < 3.0
+        pumps.vent()
+        assert wait_for(lambda: pumps.state().gripper_kpa < 2.0)
+
+
+def _feed(builder: ReferenceBuilder, camera: OpenCvCamera, last: list[int]) -> bool:
+    """Add the camera's newest frame to ``builder`` if it is new; True once complete."""
+    frame = camera.latest()
+    if frame is not None and frame.sequence != last[0]:
+        last[0] = frame.sequence
+        builder.add(frame)
+    return builder.complete
+
+
+def test_arm_feedback_and_command_pose_move_the_worlds_arm(server, config) -> None:
+    settings = dataclasses.replace(config.arm, interface="slcan", channel=server["arm_channel"])
+    arm = PiperArm(settings)
+    try:
+        assert wait_for(lambda: arm.state() is not None), "no arm feedback"
+        home = np.array(get_json(server["truth_url"])["tcp_position_world_m"])
+        assert arm.state().position_m == pytest.approx(home, abs=1e-3)
+        arm.enable()
+        assert wait_for(lambda: arm.state().enabled)
+        start = arm.state()
+        target = start.position_m + np.array([-0.01, 0.0, 0.005])  # away from the patient
+
+        def stream() -> bool:
+            arm.command_pose(target, start.rotvec_rad)
+            time.sleep(0.008)
+            return bool(np.linalg.norm(arm.state().position_m - target) < 1e-3)
+
+        assert wait_for(stream), arm.state()
+        world = np.array(get_json(server["truth_url"])["tcp_position_world_m"])
+        assert world == pytest.approx(target, abs=1.5e-3)  # the world's arm moved
+        arm.stop()
+    finally:
+        arm.close()
+
+
+def test_mouth_endpoint_and_http_locator_report_the_patients_mouth(server, config) -> None:
+    truth = get_json(server["truth_url"])["mouth_true"]
+    served = parse_mouth(get_json(server["locator_url"]))
+    with HttpMouthLocator(server["locator_url"]) as locator:
+        assert locator.wait_ready(WAIT_S) == ""
+        t = time.monotonic()
+        pose = locator.locate(t)
+        assert pose is not None and t - pose.capture_time_s < WAIT_S
+        assert pose.point_m == pytest.approx(served[0]) and pose.axis == pytest.approx(served[1])
+        # the served detection is the truth plus a detector-sized error (2 mm / 2 deg std)
+        assert np.linalg.norm(pose.point_m - np.array(truth["point_m"])) < 0.015
+        assert math.degrees(math.acos(min(1.0, float(pose.axis @ truth["axis"])))) < 10.0
+        # while LOCATE keeps asking, the detection stays fresh (the sequencer's max age)
+        time.sleep(0.6)
+        locator.locate(time.monotonic())
+        assert wait_for(
+            lambda: (
+                time.monotonic() - locator.locate(time.monotonic()).capture_time_s
+                < config.sequencer.locate_max_age_s
+            )
+        )
+    assert server["mouth"]["point_m"] == pytest.approx(list(served[0]))
+
+
+def test_http_locator_never_blocks_and_reports_an_unreachable_url() -> None:
+    with HttpMouthLocator("http://127.0.0.1:9/mouth", timeout_s=0.5) as locator:
+        t = time.monotonic()
+        assert locator.locate(t) is None
+        assert time.monotonic() - t < 0.05
+        assert locator.wait_ready(WAIT_S) != ""
+        assert locator.fault().startswith("locator: ")
+
+
+def test_in_process_api_shares_the_worlds_pump_model(config) -> None:
+    handle = start_serve(config, seed=3)
+    try:
+        with SerialPumps(config.pumps, handle.paths["pumps_port"]) as pumps:
+            assert pumps.wait_ready(WAIT_S) == ""
+            pumps.set_pressures(12.0, -3.0)
+            assert wait_for(lambda: handle.world.pumps.gripper_kpa > 10.0)
+            assert handle.world.pumps.gripper_setpoint_kpa == pytest.approx(12.0)
+            with handle.lock:
+                assert handle.world.swab_seated  # the world's physics sees the MCU's pressure
+            assert handle.truth()["mcu"]["acks"] >= 1
+    finally:
+        handle.stop()
+        handle.stop()  # idempotent
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_the_server_cleanly(sig) -> None:
+    proc, _ = start_process("--seed", "1")
+    t = time.monotonic()
+    assert stop_process(proc, sig) == 0
+    assert time.monotonic() - t < 5.0
+    assert proc.stderr is not None and "Traceback" not in proc.stderr.read()
