@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CONFIG ?= config.toml
 
-.PHONY: sim test lint format bench clean node-deps
+.PHONY: sim test lint format bench loopback clean node-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,9 @@ lint: $(STAMP)
 format: $(STAMP)
 	$(BIN)/ruff format swabd drivers hal_sim tests
 	$(BIN)/ruff check --fix swabd drivers hal_sim tests
+
+loopback: $(STAMP)
+	$(BIN)/swabd loopback --config $(CONFIG) --seed 1
 
 bench: $(STAMP)
 	$(BIN)/swabd sim --config $(CONFIG) --episodes 200 --seed 1 --json

@@ -155,8 +155,17 @@ class PiperArm:
         self._lo = np.array(settings.workspace_min_m, dtype=float)
         self._hi = np.array(settings.workspace_max_m, dtype=float)
         self._running = True
+        # Sends go through a sender thread: a CAN (or slcan/pty) write may block, and the
+        # control cycle must not. Control frames are kept in order; of the pose targets only
+        # the newest matters, so a slow bus never builds a backlog of stale targets.
+        self._outbox_lock = threading.Lock()
+        self._control_out: deque[can.Message] = deque(maxlen=64)
+        self._pose_out: list[can.Message] | None = None
+        self._wake = threading.Event()
         self._thread = threading.Thread(target=self._reader, name="piper-reader", daemon=True)
         self._thread.start()
+        self._sender = threading.Thread(target=self._send_loop, name="piper-sender", daemon=True)
+        self._sender.start()
 
     # --- hal.Arm ----------------------------------------------------------------------
     def state(self) -> ArmState | None:
@@ -287,7 +296,10 @@ class PiperArm:
         return self._bus_state
 
     def close(self) -> None:
+        self.flush(timeout_s=0.5)
         self._running = False
+        self._wake.set()
+        self._sender.join(timeout=1.0 + self.s.send_timeout_s)
         self._thread.join(timeout=1.0 + self.s.receive_timeout_s)
         if self._owns_bus:
             self._bus.shutdown()
@@ -314,11 +326,48 @@ class PiperArm:
         pose = pp.EndPose(
             float(position_m[0]), float(position_m[1]), float(position_m[2]), rx, ry, rz
         )
-        self._send(self._mode_frame())
-        for frame in pp.pack_end_pose_ctrl(pose):
-            self._send(frame)
+        frames = [self._mode_frame(), *pp.pack_end_pose_ctrl(pose)]
+        with self._outbox_lock:
+            self._pose_out = frames  # replaces a target the bus has not taken yet
+        self._wake.set()
 
     def _send(self, msg: can.Message) -> None:
+        """Queue one control frame (enable, disable, stop...): sent in order, never dropped."""
+        with self._outbox_lock:
+            self._control_out.append(msg)
+        self._wake.set()
+
+    def flush(self, timeout_s: float) -> bool:
+        """Wait until every queued frame was handed to the bus (tests, shutdown)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._outbox_lock:
+                idle = not self._control_out and self._pose_out is None and not self._sending
+            if idle:
+                return True
+            time.sleep(0.001)
+        return False
+
+    _sending = False
+
+    def _send_loop(self) -> None:
+        while self._running:
+            self._wake.wait(timeout=0.1)
+            self._wake.clear()
+            while True:
+                with self._outbox_lock:
+                    if self._control_out:
+                        batch = [self._control_out.popleft()]
+                    elif self._pose_out is not None:
+                        batch, self._pose_out = self._pose_out, None
+                    else:
+                        self._sending = False
+                        break
+                    self._sending = True
+                for msg in batch:
+                    self._transmit(msg)
+
+    def _transmit(self, msg: can.Message) -> None:
         try:
             self._bus.send(msg, timeout=self.s.send_timeout_s)
         except (can.CanError, OSError, ValueError) as exc:

@@ -7,6 +7,7 @@ a traceback: configuration and data errors print one line naming what is wrong a
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -40,6 +41,14 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="the daemon: real drivers, the 125 Hz loop, the operator")
     _add_config(run)
     run.add_argument("--devices", help="device paths from `hal_sim serve` (JSON file)")
+    run.add_argument("--control-socket", help="override [control] socket_path")
+    run.add_argument("--log-dir", help="override [daemon] log_dir")
+
+    loop = sub.add_parser("loopback", help="one real-time sampling: hal_sim serve + swabd run")
+    _add_config(loop)
+    loop.add_argument("--seed", type=int, default=1, help="patient seed (default 1)")
+    loop.add_argument("--timeout", type=float, default=60.0, help="longest sampling, s")
+    loop.add_argument("--json", action="store_true", help="print the result as JSON")
 
     bench = sub.add_parser("bench", help="benchmarks that print numbers")
     _add_config(bench)
@@ -56,6 +65,7 @@ def _parser() -> argparse.ArgumentParser:
     ctl.add_argument("cmd", choices=("status", "start", "abort", "reset"), help="the command")
     ctl.add_argument("--reason", help="one line recorded with the command")
     ctl.add_argument("--json", action="store_true", help="print the reply as JSON")
+    ctl.add_argument("--socket", help="override [control] socket_path")
 
     check = sub.add_parser("check-config", help="validate the configuration and exit")
     _add_config(check)
@@ -85,6 +95,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             from swabd.control import run_cli as ctl_cli
 
             settings = load(args.config, sections=("control",)).control
+            if args.socket:
+                settings = dataclasses.replace(settings, socket_path=args.socket)
             return ctl_cli(settings, args.cmd, args.reason, args.json)
         if args.command == "sim":
             from swabd.simulate import run_cli
@@ -95,7 +107,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "run":
             from swabd.daemon import run_cli as daemon_cli
 
-            return daemon_cli(load(args.config), args.devices)
+            config = load(args.config)
+            if args.control_socket:
+                config = config.replace("control", socket_path=args.control_socket)
+            if args.log_dir:
+                config = config.replace("daemon", log_dir=args.log_dir)
+            return daemon_cli(config, args.devices)
+        if args.command == "loopback":
+            from swabd.loopback import run_cli as loopback_cli
+
+            return loopback_cli(load(args.config), args.seed, args.timeout, args.json)
         if args.command == "bench":
             from swabd.bench import run_cli as bench_cli
 

@@ -36,6 +36,9 @@ from swabd.transforms import rotvec_to_matrix
 
 STAGES = ("sense", "perceive", "decide", "guard", "smooth", "act", "record")
 CONTACT_PHASES = (Phase.INSERT, Phase.SAMPLE)
+#: the arm may move: late cycles matter (in PREPARE/GRIP nothing moves, and the one-off work of
+#: finishing the bare-film reference may make a cycle late without any consequence)
+MOVING_PHASES = (Phase.APPROACH, Phase.INSERT, Phase.SAMPLE, Phase.RETRACT, Phase.SAFE_RETRACT)
 _NAN3 = np.full(3, math.nan)
 _ZERO3 = np.zeros(3)
 
@@ -377,7 +380,7 @@ class Cycle:
             sensor_kpa=math.nan if pumps is None else pumps.sensor_kpa,
             tip_insertion_m=tip,
             motion_error=self._take_motion_error(),
-            deadline_misses=self.deadline_misses,
+            deadline_misses=self.deadline_misses if phase in MOVING_PHASES else 0,
         )
 
     def _take_motion_error(self) -> str:

@@ -17,6 +17,7 @@ holds outside the mouth, then the log is finished, STOPPING=1, exit 0.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import signal
@@ -214,6 +215,11 @@ class Daemon:
             self.writer.finish()
             for device in (self.arm, self.pumps, self.camera):
                 device.close()
+            # undo gc.freeze()/disable() so extension objects are freed before shutdown
+            gc.unfreeze()
+            gc.enable()
+            del self.cycle
+            gc.collect()
         return 0
 
     def _on_sigterm(self, signum: int, frame: object) -> None:

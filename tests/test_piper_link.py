@@ -249,7 +249,8 @@ def test_send_errors_are_counted_and_reported_without_blocking(cfg):
         t0 = time.monotonic()
         arm.enable()
         arm.command_pose(np.array([0.3, 0.0, 0.3]), np.zeros(3))
-        assert time.monotonic() - t0 < 0.5
+        assert time.monotonic() - t0 < 0.5  # the caller never waits for the bus
+        assert arm.flush(timeout_s=2.0)  # the sender thread has tried every frame
         assert arm.stats()["send_errors"] >= 3
         # no feedback either: the dead-bus reason takes precedence once the timeout passed
         fault = arm.link_fault()
