@@ -90,6 +90,15 @@ class LogMessage:
         return json.loads(self.data)
 
 
+def _record(message: LogMessage) -> dict[str, Any] | None:
+    """A cycle message's payload, or None when it is not a decodable JSON object."""
+    try:
+        record = message.json()
+    except (ValueError, LogError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
 class LogReader:
     """Reads one MCAP log; see the module docstring for the two modes and the status.
 
@@ -484,11 +493,8 @@ def info(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str | None]:
     cycle_times: list[int] = []
     for m in reader.messages(wanted):
         if m.topic == CYCLE:
-            try:
-                rec = m.json()
-            except (ValueError, LogError):
-                continue
-            if not isinstance(rec, dict):
+            rec = _record(m)
+            if rec is None:
                 continue
             ns = m.log_time_ns
             cycle_times.append(ns)
@@ -693,11 +699,8 @@ def cycle_series(reader: LogReader) -> dict[str, Any]:
     cols: dict[str, list[float]] = {k: [] for k in _PLOT_FIELDS}
     nan = float("nan")
     for m in reader.messages([CYCLE]):
-        try:
-            rec = m.json()
-        except (ValueError, LogError):
-            continue
-        if not isinstance(rec, dict):
+        rec = _record(m)
+        if rec is None:
             continue
         times.append(m.log_time_ns)
         phase = rec.get("phase")
