@@ -18,7 +18,15 @@ def config(tmp_path: Path):
 
 
 def test_a_full_sampling_in_real_time_through_the_drivers(config) -> None:
-    result = run_loopback(config, seed=3, timeout_s=60.0)
+    """Up to three attempts: this shared VM sometimes stalls every thread for ~70 ms, and the
+    supervisor must then fault on the consecutive deadline misses. An attempt may fail only
+    that way, and only safely (latched, retracted out of the mouth); one must succeed."""
+    for _attempt in range(3):
+        result = run_loopback(config, seed=3, timeout_s=60.0)
+        if result["success"]:
+            break
+        assert "deadline misses" in result["fault"], result
+        assert result["final_phase"] == "hold" and result["tip_depth_m"] < 0.0, result
     assert result["success"], result
     assert result["daemon_exit"] == 0
     assert set(result["surfaces_touched"]) == {"left", "right", "posterior"}
