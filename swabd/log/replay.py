@@ -105,9 +105,6 @@ class _Device:
     def __init__(self, inputs: LoggedInputs) -> None:
         self.inputs = inputs
 
-    def state(self) -> Any:
-        raise NotImplementedError  # pragma: no cover - overridden
-
 
 class ReplayArm(_Device):
     def state(self) -> ArmState | None:
