@@ -170,26 +170,43 @@ class Daemon:
         if cmd == "status":
             return {"ok": True, "phase": seq.phase.value, "fault": seq.fault_reason}
         if cmd == "start":
+            refusal = self._link_faults()
+            if refusal:
+                return {"ok": False, "error": f"cannot start: {refusal}"}
             refusal = self.cycle.start(time_s)
             return {"ok": not refusal, "error": refusal} if refusal else {"ok": True}
         if cmd == "abort":
             self.cycle.abort(reason)
             return {"ok": True, "phase": seq.phase.value}
         if cmd == "reset":
+            self.pumps.reset_fault()  # a latched pump-firmware fault is part of the reset
             ok = self.cycle.reset()
             return (
                 {"ok": ok} if ok else {"ok": False, "error": f"cannot reset in {seq.phase.value}"}
             )
         return {"ok": False, "error": f"unknown command {cmd!r}"}
 
+    def _link_faults(self) -> str:
+        """A device link's own fault ('' when all are healthy): checked before motion starts."""
+        for name, fault in (
+            ("pumps", self.pumps.link_fault()),
+            ("arm", self.arm.link_fault()),
+            ("camera", self.camera.fault()),
+        ):
+            if fault:
+                return f"{name}: {fault}"
+        return ""
+
     def run(self) -> int:
+        # the one-off heavy work first (collection, freeze, memory lock): done later, it would
+        # starve the device threads (the pump firmware vents when its heartbeat stops)
+        status = prepare_process(self.config.loop)
+        print(status.line(), flush=True)
         self.build()
         reason = self.check_devices()
         if reason:
             print(f"swabd: {reason}", file=sys.stderr)
             return 1
-        status = prepare_process(self.config.loop)
-        print(status.line(), flush=True)
         if self.config.loop.require_realtime and not status.realtime:
             print("swabd: real-time scheduling required by [loop] but not granted", file=sys.stderr)
             return 1
