@@ -21,39 +21,11 @@ import numpy as np
 
 from swabd.config import ConfigError, param
 from swabd.hal import ArmState, PumpState, TactileFrame
+from swabd.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 if TYPE_CHECKING:
     from .renderer import BlobTruth, TactileRenderer
     from .world import SimWorld
-
-
-# --- rotations (small numpy helpers; only used when the orientation changes) -------------
-def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula."""
-    rv = np.asarray(rotvec, dtype=float)
-    angle = float(np.linalg.norm(rv))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = rv / angle
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
-
-
-def matrix_to_rotvec(r: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`rotvec_to_matrix` (robust near 0 and pi)."""
-    cos = max(-1.0, min(1.0, 0.5 * (float(np.trace(r)) - 1.0)))
-    angle = math.acos(cos)
-    if angle < 1e-9:
-        return np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) * 0.5
-    if angle > math.pi - 1e-6:
-        # axis from the symmetric part: R = 2kk^T - I
-        k = np.sqrt(np.maximum((np.diag(r) + 1.0) * 0.5, 0.0))
-        i = int(np.argmax(k))
-        k = (r[:, i] + r[i, :]) * 0.5 / (2.0 * k[i])
-        k[i] = math.sqrt(max((r[i, i] + 1.0) * 0.5, 0.0))
-        return k / np.linalg.norm(k) * angle
-    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    return w * (angle / (2.0 * math.sin(angle)))
 
 
 # --- settings ----------------------------------------------------------------------------

@@ -29,8 +29,10 @@ def matrix_to_rotvec(matrix: np.ndarray) -> np.ndarray:
     """Inverse of :func:`rotvec_to_matrix`, robust near 0 and pi."""
     cos_angle = max(-1.0, min(1.0, (float(np.trace(matrix)) - 1.0) / 2.0))
     angle = math.acos(cos_angle)
-    if angle < 1e-9:
-        return np.zeros(3)
+    if angle < 1e-9:  # first order: R ~ I + [w]x
+        return 0.5 * np.array(
+            [matrix[2, 1] - matrix[1, 2], matrix[0, 2] - matrix[2, 0], matrix[1, 0] - matrix[0, 1]]
+        )
     if math.pi - angle < 1e-6:
         # axis from the largest diagonal term of (R + I) / 2
         b = (matrix + np.eye(3)) / 2.0
