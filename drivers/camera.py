@@ -214,6 +214,10 @@ class OpenCvCamera:
             return math.inf
         return (self._clock() if now is None else now) - frame.capture_time_s
 
+    def link_fault(self) -> str:
+        """The hal interface's name for :meth:`fault` (checked by the safety supervisor)."""
+        return self.fault()
+
     def fault(self, now: float | None = None) -> str:
         """'' while healthy, else a one-line reason."""
         with self._lock:

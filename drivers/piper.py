@@ -51,8 +51,11 @@ _BUS_STATE_CHECK_S = 0.2
 
 @dataclass(frozen=True)
 class PiperSettings:
-    """[arm]: the Piper driver."""
+    """[arm]: which arm driver, and the Piper driver's settings."""
 
+    driver: str = param(
+        "arm driver: the Piper over CAN, or the simulator's arm model", choices=("piper", "sim")
+    )
     interface: str = param("python-can interface", choices=("virtual", "slcan", "socketcan"))
     channel: str = param("python-can channel: virtual name, serial port or can0")
     bitrate_bps: int = param("CAN bit rate (the Piper uses 1 Mbit/s)", min=10_000, max=1_000_000)
@@ -89,15 +92,21 @@ _MOVE_MODES = {"p": pp.MOVE_P, "l": pp.MOVE_L, "cpv": pp.MOVE_CPV}
 def open_bus(settings: PiperSettings) -> can.BusABC:
     """The python-can bus named by the settings, filtered to the frames the driver reads."""
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in pp.FEEDBACK_NAMES]
-    kwargs: dict[str, object] = {}
     if settings.interface == "slcan":
-        kwargs["sleep_after_open"] = settings.slcan_open_delay_s
+        from drivers.slcan import ChunkedSlcanBus
+
+        return ChunkedSlcanBus(
+            channel=settings.channel,
+            bitrate=settings.bitrate_bps,
+            can_filters=filters,
+            sleep_after_open=settings.slcan_open_delay_s,
+            timeout=settings.receive_timeout_s,  # the serial read blocks this long at most
+        )
     return can.Bus(
         interface=settings.interface,
         channel=settings.channel,
         bitrate=settings.bitrate_bps,
         can_filters=filters,
-        **kwargs,
     )
 
 
@@ -244,8 +253,8 @@ class PiperArm:
         self._send_pose(target, self._target_r)
 
     # --- diagnostics ------------------------------------------------------------------
-    def link_fault(self) -> str | None:
-        """A one-line reason when the link is not healthy, else None."""
+    def link_fault(self) -> str:
+        """'' while the link is healthy, else a one-line reason."""
         now = self._clock()
         if self._reader_error:
             return f"arm CAN reader stopped: {self._reader_error}"
@@ -267,7 +276,7 @@ class PiperArm:
         if status is not None and status.arm_status != pp.ARM_STATUS_NORMAL:
             name = pp.ARM_STATUS_NAMES.get(status.arm_status, f"0x{status.arm_status:02X}")
             return f"arm reports {name} (err_code 0x{status.err_code:04X})"
-        return None
+        return ""
 
     def rates(self) -> dict[str, float]:
         """Receive rate per feedback frame (Hz, over the last few dozen frames) and of

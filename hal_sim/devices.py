@@ -219,7 +219,16 @@ class PumpModel:
 
 
 # --- devices (swabd.hal Protocols) -------------------------------------------------------
-class SimArm:
+class SimLink:
+    """A simulated device's link state: healthy unless the fault layer says otherwise."""
+
+    link_fault_reason = ""  # set by fault injection (e.g. a CAN bus-off)
+
+    def link_fault(self) -> str:
+        return self.link_fault_reason
+
+
+class SimArm(SimLink):
     """``swabd.hal.Arm`` on the world's arm: commands reach it after the transport delay."""
 
     def __init__(self, world: SimWorld) -> None:
@@ -263,7 +272,7 @@ class SimArm:
         self._queue("pose", (target, rotvec_to_matrix(np.array(rotvec_rad, dtype=float))))
 
 
-class SimPumps:
+class SimPumps(SimLink):
     """``swabd.hal.Pumps`` on the world's pump model."""
 
     def __init__(self, world: SimWorld) -> None:
@@ -287,7 +296,7 @@ class SimPumps:
         )
 
 
-class SimCamera:
+class SimCamera(SimLink):
     """``swabd.hal.Camera``: frames at the camera's own instants, rendered lazily.
 
     The world records the blob truth at every capture instant; an image is rendered only when

@@ -67,6 +67,7 @@ class CycleRecord:
     zero: ZeroBlob | None  # the zero-force blob once captured (a replay input)
     mouth: MouthPose | None  # the mouth detection consumed this cycle (LOCATE)
     deadline_misses: int  # consecutive, as the real-time loop reported them
+    link_fault: str  # a device link's own fault reason this cycle ("" all healthy)
     frame: TactileFrame | None  # the frame that arrived this cycle (for the image log), or None
 
 
@@ -130,6 +131,10 @@ class Cycle:
         self.arm.enable()
         return ""
 
+    def standby(self) -> bool:
+        """Start-up preparation (sensor vacuum, bare-film reference); nothing moves."""
+        return self.sequencer.standby()
+
     def abort(self, reason: str = "") -> None:
         self.sequencer.abort(reason)
 
@@ -147,6 +152,7 @@ class Cycle:
         frame = self.camera.latest()
         arm = self.arm.state()
         pumps = self.pumps.state()
+        link_fault = self.arm.link_fault() or self.pumps.link_fault() or self.camera.link_fault()
         t1 = clock()
         # 2. perceive
         percept = self.perception.step(time_s, frame, self._capture)
@@ -161,7 +167,9 @@ class Cycle:
         avf, velocity_target = self._decide_velocity(decision, percept, arm, tip, dt_s)
         t3 = clock()
         # 4. guard
-        verdict = self.safety.check(self._safety_inputs(time_s, arm, pumps, percept, tip))
+        verdict = self.safety.check(
+            self._safety_inputs(time_s, arm, pumps, percept, tip, link_fault)
+        )
         mode = decision.mode
         if verdict.fault:
             self.sequencer.fault(verdict.fault)
@@ -206,6 +214,7 @@ class Cycle:
             zero=self.perception.zero,
             mouth=inputs.mouth,
             deadline_misses=self.deadline_misses,
+            link_fault=link_fault,
             frame=frame if frame is not None and frame.sequence != self._logged_frame else None,
         )
         if frame is not None:
@@ -359,6 +368,7 @@ class Cycle:
         pumps: PumpState | None,
         percept: Percept,
         tip: np.ndarray | None,
+        link_fault: str,
     ) -> SafetyInputs:
         phase = self.sequencer.phase
         gripped = percept.zero_ready and phase not in (Phase.IDLE, Phase.PREPARE, Phase.GRIP)
@@ -381,6 +391,7 @@ class Cycle:
             tip_insertion_m=tip,
             motion_error=self._take_motion_error(),
             deadline_misses=self.deadline_misses if phase in MOVING_PHASES else 0,
+            link_fault=link_fault,
         )
 
     def _take_motion_error(self) -> str:

@@ -67,6 +67,7 @@ class Daemon:
         from drivers.camera import OpenCvCamera
         from drivers.piper import PiperArm
         from drivers.pumps import SerialPumps
+        from drivers.sim_arm import SimulatedArm
         from swabd.simulate import calibration_file, load_calibration
 
         c, d = self.config, self.devices
@@ -80,7 +81,9 @@ class Daemon:
             )
         self.camera = OpenCvCamera(camera_settings)
         self.pumps = SerialPumps(c.pumps, port=d.get("pumps_port", c.pumps.port))
-        self.arm = PiperArm(arm_settings)
+        self.arm = (
+            SimulatedArm(c.sim.arm) if arm_settings.driver == "sim" else PiperArm(arm_settings)
+        )
         self.locator = _locator(d.get("locator_url", c.daemon.locator_url))
         self.calibration = load_calibration(c)
         self.calibration_path = calibration_file(c)
@@ -221,8 +224,11 @@ class Daemon:
         signal.signal(signal.SIGTERM, self._on_sigterm)
         signal.signal(signal.SIGINT, self._on_sigterm)
         self.loop = RealTimeLoop(self.config.cycle.period_s, self.config.loop)
-        self._latest_status = {"ok": True, "phase": "idle", "fault": ""}
-        self.notifier.ready(f"idle: waiting for operator; log {self.log_path}")
+        self._latest_status = {"ok": True, "phase": "prepare", "fault": ""}
+        # the bare-film reference is captured now (sensor vacuum on, gripper off, nothing
+        # moves), so a start only checks it; a start during this preparation continues it
+        self.cycle.standby()
+        self.notifier.ready(f"preparing the sensor; log {self.log_path}")
         print(f"ready; log {self.log_path}", flush=True)
         try:
             self.loop.run(self.body)

@@ -61,10 +61,18 @@ class Camera(Protocol):
         """The newest frame, never blocking; None until the first frame arrives."""
         ...
 
+    def link_fault(self) -> str:
+        """'' while the device link is healthy, else a one-line reason naming the device."""
+        ...
+
 
 class Arm(Protocol):
     def state(self) -> ArmState | None:
         """The newest measured state, never blocking; None before the first feedback."""
+        ...
+
+    def link_fault(self) -> str:
+        """'' while the link is healthy (bus state, feedback, sends), else a one-line reason."""
         ...
 
     def enable(self) -> None: ...
@@ -85,6 +93,10 @@ class Arm(Protocol):
 class Pumps(Protocol):
     def state(self) -> PumpState | None:
         """The newest telemetry, never blocking; None before the first telemetry."""
+        ...
+
+    def link_fault(self) -> str:
+        """'' while the link is healthy (telemetry, acks, firmware flags), else the reason."""
         ...
 
     def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:

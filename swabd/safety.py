@@ -6,7 +6,8 @@ Two kinds of reaction:
   is replaced by a back-off along the force on the tip (away from the tissue) for this cycle.
 * **fault** (latched until an operator reset): anything else out of bounds — the hard force
   limit, an over-range force estimate, stale or invalid inputs, a pressure out of its band,
-  the tip outside its workspace, the arm faster than allowed, Ruckig errors, deadline misses.
+  the tip outside its workspace, the arm faster than allowed, Ruckig errors, deadline misses,
+  a device driver's own link fault (CAN bus off, reader stopped, pump firmware flags).
   The sequencer then retracts (SAFE_RETRACT) and holds (HOLD). The first fault's one-line
   reason is kept; later ones are counted but do not overwrite it.
 
@@ -88,6 +89,7 @@ class SafetyInputs:
     tip_insertion_m: np.ndarray | None  # nominal tip in the insertion frame, once located
     motion_error: str
     deadline_misses: int  # consecutive
+    link_fault: str  # a device driver's own link fault ("" all healthy)
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,6 +145,8 @@ class SafetySupervisor:
             return f"motion: {x.motion_error}"
         if not x.active:
             return ""  # idle: nothing moves; start() checks the inputs before a task begins
+        if x.link_fault:  # the driver knows why (bus off, reader stopped, firmware flag)
+            return x.link_fault
         if x.deadline_misses >= s.max_consecutive_deadline_misses:
             return f"{x.deadline_misses} consecutive deadline misses"
         arm_age = t - x.arm_time_s

@@ -189,12 +189,27 @@ class Sequencer:
         self.frame: InsertionFrame | None = None
         self.results: list[AreaResult] = []
         self._zero3 = np.zeros(3)
+        self._standby = False  # PREPARE for the daemon's start-up only (back to IDLE after it)
+        self._hold_vacuum = False  # keep the sensor vacuum on in IDLE (the reference is valid)
         self._clear_task()
 
     # -- operator --------------------------------------------------------------------------
     def start(self) -> bool:
+        if self.phase is Phase.PREPARE and self._standby:
+            self._standby = False  # the start-up preparation simply becomes this task's
+            return True
         if self.phase is not Phase.IDLE:
             return False
+        self._standby = False
+        self._enter(Phase.PREPARE, math.nan)
+        return True
+
+    def standby(self) -> bool:
+        """The daemon's start-up preparation: PREPARE (sensor vacuum, bare-film reference), then
+        back to IDLE with the vacuum held, so a later start() only checks it. Nothing moves."""
+        if self.phase is not Phase.IDLE:
+            return False
+        self._standby = True
         self._enter(Phase.PREPARE, math.nan)
         return True
 
@@ -216,6 +231,7 @@ class Sequencer:
             return False
         self.fault_reason = ""
         self.phase = Phase.IDLE
+        self._standby = self._hold_vacuum = False  # a fault may have been the vacuum itself
         self._clear_task()
         return True
 
@@ -304,7 +320,11 @@ class Sequencer:
             phase=self.phase,
             mode=mode,
             gripper_kpa=gripper_kpa,
-            sensor_kpa=self.s.sensor_vacuum_kpa if self.phase is not Phase.IDLE else 0.0,
+            sensor_kpa=(
+                self.s.sensor_vacuum_kpa
+                if self.phase is not Phase.IDLE or self._hold_vacuum
+                else 0.0
+            ),
             capture=capture,
             pose_target_m=None if pose is None else pose[0],
             rotvec_target_rad=None if pose is None else pose[1],
@@ -338,6 +358,11 @@ class Sequencer:
         if not self._vacuum_settled:
             settled = abs(x.sensor_kpa - self.s.sensor_vacuum_kpa) <= self.s.pressure_tolerance_kpa
             self._vacuum_settled = self._settled(settled, x.time_s)
+            return self._decision(Mode.STOP)
+        if x.reference_ready and self._standby:
+            self._standby = False
+            self._hold_vacuum = True
+            self._enter(Phase.IDLE, x.time_s)
             return self._decision(Mode.STOP)
         if x.reference_ready:
             self._enter(Phase.GRIP, x.time_s)

@@ -91,7 +91,7 @@ def test_feedback_arrives_at_its_rate_fresh_and_consistent(link, sim_arm):
     assert state.rotvec_rad == pytest.approx(rotvec, abs=1e-4)
     assert np.linalg.norm(state.velocity_mps) < 0.02
     assert state.enabled is False and enabled is False
-    assert arm.link_fault() is None
+    assert arm.link_fault() == ""
     stats = arm.stats()
     assert stats["poses"] > 50 and stats["poses_dropped"] == 0 and stats["bad_frames"] == 0
 
@@ -106,7 +106,7 @@ def test_command_pose_moves_the_enabled_arm_to_the_target(link):
     stream(arm, 0.8, lambda: arm.command_pose(target, start.rotvec_rad))
     assert emulator.true_pose()[0] == pytest.approx(target, abs=1e-3)
     assert arm.state().position_m == pytest.approx(target, abs=1e-3)
-    assert arm.link_fault() is None
+    assert arm.link_fault() == ""
 
 
 def test_command_pose_changes_orientation(link):
@@ -168,23 +168,23 @@ def test_emergency_stop_latches_until_enable(link):
     wait_for(lambda: arm.state().enabled, 0.5)
     start = arm.state()
     arm.emergency_stop()
-    assert wait_for(lambda: arm.link_fault() is not None, 0.5)
+    assert wait_for(lambda: arm.link_fault() != "", 0.5)
     assert "emergency stop" in arm.link_fault()
     target = start.position_m + np.array([0.015, 0.0, 0.0])
     stream(arm, 0.2, lambda: arm.command_pose(target, start.rotvec_rad))
     assert emulator.true_pose()[0] == pytest.approx(start.position_m, abs=5e-4)
     arm.enable()  # resume + enable
-    assert wait_for(lambda: arm.link_fault() is None, 0.5)
+    assert wait_for(lambda: arm.link_fault() == "", 0.5)
     stream(arm, 0.8, lambda: arm.command_pose(target, start.rotvec_rad))
     assert emulator.true_pose()[0] == pytest.approx(target, abs=1e-3)
 
 
 def test_stopped_emulator_is_reported_as_a_dead_bus(link, cfg):
     arm, emulator = link
-    assert arm.link_fault() is None
+    assert arm.link_fault() == ""
     emulator.stop()
     stopped = time.monotonic()
-    assert wait_for(lambda: arm.link_fault() is not None, 1.0, period_s=0.001)
+    assert wait_for(lambda: arm.link_fault() != "", 1.0, period_s=0.001)
     noticed = time.monotonic() - stopped
     assert "dead" in arm.link_fault()
     # within the configured timeout (plus generous scheduling slack on a shared machine)
@@ -294,7 +294,7 @@ def test_slcan_over_a_pty_round_trip(cfg, sim_arm):
         stream(arm, 0.8, lambda: arm.command_pose(target, start.rotvec_rad))
         assert emulator.true_pose()[0] == pytest.approx(target, abs=1e-3)
         assert arm.state().position_m == pytest.approx(target, abs=1e-3)
-        assert arm.link_fault() is None
+        assert arm.link_fault() == ""
     finally:
         arm.close()
         emulator.stop()

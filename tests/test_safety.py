@@ -42,6 +42,7 @@ def healthy(**change: object) -> SafetyInputs:
         tip_insertion_m=np.array([0.0, 0.0, 0.05]),
         motion_error="",
         deadline_misses=0,
+        link_fault="",
     )
     return dataclasses.replace(base, **change)
 
@@ -69,6 +70,7 @@ def test_healthy_inputs_pass(settings: SafetySettings) -> None:
         ({"invalid_frames": 50}, "invalid tactile frames"),
         ({"motion_error": "ruckig: error"}, "motion"),
         ({"deadline_misses": 100}, "deadline misses"),
+        ({"link_fault": "arm CAN bus is in error state (bus off)"}, "bus off"),
     ],
 )
 def test_each_limit_faults(settings: SafetySettings, change: dict, words: str) -> None:

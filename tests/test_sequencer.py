@@ -127,6 +127,47 @@ def test_prepare_waits_for_vacuum_before_reference(settings: SequencerSettings) 
     assert captures[0] == "" and captures[-1] == "reference"
 
 
+def test_standby_prepares_the_sensor_then_idles_with_the_vacuum_held(
+    settings: SequencerSettings,
+) -> None:
+    """The daemon's start-up: vacuum + bare-film reference, back to IDLE, nothing moves."""
+    script = Script(settings)
+    assert script.seq.standby()
+    script.state.update(sensor_kpa=-5.0)
+    decisions = [script.run() for _ in range(int(settings.settle_s / DT) + 3)]
+    assert decisions[-1].capture == "reference"
+    assert all(d.mode is Mode.STOP and d.gripper_kpa == 0.0 for d in decisions)
+    script.state.update(reference_ready=True)
+    decision = script.run(3)
+    assert script.seq.phase is Phase.IDLE
+    assert decision.sensor_kpa == settings.sensor_vacuum_kpa  # the reference stays valid
+    assert decision.gripper_kpa == 0.0 and decision.mode is Mode.STOP
+    # a start then goes through PREPARE (vacuum check only) to GRIP
+    assert script.seq.start()
+    script.run_until(Phase.GRIP, settings.settle_s + 0.1)
+
+
+def test_start_during_standby_continues_it_into_the_task(settings: SequencerSettings) -> None:
+    script = Script(settings)
+    script.seq.standby()
+    script.state.update(sensor_kpa=-5.0)
+    script.run(5)
+    assert script.seq.start() and script.seq.phase is Phase.PREPARE
+    script.state.update(reference_ready=True)
+    script.run_until(Phase.GRIP, settings.settle_s + 0.1)
+
+
+def test_reset_after_a_fault_releases_the_held_vacuum(settings: SequencerSettings) -> None:
+    script = Script(settings)
+    script.seq.standby()
+    script.state.update(sensor_kpa=-5.0, reference_ready=True)
+    script.run_until(Phase.IDLE, 1.0)
+    script.seq.fault("test")
+    script.run_until(Phase.HOLD, 0.1)
+    assert script.seq.reset()
+    assert script.run().sensor_kpa == 0.0
+
+
 def test_full_pre_sampling_sequence(settings: SequencerSettings) -> None:
     script = Script(settings)
     prepared_gripped_located(script)

@@ -89,6 +89,7 @@ def cycle_message(r: CycleRecord, dropped_records: int, limits: tuple[float, flo
     _vec(out, _names("mouth_a", ""), mouth.axis if mouth is not None else None)
     out["mouth_time_s"] = mouth.capture_time_s if mouth is not None else None
     out["deadline_misses"] = r.deadline_misses
+    out["link_fault"] = r.link_fault
 
     b = p.blob
     out.update(

@@ -105,10 +105,16 @@ class _Device:
     def __init__(self, inputs: LoggedInputs) -> None:
         self.inputs = inputs
 
+    def link_fault(self) -> str:
+        return ""  # the logged link fault is replayed through the arm (one string for all)
+
 
 class ReplayArm(_Device):
     def state(self) -> ArmState | None:
         return self.inputs.arm()
+
+    def link_fault(self) -> str:
+        return self.inputs.m["link_fault"]
 
     def enable(self) -> None:
         pass

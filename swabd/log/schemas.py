@@ -166,6 +166,7 @@ CYCLE_FIELDS: dict[str, str] = {
     **_fields("number", "arm_time_s gripper_kpa sensor_kpa pump_time_s"),
     **_fields("number", _xyz("mouth_{}_m") + " " + _xyz("mouth_a{}") + " mouth_time_s"),
     "deadline_misses": "integer",
+    "link_fault": "string",
     # perception
     **_fields("number", "blob_x_px blob_y_px blob_r_px blob_vx_px_s blob_vy_px_s blob_vr_px_s"),
     "blob_valid": "boolean",
