@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CONFIG ?= config.toml
 
-.PHONY: sim test lint format bench loopback clean node-deps
+.PHONY: sim test lint format bench loopback soak clean node-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -46,6 +46,11 @@ format: $(STAMP)
 
 loopback: $(STAMP)
 	$(BIN)/swabd loopback --config $(CONFIG) --seed 1
+
+# loopback sampling after sampling (one hal_sim serve, one daemon) for MINUTES; last line JSON
+MINUTES ?= 10
+soak: $(STAMP)
+	$(BIN)/swabd soak --config $(CONFIG) --minutes $(MINUTES)
 
 bench: $(STAMP)
 	$(BIN)/swabd sim --config $(CONFIG) --episodes 200 --seed 1 --json

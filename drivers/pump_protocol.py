@@ -8,13 +8,16 @@ gripper's burst pressure. The full specification is ``docs/pump_protocol.md``.
 
 The decoder is strict: nothing is interpreted before the CRC has passed, and every malformed
 frame raises a :class:`FrameError` subclass whose ``kind`` names what is wrong. The streaming
-:class:`FrameDecoder` returns errors as values (it never raises on wire input) and resumes at
-the next 0x00, so one bad frame costs exactly that frame.
+:class:`FrameDecoder` returns errors as values (it never raises on wire input), resumes at
+the next 0x00, so one bad frame costs exactly that frame, and counts what it rejected per kind
+(``FrameDecoder.rejected``). Sequence numbers are not judged here (a frame is valid on its
+own); :func:`sequence_newer` is the shared wrap-around rule the receivers apply.
 """
 
 from __future__ import annotations
 
 import binascii
+import collections
 import enum
 import math
 import struct
@@ -31,6 +34,9 @@ DELIMITER = b"\x00"
 MAX_FRAME_BYTES = 64
 #: Largest COBS-encoded frame (without the delimiter) for MAX_FRAME_BYTES decoded bytes.
 MAX_ENCODED_BYTES = MAX_FRAME_BYTES + MAX_FRAME_BYTES // 254 + 1
+#: Sequence numbers are u16 and wrap; ``a`` is newer than ``b`` when it is ahead by less than
+#: half the space (serial number arithmetic, RFC 1982).
+SEQUENCE_MODULUS = 0x10000
 KPA_PER_COUNT = 0.01
 PRESSURE_MIN_KPA = -32768 * KPA_PER_COUNT
 PRESSURE_MAX_KPA = 32767 * KPA_PER_COUNT
@@ -228,6 +234,11 @@ ERROR_KINDS = tuple(
 )
 
 
+def sequence_newer(a: int, b: int) -> bool:
+    """``a`` follows ``b`` in wrap-around order (1..32767 steps ahead); equal is not newer."""
+    return 0 < (a - b) % SEQUENCE_MODULUS < SEQUENCE_MODULUS // 2
+
+
 # --- encoding ------------------------------------------------------------------------------
 def kpa_to_counts(kpa: float) -> int:
     """Fixed-point pressure; raises ValueError for NaN, infinity or out of int16 range."""
@@ -372,14 +383,25 @@ class FrameDecoder:
     """Streaming decoder: feed it bytes as they arrive, get frames and errors in order.
 
     Bytes accumulate up to a 0x00; empty frames (back-to-back delimiters, used to resync) are
-    skipped. A frame longer than the protocol allows is discarded as it arrives (bounded
-    memory) and reported as oversize at its delimiter.
+    skipped and counted in ``empty_frames``. A frame longer than the protocol allows is
+    discarded as it arrives (bounded memory) and reported as oversize at its delimiter.
+
+    Counters (only ever incremented, read them from any thread): ``accepted`` frames,
+    ``rejected`` per :attr:`FrameError.kind` (every kind of :data:`ERROR_KINDS` is present,
+    0 until seen, so a reader never sees the mapping change size), ``empty_frames``.
     """
 
     def __init__(self, accept: frozenset[MsgType] | None = None) -> None:
         self._accept = accept
         self._buf = bytearray()
         self._overflow = 0
+        self.accepted = 0
+        self.rejected: collections.Counter[str] = collections.Counter(dict.fromkeys(ERROR_KINDS, 0))
+        self.empty_frames = 0
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
 
     def feed(self, data: bytes) -> list[Frame | FrameError]:
         out: list[Frame | FrameError] = []
@@ -398,11 +420,16 @@ class FrameDecoder:
                 out.append(
                     OversizeFrameError(f"{self._overflow} encoded bytes > {MAX_ENCODED_BYTES}")
                 )
+                self.rejected[OversizeFrameError.kind] += 1
                 self._overflow = 0
             elif self._buf:
                 try:
                     out.append(decode(bytes(self._buf), self._accept))
+                    self.accepted += 1
                 except FrameError as exc:
                     out.append(exc)
+                    self.rejected[exc.kind] += 1
                 self._buf.clear()
+            else:
+                self.empty_frames += 1
             start = end + 1

@@ -1,8 +1,10 @@
 """The pump microcontroller over a serial port: ``swabd.hal.Pumps`` on ``docs/pump_protocol.md``.
 
 Two threads own the port: ``pumps-rx`` reads bytes, splits them on 0x00, decodes strictly
-(malformed frames are counted per kind in :meth:`SerialPumps.stats` and skipped) and publishes
-the newest telemetry; ``pumps-tx`` is the only writer: commands (one in flight, resent after
+(malformed frames are counted per kind in :meth:`SerialPumps.stats` / :meth:`rejected` and
+skipped), drops frames whose sequence number is not newer than the last accepted one (a
+replayed or reordered frame must never overwrite newer telemetry) and publishes the newest
+telemetry; ``pumps-tx`` is the only writer: commands (one in flight, resent after
 ``ack_timeout_s`` up to ``max_retries`` times), and a HEARTBEAT whenever nothing else was sent
 for ``heartbeat_interval_s``.
 
@@ -27,6 +29,7 @@ gripper at once, otherwise the MCU vents by itself after its host timeout.
 
 from __future__ import annotations
 
+import collections
 import math
 import random
 import threading
@@ -93,6 +96,14 @@ def _name(message: proto.Message) -> str:
     return proto._TYPE_OF[type(message)].name
 
 
+#: Key of :meth:`SerialPumps.rejected` for well-formed frames dropped for their sequence number.
+STALE = "stale"
+#: This many consecutive stale frames with consecutive sequence numbers are a new MCU session
+#: (a rebooted MCU counts from 0 again), not replays: the receiver re-bases on them. At 50 Hz
+#: that is 0.16 s, longer than the telemetry staleness limit, so the reboot is still a fault.
+RESYNC_FRAMES = 8
+
+
 class SerialPumps:
     """``swabd.hal.Pumps`` over pyserial. ``port``: a device path (default: settings.port) or
     an already-open serial-like object (``read(n)``, ``write(b)``; not closed by us)."""
@@ -133,7 +144,9 @@ class SerialPumps:
         self._paused = False
         self._state: PumpState | None = None
         self._telemetry: PumpTelemetry | None = None
-        self._last_rx_seq: int | None = None
+        self._last_rx_seq: int | None = None  # sequence of the newest accepted frame
+        self._stale_seq: int | None = None  # newest stale frame, and how many consecutive
+        self._stale_run = 0  # sequence numbers ended with it (see RESYNC_FRAMES)
         self._opened_s = clock()
         self._last_tx_s = -math.inf
         self._port_fault = ""
@@ -148,6 +161,9 @@ class SerialPumps:
                 "nacks",
                 "unexpected_acks",
                 "sequence_gaps",
+                "stale_frames",
+                "stale_telemetry",
+                "sequence_resyncs",
                 "tx_frames",
                 "heartbeats",
                 "commands",
@@ -226,11 +242,26 @@ class SerialPumps:
         return self._ack_fault or self._nack_fault or self._write_fault
 
     def stats(self) -> dict[str, int]:
-        """Counters: frames, errors per kind (``error_crc``, ...), retries, drops."""
+        """Counters: frames, errors per kind (``error_crc``, ...), stale frames, retries, drops.
+
+        ``errors_total`` counts malformed frames; ``stale_frames`` well-formed frames dropped
+        because their sequence was not newer than the last accepted one (``stale_telemetry``
+        of them telemetry); ``sequence_resyncs`` how often the receiver re-based on a new MCU
+        session; ``rejected_total`` is both kinds of drop."""
         with self._lock:
             counts = dict(self._counts)
         counts["errors_total"] = sum(counts[f"error_{k}"] for k in proto.ERROR_KINDS)
+        counts["rejected_total"] = counts["errors_total"] + counts["stale_frames"]
         return counts
+
+    def rejected(self) -> collections.Counter[str]:
+        """Received frames dropped, by why: a :class:`~drivers.pump_protocol.FrameError` kind
+        (``crc``, ``cobs``, ...) or :data:`STALE`; only kinds that occurred (for the log)."""
+        with self._lock:
+            counts = self._counts
+            out = collections.Counter({k: counts[f"error_{k}"] for k in proto.ERROR_KINDS})
+            out[STALE] = counts["stale_frames"]
+        return +out
 
     def pause_transmit(self, paused: bool) -> None:
         """Fault injection: stop (or resume) every write, heartbeats included (a hung host)."""
@@ -345,22 +376,49 @@ class SerialPumps:
                 # TypeError/AttributeError: pyserial's fd vanished under a concurrent close.
                 self._set_port_fault(f"pump serial read failed: {exc}")
                 return
-            if not data:
-                continue
-            now = self._clock()
-            for item in self._decoder.feed(data):
-                self._handle(item, now)
+            if data:
+                self.receive(data, self._clock())
+
+    def receive(self, data: bytes, now_s: float) -> None:
+        """The receive path: bytes read from the port at host time ``now_s``. Called by the
+        reader thread; public so it can be driven without a port (tests, replay) by a port
+        that delivers nothing: the decoder is not shared between two concurrent callers."""
+        for item in self._decoder.feed(data):
+            self._handle(item, now_s)
+
+    def _in_sequence(self, item: proto.Frame) -> bool:
+        """Under the lock: accept a frame newer than the last accepted one; count and drop
+        the rest, unless RESYNC_FRAMES consecutive ones show a new MCU session."""
+        counts, seq, last = self._counts, item.sequence, self._last_rx_seq
+        if last is None or proto.sequence_newer(seq, last):
+            if last is not None:
+                counts["sequence_gaps"] += (seq - last - 1) % proto.SEQUENCE_MODULUS
+            self._last_rx_seq = seq
+            self._stale_seq, self._stale_run = None, 0
+            return True
+        counts["stale_frames"] += 1
+        if isinstance(item.message, proto.Telemetry):
+            counts["stale_telemetry"] += 1
+        follows = (
+            self._stale_seq is not None and seq == (self._stale_seq + 1) % proto.SEQUENCE_MODULUS
+        )
+        self._stale_run = self._stale_run + 1 if follows else 1
+        self._stale_seq = seq
+        if self._stale_run >= RESYNC_FRAMES:  # re-base; the next frame is accepted
+            counts["sequence_resyncs"] += 1
+            self._last_rx_seq = seq
+            self._stale_seq, self._stale_run = None, 0
+        return False
 
     def _handle(self, item: proto.Frame | proto.FrameError, now: float) -> None:
         with self._lock:
             if isinstance(item, proto.FrameError):
                 self._counts[f"error_{item.kind}"] += 1
                 return
+            if not self._in_sequence(item):
+                return
             counts = self._counts
             counts["rx_frames"] += 1
-            if self._last_rx_seq is not None:
-                counts["sequence_gaps"] += (item.sequence - self._last_rx_seq - 1) & 0xFFFF
-            self._last_rx_seq = item.sequence
             msg = item.message
             if isinstance(msg, proto.Telemetry):
                 counts["telemetry"] += 1

@@ -234,6 +234,7 @@ class SimArm(SimLink):
     def __init__(self, world: SimWorld) -> None:
         self._world = world
         self._delay = world.settings.arm.command_delay_s
+        self._last_apply_s = -math.inf
         self._cache: tuple[float, ArmState] | None = None
 
     def state(self) -> ArmState | None:
@@ -254,7 +255,9 @@ class SimArm(SimLink):
         return state
 
     def _queue(self, kind: str, payload: object = None) -> None:
-        self._world.arm.queue(self._world.time_s + self._delay, kind, payload)
+        # a transport never reorders: a shorter delay cannot overtake what is in flight
+        self._last_apply_s = max(self._world.time_s + self._delay, self._last_apply_s)
+        self._world.arm.queue(self._last_apply_s, kind, payload)
 
     def enable(self) -> None:
         self._queue("enable")

@@ -15,7 +15,22 @@ by its own thread, and every device the daemon talks to is a view of that one wo
 - mouth detection: ``GET /mouth`` (``locator_url``) ->
   ``{"point_m": [...], "axis": [...]}`` from :class:`~hal_sim.locator.SimMouthLocator`
   (truth plus the per-patient detection error), world frame; also in the paths JSON;
-- truth for evaluation: ``GET /truth`` (``truth_url``; the daemon must never use it).
+- truth for evaluation: ``GET /truth`` (``truth_url``) and ``GET /trace`` (``trace_url``, below);
+  the daemon must never use either;
+- the next patient: ``POST /episode`` (``episode_url``; optional JSON body ``{"index": i}``) builds
+  the world for patient ``i`` (default: the next one) while the swab is out of the mouth, see
+  :meth:`ServeHandle.new_episode` (``swabd soak`` uses it between samplings).
+
+Trace (``GET /trace``, evaluation only): bounded tables of the current episode, filled by the
+world thread after every physics chunk (``force``: ``world_time_s``, ``wall_monotonic_s`` when
+it was computed, the true contact force magnitude and its tool-frame vector) and by the camera
+when it renders a capture (``frames``: ``served_monotonic_s`` right after rendering, the
+capture's world time and sequence, the rendered blob truth ``x, y, r`` px or NaN for a bare
+film). A world time maps to CLOCK_MONOTONIC as ``t0_monotonic_s + world_time_s /
+real_time_factor``: the clock of the daemon's cycle records, so the two can be joined. Each table
+is a fixed-size ring (:data:`TRACE_FORCE_ROWS`, :data:`TRACE_FRAME_ROWS`; the oldest rows go
+first, ``written`` counts all); it is sent as base64 little-endian float64, row-major (encoding
+~1 MB as JSON numbers would hold the GIL for tens of ms), see :func:`decode_table`.
 
 Time base: the world's clock is ``real_time_factor * (time.monotonic() - t0)`` seconds,
 ``t0`` = when the world thread started (reported as ``t0_monotonic_s`` in ``/truth``). The
@@ -32,6 +47,7 @@ physics is stable at any step), it never slows the world's clock. Loopback only.
 from __future__ import annotations
 
 import argparse
+import base64
 import contextlib
 import http.server
 import json
@@ -59,14 +75,67 @@ from .renderer import TactileRenderer
 from .world import SimWorld
 
 HOST = "127.0.0.1"
+#: ~4.5 min of world chunks at ~2 ms (6 columns: 6.3 MB) and of 60 fps frames (6 columns)
+TRACE_FORCE_ROWS = 1 << 17
+TRACE_FRAME_ROWS = 1 << 14
+FORCE_COLUMNS = ("world_time_s", "wall_monotonic_s", "force_n", "fx_n", "fy_n", "fz_n")
+FRAME_COLUMNS = ("served_monotonic_s", "capture_world_time_s", "sequence", "x_px", "y_px", "r_px")
 
 
 def _floats(v: Any) -> list[float]:
     return [float(x) for x in np.asarray(v, dtype=float).ravel()]
 
 
+class _Ring:
+    """A fixed-size table of float rows, the oldest overwritten: bounded memory for any run."""
+
+    def __init__(self, rows: int, columns: tuple[str, ...]) -> None:
+        self.columns = columns
+        self._data = np.full((rows, len(columns)), np.nan)
+        self._written = 0
+        self._lock = threading.Lock()
+
+    def append(self, *values: float) -> None:
+        with self._lock:
+            self._data[self._written % len(self._data)] = values
+            self._written += 1
+
+    def clear(self) -> None:
+        with self._lock:
+            self._written = 0
+
+    def as_json(self) -> dict[str, Any]:
+        """The rows in order, base64 little-endian float64 (see :func:`decode_table`)."""
+        with self._lock:
+            n, size = self._written, len(self._data)
+            if n <= size:
+                rows = self._data[:n].copy()
+            else:
+                i = n % size
+                rows = np.concatenate((self._data[i:], self._data[:i]))
+        return {
+            "columns": list(self.columns),
+            "rows": len(rows),
+            "written": n,
+            "dtype": "<f8",
+            "data_b64": base64.b64encode(rows.astype("<f8").tobytes()).decode("ascii"),
+        }
+
+
+def decode_table(table: dict[str, Any]) -> dict[str, np.ndarray]:
+    """One ``/trace`` table as ``{column: array}`` (ValueError if malformed)."""
+    try:
+        columns = [str(c) for c in table["columns"]]
+        data = np.frombuffer(base64.b64decode(table["data_b64"]), dtype="<f8")
+        rows = data.reshape(int(table["rows"]), len(columns))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"trace: malformed table ({exc})") from None
+    return {name: rows[:, i].copy() for i, name in enumerate(columns)}
+
+
 class _WorldRunner:
-    """Advances the world in real time in its own thread; keeps a few running statistics."""
+    """Advances the world in real time in its own thread; keeps a few running statistics and
+    the force trace. :meth:`begin` swaps in the next episode's world (clock restarted)."""
 
     def __init__(
         self,
@@ -87,6 +156,8 @@ class _WorldRunner:
         self.surfaces_touched: set[str] = set()
         self.max_lag_s = 0.0
         self.error = ""
+        self.trace = _Ring(TRACE_FORCE_ROWS, FORCE_COLUMNS)
+        self._epoch = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
 
@@ -98,23 +169,42 @@ class _WorldRunner:
         now = time.monotonic() if monotonic_s is None else monotonic_s
         return self.rtf * (now - self.t0)
 
+    def begin(self, world: SimWorld) -> None:
+        """The next episode's world, its clock from 0 now (call with the lock held)."""
+        self.world = world
+        self._epoch += 1
+        self.t0 = time.monotonic()
+        self.max_force_n = self.contact_time_s = self.max_lag_s = 0.0
+        self.surfaces_touched = set()
+        self.trace.clear()
+
     def _run(self) -> None:
-        w = self.world
         try:
             while not self._stop.wait(self.step_s):
-                target = self.world_time()
-                self.max_lag_s = max(self.max_lag_s, target - w.time_s)
-                while w.time_s < target - 1e-9 and not self._stop.is_set():
-                    with self.lock:
-                        t_prev = w.time_s
-                        w.advance(min(target, t_prev + self.max_chunk_s))
-                        f = w.contact_force_magnitude_n
-                        if f > 0.0:
-                            self.contact_time_s += w.time_s - t_prev
-                            self.max_force_n = max(self.max_force_n, f)
-                            self.surfaces_touched.update(w.contact_surfaces)
+                self._catch_up()
         except Exception as exc:  # pragma: no cover - reported through /truth and stop()
             self.error = f"{type(exc).__name__}: {exc}"
+
+    def _catch_up(self) -> None:
+        """Advance to the clock as read at the wake-up, in ``max_chunk_s`` pieces, one lock
+        hold each; a new episode (:meth:`begin`) in between ends it (its clock starts anew)."""
+        with self.lock:
+            epoch, target = self._epoch, self.world_time()
+            self.max_lag_s = max(self.max_lag_s, target - self.world.time_s)
+        while not self._stop.is_set():
+            with self.lock:
+                w = self.world
+                if self._epoch != epoch or w.time_s >= target - 1e-9:
+                    return
+                t_prev = w.time_s
+                w.advance(min(target, t_prev + self.max_chunk_s))
+                f = w.contact_force_magnitude_n
+                if f > 0.0:
+                    self.contact_time_s += w.time_s - t_prev
+                    self.max_force_n = max(self.max_force_n, f)
+                    self.surfaces_touched.update(w.contact_surfaces)
+                fx, fy, fz = w.contact_force_tool_n
+                self.trace.append(w.time_s, time.monotonic(), f, fx, fy, fz)
 
     def stop(self) -> None:
         self._stop.set()
@@ -126,51 +216,95 @@ class _Camera:
     """Frame source of the MJPEG server: one rendered image per world capture.
 
     Each client thread gets every capture at most once (thread-local last sequence), so a
-    static scene still never repeats an image; the rendering is shared between clients."""
+    static scene still never repeats an image; the rendering is shared between clients. The
+    renderer (the sensor's film, lighting and camera noise: hardware) is kept across episodes;
+    every rendered capture goes into the frame trace with its blob truth."""
 
     def __init__(self, world: SimWorld, lock: threading.RLock, renderer: TactileRenderer):
         self._world = world
         self._lock = lock
         self._renderer = renderer
         self._render_lock = threading.Lock()
-        self._seq = -1
+        self._epoch = 0  # bumped per episode: capture sequences restart with a new world
+        self._key: tuple[int, int] = (-1, -1)
         self._image: np.ndarray | None = None
         self._local = threading.local()
         self.rendered = 0
+        self.trace = _Ring(TRACE_FRAME_ROWS, FRAME_COLUMNS)
+
+    def set_world(self, world: SimWorld) -> None:
+        """The next episode's world (call with the world lock held)."""
+        self._world = world
+        self._epoch += 1
+        self.trace.clear()
 
     def frame(self) -> np.ndarray | None:
         with self._lock:
             capture = self._world.newest_capture()
+            epoch = self._epoch
         if capture is None:
             return None
         seq, time_s, truth = capture
-        if getattr(self._local, "seq", None) == seq:
+        key = (epoch, seq)
+        if getattr(self._local, "key", None) == key:
             return None
-        self._local.seq = seq
+        self._local.key = key
         with self._render_lock:
-            if self._seq != seq:
+            if self._key != key:
                 self._image = self._renderer.render(truth, time_s)
-                self._seq = seq
+                self._key = key
                 self.rendered += 1
+                x, y, r = (math.nan,) * 3 if truth is None else (truth.x_px, truth.y_px, truth.r_px)
+                self.trace.append(time.monotonic(), time_s, seq, x, y, r)
             return self._image
 
 
-class _InfoServer:
-    """``GET /mouth``, ``/truth``, ``/paths`` as JSON on the loopback interface."""
+class EpisodeError(Exception):
+    """``POST /episode`` while the swab may be in the mouth (HTTP 409, one line)."""
 
-    def __init__(self, routes: dict[str, Any]) -> None:
+
+class _InfoServer:
+    """``GET /mouth``, ``/truth``, ``/trace``, ``/paths`` and ``POST /episode`` as JSON on the
+    loopback interface. A POST route takes the request's JSON object (``{}`` when empty)."""
+
+    def __init__(self, routes: dict[str, Any], post_routes: dict[str, Any] | None = None) -> None:
+        post_routes = post_routes or {}
+
         class Handler(http.server.BaseHTTPRequestHandler):
             def do_GET(self) -> None:
                 route = routes.get(self.path.split("?", 1)[0])
                 if route is None:
                     self.send_error(404, "unknown path")
                     return
+                self._answer(route)
+
+            def do_POST(self) -> None:
+                route = post_routes.get(self.path.split("?", 1)[0])
+                if route is None:
+                    self.send_error(404, "unknown path")
+                    return
                 try:
-                    body = json.dumps(route()).encode()
+                    length = int(self.headers.get("Content-Length") or 0)
+                    raw = self.rfile.read(min(max(length, 0), 4096)) if length else b""
+                    request = json.loads(raw) if raw.strip() else {}
+                    if not isinstance(request, dict):
+                        raise ValueError("body must be a JSON object")
+                except ValueError as exc:
+                    self._send(400, {"ok": False, "error": f"bad request: {exc}"})
+                    return
+                self._answer(lambda: route(request))
+
+            def _answer(self, route: Any) -> None:
+                try:
+                    self._send(200, route())
+                except (EpisodeError, ValueError) as exc:
+                    self._send(409, {"ok": False, "error": str(exc)})
                 except Exception as exc:  # pragma: no cover - a bug, reported to the client
                     self.send_error(500, f"{type(exc).__name__}: {exc}")
-                    return
-                self.send_response(200)
+
+            def _send(self, code: int, payload: Any) -> None:
+                body = json.dumps(payload).encode()
+                self.send_response(code)
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(body)))
                 self.send_header("Cache-Control", "no-store")
@@ -206,19 +340,82 @@ class ServeHandle:
     piper: PiperEmulator
     camera: _Camera
     locator: SimMouthLocator
+    config: Config | None = None
+    seed: int = 0
+    episode: int = 0
+    mouth: dict[str, list[float]] = field(default_factory=dict)
     _closers: list[Any] = field(default_factory=list, repr=False)
     _stopped: bool = False
+    _episode_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def world_time(self) -> float:
         return self.runner.world_time()
 
+    def trace(self) -> dict[str, Any]:
+        """The current episode's force and frame trace (what ``/trace`` serves)."""
+        with self.lock:
+            r = self.runner
+            head = {
+                "episode": self.episode,
+                "seed": self.seed,
+                "t0_monotonic_s": r.t0,
+                "real_time_factor": r.rtf,
+            }
+        return {**head, "force": r.trace.as_json(), "frames": self.camera.trace.as_json()}
+
+    def new_episode(self, index: int | None = None) -> dict[str, Any]:
+        """Seat patient ``index`` (default: the next): the patient and world of ``swabd sim
+        --seed S`` episode ``index`` (``default_rng([S, index])``), its mouth detection drawn
+        next from the same generator. The pump circuits carry over (hardware: the MCU keeps
+        driving the same model); the arm model is new, at home with its motors off (as after
+        a power cycle: poses are ignored until the host enables it again); the renderer (the
+        sensor) is kept. Refused (:class:`EpisodeError`) unless the true tip is in front of
+        the lips and touching nothing: a patient is never swapped around a swab."""
+        assert self.config is not None
+        sim = self.config.sim
+        if index is not None and (isinstance(index, bool) or not isinstance(index, int)):
+            raise EpisodeError(f"episode index {index!r}: must be an integer")
+        with self._episode_lock:
+            index = self.episode + 1 if index is None else index
+            if index < 0:
+                raise EpisodeError(f"episode index {index}: must be >= 0")
+            with self.lock:
+                w = self.world
+                mouth = w.mouth_pose_world()
+                depth_m = float(
+                    np.dot(w.tip_position_world_m - mouth.position_m, mouth.insertion_axis)
+                )
+                touching = w.in_contact
+            if touching or depth_m > 0.0:
+                raise EpisodeError(
+                    f"the swab is in the mouth (tip {depth_m * 1e3:.0f} mm beyond the lips"
+                    f"{', in contact' if touching else ''}): retract it first"
+                )
+            rng = np.random.default_rng([self.seed, index])
+            patient = random_patient(sim, rng)
+            world = SimWorld(sim, patient, rng)
+            locator = SimMouthLocator(world, sim.locator, rng)
+            with self.lock:
+                old = self.world
+                old.pumps.step(old.time_s, 0.0)  # apply queued setpoints before the clock resets
+                world.pumps = old.pumps
+                self.piper.model = world.arm
+                self.runner.begin(world)
+                self.camera.set_world(world)
+                self.world, self.locator, self.episode = world, locator, index
+                self.mouth = mouth_detection(locator)
+                self.paths["mouth"] = self.mouth
+        return {"ok": True, "episode": index, "seed": self.seed, "mouth": self.mouth}
+
     def truth(self) -> dict[str, Any]:
         """Phase-independent world state (evaluation only; what ``/truth`` serves)."""
-        w, r = self.world, self.runner
+        r = self.runner
         with self.lock:
+            w = self.world
             blob = w.blob_truth()
             arm, pumps = w.arm, w.pumps
             truth = {
+                "episode": self.episode,
                 "time_s": w.time_s,
                 "t0_monotonic_s": r.t0,
                 "real_time_factor": r.rtf,
@@ -297,7 +494,7 @@ def start_serve(config: Config, seed: int = 0, real_time_factor: float = 1.0) ->
     closers: list[Any] = []
 
     def model_time() -> float:
-        return world.time_s
+        return runner.world.time_s  # the current episode's world (new_episode swaps it)
 
     try:
         pump_path, pump_fd = open_pty_pair()
@@ -318,7 +515,6 @@ def start_serve(config: Config, seed: int = 0, real_time_factor: float = 1.0) ->
         # leave within a quarter period of their availability, one per capture.
         stream = MjpegStreamServer(camera.frame, 4.0 * sim.camera.fps, host=HOST)
         closers.append(stream.close)
-        mouth = mouth_detection(locator)
         handle = ServeHandle(
             paths={},
             world=world,
@@ -328,14 +524,19 @@ def start_serve(config: Config, seed: int = 0, real_time_factor: float = 1.0) ->
             piper=piper,
             camera=camera,
             locator=locator,
+            config=config,
+            seed=seed,
+            mouth=mouth_detection(locator),
             _closers=closers,
         )
         info = _InfoServer(
             {
-                "/mouth": lambda: mouth,
+                "/mouth": lambda: handle.mouth,
                 "/truth": handle.truth,
+                "/trace": handle.trace,
                 "/paths": lambda: handle.paths,
-            }
+            },
+            {"/episode": lambda request: handle.new_episode(request.get("index"))},
         )
         closers.append(info.close)
         handle.paths.update(
@@ -346,7 +547,9 @@ def start_serve(config: Config, seed: int = 0, real_time_factor: float = 1.0) ->
                 "camera_source": stream.url,
                 "locator_url": f"{info.base_url}/mouth",
                 "truth_url": f"{info.base_url}/truth",
-                "mouth": mouth,
+                "trace_url": f"{info.base_url}/trace",
+                "episode_url": f"{info.base_url}/episode",
+                "mouth": handle.mouth,
                 "seed": seed,
                 "real_time_factor": real_time_factor,
                 "pid": os.getpid(),

@@ -24,6 +24,7 @@ exposed as properties; the core must only ever use the devices in ``hal_sim.devi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -105,6 +106,7 @@ class SimWorld:
 
         self._world_from_throat = patient.world_from_throat()
         self._mouth = patient.mouth_position_world_m
+        self._head_velocity: tuple[float, float, float] | None = None  # fault injection
         m = self._world_from_throat.T
         self._m = tuple(float(v) for v in m.ravel())  # throat <- world, row-major
         self._offset_tool = (
@@ -170,6 +172,9 @@ class SimWorld:
     def _substep(self, dt: float) -> None:
         t0 = self._t
         t1 = t0 + dt
+        if self._head_velocity is not None:
+            m, v = self._mouth, self._head_velocity
+            self._mouth = (m[0] + v[0] * dt, m[1] + v[1] * dt, m[2] + v[2] * dt)
         self.arm.step(t1, dt)
         self.pumps.step(t1, dt)
         grip = self.pumps.gripper_kpa
@@ -193,6 +198,18 @@ class SimWorld:
             self._record_pumps()
         while t1 >= self._next_cam:
             self._record_capture(t0, dt)
+
+    # --- fault injection (hal_sim/faults.py) ----------------------------------------------
+    def move_head(self, velocity_world_mps: np.ndarray | None) -> None:
+        """The patient's head (and throat) translates at this velocity from now on (None: stops)."""
+        v = velocity_world_mps
+        self._head_velocity = None if v is None else (float(v[0]), float(v[1]), float(v[2]))
+
+    def scale_tissue_stiffness(self, factor: float) -> None:
+        """A sudden change of the tissue's stiffness (e.g. the patient tensing)."""
+        g = self.geometry
+        self.geometry = dataclasses.replace(g, stiffness_n_per_m=g.stiffness_n_per_m * factor)
+        self.throat = Throat(self.geometry)
 
     # --- frames --------------------------------------------------------------------------
     def _update_tool_frame(self) -> None:

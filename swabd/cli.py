@@ -32,6 +32,11 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
     sim.add_argument("--json", action="store_true", help="last stdout line: one JSON summary")
     sim.add_argument("--log", help="write an MCAP log (one file per episode)")
+    sim.add_argument(
+        "--faults",
+        default="",
+        help="inject faults: 'all' or a comma list of kinds; --episodes episodes per kind",
+    )
 
     cal = sub.add_parser("calibrate", help="fit the force calibration on the simulated rig")
     _add_config(cal)
@@ -49,6 +54,13 @@ def _parser() -> argparse.ArgumentParser:
     loop.add_argument("--seed", type=int, default=1, help="patient seed (default 1)")
     loop.add_argument("--timeout", type=float, default=60.0, help="longest sampling, s")
     loop.add_argument("--json", action="store_true", help="print the result as JSON")
+
+    soak = sub.add_parser("soak", help="loopback sampling after sampling for M minutes")
+    _add_config(soak)
+    soak.add_argument("--minutes", type=float, default=10.0, help="run length (default 10)")
+    soak.add_argument("--seed", type=int, default=1, help="patient seed (default 1)")
+    soak.add_argument("--samplings", type=int, default=0, help="stop after N (0: no limit)")
+    soak.add_argument("--json", action="store_true", help="only the JSON line")
 
     bench = sub.add_parser("bench", help="benchmarks that print numbers")
     _add_config(bench)
@@ -102,7 +114,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             from swabd.simulate import run_cli
 
             return run_cli(
-                load(args.config), args.episodes, args.seed, args.jobs, args.json, args.log
+                load(args.config),
+                args.episodes,
+                args.seed,
+                args.jobs,
+                args.json,
+                args.log,
+                args.faults,
             )
         if args.command == "run":
             from swabd.daemon import run_cli as daemon_cli
@@ -117,6 +135,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from swabd.loopback import run_cli as loopback_cli
 
             return loopback_cli(load(args.config), args.seed, args.timeout, args.json)
+        if args.command == "soak":
+            from swabd.soak import run_cli as soak_cli
+
+            return soak_cli(load(args.config), args.minutes, args.seed, args.samplings, args.json)
         if args.command == "bench":
             from swabd.bench import run_cli as bench_cli
 

@@ -8,9 +8,12 @@ group only). A client writes one JSON object per line and reads one JSON object 
     <- {"ok": false, "error": "<one line>"}
 
 ``cmd`` is one of :data:`COMMANDS`; ``reason`` (optional) is a one-line string of at most
-:data:`MAX_REASON_CHARS` characters; no other fields. A request that is not UTF-8, not JSON,
-not an object, oversize, of the wrong types or names an unknown command gets an error reply
-and the server keeps serving (an oversize line is discarded up to its newline).
+:data:`MAX_REASON_CHARS` characters; no other fields, none twice. A request that is not UTF-8,
+not JSON, not an object, oversize, of the wrong types or names an unknown command gets an error
+reply and the server keeps serving (an oversize line is discarded up to its newline). A
+connection also gets a last error line before it is closed for the client timeout, for a
+partial line left when the client shuts down its side, or for being one too many
+(``busy``). docs/bad_input.md lists every case.
 
 Threading contract. :class:`ControlServer` runs one helper thread that multiplexes all
 connections and calls ``handler(cmd, args) -> dict`` **from that thread**, one request at a
@@ -56,6 +59,8 @@ COMMANDS = ("status", "start", "abort", "reset")
 MAX_REASON_CHARS = 200
 #: Connections served at once; further ones are closed at once.
 MAX_CONNECTIONS = 16
+#: Unread replies a connection may accumulate before it is no longer read (back-pressure).
+MAX_PENDING_REPLY_BYTES = 64 * 1024
 #: sockaddr_un.sun_path is 108 bytes including the terminating NUL.
 MAX_SOCKET_PATH_BYTES = 107
 
@@ -133,6 +138,17 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not allowed")
 
 
+def _unique_fields(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """An object with a repeated field is refused: ``{"cmd": "abort", "cmd": "start"}`` must
+    not quietly mean start (json.loads keeps the last)."""
+    result: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in result:
+            raise ValueError(f"duplicate field {key[:40]!r}")
+        result[key] = value
+    return result
+
+
 def parse_request(line: bytes) -> tuple[str, dict[str, Any]]:
     """``(cmd, args)`` from one request line (without its newline); ValueError names the fault."""
     try:
@@ -142,7 +158,9 @@ def parse_request(line: bytes) -> tuple[str, dict[str, Any]]:
     if not text.strip():
         raise ValueError("empty request")
     try:
-        request = json.loads(text, parse_constant=_reject_constant)
+        request = json.loads(
+            text, parse_constant=_reject_constant, object_pairs_hook=_unique_fields
+        )
     except RecursionError:
         raise ValueError("request is not valid JSON: nested too deeply") from None
     except ValueError as exc:
@@ -151,10 +169,10 @@ def parse_request(line: bytes) -> tuple[str, dict[str, Any]]:
         raise ValueError(f"request must be a JSON object, not {type(request).__name__}")
     unknown = sorted(set(request) - {"cmd", "reason"})
     if unknown:
-        raise ValueError(f"unknown field {unknown[0]!r} (allowed: cmd, reason)")
-    cmd = request.get("cmd")
-    if cmd is None:
+        raise ValueError(f"unknown field {unknown[0][:40]!r} (allowed: cmd, reason)")
+    if "cmd" not in request:
         raise ValueError("missing field 'cmd'")
+    cmd = request["cmd"]
     if not isinstance(cmd, str):
         raise ValueError(f"'cmd' must be a string, not {type(cmd).__name__}")
     if cmd not in COMMANDS:
@@ -173,14 +191,20 @@ def parse_request(line: bytes) -> tuple[str, dict[str, Any]]:
 
 
 class _Connection:
-    __slots__ = ("buffer", "deadline", "discarding", "out", "sock")
+    __slots__ = ("dead", "deadline", "discarding", "eof", "inbox", "mask", "out", "sock")
 
     def __init__(self, sock: socket.socket, deadline: float) -> None:
         self.sock = sock
-        self.buffer = bytearray()
-        self.out = bytearray()
+        self.inbox = bytearray()  # received, not yet answered (at most one line + one read)
+        self.out = bytearray()  # replies not yet sent (the peer reads slowly)
         self.deadline = deadline
         self.discarding = False  # inside an oversize line: drop bytes up to its newline
+        self.eof = False  # the peer shut down its side: answer what is complete, then close
+        self.dead = False  # a send failed: the peer is gone, nothing more to do for it
+        self.mask = selectors.EVENT_READ
+
+    def has_line(self) -> bool:
+        return b"\n" in self.inbox
 
 
 class ControlServer:
@@ -190,6 +214,14 @@ class ControlServer:
     connection is possible before the permissions are set. An existing file at the path is
     replaced only if it is a socket nobody answers on (stale, from a crash); a live socket
     (another daemon) or any other kind of file is refused with :class:`ControlError`.
+
+    Bad clients cannot stop it: requests are answered one per connection per round (a client
+    pipelining thousands of lines does not starve the others); a connection is read only
+    while it has no complete request waiting and fewer than :data:`MAX_PENDING_REPLY_BYTES`
+    of unread replies (a client that never reads is throttled by its own socket, memory stays
+    bounded); an oversize line is discarded as it arrives; a connection without a complete
+    request for ``client_timeout_s``, one half-closed with a partial line, and one beyond
+    :data:`MAX_CONNECTIONS` get a last error line and are closed.
     """
 
     def __init__(
@@ -209,6 +241,9 @@ class ControlServer:
         #: Requests answered, and how many of them were malformed or failed in the handler.
         self.requests = 0
         self.errors = 0
+        #: Connections refused (over MAX_CONNECTIONS) and closed for the client timeout.
+        self.refused = 0
+        self.timeouts = 0
 
     # -- socket file ------------------------------------------------------------------------
 
@@ -308,43 +343,66 @@ class ControlServer:
             while not self._stop.is_set():
                 now = time.monotonic()
                 timeout = min((c.deadline for c in conns.values()), default=now + 1.0) - now
+                if any(c.has_line() and not self._throttled(c) for c in conns.values()):
+                    timeout = 0.0  # requests are waiting: only poll
                 for key, events in selector.select(max(0.0, min(timeout, 1.0))):
-                    try:
-                        if key.data == "wake":
-                            continue
-                        if key.data is None:
-                            self._accept(selector, conns)
-                        else:
-                            self._service(selector, conns, key.data, events)
-                    except Exception as exc:  # keep serving whatever happened
-                        self._note(f"control: {type(exc).__name__}: {exc}")
-                        if isinstance(key.data, _Connection):
-                            self._drop(selector, conns, key.data)
+                    self._guarded(selector, conns, key.data, events)
+                for conn in list(conns.values()):  # one request per connection per round
+                    self._guarded(selector, conns, conn, 0)
                 if self._stalled_s:  # nobody was read while the handler waited: no timeouts
                     for conn in conns.values():
                         conn.deadline += self._stalled_s
                     self._stalled_s = 0.0
                 now = time.monotonic()
                 for conn in [c for c in conns.values() if now >= c.deadline]:
-                    self._drop(selector, conns, conn)
+                    self._time_out(selector, conns, conn)
         finally:
             for conn in list(conns.values()):
                 self._drop(selector, conns, conn)
             selector.close()
 
-    def _accept(self, selector: selectors.BaseSelector, conns: dict[int, _Connection]) -> None:
-        assert self._sock is not None
+    def _guarded(
+        self,
+        selector: selectors.BaseSelector,
+        conns: dict[int, _Connection],
+        what: Any,
+        events: int,
+    ) -> None:
+        """One step of work; whatever goes wrong costs at most that connection."""
         try:
-            sock, _ = self._sock.accept()
-        except (BlockingIOError, InterruptedError):
-            return
-        if len(conns) >= MAX_CONNECTIONS:
-            sock.close()
-            return
-        sock.setblocking(False)
-        conn = _Connection(sock, time.monotonic() + self.settings.client_timeout_s)
-        conns[sock.fileno()] = conn
-        selector.register(sock, selectors.EVENT_READ, conn)
+            if what == "wake":
+                with contextlib.suppress(OSError):
+                    os.read(self._wake_r, 64)
+            elif what is None:
+                self._accept(selector, conns)
+            elif events:
+                self._io(selector, conns, what, events)
+            elif what.sock.fileno() >= 0:
+                self._answer_one(selector, conns, what)
+        except Exception as exc:  # keep serving whatever happened
+            self._note(f"control: {type(exc).__name__}: {exc}")
+            if isinstance(what, _Connection):
+                self._drop(selector, conns, what)
+
+    def _accept(self, selector: selectors.BaseSelector, conns: dict[int, _Connection]) -> None:
+        """Drain the listen backlog (a full backlog refuses clients in the kernel)."""
+        assert self._sock is not None
+        for _ in range(2 * MAX_CONNECTIONS):
+            try:
+                sock, _ = self._sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            sock.setblocking(False)
+            if len(conns) >= MAX_CONNECTIONS:
+                self.refused += 1
+                busy = _error(f"busy: {MAX_CONNECTIONS} connections already open; try again")
+                with contextlib.suppress(OSError):
+                    sock.send(encode_reply(busy))
+                sock.close()
+                continue
+            conn = _Connection(sock, time.monotonic() + self.settings.client_timeout_s)
+            conns[sock.fileno()] = conn
+            selector.register(sock, conn.mask, conn)
 
     def _drop(
         self, selector: selectors.BaseSelector, conns: dict[int, _Connection], conn: _Connection
@@ -354,7 +412,21 @@ class ControlServer:
         conns.pop(conn.sock.fileno(), None)
         conn.sock.close()
 
-    def _service(
+    def _time_out(
+        self, selector: selectors.BaseSelector, conns: dict[int, _Connection], conn: _Connection
+    ) -> None:
+        """No complete request (or the replies were not read) for client_timeout_s."""
+        self.timeouts += 1
+        if not conn.out:  # a client that reads gets told why; one that does not, nothing more
+            timeout_s = self.settings.client_timeout_s
+            reply = _error(f"timed out: no complete request within {timeout_s:g} s; closing")
+            self._reply(conn, reply, error=True)
+        self._drop(selector, conns, conn)
+
+    def _throttled(self, conn: _Connection) -> bool:
+        return len(conn.out) >= MAX_PENDING_REPLY_BYTES
+
+    def _io(
         self,
         selector: selectors.BaseSelector,
         conns: dict[int, _Connection],
@@ -366,7 +438,7 @@ class ControlServer:
                 sent = conn.sock.send(conn.out)
             except (BlockingIOError, InterruptedError):
                 sent = 0
-            except OSError:
+            except OSError:  # the peer is gone; so are its replies
                 self._drop(selector, conns, conn)
                 return
             del conn.out[:sent]
@@ -378,35 +450,77 @@ class ControlServer:
             except OSError:
                 self._drop(selector, conns, conn)
                 return
-            if data == b"":  # peer closed; a reply still queued is lost with it
-                self._drop(selector, conns, conn)
-                return
-            if data:
+            if data == b"":
+                conn.eof = True
+            elif data:
                 self._receive(conn, data)
-        if conn.sock.fileno() >= 0:
-            wanted = selectors.EVENT_READ | (selectors.EVENT_WRITE if conn.out else 0)
-            selector.modify(conn.sock, wanted, conn)
+        self._settle(selector, conns, conn)
 
     def _receive(self, conn: _Connection, data: bytes) -> None:
-        limit = self.settings.max_request_bytes
-        while data:
+        """Append to the inbox; an oversize line is answered and discarded as it arrives."""
+        if conn.discarding:
             newline = data.find(b"\n")
-            chunk, data = (data, b"") if newline < 0 else (data[:newline], data[newline + 1 :])
-            if conn.discarding:
-                if newline >= 0:
-                    conn.discarding = False
-                continue
-            conn.buffer += chunk
-            if len(conn.buffer) > limit:
-                conn.buffer.clear()
-                conn.discarding = newline < 0
-                self._reply(conn, _error(f"request longer than {limit} bytes"), error=True)
-                continue
             if newline < 0:
-                break
-            line = bytes(conn.buffer)
-            conn.buffer.clear()
-            self._reply(conn, *self._handle(line))
+                return
+            conn.discarding = False
+            data = data[newline + 1 :]
+        conn.inbox += data
+        self._discard_oversize(conn)
+
+    def _discard_oversize(self, conn: _Connection) -> None:
+        """A partial line already over the limit is answered now and dropped up to its end."""
+        limit = self.settings.max_request_bytes
+        if len(conn.inbox) > limit and not conn.has_line():
+            conn.inbox.clear()
+            conn.discarding = True
+            self._reply(conn, _error(f"request longer than {limit} bytes"), error=True)
+
+    def _answer_one(
+        self, selector: selectors.BaseSelector, conns: dict[int, _Connection], conn: _Connection
+    ) -> None:
+        """Answer the oldest complete request of ``conn``, if any and if it reads replies."""
+        if not self._throttled(conn):
+            newline = conn.inbox.find(b"\n")
+            if newline >= 0:
+                line = bytes(conn.inbox[:newline])
+                del conn.inbox[: newline + 1]
+                limit = self.settings.max_request_bytes
+                if len(line) > limit:
+                    self._reply(conn, _error(f"request longer than {limit} bytes"), error=True)
+                else:
+                    self._reply(conn, *self._handle(line))
+                self._discard_oversize(conn)
+            elif conn.eof and conn.inbox and not conn.discarding:
+                conn.inbox.clear()
+                reply = _error("incomplete request: the connection was shut down before a newline")
+                self._reply(conn, reply, error=True)
+        self._settle(selector, conns, conn)
+
+    def _settle(
+        self, selector: selectors.BaseSelector, conns: dict[int, _Connection], conn: _Connection
+    ) -> None:
+        """Close a finished connection, or watch for what it can do next."""
+        if conn.dead:
+            self._drop(selector, conns, conn)
+            return
+        if conn.eof and not conn.out and not conn.has_line() and not conn.inbox:
+            self._drop(selector, conns, conn)
+            return
+        if conn.eof and not conn.out and conn.discarding:
+            self._drop(selector, conns, conn)
+            return
+        readable = not conn.eof and not conn.has_line() and not self._throttled(conn)
+        mask = (selectors.EVENT_READ if readable else 0) | (
+            selectors.EVENT_WRITE if conn.out else 0
+        )
+        if mask != conn.mask:
+            if mask and conn.mask:
+                selector.modify(conn.sock, mask, conn)
+            elif mask:
+                selector.register(conn.sock, mask, conn)
+            else:
+                selector.unregister(conn.sock)
+            conn.mask = mask
 
     def _handle(self, line: bytes) -> tuple[dict[str, Any], bool]:
         try:
@@ -428,9 +542,16 @@ class ControlServer:
         self.errors += int(error)
         conn.out += encode_reply(reply)
         conn.deadline = time.monotonic() + self.settings.client_timeout_s
-        with contextlib.suppress(BlockingIOError, InterruptedError, OSError):
+        try:
             sent = conn.sock.send(conn.out)
-            del conn.out[:sent]
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:  # EPIPE, ECONNRESET: closed before reading; skip its other requests
+            conn.dead = True
+            conn.out.clear()
+            conn.inbox.clear()
+            return
+        del conn.out[:sent]
 
 
 # -- the queue between the server thread and the control loop -------------------------------
@@ -597,7 +718,8 @@ class ControlClient:
         deadline = time.monotonic() + self.timeout_s
         received = bytearray()
         try:
-            sock.sendall(line)
+            with contextlib.suppress(BrokenPipeError):  # refused (busy) before we wrote
+                sock.sendall(line)
             while b"\n" not in received:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:

@@ -16,6 +16,7 @@ import numpy as np
 
 from swabd.avf import AvfController, AvfOutput
 from swabd.config import Config, param
+from swabd.faults import stops_at_once
 from swabd.force import ForceCalibration
 from swabd.hal import (
     Arm,
@@ -89,7 +90,7 @@ class Cycle:
         self.avf = AvfController(config.avf)
         self.velocity_smoother = VelocitySmoother(config.motion, self.period_s)
         self.pose_smoother = PoseSmoother(config.motion, self.period_s)
-        self.safety = SafetySupervisor(config.safety)
+        self.safety = SafetySupervisor(config.safety, self.period_s)
         self.sequencer = Sequencer(config.sequencer, calibration.offset_for_force_px)
         # a feed-forward velocity v becomes the virtual force D ⊙ v (admittance steady state)
         self._damping = np.array(config.avf.damping_n_s_per_m)
@@ -113,6 +114,7 @@ class Cycle:
         self._rotation_cache = np.eye(3)
         self.deadline_misses = 0  # consecutive; set by the real-time loop
         self._logged_frame = -1
+        self._last_command: tuple[str, np.ndarray] | None = None  # the arm tracking check
 
     # -- operator --------------------------------------------------------------------------
     def start(self, time_s: float) -> str:
@@ -152,7 +154,7 @@ class Cycle:
         frame = self.camera.latest()
         arm = self.arm.state()
         pumps = self.pumps.state()
-        link_fault = self.arm.link_fault() or self.pumps.link_fault() or self.camera.link_fault()
+        link_code, link_fault = self._link_fault()
         t1 = clock()
         # 2. perceive
         percept = self.perception.step(time_s, frame, self._capture)
@@ -168,16 +170,32 @@ class Cycle:
         t3 = clock()
         # 4. guard
         verdict = self.safety.check(
-            self._safety_inputs(time_s, arm, pumps, percept, tip, link_fault)
+            self._safety_inputs(time_s, arm, pumps, percept, tip, link_code, link_fault, dt_s)
         )
         mode = decision.mode
         if verdict.fault:
-            self.sequencer.fault(verdict.fault)
-            mode = Mode.STOP  # brake now; SAFE_RETRACT starts next cycle
+            self.sequencer.fault(verdict.fault, stop=stops_at_once(verdict.code))
+            mode = Mode.STOP  # brake now; SAFE_RETRACT (or HOLD) starts next cycle
+        if verdict.escalate:  # a motion fault while retracting: stop where we are
+            self.sequencer.stop_now(verdict.escalate)
+            mode = Mode.STOP
         if self.sequencer.fault_reason and mode is Mode.ADMITTANCE:
             mode = Mode.STOP
-        if verdict.backoff and mode is Mode.ADMITTANCE and self.sequencer.frame is not None:
-            # Soft limit: move along the force on the tip (away from the tissue).
+        retreating = decision.phase is Phase.SAFE_RETRACT or (
+            verdict.fault and decision.phase in CONTACT_PHASES
+        )
+        if (
+            verdict.backoff
+            and (mode is Mode.ADMITTANCE or retreating)
+            and not verdict.escalate
+            and not stops_at_once(verdict.code)
+            and not self.sequencer.escalation
+            and self.sequencer.frame is not None
+        ):
+            # Soft limit: move along the force on the tip (away from the tissue). Also while
+            # retracting and on the cycle a fault latches (instead of braking): the retract
+            # stays compliant, and the position retract resumes (bumpless) below the limit.
+            mode = Mode.ADMITTANCE
             backoff = verdict.backoff_direction * self.config.safety.backoff_speed_mps
             velocity_target = self.sequencer.frame.vector_to_world(backoff)
             self._residual = math.inf
@@ -190,8 +208,10 @@ class Cycle:
         # 6. act
         if mode is Mode.POSITION:
             self.arm.command_pose(command.position_m, command.rotvec_rad)
+            self._last_command = ("pose", command.position_m)
         else:
             self.arm.command_velocity(command.velocity_mps)
+            self._last_command = ("velocity", command.velocity_mps)
         setpoint = (decision.gripper_kpa, decision.sensor_kpa)
         if setpoint != self._pump_setpoint:
             self.pumps.set_pressures(*setpoint)
@@ -368,7 +388,9 @@ class Cycle:
         pumps: PumpState | None,
         percept: Percept,
         tip: np.ndarray | None,
+        link_code: str,
         link_fault: str,
+        dt_s: float,
     ) -> SafetyInputs:
         phase = self.sequencer.phase
         gripped = percept.zero_ready and phase not in (Phase.IDLE, Phase.PREPARE, Phase.GRIP)
@@ -392,7 +414,26 @@ class Cycle:
             motion_error=self._take_motion_error(),
             deadline_misses=self.deadline_misses if phase in MOVING_PHASES else 0,
             link_fault=link_fault,
+            link_code=link_code,
+            moving=phase in MOVING_PHASES,
+            retracting=phase is Phase.SAFE_RETRACT,
+            arm_position_m=None if arm is None else arm.position_m,
+            arm_velocity_mps=None if arm is None else arm.velocity_mps,
+            last_command=self._last_command,
+            dt_s=dt_s,
         )
+
+    def _link_fault(self) -> tuple[str, str]:
+        """(code, reason) of the first device link that reports a fault, ("", "") when none."""
+        for code, device in (
+            ("arm_link", self.arm),
+            ("pump_link", self.pumps),
+            ("camera_link", self.camera),
+        ):
+            fault = device.link_fault()
+            if fault:
+                return code, fault
+        return "", ""
 
     def _take_motion_error(self) -> str:
         error, self._motion_error = self._motion_error, ""

@@ -13,15 +13,30 @@ the phase. SIGTERM during a sampling aborts it (SAFE_RETRACT), the loop runs unt
 holds outside the mouth, then the log is finished, STOPPING=1, exit 0.
 
 ``--devices FILE`` takes the device paths from a ``hal_sim serve`` paths file (loopback).
+
+The persistent latch (``[daemon] state_file``, :class:`StateFile`): ``active`` while a sampling
+runs (from an accepted start until the daemon is back in IDLE after DONE and a reset), ``fault``
+with the reason once a fault latches, ``idle`` otherwise. A daemon that starts and finds
+``active`` or ``fault`` (the previous run was killed, crashed or lost power mid-sampling, or
+ended with a latched fault), or a file it cannot read, comes up in HOLD with a one-line reason
+and refuses ``start`` until ``swabd ctl reset``. The loop never writes the file itself: it hands
+the newest content to a helper thread, which writes it atomically (tmp, fsync, rename, fsync
+of the directory).
+
+``ctl status`` also carries the loop's statistics (``loop``: cycles, missed deadlines, period
+error and compute time percentiles in ms), read from its fixed-size histograms.
 """
 
 from __future__ import annotations
 
+import copy
 import gc
 import json
 import math
+import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +45,7 @@ from typing import Any
 from swabd.config import Config, ConfigError, param
 from swabd.control import CommandQueue, ControlError, ControlServer
 from swabd.cycle import Cycle
-from swabd.loop import RealTimeLoop, prepare_process
+from swabd.loop import LoopStats, RealTimeLoop, RunningStats, prepare_process
 from swabd.notify import Notifier
 from swabd.sequencer import Phase
 
@@ -45,6 +60,151 @@ class DaemonSettings:
     locator_url: str = param("mouth detection endpoint (empty: none configured)")
     startup_timeout_s: float = param("each device must deliver data within this", min=0.1)
     stop_timeout_s: float = param("SIGTERM: longest safe retract before giving up", min=0.1)
+    state_file: str = param(
+        "persistent latch: sampling in progress / latched fault (relative: working directory)"
+    )
+
+
+STATES = ("idle", "active", "fault")
+
+
+class StateFile:
+    """The persistent latch (module docstring): one small JSON file.
+
+    :meth:`load` turns what a previous run left into the start-up reason ('' when clear);
+    :meth:`put` hands new content to the helper thread (a latest-value slot and an event: the
+    caller never waits for the disk; an older content not yet written is replaced);
+    :meth:`write_now` writes synchronously (start-up only). A failed write is kept in
+    :attr:`error` (one line) and printed once; the daemon then refuses to start a sampling.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.error = ""
+        self.writes = 0
+        self._slot: dict[str, Any] | None = None
+        self._slot_lock = threading.Lock()
+        self._wake = threading.Event()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="swabd-state", daemon=True)
+
+    def load(self) -> str:
+        """'' when the previous run left no sampling and no fault, else the one-line reason."""
+        unknown = "state unknown: reset required"
+        try:
+            raw = self.path.read_bytes()
+        except FileNotFoundError:
+            return ""
+        except OSError as exc:
+            return f"state file {self.path} unreadable ({exc.strerror or exc}): {unknown}"
+        try:
+            state = json.loads(raw.decode("utf-8"))
+            if not isinstance(state, dict) or state.get("state") not in STATES:
+                raise ValueError("no valid 'state'")
+            kind = state["state"]
+            phase, reason = state.get("phase", "?"), state.get("reason", "")
+            if not isinstance(phase, str) or not isinstance(reason, str):
+                raise ValueError("'phase' and 'reason' must be strings")
+            if kind == "fault" and not reason:
+                raise ValueError("a fault without a reason")
+        except (UnicodeDecodeError, ValueError) as exc:
+            return f"state file {self.path} is corrupt or truncated ({exc}): {unknown}"
+        if kind == "active":
+            started = state.get("started_utc") or "?"
+            log = state.get("log") or "?"
+            return (
+                f"previous run ended during a sampling (phase {phase}, started {started}, "
+                f"log {log}): reset required"
+            )
+        if kind == "fault":
+            return f"previous run ended with a latched fault ({reason}): reset required"
+        return ""
+
+    def write_now(self, content: dict[str, Any]) -> None:
+        """Write synchronously (start-up: proves the file can be written); OSError if not."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._write(content)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def put(self, content: dict[str, Any]) -> None:
+        """Hand ``content`` to the helper thread; never blocks on I/O."""
+        with self._slot_lock:
+            self._slot = content
+        self._wake.set()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write what is pending, then stop the thread."""
+        self._closing = True
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            with self._slot_lock:
+                content, self._slot = self._slot, None
+            if content is not None:
+                try:
+                    self._write(content)
+                except OSError as exc:
+                    if not self.error:
+                        self.error = f"state file {self.path}: cannot write ({exc.strerror or exc})"
+                        print(f"swabd: {self.error}", file=sys.stderr)
+            if self._closing and self._slot is None:
+                return
+
+    def _write(self, content: dict[str, Any]) -> None:
+        """Atomic and durable: a reader (or the next run) sees the old file or the new one."""
+        data = json.dumps({**content, "written_utc": _utc_now()}, separators=(",", ":")).encode()
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o660)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, self.path)
+        directory = os.open(self.path.parent, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        try:
+            os.fsync(directory)
+        finally:
+            os.close(directory)
+        self.writes += 1
+
+
+def _utc_now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def loop_summary(stats: LoopStats) -> dict[str, Any]:
+    """The loop's statistics for ``ctl status``, read from another thread: each histogram is
+    copied first (a sample is counted or not, never half), no list grows."""
+    return {
+        "cycles": stats.cycles,
+        "missed_deadlines": stats.missed_deadlines,
+        "consecutive_misses": stats.consecutive_misses,
+        "period_error_ms": _summary_ms(stats.period_error_us),
+        "compute_ms": _summary_ms(stats.compute_us),
+    }
+
+
+def _summary_ms(stats: RunningStats) -> dict[str, float]:
+    snap = copy.copy(stats)
+    snap.bins = list(stats.bins)
+    snap.count = sum(snap.bins)
+    return {
+        "p50": round(snap.percentile(50) / 1e3, 4),
+        "p99": round(snap.percentile(99) / 1e3, 4),
+        "p999": round(snap.percentile(99.9) / 1e3, 4),
+        "max": round(snap.max / 1e3, 4) if snap.count else math.nan,
+        "mean": round(snap.total / snap.count / 1e3, 4) if snap.count else math.nan,
+    }
 
 
 class Daemon:
@@ -57,10 +217,23 @@ class Daemon:
         self._phase: Phase | None = None
         self._stop_since = math.nan
         self._latest_status: dict[str, Any] = {"ok": True, "phase": "starting", "fault": ""}
+        self.loop: RealTimeLoop | None = None
+        self.state = StateFile(config.daemon.state_file)
+        self._latch = ""  # what the previous run left (reset required), '' when clear
+        self._sampling = False  # from an accepted start until IDLE again
+        self._started_utc = ""
+        self._state_key: tuple[Phase, str, bool] | None = None
+        self.log_path: Path | None = None
 
     def _status(self) -> dict[str, Any]:
-        """`ctl status`, answered from the control thread: a whole dict the loop replaces."""
-        return dict(self._latest_status)
+        """`ctl status`, answered from the control thread: a whole dict the loop replaces,
+        and the loop's statistics."""
+        status = dict(self._latest_status)
+        if self.loop is not None:
+            status["loop"] = loop_summary(self.loop.stats)
+        if self.state.error:
+            status["state_error"] = self.state.error
+        return status
 
     # -- start-up -------------------------------------------------------------------------
     def build(self) -> None:
@@ -153,6 +326,7 @@ class Daemon:
         record = cycle.step(time_s)
         self.logger.record(record)
         phase = record.decision.phase
+        self._persist(phase, record.fault)
         if phase is not self._phase:
             self._phase = phase
             fault = f": {record.fault}" if record.fault else ""
@@ -163,27 +337,75 @@ class Daemon:
         # keep running until a requested stop finds the arm holding outside the mouth
         return not (self.stop_requested and cycle.sequencer.phase in RESTING)
 
+    def _persist(self, phase: Phase, fault: str) -> None:
+        """Hand the latch's content to the state thread when it changes (never blocks)."""
+        if phase is Phase.IDLE and not fault:
+            self._sampling = False
+        if self._latch and fault == self._latch:
+            return  # the start-up latch: the file keeps what the previous run left until reset
+        key = (phase, fault, self._sampling)
+        if key == self._state_key:
+            return
+        self._state_key = key
+        self.state.put(self._state_content(phase, fault))
+
+    def _state_content(self, phase: Phase, fault: str) -> dict[str, Any]:
+        kind = "fault" if fault else "active" if self._sampling else "idle"
+        return {
+            "version": 1,
+            "state": kind,
+            "phase": phase.value,
+            "reason": fault,
+            "started_utc": self._started_utc if self._sampling else "",
+            "log": str(self.log_path or ""),
+            "pid": os.getpid(),
+        }
+
     def _serve_operator(self, time_s: float) -> None:
         request = self.commands.poll()  # never blocks
         if request is not None:
-            request.reply(self.command(request.cmd, request.reason, time_s))
+            reply = self.command(request.cmd, request.reason, time_s)
+            request.reply(reply)
+            if request.cmd != "status":  # the operator's commands, in the log's event stream
+                from swabd.log.writer import INFO, WARNING
+
+                why = f" ({request.reason})" if request.reason else ""
+                outcome = "ok" if reply.get("ok") else f"refused: {reply.get('error', '')}"
+                level = INFO if reply.get("ok") else WARNING
+                self.writer.event(
+                    self.logger.log_time_ns(time_s),
+                    level,
+                    f"operator {request.cmd}{why}: {outcome}",
+                )
 
     def command(self, cmd: str, reason: str, time_s: float) -> dict[str, Any]:
         seq = self.cycle.sequencer
         if cmd == "status":
             return {"ok": True, "phase": seq.phase.value, "fault": seq.fault_reason}
         if cmd == "start":
-            refusal = self._link_faults()
+            refusal = self._latch or self.state.error or self._link_faults()
             if refusal:
                 return {"ok": False, "error": f"cannot start: {refusal}"}
             refusal = self.cycle.start(time_s)
-            return {"ok": not refusal, "error": refusal} if refusal else {"ok": True}
+            if refusal:
+                return {"ok": False, "error": refusal}
+            if not self._sampling:
+                self._sampling = True
+                self._started_utc = _utc_now()
+            return {"ok": True}
         if cmd == "abort":
             self.cycle.abort(reason)
             return {"ok": True, "phase": seq.phase.value}
         if cmd == "reset":
             self.pumps.reset_fault()  # a latched pump-firmware fault is part of the reset
             ok = self.cycle.reset()
+            if ok:
+                self._latch = ""  # the operator has seen it: the file is cleared now
+                self._sampling = False
+                # ready for the next swab as at start-up: the sensor vacuum is held (the reset
+                # released it; a start would then find it out of its band) and the bare-film
+                # reference is kept or captured; nothing moves, a start continues it
+                self.cycle.standby()
             return (
                 {"ok": ok} if ok else {"ok": False, "error": f"cannot reset in {seq.phase.value}"}
             )
@@ -197,7 +419,7 @@ class Daemon:
             ("camera", self.camera.fault()),
         ):
             if fault:
-                return f"{name}: {fault}"
+                return fault if fault.startswith(f"{name}:") else f"{name}: {fault}"
         return ""
 
     def run(self) -> int:
@@ -213,7 +435,21 @@ class Daemon:
         if self.config.loop.require_realtime and not status.realtime:
             print("swabd: real-time scheduling required by [loop] but not granted", file=sys.stderr)
             return 1
-        self.open_log()
+        self._latch = self.state.load()
+        if not self._latch:
+            try:  # proves the latch can be written before anything may move
+                self.state.write_now(self._state_content(Phase.IDLE, ""))
+            except OSError as exc:
+                print(
+                    f"swabd: state file {self.state.path}: cannot write ({exc.strerror or exc})",
+                    file=sys.stderr,
+                )
+                return 1
+        try:
+            self.open_log()
+        except (RuntimeError, OSError) as exc:  # disk budget, unwritable log directory
+            print(f"swabd: log: {exc}", file=sys.stderr)
+            return 1
         try:
             server = ControlServer(self.config.control, self.commands.submit)
             server.start()
@@ -224,20 +460,38 @@ class Daemon:
         signal.signal(signal.SIGTERM, self._on_sigterm)
         signal.signal(signal.SIGINT, self._on_sigterm)
         self.loop = RealTimeLoop(self.config.cycle.period_s, self.config.loop)
-        self._latest_status = {"ok": True, "phase": "prepare", "fault": ""}
-        # the bare-film reference is captured now (sensor vacuum on, gripper off, nothing
-        # moves), so a start only checks it; a start during this preparation continues it
-        self.cycle.standby()
-        self.notifier.ready(f"preparing the sensor; log {self.log_path}")
+        self.state.start()
+        if self._latch:
+            # HOLD until the operator resets (the sequencer's fault() in IDLE goes to HOLD);
+            # no start-up preparation: after the reset, start() prepares the sensor itself
+            self.cycle.sequencer.fault(self._latch)
+            self._latest_status = {"ok": True, "phase": "hold", "fault": self._latch}
+            print(f"swabd: HOLD: {self._latch}", file=sys.stderr, flush=True)
+            from swabd.log.writer import WARNING
+
+            self.writer.event(
+                self.logger.log_time_ns(time.monotonic()), WARNING, f"hold: {self._latch}"
+            )
+            self.notifier.ready(f"HOLD: {self._latch}")
+        else:
+            self._latest_status = {"ok": True, "phase": "prepare", "fault": ""}
+            # the bare-film reference is captured now (sensor vacuum on, gripper off, nothing
+            # moves), so a start only checks it; a start during this preparation continues it
+            self.cycle.standby()
+            self.notifier.ready(f"preparing the sensor; log {self.log_path}")
         print(f"ready; log {self.log_path}", flush=True)
         try:
             self.loop.run(self.body)
         finally:
             self.notifier.stopping("stopping")
             server.close()
+            self.state.close()
             self.writer.finish()
-            for device in (self.arm, self.pumps, self.camera):
-                device.close()
+            for name, device in (("arm", self.arm), ("pumps", self.pumps), ("camera", self.camera)):
+                try:
+                    device.close()
+                except Exception as exc:  # a dead link at exit: one line, the rest still closes
+                    print(f"swabd: closing the {name}: {exc}", file=sys.stderr)
             # undo gc.freeze()/disable() so extension objects are freed before shutdown
             gc.unfreeze()
             gc.enable()

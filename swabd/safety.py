@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from swabd.config import ConfigError, param
+from swabd.faults import escalates_during_retract
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,27 @@ class SafetySettings:
         "measured speed may exceed the limit by this factor before a fault", min=1.0, max=3.0
     )
     max_consecutive_deadline_misses: int = param("consecutive missed cycles -> fault", min=1)
+    arm_response_delay_s: float = param(
+        "arm response model: command -> measured feedback delay", min=0.0, max=0.1
+    )
+    arm_velocity_time_constant_s: float = param(
+        "arm response model: lag of the velocity to a velocity command", min=0.001, max=0.5
+    )
+    arm_pose_time_constant_s: float = param(
+        "arm response model: lag of the position to a pose command", min=0.001, max=0.5
+    )
+    tracking_velocity_tolerance_mps: float = param(
+        "measured vs modelled arm velocity, velocity mode", min=0.001, max=0.2
+    )
+    tracking_position_tolerance_m: float = param(
+        "measured vs modelled arm position, pose mode", min=0.0005, max=0.05
+    )
+    tracking_max_cycles: int = param(
+        "consecutive cycles beyond a tracking tolerance -> fault", min=1, max=50
+    )
+    retract_tracking_factor: float = param(
+        "tracking tolerances are this much wider during SAFE_RETRACT", min=1.0, max=20.0
+    )
 
     def validate(self) -> None:
         if self.hard_force_limit_n <= self.soft_force_limit_n:
@@ -90,20 +112,32 @@ class SafetyInputs:
     motion_error: str
     deadline_misses: int  # consecutive
     link_fault: str  # a device driver's own link fault ("" all healthy)
+    link_code: str  # which link: "arm_link", "pump_link", "camera_link" ("" none)
+    moving: bool  # a phase in which the arm moves (its tracking is checked)
+    retracting: bool  # SAFE_RETRACT: a new motion fault escalates to stop
+    arm_position_m: np.ndarray | None  # measured TCP position (world)
+    arm_velocity_mps: np.ndarray | None  # measured TCP velocity (world)
+    last_command: tuple[str, np.ndarray] | None  # previous cycle's ("pose"|"velocity", value)
+    dt_s: float  # since the previous check
 
 
 @dataclass(frozen=True, slots=True)
 class SafetyVerdict:
     fault: str  # "" when none; the one-line reason of this cycle's new fault
+    code: str  # its code in swabd.faults.FAULT_TABLE ("" none)
+    escalate: str  # a new stop-class fault during SAFE_RETRACT: stop now ("" none)
     backoff: bool
     backoff_direction: np.ndarray  # (3,) unit, tool frame, or zeros
     speed_limit_mps: float
 
 
 class SafetySupervisor:
-    def __init__(self, settings: SafetySettings) -> None:
+    def __init__(self, settings: SafetySettings, period_s: float = 0.008) -> None:
         self.settings = settings
         self.latched = ""  # first fault reason, until reset()
+        self.latched_code = ""
+        self.escalated = ""  # the fault that stopped a safe retract
+        self.tracking = ArmTracking(settings, period_s)
         self.fault_count = 0
         self.backoff_cycles = 0
         self.peak_force_n = 0.0
@@ -111,7 +145,7 @@ class SafetySupervisor:
 
     def reset(self) -> None:
         """Operator reset: clear the latch (the sequencer decides what may move next)."""
-        self.latched = ""
+        self.latched = self.latched_code = self.escalated = ""
         self.backoff_cycles = 0
 
     def speed_limit(self, tip_insertion_m: np.ndarray | None) -> float:
@@ -121,12 +155,15 @@ class SafetySupervisor:
 
     def check(self, x: SafetyInputs) -> SafetyVerdict:
         limit = self.speed_limit(x.tip_insertion_m)
-        reason = self._first_fault(x, limit)
+        code, reason = self._first_fault(x, limit)
+        escalate = ""
         if reason:
             self.fault_count += 1
             if not self.latched:
-                self.latched = reason
+                self.latched, self.latched_code = reason, code
             else:
+                if x.retracting and escalates_during_retract(code) and not self.escalated:
+                    self.escalated = escalate = reason
                 reason = ""  # already latched: report the first one only
         backoff = False
         direction = self._zero3
@@ -136,60 +173,165 @@ class SafetySupervisor:
             direction = x.force_tool_n / x.force_magnitude_n
         if x.gripped and math.isfinite(x.force_magnitude_n):
             self.peak_force_n = max(self.peak_force_n, x.force_magnitude_n)
-        return SafetyVerdict(reason, backoff, direction, limit)
+        return SafetyVerdict(reason, code if reason else "", escalate, backoff, direction, limit)
 
-    def _first_fault(self, x: SafetyInputs, speed_limit: float) -> str:
+    def _first_fault(self, x: SafetyInputs, speed_limit: float) -> tuple[str, str]:
+        """(code, one-line reason) of the first limit violated, ("", "") when none."""
         s = self.settings
         t = x.time_s
         if x.motion_error:
-            return f"motion: {x.motion_error}"
+            return "motion", f"motion: {x.motion_error}"
         if not x.active:
-            return ""  # idle: nothing moves; start() checks the inputs before a task begins
+            self.tracking.reset()
+            return "", ""  # idle: nothing moves; start() checks the inputs first
         if x.link_fault:  # the driver knows why (bus off, reader stopped, firmware flag)
-            return x.link_fault
+            return x.link_code, x.link_fault
         if x.deadline_misses >= s.max_consecutive_deadline_misses:
-            return f"{x.deadline_misses} consecutive deadline misses"
+            return "deadline", f"{x.deadline_misses} consecutive deadline misses"
         arm_age = t - x.arm_time_s
         if not arm_age <= s.max_arm_age_s:  # also catches NaN (no feedback yet)
+            limit_ms = s.max_arm_age_s * 1e3
             return (
-                f"arm feedback stale: age {arm_age * 1e3:.1f} ms > {s.max_arm_age_s * 1e3:.1f} ms"
+                "arm_stale",
+                f"arm feedback stale: age {arm_age * 1e3:.1f} ms > {limit_ms:.1f} ms",
             )
         if x.arm_speed_mps > speed_limit * s.speed_tolerance:
-            return f"arm speed {x.arm_speed_mps * 1e3:.1f} mm/s above limit {speed_limit * 1e3:.1f}"
+            return (
+                "arm_speed",
+                f"arm speed {x.arm_speed_mps * 1e3:.1f} mm/s above limit {speed_limit * 1e3:.1f}",
+            )
+        tracking = self.tracking.check(x)
+        if tracking:
+            return "arm_tracking", tracking
         pump_age = t - x.pump_time_s
         if not pump_age <= s.max_pump_age_s:
             limit_ms = s.max_pump_age_s * 1e3
-            return f"pump telemetry stale: age {pump_age * 1e3:.0f} ms > {limit_ms:.0f} ms"
+            return (
+                "pump_stale",
+                f"pump telemetry stale: age {pump_age * 1e3:.0f} ms > {limit_ms:.0f} ms",
+            )
         if x.prepared:
             frame_age = t - x.frame_time_s
             max_age = s.max_frame_age_periods * s.camera_period_s
             if not frame_age <= max_age:
-                return f"tactile frame stale: age {frame_age * 1e3:.1f} ms > {max_age * 1e3:.1f} ms"
+                age_ms, max_ms = frame_age * 1e3, max_age * 1e3
+                return "frame_stale", f"tactile frame stale: age {age_ms:.1f} ms > {max_ms:.1f} ms"
             lo, hi = s.sensor_band_kpa
             if not lo <= x.sensor_kpa <= hi:
-                return f"sensor vacuum {x.sensor_kpa:.2f} kPa outside [{lo}, {hi}]"
+                return "sensor_vacuum", f"sensor vacuum {x.sensor_kpa:.2f} kPa outside [{lo}, {hi}]"
         if x.gripped:
             lo, hi = s.gripper_band_kpa
             if not lo <= x.gripper_kpa <= hi:
-                return f"gripper pressure {x.gripper_kpa:.2f} kPa outside [{lo}, {hi}]"
+                kpa = x.gripper_kpa
+                return "gripper_pressure", f"gripper pressure {kpa:.2f} kPa outside [{lo}, {hi}]"
             if not math.isfinite(x.force_magnitude_n):
-                return "contact force estimate unavailable: no valid tactile blob"
+                return "force_unavailable", "contact force estimate unavailable: no valid blob"
             if x.force_over_range:
-                return f"force estimate over calibrated range on axis {x.force_over_range}"
+                axes = x.force_over_range
+                return "force_over_range", f"force estimate over calibrated range on axis {axes}"
             if not x.force_magnitude_n <= s.hard_force_limit_n:
-                return (
+                return "force_hard", (
                     f"contact force {x.force_magnitude_n:.3f} N above hard limit "
                     f"{s.hard_force_limit_n} N"
                 )
-        if x.in_contact_phase and x.invalid_frames > s.max_invalid_frames:
-            return f"{x.invalid_frames} consecutive invalid tactile frames"
+        if x.gripped and x.invalid_frames > s.max_invalid_frames:
+            return "frames_invalid", f"{x.invalid_frames} consecutive invalid tactile frames"
         if x.tip_insertion_m is not None:
             tip = x.tip_insertion_m
             lateral = math.hypot(float(tip[0]), float(tip[1]))
             if tip[2] > s.max_depth_m:
-                return f"tip depth {tip[2] * 1e3:.1f} mm beyond {s.max_depth_m * 1e3:.1f} mm"
+                depth_mm, max_mm = tip[2] * 1e3, s.max_depth_m * 1e3
+                return "workspace", f"tip depth {depth_mm:.1f} mm beyond {max_mm:.1f} mm"
             if tip[2] > 0.0 and lateral > s.max_lateral_m:
-                return f"tip {lateral * 1e3:.1f} mm off axis > {s.max_lateral_m * 1e3:.1f} mm"
+                off_mm, max_mm = lateral * 1e3, s.max_lateral_m * 1e3
+                return "workspace", f"tip {off_mm:.1f} mm off axis > {max_mm:.1f} mm"
             if tip[2] < s.min_depth_m:
-                return f"tip {tip[2] * 1e3:.1f} mm out of the workspace (min {s.min_depth_m})"
-        return ""
+                depth_mm = tip[2] * 1e3
+                return (
+                    "workspace",
+                    f"tip {depth_mm:.1f} mm out of the workspace (min {s.min_depth_m})",
+                )
+        return "", ""
+
+
+class _DelayedLag:
+    """y follows u(t - delay) through a first-order lag; a fixed ring buffer, no growth."""
+
+    def __init__(self, delay_cycles: int) -> None:
+        self._ring = np.zeros((max(delay_cycles, 1), 3))
+        self._index = 0
+        self.y = np.zeros(3)
+
+    def reset(self, value: np.ndarray) -> None:
+        self._ring[:] = value
+        self.y = np.array(value, dtype=float)
+
+    def update(self, u: np.ndarray, dt_s: float, tau_s: float) -> np.ndarray:
+        delayed = self._ring[self._index].copy()
+        self._ring[self._index] = u
+        self._index = (self._index + 1) % len(self._ring)
+        self.y += (delayed - self.y) * (1.0 - math.exp(-dt_s / tau_s))
+        return self.y
+
+
+class ArmTracking:
+    """Does the arm follow its commands? Measured motion vs a response model of them.
+
+    The model is the arm's nominal response (delay, then a first-order lag); a lag spike or an
+    arm that ignores its commands makes the measured velocity (velocity mode) or position
+    (pose mode) leave the model by more than the tolerance, for ``tracking_max_cycles``
+    cycles in a row. Reset on every mode change and whenever nothing moves.
+    """
+
+    def __init__(self, settings: SafetySettings, period_s: float = 0.008) -> None:
+        self.s = settings
+        delay_cycles = round(settings.arm_response_delay_s / period_s)
+        self._model = _DelayedLag(delay_cycles)
+        self._mode = ""
+        self._over = 0
+        self.error = 0.0  # the last error, m/s or m (logged for tuning)
+        self.beyond_tolerance = False
+
+    def reset(self) -> None:
+        self._mode = ""
+        self._over = 0
+        self.error = 0.0
+        self.beyond_tolerance = False
+
+    def check(self, x: SafetyInputs) -> str:
+        s = self.s
+        if not x.moving or x.last_command is None or x.arm_position_m is None:
+            self.reset()
+            return ""
+        mode, command = x.last_command
+        measured = x.arm_velocity_mps if mode == "velocity" else x.arm_position_m
+        if measured is None:
+            self.reset()
+            return ""
+        if mode != self._mode:
+            self._model.reset(measured)
+            self._mode, self._over = mode, 0
+        tau = s.arm_velocity_time_constant_s if mode == "velocity" else s.arm_pose_time_constant_s
+        dt = min(max(x.dt_s, 1e-4), 0.05)
+        model = self._model.update(command, dt, tau)
+        self.error = float(np.linalg.norm(measured - model))
+        tolerance = (
+            s.tracking_velocity_tolerance_mps
+            if mode == "velocity"
+            else s.tracking_position_tolerance_m
+        )
+        if x.retracting:  # a lagging arm still leaves the mouth: stop only one that stays
+            tolerance *= s.retract_tracking_factor
+        self.beyond_tolerance = self.error > tolerance
+        self._over = self._over + 1 if self.beyond_tolerance else 0
+        if self._over < s.tracking_max_cycles:
+            return ""
+        if mode == "velocity":
+            return (
+                f"arm not following: velocity {self.error * 1e3:.1f} mm/s off its commands "
+                f"(> {tolerance * 1e3:.1f} mm/s for {self._over} cycles)"
+            )
+        return (
+            f"arm not following: position {self.error * 1e3:.1f} mm off its commands "
+            f"(> {tolerance * 1e3:.1f} mm for {self._over} cycles)"
+        )

@@ -91,6 +91,9 @@ class SequencerSettings:
     )
     tip_offset_m: float = param("swab tip ahead of the tool centre point along tool z", min=0.0)
     standoff_m: float = param("tip distance in front of the lips at the end of APPROACH")
+    safe_retract_standoff_m: float = param(
+        "SAFE_RETRACT leaves the tip this far in front of the detected lips", min=0.0, max=0.3
+    )
     approach_speed_mps: float = param("tool speed for APPROACH and RETRACT", min=0.0)
     approach_tolerance_m: float = param("APPROACH done when the tool is this close", min=0.0)
     insert_speed_mps: float = param("admittance speed along the axis during INSERT", min=0.0)
@@ -191,6 +194,7 @@ class Sequencer:
         self._zero3 = np.zeros(3)
         self._standby = False  # PREPARE for the daemon's start-up only (back to IDLE after it)
         self._hold_vacuum = False  # keep the sensor vacuum on in IDLE (the reference is valid)
+        self.escalation = ""  # the fault that stopped a SAFE_RETRACT ("" none)
         self._clear_task()
 
     # -- operator --------------------------------------------------------------------------
@@ -216,20 +220,28 @@ class Sequencer:
     def abort(self, reason: str) -> None:
         self.fault(f"operator abort: {reason}" if reason else "operator abort")
 
-    def fault(self, reason: str) -> None:
-        """Latch a fault; the next decision retracts. Later faults keep the first reason."""
+    def fault(self, reason: str, stop: bool = False) -> None:
+        """Latch a fault; the next decision retracts (``stop``: holds where it is, because
+        the fault makes moving unsafe). Later faults keep the first reason."""
         if not self.fault_reason:
             self.fault_reason = reason
-        if self.phase not in (Phase.SAFE_RETRACT, Phase.HOLD, Phase.IDLE, Phase.DONE):
+        if stop and self.phase is not Phase.HOLD:
+            self._pending = Phase.HOLD
+        elif self.phase not in (Phase.SAFE_RETRACT, Phase.HOLD, Phase.IDLE, Phase.DONE):
             self._pending = Phase.SAFE_RETRACT
         elif self.phase in (Phase.IDLE, Phase.DONE):
             self._pending = Phase.HOLD
+
+    def stop_now(self, reason: str) -> None:
+        """Escalation: a motion fault during SAFE_RETRACT; hold where the arm is."""
+        self.escalation = reason
+        self.fault(reason, stop=True)
 
     def reset(self) -> bool:
         """Operator reset from HOLD (or DONE): back to IDLE, nothing moves until start()."""
         if self.phase not in (Phase.HOLD, Phase.DONE):
             return False
-        self.fault_reason = ""
+        self.fault_reason = self.escalation = ""
         self.phase = Phase.IDLE
         self._standby = self._hold_vacuum = False  # a fault may have been the vacuum itself
         self._clear_task()
@@ -264,6 +276,7 @@ class Sequencer:
         self._stroke_samples = 0
         self._touch_depth_m = math.nan
         self._retract_target: np.ndarray | None = None
+        self._retract_from_inside: bool | None = None  # SAFE_RETRACT: was the tip in the mouth
         self._vacuum_settled = False
         self._last_time_s = math.nan
         self.results = []
@@ -606,7 +619,13 @@ class Sequencer:
             return None
         if self._retract_target is None:
             # straight back along the axis from where the tip is, to the stand-off
-            self._retract_target = np.array([0.0, 0.0, -self.s.standoff_m])
+            # after a fault, further out: the patient may have moved towards the swab
+            standoff = (
+                self.s.safe_retract_standoff_m
+                if self.phase is Phase.SAFE_RETRACT
+                else self.s.standoff_m
+            )
+            self._retract_target = np.array([0.0, 0.0, -standoff])
         return self._tool_pose_for_tip(self._retract_target)
 
     def _do_retract(self, x: SequencerInputs) -> Decision:
@@ -631,7 +650,9 @@ class Sequencer:
         g = self.s.gripper_kpa if x.gripper_kpa > 0.5 * self.s.gripper_kpa else 0.0
         target = self._out_of_mouth_target(x)
         inside = x.tip_insertion_m is not None and float(x.tip_insertion_m[2]) > -1e-3
-        if target is None or not inside or self._reached(x, target):
+        if self._retract_from_inside is None:
+            self._retract_from_inside = inside  # a fault outside the mouth holds at once
+        if target is None or not self._retract_from_inside or self._reached(x, target):
             self._enter(Phase.HOLD, x.time_s)
             return self._decision(Mode.STOP, gripper_kpa=g)
         return self._decision(

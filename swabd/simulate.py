@@ -23,6 +23,7 @@ import signal
 import statistics
 import sys
 import time
+import zlib
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -39,6 +40,7 @@ from swabd.tactile import ContactStatus
 FORCE_EVAL_RANGE_N = (0.05, 0.35)
 MAX_EPISODE_S = 60.0
 WARM_UP_S = 0.2  # devices streaming before the start command (the sampling is timed from it)
+AFTERMATH_S = 0.5  # with an injected fault, the world is watched this long after DONE/HOLD
 
 
 @dataclass
@@ -60,6 +62,7 @@ class EpisodeResult:
     sim_time_s: float
     wall_time_s: float
     cycle_compute_s: list[float] = field(repr=False)
+    fault_report: dict[str, object] | None = None  # --faults: what was injected and seen
 
 
 def fault_kind(reason: str) -> str:
@@ -69,6 +72,109 @@ def fault_kind(reason: str) -> str:
     head = reason.split(":")[0] if ":" in reason else reason
     words = [w for w in head.replace("-", " ").split() if not any(c.isdigit() for c in w)]
     return "_".join(words[:4]).lower()
+
+
+class EpisodeScore:
+    """The scoring of one sampling, cycle by cycle (the definitions above), shared by the
+    stepped simulation (:meth:`Episode.run`) and the loopback (``swabd/loopback.py``: the
+    daemon's log joined with ``hal_sim serve``'s trace), so both report the same numbers."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.peak_force_n = 0.0
+        self.force_errors_n: list[float] = []
+        self.blob_errors_px: list[float] = []
+        self.compute_s: list[float] = []
+        self.approach_time_s = math.nan
+        self._sampling_sum_n, self._sampling_samples = 0.0, 0
+        self._area_sums: dict[str, list[float]] = {}
+
+    def add_world_force(self, true_force_n: float) -> None:
+        """A cycle that did not run (a stall): only the peak sees the world."""
+        self.peak_force_n = max(self.peak_force_n, true_force_n)
+
+    def add_cycle(
+        self,
+        time_s: float,
+        phase: Phase,
+        step: str,
+        area: str,
+        compute_s: float,
+        true_force_n: float,
+        true_force_tool_n: np.ndarray,
+        estimate_tool_n: np.ndarray,
+        estimate_magnitude_n: float,
+        blob_error_px: float = math.nan,
+    ) -> None:
+        """One cycle: its decision, compute time, the estimate and the truth at its time;
+        ``blob_error_px`` for a new frame with contact whose truth is known (else NaN)."""
+        self.compute_s.append(compute_s)
+        self.peak_force_n = max(self.peak_force_n, true_force_n)
+        if not math.isnan(blob_error_px):
+            self.blob_errors_px.append(blob_error_px)
+        lo, hi = FORCE_EVAL_RANGE_N
+        if lo <= true_force_n <= hi and math.isfinite(estimate_magnitude_n):
+            self.force_errors_n.append(float(np.linalg.norm(estimate_tool_n - true_force_tool_n)))
+        if phase is Phase.APPROACH and math.isnan(self.approach_time_s):
+            self.approach_time_s = time_s
+        if phase is Phase.SAMPLE and step == Step.STROKES.value:
+            self._sampling_sum_n += true_force_n
+            self._sampling_samples += 1
+            sums = self._area_sums.setdefault(area, [0.0, 0])
+            sums[0] += true_force_n
+            sums[1] += 1
+
+    def result(
+        self,
+        *,
+        episode: int,
+        seed: int,
+        phase: str,
+        fault: str,
+        area_strokes: dict[str, int],
+        start_time_s: float,
+        end_time_s: float,
+        sim_time_s: float,
+        wall_time_s: float,
+    ) -> EpisodeResult:
+        """The episode's result; success: DONE, no fault, every area's strokes and mean true
+        stroking force inside the band."""
+        s = self.config.sequencer
+        area_forces = {a: total / n for a, (total, n) in self._area_sums.items() if n}
+        band_lo, band_hi = s.force_band_n
+        success = (
+            phase == Phase.DONE.value
+            and not fault
+            and all(
+                area_strokes.get(a, 0) >= s.strokes_per_area
+                and band_lo <= area_forces.get(a, math.nan) <= band_hi
+                for a in s.areas
+            )
+        )
+        approach = self.approach_time_s
+        return EpisodeResult(
+            episode=episode,
+            seed=seed,
+            success=success,
+            phase=phase,
+            fault=fault,
+            fault_kind=fault_kind(fault),
+            duration_s=end_time_s - (start_time_s if math.isnan(approach) else approach),
+            task_duration_s=end_time_s - start_time_s,
+            peak_force_n=self.peak_force_n,
+            mean_sampling_force_n=(
+                self._sampling_sum_n / self._sampling_samples
+                if self._sampling_samples
+                else math.nan
+            ),
+            area_forces_n=area_forces,
+            area_strokes=area_strokes,
+            force_errors_n=self.force_errors_n,
+            blob_errors_px=self.blob_errors_px,
+            sim_time_s=sim_time_s,
+            wall_time_s=wall_time_s,
+            cycle_compute_s=self.compute_s,
+        )
 
 
 #: keys the simulated camera and the perception must agree on (the simulator renders the
@@ -104,7 +210,14 @@ def camera_settings(config: Config) -> dict[str, float | str]:
 class Episode:
     """One simulated sampling: world, devices, locator and the cycle, on a stepped clock."""
 
-    def __init__(self, config: Config, calibration: ForceCalibration, seed: int, index: int):
+    def __init__(
+        self,
+        config: Config,
+        calibration: ForceCalibration,
+        seed: int,
+        index: int,
+        fault: str = "",
+    ):
         from hal_sim.devices import make_devices
         from hal_sim.locator import SimMouthLocator
         from hal_sim.patient import random_patient
@@ -118,11 +231,21 @@ class Episode:
         self.world = SimWorld(config.sim, self.patient, rng)
         self.devices = make_devices(self.world, rng)
         self.locator = SimMouthLocator(self.world, config.sim.locator, rng)
+        self.injector = None
+        camera, arm, pumps = self.devices.camera, self.devices.arm, self.devices.pumps
+        if fault:
+            from hal_sim.faults import FaultInjector, plan_fault
+
+            fault_rng = np.random.default_rng([seed, index, zlib.crc32(fault.encode())])
+            plan = plan_fault(fault, fault_rng)
+            self.injector = FaultInjector(plan, self.world, self.devices, config, fault_rng)
+            camera, arm, pumps = self.injector.camera, self.injector.arm, self.injector.pumps
+        self.camera = camera
         self.cycle = Cycle(
             config,
-            self.devices.camera,
-            self.devices.arm,
-            self.devices.pumps,
+            camera,
+            arm,
+            pumps,
             self.locator,
             calibration,
             camera_settings(config),
@@ -133,22 +256,27 @@ class Episode:
         """Run the episode; ``prerender`` renders each frame before the cycle asks for it, so
         the cycle's own compute time can be measured without the simulator's rendering."""
         world, cycle = self.world, self.cycle
-        peak = 0.0
-        force_errors: list[float] = []
-        blob_errors: list[float] = []
-        compute: list[float] = []
-        sampling_force_sum, sampling_samples = 0.0, 0
-        area_sums: dict[str, list[float]] = {}
-        lo, hi = FORCE_EVAL_RANGE_N
+        score = EpisodeScore(self.config)
         wall0 = time.perf_counter()
         t = 0.0
         record: CycleRecord | None = None
         started = False
         start_time = WARM_UP_S
-        approach_time = math.nan
+        injector = self.injector
+        stalled = 0
+        end_s = math.inf  # with a fault: the aftermath of HOLD is watched a little longer
         for k in range(int(MAX_EPISODE_S / self.period_s)):
             t = k * self.period_s
             world.advance(t)
+            if injector is not None:
+                if not injector.before_cycle(t, cycle.sequencer.phase.value):
+                    stalled += 1  # a CPU stall: the world goes on, the cycle does not run
+                    score.add_world_force(world.contact_force_magnitude_n)
+                    continue
+                cycle.deadline_misses, stalled = stalled, 0  # the loop reports what it missed
+                if injector.sigterm_due:
+                    injector.sigterm_due = False
+                    cycle.abort("SIGTERM")  # what the daemon's handler does
             if not started and t >= WARM_UP_S:
                 # like the daemon: devices are checked first, then the operator starts
                 refusal = cycle.start(t)
@@ -157,74 +285,60 @@ class Episode:
                 started = True
                 start_time = t
             if prerender:
-                self.devices.camera.latest()
+                self.camera.latest()
             record = cycle.step(t)
-            compute.append(sum(record.stage_ns) * 1e-9)
-            true_force = world.contact_force_magnitude_n
-            peak = max(peak, true_force)
+            if injector is not None:
+                injector.after_cycle(record, cycle.safety.tracking)
+            blob_error = math.nan
             measurement = record.percept.measurement
             if measurement is not None and measurement.status is ContactStatus.CONTACT:
-                truth = self.devices.camera.latest_truth()
+                truth = self.camera.latest_truth()
                 if truth is not None:
-                    blob_errors.append(
-                        math.hypot(measurement.x_px - truth.x_px, measurement.y_px - truth.y_px)
+                    blob_error = math.hypot(
+                        measurement.x_px - truth.x_px, measurement.y_px - truth.y_px
                     )
-            estimate = record.percept.force
-            if lo <= true_force <= hi and math.isfinite(estimate.magnitude_n):
-                error = estimate.force_n - world.contact_force_tool_n
-                force_errors.append(float(np.linalg.norm(error)))
-            decision = record.decision
-            if decision.phase is Phase.APPROACH and math.isnan(approach_time):
-                approach_time = t
-            if decision.phase is Phase.SAMPLE and decision.step == Step.STROKES.value:
-                sampling_force_sum += true_force
-                sampling_samples += 1
-                area_sums.setdefault(decision.area, [0.0, 0])
-                area_sums[decision.area][0] += true_force
-                area_sums[decision.area][1] += 1
+            decision, estimate = record.decision, record.percept.force
+            score.add_cycle(
+                t,
+                decision.phase,
+                decision.step,
+                decision.area,
+                sum(record.stage_ns) * 1e-9,
+                world.contact_force_magnitude_n,
+                world.contact_force_tool_n,
+                estimate.force_n,
+                estimate.magnitude_n,
+                blob_error,
+            )
             if on_record is not None:
                 on_record(record, world)
             if decision.phase in (Phase.DONE, Phase.HOLD):
+                if injector is None:
+                    break
+                end_s = min(end_s, t + AFTERMATH_S)
+            if t >= end_s:
                 break
         wall = time.perf_counter() - wall0
         assert record is not None
         sequencer = cycle.sequencer
         if sequencer.phase not in (Phase.DONE, Phase.HOLD) and not sequencer.fault_reason:
             sequencer.fault(f"episode timeout: still in {sequencer.phase.value} at {t:.1f} s")
-        fault = sequencer.fault_reason
-        area_forces = {a: s / n for a, (s, n) in area_sums.items() if n}
-        area_strokes = {r.name: r.strokes for r in sequencer.results}
-        band_lo, band_hi = self.config.sequencer.force_band_n
-        success = (
-            sequencer.phase is Phase.DONE
-            and not fault
-            and all(
-                area_strokes.get(a, 0) >= self.config.sequencer.strokes_per_area
-                and band_lo <= area_forces.get(a, math.nan) <= band_hi
-                for a in self.config.sequencer.areas
-            )
-        )
-        return EpisodeResult(
+        result = score.result(
             episode=self.index,
             seed=self.seed,
-            success=success,
             phase=sequencer.phase.value,
-            fault=fault,
-            fault_kind=fault_kind(fault),
-            duration_s=record.time_s - (start_time if math.isnan(approach_time) else approach_time),
-            task_duration_s=record.time_s - start_time,
-            peak_force_n=peak,
-            mean_sampling_force_n=(
-                sampling_force_sum / sampling_samples if sampling_samples else math.nan
-            ),
-            area_forces_n=area_forces,
-            area_strokes=area_strokes,
-            force_errors_n=force_errors,
-            blob_errors_px=blob_errors,
+            fault=sequencer.fault_reason,
+            area_strokes={r.name: r.strokes for r in sequencer.results},
+            start_time_s=start_time,
+            end_time_s=record.time_s,
             sim_time_s=record.time_s,
             wall_time_s=wall,
-            cycle_compute_s=compute,
         )
+        if injector is not None:
+            result.fault_report = injector.report(
+                sequencer.phase.value, world.tip_position_throat_m[2] < 0.0
+            )
+        return result
 
 
 def episode_log_path(log: Path, index: int, episodes: int) -> Path:
@@ -234,9 +348,13 @@ def episode_log_path(log: Path, index: int, episodes: int) -> Path:
     return log.with_name(f"{log.stem}-e{index:04d}{log.suffix or '.mcap'}")
 
 
-def _run_one(args: tuple[Config, ForceCalibration, int, int, Path | None]) -> EpisodeResult:
-    config, calibration, seed, index, log_path = args
-    episode = Episode(config, calibration, seed, index)
+def _run_one(
+    args: tuple[Config, ForceCalibration, int, int, Path | None]
+    | tuple[Config, ForceCalibration, int, int, Path | None, str],
+) -> EpisodeResult:
+    config, calibration, seed, index, log_path = args[:5]
+    fault = args[5] if len(args) > 5 else ""
+    episode = Episode(config, calibration, seed, index, fault)
     if log_path is None:
         return episode.run()
     from swabd.log.cycle_logger import CycleLogger
@@ -315,14 +433,25 @@ def run_episodes(
     jobs: int,
     progress=None,
     log: Path | None = None,
+    faults: tuple[str, ...] = (),
 ) -> list[EpisodeResult]:
+    """``faults``: run ``episodes`` episodes for each named fault kind instead (no logs)."""
     calibration = load_calibration(config)
-    tasks = [
-        (config, calibration, seed, i, None if log is None else episode_log_path(log, i, episodes))
-        for i in range(episodes)
-    ]
+    if faults:
+        tasks = [(config, calibration, seed, i, None, k) for k in faults for i in range(episodes)]
+    else:
+        tasks = [
+            (
+                config,
+                calibration,
+                seed,
+                i,
+                None if log is None else episode_log_path(log, i, episodes),
+            )
+            for i in range(episodes)
+        ]
     jobs = jobs or (os.cpu_count() or 1)
-    if jobs <= 1 or episodes <= 1:
+    if jobs <= 1 or len(tasks) <= 1:
         results = []
         for task in tasks:
             results.append(_run_one(task))
@@ -336,6 +465,48 @@ def run_episodes(
             if progress:
                 progress(result)
     return results
+
+
+def summarise_faults(results: list[EpisodeResult]) -> dict[str, dict[str, object]]:
+    """Per fault kind: injected, observable, detected, worst latency and force, outcomes."""
+    out: dict[str, dict[str, object]] = {}
+    for r in results:
+        report = r.fault_report
+        if report is None:
+            continue
+        kind = str(report["kind"])
+        row = out.setdefault(
+            kind,
+            {
+                "episodes": 0,
+                "injected": 0,
+                "observable": 0,
+                "detected": 0,
+                "detect_latency_cycles": None,
+                "peak_force_n": 0.0,
+                "retracted": 0,
+                "hold": 0,
+                "detected_by": {},
+            },
+        )
+        row["episodes"] += 1  # type: ignore[operator]
+        row["peak_force_n"] = round(max(float(row["peak_force_n"]), r.peak_force_n), 4)  # type: ignore[arg-type]
+        if not report["injected"]:
+            continue
+        row["injected"] += 1  # type: ignore[operator]
+        row["observable"] += int(bool(report["observable"]))  # type: ignore[operator]
+        row["retracted"] += int(bool(report["retracted"]))  # type: ignore[operator]
+        row["hold"] += int(bool(report["hold"]))  # type: ignore[operator]
+        if report["detected"]:
+            row["detected"] += 1  # type: ignore[operator]
+            by = row["detected_by"]
+            assert isinstance(by, dict)
+            by[report["detected_by"]] = by.get(report["detected_by"], 0) + 1
+        latency = report["detect_latency_cycles"]
+        if latency is not None:
+            worst = row["detect_latency_cycles"]
+            row["detect_latency_cycles"] = latency if worst is None else max(worst, latency)  # type: ignore[call-overload]
+    return out
 
 
 def recover_unfinished(directory: Path) -> None:
@@ -367,11 +538,19 @@ def _episode_line(r: EpisodeResult) -> str:
 
 
 def run_cli(
-    config: Config, episodes: int, seed: int, jobs: int, as_json: bool, log: str | None = None
+    config: Config,
+    episodes: int,
+    seed: int,
+    jobs: int,
+    as_json: bool,
+    log: str | None = None,
+    faults: str = "",
 ) -> int:
     if episodes < 1:
         print("swabd: --episodes must be >= 1", file=sys.stderr)
         return 2
+    if faults:
+        return _run_faults_cli(config, episodes, seed, jobs, as_json, faults)
     verbose = not as_json or episodes <= 20
 
     def progress(result: EpisodeResult) -> None:
@@ -395,6 +574,40 @@ def run_cli(
             more = f" (and {episodes - 1} more beside it)" if episodes > 1 else ""
             print(f"log                 {first}{more}")
     return 0 if summary["successes"] == summary["episodes"] else 1
+
+
+def _run_faults_cli(
+    config: Config, episodes: int, seed: int, jobs: int, as_json: bool, faults: str
+) -> int:
+    from hal_sim.faults import FAULT_KINDS
+
+    kinds = FAULT_KINDS if faults == "all" else tuple(k.strip() for k in faults.split(","))
+    unknown = [k for k in kinds if k not in FAULT_KINDS]
+    if unknown:
+        print(
+            f"swabd: --faults: unknown kind {unknown[0]!r} (known: all, {', '.join(FAULT_KINDS)})",
+            file=sys.stderr,
+        )
+        return 2
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+
+    def progress(r: EpisodeResult) -> None:
+        if not as_json and r.fault_report is not None:
+            f = r.fault_report
+            print(
+                f"{f['kind']:<18} episode {r.episode:3d} injected {f['injected']!s:<5} "
+                f"detected {f['detected']!s:<5} by {f['detected_by'] or '-':<16} latency "
+                f"{f['detect_latency_cycles']} cycles  peak {r.peak_force_n:.3f} N  "
+                f"{r.phase}{'  (retracted)' if f['retracted'] else ''}",
+                flush=True,
+            )
+
+    results = run_episodes(config, episodes, seed, jobs, progress, faults=kinds)
+    table = summarise_faults(results)
+    summary = {"episodes_per_kind": episodes, "seed": seed, "faults": table}
+    print(json.dumps(summary, allow_nan=False))
+    missed = [k for k, row in table.items() if row["detected"] != row["observable"]]
+    return 1 if missed else 0
 
 
 def _human_summary(s: dict[str, object]) -> str:

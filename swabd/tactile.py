@@ -22,6 +22,20 @@ Pipeline (one call per new camera frame, budget ~0.2 ms at 640x480):
 A blob reaching into the band the mask margin removes is reported INVALID ('blob clipped by
 sensing edge'): its centre and radius would be biased, and a wrong force is worse than none.
 
+**Plausibility** (garbage must never become a contact; the camera is the safety channel for
+force). A frame of noise, of another scene, shifted, or badly decoded can pass the validity
+checks and still contain a dark "blob". On the coarse grid already computed, at the cost of
+one more comparison: if more than ``mismatch_max_fraction`` of the sensing area *outside* the
+candidate blob differs from the reference by more than ``threshold_fraction`` (either sign,
+after the global gain), the frame is INVALID 'frame does not match the reference'; a global
+gain beyond ``1 +- gain_max_change_fraction`` is INVALID 'lighting changed' (drift is a few
+percent; a jump means the LEDs, exposure or scene changed, and the blob contrast with them).
+A blob larger than ``max_blob_area_px2`` is INVALID 'blob too large'; after refinement, the
+binary moments of its core (coverage >= 1/2, in the refinement window already computed) give
+its roundness ``area / (2 pi (mu20 + mu02) / area)`` (1 for a disc, less for an ellipse, a
+cross, a line or scattered pixels): below ``min_blob_roundness_fraction`` it is INVALID 'blob
+not round'.
+
 The Kalman filter (:class:`BlobFilter`) keeps its state at the capture time of the last accepted
 measurement and extrapolates the output to the cycle time, so camera latency is compensated and
 the 125 Hz cycle gets a prediction between camera frames.
@@ -63,6 +77,16 @@ class TactileSettings:
     refine_margin_px: int = param("refinement window beyond the coarse blob", min=1, max=100)
     black_max_mean_level: float = param("mean grey below which a frame is black", min=0, max=255)
     saturated_max_fraction: float = param("fraction of 255 samples allowed", min=0.0, max=1.0)
+    mismatch_max_fraction: float = param(
+        "sensing area outside the blob allowed to differ from the reference", min=0.0, max=1.0
+    )
+    gain_max_change_fraction: float = param(
+        "largest global brightness change vs the reference", min=0.0, max=10.0
+    )
+    max_blob_area_px2: float = param("largest plausible blob area", min=1.0, max=1e7)
+    min_blob_roundness_fraction: float = param(
+        "smallest plausible blob roundness (1 = disc)", min=0.0, max=1.0
+    )
     reference_frames: int = param("frames averaged into the reference", min=1, max=1000)
     zero_blob_samples: int = param("measurements averaged into the zero blob", min=1, max=10000)
     zero_blob_max_std_px: float = param("zero blob std above which it is unstable", min=0, max=50)
@@ -79,8 +103,8 @@ class TactileSettings:
         cu, cv = self.sensing_centre_px
         if not (0.0 <= cu < self.image_width_px and 0.0 <= cv < self.image_height_px):
             raise ConfigError(
-                f"sensing_centre_px = {list(self.sensing_centre_px)}: must lie inside the "
-                f"{self.image_width_px}x{self.image_height_px} image"
+                f"sensing_centre_px = {list(self.sensing_centre_px)}: must lie inside the image "
+                f"(image_width_px x image_height_px = {self.image_width_px}x{self.image_height_px})"
             )
         if self.mask_margin_px >= self.sensing_radius_px:
             raise ConfigError(
@@ -89,6 +113,10 @@ class TactileSettings:
         if 2.0 * self.dead_zone_fraction >= self.threshold_fraction:
             raise ConfigError(
                 f"dead_zone_fraction = {self.dead_zone_fraction}: must be < threshold_fraction / 2"
+            )
+        if self.max_blob_area_px2 <= self.min_blob_area_px2:
+            raise ConfigError(
+                f"max_blob_area_px2 = {self.max_blob_area_px2}: must be > min_blob_area_px2"
             )
 
 
@@ -302,6 +330,11 @@ class ContactExtractor:
         self._use_resize = bool(np.array_equal(resized, probe[::step, ::step]))
         self._ratio_c = np.empty((ch, cw), np.float32)
         self._blob_c = np.empty((ch, cw), np.uint8)
+        self._other_c = np.empty((ch, cw), np.uint8)
+        self._mask_count_c = int(flat.size)
+        #: The last frame's plausibility figures (for logging and tuning on a real device):
+        #: mismatch fraction, global gain, blob roundness (NaN where not computed).
+        self.plausibility: tuple[float, float, float] = (NAN, NAN, NAN)
 
     def extract(self, frame: TactileFrame) -> BlobMeasurement:
         """The blob in ``frame`` (INVALID frames never yield CONTACT).
@@ -355,27 +388,49 @@ class ContactExtractor:
         gain = float(np.partition(gains, mid)[mid])
         if gain <= 0.0:
             return _no_blob(ContactStatus.INVALID, frame, "black frame")
-        if self._sign > 0:
-            limit = gain * (1.0 - s.threshold_fraction)
-            cv2.compare(ratio, limit, cv2.CMP_LT, dst=self._blob_c)
-        else:
-            limit = gain * (1.0 + s.threshold_fraction)
-            cv2.compare(ratio, limit, cv2.CMP_GT, dst=self._blob_c)
+        # pressed: the polarity's side of the threshold (the blob); other: the opposite side
+        pressed_limit = gain * (1.0 - self._sign * s.threshold_fraction)
+        other_limit = gain * (1.0 + self._sign * s.threshold_fraction)
+        pressed_cmp, other_cmp = (
+            (cv2.CMP_LT, cv2.CMP_GT) if self._sign > 0 else (cv2.CMP_GT, cv2.CMP_LT)
+        )
+        cv2.compare(ratio, pressed_limit, pressed_cmp, dst=self._blob_c)
         blob_c = cv2.bitwise_and(self._blob_c, self._mask_c255, dst=self._blob_c)
-        if cv2.countNonZero(blob_c) == 0:
+        cv2.compare(ratio, other_limit, other_cmp, dst=self._other_c)
+        other = cv2.countNonZero(cv2.bitwise_and(self._other_c, self._mask_c255, dst=self._other_c))
+        pressed = cv2.countNonZero(blob_c)
+        component, in_blob = blob_c, pressed
+        if pressed:
+            n, labels = cv2.connectedComponents(blob_c, connectivity=8, ltype=cv2.CV_16U)
+            if n > 2:
+                sizes = np.bincount(labels.ravel(), minlength=n)
+                sizes[0] = 0
+                largest = int(np.argmax(sizes))
+                component = (labels == largest).astype(np.uint8)
+                in_blob = int(sizes[largest])
+        # -- plausibility: the rest of the film must still look like the reference
+        mismatch = (pressed - in_blob + other) / self._mask_count_c
+        self.plausibility = (mismatch, gain, NAN)
+        if mismatch > s.mismatch_max_fraction:
+            return _no_blob(
+                ContactStatus.INVALID,
+                frame,
+                f"frame does not match the reference ({100.0 * mismatch:.0f} % of the film)",
+            )
+        if abs(gain - 1.0) > s.gain_max_change_fraction:
+            return _no_blob(
+                ContactStatus.INVALID, frame, f"lighting changed (gain {gain:.2f} vs reference)"
+            )
+        if pressed == 0:
             return _no_blob(ContactStatus.NO_CONTACT, frame)
-        n, labels = cv2.connectedComponents(blob_c, connectivity=8, ltype=cv2.CV_16U)
-        if n > 2:
-            sizes = np.bincount(labels.ravel(), minlength=n)
-            sizes[0] = 0
-            component = (labels == int(np.argmax(sizes))).astype(np.uint8)
-        else:
-            component = blob_c
-        bx, by, bw, bh = cv2.boundingRect(component)
         # The coarse count is a rough area (edge samples are all-or-nothing): only reject what
-        # is clearly too small here; the exact area check follows the refinement.
-        if cv2.countNonZero(component) * step * step < 0.25 * s.min_blob_area_px2:
+        # is clearly too small here; the exact area checks follow the refinement.
+        coarse_area = in_blob * step * step
+        if coarse_area < 0.25 * s.min_blob_area_px2:
             return _no_blob(ContactStatus.NO_CONTACT, frame)
+        if coarse_area > 2.0 * s.max_blob_area_px2:  # clearly too large: skip the refinement
+            return _no_blob(ContactStatus.INVALID, frame, "blob too large")
+        bx, by, bw, bh = cv2.boundingRect(component)
         return self._refine(frame, gain, bx, by, bw, bh)
 
     def _refine(
@@ -435,6 +490,22 @@ class ContactExtractor:
         area = moments["m00"]
         if area < s.min_blob_area_px2:
             return _no_blob(ContactStatus.NO_CONTACT, frame)
+        if area > s.max_blob_area_px2:
+            return _no_blob(ContactStatus.INVALID, frame, "blob too large")
+        # Roundness: the area over the area of the disc with the same second moments, of the
+        # blob's core (coverage >= 1/2: noise in the window's dead-zone margin stays out; each
+        # pixel is a unit square, hence the 1/6 per pixel).
+        core = cv2.threshold(weight, 0.5, 1.0, cv2.THRESH_BINARY)[1]  # float: 2x faster moments
+        shape = cv2.moments(core)
+        n = shape["m00"]
+        spread = shape["mu20"] + shape["mu02"] + n / 6.0
+        roundness = n * n / (2.0 * math.pi * spread) if n > 0.0 else 0.0
+        mismatch, gain_c, _ = self.plausibility
+        self.plausibility = (mismatch, gain_c, roundness)
+        if roundness < s.min_blob_roundness_fraction:
+            return _no_blob(
+                ContactStatus.INVALID, frame, f"blob not round (roundness {roundness:.2f})"
+            )
         return BlobMeasurement(
             status=ContactStatus.CONTACT,
             x_px=x0 + moments["m10"] / area,

@@ -78,7 +78,8 @@ CYCLE_FIELDS: list[str] = [
     "cmd_x_m", "cmd_y_m", "cmd_z_m", "cmd_rx_rad", "cmd_ry_rad", "cmd_rz_rad",
     "cmd_vx_mps", "cmd_vy_mps", "cmd_vz_mps", "cmd_ax_mps2", "cmd_ay_mps2", "cmd_az_mps2",
     "cmd_finished", "cmd_error", "gripper_setpoint_kpa", "sensor_setpoint_kpa",
-    "fault", "new_fault", "backoff", "speed_limit_mps", "soft_limit_n", "hard_limit_n",
+    "fault", "new_fault", "fault_code", "escalation", "backoff", "speed_limit_mps",
+    "soft_limit_n", "hard_limit_n",
     "t_sense_us", "t_perceive_us", "t_decide_us", "t_guard_us", "t_smooth_us", "t_act_us",
     "t_record_us", "t_total_us", "dropped_records",
 ]  # fmt: skip
@@ -88,7 +89,7 @@ _BOOL = {
 }  # fmt: skip
 _STR = {
     "phase", "mode", "area", "step", "event", "meas_status", "meas_reason", "force_over_range",
-    "cmd_error", "fault", "new_fault",
+    "cmd_error", "fault", "new_fault", "fault_code", "escalation", "link_fault",
 }  # fmt: skip
 _INT = {
     "cycle", "phase_index", "stroke", "meas_frame_seq", "deadline_misses", "invalid_frames",
@@ -416,6 +417,8 @@ def write_synthetic_log(
                     sensor_setpoint_kpa=-5.0,
                     fault=latched,
                     new_fault=new_fault,
+                    fault_code="force_hard" if new_fault else "",
+                    escalation="",
                     speed_limit_mps=0.02,
                     soft_limit_n=SOFT_LIMIT_N,
                     hard_limit_n=HARD_LIMIT_N,

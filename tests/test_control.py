@@ -193,7 +193,9 @@ def test_silent_and_half_requests_are_dropped_after_the_timeout(
         idle.sendall(b'{"cmd": "sta')  # never finished
         idle.settimeout(3.0)
         started = time.monotonic()
-        assert idle.recv(100) == b""  # closed by the server
+        last = idle.recv(200)  # told why, then closed by the server
+        assert json.loads(last)["ok"] is False and "timed out" in json.loads(last)["error"]
+        assert idle.recv(100) == b""
         assert time.monotonic() - started < 2.0
     assert ControlClient(settings.socket_path).request("abort")["ok"]
 

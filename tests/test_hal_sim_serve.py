@@ -249,3 +249,69 @@ def test_signal_stops_the_server_cleanly(sig) -> None:
     assert stop_process(proc, sig) == 0
     assert time.monotonic() - t < 5.0
     assert proc.stderr is not None and "Traceback" not in proc.stderr.read()
+
+
+def test_trace_is_on_the_monotonic_clock_of_this_machine(server) -> None:
+    """``/trace``: the world's force rows, joinable with another process's monotonic times."""
+    from hal_sim.serve import FORCE_COLUMNS, FRAME_COLUMNS, decode_table
+
+    assert wait_for(lambda: get_json(server["trace_url"])["force"]["rows"] >= 10)
+    trace = get_json(server["trace_url"])
+    assert trace["episode"] == 0 and trace["seed"] == SEED
+    force, frames = decode_table(trace["force"]), decode_table(trace["frames"])
+    assert tuple(force) == FORCE_COLUMNS and tuple(frames) == FRAME_COLUMNS
+    assert trace["force"]["written"] >= trace["force"]["rows"] >= 10
+    world = force["world_time_s"]
+    assert np.all(np.diff(world) > 0.0)
+    state_s = trace["t0_monotonic_s"] + world / trace["real_time_factor"]
+    now = time.monotonic()
+    assert state_s[-1] <= now and now - state_s[-1] < WAIT_S
+    # each row was computed at (or, while catching up, after) the instant it is for
+    assert np.all(force["wall_monotonic_s"] >= state_s - 1e-6)
+    assert np.all(force["force_n"] >= 0.0)
+
+
+def test_new_episode_seats_the_next_patient_and_keeps_the_hardware(config) -> None:
+    from hal_sim.patient import random_patient
+    from hal_sim.serve import decode_table
+    from swabd.loopback import post_json, tip_depth
+
+    handle = start_serve(config, seed=3)
+    try:
+        url = handle.paths["episode_url"]
+        with SerialPumps(config.pumps, handle.paths["pumps_port"]) as pumps:
+            assert pumps.wait_ready(WAIT_S) == ""
+            pumps.set_pressures(12.0, -3.0)
+            assert wait_for(lambda: handle.world.pumps.gripper_kpa > 10.0)
+            old_pumps, old_mouth = handle.world.pumps, get_json(handle.paths["locator_url"])
+            assert not post_json(url, {"index": "two"})["ok"]  # bad input: refused, one line
+            reply = post_json(url, {})
+            assert reply["ok"] and reply["episode"] == 1, reply
+            # the patient of `swabd sim --seed 3` episode 1
+            assert handle.world.patient == random_patient(config.sim, np.random.default_rng([3, 1]))
+            assert get_json(handle.paths["locator_url"]) == reply["mouth"] != old_mouth
+            truth = get_json(handle.paths["truth_url"])
+            assert truth["episode"] == 1 and truth["time_s"] < 1.0  # its clock restarted
+            assert truth["tcp_position_world_m"] == pytest.approx(config.sim.arm.home_position_m)
+            assert not truth["arm_enabled"]  # re-homed, motors off until the host enables it
+            assert handle.world.pumps is old_pumps and handle.piper.model is handle.world.arm
+            assert truth["gripper_kpa"] > 5.0  # the pump circuits carried over
+            pumps.set_pressures(14.0, -3.0)  # and the MCU still drives them
+            assert wait_for(lambda: handle.world.pumps.gripper_setpoint_kpa == 14.0)
+            assert wait_for(lambda: get_json(handle.paths["trace_url"])["force"]["rows"] > 5)
+            trace = get_json(handle.paths["trace_url"])
+            assert trace["episode"] == 1
+            assert decode_table(trace["force"])["world_time_s"][0] < 0.5  # only this episode
+            # never around a swab in the mouth: put the tip 10 mm beyond the new lips
+            with handle.lock:
+                w = handle.world
+                mouth = w.mouth_pose_world()
+                tip_from_tcp = w.tip_position_world_m - np.array(w.arm.position)
+                inside = np.asarray(mouth.position_m) + 0.01 * np.asarray(mouth.insertion_axis)
+                w.arm.position = list(inside - tip_from_tcp)
+            assert wait_for(lambda: tip_depth(get_json(handle.paths["truth_url"])) > 0.005)
+            refused = post_json(url, {"index": 5})
+            assert not refused["ok"] and "in the mouth" in refused["error"], refused
+            assert get_json(handle.paths["truth_url"])["episode"] == 1
+    finally:
+        handle.stop()

@@ -43,6 +43,13 @@ def healthy(**change: object) -> SafetyInputs:
         motion_error="",
         deadline_misses=0,
         link_fault="",
+        link_code="",
+        moving=True,
+        retracting=False,
+        arm_position_m=np.array([0.3, 0.0, 0.3]),
+        arm_velocity_mps=np.array([0.005, 0.0, 0.0]),
+        last_command=("velocity", np.array([0.005, 0.0, 0.0])),
+        dt_s=0.008,
     )
     return dataclasses.replace(base, **change)
 
@@ -70,7 +77,10 @@ def test_healthy_inputs_pass(settings: SafetySettings) -> None:
         ({"invalid_frames": 50}, "invalid tactile frames"),
         ({"motion_error": "ruckig: error"}, "motion"),
         ({"deadline_misses": 100}, "deadline misses"),
-        ({"link_fault": "arm CAN bus is in error state (bus off)"}, "bus off"),
+        (
+            {"link_fault": "arm CAN bus is in error state (bus off)", "link_code": "arm_link"},
+            "bus off",
+        ),
     ],
 )
 def test_each_limit_faults(settings: SafetySettings, change: dict, words: str) -> None:

@@ -140,6 +140,8 @@ def cycle_message(r: CycleRecord, dropped_records: int, limits: tuple[float, flo
     out.update(
         fault=r.fault,
         new_fault=v.fault,
+        fault_code=v.code,
+        escalation=v.escalate,
         backoff=v.backoff,
         speed_limit_mps=_num(v.speed_limit_mps),
         soft_limit_n=limits[0],

@@ -203,6 +203,8 @@ CYCLE_FIELDS: dict[str, str] = {
     # safety
     "fault": "string",
     "new_fault": "string",
+    "fault_code": "string",
+    "escalation": "string",
     "backoff": "boolean",
     **_fields("number", "speed_limit_mps soft_limit_n hard_limit_n"),
     # accounting

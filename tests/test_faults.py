@@ -1,0 +1,140 @@
+"""Fault table, arm tracking, escalation during retract, and injected faults in simulation."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hal_sim.faults import ARM_SILENT_KINDS, FAULT_KINDS
+from swabd.config import load
+from swabd.faults import FAULT_TABLE, markdown_table
+from swabd.safety import SafetySupervisor
+from swabd.simulate import run_episodes, summarise_faults
+
+from .conftest import ROOT
+from .test_safety import healthy, settings  # noqa: F401  (fixture)
+
+CONFIG = load(ROOT / "config.toml")
+
+
+def test_docs_embed_the_fault_table_of_the_code() -> None:
+    docs = (ROOT / "docs" / "safety.md").read_text()
+    begin, end = "<!-- fault-table:begin -->\n", "\n<!-- fault-table:end -->"
+    embedded = docs.split(begin, 1)[1].split(end, 1)[0]
+    assert embedded == markdown_table()
+
+
+def test_every_reaction_is_known() -> None:
+    for rule in FAULT_TABLE.values():
+        assert rule.reaction in ("back off", "safe retract", "stop")
+        assert rule.during_retract in ("continue", "stop")
+
+
+def test_an_arm_that_ignores_velocity_commands_faults_after_the_tracking_cycles(
+    settings,  # noqa: F811
+) -> None:
+    supervisor = SafetySupervisor(settings)
+    command = ("velocity", np.array([0.04, 0.0, 0.0]))
+    verdicts = [
+        supervisor.check(
+            healthy(
+                time_s=10.0 + 0.008 * i,
+                frame_time_s=10.0 + 0.008 * i,
+                arm_time_s=10.0 + 0.008 * i,
+                pump_time_s=10.0 + 0.008 * i,
+                last_command=command,
+                arm_velocity_mps=np.zeros(3),
+                arm_speed_mps=0.0,
+            )
+        )
+        for i in range(40)
+    ]
+    faults = [v for v in verdicts if v.fault]
+    assert len(faults) == 1 and faults[0].code == "arm_tracking"
+    assert "not following" in faults[0].fault
+
+
+def test_an_arm_that_follows_its_commands_never_faults(settings) -> None:  # noqa: F811
+    supervisor = SafetySupervisor(settings)
+    tau, delay = settings.arm_velocity_time_constant_s, 1
+    v = np.zeros(3)
+    history = [np.zeros(3)] * (delay + 1)
+    for i in range(200):
+        target = np.array([0.03 * np.sin(i * 0.05), 0.0, 0.0])  # a stroke-like command
+        history.append(target)
+        v = v + (history[-1 - delay] - v) * (1 - np.exp(-0.008 / tau))
+        t = 10.0 + 0.008 * i
+        verdict = supervisor.check(
+            healthy(
+                time_s=t,
+                frame_time_s=t,
+                arm_time_s=t,
+                pump_time_s=t,
+                last_command=("velocity", target),
+                arm_velocity_mps=v.copy(),
+                arm_speed_mps=float(np.linalg.norm(v)),
+            )
+        )
+        assert verdict.fault == "", verdict.fault
+
+
+def test_a_new_motion_fault_during_retract_escalates_a_sensing_fault_does_not(
+    settings,  # noqa: F811
+) -> None:
+    supervisor = SafetySupervisor(settings)
+    first = supervisor.check(healthy(invalid_frames=5))
+    assert first.code == "frames_invalid" and not first.escalate
+    sensing = supervisor.check(healthy(invalid_frames=6, retracting=True))
+    assert sensing.fault == "" and sensing.escalate == ""
+    motion = supervisor.check(healthy(arm_time_s=9.0, retracting=True))
+    assert "arm feedback stale" in motion.escalate and motion.fault == ""
+
+
+#: one kind of each family; the full sweep is `swabd sim --faults all` (docs/safety.md)
+SWEEP = ("camera_freeze", "serial_garbage", "can_bus_off", "arm_not_following", "cpu_stall")
+
+
+@pytest.fixture(scope="module")
+def sweep() -> dict[str, dict]:
+    results = run_episodes(CONFIG, 1, 4, jobs=2, faults=SWEEP)
+    return {r.fault_report["kind"]: (r, r.fault_report) for r in results}
+
+
+@pytest.mark.parametrize("kind", SWEEP)
+def test_injected_fault_is_detected_and_the_swab_leaves_or_stops(sweep, kind: str) -> None:
+    result, report = sweep[kind]
+    assert report["injected"] and report["observable"]
+    assert report["detected"], report
+    limit = 5.2 if kind.startswith("camera") else 2.0
+    assert report["detect_latency_cycles"] <= limit, report
+    assert result.peak_force_n < CONFIG.safety.hard_force_limit_n
+    assert result.phase == "hold"
+    if kind not in ARM_SILENT_KINDS:
+        assert report["retracted"], report
+
+
+def test_fault_summary_counts_per_kind(sweep) -> None:
+    table = summarise_faults([r for r, _ in sweep.values()])
+    assert set(table) == set(SWEEP)
+    for row in table.values():
+        assert row["episodes"] == row["injected"] == row["detected"] == 1
+
+
+def test_unknown_kind_is_refused() -> None:
+    from hal_sim.faults import plan_fault
+
+    with pytest.raises(ValueError, match="unknown fault kind"):
+        plan_fault("gremlins", np.random.default_rng(0))
+    assert len(set(FAULT_KINDS)) == len(FAULT_KINDS)
+
+
+def test_episode_fault_plans_are_seeded() -> None:
+    from swabd.simulate import Episode, load_calibration
+
+    cal = load_calibration(CONFIG)
+    a = Episode(CONFIG, cal, 3, 1, "black_frames").injector.plan
+    b = Episode(CONFIG, cal, 3, 1, "black_frames").injector.plan
+    c = Episode(CONFIG, cal, 3, 1, "vacuum_loss").injector.plan
+    assert a == b and dataclasses.asdict(a) != dataclasses.asdict(c)
