@@ -16,12 +16,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from hal_sim.devices import ArmModel, ArmSettings
+from hal_sim.devices import ArmCommands, ArmModel, ArmSettings
 from swabd.hal import ArmState
-from swabd.transforms import rotvec_to_matrix
 
 
-class SimulatedArm:
+class SimulatedArm(ArmCommands):
     """``swabd.hal.Arm``: commands reach the model after its transport delay."""
 
     def __init__(self, settings: ArmSettings, clock: Callable[[], float] = time.monotonic) -> None:
@@ -47,27 +46,12 @@ class SimulatedArm:
             return "simulated arm: no state update for 10 feedback periods"
         return ""
 
-    def enable(self) -> None:
-        self._queue("enable", None)
-
-    def stop(self) -> None:
-        self._queue("stop", None)
-
-    def command_velocity(self, velocity_mps: np.ndarray) -> None:
-        v = velocity_mps
-        self._queue("velocity", (float(v[0]), float(v[1]), float(v[2])))
-
-    def command_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
-        p = position_m
-        target = (float(p[0]), float(p[1]), float(p[2]))
-        self._queue("pose", (target, rotvec_to_matrix(np.array(rotvec_rad, dtype=float))))
-
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)
 
     # -- internals ----------------------------------------------------------------------------
-    def _queue(self, kind: str, payload: object) -> None:
+    def _queue(self, kind: str, payload: object = None) -> None:
         # deque.append is atomic: the model thread pops what is due at each step
         self._model.queue(self._clock() + self._settings.command_delay_s, kind, payload)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -228,7 +229,29 @@ class SimLink:
         return self.link_fault_reason
 
 
-class SimArm(SimLink):
+class ArmCommands:
+    """The Arm commands as ``ArmModel`` queue entries; a subclass's ``_queue(kind, payload)``
+    decides when each applies (its transport delay)."""
+
+    _queue: Callable[..., None]
+
+    def enable(self) -> None:
+        self._queue("enable")
+
+    def stop(self) -> None:
+        self._queue("stop")
+
+    def command_velocity(self, velocity_mps: np.ndarray) -> None:
+        v = velocity_mps
+        self._queue("velocity", (float(v[0]), float(v[1]), float(v[2])))
+
+    def command_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
+        p = position_m
+        target = (float(p[0]), float(p[1]), float(p[2]))
+        self._queue("pose", (target, rotvec_to_matrix(np.array(rotvec_rad, dtype=float))))
+
+
+class SimArm(SimLink, ArmCommands):
     """``swabd.hal.Arm`` on the world's arm: commands reach it after the transport delay."""
 
     def __init__(self, world: SimWorld) -> None:
@@ -258,21 +281,6 @@ class SimArm(SimLink):
         # a transport never reorders: a shorter delay cannot overtake what is in flight
         self._last_apply_s = max(self._world.time_s + self._delay, self._last_apply_s)
         self._world.arm.queue(self._last_apply_s, kind, payload)
-
-    def enable(self) -> None:
-        self._queue("enable")
-
-    def stop(self) -> None:
-        self._queue("stop")
-
-    def command_velocity(self, velocity_mps: np.ndarray) -> None:
-        v = velocity_mps
-        self._queue("velocity", (float(v[0]), float(v[1]), float(v[2])))
-
-    def command_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
-        p = position_m
-        target = (float(p[0]), float(p[1]), float(p[2]))
-        self._queue("pose", (target, rotvec_to_matrix(np.array(rotvec_rad, dtype=float))))
 
 
 class SimPumps(SimLink):
