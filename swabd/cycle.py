@@ -37,6 +37,8 @@ from swabd.transforms import rotvec_to_matrix
 
 STAGES = ("sense", "perceive", "decide", "guard", "smooth", "act", "record")
 CONTACT_PHASES = (Phase.INSERT, Phase.SAMPLE)
+#: the tip may touch tissue: a soft-limit back-off overrides whatever the phase commands
+IN_MOUTH_PHASES = (Phase.INSERT, Phase.SAMPLE, Phase.RETRACT, Phase.SAFE_RETRACT)
 #: the arm may move: late cycles matter (in PREPARE/GRIP nothing moves, and the one-off work of
 #: finishing the bare-film reference may make a cycle late without any consequence)
 MOVING_PHASES = (Phase.APPROACH, Phase.INSERT, Phase.SAMPLE, Phase.RETRACT, Phase.SAFE_RETRACT)
@@ -181,21 +183,21 @@ class Cycle:
             mode = Mode.STOP
         if self.sequencer.fault_reason and mode is Mode.ADMITTANCE:
             mode = Mode.STOP
-        retreating = decision.phase is Phase.SAFE_RETRACT or (
-            verdict.fault and decision.phase in CONTACT_PHASES
-        )
+        backing_off = False
         if (
             verdict.backoff
-            and (mode is Mode.ADMITTANCE or retreating)
+            and decision.phase in IN_MOUTH_PHASES
             and not verdict.escalate
             and not stops_at_once(verdict.code)
             and not self.sequencer.escalation
             and self.sequencer.frame is not None
         ):
-            # Soft limit: move along the force on the tip (away from the tissue). Also while
-            # retracting and on the cycle a fault latches (instead of braking): the retract
-            # stays compliant, and the position retract resumes (bumpless) below the limit.
+            # Soft limit: move along the force on the tip (away from the tissue), whatever the
+            # phase was doing (a press, a position transfer between areas, a retract) and on
+            # the cycle a fault latches (instead of braking): every motion in the mouth stays
+            # compliant; the position move resumes (bumpless) below the limit.
             mode = Mode.ADMITTANCE
+            backing_off = True
             backoff = verdict.backoff_direction * self.config.safety.backoff_speed_mps
             velocity_target = self.sequencer.frame.vector_to_world(backoff)
             self._residual = math.inf
@@ -203,7 +205,7 @@ class Cycle:
         speed_limit = min(decision.speed_limit_mps, verdict.speed_limit_mps)
         t4 = clock()
         # 5. smooth
-        command = self._smooth(mode, decision, arm, velocity_target, speed_limit)
+        command = self._smooth(mode, decision, arm, velocity_target, speed_limit, backing_off)
         t5 = clock()
         # 6. act
         if mode is Mode.POSITION:
@@ -337,6 +339,7 @@ class Cycle:
         arm: ArmState | None,
         velocity_target: np.ndarray,
         speed_limit: float,
+        urgent: bool = False,
     ) -> SmoothedCommand:
         previous = self._command
         if mode is Mode.POSITION:
@@ -372,7 +375,7 @@ class Cycle:
                 acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
                 self.velocity_smoother.reset(position, velocity, acceleration)
             target = velocity_target if mode is Mode.ADMITTANCE else _ZERO3
-            command = self.velocity_smoother.update(target, speed_limit)
+            command = self.velocity_smoother.update(target, speed_limit, urgent)
             self._motion_finished = False
             self._pose_target = None
         if command.error and not self._motion_error:

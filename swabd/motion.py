@@ -48,6 +48,12 @@ class MotionSettings:
     max_linear_velocity_mps: float = param("absolute cap on linear speed", min=0.001, max=1.0)
     max_linear_acceleration_mps2: float = param("per-axis linear acceleration", min=0.01, max=10.0)
     max_linear_jerk_mps3: float = param("per-axis linear jerk", min=0.1, max=1000.0)
+    backoff_linear_acceleration_mps2: float = param(
+        "per-axis acceleration of a soft-limit back-off (urgent)", min=0.01, max=50.0
+    )
+    backoff_linear_jerk_mps3: float = param(
+        "per-axis jerk of a soft-limit back-off (urgent)", min=0.1, max=5000.0
+    )
     max_angular_velocity_radps: float = param("per-component rotvec rate", min=0.01, max=5.0)
     max_angular_acceleration_radps2: float = param("rotvec acceleration", min=0.01, max=50.0)
     max_angular_jerk_radps3: float = param("rotvec jerk", min=0.1, max=1000.0)
@@ -136,8 +142,18 @@ class VelocitySmoother(_RuckigSmoother):
         inp.control_interface = ControlInterface.Velocity
         inp.synchronization = Synchronization.Phase
         inp.max_velocity = [settings.max_linear_velocity_mps] * dofs
-        inp.max_acceleration = [settings.max_linear_acceleration_mps2] * dofs
-        inp.max_jerk = [settings.max_linear_jerk_mps3] * dofs
+        self._limits = {
+            False: (
+                [settings.max_linear_acceleration_mps2] * dofs,
+                [settings.max_linear_jerk_mps3] * dofs,
+            ),
+            True: (
+                [settings.backoff_linear_acceleration_mps2] * dofs,
+                [settings.backoff_linear_jerk_mps3] * dofs,
+            ),
+        }
+        inp.max_acceleration, inp.max_jerk = self._limits[False]
+        self._urgent = False
         self._rotvec = np.full(3, math.nan)
         self.reset(np.zeros(dofs), np.zeros(dofs), np.zeros(dofs))
 
@@ -155,9 +171,15 @@ class VelocitySmoother(_RuckigSmoother):
         self._error = ""
         self._ruckig.reset()
 
-    def update(self, target_velocity_mps: np.ndarray, speed_limit_mps: float) -> SmoothedCommand:
-        """One cycle towards ``target_velocity_mps`` scaled to ``speed_limit_mps``."""
+    def update(
+        self, target_velocity_mps: np.ndarray, speed_limit_mps: float, urgent: bool = False
+    ) -> SmoothedCommand:
+        """One cycle towards ``target_velocity_mps`` scaled to ``speed_limit_mps``; ``urgent``
+        (a soft-limit back-off) uses the back-off acceleration and jerk limits."""
         inp = self._inp
+        if urgent is not self._urgent:
+            inp.max_acceleration, inp.max_jerk = self._limits[urgent]
+            self._urgent = urgent
         if not self._error:
             target = target_velocity_mps.tolist()
             limit = min(float(speed_limit_mps), self.settings.max_linear_velocity_mps)

@@ -74,6 +74,14 @@ class SafetySettings:
     tracking_max_cycles: int = param(
         "consecutive cycles beyond a tracking tolerance -> fault", min=1, max=50
     )
+    force_prediction_horizon_s: float = param(
+        "back off when the force extrapolated this far ahead exceeds the soft limit",
+        min=0.0,
+        max=0.2,
+    )
+    force_rate_time_constant_s: float = param(
+        "smoothing of the force rate used for that extrapolation", min=0.001, max=0.5
+    )
     retract_tracking_factor: float = param(
         "tracking tolerances are this much wider during SAFE_RETRACT", min=1.0, max=20.0
     )
@@ -138,6 +146,8 @@ class SafetySupervisor:
         self.latched_code = ""
         self.escalated = ""  # the fault that stopped a safe retract
         self.tracking = ArmTracking(settings, period_s)
+        self._last_force_n = math.nan
+        self.force_rate_n_s = 0.0  # smoothed rate of the estimated force magnitude
         self.fault_count = 0
         self.backoff_cycles = 0
         self.peak_force_n = 0.0
@@ -147,6 +157,23 @@ class SafetySupervisor:
         """Operator reset: clear the latch (the sequencer decides what may move next)."""
         self.latched = self.latched_code = self.escalated = ""
         self.backoff_cycles = 0
+
+    def _predicted_force(self, x: SafetyInputs) -> float:
+        """The force one arm response time ahead at its current (smoothed) rate of rise: the
+        back-off must start before the soft limit when the tissue closes in fast (a patient
+        leaning in), because the arm needs ~30 ms to answer. Falling forces are not
+        extrapolated."""
+        force = x.force_magnitude_n
+        if not math.isfinite(force):
+            self._last_force_n = math.nan
+            self.force_rate_n_s = 0.0
+            return force
+        if math.isfinite(self._last_force_n) and x.dt_s > 0.0:
+            rate = (force - self._last_force_n) / x.dt_s
+            alpha = 1.0 - math.exp(-x.dt_s / self.settings.force_rate_time_constant_s)
+            self.force_rate_n_s += (rate - self.force_rate_n_s) * alpha
+        self._last_force_n = force
+        return force + max(self.force_rate_n_s, 0.0) * self.settings.force_prediction_horizon_s
 
     def speed_limit(self, tip_insertion_m: np.ndarray | None) -> float:
         s = self.settings
@@ -167,7 +194,7 @@ class SafetySupervisor:
                 reason = ""  # already latched: report the first one only
         backoff = False
         direction = self._zero3
-        if x.gripped and x.force_magnitude_n > self.settings.soft_force_limit_n:
+        if x.gripped and self._predicted_force(x) > self.settings.soft_force_limit_n:
             backoff = True
             self.backoff_cycles += 1
             direction = x.force_tool_n / x.force_magnitude_n

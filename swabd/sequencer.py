@@ -276,6 +276,7 @@ class Sequencer:
         self._stroke_samples = 0
         self._touch_depth_m = math.nan
         self._retract_target: np.ndarray | None = None
+        self._axis_target: np.ndarray | None = None  # leaving: back to the axis first
         self._retract_from_inside: bool | None = None  # SAFE_RETRACT: was the tip in the mouth
         self._vacuum_settled = False
         self._last_time_s = math.nan
@@ -615,10 +616,12 @@ class Sequencer:
 
     # -- leaving ---------------------------------------------------------------------------
     def _out_of_mouth_target(self, x: SequencerInputs) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where leaving the mouth goes now: back to the insertion axis at the current depth
+        when the tip is off it (a straight diagonal out from a side wall would cross the teeth
+        with the swab still bent), then straight back along the axis to the stand-off."""
         if self.frame is None or x.tip_insertion_m is None:
             return None
         if self._retract_target is None:
-            # straight back along the axis from where the tip is, to the stand-off
             # after a fault, further out: the patient may have moved towards the swab
             standoff = (
                 self.s.safe_retract_standoff_m
@@ -626,6 +629,19 @@ class Sequencer:
                 else self.s.standoff_m
             )
             self._retract_target = np.array([0.0, 0.0, -standoff])
+            tip = x.tip_insertion_m
+            inside = float(tip[2]) > 0.0
+            off_axis = math.hypot(float(tip[0]), float(tip[1])) > self.s.stroke_reach_tolerance_m
+            self._axis_target = np.array([0.0, 0.0, float(tip[2])]) if inside and off_axis else None
+        if self._axis_target is not None:
+            depth = float(x.tip_insertion_m[2])
+            if depth < self._axis_target[2] - self.s.approach_tolerance_m:
+                # a back-off moved the tip out: never go back in to reach the axis
+                self._axis_target = np.array([0.0, 0.0, depth])
+            target = self._tool_pose_for_tip(self._axis_target)
+            if not self._reached(x, target):
+                return target
+            self._axis_target = None  # on the axis: now straight out
         return self._tool_pose_for_tip(self._retract_target)
 
     def _do_retract(self, x: SequencerInputs) -> Decision:

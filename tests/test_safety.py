@@ -141,3 +141,31 @@ def test_inconsistent_limits_are_a_config_error(settings: SafetySettings) -> Non
     raw["hard_force_limit_n"] = raw["soft_force_limit_n"]
     with pytest.raises(ConfigError, match="hard_force_limit_n"):
         parse_section(SafetySettings, raw, "safety")
+
+
+def test_a_fast_rising_force_backs_off_before_the_soft_limit(settings: SafetySettings) -> None:
+    """A patient leaning in: the back-off starts one arm response time early."""
+
+    def ramp(rate_n_s: float) -> list[bool]:
+        supervisor = SafetySupervisor(settings)
+        out = []
+        for i in range(12):
+            f = 0.2 + rate_n_s * 0.008 * i
+            if f >= settings.soft_force_limit_n:
+                break
+            t = 10.0 + 0.008 * i
+            verdict = supervisor.check(
+                healthy(
+                    time_s=t,
+                    frame_time_s=t,
+                    arm_time_s=t,
+                    pump_time_s=t,
+                    force_magnitude_n=f,
+                    force_tool_n=np.array([0.0, 0.0, -f]),
+                )
+            )
+            out.append(verdict.backoff)
+        return out
+
+    assert any(ramp(4.0))  # 4 N/s: backs off while still below the limit
+    assert not any(ramp(0.5))  # a normal press: no back-off below the limit

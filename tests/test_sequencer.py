@@ -288,3 +288,27 @@ def test_unknown_area_is_a_config_error() -> None:
     raw["areas"] = ["left", "uvula"]
     with pytest.raises(ConfigError, match="'uvula' is not one of"):
         parse_section(SequencerSettings, raw, "sequencer")
+
+
+def test_safe_retract_from_a_side_wall_returns_to_the_axis_before_leaving(
+    settings: SequencerSettings,
+) -> None:
+    """Straight out from a side wall would cross the teeth with the swab bent."""
+    script = Script(settings)
+    prepared_gripped_located(script)
+    frame = script.seq.frame
+    script.state.update(tip_insertion_m=np.array([0.03, 0.0, 0.07]))
+    script.seq.fault("test: at the wall")
+    first = script.run()
+    assert script.seq.phase is Phase.SAFE_RETRACT and first.mode is Mode.POSITION
+    tip = frame.to_frame(first.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
+    assert np.allclose(tip, [0.0, 0.0, 0.07], atol=1e-9)  # on the axis, at the same depth
+    script.state.update(
+        motion_finished=True,
+        motion_target_m=first.pose_target_m,
+        arm_position_m=first.pose_target_m,
+        tip_insertion_m=np.array([0.0, 0.0, 0.07]),
+    )
+    second = script.run()
+    tip = frame.to_frame(second.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
+    assert np.allclose(tip, [0.0, 0.0, -settings.safe_retract_standoff_m], atol=1e-9)
