@@ -175,11 +175,16 @@ class VelocitySmoother(_RuckigSmoother):
         self, target_velocity_mps: np.ndarray, speed_limit_mps: float, urgent: bool = False
     ) -> SmoothedCommand:
         """One cycle towards ``target_velocity_mps`` scaled to ``speed_limit_mps``; ``urgent``
-        (a soft-limit back-off) uses the back-off acceleration and jerk limits."""
+        (a soft-limit back-off) uses the back-off acceleration and jerk limits, and keeps them
+        until the next target is reached: dropping to the normal jerk with the urgent
+        acceleration still built up would overshoot the speed limit."""
         inp = self._inp
-        if urgent is not self._urgent:
-            inp.max_acceleration, inp.max_jerk = self._limits[urgent]
-            self._urgent = urgent
+        if urgent and not self._urgent:
+            inp.max_acceleration, inp.max_jerk = self._limits[True]
+            self._urgent = True
+        elif self._urgent and not urgent and self._settled():
+            inp.max_acceleration, inp.max_jerk = self._limits[False]
+            self._urgent = False
         if not self._error:
             target = target_velocity_mps.tolist()
             limit = min(float(speed_limit_mps), self.settings.max_linear_velocity_mps)
@@ -197,6 +202,14 @@ class VelocitySmoother(_RuckigSmoother):
                 if not self._error:
                     return self._command(finished)
         return self._brake()
+
+    def _settled(self) -> bool:
+        """The command is at its target with no acceleration left (safe to change limits)."""
+        inp = self._inp
+        return all(abs(a) < 1e-6 for a in inp.current_acceleration) and all(
+            abs(v - t) < 1e-6
+            for v, t in zip(inp.current_velocity, inp.target_velocity, strict=True)
+        )
 
     def _step(self) -> bool:
         """Ruckig update; returns finished, or sets the sticky error."""
