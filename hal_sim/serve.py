@@ -17,9 +17,10 @@ by its own thread, and every device the daemon talks to is a view of that one wo
   (truth plus the per-patient detection error), world frame; also in the paths JSON;
 - truth for evaluation: ``GET /truth`` (``truth_url``) and ``GET /trace`` (``trace_url``, below);
   the daemon must never use either;
-- the next patient: ``POST /episode`` (``episode_url``; optional JSON body ``{"index": i}``) builds
-  the world for patient ``i`` (default: the next one) while the swab is out of the mouth, see
-  :meth:`ServeHandle.new_episode` (``swabd soak`` uses it between samplings).
+- the next patient: ``POST /episode`` (``episode_url``; optional JSON body ``{"index": i,
+  "evacuate": false}``) builds the world for patient ``i`` (default: the next one) while the swab
+  is out of the mouth, see :meth:`ServeHandle.new_episode` (``swabd soak`` uses it between
+  samplings; ``evacuate``: the patient has withdrawn from a swab left in the mouth).
 
 Trace (``GET /trace``, evaluation only): bounded tables of the current episode, filled by the
 world thread after every physics chunk (``force``: ``world_time_s``, ``wall_monotonic_s`` when
@@ -363,18 +364,22 @@ class ServeHandle:
             }
         return {**head, "force": r.trace.as_json(), "frames": self.camera.trace.as_json()}
 
-    def new_episode(self, index: int | None = None) -> dict[str, Any]:
+    def new_episode(self, index: int | None = None, evacuate: bool = False) -> dict[str, Any]:
         """Seat patient ``index`` (default: the next): the patient and world of ``swabd sim
         --seed S`` episode ``index`` (``default_rng([S, index])``), its mouth detection drawn
         next from the same generator. The pump circuits carry over (hardware: the MCU keeps
         driving the same model); the arm model is new, at home with its motors off (as after
         a power cycle: poses are ignored until the host enables it again); the renderer (the
         sensor) is kept. Refused (:class:`EpisodeError`) unless the true tip is in front of
-        the lips and touching nothing: a patient is never swapped around a swab."""
+        the lips and touching nothing: a patient is never swapped around a swab, unless
+        ``evacuate`` says the patient has withdrawn from it first (what the operator does after
+        a stop with the swab in the mouth, docs/daemon.md)."""
         assert self.config is not None
         sim = self.config.sim
         if index is not None and (isinstance(index, bool) or not isinstance(index, int)):
             raise EpisodeError(f"episode index {index!r}: must be an integer")
+        if not isinstance(evacuate, bool):
+            raise EpisodeError(f"evacuate {evacuate!r}: must be true or false")
         with self._episode_lock:
             index = self.episode + 1 if index is None else index
             if index < 0:
@@ -386,7 +391,7 @@ class ServeHandle:
                     np.dot(w.tip_position_world_m - mouth.position_m, mouth.insertion_axis)
                 )
                 touching = w.in_contact
-            if touching or depth_m > 0.0:
+            if (touching or depth_m > 0.0) and not evacuate:
                 raise EpisodeError(
                     f"the swab is in the mouth (tip {depth_m * 1e3:.0f} mm beyond the lips"
                     f"{', in contact' if touching else ''}): retract it first"
@@ -536,7 +541,11 @@ def start_serve(config: Config, seed: int = 0, real_time_factor: float = 1.0) ->
                 "/trace": handle.trace,
                 "/paths": lambda: handle.paths,
             },
-            {"/episode": lambda request: handle.new_episode(request.get("index"))},
+            {
+                "/episode": lambda request: handle.new_episode(
+                    request.get("index"), request.get("evacuate", False)
+                )
+            },
         )
         closers.append(info.close)
         handle.paths.update(

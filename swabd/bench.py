@@ -147,6 +147,8 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
                     }
                 else:
                     loop = RealTimeLoop(period, config.loop)
+                    if writer is not None:
+                        writer.gate = loop.wait_for_slack  # as the daemon does
                     loop_stats = loop.run(work, cycles=cycles)
                     results[name] = {
                         "period_error_ms": _period_ms(loop_stats.period_error_us),

@@ -460,6 +460,7 @@ class Daemon:
         signal.signal(signal.SIGTERM, self._on_sigterm)
         signal.signal(signal.SIGINT, self._on_sigterm)
         self.loop = RealTimeLoop(self.config.cycle.period_s, self.config.loop)
+        self.writer.gate = self.loop.wait_for_slack  # the writer keeps off the deadlines
         self.state.start()
         if self._latch:
             # HOLD until the operator resets (the sequencer's fault() in IDLE goes to HOLD);

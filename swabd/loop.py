@@ -22,6 +22,7 @@ import gc
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +43,12 @@ class LoopSettings:
     lock_memory: bool = param("mlockall(MCL_CURRENT | MCL_FUTURE) when permitted")
     require_realtime: bool = param(
         "refuse to enable motion unless SCHED_FIFO and mlockall were granted"
+    )
+    helper_work_s: float = param(
+        "longest unit of helper-thread work (one log record): helpers stop this long before "
+        "the spin margin",
+        min=0.0,
+        max=0.005,
     )
     switch_interval_s: float = param(
         "sys.setswitchinterval: how long a helper thread may hold the GIL", min=1e-5, max=0.01
@@ -176,6 +183,12 @@ class RealTimeLoop:
         self.clock = clock
         self.sleep = sleep
         self.stats = LoopStats(RunningStats(), RunningStats())
+        # the quiet window helpers keep out of (wait_for_slack): from guard_s before a deadline
+        # until the cycle body has finished
+        self.guard_s = settings.spin_margin_s + settings.helper_work_s
+        self._deadline = math.inf
+        self._in_body = False
+        self._body_done = threading.Event()
 
     def run(self, body: Callable[[float, float], bool], cycles: int = 0) -> LoopStats:
         s, period, clock = self.settings, self.period_s, self.clock
@@ -184,6 +197,7 @@ class RealTimeLoop:
         stats = self.stats
         while cycles == 0 or stats.cycles < cycles:
             # sleep until shortly before the deadline, then spin: sleep alone wakes late
+            self._deadline = deadline
             remaining = deadline - clock() - s.spin_margin_s
             if remaining > 0.0:
                 self.sleep(remaining)
@@ -194,7 +208,11 @@ class RealTimeLoop:
             dt = period if math.isnan(previous_start) else now - previous_start
             previous_start = now
             dt = min(max(dt, s.dt_min_s), s.dt_max_s)
+            self._in_body = True
+            self._body_done.clear()
             keep_going = body(deadline, dt)
+            self._in_body = False
+            self._body_done.set()
             end = clock()
             stats.compute_us.add((end - now) * 1e6)
             stats.cycles += 1
@@ -208,7 +226,30 @@ class RealTimeLoop:
                 stats.consecutive_misses = 0
             if not keep_going:
                 break
+        self._deadline = math.inf
+        self._body_done.set()
         return stats
+
+    def wait_for_slack(self) -> None:
+        """For helper threads (the log writer), before a unit of GIL-holding work: returns
+        at once outside the quiet window, else sleeps (GIL released) until the cycle is done.
+
+        Python threads share one GIL: a helper holding it when the deadline comes delays the
+        cycle by up to the switch interval. The window starts ``guard_s`` before each deadline
+        (the spin margin plus the longest unit of helper work) and ends with the cycle body.
+        Bounded: never waits longer than two periods."""
+        give_up = time.monotonic() + 2 * self.period_s
+        while time.monotonic() < give_up:
+            if self._in_body:
+                self._body_done.wait(self.period_s)
+                continue
+            until_window = self._deadline - self.guard_s - self.clock()
+            if until_window > 0.0:
+                return
+            # inside the window before the deadline: let the cycle start, then wait for it
+            time.sleep(max(self._deadline - self.clock(), 0.0) + 1e-4)
+            if not self._in_body and self._deadline - self.guard_s - self.clock() > 0.0:
+                return
 
 
 class SteppedClock:

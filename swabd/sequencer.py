@@ -665,7 +665,9 @@ class Sequencer:
         # Keep holding the swab: dropping it in the throat is worse than any fault.
         g = self.s.gripper_kpa if x.gripper_kpa > 0.5 * self.s.gripper_kpa else 0.0
         target = self._out_of_mouth_target(x)
-        inside = x.tip_insertion_m is not None and float(x.tip_insertion_m[2]) > -1e-3
+        # "inside" with the stand-off as margin: the lips are only known to the mouth
+        # detection's accuracy (a nominal -2 mm was +1 mm inside the lips in the fault sweep)
+        inside = x.tip_insertion_m is not None and float(x.tip_insertion_m[2]) > -self.s.standoff_m
         if self._retract_from_inside is None:
             self._retract_from_inside = inside  # a fault outside the mouth holds at once
         if target is None or not self._retract_from_inside or self._reached(x, target):

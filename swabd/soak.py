@@ -4,7 +4,9 @@ One ``hal_sim serve`` and one ``swabd run`` daemon for the whole run (what hours
 look like to the daemon). Between samplings the daemon goes DONE -> ``ctl reset`` -> IDLE,
 ``hal_sim serve`` seats the next seeded patient (``POST /episode``: patient ``i`` is the one of
 ``swabd sim --seed S`` episode ``i``; the arm model restarts at home, motors off) once the
-gripper has released the swab, and after :data:`SEAT_S` the soak sends ``ctl start``.
+gripper has released the swab, and after :data:`SEAT_S` the soak sends ``ctl start``. A sampling
+that ended with the swab still in the mouth (a stop in place, e.g. the arm's link lost) is
+counted (``ended_in_mouth``) and the patient withdraws from it before the next one is seated.
 No new sampling starts after M minutes.
 
 Reported (the last stdout line is one JSON object): samplings done, successes (the rule of
@@ -93,15 +95,21 @@ def run_soak(
             deadline = started + minutes * 60.0
             faults: Counter[str] = Counter()
             traces: list[tuple[int, Trace]] = []
-            done = refusals = 0
+            done = refusals = ended_in_mouth = 0
             stopped = ""
             rss_start = misses_at_first = None
             index = 0
             while refusals < MAX_REFUSALS:
                 if index > 0:
                     _wait_released(serve.paths["truth_url"])
-                    reply = post_json(serve.paths["episode_url"], {"index": index})
-                    if not reply.get("ok"):  # e.g. a retract that left the swab in the mouth
+                    url = serve.paths["episode_url"]
+                    reply = post_json(url, {"index": index})
+                    if not reply.get("ok") and "in the mouth" in reply.get("error", ""):
+                        # a stop left the swab in the mouth: the patient withdraws from it
+                        # (the operator's first step, docs/daemon.md), counted
+                        ended_in_mouth += 1
+                        reply = post_json(url, {"index": index, "evacuate": True})
+                    if not reply.get("ok"):
                         stopped = f"next patient refused: {reply.get('error')}"
                         break
                     time.sleep(SEAT_S)
@@ -168,6 +176,7 @@ def run_soak(
         "done_without_fault": done,
         "successes": sum(r.success for r in results) if not scoring_error else None,
         "faults": dict(sorted(faults.items())),
+        "ended_in_mouth": ended_in_mouth,
         "missed_deadlines": loop.get("missed_deadlines"),
         "missed_deadlines_before_first_sampling": misses_at_first,
         "cycles": loop.get("cycles"),
@@ -225,6 +234,7 @@ def run_cli(config: Config, minutes: float, seed: int, max_samplings: int, as_js
             f"samplings           {report['samplings']}  (successes {report['successes']}, "
             f"done without fault {report['done_without_fault']})\n"
             f"faults              {report['faults'] or 'none'}\n"
+            f"swab left in mouth  {report['ended_in_mouth']} times (the patient withdrew)\n"
             f"missed deadlines    {report['missed_deadlines']} over {report['cycles']} cycles "
             f"({report['missed_deadlines_before_first_sampling']} before the first sampling)\n"
             f"period error        p50 {p['p50']} ms, p99 {p['p99']} ms, p99.9 {p['p999']} ms, "

@@ -313,5 +313,9 @@ def test_new_episode_seats_the_next_patient_and_keeps_the_hardware(config) -> No
             refused = post_json(url, {"index": 5})
             assert not refused["ok"] and "in the mouth" in refused["error"], refused
             assert get_json(handle.paths["truth_url"])["episode"] == 1
+            # ... unless the patient has withdrawn from it (the soak, after a stop in place)
+            evacuated = post_json(url, {"index": 5, "evacuate": True})
+            assert evacuated["ok"] and evacuated["episode"] == 5, evacuated
+            assert tip_depth(get_json(handle.paths["truth_url"])) < 0.0
     finally:
         handle.stop()

@@ -97,3 +97,24 @@ def test_running_stats_are_fixed_size_percentiles() -> None:
     assert stats.percentile(50) == pytest.approx(501, abs=2)
     assert stats.percentile(99) == pytest.approx(991, abs=2)
     assert stats.max == 5000.0 and stats.count == 1001
+
+
+def test_helpers_pass_the_gate_outside_the_quiet_window_only(settings: LoopSettings) -> None:
+    """wait_for_slack: at once far from a deadline; past the deadline when inside the window."""
+    import time
+
+    loop = RealTimeLoop(0.008, settings)
+    loop._deadline = time.monotonic() + 1.0  # far away: no wait
+    start = time.monotonic()
+    loop.wait_for_slack()
+    assert time.monotonic() - start < loop._deadline - start - loop.guard_s
+    loop._deadline = deadline = time.monotonic() + loop.guard_s / 2  # inside the window
+    loop.wait_for_slack()
+    assert time.monotonic() >= deadline  # let the cycle have its deadline first
+
+
+def test_the_gate_is_open_while_no_loop_runs(settings: LoopSettings) -> None:
+    clock = FakeClock()
+    loop = RealTimeLoop(0.008, settings, clock, clock.sleep)
+    loop.run(lambda t, dt: False)
+    loop.wait_for_slack()  # returns: the deadline is gone once the loop has stopped

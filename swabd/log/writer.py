@@ -227,6 +227,9 @@ class LogWriter:
         if settings.lossless_frames:
             self._topics[TOPIC_FRAME] = ("swabd.TactileFrame", schemas.TACTILE_FRAME)
         self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
+        # Called before each unit of work in the writer thread; the real-time loop sets it to
+        # RealTimeLoop.wait_for_slack, so the writer never holds the GIL near a deadline.
+        self.gate: Callable[[], None] | None = None
         self._capacity = settings.queue_capacity_records
         self._dropped = 0
         self._closed = False  # no more records accepted
@@ -403,6 +406,9 @@ class LogWriter:
             if self._writer is None:  # logging stopped (disk budget): count and discard
                 self._dropped += 1
                 continue
+            gate = self.gate
+            if gate is not None:
+                gate()
             self._write(record)
 
     def _discard_queue(self) -> None:
