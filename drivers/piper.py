@@ -28,6 +28,7 @@ the real arm then sags under gravity, so it is for a supported, parked arm only.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import threading
@@ -66,6 +67,9 @@ class PiperSettings:
     max_consecutive_send_errors: int = param("failed sends in a row that fault", min=1)
     pose_assembly_window_s: float = param("0x2A2 -> 0x2A4 of one pose within", min=1e-4, max=0.05)
     velocity_filter_time_constant_s: float = param("low-pass of the velocity", min=0.0, max=1.0)
+    velocity_window_s: float = param(
+        "the velocity's finite difference spans at least this", min=0.0, max=0.05
+    )
     command_rate_hz: float = param("rate of command_velocity calls", min=1.0, max=1000.0)
     move_mode: str = param("MOVE mode for end-pose targets", choices=("p", "l", "cpv"))
     speed_percent: int = param("the arm's own speed scale (0x151 byte 2)", min=1, max=100)
@@ -153,7 +157,10 @@ class PiperArm:
         self._partial: list[float] = []
         self._partial_next = 0
         self._partial_t = 0.0
-        self._prev_pose: tuple[float, np.ndarray] | None = None
+        # recent (time, position) for the velocity's finite difference (fixed size)
+        self._recent_poses: collections.deque[tuple[float, np.ndarray]] = collections.deque(
+            maxlen=16
+        )
         self._velocity = np.zeros(3)
         # command side (cycle thread only)
         self._move_mode = _MOVE_MODES[settings.move_mode]
@@ -462,14 +469,26 @@ class PiperArm:
 
     def _publish(self, t: float, position: np.ndarray, euler: tuple[float, float, float]) -> None:
         rotvec = matrix_to_rotvec(np.array(pp.euler_to_matrix(*euler)))
-        prev = self._prev_pose
-        if prev is not None and t > prev[0]:
-            dt = t - prev[0]
-            raw = (position - prev[1]) / dt
-            tau = self.s.velocity_filter_time_constant_s
-            alpha = 1.0 if tau <= 0.0 else 1.0 - math.exp(-dt / tau)
-            self._velocity = self._velocity + alpha * (raw - self._velocity)
-        self._prev_pose = (t, position)
+        # Finite difference over at least velocity_window_s: the poses carry host receive
+        # times, and frames read in one chunk (slcan) or delayed by the scheduler arrive
+        # bunched, so a difference of successive poses spiked (40 -> 103 mm/s at a steady 60).
+        recent = self._recent_poses
+        base = None
+        for old in recent:  # oldest first: the newest one still a window back
+            if t - old[0] >= self.s.velocity_window_s:
+                base = old
+            else:
+                break
+        if recent and t > recent[-1][0]:
+            previous_t = recent[-1][0]
+            if base is not None:
+                raw = (position - base[1]) / (t - base[0])
+                tau = self.s.velocity_filter_time_constant_s
+                dt = t - previous_t
+                alpha = 1.0 if tau <= 0.0 else 1.0 - math.exp(-dt / tau)
+                self._velocity = self._velocity + alpha * (raw - self._velocity)
+        if not recent or t > recent[-1][0]:
+            recent.append((t, position))
         self._state = ArmState(
             position_m=position,
             rotvec_rad=rotvec,
