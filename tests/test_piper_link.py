@@ -330,3 +330,23 @@ def test_lawicel_endpoint_answers_what_python_can_sends():
         os.close(host)
         endpoint.shutdown()
         pty.close()
+
+
+def test_bunched_pose_times_do_not_spike_the_measured_velocity(cfg) -> None:
+    """Poses read in one chunk carry nearly equal receive times: the velocity stays the truth."""
+    channel = f"swabd-test-{uuid.uuid4().hex}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    arm = PiperArm(virtual_settings(cfg, channel), bus=bus)
+    try:
+        speeds = []
+        t = 100.0
+        for i in range(80):  # 0.06 m/s along x, a pose every 5 ms, received in pairs
+            t_receive = t + (0.005 if i % 2 else 0.0001)
+            t += 0.005
+            arm._publish(t_receive, np.array([0.3 + 0.06 * 0.005 * i, 0.0, 0.3]), (0.0, 0.0, 0.0))
+            speeds.append(float(np.linalg.norm(arm.state().velocity_mps)))
+        steady = speeds[20:]
+        assert max(steady) < 0.06 * 1.2 and min(steady) > 0.06 * 0.8, (min(steady), max(steady))
+    finally:
+        arm.close()
+        bus.shutdown()
