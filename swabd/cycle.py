@@ -132,6 +132,8 @@ class Cycle:
             return "cannot start: no fresh tactile frame"
         if not self.sequencer.start():
             return f"cannot start: sequencer is in {self.sequencer.phase.value}"
+        self.perception.new_task()
+        self.safety.new_task()
         self.arm.enable()
         return ""
 
@@ -400,7 +402,9 @@ class Cycle:
         return SafetyInputs(
             time_s=time_s,
             active=phase is not Phase.IDLE,
-            prepared=percept.reference_ready and phase is not Phase.IDLE,
+            # the vacuum is established only after PREPARE (a reference kept from before a
+            # reset does not mean the vacuum is on: it is re-settled in PREPARE)
+            prepared=percept.reference_ready and phase not in (Phase.IDLE, Phase.PREPARE),
             gripped=gripped,
             in_contact_phase=phase in CONTACT_PHASES,
             frame_time_s=percept.frame_time_s,

@@ -365,6 +365,13 @@ class Daemon:
         request = self.commands.poll()  # never blocks
         if request is not None:
             reply = self.command(request.cmd, request.reason, time_s)
+            if request.cmd != "status":  # a status asked right after this reply sees its effect
+                seq = self.cycle.sequencer
+                self._latest_status = {
+                    "ok": True,
+                    "phase": seq.phase.value,
+                    "fault": seq.fault_reason,
+                }
             request.reply(reply)
             if request.cmd != "status":  # the operator's commands, in the log's event stream
                 from swabd.log.writer import INFO, WARNING

@@ -70,6 +70,17 @@ class Perception:
         self._invalid_frames = 0
         self._over_range = ""
 
+    def new_task(self) -> None:
+        """A new sampling: a new swab in the gripper, so a new zero-force blob (and a fresh
+        filter); the bare-film reference stays. Without this the second sampling of a daemon
+        ran on the first swab's zero blob (force error 4x, faults off axis)."""
+        self.zero = None
+        self._zero_builder = None
+        self._zero_error = ""
+        self.blob_filter = BlobFilter(self.tactile_settings)
+        self._invalid_frames = 0
+        self._over_range = ""
+
     def set_reference(self, reference: ReferenceFrame) -> None:
         self.reference = reference
         self.extractor = ContactExtractor(self.tactile_settings, reference)

@@ -153,6 +153,14 @@ class SafetySupervisor:
         self.peak_force_n = 0.0
         self._zero3 = np.zeros(3)
 
+    def new_task(self) -> None:
+        """A new sampling: per-task statistics and the force-rate history start over."""
+        self.peak_force_n = 0.0
+        self.backoff_cycles = 0
+        self._last_force_n = math.nan
+        self.force_rate_n_s = 0.0
+        self.tracking.reset()
+
     def reset(self) -> None:
         """Operator reset: clear the latch (the sequencer decides what may move next)."""
         self.latched = self.latched_code = self.escalated = ""

@@ -59,12 +59,32 @@ def vm_rss_mib(pid: int) -> float:
     raise LoopbackError(f"/proc/{pid}/status: no VmRSS")
 
 
-def _wait_released(truth_url: str, timeout_s: float = 15.0) -> None:
+def _wait_released(truth_url: str, timeout_s: float = 15.0) -> str:
+    """'' once the gripper has released the swab, else why not."""
     deadline = time.monotonic() + timeout_s
     while get_json(truth_url)["gripper_kpa"] > RELEASED_KPA:
         if time.monotonic() > deadline:
-            raise LoopbackError(f"the gripper did not release the swab within {timeout_s} s")
+            return f"the gripper did not release the swab within {timeout_s} s"
         time.sleep(0.2)
+    return ""
+
+
+def _reset_to_idle(op: Operator, faults: Counter[str], attempts: int = 3) -> str:
+    """``ctl reset`` until the daemon stays IDLE; a fault that latches again right after a
+    reset is counted too. '' when idle, else why not."""
+    status: dict[str, Any] = {}
+    for attempt in range(attempts):
+        reply = op.request("reset")
+        if not reply.get("ok"):
+            return f"reset refused: {reply.get('error')}"
+        status = op.wait_phase(("idle",), 12.0)  # the preparation after a reset: ~0.2 s
+        if status.get("phase") == "idle":
+            return ""
+        if status.get("phase") != "hold":
+            break
+        if attempt < attempts - 1 and status.get("fault"):
+            faults[status["fault"]] += 1
+    return f"not idle after {attempts} resets: {status.get('phase')} {status.get('fault', '')}"
 
 
 def run_soak(
@@ -101,7 +121,9 @@ def run_soak(
             index = 0
             while refusals < MAX_REFUSALS:
                 if index > 0:
-                    _wait_released(serve.paths["truth_url"])
+                    stopped = _wait_released(serve.paths["truth_url"])
+                    if stopped:
+                        break
                     url = serve.paths["episode_url"]
                     reply = post_json(url, {"index": index})
                     if not reply.get("ok") and "in the mouth" in reply.get("error", ""):
@@ -117,8 +139,9 @@ def run_soak(
                 if not reply.get("ok"):
                     refusals += 1
                     faults[f"start refused: {reply.get('error')}"] += 1
-                    op.request("reset")
-                    op.wait_phase(("idle",), 10.0)
+                    stopped = _reset_to_idle(op, faults)
+                    if stopped:
+                        break
                     continue
                 refusals = 0
                 if misses_at_first is None:
@@ -136,10 +159,7 @@ def run_soak(
                     done += 1
                 if rss_start is None:
                     rss_start = vm_rss_mib(daemon.proc.pid)
-                reset = op.request("reset")
-                if not reset.get("ok"):
-                    raise LoopbackError(f"reset refused: {reset.get('error')}")
-                op.wait_phase(("idle",), 10.0)
+                stopped = _reset_to_idle(op, faults)
                 # fetched while IDLE: encoding it briefly holds hal_sim's GIL
                 traces.append(
                     (
@@ -153,7 +173,9 @@ def run_soak(
                     f"{fault or 'no fault'}  ({elapsed / 60.0:.1f} min)"
                 )
                 index += 1
-                if time.monotonic() >= deadline or (max_samplings and index >= max_samplings):
+                if stopped or time.monotonic() >= deadline:
+                    break
+                if max_samplings and index >= max_samplings:
                     break
             final = op.request("status")
             rss_end = vm_rss_mib(daemon.proc.pid)

@@ -82,3 +82,25 @@ def test_simulator_must_render_the_configured_sensor(config) -> None:
     broken = config.replace("sim", renderer=renderer)
     with pytest.raises(ConfigError, match=r"sim\.renderer\.sensing_radius_px"):
         check_sim_matches_device(broken)
+
+
+def test_a_second_sampling_captures_its_own_zero_blob(config) -> None:
+    """A daemon runs sampling after sampling: each new swab gets a new zero-force blob."""
+    episode = Episode(config, load_calibration(config), seed=2, index=0)
+    result = episode.run()
+    assert result.success
+    cycle, world = episode.cycle, episode.world
+    first_zero = cycle.perception.zero
+    assert first_zero is not None and cycle.reset()
+    t = result.sim_time_s + 0.5
+    world.advance(t)
+    assert cycle.start(t) == ""
+    assert cycle.perception.zero is None  # captured again in this task's GRIP
+    for _ in range(int(4.0 / config.cycle.period_s)):
+        t += config.cycle.period_s
+        world.advance(t)
+        record = cycle.step(t)
+        if cycle.perception.zero is not None:
+            break
+    assert cycle.perception.zero is not None, record.fault
+    assert record.fault == ""
