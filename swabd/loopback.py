@@ -280,7 +280,8 @@ class Trace:
         )
 
     def covers(self, begin_s: float, end_s: float) -> bool:
-        return len(self.state_s) >= 2 and self.state_s[0] <= begin_s and end_s <= self.state_s[-1]
+        t = self.state_s
+        return bool(len(t) >= 2 and t[0] <= begin_s and end_s <= t[-1])
 
     def force_at(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """True force magnitude and tool-frame vector at ``t_s`` (linear between world
@@ -573,6 +574,13 @@ def extra_lines(result: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _plain(value: object) -> object:
+    """numpy scalars (bool_, float64, int64) as the JSON types they stand for."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
 def run_cli(config: Config, seed: int, timeout_s: float, as_json: bool) -> int:
     from swabd.simulate import _human_summary
 
@@ -583,7 +591,7 @@ def run_cli(config: Config, seed: int, timeout_s: float, as_json: bool) -> int:
         return 1
     if as_json:
         extras = {key: result[key] for key in EXTRAS}
-        print(json.dumps({**result["summary"], **extras}, allow_nan=False))
+        print(json.dumps({**result["summary"], **extras}, allow_nan=False, default=_plain))
     else:
         print(_human_summary(result["summary"]))
         print("\n".join(extra_lines(result)))

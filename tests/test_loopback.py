@@ -7,12 +7,13 @@ this VM is shared and load-sensitive).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 
 from swabd.config import load
-from swabd.loopback import area_strokes, run_loopback, samplings
+from swabd.loopback import EXTRAS, _plain, area_strokes, run_loopback, samplings
 from swabd.simulate import Episode, load_calibration, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,6 +65,11 @@ def test_a_full_sampling_in_real_time_through_the_drivers(config) -> None:
     assert result["peak_force_world_n"] >= r.peak_force_n - 1e-9  # between cycles too
     assert result["loop_cycles"] > 0 and result["missed_deadlines"] is not None
     assert set(result["period_error_ms"]) >= {"p50", "p99", "p999", "max"}
+    # `swabd loopback --json` prints these: every value must be plain JSON
+    line = json.dumps(
+        {**summary, **{k: result[k] for k in EXTRAS}}, allow_nan=False, default=_plain
+    )
+    assert json.loads(line)["trace_complete"] is True
 
 
 def test_sigterm_during_sampling_retracts_and_exits_cleanly(config) -> None:
