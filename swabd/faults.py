@@ -131,8 +131,8 @@ _RULES = (
         "arm_tracking",
         "measured arm velocity differs from the response model of the commands by more than "
         "[safety] tracking_velocity_tolerance_mps (velocity mode) or the measured position "
-        "from the command by tracking_position_tolerance_m (pose mode) for "
-        "tracking_max_cycles cycles",
+        "from the command by tracking_position_tolerance_m (pose mode) in "
+        "tracking_max_cycles of the last 2n-1 cycles",
         SAFE_RETRACT,
         STOP,
         "arm not following its commands (lag or refusal)",

@@ -72,7 +72,7 @@ class SafetySettings:
         "measured vs modelled arm position, pose mode", min=0.0005, max=0.05
     )
     tracking_max_cycles: int = param(
-        "consecutive cycles beyond a tracking tolerance -> fault", min=1, max=50
+        "cycles beyond a tracking tolerance (of the last 2n-1) -> fault", min=1, max=30
     )
     force_prediction_horizon_s: float = param(
         "back off when the force extrapolated this far ahead exceeds the soft limit",
@@ -324,12 +324,14 @@ class ArmTracking:
         self._model = _DelayedLag(delay_cycles)
         self._mode = ""
         self._over = 0
+        self._history = 0  # bit i: beyond the tolerance i cycles ago
         self.error = 0.0  # the last error, m/s or m (logged for tuning)
         self.beyond_tolerance = False
 
     def reset(self) -> None:
         self._mode = ""
         self._over = 0
+        self._history = 0  # bit i: beyond the tolerance i cycles ago
         self.error = 0.0
         self.beyond_tolerance = False
 
@@ -345,7 +347,7 @@ class ArmTracking:
             return ""
         if mode != self._mode:
             self._model.reset(measured)
-            self._mode, self._over = mode, 0
+            self._mode, self._over, self._history = mode, 0, 0
         tau = s.arm_velocity_time_constant_s if mode == "velocity" else s.arm_pose_time_constant_s
         dt = min(max(x.dt_s, 1e-4), 0.05)
         model = self._model.update(command, dt, tau)
@@ -358,7 +360,11 @@ class ArmTracking:
         if x.retracting:  # a lagging arm still leaves the mouth: stop only one that stays
             tolerance *= s.retract_tracking_factor
         self.beyond_tolerance = self.error > tolerance
-        self._over = self._over + 1 if self.beyond_tolerance else 0
+        # beyond the tolerance in tracking_max_cycles of the last 2n-1 cycles: one noisy
+        # sample never faults, and one sample dipping back under it does not restart the count
+        window = (1 << (2 * s.tracking_max_cycles - 1)) - 1
+        self._history = ((self._history << 1) | int(self.beyond_tolerance)) & window
+        self._over = self._history.bit_count()
         if self._over < s.tracking_max_cycles:
             return ""
         if mode == "velocity":
