@@ -401,7 +401,8 @@ class Cycle:
         gripped = percept.zero_ready and phase not in (Phase.IDLE, Phase.PREPARE, Phase.GRIP)
         return SafetyInputs(
             time_s=time_s,
-            active=phase is not Phase.IDLE,
+            # the start-up preparation moves nothing: its inputs are checked by start()
+            active=phase is not Phase.IDLE and not self.sequencer.standing_by,
             # the vacuum is established only after PREPARE (a reference kept from before a
             # reset does not mean the vacuum is on: it is re-settled in PREPARE)
             prepared=percept.reference_ready and phase not in (Phase.IDLE, Phase.PREPARE),

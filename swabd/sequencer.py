@@ -208,6 +208,11 @@ class Sequencer:
         self._enter(Phase.PREPARE, math.nan)
         return True
 
+    @property
+    def standing_by(self) -> bool:
+        """The start-up preparation runs (PREPARE without a task: nothing moves)."""
+        return self._standby and self.phase is Phase.PREPARE
+
     def standby(self) -> bool:
         """The daemon's start-up preparation: PREPARE (sensor vacuum, bare-film reference), then
         back to IDLE with the vacuum held, so a later start() only checks it. Nothing moves."""
