@@ -215,6 +215,7 @@ class Daemon:
         self.stop_requested = False
         self.notifier = Notifier.from_env(unset_environment=True)
         self._phase: Phase | None = None
+        self.collected_objects = 0  # by the collections after each task (DONE/HOLD)
         self._stop_since = math.nan
         self._latest_status: dict[str, Any] = {"ok": True, "phase": "starting", "fault": ""}
         self.loop: RealTimeLoop | None = None
@@ -332,6 +333,12 @@ class Daemon:
             fault = f": {record.fault}" if record.fault else ""
             self.notifier.status(f"phase {phase.value}{fault}")
             self._latest_status = {"ok": True, "phase": phase.value, "fault": record.fault}
+            if phase in (Phase.DONE, Phase.HOLD):
+                # Automatic collection is off (no pauses while moving); reference cycles made
+                # during a task are collected here, where nothing moves, so a daemon running
+                # sampling after sampling does not grow. Under a millisecond: the start-up heap
+                # is frozen, only this task's objects are scanned.
+                self.collected_objects += gc.collect()
         if self.loop.stats.consecutive_misses == 0 and not _stale(record):
             self.notifier.watchdog_tick(time_s)  # only while the cycle is healthy
         # keep running until a requested stop finds the arm holding outside the mouth
