@@ -27,7 +27,7 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -442,6 +442,34 @@ def score_sampling(
 # -- one sampling ---------------------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def rig(
+    config: Config, seed: int, work: Path, log_subdir: str
+) -> Iterator[tuple[ServeProcess, DaemonProcess, Operator]]:
+    """`hal_sim serve` + `swabd run` against it, the daemon IDLE and ready; both stopped (and
+    the daemon's stderr printed) on the way out, whatever happened."""
+    log_dir = Path(config.daemon.log_dir).resolve() / log_subdir
+    serve = start_serve(config, seed, work)
+    daemon = None
+    try:
+        daemon = start_daemon(
+            config, serve.paths_file, work / "control.sock", log_dir, work / "daemon"
+        )
+        operator = Operator(daemon.socket)
+        ready = operator.wait_phase(("idle", "hold"), 30.0)
+        if ready.get("phase") != "idle":
+            raise LoopbackError(
+                f"daemon not ready: {ready.get('phase')} {ready.get('fault', '')}".strip()
+            )
+        yield serve, daemon, operator
+    finally:
+        if daemon is not None:
+            stop_process(daemon.proc)
+            for line in daemon.stderr_lines():
+                print(line, file=sys.stderr)
+        stop_process(serve.proc)
+
+
 def run_loopback(
     config: Config, seed: int, timeout_s: float, sigterm_in: str = ""
 ) -> dict[str, Any]:
@@ -453,37 +481,20 @@ def run_loopback(
     from swabd.log.tools import info
     from swabd.simulate import summarise
 
-    with tempfile.TemporaryDirectory(prefix="swabd-loopback-") as tmp:
-        work = Path(tmp)
-        log_dir = Path(config.daemon.log_dir).resolve() / "loopback"
-        serve = start_serve(config, seed, work)
-        daemon = None
-        try:
-            daemon = start_daemon(
-                config, serve.paths_file, work / "control.sock", log_dir, work / "daemon"
-            )
-            operator = Operator(daemon.socket)
-            ready = operator.wait_phase(("idle", "hold"), 30.0)
-            if ready.get("phase") != "idle":
-                raise LoopbackError(
-                    f"daemon not ready: {ready.get('phase')} {ready.get('fault', '')}".strip()
-                )
-            reply = operator.request("start")
-            if not reply.get("ok"):
-                raise LoopbackError(f"start refused: {reply.get('error')}")
-            status = operator.wait_phase((*RESTING, sigterm_in or "done"), timeout_s)
-            timed_out = status.get("phase") not in (*RESTING, sigterm_in or "done")
-            if not sigterm_in:
-                status = operator.request("status")  # the loop's statistics at the end
-            daemon_exit = stop_process(daemon.proc)
-            truth = get_json(serve.paths["truth_url"])
-            trace = Trace.from_json(get_json(serve.paths["trace_url"]), config.sim.camera.fps)
-        finally:
-            if daemon is not None:
-                stop_process(daemon.proc)
-                for line in daemon.stderr_lines():
-                    print(line, file=sys.stderr)
-            stop_process(serve.proc)
+    with (
+        tempfile.TemporaryDirectory(prefix="swabd-loopback-") as tmp,
+        rig(config, seed, Path(tmp), "loopback") as (serve, daemon, operator),
+    ):
+        reply = operator.request("start")
+        if not reply.get("ok"):
+            raise LoopbackError(f"start refused: {reply.get('error')}")
+        status = operator.wait_phase((*RESTING, sigterm_in or "done"), timeout_s)
+        timed_out = status.get("phase") not in (*RESTING, sigterm_in or "done")
+        if not sigterm_in:
+            status = operator.request("status")  # the loop's statistics at the end
+        daemon_exit = stop_process(daemon.proc)
+        truth = get_json(serve.paths["truth_url"])
+        trace = Trace.from_json(get_json(serve.paths["trace_url"]), config.sim.camera.fps)
         log_path = daemon.log_path()
     if not log_path:
         raise LoopbackError("the daemon never said which log it opened")

@@ -36,10 +36,9 @@ from swabd.loopback import (
     get_json,
     post_json,
     read_cycles,
+    rig,
     samplings,
     score_sampling,
-    start_daemon,
-    start_serve,
     stop_process,
 )
 
@@ -98,94 +97,77 @@ def run_soak(
     from swabd.simulate import summarise
 
     say = progress or (lambda line: None)
-    with tempfile.TemporaryDirectory(prefix="swabd-soak-") as tmp:
-        work = Path(tmp)
-        log_dir = Path(config.daemon.log_dir).resolve() / "soak"
-        serve = start_serve(config, seed, work)
-        daemon = None
-        try:
-            daemon = start_daemon(
-                config, serve.paths_file, work / "control.sock", log_dir, work / "daemon"
-            )
-            op = Operator(daemon.socket)
-            ready = op.wait_phase(("idle", "hold"), 30.0)
-            if ready.get("phase") != "idle":
-                raise LoopbackError(f"daemon not ready: {ready.get('phase')} {ready.get('fault')}")
-            started = time.monotonic()
-            deadline = started + minutes * 60.0
-            faults: Counter[str] = Counter()
-            traces: list[tuple[int, Trace]] = []
-            done = refusals = ended_in_mouth = 0
-            stopped = ""
-            rss_start = misses_at_first = None
-            index = 0
-            while refusals < MAX_REFUSALS:
-                if index > 0:
-                    stopped = _wait_released(serve.paths["truth_url"])
-                    if stopped:
-                        break
-                    url = serve.paths["episode_url"]
-                    reply = post_json(url, {"index": index})
-                    if not reply.get("ok") and "in the mouth" in reply.get("error", ""):
-                        # a stop left the swab in the mouth: the patient withdraws from it
-                        # (the operator's first step, docs/daemon.md), counted
-                        ended_in_mouth += 1
-                        reply = post_json(url, {"index": index, "evacuate": True})
-                    if not reply.get("ok"):
-                        stopped = f"next patient refused: {reply.get('error')}"
-                        break
-                    time.sleep(SEAT_S)
-                reply = op.request("start", reason=f"soak sampling {index}")
+    with (
+        tempfile.TemporaryDirectory(prefix="swabd-soak-") as tmp,
+        rig(config, seed, Path(tmp), "soak") as (serve, daemon, op),
+    ):
+        started = time.monotonic()
+        deadline = started + minutes * 60.0
+        faults: Counter[str] = Counter()
+        traces: list[tuple[int, Trace]] = []
+        done = refusals = ended_in_mouth = 0
+        stopped = ""
+        rss_start = misses_at_first = None
+        index = 0
+        while refusals < MAX_REFUSALS:
+            if index > 0:
+                stopped = _wait_released(serve.paths["truth_url"])
+                if stopped:
+                    break
+                url = serve.paths["episode_url"]
+                reply = post_json(url, {"index": index})
+                if not reply.get("ok") and "in the mouth" in reply.get("error", ""):
+                    # a stop left the swab in the mouth: the patient withdraws from it
+                    # (the operator's first step, docs/daemon.md), counted
+                    ended_in_mouth += 1
+                    reply = post_json(url, {"index": index, "evacuate": True})
                 if not reply.get("ok"):
-                    refusals += 1
-                    faults[f"start refused: {reply.get('error')}"] += 1
-                    stopped = _reset_to_idle(op, faults)
-                    if stopped:
-                        break
-                    continue
-                refusals = 0
-                if misses_at_first is None:
-                    misses_at_first = (op.request("status").get("loop") or {}).get(
-                        "missed_deadlines"
-                    )
-                status = op.wait_phase(RESTING, SAMPLING_TIMEOUT_S, poll_s=0.25)
-                if status.get("phase") not in RESTING:
-                    op.request("abort", reason="soak: sampling timeout")
-                    status = op.wait_phase(RESTING, 30.0)
-                fault = status.get("fault") or ""
-                if fault:
-                    faults[fault] += 1
-                else:
-                    done += 1
-                if rss_start is None:
-                    rss_start = vm_rss_mib(daemon.proc.pid)
+                    stopped = f"next patient refused: {reply.get('error')}"
+                    break
+                time.sleep(SEAT_S)
+            reply = op.request("start", reason=f"soak sampling {index}")
+            if not reply.get("ok"):
+                refusals += 1
+                faults[f"start refused: {reply.get('error')}"] += 1
                 stopped = _reset_to_idle(op, faults)
-                # fetched while IDLE: encoding it briefly holds hal_sim's GIL
-                traces.append(
-                    (
-                        index,
-                        Trace.from_json(get_json(serve.paths["trace_url"]), config.sim.camera.fps),
-                    )
-                )
-                elapsed = time.monotonic() - started
-                say(
-                    f"sampling {index:3d} {status.get('phase', '?'):<5} "
-                    f"{fault or 'no fault'}  ({elapsed / 60.0:.1f} min)"
-                )
-                index += 1
-                if stopped or time.monotonic() >= deadline:
+                if stopped:
                     break
-                if max_samplings and index >= max_samplings:
-                    break
-            final = op.request("status")
-            rss_end = vm_rss_mib(daemon.proc.pid)
-            daemon_exit = stop_process(daemon.proc)
-        finally:
-            if daemon is not None:
-                stop_process(daemon.proc)
-                for line in daemon.stderr_lines():
-                    print(line, file=sys.stderr)
-            stop_process(serve.proc)
+                continue
+            refusals = 0
+            if misses_at_first is None:
+                misses_at_first = (op.request("status").get("loop") or {}).get("missed_deadlines")
+            status = op.wait_phase(RESTING, SAMPLING_TIMEOUT_S, poll_s=0.25)
+            if status.get("phase") not in RESTING:
+                op.request("abort", reason="soak: sampling timeout")
+                status = op.wait_phase(RESTING, 30.0)
+            fault = status.get("fault") or ""
+            if fault:
+                faults[fault] += 1
+            else:
+                done += 1
+            if rss_start is None:
+                rss_start = vm_rss_mib(daemon.proc.pid)
+            stopped = _reset_to_idle(op, faults)
+            # fetched while IDLE: encoding it briefly holds hal_sim's GIL
+            traces.append(
+                (
+                    index,
+                    Trace.from_json(get_json(serve.paths["trace_url"]), config.sim.camera.fps),
+                )
+            )
+            elapsed = time.monotonic() - started
+            say(
+                f"sampling {index:3d} {status.get('phase', '?'):<5} "
+                f"{fault or 'no fault'}  ({elapsed / 60.0:.1f} min)"
+            )
+            index += 1
+            if stopped or time.monotonic() >= deadline:
+                break
+            if max_samplings and index >= max_samplings:
+                break
+        final = op.request("status")
+        rss_end = vm_rss_mib(daemon.proc.pid)
+        daemon_exit = stop_process(daemon.proc)
         log_path = daemon.log_path()
     results, scoring_error = _score(config, log_path, traces, seed)
     loop = final.get("loop") or {}
