@@ -14,7 +14,7 @@ from swabd.safety import SafetySupervisor
 from swabd.simulate import run_episodes, summarise_faults
 
 from .conftest import ROOT
-from .test_safety import healthy, settings  # noqa: F401  (fixture)
+from .test_safety import healthy, healthy_at, settings  # noqa: F401  (fixture)
 
 CONFIG = load(ROOT / "config.toml")
 
@@ -39,11 +39,8 @@ def test_an_arm_that_ignores_velocity_commands_faults_after_the_tracking_cycles(
     command = ("velocity", np.array([0.04, 0.0, 0.0]))
     verdicts = [
         supervisor.check(
-            healthy(
-                time_s=10.0 + 0.008 * i,
-                frame_time_s=10.0 + 0.008 * i,
-                arm_time_s=10.0 + 0.008 * i,
-                pump_time_s=10.0 + 0.008 * i,
+            healthy_at(
+                10.0 + 0.008 * i,
                 last_command=command,
                 arm_velocity_mps=np.zeros(3),
                 arm_speed_mps=0.0,
@@ -65,13 +62,9 @@ def test_an_arm_that_follows_its_commands_never_faults(settings) -> None:  # noq
         target = np.array([0.03 * np.sin(i * 0.05), 0.0, 0.0])  # a stroke-like command
         history.append(target)
         v = v + (history[-1 - delay] - v) * (1 - np.exp(-0.008 / tau))
-        t = 10.0 + 0.008 * i
         verdict = supervisor.check(
-            healthy(
-                time_s=t,
-                frame_time_s=t,
-                arm_time_s=t,
-                pump_time_s=t,
+            healthy_at(
+                10.0 + 0.008 * i,
                 last_command=("velocity", target),
                 arm_velocity_mps=v.copy(),
                 arm_speed_mps=float(np.linalg.norm(v)),

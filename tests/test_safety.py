@@ -54,6 +54,11 @@ def healthy(**change: object) -> SafetyInputs:
     return dataclasses.replace(base, **change)
 
 
+def healthy_at(t: float, **change: object) -> SafetyInputs:
+    """Healthy inputs at cycle time ``t``, every input just arrived."""
+    return healthy(time_s=t, frame_time_s=t, arm_time_s=t, pump_time_s=t, **change)
+
+
 def test_healthy_inputs_pass(settings: SafetySettings) -> None:
     verdict = SafetySupervisor(settings).check(healthy())
     assert verdict.fault == "" and not verdict.backoff
@@ -153,15 +158,9 @@ def test_a_fast_rising_force_backs_off_before_the_soft_limit(settings: SafetySet
             f = 0.2 + rate_n_s * 0.008 * i
             if f >= settings.soft_force_limit_n:
                 break
-            t = 10.0 + 0.008 * i
             verdict = supervisor.check(
-                healthy(
-                    time_s=t,
-                    frame_time_s=t,
-                    arm_time_s=t,
-                    pump_time_s=t,
-                    force_magnitude_n=f,
-                    force_tool_n=np.array([0.0, 0.0, -f]),
+                healthy_at(
+                    10.0 + 0.008 * i, force_magnitude_n=f, force_tool_n=np.array([0.0, 0.0, -f])
                 )
             )
             out.append(verdict.backoff)
