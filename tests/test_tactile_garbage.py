@@ -12,15 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Callable
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
+from hal_sim.renderer import BlobTruth, RendererSettings
 from swabd.config import ConfigError, parse_section
 from swabd.hal import TactileFrame
 from swabd.tactile import (
@@ -31,16 +29,12 @@ from swabd.tactile import (
     ReferenceFrame,
     TactileSettings,
 )
+from tests.test_tactile import FPS, _raw, _reference
+from tests.test_tactile import Camera as TactileCamera
 
-ROOT = Path(__file__).resolve().parents[1]
-FPS = 60.0
 H, W = 480, 640
 MISMATCH = "frame does not match the reference"
 LIGHTING = "lighting changed"
-
-
-def _raw() -> dict:
-    return tomllib.loads((ROOT / "config.toml").read_text(encoding="utf-8"))
 
 
 @pytest.fixture(scope="module")
@@ -53,26 +47,15 @@ def renderer_settings() -> RendererSettings:
     return parse_section(RendererSettings, _raw()["sim"]["renderer"], "sim.renderer")
 
 
-class Camera:
-    """The simulated sensor camera: renderer plus frame numbering."""
-
-    def __init__(self, renderer_settings: RendererSettings, seed: int) -> None:
-        self.renderer = TactileRenderer(renderer_settings, np.random.default_rng(seed))
-        self.sequence = 0
+class Camera(TactileCamera):
+    """The simulated sensor camera, handing out images to corrupt before they become frames."""
 
     def image(self, blob: BlobTruth | None = None, time_s: float = 1.0) -> np.ndarray:
         return self.renderer.render(blob, time_s)
 
-    def frame(self, image: np.ndarray) -> TactileFrame:
+    def framed(self, image: np.ndarray) -> TactileFrame:
         self.sequence += 1
         return TactileFrame(image, self.sequence, self.sequence / FPS)
-
-
-def _reference(settings: TactileSettings, camera: Camera) -> ReferenceFrame:
-    builder = ReferenceBuilder(settings)
-    while not builder.add(camera.frame(camera.image(None, camera.sequence / FPS))):
-        pass
-    return builder.result({"exposure_us": 5000.0})
 
 
 @pytest.fixture(scope="module")
@@ -258,7 +241,7 @@ def test_garbage_is_invalid_with_a_named_reason(
     make, reasons = GARBAGE[name]
     rng = np.random.default_rng(sum(map(ord, name)))  # seeded per case, stable across runs
     for draw in range(5):  # several draws of the same kind
-        m = extractor.extract(camera.frame(make(rng, camera)))
+        m = extractor.extract(camera.framed(make(rng, camera)))
         assert m.status is ContactStatus.INVALID, (name, m)
         # a deterministic image drawn again is, first of all, a frozen camera
         allowed = reasons if draw == 0 else (*reasons, "frozen frame")
@@ -272,7 +255,7 @@ def test_ring_and_line_artefacts_are_never_a_contact(
 ) -> None:
     """A ring or a thin line has no dark core where its extent is centred: NO_CONTACT (the
     contrast check) or INVALID ('blob not round'), never CONTACT."""
-    m = extractor.extract(camera.frame(_darkened(where)(np.random.default_rng(0), camera)))
+    m = extractor.extract(camera.framed(_darkened(where)(np.random.default_rng(0), camera)))
     assert m.status is not ContactStatus.CONTACT, m
     assert m.status is ContactStatus.NO_CONTACT or m.reason.startswith("blob not round"), m
 
@@ -285,7 +268,7 @@ def test_garbage_never_makes_the_filtered_blob_valid(
     names = list(GARBAGE)
     for i in range(60):
         make, _ = GARBAGE[names[i % len(names)]]
-        frame = camera.frame(make(rng, camera))
+        frame = camera.framed(make(rng, camera))
         blob = kalman.step(frame.capture_time_s, extractor.extract(frame))
         assert not blob.valid and math.isnan(blob.x_px)
 
@@ -324,7 +307,7 @@ def test_random_blobless_compositions_are_never_contact(
         else:  # the film shifted by many pixels
             du, dv = (int(d) for d in rng.integers(30, 200, 2) * rng.choice([-1, 1], 2))
             image = np.roll(film, (dv, du), axis=(0, 1))
-        m = extractor.extract(camera.frame(_u8(image)))
+        m = extractor.extract(camera.framed(_u8(image)))
         statuses[m.status] += 1
         assert m.status is not ContactStatus.CONTACT, (kind, m)
         if m.status is ContactStatus.INVALID:
@@ -365,7 +348,7 @@ def test_malformed_arrays_are_invalid(
     extractor: ContactExtractor, camera: Camera, make: Callable, reason: str
 ) -> None:
     image = camera.image(BlobTruth(320.0, 240.0, 20.0))
-    m = extractor.extract(camera.frame(make(image)))
+    m = extractor.extract(camera.framed(make(image)))
     assert m.status is ContactStatus.INVALID and m.reason == reason
 
 
@@ -393,8 +376,8 @@ def test_non_contiguous_arrays_are_measured_like_their_copy(
     ):
         odd = view(image)
         assert np.array_equal(odd, image)
-        a = ContactExtractor(settings, reference).extract(camera.frame(odd))
-        b = ContactExtractor(settings, reference).extract(camera.frame(image.copy()))
+        a = ContactExtractor(settings, reference).extract(camera.framed(odd))
+        b = ContactExtractor(settings, reference).extract(camera.framed(image.copy()))
         assert (a.status, a.reason) == (b.status, b.reason)
         if a.status is ContactStatus.CONTACT:
             assert (a.x_px, a.y_px, a.r_px) == pytest.approx((b.x_px, b.y_px, b.r_px), abs=1e-9)
@@ -424,7 +407,7 @@ def test_real_contacts_stay_contact(
         return cv2.imdecode(buf, cv2.IMREAD_COLOR)
 
     builder = ReferenceBuilder(settings)
-    while not builder.add(cam.frame(encode(cam.image(None, cam.sequence / FPS)))):
+    while not builder.add(cam.framed(encode(cam.image(None, cam.sequence / FPS)))):
         pass
     extractor = ContactExtractor(settings, builder.result({}))
     cu, cv = settings.sensing_centre_px
@@ -438,7 +421,7 @@ def test_real_contacts_stay_contact(
                 truth = BlobTruth(cu + dist * math.cos(angle), cv + dist * math.sin(angle), r)
                 image = encode(cam.image(truth, float(rng.uniform(0, 100))))
                 gain = rng.uniform(0.9, 1.1)  # lighting within the drift range
-                m = extractor.extract(cam.frame(_u8(image.astype(np.float32) * gain)))
+                m = extractor.extract(cam.framed(_u8(image.astype(np.float32) * gain)))
                 assert m.status is ContactStatus.CONTACT, (truth, m)
                 assert math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px) < 1.0
                 mismatch, _, roundness = extractor.plausibility
@@ -453,7 +436,7 @@ def test_bare_film_stays_no_contact_under_drift(
     extractor: ContactExtractor, camera: Camera
 ) -> None:
     for t in np.linspace(0.0, 80.0, 30):
-        m = extractor.extract(camera.frame(camera.image(None, float(t))))
+        m = extractor.extract(camera.framed(camera.image(None, float(t))))
         assert m.status is ContactStatus.NO_CONTACT, m
         mismatch, gain, roundness = extractor.plausibility
         assert mismatch < 0.01 and abs(gain - 1.0) < 0.15 and math.isnan(roundness)
