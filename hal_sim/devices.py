@@ -258,6 +258,7 @@ class SimArm(SimLink, ArmCommands):
         self._world = world
         self._delay = world.settings.arm.command_delay_s
         self._last_apply_s = -math.inf
+        self.extra_delay_s = 0.0  # fault injection: a transport lag spike
         self._cache: tuple[float, ArmState] | None = None
 
     def state(self) -> ArmState | None:
@@ -279,7 +280,8 @@ class SimArm(SimLink, ArmCommands):
 
     def _queue(self, kind: str, payload: object = None) -> None:
         # a transport never reorders: a shorter delay cannot overtake what is in flight
-        self._last_apply_s = max(self._world.time_s + self._delay, self._last_apply_s)
+        delay = self._delay + self.extra_delay_s
+        self._last_apply_s = max(self._world.time_s + delay, self._last_apply_s)
         self._world.arm.queue(self._last_apply_s, kind, payload)
 
 
@@ -317,7 +319,7 @@ class SimCamera(SimLink):
 
     def __init__(self, world: SimWorld, renderer: TactileRenderer) -> None:
         self._world = world
-        self._renderer = renderer
+        self.renderer = renderer
         self._frame: TactileFrame | None = None
         self._truth: BlobTruth | None = None
         self.rendered_count = 0
@@ -328,7 +330,7 @@ class SimCamera(SimLink):
             return None
         sequence, time_s, truth = capture
         if self._frame is None or self._frame.sequence != sequence:
-            image = self._renderer.render(truth, time_s)
+            image = self.renderer.render(truth, time_s)
             self.rendered_count += 1
             self._frame = TactileFrame(image=image, sequence=sequence, capture_time_s=time_s)
             self._truth = truth

@@ -83,7 +83,7 @@ class FaultInjector:
         self.kind = plan.kind
         self.world = world
         self.config = config
-        self._rng = rng
+        self.rng = rng  # the fault's own stream (the garbage bytes)
         self.camera = FaultyCamera(devices.camera, self)
         self.pumps = FaultyPumps(devices.pumps, self)
         self.arm = FaultyArm(devices.arm, self)
@@ -262,7 +262,7 @@ class FaultyCamera:
         if kind == "lighting_jump":
             return np.clip(image.astype(np.float32) * LIGHTING_GAIN, 0, 255).astype(np.uint8)
         # blob_vanish: the film without the swab's blob (the swab left the film)
-        return self._inner._renderer.render(None, frame.capture_time_s)
+        return self._inner.renderer.render(None, frame.capture_time_s)
 
 
 class FaultyPumps:
@@ -330,7 +330,7 @@ class FaultyPumps:
             proto.Flags(0),
         )
         wire = bytearray(proto.encode(message, self._sequence))
-        rng = self._inj._rng
+        rng = self._inj.rng
         if rng.random() < 0.5:  # bit flips
             for _ in range(int(rng.integers(1, 4))):
                 i = int(rng.integers(0, len(wire) - 1))
@@ -398,7 +398,6 @@ class FaultyArm:
         kind = self._kind()
         if kind in ("can_bus_off", "arm_not_following"):
             return False  # dropped: the arm's own command timeout brings it to rest
-        nominal = self._inner._world.settings.arm.command_delay_s
         spike = kind == "arm_lag_spike" and self._inj.time_s < self._inj.onset_s + LAG_SPIKE_FOR_S
-        self._inner._delay = nominal + (LAG_SPIKE_S if spike else 0.0)
+        self._inner.extra_delay_s = LAG_SPIKE_S if spike else 0.0
         return True

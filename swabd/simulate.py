@@ -336,7 +336,7 @@ class Episode:
         )
         if injector is not None:
             result.fault_report = injector.report(
-                sequencer.phase.value, world.tip_position_throat_m[2] < 0.0
+                sequencer.phase.value, bool(world.tip_position_throat_m[2] < 0.0)
             )
         return result
 
@@ -348,12 +348,9 @@ def episode_log_path(log: Path, index: int, episodes: int) -> Path:
     return log.with_name(f"{log.stem}-e{index:04d}{log.suffix or '.mcap'}")
 
 
-def _run_one(
-    args: tuple[Config, ForceCalibration, int, int, Path | None]
-    | tuple[Config, ForceCalibration, int, int, Path | None, str],
-) -> EpisodeResult:
-    config, calibration, seed, index, log_path = args[:5]
-    fault = args[5] if len(args) > 5 else ""
+def _run_one(args: tuple[Config, ForceCalibration, int, int, Path | None, str]) -> EpisodeResult:
+    """One episode (a picklable task): config, calibration, seed, index, log path, fault kind."""
+    config, calibration, seed, index, log_path, fault = args
     episode = Episode(config, calibration, seed, index, fault)
     if log_path is None:
         return episode.run()
@@ -447,6 +444,7 @@ def run_episodes(
                 seed,
                 i,
                 None if log is None else episode_log_path(log, i, episodes),
+                "",
             )
             for i in range(episodes)
         ]

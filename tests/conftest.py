@@ -17,7 +17,7 @@ def sim_log_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Episode
     """`swabd sim --seed 5 --log PATH` for one episode: the log and the episode's result."""
     config = load(ROOT / "config.toml")
     path = tmp_path_factory.mktemp("simlog") / "episode.mcap"
-    result = _run_one((config, load_calibration(config), 5, 0, path))
+    result = _run_one((config, load_calibration(config), 5, 0, path, ""))
     assert result.success, result.fault
     return path, result
 
