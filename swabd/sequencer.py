@@ -295,6 +295,8 @@ class Sequencer:
         self._settled_since = math.nan
         if phase in (Phase.INSERT,):
             self._restart = True
+        if phase is Phase.SAFE_RETRACT:  # plan the way out afresh (a RETRACT's is shallower)
+            self._retract_target = self._axis_target = None
 
     def _reached(self, x: SequencerInputs, target: tuple[np.ndarray, np.ndarray]) -> bool:
         """The pose smoother has finished *this* target and the arm is there."""

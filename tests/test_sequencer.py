@@ -312,3 +312,20 @@ def test_safe_retract_from_a_side_wall_returns_to_the_axis_before_leaving(
     second = script.run()
     tip = frame.to_frame(second.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
     assert np.allclose(tip, [0.0, 0.0, -settings.safe_retract_standoff_m], atol=1e-9)
+
+
+def test_a_fault_during_retract_leaves_to_the_safe_stand_off(settings: SequencerSettings) -> None:
+    """SAFE_RETRACT plans its own way out, not the RETRACT's shallower one."""
+    script = Script(settings)
+    prepared_gripped_located(script)
+    frame = script.seq.frame
+    script.state.update(tip_insertion_m=np.array([0.0, 0.0, 0.05]))
+    script.seq._enter(Phase.RETRACT, script.t)
+    retract = script.run()
+    tip = frame.to_frame(retract.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
+    assert np.allclose(tip, [0.0, 0.0, -settings.standoff_m], atol=1e-9)
+    script.seq.fault("test: during retract")
+    safe = script.run()
+    assert script.seq.phase is Phase.SAFE_RETRACT
+    tip = frame.to_frame(safe.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
+    assert np.allclose(tip, [0.0, 0.0, -settings.safe_retract_standoff_m], atol=1e-9)
