@@ -280,9 +280,9 @@ def test_unknown_key_is_named(index: int, name: str, value: Any) -> None:
         assert message.startswith(f"{section}.{_toml_key(name)}: unknown key"), message
 
 
-@FUZZ
-@given(entry=entries, value=toml_values)
-def test_changed_value_loads_or_names_the_key(entry: Entry, value: Any) -> None:
+def _assert_loads_or_names(entry: Entry, value: Any) -> None:
+    """The config with ``entry`` set to ``value`` loads, or its one-line error names the key
+    (or is the section's known cross-field check)."""
     text = _replace_line(entry.line, f"{entry.key} = {toml_literal(value)}\n")
     message = _outcome(lambda: loads(text, NAME))
     if message is not None:
@@ -290,6 +290,12 @@ def test_changed_value_loads_or_names_the_key(entry: Entry, value: Any) -> None:
         assert _names(message, entry) or (
             other is not None and message.startswith(f"{entry.section}: {other}")
         ), message
+
+
+@FUZZ
+@given(entry=entries, value=toml_values)
+def test_changed_value_loads_or_names_the_key(entry: Entry, value: Any) -> None:
+    _assert_loads_or_names(entry, value)
 
 
 NUMERIC_ENTRIES = [
@@ -308,13 +314,7 @@ def test_scaled_number_loads_or_names_the_key(entry: Entry, factor: float, as_in
     which random numbers almost never do."""
     value = entry.value * factor
     value = round(value) if as_int else float(value)
-    text = _replace_line(entry.line, f"{entry.key} = {toml_literal(value)}\n")
-    message = _outcome(lambda: loads(text, NAME))
-    if message is not None:
-        other = _UNNAMED_CROSS_CHECKS.get(entry.path)
-        assert _names(message, entry) or (
-            other is not None and message.startswith(f"{entry.section}: {other}")
-        ), message
+    _assert_loads_or_names(entry, value)
 
 
 @FUZZ
