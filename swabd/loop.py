@@ -238,8 +238,8 @@ class RealTimeLoop:
         cycle by up to the switch interval. The window starts ``guard_s`` before each deadline
         (the spin margin plus the longest unit of helper work) and ends with the cycle body.
         Bounded: never waits longer than two periods."""
-        give_up = time.monotonic() + 2 * self.period_s
-        while time.monotonic() < give_up:
+        give_up = self.clock() + 2 * self.period_s
+        while self.clock() < give_up:
             if self._in_body:
                 self._body_done.wait(self.period_s)
                 continue
@@ -248,8 +248,6 @@ class RealTimeLoop:
                 return
             # inside the window before the deadline: let the cycle start, then wait for it
             time.sleep(max(self._deadline - self.clock(), 0.0) + 1e-4)
-            if not self._in_body and self._deadline - self.guard_s - self.clock() > 0.0:
-                return
 
 
 class SteppedClock:
