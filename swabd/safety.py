@@ -323,6 +323,7 @@ class ArmTracking:
         delay_cycles = round(settings.arm_response_delay_s / period_s)
         self._model = _DelayedLag(delay_cycles)
         self._mode = ""
+        self._retracting = False  # the tolerance the history was counted against
         self._over = 0
         self._history = 0  # bit i: beyond the tolerance i cycles ago
         self.error = 0.0  # the last error, m/s or m (logged for tuning)
@@ -330,6 +331,7 @@ class ArmTracking:
 
     def reset(self) -> None:
         self._mode = ""
+        self._retracting = False
         self._over = 0
         self._history = 0  # bit i: beyond the tolerance i cycles ago
         self.error = 0.0
@@ -348,6 +350,11 @@ class ArmTracking:
         if mode != self._mode:
             self._model.reset(measured)
             self._mode, self._over, self._history = mode, 0, 0
+        if x.retracting != self._retracting:
+            # the count restarts against the new tolerance: the cycles that raised the fault
+            # were beyond the normal one, and counting them against the retract's wider one
+            # escalated every lagging retract to a stop one cycle after it began
+            self._retracting, self._over, self._history = x.retracting, 0, 0
         tau = s.arm_velocity_time_constant_s if mode == "velocity" else s.arm_pose_time_constant_s
         dt = min(max(x.dt_s, 1e-4), 0.05)
         model = self._model.update(command, dt, tau)

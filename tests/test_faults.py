@@ -53,6 +53,32 @@ def test_an_arm_that_ignores_velocity_commands_faults_after_the_tracking_cycles(
     assert "not following" in faults[0].fault
 
 
+def test_a_tracking_fault_does_not_count_against_the_retracts_wider_tolerance(
+    settings,  # noqa: F811
+) -> None:
+    """The cycles that raised 'not following' were beyond the normal tolerance; a retract that
+    lags by less than its own (wider) tolerance goes on (it escalated to a stop at once)."""
+    supervisor = SafetySupervisor(settings)
+    off = settings.tracking_velocity_tolerance_mps * 1.5  # beyond normal, inside retract's
+    command = ("velocity", np.array([off, 0.0, 0.0]))
+    verdicts = []
+    for i in range(30):
+        retracting = bool(verdicts) and any(v.fault for v in verdicts)
+        verdicts.append(
+            supervisor.check(
+                healthy_at(
+                    10.0 + 0.008 * i,
+                    last_command=command,
+                    arm_velocity_mps=np.zeros(3),
+                    arm_speed_mps=0.0,
+                    retracting=retracting,
+                )
+            )
+        )
+    assert sum(bool(v.fault) for v in verdicts) == 1
+    assert not any(v.escalate for v in verdicts)
+
+
 def test_an_arm_that_follows_its_commands_never_faults(settings) -> None:  # noqa: F811
     supervisor = SafetySupervisor(settings)
     tau, delay = settings.arm_velocity_time_constant_s, 1
