@@ -107,6 +107,7 @@ class Cycle:
         self._pose_speed = math.nan
         self._motion_finished = False
         self._motion_error = ""
+        self._retract_wait_s = 0.0  # SAFE_RETRACT held for a lagging arm this long (continuous)
         self._pump_setpoint: tuple[float, float] | None = None
         self._capture = ""
         self._residual = math.inf
@@ -182,6 +183,15 @@ class Cycle:
             mode = Mode.STOP  # brake now; SAFE_RETRACT (or HOLD) starts next cycle
         if verdict.escalate:  # a motion fault while retracting: stop where we are
             self.sequencer.stop_now(verdict.escalate)
+            mode = Mode.STOP
+        if (
+            self._retract_wait_s > self.config.safety.retract_max_wait_s
+            and not self.sequencer.escalation
+        ):  # the arm does not close in on a held retract: it is not following; stop
+            self.sequencer.stop_now(
+                f"arm not following: the safe retract waited {self._retract_wait_s:.2f} s for it "
+                f"(> {self.config.safety.retract_max_wait_s} s)"
+            )
             mode = Mode.STOP
         if self.sequencer.fault_reason and mode is Mode.ADMITTANCE:
             mode = Mode.STOP
@@ -334,6 +344,40 @@ class Cycle:
         self._residual = out.residual
         return out, frame.vector_to_world(out.velocity_mps)
 
+    def _wait_for_lagging_arm(
+        self,
+        decision: Decision,
+        arm: ArmState | None,
+        previous: SmoothedCommand | None,
+        speed_limit: float,
+    ) -> SmoothedCommand | None:
+        """SAFE_RETRACT: hold the way out where it is while the arm lags it (None: go on).
+
+        A lagging arm gets its delayed commands in a burst once the link recovers, and its pose
+        law then runs to the newest target at up to its top speed: a trajectory that ran on
+        ahead made the speed limit stop the retract in the mouth. Held within the lead a steady
+        move at the limit has, the catch-up stays below the speed fault.
+        """
+        if (
+            decision.phase is not Phase.SAFE_RETRACT
+            or arm is None
+            or previous is None
+            or self._last_mode is not Mode.POSITION
+        ):
+            self._retract_wait_s = 0.0
+            return None
+        max_lead_m = speed_limit * self.config.safety.pose_lead_max_s
+        if float(np.linalg.norm(previous.position_m - arm.position_m)) <= max_lead_m:
+            self._retract_wait_s = 0.0
+            return None
+        self._retract_wait_s += self.period_s
+        # restart from rest at the held pose once the arm closes in (Ruckig-limited from there)
+        self.pose_smoother.reset(previous.position_m, previous.rotvec_rad, _ZERO3, _ZERO3)
+        self._pose_target = None
+        return SmoothedCommand(
+            previous.position_m, previous.rotvec_rad, _ZERO3.copy(), _ZERO3.copy(), False, ""
+        )
+
     def _smooth(
         self,
         mode: Mode,
@@ -368,7 +412,8 @@ class Cycle:
                 self._pose_target = decision.pose_target_m.copy()
                 self._pose_rotvec = decision.rotvec_target_rad.copy()
                 self._pose_speed = speed_limit
-            command = self.pose_smoother.update()
+            waiting = self._wait_for_lagging_arm(decision, arm, previous, speed_limit)
+            command = self.pose_smoother.update() if waiting is None else waiting
             self._motion_finished = command.finished
         else:
             if self._last_mode is Mode.POSITION or previous is None:

@@ -85,6 +85,13 @@ class SafetySettings:
     retract_tracking_factor: float = param(
         "tracking tolerances are this much wider during SAFE_RETRACT", min=1.0, max=20.0
     )
+    pose_lead_max_s: float = param(
+        "SAFE_RETRACT waits while its pose target leads the arm by more than limit x this",
+        min=0.0,
+    )
+    retract_max_wait_s: float = param(
+        "SAFE_RETRACT waiting this long at once for the arm -> stop", min=0.01, max=5.0
+    )
 
     def validate(self) -> None:
         if self.hard_force_limit_n <= self.soft_force_limit_n:
@@ -95,6 +102,14 @@ class SafetySettings:
                 raise ConfigError(f"{name} = [{lo}, {hi}]: min must be below max")
         if self.speed_limit_inside_mps > self.speed_limit_outside_mps:
             raise ConfigError("speed_limit_inside_mps must not exceed speed_limit_outside_mps")
+        steady_lead_s = self.arm_pose_time_constant_s + self.arm_response_delay_s
+        catch_up_lead_s = self.speed_tolerance * self.arm_pose_time_constant_s
+        if not steady_lead_s <= self.pose_lead_max_s <= catch_up_lead_s:
+            raise ConfigError(
+                f"pose_lead_max_s = {self.pose_lead_max_s}: must lie in [{steady_lead_s:.3f}, "
+                f"{catch_up_lead_s:.3f}] (arm_pose_time_constant_s + arm_response_delay_s, "
+                "speed_tolerance x arm_pose_time_constant_s)"
+            )
 
 
 @dataclass(frozen=True, slots=True)

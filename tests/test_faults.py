@@ -157,3 +157,21 @@ def test_episode_fault_plans_are_seeded() -> None:
     b = Episode(CONFIG, cal, 3, 1, "black_frames").injector.plan
     c = Episode(CONFIG, cal, 3, 1, "vacuum_loss").injector.plan
     assert a == b and dataclasses.asdict(a) != dataclasses.asdict(c)
+
+
+def test_a_lagging_arm_is_taken_all_the_way_out_and_one_that_stands_still_is_stopped() -> None:
+    """A CAN lag spike: the safe retract waits for the arm instead of running on ahead (its
+    catch-up burst then faulted the speed limit and stopped the swab in the mouth). An arm that
+    ignores its commands never closes in, so the held retract stops it."""
+    from swabd.simulate import Episode, load_calibration
+
+    calibration = load_calibration(CONFIG)
+    lagging = Episode(CONFIG, calibration, 1, 3, "arm_lag_spike")  # stopped before the wait
+    result = lagging.run()
+    assert result.fault_report["detected"] and result.fault_report["retracted"]
+    assert lagging.cycle.sequencer.escalation == ""
+    assert result.peak_force_n < CONFIG.safety.hard_force_limit_n
+    ignoring = Episode(CONFIG, calibration, 1, 0, "arm_not_following")
+    result = ignoring.run()
+    assert result.phase == "hold" and not result.fault_report["retracted"]
+    assert "safe retract waited" in ignoring.cycle.sequencer.escalation
