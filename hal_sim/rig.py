@@ -1,12 +1,22 @@
-"""Force-gauge calibration rig: the paper's DYDW-005 experiment, in simulation.
+"""Calibration rigs: the paper's DYDW-005 experiment, its gripping experiment, the sensor bench.
 
-A swab is gripped at a fixed pressure (19 kPa in the paper), no patient; the rig pushes the
-swab tip with a known force (or to a known offset) along a tool axis and returns only what a
-real rig gives: the tactile image and the gauge reading with the gauge's noise. The core's
-force calibration must be fitted from these alone, never from the simulator's internals.
+:class:`CalibrationRig` (force). A swab is gripped at a fixed pressure (19 kPa in the paper),
+no patient; the rig pushes the swab tip with a known force (or to a known offset) along a
+tool axis and returns only what a real rig gives: the tactile image and the gauge reading
+with the gauge's noise. The core's force calibration must be fitted from these alone, never
+from the simulator's internals.
 
 The swab's placement in the gripper is drawn once per rig (like one real grip), so the
 zero-force blob is not at the sensing centre exactly.
+
+:class:`GripRig` (the paper's "Swab Gripping Experiment"). The swab waits in its holder; the
+gripper closes on it off-centre (a seeded error), and can open, move and close again: the
+placement then follows :class:`hal_sim.swab.SwabPlacement`. It gives only tactile images.
+
+:class:`SensorBench` (bare-film reference). The simulated pumps and camera of ``hal_sim.devices``
+on a world whose swab is never gripped, with the light strip and camera switched on at t = 0:
+their output warms up (a real LED strip and a USB camera's exposure settle over seconds), so
+the frames of the first second are not a valid reference.
 """
 
 from __future__ import annotations
@@ -15,13 +25,14 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 from swabd.config import param
 from swabd.hal import TactileFrame
 
 from .renderer import BlobTruth, TactileRenderer
-from .swab import SensorOptics, SwabMechanics
+from .swab import SensorOptics, SwabMechanics, SwabPlacement
 
 if TYPE_CHECKING:
     from .settings import SimSettings
@@ -36,6 +47,17 @@ class RigSettings:
     gripper_kpa: float = param("gripper pressure during calibration", min=1.0, max=40.0)
     gauge_noise_n: float = param("force gauge noise (std)", min=0.0, max=0.1)
     reading_interval_s: float = param("rig time between readings (lighting drifts)", min=0.0)
+    grip_error_max_mm: float = param("grip rig: first grip off-centre by up to +-", min=0.0)
+    regrip_gain_error_fraction: float = param(
+        "grip rig: a commanded shift is realised x(1 +- this), per rig", min=0.0, max=0.9
+    )
+    regrip_noise_mm: float = param("grip rig: placement scatter of one regrip (std)", min=0.0)
+    lights_warmup_fraction: float = param(
+        "sensor bench: image darker by this at switch-on", min=0.0, max=0.9
+    )
+    lights_warmup_time_constant_s: float = param(
+        "sensor bench: time constant of the warm-up", min=1e-3, max=60.0
+    )
 
 
 @dataclass(frozen=True)
@@ -124,3 +146,132 @@ class CalibrationRig:
             if abs(step) < 1e-12:
                 break
         return d
+
+
+class GripRig:
+    """The swab in its holder under the pneumatic gripper: grip, photograph, release, move.
+
+    Images only (and :meth:`true_offset_px` for evaluation; the core never calls it). Each
+    frame advances the rig's clock by one camera period (the lighting drifts meanwhile).
+    """
+
+    def __init__(self, settings: SimSettings, rng: np.random.Generator) -> None:
+        s = settings
+        self._s = s
+        self._rng = rng
+        self.swab = SwabMechanics(s.swab, s.gripper, s.film)
+        self._optics = SensorOptics(s.sensor_optics, s.renderer.sensing_centre_px)
+        self._renderer = TactileRenderer(s.renderer, rng)
+        err = s.rig.grip_error_max_mm * 1e-3
+        offset = (float(rng.uniform(-err, err)), float(rng.uniform(-err, err)))
+        g = s.rig.regrip_gain_error_fraction
+        gain = 1.0 + float(rng.uniform(-g, g))
+        self.placement = SwabPlacement(offset, gain, s.rig.regrip_noise_mm * 1e-3, rng)
+        self._jitter = s.sensor_optics.blob_jitter_px
+        self._period_s = 1.0 / s.camera.fps
+        self._gripped = False
+        self._first_grip = True
+        self._shift_m = (0.0, 0.0)
+        self._sequence = 0
+        self._time_s = 0.0
+        self.grips = 0
+
+    @property
+    def gripped(self) -> bool:
+        return self._gripped
+
+    def grip(self) -> None:
+        """Close the fingers (rig pressure) on the swab in its holder."""
+        if self._gripped:
+            return
+        if not self._first_grip:
+            self.placement.regrip(self._shift_m)
+        self._first_grip = False
+        self._shift_m = (0.0, 0.0)
+        self.swab.set_pressure(self._s.rig.gripper_kpa)
+        self._gripped = True
+        self.grips += 1
+
+    def release(self) -> None:
+        """Open the fingers: the swab stays in its holder, off the film."""
+        self.swab.set_pressure(0.0)
+        self._gripped = False
+
+    def move_gripper(self, dx_m: float, dy_m: float) -> None:
+        """Move the open gripper by (dx, dy) in the tool frame (the swab stays in its holder)."""
+        if self._gripped:
+            raise RuntimeError("the gripper may only be moved while it is open")
+        self._shift_m = (self._shift_m[0] + dx_m, self._shift_m[1] + dy_m)
+
+    def frame(self) -> TactileFrame:
+        """The next camera frame: the rear end's blob while gripped (tip free), else bare film."""
+        self._time_s += self._period_s
+        self._sequence += 1
+        blob = None
+        if self._gripped:
+            u, v = self._optics.to_image(*self.placement.offset_m)
+            radius = self.swab.contact_radius_m(0.0)
+            if radius is not None:
+                j = self._jitter
+                blob = BlobTruth(
+                    u + j * float(self._rng.standard_normal()),
+                    v + j * float(self._rng.standard_normal()),
+                    radius * self._optics.px_per_m,
+                )
+        image = self._renderer.render(blob, self._time_s)
+        return TactileFrame(image=image, sequence=self._sequence, capture_time_s=self._time_s)
+
+    def true_offset_px(self) -> tuple[float, float]:
+        """Truth (evaluation only): the gripped swab's blob centre minus the sensing centre."""
+        u, v = self._optics.to_image(*self.placement.offset_m)
+        return u - self._optics.centre_u, v - self._optics.centre_v
+
+
+class _WarmingCamera:
+    """``swabd.hal.Camera`` over a simulated camera whose light strip warms up from t = 0."""
+
+    def __init__(self, camera, fraction: float, time_constant_s: float) -> None:
+        self._camera = camera
+        self._fraction = fraction
+        self._tau = time_constant_s
+        self._frame: TactileFrame | None = None
+
+    def latest(self) -> TactileFrame | None:
+        frame = self._camera.latest()
+        if frame is None:
+            return None
+        if self._frame is None or self._frame.sequence != frame.sequence:
+            gain = 1.0 - self._fraction * math.exp(-frame.capture_time_s / self._tau)
+            image = cv2.convertScaleAbs(frame.image, alpha=gain)
+            self._frame = TactileFrame(image, frame.sequence, frame.capture_time_s)
+        return self._frame
+
+    def link_fault(self) -> str:
+        return self._camera.link_fault()
+
+
+class SensorBench:
+    """The simulated pumps and camera with no swab on the film, on a stepped clock.
+
+    ``now()`` and ``wait(dt)`` are the clock the reference capture runs on (simulated time,
+    much faster than real time); ``pumps`` and ``camera`` implement ``swabd.hal``.
+    """
+
+    def __init__(self, settings: SimSettings, rng: np.random.Generator) -> None:
+        from .devices import make_devices
+        from .patient import nominal_patient
+        from .world import SimWorld
+
+        self.world = SimWorld(settings, nominal_patient(settings), rng)
+        devices = make_devices(self.world, rng)
+        r = settings.rig
+        self.pumps = devices.pumps
+        self.camera = _WarmingCamera(
+            devices.camera, r.lights_warmup_fraction, r.lights_warmup_time_constant_s
+        )
+
+    def now(self) -> float:
+        return self.world.time_s
+
+    def wait(self, dt_s: float) -> None:
+        self.world.advance(self.world.time_s + dt_s)

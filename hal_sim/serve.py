@@ -14,7 +14,8 @@ by its own thread, and every device the daemon talks to is a view of that one wo
   blob truth at the camera's capture instants, ``[sim.camera] fps``), one JPEG per capture;
 - mouth detection: ``GET /mouth`` (``locator_url``) ->
   ``{"point_m": [...], "axis": [...]}`` from :class:`~hal_sim.locator.SimMouthLocator`
-  (truth plus the per-patient detection error), world frame; also in the paths JSON;
+  (swabd's detector on RGB-D frames of the face rendered when the episode starts), world
+  frame; also in the paths JSON;
 - truth for evaluation: ``GET /truth`` (``truth_url``) and ``GET /trace`` (``trace_url``, below);
   the daemon must never use either;
 - the next patient: ``POST /episode`` (``episode_url``; optional JSON body ``{"index": i,
@@ -399,7 +400,7 @@ class ServeHandle:
             rng = np.random.default_rng([self.seed, index])
             patient = random_patient(sim, rng)
             world = SimWorld(sim, patient, rng)
-            locator = SimMouthLocator(world, sim.locator, rng)
+            locator = SimMouthLocator.for_config(world, self.config, rng)
             with self.lock:
                 old = self.world
                 old.pumps.step(old.time_s, 0.0)  # apply queued setpoints before the clock resets
@@ -474,11 +475,12 @@ class ServeHandle:
 
 
 def mouth_detection(locator: SimMouthLocator) -> dict[str, list[float]]:
-    """The detection the simulated locator reports (truth + its per-patient error)."""
-    return {
-        "point_m": _floats(locator.true_point_m + locator.position_error_m),
-        "axis": _floats(locator.detected_axis),
-    }
+    """The locator's detection from RGB-D frames rendered at the episode's start (swabd's
+    detector on the rendered face, world frame); ``{}`` if it found none."""
+    pose = locator.detect_now()
+    if pose is None:
+        return {}
+    return {"point_m": _floats(pose.point_m), "axis": _floats(pose.axis)}
 
 
 def start_serve(config: Config, seed: int = 0, real_time_factor: float = 1.0) -> ServeHandle:
@@ -493,7 +495,7 @@ def start_serve(config: Config, seed: int = 0, real_time_factor: float = 1.0) ->
     patient = random_patient(sim, rng)
     world = SimWorld(sim, patient, rng)
     renderer = TactileRenderer(sim.renderer, rng)
-    locator = SimMouthLocator(world, sim.locator, rng)
+    locator = SimMouthLocator.for_config(world, config, rng)
     lock = threading.RLock()
     runner = _WorldRunner(world, lock, real_time_factor)
     closers: list[Any] = []

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from swabd.config import param
 
 from .devices import ArmSettings, CameraSettings, PumpSettings
+from .face import FaceSettings
 from .locator import LocatorSettings
 from .patient import PatientSettings
 from .pump_mcu import PumpMcuSettings
@@ -41,3 +42,4 @@ class SimSettings:
     camera: CameraSettings  # simulated sensor camera timing
     rig: RigSettings  # force-gauge calibration rig
     locator: LocatorSettings  # simulated mouth detection
+    face: FaceSettings  # simulated RGB-D view of the face (mouth detection input)

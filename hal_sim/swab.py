@@ -17,6 +17,9 @@ rests on the sensor film with a small preload. Everything here is in the tool fr
 * Below the seating pressure the fingers do not hold the swab: it carries no load and is not
   on the film (no blob).
 
+* Placement (:class:`SwabPlacement`): where a grip seats the swab between the fingers, and how
+  a release, a shift of the open gripper and a regrip move it (the gripping calibration).
+
 Limits: the shaft is rigid (a real shaft bends ~4 mm at 0.35 N, an order below the pivot
 rotation the paper measures); gravity and the swab's inertia are neglected (~1 g); lateral and
 axial are uncoupled; the film has no lateral friction on the rear end.
@@ -26,6 +29,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from swabd.config import ConfigError, param
 
@@ -237,4 +242,36 @@ class SensorOptics:
         return (
             self.centre_u + m[0] * dx_m + m[1] * dy_m,
             self.centre_v + m[2] * dx_m + m[3] * dy_m,
+        )
+
+
+class SwabPlacement:
+    """Where the swab sits between the fingers (tool x, y, m), and how a regrip moves it.
+
+    The paper's gripping calibration: the swab waits in its holder at a fixed position, but
+    every grip places it a little off the gripper's centre. With the gripper open the swab
+    stays in the holder; moving the open gripper by ``shift`` and closing it again leaves the
+    swab at ``offset - gain * shift + noise``: ``gain`` (near 1, drawn once per device) is how
+    faithfully the fingers' closing realises a commanded shift, ``noise`` (per grip) where the
+    pads' friction happens to seat the swab.
+    """
+
+    def __init__(
+        self,
+        offset_m: tuple[float, float],
+        gain: float,
+        noise_m: float,
+        rng: np.random.Generator,
+    ) -> None:
+        self.offset_m = (float(offset_m[0]), float(offset_m[1]))
+        self._gain = gain
+        self._noise_m = noise_m
+        self._rng = rng
+
+    def regrip(self, shift_m: tuple[float, float]) -> None:
+        """The gripper, opened, moved by ``shift_m`` (tool x, y) and closed again."""
+        n = self._noise_m
+        self.offset_m = (
+            self.offset_m[0] - self._gain * shift_m[0] + n * float(self._rng.standard_normal()),
+            self.offset_m[1] - self._gain * shift_m[1] + n * float(self._rng.standard_normal()),
         )

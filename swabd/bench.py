@@ -52,6 +52,7 @@ def bench_cycle(config: Config, min_cycles: int, seed: int) -> dict[str, object]
         for i, name in enumerate(STAGES)
     }
     return {
+        "extractor": config.tactile.extractor,
         "cycles": len(with_frame) + len(without),
         "frame_cycles": len(with_frame),
         "episodes": episode,
@@ -165,8 +166,16 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
 
 
 def run_cli(
-    config: Config, what: str, cycles: int, seed: int, as_json: bool, seconds: float = 10.0
+    config: Config,
+    what: str,
+    cycles: int,
+    seed: int,
+    as_json: bool,
+    seconds: float = 10.0,
+    extractor: str = "",
 ) -> int:
+    if extractor:  # --extractor: override [tactile] extractor (the model loads as configured)
+        config = config.replace("tactile", extractor=extractor)
     if what == "loop":
         result = bench_loop(config, seconds)
         if not as_json:
@@ -182,7 +191,10 @@ def run_cli(
     result = bench_cycle(config, cycles, seed)
     if not as_json:
         t, n = result["total_ms"], result["no_frame_ms"]
-        print(f"{result['cycles']} cycles ({result['frame_cycles']} with a new 640x480 frame)")
+        print(
+            f"{result['cycles']} cycles ({result['frame_cycles']} with a new 640x480 frame), "
+            f"{result['extractor']} extractor"
+        )
         print(f"with a new frame  median {t['median']} ms  p99 {t['p99']} ms  max {t['max']} ms")
         print(f"predict only      median {n['median']} ms  p99 {n['p99']} ms  max {n['max']} ms")
         for name, s in result["stages"].items():

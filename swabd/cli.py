@@ -38,10 +38,9 @@ def _parser() -> argparse.ArgumentParser:
         help="inject faults: 'all' or a comma list of kinds; --episodes episodes per kind",
     )
 
-    cal = sub.add_parser("calibrate", help="fit the force calibration on the simulated rig")
-    _add_config(cal)
-    cal.add_argument("--seed", type=int, default=7, help="rig seed (default 7)")
-    cal.add_argument("--out", help="output file (default: force.calibration_file)")
+    from swabd.calibrate.cli import add_parser as add_calibrate  # reference, force, grip
+
+    add_calibrate(sub, _add_config)
 
     run = sub.add_parser("run", help="the daemon: real drivers, the 125 Hz loop, the operator")
     _add_config(run)
@@ -71,6 +70,11 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--cycles", type=int, default=5000, help="at least this many cycles")
     bench.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
     bench.add_argument("--json", action="store_true", help="only the JSON line")
+    bench.add_argument(
+        "--extractor",
+        choices=("classical", "fcn"),
+        help="contact extractor (default: [tactile] extractor)",
+    )
 
     ctl = sub.add_parser("ctl", help="operator commands to the running daemon")
     _add_config(ctl)
@@ -81,6 +85,10 @@ def _parser() -> argparse.ArgumentParser:
 
     check = sub.add_parser("check-config", help="validate the configuration and exit")
     _add_config(check)
+
+    from swabd.position.cli import add_parser as add_locate  # swabd locate
+
+    add_locate(sub, _add_config)
 
     log = sub.add_parser("log", help="read MCAP logs: info, plot, export, replay, recover")
     log_sub = log.add_subparsers(
@@ -143,12 +151,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             from swabd.bench import run_cli as bench_cli
 
             return bench_cli(
-                load(args.config), args.what, args.cycles, args.seed, args.json, args.seconds
+                load(args.config),
+                args.what,
+                args.cycles,
+                args.seed,
+                args.json,
+                args.seconds,
+                args.extractor or "",
             )
         if args.command == "calibrate":
-            from swabd.calibrate import run_cli as calibrate_cli
+            from swabd.calibrate.cli import run_cli as calibrate_cli
 
-            return calibrate_cli(load(args.config), args.seed, args.out)
+            return calibrate_cli(args)
+        if args.command == "locate":
+            from swabd.position.cli import run_cli as locate_cli
+
+            return locate_cli(load(args.config), args)
         if args.command == "log" and args.log_command in ("info", "plot", "export"):
             from swabd.log.tools import run_cli as log_tools_cli
 

@@ -238,29 +238,28 @@ class Daemon:
 
     # -- start-up -------------------------------------------------------------------------
     def build(self) -> None:
-        from drivers.camera import OpenCvCamera
         from drivers.piper import PiperArm
-        from drivers.pumps import SerialPumps
         from drivers.sim_arm import SimulatedArm
-        from swabd.simulate import calibration_file, load_calibration
+        from swabd.calibrate.files import load_daemon_calibrations
+        from swabd.simulate import calibration_file
 
         c, d = self.config, self.devices
-        camera_settings = c.camera
-        if "camera_source" in d:
-            camera_settings = _replace(camera_settings, source=d["camera_source"])
+        # calibration files first: a bad one is one line before any device is opened
+        calibrations = load_daemon_calibrations(c)
         arm_settings = c.arm
         if "arm_channel" in d:
             arm_settings = _replace(
                 arm_settings, interface=d["arm_interface"], channel=d["arm_channel"]
             )
-        self.camera = OpenCvCamera(camera_settings)
-        self.pumps = SerialPumps(c.pumps, port=d.get("pumps_port", c.pumps.port))
+        self.camera = open_camera(c, d)
+        self.pumps = open_pumps(c, d)
         self.arm = (
             SimulatedArm(c.sim.arm) if arm_settings.driver == "sim" else PiperArm(arm_settings)
         )
         self.locator = _locator(d.get("locator_url", c.daemon.locator_url))
-        self.calibration = load_calibration(c)
+        self.calibration = calibrations.force
         self.calibration_path = calibration_file(c)
+        self.grip_calibration = calibrations.grip  # validated; GRIP's use: docs/calibration.md
         self.cycle = Cycle(
             c,
             self.camera,
@@ -270,6 +269,8 @@ class Daemon:
             self.calibration,
             self.camera.negotiated(),
         )
+        # each PREPARE capture is checked against the calibrated bare film (None: no check)
+        self.cycle.perception.set_reference_check(calibrations.reference_check)
 
     def check_devices(self) -> str:
         """'' when every device delivered fresh data in time, else a one-line reason."""
@@ -523,6 +524,31 @@ def _stale(record) -> bool:
     return bool(fault) and ("stale" in fault or "deadline" in fault)
 
 
+def open_camera(config: Config, devices: dict[str, str]):
+    """The tactile camera as configured (``devices``: overrides from `hal_sim serve`)."""
+    from drivers.camera import OpenCvCamera
+
+    settings = config.camera
+    if "camera_source" in devices:
+        settings = _replace(settings, source=devices["camera_source"])
+    return OpenCvCamera(settings)
+
+
+def open_pumps(config: Config, devices: dict[str, str]):
+    """The pump link as configured (``devices``: overrides from `hal_sim serve`)."""
+    from drivers.pumps import SerialPumps
+
+    return SerialPumps(config.pumps, port=devices.get("pumps_port", config.pumps.port))
+
+
+def read_devices_file(path: str) -> dict[str, str]:
+    """The device paths a `hal_sim serve` wrote (``--devices FILE``)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read device paths: {exc}") from None
+
+
 def _replace(settings: Any, **changes: Any) -> Any:
     import dataclasses
 
@@ -543,10 +569,5 @@ class _NoLocator:
 
 
 def run_cli(config: Config, devices_file: str | None) -> int:
-    devices = None
-    if devices_file:
-        try:
-            devices = json.loads(Path(devices_file).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"{devices_file}: cannot read device paths: {exc}") from None
+    devices = read_devices_file(devices_file) if devices_file else None
     return Daemon(config, devices).run()

@@ -12,26 +12,35 @@ from measurements, never constants copied from a model. It has three parts:
 
 Outside the measured range the estimate is flagged over-range: a calibration is never
 extrapolated silently, and an over-range reading is never clipped or read as zero.
+
+Storage: JSON, ``format`` "swabd-force-calibration" with ``format_version`` 2 and a
+``provenance`` table (written by ``swabd calibrate force``, docs/calibration.md). Version 1
+files (no provenance) are read only from old logs' metadata (``swabd log replay``).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from swabd.config import param
 
 AXES = ("x", "y", "z")
+FORMAT = "swabd-force-calibration"
+FORMAT_VERSION = 2
+_LEGACY_FORMAT = "swabd-force-calibration/1"  # version 1: no format_version, no provenance
 
 
 @dataclass(frozen=True)
 class ForceSettings:
     calibration_file: str = param(
-        "force calibration JSON (written by `swabd calibrate`); relative to config.toml"
+        "force calibration JSON (`swabd calibrate force`); relative to config.toml"
     )
     range_margin_px: float = param(
         "tolerance beyond the calibrated offset range before a reading is over-range, px",
@@ -78,6 +87,7 @@ class ForceCalibration:
     gripper_kpa: float
     samples: int
     source: str
+    provenance: dict[str, Any] = field(default_factory=dict)  # who, when, from what
 
     def tactile_offset_px(
         self, x_px: float, y_px: float, r_px: float, zero: tuple[float, float, float]
@@ -109,7 +119,9 @@ class ForceCalibration:
     def to_json(self) -> str:
         return json.dumps(
             {
-                "format": "swabd-force-calibration/1",
+                "format": FORMAT,
+                "format_version": FORMAT_VERSION,
+                "provenance": self.provenance,
                 "image_to_tool": self.image_to_tool.tolist(),
                 "gripper_kpa": self.gripper_kpa,
                 "samples": self.samples,
@@ -133,18 +145,40 @@ class ForceCalibration:
 
     @classmethod
     def load(cls, path: str | Path) -> ForceCalibration:
+        """A calibration file for use (daemon, simulator): the current version only."""
         try:
             text = Path(path).read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ValueError(f"{path}: cannot read force calibration: {exc.strerror}") from None
-        return cls.loads(text, path)
+        except (OSError, UnicodeDecodeError) as exc:
+            why = getattr(exc, "strerror", None) or exc
+            raise ValueError(f"{path}: cannot read force calibration: {why}") from None
+        return cls.loads(text, path, legacy=False)
 
     @classmethod
-    def loads(cls, text: str, path: str | Path) -> ForceCalibration:
-        """Parse calibration JSON ``text``; ``path`` names it in errors."""
+    def loads(cls, text: str, path: str | Path, legacy: bool = True) -> ForceCalibration:
+        """Parse calibration JSON ``text``; ``path`` names it in errors. ``legacy`` also
+        accepts version 1 (an old log's metadata)."""
         try:
             data = json.loads(text)
-            if data.get("format") != "swabd-force-calibration/1":
+            if not isinstance(data, dict):
+                raise ValueError("not a JSON object")
+            provenance: dict[str, Any] = {}
+            if data.get("format") == _LEGACY_FORMAT:
+                if not legacy:
+                    raise ValueError(
+                        "format version 1 (no provenance) is not accepted: "
+                        "re-run `swabd calibrate force`"
+                    )
+            elif data.get("format") == FORMAT:
+                version = data.get("format_version")
+                if version != FORMAT_VERSION or isinstance(version, bool):
+                    raise ValueError(
+                        f"format_version {version!r} not supported (this swabd reads "
+                        f"{FORMAT_VERSION}): re-run `swabd calibrate force`"
+                    )
+                provenance = data.get("provenance")
+                if not isinstance(provenance, dict) or not provenance.get("created_utc"):
+                    raise ValueError("provenance missing (who made it, when, from what)")
+            else:
                 raise ValueError(f"unknown format {data.get('format')!r}")
             matrix = np.array(data["image_to_tool"], dtype=float)
             if matrix.shape != (2, 2) or not np.all(np.isfinite(matrix)):
@@ -159,9 +193,14 @@ class ForceCalibration:
                 if axis.t_min_px >= axis.t_max_px:
                     raise ValueError(f"axis {name} has an empty valid range")
             return cls(
-                matrix, axes, float(data["gripper_kpa"]), int(data["samples"]), data["source"]
+                matrix,
+                axes,
+                float(data["gripper_kpa"]),
+                int(data["samples"]),
+                str(data["source"]),
+                provenance,
             )
-        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, json.JSONDecodeError) as exc:
             raise ValueError(f"{path}: invalid force calibration: {exc}") from None
 
 
@@ -217,4 +256,11 @@ def fit(samples: list[CalibrationSample], gripper_kpa: float, source: str) -> Fo
         else:
             t = np.array([-s.offset_px[2] for s in own])
         axes.append(fit_axis(t, np.array([s.force_n for s in own])))
-    return ForceCalibration(matrix, (axes[0], axes[1], axes[2]), gripper_kpa, len(samples), source)
+    # the least a file must say about itself; `swabd calibrate force` adds the rest
+    provenance = {
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "source": source,
+    }
+    return ForceCalibration(
+        matrix, (axes[0], axes[1], axes[2]), gripper_kpa, len(samples), source, provenance
+    )

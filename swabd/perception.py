@@ -9,6 +9,7 @@ between frames.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,7 @@ from swabd.tactile import (
     ZeroBlob,
     ZeroBlobBuilder,
 )
+from swabd.tactile_fcn import extractor_factory
 
 _NAN3 = np.full(3, math.nan)
 NO_FORCE = ForceEstimate(_NAN3, math.nan, False, "")
@@ -44,6 +46,7 @@ class Percept:
     zero_ready: bool
     zero_error: str
     zero_centre_offset_px: float
+    reference_error: str = ""  # why the fresh bare-film reference was refused ("" none)
 
 
 class Perception:
@@ -59,6 +62,8 @@ class Perception:
         self.calibration = calibration
         self.camera_settings = camera_settings
         self.blob_filter = BlobFilter(tactile)
+        # [tactile] extractor: classical or fcn (whose model loads here, once, at start-up)
+        self._make_extractor = extractor_factory(tactile)
         self.reference: ReferenceFrame | None = None
         self.extractor: ContactExtractor | None = None
         self.zero: ZeroBlob | None = None
@@ -69,6 +74,13 @@ class Perception:
         self._frame_time_s = math.nan
         self._invalid_frames = 0
         self._over_range = ""
+        self._reference_check: Callable[[ReferenceFrame], str] | None = None
+        self._reference_error = ""
+
+    def set_reference_check(self, check: Callable[[ReferenceFrame], str] | None) -> None:
+        """Judge every fresh bare-film reference (the calibrated one, swabd.calibrate): a
+        refused capture is not used, and ``reference_error`` says why until the next capture."""
+        self._reference_check = check
 
     def new_task(self) -> None:
         """A new sampling: a new swab in the gripper, so a new zero-force blob (and a fresh
@@ -83,7 +95,7 @@ class Perception:
 
     def set_reference(self, reference: ReferenceFrame) -> None:
         self.reference = reference
-        self.extractor = ContactExtractor(self.tactile_settings, reference)
+        self.extractor = self._make_extractor(reference)
 
     def step(self, time_s: float, frame: TactileFrame | None, capture: str) -> Percept:
         return self.perceive(time_s, self.measure(frame, capture), capture)
@@ -93,6 +105,8 @@ class Perception:
 
         This is the part ``swabd log replay`` skips: the log holds its output.
         """
+        if capture != "reference":
+            self._reference_error = ""  # the error of a capture request ends with it
         if frame is None or frame.sequence == self._last_sequence:
             return None
         self._last_sequence = frame.sequence
@@ -123,14 +137,21 @@ class Perception:
             zero_ready=self.zero is not None,
             zero_error=self._zero_error,
             zero_centre_offset_px=self._zero_centre_offset_px(),
+            reference_error=self._reference_error,
         )
 
     def _capture_reference(self, frame: TactileFrame) -> None:
         if self._reference_builder is None:
             self._reference_builder = ReferenceBuilder(self.tactile_settings)
         if self._reference_builder.add(frame):
-            self.set_reference(self._reference_builder.result(self.camera_settings))
+            fresh = self._reference_builder.result(self.camera_settings)
             self._reference_builder = None
+            check = self._reference_check
+            reason = check(fresh) if check is not None else ""
+            if reason:
+                self._reference_error = reason  # not used; the next frames capture again
+            else:
+                self.set_reference(fresh)
 
     def _capture_zero(self, measurement: BlobMeasurement) -> None:
         if self._zero_builder is None:

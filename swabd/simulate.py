@@ -230,7 +230,7 @@ class Episode:
         self.patient = random_patient(config.sim, rng)
         self.world = SimWorld(config.sim, self.patient, rng)
         self.devices = make_devices(self.world, rng)
-        self.locator = SimMouthLocator(self.world, config.sim.locator, rng)
+        self.locator = SimMouthLocator.for_config(self.world, config, rng)
         self.injector = None
         camera, arm, pumps = self.devices.camera, self.devices.arm, self.devices.pumps
         if fault:

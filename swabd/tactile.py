@@ -58,6 +58,8 @@ from swabd.config import ConfigError, param
 from swabd.hal import TactileFrame
 
 NAN = float("nan")
+#: Inference backends of the fcn extractor (swabd/tactile_fcn.py).
+BACKENDS = ("opencv", "onnxruntime")
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,6 +100,12 @@ class TactileSettings:
     filter_gate_chi2: float = param("Mahalanobis gate (chi-square, 3 dof)", min=0.1, max=1e6)
     filter_max_gated: int = param("consecutive gated measurements before re-init", min=1, max=100)
     filter_valid_max_age_s: float = param("max age of the last good measurement", min=0, max=10)
+    extractor: str = param("contact extractor", choices=("classical", "fcn"))
+    fcn_model_file: str = param("ONNX model of the fcn extractor ('': the shipped one)")
+    fcn_backend: str = param("inference backend of the fcn extractor", choices=BACKENDS)
+    fcn_min_contrast_fraction: float = param(
+        "weakest blob the fcn extractor accepts", min=0.01, max=1.0
+    )
 
     def validate(self) -> None:
         cu, cv = self.sensing_centre_px
@@ -118,6 +126,10 @@ class TactileSettings:
             raise ConfigError(
                 f"max_blob_area_px2 = {self.max_blob_area_px2}: must be > min_blob_area_px2"
             )
+        if self.extractor == "fcn":  # the model must load (a bad path fails at start-up)
+            from swabd.tactile_fcn import check_model
+
+            check_model(self)
 
 
 class ContactStatus(enum.Enum):

@@ -1,0 +1,1 @@
+"""Calibration tools (`swabd calibrate reference|force|grip`), docs/calibration.md."""

@@ -1,0 +1,65 @@
+"""The calibration files the daemon loads at start-up, each checked against the configuration.
+
+A file of the wrong kind, version or shape, or made for other settings, is one ValueError line
+naming the file (the command line prints it and exits 2) before any device is opened.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from swabd.calibrate.common import config_relative
+from swabd.calibrate.grip import GripCalibration
+from swabd.calibrate.reference import CalibratedReference, ReferenceCheck
+from swabd.config import Config
+from swabd.force import ForceCalibration
+
+
+@dataclass(frozen=True)
+class DaemonCalibrations:
+    force: ForceCalibration
+    reference_check: ReferenceCheck | None  # None: [calibration] reference_file = ""
+    grip: GripCalibration | None  # None: [calibration] grip_file = ""
+
+
+def load_force(config: Config) -> ForceCalibration:
+    path = config_relative(config, config.force.calibration_file)
+    force = ForceCalibration.load(path)
+    grip = config.sequencer
+    if abs(force.gripper_kpa - grip.gripper_kpa) > grip.pressure_tolerance_kpa:
+        raise ValueError(
+            f"{path}: made at {force.gripper_kpa} kPa, but [sequencer] gripper_kpa = "
+            f"{grip.gripper_kpa}: the force scales with the pressure; recalibrate"
+        )
+    return force
+
+
+def load_reference_check(config: Config) -> ReferenceCheck | None:
+    c = config.calibration
+    if not c.reference_file:
+        return None
+    path = config_relative(config, c.reference_file)
+    reference = CalibratedReference.load(path)
+    try:
+        return ReferenceCheck(reference, config.tactile, c.reference)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def load_grip(config: Config) -> GripCalibration | None:
+    c = config.calibration
+    if not c.grip_file:
+        return None
+    path = config_relative(config, c.grip_file)
+    grip = GripCalibration.load(path)
+    cu, cv = config.tactile.sensing_centre_px
+    if abs(grip.centre_px[0] - cu) > 0.5 or abs(grip.centre_px[1] - cv) > 0.5:
+        raise ValueError(
+            f"{path}: made for the sensing centre {list(grip.centre_px)}, [tactile] "
+            f"sensing_centre_px = {[cu, cv]}: re-run `swabd calibrate grip`"
+        )
+    return grip
+
+
+def load_daemon_calibrations(config: Config) -> DaemonCalibrations:
+    return DaemonCalibrations(load_force(config), load_reference_check(config), load_grip(config))

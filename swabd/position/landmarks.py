@@ -1,0 +1,176 @@
+"""Face landmark providers: 68 iBUG points (x right, y down, pixels) per face in an RGB image.
+
+- :class:`GivenLandmarks`: landmarks handed over (another detector, a file, the simulator).
+- :class:`DlibLandmarks`: the paper's method, dlib's HOG face detector and its 68-point shape
+  predictor (Kazemi and Sullivan's ensemble of regression trees). An optional extra
+  (``pip install 'swabd[dlib]'``: ``dlib`` and ``face_recognition_models``, which ships
+  ``shape_predictor_68_face_landmarks.dat``). The model file is located without importing
+  ``face_recognition_models`` (its ``__init__`` needs ``pkg_resources``, gone from recent
+  setuptools). Licence: the package is MIT/CC0, but the 68-point model was trained on the
+  iBUG 300-W data set, whose licence excludes commercial use (docs/position.md).
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import importlib.util
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+DLIB_MODEL = "shape_predictor_68_face_landmarks.dat"
+DLIB_MODEL_PACKAGE = "face_recognition_models"
+
+
+class ProviderUnavailableError(ValueError):
+    """A provider's package or model is missing (one line: what to install)."""
+
+
+class LandmarkProvider(Protocol):
+    def faces(self, rgb: np.ndarray) -> list[np.ndarray]:
+        """One (68, 2) array of pixel coordinates per face found in ``rgb`` (H x W x 3 RGB)."""
+        ...
+
+
+def check_faces(faces: Any, where: str = "landmarks") -> list[np.ndarray]:
+    """Each face as a finite float (68, 2) array; ValueError (one line) otherwise."""
+    if isinstance(faces, np.ndarray) and faces.ndim == 2:
+        faces = [faces]
+    out = []
+    for i, face in enumerate(faces):
+        try:
+            arr = np.asarray(face, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: face {i} is not an array of numbers") from None
+        if arr.shape != (68, 2):
+            raise ValueError(f"{where}: face {i} has shape {arr.shape}, expected 68 x 2 (iBUG)")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{where}: face {i} has a non-finite coordinate")
+        out.append(arr)
+    return out
+
+
+class GivenLandmarks:
+    """Landmarks supplied by the caller; the image is not looked at."""
+
+    def __init__(self, faces: Sequence[np.ndarray] | np.ndarray = ()) -> None:
+        self.set(faces)
+
+    def set(self, faces: Sequence[np.ndarray] | np.ndarray) -> None:
+        self._faces = check_faces(faces)
+
+    def faces(self, rgb: np.ndarray) -> list[np.ndarray]:
+        return [f.copy() for f in self._faces]
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> GivenLandmarks:
+        return cls(load_landmarks(path))
+
+
+def load_landmarks(path: str | Path) -> list[np.ndarray]:
+    """Faces from a ``.npy`` ((68, 2) or (F, 68, 2)) or a JSON file (``{"faces": [face, ...]}``,
+    a list of faces, or one face; a face is 68 [x, y] pairs). ValueError (one line) if bad."""
+    path = Path(path)
+    where = str(path)
+    if path.suffix.lower() == ".npy":
+        try:
+            data = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as exc:
+            raise ValueError(f"{where}: cannot read landmarks: {_first_line(exc)}") from None
+        if data.ndim == 2:
+            return check_faces([data], where)
+        if data.ndim == 3:
+            return check_faces(list(data), where)
+        raise ValueError(f"{where}: shape {data.shape}, expected 68 x 2 or F x 68 x 2")
+    try:
+        payload = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ValueError(f"{where}: cannot read landmarks: {exc.strerror}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{where}: not a JSON landmarks file: {_first_line(exc)}") from None
+    if isinstance(payload, dict):
+        if "faces" not in payload:
+            raise ValueError(f'{where}: a JSON object needs a "faces" list')
+        payload = payload["faces"]
+    if not isinstance(payload, list):
+        raise ValueError(f"{where}: expected a list of faces")
+    if len(payload) == 68 and all(_is_pair(p) for p in payload):
+        payload = [payload]  # one face
+    return check_faces(payload, where)
+
+
+def _is_pair(p: Any) -> bool:
+    return (
+        isinstance(p, list)
+        and len(p) == 2
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
+    )
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def find_dlib_model() -> Path:
+    """The 68-point model of the installed ``face_recognition_models``, without importing it."""
+    candidates: list[Path] = []
+    try:
+        spec = importlib.util.find_spec(DLIB_MODEL_PACKAGE)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is not None and spec.submodule_search_locations:
+        candidates += [Path(p) / "models" / DLIB_MODEL for p in spec.submodule_search_locations]
+    try:
+        files = importlib.metadata.distribution(DLIB_MODEL_PACKAGE).files or []
+        candidates += [Path(f.locate()) for f in files if f.name == DLIB_MODEL]
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise ProviderUnavailableError(
+        f"dlib provider: {DLIB_MODEL} not found: install the model package "
+        f"(pip install 'swabd[dlib]' or pip install {DLIB_MODEL_PACKAGE})"
+    )
+
+
+class DlibLandmarks:
+    """dlib's frontal face detector (HOG) and 68-point shape predictor."""
+
+    def __init__(self, model_path: str | Path | None = None, upsample: int = 1) -> None:
+        try:
+            import dlib  # optional extra
+        except ImportError:
+            raise ProviderUnavailableError(
+                "dlib provider: dlib is not installed (pip install 'swabd[dlib]')"
+            ) from None
+        path = Path(model_path) if model_path is not None else find_dlib_model()
+        if not path.is_file():
+            raise ProviderUnavailableError(f"dlib provider: model {path} not found")
+        self._detector = dlib.get_frontal_face_detector()
+        self._predictor = dlib.shape_predictor(str(path))
+        self.model_path = path
+        self.upsample = int(upsample)
+
+    def faces(self, rgb: np.ndarray) -> list[np.ndarray]:
+        image = np.ascontiguousarray(rgb, dtype=np.uint8)
+        out = []
+        for rect in self._detector(image, self.upsample):
+            shape = self._predictor(image, rect)
+            out.append(np.array([(shape.part(i).x, shape.part(i).y) for i in range(68)], float))
+        return out
+
+
+def make_provider(name: str, landmarks_path: str | Path | None = None) -> LandmarkProvider:
+    """``given`` (needs ``landmarks_path``) or ``dlib``."""
+    if name == "given":
+        if landmarks_path is None:
+            raise ValueError("provider 'given' needs a landmarks file (--landmarks FILE)")
+        return GivenLandmarks.from_file(landmarks_path)
+    if name == "dlib":
+        return DlibLandmarks()
+    raise ValueError(f"unknown landmark provider {name!r} (known: given, dlib)")

@@ -1,0 +1,382 @@
+"""swabd/tactile_fcn.py: the FCN contact extractor, its shipped model, config selection and the
+training script (issue 6, "FCN contact extraction").
+
+Frames come from hal_sim's renderer (noise and drift on) and from training/data.py's hard
+cases, all seeded; the thresholds sit a little below the numbers docs/fcn.md reports.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hal_sim.renderer import BlobTruth, RendererSettings
+from swabd.config import ConfigError, loads, parse_section
+from swabd.force import ForceCalibration
+from swabd.perception import Perception
+from swabd.tactile import ContactExtractor, ContactStatus, ReferenceFrame, TactileSettings
+from swabd.tactile_fcn import (
+    DEFAULT_MODEL,
+    ContactModel,
+    FcnContactExtractor,
+    load_model,
+    read_sidecar,
+)
+from tests.test_tactile import _raw, _reference
+from tests.test_tactile_garbage import BLOBLESS, GARBAGE, LIGHTING, MISMATCH, _u8
+from tests.test_tactile_garbage import Camera as GarbageCamera
+from training import data
+from training.evaluate import held_out, segmentation_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Reasons that say the frame as a whole is wrong (the FCN extractor shares these checks).
+FRAME_REASONS = (MISMATCH, LIGHTING, "black frame", "saturated frame", "frozen frame")
+
+
+@pytest.fixture(scope="module")
+def settings() -> TactileSettings:
+    return parse_section(TactileSettings, _raw()["tactile"], "tactile")
+
+
+@pytest.fixture(scope="module")
+def renderer_settings() -> RendererSettings:
+    return parse_section(RendererSettings, _raw()["sim"]["renderer"], "sim.renderer")
+
+
+@pytest.fixture(scope="module")
+def model(settings: TactileSettings) -> ContactModel:
+    return load_model(dataclasses.replace(settings, extractor="fcn"))
+
+
+@pytest.fixture(scope="module")
+def camera(renderer_settings: RendererSettings) -> GarbageCamera:
+    return GarbageCamera(renderer_settings, seed=31)
+
+
+@pytest.fixture(scope="module")
+def reference(settings: TactileSettings, camera: GarbageCamera) -> ReferenceFrame:
+    return _reference(settings, camera)
+
+
+@pytest.fixture
+def extractor(
+    settings: TactileSettings, reference: ReferenceFrame, model: ContactModel
+) -> FcnContactExtractor:
+    return FcnContactExtractor(settings, reference, model)
+
+
+# ---- the shipped model -----------------------------------------------------------------------
+
+
+def test_shipped_model_loads_and_runs_with_opencv_alone() -> None:
+    """No torch (nor onnx, nor onnxruntime) at run time: the model loads through cv2.dnn."""
+    code = (
+        "import sys\n"
+        "class Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] in ('torch', 'onnx', 'onnxruntime'):\n"
+        "            raise ImportError(name)\n"
+        "sys.meta_path.insert(0, Block())\n"
+        "import numpy as np\n"
+        "from swabd.tactile_fcn import DEFAULT_MODEL, ContactModel\n"
+        "m = ContactModel(DEFAULT_MODEL, 'opencv')\n"
+        "out = m.run(np.zeros((1, 2, 56, 56), np.float32))\n"
+        "assert not {'torch', 'onnx', 'onnxruntime'} & set(sys.modules)\n"
+        "print(out.shape, bool(np.isfinite(out).all()))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "(56, 56) True"
+
+
+def test_sidecar_describes_the_model() -> None:
+    info = read_sidecar(DEFAULT_MODEL)
+    raw = info.raw
+    assert info.cell_px == data.CELL_PX and info.size_multiple == data.SIZE_MULTIPLE
+    assert raw["file"] == DEFAULT_MODEL.name
+    assert raw["training"]["seed"] >= 0 and raw["training"]["train_frames"] > 0
+    assert raw["metrics"]["iou"] > 0.8 and raw["metrics"]["pixel_accuracy"] > 0.99
+    import hashlib
+
+    assert raw["sha256"] == hashlib.sha256(DEFAULT_MODEL.read_bytes()).hexdigest()
+
+
+def test_segmentation_accuracy_and_iou_on_held_out_frames(
+    settings: TactileSettings, renderer_settings: RendererSettings, model: ContactModel
+) -> None:
+    """Seeded held-out frames of every hard case, on a film appearance not trained on."""
+    samples, devices = held_out(settings, renderer_settings, seed=7, per_kind=5, devices=2)
+    metrics = segmentation_metrics(model, samples, devices)
+    overall = metrics["all"]
+    assert overall["pixel_accuracy"] > 0.995  # type: ignore[index]
+    assert overall["film_pixel_accuracy"] > 0.993  # type: ignore[index]
+    assert overall["iou"] > 0.8  # type: ignore[index]
+    assert metrics["no_contact"]["film_pixel_accuracy"] > 0.999  # type: ignore[index]
+
+
+# ---- the extractor ---------------------------------------------------------------------------
+
+
+def test_blob_within_tolerance_of_truth(
+    extractor: FcnContactExtractor, settings: TactileSettings, camera: GarbageCamera
+) -> None:
+    """Positions all over the sensing area, radii 10-40 px (the network's detection limit is
+    r ~ 8 px, docs/fcn.md; the device's smallest blob, the preload, is ~14 px), the
+    simulator's noise and drift."""
+    cu, cv = settings.sensing_centre_px
+    reach = settings.sensing_radius_px - settings.mask_margin_px
+    rng = np.random.default_rng(3)
+    errors_c, errors_r = [], []
+    for r in (10.0, 15.5, 27.3, 40.0):
+        for angle in np.linspace(0.0, 2.0 * math.pi, 7, endpoint=False):
+            for fraction in (0.0, 0.5, 1.0):
+                dist = fraction * (reach - r - 2.0)
+                truth = BlobTruth(
+                    cu + dist * math.cos(angle) + rng.uniform(-0.5, 0.5),
+                    cv + dist * math.sin(angle) + rng.uniform(-0.5, 0.5),
+                    r,
+                )
+                image = camera.image(truth, float(rng.uniform(0, 100)))
+                m = extractor.extract(camera.framed(image))
+                assert m.status is ContactStatus.CONTACT, (truth, m)
+                errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px))
+                errors_r.append(abs(m.r_px - truth.r_px))
+                assert m.contrast > 1.0 and m.reason == ""
+    assert max(errors_c) < 0.5 and max(errors_r) < 1.0
+    assert np.median(errors_c) < 0.2 and np.median(errors_r) < 0.2
+
+
+def test_same_answer_as_classical_on_simulator_frames(
+    extractor: FcnContactExtractor,
+    settings: TactileSettings,
+    reference: ReferenceFrame,
+    camera: GarbageCamera,
+) -> None:
+    """On the simulator's own frames both extractors measure the same blob (the force
+    calibration was fitted with the classical one)."""
+    classical = ContactExtractor(settings, reference)
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        truth = BlobTruth(float(rng.uniform(250, 390)), float(rng.uniform(170, 310)), 20.0)
+        frame = camera.framed(camera.image(truth, float(rng.uniform(0, 100))))
+        a, b = extractor.extract(frame), classical.extract(frame)
+        assert a.status is b.status is ContactStatus.CONTACT
+        assert (a.x_px, a.y_px, a.r_px) == pytest.approx((b.x_px, b.y_px, b.r_px), abs=0.05)
+
+
+def test_low_contrast_blob_found_where_the_threshold_misses_it(
+    settings: TactileSettings, renderer_settings: RendererSettings, model: ContactModel
+) -> None:
+    """A blob darkening the film by 9 % (the classical threshold is 12 %): CONTACT, accurate."""
+    faint = dataclasses.replace(
+        renderer_settings, blob_darkening_fraction=0.09, blob_ring_darkening_fraction=0.04
+    )
+    cam = GarbageCamera(faint, seed=8)
+    reference = _reference(settings, cam)
+    fcn = FcnContactExtractor(settings, reference, model)
+    classical = ContactExtractor(settings, reference)
+    for truth in (BlobTruth(320.3, 240.6, 25.0), BlobTruth(260.0, 300.0, 15.0)):
+        frame = cam.framed(cam.image(truth))
+        assert classical.extract(frame).status is ContactStatus.NO_CONTACT
+        m = fcn.extract(frame)
+        assert m.status is ContactStatus.CONTACT, m
+        assert math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px) < 0.5
+        assert abs(m.r_px - truth.r_px) < 1.0
+
+
+def test_no_contact_and_clipped_edge_blob(
+    extractor: FcnContactExtractor, settings: TactileSettings, camera: GarbageCamera
+) -> None:
+    for k in range(5):
+        assert extractor.extract(camera.framed(camera.image(None, 3.0 * k))).status is (
+            ContactStatus.NO_CONTACT
+        )
+    cu, cv = settings.sensing_centre_px
+    edge = BlobTruth(cu + settings.sensing_radius_px - 20.0, cv, 25.0)
+    m = extractor.extract(camera.framed(camera.image(edge)))
+    assert m.status is ContactStatus.INVALID and m.reason == "blob clipped by sensing edge"
+
+
+def test_same_frame_cached_and_frozen_frame_invalid(
+    extractor: FcnContactExtractor, camera: GarbageCamera
+) -> None:
+    image = camera.image(BlobTruth(320.0, 240.0, 20.0))
+    frame = camera.framed(image)
+    first = extractor.extract(frame)
+    assert extractor.extract(frame) is first and first.status is ContactStatus.CONTACT
+    again = extractor.extract(camera.framed(image.copy()))
+    assert again.status is ContactStatus.INVALID and again.reason == "frozen frame"
+
+
+# ---- garbage is never a contact ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(GARBAGE))
+def test_garbage_is_never_contact(
+    name: str, extractor: FcnContactExtractor, camera: GarbageCamera
+) -> None:
+    """The frame-level checks are the classical extractor's: the same INVALID reasons. Local
+    artefacts (a dark cross, a huge disc) are INVALID or, where the network does not call
+    them a contact, NO_CONTACT: never CONTACT."""
+    make, reasons = GARBAGE[name]
+    rng = np.random.default_rng(sum(map(ord, name)))
+    frame_level = all(r in FRAME_REASONS for r in reasons)
+    for draw in range(3):
+        m = extractor.extract(camera.framed(make(rng, camera)))
+        assert m.status is not ContactStatus.CONTACT, (name, m)
+        assert math.isnan(m.x_px) and m.area_px == 0.0
+        if frame_level:
+            allowed = reasons if draw == 0 else (*reasons, "frozen frame")
+            assert m.status is ContactStatus.INVALID and m.reason.startswith(allowed), (name, m)
+
+
+def test_random_blobless_compositions_are_never_contact(
+    extractor: FcnContactExtractor, camera: GarbageCamera
+) -> None:
+    """Film blended with garbage, gains far beyond the drift, noise patches, shifts."""
+    rng = np.random.default_rng(98)
+    garbage = [GARBAGE[name][0] for name in BLOBLESS]
+    invalid = 0
+    for _ in range(80):
+        film = camera.image(None, float(rng.uniform(0, 60))).astype(np.float32)
+        junk = garbage[int(rng.integers(len(garbage)))](rng, camera).astype(np.float32)
+        kind = int(rng.integers(3))
+        if kind == 0:
+            alpha = rng.uniform(0.5, 1.0)
+            image = (1 - alpha) * film + alpha * junk
+        elif kind == 1:
+            image = film * rng.choice([0.5, 0.65, 1.35, 1.6]) + rng.uniform(-10, 10)
+        else:
+            du, dv = (int(d) for d in rng.integers(30, 200, 2) * rng.choice([-1, 1], 2))
+            image = np.roll(film, (dv, du), axis=(0, 1))
+        m = extractor.extract(camera.framed(_u8(image)))
+        assert m.status is not ContactStatus.CONTACT, (kind, m)
+        invalid += m.status is ContactStatus.INVALID
+    assert invalid > 70
+
+
+@pytest.mark.parametrize(
+    ("make", "reason"),
+    [
+        (lambda img: img[::2, ::2].copy(), "wrong size 320x240"),
+        (lambda img: img.transpose(1, 0, 2), "wrong size 480x640"),
+        (lambda img: img.astype(np.float32), "not uint8 BGR"),
+        (lambda img: img[:, :, 0].copy(), "not uint8 BGR"),
+        (lambda img: None, "not uint8 BGR"),
+    ],
+    ids=["half-size", "transposed", "float32", "one-channel", "none"],
+)
+def test_malformed_arrays_are_invalid(
+    extractor: FcnContactExtractor, camera: GarbageCamera, make, reason: str
+) -> None:
+    m = extractor.extract(camera.framed(make(camera.image(BlobTruth(320.0, 240.0, 20.0)))))
+    assert m.status is ContactStatus.INVALID and m.reason == reason
+
+
+# ---- configuration -----------------------------------------------------------------------------
+
+
+def _config_text(**tactile: str) -> str:
+    text = (ROOT / "config.toml").read_text(encoding="utf-8")
+    for key, value in tactile.items():
+        lines = [ln for ln in text.splitlines() if ln.startswith(f"{key} = ")]
+        assert len(lines) == 1, key
+        text = text.replace(lines[0], f"{key} = {value}", 1)
+    return text
+
+
+def _calibration() -> ForceCalibration:
+    return ForceCalibration.load(ROOT / "calibration" / "force.json")
+
+
+@pytest.mark.parametrize(
+    ("name", "kind"), [("classical", ContactExtractor), ("fcn", FcnContactExtractor)]
+)
+def test_config_selects_the_extractor(
+    name: str, kind: type, reference: ReferenceFrame, camera: GarbageCamera
+) -> None:
+    tactile = parse_section(TactileSettings, {**_raw()["tactile"], "extractor": name}, "tactile")
+    perception = Perception(tactile, _raw_force(), _calibration(), {})
+    perception.set_reference(reference)
+    assert type(perception.extractor) is kind
+    m = perception.measure(camera.framed(camera.image(BlobTruth(330.0, 250.0, 18.0))), "")
+    assert m is not None and m.status is ContactStatus.CONTACT
+
+
+def _raw_force():
+    from swabd.force import ForceSettings
+
+    return parse_section(ForceSettings, _raw()["force"], "force")
+
+
+def test_bad_model_path_is_one_line_naming_the_key(tmp_path: Path) -> None:
+    text = _config_text(extractor='"fcn"', fcn_model_file='"no/such/model.onnx"')
+    with pytest.raises(ConfigError) as info:
+        loads(text, "bad.toml", sections=("tactile",))
+    message = str(info.value)
+    assert "\n" not in message and "tactile" in message and "fcn_model_file" in message
+    assert "no/such/model" in message
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text, encoding="utf-8")
+    done = subprocess.run(
+        [sys.executable, "-m", "swabd.cli", "check-config", "--config", str(bad)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2 and done.stdout == ""
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "fcn_model_file" in lines[0], done.stderr
+
+
+def test_corrupt_model_file_is_a_config_error(tmp_path: Path, settings: TactileSettings) -> None:
+    model = tmp_path / "broken.onnx"
+    model.write_bytes(b"not an onnx file")
+    model.with_suffix(".json").write_text(DEFAULT_MODEL.with_suffix(".json").read_text())
+    bad = dataclasses.replace(settings, extractor="fcn", fcn_model_file=str(model))
+    with pytest.raises(ConfigError, match=r"^tactile\.fcn_model_file = .*broken\.onnx"):
+        load_model(bad)
+    model.with_suffix(".json").write_text("{")
+    with pytest.raises(ConfigError, match="not a JSON model sidecar"):
+        load_model(bad)
+
+
+def test_classical_config_never_loads_a_model() -> None:
+    text = _config_text(fcn_model_file='"no/such/model.onnx"')
+    config = loads(text, "ok.toml", sections=("tactile",))
+    assert config.tactile.extractor == "classical"
+
+
+def test_onnxruntime_backend_matches_opencv(model: ContactModel, settings: TactileSettings) -> None:
+    pytest.importorskip("onnxruntime")
+    other = load_model(dataclasses.replace(settings, extractor="fcn", fcn_backend="onnxruntime"))
+    blob = np.random.default_rng(2).uniform(-0.2, 0.6, (1, 2, 56, 56)).astype(np.float32)
+    np.testing.assert_allclose(other.run(blob), model.run(blob), atol=1e-4)
+
+
+# ---- training ----------------------------------------------------------------------------------
+
+
+def test_training_smoke(tmp_path: Path) -> None:
+    """One tiny epoch: trains, exports ONNX, writes the sidecar; the result loads with cv2."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from training.train_contact_fcn import main
+
+    out = tmp_path / "smoke.onnx"
+    assert main(["--smoke", "--out", str(out)]) == 0
+    sidecar = json.loads(out.with_suffix(".json").read_text())
+    assert sidecar["training"]["epochs"] == 1 and sidecar["training"]["seed"] == 1
+    assert "iou" in sidecar["metrics"]
+    logits = ContactModel(out, "opencv").run(np.zeros((1, 2, 56, 56), np.float32))
+    assert logits.shape == (56, 56)
