@@ -107,6 +107,7 @@ class SimWorld:
         self._world_from_throat = patient.world_from_throat()
         self._mouth = patient.mouth_position_world_m
         self._head_velocity: tuple[float, float, float] | None = None  # fault injection
+        self._hand_force_tool: tuple[float, float, float] | None = None  # a hand on the tip
         m = self._world_from_throat.T
         self._m = tuple(float(v) for v in m.ravel())  # throat <- world, row-major
         self._offset_tool = (
@@ -205,6 +206,13 @@ class SimWorld:
         v = velocity_world_mps
         self._head_velocity = None if v is None else (float(v[0]), float(v[1]), float(v[2]))
 
+    def push_tip(self, force_tool_n: np.ndarray | None) -> None:
+        """A hand pushes the swab tip with this force (tool frame, N) from now on (None: lets
+        go). A force source: the hand keeps its force as the tip moves away (a finger following
+        the tip at the low speeds of the compliance mode); it adds to any tissue contact."""
+        f = force_tool_n
+        self._hand_force_tool = None if f is None else (float(f[0]), float(f[1]), float(f[2]))
+
     def scale_tissue_stiffness(self, factor: float) -> None:
         """A sudden change of the tissue's stiffness (e.g. the patient tensing)."""
         g = self.geometry
@@ -253,8 +261,12 @@ class SimWorld:
             return
         rd = sw.rest_delta_m
         u_rest = (-rd * ez[0], -rd * ez[1], -rd * ez[2])
-        if not self._in_contact and not self.throat.penetrations(
-            p0[0] + u_rest[0], p0[1] + u_rest[1], p0[2] + u_rest[2]
+        if (
+            self._hand_force_tool is None
+            and not self._in_contact
+            and not self.throat.penetrations(
+                p0[0] + u_rest[0], p0[1] + u_rest[1], p0[2] + u_rest[2]
+            )
         ):
             self._lat, self._delta = (0.0, 0.0), rd
             self._free(p0, u_rest)
@@ -379,6 +391,11 @@ class SimWorld:
             details.append((i, pen, (fx, fy, fz), anchor))
         # swab: K(u) and dK/du, from the tool-frame laws
         ex, ey, ez = self._ex, self._ey, self._ez
+        if self._hand_force_tool is not None:  # constant: no term in dG/du
+            gx, gy, gz = self._hand_force_tool
+            fx_sum += gx * ex[0] + gy * ey[0] + gz * ez[0]
+            fy_sum += gx * ex[1] + gy * ey[1] + gz * ez[1]
+            fz_sum += gx * ex[2] + gy * ey[2] + gz * ez[2]
         sw = self.swab
         lx = u[0] * ex[0] + u[1] * ex[1] + u[2] * ex[2]
         ly = u[0] * ey[0] + u[1] * ey[1] + u[2] * ey[2]

@@ -20,6 +20,8 @@ def _add_config(parser: argparse.ArgumentParser) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from swabd.control import START_MODES
+
     parser = argparse.ArgumentParser(
         prog="swabd", description="Visuo-tactile throat-swab sampling controller"
     )
@@ -36,6 +38,12 @@ def _parser() -> argparse.ArgumentParser:
         "--faults",
         default="",
         help="inject faults: 'all' or a comma list of kinds; --episodes episodes per kind",
+    )
+    sim.add_argument(
+        "--scenario",
+        choices=("sampling", "compliance"),
+        default="sampling",
+        help="sampling (default) or compliance: scripted touches in six directions",
     )
 
     cal = sub.add_parser("calibrate", help="fit the force calibration on the simulated rig")
@@ -76,6 +84,11 @@ def _parser() -> argparse.ArgumentParser:
     _add_config(ctl)
     ctl.add_argument("cmd", choices=("status", "start", "abort", "reset"), help="the command")
     ctl.add_argument("--reason", help="one line recorded with the command")
+    ctl.add_argument(
+        "--mode",
+        choices=START_MODES,
+        help="start: sampling (default) or compliance (a hand guides the swab; no patient)",
+    )
     ctl.add_argument("--json", action="store_true", help="print the reply as JSON")
     ctl.add_argument("--socket", help="override [control] socket_path")
 
@@ -109,7 +122,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             settings = load(args.config, sections=("control",)).control
             if args.socket:
                 settings = dataclasses.replace(settings, socket_path=args.socket)
-            return ctl_cli(settings, args.cmd, args.reason, args.json)
+            if args.mode is not None and args.cmd != "start":
+                print("swabd: ctl: --mode is only for start", file=sys.stderr)
+                return 2
+            return ctl_cli(settings, args.cmd, args.reason, args.json, args.mode)
+        if args.command == "sim" and args.scenario == "compliance":
+            from swabd.compliance import run_cli as compliance_cli
+
+            return compliance_cli(load(args.config), args.seed, args.json)
         if args.command == "sim":
             from swabd.simulate import run_cli
 

@@ -4,11 +4,13 @@ Protocol: a Unix stream socket (``[control] socket_path``, file mode ``socket_mo
 group only). A client writes one JSON object per line and reads one JSON object per line back::
 
     -> {"cmd": "start", "reason": "patient 12"}
+    -> {"cmd": "start", "mode": "compliance"}
     <- {"ok": true, ...}
     <- {"ok": false, "error": "<one line>"}
 
 ``cmd`` is one of :data:`COMMANDS`; ``reason`` (optional) is a one-line string of at most
-:data:`MAX_REASON_CHARS` characters; no other fields, none twice. A request that is not UTF-8,
+:data:`MAX_REASON_CHARS` characters; ``mode`` (optional, ``start`` only) one of
+:data:`START_MODES`; no other fields, none twice. A request that is not UTF-8,
 not JSON, not an object, oversize, of the wrong types or names an unknown command gets an error
 reply and the server keeps serving (an oversize line is discarded up to its newline). A
 connection also gets a last error line before it is closed for the client timeout, for a
@@ -17,13 +19,14 @@ partial line left when the client shuts down its side, or for being one too many
 
 Threading contract. :class:`ControlServer` runs one helper thread that multiplexes all
 connections and calls ``handler(cmd, args) -> dict`` **from that thread**, one request at a
-time (``args`` is ``{"reason": str}`` or ``{}``). The handler must therefore be thread-safe and
-must not touch the cycle's state; the daemon passes :meth:`CommandQueue.submit`, which puts the
-request on a bounded queue, waits (at most ``reply_timeout_s``) for the control loop's answer
-and returns it. The control loop calls :meth:`CommandQueue.poll` once per cycle (non-blocking,
-no allocation when empty) and answers each request with :meth:`ControlRequest.reply`. The
-reply dict must carry ``"ok": bool`` (and ``"error": str`` when false); non-finite floats in a
-reply are sent as ``null`` (no NaN in JSON)::
+time (``args`` holds the optional ``reason`` and ``mode``). The handler must therefore be
+thread-safe and must not touch the cycle's state; the daemon passes
+:meth:`CommandQueue.submit`, which puts the request on a bounded queue, waits (at most
+``reply_timeout_s``) for the control loop's answer and returns it. The control loop calls
+:meth:`CommandQueue.poll` once per cycle (non-blocking, no allocation when empty) and answers
+each request with :meth:`ControlRequest.reply`. The reply dict must carry ``"ok": bool`` (and
+``"error": str`` when false); non-finite floats in a reply are sent as ``null`` (no NaN in
+JSON)::
 
     queue = CommandQueue(settings.control, status=snapshot_fn)   # server thread side
     server = ControlServer(settings.control, queue.submit)
@@ -55,6 +58,9 @@ from swabd.config import ConfigError, param
 
 #: The commands the daemon accepts.
 COMMANDS = ("status", "start", "abort", "reset")
+#: What ``start`` begins (swabd.sequencer.TaskMode): a swab sampling (the default) or the
+#: hand-guided force-compliance task.
+START_MODES = ("sampling", "compliance")
 #: Longest accepted ``reason``, characters.
 MAX_REASON_CHARS = 200
 #: Connections served at once; further ones are closed at once.
@@ -167,9 +173,9 @@ def parse_request(line: bytes) -> tuple[str, dict[str, Any]]:
         raise ValueError(f"request is not valid JSON: {exc}") from None
     if not isinstance(request, dict):
         raise ValueError(f"request must be a JSON object, not {type(request).__name__}")
-    unknown = sorted(set(request) - {"cmd", "reason"})
+    unknown = sorted(set(request) - {"cmd", "reason", "mode"})
     if unknown:
-        raise ValueError(f"unknown field {unknown[0][:40]!r} (allowed: cmd, reason)")
+        raise ValueError(f"unknown field {unknown[0][:40]!r} (allowed: cmd, reason, mode)")
     if "cmd" not in request:
         raise ValueError("missing field 'cmd'")
     cmd = request["cmd"]
@@ -187,6 +193,15 @@ def parse_request(line: bytes) -> tuple[str, dict[str, Any]]:
         if any(not c.isprintable() for c in reason):
             raise ValueError("'reason' must be one line of printable characters")
         args["reason"] = reason
+    if "mode" in request:
+        mode = request["mode"]
+        if cmd != "start":
+            raise ValueError(f"'mode' is only for start, not {cmd}")
+        if not isinstance(mode, str):
+            raise ValueError(f"'mode' must be a string, not {type(mode).__name__}")
+        if mode not in START_MODES:
+            raise ValueError(f"unknown mode {mode[:40]!r} (allowed: {', '.join(START_MODES)})")
+        args["mode"] = mode
     return cmd, args
 
 
@@ -574,6 +589,10 @@ class ControlRequest:
     def reason(self) -> str:
         return self.args.get("reason", "")
 
+    @property
+    def mode(self) -> str:
+        return self.args.get("mode", START_MODES[0])
+
     def reply(self, reply: dict[str, Any]) -> None:
         """The loop's answer (``{"ok": bool, ...}``); later calls are ignored."""
         with self._queue._lock:
@@ -767,11 +786,19 @@ def format_reply(cmd: str, reply: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def run_cli(settings: ControlSettings, cmd: str, reason: str | None, as_json: bool) -> int:
+def run_cli(
+    settings: ControlSettings,
+    cmd: str,
+    reason: str | None,
+    as_json: bool,
+    mode: str | None = None,
+) -> int:
     """``swabd ctl``: 0 when the daemon answered ok, 1 when it refused, 2 when unreachable."""
     import sys
 
     args = {} if reason is None else {"reason": reason}
+    if mode is not None:
+        args["mode"] = mode
     try:
         reply = ControlClient.from_settings(settings).request(cmd, **args)
     except ControlError as exc:

@@ -31,7 +31,7 @@ from swabd.hal import (
 from swabd.motion import PoseSmoother, SmoothedCommand, VelocitySmoother
 from swabd.perception import Percept, Perception
 from swabd.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
-from swabd.sequencer import Decision, Mode, Phase, Sequencer, SequencerInputs
+from swabd.sequencer import Decision, Mode, Phase, Sequencer, SequencerInputs, TaskMode
 from swabd.tactile import ZeroBlob
 from swabd.transforms import rotvec_to_matrix
 
@@ -39,9 +39,18 @@ STAGES = ("sense", "perceive", "decide", "guard", "smooth", "act", "record")
 CONTACT_PHASES = (Phase.INSERT, Phase.SAMPLE)
 #: the tip may touch tissue: a soft-limit back-off overrides whatever the phase commands
 IN_MOUTH_PHASES = (Phase.INSERT, Phase.SAMPLE, Phase.RETRACT, Phase.SAFE_RETRACT)
+#: a soft-limit back-off applies: in the mouth, and while a hand guides the swab (COMPLY)
+BACKOFF_PHASES = (*IN_MOUTH_PHASES, Phase.COMPLY)
 #: the arm may move: late cycles matter (in PREPARE/GRIP nothing moves, and the one-off work of
 #: finishing the bare-film reference may make a cycle late without any consequence)
-MOVING_PHASES = (Phase.APPROACH, Phase.INSERT, Phase.SAMPLE, Phase.RETRACT, Phase.SAFE_RETRACT)
+MOVING_PHASES = (
+    Phase.APPROACH,
+    Phase.INSERT,
+    Phase.SAMPLE,
+    Phase.RETRACT,
+    Phase.SAFE_RETRACT,
+    Phase.COMPLY,
+)
 _NAN3 = np.full(3, math.nan)
 _ZERO3 = np.zeros(3)
 
@@ -120,8 +129,9 @@ class Cycle:
         self._last_command: tuple[str, np.ndarray] | None = None  # the arm tracking check
 
     # -- operator --------------------------------------------------------------------------
-    def start(self, time_s: float) -> str:
-        """Begin a sampling; returns "" or why it cannot start (inputs missing or stale)."""
+    def start(self, time_s: float, mode: TaskMode = TaskMode.SAMPLING) -> str:
+        """Begin a task (a sampling, or the force-compliance task); returns "" or why it
+        cannot start (inputs missing or stale)."""
         s = self.config.safety
         arm, pumps, frame = self.arm.state(), self.pumps.state(), self.camera.latest()
         if arm is None or not time_s - arm.capture_time_s <= s.max_arm_age_s:
@@ -131,7 +141,7 @@ class Cycle:
         frame_limit_s = s.max_frame_age_periods * s.camera_period_s
         if frame is None or not time_s - frame.capture_time_s <= frame_limit_s:
             return "cannot start: no fresh tactile frame"
-        if not self.sequencer.start():
+        if not self.sequencer.start(mode):
             return f"cannot start: sequencer is in {self.sequencer.phase.value}"
         self.perception.new_task()
         self.safety.new_task()
@@ -198,7 +208,7 @@ class Cycle:
         backing_off = False
         if (
             verdict.backoff
-            and decision.phase in IN_MOUTH_PHASES
+            and decision.phase in BACKOFF_PHASES
             and not verdict.escalate
             and not stops_at_once(verdict.code)
             and not self.sequencer.escalation

@@ -47,7 +47,7 @@ from swabd.control import CommandQueue, ControlError, ControlServer
 from swabd.cycle import Cycle
 from swabd.loop import LoopStats, RealTimeLoop, RunningStats, prepare_process
 from swabd.notify import Notifier
-from swabd.sequencer import Phase
+from swabd.sequencer import Phase, TaskMode
 
 RESTING = (Phase.IDLE, Phase.DONE, Phase.HOLD)  # phases in which nothing moves
 
@@ -371,7 +371,7 @@ class Daemon:
     def _serve_operator(self, time_s: float) -> None:
         request = self.commands.poll()  # never blocks
         if request is not None:
-            reply = self.command(request.cmd, request.reason, time_s)
+            reply = self.command(request.cmd, request.reason, time_s, request.mode)
             if request.cmd != "status":  # a status asked right after this reply sees its effect
                 seq = self.cycle.sequencer
                 self._latest_status = {
@@ -392,7 +392,9 @@ class Daemon:
                     f"operator {request.cmd}{why}: {outcome}",
                 )
 
-    def command(self, cmd: str, reason: str, time_s: float) -> dict[str, Any]:
+    def command(
+        self, cmd: str, reason: str, time_s: float, mode: str = "sampling"
+    ) -> dict[str, Any]:
         seq = self.cycle.sequencer
         if cmd == "status":
             return {"ok": True, "phase": seq.phase.value, "fault": seq.fault_reason}
@@ -400,7 +402,7 @@ class Daemon:
             refusal = self._latch or self.state.error or self._link_faults()
             if refusal:
                 return {"ok": False, "error": f"cannot start: {refusal}"}
-            refusal = self.cycle.start(time_s)
+            refusal = self.cycle.start(time_s, TaskMode(mode))  # mode checked by the parser
             if refusal:
                 return {"ok": False, "error": refusal}
             if not self._sampling:

@@ -28,6 +28,13 @@ Completion rules (each one a testable predicate, documented in docs/sampling.md)
   inside the force band). A TRANSFER or the RETRACT leaves the wall in position mode: its
   target is on the axis, away from every wall, so the contact force only falls on the way.
 * RETRACT: back along the axis to the stand-off, position mode.
+
+The force-compliance task (``start(TaskMode.COMPLIANCE)``, the paper's "Force Compliance
+Experiment"): PREPARE -> GRIP -> COMPLY -> DONE. There is no patient: the insertion frame is the
+tool's own frame at the end of GRIP, and COMPLY runs the sampling's AVF admittance on all three
+axes with the zero blob as the desired tactile offset, anchored where it began, so a hand pushing
+the swab moves the arm along the push (X/Y from the blob offset, Z from its radius) and it stays
+where the hand leaves it. It ends after ``compliance_duration_s`` (DONE) or on abort.
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ import numpy as np
 
 from swabd.config import ConfigError, param
 from swabd.hal import MouthPose
-from swabd.transforms import InsertionFrame, insertion_frame
+from swabd.transforms import InsertionFrame, insertion_frame, rotvec_to_matrix
 
 
 class Phase(enum.Enum):
@@ -55,6 +62,14 @@ class Phase(enum.Enum):
     DONE = "done"
     SAFE_RETRACT = "safe_retract"
     HOLD = "hold"
+    COMPLY = "comply"  # the force-compliance task (TaskMode.COMPLIANCE)
+
+
+class TaskMode(enum.Enum):
+    """What `start` begins: a swab sampling, or the hand-guided force-compliance task."""
+
+    SAMPLING = "sampling"
+    COMPLIANCE = "compliance"
 
 
 class Mode(enum.Enum):
@@ -116,6 +131,9 @@ class SequencerSettings:
     transfer_speed_mps: float = param("tool speed of position moves inside the mouth", min=0.0)
     phase_timeout_s: float = param("any phase or area step longer than this -> fault", min=0.1)
     locate_max_age_s: float = param("a mouth detection older than this is not used", min=0.0)
+    compliance_duration_s: float = param(
+        "the force-compliance task ends (DONE) after this long in COMPLY", min=1.0, max=3600.0
+    )
 
     def validate(self) -> None:
         for area in self.areas:
@@ -195,16 +213,19 @@ class Sequencer:
         self._standby = False  # PREPARE for the daemon's start-up only (back to IDLE after it)
         self._hold_vacuum = False  # keep the sensor vacuum on in IDLE (the reference is valid)
         self.escalation = ""  # the fault that stopped a SAFE_RETRACT ("" none)
+        self.task_mode = TaskMode.SAMPLING
         self._clear_task()
 
     # -- operator --------------------------------------------------------------------------
-    def start(self) -> bool:
+    def start(self, mode: TaskMode = TaskMode.SAMPLING) -> bool:
         if self.phase is Phase.PREPARE and self._standby:
             self._standby = False  # the start-up preparation simply becomes this task's
+            self.task_mode = mode
             return True
         if self.phase is not Phase.IDLE:
             return False
         self._standby = False
+        self.task_mode = mode
         self._enter(Phase.PREPARE, math.nan)
         return True
 
@@ -236,6 +257,13 @@ class Sequencer:
             self._pending = Phase.SAFE_RETRACT
         elif self.phase in (Phase.IDLE, Phase.DONE):
             self._pending = Phase.HOLD
+
+    def finish_compliance(self) -> bool:
+        """End the force-compliance task where the arm is (DONE, not a fault)."""
+        if self.phase is not Phase.COMPLY:
+            return False
+        self._pending = Phase.DONE
+        return True
 
     def stop_now(self, reason: str) -> None:
         """Escalation: a motion fault during SAFE_RETRACT; hold where the arm is."""
@@ -407,6 +435,8 @@ class Sequencer:
                 f"GRIP: swab off-centre by {x.zero_centre_offset_px:.1f} px "
                 f"(max {self.s.max_zero_centre_offset_px})",
             )
+        if self.task_mode is TaskMode.COMPLIANCE:
+            return self._begin_compliance(x)
         self._enter(Phase.LOCATE, x.time_s)
         return self._decision(Mode.STOP, gripper_kpa=g)
 
@@ -675,13 +705,41 @@ class Sequencer:
         # "inside" with the stand-off as margin: the lips are only known to the mouth
         # detection's accuracy (a nominal -2 mm was +1 mm inside the lips in the fault sweep)
         inside = x.tip_insertion_m is not None and float(x.tip_insertion_m[2]) > -self.s.standoff_m
-        if self._retract_from_inside is None:
-            self._retract_from_inside = inside  # a fault outside the mouth holds at once
+        if self._retract_from_inside is None:  # a fault outside the mouth holds at once
+            self._retract_from_inside = inside and self.task_mode is TaskMode.SAMPLING
         if target is None or not self._retract_from_inside or self._reached(x, target):
             self._enter(Phase.HOLD, x.time_s)
             return self._decision(Mode.STOP, gripper_kpa=g)
         return self._decision(
             Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.transfer_speed_mps
+        )
+
+    # -- the force-compliance task ------------------------------------------------------------
+    def _begin_compliance(self, x: SequencerInputs) -> Decision:
+        if x.arm_position_m is None or x.arm_rotvec_rad is None:
+            return self._fail(x, "COMPLY: no arm state")
+        rotation = rotvec_to_matrix(x.arm_rotvec_rad)
+        tip_world = x.arm_position_m + rotation @ np.array([0.0, 0.0, self.s.tip_offset_m])
+        # the tool's own frame: the tactile offsets are tool-frame, so no rotation between them
+        self.frame = InsertionFrame(tip_world, rotation, np.asarray(x.arm_rotvec_rad).copy())
+        self._enter(Phase.COMPLY, x.time_s)
+        self._restart = True
+        return self._do_comply(x)
+
+    def _do_comply(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if x.time_s - self._phase_start_s >= self.s.compliance_duration_s:
+            self._enter(Phase.DONE, x.time_s)
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        # zero blob desired on every axis, anchored where COMPLY began (x_d = 0): the AVF's
+        # integral carries the arm along a push and holds it where the push ends
+        return self._decision(
+            Mode.ADMITTANCE,
+            gripper_kpa=g,
+            speed_mps=self.s.transfer_speed_mps,
+            t_d=self._zero3,
+            anchor=self._zero3,
+            compliant=(True, True, True),
         )
 
     def _do_hold(self, x: SequencerInputs) -> Decision:

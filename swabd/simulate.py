@@ -34,7 +34,7 @@ import numpy as np
 from swabd.config import Config, ConfigError
 from swabd.cycle import Cycle, CycleRecord
 from swabd.force import ForceCalibration
-from swabd.sequencer import Phase, Step
+from swabd.sequencer import Phase, Step, TaskMode
 from swabd.tactile import ContactStatus
 
 FORCE_EVAL_RANGE_N = (0.05, 0.35)
@@ -217,6 +217,7 @@ class Episode:
         seed: int,
         index: int,
         fault: str = "",
+        task_mode: TaskMode = TaskMode.SAMPLING,
     ):
         from hal_sim.devices import make_devices
         from hal_sim.locator import SimMouthLocator
@@ -226,6 +227,7 @@ class Episode:
         check_sim_matches_device(config)
         self.config = config
         self.seed, self.index = seed, index
+        self.task_mode = task_mode
         rng = np.random.default_rng([seed, index])
         self.patient = random_patient(config.sim, rng)
         self.world = SimWorld(config.sim, self.patient, rng)
@@ -279,7 +281,7 @@ class Episode:
                     cycle.abort("SIGTERM")  # what the daemon's handler does
             if not started and t >= WARM_UP_S:
                 # like the daemon: devices are checked first, then the operator starts
-                refusal = cycle.start(t)
+                refusal = cycle.start(t, self.task_mode)
                 if refusal:
                     cycle.sequencer.fault(refusal)
                 started = True

@@ -73,6 +73,8 @@ def _reset_to_idle(op: Operator, faults: Counter[str], attempts: int = 3) -> str
     reset is counted too. '' when idle, else why not."""
     status: dict[str, Any] = {}
     for attempt in range(attempts):
+        if op.request("status").get("phase") == "idle":
+            return ""  # a refused start leaves the daemon idle: nothing to reset
         reply = op.request("reset")
         if not reply.get("ok"):
             return f"reset refused: {reply.get('error')}"
@@ -108,6 +110,7 @@ def run_soak(
         done = refusals = ended_in_mouth = 0
         stopped = ""
         rss_start = misses_at_first = None
+        rss_per_sampling: list[float] = []  # after each sampling: warm-up vs steady growth
         index = 0
         while refusals < MAX_REFUSALS:
             if index > 0:
@@ -145,8 +148,9 @@ def run_soak(
                 faults[fault] += 1
             else:
                 done += 1
+            rss_per_sampling.append(round(vm_rss_mib(daemon.proc.pid), 2))
             if rss_start is None:
-                rss_start = vm_rss_mib(daemon.proc.pid)
+                rss_start = rss_per_sampling[0]
             stopped = _reset_to_idle(op, faults)
             # fetched while IDLE: encoding it briefly holds hal_sim's GIL
             traces.append(
@@ -189,6 +193,11 @@ def run_soak(
             "start": round(rss_start, 2),
             "end": round(rss_end, 2),
             "growth": round(rss_end - rss_start, 2),
+            # the second half alone: growth that continues (a leak) vs settles (warm-up)
+            "growth_second_half": round(rss_end - rss_per_sampling[len(rss_per_sampling) // 2], 2)
+            if rss_per_sampling
+            else 0.0,
+            "per_sampling": rss_per_sampling,
         },
         "daemon_exit": daemon_exit,
         "log": log_path,
@@ -244,7 +253,8 @@ def run_cli(config: Config, minutes: float, seed: int, max_samplings: int, as_js
             f"period error        p50 {p['p50']} ms, p99 {p['p99']} ms, p99.9 {p['p999']} ms, "
             f"max {p['max']} ms\n"
             f"daemon RSS          {rss['start']} MiB after the first sampling, {rss['end']} MiB "
-            f"at the end ({rss['growth']:+} MiB)\n"
+            f"at the end ({rss['growth']:+} MiB; {rss['growth_second_half']:+} MiB over the "
+            "second half)\n"
             f"log                 {report['log']}"
         )
         if report["stopped_early"]:

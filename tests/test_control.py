@@ -142,6 +142,9 @@ def test_socket_permissions_are_the_configured_mode(settings: ControlSettings) -
         (b'{"cmd": "start", "reason": 5}\n', "'reason' must be a string"),
         (b'{"cmd": "start", "reason": "a\\nb"}\n', "one line"),
         (b'{"cmd": "start", "force": true}\n', "unknown field 'force'"),
+        (b'{"cmd": "start", "mode": "dance"}\n', "unknown mode 'dance'"),
+        (b'{"cmd": "start", "mode": 1}\n', "'mode' must be a string"),
+        (b'{"cmd": "abort", "mode": "compliance"}\n', "'mode' is only for start"),
         (b'{"cmd": "start", "x": NaN}\n', "not valid JSON"),
         (b"[" * 100000 + b"\n", "longer than"),
         (b"\n", "empty request"),
@@ -158,6 +161,9 @@ def test_socket_permissions_are_the_configured_mode(settings: ControlSettings) -
         "reason-int",
         "reason-newline",
         "extra-field",
+        "unknown-mode",
+        "mode-int",
+        "mode-not-for-abort",
         "nan",
         "deep-nesting",
         "empty",
@@ -393,3 +399,11 @@ def test_ctl_cli_when_no_daemon_or_bad_usage(
         main(["ctl", "launch", "--config", config])
     assert exc.value.code == 2
     capsys.readouterr()
+
+
+def test_start_carries_its_mode_and_defaults_to_sampling() -> None:
+    assert parse_request(b'{"cmd": "start", "mode": "compliance"}') == (
+        "start",
+        {"mode": "compliance"},
+    )
+    assert parse_request(b'{"cmd": "start"}') == ("start", {})

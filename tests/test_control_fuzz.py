@@ -230,7 +230,9 @@ def test_json_that_is_not_an_object_is_refused(daemon: Daemon, value: Any) -> No
     cmd=st.one_of(json_values.filter(lambda v: not isinstance(v, str)), st.text(max_size=30)),
     reason=st.one_of(st.none(), json_values),
     extra=st.dictionaries(
-        st.text(max_size=8).filter(lambda k: k not in ("cmd", "reason")), json_scalars, max_size=2
+        st.text(max_size=8).filter(lambda k: k not in ("cmd", "reason", "mode")),
+        json_scalars,
+        max_size=2,
     ),
 )
 def test_wrong_fields_and_unknown_commands_are_refused(

@@ -32,6 +32,8 @@ def test_a_short_soak_reports_what_the_issue_asks_for(tmp_path: Path) -> None:
     rss = report["rss_mib"]
     assert rss["start"] > 0.0 and rss["end"] > 0.0
     assert rss["growth"] == round(rss["end"] - rss["start"], 2)
+    assert len(rss["per_sampling"]) == 2 and rss["per_sampling"][0] == rss["start"]
+    assert rss["growth_second_half"] == round(rss["end"] - rss["per_sampling"][1], 2)
     assert Path(report["log"]).exists()
 
 
