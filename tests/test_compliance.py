@@ -89,3 +89,20 @@ def test_the_arm_follows_the_smallest_touch_in_every_direction(scenario: dict) -
 
 def test_an_untouched_swab_does_not_creep(scenario: dict) -> None:
     assert scenario["idle_drift_mm"] < 0.2
+
+
+def test_the_daemon_starts_the_compliance_task_over_the_control_socket(tmp_path) -> None:
+    """End to end: `ctl start --mode compliance` reaches COMPLY through the real drivers
+    (loopback), nothing patient-related runs, and an abort holds where the arm is."""
+    from swabd.config import load
+    from swabd.loopback import rig
+
+    config = load(ROOT / "config.toml")
+    config = config.replace("daemon", log_dir=str(tmp_path / "logs"))
+    with rig(config, 1, tmp_path, "compliance") as (_serve, _daemon, operator):
+        assert operator.request("start", mode="compliance")["ok"]
+        status = operator.wait_phase(("comply", "hold"), 20.0)
+        assert status["phase"] == "comply", status
+        assert operator.request("abort", reason="test over")["ok"]
+        status = operator.wait_phase(("hold",), 5.0)
+        assert status["phase"] == "hold" and "operator abort" in status["fault"]
