@@ -292,6 +292,7 @@ class Cycle:
             gripper_kpa=math.nan if pumps is None else pumps.gripper_kpa,
             sensor_kpa=math.nan if pumps is None else pumps.sensor_kpa,
             reference_ready=percept.reference_ready,
+            reference_error=percept.reference_error,
             zero_ready=percept.zero_ready,
             zero_error=percept.zero_error,
             zero_centre_offset_px=percept.zero_centre_offset_px,

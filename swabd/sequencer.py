@@ -152,6 +152,7 @@ class SequencerInputs:
     gripper_kpa: float  # NaN when no telemetry
     sensor_kpa: float
     reference_ready: bool
+    reference_error: str  # "" or why the fresh bare-film reference was refused
     zero_ready: bool
     zero_error: str  # "" or why the zero blob could not be captured
     zero_centre_offset_px: float
@@ -408,6 +409,8 @@ class Sequencer:
             settled = abs(x.sensor_kpa - self.s.sensor_vacuum_kpa) <= self.s.pressure_tolerance_kpa
             self._vacuum_settled = self._settled(settled, x.time_s)
             return self._decision(Mode.STOP)
+        if x.reference_error:  # e.g. it does not match the calibrated reference
+            return self._fail(x, f"PREPARE: {x.reference_error}")
         if x.reference_ready and self._standby:
             self._standby = False
             self._hold_vacuum = True

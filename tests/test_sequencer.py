@@ -36,6 +36,7 @@ def inputs(t: float, **change: object) -> SequencerInputs:
         gripper_kpa=0.0,
         sensor_kpa=0.0,
         reference_ready=False,
+        reference_error="",
         zero_ready=False,
         zero_error="",
         zero_centre_offset_px=math.nan,
@@ -329,3 +330,16 @@ def test_a_fault_during_retract_leaves_to_the_safe_stand_off(settings: Sequencer
     assert script.seq.phase is Phase.SAFE_RETRACT
     tip = frame.to_frame(safe.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
     assert np.allclose(tip, [0.0, 0.0, -settings.safe_retract_standoff_m], atol=1e-9)
+
+
+def test_a_refused_reference_faults_prepare_with_its_reason(settings: SequencerSettings) -> None:
+    """A fresh capture that does not match the calibrated reference (a swab on the film, a
+    moved camera) fails PREPARE at once with the check's reason, not by timing out."""
+    script = Script(settings)
+    script.seq.start()
+    script.state.update(sensor_kpa=-5.0)
+    script.run(40)  # vacuum settled, asking for the reference
+    script.state.update(reference_error="reference differs from the calibrated one")
+    script.run()
+    assert script.seq.phase is Phase.SAFE_RETRACT or script.seq.phase is Phase.HOLD
+    assert script.seq.fault_reason == "PREPARE: reference differs from the calibrated one"
