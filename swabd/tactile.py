@@ -364,12 +364,21 @@ class ContactExtractor:
         self._last = m = self._extract(frame)
         return m
 
-    def _extract(self, frame: TactileFrame) -> BlobMeasurement:
+    def _gain(self, ratio: np.ndarray) -> float:
+        """Global lighting gain: the median ratio over the sensing area (the blob is small)."""
+        gains = ratio.ravel()[self._gain_idx]
+        mid = gains.size // 2
+        return float(np.partition(gains, mid)[mid])
+
+    def _coarse_ratio(self, frame: TactileFrame) -> tuple[str, np.ndarray, float]:
+        """The frame-level checks on the coarse sample, then the frame/reference ratio and the
+        global gain: ("", ratio, gain), or (the INVALID reason, ..., NaN). Shared with the fcn
+        extractor (swabd/tactile_fcn.py): the same buffers and the same reasons."""
         s = self.settings
         image = frame.image
         reason = _format_reason(image, s.image_width_px, s.image_height_px)
         if reason:
-            return _no_blob(ContactStatus.INVALID, frame, reason)
+            return reason, self._ratio_c, math.nan
         step = s.coarse_step_px
         # -- validity on the coarse sample (two buffers: this frame's and the previous one)
         sample = self._sample[self._which]
@@ -383,23 +392,30 @@ class ContactExtractor:
         # sample is saturated at all (the channels as one wide single-channel image).
         flat, flat_previous = self._sample_flat[self._which], self._sample_flat[1 - self._which]
         if self._have_previous and cv2.norm(flat, flat_previous, cv2.NORM_INF) == 0.0:
-            return _no_blob(ContactStatus.INVALID, frame, "frozen frame")
+            return "frozen frame", self._ratio_c, math.nan
         self._which = 1 - self._which
         self._have_previous = True
         if cv2.mean(grey, mask=self._mask_c)[0] < s.black_max_mean_level:
-            return _no_blob(ContactStatus.INVALID, frame, "black frame")
+            return "black frame", self._ratio_c, math.nan
         if cv2.minMaxLoc(flat)[1] >= 255.0 and (
             cv2.countNonZero(cv2.compare(flat, 255, cv2.CMP_EQ))
             > s.saturated_max_fraction * sample.size
         ):
-            return _no_blob(ContactStatus.INVALID, frame, "saturated frame")
-        # -- coarse detection: frame/reference ratio, global gain, relative threshold
+            return "saturated frame", self._ratio_c, math.nan
+        # -- frame/reference ratio and the global gain
         ratio = cv2.multiply(grey, self._inv_ref_c, dst=self._ratio_c, dtype=cv2.CV_32F)
-        gains = ratio.ravel()[self._gain_idx]
-        mid = gains.size // 2
-        gain = float(np.partition(gains, mid)[mid])
+        gain = self._gain(ratio)
         if gain <= 0.0:
-            return _no_blob(ContactStatus.INVALID, frame, "black frame")
+            return "black frame", ratio, math.nan
+        return "", ratio, gain
+
+    def _extract(self, frame: TactileFrame) -> BlobMeasurement:
+        s = self.settings
+        reason, ratio, gain = self._coarse_ratio(frame)
+        if reason:
+            return _no_blob(ContactStatus.INVALID, frame, reason)
+        step = s.coarse_step_px
+        # -- coarse detection: relative threshold against the gain
         # pressed: the polarity's side of the threshold (the blob); other: the opposite side
         pressed_limit = gain * (1.0 - self._sign * s.threshold_fraction)
         other_limit = gain * (1.0 + self._sign * s.threshold_fraction)

@@ -49,7 +49,6 @@ from swabd.tactile import (
     ContactStatus,
     ReferenceFrame,
     TactileSettings,
-    _format_reason,
     _no_blob,
 )
 
@@ -290,12 +289,6 @@ class FcnContactExtractor(ContactExtractor):
         #: the last frame's network logits (for tools and tests)
         self.logits: np.ndarray | None = None
 
-    def _gain(self, ratio: np.ndarray) -> float:
-        """Global lighting gain: the median ratio over the sensing area (the blob is small)."""
-        gains = ratio.ravel()[self._gain_idx]
-        mid = gains.size // 2
-        return float(np.partition(gains, mid)[mid])
-
     def network_input(self, image: np.ndarray) -> tuple[np.ndarray, float]:
         """The network's input for a valid frame and the global gain, computed exactly as in
         :meth:`extract` (for training and tools; no validity checks, no state change)."""
@@ -313,34 +306,10 @@ class FcnContactExtractor(ContactExtractor):
 
     def _extract(self, frame: TactileFrame) -> BlobMeasurement:
         s = self.settings
-        image = frame.image
-        reason = _format_reason(image, s.image_width_px, s.image_height_px)
+        # -- validity, ratio and gain: the classical extractor's checks, same buffers
+        reason, ratio, gain = self._coarse_ratio(frame)
         if reason:
             return _no_blob(ContactStatus.INVALID, frame, reason)
-        step = s.coarse_step_px
-        # -- validity on the coarse sample: the classical extractor's checks, same buffers
-        sample = self._sample[self._which]
-        if self._use_resize:
-            cv2.resize(image, sample.shape[1::-1], dst=sample, interpolation=cv2.INTER_NEAREST)
-        else:
-            np.copyto(sample, image[::step, ::step])
-        grey = cv2.cvtColor(sample, cv2.COLOR_BGR2GRAY, dst=self._grey_c)
-        flat, flat_previous = self._sample_flat[self._which], self._sample_flat[1 - self._which]
-        if self._have_previous and cv2.norm(flat, flat_previous, cv2.NORM_INF) == 0.0:
-            return _no_blob(ContactStatus.INVALID, frame, "frozen frame")
-        self._which = 1 - self._which
-        self._have_previous = True
-        if cv2.mean(grey, mask=self._mask_c)[0] < s.black_max_mean_level:
-            return _no_blob(ContactStatus.INVALID, frame, "black frame")
-        if cv2.minMaxLoc(flat)[1] >= 255.0 and (
-            cv2.countNonZero(cv2.compare(flat, 255, cv2.CMP_EQ))
-            > s.saturated_max_fraction * sample.size
-        ):
-            return _no_blob(ContactStatus.INVALID, frame, "saturated frame")
-        ratio = cv2.multiply(grey, self._inv_ref_c, dst=self._ratio_c, dtype=cv2.CV_32F)
-        gain = self._gain(ratio)
-        if gain <= 0.0:
-            return _no_blob(ContactStatus.INVALID, frame, "black frame")
         # -- segmentation
         logits = self.model.run(self.grid.fill(ratio, gain))
         self.logits = logits

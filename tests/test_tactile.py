@@ -92,6 +92,28 @@ def _frame(image: np.ndarray, sequence: int = 1, time_s: float = 0.0) -> Tactile
 # -- config ------------------------------------------------------------------------------------
 
 
+def blobs_across_the_film(
+    settings: TactileSettings, radii: tuple[float, ...], rng: np.random.Generator
+) -> list[BlobTruth]:
+    """Blobs of each radius at the centre, half-way and at the edge of the sensing area, in 7
+    directions, each jittered by up to half a pixel."""
+    cu, cv = settings.sensing_centre_px
+    reach = settings.sensing_radius_px - settings.mask_margin_px
+    truths = []
+    for r in radii:
+        for angle in np.linspace(0.0, 2.0 * math.pi, 7, endpoint=False):
+            for fraction in (0.0, 0.5, 1.0):
+                dist = fraction * (reach - r - 2.0)
+                truths.append(
+                    BlobTruth(
+                        cu + dist * math.cos(angle) + rng.uniform(-0.5, 0.5),
+                        cv + dist * math.sin(angle) + rng.uniform(-0.5, 0.5),
+                        r,
+                    )
+                )
+    return truths
+
+
 def test_config_section_parses(settings: TactileSettings) -> None:
     assert settings.coarse_step_px >= 1 and settings.polarity == "darker"
 
@@ -111,26 +133,16 @@ def test_centre_and_radius_accurate_over_grid(
 ) -> None:
     """Positions all over the sensing area, radii 8-40 px, noise and drift on."""
     extractor = ContactExtractor(settings, reference)
-    cu, cv = settings.sensing_centre_px
-    reach = settings.sensing_radius_px - settings.mask_margin_px
     rng = np.random.default_rng(3)
     errors_c, errors_r = [], []
-    for r in (8.0, 15.5, 27.3, 40.0):
-        for angle in np.linspace(0.0, 2.0 * math.pi, 7, endpoint=False):
-            for fraction in (0.0, 0.5, 1.0):
-                dist = fraction * (reach - r - 2.0)
-                truth = BlobTruth(
-                    cu + dist * math.cos(angle) + rng.uniform(-0.5, 0.5),
-                    cv + dist * math.sin(angle) + rng.uniform(-0.5, 0.5),
-                    r,
-                )
-                # Drift time anywhere within the slow drift cycles.
-                m = extractor.extract(camera.frame(truth, time_s=float(rng.uniform(0, 100))))
-                assert m.status is ContactStatus.CONTACT, (truth, m)
-                errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px))
-                errors_r.append(abs(m.r_px - truth.r_px))
-                assert m.contrast > 1.0 and m.reason == ""
-                assert m.area_px == pytest.approx(math.pi * m.r_px**2)
+    for truth in blobs_across_the_film(settings, (8.0, 15.5, 27.3, 40.0), rng):
+        # Drift time anywhere within the slow drift cycles.
+        m = extractor.extract(camera.frame(truth, time_s=float(rng.uniform(0, 100))))
+        assert m.status is ContactStatus.CONTACT, (truth, m)
+        errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px))
+        errors_r.append(abs(m.r_px - truth.r_px))
+        assert m.contrast > 1.0 and m.reason == ""
+        assert m.area_px == pytest.approx(math.pi * m.r_px**2)
     assert max(errors_c) < 0.5 and max(errors_r) < 1.0
     assert np.median(errors_c) < 0.2
 

@@ -29,7 +29,7 @@ from swabd.tactile_fcn import (
     load_model,
     read_sidecar,
 )
-from tests.test_tactile import _raw, _reference
+from tests.test_tactile import _raw, _reference, blobs_across_the_film
 from tests.test_tactile_garbage import BLOBLESS, GARBAGE, LIGHTING, MISMATCH, _u8
 from tests.test_tactile_garbage import Camera as GarbageCamera
 from training import data
@@ -132,25 +132,15 @@ def test_blob_within_tolerance_of_truth(
     """Positions all over the sensing area, radii 10-40 px (the network's detection limit is
     r ~ 8 px, docs/fcn.md; the device's smallest blob, the preload, is ~14 px), the
     simulator's noise and drift."""
-    cu, cv = settings.sensing_centre_px
-    reach = settings.sensing_radius_px - settings.mask_margin_px
     rng = np.random.default_rng(3)
     errors_c, errors_r = [], []
-    for r in (10.0, 15.5, 27.3, 40.0):
-        for angle in np.linspace(0.0, 2.0 * math.pi, 7, endpoint=False):
-            for fraction in (0.0, 0.5, 1.0):
-                dist = fraction * (reach - r - 2.0)
-                truth = BlobTruth(
-                    cu + dist * math.cos(angle) + rng.uniform(-0.5, 0.5),
-                    cv + dist * math.sin(angle) + rng.uniform(-0.5, 0.5),
-                    r,
-                )
-                image = camera.image(truth, float(rng.uniform(0, 100)))
-                m = extractor.extract(camera.framed(image))
-                assert m.status is ContactStatus.CONTACT, (truth, m)
-                errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px))
-                errors_r.append(abs(m.r_px - truth.r_px))
-                assert m.contrast > 1.0 and m.reason == ""
+    for truth in blobs_across_the_film(settings, (10.0, 15.5, 27.3, 40.0), rng):
+        image = camera.image(truth, float(rng.uniform(0, 100)))
+        m = extractor.extract(camera.framed(image))
+        assert m.status is ContactStatus.CONTACT, (truth, m)
+        errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px))
+        errors_r.append(abs(m.r_px - truth.r_px))
+        assert m.contrast > 1.0 and m.reason == ""
     assert max(errors_c) < 0.5 and max(errors_r) < 1.0
     assert np.median(errors_c) < 0.2 and np.median(errors_r) < 0.2
 
