@@ -57,6 +57,8 @@ FIELDS = (
     "t_total_us",
     "deadline_misses",
     "dropped_records",
+    "fault_code",
+    "escalation",
 )
 _I = {name: i for i, name in enumerate(FIELDS)}
 
@@ -353,6 +355,16 @@ def samplings(records: list[tuple[Any, ...]]) -> list[tuple[int, int]]:
     return found
 
 
+def stopped_in_place(window: list[tuple[Any, ...]]) -> bool:
+    """Did the sampling end with a stop where the arm was (a "stop" fault of the fault table,
+    or an escalation during SAFE_RETRACT) rather than a retract? Then the swab may be in the
+    mouth by design."""
+    from swabd.faults import stops_at_once
+
+    code, escalation = _I["fault_code"], _I["escalation"]
+    return any(bool(rec[escalation]) or stops_at_once(rec[code] or "") for rec in window)
+
+
 def area_strokes(window: list[tuple[Any, ...]], strokes_per_area: int) -> dict[str, int]:
     """Strokes counted per area, as the sequencer's results hold them. A record carries the
     strokes of its area so far; the stroke that completes an area is decided in the cycle that
@@ -528,6 +540,7 @@ def run_loopback(
         "trace_complete": trace.covers(begin_s, end_s),
         "surfaces_touched": truth.get("surfaces_touched", []),
         "tip_depth_m": tip_depth(truth),
+        "stopped_in_place": stopped_in_place(window),
     }
 
 
@@ -560,6 +573,7 @@ EXTRAS = (
     "trace_complete",
     "surfaces_touched",
     "tip_depth_m",
+    "stopped_in_place",
 )
 
 
@@ -578,7 +592,8 @@ def extra_lines(result: dict[str, Any]) -> list[str]:
         f"true peak force     {result['peak_force_world_n']} N (any world step, not only "
         "at cycles)",
         f"surfaces touched    {', '.join(result['surfaces_touched']) or 'none'}",
-        f"tip depth at end    {result['tip_depth_m']} m (< 0: out of the mouth)",
+        f"tip depth at end    {result['tip_depth_m']} m (< 0: out of the mouth)"
+        + ("; stopped in place (a stop fault or escalation)" if result["stopped_in_place"] else ""),
     ]
     if not result["trace_complete"]:
         lines.append("truth trace         incomplete: fields it could not cover are null")

@@ -19,8 +19,6 @@ from swabd.simulate import Episode, load_calibration, summarise
 ROOT = Path(__file__).resolve().parents[1]
 #: what a stall of every thread on this shared VM (~70-120 ms) makes the supervisor fault on
 STALL_FAULTS = ("deadline misses", "no new frame", "no frame for", "stale")
-#: ... of which these mean the arm cannot be commanded: it is stopped where it is (no retract)
-ARM_LOST = ("CAN bus dead",)
 
 
 @pytest.fixture
@@ -31,22 +29,23 @@ def config(tmp_path: Path):
 def test_a_full_sampling_in_real_time_through_the_drivers(config) -> None:
     """Up to three attempts: this shared VM sometimes stalls every thread for ~70 ms, and the
     supervisor must then fault (deadline misses, stale inputs). An attempt may fail only that
-    way, and only safely (latched in HOLD; retracted out of the mouth unless the arm's link was
-    lost, when it is stopped where it is); one must succeed."""
+    way, and only safely (latched in HOLD; retracted out of the mouth unless the fault table
+    says stop: the arm's link or feedback lost, or a new motion fault during the retract, when
+    it is stopped where it is); one must succeed."""
     for _attempt in range(3):
         result = run_loopback(config, seed=3, timeout_s=60.0)
         if result["success"]:
             break
         assert any(kind in result["fault"] for kind in STALL_FAULTS), result
         assert result["final_phase"] == "hold", result
-        if not any(kind in result["fault"] for kind in ARM_LOST):
+        if not result["stopped_in_place"]:
             assert result["tip_depth_m"] < 0.0, result
     assert result["success"], result
     assert result["daemon_exit"] == 0
     assert set(result["surfaces_touched"]) == {"left", "right", "posterior"}
     assert result["peak_force_n"] <= config.safety.soft_force_limit_n
     assert result["log_status"] == "finished" and result["dropped_records"] == 0
-    assert result["tip_depth_m"] < 0.0  # retracted out of the mouth
+    assert result["tip_depth_m"] < 0.0 and not result["stopped_in_place"]  # retracted
     # the same summary as `swabd sim`, every field measured
     summary = result["summary"]
     sim = summarise([Episode(config, load_calibration(config), seed=3, index=0).run()])
