@@ -35,7 +35,7 @@ from .devices import ArmModel, PumpModel
 from .patient import Patient
 from .renderer import BlobTruth
 from .settings import SimSettings
-from .swab import SensorOptics, SwabMechanics
+from .swab import SensorOptics, SwabMechanics, SwabPlacement
 from .throat import SURFACES, Throat
 
 #: largest Newton step of the tip deflection per iteration (trust region), m
@@ -115,6 +115,20 @@ class SimWorld:
             patient.swab_offset_tool_m[1],
             self.swab.b_m,
         )
+        # GRIP's centring: let go, the swab stays in its holder, the open gripper moves, and a
+        # regrip seats the swab shifted by the move ([sim.rig]'s regrip model; its own stream,
+        # so episodes without a regrip draw exactly what they drew before)
+        regrip_rng = np.random.default_rng([int(seeds[3]), 1])
+        g = settings.rig.regrip_gain_error_fraction
+        self._placement = SwabPlacement(
+            patient.swab_offset_tool_m,
+            1.0 + float(regrip_rng.uniform(-g, g)),
+            settings.rig.regrip_noise_mm * 1e-3,
+            regrip_rng,
+        )
+        self._seated = False
+        self._released_at_m: tuple[float, float, float] | None = None
+        self.regrips = 0
         self._orientation_version = -1
         self._update_tool_frame()
 
@@ -182,6 +196,8 @@ class SimWorld:
         if grip != self._last_grip_kpa:
             self.swab.set_pressure(grip)
             self._last_grip_kpa = grip
+            if self.swab.seated != self._seated:
+                self._seat_changed(self.swab.seated)
         if self.arm.orientation_version != self._orientation_version:
             self._update_tool_frame()
         self._solve_contact(dt)
@@ -199,6 +215,23 @@ class SimWorld:
             self._record_pumps()
         while t1 >= self._next_cam:
             self._record_capture(t0, dt)
+
+    def _seat_changed(self, seated: bool) -> None:
+        """The fingers let go of the swab (it stays in its holder) or close on it again."""
+        self._seated = seated
+        if not seated:
+            self._released_at_m = (self.arm.position[0], self.arm.position[1], self.arm.position[2])
+            return
+        if self._released_at_m is None:
+            return  # the first grip of the episode: the patient's placement
+        moved = np.subtract(self.arm.position, self._released_at_m)
+        shift_tool = self.arm.rotation.T @ moved  # the open gripper's move, tool frame
+        self._placement.regrip((float(shift_tool[0]), float(shift_tool[1])))
+        ox, oy = self._placement.offset_m
+        self._offset_tool = (ox, oy, self._offset_tool[2])
+        self._orientation_version = -1  # the tip offset is recomputed with the frame
+        self._released_at_m = None
+        self.regrips += 1
 
     # --- fault injection (hal_sim/faults.py) ----------------------------------------------
     def move_head(self, velocity_world_mps: np.ndarray | None) -> None:

@@ -31,7 +31,15 @@ from swabd.hal import (
 from swabd.motion import PoseSmoother, SmoothedCommand, VelocitySmoother
 from swabd.perception import Percept, Perception
 from swabd.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
-from swabd.sequencer import Decision, Mode, Phase, Sequencer, SequencerInputs, TaskMode
+from swabd.sequencer import (
+    Decision,
+    GripCentring,
+    Mode,
+    Phase,
+    Sequencer,
+    SequencerInputs,
+    TaskMode,
+)
 from swabd.tactile import ZeroBlob
 from swabd.transforms import rotvec_to_matrix
 
@@ -93,6 +101,7 @@ class Cycle:
         locator: MouthLocator,
         calibration: ForceCalibration,
         camera_settings: dict[str, float | str],
+        grip: GripCentring | None = None,
     ) -> None:
         self.config = config
         self.period_s = config.cycle.period_s
@@ -102,7 +111,7 @@ class Cycle:
         self.velocity_smoother = VelocitySmoother(config.motion, self.period_s)
         self.pose_smoother = PoseSmoother(config.motion, self.period_s)
         self.safety = SafetySupervisor(config.safety, self.period_s)
-        self.sequencer = Sequencer(config.sequencer, calibration.offset_for_force_px)
+        self.sequencer = Sequencer(config.sequencer, calibration.offset_for_force_px, grip)
         # a feed-forward velocity v becomes the virtual force D ⊙ v (admittance steady state)
         self._damping = np.array(config.avf.damping_n_s_per_m)
         self._deadband = np.array(config.avf.error_deadband_px)
@@ -296,6 +305,7 @@ class Cycle:
             zero_ready=percept.zero_ready,
             zero_error=percept.zero_error,
             zero_centre_offset_px=percept.zero_centre_offset_px,
+            zero_offset_px=percept.zero_offset_px,
             force_tool_n=percept.force.force_n,
             tip_insertion_m=tip,
             motion_finished=self._motion_finished,
@@ -454,6 +464,7 @@ class Cycle:
         dt_s: float,
     ) -> SafetyInputs:
         phase = self.sequencer.phase
+        moving = phase in MOVING_PHASES or self.sequencer.moving  # (GRIP's centring shift)
         gripped = percept.zero_ready and phase not in (Phase.IDLE, Phase.PREPARE, Phase.GRIP)
         return SafetyInputs(
             time_s=time_s,
@@ -476,10 +487,10 @@ class Cycle:
             sensor_kpa=math.nan if pumps is None else pumps.sensor_kpa,
             tip_insertion_m=tip,
             motion_error=self._take_motion_error(),
-            deadline_misses=self.deadline_misses if phase in MOVING_PHASES else 0,
+            deadline_misses=self.deadline_misses if moving else 0,
             link_fault=link_fault,
             link_code=link_code,
-            moving=phase in MOVING_PHASES,
+            moving=moving,
             retracting=phase is Phase.SAFE_RETRACT,
             arm_position_m=None if arm is None else arm.position_m,
             arm_velocity_mps=None if arm is None else arm.velocity_mps,

@@ -240,7 +240,7 @@ class Daemon:
     def build(self) -> None:
         from drivers.piper import PiperArm
         from drivers.sim_arm import SimulatedArm
-        from swabd.calibrate.files import load_daemon_calibrations
+        from swabd.calibrate.files import grip_centring, load_daemon_calibrations
         from swabd.simulate import calibration_file
 
         c, d = self.config, self.devices
@@ -259,7 +259,7 @@ class Daemon:
         self.locator = _locator(d.get("locator_url", c.daemon.locator_url))
         self.calibration = calibrations.force
         self.calibration_path = calibration_file(c)
-        self.grip_calibration = calibrations.grip  # validated; GRIP's use: docs/calibration.md
+        self.grip_calibration = calibrations.grip  # GRIP centres the swab with it
         self.cycle = Cycle(
             c,
             self.camera,
@@ -268,6 +268,7 @@ class Daemon:
             self.locator,
             self.calibration,
             self.camera.negotiated(),
+            grip_centring(c, calibrations.grip),
         )
         # each PREPARE capture is checked against the calibrated bare film (None: no check)
         self.cycle.perception.set_reference_check(calibrations.reference_check)
@@ -288,6 +289,7 @@ class Daemon:
         return f"camera: no frame within {timeout} s ({self.camera.fault() or 'silent'})"
 
     def open_log(self) -> None:
+        from swabd.calibrate.files import grip_file
         from swabd.log.cycle_logger import CycleLogger
         from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
         from swabd.simulate import recover_unfinished
@@ -303,6 +305,7 @@ class Daemon:
             config_path=self.config.path,
             calibration_path=self.calibration_path,
             session={"command": "swabd run", "devices": json.dumps(self.devices)},
+            grip_path=grip_file(self.config),
         )
         self.writer = LogWriter(path, self.config.log, metadata)
         self.writer.start()

@@ -46,6 +46,7 @@ class Percept:
     zero_ready: bool
     zero_error: str
     zero_centre_offset_px: float
+    zero_offset_px: tuple[float, float] = (math.nan, math.nan)  # zero blob - sensing centre
     reference_error: str = ""  # why the fresh bare-film reference was refused ("" none)
 
 
@@ -118,6 +119,9 @@ class Perception:
 
     def perceive(self, time_s: float, measurement: BlobMeasurement | None, capture: str) -> Percept:
         """Blob -> filtered blob -> tactile offset -> force; runs the zero-blob capture."""
+        if capture == "release":  # the swab is let go for a regrip: its zero blob is no more
+            self.zero = None
+            self._zero_builder = None
         if measurement is not None:
             invalid = measurement.status is ContactStatus.INVALID
             self._invalid_frames = self._invalid_frames + 1 if invalid else 0
@@ -126,6 +130,7 @@ class Perception:
             self._over_range = self._measured_over_range(measurement)
         blob = self.blob_filter.step(time_s, measurement)
         tactile, force = self._force(blob)
+        offset = self._zero_offset_px()
         return Percept(
             measurement=measurement,
             blob=blob,
@@ -136,7 +141,8 @@ class Perception:
             reference_ready=self.reference is not None,
             zero_ready=self.zero is not None,
             zero_error=self._zero_error,
-            zero_centre_offset_px=self._zero_centre_offset_px(),
+            zero_centre_offset_px=math.hypot(*offset),
+            zero_offset_px=offset,
             reference_error=self._reference_error,
         )
 
@@ -166,11 +172,12 @@ class Perception:
                 self.zero = self._zero_builder.result()
             self._zero_builder = None
 
-    def _zero_centre_offset_px(self) -> float:
+    def _zero_offset_px(self) -> tuple[float, float]:
+        """The zero-force blob's offset from the sensing-area centre (u, v), NaN without one."""
         if self.zero is None:
-            return math.nan
+            return (math.nan, math.nan)
         cx, cy = self.tactile_settings.sensing_centre_px
-        return math.hypot(self.zero.x_px - cx, self.zero.y_px - cy)
+        return (self.zero.x_px - cx, self.zero.y_px - cy)
 
     def _measured_over_range(self, m: BlobMeasurement) -> str:
         """Calibration range check on what the camera saw, not on the filter's prediction.

@@ -13,7 +13,11 @@ Completion rules (each one a testable predicate, documented in docs/sampling.md)
 
 * PREPARE: sensor vacuum inside its band for ``settle_s``, then the bare-film reference.
 * GRIP: gripper pressure inside its band for ``settle_s``, then the zero-force blob
-  (N contact frames, spread below the limit, centre near the sensing-area centre).
+  (N contact frames, spread below the limit, centre near the sensing-area centre). With a
+  grip calibration (``GripCentring``, `swabd calibrate grip`), a swab seated more than its
+  tolerance off-centre is regripped, as the paper's gripping calibration does: release (the
+  swab stays in its holder), move the open gripper by the calibrated correction, grip again,
+  a new zero blob; at most ``max_attempts`` grips.
 * APPROACH: the pose smoother reports its target reached and the arm is within tolerance.
 * INSERT: the estimated axial force on the tip reaches ``touch_force_n`` (the posterior wall);
   the tip deeper than ``max_insert_depth_m`` without a touch is a fault.
@@ -41,6 +45,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -96,6 +101,24 @@ AREAS = {
 
 
 @dataclass(frozen=True)
+class GripCentring:
+    """The GRIP phase's centring, from the grip calibration (swabd/calibrate/grip.py)."""
+
+    shift_for_offset_mm: Callable[[float, float], np.ndarray]  # blob (du, dv) px -> tool x, y
+    tolerance_px: float  # centred when the zero blob is this close to the sensing centre
+    max_attempts: int  # grips, the first included
+    max_shift_mm: float  # largest shift of one adjustment
+
+
+class GripStep(enum.Enum):
+    """Sub-steps of GRIP when the swab is regripped."""
+
+    GRIP = "grip"
+    RELEASE = "release"
+    SHIFT = "shift"
+
+
+@dataclass(frozen=True)
 class SequencerSettings:
     sensor_vacuum_kpa: float = param("sensor vacuum setpoint (negative gauge)", max=0.0)
     gripper_kpa: float = param("gripper pressure while holding the swab (paper: 19)", min=0.0)
@@ -134,6 +157,10 @@ class SequencerSettings:
     compliance_duration_s: float = param(
         "the force-compliance task ends (DONE) after this long in COMPLY", min=1.0, max=3600.0
     )
+    regrip_release_kpa: float = param(
+        "a regrip: the gripper has let go below this pressure", min=0.0
+    )
+    regrip_speed_mps: float = param("speed of the open gripper's centring shift", min=0.001)
 
     def validate(self) -> None:
         for area in self.areas:
@@ -156,6 +183,7 @@ class SequencerInputs:
     zero_ready: bool
     zero_error: str  # "" or why the zero blob could not be captured
     zero_centre_offset_px: float
+    zero_offset_px: tuple[float, float]  # zero blob - sensing centre (u, v); NaN: none yet
     force_tool_n: np.ndarray  # (3,) estimated force on the tip
     tip_insertion_m: np.ndarray | None  # nominal tip position in the insertion frame
     motion_finished: bool  # the pose smoother reached motion_target_m
@@ -203,9 +231,15 @@ class AreaResult:
 class Sequencer:
     """The sampling task. `offset_for_force` maps a normal force to its tactile offset (px)."""
 
-    def __init__(self, settings: SequencerSettings, offset_for_force: OffsetForForce) -> None:
+    def __init__(
+        self,
+        settings: SequencerSettings,
+        offset_for_force: OffsetForForce,
+        grip: GripCentring | None = None,
+    ) -> None:
         self.s = settings
         self._offset_for_force = offset_for_force
+        self.grip = grip  # None: an off-centre swab is only checked (max_zero_centre_offset_px)
         self.phase = Phase.IDLE
         self.fault_reason = ""
         self.frame: InsertionFrame | None = None
@@ -313,6 +347,10 @@ class Sequencer:
         self._axis_target: np.ndarray | None = None  # leaving: back to the axis first
         self._retract_from_inside: bool | None = None  # SAFE_RETRACT: was the tip in the mouth
         self._vacuum_settled = False
+        self._grip_step = GripStep.GRIP
+        self.regrips = 0  # centring regrips made in this task
+        self._shift_tool_m = self._zero3
+        self._shift_target: tuple[np.ndarray, np.ndarray] | None = None
         self._last_time_s = math.nan
         self.results = []
 
@@ -424,7 +462,14 @@ class Sequencer:
     def _do_grip(self, x: SequencerInputs) -> Decision:
         g = self.s.gripper_kpa
         if self._timed_out(x):
-            return self._fail(x, "GRIP timed out: gripper pressure or zero blob not ready")
+            step = self._grip_step.value
+            return self._fail(
+                x, f"GRIP timed out ({step}): gripper pressure or zero blob not ready"
+            )
+        if self._grip_step is GripStep.RELEASE:
+            return self._grip_release(x)
+        if self._grip_step is GripStep.SHIFT:
+            return self._grip_shift(x)
         if x.zero_error:
             return self._fail(x, f"GRIP: {x.zero_error}")
         settled = abs(x.gripper_kpa - g) <= self.s.pressure_tolerance_kpa
@@ -432,6 +477,13 @@ class Sequencer:
             return self._decision(Mode.STOP, gripper_kpa=g)
         if not x.zero_ready:
             return self._decision(Mode.STOP, gripper_kpa=g, capture="zero")
+        c = self.grip
+        if (
+            c is not None
+            and x.zero_centre_offset_px > c.tolerance_px
+            and 1 + self.regrips < c.max_attempts
+        ):
+            return self._begin_regrip(x, c)
         if x.zero_centre_offset_px > self.s.max_zero_centre_offset_px:
             return self._fail(
                 x,
@@ -442,6 +494,54 @@ class Sequencer:
             return self._begin_compliance(x)
         self._enter(Phase.LOCATE, x.time_s)
         return self._decision(Mode.STOP, gripper_kpa=g)
+
+    def _begin_regrip(self, x: SequencerInputs, c: GripCentring) -> Decision:
+        """The swab sits off-centre: let it go (it stays in its holder) to move the gripper."""
+        du, dv = x.zero_offset_px
+        shift_mm = np.asarray(c.shift_for_offset_mm(du, dv), dtype=float)
+        norm = float(np.linalg.norm(shift_mm))
+        if not math.isfinite(norm):
+            return self._fail(x, "GRIP: the grip calibration gave no correction")
+        if norm > c.max_shift_mm:
+            shift_mm = shift_mm * (c.max_shift_mm / norm)
+        self._shift_tool_m = np.array([shift_mm[0], shift_mm[1], 0.0]) * 1e-3
+        self.regrips += 1
+        self._grip_step = GripStep.RELEASE
+        self._step_start_s = x.time_s
+        self._settled_since = math.nan
+        self._event = (
+            f"grip: swab {x.zero_centre_offset_px:.1f} px off-centre; regrip {self.regrips} "
+            f"after a shift of ({shift_mm[0]:+.2f}, {shift_mm[1]:+.2f}) mm"
+        )
+        return self._decision(Mode.STOP, capture="release")
+
+    def _grip_release(self, x: SequencerInputs) -> Decision:
+        released = x.gripper_kpa <= self.s.regrip_release_kpa
+        if not self._settled(released, x.time_s) or x.arm_position_m is None:
+            return self._decision(Mode.STOP, capture="release")
+        assert x.arm_rotvec_rad is not None
+        rotation = rotvec_to_matrix(x.arm_rotvec_rad)
+        target = x.arm_position_m + rotation @ self._shift_tool_m
+        self._shift_target = (target, np.asarray(x.arm_rotvec_rad).copy())
+        self._grip_step = GripStep.SHIFT
+        self._step_start_s = x.time_s
+        return self._grip_shift(x)
+
+    def _grip_shift(self, x: SequencerInputs) -> Decision:
+        assert self._shift_target is not None
+        if self._reached(x, self._shift_target):
+            self._grip_step = GripStep.GRIP  # grip again: settle, then a new zero blob
+            self._step_start_s = x.time_s
+            self._settled_since = math.nan
+            return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
+        return self._decision(
+            Mode.POSITION, pose=self._shift_target, speed_mps=self.s.regrip_speed_mps
+        )
+
+    @property
+    def moving(self) -> bool:
+        """GRIP moves the arm while it shifts the open gripper (the other phases: the cycle)."""
+        return self.phase is Phase.GRIP and self._grip_step is GripStep.SHIFT
 
     def _do_locate(self, x: SequencerInputs) -> Decision:
         g = self.s.gripper_kpa

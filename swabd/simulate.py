@@ -223,6 +223,7 @@ class Episode:
         from hal_sim.locator import SimMouthLocator
         from hal_sim.patient import random_patient
         from hal_sim.world import SimWorld
+        from swabd.calibrate.files import grip_centring, load_grip
 
         check_sim_matches_device(config)
         self.config = config
@@ -251,6 +252,7 @@ class Episode:
             self.locator,
             calibration,
             camera_settings(config),
+            grip_centring(config, load_grip(config)),
         )
         self.period_s = config.cycle.period_s
 
@@ -356,6 +358,7 @@ def _run_one(args: tuple[Config, ForceCalibration, int, int, Path | None, str]) 
     episode = Episode(config, calibration, seed, index, fault)
     if log_path is None:
         return episode.run()
+    from swabd.calibrate.files import grip_file
     from swabd.log.cycle_logger import CycleLogger
     from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
 
@@ -366,6 +369,7 @@ def _run_one(args: tuple[Config, ForceCalibration, int, int, Path | None, str]) 
         config_path=config.path,
         calibration_path=calibration_file(config),
         session={"command": "swabd sim", "seed": seed, "episode": index},
+        grip_path=grip_file(config),
     )
     # stepped time has no deadline: a full queue waits for the writer, nothing is dropped
     writer = LogWriter(log_path, config.log, metadata, overwrite=True, block_when_full=True)

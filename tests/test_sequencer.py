@@ -40,6 +40,7 @@ def inputs(t: float, **change: object) -> SequencerInputs:
         zero_ready=False,
         zero_error="",
         zero_centre_offset_px=math.nan,
+        zero_offset_px=(math.nan, math.nan),
         force_tool_n=np.full(3, math.nan),
         tip_insertion_m=None,
         motion_finished=False,

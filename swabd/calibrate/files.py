@@ -7,12 +7,14 @@ naming the file (the command line prints it and exits 2) before any device is op
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from swabd.calibrate.common import config_relative
 from swabd.calibrate.grip import GripCalibration
 from swabd.calibrate.reference import CalibratedReference, ReferenceCheck
 from swabd.config import Config
 from swabd.force import ForceCalibration
+from swabd.sequencer import GripCentring
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,12 @@ def load_reference_check(config: Config) -> ReferenceCheck | None:
         raise ValueError(f"{path}: {exc}") from None
 
 
+def grip_file(config: Config) -> Path | None:
+    """The grip calibration's path (None: [calibration] grip_file = "")."""
+    c = config.calibration
+    return config_relative(config, c.grip_file) if c.grip_file else None
+
+
 def load_grip(config: Config) -> GripCalibration | None:
     c = config.calibration
     if not c.grip_file:
@@ -63,3 +71,16 @@ def load_grip(config: Config) -> GripCalibration | None:
 
 def load_daemon_calibrations(config: Config) -> DaemonCalibrations:
     return DaemonCalibrations(load_force(config), load_reference_check(config), load_grip(config))
+
+
+def grip_centring(config: Config, grip: GripCalibration | None) -> GripCentring | None:
+    """What the daemon's GRIP phase centres the swab with (None: no grip calibration)."""
+    if grip is None:
+        return None
+    settings = config.calibration.grip
+    return GripCentring(
+        shift_for_offset_mm=grip.shift_for_offset_mm,
+        tolerance_px=settings.tolerance_px,
+        max_attempts=settings.max_attempts,
+        max_shift_mm=settings.max_shift_mm,
+    )

@@ -126,6 +126,11 @@ class GripCalibration:
         except (OSError, UnicodeDecodeError) as exc:
             why = getattr(exc, "strerror", None) or exc
             raise ValueError(f"{path}: cannot read grip calibration: {why}") from None
+        return cls.loads(text, path)
+
+    @classmethod
+    def loads(cls, text: str, path: str | Path) -> GripCalibration:
+        """Parse the text of a grip calibration (a file, or a log's metadata) named ``path``."""
         try:
             data = json.loads(text)
             if not isinstance(data, dict) or data.get("format") != FORMAT:

@@ -240,6 +240,14 @@ def replay(path: str, from_pixels: bool = False, max_cycles: int = 0) -> ReplayR
     except ConfigError as exc:
         raise LogError(str(exc)) from None
     calibration = ForceCalibration.loads(calibration_json, f"{path} [calibration metadata]")
+    grip = None  # GRIP's centring, as the logged run had it (logs before it: none)
+    grip_json = reader.metadata.get("grip_calibration", {}).get("json")
+    if grip_json is not None:
+        from swabd.calibrate.files import grip_centring
+        from swabd.calibrate.grip import GripCalibration
+
+        where = f"{path} [grip_calibration metadata]"
+        grip = grip_centring(config, GripCalibration.loads(grip_json, where))
     inputs = LoggedInputs()
     camera = PixelCamera(inputs) if from_pixels else ReplayCamera(inputs)
     if from_pixels and not reader.counts.get(TOPIC_FRAME):
@@ -252,6 +260,7 @@ def replay(path: str, from_pixels: bool = False, max_cycles: int = 0) -> ReplayR
         ReplayLocator(inputs),
         calibration,
         {},
+        grip,
     )
     if not from_pixels:
         cycle.perception = ReplayPerception(cycle.perception, inputs)

@@ -649,6 +649,7 @@ def default_metadata(
     config_path: str | Path | None = None,
     calibration_path: str | Path | None = None,
     session: dict[str, Any] | None = None,
+    grip_path: str | Path | None = None,
 ) -> dict[str, dict[str, str]]:
     """The metadata records of docs/logging.md, from the files and the running software."""
     import sys
@@ -660,6 +661,8 @@ def default_metadata(
         meta["config"] = {"path": str(config_path), "toml": Path(config_path).read_text()}
     if calibration_path is not None:
         meta["calibration"] = {"json": Path(calibration_path).read_text()}
+    if grip_path is not None:  # GRIP centres the swab with it (replay needs it)
+        meta["grip_calibration"] = {"path": str(grip_path), "json": Path(grip_path).read_text()}
     meta["software"] = {
         "swabd": swabd_version(),
         "python": sys.version.split()[0],
