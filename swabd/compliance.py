@@ -38,7 +38,10 @@ TOUCH_LEVELS_N = (0.0025, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05)
 SETTLE_S = 1.0  # COMPLY running before the first touch (blob filter and AVF settled)
 TOUCH_S = 0.6  # a touch holds its force this long
 AFTER_S = 0.4  # the arm's motion is measured until this long after the hand lets go
-REST_S = 0.2  # then nothing touches the swab before the next touch
+REST_S = 0.2  # then the arm must be still this long before the next touch ...
+STILL_MPS = 1e-3  # ... below this speed (the simulated feedback's noise is 0.2 mm/s), so a
+# touch's travel is its own, not the end of the previous one's (the AVF settles in ~D/S)
+MAX_RUN_S = 150.0  # the whole scripted run, simulated time
 MIN_TRAVEL_M = 0.5e-3  # travel that counts as moved: ~50x the arm feedback noise
 MAX_DIRECTION_ERROR_DEG = 30.0
 
@@ -60,18 +63,19 @@ class Touch:
 def run_scenario(config: Config, seed: int) -> dict[str, object]:
     """One seeded compliance run: per direction, touches of rising force until one moves the
     arm the right way (then the next direction); the task ends when the script does."""
-    from swabd.simulate import MAX_EPISODE_S, Episode, load_calibration
+    from swabd.simulate import Episode, load_calibration
 
-    config = config.replace("sequencer", compliance_duration_s=MAX_EPISODE_S)
+    config = config.replace("sequencer", compliance_duration_s=MAX_RUN_S)
     episode = Episode(config, load_calibration(config), seed, 0, task_mode=TaskMode.COMPLIANCE)
     plan = [(name, level) for name in DIRECTIONS for level in TOUCH_LEVELS_N]
     touches: list[Touch] = []
     next_start_s = math.nan
+    still_since_s = math.nan
     settle_start_m: list[np.ndarray] = []  # the arm when COMPLY began: it must not creep
     idle_drift_m = math.nan
 
     def on_record(record, world) -> None:
-        nonlocal next_start_s, idle_drift_m
+        nonlocal next_start_s, still_since_s, idle_drift_m
         t = record.time_s
         if record.decision.phase is not Phase.COMPLY or record.arm is None:
             world.push_tip(None)
@@ -88,7 +92,11 @@ def run_scenario(config: Config, seed: int) -> dict[str, object]:
             if not remaining:
                 episode.cycle.sequencer.finish_compliance()
                 return
-            if t >= next_start_s:
+            if float(np.linalg.norm(record.arm.velocity_mps)) >= STILL_MPS:
+                still_since_s = math.nan
+            elif math.isnan(still_since_s):
+                still_since_s = t
+            if t >= next_start_s and t - still_since_s >= REST_S:
                 name, level = remaining[0]
                 tried.add((name, level))
                 touches.append(Touch(name, level, t, record.arm.position_m.copy()))
@@ -105,10 +113,11 @@ def run_scenario(config: Config, seed: int) -> dict[str, object]:
         push = np.asarray(DIRECTIONS[touch.direction])
         cosine = float(moved_tool @ push) / touch.travel_m if touch.travel_m > 0 else -1.0
         touch.direction_error_deg = math.degrees(math.acos(max(-1.0, min(1.0, cosine))))
-        next_start_s = t + REST_S
+        next_start_s = t
+        still_since_s = math.nan
 
     tried: set[tuple[str, float]] = set()
-    result = episode.run(on_record)
+    result = episode.run(on_record, max_time_s=MAX_RUN_S)
     per_direction: dict[str, dict[str, object]] = {}
     for name in DIRECTIONS:
         mine = [t for t in touches if t.direction == name and not math.isnan(t.travel_m)]

@@ -256,7 +256,9 @@ class Episode:
         )
         self.period_s = config.cycle.period_s
 
-    def run(self, on_record=None, prerender: bool = False) -> EpisodeResult:
+    def run(
+        self, on_record=None, prerender: bool = False, max_time_s: float = MAX_EPISODE_S
+    ) -> EpisodeResult:
         """Run the episode; ``prerender`` renders each frame before the cycle asks for it, so
         the cycle's own compute time can be measured without the simulator's rendering."""
         world, cycle = self.world, self.cycle
@@ -269,7 +271,7 @@ class Episode:
         injector = self.injector
         stalled = 0
         end_s = math.inf  # with a fault: the aftermath of HOLD is watched a little longer
-        for k in range(int(MAX_EPISODE_S / self.period_s)):
+        for k in range(int(max_time_s / self.period_s)):
             t = k * self.period_s
             world.advance(t)
             if injector is not None:
