@@ -514,6 +514,15 @@ class ContactExtractor:
         np.minimum(weight, 1.0, out=weight)
         if not inside:
             weight *= mask
+        return self._measure_weighted(frame, weight, x0, y0, contrast)
+
+    def _measure_weighted(
+        self, frame: TactileFrame, weight: np.ndarray, x0: int, y0: int, contrast: float
+    ) -> BlobMeasurement:
+        """The blob from its coverage ``weight`` (a window at (x0, y0) of the image): area,
+        size and roundness checks, then the centre and the radius from the moments. Shared
+        with the fcn extractor, which computes the weight within the segmented region."""
+        s = self.settings
         moments = cv2.moments(weight)
         area = moments["m00"]
         if area < s.min_blob_area_px2:

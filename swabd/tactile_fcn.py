@@ -448,31 +448,4 @@ class FcnContactExtractor(ContactExtractor):
         weight *= member_full
         if mask is not None:
             weight *= mask
-        moments = cv2.moments(weight)
-        area = moments["m00"]
-        if area < s.min_blob_area_px2:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
-        if area > s.max_blob_area_px2:
-            return _no_blob(ContactStatus.INVALID, frame, "blob too large")
-        core_bin = cv2.threshold(weight, 0.5, 1.0, cv2.THRESH_BINARY)[1]
-        shape = cv2.moments(core_bin)
-        n = shape["m00"]
-        spread = shape["mu20"] + shape["mu02"] + n / 6.0
-        roundness = n * n / (2.0 * math.pi * spread) if n > 0.0 else 0.0
-        mismatch, gain_c, _ = self.plausibility
-        self.plausibility = (mismatch, gain_c, roundness)
-        if roundness < s.min_blob_roundness_fraction:
-            return _no_blob(
-                ContactStatus.INVALID, frame, f"blob not round (roundness {roundness:.2f})"
-            )
-        return BlobMeasurement(
-            status=ContactStatus.CONTACT,
-            x_px=x0 + moments["m10"] / area,
-            y_px=y0 + moments["m01"] / area,
-            r_px=math.sqrt(area / math.pi),
-            area_px=area,
-            contrast=contrast / s.threshold_fraction,
-            reason="",
-            frame_sequence=frame.sequence,
-            capture_time_s=frame.capture_time_s,
-        )
+        return self._measure_weighted(frame, weight, x0, y0, contrast)
