@@ -13,19 +13,12 @@ import pytest
 from swabd.sequencer import Mode, Phase, TaskMode
 
 from .conftest import ROOT
+from .test_grip_centring import gripped
 from .test_sequencer import Script, settings  # noqa: F401  (fixture)
 
 
 def gripped_for_compliance(script: Script) -> None:
-    script.seq.start(TaskMode.COMPLIANCE)
-    script.state.update(sensor_kpa=-5.0)
-    script.run_until(Phase.PREPARE, 0.1)
-    script.run(40)
-    script.state.update(reference_ready=True)
-    script.run_until(Phase.GRIP)
-    script.state.update(gripper_kpa=19.0)
-    script.run(40)
-    script.state.update(zero_ready=True, zero_centre_offset_px=3.0, force_tool_n=np.zeros(3))
+    gripped(script, (3.0, 0.0), TaskMode.COMPLIANCE)
 
 
 def test_compliance_skips_the_patient_and_runs_the_admittance_on_all_axes(

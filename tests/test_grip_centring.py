@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from swabd.config import load
-from swabd.sequencer import GripCentring, Mode, Phase, Sequencer
+from swabd.sequencer import GripCentring, Mode, Phase, Sequencer, TaskMode
 
 from .conftest import ROOT
 from .test_sequencer import Script, settings  # noqa: F401  (fixture)
@@ -20,9 +20,11 @@ CENTRING = GripCentring(
 )
 
 
-def gripped(script: Script, offset_px: tuple[float, float]) -> None:
+def gripped(
+    script: Script, offset_px: tuple[float, float], mode: TaskMode = TaskMode.SAMPLING
+) -> None:
     """Through PREPARE; GRIP settled with a zero blob ``offset_px`` from the centre."""
-    script.seq.start()
+    script.seq.start(mode)
     script.state.update(sensor_kpa=-5.0)
     script.run_until(Phase.PREPARE, 0.1)
     script.run(40)
