@@ -28,8 +28,10 @@ checks and still contain a dark "blob". On the coarse grid already computed, at 
 one more comparison: if more than ``mismatch_max_fraction`` of the sensing area *outside* the
 candidate blob differs from the reference by more than ``threshold_fraction`` (either sign,
 after the global gain), the frame is INVALID 'frame does not match the reference'; a global
-gain beyond ``1 +- gain_max_change_fraction`` is INVALID 'lighting changed' (drift is a few
-percent; a jump means the LEDs, exposure or scene changed, and the blob contrast with them).
+gain beyond ``1 +- gain_max_change_fraction``, or one that jumped by more than
+``gain_max_jump_fraction`` from the last accepted frame's, is INVALID 'lighting changed'
+(drift is a few percent; a jump means the LEDs, exposure or scene changed, and the blob
+contrast with them).
 A blob larger than ``max_blob_area_px2`` is INVALID 'blob too large'; after refinement, the
 binary moments of its core (coverage >= 1/2, in the refinement window already computed) give
 its roundness ``area / (2 pi (mu20 + mu02) / area)`` (1 for a disc, less for an ellipse, a
@@ -84,6 +86,9 @@ class TactileSettings:
     )
     gain_max_change_fraction: float = param(
         "largest global brightness change vs the reference", min=0.0, max=10.0
+    )
+    gain_max_jump_fraction: float = param(
+        "largest change of that gain from the last accepted frame's", min=0.0, max=10.0
     )
     max_blob_area_px2: float = param("largest plausible blob area", min=1.0, max=1e7)
     min_blob_roundness_fraction: float = param(
@@ -332,6 +337,7 @@ class ContactExtractor:
         self._sample_flat = [a.reshape(ch, cw * 3) for a in self._sample]  # views
         self._which = 0
         self._have_previous = False
+        self._trusted_gain = math.nan  # the global gain of the last accepted frame
         self._last: BlobMeasurement | None = None
         self._grey_c = np.empty((ch, cw), np.uint8)
         # cv2.resize(INTER_NEAREST) is ~5x faster than copying a strided view, but samples
@@ -363,6 +369,20 @@ class ContactExtractor:
             return last
         self._last = m = self._extract(frame)
         return m
+
+    def _lighting_reason(self, gain: float) -> str:
+        """'' when the global gain is plausible: within gain_max_change_fraction of the
+        reference (drift) and within gain_max_jump_fraction of the last accepted frame's (drift
+        is slow; a jump is a fault). A rejected frame does not move the trusted gain, so after
+        a jump every frame stays INVALID until a new reference."""
+        s = self.settings
+        if abs(gain - 1.0) > s.gain_max_change_fraction:
+            return f"lighting changed (gain {gain:.2f} vs reference)"
+        trusted = self._trusted_gain
+        if not math.isnan(trusted) and abs(gain / trusted - 1.0) > s.gain_max_jump_fraction:
+            return f"lighting changed (gain {gain:.2f}, {trusted:.2f} before: a jump)"
+        self._trusted_gain = gain
+        return ""
 
     def _gain(self, ratio: np.ndarray) -> float:
         """Global lighting gain: the median ratio over the sensing area (the blob is small)."""
@@ -445,10 +465,9 @@ class ContactExtractor:
                 frame,
                 f"frame does not match the reference ({100.0 * mismatch:.0f} % of the film)",
             )
-        if abs(gain - 1.0) > s.gain_max_change_fraction:
-            return _no_blob(
-                ContactStatus.INVALID, frame, f"lighting changed (gain {gain:.2f} vs reference)"
-            )
+        lighting = self._lighting_reason(gain)
+        if lighting:
+            return _no_blob(ContactStatus.INVALID, frame, lighting)
         if pressed == 0:
             return _no_blob(ContactStatus.NO_CONTACT, frame)
         # The coarse count is a rough area (edge samples are all-or-nothing): only reject what

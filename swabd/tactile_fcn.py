@@ -356,10 +356,9 @@ class FcnContactExtractor(ContactExtractor):
                 frame,
                 f"frame does not match the reference ({100.0 * mismatch:.0f} % of the film)",
             )
-        if abs(gain - 1.0) > s.gain_max_change_fraction:
-            return _no_blob(
-                ContactStatus.INVALID, frame, f"lighting changed (gain {gain:.2f} vs reference)"
-            )
+        lighting = self._lighting_reason(gain)
+        if lighting:
+            return _no_blob(ContactStatus.INVALID, frame, lighting)
         if component is None or member is None:
             return _no_blob(ContactStatus.NO_CONTACT, frame)
         cell = self.grid.cell_px

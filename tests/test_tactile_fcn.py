@@ -134,8 +134,10 @@ def test_blob_within_tolerance_of_truth(
     simulator's noise and drift."""
     rng = np.random.default_rng(3)
     errors_c, errors_r = [], []
-    for truth in blobs_across_the_film(settings, (10.0, 15.5, 27.3, 40.0), rng):
-        image = camera.image(truth, float(rng.uniform(0, 100)))
+    truths = blobs_across_the_film(settings, (10.0, 15.5, 27.3, 40.0), rng)
+    # one sequence, as a camera delivers it: the drift over 100 s (a jump is a fault)
+    for truth, time_s in zip(truths, np.linspace(0.0, 100.0, len(truths)), strict=True):
+        image = camera.image(truth, float(time_s))
         m = extractor.extract(camera.framed(image))
         assert m.status is ContactStatus.CONTACT, (truth, m)
         errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px))

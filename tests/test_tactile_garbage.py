@@ -412,21 +412,25 @@ def test_real_contacts_stay_contact(
     extractor = ContactExtractor(settings, builder.result({}))
     cu, cv = settings.sensing_centre_px
     reach = settings.sensing_radius_px - settings.mask_margin_px
-    rng = np.random.default_rng(5)
     worst_mismatch, worst_roundness = 0.0, 1.0
-    for r in (8.0, 14.0, 23.0, 31.0, 40.0):
-        for angle in np.linspace(0.0, 2 * math.pi, 8, endpoint=False):
-            for fraction in (0.0, 0.5, 0.9):
-                dist = fraction * (reach - r - 4.0)
-                truth = BlobTruth(cu + dist * math.cos(angle), cv + dist * math.sin(angle), r)
-                image = encode(cam.image(truth, float(rng.uniform(0, 100))))
-                gain = rng.uniform(0.9, 1.1)  # lighting within the drift range
-                m = extractor.extract(cam.framed(_u8(image.astype(np.float32) * gain)))
-                assert m.status is ContactStatus.CONTACT, (truth, m)
-                assert math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px) < 1.0
-                mismatch, _, roundness = extractor.plausibility
-                worst_mismatch = max(worst_mismatch, mismatch)
-                worst_roundness = min(worst_roundness, roundness)
+    truths = [
+        BlobTruth(cu + dist * math.cos(angle), cv + dist * math.sin(angle), r)
+        for r in (8.0, 14.0, 23.0, 31.0, 40.0)
+        for angle in np.linspace(0.0, 2 * math.pi, 8, endpoint=False)
+        for dist in (fraction * (reach - r - 4.0) for fraction in (0.0, 0.5, 0.9))
+    ]
+    # a sequence, as a camera delivers it: the renderer's drift over 100 s and an extra
+    # lighting gain drifting from 0.9 to 1.1 (drift is slow: a jump is a fault of its own)
+    times = np.linspace(0.0, 100.0, len(truths))
+    gains = np.linspace(0.9, 1.1, len(truths))
+    for truth, time_s, gain in zip(truths, times, gains, strict=True):
+        image = encode(cam.image(truth, float(time_s)))
+        m = extractor.extract(cam.framed(_u8(image.astype(np.float32) * gain)))
+        assert m.status is ContactStatus.CONTACT, (truth, m)
+        assert math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px) < 1.0
+        mismatch, _, roundness = extractor.plausibility
+        worst_mismatch = max(worst_mismatch, mismatch)
+        worst_roundness = min(worst_roundness, roundness)
     # the margins to the thresholds (documented in config.toml)
     assert worst_mismatch < settings.mismatch_max_fraction / 5
     assert worst_roundness > settings.min_blob_roundness_fraction + 0.15
