@@ -128,6 +128,10 @@ def test_sigkill_mid_sampling_then_restart_holds_until_reset(config, tmp_path: P
             assert op.request("start")["ok"]
             status = op.wait_phase(("insert", "sample", "done", "hold"), 60.0, poll_s=0.05)
             if status["phase"] in ("insert", "sample"):
+                # past the log's 1 s flush: APPROACH (before INSERT) must then be on disk
+                time.sleep(1.2)
+                status = op.request("status")
+            if status["phase"] in ("insert", "sample"):
                 break
             assert op.request("reset")["ok"]
         assert status["phase"] in ("insert", "sample"), status
