@@ -384,6 +384,22 @@ class ContactExtractor:
         self._trusted_gain = gain
         return ""
 
+    def _threshold_coarse(self, ratio: np.ndarray, gain: float) -> tuple[np.ndarray, int, int]:
+        """The coarse samples beyond the relative threshold on the polarity's side (the blob:
+        a 0/255 map and its count) and the count on the opposite side, inside the sensing
+        area. Shared with the fcn extractor (its plausibility check)."""
+        s = self.settings
+        pressed_limit = gain * (1.0 - self._sign * s.threshold_fraction)
+        other_limit = gain * (1.0 + self._sign * s.threshold_fraction)
+        pressed_cmp, other_cmp = (
+            (cv2.CMP_LT, cv2.CMP_GT) if self._sign > 0 else (cv2.CMP_GT, cv2.CMP_LT)
+        )
+        cv2.compare(ratio, pressed_limit, pressed_cmp, dst=self._blob_c)
+        blob_c = cv2.bitwise_and(self._blob_c, self._mask_c255, dst=self._blob_c)
+        cv2.compare(ratio, other_limit, other_cmp, dst=self._other_c)
+        other = cv2.countNonZero(cv2.bitwise_and(self._other_c, self._mask_c255, dst=self._other_c))
+        return blob_c, cv2.countNonZero(blob_c), other
+
     def _gain(self, ratio: np.ndarray) -> float:
         """Global lighting gain: the median ratio over the sensing area (the blob is small)."""
         gains = ratio.ravel()[self._gain_idx]
@@ -436,17 +452,7 @@ class ContactExtractor:
             return _no_blob(ContactStatus.INVALID, frame, reason)
         step = s.coarse_step_px
         # -- coarse detection: relative threshold against the gain
-        # pressed: the polarity's side of the threshold (the blob); other: the opposite side
-        pressed_limit = gain * (1.0 - self._sign * s.threshold_fraction)
-        other_limit = gain * (1.0 + self._sign * s.threshold_fraction)
-        pressed_cmp, other_cmp = (
-            (cv2.CMP_LT, cv2.CMP_GT) if self._sign > 0 else (cv2.CMP_GT, cv2.CMP_LT)
-        )
-        cv2.compare(ratio, pressed_limit, pressed_cmp, dst=self._blob_c)
-        blob_c = cv2.bitwise_and(self._blob_c, self._mask_c255, dst=self._blob_c)
-        cv2.compare(ratio, other_limit, other_cmp, dst=self._other_c)
-        other = cv2.countNonZero(cv2.bitwise_and(self._other_c, self._mask_c255, dst=self._other_c))
-        pressed = cv2.countNonZero(blob_c)
+        blob_c, pressed, other = self._threshold_coarse(ratio, gain)
         component, in_blob = blob_c, pressed
         if pressed:
             n, labels = cv2.connectedComponents(blob_c, connectivity=8, ltype=cv2.CV_16U)

@@ -322,16 +322,7 @@ class FcnContactExtractor(ContactExtractor):
             largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
             component = (labels == largest).astype(np.uint8)
         # -- plausibility on the coarse grid: what is not the segmented blob must match
-        pressed_limit = gain * (1.0 - self._sign * s.threshold_fraction)
-        other_limit = gain * (1.0 + self._sign * s.threshold_fraction)
-        pressed_cmp, other_cmp = (
-            (cv2.CMP_LT, cv2.CMP_GT) if self._sign > 0 else (cv2.CMP_GT, cv2.CMP_LT)
-        )
-        cv2.compare(ratio, pressed_limit, pressed_cmp, dst=self._blob_c)
-        blob_c = cv2.bitwise_and(self._blob_c, self._mask_c255, dst=self._blob_c)
-        cv2.compare(ratio, other_limit, other_cmp, dst=self._other_c)
-        other = cv2.countNonZero(cv2.bitwise_and(self._other_c, self._mask_c255, dst=self._other_c))
-        pressed = cv2.countNonZero(blob_c)
+        blob_c, pressed, other = self._threshold_coarse(ratio, gain)
         in_blob = 0
         member = None
         if component is not None:
