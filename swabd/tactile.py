@@ -370,6 +370,16 @@ class ContactExtractor:
         self._last = m = self._extract(frame)
         return m
 
+    def _plausibility_reason(self, pressed: int, in_blob: int, other: int, gain: float) -> str:
+        """'' when the film outside the blob still matches the reference and the lighting is
+        plausible (records ``plausibility``); else the INVALID reason. Shared with the fcn
+        extractor, whose blob is the segmented region."""
+        mismatch = (pressed - in_blob + other) / self._mask_count_c
+        self.plausibility = (mismatch, gain, NAN)
+        if mismatch > self.settings.mismatch_max_fraction:
+            return f"frame does not match the reference ({100.0 * mismatch:.0f} % of the film)"
+        return self._lighting_reason(gain)
+
     def _lighting_reason(self, gain: float) -> str:
         """'' when the global gain is plausible: within gain_max_change_fraction of the
         reference (drift) and within gain_max_jump_fraction of the last accepted frame's (drift
@@ -463,17 +473,9 @@ class ContactExtractor:
                 component = (labels == largest).astype(np.uint8)
                 in_blob = int(sizes[largest])
         # -- plausibility: the rest of the film must still look like the reference
-        mismatch = (pressed - in_blob + other) / self._mask_count_c
-        self.plausibility = (mismatch, gain, NAN)
-        if mismatch > s.mismatch_max_fraction:
-            return _no_blob(
-                ContactStatus.INVALID,
-                frame,
-                f"frame does not match the reference ({100.0 * mismatch:.0f} % of the film)",
-            )
-        lighting = self._lighting_reason(gain)
-        if lighting:
-            return _no_blob(ContactStatus.INVALID, frame, lighting)
+        implausible = self._plausibility_reason(pressed, in_blob, other, gain)
+        if implausible:
+            return _no_blob(ContactStatus.INVALID, frame, implausible)
         if pressed == 0:
             return _no_blob(ContactStatus.NO_CONTACT, frame)
         # The coarse count is a rough area (edge samples are all-or-nothing): only reject what

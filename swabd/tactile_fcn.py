@@ -339,17 +339,9 @@ class FcnContactExtractor(ContactExtractor):
                 )
                 src, dst = self.grid.src, self.grid.dst
                 in_blob = cv2.countNonZero(cv2.bitwise_and(blob_c[src], self._member_c[dst]))
-        mismatch = (pressed - in_blob + other) / self._mask_count_c
-        self.plausibility = (mismatch, gain, math.nan)
-        if mismatch > s.mismatch_max_fraction:
-            return _no_blob(
-                ContactStatus.INVALID,
-                frame,
-                f"frame does not match the reference ({100.0 * mismatch:.0f} % of the film)",
-            )
-        lighting = self._lighting_reason(gain)
-        if lighting:
-            return _no_blob(ContactStatus.INVALID, frame, lighting)
+        implausible = self._plausibility_reason(pressed, in_blob, other, gain)
+        if implausible:
+            return _no_blob(ContactStatus.INVALID, frame, implausible)
         if component is None or member is None:
             return _no_blob(ContactStatus.NO_CONTACT, frame)
         cell = self.grid.cell_px
