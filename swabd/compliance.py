@@ -88,6 +88,7 @@ def run_scenario(config: Config, seed: int) -> dict[str, object]:
             idle_drift_m = float(np.linalg.norm(record.arm.position_m - settle_start_m[0]))
         if touch is None or not math.isnan(touch.travel_m):  # between touches
             done = {x.direction for x in touches if x.moved}
+            tried = {(x.direction, x.force_n) for x in touches}
             remaining = [(n, f) for n, f in plan if n not in done and (n, f) not in tried]
             if not remaining:
                 episode.cycle.sequencer.finish_compliance()
@@ -98,7 +99,6 @@ def run_scenario(config: Config, seed: int) -> dict[str, object]:
                 still_since_s = t
             if t >= next_start_s and t - still_since_s >= REST_S:
                 name, level = remaining[0]
-                tried.add((name, level))
                 touches.append(Touch(name, level, t, record.arm.position_m.copy()))
                 world.push_tip(np.asarray(DIRECTIONS[name]) * level)
             return
@@ -116,7 +116,6 @@ def run_scenario(config: Config, seed: int) -> dict[str, object]:
         next_start_s = t
         still_since_s = math.nan
 
-    tried: set[tuple[str, float]] = set()
     result = episode.run(on_record, max_time_s=MAX_RUN_S)
     per_direction: dict[str, dict[str, object]] = {}
     for name in DIRECTIONS:

@@ -495,6 +495,12 @@ class Sequencer:
         self._enter(Phase.LOCATE, x.time_s)
         return self._decision(Mode.STOP, gripper_kpa=g)
 
+    def _next_grip_step(self, step: GripStep, time_s: float) -> None:
+        """A GRIP sub-step begins: its own timeout and settling, as SAMPLE's steps."""
+        self._grip_step = step
+        self._step_start_s = time_s
+        self._settled_since = math.nan
+
     def _begin_regrip(self, x: SequencerInputs, c: GripCentring) -> Decision:
         """The swab sits off-centre: let it go (it stays in its holder) to move the gripper."""
         du, dv = x.zero_offset_px
@@ -506,9 +512,7 @@ class Sequencer:
             shift_mm = shift_mm * (c.max_shift_mm / norm)
         self._shift_tool_m = np.array([shift_mm[0], shift_mm[1], 0.0]) * 1e-3
         self.regrips += 1
-        self._grip_step = GripStep.RELEASE
-        self._step_start_s = x.time_s
-        self._settled_since = math.nan
+        self._next_grip_step(GripStep.RELEASE, x.time_s)
         self._event = (
             f"grip: swab {x.zero_centre_offset_px:.1f} px off-centre; regrip {self.regrips} "
             f"after a shift of ({shift_mm[0]:+.2f}, {shift_mm[1]:+.2f}) mm"
@@ -523,16 +527,13 @@ class Sequencer:
         rotation = rotvec_to_matrix(x.arm_rotvec_rad)
         target = x.arm_position_m + rotation @ self._shift_tool_m
         self._shift_target = (target, np.asarray(x.arm_rotvec_rad).copy())
-        self._grip_step = GripStep.SHIFT
-        self._step_start_s = x.time_s
+        self._next_grip_step(GripStep.SHIFT, x.time_s)
         return self._grip_shift(x)
 
     def _grip_shift(self, x: SequencerInputs) -> Decision:
         assert self._shift_target is not None
         if self._reached(x, self._shift_target):
-            self._grip_step = GripStep.GRIP  # grip again: settle, then a new zero blob
-            self._step_start_s = x.time_s
-            self._settled_since = math.nan
+            self._next_grip_step(GripStep.GRIP, x.time_s)  # grip again: settle, new zero blob
             return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
         return self._decision(
             Mode.POSITION, pose=self._shift_target, speed_mps=self.s.regrip_speed_mps
