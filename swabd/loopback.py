@@ -536,7 +536,8 @@ def run_loopback(
         "loop_cycles": loop.get("cycles"),
         "period_error_ms": loop.get("period_error_ms"),
         "peak_force_n": result.peak_force_n,
-        "peak_force_world_n": _rounded(trace.peak_force_n(begin_s, end_s)),
+        # unrounded: a test compares it with the cycles' peak, which it must never be below
+        "peak_force_world_n": _finite_or_none(trace.peak_force_n(begin_s, end_s)),
         "trace_complete": trace.covers(begin_s, end_s),
         "surfaces_touched": truth.get("surfaces_touched", []),
         "tip_depth_m": tip_depth(truth),
@@ -544,8 +545,8 @@ def run_loopback(
     }
 
 
-def _rounded(value: float, digits: int = 6) -> float | None:
-    return round(value, digits) if math.isfinite(value) else None
+def _finite_or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
 
 
 def tip_depth(truth: dict[str, Any]) -> float | None:
@@ -577,6 +578,10 @@ EXTRAS = (
 )
 
 
+def _shown(value: float | None, digits: int = 6) -> float | None:
+    return None if value is None else round(value, digits)
+
+
 def extra_lines(result: dict[str, Any]) -> list[str]:
     """The loopback's own lines, in the summary's layout."""
     p = result.get("period_error_ms") or {}
@@ -589,7 +594,7 @@ def extra_lines(result: dict[str, Any]) -> list[str]:
         f"(max {result['max_consecutive_deadline_misses']} in a row)",
         f"period error        p50 {p.get('p50')} ms, p99 {p.get('p99')} ms, "
         f"p99.9 {p.get('p999')} ms, max {p.get('max')} ms",
-        f"true peak force     {result['peak_force_world_n']} N (any world step, not only "
+        f"true peak force     {_shown(result['peak_force_world_n'])} N (any world step, not only "
         "at cycles)",
         f"surfaces touched    {', '.join(result['surfaces_touched']) or 'none'}",
         f"tip depth at end    {result['tip_depth_m']} m (< 0: out of the mouth)"
