@@ -7,8 +7,9 @@ ros2_control's loop does. :class:`SteppedClock` is the same contract in simulate
 
 :func:`prepare_process` does the start-up work that must not happen while moving: a full
 garbage collection then ``gc.freeze()`` (and automatic collection off while moving),
-``SCHED_FIFO`` and ``mlockall`` where the process is permitted, and a one-line status saying
-what was granted.
+``SCHED_FIFO`` for the calling (cycle) thread only (threads it starts run ``SCHED_OTHER``:
+``SCHED_RESET_ON_FORK``) and ``mlockall`` where the process is permitted, and a one-line status
+saying what was granted.
 
 :class:`RunningStats` keeps fixed-size statistics (count, mean, max, and a fixed histogram for
 percentiles): no list grows while the loop runs.
@@ -134,7 +135,12 @@ def prepare_process(settings: LoopSettings) -> ProcessStatus:
     notes = []
     fifo = False
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.realtime_priority))
+        # only this (the cycle's) thread is real-time: threads started later (log writer,
+        # drivers' readers, control socket) run SCHED_OTHER. Had they inherited SCHED_FIFO,
+        # two of them busy at once held both cores and starved every normal process (the
+        # simulator's CAN emulator went silent for 80-120 ms: "arm CAN bus dead")
+        policy = os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
+        os.sched_setscheduler(0, policy, os.sched_param(settings.realtime_priority))
         fifo = True
     except (PermissionError, OSError, AttributeError) as exc:
         notes.append(f"SCHED_FIFO: {getattr(exc, 'strerror', None) or exc}")

@@ -365,6 +365,12 @@ def stopped_in_place(window: list[tuple[Any, ...]]) -> bool:
     return any(bool(rec[escalation]) or stops_at_once(rec[code] or "") for rec in window)
 
 
+def escalations(window: list[tuple[Any, ...]]) -> list[str]:
+    """The faults that stopped a SAFE_RETRACT where the arm was, in order (each once)."""
+    found = [rec[_I["escalation"]] for rec in window if rec[_I["escalation"]]]
+    return list(dict.fromkeys(found))
+
+
 def area_strokes(window: list[tuple[Any, ...]], strokes_per_area: int) -> dict[str, int]:
     """Strokes counted per area, as the sequencer's results hold them. A record carries the
     strokes of its area so far; the stroke that completes an area is decided in the cycle that
@@ -542,6 +548,7 @@ def run_loopback(
         "surfaces_touched": truth.get("surfaces_touched", []),
         "tip_depth_m": tip_depth(truth),
         "stopped_in_place": stopped_in_place(window),
+        "escalations": escalations(window),
     }
 
 
@@ -575,6 +582,7 @@ EXTRAS = (
     "surfaces_touched",
     "tip_depth_m",
     "stopped_in_place",
+    "escalations",
 )
 
 
@@ -600,6 +608,7 @@ def extra_lines(result: dict[str, Any]) -> list[str]:
         f"tip depth at end    {result['tip_depth_m']} m (< 0: out of the mouth)"
         + ("; stopped in place (a stop fault or escalation)" if result["stopped_in_place"] else ""),
     ]
+    lines += [f"retract stopped     {reason}" for reason in result["escalations"]]
     if not result["trace_complete"]:
         lines.append("truth trace         incomplete: fields it could not cover are null")
     return lines

@@ -118,3 +118,32 @@ def test_the_gate_is_open_while_no_loop_runs(settings: LoopSettings) -> None:
     loop = RealTimeLoop(0.008, settings, clock, clock.sleep)
     loop.run(lambda t, dt: False)
     loop.wait_for_slack()  # returns: the deadline is gone once the loop has stopped
+
+
+def test_only_the_cycle_thread_is_real_time() -> None:
+    """prepare_process makes the calling thread SCHED_FIFO; threads it starts afterwards (log
+    writer, drivers' readers) must not inherit it, or two busy helpers hold both cores and
+    starve every other process. In a child process: the test runner must stay as it is."""
+    import subprocess
+    import sys
+
+    script = f"""
+import os, threading, tomllib
+from swabd.config import parse_section
+from swabd.loop import LoopSettings, prepare_process
+raw = tomllib.loads(open({str(ROOT / "config.toml")!r}).read())["loop"]
+status = prepare_process(parse_section(LoopSettings, raw, "loop"))
+seen = []
+helper = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
+helper.start(); helper.join()
+print(status.sched_fifo, os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK, seen[0])
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, cwd=ROOT
+    ).stdout.split()
+    import os
+
+    if out[0] != "True":
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert int(out[1]) == os.SCHED_FIFO
+    assert int(out[2]) == os.SCHED_OTHER

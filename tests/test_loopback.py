@@ -71,14 +71,29 @@ def test_a_full_sampling_in_real_time_through_the_drivers(config) -> None:
     assert json.loads(line)["trace_complete"] is True
 
 
+def _stalled(result: dict) -> bool:
+    """A VM stall's fault, first or during the retract (which it then stops where it is)."""
+    return any(
+        kind in text for kind in STALL_FAULTS for text in (result["fault"], *result["escalations"])
+    )
+
+
 def test_sigterm_during_sampling_retracts_and_exits_cleanly(config) -> None:
-    result = run_loopback(config, seed=4, timeout_s=60.0, sigterm_in="sample")
-    assert result["daemon_exit"] == 0
-    assert result["final_phase"] == "hold"  # SAFE_RETRACT, then HOLD: nothing moves
-    assert result["log_status"] == "finished"
-    assert result["tip_depth_m"] < 0.0  # the swab is out of the mouth
-    assert result["fault"]  # "operator abort: SIGTERM" (or a stall's fault before it)
-    assert result["summary"]["successes"] == 0
+    """Up to three attempts, as above: a stall's fault (before the SIGTERM, or during its
+    retract) may spoil one, and only safely; one must be the SIGTERM's own clean retract."""
+    for _attempt in range(3):
+        result = run_loopback(config, seed=4, timeout_s=60.0, sigterm_in="sample")
+        assert result["daemon_exit"] == 0
+        assert result["final_phase"] == "hold"  # SAFE_RETRACT, then HOLD: nothing moves
+        assert result["log_status"] == "finished"
+        assert result["summary"]["successes"] == 0
+        if not result["stopped_in_place"]:
+            assert result["tip_depth_m"] < 0.0, result  # the swab is out of the mouth
+        if result["fault"] == "operator abort: SIGTERM" and not result["escalations"]:
+            break
+        assert _stalled(result), result
+    assert result["fault"] == "operator abort: SIGTERM" and not result["escalations"], result
+    assert result["tip_depth_m"] < 0.0 and not result["stopped_in_place"]  # retracted
 
 
 # -- the log side of the scoring, on synthetic records -----------------------------------------
