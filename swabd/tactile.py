@@ -46,6 +46,7 @@ the 125 Hz cycle gets a prediction between camera frames.
 from __future__ import annotations
 
 import enum
+import functools
 import json
 import math
 import zipfile
@@ -238,7 +239,9 @@ class ReferenceBuilder:
 
     def __init__(self, settings: TactileSettings) -> None:
         self.settings = settings
-        self._sum = np.zeros((settings.image_height_px, settings.image_width_px, 3), np.float64)
+        # float32 holds sums of up to 65 000 8-bit frames exactly, and averages in ~1 ms (the
+        # float64 sum took ~17 ms in the cycle that completed the reference)
+        self._sum = np.zeros((settings.image_height_px, settings.image_width_px, 3), np.float32)
         self._count = 0
         self._previous: np.ndarray | None = None
         self.rejected = 0
@@ -283,12 +286,64 @@ class ReferenceBuilder:
             raise RuntimeError(
                 f"reference incomplete: {self._count}/{self.settings.reference_frames} frames"
             )
-        image = (self._sum / self._count).astype(np.float32)
+        image = np.divide(self._sum, np.float32(self._count), dtype=np.float32)
         return ReferenceFrame(image=image, camera_settings=dict(camera_settings))
 
 
 # ---------------------------------------------------------------------------------------------
 # Contact extraction
+
+
+@dataclass(frozen=True, eq=False)
+class FilmGeometry:
+    """The sensing area on the full-resolution and the coarse grid (every ``coarse_step_px``-th
+    pixel, exactly ``frame[::step, ::step]``): the settings' part of an extractor."""
+
+    inner_radius_px: float  # the sensing radius less the mask margin
+    mask: np.ndarray  # float32 H x W: 1 inside the eroded sensing area
+    band: np.ndarray  # uint8 H x W: 1 on the ring between the eroded area and the film's edge
+    coarse_shape: tuple[int, int]
+    mask_c: np.ndarray  # uint8, coarse: 1 inside the eroded area
+    mask_c255: np.ndarray  # the same, 0 / 255
+    gain_idx: np.ndarray  # flat coarse indices of at most ~1000 gain samples over the area
+    mask_count_c: int
+    use_resize: bool  # cv2.resize(INTER_NEAREST) samples exactly frame[::step, ::step]
+
+
+@functools.cache
+def film_geometry(settings: TactileSettings) -> FilmGeometry:
+    """Computed once per settings (~10 ms); shared by every extractor built on them."""
+    s = settings
+    h, w = s.image_height_px, s.image_width_px
+    step = s.coarse_step_px
+    cu, cv = s.sensing_centre_px
+    v, u = np.mgrid[0:h, 0:w]
+    dist = np.hypot(u - cu, v - cv)
+    inner = s.sensing_radius_px - s.mask_margin_px
+    mask = (dist <= inner).astype(np.float32)
+    band = ((dist > inner) & (dist <= s.sensing_radius_px)).astype(np.uint8)
+    ch, cw = len(range(0, h, step)), len(range(0, w, step))
+    mask_c = (np.ascontiguousarray(mask[::step, ::step]) > 0).astype(np.uint8)
+    flat = np.flatnonzero(mask_c)
+    if flat.size < 16:
+        raise ValueError("sensing area too small for detection")
+    # cv2.resize(INTER_NEAREST) is ~5x faster than copying a strided view, but samples
+    # exactly frame[::step, ::step] only for some sizes: probe once, fall back otherwise.
+    probe = (np.arange(h * w * 3, dtype=np.uint32).reshape(h, w, 3) % 251).astype(np.uint8)
+    resized = cv2.resize(probe, (cw, ch), interpolation=cv2.INTER_NEAREST)
+    for array in (mask, band, mask_c):
+        array.flags.writeable = False  # shared between extractors
+    return FilmGeometry(
+        inner_radius_px=inner,
+        mask=mask,
+        band=band,
+        coarse_shape=(ch, cw),
+        mask_c=mask_c,
+        mask_c255=mask_c * np.uint8(255),
+        gain_idx=flat[:: max(1, flat.size // 1000)],
+        mask_count_c=int(flat.size),
+        use_resize=bool(np.array_equal(resized, probe[::step, ::step])),
+    )
 
 
 class ContactExtractor:
@@ -308,31 +363,20 @@ class ContactExtractor:
             )
         self.settings = settings
         self.reference = reference
-        h, w = s.image_height_px, s.image_width_px
         step = s.coarse_step_px
         self._sign = 1.0 if s.polarity == "darker" else -1.0
         # Full resolution: the reference in grey (same weights as the frames' cvtColor) and its
         # inverse, floored at 1 level so a dark reference pixel cannot blow the ratio up.
         ref_grey = cv2.cvtColor(reference.image.astype(np.float32), cv2.COLOR_BGR2GRAY)
         self._inv_ref = (1.0 / np.maximum(ref_grey, 1.0)).astype(np.float32)
-        cu, cv = s.sensing_centre_px
-        v, u = np.mgrid[0:h, 0:w]
-        dist = np.hypot(u - cu, v - cv)
-        inner = s.sensing_radius_px - s.mask_margin_px
-        self._inner_radius_px = inner
-        self._mask = (dist <= inner).astype(np.float32)  # eroded sensing area
-        self._band = ((dist > inner) & (dist <= s.sensing_radius_px)).astype(np.uint8)
-        # Coarse grid: every step-th pixel, exactly frame[::step, ::step].
-        self._coarse_shape = (len(range(0, h, step)), len(range(0, w, step)))
-        ch, cw = self._coarse_shape
         self._inv_ref_c = np.ascontiguousarray(self._inv_ref[::step, ::step])
-        self._mask_c = (np.ascontiguousarray(self._mask[::step, ::step]) > 0).astype(np.uint8)
-        self._mask_c255 = self._mask_c * np.uint8(255)
-        flat = np.flatnonzero(self._mask_c)
-        if flat.size < 16:
-            raise ValueError("sensing area too small for detection")
-        # Gain samples: at most ~1000 coarse pixels spread over the sensing area.
-        self._gain_idx = flat[:: max(1, flat.size // 1000)]
+        # What depends on the settings only is computed once (start-up), not per reference.
+        g = film_geometry(settings)
+        self._inner_radius_px = g.inner_radius_px
+        self._mask, self._band = g.mask, g.band
+        self._coarse_shape = ch, cw = g.coarse_shape
+        self._mask_c, self._mask_c255, self._gain_idx = g.mask_c, g.mask_c255, g.gain_idx
+        self._use_resize, self._mask_count_c = g.use_resize, g.mask_count_c
         self._sample = [np.empty((ch, cw, 3), np.uint8), np.empty((ch, cw, 3), np.uint8)]
         self._sample_flat = [a.reshape(ch, cw * 3) for a in self._sample]  # views
         self._which = 0
@@ -340,16 +384,9 @@ class ContactExtractor:
         self._trusted_gain = math.nan  # the global gain of the last accepted frame
         self._last: BlobMeasurement | None = None
         self._grey_c = np.empty((ch, cw), np.uint8)
-        # cv2.resize(INTER_NEAREST) is ~5x faster than copying a strided view, but samples
-        # exactly frame[::step, ::step] only for some sizes: probe once, fall back otherwise.
-        probe = np.arange(h * w * 3, dtype=np.uint32).reshape(h, w, 3) % 251
-        probe = probe.astype(np.uint8)
-        resized = cv2.resize(probe, (cw, ch), interpolation=cv2.INTER_NEAREST)
-        self._use_resize = bool(np.array_equal(resized, probe[::step, ::step]))
         self._ratio_c = np.empty((ch, cw), np.float32)
         self._blob_c = np.empty((ch, cw), np.uint8)
         self._other_c = np.empty((ch, cw), np.uint8)
-        self._mask_count_c = int(flat.size)
         #: The last frame's plausibility figures (for logging and tuning on a real device):
         #: mismatch fraction, global gain, blob roundness (NaN where not computed).
         self.plausibility: tuple[float, float, float] = (NAN, NAN, NAN)

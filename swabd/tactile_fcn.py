@@ -50,6 +50,7 @@ from swabd.tactile import (
     ReferenceFrame,
     TactileSettings,
     _no_blob,
+    film_geometry,
 )
 
 #: The model shipped in the package (``fcn_model_file = ""``).
@@ -190,6 +191,7 @@ def extractor_factory(
 ) -> Callable[[ReferenceFrame], ContactExtractor]:
     """reference -> extractor, for the configured extractor; the FCN model is loaded here,
     once (start-up), not when a reference is captured in the cycle."""
+    film_geometry(settings)  # computed now, so the reference's first extractor costs ~1 ms
     if settings.extractor == "classical":
         return lambda reference: ContactExtractor(settings, reference)
     model = load_model(settings)
