@@ -9,7 +9,7 @@ ros2_control's loop does. :class:`SteppedClock` is the same contract in simulate
 garbage collection then ``gc.freeze()`` (and automatic collection off while moving),
 ``SCHED_FIFO`` for the calling (cycle) thread only (threads it starts run ``SCHED_OTHER``:
 ``SCHED_RESET_ON_FORK``) and ``mlockall`` where the process is permitted, and a one-line status
-saying what was granted.
+saying what was granted; OpenCV's worker pool sized (``[loop] opencv_threads``).
 
 :class:`RunningStats` keeps fixed-size statistics (count, mean, max, and a fixed histogram for
 percentiles): no list grows while the loop runs.
@@ -27,6 +27,8 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+
+import cv2
 
 from swabd.config import param
 
@@ -53,6 +55,11 @@ class LoopSettings:
     )
     switch_interval_s: float = param(
         "sys.setswitchinterval: how long a helper thread may hold the GIL", min=1e-5, max=0.01
+    )
+    opencv_threads: int = param(
+        "cv2.setNumThreads: OpenCV's worker pool for the cycle's image work (1: none)",
+        min=1,
+        max=64,
     )
 
 
@@ -132,6 +139,7 @@ def prepare_process(settings: LoopSettings) -> ProcessStatus:
     gc.freeze()
     gc.disable()  # no collections while moving; the cycle allocates little and frees it
     sys.setswitchinterval(settings.switch_interval_s)
+    cv2.setNumThreads(settings.opencv_threads)
     notes = []
     fifo = False
     try:

@@ -348,10 +348,16 @@ class ReferenceCheck:
         self._ref = self._grey(image)
         self._level = float(self._ref[dist <= tactile.sensing_radius_px].mean())
         self._count = int(self._mask.sum())
+        # once at start-up: the first least-squares fit of a process sets up BLAS (~10 ms in a
+        # daemon with locked memory), which would otherwise land in the cycle judging a capture
+        self(calibrated.frame)
 
     def _grey(self, image: np.ndarray) -> np.ndarray:
         step = self._step
-        return cv2.cvtColor(image.astype(np.float32), cv2.COLOR_BGR2GRAY)[::step, ::step]
+        # per pixel, so the coarse grid first: 1/step^2 of the work, in the cycle that
+        # completes a reference
+        coarse = np.ascontiguousarray(image[::step, ::step], dtype=np.float32)
+        return cv2.cvtColor(coarse, cv2.COLOR_BGR2GRAY)
 
     def __call__(self, fresh: ReferenceFrame) -> str:
         s = self.settings
