@@ -7,9 +7,10 @@ ros2_control's loop does. :class:`SteppedClock` is the same contract in simulate
 
 :func:`prepare_process` does the start-up work that must not happen while moving: a full
 garbage collection then ``gc.freeze()`` (and automatic collection off while moving),
-``SCHED_FIFO`` for the calling (cycle) thread only (threads it starts run ``SCHED_OTHER``:
-``SCHED_RESET_ON_FORK``) and ``mlockall`` where the process is permitted, and a one-line status
-saying what was granted; OpenCV's worker pool sized (``[loop] opencv_threads``).
+``SCHED_FIFO`` (at ``helper_priority`` for the threads started afterwards; the loop raises its
+own thread to ``realtime_priority``) and ``mlockall`` where the process is permitted, and a
+one-line status saying what was granted; OpenCV's worker pool sized (``[loop]
+opencv_threads``).
 
 :class:`RunningStats` keeps fixed-size statistics (count, mean, max, and a fixed histogram for
 percentiles): no list grows while the loop runs.
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 
 import cv2
 
-from swabd.config import param
+from swabd.config import ConfigError, param
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,12 @@ class LoopSettings:
     )
     dt_min_s: float = param("measured cycle interval clamp, lower", min=0.0001, max=0.1)
     dt_max_s: float = param("measured cycle interval clamp, upper", min=0.0001, max=0.1)
-    realtime_priority: int = param("SCHED_FIFO priority when permitted", min=1, max=99)
+    realtime_priority: int = param(
+        "SCHED_FIFO priority of the cycle's thread when permitted", min=2, max=99
+    )
+    helper_priority: int = param(
+        "SCHED_FIFO priority of the helper threads (below realtime_priority)", min=1, max=98
+    )
     lock_memory: bool = param("mlockall(MCL_CURRENT | MCL_FUTURE) when permitted")
     require_realtime: bool = param(
         "refuse to enable motion unless SCHED_FIFO and mlockall were granted"
@@ -61,6 +67,13 @@ class LoopSettings:
         min=1,
         max=64,
     )
+
+    def validate(self) -> None:
+        if self.helper_priority >= self.realtime_priority:
+            raise ConfigError(
+                f"helper_priority = {self.helper_priority}: must be below realtime_priority = "
+                f"{self.realtime_priority} (the cycle preempts its helpers, never the reverse)"
+            )
 
 
 class RunningStats:
@@ -143,12 +156,13 @@ def prepare_process(settings: LoopSettings) -> ProcessStatus:
     notes = []
     fifo = False
     try:
-        # only this (the cycle's) thread is real-time: threads started later (log writer,
-        # drivers' readers, control socket) run SCHED_OTHER. Had they inherited SCHED_FIFO,
-        # two of them busy at once held both cores and starved every normal process (the
-        # simulator's CAN emulator went silent for 80-120 ms: "arm CAN bus dead")
-        policy = os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
-        os.sched_setscheduler(0, policy, os.sched_param(settings.realtime_priority))
+        # helper_priority first: the threads started from here on (log writer, the drivers'
+        # readers and senders, control socket) inherit it; RealTimeLoop.run raises the cycle's
+        # own thread to realtime_priority. Helpers must be real-time too: they share the GIL
+        # with the cycle, and one preempted by a normal process while holding it stalls the
+        # cycle (`swabd bench loop` beside two busy processes, helpers SCHED_OTHER: p99.9
+        # period error 0.1-3.1 ms, max 2.6-5.0 ms; real-time: 0.19-0.23 ms, max 0.30 ms)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.helper_priority))
         fifo = True
     except (PermissionError, OSError, AttributeError) as exc:
         notes.append(f"SCHED_FIFO: {getattr(exc, 'strerror', None) or exc}")
@@ -164,6 +178,18 @@ def prepare_process(settings: LoopSettings) -> ProcessStatus:
         except OSError as exc:
             notes.append(f"mlockall: {exc}")
     return ProcessStatus(True, fifo, locked, "; ".join(notes))
+
+
+def raise_to_cycle_priority(settings: LoopSettings) -> bool:
+    """The calling (cycle) thread from helper_priority to realtime_priority, if it is SCHED_FIFO
+    (prepare_process was granted it); True if raised."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return False
+        os.sched_setparam(0, os.sched_param(settings.realtime_priority))
+    except (PermissionError, OSError, AttributeError):
+        return False
+    return True
 
 
 @dataclass
@@ -206,6 +232,7 @@ class RealTimeLoop:
 
     def run(self, body: Callable[[float, float], bool], cycles: int = 0) -> LoopStats:
         s, period, clock = self.settings, self.period_s, self.clock
+        raise_to_cycle_priority(s)
         deadline = clock() + period
         previous_start = math.nan
         stats = self.stats

@@ -120,23 +120,31 @@ def test_the_gate_is_open_while_no_loop_runs(settings: LoopSettings) -> None:
     loop.wait_for_slack()  # returns: the deadline is gone once the loop has stopped
 
 
-def test_only_the_cycle_thread_is_real_time() -> None:
-    """prepare_process makes the calling thread SCHED_FIFO; threads it starts afterwards (log
-    writer, drivers' readers) must not inherit it, or two busy helpers hold both cores and
-    starve every other process. In a child process: the test runner must stay as it is."""
+def test_helpers_are_real_time_below_the_cycle() -> None:
+    """prepare_process: SCHED_FIFO at helper_priority, inherited by every thread started
+    afterwards (they share the GIL with the cycle: a helper preempted by a normal process while
+    holding it would stall the cycle); RealTimeLoop.run raises its own thread to
+    realtime_priority, so the cycle preempts a busy helper. In a child process: the test
+    runner must stay as it is."""
     import subprocess
     import sys
 
     script = f"""
 import os, threading, tomllib
 from swabd.config import parse_section
-from swabd.loop import LoopSettings, prepare_process
+from swabd.loop import LoopSettings, RealTimeLoop, prepare_process
 raw = tomllib.loads(open({str(ROOT / "config.toml")!r}).read())["loop"]
-status = prepare_process(parse_section(LoopSettings, raw, "loop"))
-seen = []
-helper = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
-helper.start(); helper.join()
-print(status.sched_fifo, os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK, seen[0])
+settings = parse_section(LoopSettings, raw, "loop")
+status = prepare_process(settings)
+def scheduling():
+    return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+helper = []
+thread = threading.Thread(target=lambda: helper.append(scheduling()))
+thread.start(); thread.join()
+cycle = []
+RealTimeLoop(0.001, settings).run(lambda t, dt: cycle.append(scheduling()) is None, cycles=2)
+want = settings.helper_priority, settings.realtime_priority
+print(status.sched_fifo, *helper[0], *cycle[-1], *want)
 """
     out = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True, check=True, cwd=ROOT
@@ -145,5 +153,18 @@ print(status.sched_fifo, os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK, see
 
     if out[0] != "True":
         pytest.skip("SCHED_FIFO not permitted here")
-    assert int(out[1]) == os.SCHED_FIFO
-    assert int(out[2]) == os.SCHED_OTHER
+    helper_policy, helper_priority, cycle_policy, cycle_priority, want_helper, want_cycle = map(
+        int, out[1:]
+    )
+    assert helper_policy == cycle_policy == os.SCHED_FIFO
+    assert (helper_priority, cycle_priority) == (want_helper, want_cycle)
+    assert helper_priority < cycle_priority
+
+
+def test_helper_priority_must_be_below_the_cycle_s(settings: LoopSettings) -> None:
+    from swabd.config import ConfigError
+
+    raw = tomllib.loads((ROOT / "config.toml").read_text())["loop"]
+    raw["helper_priority"] = raw["realtime_priority"]
+    with pytest.raises(ConfigError, match="helper_priority = 80: must be below realtime_priority"):
+        parse_section(LoopSettings, raw, "loop")
