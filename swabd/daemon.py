@@ -260,6 +260,7 @@ class Daemon:
         self.calibration = calibrations.force
         self.calibration_path = calibration_file(c)
         self.grip_calibration = calibrations.grip  # GRIP centres the swab with it
+        self.reference_check = calibrations.reference_check  # judges every PREPARE capture
         self.cycle = Cycle(
             c,
             self.camera,
@@ -271,7 +272,11 @@ class Daemon:
             grip_centring(c, calibrations.grip),
         )
         # each PREPARE capture is checked against the calibrated bare film (None: no check)
-        self.cycle.perception.set_reference_check(calibrations.reference_check)
+        self.cycle.perception.set_reference_check(self.reference_check)
+
+    def _reference_metadata(self, path: Path | None) -> tuple[Path, dict[str, Any]] | None:
+        check = self.reference_check
+        return None if path is None or check is None else (path, check.provenance)
 
     def check_devices(self) -> str:
         """'' when every device delivered fresh data in time, else a one-line reason."""
@@ -289,7 +294,7 @@ class Daemon:
         return f"camera: no frame within {timeout} s ({self.camera.fault() or 'silent'})"
 
     def open_log(self) -> None:
-        from swabd.calibrate.files import grip_file
+        from swabd.calibrate.files import grip_file, reference_file
         from swabd.log.cycle_logger import CycleLogger
         from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
         from swabd.simulate import recover_unfinished
@@ -306,6 +311,7 @@ class Daemon:
             calibration_path=self.calibration_path,
             session={"command": "swabd run", "devices": json.dumps(self.devices)},
             grip_path=grip_file(self.config),
+            reference=self._reference_metadata(reference_file(self.config)),
         )
         self.writer = LogWriter(path, self.config.log, metadata)
         self.writer.start()

@@ -12,7 +12,10 @@ from pathlib import Path
 
 import pytest
 
+from swabd.calibrate.common import sha256_file
+from swabd.calibrate.files import grip_file, reference_file
 from swabd.config import load
+from swabd.log.tools import LogReader
 from swabd.loopback import EXTRAS, _plain, area_strokes, run_loopback, samplings
 from swabd.simulate import Episode, load_calibration, summarise
 
@@ -61,6 +64,12 @@ def test_a_full_sampling_in_real_time_through_the_drivers(config) -> None:
     for area in config.sequencer.areas:
         assert r.area_strokes[area] == config.sequencer.strokes_per_area
     assert result["trace_complete"]
+    # the log says which calibrations the daemon ran with (replay needs the grip's)
+    metadata = LogReader(result["log"]).metadata
+    reference = metadata["reference_calibration"]
+    assert reference["sha256"] == sha256_file(reference_file(config))
+    assert json.loads(reference["provenance"])["tool"] == "swabd calibrate reference"
+    assert metadata["grip_calibration"]["path"] == str(grip_file(config))
     assert result["peak_force_world_n"] >= r.peak_force_n - 1e-9  # between cycles too
     assert result["loop_cycles"] > 0 and result["missed_deadlines"] is not None
     assert set(result["period_error_ms"]) >= {"p50", "p99", "p999", "max"}

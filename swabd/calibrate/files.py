@@ -36,11 +36,17 @@ def load_force(config: Config) -> ForceCalibration:
     return force
 
 
-def load_reference_check(config: Config) -> ReferenceCheck | None:
+def reference_file(config: Config) -> Path | None:
+    """The calibrated bare film's path (None: [calibration] reference_file = "")."""
     c = config.calibration
-    if not c.reference_file:
+    return config_relative(config, c.reference_file) if c.reference_file else None
+
+
+def load_reference_check(config: Config) -> ReferenceCheck | None:
+    path = reference_file(config)
+    if path is None:
         return None
-    path = config_relative(config, c.reference_file)
+    c = config.calibration
     reference = CalibratedReference.load(path)
     try:
         return ReferenceCheck(reference, config.tactile, c.reference)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import base64
 import collections
+import hashlib
 import importlib.metadata
 import json
 import math
@@ -650,6 +651,7 @@ def default_metadata(
     calibration_path: str | Path | None = None,
     session: dict[str, Any] | None = None,
     grip_path: str | Path | None = None,
+    reference: tuple[str | Path, dict[str, Any]] | None = None,
 ) -> dict[str, dict[str, str]]:
     """The metadata records of docs/logging.md, from the files and the running software."""
     import sys
@@ -663,6 +665,13 @@ def default_metadata(
         meta["calibration"] = {"json": Path(calibration_path).read_text()}
     if grip_path is not None:  # GRIP centres the swab with it (replay needs it)
         meta["grip_calibration"] = {"path": str(grip_path), "json": Path(grip_path).read_text()}
+    if reference is not None:  # the calibrated bare film every PREPARE capture is judged by
+        path, made = reference
+        meta["reference_calibration"] = {
+            "path": str(path),
+            "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+            "provenance": json.dumps(made, sort_keys=True),
+        }
     meta["software"] = {
         "swabd": swabd_version(),
         "python": sys.version.split()[0],
