@@ -160,8 +160,8 @@ def prepare_process(settings: LoopSettings) -> ProcessStatus:
         # readers and senders, control socket) inherit it; RealTimeLoop.run raises the cycle's
         # own thread to realtime_priority. Helpers must be real-time too: they share the GIL
         # with the cycle, and one preempted by a normal process while holding it stalls the
-        # cycle (`swabd bench loop` beside two busy processes, helpers SCHED_OTHER: p99.9
-        # period error 0.1-3.1 ms, max 2.6-5.0 ms; real-time: 0.19-0.23 ms, max 0.30 ms)
+        # cycle (`swabd bench loop` beside two busy processes: max period error 2.6-5.0 ms
+        # with SCHED_OTHER helpers, 0.24-3.3 ms with real-time ones; docs/daemon.md)
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.helper_priority))
         fifo = True
     except (PermissionError, OSError, AttributeError) as exc:
@@ -180,13 +180,13 @@ def prepare_process(settings: LoopSettings) -> ProcessStatus:
     return ProcessStatus(True, fifo, locked, "; ".join(notes))
 
 
-def raise_to_cycle_priority(settings: LoopSettings) -> bool:
-    """The calling (cycle) thread from helper_priority to realtime_priority, if it is SCHED_FIFO
-    (prepare_process was granted it); True if raised."""
+def set_fifo_priority(priority: int) -> bool:
+    """The calling thread's SCHED_FIFO priority, if it is SCHED_FIFO (prepare_process was
+    granted it); True if set."""
     try:
         if os.sched_getscheduler(0) != os.SCHED_FIFO:
             return False
-        os.sched_setparam(0, os.sched_param(settings.realtime_priority))
+        os.sched_setparam(0, os.sched_param(priority))
     except (PermissionError, OSError, AttributeError):
         return False
     return True
@@ -231,8 +231,18 @@ class RealTimeLoop:
         self._body_done = threading.Event()
 
     def run(self, body: Callable[[float, float], bool], cycles: int = 0) -> LoopStats:
+        """Run ``body`` every period; this thread at ``realtime_priority`` meanwhile (when
+        SCHED_FIFO was granted), back at ``helper_priority`` after: threads it starts later
+        must not share the cycle's priority."""
+        raised = set_fifo_priority(self.settings.realtime_priority)
+        try:
+            return self._run(body, cycles)
+        finally:
+            if raised:
+                set_fifo_priority(self.settings.helper_priority)
+
+    def _run(self, body: Callable[[float, float], bool], cycles: int) -> LoopStats:
         s, period, clock = self.settings, self.period_s, self.clock
-        raise_to_cycle_priority(s)
         deadline = clock() + period
         previous_start = math.nan
         stats = self.stats

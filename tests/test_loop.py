@@ -143,8 +143,9 @@ thread = threading.Thread(target=lambda: helper.append(scheduling()))
 thread.start(); thread.join()
 cycle = []
 RealTimeLoop(0.001, settings).run(lambda t, dt: cycle.append(scheduling()) is None, cycles=2)
+after = scheduling()  # back at helper_priority: threads started now must not share the cycle's
 want = settings.helper_priority, settings.realtime_priority
-print(status.sched_fifo, *helper[0], *cycle[-1], *want)
+print(status.sched_fifo, *helper[0], *cycle[-1], *want, *after)
 """
     out = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True, check=True, cwd=ROOT
@@ -153,12 +154,11 @@ print(status.sched_fifo, *helper[0], *cycle[-1], *want)
 
     if out[0] != "True":
         pytest.skip("SCHED_FIFO not permitted here")
-    helper_policy, helper_priority, cycle_policy, cycle_priority, want_helper, want_cycle = map(
-        int, out[1:]
-    )
-    assert helper_policy == cycle_policy == os.SCHED_FIFO
+    helper_policy, helper_priority, cycle_policy, cycle_priority = map(int, out[1:5])
+    want_helper, want_cycle, after_policy, after_priority = map(int, out[5:])
+    assert helper_policy == cycle_policy == after_policy == os.SCHED_FIFO
     assert (helper_priority, cycle_priority) == (want_helper, want_cycle)
-    assert helper_priority < cycle_priority
+    assert helper_priority < cycle_priority and after_priority == helper_priority
 
 
 def test_helper_priority_must_be_below_the_cycle_s(settings: LoopSettings) -> None:
