@@ -239,8 +239,8 @@ class ReferenceBuilder:
 
     def __init__(self, settings: TactileSettings) -> None:
         self.settings = settings
-        # float32 holds sums of up to 65 000 8-bit frames exactly, and averages in ~1 ms (the
-        # float64 sum took ~17 ms in the cycle that completed the reference)
+        # float32 holds sums of up to 65 000 8-bit frames (reference_frames <= 1000) exactly,
+        # and averages in ~1 ms (the float64 sum took ~17 ms in the cycle that completed it)
         self._sum = np.zeros((settings.image_height_px, settings.image_width_px, 3), np.float32)
         self._count = 0
         self._previous: np.ndarray | None = None
@@ -310,7 +310,7 @@ class FilmGeometry:
     use_resize: bool  # cv2.resize(INTER_NEAREST) samples exactly frame[::step, ::step]
 
 
-@functools.cache
+@functools.lru_cache(maxsize=8)  # one settings in the daemon; a few in tests and tools
 def film_geometry(settings: TactileSettings) -> FilmGeometry:
     """Computed once per settings (~10 ms); shared by every extractor built on them."""
     s = settings
