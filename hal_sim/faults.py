@@ -42,6 +42,8 @@ PATIENT_KINDS = ("head_toward", "head_away", "stiffness_change")
 PROCESS_KINDS = ("cpu_stall", "sigterm")
 FAULT_KINDS = CAMERA_KINDS + PUMP_KINDS + ARM_KINDS + PATIENT_KINDS + PROCESS_KINDS
 #: the arm no longer answers (or ignores its commands): the reaction is to stop, not retract
+#: observable by the supervisor's response model of the arm (ArmTracking)
+TRACKING_KINDS = ("arm_lag_spike", "arm_not_following")
 ARM_SILENT_KINDS = ("can_bus_off", "arm_feedback_stop", "arm_not_following")
 
 HEAD_SPEED_MPS = 0.05  # the issue's worst case: 50 mm/s
@@ -137,6 +139,8 @@ class FaultInjector:
             self.detected_s, self.detected_by = record.time_s, "force_soft"
         elif record.decision.phase.value in ("safe_retract", "hold") and record.fault:
             self.detected_s, self.detected_by = record.time_s, "task"
+        if self.kind in TRACKING_KINDS and not math.isnan(self.detected_s):
+            self.observe()  # caught on the noisy feedback before the true error crossed: at once
 
     # -- the fault's start ----------------------------------------------------------------
     def _begin(self, time_s: float) -> None:
@@ -183,8 +187,15 @@ class FaultInjector:
             self.observe()
 
     def _judge_tracking(self, tracking) -> None:
-        """Lag / refusal: observable once the measured motion leaves the response model."""
-        if self.kind in ("arm_lag_spike", "arm_not_following") and tracking.beyond_tolerance:
+        """Lag / refusal: observable once the arm's *true* motion (no feedback noise) leaves
+        the supervisor's response model by more than its tolerance. (Judged on the measured
+        motion, a single noise sample over the tolerance while the arm's error was still at it
+        set the clock early: one arm that stopped during a ~20 mm/s command read 7 cycles.)"""
+        if self.kind not in TRACKING_KINDS or tracking.expected is None:
+            return
+        arm = self.world.arm
+        true = arm.velocity if tracking.mode == "velocity" else arm.position
+        if float(np.linalg.norm(np.asarray(true) - tracking.expected)) > tracking.tolerance:
             self.observe()
 
     # -- report -----------------------------------------------------------------------------

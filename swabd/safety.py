@@ -343,6 +343,9 @@ class ArmTracking:
         self._history = 0  # bit i: beyond the tolerance i cycles ago
         self.error = 0.0  # the last error, m/s or m (logged for tuning)
         self.beyond_tolerance = False
+        self.mode = ""  # the last check's: "velocity" or "pose" ("" when nothing moves)
+        self.expected: np.ndarray | None = None  # the model's velocity (m/s) or position (m)
+        self.tolerance = math.nan  # the last check's, m/s or m
 
     def reset(self) -> None:
         self._mode = ""
@@ -351,6 +354,7 @@ class ArmTracking:
         self._history = 0  # bit i: beyond the tolerance i cycles ago
         self.error = 0.0
         self.beyond_tolerance = False
+        self.mode, self.expected, self.tolerance = "", None, math.nan
 
     def check(self, x: SafetyInputs) -> str:
         s = self.s
@@ -382,6 +386,7 @@ class ArmTracking:
         if x.retracting:  # a lagging arm still leaves the mouth: stop only one that stays
             tolerance *= s.retract_tracking_factor
         self.beyond_tolerance = self.error > tolerance
+        self.mode, self.expected, self.tolerance = mode, model, tolerance
         # beyond the tolerance in tracking_max_cycles of the last 2n-1 cycles: one noisy
         # sample never faults, and one sample dipping back under it does not restart the count
         window = (1 << (2 * s.tracking_max_cycles - 1)) - 1

@@ -175,3 +175,15 @@ def test_a_lagging_arm_is_taken_all_the_way_out_and_one_that_stands_still_is_sto
     result = ignoring.run()
     assert result.phase == "hold" and not result.fault_report["retracted"]
     assert "safe retract waited" in ignoring.cycle.sequencer.escalation
+
+
+def test_an_arm_that_stops_following_a_slow_command_is_judged_on_its_true_motion() -> None:
+    """Observability is the arm's true motion leaving the response model, not one noisy
+    feedback sample over the tolerance: episode 3's arm stopped during a ~20 mm/s command, the
+    noisy error touched the tolerance early, and the latency read 7 cycles."""
+    from swabd.simulate import Episode, load_calibration
+
+    report = Episode(CONFIG, load_calibration(CONFIG), 1, 3, "arm_not_following").run()
+    report = report.fault_report
+    assert report["observable"] and report["detected"]
+    assert report["detect_latency_cycles"] <= 2.0, report
