@@ -273,7 +273,9 @@ def test_queue_poll_is_non_blocking_and_delivers_the_reply(settings: ControlSett
     queue = CommandQueue(capacity=2, reply_timeout_s=2.0)
     started = time.perf_counter()
     assert queue.poll() is None
-    assert time.perf_counter() - started < 0.01
+    # returns at once (a blocking poll would wait for a submit); the bound leaves room for
+    # this VM's stalls of up to ~140 ms
+    assert time.perf_counter() - started < 1.0
     replies: list[dict[str, Any]] = []
     waiter = threading.Thread(target=lambda: replies.append(queue.submit("start", {"reason": "r"})))
     waiter.start()

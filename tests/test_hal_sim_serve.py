@@ -221,7 +221,8 @@ def test_http_locator_never_blocks_and_reports_an_unreachable_url() -> None:
     with HttpMouthLocator("http://127.0.0.1:9/mouth", timeout_s=0.5) as locator:
         t = time.monotonic()
         assert locator.locate(t) is None
-        assert time.monotonic() - t < 0.05
+        # at once, not after the 0.5 s connect timeout (room for this VM's ~140 ms stalls)
+        assert time.monotonic() - t < 0.4
         assert locator.wait_ready(WAIT_S) != ""
         assert locator.fault().startswith("locator: ")
 

@@ -83,12 +83,18 @@ def test_telemetry_streams_at_its_rate_and_state_is_fresh(link) -> None:
     assert statistics.median(b - a for a, b in itertools.pairwise(times)) == (
         pytest.approx(period_ms, abs=1.0)
     )
-    state = driver.state()
-    assert state is not None
-    assert time.monotonic() - state.capture_time_s <= LINK.telemetry_timeout_s
+    assert driver.state() is not None
+    # fresh, and a healthy link: waited for, since this VM stops every process for up to
+    # ~140 ms every 2 minutes (longer than the 100 ms telemetry timeout); one fresh sample
+    # proves the stream is current
+    assert wait_for(
+        lambda: (
+            time.monotonic() - driver.state().capture_time_s <= LINK.telemetry_timeout_s
+            and driver.link_fault() == ""
+        )
+    ), driver.link_fault()
     stats = driver.stats()
     assert stats["errors_total"] == 0 and stats["sequence_gaps"] == 0
-    assert driver.link_fault() == ""
 
 
 def test_setpoint_is_acked_and_pressures_converge(link) -> None:
