@@ -60,7 +60,9 @@ FIELDS = (
     "fault_code",
     "escalation",
 )
-_I = {name: i for i, name in enumerate(FIELDS)}
+#: a field's position in a record of :func:`read_cycles`
+FIELD_INDEX = {name: i for i, name in enumerate(FIELDS)}
+_I = FIELD_INDEX
 
 
 class LoopbackError(RuntimeError):

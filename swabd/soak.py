@@ -29,6 +29,7 @@ from typing import Any
 
 from swabd.config import Config
 from swabd.loopback import (
+    FIELD_INDEX,
     RESTING,
     LoopbackError,
     Operator,
@@ -48,6 +49,9 @@ RELEASED_KPA = 0.5  # the next patient is seated once the gripper is below this
 #: feedback the driver's velocity filter must forget) and the camera restarted its captures
 SEAT_S = 1.0
 MAX_REFUSALS = 3  # consecutive refused starts end the soak
+#: a fault this soon after a missed deadline is counted as after a stall (the whole process, or
+#: the machine, stopped: its inputs went stale or its deadlines passed)
+STALL_WINDOW_S = 0.3
 
 
 def vm_rss_mib(pid: int) -> float:
@@ -173,7 +177,7 @@ def run_soak(
         rss_end = vm_rss_mib(daemon.proc.pid)
         daemon_exit = stop_process(daemon.proc)
         log_path = daemon.log_path()
-    results, scoring_error = _score(config, log_path, traces, seed)
+    results, after_stall, scoring_error = _score(config, log_path, traces, seed)
     loop = final.get("loop") or {}
     period = loop.get("period_error_ms") or {}
     rss_start = rss_end if rss_start is None else rss_start
@@ -184,6 +188,8 @@ def run_soak(
         "done_without_fault": done,
         "successes": sum(r.success for r in results) if not scoring_error else None,
         "faults": dict(sorted(faults.items())),
+        # of the samplings that faulted: those whose fault came right after a missed deadline
+        "faults_after_stall": after_stall if not scoring_error else None,
         "ended_in_mouth": ended_in_mouth,
         "missed_deadlines": loop.get("missed_deadlines"),
         "missed_deadlines_before_first_sampling": misses_at_first,
@@ -207,24 +213,42 @@ def run_soak(
     }
 
 
+def fault_after_stall(window: list[tuple[Any, ...]]) -> bool:
+    """Did the sampling's first fault come within STALL_WINDOW_S of a missed deadline (the
+    cycle itself could not run: the process or the machine stopped)?"""
+    index = FIELD_INDEX
+    time_i, misses_i, code_i = index["time_s"], index["deadline_misses"], index["fault_code"]
+    first = next((k for k, rec in enumerate(window) if rec[code_i]), None)
+    if first is None:
+        return False
+    fault_s = window[first][time_i]
+    return any(
+        (rec[misses_i] or 0) > 0
+        for rec in window[: first + 1]
+        if fault_s - rec[time_i] <= STALL_WINDOW_S
+    )
+
+
 def _score(config: Config, log_path: str, traces: list[tuple[int, Trace]], seed: int):
-    """Every sampling of the log scored against the trace of its episode."""
+    """Every sampling of the log scored against the trace of its episode, and how many of
+    their faults came right after a stall."""
     if not log_path:
-        return [], "the daemon never said which log it opened"
+        return [], 0, "the daemon never said which log it opened"
     try:
         records = read_cycles(log_path)
     except ValueError as exc:
-        return [], str(exc)
-    results = []
+        return [], 0, str(exc)
+    results, after_stall = [], 0
     for first, last in samplings(records):
         window = records[first : last + 1]
         begin_s = window[0][0]
         match = [(i, t) for i, t in traces if t.covers(begin_s, begin_s)]
         if not match:
-            return results, f"no truth trace covers the sampling at {begin_s:.3f} s"
+            return results, after_stall, f"no truth trace covers the sampling at {begin_s:.3f} s"
         index, trace = match[-1]
         results.append(score_sampling(config, window, trace, index, seed))
-    return results, ""
+        after_stall += fault_after_stall(window)
+    return results, after_stall, ""
 
 
 def run_cli(config: Config, minutes: float, seed: int, max_samplings: int, as_json: bool) -> int:
@@ -247,6 +271,8 @@ def run_cli(config: Config, minutes: float, seed: int, max_samplings: int, as_js
             f"samplings           {report['samplings']}  (successes {report['successes']}, "
             f"done without fault {report['done_without_fault']})\n"
             f"faults              {report['faults'] or 'none'}\n"
+            f"  after a stall     {report['faults_after_stall']} (a missed deadline within "
+            f"{STALL_WINDOW_S} s before the fault: the process or the machine stopped)\n"
             f"swab left in mouth  {report['ended_in_mouth']} times (the patient withdrew)\n"
             f"missed deadlines    {report['missed_deadlines']} over {report['cycles']} cycles "
             f"({report['missed_deadlines_before_first_sampling']} before the first sampling)\n"
