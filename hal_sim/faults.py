@@ -42,9 +42,9 @@ PATIENT_KINDS = ("head_toward", "head_away", "stiffness_change")
 PROCESS_KINDS = ("cpu_stall", "sigterm")
 FAULT_KINDS = CAMERA_KINDS + PUMP_KINDS + ARM_KINDS + PATIENT_KINDS + PROCESS_KINDS
 #: the arm no longer answers (or ignores its commands): the reaction is to stop, not retract
+ARM_SILENT_KINDS = ("can_bus_off", "arm_feedback_stop", "arm_not_following")
 #: observable by the supervisor's response model of the arm (ArmTracking)
 TRACKING_KINDS = ("arm_lag_spike", "arm_not_following")
-ARM_SILENT_KINDS = ("can_bus_off", "arm_feedback_stop", "arm_not_following")
 
 HEAD_SPEED_MPS = 0.05  # the worst case: 50 mm/s
 HEAD_TRAVEL_S = 0.4  # then the head stops (20 mm)
