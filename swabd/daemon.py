@@ -274,9 +274,9 @@ class Daemon:
         # each PREPARE capture is checked against the calibrated bare film (None: no check)
         self.cycle.perception.set_reference_check(self.reference_check)
 
-    def _reference_metadata(self, path: Path | None) -> tuple[Path, dict[str, Any]] | None:
+    def _reference_metadata(self, path: Path | None) -> tuple[Path, str, dict[str, Any]] | None:
         check = self.reference_check
-        return None if path is None or check is None else (path, check.provenance)
+        return None if path is None or check is None else (path, check.sha256, check.provenance)
 
     def check_devices(self) -> str:
         """'' when every device delivered fresh data in time, else a one-line reason."""

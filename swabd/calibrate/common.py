@@ -19,8 +19,12 @@ def config_relative(config: Config, path: str | Path) -> Path:
     return path if path.is_absolute() else config.path.resolve().parent / path
 
 
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
 def sha256_file(path: str | Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return sha256_bytes(Path(path).read_bytes())
 
 
 def provenance(config: Config, tool: str, source: str, **extra: Any) -> dict[str, Any]:

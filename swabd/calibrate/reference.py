@@ -37,7 +37,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-from swabd.calibrate.common import check_provenance, provenance, write_atomic
+from swabd.calibrate.common import check_provenance, provenance, sha256_bytes, write_atomic
 from swabd.calibrate.settings import ReferenceCalibrationSettings
 from swabd.config import Config
 from swabd.hal import Camera, Pumps
@@ -64,6 +64,7 @@ class CalibratedReference:
 
     frame: ReferenceFrame
     provenance: dict[str, Any]
+    sha256: str = ""  # of the file it was loaded from ("" when made, not loaded)
 
     def save(self, path: Path) -> None:
         buffer = io.BytesIO()
@@ -82,7 +83,8 @@ class CalibratedReference:
         """Read a file written by :meth:`save`; anything else: ValueError, one line naming it."""
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as data:
+            raw = path.read_bytes()  # once: parsed, and hashed for the log's metadata
+            with np.load(io.BytesIO(raw), allow_pickle=False) as data:
                 kind = str(data["kind"]) if "kind" in data else ""
                 if kind != KIND:
                     raise ValueError(
@@ -115,7 +117,7 @@ class CalibratedReference:
             raise ValueError(f"{path}: reference image values must be finite grey levels 0-255")
         if not isinstance(settings, dict):
             raise ValueError(f"{path}: camera_settings must be a table")
-        return cls(ReferenceFrame(image=image, camera_settings=settings), made)
+        return cls(ReferenceFrame(image=image, camera_settings=settings), made, sha256_bytes(raw))
 
 
 # -- capture -----------------------------------------------------------------------------------
@@ -338,7 +340,7 @@ class ReferenceCheck:
                 f"{w}x{h}: re-run `swabd calibrate reference`"
             )
         self.settings = settings
-        self.provenance = calibrated.provenance
+        self.provenance, self.sha256 = calibrated.provenance, calibrated.sha256
         step = tactile.coarse_step_px
         self._step = step
         v, u = np.mgrid[0:h:step, 0:w:step]

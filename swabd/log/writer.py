@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import base64
 import collections
-import hashlib
 import importlib.metadata
 import json
 import math
@@ -651,7 +650,7 @@ def default_metadata(
     calibration_path: str | Path | None = None,
     session: dict[str, Any] | None = None,
     grip_path: str | Path | None = None,
-    reference: tuple[str | Path, dict[str, Any]] | None = None,
+    reference: tuple[str | Path, str, dict[str, Any]] | None = None,
 ) -> dict[str, dict[str, str]]:
     """The metadata records of docs/logging.md, from the files and the running software."""
     import sys
@@ -666,10 +665,10 @@ def default_metadata(
     if grip_path is not None:  # GRIP centres the swab with it (replay needs it)
         meta["grip_calibration"] = {"path": str(grip_path), "json": Path(grip_path).read_text()}
     if reference is not None:  # the calibrated bare film every PREPARE capture is judged by
-        path, made = reference
+        path, sha256, made = reference  # (path, the loaded file's sha256, its provenance)
         meta["reference_calibration"] = {
             "path": str(path),
-            "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+            "sha256": sha256,
             "provenance": json.dumps(made, sort_keys=True),
         }
     meta["software"] = {
