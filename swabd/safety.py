@@ -337,24 +337,17 @@ class ArmTracking:
         self.s = settings
         delay_cycles = round(settings.arm_response_delay_s / period_s)
         self._model = _DelayedLag(delay_cycles)
-        self._mode = ""
+        self.reset()
+
+    def reset(self) -> None:
+        self.mode = ""  # the command mode counted: "velocity" or "pose" ("" when nothing moves)
         self._retracting = False  # the tolerance the history was counted against
         self._over = 0
         self._history = 0  # bit i: beyond the tolerance i cycles ago
         self.error = 0.0  # the last error, m/s or m (logged for tuning)
         self.beyond_tolerance = False
-        self.mode = ""  # the last check's: "velocity" or "pose" ("" when nothing moves)
         self.expected: np.ndarray | None = None  # the model's velocity (m/s) or position (m)
         self.tolerance = math.nan  # the last check's, m/s or m
-
-    def reset(self) -> None:
-        self._mode = ""
-        self._retracting = False
-        self._over = 0
-        self._history = 0  # bit i: beyond the tolerance i cycles ago
-        self.error = 0.0
-        self.beyond_tolerance = False
-        self.mode, self.expected, self.tolerance = "", None, math.nan
 
     def check(self, x: SafetyInputs) -> str:
         s = self.s
@@ -366,9 +359,9 @@ class ArmTracking:
         if measured is None:
             self.reset()
             return ""
-        if mode != self._mode:
+        if mode != self.mode:
             self._model.reset(measured)
-            self._mode, self._over, self._history = mode, 0, 0
+            self.mode, self._over, self._history = mode, 0, 0
         if x.retracting != self._retracting:
             # the count restarts against the new tolerance: the cycles that raised the fault
             # were beyond the normal one, and counting them against the retract's wider one
@@ -386,7 +379,7 @@ class ArmTracking:
         if x.retracting:  # a lagging arm still leaves the mouth: stop only one that stays
             tolerance *= s.retract_tracking_factor
         self.beyond_tolerance = self.error > tolerance
-        self.mode, self.expected, self.tolerance = mode, model, tolerance
+        self.expected, self.tolerance = model, tolerance
         # beyond the tolerance in tracking_max_cycles of the last 2n-1 cycles: one noisy
         # sample never faults, and one sample dipping back under it does not restart the count
         window = (1 << (2 * s.tracking_max_cycles - 1)) - 1
