@@ -33,16 +33,16 @@ node-deps: $(NODE_STAMP)
 
 test: $(STAMP)
 	-@$(MAKE) --no-print-directory node-deps
-	$(BIN)/ruff check swabd drivers hal_sim tests
-	$(BIN)/ruff format --check swabd drivers hal_sim tests
+	$(BIN)/ruff check swabd protocols drivers hal_sim tests
+	$(BIN)/ruff format --check swabd protocols drivers hal_sim tests
 	$(BIN)/pytest
 
 lint: $(STAMP)
-	$(BIN)/ruff check swabd drivers hal_sim tests
+	$(BIN)/ruff check swabd protocols drivers hal_sim tests
 
 format: $(STAMP)
-	$(BIN)/ruff format swabd drivers hal_sim tests
-	$(BIN)/ruff check --fix swabd drivers hal_sim tests
+	$(BIN)/ruff format swabd protocols drivers hal_sim tests
+	$(BIN)/ruff check --fix swabd protocols drivers hal_sim tests
 
 loopback: $(STAMP)
 	$(BIN)/swabd loopback --config $(CONFIG) --seed 1

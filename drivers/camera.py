@@ -1,4 +1,4 @@
-"""The tactile sensor camera through OpenCV ``VideoCapture`` (``swabd.hal.Camera``).
+"""The tactile sensor camera through OpenCV ``VideoCapture`` (``swabd.core.hal.Camera``).
 
 One capture thread per camera opens the source, negotiates the format and the fixed image
 controls, then reads frames in a loop and keeps ONLY the newest one (a lock-protected reference
@@ -51,8 +51,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from swabd.config import ConfigError, param
-from swabd.hal import TactileFrame
+from swabd.core.config import ConfigError, param
+from swabd.core.hal import TactileFrame
 
 # V4L2_CID_EXPOSURE_AUTO values (OpenCV's V4L2 backend passes CAP_PROP_AUTO_EXPOSURE through)
 V4L2_EXPOSURE_MANUAL = 1.0
@@ -142,7 +142,7 @@ def _close(a: float, b: float) -> bool:
 
 
 class OpenCvCamera:
-    """``swabd.hal.Camera`` over ``cv2.VideoCapture`` with a capture thread (see module doc).
+    """``swabd.core.hal.Camera`` over ``cv2.VideoCapture`` with a capture thread (see module doc).
 
     ``clock`` stamps frames and judges freshness (the cycle's clock, monotonic seconds);
     ``capture_factory(source, api, params)`` builds the capture (tests inject fakes). The

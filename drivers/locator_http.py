@@ -1,8 +1,8 @@
-"""``swabd.hal.MouthLocator`` from an HTTP JSON endpoint (``hal_sim serve``'s ``/mouth``).
+"""``swabd.core.hal.MouthLocator`` from an HTTP JSON endpoint (``hal_sim serve``'s ``/mouth``).
 
 The endpoint answers ``GET`` with ``{"point_m": [x, y, z], "axis": [x, y, z]}`` in the world
 (arm base) frame. A background thread does every fetch; :meth:`locate` only returns the
-newest cached :class:`~swabd.hal.MouthPose` and never blocks on I/O.
+newest cached :class:`~swabd.core.hal.MouthPose` and never blocks on I/O.
 
 Freshness: the pose's ``capture_time_s`` is ``clock()`` when its fetch completed (the clock the
 cycle runs on), and the sequencer drops detections older than ``locate_max_age_s``. So the
@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from swabd.hal import MouthPose
+from swabd.core.hal import MouthPose
 
 
 def parse_mouth(payload: object) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,9 @@
-"""``swabd.hal.Arm`` for the AgileX Piper over CAN (python-can). docs/piper_can.md has the protocol.
+"""``swabd.core.hal.Arm`` for the AgileX Piper over CAN (python-can).
+
+docs/piper_can.md has the protocol.
 
 One reader thread owns ``bus.recv(timeout=receive_timeout_s)``; it decodes end-pose feedback
-into a timestamped :class:`~swabd.hal.ArmState` held in a latest-value slot, keeps per-frame
+into a timestamped :class:`~swabd.core.hal.ArmState` held in a latest-value slot, keeps per-frame
 receive rates, counts error frames and malformed frames, and watches ``bus.state``. The
 cycle thread calls the command methods; each sends a few frames with a short send timeout and
 never waits for the arm. Nothing here blocks the caller for longer than a send timeout per
@@ -40,11 +42,10 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from swabd.config import ConfigError, param
-from swabd.hal import ArmState
-from swabd.transforms import matrix_to_rotvec, rotvec_to_matrix
-
-from . import piper_protocol as pp
+from protocols import piper as pp
+from swabd.core.config import ConfigError, param
+from swabd.core.hal import ArmState
+from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 _RATE_SAMPLES = 64  # reception times kept per frame id for rates()
 _BUS_STATE_CHECK_S = 0.2
@@ -97,7 +98,7 @@ def open_bus(settings: PiperSettings) -> can.BusABC:
     """The python-can bus named by the settings, filtered to the frames the driver reads."""
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in pp.FEEDBACK_NAMES]
     if settings.interface == "slcan":
-        from drivers.slcan import ChunkedSlcanBus
+        from protocols.slcan import ChunkedSlcanBus
 
         return ChunkedSlcanBus(
             channel=settings.channel,
@@ -115,7 +116,7 @@ def open_bus(settings: PiperSettings) -> can.BusABC:
 
 
 class PiperArm:
-    """The Piper as a ``swabd.hal.Arm``. ``clock`` timestamps feedback and paces commands."""
+    """The Piper as a ``swabd.core.hal.Arm``. ``clock`` timestamps feedback and paces commands."""
 
     def __init__(
         self,

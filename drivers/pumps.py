@@ -1,4 +1,6 @@
-"""The pump microcontroller over a serial port: ``swabd.hal.Pumps`` on ``docs/pump_protocol.md``.
+"""The pump microcontroller over a serial port: ``swabd.core.hal.Pumps``.
+
+The wire protocol is ``docs/pump_protocol.md``.
 
 Two threads own the port: ``pumps-rx`` reads bytes, splits them on 0x00, decodes strictly
 (malformed frames are counted per kind in :meth:`SerialPumps.stats` / :meth:`rejected` and
@@ -41,9 +43,9 @@ from typing import Any
 
 import serial
 
-from drivers import pump_protocol as proto
-from swabd.config import param
-from swabd.hal import PumpState
+from protocols import pump as proto
+from swabd.core.config import param
+from swabd.core.hal import PumpState
 
 
 @dataclass(frozen=True)
@@ -105,7 +107,7 @@ RESYNC_FRAMES = 8
 
 
 class SerialPumps:
-    """``swabd.hal.Pumps`` over pyserial. ``port``: a device path (default: settings.port) or
+    """``swabd.core.hal.Pumps`` over pyserial. ``port``: a device path (default: settings.port) or
     an already-open serial-like object (``read(n)``, ``write(b)``; not closed by us)."""
 
     def __init__(
@@ -184,7 +186,7 @@ class SerialPumps:
         self._rx.start()
         self._tx.start()
 
-    # --- swabd.hal.Pumps -----------------------------------------------------------------
+    # --- swabd.core.hal.Pumps -----------------------------------------------------------------
     def state(self) -> PumpState | None:
         return self._state
 
@@ -255,7 +257,7 @@ class SerialPumps:
         return counts
 
     def rejected(self) -> collections.Counter[str]:
-        """Received frames dropped, by why: a :class:`~drivers.pump_protocol.FrameError` kind
+        """Received frames dropped, by why: a :class:`~protocols.pump.FrameError` kind
         (``crc``, ``cobs``, ...) or :data:`STALE`; only kinds that occurred (for the log)."""
         with self._lock:
             counts = self._counts

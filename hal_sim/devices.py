@@ -1,4 +1,4 @@
-"""Simulated arm, pumps and camera implementing the ``swabd.hal`` Protocols against a SimWorld.
+"""Simulated arm, pumps and camera implementing the ``swabd.core.hal`` Protocols against a SimWorld.
 
 The world owns the true dynamics (``ArmModel``, ``PumpModel``) and steps them in its physics
 substeps; the devices here are thin facades that queue commands (with their transport delay)
@@ -20,9 +20,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from swabd.config import ConfigError, param
-from swabd.hal import ArmState, PumpState, TactileFrame
-from swabd.transforms import matrix_to_rotvec, rotvec_to_matrix
+from swabd.core.config import ConfigError, param
+from swabd.core.hal import ArmState, PumpState, TactileFrame
+from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 if TYPE_CHECKING:
     from .renderer import BlobTruth, TactileRenderer
@@ -219,7 +219,7 @@ class PumpModel:
         )
 
 
-# --- devices (swabd.hal Protocols) -------------------------------------------------------
+# --- devices (swabd.core.hal Protocols) -------------------------------------------------------
 class SimLink:
     """A simulated device's link state: healthy unless the fault layer says otherwise."""
 
@@ -252,7 +252,7 @@ class ArmCommands:
 
 
 class SimArm(SimLink, ArmCommands):
-    """``swabd.hal.Arm`` on the world's arm: commands reach it after the transport delay."""
+    """``swabd.core.hal.Arm`` on the world's arm: commands reach it after the transport delay."""
 
     def __init__(self, world: SimWorld) -> None:
         self._world = world
@@ -286,7 +286,7 @@ class SimArm(SimLink, ArmCommands):
 
 
 class SimPumps(SimLink):
-    """``swabd.hal.Pumps`` on the world's pump model."""
+    """``swabd.core.hal.Pumps`` on the world's pump model."""
 
     def __init__(self, world: SimWorld) -> None:
         self._world = world
@@ -310,7 +310,7 @@ class SimPumps(SimLink):
 
 
 class SimCamera(SimLink):
-    """``swabd.hal.Camera``: frames at the camera's own instants, rendered lazily.
+    """``swabd.core.hal.Camera``: frames at the camera's own instants, rendered lazily.
 
     The world records the blob truth at every capture instant; an image is rendered only when
     ``latest()`` is asked for a frame that has not been rendered yet, so frames skipped between

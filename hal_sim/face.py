@@ -41,8 +41,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from swabd.config import ConfigError, param
-from swabd.transforms import rotvec_to_matrix
+from swabd.core.config import ConfigError, param
+from swabd.core.transforms import rotvec_to_matrix
 
 #: RGB colours of the surfaces (appearance only: nothing measures them)
 _SKIN = (222.0, 176.0, 148.0)

@@ -1,10 +1,10 @@
 """Simulated sampling-position detection: rendered RGB-D frames through the real detector.
 
-Behind :class:`swabd.hal.MouthLocator`: from the first ``locate`` call on, the simulated RGB-D
+Behind :class:`swabd.core.hal.MouthLocator`: from the first ``locate`` call on, the simulated RGB-D
 camera (``[position]`` intrinsics and pose, ``[sim.face] fps_hz``) renders the patient's face
 (:mod:`hal_sim.face`) from the world's current mouth pose (so a moving head moves in the
-frames too), and every frame goes through :class:`swabd.position.detect.MouthDetector` and
-:class:`~swabd.position.detect.TargetAverager`: the code and settings the daemon uses. The
+frames too), and every frame goes through :class:`swabd.sensing.position.detect.MouthDetector` and
+:class:`~swabd.sensing.position.detect.TargetAverager`: the code and settings the daemon uses. The
 landmarks are the renderer's truth plus a detector's error: a per-patient part (a shift of
 the whole mouth and a per-landmark offset, drawn once: a detector is wrong consistently for
 one face) and a per-frame jitter. The target is available ``latency_s`` after the frame that
@@ -29,10 +29,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from swabd.config import Config, ConfigError, param, parse_section
-from swabd.hal import MouthPose
-from swabd.position import PositionSettings
-from swabd.position.detect import (
+from swabd.core.config import Config, ConfigError, param, parse_section
+from swabd.core.hal import MouthPose
+from swabd.sensing.position import PositionSettings
+from swabd.sensing.position.detect import (
     CameraExtrinsics,
     FrameDetection,
     Intrinsics,
@@ -41,7 +41,7 @@ from swabd.position.detect import (
     Target,
     TargetAverager,
 )
-from swabd.position.landmarks import GivenLandmarks
+from swabd.sensing.position.landmarks import GivenLandmarks
 
 from .face import FaceFrame, FaceRenderer, mouth_from_geometry, scene_in_camera, tilt_rotation
 

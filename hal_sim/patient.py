@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from swabd.config import ConfigError, param
+from swabd.core.config import ConfigError, param
 
 from .throat import ThroatGeometry
 

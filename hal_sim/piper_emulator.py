@@ -6,7 +6,7 @@ end-pose target, 0x471 motor enable), steps an :class:`~hal_sim.devices.ArmModel
 substeps, and sends what the real arm sends: end-pose feedback 0x2A2-0x2A4 at
 ``feedback_rate_hz`` of [sim.arm] (three frames back to back from one sample), arm status
 0x2A1 and low-speed driver info 0x261-0x266 (whose bit 6 says "driver enabled") every
-``status_every`` feedback periods. The frame layouts are drivers/piper_protocol.py.
+``status_every`` feedback periods. The frame layouts are protocols/piper.py.
 
 What the arm accepts (as the real one): an end-pose target is applied only when all three
 frames 0x152, 0x153, 0x154 arrived in that order, the motors are enabled, the last 0x151 chose
@@ -40,7 +40,7 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers import piper_protocol as pp
+from protocols import piper as pp
 
 from .devices import ArmModel, ArmSettings
 

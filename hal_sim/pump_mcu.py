@@ -41,8 +41,8 @@ import tty
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from drivers import pump_protocol as proto
-from swabd.config import ConfigError, param
+from protocols import pump as proto
+from swabd.core.config import ConfigError, param
 
 from .devices import PumpModel, PumpSettings
 
@@ -413,7 +413,7 @@ class PumpMcu:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m hal_sim.pump_mcu --config PATH``: print the pty path, serve until killed."""
-    from swabd.config import load
+    from swabd.core.config import load
 
     parser = argparse.ArgumentParser(prog="python -m hal_sim.pump_mcu", description=__doc__)
     parser.add_argument("--config", required=True, help="config.toml")

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from swabd.config import ConfigError, param
+from swabd.core.config import ConfigError, param
 
 
 @dataclass(frozen=True, slots=True)

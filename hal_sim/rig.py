@@ -28,8 +28,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from swabd.config import param
-from swabd.hal import TactileFrame
+from swabd.core.config import param
+from swabd.core.hal import TactileFrame
 
 from .renderer import BlobTruth, TactileRenderer
 from .swab import SensorOptics, SwabMechanics, SwabPlacement
@@ -228,7 +228,7 @@ class GripRig:
 
 
 class _WarmingCamera:
-    """``swabd.hal.Camera`` over a simulated camera whose light strip warms up from t = 0."""
+    """``swabd.core.hal.Camera`` over a simulated camera whose light strip warms up from t = 0."""
 
     def __init__(self, camera, fraction: float, time_constant_s: float) -> None:
         self._camera = camera
@@ -254,7 +254,7 @@ class SensorBench:
     """The simulated pumps and camera with no swab on the film, on a stepped clock.
 
     ``now()`` and ``wait(dt)`` are the clock the reference capture runs on (simulated time,
-    much faster than real time); ``pumps`` and ``camera`` implement ``swabd.hal``.
+    much faster than real time); ``pumps`` and ``camera`` implement ``swabd.core.hal``.
     """
 
     def __init__(self, settings: SimSettings, rng: np.random.Generator) -> None:

@@ -66,7 +66,7 @@ from typing import Any
 
 import numpy as np
 
-from swabd.config import Config, ConfigError, load
+from swabd.core.config import Config, ConfigError, load
 
 from .camera_source import MjpegStreamServer
 from .locator import SimMouthLocator

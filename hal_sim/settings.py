@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from swabd.config import param
+from swabd.core.config import param
 
 from .devices import ArmSettings, CameraSettings, PumpSettings
 from .face import FaceSettings

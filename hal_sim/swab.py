@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swabd.config import ConfigError, param
+from swabd.core.config import ConfigError, param
 
 
 @dataclass(frozen=True)

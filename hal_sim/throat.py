@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from swabd.config import param
+from swabd.core.config import param
 
 #: index 3 is the wall at x = +w (the patient's right), index 4 the one at x = -w (left)
 SURFACES: tuple[str, ...] = ("teeth", "tongue", "palate", "right", "left", "posterior")

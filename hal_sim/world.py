@@ -233,7 +233,7 @@ class SimWorld:
         self._released_at_m = None
         self.regrips += 1
 
-    # --- fault injection (hal_sim/faults.py) ----------------------------------------------
+    # --- fault injection (swabd/evaluation/fault_injection.py) -------------------------
     def move_head(self, velocity_world_mps: np.ndarray | None) -> None:
         """The patient's head (and throat) translates at this velocity from now on (None: stops)."""
         v = velocity_world_mps

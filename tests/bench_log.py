@@ -18,7 +18,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from swabd.config import load  # noqa: E402
+from swabd.core.config import load  # noqa: E402
 from swabd.log.schemas import CYCLE_FIELDS  # noqa: E402
 from swabd.log.writer import TOPIC_CYCLE, LogWriter  # noqa: E402
 

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from swabd.config import load
+from swabd.core.config import load
+from swabd.evaluation.simulate import Episode, calibration_file, load_calibration
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.writer import LogWriter, default_metadata
-from swabd.simulate import Episode, calibration_file, load_calibration
 
 ROOT = Path(__file__).resolve().parents[1]
 

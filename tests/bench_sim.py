@@ -19,7 +19,7 @@ from hal_sim.devices import make_devices
 from hal_sim.patient import nominal_patient
 from hal_sim.settings import SimSettings
 from hal_sim.world import SimWorld
-from swabd.config import parse_section
+from swabd.core.config import parse_section
 
 CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
-from swabd.config import parse_section
-from swabd.hal import TactileFrame
-from swabd.tactile import (
+from swabd.core.config import parse_section
+from swabd.core.hal import TactileFrame
+from swabd.sensing.tactile import (
     BlobFilter,
     ContactExtractor,
     ContactStatus,

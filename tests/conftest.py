@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from swabd.config import load
-from swabd.simulate import EpisodeResult, _run_one, load_calibration
+from swabd.core.config import load
+from swabd.evaluation.simulate import EpisodeResult, _run_one, load_calibration
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -313,7 +313,7 @@ def write_synthetic_log(
                     "level": level,
                     "message": message,
                     "name": "swabd",
-                    "file": "swabd/cycle.py",
+                    "file": "swabd/control/cycle.py",
                     "line": 1,
                 },
             )

@@ -1,4 +1,5 @@
-"""AVF controller (swabd/avf.py): eq. 3-6 by hand, bounds, bumpless start, a toy closed loop."""
+"""AVF controller (swabd/control/avf.py): eq. 3-6 by hand, bounds, bumpless start, a toy
+closed loop."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swabd.avf import AvfController, AvfSettings
-from swabd.config import ConfigError, parse_section
+from swabd.control.avf import AvfController, AvfSettings
+from swabd.core.config import ConfigError, parse_section
 
 CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 ZERO = np.zeros(3)

@@ -14,17 +14,17 @@ import pytest
 
 from hal_sim.renderer import TactileRenderer
 from hal_sim.rig import GripRig
-from swabd.calibrate.files import load_daemon_calibrations
-from swabd.calibrate.force_fit import COLUMNS, SampleSet, calibrate, write_samples
-from swabd.calibrate.grip import NotCentredError, centre_swab
-from swabd.calibrate.reference import CalibratedReference, ReferenceCheck
-from swabd.cli import main
-from swabd.config import Config, load
-from swabd.force import AXES, CalibrationSample, ForceCalibration
-from swabd.hal import TactileFrame
-from swabd.perception import Perception
-from swabd.simulate import camera_settings, load_calibration
-from swabd.tactile import ReferenceFrame
+from swabd.app.cli import main
+from swabd.calibration.files import load_daemon_calibrations
+from swabd.calibration.force_fit import COLUMNS, SampleSet, calibrate, write_samples
+from swabd.calibration.grip import NotCentredError, centre_swab
+from swabd.calibration.reference import CalibratedReference, ReferenceCheck
+from swabd.core.config import Config, load
+from swabd.core.hal import TactileFrame
+from swabd.evaluation.simulate import camera_settings, load_calibration
+from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration
+from swabd.sensing.perception import Perception
+from swabd.sensing.tactile import ReferenceFrame
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config.toml"

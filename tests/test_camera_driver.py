@@ -20,9 +20,9 @@ import pytest
 
 from drivers.camera import Backoff, CameraSettings, OpenCvCamera, fourcc_text, source_kind
 from hal_sim.camera_source import MjpegStreamServer, circle_track, write_tactile_video
-from swabd.config import ConfigError, load, parse_section
-from swabd.hal import TactileFrame
-from swabd.tactile import ContactExtractor, ContactStatus, ReferenceBuilder
+from swabd.core.config import ConfigError, load, parse_section
+from swabd.core.hal import TactileFrame
+from swabd.sensing.tactile import ContactExtractor, ContactStatus, ReferenceBuilder
 
 ROOT = Path(__file__).resolve().parents[1]
 FILE_FPS = 30.0

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from swabd.sequencer import Mode, Phase, TaskMode
+from swabd.control.sequencer import Mode, Phase, TaskMode
 
 from .conftest import ROOT
 from .test_grip_centring import gripped
@@ -58,7 +58,7 @@ def test_compliance_ends_after_its_duration_and_a_fault_holds_where_it_is(
 @pytest.fixture(scope="module")
 def scenario() -> dict:
     result = subprocess.run(
-        [sys.executable, "-m", "swabd.cli", "sim", "--scenario", "compliance", "--json"],
+        [sys.executable, "-m", "swabd.app.cli", "sim", "--scenario", "compliance", "--json"],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -87,8 +87,8 @@ def test_an_untouched_swab_does_not_creep(scenario: dict) -> None:
 def test_the_daemon_starts_the_compliance_task_over_the_control_socket(tmp_path) -> None:
     """End to end: `ctl start --mode compliance` reaches COMPLY through the real drivers
     (loopback), nothing patient-related runs, and an abort holds where the arm is."""
-    from swabd.config import load
-    from swabd.loopback import rig
+    from swabd.app.loopback import rig
+    from swabd.core.config import load
 
     config = load(ROOT / "config.toml")
     config = config.replace("daemon", log_dir=str(tmp_path / "logs"))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from swabd.config import ConfigError, load, param, parse_section
+from swabd.core.config import ConfigError, load, param, parse_section
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -110,7 +110,7 @@ def test_cli_reports_bad_config_in_one_line(tmp_path: Path) -> None:
     bad = tmp_path / "typo.toml"
     bad.write_text(text)
     result = subprocess.run(
-        [sys.executable, "-m", "swabd.cli", "check-config", "--config", str(bad)],
+        [sys.executable, "-m", "swabd.app.cli", "check-config", "--config", str(bad)],
         capture_output=True,
         text=True,
         check=False,

@@ -2,7 +2,8 @@
 
 Every mutation must either load or raise ConfigError whose message is one line naming the
 offending key (or, for a file that is not TOML / not UTF-8, the line and column); no other
-exception may escape ``swabd.config.loads`` / ``load``. Examples are derandomised so CI sees the
+exception may escape ``swabd.core.config.loads`` / ``load``. Examples are derandomised so CI
+sees the
 same cases on every run.
 """
 
@@ -21,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from swabd.config import SECTIONS, ConfigError, load, loads
+from swabd.core.config import SECTIONS, ConfigError, load, loads
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE_BYTES = (ROOT / "config.toml").read_bytes()
@@ -441,7 +442,7 @@ def test_cli_check_config_fails_in_one_line(tmp_path: Path, mutate: Any, expecte
     bad = tmp_path / "bad.toml"
     bad.write_bytes(mutate(BASE_BYTES))
     result = subprocess.run(
-        [sys.executable, "-m", "swabd.cli", "check-config", "--config", str(bad)],
+        [sys.executable, "-m", "swabd.app.cli", "check-config", "--config", str(bad)],
         capture_output=True,
         text=True,
         check=False,

@@ -16,9 +16,8 @@ from typing import Any
 
 import pytest
 
-from swabd.cli import main
-from swabd.config import ConfigError, load
-from swabd.control import (
+from swabd.app.cli import main
+from swabd.app.ctl import (
     CommandQueue,
     ControlClient,
     ControlError,
@@ -26,6 +25,7 @@ from swabd.control import (
     ControlSettings,
     parse_request,
 )
+from swabd.core.config import ConfigError, load
 
 ROOT = Path(__file__).resolve().parents[1]
 

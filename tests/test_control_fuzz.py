@@ -1,7 +1,7 @@
 """Bad input on the operator control socket (issue 5, "Bad input: control socket").
 
 A real ControlServer on a temporary Unix socket, behind the daemon's CommandQueue and a fake
-control loop that answers like ``swabd.daemon.Daemon.command``. Malformed, oversized,
+control loop that answers like ``swabd.app.daemon.Daemon.command``. Malformed, oversized,
 pipelined, binary, half-sent, never-sent, abandoned, too many and out-of-order requests: every
 bad request that still has an open connection gets one JSON line ``{"ok": false, "error": ...}``,
 the server thread survives, and a normal ``status`` is served afterwards.
@@ -25,8 +25,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from swabd.config import load
-from swabd.control import (
+from swabd.app.ctl import (
     COMMANDS,
     MAX_CONNECTIONS,
     CommandQueue,
@@ -34,6 +33,7 @@ from swabd.control import (
     ControlServer,
     ControlSettings,
 )
+from swabd.core.config import load
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED: ControlSettings = load(ROOT / "config.toml", sections=("control",)).control

@@ -12,8 +12,8 @@ from hal_sim.face import FaceRenderer, FaceScene, MouthGeometry, random_scene
 from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import random_patient
 from hal_sim.world import SimWorld
-from swabd.config import load
-from swabd.position.detect import OUTER_LIPS, valid_depth
+from swabd.core.config import load
+from swabd.sensing.position.detect import OUTER_LIPS, valid_depth
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swabd.force import CalibrationSample, ForceCalibration, fit
+from swabd.sensing.force import CalibrationSample, ForceCalibration, fit
 
 # A sensor whose image is rotated 90° and flipped relative to the tool frame.
 IMAGE_FROM_TOOL = np.array([[0.0, -1.0], [-1.0, 0.0]])

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from swabd.config import load
-from swabd.sequencer import GripCentring, Mode, Phase, Sequencer, TaskMode
+from swabd.control.sequencer import GripCentring, Mode, Phase, Sequencer, TaskMode
+from swabd.core.config import load
 
 from .conftest import ROOT
 from .test_sequencer import Script, settings  # noqa: F401  (fixture)
@@ -87,7 +87,7 @@ def test_after_the_last_attempt_the_offset_limit_decides(settings) -> None:  # n
 def test_a_simulated_sampling_centres_its_swab() -> None:
     """The simulated world: the holder keeps the swab while the open gripper moves; the regrip
     seats it shifted by the move (gain and scatter of [sim.rig])."""
-    from swabd.simulate import Episode, load_calibration
+    from swabd.evaluation.simulate import Episode, load_calibration
 
     config = load(ROOT / "config.toml")
     episode = Episode(config, load_calibration(config), 1, 2)  # seated 6.9 px off-centre

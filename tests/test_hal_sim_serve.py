@@ -26,8 +26,8 @@ from drivers.locator_http import HttpMouthLocator, parse_mouth
 from drivers.piper import PiperArm
 from drivers.pumps import SerialPumps
 from hal_sim.serve import start_serve
-from swabd.config import load
-from swabd.tactile import ContactExtractor, ContactStatus, ReferenceBuilder
+from swabd.core.config import load
+from swabd.sensing.tactile import ContactExtractor, ContactStatus, ReferenceBuilder
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_PATH = ROOT / "config.toml"
@@ -275,7 +275,7 @@ def test_trace_is_on_the_monotonic_clock_of_this_machine(server) -> None:
 def test_new_episode_seats_the_next_patient_and_keeps_the_hardware(config) -> None:
     from hal_sim.patient import random_patient
     from hal_sim.serve import decode_table
-    from swabd.loopback import post_json, tip_depth
+    from swabd.app.loopback import post_json, tip_depth
 
     handle = start_serve(config, seed=3)
     try:

@@ -36,7 +36,7 @@ CHILD = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from swabd.config import load
+    from swabd.core.config import load
     from swabd.log.writer import TOPIC_CYCLE, LogWriter
     from swabd.log.schemas import CYCLE_FIELDS
 

@@ -81,7 +81,7 @@ def test_log_without_metadata_is_a_clear_error(sim_log: Path, tmp_path: Path) ->
 
 def test_cli_replay_reports_identical(sim_log: Path) -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "swabd.cli", "log", "replay", str(sim_log)],
+        [sys.executable, "-m", "swabd.app.cli", "log", "replay", str(sim_log)],
         capture_output=True,
         text=True,
         check=False,
@@ -92,8 +92,8 @@ def test_cli_replay_reports_identical(sim_log: Path) -> None:
 
 def test_replay_from_pixels_with_lossless_frames(tmp_path: Path) -> None:
     """With lossless frames logged, replay re-runs extraction too: still bit-identical."""
-    from swabd.config import load
-    from swabd.simulate import _run_one, load_calibration
+    from swabd.core.config import load
+    from swabd.evaluation.simulate import _run_one, load_calibration
 
     config = load(Path(__file__).resolve().parents[1] / "config.toml")
     config = config.replace("log", lossless_frames=True)

@@ -48,7 +48,7 @@ def test_independent_reader_validates_every_message(sim_log) -> None:
 
 def test_plot_and_export_run_on_the_sampling(sim_log, tmp_path: Path) -> None:
     png = tmp_path / "plot.png"
-    base = [sys.executable, "-m", "swabd.cli", "log"]
+    base = [sys.executable, "-m", "swabd.app.cli", "log"]
     done = subprocess.run([*base, "plot", str(sim_log), "-o", str(png)], capture_output=True)
     assert done.returncode == 0, done.stderr
     assert png.stat().st_size > 20_000
@@ -71,7 +71,7 @@ def test_sigterm_finishes_the_log(tmp_path: Path) -> None:
 
     path = tmp_path / "term.mcap"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "swabd.cli", "sim", "--episodes", "1", "--log", str(path)],
+        [sys.executable, "-m", "swabd.app.cli", "sim", "--episodes", "1", "--log", str(path)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         cwd=Path(__file__).resolve().parents[1],
@@ -96,7 +96,7 @@ def test_unfinished_logs_are_recovered_at_the_next_start(sim_log, tmp_path: Path
         [
             sys.executable,
             "-m",
-            "swabd.cli",
+            "swabd.app.cli",
             "sim",
             "--episodes",
             "1",

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from swabd.cli import main
+from swabd.app.cli import main
 from swabd.log import tools
 from tests.logfixtures import CYCLE, IMAGE, LOG, POSE, SyntheticLog, write_synthetic_log
 
@@ -300,7 +300,7 @@ def test_export_unknown_topic(logs: dict[str, SyntheticLog], capsys: pytest.Capt
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "swabd.cli", *args],
+        [sys.executable, "-m", "swabd.app.cli", *args],
         cwd=cwd,
         capture_output=True,
         text=True,

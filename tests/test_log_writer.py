@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from swabd.config import ConfigError, load, parse_section
+from swabd.core.config import ConfigError, load, parse_section
 from swabd.log import schemas
 from swabd.log.recover import is_complete
 from swabd.log.writer import (

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from swabd.config import parse_section
-from swabd.loop import LoopSettings, RealTimeLoop, RunningStats, SteppedClock
+from swabd.control.loop import LoopSettings, RealTimeLoop, RunningStats, SteppedClock
+from swabd.core.config import parse_section
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -131,8 +131,8 @@ def test_helpers_are_real_time_below_the_cycle() -> None:
 
     script = f"""
 import os, threading, tomllib
-from swabd.config import parse_section
-from swabd.loop import LoopSettings, RealTimeLoop, prepare_process
+from swabd.core.config import parse_section
+from swabd.control.loop import LoopSettings, RealTimeLoop, prepare_process
 raw = tomllib.loads(open({str(ROOT / "config.toml")!r}).read())["loop"]
 settings = parse_section(LoopSettings, raw, "loop")
 status = prepare_process(settings)
@@ -162,7 +162,7 @@ print(status.sched_fifo, *helper[0], *cycle[-1], *want, *after)
 
 
 def test_helper_priority_must_be_below_the_cycle_s(settings: LoopSettings) -> None:
-    from swabd.config import ConfigError
+    from swabd.core.config import ConfigError
 
     raw = tomllib.loads((ROOT / "config.toml").read_text())["loop"]
     raw["helper_priority"] = raw["realtime_priority"]

@@ -1,6 +1,7 @@
 """Real time, real drivers, real process boundaries: `hal_sim serve` + `swabd run` (~25 s each).
 
-The loopback prints the summary of `swabd sim` (swabd/simulate.py's EpisodeScore) from the
+The loopback prints the summary of `swabd sim` (swabd/evaluation/simulate.py's EpisodeScore)
+from the
 daemon's log joined with `hal_sim serve`'s truth trace; behaviour only (no timing thresholds:
 this VM is shared and load-sensitive).
 """
@@ -12,12 +13,12 @@ from pathlib import Path
 
 import pytest
 
-from swabd.calibrate.common import sha256_file
-from swabd.calibrate.files import grip_file, reference_file
-from swabd.config import load
+from swabd.app.loopback import EXTRAS, _plain, area_strokes, run_loopback, samplings
+from swabd.calibration.common import sha256_file
+from swabd.calibration.files import grip_file, reference_file
+from swabd.core.config import load
+from swabd.evaluation.simulate import Episode, load_calibration, summarise
 from swabd.log.tools import LogReader
-from swabd.loopback import EXTRAS, _plain, area_strokes, run_loopback, samplings
-from swabd.simulate import Episode, load_calibration, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
 #: what a stall of every thread on this shared VM (~70-120 ms) makes the supervisor fault on
@@ -109,7 +110,7 @@ def test_sigterm_during_sampling_retracts_and_exits_cleanly(config) -> None:
 
 
 def _record(time_s: float, phase: str, area: str = "", stroke: int = 0, step: str = "") -> tuple:
-    from swabd.loopback import FIELDS
+    from swabd.app.loopback import FIELDS
 
     values = dict.fromkeys(FIELDS)
     values.update(time_s=time_s, phase=phase, area=area, stroke=stroke, step=step, fault="")

@@ -18,10 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from swabd.config import load
-from swabd.daemon import StateFile
-from swabd.log.recover import recovered_path
-from swabd.loopback import (
+from swabd.app.daemon import StateFile
+from swabd.app.loopback import (
     Operator,
     get_json,
     read_cycles,
@@ -29,6 +27,8 @@ from swabd.loopback import (
     start_serve,
     stop_process,
 )
+from swabd.core.config import load
+from swabd.log.recover import recovered_path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -162,7 +162,7 @@ def test_sigkill_mid_sampling_then_restart_holds_until_reset(config, tmp_path: P
         recovered = recovered_path(killed_log)
         assert recovered.exists(), sorted(p.name for p in log_dir.iterdir())
         out = subprocess.run(
-            [sys.executable, "-m", "swabd.cli", "log", "info", "--json", str(recovered)],
+            [sys.executable, "-m", "swabd.app.cli", "log", "info", "--json", str(recovered)],
             capture_output=True,
             text=True,
             check=False,

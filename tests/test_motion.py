@@ -1,4 +1,4 @@
-"""Ruckig smoothing (swabd/motion.py): limits, direction, completion, braking on errors."""
+"""Ruckig smoothing (swabd/control/motion.py): limits, direction, completion, braking on errors."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swabd.config import parse_section
-from swabd.motion import MotionSettings, PoseSmoother, SmoothedCommand, VelocitySmoother
+from swabd.control.motion import MotionSettings, PoseSmoother, SmoothedCommand, VelocitySmoother
+from swabd.core.config import parse_section
 
 CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 DT = 0.008

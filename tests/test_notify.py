@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from swabd.notify import Notifier
+from swabd.app.notify import Notifier
 
 
 @pytest.fixture

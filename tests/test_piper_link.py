@@ -16,11 +16,11 @@ import can
 import numpy as np
 import pytest
 
-from drivers import piper_protocol as pp
 from drivers.piper import PiperArm, PiperSettings
 from hal_sim.devices import ArmSettings
 from hal_sim.piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
-from swabd.config import load
+from protocols import piper as pp
+from swabd.core.config import load
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -116,7 +116,7 @@ def test_command_pose_changes_orientation(link):
     wait_for(lambda: arm.state().enabled, 0.5)
     start = arm.state()
     tilt = np.array([0.0, 0.0, 0.15])  # 8.6 deg about world z
-    from swabd.transforms import matrix_to_rotvec, rotvec_to_matrix
+    from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
     target_r = matrix_to_rotvec(rotvec_to_matrix(tilt) @ rotvec_to_matrix(start.rotvec_rad))
     stream(arm, 0.4, lambda: arm.command_pose(start.position_m, target_r))

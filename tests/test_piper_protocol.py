@@ -1,4 +1,4 @@
-"""drivers/piper_protocol.py: byte layouts against hand-computed frames, clipping, DLC checks."""
+"""protocols/piper.py: byte layouts against hand-computed frames, clipping, DLC checks."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import can
 import numpy as np
 import pytest
 
-from drivers import piper_protocol as pp
-from swabd.transforms import matrix_to_rotvec, rotvec_to_matrix
+from protocols import piper as pp
+from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 # x 0.25 m = 250000 um, y -1 mm = -1000, z 0.3 m = 300000; rx 90 deg = 90000 mdeg,
 # ry -45 deg = -45000, rz 10.5 deg = 10500; int32 big-endian (two's complement).

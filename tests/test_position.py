@@ -15,10 +15,10 @@ from hal_sim.face import FACING_CAMERA, FaceRenderer, FaceScene, random_scene
 from hal_sim.locator import SimMouthLocator, detection_error
 from hal_sim.patient import random_patient
 from hal_sim.world import SimWorld
-from swabd import cli
-from swabd.config import load
-from swabd.hal import MouthPose
-from swabd.position.detect import (
+from swabd.app import cli
+from swabd.core.config import load
+from swabd.core.hal import MouthPose
+from swabd.sensing.position.detect import (
     CameraExtrinsics,
     FrameDetection,
     Intrinsics,
@@ -31,7 +31,7 @@ from swabd.position.detect import (
     nearest_by_timestamp,
     pair_frames,
 )
-from swabd.position.landmarks import (
+from swabd.sensing.position.landmarks import (
     DlibLandmarks,
     GivenLandmarks,
     ProviderUnavailableError,
@@ -296,7 +296,7 @@ def test_sim_locate_follows_a_moving_head(config) -> None:
 
 
 def test_sim_episode_constructs_the_rendering_locator(config, monkeypatch) -> None:
-    from swabd import simulate
+    from swabd.evaluation import simulate
 
     full = load(CONFIG_PATH)
     monkeypatch.setattr(simulate, "Cycle", lambda *args, **kwargs: None)  # no calibration

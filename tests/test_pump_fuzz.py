@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers import pump_protocol as proto
-from drivers.pump_protocol import MsgType
 from drivers.pumps import RESYNC_FRAMES, STALE, PumpLinkSettings, SerialPumps
-from swabd.config import load
+from protocols import pump as proto
+from protocols.pump import MsgType
+from swabd.core.config import load
 
 ROOT = Path(__file__).resolve().parents[1]
 LINK: PumpLinkSettings = load(ROOT / "config.toml", sections=("pumps",)).pumps

@@ -1,4 +1,4 @@
-"""Pump link framing (drivers/pump_protocol.py): round trips, a strict decoder, resync, fuzz."""
+"""Pump link framing (protocols/pump.py): round trips, a strict decoder, resync, fuzz."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import random
 
 import pytest
 
-from drivers import pump_protocol as proto
-from drivers.pump_protocol import MsgType
+from protocols import pump as proto
+from protocols.pump import MsgType
 
 MESSAGES = [
     proto.Setpoint(19.0, -5.0),

@@ -21,10 +21,10 @@ from pathlib import Path
 import pytest
 import serial
 
-from drivers import pump_protocol as proto
 from drivers.pumps import PumpLinkSettings, SerialPumps
 from hal_sim.pump_mcu import PumpMcu, open_pty_pair
-from swabd.config import load
+from protocols import pump as proto
+from swabd.core.config import load
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = load(ROOT / "config.toml", sections=("sim", "pumps"))

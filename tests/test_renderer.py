@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
-from swabd.config import ConfigError, parse_section
+from swabd.core.config import ConfigError, parse_section
 
 ROOT = Path(__file__).resolve().parents[1]
 

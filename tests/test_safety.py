@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swabd.config import ConfigError, parse_section
-from swabd.safety import SafetyInputs, SafetySettings, SafetySupervisor
+from swabd.control.safety import SafetyInputs, SafetySettings, SafetySupervisor
+from swabd.core.config import ConfigError, parse_section
 
 ROOT = Path(__file__).resolve().parents[1]
 

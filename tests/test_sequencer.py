@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swabd.config import ConfigError, parse_section
-from swabd.hal import MouthPose
-from swabd.sequencer import Mode, Phase, Sequencer, SequencerInputs, SequencerSettings, Step
+from swabd.control.sequencer import Mode, Phase, Sequencer, SequencerInputs, SequencerSettings, Step
+from swabd.core.config import ConfigError, parse_section
+from swabd.core.hal import MouthPose
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 0.008

@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 
-from drivers.sim_arm import SimulatedArm
-from swabd.config import load
+from hal_sim.sim_arm import SimulatedArm
+from swabd.core.config import load
 
 from .conftest import ROOT
 

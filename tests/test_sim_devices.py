@@ -19,8 +19,8 @@ from hal_sim.patient import nominal_patient
 from hal_sim.renderer import BlobTruth
 from hal_sim.settings import SimSettings
 from hal_sim.world import SimWorld
-from swabd.config import parse_section
-from swabd.hal import Arm, Camera, Pumps
+from swabd.core.config import parse_section
+from swabd.core.hal import Arm, Camera, Pumps
 
 CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 CYCLE_S = 0.008

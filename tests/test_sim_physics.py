@@ -17,7 +17,7 @@ from hal_sim.rig import CalibrationRig
 from hal_sim.settings import SimSettings
 from hal_sim.swab import SensorOptics, SwabMechanics
 from hal_sim.world import SimWorld
-from swabd.config import ConfigError, parse_section
+from swabd.core.config import ConfigError, parse_section
 
 CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 

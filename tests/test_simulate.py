@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from swabd.config import ConfigError, load
-from swabd.simulate import Episode, check_sim_matches_device, load_calibration, summarise
+from swabd.core.config import ConfigError, load
+from swabd.evaluation.simulate import Episode, check_sim_matches_device, load_calibration, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,7 +52,7 @@ def test_episodes_are_deterministic(config, episode_result) -> None:
 
 def test_cli_json_summary_is_the_last_line() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "swabd.cli", "sim", "--episodes", "1", "--seed", "3", "--json"],
+        [sys.executable, "-m", "swabd.app.cli", "sim", "--episodes", "1", "--seed", "3", "--json"],
         capture_output=True,
         text=True,
         check=False,

@@ -1,8 +1,8 @@
-"""drivers/slcan.py: the chunked slcan reader splits a burst into python-can messages."""
+"""protocols/slcan.py: the chunked slcan reader splits a burst into python-can messages."""
 
 from __future__ import annotations
 
-from drivers.slcan import ChunkedSlcanBus
+from protocols.slcan import ChunkedSlcanBus
 
 
 def test_a_burst_of_frames_read_in_one_chunk_becomes_each_message() -> None:

@@ -1,4 +1,4 @@
-"""swabd/tactile.py: contact extraction, reference frame, zero blob, Kalman filter.
+"""swabd/sensing/tactile.py: contact extraction, reference frame, zero blob, Kalman filter.
 
 Images come from the simulator's renderer with noise and lighting drift on, so the truth of
 every blob is known.
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
-from swabd.config import ConfigError, parse_section
-from swabd.hal import TactileFrame
-from swabd.tactile import (
+from swabd.core.config import ConfigError, parse_section
+from swabd.core.hal import TactileFrame
+from swabd.sensing.tactile import (
     BlobFilter,
     BlobMeasurement,
     ContactExtractor,

@@ -1,4 +1,5 @@
-"""swabd/tactile_fcn.py: the FCN contact extractor, its shipped model, config selection and the
+"""swabd/sensing/tactile_fcn.py: the FCN contact extractor, its shipped model, config selection
+and the
 training script (issue 6, "FCN contact extraction").
 
 Frames come from hal_sim's renderer (noise and drift on) and from training/data.py's hard
@@ -18,11 +19,11 @@ import numpy as np
 import pytest
 
 from hal_sim.renderer import BlobTruth, RendererSettings
-from swabd.config import ConfigError, loads, parse_section
-from swabd.force import ForceCalibration
-from swabd.perception import Perception
-from swabd.tactile import ContactExtractor, ContactStatus, ReferenceFrame, TactileSettings
-from swabd.tactile_fcn import (
+from swabd.core.config import ConfigError, loads, parse_section
+from swabd.sensing.force import ForceCalibration
+from swabd.sensing.perception import Perception
+from swabd.sensing.tactile import ContactExtractor, ContactStatus, ReferenceFrame, TactileSettings
+from swabd.sensing.tactile_fcn import (
     DEFAULT_MODEL,
     ContactModel,
     FcnContactExtractor,
@@ -85,7 +86,7 @@ def test_shipped_model_loads_and_runs_with_opencv_alone() -> None:
         "            raise ImportError(name)\n"
         "sys.meta_path.insert(0, Block())\n"
         "import numpy as np\n"
-        "from swabd.tactile_fcn import DEFAULT_MODEL, ContactModel\n"
+        "from swabd.sensing.tactile_fcn import DEFAULT_MODEL, ContactModel\n"
         "m = ContactModel(DEFAULT_MODEL, 'opencv')\n"
         "out = m.run(np.zeros((1, 2, 56, 56), np.float32))\n"
         "assert not {'torch', 'onnx', 'onnxruntime'} & set(sys.modules)\n"
@@ -305,7 +306,7 @@ def test_config_selects_the_extractor(
 
 
 def _raw_force():
-    from swabd.force import ForceSettings
+    from swabd.sensing.force import ForceSettings
 
     return parse_section(ForceSettings, _raw()["force"], "force")
 
@@ -320,7 +321,7 @@ def test_bad_model_path_is_one_line_naming_the_key(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text(text, encoding="utf-8")
     done = subprocess.run(
-        [sys.executable, "-m", "swabd.cli", "check-config", "--config", str(bad)],
+        [sys.executable, "-m", "swabd.app.cli", "check-config", "--config", str(bad)],
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from hal_sim.renderer import BlobTruth, RendererSettings
-from swabd.config import ConfigError, parse_section
-from swabd.hal import TactileFrame
-from swabd.tactile import (
+from swabd.core.config import ConfigError, parse_section
+from swabd.core.hal import TactileFrame
+from swabd.sensing.tactile import (
     BlobFilter,
     ContactExtractor,
     ContactStatus,

@@ -32,10 +32,10 @@ import cv2
 import numpy as np
 
 from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
-from swabd.config import ConfigError, parse_section
-from swabd.hal import TactileFrame
-from swabd.tactile import ReferenceBuilder, ReferenceFrame, TactileSettings
-from swabd.tactile_fcn import FcnContactExtractor, ModelInfo
+from swabd.core.config import ConfigError, parse_section
+from swabd.core.hal import TactileFrame
+from swabd.sensing.tactile import ReferenceBuilder, ReferenceFrame, TactileSettings
+from swabd.sensing.tactile_fcn import FcnContactExtractor, ModelInfo
 
 #: The network's input scale: full-resolution pixels per cell, and the size multiple its
 #: stride-2 encoder needs. Part of the model (written to the sidecar).

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from hal_sim.renderer import RendererSettings
-from swabd.hal import TactileFrame
-from swabd.tactile import ContactExtractor, ContactStatus, TactileSettings
-from swabd.tactile_fcn import ContactModel, FcnContactExtractor
+from swabd.core.hal import TactileFrame
+from swabd.sensing.tactile import ContactExtractor, ContactStatus, TactileSettings
+from swabd.sensing.tactile_fcn import ContactModel, FcnContactExtractor
 from training import data
 
 #: Held-out seeds are far from the training seeds (training uses seed, seed + 1 for val).

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from swabd.config import ConfigError
-from swabd.tactile_fcn import DEFAULT_MODEL, SIDECAR_FORMAT_VERSION, sidecar_path
+from swabd.core.config import ConfigError
+from swabd.sensing.tactile_fcn import DEFAULT_MODEL, SIDECAR_FORMAT_VERSION, sidecar_path
 from training import data
 from training.evaluate import evaluate
 
@@ -167,7 +167,7 @@ def _export(net, example: np.ndarray, out: Path) -> None:
 
     import torch
 
-    from swabd.tactile_fcn import ContactModel
+    from swabd.sensing.tactile_fcn import ContactModel
 
     x = torch.from_numpy(example)
     net.eval()
@@ -206,7 +206,7 @@ def _sidecar(out: Path, training: dict[str, Any], metrics: dict[str, Any]) -> No
         "model_version": MODEL_VERSION,
         "file": out.name,
         "sha256": digest,
-        "description": "contact segmentation of the CoTac film (swabd/tactile_fcn.py)",
+        "description": "contact segmentation of the CoTac film (swabd/sensing/tactile_fcn.py)",
         "input": {
             "name": "input",
             "layout": "NCHW float32, N = 1, H and W multiples of size_multiple",
@@ -218,7 +218,7 @@ def _sidecar(out: Path, training: dict[str, Any], metrics: dict[str, Any]) -> No
             ],
             "cell_px": data.CELL_PX,
             "size_multiple": data.SIZE_MULTIPLE,
-            "grid": "the sensing circle's bounding square (swabd.tactile_fcn.InputGrid)",
+            "grid": "the sensing circle's bounding square (swabd.sensing.tactile_fcn.InputGrid)",
         },
         "output": {
             "name": "logits",

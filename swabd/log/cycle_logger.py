@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from functools import partial
 
-from swabd.cycle import CycleRecord
+from swabd.control.cycle import CycleRecord
 from swabd.log.cycle_record import cycle_message
 from swabd.log.writer import ERROR, INFO, WARNING, LogWriter
 

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from swabd.cycle import STAGES, CycleRecord
-from swabd.sequencer import Phase
+from swabd.control.cycle import STAGES, CycleRecord
+from swabd.control.sequencer import Phase
 
 PHASES = tuple(phase.value for phase in Phase)
 AXES = ("x", "y", "z")

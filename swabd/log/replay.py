@@ -4,7 +4,7 @@ The cycle record carries every input the cycle consumed from perception's output
 blob measurement of each new frame, whether the bare-film reference was ready, the arm and
 pump samples, the mouth detection, the clock and the deadline-miss count. Replay rebuilds the
 configuration and the force calibration from the log's own metadata, feeds those inputs to a
-:class:`swabd.cycle.Cycle` (the same code, with replay devices behind the hal interfaces and
+:class:`swabd.control.cycle.Cycle` (the same code, with replay devices behind the hal interfaces and
 the pixel stage of perception replaced by the logged measurements), and compares every field
 of every cycle record it produces with the logged one. For a ``swabd sim`` log the largest
 difference must be exactly zero: a log then doubles as a regression test.
@@ -25,16 +25,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from swabd.config import ConfigError, loads
-from swabd.cycle import Cycle
-from swabd.force import ForceCalibration
-from swabd.hal import ArmState, MouthPose, PumpState, TactileFrame
+from swabd.control.cycle import Cycle
+from swabd.control.sequencer import Phase
+from swabd.core.config import ConfigError, loads
+from swabd.core.hal import ArmState, MouthPose, PumpState, TactileFrame
 from swabd.log.cycle_record import cycle_message
 from swabd.log.tools import LogError, LogReader
 from swabd.log.writer import TOPIC_CYCLE, TOPIC_FRAME
-from swabd.perception import Perception
-from swabd.sequencer import Phase
-from swabd.tactile import BlobMeasurement, ContactStatus
+from swabd.sensing.force import ForceCalibration
+from swabd.sensing.perception import Perception
+from swabd.sensing.tactile import BlobMeasurement, ContactStatus
 
 NOT_COMPARED_PREFIXES = ("t_",)
 NOT_COMPARED = {"dropped_records"}
@@ -243,8 +243,8 @@ def replay(path: str, from_pixels: bool = False, max_cycles: int = 0) -> ReplayR
     grip = None  # GRIP's centring, as the logged run had it (logs before it: none)
     grip_json = reader.metadata.get("grip_calibration", {}).get("json")
     if grip_json is not None:
-        from swabd.calibrate.files import grip_centring
-        from swabd.calibrate.grip import GripCalibration
+        from swabd.calibration.files import grip_centring
+        from swabd.calibration.grip import GripCalibration
 
         where = f"{path} [grip_calibration metadata]"
         grip = grip_centring(config, GripCalibration.loads(grip_json, where))

@@ -51,7 +51,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
-from swabd.sequencer import Phase
+from swabd.control.sequencer import Phase
 
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_RECORD = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc

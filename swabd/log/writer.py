@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, IndexType, Writer
 
-from swabd.config import ConfigError, param
+from swabd.core.config import ConfigError, param
 from swabd.log import schemas
 
 TOPIC_CYCLE = "/swabd/cycle"

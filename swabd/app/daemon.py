@@ -1,0 +1,584 @@
+"""`swabd run`: the daemon. Real drivers, the real-time loop, the log, the operator.
+
+Start-up (nothing moves): build the drivers named in config (``[camera]``, ``[pumps]``,
+``[arm]``, the mouth locator), wait for each to deliver fresh data, recover unfinished logs,
+check the disk budget, prepare the process (gc freeze, SCHED_FIFO/mlockall where permitted,
+one status line), open the log, tell systemd READY=1. Then the 125 Hz loop runs the same
+:class:`swabd.control.cycle.Cycle` as the simulation, and waits for operator commands (start, abort,
+reset, status) from the control socket; a restart never resumes motion by itself.
+
+Every cycle: operator commands are polled without blocking; the systemd watchdog is pinged
+only while the cycle is healthy (no consecutive deadline misses, fresh inputs); STATUS= follows
+the phase. SIGTERM during a sampling aborts it (SAFE_RETRACT), the loop runs until the arm
+holds outside the mouth, then the log is finished, STOPPING=1, exit 0.
+
+``--devices FILE`` takes the device paths from a ``hal_sim serve`` paths file (loopback).
+
+The persistent latch (``[daemon] state_file``, :class:`StateFile`): ``active`` while a sampling
+runs (from an accepted start until the daemon is back in IDLE after DONE and a reset), ``fault``
+with the reason once a fault latches, ``idle`` otherwise. A daemon that starts and finds
+``active`` or ``fault`` (the previous run was killed, crashed or lost power mid-sampling, or
+ended with a latched fault), or a file it cannot read, comes up in HOLD with a one-line reason
+and refuses ``start`` until ``swabd ctl reset``. The loop never writes the file itself: it hands
+the newest content to a helper thread, which writes it atomically (tmp, fsync, rename, fsync
+of the directory).
+
+``ctl status`` also carries the loop's statistics (``loop``: cycles, missed deadlines, period
+error and compute time percentiles in ms), read from its fixed-size histograms.
+"""
+
+from __future__ import annotations
+
+import copy
+import gc
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from swabd.app.ctl import CommandQueue, ControlError, ControlServer
+from swabd.app.notify import Notifier
+from swabd.control.cycle import Cycle
+from swabd.control.loop import LoopStats, RealTimeLoop, RunningStats, prepare_process
+from swabd.control.sequencer import Phase, TaskMode
+from swabd.core.config import Config, ConfigError, param
+
+RESTING = (Phase.IDLE, Phase.DONE, Phase.HOLD)  # phases in which nothing moves
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    """[daemon]"""
+
+    log_dir: str = param("directory of the MCAP logs (recovered at start-up)")
+    locator_url: str = param("mouth detection endpoint (empty: none configured)")
+    startup_timeout_s: float = param("each device must deliver data within this", min=0.1)
+    stop_timeout_s: float = param("SIGTERM: longest safe retract before giving up", min=0.1)
+    state_file: str = param(
+        "persistent latch: sampling in progress / latched fault (relative: working directory)"
+    )
+
+
+STATES = ("idle", "active", "fault")
+
+
+class StateFile:
+    """The persistent latch (module docstring): one small JSON file.
+
+    :meth:`load` turns what a previous run left into the start-up reason ('' when clear);
+    :meth:`put` hands new content to the helper thread (a latest-value slot and an event: the
+    caller never waits for the disk; an older content not yet written is replaced);
+    :meth:`write_now` writes synchronously (start-up only). A failed write is kept in
+    :attr:`error` (one line) and printed once; the daemon then refuses to start a sampling.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.error = ""
+        self.writes = 0
+        self._slot: dict[str, Any] | None = None
+        self._slot_lock = threading.Lock()
+        self._wake = threading.Event()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="swabd-state", daemon=True)
+
+    def load(self) -> str:
+        """'' when the previous run left no sampling and no fault, else the one-line reason."""
+        unknown = "state unknown: reset required"
+        try:
+            raw = self.path.read_bytes()
+        except FileNotFoundError:
+            return ""
+        except OSError as exc:
+            return f"state file {self.path} unreadable ({exc.strerror or exc}): {unknown}"
+        try:
+            state = json.loads(raw.decode("utf-8"))
+            if not isinstance(state, dict) or state.get("state") not in STATES:
+                raise ValueError("no valid 'state'")
+            kind = state["state"]
+            phase, reason = state.get("phase", "?"), state.get("reason", "")
+            if not isinstance(phase, str) or not isinstance(reason, str):
+                raise ValueError("'phase' and 'reason' must be strings")
+            if kind == "fault" and not reason:
+                raise ValueError("a fault without a reason")
+        except (UnicodeDecodeError, ValueError) as exc:
+            return f"state file {self.path} is corrupt or truncated ({exc}): {unknown}"
+        if kind == "active":
+            started = state.get("started_utc") or "?"
+            log = state.get("log") or "?"
+            return (
+                f"previous run ended during a sampling (phase {phase}, started {started}, "
+                f"log {log}): reset required"
+            )
+        if kind == "fault":
+            return f"previous run ended with a latched fault ({reason}): reset required"
+        return ""
+
+    def write_now(self, content: dict[str, Any]) -> None:
+        """Write synchronously (start-up: proves the file can be written); OSError if not."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._write(content)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def put(self, content: dict[str, Any]) -> None:
+        """Hand ``content`` to the helper thread; never blocks on I/O."""
+        with self._slot_lock:
+            self._slot = content
+        self._wake.set()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write what is pending, then stop the thread."""
+        self._closing = True
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            with self._slot_lock:
+                content, self._slot = self._slot, None
+            if content is not None:
+                try:
+                    self._write(content)
+                except OSError as exc:
+                    if not self.error:
+                        self.error = f"state file {self.path}: cannot write ({exc.strerror or exc})"
+                        print(f"swabd: {self.error}", file=sys.stderr)
+            if self._closing and self._slot is None:
+                return
+
+    def _write(self, content: dict[str, Any]) -> None:
+        """Atomic and durable: a reader (or the next run) sees the old file or the new one."""
+        data = json.dumps({**content, "written_utc": _utc_now()}, separators=(",", ":")).encode()
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o660)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, self.path)
+        directory = os.open(self.path.parent, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        try:
+            os.fsync(directory)
+        finally:
+            os.close(directory)
+        self.writes += 1
+
+
+def _utc_now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def loop_summary(stats: LoopStats) -> dict[str, Any]:
+    """The loop's statistics for ``ctl status``, read from another thread: each histogram is
+    copied first (a sample is counted or not, never half), no list grows."""
+    return {
+        "cycles": stats.cycles,
+        "missed_deadlines": stats.missed_deadlines,
+        "consecutive_misses": stats.consecutive_misses,
+        "period_error_ms": _summary_ms(stats.period_error_us),
+        "compute_ms": _summary_ms(stats.compute_us),
+    }
+
+
+def _summary_ms(stats: RunningStats) -> dict[str, float]:
+    snap = copy.copy(stats)
+    snap.bins = list(stats.bins)
+    snap.count = sum(snap.bins)
+    return {
+        "p50": round(snap.percentile(50) / 1e3, 4),
+        "p99": round(snap.percentile(99) / 1e3, 4),
+        "p999": round(snap.percentile(99.9) / 1e3, 4),
+        "max": round(snap.max / 1e3, 4) if snap.count else math.nan,
+        "mean": round(snap.total / snap.count / 1e3, 4) if snap.count else math.nan,
+    }
+
+
+class Daemon:
+    def __init__(self, config: Config, devices: dict[str, str] | None = None) -> None:
+        self.config = config
+        self.devices = devices or {}
+        self.commands = CommandQueue(config.control, status=self._status)
+        self.stop_requested = False
+        self.notifier = Notifier.from_env(unset_environment=True)
+        self._phase: Phase | None = None
+        self.collected_objects = 0  # by the collections after each task (DONE/HOLD)
+        self._stop_since = math.nan
+        self._latest_status: dict[str, Any] = {"ok": True, "phase": "starting", "fault": ""}
+        self.loop: RealTimeLoop | None = None
+        self.state = StateFile(config.daemon.state_file)
+        self._latch = ""  # what the previous run left (reset required), '' when clear
+        self._sampling = False  # from an accepted start until IDLE again
+        self._started_utc = ""
+        self._state_key: tuple[Phase, str, bool] | None = None
+        self.log_path: Path | None = None
+
+    def _status(self) -> dict[str, Any]:
+        """`ctl status`, answered from the control thread: a whole dict the loop replaces,
+        and the loop's statistics."""
+        status = dict(self._latest_status)
+        if self.loop is not None:
+            status["loop"] = loop_summary(self.loop.stats)
+        if self.state.error:
+            status["state_error"] = self.state.error
+        return status
+
+    # -- start-up -------------------------------------------------------------------------
+    def build(self) -> None:
+        from drivers.piper import PiperArm
+        from hal_sim.sim_arm import SimulatedArm
+        from swabd.calibration.files import grip_centring, load_daemon_calibrations
+        from swabd.evaluation.simulate import calibration_file
+
+        c, d = self.config, self.devices
+        # calibration files first: a bad one is one line before any device is opened
+        calibrations = load_daemon_calibrations(c)
+        arm_settings = c.arm
+        if "arm_channel" in d:
+            arm_settings = _replace(
+                arm_settings, interface=d["arm_interface"], channel=d["arm_channel"]
+            )
+        self.camera = open_camera(c, d)
+        self.pumps = open_pumps(c, d)
+        self.arm = (
+            SimulatedArm(c.sim.arm) if arm_settings.driver == "sim" else PiperArm(arm_settings)
+        )
+        self.locator = _locator(d.get("locator_url", c.daemon.locator_url))
+        self.calibration = calibrations.force
+        self.calibration_path = calibration_file(c)
+        self.grip_calibration = calibrations.grip  # GRIP centres the swab with it
+        self.reference_check = calibrations.reference_check  # judges every PREPARE capture
+        self.cycle = Cycle(
+            c,
+            self.camera,
+            self.arm,
+            self.pumps,
+            self.locator,
+            self.calibration,
+            self.camera.negotiated(),
+            grip_centring(c, calibrations.grip),
+        )
+        # each PREPARE capture is checked against the calibrated bare film (None: no check)
+        self.cycle.perception.set_reference_check(self.reference_check)
+
+    def _reference_metadata(self, path: Path | None) -> tuple[Path, str, dict[str, Any]] | None:
+        check = self.reference_check
+        return None if path is None or check is None else (path, check.sha256, check.provenance)
+
+    def check_devices(self) -> str:
+        """'' when every device delivered fresh data in time, else a one-line reason."""
+        timeout = self.config.daemon.startup_timeout_s
+        reason = self.pumps.wait_ready(timeout)
+        if reason:
+            return f"pumps: {reason}"
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.arm.state() is not None and self.camera.latest() is not None:
+                return ""
+            time.sleep(0.02)
+        if self.arm.state() is None:
+            return f"arm: no feedback within {timeout} s ({self.arm.link_fault() or 'silent'})"
+        return f"camera: no frame within {timeout} s ({self.camera.fault() or 'silent'})"
+
+    def open_log(self) -> None:
+        from swabd.calibration.files import grip_file, reference_file
+        from swabd.evaluation.simulate import recover_unfinished
+        from swabd.log.cycle_logger import CycleLogger
+        from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
+
+        log_dir = Path(self.config.daemon.log_dir)
+        log_dir.mkdir(parents=True, exist_ok=True)
+        recover_unfinished(log_dir)
+        path = log_dir / time.strftime("swabd-%Y%m%d-%H%M%S.mcap", time.gmtime())
+        refusal = check_disk_budget(path, self.config.log)
+        if refusal:
+            raise RuntimeError(refusal)
+        metadata = default_metadata(
+            config_path=self.config.path,
+            calibration_path=self.calibration_path,
+            session={"command": "swabd run", "devices": json.dumps(self.devices)},
+            grip_path=grip_file(self.config),
+            reference=self._reference_metadata(reference_file(self.config)),
+        )
+        self.writer = LogWriter(path, self.config.log, metadata)
+        self.writer.start()
+        limits = (self.config.safety.soft_force_limit_n, self.config.safety.hard_force_limit_n)
+        # log_time = Unix epoch; the cycle clock is monotonic: one offset taken at start
+        offset_ns = time.time_ns() - round(time.monotonic() * 1e9)
+        self.logger = CycleLogger(self.writer, offset_ns, limits)
+        self.log_path = path
+
+    # -- the loop -------------------------------------------------------------------------
+    def body(self, time_s: float, dt_s: float) -> bool:
+        cycle = self.cycle
+        self._serve_operator(time_s)
+        if self.stop_requested and cycle.sequencer.phase not in RESTING:
+            cycle.abort("SIGTERM")
+            if math.isnan(self._stop_since):
+                self._stop_since = time_s
+            elif time_s - self._stop_since > self.config.daemon.stop_timeout_s:
+                print("swabd: safe retract did not finish in time: stopping here", file=sys.stderr)
+                self.arm.stop()
+                return False
+        cycle.deadline_misses = self.loop.stats.consecutive_misses
+        record = cycle.step(time_s)
+        self.logger.record(record)
+        phase = record.decision.phase
+        self._persist(phase, record.fault)
+        if phase is not self._phase:
+            self._phase = phase
+            fault = f": {record.fault}" if record.fault else ""
+            self.notifier.status(f"phase {phase.value}{fault}")
+            self._latest_status = {"ok": True, "phase": phase.value, "fault": record.fault}
+            if phase in (Phase.DONE, Phase.HOLD):
+                # Automatic collection is off (no pauses while moving); reference cycles made
+                # during a task are collected here, where nothing moves, so a daemon running
+                # sampling after sampling does not grow. Under a millisecond: the start-up heap
+                # is frozen, only this task's objects are scanned.
+                self.collected_objects += gc.collect()
+        if self.loop.stats.consecutive_misses == 0 and not _stale(record):
+            self.notifier.watchdog_tick(time_s)  # only while the cycle is healthy
+        # keep running until a requested stop finds the arm holding outside the mouth
+        return not (self.stop_requested and cycle.sequencer.phase in RESTING)
+
+    def _persist(self, phase: Phase, fault: str) -> None:
+        """Hand the latch's content to the state thread when it changes (never blocks)."""
+        if phase is Phase.IDLE and not fault:
+            self._sampling = False
+        if self._latch and fault == self._latch:
+            return  # the start-up latch: the file keeps what the previous run left until reset
+        key = (phase, fault, self._sampling)
+        if key == self._state_key:
+            return
+        self._state_key = key
+        self.state.put(self._state_content(phase, fault))
+
+    def _state_content(self, phase: Phase, fault: str) -> dict[str, Any]:
+        kind = "fault" if fault else "active" if self._sampling else "idle"
+        return {
+            "version": 1,
+            "state": kind,
+            "phase": phase.value,
+            "reason": fault,
+            "started_utc": self._started_utc if self._sampling else "",
+            "log": str(self.log_path or ""),
+            "pid": os.getpid(),
+        }
+
+    def _serve_operator(self, time_s: float) -> None:
+        request = self.commands.poll()  # never blocks
+        if request is not None:
+            reply = self.command(request.cmd, request.reason, time_s, request.mode)
+            if request.cmd != "status":  # a status asked right after this reply sees its effect
+                seq = self.cycle.sequencer
+                self._latest_status = {
+                    "ok": True,
+                    "phase": seq.phase.value,
+                    "fault": seq.fault_reason,
+                }
+            request.reply(reply)
+            if request.cmd != "status":  # the operator's commands, in the log's event stream
+                from swabd.log.writer import INFO, WARNING
+
+                why = f" ({request.reason})" if request.reason else ""
+                outcome = "ok" if reply.get("ok") else f"refused: {reply.get('error', '')}"
+                level = INFO if reply.get("ok") else WARNING
+                self.writer.event(
+                    self.logger.log_time_ns(time_s),
+                    level,
+                    f"operator {request.cmd}{why}: {outcome}",
+                )
+
+    def command(
+        self, cmd: str, reason: str, time_s: float, mode: str = "sampling"
+    ) -> dict[str, Any]:
+        seq = self.cycle.sequencer
+        if cmd == "status":
+            return {"ok": True, "phase": seq.phase.value, "fault": seq.fault_reason}
+        if cmd == "start":
+            refusal = self._latch or self.state.error or self._link_faults()
+            if refusal:
+                return {"ok": False, "error": f"cannot start: {refusal}"}
+            refusal = self.cycle.start(time_s, TaskMode(mode))  # mode checked by the parser
+            if refusal:
+                return {"ok": False, "error": refusal}
+            if not self._sampling:
+                self._sampling = True
+                self._started_utc = _utc_now()
+            return {"ok": True}
+        if cmd == "abort":
+            self.cycle.abort(reason)
+            return {"ok": True, "phase": seq.phase.value}
+        if cmd == "reset":
+            self.pumps.reset_fault()  # a latched pump-firmware fault is part of the reset
+            ok = self.cycle.reset()
+            if ok:
+                self._latch = ""  # the operator has seen it: the file is cleared now
+                self._sampling = False
+                # ready for the next swab as at start-up: the sensor vacuum is held (the reset
+                # released it; a start would then find it out of its band) and the bare-film
+                # reference is kept or captured; nothing moves, a start continues it
+                self.cycle.standby()
+            return (
+                {"ok": ok} if ok else {"ok": False, "error": f"cannot reset in {seq.phase.value}"}
+            )
+        return {"ok": False, "error": f"unknown command {cmd!r}"}
+
+    def _link_faults(self) -> str:
+        """A device link's own fault ('' when all are healthy): checked before motion starts."""
+        for name, fault in (
+            ("pumps", self.pumps.link_fault()),
+            ("arm", self.arm.link_fault()),
+            ("camera", self.camera.fault()),
+        ):
+            if fault:
+                return fault if fault.startswith(f"{name}:") else f"{name}: {fault}"
+        return ""
+
+    def run(self) -> int:
+        # the one-off heavy work first (collection, freeze, memory lock): done later, it would
+        # starve the device threads (the pump firmware vents when its heartbeat stops)
+        status = prepare_process(self.config.loop)
+        print(status.line(), flush=True)
+        self.build()
+        reason = self.check_devices()
+        if reason:
+            print(f"swabd: {reason}", file=sys.stderr)
+            return 1
+        if self.config.loop.require_realtime and not status.realtime:
+            print("swabd: real-time scheduling required by [loop] but not granted", file=sys.stderr)
+            return 1
+        self._latch = self.state.load()
+        if not self._latch:
+            try:  # proves the latch can be written before anything may move
+                self.state.write_now(self._state_content(Phase.IDLE, ""))
+            except OSError as exc:
+                print(
+                    f"swabd: state file {self.state.path}: cannot write ({exc.strerror or exc})",
+                    file=sys.stderr,
+                )
+                return 1
+        try:
+            self.open_log()
+        except (RuntimeError, OSError) as exc:  # disk budget, unwritable log directory
+            print(f"swabd: log: {exc}", file=sys.stderr)
+            return 1
+        try:
+            server = ControlServer(self.config.control, self.commands.submit)
+            server.start()
+        except ControlError as exc:
+            print(f"swabd: {exc}", file=sys.stderr)
+            self.writer.finish()
+            return 2
+        signal.signal(signal.SIGTERM, self._on_sigterm)
+        signal.signal(signal.SIGINT, self._on_sigterm)
+        self.loop = RealTimeLoop(self.config.cycle.period_s, self.config.loop)
+        self.writer.gate = self.loop.wait_for_slack  # the writer keeps off the deadlines
+        self.state.start()
+        if self._latch:
+            # HOLD until the operator resets (the sequencer's fault() in IDLE goes to HOLD);
+            # no start-up preparation: after the reset, start() prepares the sensor itself
+            self.cycle.sequencer.fault(self._latch)
+            self._latest_status = {"ok": True, "phase": "hold", "fault": self._latch}
+            print(f"swabd: HOLD: {self._latch}", file=sys.stderr, flush=True)
+            from swabd.log.writer import WARNING
+
+            self.writer.event(
+                self.logger.log_time_ns(time.monotonic()), WARNING, f"hold: {self._latch}"
+            )
+            self.notifier.ready(f"HOLD: {self._latch}")
+        else:
+            self._latest_status = {"ok": True, "phase": "prepare", "fault": ""}
+            # the bare-film reference is captured now (sensor vacuum on, gripper off, nothing
+            # moves), so a start only checks it; a start during this preparation continues it
+            self.cycle.standby()
+            self.notifier.ready(f"preparing the sensor; log {self.log_path}")
+        print(f"ready; log {self.log_path}", flush=True)
+        try:
+            self.loop.run(self.body)
+        finally:
+            self.notifier.stopping("stopping")
+            server.close()
+            self.state.close()
+            self.writer.finish()
+            for name, device in (("arm", self.arm), ("pumps", self.pumps), ("camera", self.camera)):
+                try:
+                    device.close()
+                except Exception as exc:  # a dead link at exit: one line, the rest still closes
+                    print(f"swabd: closing the {name}: {exc}", file=sys.stderr)
+            # undo gc.freeze()/disable() so extension objects are freed before shutdown
+            gc.unfreeze()
+            gc.enable()
+            del self.cycle
+            gc.collect()
+        return 0
+
+    def _on_sigterm(self, signum: int, frame: object) -> None:
+        self.stop_requested = True
+
+
+def _stale(record) -> bool:
+    fault = record.fault
+    return bool(fault) and ("stale" in fault or "deadline" in fault)
+
+
+def open_camera(config: Config, devices: dict[str, str]):
+    """The tactile camera as configured (``devices``: overrides from `hal_sim serve`)."""
+    from drivers.camera import OpenCvCamera
+
+    settings = config.camera
+    if "camera_source" in devices:
+        settings = _replace(settings, source=devices["camera_source"])
+    return OpenCvCamera(settings)
+
+
+def open_pumps(config: Config, devices: dict[str, str]):
+    """The pump link as configured (``devices``: overrides from `hal_sim serve`)."""
+    from drivers.pumps import SerialPumps
+
+    return SerialPumps(config.pumps, port=devices.get("pumps_port", config.pumps.port))
+
+
+def read_devices_file(path: str) -> dict[str, str]:
+    """The device paths a `hal_sim serve` wrote (``--devices FILE``)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read device paths: {exc}") from None
+
+
+def _replace(settings: Any, **changes: Any) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(settings, **changes)
+
+
+def _locator(url: str):
+    if not url:
+        return _NoLocator()
+    from drivers.locator_http import HttpMouthLocator
+
+    return HttpMouthLocator(url)
+
+
+class _NoLocator:
+    def locate(self, time_s: float):
+        return None
+
+
+def run_cli(config: Config, devices_file: str | None) -> int:
+    devices = read_devices_file(devices_file) if devices_file else None
+    return Daemon(config, devices).run()

@@ -1,0 +1,415 @@
+"""`swabd calibrate force`: the paper's force-gauge calibration, from a CSV or the simulated rig.
+
+The procedure a technician follows on the device: photograph the bare film (reference), grip
+the swab and photograph it unloaded (zero-force blob), then load the tip with a gauge along
+one tool axis at a time over the working range (the paper: 160 readings, tip offsets 10-45 mm
+at 19 kPa, ~0.05-0.35 N) and record the blob's offset from the zero blob with each gauge
+reading. Those rows are the CSV this module reads (docs/calibration.md, "Samples CSV"):
+
+    axis,force_n,dx_px,dy_px,dr_px,gripper_kpa
+    x,0.1234,-0.52,-31.40,0.03,19.0
+
+``axis`` the loaded tool axis (x, y or z), ``force_n`` the gauge reading on the tip along it
+(signed; pushing the tip back is negative z), ``dx_px``/``dy_px`` the blob centre's offset
+along the image u (columns) and v (rows) axes, ``dr_px`` the radius change, ``gripper_kpa`` the
+gripper pressure during the reading. Lines starting with ``#`` are comments.
+
+The fit (:func:`swabd.sensing.force.fit`) is judged on readings it has not seen: a second file
+(``--holdout``) or, with one file, k-fold cross-validation; the mean and the largest error of
+the loaded axis over ``validation_range_n`` must stay within ``[calibration.force]``, or the
+fit is refused and nothing is written.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+import statistics
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from swabd.calibration.common import config_relative, provenance, sha256_file, write_atomic
+from swabd.calibration.settings import ForceFitSettings
+from swabd.core.config import Config
+from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration, fit
+from swabd.sensing.tactile import (
+    BlobMeasurement,
+    ContactExtractor,
+    ContactStatus,
+    ReferenceBuilder,
+    ZeroBlob,
+    ZeroBlobBuilder,
+)
+
+COLUMNS = ("axis", "force_n", "dx_px", "dy_px", "dr_px", "gripper_kpa")
+#: Loads per direction: x+, x-, y+, y- and z (pushed back) -> 5 x 32 = 160 samples.
+LOADS_PER_DIRECTION = 32
+MAX_LOAD_N = 0.45  # beyond the paper's 0.35 N: the safety limits must lie inside the range
+MIN_LOAD_N = 0.01
+DIRECTIONS = ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0), (2, -1.0))
+#: Readings of one CSV may differ in gripper pressure by this much (the regulator's ripple).
+PRESSURE_SPREAD_KPA = 0.5
+
+
+@dataclass(frozen=True)
+class SampleSet:
+    """The readings of one CSV (or one rig run) and where they came from."""
+
+    samples: list[CalibrationSample]
+    gripper_kpa: float
+    source: str  # the file name, or the rig run
+    sha256: str = ""  # of the file ("" for a rig run)
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    calibration: ForceCalibration
+    validation_mae_n: float
+    validation_max_error_n: float
+    validation_samples: int
+    method: str  # how the held-out errors were obtained
+    per_axis: dict[str, tuple[float, float, int]]  # axis -> (mean, max, count)
+
+
+# -- CSV ---------------------------------------------------------------------------------------
+def read_samples(path: str | Path) -> SampleSet:
+    """The readings of a samples CSV; ValueError with one line naming the row and column."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read samples: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    header: list[str] | None = None
+    header_line = 0
+    samples: list[CalibrationSample] = []
+    pressures: list[tuple[float, int]] = []
+    try:
+        rows = list(csv.reader(io.StringIO(text)))
+    except csv.Error as exc:
+        raise ValueError(f"{path}: not CSV: {exc}") from None
+    for line, row in enumerate(rows, start=1):
+        if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+            continue
+        cells = [c.strip() for c in row]
+        if header is None:
+            header, header_line = cells, line
+            for name in header:
+                if name not in COLUMNS:
+                    raise ValueError(
+                        f"{path} line {line}: unknown column {name!r} (columns: "
+                        f"{', '.join(COLUMNS)})"
+                    )
+            for name in COLUMNS:
+                if name not in header:
+                    raise ValueError(f"{path} line {line}: missing column {name!r}")
+            if len(set(header)) != len(header):
+                raise ValueError(f"{path} line {line}: a column is named twice")
+            continue
+        if len(cells) != len(header):
+            raise ValueError(
+                f"{path} line {line}: {len(cells)} fields, the header (line {header_line}) "
+                f"has {len(header)}"
+            )
+        values = dict(zip(header, cells, strict=True))
+        axis = values["axis"].lower()
+        if axis not in AXES:
+            raise ValueError(
+                f"{path} line {line}: column axis: {values['axis']!r} is not x, y or z"
+            )
+        numbers = {name: _number(path, line, name, values[name]) for name in COLUMNS[1:]}
+        samples.append(
+            CalibrationSample(
+                AXES.index(axis),
+                numbers["force_n"],
+                (numbers["dx_px"], numbers["dy_px"], numbers["dr_px"]),
+            )
+        )
+        pressures.append((numbers["gripper_kpa"], line))
+    if header is None:
+        raise ValueError(f"{path}: no header line (expected {','.join(COLUMNS)})")
+    if not samples:
+        raise ValueError(f"{path}: no samples after the header")
+    first, first_line = pressures[0]
+    for kpa, line in pressures:
+        if abs(kpa - first) > PRESSURE_SPREAD_KPA:
+            raise ValueError(
+                f"{path} line {line}: column gripper_kpa: {kpa} differs from {first} "
+                f"(line {first_line}): one calibration is made at one gripper pressure"
+            )
+    mean_kpa = statistics.fmean(k for k, _ in pressures)
+    return SampleSet(samples, mean_kpa, str(path), sha256_file(path))
+
+
+def _number(path: Path, line: int, column: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{path} line {line}: column {column}: {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{path} line {line}: column {column}: {text!r} is not finite")
+    return value
+
+
+def write_samples(path: Path, data: SampleSet, comments: list[str]) -> None:
+    out = io.StringIO()
+    for comment in comments:
+        out.write(f"# {comment}\n")
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(COLUMNS)
+    kpa = f"{data.gripper_kpa:.2f}"
+    for s in data.samples:
+        du, dv, dr = s.offset_px
+        writer.writerow(
+            (AXES[s.axis], f"{s.force_n:.6f}", f"{du:.4f}", f"{dv:.4f}", f"{dr:.4f}", kpa)
+        )
+    write_atomic(path, out.getvalue().encode())
+
+
+# -- the simulated rig --------------------------------------------------------------------------
+class RigSession:
+    """One gripped swab on the simulated gauge rig: reference, zero blob, then readings.
+
+    Only images and gauge readings are used: nothing is read from the simulator's internals.
+    """
+
+    def __init__(self, config: Config, seed: int, progress: Callable[[str], None]) -> None:
+        from hal_sim.rig import CalibrationRig
+
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.rig = CalibrationRig(config.sim, self.rng)
+        self.gripper_kpa = config.sim.rig.gripper_kpa
+        self.progress = progress
+        tactile = config.tactile
+        builder = ReferenceBuilder(tactile)
+        while not builder.add(self.rig.bare_film()):
+            pass
+        self.extractor = ContactExtractor(tactile, builder.result({"source": "hal_sim rig"}))
+        zero_builder = ZeroBlobBuilder(tactile)
+        while not zero_builder.add(self._measure(self.rig.apply_force("x", 0.0).frame)):
+            pass
+        if zero_builder.unstable_reason():
+            raise ValueError(f"calibration: {zero_builder.unstable_reason()}")
+        self.zero: ZeroBlob = zero_builder.result()
+        progress(f"rig seed {seed}: reference and zero blob captured")
+
+    def _measure(self, frame) -> BlobMeasurement:
+        m = self.extractor.extract(frame)
+        if m.status is not ContactStatus.CONTACT:
+            raise ValueError(f"calibration frame {frame.sequence}: no contact blob ({m.reason})")
+        return m
+
+    def readings(self, per_direction: int, jitter: bool) -> SampleSet:
+        """``per_direction`` loads along each of DIRECTIONS: evenly spaced, or uniform random."""
+        samples = []
+        total = per_direction * len(DIRECTIONS)
+        kind = "random" if jitter else "evenly spaced"
+        for axis, sign in DIRECTIONS:
+            loads = np.linspace(MIN_LOAD_N, MAX_LOAD_N, per_direction)
+            if jitter:
+                loads = self.rng.uniform(MIN_LOAD_N, MAX_LOAD_N, per_direction)
+            for load in loads:
+                reading = self.rig.apply_force(AXES[axis], sign * float(load))
+                m = self._measure(reading.frame)
+                z = self.zero
+                offset = (m.x_px - z.x_px, m.y_px - z.y_px, m.r_px - z.r_px)
+                samples.append(CalibrationSample(axis, reading.gauge_force_n, offset))
+            self.progress(f"{len(samples)}/{total} {kind} gauge readings")
+        source = f"hal_sim rig, seed {self.seed}, {total} {kind} gauge readings"
+        return SampleSet(samples, self.gripper_kpa, source)
+
+
+# -- fit and validation -------------------------------------------------------------------------
+def _errors(
+    calibration: ForceCalibration,
+    samples: list[CalibrationSample],
+    margin_px: float,
+    range_n: tuple[float, ...],
+) -> list[tuple[int, float]]:
+    """(axis, |estimate - gauge|) of the loaded axis, for readings inside ``range_n``."""
+    lo, hi = range_n
+    out = []
+    for s in samples:
+        if lo <= abs(s.force_n) <= hi:
+            t = calibration.tactile_from_offset(*s.offset_px)
+            estimate = calibration.estimate(t, margin_px)
+            out.append((s.axis, abs(float(estimate.force_n[s.axis]) - s.force_n)))
+    return out
+
+
+def _check_counts(data: SampleSet, settings: ForceFitSettings) -> None:
+    counts = [sum(1 for s in data.samples if s.axis == a) for a in range(3)]
+    short = [
+        f"{AXES[a]} has {counts[a]}" for a in range(3) if counts[a] < settings.min_samples_per_axis
+    ]
+    if short:
+        raise ValueError(
+            f"{data.source}: too few samples: need {settings.min_samples_per_axis} per axis "
+            f"([calibration.force] min_samples_per_axis), {', '.join(short)}"
+        )
+
+
+def fit_and_validate(
+    config: Config,
+    data: SampleSet,
+    holdout: SampleSet | None,
+    progress: Callable[[str], None],
+) -> CalibrationReport:
+    """Fit ``data``; judge it on ``holdout`` or, without one, by k-fold cross-validation."""
+    s = config.calibration.force
+    margin = config.force.range_margin_px
+    _check_counts(data, s)
+    try:
+        calibration = fit(data.samples, data.gripper_kpa, data.source)
+    except ValueError as exc:
+        raise ValueError(f"{data.source}: cannot fit: {exc}") from None
+    if holdout is not None:
+        errors = _errors(calibration, holdout.samples, margin, s.validation_range_n)
+        method = f"held-out readings ({holdout.source})"
+    else:
+        k = s.cv_folds
+        errors = []
+        for fold in range(k):
+            train = [x for i, x in enumerate(data.samples) if i % k != fold]
+            test = [x for i, x in enumerate(data.samples) if i % k == fold]
+            try:
+                partial = fit(train, data.gripper_kpa, data.source)
+            except ValueError as exc:
+                raise ValueError(f"{data.source}: fold {fold + 1}/{k} cannot fit: {exc}") from None
+            errors += _errors(partial, test, margin, s.validation_range_n)
+            progress(f"cross-validation fold {fold + 1}/{k}")
+        method = f"{k}-fold cross-validation"
+    lo, hi = s.validation_range_n
+    if not errors:
+        raise ValueError(f"no held-out readings within {lo}-{hi} N to judge the fit on")
+    values = [e for _, e in errors]
+    per_axis = {}
+    for a, name in enumerate(AXES):
+        mine = [e for axis, e in errors if axis == a]
+        if mine:
+            per_axis[name] = (statistics.fmean(mine), max(mine), len(mine))
+    return CalibrationReport(
+        calibration, statistics.fmean(values), max(values), len(values), method, per_axis
+    )
+
+
+def calibrate(
+    config: Config, seed: int, progress: Callable[[str], None] | None = None
+) -> CalibrationReport:
+    """The one-shot simulated calibration (`swabd calibrate force --sim`): 160 evenly spaced
+    rig readings to fit, 160 random ones to judge it."""
+    progress = progress or (lambda _: None)
+    session = RigSession(config, seed, progress)
+    data = session.readings(LOADS_PER_DIRECTION, jitter=False)
+    holdout = session.readings(LOADS_PER_DIRECTION, jitter=True)
+    return fit_and_validate(config, data, holdout, progress)
+
+
+# -- the command ---------------------------------------------------------------------------------
+def refusal(config: Config, report: CalibrationReport, data: SampleSet) -> str:
+    """'' when the fit may be written, else the one-line reason it is refused."""
+    s = config.calibration.force
+    if report.validation_mae_n > s.max_mean_error_n:
+        return (
+            f"mean error {report.validation_mae_n:.4f} N > {s.max_mean_error_n} N "
+            "([calibration.force] max_mean_error_n)"
+        )
+    if report.validation_max_error_n > s.max_error_n:
+        return (
+            f"max error {report.validation_max_error_n:.4f} N > {s.max_error_n} N "
+            "([calibration.force] max_error_n)"
+        )
+    grip = config.sequencer
+    if abs(data.gripper_kpa - grip.gripper_kpa) > grip.pressure_tolerance_kpa:
+        return (
+            f"samples taken at {data.gripper_kpa:.1f} kPa but [sequencer] gripper_kpa = "
+            f"{grip.gripper_kpa}: the force scales with the gripper pressure"
+        )
+    return ""
+
+
+def print_report(report: CalibrationReport, range_n: tuple[float, ...]) -> None:
+    cal = report.calibration
+    for name, axis in zip(AXES, cal.axes, strict=True):
+        print(
+            f"  {name}: F = {axis.a1_n_per_px:.5f} t + {axis.a2_n_per_px2:.3e} t|t|  "
+            f"valid {axis.t_min_px:.1f}..{axis.t_max_px:.1f} px  rms {axis.rms_error_n:.4f} N"
+        )
+    axes = ", ".join(
+        f"{name} {mean:.4f}/{worst:.4f}" for name, (mean, worst, _) in report.per_axis.items()
+    )
+    print(
+        f"  {report.method} over {range_n[0]}-{range_n[1]} N: "
+        f"mean abs error {report.validation_mae_n:.4f} N, "
+        f"max {report.validation_max_error_n:.4f} N ({report.validation_samples} readings; "
+        f"mean/max per axis: {axes})"
+    )
+
+
+def run(
+    config: Config,
+    *,
+    samples: str | None,
+    holdout: str | None,
+    collect_sim: str | None,
+    sim: bool,
+    seed: int,
+    out: str | None,
+    progress: Callable[[str], None],
+) -> int:
+    if collect_sim:
+        session = RigSession(config, seed, progress)
+        data = session.readings(LOADS_PER_DIRECTION, jitter=False)
+        path = Path(collect_sim)
+        write_samples(path, data, [f"swabd force calibration samples: {data.source}"])
+        print(f"{len(data.samples)} samples written to {path} ({data.source})")
+        return 0
+    if sim:
+        session = RigSession(config, seed, progress)
+        data = session.readings(LOADS_PER_DIRECTION, jitter=False)
+        held = session.readings(LOADS_PER_DIRECTION, jitter=True)
+        report = fit_and_validate(config, data, held, progress)
+    else:
+        assert samples is not None
+        data = read_samples(samples)
+        held = read_samples(holdout) if holdout else None
+        report = fit_and_validate(config, data, held, progress)
+    range_n = config.calibration.force.validation_range_n
+    print_report(report, range_n)
+    reason = refusal(config, report, data)
+    if reason:
+        print(f"swabd: force calibration refused: {reason}; nothing written", file=sys.stderr)
+        return 2
+    extra = {
+        "samples": data.source,
+        "samples_sha256": data.sha256,
+        "holdout": held.source if held is not None else "",
+        "validation": {
+            "method": report.method,
+            "range_n": list(range_n),
+            "mean_error_n": report.validation_mae_n,
+            "max_error_n": report.validation_max_error_n,
+            "readings": report.validation_samples,
+        },
+        "settings": {
+            "gripper_kpa": data.gripper_kpa,
+            "image_size_px": [config.tactile.image_width_px, config.tactile.image_height_px],
+            "sensing_centre_px": list(config.tactile.sensing_centre_px),
+        },
+    }
+    cal = dataclasses.replace(
+        report.calibration,
+        provenance=provenance(config, "swabd calibrate force", data.source, **extra),
+    )
+    path = Path(out) if out else config_relative(config, config.force.calibration_file)
+    write_atomic(path, (cal.to_json() + "\n").encode())
+    print(f"force calibration written to {path} ({cal.source})")
+    return 0

@@ -1,0 +1,515 @@
+"""One control cycle: sense, perceive, decide, guard, smooth, act, record.
+
+The cycle is driven by whoever calls :meth:`Cycle.step` with the cycle time: the stepped
+simulation clock or the real-time loop. It never reads a clock for control (only
+``perf_counter_ns`` to account its own compute time) and never blocks: the hal devices hand
+over their newest samples without waiting.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from swabd.control.avf import AvfController, AvfOutput
+from swabd.control.motion import PoseSmoother, SmoothedCommand, VelocitySmoother
+from swabd.control.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
+from swabd.control.sequencer import (
+    Decision,
+    GripCentring,
+    Mode,
+    Phase,
+    Sequencer,
+    SequencerInputs,
+    TaskMode,
+)
+from swabd.core.config import Config, param
+from swabd.core.faults import stops_at_once
+from swabd.core.hal import (
+    Arm,
+    ArmState,
+    Camera,
+    MouthLocator,
+    MouthPose,
+    Pumps,
+    PumpState,
+    TactileFrame,
+)
+from swabd.core.transforms import rotvec_to_matrix
+from swabd.sensing.force import ForceCalibration
+from swabd.sensing.perception import Percept, Perception
+from swabd.sensing.tactile import ZeroBlob
+
+STAGES = ("sense", "perceive", "decide", "guard", "smooth", "act", "record")
+CONTACT_PHASES = (Phase.INSERT, Phase.SAMPLE)
+#: the tip may touch tissue: a soft-limit back-off overrides whatever the phase commands
+IN_MOUTH_PHASES = (Phase.INSERT, Phase.SAMPLE, Phase.RETRACT, Phase.SAFE_RETRACT)
+#: a soft-limit back-off applies: in the mouth, and while a hand guides the swab (COMPLY)
+BACKOFF_PHASES = (*IN_MOUTH_PHASES, Phase.COMPLY)
+#: the arm may move: late cycles matter (in PREPARE/GRIP nothing moves, and the one-off work of
+#: finishing the bare-film reference may make a cycle late without any consequence)
+MOVING_PHASES = (
+    Phase.APPROACH,
+    Phase.INSERT,
+    Phase.SAMPLE,
+    Phase.RETRACT,
+    Phase.SAFE_RETRACT,
+    Phase.COMPLY,
+)
+_NAN3 = np.full(3, math.nan)
+_ZERO3 = np.zeros(3)
+
+
+@dataclass(frozen=True)
+class CycleSettings:
+    period_s: float = param("nominal control period (125 Hz)", min=0.001, max=0.1)
+
+
+@dataclass(frozen=True, slots=True)
+class CycleRecord:
+    """Everything one cycle consumed and produced (the log and the evaluation read it)."""
+
+    cycle: int
+    time_s: float
+    decision: Decision
+    percept: Percept
+    arm: ArmState | None
+    pumps: PumpState | None
+    tip_insertion_m: np.ndarray | None
+    avf: AvfOutput | None
+    verdict: SafetyVerdict
+    fault: str  # latched fault reason ("" none)
+    command: SmoothedCommand
+    stage_ns: tuple[int, ...]  # compute time per stage, in STAGES order
+    zero: ZeroBlob | None  # the zero-force blob once captured (a replay input)
+    mouth: MouthPose | None  # the mouth detection consumed this cycle (LOCATE)
+    deadline_misses: int  # consecutive, as the real-time loop reported them
+    link_fault: str  # a device link's own fault reason this cycle ("" all healthy)
+    frame: TactileFrame | None  # the frame that arrived this cycle (for the image log), or None
+
+
+class Cycle:
+    def __init__(
+        self,
+        config: Config,
+        camera: Camera,
+        arm: Arm,
+        pumps: Pumps,
+        locator: MouthLocator,
+        calibration: ForceCalibration,
+        camera_settings: dict[str, float | str],
+        grip: GripCentring | None = None,
+    ) -> None:
+        self.config = config
+        self.period_s = config.cycle.period_s
+        self.camera, self.arm, self.pumps, self.locator = camera, arm, pumps, locator
+        self.perception = Perception(config.tactile, config.force, calibration, camera_settings)
+        self.avf = AvfController(config.avf)
+        self.velocity_smoother = VelocitySmoother(config.motion, self.period_s)
+        self.pose_smoother = PoseSmoother(config.motion, self.period_s)
+        self.safety = SafetySupervisor(config.safety, self.period_s)
+        self.sequencer = Sequencer(config.sequencer, calibration.offset_for_force_px, grip)
+        # a feed-forward velocity v becomes the virtual force D ⊙ v (admittance steady state)
+        self._damping = np.array(config.avf.damping_n_s_per_m)
+        self._deadband = np.array(config.avf.error_deadband_px)
+        self._p_gain = np.array(config.avf.gain_n_per_px) * np.array(config.avf.w1_initial)
+        self.cycle_index = 0
+        self._tip_offset = np.array([0.0, 0.0, config.sequencer.tip_offset_m])
+        self._last_time_s = math.nan
+        self._last_mode = Mode.STOP
+        self._pose_target: np.ndarray | None = None
+        self._pose_rotvec: np.ndarray | None = None
+        self._pose_speed = math.nan
+        self._motion_finished = False
+        self._motion_error = ""
+        self._retract_wait_s = 0.0  # SAFE_RETRACT held for a lagging arm this long (continuous)
+        self._pump_setpoint: tuple[float, float] | None = None
+        self._capture = ""
+        self._residual = math.inf
+        self._avf_stale = True  # the AVF must be (re)initialised before its next step
+        self._command: SmoothedCommand | None = None
+        self._rotvec_cache: np.ndarray | None = None
+        self._rotation_cache = np.eye(3)
+        self.deadline_misses = 0  # consecutive; set by the real-time loop
+        self._logged_frame = -1
+        self._last_command: tuple[str, np.ndarray] | None = None  # the arm tracking check
+
+    # -- operator --------------------------------------------------------------------------
+    def start(self, time_s: float, mode: TaskMode = TaskMode.SAMPLING) -> str:
+        """Begin a task (a sampling, or the force-compliance task); returns "" or why it
+        cannot start (inputs missing or stale)."""
+        s = self.config.safety
+        arm, pumps, frame = self.arm.state(), self.pumps.state(), self.camera.latest()
+        if arm is None or not time_s - arm.capture_time_s <= s.max_arm_age_s:
+            return "cannot start: no fresh arm feedback"
+        if pumps is None or not time_s - pumps.capture_time_s <= s.max_pump_age_s:
+            return "cannot start: no fresh pump telemetry"
+        frame_limit_s = s.max_frame_age_periods * s.camera_period_s
+        if frame is None or not time_s - frame.capture_time_s <= frame_limit_s:
+            return "cannot start: no fresh tactile frame"
+        if not self.sequencer.start(mode):
+            return f"cannot start: sequencer is in {self.sequencer.phase.value}"
+        self.perception.new_task()
+        self.safety.new_task()
+        self.arm.enable()
+        return ""
+
+    def standby(self) -> bool:
+        """Start-up preparation (sensor vacuum, bare-film reference); nothing moves."""
+        return self.sequencer.standby()
+
+    def abort(self, reason: str = "") -> None:
+        self.sequencer.abort(reason)
+
+    def reset(self) -> bool:
+        if not self.sequencer.reset():
+            return False
+        self.safety.reset()
+        return True
+
+    # -- the cycle -------------------------------------------------------------------------
+    def step(self, time_s: float) -> CycleRecord:
+        clock = time.perf_counter_ns
+        t0 = clock()
+        # 1. sense: newest samples, never blocking
+        frame = self.camera.latest()
+        arm = self.arm.state()
+        pumps = self.pumps.state()
+        link_code, link_fault = self._link_fault()
+        t1 = clock()
+        # 2. perceive
+        percept = self.perception.step(time_s, frame, self._capture)
+        tip = self._tip_in_insertion_frame(arm)
+        t2 = clock()
+        # 3. decide: the sequencer, then the AVF controller in admittance mode
+        inputs = self._sequencer_inputs(time_s, arm, pumps, percept, tip)
+        decision = self.sequencer.step(inputs)
+        self._capture = decision.capture
+        dt_s = self.period_s if math.isnan(self._last_time_s) else time_s - self._last_time_s
+        self._last_time_s = time_s
+        avf, velocity_target = self._decide_velocity(decision, percept, arm, tip, dt_s)
+        t3 = clock()
+        # 4. guard
+        verdict = self.safety.check(
+            self._safety_inputs(time_s, arm, pumps, percept, tip, link_code, link_fault, dt_s)
+        )
+        mode = decision.mode
+        if verdict.fault:
+            self.sequencer.fault(verdict.fault, stop=stops_at_once(verdict.code))
+            mode = Mode.STOP  # brake now; SAFE_RETRACT (or HOLD) starts next cycle
+        if verdict.escalate:  # a motion fault while retracting: stop where we are
+            self.sequencer.stop_now(verdict.escalate)
+            mode = Mode.STOP
+        if (
+            self._retract_wait_s > self.config.safety.retract_max_wait_s
+            and not self.sequencer.escalation
+        ):  # the arm does not close in on a held retract: it is not following; stop
+            self.sequencer.stop_now(
+                f"arm not following: the safe retract waited {self._retract_wait_s:.2f} s for it "
+                f"(> {self.config.safety.retract_max_wait_s} s)"
+            )
+            mode = Mode.STOP
+        if self.sequencer.fault_reason and mode is Mode.ADMITTANCE:
+            mode = Mode.STOP
+        backing_off = False
+        if (
+            verdict.backoff
+            and decision.phase in BACKOFF_PHASES
+            and not verdict.escalate
+            and not stops_at_once(verdict.code)
+            and not self.sequencer.escalation
+            and self.sequencer.frame is not None
+        ):
+            # Soft limit: move along the force on the tip (away from the tissue), whatever the
+            # phase was doing (a press, a position transfer between areas, a retract) and on
+            # the cycle a fault latches (instead of braking): every motion in the mouth stays
+            # compliant; the position move resumes (bumpless) below the limit.
+            mode = Mode.ADMITTANCE
+            backing_off = True
+            backoff = verdict.backoff_direction * self.config.safety.backoff_speed_mps
+            velocity_target = self.sequencer.frame.vector_to_world(backoff)
+            self._residual = math.inf
+            self._avf_stale = True  # re-initialise the AVF once the limit clears
+        speed_limit = min(decision.speed_limit_mps, verdict.speed_limit_mps)
+        t4 = clock()
+        # 5. smooth
+        command = self._smooth(mode, decision, arm, velocity_target, speed_limit, backing_off)
+        t5 = clock()
+        # 6. act
+        if mode is Mode.POSITION:
+            self.arm.command_pose(command.position_m, command.rotvec_rad)
+            self._last_command = ("pose", command.position_m)
+        else:
+            self.arm.command_velocity(command.velocity_mps)
+            self._last_command = ("velocity", command.velocity_mps)
+        setpoint = (decision.gripper_kpa, decision.sensor_kpa)
+        if setpoint != self._pump_setpoint:
+            self.pumps.set_pressures(*setpoint)
+            self._pump_setpoint = setpoint
+        t6 = clock()
+        # 7. record
+        record = CycleRecord(
+            cycle=self.cycle_index,
+            time_s=time_s,
+            decision=decision,
+            percept=percept,
+            arm=arm,
+            pumps=pumps,
+            tip_insertion_m=tip,
+            avf=avf,
+            verdict=verdict,
+            fault=self.sequencer.fault_reason,
+            command=command,
+            stage_ns=(t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, clock() - t6),
+            zero=self.perception.zero,
+            mouth=inputs.mouth,
+            deadline_misses=self.deadline_misses,
+            link_fault=link_fault,
+            frame=frame if frame is not None and frame.sequence != self._logged_frame else None,
+        )
+        if frame is not None:
+            self._logged_frame = frame.sequence
+        self.cycle_index += 1
+        return record
+
+    # -- stages ----------------------------------------------------------------------------
+    def _tip_in_insertion_frame(self, arm: ArmState | None) -> np.ndarray | None:
+        frame = self.sequencer.frame
+        if frame is None or arm is None:
+            return None
+        if self._rotvec_cache is None or not np.array_equal(self._rotvec_cache, arm.rotvec_rad):
+            self._rotvec_cache = arm.rotvec_rad.copy()
+            self._rotation_cache = rotvec_to_matrix(arm.rotvec_rad)
+        return frame.to_frame(arm.position_m + self._rotation_cache @ self._tip_offset)
+
+    def _sequencer_inputs(
+        self,
+        time_s: float,
+        arm: ArmState | None,
+        pumps: PumpState | None,
+        percept: Percept,
+        tip: np.ndarray | None,
+    ) -> SequencerInputs:
+        mouth = self.locator.locate(time_s) if self.sequencer.phase is Phase.LOCATE else None
+        return SequencerInputs(
+            time_s=time_s,
+            arm_position_m=None if arm is None else arm.position_m,
+            arm_rotvec_rad=None if arm is None else arm.rotvec_rad,
+            gripper_kpa=math.nan if pumps is None else pumps.gripper_kpa,
+            sensor_kpa=math.nan if pumps is None else pumps.sensor_kpa,
+            reference_ready=percept.reference_ready,
+            reference_error=percept.reference_error,
+            zero_ready=percept.zero_ready,
+            zero_error=percept.zero_error,
+            zero_centre_offset_px=percept.zero_centre_offset_px,
+            zero_offset_px=percept.zero_offset_px,
+            force_tool_n=percept.force.force_n,
+            tip_insertion_m=tip,
+            motion_finished=self._motion_finished,
+            motion_target_m=self._pose_target,
+            residual_n=self._residual,
+            mouth=mouth,
+        )
+
+    def _decide_velocity(
+        self,
+        decision: Decision,
+        percept: Percept,
+        arm: ArmState | None,
+        tip: np.ndarray | None,
+        dt_s: float,
+    ) -> tuple[AvfOutput | None, np.ndarray]:
+        frame = self.sequencer.frame
+        usable = (
+            decision.mode is Mode.ADMITTANCE
+            and frame is not None
+            and tip is not None
+            and arm is not None
+            # no tactile error to act on: hold still; the supervisor decides if it is a fault
+            and bool(np.all(np.isfinite(percept.tactile_px)))
+        )
+        if not usable:
+            self._residual = math.inf
+            self._avf_stale = True
+            return None, _ZERO3
+        assert frame is not None and tip is not None and arm is not None
+        # dead band: a free swab's zero blob drifts by a pixel or so, and the integral of the
+        # incremental PID would turn that bias into a steady creep of the arm
+        error = percept.tactile_px - decision.desired_tactile_px
+        magnitude = np.maximum(np.abs(error) - self._deadband, 0.0)
+        error = np.copysign(magnitude, error) * decision.compliant
+        f_offset = decision.force_offset_n + self._damping * decision.feedforward_mps
+        if decision.restart_admittance or self._avf_stale:
+            self._avf_stale = False
+            # Start from the current velocity, with the PID part of a positional PID whose
+            # integral is empty: p = K w1 e. The incremental form only adds changes of the
+            # error, so starting from p = 0 would measure the proportional action from the
+            # first error instead of from zero error, and the error present at the switch
+            # would stay behind as a constant force bias (docs/control.md).
+            velocity_insertion = frame.vector_to_frame(arm.velocity_mps)
+            self.avf.reset(
+                tip, velocity_insertion, decision.anchor_m, f_offset, self._p_gain * error
+            )
+        out = self.avf.step(
+            error,
+            f_offset,
+            f_offset,  # u(n): the desired virtual force is the offset f_o
+            tip,
+            decision.anchor_m,
+            dt_s,
+            integrate=decision.integrate,
+        )
+        self._residual = out.residual
+        return out, frame.vector_to_world(out.velocity_mps)
+
+    def _wait_for_lagging_arm(
+        self,
+        decision: Decision,
+        arm: ArmState | None,
+        previous: SmoothedCommand | None,
+        speed_limit: float,
+    ) -> SmoothedCommand | None:
+        """SAFE_RETRACT: hold the way out where it is while the arm lags it (None: go on).
+
+        A lagging arm gets its delayed commands in a burst once the link recovers, and its pose
+        law then runs to the newest target at up to its top speed: a trajectory that ran on
+        ahead made the speed limit stop the retract in the mouth. Held within the lead a steady
+        move at the limit has, the catch-up stays below the speed fault.
+        """
+        if (
+            decision.phase is not Phase.SAFE_RETRACT
+            or arm is None
+            or previous is None
+            or self._last_mode is not Mode.POSITION
+        ):
+            self._retract_wait_s = 0.0
+            return None
+        max_lead_m = speed_limit * self.config.safety.pose_lead_max_s
+        if float(np.linalg.norm(previous.position_m - arm.position_m)) <= max_lead_m:
+            self._retract_wait_s = 0.0
+            return None
+        self._retract_wait_s += self.period_s
+        # restart from rest at the held pose once the arm closes in (Ruckig-limited from there)
+        self.pose_smoother.reset(previous.position_m, previous.rotvec_rad, _ZERO3, _ZERO3)
+        self._pose_target = None
+        return SmoothedCommand(
+            previous.position_m, previous.rotvec_rad, _ZERO3.copy(), _ZERO3.copy(), False, ""
+        )
+
+    def _smooth(
+        self,
+        mode: Mode,
+        decision: Decision,
+        arm: ArmState | None,
+        velocity_target: np.ndarray,
+        speed_limit: float,
+        urgent: bool = False,
+    ) -> SmoothedCommand:
+        previous = self._command
+        if mode is Mode.POSITION:
+            assert decision.pose_target_m is not None and decision.rotvec_target_rad is not None
+            if self._last_mode is not Mode.POSITION:
+                position = previous.position_m if previous is not None else None
+                if arm is not None:
+                    position = arm.position_m
+                velocity = previous.velocity_mps if previous is not None else _ZERO3
+                acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
+                rotvec = arm.rotvec_rad if arm is not None else decision.rotvec_target_rad
+                assert position is not None
+                self.pose_smoother.reset(position, rotvec, velocity, acceleration)
+                self._pose_target = None
+            if (
+                self._pose_target is None
+                or not np.array_equal(self._pose_target, decision.pose_target_m)
+                or not np.array_equal(self._pose_rotvec, decision.rotvec_target_rad)
+                or self._pose_speed != speed_limit
+            ):
+                self.pose_smoother.set_target(
+                    decision.pose_target_m, decision.rotvec_target_rad, speed_limit
+                )
+                self._pose_target = decision.pose_target_m.copy()
+                self._pose_rotvec = decision.rotvec_target_rad.copy()
+                self._pose_speed = speed_limit
+            waiting = self._wait_for_lagging_arm(decision, arm, previous, speed_limit)
+            command = self.pose_smoother.update() if waiting is None else waiting
+            self._motion_finished = command.finished
+        else:
+            if self._last_mode is Mode.POSITION or previous is None:
+                position = arm.position_m if arm is not None else _ZERO3
+                velocity = previous.velocity_mps if previous is not None else _ZERO3
+                acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
+                self.velocity_smoother.reset(position, velocity, acceleration)
+            target = velocity_target if mode is Mode.ADMITTANCE else _ZERO3
+            command = self.velocity_smoother.update(target, speed_limit, urgent)
+            self._motion_finished = False
+            self._pose_target = None
+        if command.error and not self._motion_error:
+            self._motion_error = command.error
+        self._last_mode = mode
+        self._command = command
+        return command
+
+    def _safety_inputs(
+        self,
+        time_s: float,
+        arm: ArmState | None,
+        pumps: PumpState | None,
+        percept: Percept,
+        tip: np.ndarray | None,
+        link_code: str,
+        link_fault: str,
+        dt_s: float,
+    ) -> SafetyInputs:
+        phase = self.sequencer.phase
+        moving = phase in MOVING_PHASES or self.sequencer.moving  # (GRIP's centring shift)
+        gripped = percept.zero_ready and phase not in (Phase.IDLE, Phase.PREPARE, Phase.GRIP)
+        return SafetyInputs(
+            time_s=time_s,
+            # the start-up preparation moves nothing: its inputs are checked by start()
+            active=phase is not Phase.IDLE and not self.sequencer.standing_by,
+            # the vacuum is established only after PREPARE (a reference kept from before a
+            # reset does not mean the vacuum is on: it is re-settled in PREPARE)
+            prepared=percept.reference_ready and phase not in (Phase.IDLE, Phase.PREPARE),
+            gripped=gripped,
+            in_contact_phase=phase in CONTACT_PHASES,
+            frame_time_s=percept.frame_time_s,
+            invalid_frames=percept.invalid_frames,
+            force_tool_n=percept.force.force_n,
+            force_magnitude_n=percept.force.magnitude_n,
+            force_over_range=percept.force.over_range_axes,
+            arm_time_s=math.nan if arm is None else arm.capture_time_s,
+            arm_speed_mps=0.0 if arm is None else float(np.linalg.norm(arm.velocity_mps)),
+            pump_time_s=math.nan if pumps is None else pumps.capture_time_s,
+            gripper_kpa=math.nan if pumps is None else pumps.gripper_kpa,
+            sensor_kpa=math.nan if pumps is None else pumps.sensor_kpa,
+            tip_insertion_m=tip,
+            motion_error=self._take_motion_error(),
+            deadline_misses=self.deadline_misses if moving else 0,
+            link_fault=link_fault,
+            link_code=link_code,
+            moving=moving,
+            retracting=phase is Phase.SAFE_RETRACT,
+            arm_position_m=None if arm is None else arm.position_m,
+            arm_velocity_mps=None if arm is None else arm.velocity_mps,
+            last_command=self._last_command,
+            dt_s=dt_s,
+        )
+
+    def _link_fault(self) -> tuple[str, str]:
+        """(code, reason) of the first device link that reports a fault, ("", "") when none."""
+        for code, device in (
+            ("arm_link", self.arm),
+            ("pump_link", self.pumps),
+            ("camera_link", self.camera),
+        ):
+            fault = device.link_fault()
+            if fault:
+                return code, fault
+        return "", ""
+
+    def _take_motion_error(self) -> str:
+        error, self._motion_error = self._motion_error, ""
+        return error

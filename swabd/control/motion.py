@@ -1,0 +1,328 @@
+"""Jerk-limited smoothing of every motion command with Ruckig (one update per cycle).
+
+Two smoothers, one per controller mode, each allocating its Ruckig objects at construction:
+
+* :class:`VelocitySmoother` (admittance mode): Ruckig's velocity interface over x, y, z. The
+  caller's target velocity is scaled (direction kept) to the speed limit; Ruckig limits
+  acceleration and jerk. Phase synchronisation keeps the velocity change on a straight line, so
+  the direction of motion does not wander while the speed ramps.
+* :class:`PoseSmoother` (position mode): Ruckig's position interface over 6 DoF (x, y, z in m
+  and the rotation-vector components in rad). The rotation vector is interpolated component by
+  component: fine for the small orientation changes of APPROACH; the caller must give a target
+  rotation vector on the same branch as the current one (no wrap near pi).
+
+Any Ruckig error (a result other than Working/Finished, or an exception, e.g. a NaN input)
+switches the smoother to braking (target velocity zero from the last good state) and is
+reported in ``SmoothedCommand.error``; it never raises in the cycle. The error is sticky: the
+smoother keeps braking and reporting it until :meth:`reset`, since an invalid command means
+something upstream is broken and the safety supervisor must decide.
+
+Bumpless switching: each smoother can be reset from the other's last command (position,
+velocity, acceleration), so the commanded motion stays continuous up to jerk.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import (
+    ControlInterface,
+    InputParameter,
+    OutputParameter,
+    Result,
+    Ruckig,
+    Synchronization,
+)
+
+from swabd.core.config import param
+
+_OK = (Result.Working, Result.Finished)
+
+
+@dataclass(frozen=True, slots=True)
+class MotionSettings:
+    """Kinematic limits of the smoothed commands (per DoF)."""
+
+    max_linear_velocity_mps: float = param("absolute cap on linear speed", min=0.001, max=1.0)
+    max_linear_acceleration_mps2: float = param("per-axis linear acceleration", min=0.01, max=10.0)
+    max_linear_jerk_mps3: float = param("per-axis linear jerk", min=0.1, max=1000.0)
+    backoff_linear_acceleration_mps2: float = param(
+        "per-axis acceleration of a soft-limit back-off (urgent)", min=0.01, max=50.0
+    )
+    backoff_linear_jerk_mps3: float = param(
+        "per-axis jerk of a soft-limit back-off (urgent)", min=0.1, max=5000.0
+    )
+    max_angular_velocity_radps: float = param("per-component rotvec rate", min=0.01, max=5.0)
+    max_angular_acceleration_radps2: float = param("rotvec acceleration", min=0.01, max=50.0)
+    max_angular_jerk_radps3: float = param("rotvec jerk", min=0.1, max=1000.0)
+
+
+@dataclass(frozen=True, slots=True)
+class SmoothedCommand:
+    """The command to send this cycle; arrays are fresh."""
+
+    position_m: np.ndarray  # (3,) smoothed position (velocity smoother: integrated from reset)
+    rotvec_rad: np.ndarray  # (3,) smoothed orientation; NaN from the velocity smoother
+    velocity_mps: np.ndarray  # (3,) linear velocity
+    acceleration_mps2: np.ndarray  # (3,) linear acceleration
+    finished: bool  # target reached (velocity smoother: target velocity reached)
+    error: str  # '' when fine; otherwise why the smoother is braking
+
+
+def _braking_message(what: str, detail: str) -> str:
+    return f"ruckig {what}: {detail.strip()}; braking"
+
+
+class _RuckigSmoother:
+    """What both smoothers share: one Ruckig, its buffers, the sticky error, braking."""
+
+    def __init__(self, dofs: int, dt_s: float) -> None:
+        self._ruckig = Ruckig(dofs, dt_s)
+        self._inp = InputParameter(dofs)
+        self._out = OutputParameter(dofs)
+        self._zero = [0.0] * dofs
+        self._error = ""
+        self._good: tuple[list[float], list[float], list[float]] = (
+            self._zero,
+            self._zero,
+            self._zero,
+        )
+
+    @property
+    def error(self) -> str:
+        """The sticky error ('' when fine)."""
+        return self._error
+
+    def _remember(self) -> None:
+        inp = self._inp
+        self._good = (inp.current_position, inp.current_velocity, inp.current_acceleration)
+
+    def _advance(self) -> bool | None:
+        """One Ruckig update: finished (bool), or None with the sticky error set."""
+        try:
+            result = self._ruckig.update(self._inp, self._out)
+        except Exception as exc:  # every Ruckig failure means brake
+            self._error = _braking_message("exception", str(exc))
+            return None
+        if result not in _OK:
+            self._error = _braking_message("result", result.name)
+            return None
+        self._out.pass_to_input(self._inp)
+        self._remember()
+        return result == Result.Finished
+
+    def _brake_step(self) -> None:
+        """Jerk-limited stop from the last good state (velocity interface, target zero); a
+        hard zero velocity if even that fails."""
+        inp = self._inp
+        inp.current_position, inp.current_velocity, inp.current_acceleration = self._good
+        inp.target_velocity = self._zero
+        try:
+            result = self._ruckig.update(inp, self._out)
+        except Exception:
+            result = Result.Error
+        if result in _OK:
+            self._out.pass_to_input(inp)
+            self._remember()
+        else:  # cannot even brake smoothly: hold the last good position
+            inp.current_velocity = self._zero
+            inp.current_acceleration = self._zero
+
+
+class VelocitySmoother(_RuckigSmoother):
+    """Velocity-interface Ruckig over the three linear axes."""
+
+    def __init__(self, settings: MotionSettings, dt_s: float, dofs: int = 3) -> None:
+        super().__init__(dofs, dt_s)
+        self.settings = settings
+        self._dofs = dofs
+        inp = self._inp
+        inp.control_interface = ControlInterface.Velocity
+        inp.synchronization = Synchronization.Phase
+        inp.max_velocity = [settings.max_linear_velocity_mps] * dofs
+        self._limits = {
+            False: (
+                [settings.max_linear_acceleration_mps2] * dofs,
+                [settings.max_linear_jerk_mps3] * dofs,
+            ),
+            True: (
+                [settings.backoff_linear_acceleration_mps2] * dofs,
+                [settings.backoff_linear_jerk_mps3] * dofs,
+            ),
+        }
+        inp.max_acceleration, inp.max_jerk = self._limits[False]
+        self._urgent = False
+        self._rotvec = np.full(3, math.nan)
+        self.reset(np.zeros(dofs), np.zeros(dofs), np.zeros(dofs))
+
+    def reset(
+        self, position_m: np.ndarray, velocity_mps: np.ndarray, acceleration_mps2: np.ndarray
+    ) -> None:
+        """Start from a known state (the arm's, or the other smoother's last command)."""
+        inp = self._inp
+        inp.current_position = [float(v) for v in position_m]
+        inp.current_velocity = [float(v) for v in velocity_mps]
+        inp.current_acceleration = [float(v) for v in acceleration_mps2]
+        inp.target_velocity = list(inp.current_velocity)
+        inp.target_acceleration = self._zero
+        self._remember()
+        self._error = ""
+        self._ruckig.reset()
+
+    def update(
+        self, target_velocity_mps: np.ndarray, speed_limit_mps: float, urgent: bool = False
+    ) -> SmoothedCommand:
+        """One cycle towards ``target_velocity_mps`` scaled to ``speed_limit_mps``; ``urgent``
+        (a soft-limit back-off) uses the back-off acceleration and jerk limits, and keeps them
+        until the next target is reached: dropping to the normal jerk with the urgent
+        acceleration still built up would overshoot the speed limit."""
+        inp = self._inp
+        if urgent and not self._urgent:
+            inp.max_acceleration, inp.max_jerk = self._limits[True]
+            self._urgent = True
+        elif self._urgent and not urgent and self._settled():
+            inp.max_acceleration, inp.max_jerk = self._limits[False]
+            self._urgent = False
+        if not self._error:
+            target = target_velocity_mps.tolist()
+            limit = min(float(speed_limit_mps), self.settings.max_linear_velocity_mps)
+            norm = math.sqrt(sum(v * v for v in target))
+            if not (math.isfinite(norm) and limit >= 0.0):
+                self._error = (
+                    f"invalid velocity target {target} or speed limit {speed_limit_mps}; braking"
+                )
+            else:
+                if norm > limit:
+                    scale = limit / norm
+                    target = [v * scale for v in target]
+                inp.target_velocity = target
+                finished = self._step()
+                if not self._error:
+                    return self._command(finished)
+        return self._brake()
+
+    def _settled(self) -> bool:
+        """The command is at its target with no acceleration left (safe to change limits)."""
+        inp = self._inp
+        return all(abs(a) < 1e-6 for a in inp.current_acceleration) and all(
+            abs(v - t) < 1e-6
+            for v, t in zip(inp.current_velocity, inp.target_velocity, strict=True)
+        )
+
+    def _step(self) -> bool:
+        """Ruckig update; returns finished, or sets the sticky error."""
+        return bool(self._advance())
+
+    def _brake(self) -> SmoothedCommand:
+        self._brake_step()
+        return self._command(False)
+
+    def _command(self, finished: bool) -> SmoothedCommand:
+        inp = self._inp
+        return SmoothedCommand(
+            position_m=np.array(inp.current_position),
+            rotvec_rad=self._rotvec.copy(),
+            velocity_mps=np.array(inp.current_velocity),
+            acceleration_mps2=np.array(inp.current_acceleration),
+            finished=finished,
+            error=self._error,
+        )
+
+
+class PoseSmoother(_RuckigSmoother):
+    """Position-interface Ruckig over x, y, z and the rotation vector (6 DoF)."""
+
+    def __init__(self, settings: MotionSettings, dt_s: float) -> None:
+        super().__init__(6, dt_s)
+        self.settings = settings
+        s = settings
+        inp = self._inp
+        inp.control_interface = ControlInterface.Position
+        inp.synchronization = Synchronization.Phase
+        self._angular_velocity = [s.max_angular_velocity_radps] * 3
+        inp.max_velocity = [s.max_linear_velocity_mps] * 3 + self._angular_velocity
+        inp.max_acceleration = [s.max_linear_acceleration_mps2] * 3 + [
+            s.max_angular_acceleration_radps2
+        ] * 3
+        inp.max_jerk = [s.max_linear_jerk_mps3] * 3 + [s.max_angular_jerk_radps3] * 3
+        self._braking = False
+        self.reset(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+
+    def reset(
+        self,
+        position_m: np.ndarray,
+        rotvec_rad: np.ndarray,
+        velocity_mps: np.ndarray,
+        acceleration_mps2: np.ndarray,
+    ) -> None:
+        """Start from a known state; angular velocity and acceleration are taken as zero.
+
+        The target becomes the current pose (the smoother holds still until :meth:`set_target`).
+        """
+        inp = self._inp
+        inp.control_interface = ControlInterface.Position
+        pose = [float(v) for v in position_m] + [float(v) for v in rotvec_rad]
+        inp.current_position = pose
+        inp.current_velocity = [float(v) for v in velocity_mps] + [0.0, 0.0, 0.0]
+        inp.current_acceleration = [float(v) for v in acceleration_mps2] + [0.0, 0.0, 0.0]
+        inp.target_position = pose
+        inp.target_velocity = self._zero
+        inp.target_acceleration = self._zero
+        self._remember()
+        self._error = ""
+        self._braking = False
+        self._ruckig.reset()
+
+    def set_target(
+        self, position_m: np.ndarray, rotvec_rad: np.ndarray, speed_limit_mps: float
+    ) -> None:
+        """Aim at a pose; the linear speed stays within ``speed_limit_mps`` (and the cap).
+
+        The per-axis velocity limits are the speed limit times the direction cosines of the
+        move, so a straight (phase-synchronised) move from rest never exceeds it in norm.
+        Invalid values are not rejected here: the next :meth:`update` reports them and brakes.
+        """
+        if self._error:
+            return
+        inp = self._inp
+        target = [float(v) for v in position_m] + [float(v) for v in rotvec_rad]
+        cur = inp.current_position
+        delta = [t - c for t, c in zip(target[:3], cur[:3], strict=True)]
+        dist = math.sqrt(sum(d * d for d in delta))
+        limit = min(float(speed_limit_mps), self.settings.max_linear_velocity_mps)
+        if dist > 1e-9 and math.isfinite(dist) and limit > 0.0:
+            # A floor keeps every axis able to brake a residual velocity across the move.
+            floor = 0.05 * limit
+            linear = [max(limit * abs(d) / dist, floor) for d in delta]
+        else:
+            linear = [limit] * 3
+        inp.max_velocity = linear + self._angular_velocity
+        inp.target_position = target
+
+    def update(self) -> SmoothedCommand:
+        """One cycle along the trajectory; ``finished`` once the target is reached."""
+        if not self._braking:
+            finished = self._advance()
+            if finished is not None:
+                return self._command(finished)
+            self._braking = True
+            self._inp.control_interface = ControlInterface.Velocity
+            self._inp.target_acceleration = self._zero
+        self._brake_step()
+        return self._command(False)
+
+    def _command(self, finished: bool) -> SmoothedCommand:
+        inp = self._inp
+        pose = inp.current_position
+        vel = inp.current_velocity
+        acc = inp.current_acceleration
+        return SmoothedCommand(
+            position_m=np.array(pose[:3]),
+            rotvec_rad=np.array(pose[3:]),
+            velocity_mps=np.array(vel[:3]),
+            acceleration_mps2=np.array(acc[:3]),
+            finished=finished,
+            error=self._error,
+        )

@@ -1,0 +1,398 @@
+"""The safety supervisor: checks every input and every command, every cycle.
+
+Two kinds of reaction:
+
+* **limit** (not latched): the estimated contact force is above the soft limit, so the command
+  is replaced by a back-off along the force on the tip (away from the tissue) for this cycle.
+* **fault** (latched until an operator reset): anything else out of bounds — the hard force
+  limit, an over-range force estimate, stale or invalid inputs, a pressure out of its band,
+  the tip outside its workspace, the arm faster than allowed, Ruckig errors, deadline misses,
+  a device driver's own link fault (CAN bus off, reader stopped, pump firmware flags).
+  The sequencer then retracts (SAFE_RETRACT) and holds (HOLD). The first fault's one-line
+  reason is kept; later ones are counted but do not overwrite it.
+
+Which checks apply depends on what the task has established: pressures and the tactile
+channel once the sensor is prepared and the swab gripped, the workspace once the insertion
+frame is known. Nothing here reads a clock: ages are computed from the cycle time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from swabd.core.config import ConfigError, param
+from swabd.core.faults import escalates_during_retract
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    soft_force_limit_n: float = param("above this the command backs off the tissue", min=0.05)
+    hard_force_limit_n: float = param("above this the sampling aborts and retracts", min=0.05)
+    backoff_speed_mps: float = param("back-off speed while above the soft limit", min=0.0)
+    max_frame_age_periods: float = param(
+        "tactile frame age limit, in nominal camera periods", min=1.0, max=20.0
+    )
+    camera_period_s: float = param("nominal camera frame period", min=0.001, max=0.1)
+    max_invalid_frames: int = param(
+        "consecutive invalid tactile frames tolerated in contact phases", min=0, max=100
+    )
+    max_arm_age_s: float = param("arm feedback age limit", min=0.001, max=1.0)
+    max_pump_age_s: float = param("pump telemetry age limit", min=0.005, max=2.0)
+    gripper_band_kpa: tuple[float, ...] = param(
+        "allowed gripper pressure once gripped [min, max]", length=2
+    )
+    sensor_band_kpa: tuple[float, ...] = param(
+        "allowed sensor vacuum once prepared [min, max] (negative gauge)", length=2
+    )
+    max_depth_m: float = param("deepest allowed tip position beyond the lips", min=0.0)
+    max_lateral_m: float = param("largest allowed tip distance from the insertion axis", min=0.0)
+    min_depth_m: float = param("tip may not be further out than this (negative: outside)")
+    speed_limit_outside_mps: float = param("tool speed limit with the tip outside the mouth")
+    speed_limit_inside_mps: float = param("tool speed limit with the tip inside the mouth")
+    speed_tolerance: float = param(
+        "measured speed may exceed the limit by this factor before a fault", min=1.0, max=3.0
+    )
+    max_consecutive_deadline_misses: int = param("consecutive missed cycles -> fault", min=1)
+    arm_response_delay_s: float = param(
+        "arm response model: command -> measured feedback delay", min=0.0, max=0.1
+    )
+    arm_velocity_time_constant_s: float = param(
+        "arm response model: lag of the velocity to a velocity command", min=0.001, max=0.5
+    )
+    arm_pose_time_constant_s: float = param(
+        "arm response model: lag of the position to a pose command", min=0.001, max=0.5
+    )
+    tracking_velocity_tolerance_mps: float = param(
+        "measured vs modelled arm velocity, velocity mode", min=0.001, max=0.2
+    )
+    tracking_position_tolerance_m: float = param(
+        "measured vs modelled arm position, pose mode", min=0.0005, max=0.05
+    )
+    tracking_max_cycles: int = param(
+        "cycles beyond a tracking tolerance (of the last 2n-1) -> fault", min=1, max=30
+    )
+    force_prediction_horizon_s: float = param(
+        "back off when the force extrapolated this far ahead exceeds the soft limit",
+        min=0.0,
+        max=0.2,
+    )
+    force_rate_time_constant_s: float = param(
+        "smoothing of the force rate used for that extrapolation", min=0.001, max=0.5
+    )
+    retract_tracking_factor: float = param(
+        "tracking tolerances are this much wider during SAFE_RETRACT", min=1.0, max=20.0
+    )
+    pose_lead_max_s: float = param(
+        "SAFE_RETRACT waits while its pose target leads the arm by more than limit x this",
+        min=0.0,
+    )
+    retract_max_wait_s: float = param(
+        "SAFE_RETRACT waiting this long at once for the arm -> stop", min=0.01, max=5.0
+    )
+
+    def validate(self) -> None:
+        if self.hard_force_limit_n <= self.soft_force_limit_n:
+            raise ConfigError("hard_force_limit_n must be above soft_force_limit_n")
+        for name in ("gripper_band_kpa", "sensor_band_kpa"):
+            lo, hi = getattr(self, name)
+            if lo >= hi:
+                raise ConfigError(f"{name} = [{lo}, {hi}]: min must be below max")
+        if self.speed_limit_inside_mps > self.speed_limit_outside_mps:
+            raise ConfigError("speed_limit_inside_mps must not exceed speed_limit_outside_mps")
+        steady_lead_s = self.arm_pose_time_constant_s + self.arm_response_delay_s
+        catch_up_lead_s = self.speed_tolerance * self.arm_pose_time_constant_s
+        if not steady_lead_s <= self.pose_lead_max_s <= catch_up_lead_s:
+            raise ConfigError(
+                f"pose_lead_max_s = {self.pose_lead_max_s}: must lie in [{steady_lead_s:.3f}, "
+                f"{catch_up_lead_s:.3f}] (arm_pose_time_constant_s + arm_response_delay_s, "
+                "speed_tolerance x arm_pose_time_constant_s)"
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyInputs:
+    """What the supervisor looks at; None/NaN where a quantity is not yet established."""
+
+    time_s: float
+    active: bool  # a task is running (not IDLE): inputs must be fresh from now on
+    prepared: bool  # sensor vacuum settled and the bare-film reference captured
+    gripped: bool  # swab gripped and the zero-force blob captured
+    in_contact_phase: bool  # INSERT / SAMPLE: the tactile channel is the safety channel
+    frame_time_s: float  # capture time of the newest frame (NaN: none yet)
+    invalid_frames: int  # consecutive invalid tactile frames
+    force_tool_n: np.ndarray  # (3,) estimated force on the tip
+    force_magnitude_n: float
+    force_over_range: str  # axes over range, "" when fine
+    arm_time_s: float
+    arm_speed_mps: float
+    pump_time_s: float
+    gripper_kpa: float
+    sensor_kpa: float
+    tip_insertion_m: np.ndarray | None  # nominal tip in the insertion frame, once located
+    motion_error: str
+    deadline_misses: int  # consecutive
+    link_fault: str  # a device driver's own link fault ("" all healthy)
+    link_code: str  # which link: "arm_link", "pump_link", "camera_link" ("" none)
+    moving: bool  # a phase in which the arm moves (its tracking is checked)
+    retracting: bool  # SAFE_RETRACT: a new motion fault escalates to stop
+    arm_position_m: np.ndarray | None  # measured TCP position (world)
+    arm_velocity_mps: np.ndarray | None  # measured TCP velocity (world)
+    last_command: tuple[str, np.ndarray] | None  # previous cycle's ("pose"|"velocity", value)
+    dt_s: float  # since the previous check
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyVerdict:
+    fault: str  # "" when none; the one-line reason of this cycle's new fault
+    code: str  # its code in swabd.core.faults.FAULT_TABLE ("" none)
+    escalate: str  # a new stop-class fault during SAFE_RETRACT: stop now ("" none)
+    backoff: bool
+    backoff_direction: np.ndarray  # (3,) unit, tool frame, or zeros
+    speed_limit_mps: float
+
+
+class SafetySupervisor:
+    def __init__(self, settings: SafetySettings, period_s: float = 0.008) -> None:
+        self.settings = settings
+        self.latched = ""  # first fault reason, until reset()
+        self.latched_code = ""
+        self.escalated = ""  # the fault that stopped a safe retract
+        self.tracking = ArmTracking(settings, period_s)
+        self._last_force_n = math.nan
+        self.force_rate_n_s = 0.0  # smoothed rate of the estimated force magnitude
+        self.fault_count = 0
+        self.backoff_cycles = 0
+        self.peak_force_n = 0.0
+        self._zero3 = np.zeros(3)
+
+    def new_task(self) -> None:
+        """A new sampling: per-task statistics and the force-rate history start over."""
+        self.peak_force_n = 0.0
+        self.backoff_cycles = 0
+        self._last_force_n = math.nan
+        self.force_rate_n_s = 0.0
+        self.tracking.reset()
+
+    def reset(self) -> None:
+        """Operator reset: clear the latch (the sequencer decides what may move next)."""
+        self.latched = self.latched_code = self.escalated = ""
+        self.backoff_cycles = 0
+
+    def _predicted_force(self, x: SafetyInputs) -> float:
+        """The force one arm response time ahead at its current (smoothed) rate of rise: the
+        back-off must start before the soft limit when the tissue closes in fast (a patient
+        leaning in), because the arm needs ~30 ms to answer. Falling forces are not
+        extrapolated."""
+        force = x.force_magnitude_n
+        if not math.isfinite(force):
+            self._last_force_n = math.nan
+            self.force_rate_n_s = 0.0
+            return force
+        if math.isfinite(self._last_force_n) and x.dt_s > 0.0:
+            rate = (force - self._last_force_n) / x.dt_s
+            alpha = 1.0 - math.exp(-x.dt_s / self.settings.force_rate_time_constant_s)
+            self.force_rate_n_s += (rate - self.force_rate_n_s) * alpha
+        self._last_force_n = force
+        return force + max(self.force_rate_n_s, 0.0) * self.settings.force_prediction_horizon_s
+
+    def speed_limit(self, tip_insertion_m: np.ndarray | None) -> float:
+        s = self.settings
+        inside = tip_insertion_m is not None and float(tip_insertion_m[2]) > 0.0
+        return s.speed_limit_inside_mps if inside else s.speed_limit_outside_mps
+
+    def check(self, x: SafetyInputs) -> SafetyVerdict:
+        limit = self.speed_limit(x.tip_insertion_m)
+        code, reason = self._first_fault(x, limit)
+        escalate = ""
+        if reason:
+            self.fault_count += 1
+            if not self.latched:
+                self.latched, self.latched_code = reason, code
+            else:
+                if x.retracting and escalates_during_retract(code) and not self.escalated:
+                    self.escalated = escalate = reason
+                reason = ""  # already latched: report the first one only
+        backoff = False
+        direction = self._zero3
+        if x.gripped and self._predicted_force(x) > self.settings.soft_force_limit_n:
+            backoff = True
+            self.backoff_cycles += 1
+            direction = x.force_tool_n / x.force_magnitude_n
+        if x.gripped and math.isfinite(x.force_magnitude_n):
+            self.peak_force_n = max(self.peak_force_n, x.force_magnitude_n)
+        return SafetyVerdict(reason, code if reason else "", escalate, backoff, direction, limit)
+
+    def _first_fault(self, x: SafetyInputs, speed_limit: float) -> tuple[str, str]:
+        """(code, one-line reason) of the first limit violated, ("", "") when none."""
+        s = self.settings
+        t = x.time_s
+        if x.motion_error:
+            return "motion", f"motion: {x.motion_error}"
+        if not x.active:
+            self.tracking.reset()
+            return "", ""  # idle: nothing moves; start() checks the inputs first
+        if x.link_fault:  # the driver knows why (bus off, reader stopped, firmware flag)
+            return x.link_code, x.link_fault
+        if x.deadline_misses >= s.max_consecutive_deadline_misses:
+            return "deadline", f"{x.deadline_misses} consecutive deadline misses"
+        arm_age = t - x.arm_time_s
+        if not arm_age <= s.max_arm_age_s:  # also catches NaN (no feedback yet)
+            limit_ms = s.max_arm_age_s * 1e3
+            return (
+                "arm_stale",
+                f"arm feedback stale: age {arm_age * 1e3:.1f} ms > {limit_ms:.1f} ms",
+            )
+        if x.arm_speed_mps > speed_limit * s.speed_tolerance:
+            return (
+                "arm_speed",
+                f"arm speed {x.arm_speed_mps * 1e3:.1f} mm/s above limit {speed_limit * 1e3:.1f}",
+            )
+        tracking = self.tracking.check(x)
+        if tracking:
+            return "arm_tracking", tracking
+        pump_age = t - x.pump_time_s
+        if not pump_age <= s.max_pump_age_s:
+            limit_ms = s.max_pump_age_s * 1e3
+            return (
+                "pump_stale",
+                f"pump telemetry stale: age {pump_age * 1e3:.0f} ms > {limit_ms:.0f} ms",
+            )
+        if x.prepared:
+            frame_age = t - x.frame_time_s
+            max_age = s.max_frame_age_periods * s.camera_period_s
+            if not frame_age <= max_age:
+                age_ms, max_ms = frame_age * 1e3, max_age * 1e3
+                return "frame_stale", f"tactile frame stale: age {age_ms:.1f} ms > {max_ms:.1f} ms"
+            lo, hi = s.sensor_band_kpa
+            if not lo <= x.sensor_kpa <= hi:
+                return "sensor_vacuum", f"sensor vacuum {x.sensor_kpa:.2f} kPa outside [{lo}, {hi}]"
+        if x.gripped:
+            lo, hi = s.gripper_band_kpa
+            if not lo <= x.gripper_kpa <= hi:
+                kpa = x.gripper_kpa
+                return "gripper_pressure", f"gripper pressure {kpa:.2f} kPa outside [{lo}, {hi}]"
+            if not math.isfinite(x.force_magnitude_n):
+                return "force_unavailable", "contact force estimate unavailable: no valid blob"
+            if x.force_over_range:
+                axes = x.force_over_range
+                return "force_over_range", f"force estimate over calibrated range on axis {axes}"
+            if not x.force_magnitude_n <= s.hard_force_limit_n:
+                return "force_hard", (
+                    f"contact force {x.force_magnitude_n:.3f} N above hard limit "
+                    f"{s.hard_force_limit_n} N"
+                )
+        if x.gripped and x.invalid_frames > s.max_invalid_frames:
+            return "frames_invalid", f"{x.invalid_frames} consecutive invalid tactile frames"
+        if x.tip_insertion_m is not None:
+            tip = x.tip_insertion_m
+            lateral = math.hypot(float(tip[0]), float(tip[1]))
+            if tip[2] > s.max_depth_m:
+                depth_mm, max_mm = tip[2] * 1e3, s.max_depth_m * 1e3
+                return "workspace", f"tip depth {depth_mm:.1f} mm beyond {max_mm:.1f} mm"
+            if tip[2] > 0.0 and lateral > s.max_lateral_m:
+                off_mm, max_mm = lateral * 1e3, s.max_lateral_m * 1e3
+                return "workspace", f"tip {off_mm:.1f} mm off axis > {max_mm:.1f} mm"
+            if tip[2] < s.min_depth_m:
+                depth_mm = tip[2] * 1e3
+                return (
+                    "workspace",
+                    f"tip {depth_mm:.1f} mm out of the workspace (min {s.min_depth_m})",
+                )
+        return "", ""
+
+
+class _DelayedLag:
+    """y follows u(t - delay) through a first-order lag; a fixed ring buffer, no growth."""
+
+    def __init__(self, delay_cycles: int) -> None:
+        self._ring = np.zeros((max(delay_cycles, 1), 3))
+        self._index = 0
+        self.y = np.zeros(3)
+
+    def reset(self, value: np.ndarray) -> None:
+        self._ring[:] = value
+        self.y = np.array(value, dtype=float)
+
+    def update(self, u: np.ndarray, dt_s: float, tau_s: float) -> np.ndarray:
+        delayed = self._ring[self._index].copy()
+        self._ring[self._index] = u
+        self._index = (self._index + 1) % len(self._ring)
+        self.y += (delayed - self.y) * (1.0 - math.exp(-dt_s / tau_s))
+        return self.y
+
+
+class ArmTracking:
+    """Does the arm follow its commands? Measured motion vs a response model of them.
+
+    The model is the arm's nominal response (delay, then a first-order lag); a lag spike or an
+    arm that ignores its commands makes the measured velocity (velocity mode) or position
+    (pose mode) leave the model by more than the tolerance, for ``tracking_max_cycles``
+    cycles in a row. Reset on every mode change and whenever nothing moves.
+    """
+
+    def __init__(self, settings: SafetySettings, period_s: float = 0.008) -> None:
+        self.s = settings
+        delay_cycles = round(settings.arm_response_delay_s / period_s)
+        self._model = _DelayedLag(delay_cycles)
+        self.reset()
+
+    def reset(self) -> None:
+        self.mode = ""  # the command mode counted: "velocity" or "pose" ("" when nothing moves)
+        self._retracting = False  # the tolerance the history was counted against
+        self._over = 0
+        self._history = 0  # bit i: beyond the tolerance i cycles ago
+        self.error = 0.0  # the last error, m/s or m (logged for tuning)
+        self.beyond_tolerance = False
+        self.expected: np.ndarray | None = None  # the model's velocity (m/s) or position (m)
+        self.tolerance = math.nan  # the last check's, m/s or m
+
+    def check(self, x: SafetyInputs) -> str:
+        s = self.s
+        if not x.moving or x.last_command is None or x.arm_position_m is None:
+            self.reset()
+            return ""
+        mode, command = x.last_command
+        measured = x.arm_velocity_mps if mode == "velocity" else x.arm_position_m
+        if measured is None:
+            self.reset()
+            return ""
+        if mode != self.mode:
+            self._model.reset(measured)
+            self.mode, self._over, self._history = mode, 0, 0
+        if x.retracting != self._retracting:
+            # the count restarts against the new tolerance: the cycles that raised the fault
+            # were beyond the normal one, and counting them against the retract's wider one
+            # escalated every lagging retract to a stop one cycle after it began
+            self._retracting, self._over, self._history = x.retracting, 0, 0
+        tau = s.arm_velocity_time_constant_s if mode == "velocity" else s.arm_pose_time_constant_s
+        dt = min(max(x.dt_s, 1e-4), 0.05)
+        model = self._model.update(command, dt, tau)
+        self.error = float(np.linalg.norm(measured - model))
+        tolerance = (
+            s.tracking_velocity_tolerance_mps
+            if mode == "velocity"
+            else s.tracking_position_tolerance_m
+        )
+        if x.retracting:  # a lagging arm still leaves the mouth: stop only one that stays
+            tolerance *= s.retract_tracking_factor
+        self.beyond_tolerance = self.error > tolerance
+        self.expected, self.tolerance = model, tolerance
+        # beyond the tolerance in tracking_max_cycles of the last 2n-1 cycles: one noisy
+        # sample never faults, and one sample dipping back under it does not restart the count
+        window = (1 << (2 * s.tracking_max_cycles - 1)) - 1
+        self._history = ((self._history << 1) | int(self.beyond_tolerance)) & window
+        self._over = self._history.bit_count()
+        if self._over < s.tracking_max_cycles:
+            return ""
+        if mode == "velocity":
+            return (
+                f"arm not following: velocity {self.error * 1e3:.1f} mm/s off its commands "
+                f"(> {tolerance * 1e3:.1f} mm/s for {self._over} cycles)"
+            )
+        return (
+            f"arm not following: position {self.error * 1e3:.1f} mm off its commands "
+            f"(> {tolerance * 1e3:.1f} mm for {self._over} cycles)"
+        )

@@ -1,0 +1,857 @@
+"""The sampling task (DESIGN.md section 4) as an explicit state machine.
+
+IDLE -> PREPARE -> GRIP -> LOCATE -> APPROACH -> INSERT -> SAMPLE -> RETRACT -> DONE;
+any fault -> SAFE_RETRACT -> HOLD, latched until an operator reset (back to IDLE). A restart
+never resumes motion by itself: the sequencer starts in IDLE and moves only on `start()`.
+
+Every cycle the sequencer turns what perception and the arm report into a :class:`Decision`:
+the controller mode, the pump setpoints, a pose target (position mode) or the admittance
+references (desired tactile offset t_d, virtual-force offset f_o, anchor x_d) in the insertion
+frame. It owns no controller state; the cycle runs the AVF controller and the smoothers.
+
+Completion rules (each one a testable predicate, documented in docs/sampling.md):
+
+* PREPARE: sensor vacuum inside its band for ``settle_s``, then the bare-film reference.
+* GRIP: gripper pressure inside its band for ``settle_s``, then the zero-force blob
+  (N contact frames, spread below the limit, centre near the sensing-area centre). With a
+  grip calibration (``GripCentring``, `swabd calibrate grip`), a swab seated more than its
+  tolerance off-centre is regripped, as the paper's gripping calibration does: release (the
+  swab stays in its holder), move the open gripper by the calibrated correction, grip again,
+  a new zero blob; at most ``max_attempts`` grips.
+* APPROACH: the pose smoother reports its target reached and the arm is within tolerance.
+* INSERT: the estimated axial force on the tip reaches ``touch_force_n`` (the posterior wall);
+  the tip deeper than ``max_insert_depth_m`` without a touch is a fault.
+* SAMPLE, per area (patient's left, right, middle = posterior wall):
+  TRANSFER (position mode to the area's start point; skipped between the two side walls,
+  which share it: there the direction changes in admittance mode, as Algorithm 1 changes the
+  virtual force) -> PRESS (admittance towards the wall until the normal force is within
+  ``force_tolerance_n`` of the target and the admittance residual of Algorithm 1 is below
+  ``residual_epsilon``, both for ``settle_s``) -> STROKES (the anchor slides along the wall
+  between +-``stroke_amplitude_m``; a stroke is one traverse from one end to the other, and
+  counts when the tool has reached the end and the mean normal force over the traverse was
+  inside the force band). A TRANSFER or the RETRACT leaves the wall in position mode: its
+  target is on the axis, away from every wall, so the contact force only falls on the way.
+* RETRACT: back along the axis to the stand-off, position mode.
+
+The force-compliance task (``start(TaskMode.COMPLIANCE)``, the paper's "Force Compliance
+Experiment"): PREPARE -> GRIP -> COMPLY -> DONE. There is no patient: the insertion frame is the
+tool's own frame at the end of GRIP, and COMPLY runs the sampling's AVF admittance on all three
+axes with the zero blob as the desired tactile offset, anchored where it began, so a hand pushing
+the swab moves the arm along the push (X/Y from the blob offset, Z from its radius) and it stays
+where the hand leaves it. It ends after ``compliance_duration_s`` (DONE) or on abort.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swabd.core.config import ConfigError, param
+from swabd.core.hal import MouthPose
+from swabd.core.transforms import InsertionFrame, insertion_frame, rotvec_to_matrix
+
+
+class Phase(enum.Enum):
+    IDLE = "idle"
+    PREPARE = "prepare"
+    GRIP = "grip"
+    LOCATE = "locate"
+    APPROACH = "approach"
+    INSERT = "insert"
+    SAMPLE = "sample"
+    RETRACT = "retract"
+    DONE = "done"
+    SAFE_RETRACT = "safe_retract"
+    HOLD = "hold"
+    COMPLY = "comply"  # the force-compliance task (TaskMode.COMPLIANCE)
+
+
+class TaskMode(enum.Enum):
+    """What `start` begins: a swab sampling, or the hand-guided force-compliance task."""
+
+    SAMPLING = "sampling"
+    COMPLIANCE = "compliance"
+
+
+class Mode(enum.Enum):
+    STOP = "stop"  # hold position (brake)
+    POSITION = "position"  # Cartesian pose target through the pose smoother
+    ADMITTANCE = "admittance"  # AVF velocity through the velocity smoother
+
+
+class Step(enum.Enum):
+    """Sub-steps of SAMPLE for one area."""
+
+    TRANSFER = "transfer"
+    PRESS = "press"
+    STROKES = "strokes"
+
+
+#: Sampling areas: contact normal axis in the insertion frame (0 x, 1 y, 2 z), the sign of the
+#: wall's direction along it, and the axis the strokes slide along.
+AREAS = {
+    "left": (0, -1.0, 1),  # patient's left wall is at -x (docs/architecture.md)
+    "right": (0, +1.0, 1),
+    "middle": (2, +1.0, 0),  # posterior wall, strokes left-right
+}
+
+
+@dataclass(frozen=True)
+class GripCentring:
+    """The GRIP phase's centring, from the grip calibration (swabd/calibration/grip.py)."""
+
+    shift_for_offset_mm: Callable[[float, float], np.ndarray]  # blob (du, dv) px -> tool x, y
+    tolerance_px: float  # centred when the zero blob is this close to the sensing centre
+    max_attempts: int  # grips, the first included
+    max_shift_mm: float  # largest shift of one adjustment
+
+
+class GripStep(enum.Enum):
+    """Sub-steps of GRIP when the swab is regripped."""
+
+    GRIP = "grip"
+    RELEASE = "release"
+    SHIFT = "shift"
+
+
+@dataclass(frozen=True)
+class SequencerSettings:
+    sensor_vacuum_kpa: float = param("sensor vacuum setpoint (negative gauge)", max=0.0)
+    gripper_kpa: float = param("gripper pressure while holding the swab (paper: 19)", min=0.0)
+    pressure_tolerance_kpa: float = param("settled when within this of the setpoint", min=0.0)
+    settle_s: float = param("pressures and contact must stay settled this long", min=0.0)
+    max_zero_centre_offset_px: float = param(
+        "zero-force blob must be this close to the sensing-area centre (swab centred)", min=0.0
+    )
+    tip_offset_m: float = param("swab tip ahead of the tool centre point along tool z", min=0.0)
+    standoff_m: float = param("tip distance in front of the lips at the end of APPROACH")
+    safe_retract_standoff_m: float = param(
+        "SAFE_RETRACT leaves the tip this far in front of the detected lips", min=0.0, max=0.3
+    )
+    approach_speed_mps: float = param("tool speed for APPROACH and RETRACT", min=0.0)
+    approach_tolerance_m: float = param("APPROACH done when the tool is this close", min=0.0)
+    insert_speed_mps: float = param("admittance speed along the axis during INSERT", min=0.0)
+    insert_slow_depth_m: float = param("from this tip depth INSERT slows down", min=0.0)
+    insert_slow_speed_mps: float = param("INSERT speed where the wall may be", min=0.0)
+    touch_force_n: float = param("axial force that marks the posterior wall", min=0.0)
+    max_insert_depth_m: float = param("no wall by this tip depth -> fault", min=0.0)
+    areas: tuple[str, ...] = param("sampling areas in order (left, right, middle)")
+    wall_backoff_m: float = param("side-wall sampling depth: this far in front of the touch")
+    middle_backoff_m: float = param("start of middle sampling: this far in front of the touch")
+    target_force_n: float = param("contact force to hold while sampling", min=0.0)
+    force_band_n: tuple[float, ...] = param("a stroke counts if its mean force is in", length=2)
+    force_tolerance_n: float = param("PRESS settled when within this of the target", min=0.0)
+    residual_epsilon: float = param("Algorithm 1's admittance residual threshold, N", min=0.0)
+    direction_force_n: float = param("virtual-force offset f_o towards the wall, N", min=0.0)
+    strokes_per_area: int = param("the paper's L: rubbing strokes per area", min=1, max=20)
+    stroke_amplitude_m: float = param("strokes slide +- this along the wall", min=0.0)
+    stroke_speed_mps: float = param("anchor speed along the wall during strokes", min=0.0)
+    stroke_reach_tolerance_m: float = param("a stroke end is reached within this", min=0.0)
+    transfer_speed_mps: float = param("tool speed of position moves inside the mouth", min=0.0)
+    phase_timeout_s: float = param("any phase or area step longer than this -> fault", min=0.1)
+    locate_max_age_s: float = param("a mouth detection older than this is not used", min=0.0)
+    compliance_duration_s: float = param(
+        "the force-compliance task ends (DONE) after this long in COMPLY", min=1.0, max=3600.0
+    )
+    regrip_release_kpa: float = param(
+        "a regrip: the gripper has let go below this pressure", min=0.0
+    )
+    regrip_speed_mps: float = param("speed of the open gripper's centring shift", min=0.001)
+
+    def validate(self) -> None:
+        for area in self.areas:
+            if area not in AREAS:
+                raise ConfigError(f"areas: {area!r} is not one of {', '.join(AREAS)}")
+        lo, hi = self.force_band_n
+        if not lo < self.target_force_n < hi:
+            raise ConfigError("target_force_n must lie inside force_band_n")
+
+
+@dataclass(frozen=True, slots=True)
+class SequencerInputs:
+    time_s: float
+    arm_position_m: np.ndarray | None  # tool centre point, world
+    arm_rotvec_rad: np.ndarray | None
+    gripper_kpa: float  # NaN when no telemetry
+    sensor_kpa: float
+    reference_ready: bool
+    reference_error: str  # "" or why the fresh bare-film reference was refused
+    zero_ready: bool
+    zero_error: str  # "" or why the zero blob could not be captured
+    zero_centre_offset_px: float
+    zero_offset_px: tuple[float, float]  # zero blob - sensing centre (u, v); NaN: none yet
+    force_tool_n: np.ndarray  # (3,) estimated force on the tip
+    tip_insertion_m: np.ndarray | None  # nominal tip position in the insertion frame
+    motion_finished: bool  # the pose smoother reached motion_target_m
+    motion_target_m: np.ndarray | None  # the pose smoother's current target (world)
+    residual_n: float  # AVF admittance residual (Algorithm 1)
+    mouth: MouthPose | None
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    phase: Phase
+    mode: Mode
+    gripper_kpa: float
+    sensor_kpa: float
+    capture: str  # "", "reference" or "zero": what perception should capture now
+    pose_target_m: np.ndarray | None  # world, position mode
+    rotvec_target_rad: np.ndarray | None
+    speed_limit_mps: float
+    desired_tactile_px: np.ndarray  # t_d, insertion frame
+    force_offset_n: np.ndarray  # f_o
+    feedforward_mps: np.ndarray  # velocity the admittance should run at (the cycle adds D ⊙ it)
+    anchor_m: np.ndarray  # x_d, insertion frame (nominal tip)
+    restart_admittance: bool  # bumpless (re)initialisation of the AVF this cycle
+    integrate: bool  # the AVF's integral acts (held while travelling towards a wall)
+    compliant: tuple[bool, bool, bool]  # axes on which the tactile error acts (x, y, z)
+    area: str
+    step: str
+    stroke: int
+    event: str  # one-line description of a transition made this cycle, else ""
+
+
+@dataclass
+class AreaResult:
+    name: str
+    strokes: int = 0
+    force_sum_n: float = 0.0
+    force_samples: int = 0
+    stroke_means_n: list[float] = field(default_factory=list)
+
+    @property
+    def mean_force_n(self) -> float:
+        return self.force_sum_n / self.force_samples if self.force_samples else math.nan
+
+
+class Sequencer:
+    """The sampling task. `offset_for_force` maps a normal force to its tactile offset (px)."""
+
+    def __init__(
+        self,
+        settings: SequencerSettings,
+        offset_for_force: OffsetForForce,
+        grip: GripCentring | None = None,
+    ) -> None:
+        self.s = settings
+        self._offset_for_force = offset_for_force
+        self.grip = grip  # None: an off-centre swab is only checked (max_zero_centre_offset_px)
+        self.phase = Phase.IDLE
+        self.fault_reason = ""
+        self.frame: InsertionFrame | None = None
+        self.results: list[AreaResult] = []
+        self._zero3 = np.zeros(3)
+        self._standby = False  # PREPARE for the daemon's start-up only (back to IDLE after it)
+        self._hold_vacuum = False  # keep the sensor vacuum on in IDLE (the reference is valid)
+        self.escalation = ""  # the fault that stopped a SAFE_RETRACT ("" none)
+        self.task_mode = TaskMode.SAMPLING
+        self._clear_task()
+
+    # -- operator --------------------------------------------------------------------------
+    def start(self, mode: TaskMode = TaskMode.SAMPLING) -> bool:
+        if self.phase is Phase.PREPARE and self._standby:
+            self._standby = False  # the start-up preparation simply becomes this task's
+            self.task_mode = mode
+            return True
+        if self.phase is not Phase.IDLE:
+            return False
+        self._standby = False
+        self.task_mode = mode
+        self._enter(Phase.PREPARE, math.nan)
+        return True
+
+    @property
+    def standing_by(self) -> bool:
+        """The start-up preparation runs (PREPARE without a task: nothing moves)."""
+        return self._standby and self.phase is Phase.PREPARE
+
+    def standby(self) -> bool:
+        """The daemon's start-up preparation: PREPARE (sensor vacuum, bare-film reference), then
+        back to IDLE with the vacuum held, so a later start() only checks it. Nothing moves."""
+        if self.phase is not Phase.IDLE:
+            return False
+        self._standby = True
+        self._enter(Phase.PREPARE, math.nan)
+        return True
+
+    def abort(self, reason: str) -> None:
+        self.fault(f"operator abort: {reason}" if reason else "operator abort")
+
+    def fault(self, reason: str, stop: bool = False) -> None:
+        """Latch a fault; the next decision retracts (``stop``: holds where it is, because
+        the fault makes moving unsafe). Later faults keep the first reason."""
+        if not self.fault_reason:
+            self.fault_reason = reason
+        if stop and self.phase is not Phase.HOLD:
+            self._pending = Phase.HOLD
+        elif self.phase not in (Phase.SAFE_RETRACT, Phase.HOLD, Phase.IDLE, Phase.DONE):
+            self._pending = Phase.SAFE_RETRACT
+        elif self.phase in (Phase.IDLE, Phase.DONE):
+            self._pending = Phase.HOLD
+
+    def finish_compliance(self) -> bool:
+        """End the force-compliance task where the arm is (DONE, not a fault)."""
+        if self.phase is not Phase.COMPLY:
+            return False
+        self._pending = Phase.DONE
+        return True
+
+    def stop_now(self, reason: str) -> None:
+        """Escalation: a motion fault during SAFE_RETRACT; hold where the arm is."""
+        self.escalation = reason
+        self.fault(reason, stop=True)
+
+    def reset(self) -> bool:
+        """Operator reset from HOLD (or DONE): back to IDLE, nothing moves until start()."""
+        if self.phase not in (Phase.HOLD, Phase.DONE):
+            return False
+        self.fault_reason = self.escalation = ""
+        self.phase = Phase.IDLE
+        self._standby = self._hold_vacuum = False  # a fault may have been the vacuum itself
+        self._clear_task()
+        return True
+
+    # -- per cycle -------------------------------------------------------------------------
+    def step(self, x: SequencerInputs) -> Decision:
+        self._event = ""
+        self._restart = False
+        if self._pending is not None:
+            self._enter(self._pending, x.time_s)
+            self._pending = None
+        if math.isnan(self._phase_start_s):
+            self._phase_start_s = x.time_s
+            self._step_start_s = x.time_s
+        handler = getattr(self, f"_do_{self.phase.value}")
+        return handler(x)
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _clear_task(self) -> None:
+        self._pending: Phase | None = None
+        self._phase_start_s = math.nan
+        self._step_start_s = math.nan
+        self._settled_since = math.nan
+        self._event = ""
+        self._restart = False
+        self._area_index = 0
+        self._step = Step.TRANSFER
+        self._stroke_end = 1.0
+        self._stroke_anchor = 0.0
+        self._stroke_force_sum = 0.0
+        self._stroke_samples = 0
+        self._touch_depth_m = math.nan
+        self._retract_target: np.ndarray | None = None
+        self._axis_target: np.ndarray | None = None  # leaving: back to the axis first
+        self._retract_from_inside: bool | None = None  # SAFE_RETRACT: was the tip in the mouth
+        self._vacuum_settled = False
+        self._grip_step = GripStep.GRIP
+        self.regrips = 0  # centring regrips made in this task
+        self._shift_tool_m = self._zero3
+        self._shift_target: tuple[np.ndarray, np.ndarray] | None = None
+        self._last_time_s = math.nan
+        self.results = []
+
+    def _enter(self, phase: Phase, time_s: float) -> None:
+        self._event = f"{self.phase.value} -> {phase.value}"
+        self.phase = phase
+        self._phase_start_s = time_s
+        self._step_start_s = time_s
+        self._settled_since = math.nan
+        if phase in (Phase.INSERT,):
+            self._restart = True
+        if phase is Phase.SAFE_RETRACT:  # plan the way out afresh (a RETRACT's is shallower)
+            self._retract_target = self._axis_target = None
+
+    def _reached(self, x: SequencerInputs, target: tuple[np.ndarray, np.ndarray]) -> bool:
+        """The pose smoother has finished *this* target and the arm is there."""
+        return (
+            x.motion_finished
+            and x.motion_target_m is not None
+            and x.arm_position_m is not None
+            and bool(np.allclose(x.motion_target_m, target[0], atol=1e-9))
+            and float(np.linalg.norm(x.arm_position_m - target[0])) <= self.s.approach_tolerance_m
+        )
+
+    def _timed_out(self, x: SequencerInputs) -> bool:
+        return x.time_s - self._step_start_s > self.s.phase_timeout_s
+
+    def _settled(self, condition: bool, time_s: float) -> bool:
+        """True once `condition` has held continuously for settle_s."""
+        if not condition:
+            self._settled_since = math.nan
+            return False
+        if math.isnan(self._settled_since):
+            self._settled_since = time_s
+        return time_s - self._settled_since >= self.s.settle_s
+
+    def _decision(
+        self,
+        mode: Mode,
+        *,
+        gripper_kpa: float = 0.0,
+        capture: str = "",
+        pose: tuple[np.ndarray, np.ndarray] | None = None,
+        speed_mps: float = 0.0,
+        t_d: np.ndarray | None = None,
+        f_o: np.ndarray | None = None,
+        anchor: np.ndarray | None = None,
+        feedforward: np.ndarray | None = None,
+        integrate: bool = True,
+        compliant: tuple[bool, bool, bool] = (True, True, True),
+    ) -> Decision:
+        area = self.s.areas[self._area_index] if self.phase is Phase.SAMPLE else ""
+        result = self.results[-1] if self.results and self.phase is Phase.SAMPLE else None
+        return Decision(
+            phase=self.phase,
+            mode=mode,
+            gripper_kpa=gripper_kpa,
+            sensor_kpa=(
+                self.s.sensor_vacuum_kpa
+                if self.phase is not Phase.IDLE or self._hold_vacuum
+                else 0.0
+            ),
+            capture=capture,
+            pose_target_m=None if pose is None else pose[0],
+            rotvec_target_rad=None if pose is None else pose[1],
+            speed_limit_mps=speed_mps,
+            desired_tactile_px=self._zero3 if t_d is None else t_d,
+            force_offset_n=self._zero3 if f_o is None else f_o,
+            feedforward_mps=self._zero3 if feedforward is None else feedforward,
+            anchor_m=self._zero3 if anchor is None else anchor,
+            restart_admittance=self._restart,
+            integrate=integrate,
+            compliant=compliant,
+            area=area,
+            step=self._step.value if self.phase is Phase.SAMPLE else "",
+            stroke=result.strokes if result is not None else 0,
+            event=self._event,
+        )
+
+    def _fail(self, x: SequencerInputs, reason: str) -> Decision:
+        self.fault(reason)
+        self._enter(Phase.SAFE_RETRACT, x.time_s)
+        self._pending = None
+        return self._do_safe_retract(x)
+
+    # -- phases ----------------------------------------------------------------------------
+    def _do_idle(self, x: SequencerInputs) -> Decision:
+        return self._decision(Mode.STOP)
+
+    def _do_prepare(self, x: SequencerInputs) -> Decision:
+        if self._timed_out(x):
+            return self._fail(x, "PREPARE timed out: sensor vacuum or reference not ready")
+        if not self._vacuum_settled:
+            settled = abs(x.sensor_kpa - self.s.sensor_vacuum_kpa) <= self.s.pressure_tolerance_kpa
+            self._vacuum_settled = self._settled(settled, x.time_s)
+            return self._decision(Mode.STOP)
+        if x.reference_error:  # e.g. it does not match the calibrated reference
+            return self._fail(x, f"PREPARE: {x.reference_error}")
+        if x.reference_ready and self._standby:
+            self._standby = False
+            self._hold_vacuum = True
+            self._enter(Phase.IDLE, x.time_s)
+            return self._decision(Mode.STOP)
+        if x.reference_ready:
+            self._enter(Phase.GRIP, x.time_s)
+            return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
+        return self._decision(Mode.STOP, capture="reference")
+
+    def _do_grip(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if self._timed_out(x):
+            step = self._grip_step.value
+            return self._fail(
+                x, f"GRIP timed out ({step}): gripper pressure or zero blob not ready"
+            )
+        if self._grip_step is GripStep.RELEASE:
+            return self._grip_release(x)
+        if self._grip_step is GripStep.SHIFT:
+            return self._grip_shift(x)
+        if x.zero_error:
+            return self._fail(x, f"GRIP: {x.zero_error}")
+        settled = abs(x.gripper_kpa - g) <= self.s.pressure_tolerance_kpa
+        if not self._settled(settled, x.time_s):
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        if not x.zero_ready:
+            return self._decision(Mode.STOP, gripper_kpa=g, capture="zero")
+        c = self.grip
+        if (
+            c is not None
+            and x.zero_centre_offset_px > c.tolerance_px
+            and 1 + self.regrips < c.max_attempts
+        ):
+            return self._begin_regrip(x, c)
+        if x.zero_centre_offset_px > self.s.max_zero_centre_offset_px:
+            return self._fail(
+                x,
+                f"GRIP: swab off-centre by {x.zero_centre_offset_px:.1f} px "
+                f"(max {self.s.max_zero_centre_offset_px})",
+            )
+        if self.task_mode is TaskMode.COMPLIANCE:
+            return self._begin_compliance(x)
+        self._enter(Phase.LOCATE, x.time_s)
+        return self._decision(Mode.STOP, gripper_kpa=g)
+
+    def _next_grip_step(self, step: GripStep, time_s: float) -> None:
+        """A GRIP sub-step begins: its own timeout and settling, as SAMPLE's steps."""
+        self._grip_step = step
+        self._step_start_s = time_s
+        self._settled_since = math.nan
+
+    def _begin_regrip(self, x: SequencerInputs, c: GripCentring) -> Decision:
+        """The swab sits off-centre: let it go (it stays in its holder) to move the gripper."""
+        du, dv = x.zero_offset_px
+        shift_mm = np.asarray(c.shift_for_offset_mm(du, dv), dtype=float)
+        norm = float(np.linalg.norm(shift_mm))
+        if not math.isfinite(norm):
+            return self._fail(x, "GRIP: the grip calibration gave no correction")
+        if norm > c.max_shift_mm:
+            shift_mm = shift_mm * (c.max_shift_mm / norm)
+        self._shift_tool_m = np.array([shift_mm[0], shift_mm[1], 0.0]) * 1e-3
+        self.regrips += 1
+        self._next_grip_step(GripStep.RELEASE, x.time_s)
+        self._event = (
+            f"grip: swab {x.zero_centre_offset_px:.1f} px off-centre; regrip {self.regrips} "
+            f"after a shift of ({shift_mm[0]:+.2f}, {shift_mm[1]:+.2f}) mm"
+        )
+        return self._decision(Mode.STOP, capture="release")
+
+    def _grip_release(self, x: SequencerInputs) -> Decision:
+        released = x.gripper_kpa <= self.s.regrip_release_kpa
+        if not self._settled(released, x.time_s) or x.arm_position_m is None:
+            return self._decision(Mode.STOP, capture="release")
+        assert x.arm_rotvec_rad is not None
+        rotation = rotvec_to_matrix(x.arm_rotvec_rad)
+        target = x.arm_position_m + rotation @ self._shift_tool_m
+        self._shift_target = (target, np.asarray(x.arm_rotvec_rad).copy())
+        self._next_grip_step(GripStep.SHIFT, x.time_s)
+        return self._grip_shift(x)
+
+    def _grip_shift(self, x: SequencerInputs) -> Decision:
+        assert self._shift_target is not None
+        if self._reached(x, self._shift_target):
+            self._next_grip_step(GripStep.GRIP, x.time_s)  # grip again: settle, new zero blob
+            return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
+        return self._decision(
+            Mode.POSITION, pose=self._shift_target, speed_mps=self.s.regrip_speed_mps
+        )
+
+    @property
+    def moving(self) -> bool:
+        """GRIP moves the arm while it shifts the open gripper (the other phases: the cycle)."""
+        return self.phase is Phase.GRIP and self._grip_step is GripStep.SHIFT
+
+    def _do_locate(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if self._timed_out(x):
+            return self._fail(x, "LOCATE timed out: no mouth detection")
+        mouth = x.mouth
+        if mouth is None or x.time_s - mouth.capture_time_s > self.s.locate_max_age_s:
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        self.frame = insertion_frame(mouth.point_m, mouth.axis)
+        self._enter(Phase.APPROACH, x.time_s)
+        return self._do_approach(x)
+
+    def _tool_pose_for_tip(self, tip_insertion_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World TCP pose that puts the nominal tip at `tip_insertion_m`, tool along the axis."""
+        assert self.frame is not None
+        tcp = tip_insertion_m - np.array([0.0, 0.0, self.s.tip_offset_m])
+        return self.frame.to_world(tcp), self.frame.rotvec
+
+    def _do_approach(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if self._timed_out(x):
+            return self._fail(x, "APPROACH timed out")
+        target = self._tool_pose_for_tip(np.array([0.0, 0.0, -self.s.standoff_m]))
+        if self._reached(x, target):
+            self._enter(Phase.INSERT, x.time_s)
+            return self._do_insert(x)
+        return self._decision(
+            Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.approach_speed_mps
+        )
+
+    def _do_insert(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        tip = x.tip_insertion_m
+        if tip is None:
+            return self._fail(x, "INSERT: no arm state")
+        if self._timed_out(x):
+            return self._fail(x, "INSERT timed out before touching the posterior wall")
+        if tip[2] > self.s.max_insert_depth_m:
+            return self._fail(
+                x, f"INSERT: no posterior wall within {self.s.max_insert_depth_m * 1e3:.0f} mm"
+            )
+        # force on the tip from the wall points out of the mouth (-z)
+        if -float(x.force_tool_n[2]) >= self.s.touch_force_n:
+            self._touch_depth_m = float(tip[2])
+            self._enter(Phase.SAMPLE, x.time_s)
+            self._begin_area(x.time_s)
+            return self._do_sample(x)
+        anchor = np.array([0.0, 0.0, float(tip[2])])  # centred on the axis, free along it
+        # fast through the mouth, slow where the posterior wall may be (gentle touch)
+        slow = tip[2] >= self.s.insert_slow_depth_m
+        speed = self.s.insert_slow_speed_mps if slow else self.s.insert_speed_mps
+        return self._decision(
+            Mode.ADMITTANCE,
+            gripper_kpa=g,
+            speed_mps=self.s.transfer_speed_mps,
+            t_d=self._zero3,
+            anchor=anchor,
+            feedforward=np.array([0.0, 0.0, speed]),
+        )
+
+    # -- SAMPLE ----------------------------------------------------------------------------
+    def _begin_area(self, time_s: float) -> None:
+        """Start the current area: TRANSFER first, unless it starts where the last one did.
+
+        Between the two side walls (same depth) the direction change is made in admittance
+        mode, as the paper's Algorithm 1 changes the virtual force to the next direction: the
+        new desired tactile offset pulls the swab off one wall and across to the other.
+        """
+        area = self.s.areas[self._area_index]
+        previous = self.s.areas[self._area_index - 1] if self._area_index > 0 else None
+        same_start = previous is not None and np.array_equal(
+            self._area_start(previous), self._area_start(area)
+        )
+        self._step = Step.PRESS if same_start else Step.TRANSFER
+        self._restart = same_start
+        self._step_start_s = time_s
+        self._settled_since = math.nan
+        self.results.append(AreaResult(area))
+
+    def _area_start(self, area: str) -> np.ndarray:
+        depth = self._touch_depth_m - (
+            self.s.middle_backoff_m if area == "middle" else self.s.wall_backoff_m
+        )
+        return np.array([0.0, 0.0, depth])
+
+    def _next_step(self, step: Step, time_s: float) -> None:
+        self._event = f"{self.s.areas[self._area_index]}: {self._step.value} -> {step.value}"
+        self._step = step
+        self._step_start_s = time_s
+        self._settled_since = math.nan
+        if step is Step.PRESS:
+            self._restart = True
+
+    def _do_sample(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        tip = x.tip_insertion_m
+        if tip is None:
+            return self._fail(x, "SAMPLE: no arm state")
+        if self._timed_out(x):
+            area = self.s.areas[self._area_index]
+            return self._fail(x, f"SAMPLE {area}: {self._step.value} timed out")
+        area = self.s.areas[self._area_index]
+        normal, sign, slide = AREAS[area]
+        start = self._area_start(area)
+        result = self.results[-1]
+        # force on the tip from the wall points away from the wall: -sign along the normal
+        normal_force = -sign * float(x.force_tool_n[normal])
+        target_offset = self._offset_for_force(normal, -sign * self.s.target_force_n)
+
+        if self._step is Step.TRANSFER:
+            pose = self._tool_pose_for_tip(start)
+            if not self._reached(x, pose):
+                return self._decision(
+                    Mode.POSITION, gripper_kpa=g, pose=pose, speed_mps=self.s.transfer_speed_mps
+                )
+            self._next_step(Step.PRESS, x.time_s)
+
+        t_d = np.zeros(3)
+        t_d[normal] = target_offset
+        f_o = np.zeros(3)
+        f_o[normal] = sign * self.s.direction_force_n
+        anchor = start.copy()
+        anchor[normal] = tip[normal]  # the normal axis is purely force-controlled
+
+        if self._step is Step.PRESS:
+            ok = (
+                abs(normal_force - self.s.target_force_n) <= self.s.force_tolerance_n
+                and x.residual_n < self.s.residual_epsilon
+            )
+            if self._settled(ok, x.time_s):
+                self._next_step(Step.STROKES, x.time_s)
+                self._stroke_anchor = 0.0
+                self._stroke_end = 1.0
+                self._stroke_force_sum = 0.0
+                self._stroke_samples = 0
+            # hold the integral until the wall is felt: no windup during the free travel
+            touching = normal_force >= self.s.touch_force_n
+            return self._admittance(g, t_d, f_o, anchor, integrate=touching)
+
+        # STROKES: the anchor slides towards the current end at stroke speed, the admittance
+        # runs at the anchor's velocity (feedforward) and the spring S removes the lag
+        end = self._stroke_end * self.s.stroke_amplitude_m
+        dt = self._dt(x)
+        step = self.s.stroke_speed_mps * dt
+        delta = end - self._stroke_anchor
+        moved = max(-step, min(step, delta))
+        self._stroke_anchor += moved
+        anchor[slide] = start[slide] + self._stroke_anchor
+        feedforward = np.zeros(3)
+        if dt > 0.0:
+            feedforward[slide] = moved / dt
+        # Hybrid force/position control: force along the normal, position along the wall.
+        # Friction deflects the swab along the stroke; complying with it would stall the
+        # stroke on a high-friction wall (the tip sticks and the swab bends instead).
+        compliant = (slide != 0, slide != 1, slide != 2)
+        self._stroke_force_sum += normal_force
+        self._stroke_samples += 1
+        result.force_sum_n += normal_force
+        result.force_samples += 1
+        reached = abs(float(tip[slide]) - (start[slide] + end)) <= self.s.stroke_reach_tolerance_m
+        if self._stroke_anchor == end and reached:
+            mean = self._stroke_force_sum / max(1, self._stroke_samples)
+            lo, hi = self.s.force_band_n
+            if lo <= mean <= hi:
+                result.strokes += 1
+                result.stroke_means_n.append(mean)
+            self._stroke_end = -self._stroke_end
+            self._stroke_force_sum = 0.0
+            self._stroke_samples = 0
+            self._step_start_s = x.time_s  # each stroke has its own timeout
+            if result.strokes >= self.s.strokes_per_area:
+                return self._finish_area(x)
+        return self._admittance(g, t_d, f_o, anchor, feedforward, compliant=compliant)
+
+    def _dt(self, x: SequencerInputs) -> float:
+        """Time since the previous cycle (0 on the first), bounded like the AVF's Δt."""
+        last = self._last_time_s
+        self._last_time_s = x.time_s
+        return 0.0 if math.isnan(last) else max(0.0, min(0.05, x.time_s - last))
+
+    def _admittance(
+        self,
+        g: float,
+        t_d: np.ndarray,
+        f_o: np.ndarray,
+        anchor: np.ndarray,
+        feedforward: np.ndarray | None = None,
+        integrate: bool = True,
+        compliant: tuple[bool, bool, bool] = (True, True, True),
+    ) -> Decision:
+        return self._decision(
+            Mode.ADMITTANCE,
+            gripper_kpa=g,
+            speed_mps=self.s.transfer_speed_mps,
+            t_d=t_d,
+            f_o=f_o,
+            anchor=anchor,
+            feedforward=feedforward,
+            integrate=integrate,
+            compliant=compliant,
+        )
+
+    def _finish_area(self, x: SequencerInputs) -> Decision:
+        self._area_index += 1
+        if self._area_index >= len(self.s.areas):
+            self._area_index -= 1
+            self._enter(Phase.RETRACT, x.time_s)
+            return self._do_retract(x)
+        self._begin_area(x.time_s)
+        self._event = f"next area {self.s.areas[self._area_index]}"
+        return self._do_sample(x)
+
+    # -- leaving ---------------------------------------------------------------------------
+    def _out_of_mouth_target(self, x: SequencerInputs) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where leaving the mouth goes now: back to the insertion axis at the current depth
+        when the tip is off it (a straight diagonal out from a side wall would cross the teeth
+        with the swab still bent), then straight back along the axis to the stand-off."""
+        if self.frame is None or x.tip_insertion_m is None:
+            return None
+        if self._retract_target is None:
+            # after a fault, further out: the patient may have moved towards the swab
+            standoff = (
+                self.s.safe_retract_standoff_m
+                if self.phase is Phase.SAFE_RETRACT
+                else self.s.standoff_m
+            )
+            self._retract_target = np.array([0.0, 0.0, -standoff])
+            tip = x.tip_insertion_m
+            inside = float(tip[2]) > 0.0
+            off_axis = math.hypot(float(tip[0]), float(tip[1])) > self.s.stroke_reach_tolerance_m
+            self._axis_target = np.array([0.0, 0.0, float(tip[2])]) if inside and off_axis else None
+        if self._axis_target is not None:
+            depth = float(x.tip_insertion_m[2])
+            if depth < self._axis_target[2] - self.s.approach_tolerance_m:
+                # a back-off moved the tip out: never go back in to reach the axis
+                self._axis_target = np.array([0.0, 0.0, depth])
+            target = self._tool_pose_for_tip(self._axis_target)
+            if not self._reached(x, target):
+                return target
+            self._axis_target = None  # on the axis: now straight out
+        return self._tool_pose_for_tip(self._retract_target)
+
+    def _do_retract(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if self._timed_out(x):
+            return self._fail(x, "RETRACT timed out")
+        target = self._out_of_mouth_target(x)
+        if target is None:
+            return self._fail(x, "RETRACT: no arm state")
+        if self._reached(x, target):
+            self._enter(Phase.DONE, x.time_s)
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        return self._decision(
+            Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.transfer_speed_mps
+        )
+
+    def _do_done(self, x: SequencerInputs) -> Decision:
+        return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
+
+    def _do_safe_retract(self, x: SequencerInputs) -> Decision:
+        # Keep holding the swab: dropping it in the throat is worse than any fault.
+        g = self.s.gripper_kpa if x.gripper_kpa > 0.5 * self.s.gripper_kpa else 0.0
+        target = self._out_of_mouth_target(x)
+        # "inside" with the stand-off as margin: the lips are only known to the mouth
+        # detection's accuracy (a nominal -2 mm was +1 mm inside the lips in the fault sweep)
+        inside = x.tip_insertion_m is not None and float(x.tip_insertion_m[2]) > -self.s.standoff_m
+        if self._retract_from_inside is None:  # a fault outside the mouth holds at once
+            self._retract_from_inside = inside and self.task_mode is TaskMode.SAMPLING
+        if target is None or not self._retract_from_inside or self._reached(x, target):
+            self._enter(Phase.HOLD, x.time_s)
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        return self._decision(
+            Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.transfer_speed_mps
+        )
+
+    # -- the force-compliance task ------------------------------------------------------------
+    def _begin_compliance(self, x: SequencerInputs) -> Decision:
+        if x.arm_position_m is None or x.arm_rotvec_rad is None:
+            return self._fail(x, "COMPLY: no arm state")
+        rotation = rotvec_to_matrix(x.arm_rotvec_rad)
+        tip_world = x.arm_position_m + rotation @ np.array([0.0, 0.0, self.s.tip_offset_m])
+        # the tool's own frame: the tactile offsets are tool-frame, so no rotation between them
+        self.frame = InsertionFrame(tip_world, rotation, np.asarray(x.arm_rotvec_rad).copy())
+        self._enter(Phase.COMPLY, x.time_s)
+        self._restart = True
+        return self._do_comply(x)
+
+    def _do_comply(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa
+        if x.time_s - self._phase_start_s >= self.s.compliance_duration_s:
+            self._enter(Phase.DONE, x.time_s)
+            return self._decision(Mode.STOP, gripper_kpa=g)
+        # zero blob desired on every axis, anchored where COMPLY began (x_d = 0): the AVF's
+        # integral carries the arm along a push and holds it where the push ends
+        return self._decision(
+            Mode.ADMITTANCE,
+            gripper_kpa=g,
+            speed_mps=self.s.transfer_speed_mps,
+            t_d=self._zero3,
+            anchor=self._zero3,
+            compliant=(True, True, True),
+        )
+
+    def _do_hold(self, x: SequencerInputs) -> Decision:
+        g = self.s.gripper_kpa if x.gripper_kpa > 0.5 * self.s.gripper_kpa else 0.0
+        return self._decision(Mode.STOP, gripper_kpa=g)
+
+
+class OffsetForForce:
+    """Protocol-like callable type: (axis, signed force N) -> tactile offset px."""
+
+    def __call__(self, axis: int, force_n: float) -> float: ...

@@ -1,0 +1,303 @@
+"""config.toml -> typed, validated, frozen settings.
+
+Each module declares its own section as a frozen dataclass whose fields carry their bounds
+(``param(min=..., max=...)``), in the style of Klipper's typed getters. Loading checks every
+value's type and range, rejects unknown and missing keys, and raises :class:`ConfigError`
+whose message names the key path, the value and what is allowed, e.g.::
+
+    config.toml: avf.mass_kg = -1.0: must be >= 0.001
+
+There are no defaults in code: config.toml is the one source of truth for every parameter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import importlib
+import math
+import re
+import sys
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+#: Top-level sections and the dataclass that owns each (module:Class, resolved on load so a
+#: module is imported only when its section is parsed).
+SECTIONS: dict[str, str] = {
+    "cycle": "swabd.control.cycle:CycleSettings",
+    "loop": "swabd.control.loop:LoopSettings",
+    "daemon": "swabd.app.daemon:DaemonSettings",
+    "tactile": "swabd.sensing.tactile:TactileSettings",
+    "force": "swabd.sensing.force:ForceSettings",
+    "calibration": "swabd.calibration.settings:CalibrationSettings",
+    "avf": "swabd.control.avf:AvfSettings",
+    "motion": "swabd.control.motion:MotionSettings",
+    "sequencer": "swabd.control.sequencer:SequencerSettings",
+    "safety": "swabd.control.safety:SafetySettings",
+    "position": "swabd.sensing.position:PositionSettings",
+    "sim": "hal_sim.settings:SimSettings",
+    "log": "swabd.log.writer:LogSettings",
+    "pumps": "drivers.pumps:PumpLinkSettings",
+    "camera": "drivers.camera:CameraSettings",
+    "arm": "drivers.piper:PiperSettings",
+    "control": "swabd.app.ctl:ControlSettings",
+}
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown, of the wrong type or out of range."""
+
+
+#: A value longer than this is shortened in messages (an error stays one readable line).
+MAX_SHOWN_CHARS = 80
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def _key(name: str) -> str:
+    """``name`` as TOML writes it: bare, or a basic string with every non-printable character
+    escaped, so a key with a newline (or U+2028) in it cannot split the one-line message."""
+    if _BARE_KEY.fullmatch(name):
+        return name
+    return '"' + "".join(_escape(c) for c in name) + '"'
+
+
+def _escape(char: str) -> str:
+    if char in '"\\':
+        return "\\" + char
+    if char.isprintable():
+        return char
+    code = ord(char)
+    return f"\\u{code:04X}" if code <= 0xFFFF else f"\\U{code:08X}"
+
+
+def _show(value: Any) -> str:
+    """A one-line, bounded ``repr`` of a value from the file, for error messages."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int beyond sys.get_int_max_str_digits (only from Python callers)
+        text = f"<{type(value).__name__} too large to print>"
+    if len(text) > MAX_SHOWN_CHARS:
+        text = text[: MAX_SHOWN_CHARS - 3] + "..."
+    return text
+
+
+def param(
+    doc: str = "",
+    *,
+    min: float | None = None,
+    max: float | None = None,
+    choices: tuple[str, ...] | None = None,
+    length: int | None = None,
+) -> Any:
+    """A settings field with its bounds; ``length`` fixes the size of a tuple field."""
+    return dataclasses.field(
+        metadata={"doc": doc, "min": min, "max": max, "choices": choices, "length": length}
+    )
+
+
+def _check_number(value: Any, kind: type, where: str, meta: dict[str, Any]) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where} = {_show(value)}: must be a {kind.__name__}")
+    if kind is int and not isinstance(value, int):
+        raise ConfigError(f"{where} = {_show(value)}: must be an integer")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where} = {_show(value)}: must be finite")
+    lo, hi = meta.get("min"), meta.get("max")
+    if lo is not None and value < lo:
+        raise ConfigError(f"{where} = {_show(value)}: must be >= {lo}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{where} = {_show(value)}: must be <= {hi}")
+    try:
+        return kind(value)
+    except OverflowError:  # an integer beyond the float range where no max is set
+        raise ConfigError(f"{where} = {_show(value)}: must be finite") from None
+
+
+def _convert(value: Any, hint: Any, where: str, meta: dict[str, Any]) -> Any:
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where} = {_show(value)}: must be a table [{where}]")
+        return parse_section(hint, value, where)
+    if origin is tuple:
+        args = typing.get_args(hint)
+        item = args[0]
+        if not isinstance(value, list):
+            raise ConfigError(f"{where} = {_show(value)}: must be an array")
+        length = meta.get("length")
+        if length is not None and len(value) != length:
+            raise ConfigError(f"{where} = {_show(value)}: must have exactly {length} elements")
+        return tuple(_convert(v, item, f"{where}[{i}]", meta) for i, v in enumerate(value))
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} = {_show(value)}: must be true or false")
+        return value
+    if hint in (int, float):
+        return _check_number(value, hint, where, meta)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} = {_show(value)}: must be a string")
+        choices = meta.get("choices")
+        if choices is not None and value not in choices:
+            raise ConfigError(f"{where} = {_show(value)}: must be one of {', '.join(choices)}")
+        return value
+    if isinstance(hint, types.UnionType):
+        raise ConfigError(f"{where}: optional values are not supported; set a value")
+    raise TypeError(f"unsupported settings type {hint!r} at {where}")
+
+
+def parse_section(cls: type[T], raw: dict[str, Any], where: str) -> T:
+    """Build the frozen dataclass ``cls`` from the TOML table ``raw`` found at ``where``."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(raw) - set(fields))
+    if unknown:
+        close = difflib.get_close_matches(unknown[0], fields, n=1)
+        hint = f"; did you mean {close[0]}?" if close else ""
+        raise ConfigError(
+            f"{where}.{_key(unknown[0])}: unknown key (allowed: {', '.join(sorted(fields))}){hint}"
+        )
+    values: dict[str, Any] = {}
+    for name, field in fields.items():
+        key = f"{where}.{name}" if where else name
+        if name not in raw:
+            raise ConfigError(f"{key}: missing (expected {_describe(hints[name])})")
+        values[name] = _convert(raw[name], hints[name], key, dict(field.metadata))
+    instance = cls(**values)
+    validate = getattr(instance, "validate", None)
+    if validate is not None:
+        try:
+            validate()
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    return instance
+
+
+def _describe(hint: Any) -> str:
+    if dataclasses.is_dataclass(hint):
+        return "a table"
+    return getattr(hint, "__name__", str(hint))
+
+
+def section_class(name: str) -> type:
+    module_name, _, class_name = SECTIONS[name].partition(":")
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+class Config:
+    """The whole validated configuration: one attribute per top-level section."""
+
+    def __init__(self, path: Path, raw: dict[str, Any], sections: dict[str, Any]) -> None:
+        self.path = path
+        self.raw = raw  # kept for logging the configuration as metadata
+        self._sections = sections
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self.__dict__["_sections"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def replace(self, name: str, **changes: Any) -> Config:
+        """A copy with fields of section ``name`` changed (for tests and tools)."""
+        sections = dict(self._sections)
+        sections[name] = dataclasses.replace(sections[name], **changes)
+        return Config(self.path, self.raw, sections)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return self.__dict__
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+
+
+def load(path: str | Path, sections: tuple[str, ...] | None = None) -> Config:
+    """Read and validate ``path``. ``sections`` restricts which sections are parsed."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not valid UTF-8: byte 0x{data[exc.start]:02x} "
+            f"(at {_coordinates(data, exc.start)})"
+        ) from None
+    return loads(text, path, sections)
+
+
+def _coordinates(text: str | bytes, pos: int) -> str:
+    """'line L, column C' (1-based) of offset ``pos``, as tomllib writes them."""
+    newline = "\n" if isinstance(text, str) else b"\n"
+    line = text.count(newline, 0, pos) + 1  # type: ignore[arg-type]
+    start = text.rfind(newline, 0, pos) + 1  # type: ignore[arg-type]
+    return f"line {line}, column {pos - start + 1}"
+
+
+#: What tomllib cannot parse without failing outside TOMLDecodeError, and where to look for it.
+_MAX_DIGITS = sys.get_int_max_str_digits()
+_HUGE_INTEGER = re.compile(rf"(?:[0-9]_?){{{_MAX_DIGITS + 1},}}")
+_DEEP_NESTING = re.compile(r"[\[{](?:\s*[\[{]){49}")
+
+
+def _parse_toml(text: str) -> dict[str, Any]:
+    """tomllib.loads with every failure as one line with the line and column."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        message = str(exc).replace(
+            "(at end of document)", f"(at end of document, {_coordinates(text, len(text))})"
+        )
+    except ValueError as exc:  # int() refuses > 4300 digits (sys.get_int_max_str_digits)
+        found = _HUGE_INTEGER.search(text)
+        if found:
+            where = _coordinates(text, found.start())
+            message = f"integer with more than {_MAX_DIGITS} digits (at {where})"
+        else:
+            message = str(exc)
+    except RecursionError:
+        found = _DEEP_NESTING.search(text)
+        where = f" (at {_coordinates(text, found.start())})" if found else ""
+        message = f"arrays or inline tables nested too deeply{where}"
+    raise ConfigError(f"not valid TOML: {' '.join(message.split())}")
+
+
+def loads(text: str, path: str | Path, sections: tuple[str, ...] | None = None) -> Config:
+    """Validate configuration ``text``; ``path`` names it in errors (e.g. a log's copy)."""
+    path = Path(path)
+    prefix = f"{path}: "
+    try:
+        raw = _parse_toml(text)
+    except ConfigError as exc:
+        raise ConfigError(f"{prefix}{exc}") from None
+    unknown = sorted(set(raw) - set(SECTIONS))
+    if unknown:
+        name = unknown[0]
+        if not isinstance(raw[name], dict):  # a key above the first [section] header
+            raise ConfigError(
+                f"{prefix}{_key(name)}: unknown top-level key (keys belong in a section: "
+                f"{', '.join(SECTIONS)})"
+            )
+        raise ConfigError(
+            f"{prefix}[{_key(name)}]: unknown section (allowed: {', '.join(SECTIONS)})"
+        )
+    wanted = sections if sections is not None else tuple(SECTIONS)
+    parsed: dict[str, Any] = {}
+    for name in wanted:
+        if name not in raw:
+            raise ConfigError(f"{prefix}[{name}]: missing section")
+        if not isinstance(raw[name], dict):
+            raise ConfigError(f"{prefix}{name} = {_show(raw[name])}: must be a table [{name}]")
+        try:
+            parsed[name] = parse_section(section_class(name), raw[name], name)
+        except ConfigError as exc:
+            raise ConfigError(f"{prefix}{exc}") from None
+    return Config(path, raw, parsed)

@@ -1,0 +1,413 @@
+"""Fault injection for the stepped simulation: one named fault per episode, at a seeded time.
+
+A :class:`FaultInjector` wraps the simulated camera, pumps and arm (the core sees ordinary
+``swabd.core.hal`` devices) and changes the world (the patient's head, the tissue, the pump
+circuits) when the fault begins. It also judges, from the truth and from what the devices
+delivered, the first cycle at which the fault became *observable* (the first faulty sample
+reached the core, or an input's freshness limit ran out), and records the core's first
+reaction to it (a latched fault or a soft-limit back-off), so ``swabd sim --faults`` can report
+detection latency per kind. SIGKILL is not a stepped-simulation fault (nothing is left to
+react): the loopback test kills the real daemon instead (tests/test_loopback_kill.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from swabd.core.hal import ArmState, PumpState, TactileFrame
+
+if TYPE_CHECKING:
+    from hal_sim.devices import SimDevices
+    from hal_sim.world import SimWorld
+    from swabd.control.cycle import CycleRecord
+    from swabd.core.config import Config
+
+CAMERA_KINDS = (
+    "camera_freeze",
+    "camera_disconnect",
+    "black_frames",
+    "saturated_frames",
+    "wrong_size_frames",
+    "blob_vanish",
+    "lighting_jump",
+)
+PUMP_KINDS = ("serial_garbage", "pump_link_loss", "gripper_leak", "vacuum_loss", "over_pressure")
+ARM_KINDS = ("can_bus_off", "arm_feedback_stop", "arm_lag_spike", "arm_not_following")
+PATIENT_KINDS = ("head_toward", "head_away", "stiffness_change")
+PROCESS_KINDS = ("cpu_stall", "sigterm")
+FAULT_KINDS = CAMERA_KINDS + PUMP_KINDS + ARM_KINDS + PATIENT_KINDS + PROCESS_KINDS
+#: the arm no longer answers (or ignores its commands): the reaction is to stop, not retract
+ARM_SILENT_KINDS = ("can_bus_off", "arm_feedback_stop", "arm_not_following")
+#: observable by the supervisor's response model of the arm (ArmTracking)
+TRACKING_KINDS = ("arm_lag_spike", "arm_not_following")
+
+HEAD_SPEED_MPS = 0.05  # the issue's worst case: 50 mm/s
+HEAD_TRAVEL_S = 0.4  # then the head stops (20 mm)
+STIFFNESS_FACTOR = 2.5
+LAG_SPIKE_S = 0.15  # extra command delay
+LAG_SPIKE_FOR_S = 1.0  # for this long
+LIGHTING_GAIN = 1.4
+STALL_CYCLES = 6  # a 48 ms stall of the control process
+OVER_PRESSURE_KPA = 35.0  # a regulator stuck on, below the firmware's ceiling
+
+
+@dataclass(frozen=True)
+class FaultPlan:
+    kind: str
+    trigger_phase: str  # "insert" or "sample": the onset is this long after it begins
+    delay_s: float
+
+
+def plan_fault(kind: str, rng: np.random.Generator) -> FaultPlan:
+    """Seeded onset: in INSERT (a quarter of episodes) or during SAMPLE."""
+    if kind not in FAULT_KINDS:
+        raise ValueError(f"unknown fault kind {kind!r} (known: {', '.join(FAULT_KINDS)})")
+    if rng.random() < 0.25:
+        return FaultPlan(kind, "insert", float(rng.uniform(0.0, 0.8)))
+    return FaultPlan(kind, "sample", float(rng.uniform(0.2, 7.0)))
+
+
+class FaultInjector:
+    def __init__(
+        self,
+        plan: FaultPlan,
+        world: SimWorld,
+        devices: SimDevices,
+        config: Config,
+        rng: np.random.Generator,
+    ) -> None:
+        self.plan = plan
+        self.kind = plan.kind
+        self.world = world
+        self.config = config
+        self.rng = rng  # the fault's own stream (the garbage bytes)
+        self.camera = FaultyCamera(devices.camera, self)
+        self.pumps = FaultyPumps(devices.pumps, self)
+        self.arm = FaultyArm(devices.arm, self)
+        self.time_s = 0.0
+        self.period_s = config.cycle.period_s
+        self._trigger_s = math.nan
+        self.onset_s = math.nan  # when the fault began (NaN: not yet / never)
+        self.observable_s = math.nan  # first cycle at which the core could see it
+        self.detected_s = math.nan  # first reaction of the core at/after the onset
+        self.detected_by = ""
+        self._stall_left = 0
+        self._head_stop_s = math.nan
+        self.sigterm_due = False
+
+    @property
+    def active(self) -> bool:
+        return not math.isnan(self.onset_s)
+
+    def observe(self) -> None:
+        if self.active and math.isnan(self.observable_s):
+            self.observable_s = self.time_s
+
+    # -- per cycle ------------------------------------------------------------------------
+    def before_cycle(self, time_s: float, phase: str) -> bool:
+        """Called before each control cycle; False: the cycle does not run (a CPU stall)."""
+        self.time_s = time_s
+        if math.isnan(self._trigger_s) and phase == self.plan.trigger_phase:
+            self._trigger_s = time_s + self.plan.delay_s
+        if not self.active and time_s >= self._trigger_s:
+            self._begin(time_s)
+        if not self.active:
+            return True
+        if not math.isnan(self._head_stop_s) and time_s >= self._head_stop_s:
+            self.world.move_head(None)
+            self._head_stop_s = math.nan
+        self._judge_observable()
+        if self._stall_left > 0:
+            self._stall_left -= 1
+            return False
+        return True
+
+    def after_cycle(self, record: CycleRecord, tracking) -> None:
+        """``tracking``: the supervisor's ArmTracking after this cycle's check."""
+        if not self.active or not math.isnan(self.detected_s):
+            return
+        self._judge_tracking(tracking)
+        verdict = record.verdict
+        if verdict.fault:
+            self.detected_s, self.detected_by = record.time_s, verdict.code or "fault"
+        elif verdict.backoff:
+            self.detected_s, self.detected_by = record.time_s, "force_soft"
+        elif record.decision.phase.value in ("safe_retract", "hold") and record.fault:
+            self.detected_s, self.detected_by = record.time_s, "task"
+        if self.kind in TRACKING_KINDS and not math.isnan(self.detected_s):
+            self.observe()  # caught on the noisy feedback before the true error crossed: at once
+
+    # -- the fault's start ----------------------------------------------------------------
+    def _begin(self, time_s: float) -> None:
+        self.onset_s = time_s
+        kind, world = self.kind, self.world
+        pumps = world.pumps
+        if kind == "gripper_leak":
+            pumps.gripper_setpoint_kpa = 0.0  # a valve stuck open: vents at the circuit's rate
+        elif kind == "over_pressure":
+            pumps.gripper_setpoint_kpa = OVER_PRESSURE_KPA
+        elif kind == "vacuum_loss":
+            pumps.sensor_setpoint_kpa = 0.0
+        elif kind in ("head_toward", "head_away"):
+            axis = world.mouth_pose_world().insertion_axis  # into the mouth
+            sign = -1.0 if kind == "head_toward" else 1.0
+            world.move_head(sign * HEAD_SPEED_MPS * np.asarray(axis))
+            self._head_stop_s = time_s + HEAD_TRAVEL_S
+        elif kind == "stiffness_change":
+            world.scale_tissue_stiffness(STIFFNESS_FACTOR)
+        elif kind == "cpu_stall":
+            self._stall_left = STALL_CYCLES
+        elif kind == "sigterm":
+            self.sigterm_due = True
+        elif kind == "can_bus_off":
+            self.observe()  # the driver reads the bus state on its next receive timeout
+
+    def _judge_observable(self) -> None:
+        """Freshness- and truth-based observability (delivery-based kinds call observe())."""
+        if not math.isnan(self.observable_s):
+            return
+        s, t, kind = self.config.safety, self.time_s, self.kind
+        if kind == "pump_link_loss" and self.pumps.frozen is not None:
+            if t - self.pumps.frozen.capture_time_s > s.max_pump_age_s:
+                self.observe()
+        elif kind == "arm_feedback_stop" and self.arm.frozen is not None:
+            if t - self.arm.frozen.capture_time_s > s.max_arm_age_s:
+                self.observe()
+        elif kind in ("head_toward", "head_away", "stiffness_change"):
+            if self.world.contact_force_magnitude_n > s.soft_force_limit_n:
+                self.observe()
+        elif kind == "cpu_stall" and self._stall_left == 0:
+            self.observe()  # the loop resumes knowing it missed deadlines
+        elif kind == "sigterm":
+            self.observe()
+
+    def _judge_tracking(self, tracking) -> None:
+        """Lag / refusal: observable once the arm's *true* motion (no feedback noise) leaves
+        the supervisor's response model by more than its tolerance. (Judged on the measured
+        motion, a single noise sample over the tolerance while the arm's error was still at it
+        set the clock early: one arm that stopped during a ~20 mm/s command read 7 cycles.)"""
+        if self.kind not in TRACKING_KINDS or tracking.expected is None:
+            return
+        arm = self.world.arm
+        true = arm.velocity if tracking.mode == "velocity" else arm.position
+        if float(np.linalg.norm(np.asarray(true) - tracking.expected)) > tracking.tolerance:
+            self.observe()
+
+    # -- report -----------------------------------------------------------------------------
+    def report(self, final_phase: str, tip_outside: bool) -> dict[str, object]:
+        latency = math.nan
+        if not math.isnan(self.detected_s) and not math.isnan(self.observable_s):
+            latency = max(0.0, (self.detected_s - self.observable_s) / self.period_s)
+        return {
+            "kind": self.kind,
+            "injected": self.active,
+            "onset_s": None if not self.active else round(self.onset_s, 4),
+            "observable": not math.isnan(self.observable_s),
+            "detected": not math.isnan(self.detected_s),
+            "detected_by": self.detected_by,
+            "detect_latency_cycles": None if math.isnan(latency) else round(latency, 2),
+            "retracted": final_phase == "hold" and tip_outside,
+            "hold": final_phase == "hold",
+        }
+
+
+# --- device wrappers ----------------------------------------------------------------------
+class FaultyCamera:
+    """The simulated camera with image faults applied to frames captured after the onset."""
+
+    def __init__(self, inner, injector: FaultInjector) -> None:
+        self._inner = inner
+        self._inj = injector
+        self._last: TactileFrame | None = None  # the last frame delivered before the onset
+        self._frozen_image: np.ndarray | None = None
+        self._out: TactileFrame | None = None
+        self._disconnected = False
+
+    def latest_truth(self):
+        return self._inner.latest_truth()
+
+    @property
+    def rendered_count(self) -> int:
+        return self._inner.rendered_count
+
+    def link_fault(self) -> str:
+        if self._disconnected:
+            return "camera: read failed (device disconnected); reconnecting"
+        return ""
+
+    def latest(self) -> TactileFrame | None:
+        inj = self._inj
+        if not inj.active or inj.kind not in CAMERA_KINDS:
+            self._last = self._inner.latest()
+            return self._last
+        frame = self._inner.latest()
+        if frame is None or (self._last is not None and frame.sequence == self._last.sequence):
+            return self._last if self._out is None else self._out
+        if inj.kind == "camera_disconnect":
+            self._disconnected = True
+            inj.observe()
+            return self._last  # nothing new ever arrives
+        if self._out is None or self._out.sequence != frame.sequence:
+            self._out = TactileFrame(self._fault_image(frame), frame.sequence, frame.capture_time_s)
+            inj.observe()
+        return self._out
+
+    def _fault_image(self, frame: TactileFrame) -> np.ndarray:
+        kind, image = self._inj.kind, frame.image
+        if kind == "camera_freeze":
+            if self._frozen_image is None:
+                base = self._last.image if self._last is not None else image
+                self._frozen_image = base.copy()
+            return self._frozen_image
+        if kind == "black_frames":
+            return np.zeros_like(image)
+        if kind == "saturated_frames":
+            return np.full_like(image, 255)
+        if kind == "wrong_size_frames":
+            return np.ascontiguousarray(image[::2, ::2])
+        if kind == "lighting_jump":
+            return np.clip(image.astype(np.float32) * LIGHTING_GAIN, 0, 255).astype(np.uint8)
+        # blob_vanish: the film without the swab's blob (the swab left the film)
+        return self._inner.renderer.render(None, frame.capture_time_s)
+
+
+class FaultyPumps:
+    """Pump telemetry through the fault: frozen (link loss) or through a corrupted serial line."""
+
+    def __init__(self, inner, injector: FaultInjector) -> None:
+        from protocols.pump import FrameDecoder
+
+        self._inner = inner
+        self._inj = injector
+        self.frozen: PumpState | None = None
+        self._decoder = FrameDecoder()
+        self._state: PumpState | None = None
+        self._last_capture = math.nan
+        self._sequence = 0
+        self._fault = ""
+
+    def link_fault(self) -> str:
+        return self._fault
+
+    def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:
+        kind = self._inj.kind if self._inj.active else ""
+        if kind in ("gripper_leak", "over_pressure", "vacuum_loss"):
+            return  # the circuit no longer obeys (the world's setpoint was overridden)
+        self._inner.set_pressures(gripper_kpa, sensor_kpa)
+
+    def state(self) -> PumpState | None:
+        inj = self._inj
+        state = self._inner.state()
+        if not inj.active or inj.kind not in PUMP_KINDS:
+            self._state = state
+            return state
+        if inj.kind == "pump_link_loss":
+            if self.frozen is None:
+                self.frozen = self._state
+            return self.frozen
+        if inj.kind == "serial_garbage":
+            return self._through_garbage(state)
+        if state is not None and not self._in_bands(state):
+            inj.observe()
+        self._state = state
+        return state
+
+    def _in_bands(self, state: PumpState) -> bool:
+        s = self._inj.config.safety
+        return (
+            s.gripper_band_kpa[0] <= state.gripper_kpa <= s.gripper_band_kpa[1]
+            and s.sensor_band_kpa[0] <= state.sensor_kpa <= s.sensor_band_kpa[1]
+        )
+
+    def _through_garbage(self, state: PumpState | None) -> PumpState | None:
+        """Each new telemetry sample is encoded as a real frame, corrupted, and decoded."""
+        from protocols import pump as proto
+
+        if state is None or state.capture_time_s == self._last_capture:
+            return self._state
+        self._last_capture = state.capture_time_s
+        self._sequence = (self._sequence + 1) & 0xFFFF
+        message = proto.Telemetry(
+            int(state.capture_time_s * 1e3) & 0xFFFFFFFF,
+            state.gripper_kpa,
+            state.sensor_kpa,
+            state.gripper_kpa,
+            state.sensor_kpa,
+            proto.Flags(0),
+        )
+        wire = bytearray(proto.encode(message, self._sequence))
+        rng = self._inj.rng
+        if rng.random() < 0.5:  # bit flips
+            for _ in range(int(rng.integers(1, 4))):
+                i = int(rng.integers(0, len(wire) - 1))
+                wire[i] ^= 1 << int(rng.integers(0, 8))
+        else:  # a burst of random bytes in the middle of the frame
+            i = int(rng.integers(1, len(wire) - 1))
+            wire[i:i] = (
+                rng.integers(0, 256, size=int(rng.integers(1, 12))).astype(np.uint8).tobytes()
+            )
+        for item in self._decoder.feed(bytes(wire)):
+            if isinstance(item, proto.Frame) and isinstance(item.message, proto.Telemetry):
+                self._state = state  # a corruption the CRC did not catch would land here
+            elif not isinstance(item, proto.Frame):
+                self._fault = (
+                    f"pump serial line corrupt: {self._decoder.rejected_total} bad frames "
+                    f"(last: {item.kind})"
+                )
+                self._inj.observe()
+        return self._state
+
+
+class FaultyArm:
+    """The simulated arm with its link, its feedback or its command path broken."""
+
+    def __init__(self, inner, injector: FaultInjector) -> None:
+        self._inner = inner
+        self._inj = injector
+        self.frozen: ArmState | None = None
+        self._state: ArmState | None = None
+
+    def _kind(self) -> str:
+        return self._inj.kind if self._inj.active else ""
+
+    def link_fault(self) -> str:
+        if self._kind() == "can_bus_off":
+            return "arm CAN bus is in error state (bus off)"
+        return ""
+
+    def state(self) -> ArmState | None:
+        kind = self._kind()
+        if kind in ("can_bus_off", "arm_feedback_stop"):
+            if self.frozen is None:
+                self.frozen = self._state
+            return self.frozen
+        self._state = self._inner.state()
+        return self._state
+
+    def enable(self) -> None:
+        if self._kind() not in ("can_bus_off", "arm_not_following"):
+            self._inner.enable()
+
+    def stop(self) -> None:
+        if self._kind() not in ("can_bus_off", "arm_not_following"):
+            self._inner.stop()
+
+    def command_velocity(self, velocity_mps: np.ndarray) -> None:
+        if self._forward():
+            self._inner.command_velocity(velocity_mps)
+
+    def command_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
+        if self._forward():
+            self._inner.command_pose(position_m, rotvec_rad)
+
+    def _forward(self) -> bool:
+        kind = self._kind()
+        if kind in ("can_bus_off", "arm_not_following"):
+            return False  # dropped: the arm's own command timeout brings it to rest
+        spike = kind == "arm_lag_spike" and self._inj.time_s < self._inj.onset_s + LAG_SPIKE_FOR_S
+        self._inner.extra_delay_s = LAG_SPIKE_S if spike else 0.0
+        return True

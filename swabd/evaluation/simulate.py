@@ -1,0 +1,638 @@
+"""`swabd sim`: seeded samplings against simulated patients, in stepped simulated time.
+
+Each episode draws a patient from its own seed, builds the simulated world and devices, and
+drives the *same* :class:`swabd.control.cycle.Cycle` the daemon runs, with a stepped clock: advance
+the world to t, run one cycle at t, t += period. Nothing here feeds the controller anything
+but the hal devices; the simulator's truth is read only to score the episode.
+
+Scoring (the issue's definitions):
+
+* success: DONE with no fault, every area sampled for its L strokes, and each area's mean
+  *true* contact force while stroking inside the force band;
+* force estimate error: |f_est - f_true| (vector norm, tool frame) over cycles whose true
+  contact force is 0.05-0.35 N;
+* blob-centre error: per new frame with contact, measured vs the renderer's truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import statistics
+import sys
+import time
+import zlib
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from swabd.control.cycle import Cycle, CycleRecord
+from swabd.control.sequencer import Phase, Step, TaskMode
+from swabd.core.config import Config, ConfigError
+from swabd.sensing.force import ForceCalibration
+from swabd.sensing.tactile import ContactStatus
+
+FORCE_EVAL_RANGE_N = (0.05, 0.35)
+MAX_EPISODE_S = 60.0
+WARM_UP_S = 0.2  # devices streaming before the start command (the sampling is timed from it)
+AFTERMATH_S = 0.5  # with an injected fault, the world is watched this long after DONE/HOLD
+
+
+@dataclass
+class EpisodeResult:
+    episode: int
+    seed: int
+    success: bool
+    phase: str
+    fault: str
+    fault_kind: str
+    duration_s: float  # sampling: from leaving the initial pose (APPROACH) to DONE
+    task_duration_s: float  # from start, including PREPARE and GRIP
+    peak_force_n: float
+    mean_sampling_force_n: float
+    area_forces_n: dict[str, float]
+    area_strokes: dict[str, int]
+    force_errors_n: list[float] = field(repr=False)
+    blob_errors_px: list[float] = field(repr=False)
+    sim_time_s: float
+    wall_time_s: float
+    cycle_compute_s: list[float] = field(repr=False)
+    fault_report: dict[str, object] | None = None  # --faults: what was injected and seen
+
+
+def fault_kind(reason: str) -> str:
+    """A short, stable category of a fault reason, for counting."""
+    if not reason:
+        return ""
+    head = reason.split(":")[0] if ":" in reason else reason
+    words = [w for w in head.replace("-", " ").split() if not any(c.isdigit() for c in w)]
+    return "_".join(words[:4]).lower()
+
+
+class EpisodeScore:
+    """The scoring of one sampling, cycle by cycle (the definitions above), shared by the
+    stepped simulation (:meth:`Episode.run`) and the loopback (``swabd/app/loopback.py``: the
+    daemon's log joined with ``hal_sim serve``'s trace), so both report the same numbers."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.peak_force_n = 0.0
+        self.force_errors_n: list[float] = []
+        self.blob_errors_px: list[float] = []
+        self.compute_s: list[float] = []
+        self.approach_time_s = math.nan
+        self._sampling_sum_n, self._sampling_samples = 0.0, 0
+        self._area_sums: dict[str, list[float]] = {}
+
+    def add_world_force(self, true_force_n: float) -> None:
+        """A cycle that did not run (a stall): only the peak sees the world."""
+        self.peak_force_n = max(self.peak_force_n, true_force_n)
+
+    def add_cycle(
+        self,
+        time_s: float,
+        phase: Phase,
+        step: str,
+        area: str,
+        compute_s: float,
+        true_force_n: float,
+        true_force_tool_n: np.ndarray,
+        estimate_tool_n: np.ndarray,
+        estimate_magnitude_n: float,
+        blob_error_px: float = math.nan,
+    ) -> None:
+        """One cycle: its decision, compute time, the estimate and the truth at its time;
+        ``blob_error_px`` for a new frame with contact whose truth is known (else NaN)."""
+        self.compute_s.append(compute_s)
+        self.peak_force_n = max(self.peak_force_n, true_force_n)
+        if not math.isnan(blob_error_px):
+            self.blob_errors_px.append(blob_error_px)
+        lo, hi = FORCE_EVAL_RANGE_N
+        if lo <= true_force_n <= hi and math.isfinite(estimate_magnitude_n):
+            self.force_errors_n.append(float(np.linalg.norm(estimate_tool_n - true_force_tool_n)))
+        if phase is Phase.APPROACH and math.isnan(self.approach_time_s):
+            self.approach_time_s = time_s
+        if phase is Phase.SAMPLE and step == Step.STROKES.value:
+            self._sampling_sum_n += true_force_n
+            self._sampling_samples += 1
+            sums = self._area_sums.setdefault(area, [0.0, 0])
+            sums[0] += true_force_n
+            sums[1] += 1
+
+    def result(
+        self,
+        *,
+        episode: int,
+        seed: int,
+        phase: str,
+        fault: str,
+        area_strokes: dict[str, int],
+        start_time_s: float,
+        end_time_s: float,
+        sim_time_s: float,
+        wall_time_s: float,
+    ) -> EpisodeResult:
+        """The episode's result; success: DONE, no fault, every area's strokes and mean true
+        stroking force inside the band."""
+        s = self.config.sequencer
+        area_forces = {a: total / n for a, (total, n) in self._area_sums.items() if n}
+        band_lo, band_hi = s.force_band_n
+        success = (
+            phase == Phase.DONE.value
+            and not fault
+            and all(
+                area_strokes.get(a, 0) >= s.strokes_per_area
+                and band_lo <= area_forces.get(a, math.nan) <= band_hi
+                for a in s.areas
+            )
+        )
+        approach = self.approach_time_s
+        return EpisodeResult(
+            episode=episode,
+            seed=seed,
+            success=success,
+            phase=phase,
+            fault=fault,
+            fault_kind=fault_kind(fault),
+            duration_s=end_time_s - (start_time_s if math.isnan(approach) else approach),
+            task_duration_s=end_time_s - start_time_s,
+            peak_force_n=self.peak_force_n,
+            mean_sampling_force_n=(
+                self._sampling_sum_n / self._sampling_samples
+                if self._sampling_samples
+                else math.nan
+            ),
+            area_forces_n=area_forces,
+            area_strokes=area_strokes,
+            force_errors_n=self.force_errors_n,
+            blob_errors_px=self.blob_errors_px,
+            sim_time_s=sim_time_s,
+            wall_time_s=wall_time_s,
+            cycle_compute_s=self.compute_s,
+        )
+
+
+#: keys the simulated camera and the perception must agree on (the simulator renders the
+#: sensor that [tactile] describes)
+SHARED_GEOMETRY = ("image_width_px", "image_height_px", "sensing_centre_px", "sensing_radius_px")
+
+
+def check_sim_matches_device(config: Config) -> None:
+    """The renderer draws the sensor perception expects; a mismatch is a config error."""
+    for key in SHARED_GEOMETRY:
+        device, rendered = getattr(config.tactile, key), getattr(config.sim.renderer, key)
+        if device != rendered:
+            raise ConfigError(
+                f"{config.path}: sim.renderer.{key} = {rendered!r} differs from "
+                f"tactile.{key} = {device!r}: the simulator must render the configured sensor"
+            )
+
+
+def calibration_file(config: Config) -> Path:
+    path = Path(config.force.calibration_file)
+    return path if path.is_absolute() else config.path.resolve().parent / path
+
+
+def load_calibration(config: Config) -> ForceCalibration:
+    return ForceCalibration.load(calibration_file(config))
+
+
+def camera_settings(config: Config) -> dict[str, float | str]:
+    r = config.sim.renderer
+    return {"source": "hal_sim", "width_px": r.image_width_px, "height_px": r.image_height_px}
+
+
+class Episode:
+    """One simulated sampling: world, devices, locator and the cycle, on a stepped clock."""
+
+    def __init__(
+        self,
+        config: Config,
+        calibration: ForceCalibration,
+        seed: int,
+        index: int,
+        fault: str = "",
+        task_mode: TaskMode = TaskMode.SAMPLING,
+    ):
+        from hal_sim.devices import make_devices
+        from hal_sim.locator import SimMouthLocator
+        from hal_sim.patient import random_patient
+        from hal_sim.world import SimWorld
+        from swabd.calibration.files import grip_centring, load_grip
+
+        check_sim_matches_device(config)
+        self.config = config
+        self.seed, self.index = seed, index
+        self.task_mode = task_mode
+        rng = np.random.default_rng([seed, index])
+        self.patient = random_patient(config.sim, rng)
+        self.world = SimWorld(config.sim, self.patient, rng)
+        self.devices = make_devices(self.world, rng)
+        self.locator = SimMouthLocator.for_config(self.world, config, rng)
+        self.injector = None
+        camera, arm, pumps = self.devices.camera, self.devices.arm, self.devices.pumps
+        if fault:
+            from swabd.evaluation.fault_injection import FaultInjector, plan_fault
+
+            fault_rng = np.random.default_rng([seed, index, zlib.crc32(fault.encode())])
+            plan = plan_fault(fault, fault_rng)
+            self.injector = FaultInjector(plan, self.world, self.devices, config, fault_rng)
+            camera, arm, pumps = self.injector.camera, self.injector.arm, self.injector.pumps
+        self.camera = camera
+        self.cycle = Cycle(
+            config,
+            camera,
+            arm,
+            pumps,
+            self.locator,
+            calibration,
+            camera_settings(config),
+            grip_centring(config, load_grip(config)),
+        )
+        self.period_s = config.cycle.period_s
+
+    def run(
+        self, on_record=None, prerender: bool = False, max_time_s: float = MAX_EPISODE_S
+    ) -> EpisodeResult:
+        """Run the episode; ``prerender`` renders each frame before the cycle asks for it, so
+        the cycle's own compute time can be measured without the simulator's rendering."""
+        world, cycle = self.world, self.cycle
+        score = EpisodeScore(self.config)
+        wall0 = time.perf_counter()
+        t = 0.0
+        record: CycleRecord | None = None
+        started = False
+        start_time = WARM_UP_S
+        injector = self.injector
+        stalled = 0
+        end_s = math.inf  # with a fault: the aftermath of HOLD is watched a little longer
+        for k in range(int(max_time_s / self.period_s)):
+            t = k * self.period_s
+            world.advance(t)
+            if injector is not None:
+                if not injector.before_cycle(t, cycle.sequencer.phase.value):
+                    stalled += 1  # a CPU stall: the world goes on, the cycle does not run
+                    score.add_world_force(world.contact_force_magnitude_n)
+                    continue
+                cycle.deadline_misses, stalled = stalled, 0  # the loop reports what it missed
+                if injector.sigterm_due:
+                    injector.sigterm_due = False
+                    cycle.abort("SIGTERM")  # what the daemon's handler does
+            if not started and t >= WARM_UP_S:
+                # like the daemon: devices are checked first, then the operator starts
+                refusal = cycle.start(t, self.task_mode)
+                if refusal:
+                    cycle.sequencer.fault(refusal)
+                started = True
+                start_time = t
+            if prerender:
+                self.camera.latest()
+            record = cycle.step(t)
+            if injector is not None:
+                injector.after_cycle(record, cycle.safety.tracking)
+            blob_error = math.nan
+            measurement = record.percept.measurement
+            if measurement is not None and measurement.status is ContactStatus.CONTACT:
+                truth = self.camera.latest_truth()
+                if truth is not None:
+                    blob_error = math.hypot(
+                        measurement.x_px - truth.x_px, measurement.y_px - truth.y_px
+                    )
+            decision, estimate = record.decision, record.percept.force
+            score.add_cycle(
+                t,
+                decision.phase,
+                decision.step,
+                decision.area,
+                sum(record.stage_ns) * 1e-9,
+                world.contact_force_magnitude_n,
+                world.contact_force_tool_n,
+                estimate.force_n,
+                estimate.magnitude_n,
+                blob_error,
+            )
+            if on_record is not None:
+                on_record(record, world)
+            if decision.phase in (Phase.DONE, Phase.HOLD):
+                if injector is None:
+                    break
+                end_s = min(end_s, t + AFTERMATH_S)
+            if t >= end_s:
+                break
+        wall = time.perf_counter() - wall0
+        assert record is not None
+        sequencer = cycle.sequencer
+        if sequencer.phase not in (Phase.DONE, Phase.HOLD) and not sequencer.fault_reason:
+            sequencer.fault(f"episode timeout: still in {sequencer.phase.value} at {t:.1f} s")
+        result = score.result(
+            episode=self.index,
+            seed=self.seed,
+            phase=sequencer.phase.value,
+            fault=sequencer.fault_reason,
+            area_strokes={r.name: r.strokes for r in sequencer.results},
+            start_time_s=start_time,
+            end_time_s=record.time_s,
+            sim_time_s=record.time_s,
+            wall_time_s=wall,
+        )
+        if injector is not None:
+            result.fault_report = injector.report(
+                sequencer.phase.value, bool(world.tip_position_throat_m[2] < 0.0)
+            )
+        return result
+
+
+def episode_log_path(log: Path, index: int, episodes: int) -> Path:
+    """One file per episode: PATH itself for a single episode, PATH-eNNNN.mcap otherwise."""
+    if episodes == 1:
+        return log
+    return log.with_name(f"{log.stem}-e{index:04d}{log.suffix or '.mcap'}")
+
+
+def _run_one(args: tuple[Config, ForceCalibration, int, int, Path | None, str]) -> EpisodeResult:
+    """One episode (a picklable task): config, calibration, seed, index, log path, fault kind."""
+    config, calibration, seed, index, log_path, fault = args
+    episode = Episode(config, calibration, seed, index, fault)
+    if log_path is None:
+        return episode.run()
+    from swabd.calibration.files import grip_file
+    from swabd.log.cycle_logger import CycleLogger
+    from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
+
+    refusal = check_disk_budget(log_path, config.log)
+    if refusal:
+        raise ValueError(f"{log_path}: {refusal}; not starting")
+    metadata = default_metadata(
+        config_path=config.path,
+        calibration_path=calibration_file(config),
+        session={"command": "swabd sim", "seed": seed, "episode": index},
+        grip_path=grip_file(config),
+    )
+    # stepped time has no deadline: a full queue waits for the writer, nothing is dropped
+    writer = LogWriter(log_path, config.log, metadata, overwrite=True, block_when_full=True)
+    writer.start()
+    limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)
+    logger = CycleLogger(writer, time.time_ns(), limits)
+    try:
+        return episode.run(lambda record, _world: logger.record(record))
+    finally:
+        writer.finish()
+        if writer.error:
+            print(f"swabd: {log_path}: {writer.error}", file=sys.stderr)
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+def summarise(results: list[EpisodeResult]) -> dict[str, object]:
+    scored = [r for r in results if r.success] or results
+    durations = [r.duration_s for r in scored]
+    task_durations = [r.task_duration_s for r in scored]
+    force_errors = [e for r in results for e in r.force_errors_n]
+    blob_errors = [e for r in results for e in r.blob_errors_px]
+    compute = [c for r in results for c in r.cycle_compute_s]
+    sampling = [r.mean_sampling_force_n for r in results if math.isfinite(r.mean_sampling_force_n)]
+    successes = sum(r.success for r in results)
+    faults = Counter(r.fault_kind for r in results if r.fault_kind)
+
+    def clean(x: float) -> float | None:
+        return round(x, 6) if math.isfinite(x) else None
+
+    return {
+        "episodes": len(results),
+        "successes": successes,
+        "success_rate": clean(successes / len(results)),
+        "peak_force_n": clean(max(r.peak_force_n for r in results)),
+        "mean_sampling_force_n": clean(statistics.fmean(sampling) if sampling else math.nan),
+        "duration_s": {
+            "median": clean(statistics.median(durations)),
+            "max": clean(max(durations)),
+        },
+        "task_duration_s": {
+            "median": clean(statistics.median(task_durations)),
+            "max": clean(max(task_durations)),
+        },
+        "force_estimate_mae_n": clean(statistics.fmean(force_errors) if force_errors else math.nan),
+        "blob_centre_error_px": clean(_percentile(blob_errors, 50)),
+        "realtime_factor": clean(
+            sum(r.sim_time_s for r in results) / sum(r.wall_time_s for r in results)
+        ),
+        "cycle_compute_ms": {
+            "median": clean(_percentile(compute, 50) * 1e3),
+            "p99": clean(_percentile(compute, 99) * 1e3),
+        },
+        "faults": dict(sorted(faults.items())),
+    }
+
+
+def run_episodes(
+    config: Config,
+    episodes: int,
+    seed: int,
+    jobs: int,
+    progress=None,
+    log: Path | None = None,
+    faults: tuple[str, ...] = (),
+) -> list[EpisodeResult]:
+    """``faults``: run ``episodes`` episodes for each named fault kind instead (no logs)."""
+    calibration = load_calibration(config)
+    if faults:
+        tasks = [(config, calibration, seed, i, None, k) for k in faults for i in range(episodes)]
+    else:
+        tasks = [
+            (
+                config,
+                calibration,
+                seed,
+                i,
+                None if log is None else episode_log_path(log, i, episodes),
+                "",
+            )
+            for i in range(episodes)
+        ]
+    jobs = jobs or (os.cpu_count() or 1)
+    if jobs <= 1 or len(tasks) <= 1:
+        results = []
+        for task in tasks:
+            results.append(_run_one(task))
+            if progress:
+                progress(results[-1])
+        return results
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        results = []
+        for result in pool.map(_run_one, tasks, chunksize=1):
+            results.append(result)
+            if progress:
+                progress(result)
+    return results
+
+
+def summarise_faults(results: list[EpisodeResult]) -> dict[str, dict[str, object]]:
+    """Per fault kind: injected, observable, detected, worst latency and force, outcomes."""
+    out: dict[str, dict[str, object]] = {}
+    for r in results:
+        report = r.fault_report
+        if report is None:
+            continue
+        kind = str(report["kind"])
+        row = out.setdefault(
+            kind,
+            {
+                "episodes": 0,
+                "injected": 0,
+                "observable": 0,
+                "detected": 0,
+                "detect_latency_cycles": None,
+                "peak_force_n": 0.0,
+                "retracted": 0,
+                "hold": 0,
+                "detected_by": {},
+            },
+        )
+        row["episodes"] += 1  # type: ignore[operator]
+        row["peak_force_n"] = round(max(float(row["peak_force_n"]), r.peak_force_n), 4)  # type: ignore[arg-type]
+        if not report["injected"]:
+            continue
+        row["injected"] += 1  # type: ignore[operator]
+        row["observable"] += int(bool(report["observable"]))  # type: ignore[operator]
+        row["retracted"] += int(bool(report["retracted"]))  # type: ignore[operator]
+        row["hold"] += int(bool(report["hold"]))  # type: ignore[operator]
+        if report["detected"]:
+            row["detected"] += 1  # type: ignore[operator]
+            by = row["detected_by"]
+            assert isinstance(by, dict)
+            by[report["detected_by"]] = by.get(report["detected_by"], 0) + 1
+        latency = report["detect_latency_cycles"]
+        if latency is not None:
+            worst = row["detect_latency_cycles"]
+            row["detect_latency_cycles"] = latency if worst is None else max(worst, latency)  # type: ignore[call-overload]
+    return out
+
+
+def recover_unfinished(directory: Path) -> None:
+    """The start-up scan: logs left unfinished (SIGKILL, power loss) become valid files."""
+    from swabd.log.recover import find_unfinished, recover
+
+    for path in find_unfinished(directory):
+        try:
+            print(recover(path).summary(), file=sys.stderr)
+        except ValueError as exc:  # unreadable: say so, keep going
+            print(f"swabd: {exc}", file=sys.stderr)
+
+
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _episode_line(r: EpisodeResult) -> str:
+    areas = " ".join(
+        f"{a}={r.area_forces_n.get(a, math.nan):.3f}N×{r.area_strokes.get(a, 0)}"
+        for a in r.area_strokes
+    )
+    status = "ok  " if r.success else "FAIL"
+    why = f"  fault: {r.fault}" if r.fault else ""
+    return (
+        f"episode {r.episode:4d} {status} {r.phase:<12} {r.duration_s:6.2f} s  "
+        f"peak {r.peak_force_n:.3f} N  {areas}{why}"
+    )
+
+
+def run_cli(
+    config: Config,
+    episodes: int,
+    seed: int,
+    jobs: int,
+    as_json: bool,
+    log: str | None = None,
+    faults: str = "",
+) -> int:
+    if episodes < 1:
+        print("swabd: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    if faults:
+        return _run_faults_cli(config, episodes, seed, jobs, as_json, faults)
+    verbose = not as_json or episodes <= 20
+
+    def progress(result: EpisodeResult) -> None:
+        if verbose:
+            print(_episode_line(result), flush=True)
+
+    log_path = None if log is None else Path(log)
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        recover_unfinished(log_path.parent)
+    # SIGTERM ends the run like Ctrl-C: every open log is finished on the way out
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    results = run_episodes(config, episodes, seed, jobs, progress, log_path)
+    summary = summarise(results)
+    if as_json:
+        print(json.dumps(summary, allow_nan=False))
+    else:
+        print(_human_summary(summary))
+        if log_path is not None:
+            first = episode_log_path(log_path, 0, episodes)
+            more = f" (and {episodes - 1} more beside it)" if episodes > 1 else ""
+            print(f"log                 {first}{more}")
+    return 0 if summary["successes"] == summary["episodes"] else 1
+
+
+def _run_faults_cli(
+    config: Config, episodes: int, seed: int, jobs: int, as_json: bool, faults: str
+) -> int:
+    from swabd.evaluation.fault_injection import FAULT_KINDS
+
+    kinds = FAULT_KINDS if faults == "all" else tuple(k.strip() for k in faults.split(","))
+    unknown = [k for k in kinds if k not in FAULT_KINDS]
+    if unknown:
+        print(
+            f"swabd: --faults: unknown kind {unknown[0]!r} (known: all, {', '.join(FAULT_KINDS)})",
+            file=sys.stderr,
+        )
+        return 2
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+
+    def progress(r: EpisodeResult) -> None:
+        if not as_json and r.fault_report is not None:
+            f = r.fault_report
+            print(
+                f"{f['kind']:<18} episode {r.episode:3d} injected {f['injected']!s:<5} "
+                f"detected {f['detected']!s:<5} by {f['detected_by'] or '-':<16} latency "
+                f"{f['detect_latency_cycles']} cycles  peak {r.peak_force_n:.3f} N  "
+                f"{r.phase}{'  (retracted)' if f['retracted'] else ''}",
+                flush=True,
+            )
+
+    results = run_episodes(config, episodes, seed, jobs, progress, faults=kinds)
+    table = summarise_faults(results)
+    summary = {"episodes_per_kind": episodes, "seed": seed, "faults": table}
+    print(json.dumps(summary, allow_nan=False))
+    missed = [k for k, row in table.items() if row["detected"] != row["observable"]]
+    return 1 if missed else 0
+
+
+def _human_summary(s: dict[str, object]) -> str:
+    d, td, c = s["duration_s"], s["task_duration_s"], s["cycle_compute_ms"]
+    assert isinstance(d, dict) and isinstance(td, dict) and isinstance(c, dict)
+    lines = [
+        f"episodes            {s['episodes']}  (successes {s['successes']}, "
+        f"rate {s['success_rate']})",
+        f"peak contact force  {s['peak_force_n']} N",
+        f"mean sampling force {s['mean_sampling_force_n']} N",
+        f"sampling duration   median {d['median']} s, max {d['max']} s (APPROACH to DONE)",
+        f"task duration       median {td['median']} s, max {td['max']} s (from start)",
+        f"force estimate MAE  {s['force_estimate_mae_n']} N",
+        f"blob centre error   {s['blob_centre_error_px']} px (median)",
+        f"cycle compute       median {c['median']} ms, p99 {c['p99']} ms",
+        f"real-time factor    {s['realtime_factor']}x",
+        f"faults              {s['faults'] or 'none'}",
+    ]
+    return "\n".join(lines)
+
+
+__all__ = ["Episode", "EpisodeResult", "asdict", "run_cli", "run_episodes", "summarise"]

@@ -1,0 +1,207 @@
+"""Perceive: tactile frame -> blob -> filtered blob -> tactile offset -> contact force.
+
+Composes the pieces of :mod:`swabd.sensing.tactile` and :mod:`swabd.sensing.force` for one
+cycle, and runs
+the two captures the sequencer asks for (the bare-film reference, the zero-force blob).
+Extraction runs only on a *new* frame; the Kalman filter runs every cycle and predicts
+between frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from swabd.core.hal import TactileFrame
+from swabd.sensing.force import ForceCalibration, ForceEstimate, ForceSettings
+from swabd.sensing.tactile import (
+    BlobFilter,
+    BlobMeasurement,
+    ContactExtractor,
+    ContactStatus,
+    FilteredBlob,
+    ReferenceBuilder,
+    ReferenceFrame,
+    TactileSettings,
+    ZeroBlob,
+    ZeroBlobBuilder,
+)
+from swabd.sensing.tactile_fcn import extractor_factory
+
+_NAN3 = np.full(3, math.nan)
+NO_FORCE = ForceEstimate(_NAN3, math.nan, False, "")
+
+
+@dataclass(frozen=True, slots=True)
+class Percept:
+    measurement: BlobMeasurement | None  # extracted this cycle (new frame), else None
+    blob: FilteredBlob
+    frame_time_s: float  # capture time of the newest frame seen (NaN: none yet)
+    invalid_frames: int  # consecutive INVALID frames
+    tactile_px: np.ndarray  # (3,) t, tool frame (NaN until gripped / when the blob is lost)
+    force: ForceEstimate  # NaN until gripped / when the blob is lost
+    reference_ready: bool
+    zero_ready: bool
+    zero_error: str
+    zero_centre_offset_px: float
+    zero_offset_px: tuple[float, float] = (math.nan, math.nan)  # zero blob - sensing centre
+    reference_error: str = ""  # why the fresh bare-film reference was refused ("" none)
+
+
+class Perception:
+    def __init__(
+        self,
+        tactile: TactileSettings,
+        force: ForceSettings,
+        calibration: ForceCalibration,
+        camera_settings: dict[str, float | str],
+    ) -> None:
+        self.tactile_settings = tactile
+        self.force_settings = force
+        self.calibration = calibration
+        self.camera_settings = camera_settings
+        self.blob_filter = BlobFilter(tactile)
+        # [tactile] extractor: classical or fcn (whose model loads here, once, at start-up)
+        self._make_extractor = extractor_factory(tactile)
+        self.reference: ReferenceFrame | None = None
+        self.extractor: ContactExtractor | None = None
+        self.zero: ZeroBlob | None = None
+        self._reference_builder: ReferenceBuilder | None = None
+        self._zero_builder: ZeroBlobBuilder | None = None
+        self._zero_error = ""
+        self._last_sequence = -1
+        self._frame_time_s = math.nan
+        self._invalid_frames = 0
+        self._over_range = ""
+        self._reference_check: Callable[[ReferenceFrame], str] | None = None
+        self._reference_error = ""
+
+    def set_reference_check(self, check: Callable[[ReferenceFrame], str] | None) -> None:
+        """Judge every fresh bare-film reference (the calibrated one, swabd.calibration): a
+        refused capture is not used, and ``reference_error`` says why until the next capture."""
+        self._reference_check = check
+
+    def new_task(self) -> None:
+        """A new sampling: a new swab in the gripper, so a new zero-force blob (and a fresh
+        filter); the bare-film reference stays. Without this the second sampling of a daemon
+        ran on the first swab's zero blob (force error 4x, faults off axis)."""
+        self.zero = None
+        self._zero_builder = None
+        self._zero_error = ""
+        self.blob_filter = BlobFilter(self.tactile_settings)
+        self._invalid_frames = 0
+        self._over_range = ""
+
+    def set_reference(self, reference: ReferenceFrame) -> None:
+        self.reference = reference
+        self.extractor = self._make_extractor(reference)
+
+    def step(self, time_s: float, frame: TactileFrame | None, capture: str) -> Percept:
+        return self.perceive(time_s, self.measure(frame, capture), capture)
+
+    def measure(self, frame: TactileFrame | None, capture: str) -> BlobMeasurement | None:
+        """Pixels -> blob, for a new frame only; runs the bare-film reference capture.
+
+        This is the part ``swabd log replay`` skips: the log holds its output.
+        """
+        if capture != "reference":
+            self._reference_error = ""  # the error of a capture request ends with it
+        if frame is None or frame.sequence == self._last_sequence:
+            return None
+        self._last_sequence = frame.sequence
+        self._frame_time_s = frame.capture_time_s
+        if capture == "reference" and self.reference is None:
+            self._capture_reference(frame)
+            return None
+        return None if self.extractor is None else self.extractor.extract(frame)
+
+    def perceive(self, time_s: float, measurement: BlobMeasurement | None, capture: str) -> Percept:
+        """Blob -> filtered blob -> tactile offset -> force; runs the zero-blob capture."""
+        if capture == "release":  # the swab is let go for a regrip: its zero blob is no more
+            self.zero = None
+            self._zero_builder = None
+        if measurement is not None:
+            invalid = measurement.status is ContactStatus.INVALID
+            self._invalid_frames = self._invalid_frames + 1 if invalid else 0
+            if capture == "zero" and self.zero is None:
+                self._capture_zero(measurement)
+            self._over_range = self._measured_over_range(measurement)
+        blob = self.blob_filter.step(time_s, measurement)
+        tactile, force = self._force(blob)
+        offset = self._zero_offset_px()
+        return Percept(
+            measurement=measurement,
+            blob=blob,
+            frame_time_s=self._frame_time_s,
+            invalid_frames=self._invalid_frames,
+            tactile_px=tactile,
+            force=force,
+            reference_ready=self.reference is not None,
+            zero_ready=self.zero is not None,
+            zero_error=self._zero_error,
+            zero_centre_offset_px=math.hypot(*offset),
+            zero_offset_px=offset,
+            reference_error=self._reference_error,
+        )
+
+    def _capture_reference(self, frame: TactileFrame) -> None:
+        if self._reference_builder is None:
+            self._reference_builder = ReferenceBuilder(self.tactile_settings)
+        if self._reference_builder.add(frame):
+            fresh = self._reference_builder.result(self.camera_settings)
+            self._reference_builder = None
+            check = self._reference_check
+            reason = check(fresh) if check is not None else ""
+            if reason:
+                self._reference_error = reason  # not used; the next frames capture again
+            else:
+                self.set_reference(fresh)
+
+    def _capture_zero(self, measurement: BlobMeasurement) -> None:
+        if self._zero_builder is None:
+            self._zero_builder = ZeroBlobBuilder(self.tactile_settings)
+        if measurement.status is not ContactStatus.CONTACT:
+            return
+        if self._zero_builder.add(measurement):
+            reason = self._zero_builder.unstable_reason()
+            if reason:
+                self._zero_error = reason
+            else:
+                self.zero = self._zero_builder.result()
+            self._zero_builder = None
+
+    def _zero_offset_px(self) -> tuple[float, float]:
+        """The zero-force blob's offset from the sensing-area centre (u, v), NaN without one."""
+        if self.zero is None:
+            return (math.nan, math.nan)
+        cx, cy = self.tactile_settings.sensing_centre_px
+        return (self.zero.x_px - cx, self.zero.y_px - cy)
+
+    def _measured_over_range(self, m: BlobMeasurement) -> str:
+        """Calibration range check on what the camera saw, not on the filter's prediction.
+
+        Between frames the constant-velocity filter extrapolates; when a contact ends
+        abruptly it briefly predicts past the zero blob. That is an estimate, not a reading
+        outside the calibrated range, so the range is judged on the newest measurement.
+        """
+        zero = self.zero
+        if zero is None or m.status is not ContactStatus.CONTACT:
+            return ""
+        t = self.calibration.tactile_offset_px(
+            m.x_px, m.y_px, m.r_px, (zero.x_px, zero.y_px, zero.r_px)
+        )
+        return self.calibration.estimate(t, self.force_settings.range_margin_px).over_range_axes
+
+    def _force(self, blob: FilteredBlob) -> tuple[np.ndarray, ForceEstimate]:
+        zero = self.zero
+        if zero is None or not blob.valid:
+            return _NAN3, NO_FORCE
+        t = self.calibration.tactile_offset_px(
+            blob.x_px, blob.y_px, blob.r_px, (zero.x_px, zero.y_px, zero.r_px)
+        )
+        estimate = self.calibration.estimate(t, self.force_settings.range_margin_px)
+        over = self._over_range
+        return t, ForceEstimate(estimate.force_n, estimate.magnitude_n, bool(over), over)

@@ -1,0 +1,836 @@
+"""Contact perception: the blob the swab's rear end makes on the sensor film.
+
+Pipeline (one call per new camera frame, budget ~0.2 ms at 640x480):
+
+1. **validity** — size and dtype against the reference; black (mean grey too low), saturated
+   (too many 255 samples), frozen (bit-identical to the previous frame on the coarse grid:
+   a live camera's noise never repeats exactly). Checks run on a coarse sample, so a frozen
+   stream is caught even if only unsampled pixels change — acceptable, real noise is everywhere.
+2. **coarse detection** on every ``coarse_step_px``-th pixel: the frame/reference ratio, a global
+   lighting gain from its median over the sensing area (robust to the blob, which covers a few
+   percent of it), a relative-change threshold inside the eroded sensing mask, the largest
+   connected component. No morphological opening: the threshold sits far above the noise, and
+   opening at 1/4 resolution would erase blobs of radius < 2 coarse pixels; the largest
+   component and the minimum area reject specks instead.
+3. **refinement** at full resolution in a small window around the coarse blob: a local gain from
+   the window's border (it absorbs the offset part of the drift and the lighting gradient), the
+   relative change ``rel``, the blob's contrast ``c`` from its centre, then a soft coverage
+   ``w = clip((rel - d) / (c - 2 d), 0, 1)`` (50 % at ``c / 2``: the edge of an anti-aliased
+   disc; ``d`` a dead zone that stops noise from biasing the sums) whose moments give the
+   sub-pixel centre and the area, hence the radius ``sqrt(area / pi)``.
+
+A blob reaching into the band the mask margin removes is reported INVALID ('blob clipped by
+sensing edge'): its centre and radius would be biased, and a wrong force is worse than none.
+
+**Plausibility** (garbage must never become a contact; the camera is the safety channel for
+force). A frame of noise, of another scene, shifted, or badly decoded can pass the validity
+checks and still contain a dark "blob". On the coarse grid already computed, at the cost of
+one more comparison: if more than ``mismatch_max_fraction`` of the sensing area *outside* the
+candidate blob differs from the reference by more than ``threshold_fraction`` (either sign,
+after the global gain), the frame is INVALID 'frame does not match the reference'; a global
+gain beyond ``1 +- gain_max_change_fraction``, or one that jumped by more than
+``gain_max_jump_fraction`` from the last accepted frame's, is INVALID 'lighting changed'
+(drift is a few percent; a jump means the LEDs, exposure or scene changed, and the blob
+contrast with them).
+A blob larger than ``max_blob_area_px2`` is INVALID 'blob too large'; after refinement, the
+binary moments of its core (coverage >= 1/2, in the refinement window already computed) give
+its roundness ``area / (2 pi (mu20 + mu02) / area)`` (1 for a disc, less for an ellipse, a
+cross, a line or scattered pixels): below ``min_blob_roundness_fraction`` it is INVALID 'blob
+not round'.
+
+The Kalman filter (:class:`BlobFilter`) keeps its state at the capture time of the last accepted
+measurement and extrapolates the output to the cycle time, so camera latency is compensated and
+the 125 Hz cycle gets a prediction between camera frames.
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+import json
+import math
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from swabd.core.config import ConfigError, param
+from swabd.core.hal import TactileFrame
+
+NAN = float("nan")
+#: Inference backends of the fcn extractor (swabd/sensing/tactile_fcn.py).
+BACKENDS = ("opencv", "onnxruntime")
+
+
+@dataclass(frozen=True, slots=True)
+class TactileSettings:
+    """[tactile]: contact extraction, reference frame, zero blob and Kalman filter."""
+
+    image_width_px: int = param("expected image width", min=16, max=4096)
+    image_height_px: int = param("expected image height", min=16, max=4096)
+    sensing_centre_px: tuple[float, ...] = param("sensing-area centre (u, v)", length=2)
+    sensing_radius_px: float = param("sensing-area radius", min=4.0, max=4096.0)
+    mask_margin_px: float = param("sensing-area erosion before detection", min=0.0, max=200.0)
+    coarse_step_px: int = param("subsampling of the coarse detection", min=1, max=16)
+    polarity: str = param("how the film changes where pressed", choices=("darker", "brighter"))
+    threshold_fraction: float = param("relative change that counts as contact", min=0.01, max=1)
+    dead_zone_fraction: float = param("relative change treated as noise", min=0.0, max=0.5)
+    min_blob_area_px2: float = param("smallest blob accepted as contact", min=1.0, max=1e6)
+    refine_margin_px: int = param("refinement window beyond the coarse blob", min=1, max=100)
+    black_max_mean_level: float = param("mean grey below which a frame is black", min=0, max=255)
+    saturated_max_fraction: float = param("fraction of 255 samples allowed", min=0.0, max=1.0)
+    mismatch_max_fraction: float = param(
+        "sensing area outside the blob allowed to differ from the reference", min=0.0, max=1.0
+    )
+    gain_max_change_fraction: float = param(
+        "largest global brightness change vs the reference", min=0.0, max=10.0
+    )
+    gain_max_jump_fraction: float = param(
+        "largest change of that gain from the last accepted frame's", min=0.0, max=10.0
+    )
+    max_blob_area_px2: float = param("largest plausible blob area", min=1.0, max=1e7)
+    min_blob_roundness_fraction: float = param(
+        "smallest plausible blob roundness (1 = disc)", min=0.0, max=1.0
+    )
+    reference_frames: int = param("frames averaged into the reference", min=1, max=1000)
+    zero_blob_samples: int = param("measurements averaged into the zero blob", min=1, max=10000)
+    zero_blob_max_std_px: float = param("zero blob std above which it is unstable", min=0, max=50)
+    filter_meas_std_xy_px: float = param("measurement noise of the centre", min=1e-4, max=50)
+    filter_meas_std_r_px: float = param("measurement noise of the radius", min=1e-4, max=50)
+    filter_accel_psd_xy_px2_s3: float = param("process noise of the centre", min=1e-6, max=1e9)
+    filter_accel_psd_r_px2_s3: float = param("process noise of the radius", min=1e-6, max=1e9)
+    filter_init_vel_std_px_s: float = param("velocity std at (re)initialisation", min=0, max=1e5)
+    filter_gate_chi2: float = param("Mahalanobis gate (chi-square, 3 dof)", min=0.1, max=1e6)
+    filter_max_gated: int = param("consecutive gated measurements before re-init", min=1, max=100)
+    filter_valid_max_age_s: float = param("max age of the last good measurement", min=0, max=10)
+    extractor: str = param("contact extractor", choices=("classical", "fcn"))
+    fcn_model_file: str = param("ONNX model of the fcn extractor ('': the shipped one)")
+    fcn_backend: str = param("inference backend of the fcn extractor", choices=BACKENDS)
+    fcn_min_contrast_fraction: float = param(
+        "weakest blob the fcn extractor accepts", min=0.01, max=1.0
+    )
+
+    def validate(self) -> None:
+        cu, cv = self.sensing_centre_px
+        if not (0.0 <= cu < self.image_width_px and 0.0 <= cv < self.image_height_px):
+            raise ConfigError(
+                f"sensing_centre_px = {list(self.sensing_centre_px)}: must lie inside the image "
+                f"(image_width_px x image_height_px = {self.image_width_px}x{self.image_height_px})"
+            )
+        if self.mask_margin_px >= self.sensing_radius_px:
+            raise ConfigError(
+                f"mask_margin_px = {self.mask_margin_px}: must be < sensing_radius_px"
+            )
+        if 2.0 * self.dead_zone_fraction >= self.threshold_fraction:
+            raise ConfigError(
+                f"dead_zone_fraction = {self.dead_zone_fraction}: must be < threshold_fraction / 2"
+            )
+        if self.max_blob_area_px2 <= self.min_blob_area_px2:
+            raise ConfigError(
+                f"max_blob_area_px2 = {self.max_blob_area_px2}: must be > min_blob_area_px2"
+            )
+        if self.extractor == "fcn":  # the model must load (a bad path fails at start-up)
+            from swabd.sensing.tactile_fcn import check_model
+
+            check_model(self)
+
+
+class ContactStatus(enum.Enum):
+    CONTACT = "contact"
+    NO_CONTACT = "no_contact"
+    INVALID = "invalid"
+
+
+@dataclass(frozen=True, slots=True)
+class BlobMeasurement:
+    """One frame's blob. x/y/r are NaN unless CONTACT; ``reason`` is set only when INVALID.
+
+    ``contrast`` is the blob's relative change divided by the detection threshold (1 = just at
+    threshold; 0 when there is no blob).
+    """
+
+    status: ContactStatus
+    x_px: float
+    y_px: float
+    r_px: float
+    area_px: float
+    contrast: float
+    reason: str
+    frame_sequence: int
+    capture_time_s: float
+
+
+def _no_blob(status: ContactStatus, frame: TactileFrame, reason: str = "") -> BlobMeasurement:
+    return BlobMeasurement(
+        status, NAN, NAN, NAN, 0.0, 0.0, reason, frame.sequence, frame.capture_time_s
+    )
+
+
+def _format_reason(image: np.ndarray, width: int, height: int) -> str:
+    """Why the array cannot be a frame of this camera, or ''."""
+    if (
+        not isinstance(image, np.ndarray)
+        or image.dtype != np.uint8
+        or image.ndim != 3
+        or (image.shape[2] != 3)
+    ):
+        return "not uint8 BGR"
+    if image.shape[0] != height or image.shape[1] != width:
+        return f"wrong size {image.shape[1]}x{image.shape[0]}"
+    return ""
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference frame
+
+
+@dataclass(frozen=True)
+class ReferenceFrame:
+    """The bare film (no contact): float32 BGR average of N frames, with the camera settings
+    it was taken with, so a reference is never silently reused under other exposure/gain."""
+
+    image: np.ndarray  # float32 H x W x 3
+    camera_settings: dict[str, float | str]
+
+    @property
+    def width_px(self) -> int:
+        return int(self.image.shape[1])
+
+    @property
+    def height_px(self) -> int:
+        return int(self.image.shape[0])
+
+    def save(self, path: str | Path) -> None:
+        """Write an .npz (no pickles, so loading an untrusted file is safe)."""
+        np.savez(
+            Path(path),
+            format_version=np.array(1),
+            image=self.image.astype(np.float32, copy=False),
+            camera_settings=np.array(json.dumps(self.camera_settings, sort_keys=True)),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> ReferenceFrame:
+        """Read a file written by :meth:`save`; anything else raises ValueError naming it."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                version = int(data["format_version"])
+                image = np.array(data["image"])
+                settings = json.loads(str(data["camera_settings"]))
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, TypeError) as exc:
+            raise ValueError(f"{path}: not a readable reference frame file ({exc})") from None
+        if version != 1:
+            raise ValueError(f"{path}: reference frame format version {version} not supported")
+        if image.dtype != np.float32 or image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(
+                f"{path}: reference image must be float32 HxWx3, got {image.dtype} {image.shape}"
+            )
+        if not isinstance(settings, dict):
+            raise ValueError(f"{path}: camera_settings must be a table")
+        return cls(image=image, camera_settings=settings)
+
+
+class ReferenceBuilder:
+    """Averages N valid bare-film frames into a :class:`ReferenceFrame`."""
+
+    def __init__(self, settings: TactileSettings) -> None:
+        self.settings = settings
+        # float32 holds sums of up to 65 000 8-bit frames (reference_frames <= 1000) exactly,
+        # and averages in ~1 ms (the float64 sum took ~17 ms in the cycle that completed it)
+        self._sum = np.zeros((settings.image_height_px, settings.image_width_px, 3), np.float32)
+        self._count = 0
+        self._previous: np.ndarray | None = None
+        self.rejected = 0
+        self.last_reason = ""
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    @property
+    def complete(self) -> bool:
+        return self._count >= self.settings.reference_frames
+
+    def add(self, frame: TactileFrame) -> bool:
+        """Add one frame (invalid ones are counted in ``rejected``); True once N collected."""
+        if self.complete:
+            return True
+        s = self.settings
+        image = frame.image
+        reason = _format_reason(image, s.image_width_px, s.image_height_px)
+        if not reason:
+            step = s.coarse_step_px
+            sample = image[::step, ::step]
+            if float(sample.mean()) < s.black_max_mean_level:
+                reason = "black frame"
+            elif np.count_nonzero(sample == 255) > s.saturated_max_fraction * sample.size:
+                reason = "saturated frame"
+            elif self._previous is not None and np.array_equal(sample, self._previous):
+                reason = "frozen frame"
+            else:
+                self._previous = sample.copy()
+        if reason:
+            self.rejected += 1
+            self.last_reason = reason
+            return False
+        cv2.accumulate(image, self._sum)
+        self._count += 1
+        return self.complete
+
+    def result(self, camera_settings: dict[str, float | str]) -> ReferenceFrame:
+        if not self.complete:
+            raise RuntimeError(
+                f"reference incomplete: {self._count}/{self.settings.reference_frames} frames"
+            )
+        image = np.divide(self._sum, np.float32(self._count), dtype=np.float32)
+        return ReferenceFrame(image=image, camera_settings=dict(camera_settings))
+
+
+# ---------------------------------------------------------------------------------------------
+# Contact extraction
+
+
+@dataclass(frozen=True, eq=False)
+class FilmGeometry:
+    """The sensing area on the full-resolution and the coarse grid (every ``coarse_step_px``-th
+    pixel, exactly ``frame[::step, ::step]``): the settings' part of an extractor."""
+
+    inner_radius_px: float  # the sensing radius less the mask margin
+    mask: np.ndarray  # float32 H x W: 1 inside the eroded sensing area
+    band: np.ndarray  # uint8 H x W: 1 on the ring between the eroded area and the film's edge
+    coarse_shape: tuple[int, int]
+    mask_c: np.ndarray  # uint8, coarse: 1 inside the eroded area
+    mask_c255: np.ndarray  # the same, 0 / 255
+    gain_idx: np.ndarray  # flat coarse indices of at most ~1000 gain samples over the area
+    mask_count_c: int
+    use_resize: bool  # cv2.resize(INTER_NEAREST) samples exactly frame[::step, ::step]
+
+
+@functools.lru_cache(maxsize=8)  # one settings in the daemon; a few in tests and tools
+def film_geometry(settings: TactileSettings) -> FilmGeometry:
+    """Computed once per settings (~10 ms); shared by every extractor built on them."""
+    s = settings
+    h, w = s.image_height_px, s.image_width_px
+    step = s.coarse_step_px
+    cu, cv = s.sensing_centre_px
+    v, u = np.mgrid[0:h, 0:w]
+    dist = np.hypot(u - cu, v - cv)
+    inner = s.sensing_radius_px - s.mask_margin_px
+    mask = (dist <= inner).astype(np.float32)
+    band = ((dist > inner) & (dist <= s.sensing_radius_px)).astype(np.uint8)
+    ch, cw = len(range(0, h, step)), len(range(0, w, step))
+    mask_c = (np.ascontiguousarray(mask[::step, ::step]) > 0).astype(np.uint8)
+    flat = np.flatnonzero(mask_c)
+    if flat.size < 16:
+        raise ValueError("sensing area too small for detection")
+    # cv2.resize(INTER_NEAREST) is ~5x faster than copying a strided view, but samples
+    # exactly frame[::step, ::step] only for some sizes: probe once, fall back otherwise.
+    probe = (np.arange(h * w * 3, dtype=np.uint32).reshape(h, w, 3) % 251).astype(np.uint8)
+    resized = cv2.resize(probe, (cw, ch), interpolation=cv2.INTER_NEAREST)
+    for array in (mask, band, mask_c):
+        array.flags.writeable = False  # shared between extractors
+    return FilmGeometry(
+        inner_radius_px=inner,
+        mask=mask,
+        band=band,
+        coarse_shape=(ch, cw),
+        mask_c=mask_c,
+        mask_c255=mask_c * np.uint8(255),
+        gain_idx=flat[:: max(1, flat.size // 1000)],
+        mask_count_c=int(flat.size),
+        use_resize=bool(np.array_equal(resized, probe[::step, ::step])),
+    )
+
+
+class ContactExtractor:
+    """Finds the contact blob in a frame, relative to the bare-film reference.
+
+    Keeps per-call buffers and the previous frame's sample (frozen detection): one instance per
+    camera, called from one thread. Whether the reference's ``camera_settings`` still match the
+    camera is the caller's check (a reference under another exposure is wrong everywhere).
+    """
+
+    def __init__(self, settings: TactileSettings, reference: ReferenceFrame) -> None:
+        s = settings
+        if reference.width_px != s.image_width_px or reference.height_px != s.image_height_px:
+            raise ValueError(
+                f"reference is {reference.width_px}x{reference.height_px}, tactile settings "
+                f"expect {s.image_width_px}x{s.image_height_px}"
+            )
+        self.settings = settings
+        self.reference = reference
+        step = s.coarse_step_px
+        self._sign = 1.0 if s.polarity == "darker" else -1.0
+        # Full resolution: the reference in grey (same weights as the frames' cvtColor) and its
+        # inverse, floored at 1 level so a dark reference pixel cannot blow the ratio up.
+        ref_grey = cv2.cvtColor(reference.image.astype(np.float32), cv2.COLOR_BGR2GRAY)
+        self._inv_ref = (1.0 / np.maximum(ref_grey, 1.0)).astype(np.float32)
+        self._inv_ref_c = np.ascontiguousarray(self._inv_ref[::step, ::step])
+        # What depends on the settings only is computed once (start-up), not per reference.
+        g = film_geometry(settings)
+        self._inner_radius_px = g.inner_radius_px
+        self._mask, self._band = g.mask, g.band
+        self._coarse_shape = ch, cw = g.coarse_shape
+        self._mask_c, self._mask_c255, self._gain_idx = g.mask_c, g.mask_c255, g.gain_idx
+        self._use_resize, self._mask_count_c = g.use_resize, g.mask_count_c
+        self._sample = [np.empty((ch, cw, 3), np.uint8), np.empty((ch, cw, 3), np.uint8)]
+        self._sample_flat = [a.reshape(ch, cw * 3) for a in self._sample]  # views
+        self._which = 0
+        self._have_previous = False
+        self._trusted_gain = math.nan  # the global gain of the last accepted frame
+        self._last: BlobMeasurement | None = None
+        self._grey_c = np.empty((ch, cw), np.uint8)
+        self._ratio_c = np.empty((ch, cw), np.float32)
+        self._blob_c = np.empty((ch, cw), np.uint8)
+        self._other_c = np.empty((ch, cw), np.uint8)
+        #: The last frame's plausibility figures (for logging and tuning on a real device):
+        #: mismatch fraction, global gain, blob roundness (NaN where not computed).
+        self.plausibility: tuple[float, float, float] = (NAN, NAN, NAN)
+
+    def extract(self, frame: TactileFrame) -> BlobMeasurement:
+        """The blob in ``frame`` (INVALID frames never yield CONTACT).
+
+        The same frame again (same sequence and capture time) returns the cached measurement;
+        a *new* frame whose pixels equal the previous one is INVALID 'frozen frame'.
+        """
+        last = self._last
+        if (
+            last is not None
+            and last.frame_sequence == frame.sequence
+            and last.capture_time_s == frame.capture_time_s
+        ):
+            return last
+        self._last = m = self._extract(frame)
+        return m
+
+    def _plausibility_reason(self, pressed: int, in_blob: int, other: int, gain: float) -> str:
+        """'' when the film outside the blob still matches the reference and the lighting is
+        plausible (records ``plausibility``); else the INVALID reason. Shared with the fcn
+        extractor, whose blob is the segmented region."""
+        mismatch = (pressed - in_blob + other) / self._mask_count_c
+        self.plausibility = (mismatch, gain, NAN)
+        if mismatch > self.settings.mismatch_max_fraction:
+            return f"frame does not match the reference ({100.0 * mismatch:.0f} % of the film)"
+        return self._lighting_reason(gain)
+
+    def _lighting_reason(self, gain: float) -> str:
+        """'' when the global gain is plausible: within gain_max_change_fraction of the
+        reference (drift) and within gain_max_jump_fraction of the last accepted frame's (drift
+        is slow; a jump is a fault). A rejected frame does not move the trusted gain, so after
+        a jump every frame stays INVALID until a new reference."""
+        s = self.settings
+        if abs(gain - 1.0) > s.gain_max_change_fraction:
+            return f"lighting changed (gain {gain:.2f} vs reference)"
+        trusted = self._trusted_gain
+        if not math.isnan(trusted) and abs(gain / trusted - 1.0) > s.gain_max_jump_fraction:
+            return f"lighting changed (gain {gain:.2f}, {trusted:.2f} before: a jump)"
+        self._trusted_gain = gain
+        return ""
+
+    def _threshold_coarse(self, ratio: np.ndarray, gain: float) -> tuple[np.ndarray, int, int]:
+        """The coarse samples beyond the relative threshold on the polarity's side (the blob:
+        a 0/255 map and its count) and the count on the opposite side, inside the sensing
+        area. Shared with the fcn extractor (its plausibility check)."""
+        s = self.settings
+        pressed_limit = gain * (1.0 - self._sign * s.threshold_fraction)
+        other_limit = gain * (1.0 + self._sign * s.threshold_fraction)
+        pressed_cmp, other_cmp = (
+            (cv2.CMP_LT, cv2.CMP_GT) if self._sign > 0 else (cv2.CMP_GT, cv2.CMP_LT)
+        )
+        cv2.compare(ratio, pressed_limit, pressed_cmp, dst=self._blob_c)
+        blob_c = cv2.bitwise_and(self._blob_c, self._mask_c255, dst=self._blob_c)
+        cv2.compare(ratio, other_limit, other_cmp, dst=self._other_c)
+        other = cv2.countNonZero(cv2.bitwise_and(self._other_c, self._mask_c255, dst=self._other_c))
+        return blob_c, cv2.countNonZero(blob_c), other
+
+    def _gain(self, ratio: np.ndarray) -> float:
+        """Global lighting gain: the median ratio over the sensing area (the blob is small)."""
+        gains = ratio.ravel()[self._gain_idx]
+        mid = gains.size // 2
+        return float(np.partition(gains, mid)[mid])
+
+    def _coarse_ratio(self, frame: TactileFrame) -> tuple[str, np.ndarray, float]:
+        """The frame-level checks on the coarse sample, then the frame/reference ratio and the
+        global gain: ("", ratio, gain), or (the INVALID reason, ..., NaN). Shared with the fcn
+        extractor (swabd/sensing/tactile_fcn.py): the same buffers and the same reasons."""
+        s = self.settings
+        image = frame.image
+        reason = _format_reason(image, s.image_width_px, s.image_height_px)
+        if reason:
+            return reason, self._ratio_c, math.nan
+        step = s.coarse_step_px
+        # -- validity on the coarse sample (two buffers: this frame's and the previous one)
+        sample = self._sample[self._which]
+        if self._use_resize:
+            cv2.resize(image, sample.shape[1::-1], dst=sample, interpolation=cv2.INTER_NEAREST)
+        else:
+            np.copyto(sample, image[::step, ::step])
+        grey = cv2.cvtColor(sample, cv2.COLOR_BGR2GRAY, dst=self._grey_c)
+        # Same answers as np.array_equal / np.count_nonzero(sample == 255), in one pass each
+        # without temporaries: the largest absolute difference, and the count only when some
+        # sample is saturated at all (the channels as one wide single-channel image).
+        flat, flat_previous = self._sample_flat[self._which], self._sample_flat[1 - self._which]
+        if self._have_previous and cv2.norm(flat, flat_previous, cv2.NORM_INF) == 0.0:
+            return "frozen frame", self._ratio_c, math.nan
+        self._which = 1 - self._which
+        self._have_previous = True
+        if cv2.mean(grey, mask=self._mask_c)[0] < s.black_max_mean_level:
+            return "black frame", self._ratio_c, math.nan
+        if cv2.minMaxLoc(flat)[1] >= 255.0 and (
+            cv2.countNonZero(cv2.compare(flat, 255, cv2.CMP_EQ))
+            > s.saturated_max_fraction * sample.size
+        ):
+            return "saturated frame", self._ratio_c, math.nan
+        # -- frame/reference ratio and the global gain
+        ratio = cv2.multiply(grey, self._inv_ref_c, dst=self._ratio_c, dtype=cv2.CV_32F)
+        gain = self._gain(ratio)
+        if gain <= 0.0:
+            return "black frame", ratio, math.nan
+        return "", ratio, gain
+
+    def _extract(self, frame: TactileFrame) -> BlobMeasurement:
+        s = self.settings
+        reason, ratio, gain = self._coarse_ratio(frame)
+        if reason:
+            return _no_blob(ContactStatus.INVALID, frame, reason)
+        step = s.coarse_step_px
+        # -- coarse detection: relative threshold against the gain
+        blob_c, pressed, other = self._threshold_coarse(ratio, gain)
+        component, in_blob = blob_c, pressed
+        if pressed:
+            n, labels = cv2.connectedComponents(blob_c, connectivity=8, ltype=cv2.CV_16U)
+            if n > 2:
+                sizes = np.bincount(labels.ravel(), minlength=n)
+                sizes[0] = 0
+                largest = int(np.argmax(sizes))
+                component = (labels == largest).astype(np.uint8)
+                in_blob = int(sizes[largest])
+        # -- plausibility: the rest of the film must still look like the reference
+        implausible = self._plausibility_reason(pressed, in_blob, other, gain)
+        if implausible:
+            return _no_blob(ContactStatus.INVALID, frame, implausible)
+        if pressed == 0:
+            return _no_blob(ContactStatus.NO_CONTACT, frame)
+        # The coarse count is a rough area (edge samples are all-or-nothing): only reject what
+        # is clearly too small here; the exact area checks follow the refinement.
+        coarse_area = in_blob * step * step
+        if coarse_area < 0.25 * s.min_blob_area_px2:
+            return _no_blob(ContactStatus.NO_CONTACT, frame)
+        if coarse_area > 2.0 * s.max_blob_area_px2:  # clearly too large: skip the refinement
+            return _no_blob(ContactStatus.INVALID, frame, "blob too large")
+        bx, by, bw, bh = cv2.boundingRect(component)
+        return self._refine(frame, gain, bx, by, bw, bh)
+
+    def _refine(
+        self, frame: TactileFrame, gain: float, bx: int, by: int, bw: int, bh: int
+    ) -> BlobMeasurement:
+        """Sub-pixel centre and radius from a full-resolution window around the coarse blob."""
+        s = self.settings
+        image = frame.image
+        step = s.coarse_step_px
+        h, w = image.shape[:2]
+        pad = s.refine_margin_px + step
+        x0, y0 = max(bx * step - pad, 0), max(by * step - pad, 0)
+        x1, y1 = min((bx + bw - 1) * step + pad + 1, w), min((by + bh - 1) * step + pad + 1, h)
+        grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+        ratio = cv2.multiply(grey, self._inv_ref[y0:y1, x0:x1], dtype=cv2.CV_32F)
+        # Is the whole window inside the eroded sensing area? (Then no mask is needed.)
+        cu, cv = s.sensing_centre_px
+        far_u, far_v = max(abs(x0 - cu), abs(x1 - 1 - cu)), max(abs(y0 - cv), abs(y1 - 1 - cv))
+        inside = math.hypot(far_u, far_v) <= self._inner_radius_px
+        # Local gain from the window's border, where there is film but no blob.
+        border = np.concatenate((ratio[0], ratio[-1], ratio[1:-1, 0], ratio[1:-1, -1]))
+        if not inside:
+            mask = self._mask[y0:y1, x0:x1]
+            ok = np.concatenate((mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1])) > 0
+            border = border[ok]
+        if border.size >= 16:
+            gain = float(np.partition(border, border.size // 2)[border.size // 2])
+        # Blob contrast c: relative change at the centre of the coarse blob (inside any rim
+        # shading); the median commutes with the monotonic ratio -> relative change map.
+        cx_c = int((bx + 0.5 * (bw - 1)) * step) - x0
+        cy_c = int((by + 0.5 * (bh - 1)) * step) - y0
+        half = max(1, int(0.0875 * step * (bw + bh)))  # ~ 0.35 of the coarse radius
+        core = ratio[max(cy_c - half, 0) : cy_c + half + 1, max(cx_c - half, 0) : cx_c + half + 1]
+        core = core.ravel()
+        sign = self._sign
+        contrast = sign * (1.0 - float(np.partition(core, core.size // 2)[core.size // 2]) / gain)
+        if contrast < s.threshold_fraction:
+            return _no_blob(ContactStatus.NO_CONTACT, frame)
+        if not inside:
+            # A blob reaching the removed edge band would be biased: refuse it.
+            edge = self._band[y0:y1, x0:x1]
+            limit = gain * (1.0 - sign * s.threshold_fraction)
+            pressed = ratio < limit if sign > 0 else ratio > limit
+            if np.any(pressed & (edge > 0)):
+                return _no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
+        # Soft coverage w = clip((rel - d) / (c - 2d), 0, 1), rel = sign * (1 - ratio / gain),
+        # written as one affine map of the ratio.
+        dead = s.dead_zone_fraction
+        span = contrast - 2.0 * dead
+        weight = ratio * np.float32(-sign / (gain * span))
+        weight += np.float32((sign - dead) / span)
+        np.maximum(weight, 0.0, out=weight)
+        np.minimum(weight, 1.0, out=weight)
+        if not inside:
+            weight *= mask
+        return self._measure_weighted(frame, weight, x0, y0, contrast)
+
+    def _measure_weighted(
+        self, frame: TactileFrame, weight: np.ndarray, x0: int, y0: int, contrast: float
+    ) -> BlobMeasurement:
+        """The blob from its coverage ``weight`` (a window at (x0, y0) of the image): area,
+        size and roundness checks, then the centre and the radius from the moments. Shared
+        with the fcn extractor, which computes the weight within the segmented region."""
+        s = self.settings
+        moments = cv2.moments(weight)
+        area = moments["m00"]
+        if area < s.min_blob_area_px2:
+            return _no_blob(ContactStatus.NO_CONTACT, frame)
+        if area > s.max_blob_area_px2:
+            return _no_blob(ContactStatus.INVALID, frame, "blob too large")
+        # Roundness: the area over the area of the disc with the same second moments, of the
+        # blob's core (coverage >= 1/2: noise in the window's dead-zone margin stays out; each
+        # pixel is a unit square, hence the 1/6 per pixel).
+        core = cv2.threshold(weight, 0.5, 1.0, cv2.THRESH_BINARY)[1]  # float: 2x faster moments
+        shape = cv2.moments(core)
+        n = shape["m00"]
+        spread = shape["mu20"] + shape["mu02"] + n / 6.0
+        roundness = n * n / (2.0 * math.pi * spread) if n > 0.0 else 0.0
+        mismatch, gain_c, _ = self.plausibility
+        self.plausibility = (mismatch, gain_c, roundness)
+        if roundness < s.min_blob_roundness_fraction:
+            return _no_blob(
+                ContactStatus.INVALID, frame, f"blob not round (roundness {roundness:.2f})"
+            )
+        return BlobMeasurement(
+            status=ContactStatus.CONTACT,
+            x_px=x0 + moments["m10"] / area,
+            y_px=y0 + moments["m01"] / area,
+            r_px=math.sqrt(area / math.pi),
+            area_px=area,
+            contrast=contrast / s.threshold_fraction,
+            reason="",
+            frame_sequence=frame.sequence,
+            capture_time_s=frame.capture_time_s,
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Zero blob
+
+
+@dataclass(frozen=True, slots=True)
+class ZeroBlob:
+    """The zero-force blob (swab gripped, tip free); forces are offsets from it."""
+
+    x_px: float
+    y_px: float
+    r_px: float
+
+
+class ZeroBlobBuilder:
+    """Averages N CONTACT measurements into a :class:`ZeroBlob` and checks their spread.
+
+    Non-contact measurements are ignored (counted in ``ignored``): the sequencer decides how
+    long it waits. ``unstable_reason()`` is '' or the text for the fault 'zero blob unstable'.
+    """
+
+    def __init__(self, settings: TactileSettings) -> None:
+        self.settings = settings
+        self._samples = np.empty((settings.zero_blob_samples, 3), np.float64)
+        self._count = 0
+        self.ignored = 0
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    @property
+    def complete(self) -> bool:
+        return self._count >= self.settings.zero_blob_samples
+
+    def add(self, m: BlobMeasurement) -> bool:
+        """Add one measurement; True once N CONTACT measurements are collected."""
+        if self.complete:
+            return True
+        if m.status is not ContactStatus.CONTACT:
+            self.ignored += 1
+            return False
+        self._samples[self._count] = (m.x_px, m.y_px, m.r_px)
+        self._count += 1
+        return self.complete
+
+    def std_px(self) -> tuple[float, float, float]:
+        """Sample standard deviation of x, y, r over the collected measurements."""
+        if self._count < 2:
+            return (0.0, 0.0, 0.0)
+        std = self._samples[: self._count].std(axis=0, ddof=1)
+        return (float(std[0]), float(std[1]), float(std[2]))
+
+    def unstable_reason(self) -> str:
+        limit = self.settings.zero_blob_max_std_px
+        for name, value in zip(("x", "y", "r"), self.std_px(), strict=True):
+            if value > limit:
+                return f"zero blob unstable: std {name} {value:.2f} px > {limit:.2f} px"
+        return ""
+
+    def result(self) -> ZeroBlob:
+        if not self.complete:
+            raise RuntimeError(
+                f"zero blob incomplete: {self._count}/{self.settings.zero_blob_samples}"
+            )
+        mean = self._samples.mean(axis=0)
+        return ZeroBlob(float(mean[0]), float(mean[1]), float(mean[2]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Kalman filter
+
+
+@dataclass(frozen=True, slots=True)
+class FilteredBlob:
+    """The filtered blob at the cycle time (held, not NaN, once initialised; NaN before)."""
+
+    x_px: float
+    y_px: float
+    r_px: float
+    vx_px_s: float
+    vy_px_s: float
+    vr_px_s: float
+    valid: bool
+    measurement_age_s: float  # time since the last accepted measurement's capture (inf: none)
+    gated: bool  # the last CONTACT measurement was rejected as an outlier
+    status: ContactStatus  # of the last measurement (INVALID before any)
+
+
+class BlobFilter:
+    """Constant-velocity Kalman filter on (x, y, r), stepped every control cycle.
+
+    The filter's state lives at the capture time of the last accepted measurement; each step
+    extrapolates it to the cycle time (camera latency compensated, predictions between frames).
+    Rules:
+    - first CONTACT (or the first after a NO_CONTACT): re-initialise at the measurement;
+    - CONTACT: predict to its capture time, gate by Mahalanobis distance (chi-square, 3 dof),
+      update; after ``filter_max_gated`` consecutive gated measurements re-initialise at the
+      newest, so a real jump is followed;
+    - NO_CONTACT: valid=False at once (the swab left the film; the next contact is a new one);
+    - INVALID: no update; valid while the last accepted measurement is younger than
+      ``filter_valid_max_age_s`` (extrapolation stops at that age).
+    """
+
+    def __init__(self, settings: TactileSettings) -> None:
+        self.settings = settings
+        s = settings
+        kf = KalmanFilter(dim_x=6, dim_z=3)
+        kf.H = np.hstack((np.eye(3), np.zeros((3, 3))))
+        kf.R = np.diag([s.filter_meas_std_xy_px**2] * 2 + [s.filter_meas_std_r_px**2])
+        kf.Q = np.zeros((6, 6))
+        self._kf = kf
+        self._psd = (s.filter_accel_psd_xy_px2_s3,) * 2 + (s.filter_accel_psd_r_px2_s3,)
+        self._initialised = False
+        self._state_time_s = 0.0  # the time the state x, P refers to
+        self._accepted_time_s = 0.0  # capture time of the last accepted measurement
+        self._last_sequence: int | None = None
+        self._gated_count = 0
+        self._gated = False
+        self._status = ContactStatus.INVALID
+        self._in_contact = False
+        self._x_list: list[float] = []  # kf.x as floats, refreshed when the state changes
+
+    def _reset(self, z: np.ndarray, time_s: float) -> None:
+        s = self.settings
+        kf = self._kf
+        kf.x = np.concatenate((z, np.zeros(3))).reshape(6, 1)
+        kf.P = np.diag(
+            [s.filter_meas_std_xy_px**2] * 2
+            + [s.filter_meas_std_r_px**2]
+            + [s.filter_init_vel_std_px_s**2] * 3
+        )
+        self._state_time_s = time_s
+        self._accepted_time_s = time_s
+        self._initialised = True
+        self._gated_count = 0
+        self._x_list = kf.x[:, 0].tolist()
+
+    def _predict(self, dt: float) -> None:
+        """Advance the state by ``dt`` (F and Q rewritten in place for this dt)."""
+        if dt <= 0.0:
+            return
+        kf = self._kf
+        f, big_q = kf.F, kf.Q
+        # Continuous white-noise acceleration, discretised for dt. Scalar stores: 12 of them
+        # cost less than the four fancy-indexed array assignments they replace (same values).
+        dt2, dt3 = dt**2, dt**3
+        for i, q in enumerate(self._psd):
+            f[i, i + 3] = dt
+            big_q[i, i] = q * dt3 / 3.0
+            big_q[i, i + 3] = big_q[i + 3, i] = q * dt2 / 2.0
+            big_q[i + 3, i + 3] = q * dt
+        kf.predict()
+
+    def _accept(self, m: BlobMeasurement) -> None:
+        s = self.settings
+        z = np.array([m.x_px, m.y_px, m.r_px])
+        if not self._initialised or not self._in_contact:
+            self._reset(z, m.capture_time_s)
+            self._gated = False
+            return
+        if m.capture_time_s < self._state_time_s:
+            return  # out of order: older than the state
+        self._predict(m.capture_time_s - self._state_time_s)
+        self._state_time_s = m.capture_time_s
+        kf = self._kf
+        self._x_list = kf.x[:, 0].tolist()
+        innovation = z - kf.x[:3, 0]
+        covariance = kf.P[:3, :3] + kf.R
+        d2 = float(innovation @ np.linalg.solve(covariance, innovation))
+        if d2 > s.filter_gate_chi2:
+            self._gated_count += 1
+            self._gated = True
+            if self._gated_count >= s.filter_max_gated:
+                self._reset(z, m.capture_time_s)
+            return
+        self._gated_count = 0
+        self._gated = False
+        self._accepted_time_s = m.capture_time_s
+        kf.update(z.reshape(3, 1))
+        self._x_list = kf.x[:, 0].tolist()
+
+    def step(self, time_s: float, measurement: BlobMeasurement | None) -> FilteredBlob:
+        """Advance to ``time_s``; ``measurement`` is the new frame's blob or None."""
+        if measurement is not None and measurement.frame_sequence != self._last_sequence:
+            self._last_sequence = measurement.frame_sequence
+            self._status = measurement.status
+            if measurement.status is ContactStatus.CONTACT:
+                self._accept(measurement)
+                self._in_contact = True
+            elif measurement.status is ContactStatus.NO_CONTACT:
+                self._in_contact = False
+        if not self._initialised:
+            return FilteredBlob(
+                NAN, NAN, NAN, 0.0, 0.0, 0.0, False, math.inf, self._gated, self._status
+            )
+        age = time_s - self._accepted_time_s
+        max_age = self.settings.filter_valid_max_age_s
+        valid = self._in_contact and age <= max_age
+        # Extrapolate from the state's time, but never beyond the validity age.
+        horizon = min(max(time_s - self._state_time_s, 0.0), max_age)
+        # Python floats (the same IEEE doubles as numpy's scalars, without their overhead)
+        x = self._x_list
+        return FilteredBlob(
+            x_px=x[0] + x[3] * horizon,
+            y_px=x[1] + x[4] * horizon,
+            r_px=x[2] + x[5] * horizon,
+            vx_px_s=x[3],
+            vy_px_s=x[4],
+            vr_px_s=x[5],
+            valid=valid,
+            measurement_age_s=age,
+            gated=self._gated,
+            status=self._status,
+        )
