@@ -19,13 +19,8 @@ import numpy as np
 from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
 from swabd.core.config import parse_section
 from swabd.core.hal import TactileFrame
-from swabd.sensing.tactile import (
-    BlobFilter,
-    ContactExtractor,
-    ContactStatus,
-    ReferenceBuilder,
-    TactileSettings,
-)
+from swabd.sensing.blob import ContactStatus
+from swabd.sensing.tactile import BlobFilter, ContactExtractor, ReferenceBuilder, TactileSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -22,7 +22,8 @@ from drivers.camera import Backoff, CameraSettings, OpenCvCamera, fourcc_text, s
 from hal_sim.camera_source import MjpegStreamServer, circle_track, write_tactile_video
 from swabd.core.config import ConfigError, load, parse_section
 from swabd.core.hal import TactileFrame
-from swabd.sensing.tactile import ContactExtractor, ContactStatus, ReferenceBuilder
+from swabd.sensing.blob import ContactStatus
+from swabd.sensing.tactile import ContactExtractor, ReferenceBuilder
 
 ROOT = Path(__file__).resolve().parents[1]
 FILE_FPS = 30.0

@@ -27,7 +27,8 @@ from drivers.piper import PiperArm
 from drivers.pumps import SerialPumps
 from hal_sim.serve import start_serve
 from swabd.core.config import load
-from swabd.sensing.tactile import ContactExtractor, ContactStatus, ReferenceBuilder
+from swabd.sensing.blob import ContactStatus
+from swabd.sensing.tactile import ContactExtractor, ReferenceBuilder
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_PATH = ROOT / "config.toml"

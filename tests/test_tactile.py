@@ -17,11 +17,10 @@ import pytest
 from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
 from swabd.core.config import ConfigError, parse_section
 from swabd.core.hal import TactileFrame
+from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.tactile import (
     BlobFilter,
-    BlobMeasurement,
     ContactExtractor,
-    ContactStatus,
     ReferenceBuilder,
     ReferenceFrame,
     TactileSettings,

@@ -19,10 +19,12 @@ import numpy as np
 import pytest
 
 from hal_sim.renderer import BlobTruth, RendererSettings
+from swabd.app.cli import check_config
 from swabd.core.config import ConfigError, loads, parse_section
+from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration
 from swabd.sensing.perception import Perception
-from swabd.sensing.tactile import ContactExtractor, ContactStatus, ReferenceFrame, TactileSettings
+from swabd.sensing.tactile import ContactExtractor, ReferenceFrame, TactileSettings
 from swabd.sensing.tactile_fcn import (
     DEFAULT_MODEL,
     ContactModel,
@@ -313,11 +315,12 @@ def _raw_force():
 
 def test_bad_model_path_is_one_line_naming_the_key(tmp_path: Path) -> None:
     text = _config_text(extractor='"fcn"', fcn_model_file='"no/such/model.onnx"')
+    config = loads(text, "bad.toml", sections=("tactile",))  # the loader reads no model
     with pytest.raises(ConfigError) as info:
-        loads(text, "bad.toml", sections=("tactile",))
+        check_config(config)
     message = str(info.value)
     assert "\n" not in message and "tactile" in message and "fcn_model_file" in message
-    assert "no/such/model" in message
+    assert message.startswith("bad.toml: tactile: fcn_model_file = 'no/such/model.onnx': ")
     bad = tmp_path / "bad.toml"
     bad.write_text(text, encoding="utf-8")
     done = subprocess.run(
@@ -347,6 +350,7 @@ def test_corrupt_model_file_is_a_config_error(tmp_path: Path, settings: TactileS
 def test_classical_config_never_loads_a_model() -> None:
     text = _config_text(fcn_model_file='"no/such/model.onnx"')
     config = loads(text, "ok.toml", sections=("tactile",))
+    check_config(config)
     assert config.tactile.extractor == "classical"
 
 

@@ -21,10 +21,10 @@ import pytest
 from hal_sim.renderer import BlobTruth, RendererSettings
 from swabd.core.config import ConfigError, parse_section
 from swabd.core.hal import TactileFrame
+from swabd.sensing.blob import ContactStatus
 from swabd.sensing.tactile import (
     BlobFilter,
     ContactExtractor,
-    ContactStatus,
     ReferenceBuilder,
     ReferenceFrame,
     TactileSettings,

@@ -16,7 +16,8 @@ import numpy as np
 
 from hal_sim.renderer import RendererSettings
 from swabd.core.hal import TactileFrame
-from swabd.sensing.tactile import ContactExtractor, ContactStatus, TactileSettings
+from swabd.sensing.blob import ContactStatus
+from swabd.sensing.tactile import ContactExtractor, TactileSettings
 from swabd.sensing.tactile_fcn import ContactModel, FcnContactExtractor
 from training import data
 

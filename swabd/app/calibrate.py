@@ -8,7 +8,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 from swabd.calibration.common import Progress, config_relative
-from swabd.core.config import Config, load
+from swabd.calibration.force_fit import run as run_force
+from swabd.calibration.grip import run as run_grip
+from swabd.calibration.reference import CaptureError
+from swabd.calibration.reference import run as run_reference
+from swabd.core.config import Config
 
 
 def add_parser(sub, add_config: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -53,18 +57,13 @@ def _out(config: Config, given: str | None, configured: str, key: str) -> Path:
     return config_relative(config, configured)
 
 
-def run_cli(args: argparse.Namespace) -> int:
-    from swabd.calibration.reference import CaptureError
-
-    config = load(args.config)
+def run_cli(config: Config, args: argparse.Namespace) -> int:
     command = args.calibrate_command
     progress = Progress(f"calibrate {command}", args.quiet)
     if command == "force":
-        from swabd.calibration import force_fit
-
         if args.holdout and not args.samples:
             raise ValueError("--holdout needs --samples (--sim judges on its own readings)")
-        return force_fit.run(
+        return run_force(
             config,
             samples=args.samples,
             holdout=args.holdout,
@@ -75,13 +74,11 @@ def run_cli(args: argparse.Namespace) -> int:
             progress=progress,
         )
     if command == "reference":
-        from swabd.calibration import reference
-
         out = _out(
             config, args.out, config.calibration.reference_file, "[calibration] reference_file"
         )
         try:
-            return reference.run(
+            return run_reference(
                 config,
                 sim=args.sim,
                 seed=args.seed,
@@ -92,7 +89,5 @@ def run_cli(args: argparse.Namespace) -> int:
         except CaptureError as exc:
             print(f"swabd: calibrate reference: {exc}; nothing written", file=sys.stderr)
             return 1
-    from swabd.calibration import grip
-
     out = _out(config, args.out, config.calibration.grip_file, "[calibration] grip_file")
-    return grip.run(config, sim=args.sim, seed=args.seed, out=out, progress=progress)
+    return run_grip(config, sim=args.sim, seed=args.seed, out=out, progress=progress)

@@ -12,16 +12,47 @@ import json
 import sys
 from collections.abc import Sequence
 
-from swabd.core.config import ConfigError, load
+from swabd.app.bench import run_cli as bench_cli
+from swabd.app.calibrate import add_parser as add_calibrate
+from swabd.app.calibrate import run_cli as calibrate_cli
+from swabd.app.ctl import START_MODES
+from swabd.app.ctl import run_cli as ctl_cli
+from swabd.app.daemon import run_cli as daemon_cli
+from swabd.app.locate import add_parser as add_locate
+from swabd.app.locate import run_cli as locate_cli
+from swabd.app.loopback import run_cli as loopback_cli
+from swabd.app.soak import run_cli as soak_cli
+from swabd.core.config import Config, ConfigError, load
+from swabd.evaluation.compliance import run_cli as compliance_cli
+from swabd.evaluation.simulate import run_cli as sim_cli
+from swabd.log import recover, replay
+from swabd.log.tools import add_parsers as add_log_tools
+from swabd.log.tools import run_cli as log_tools_cli
+from swabd.sensing.tactile_fcn import check_model
 
 
 def _add_config(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="config.toml", help="configuration file (TOML)")
 
 
-def _parser() -> argparse.ArgumentParser:
-    from swabd.app.ctl import START_MODES
+def check_config(config: Config) -> None:
+    """The checks the loader leaves to this layer, because they read files the configuration
+    names: the FCN model loads. Every command that loads the whole configuration runs them, so
+    a bad model path is one line naming the key before any device opens (ConfigError)."""
+    try:
+        check_model(config.tactile)
+    except ConfigError as exc:
+        raise ConfigError(f"{config.path}: tactile: {exc}") from None
 
+
+def _load(path: str) -> Config:
+    """The whole configuration at ``path``, loaded and checked (:func:`check_config`)."""
+    config = load(path)
+    check_config(config)
+    return config
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="swabd", description="Visuo-tactile throat-swab sampling controller"
     )
@@ -46,9 +77,7 @@ def _parser() -> argparse.ArgumentParser:
         help="sampling (default) or compliance: scripted touches in six directions",
     )
 
-    from swabd.app.calibrate import add_parser as add_calibrate  # reference, force, grip
-
-    add_calibrate(sub, _add_config)
+    add_calibrate(sub, _add_config)  # reference, force, grip
 
     run = sub.add_parser("run", help="the daemon: real drivers, the 125 Hz loop, the operator")
     _add_config(run)
@@ -99,19 +128,13 @@ def _parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check-config", help="validate the configuration and exit")
     _add_config(check)
 
-    from swabd.app.locate import add_parser as add_locate  # swabd locate
-
     add_locate(sub, _add_config)
 
     log = sub.add_parser("log", help="read MCAP logs: info, plot, export, replay, recover")
     log_sub = log.add_subparsers(
         dest="log_command", required=True, metavar="{info,plot,export,replay,recover}"
     )
-    from swabd.log.tools import add_parsers as add_log_tools  # info, plot, export
-
-    add_log_tools(log_sub, _add_config)
-    from swabd.log import recover, replay
-
+    add_log_tools(log_sub, _add_config)  # info, plot, export
     for module in (replay, recover):
         _add_config(module.add_parser(log_sub))
     return parser
@@ -121,12 +144,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "check-config":
-            load(args.config)
+            _load(args.config)
             print(f"{args.config}: ok")
             return 0
         if args.command == "ctl":
-            from swabd.app.ctl import run_cli as ctl_cli
-
             settings = load(args.config, sections=("control",)).control
             if args.socket:
                 settings = dataclasses.replace(settings, socket_path=args.socket)
@@ -135,14 +156,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return 2
             return ctl_cli(settings, args.cmd, args.reason, args.json, args.mode)
         if args.command == "sim" and args.scenario == "compliance":
-            from swabd.evaluation.compliance import run_cli as compliance_cli
-
-            return compliance_cli(load(args.config), args.seed, args.json)
+            return compliance_cli(_load(args.config), args.seed, args.json)
         if args.command == "sim":
-            from swabd.evaluation.simulate import run_cli
-
-            return run_cli(
-                load(args.config),
+            return sim_cli(
+                _load(args.config),
                 args.episodes,
                 args.seed,
                 args.jobs,
@@ -151,27 +168,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.faults,
             )
         if args.command == "run":
-            from swabd.app.daemon import run_cli as daemon_cli
-
-            config = load(args.config)
+            config = _load(args.config)
             if args.control_socket:
                 config = config.replace("control", socket_path=args.control_socket)
             if args.log_dir:
                 config = config.replace("daemon", log_dir=args.log_dir)
             return daemon_cli(config, args.devices)
         if args.command == "loopback":
-            from swabd.app.loopback import run_cli as loopback_cli
-
-            return loopback_cli(load(args.config), args.seed, args.timeout, args.json)
+            return loopback_cli(_load(args.config), args.seed, args.timeout, args.json)
         if args.command == "soak":
-            from swabd.app.soak import run_cli as soak_cli
-
-            return soak_cli(load(args.config), args.minutes, args.seed, args.samplings, args.json)
+            return soak_cli(_load(args.config), args.minutes, args.seed, args.samplings, args.json)
         if args.command == "bench":
-            from swabd.app.bench import run_cli as bench_cli
-
             return bench_cli(
-                load(args.config),
+                _load(args.config),
                 args.what,
                 args.cycles,
                 args.seed,
@@ -180,20 +189,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.extractor or "",
             )
         if args.command == "calibrate":
-            from swabd.app.calibrate import run_cli as calibrate_cli
-
-            return calibrate_cli(args)
+            return calibrate_cli(_load(args.config), args)
         if args.command == "locate":
-            from swabd.app.locate import run_cli as locate_cli
-
-            return locate_cli(load(args.config), args)
+            return locate_cli(_load(args.config), args)
         if args.command == "log" and args.log_command in ("info", "plot", "export"):
-            from swabd.log.tools import run_cli as log_tools_cli
-
             return log_tools_cli(args)
         if args.command == "log":
-            from swabd.log import recover, replay
-
             tool = {"replay": replay, "recover": recover}[args.log_command]
             return tool.run_cli(args)
     except ConfigError as exc:

@@ -37,15 +37,9 @@ import numpy as np
 from swabd.calibration.common import config_relative, provenance, sha256_file, write_atomic
 from swabd.calibration.settings import ForceFitSettings
 from swabd.core.config import Config
+from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration, fit
-from swabd.sensing.tactile import (
-    BlobMeasurement,
-    ContactExtractor,
-    ContactStatus,
-    ReferenceBuilder,
-    ZeroBlob,
-    ZeroBlobBuilder,
-)
+from swabd.sensing.tactile import ContactExtractor, ReferenceBuilder, ZeroBlob, ZeroBlobBuilder
 
 COLUMNS = ("axis", "force_n", "dx_px", "dy_px", "dr_px", "gripper_kpa")
 #: Loads per direction: x+, x-, y+, y- and z (pushed back) -> 5 x 32 = 160 samples.

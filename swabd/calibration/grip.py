@@ -42,9 +42,9 @@ from swabd.calibration.common import check_provenance, provenance, write_atomic
 from swabd.calibration.settings import GripCalibrationSettings
 from swabd.core.config import Config
 from swabd.core.hal import TactileFrame
+from swabd.sensing.blob import ContactStatus
 from swabd.sensing.tactile import (
     ContactExtractor,
-    ContactStatus,
     ReferenceBuilder,
     TactileSettings,
     ZeroBlob,

@@ -34,8 +34,8 @@ import numpy as np
 from swabd.control.cycle import Cycle, CycleRecord
 from swabd.control.sequencer import Phase, Step, TaskMode
 from swabd.core.config import Config, ConfigError
+from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration
-from swabd.sensing.tactile import ContactStatus
 
 FORCE_EVAL_RANGE_N = (0.05, 0.35)
 MAX_EPISODE_S = 60.0

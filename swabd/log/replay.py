@@ -32,9 +32,9 @@ from swabd.core.hal import ArmState, MouthPose, PumpState, TactileFrame
 from swabd.log.cycle_record import cycle_message
 from swabd.log.tools import LogError, LogReader
 from swabd.log.writer import TOPIC_CYCLE, TOPIC_FRAME
+from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import ForceCalibration
 from swabd.sensing.perception import Perception
-from swabd.sensing.tactile import BlobMeasurement, ContactStatus
 
 NOT_COMPARED_PREFIXES = ("t_",)
 NOT_COMPARED = {"dropped_records"}

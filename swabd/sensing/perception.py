@@ -16,12 +16,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from swabd.core.hal import TactileFrame
+from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import ForceCalibration, ForceEstimate, ForceSettings
 from swabd.sensing.tactile import (
     BlobFilter,
-    BlobMeasurement,
     ContactExtractor,
-    ContactStatus,
     FilteredBlob,
     ReferenceBuilder,
     ReferenceFrame,

@@ -45,7 +45,6 @@ the 125 Hz cycle gets a prediction between camera frames.
 
 from __future__ import annotations
 
-import enum
 import functools
 import json
 import math
@@ -59,6 +58,7 @@ from filterpy.kalman import KalmanFilter
 
 from swabd.core.config import ConfigError, param
 from swabd.core.hal import TactileFrame
+from swabd.sensing.blob import BlobMeasurement, ContactStatus, no_blob
 
 NAN = float("nan")
 #: Inference backends of the fcn extractor (swabd/sensing/tactile_fcn.py).
@@ -132,41 +132,6 @@ class TactileSettings:
             raise ConfigError(
                 f"max_blob_area_px2 = {self.max_blob_area_px2}: must be > min_blob_area_px2"
             )
-        if self.extractor == "fcn":  # the model must load (a bad path fails at start-up)
-            from swabd.sensing.tactile_fcn import check_model
-
-            check_model(self)
-
-
-class ContactStatus(enum.Enum):
-    CONTACT = "contact"
-    NO_CONTACT = "no_contact"
-    INVALID = "invalid"
-
-
-@dataclass(frozen=True, slots=True)
-class BlobMeasurement:
-    """One frame's blob. x/y/r are NaN unless CONTACT; ``reason`` is set only when INVALID.
-
-    ``contrast`` is the blob's relative change divided by the detection threshold (1 = just at
-    threshold; 0 when there is no blob).
-    """
-
-    status: ContactStatus
-    x_px: float
-    y_px: float
-    r_px: float
-    area_px: float
-    contrast: float
-    reason: str
-    frame_sequence: int
-    capture_time_s: float
-
-
-def _no_blob(status: ContactStatus, frame: TactileFrame, reason: str = "") -> BlobMeasurement:
-    return BlobMeasurement(
-        status, NAN, NAN, NAN, 0.0, 0.0, reason, frame.sequence, frame.capture_time_s
-    )
 
 
 def _format_reason(image: np.ndarray, width: int, height: int) -> str:
@@ -496,7 +461,7 @@ class ContactExtractor:
         s = self.settings
         reason, ratio, gain = self._coarse_ratio(frame)
         if reason:
-            return _no_blob(ContactStatus.INVALID, frame, reason)
+            return no_blob(ContactStatus.INVALID, frame, reason)
         step = s.coarse_step_px
         # -- coarse detection: relative threshold against the gain
         blob_c, pressed, other = self._threshold_coarse(ratio, gain)
@@ -512,16 +477,16 @@ class ContactExtractor:
         # -- plausibility: the rest of the film must still look like the reference
         implausible = self._plausibility_reason(pressed, in_blob, other, gain)
         if implausible:
-            return _no_blob(ContactStatus.INVALID, frame, implausible)
+            return no_blob(ContactStatus.INVALID, frame, implausible)
         if pressed == 0:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         # The coarse count is a rough area (edge samples are all-or-nothing): only reject what
         # is clearly too small here; the exact area checks follow the refinement.
         coarse_area = in_blob * step * step
         if coarse_area < 0.25 * s.min_blob_area_px2:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         if coarse_area > 2.0 * s.max_blob_area_px2:  # clearly too large: skip the refinement
-            return _no_blob(ContactStatus.INVALID, frame, "blob too large")
+            return no_blob(ContactStatus.INVALID, frame, "blob too large")
         bx, by, bw, bh = cv2.boundingRect(component)
         return self._refine(frame, gain, bx, by, bw, bh)
 
@@ -560,14 +525,14 @@ class ContactExtractor:
         sign = self._sign
         contrast = sign * (1.0 - float(np.partition(core, core.size // 2)[core.size // 2]) / gain)
         if contrast < s.threshold_fraction:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         if not inside:
             # A blob reaching the removed edge band would be biased: refuse it.
             edge = self._band[y0:y1, x0:x1]
             limit = gain * (1.0 - sign * s.threshold_fraction)
             pressed = ratio < limit if sign > 0 else ratio > limit
             if np.any(pressed & (edge > 0)):
-                return _no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
+                return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
         # Soft coverage w = clip((rel - d) / (c - 2d), 0, 1), rel = sign * (1 - ratio / gain),
         # written as one affine map of the ratio.
         dead = s.dead_zone_fraction
@@ -590,9 +555,9 @@ class ContactExtractor:
         moments = cv2.moments(weight)
         area = moments["m00"]
         if area < s.min_blob_area_px2:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         if area > s.max_blob_area_px2:
-            return _no_blob(ContactStatus.INVALID, frame, "blob too large")
+            return no_blob(ContactStatus.INVALID, frame, "blob too large")
         # Roundness: the area over the area of the disc with the same second moments, of the
         # blob's core (coverage >= 1/2: noise in the window's dead-zone margin stays out; each
         # pixel is a unit square, hence the 1/6 per pixel).
@@ -604,7 +569,7 @@ class ContactExtractor:
         mismatch, gain_c, _ = self.plausibility
         self.plausibility = (mismatch, gain_c, roundness)
         if roundness < s.min_blob_roundness_fraction:
-            return _no_blob(
+            return no_blob(
                 ContactStatus.INVALID, frame, f"blob not round (roundness {roundness:.2f})"
             )
         return BlobMeasurement(

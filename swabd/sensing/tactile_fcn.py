@@ -43,14 +43,12 @@ import numpy as np
 
 from swabd.core.config import ConfigError
 from swabd.core.hal import TactileFrame
+from swabd.sensing.blob import BlobMeasurement, ContactStatus, no_blob
 from swabd.sensing.tactile import (
     BACKENDS,
-    BlobMeasurement,
     ContactExtractor,
-    ContactStatus,
     ReferenceFrame,
     TactileSettings,
-    _no_blob,
     film_geometry,
 )
 
@@ -177,9 +175,12 @@ def _load(settings: TactileSettings, prefix: str) -> ContactModel:
 
 
 def check_model(settings: TactileSettings) -> None:
-    """For ``TactileSettings.validate``: the configured model loads (ConfigError naming the
-    key, without the section, which the config loader adds)."""
-    _load(settings, "")
+    """The configured extractor's model loads (a no-op for the classical extractor): the
+    command line's check after loading the configuration, so a bad path is one line before any
+    device opens. ConfigError naming the key without its section, as a section's ``validate``
+    does (the caller adds the file and the section)."""
+    if settings.extractor == "fcn":
+        _load(settings, "")
 
 
 def load_model(settings: TactileSettings) -> ContactModel:
@@ -312,7 +313,7 @@ class FcnContactExtractor(ContactExtractor):
         # -- validity, ratio and gain: the classical extractor's checks, same buffers
         reason, ratio, gain = self._coarse_ratio(frame)
         if reason:
-            return _no_blob(ContactStatus.INVALID, frame, reason)
+            return no_blob(ContactStatus.INVALID, frame, reason)
         # -- segmentation
         logits = self.model.run(self.grid.fill(ratio, gain))
         self.logits = logits
@@ -344,16 +345,16 @@ class FcnContactExtractor(ContactExtractor):
                 in_blob = cv2.countNonZero(cv2.bitwise_and(blob_c[src], self._member_c[dst]))
         implausible = self._plausibility_reason(pressed, in_blob, other, gain)
         if implausible:
-            return _no_blob(ContactStatus.INVALID, frame, implausible)
+            return no_blob(ContactStatus.INVALID, frame, implausible)
         if component is None or member is None:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         cell = self.grid.cell_px
         area_cells = int(stats[largest, cv2.CC_STAT_AREA])
         coarse_area = area_cells * cell * cell
         if coarse_area < 0.25 * s.min_blob_area_px2:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         if coarse_area > 2.0 * s.max_blob_area_px2:
-            return _no_blob(ContactStatus.INVALID, frame, "blob too large")
+            return no_blob(ContactStatus.INVALID, frame, "blob too large")
         bx, by = int(stats[largest, cv2.CC_STAT_LEFT]), int(stats[largest, cv2.CC_STAT_TOP])
         bw, bh = int(stats[largest, cv2.CC_STAT_WIDTH]), int(stats[largest, cv2.CC_STAT_HEIGHT])
         cx, cy = centroids[largest]
@@ -384,7 +385,7 @@ class FcnContactExtractor(ContactExtractor):
         ox, oy = max(-x0, 0), max(-y0, 0)
         x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
         if x1 - x0 < 3 or y1 - y0 < 3:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         member_full = cv2.resize(
             member[i0:i1, j0:j1], None, fx=cell, fy=cell, interpolation=cv2.INTER_NEAREST
         )[oy : oy + y1 - y0, ox : ox + x1 - x0]
@@ -409,11 +410,11 @@ class FcnContactExtractor(ContactExtractor):
         cyp = math.floor(v0 + (centroid[1] + 0.5) * cell) - y0
         core = ratio[max(cyp - half, 0) : cyp + half + 1, max(cxp - half, 0) : cxp + half + 1]
         if core.size == 0:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         core = core.ravel()
         contrast = sign * (1.0 - float(np.partition(core, core.size // 2)[core.size // 2]) / gain)
         if contrast < s.fcn_min_contrast_fraction:
-            return _no_blob(ContactStatus.NO_CONTACT, frame)
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         if mask is not None:
             # a blob reaching the removed edge band would be biased: refuse it
             edge = self._band[y0:y1, x0:x1]
@@ -421,7 +422,7 @@ class FcnContactExtractor(ContactExtractor):
             limit = gain * (1.0 - sign * level)
             pressed = ratio < limit if sign > 0 else ratio > limit
             if np.any(pressed & (edge > 0) & (member_full > 0)):
-                return _no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
+                return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
         # soft coverage, as the classical refinement, restricted to the segmented region; the
         # dead zone shrinks for weak blobs (it must stay below c / 2)
         dead = min(s.dead_zone_fraction, 0.25 * contrast)
