@@ -1,5 +1,5 @@
-"""AVF controller (swabd/control/avf.py): eq. 3-6 by hand, bounds, bumpless start, a toy
-closed loop."""
+"""AVF controller (swabd/control/avf.py): eq. 3-6 by hand, bounds, bumpless start, the dead
+band, the feed-forward offset, the positional restart, a toy closed loop."""
 
 from __future__ import annotations
 
@@ -177,6 +177,53 @@ def test_bumpless_reset_gives_zero_acceleration(error: float) -> None:
     # The offset still moves f immediately (eq. 2).
     out = ctrl.step(np.full(3, error), f_o + vec(0.4), ZERO, x, x_d, 0.008)
     assert out.acceleration_mps2[0] == pytest.approx(0.4 / 2.0)
+
+
+def test_error_dead_band_keeps_sign_and_masks_axes() -> None:
+    ctrl = AvfController(settings(error_deadband_px=[1.0, 1.0, 0.5]))
+    desired = np.array([0.5, 0.0, 0.0])
+    # e = t_c - t_d = (2.5, -0.5, -2.0): shrunk by the band towards 0, zero inside it
+    error = ctrl.error_px(np.array([3.0, -0.5, -2.0]), desired, (True, True, True))
+    assert error == pytest.approx([1.5, 0.0, -1.5])
+    error = ctrl.error_px(np.array([-3.0, 4.0, 1.0]), desired, (True, True, True))
+    assert error == pytest.approx([-2.5, 3.0, 0.5])
+    # an axis the sequencer slides along gets no error, whatever its size
+    error = ctrl.error_px(np.array([-3.0, 4.0, 1.0]), desired, (True, False, True))
+    assert error == pytest.approx([-2.5, 0.0, 0.5])
+
+
+def test_feedforward_velocity_is_the_admittance_steady_state() -> None:
+    ctrl = AvfController(pi_only(stiffness_n_per_m=[0.0, 0.0, 0.0], force_limit_n=[5.0] * 3))
+    v_ff = np.array([0.02, -0.01, 0.0])
+    f_o = ctrl.offset_n(np.array([0.1, 0.0, 0.0]), v_ff)
+    assert f_o == pytest.approx([0.1 + 4.0 * 0.02, -4.0 * 0.01, 0.0])  # f_o + D v_ff
+    # without the extra offset and a tactile error, the admittance settles at v_ff
+    f_o = ctrl.offset_n(ZERO, v_ff)
+    ctrl.reset(ZERO, ZERO, ZERO, f_o, ZERO)
+    for _ in range(2000):
+        out = ctrl.step(ZERO, f_o, f_o, ZERO, ZERO, 0.01)
+    assert out.velocity_mps == pytest.approx(v_ff, abs=1e-9)
+
+
+def test_restart_starts_like_a_positional_pid() -> None:
+    # P only (K w1 = 0.5 N/px): after a restart the force follows K w1 e(n), not the change of
+    # the error since the restart
+    ctrl = AvfController(pi_only(w2_initial=[0.0, 0.0, 0.0], force_limit_n=[10.0] * 3))
+    f_o = vec(0.2)
+    velocity = np.array([0.001, 0.0, 0.0])
+    ctrl.restart(ZERO, velocity, ZERO, f_o, vec(4.0))
+    first = ctrl.step(vec(4.0), f_o, f_o, ZERO, ZERO, 0.01)
+    assert first.virtual_force_n[0] == pytest.approx(0.2 + 0.5 * 4.0)
+    # the velocity starts where the arm was (eq. 5 from xd = 0.001)
+    assert first.acceleration_mps2[0] == pytest.approx((2.2 - 4.0 * 0.001) / 2.0)
+    assert first.velocity_mps[0] == pytest.approx(0.001 + 0.01 * (2.2 - 4.0 * 0.001) / 2.0)
+    second = ctrl.step(vec(1.0), f_o, f_o, ZERO, ZERO, 0.01)
+    assert second.virtual_force_n[0] == pytest.approx(0.2 + 0.5 * 1.0)
+    # a plain reset with p = 0 would keep the error at the switch as a force bias
+    ctrl.reset(ZERO, velocity, ZERO, f_o, ZERO)
+    ctrl.step(vec(4.0), f_o, f_o, ZERO, ZERO, 0.01)
+    biased = ctrl.step(vec(1.0), f_o, f_o, ZERO, ZERO, 0.01)
+    assert biased.virtual_force_n[0] == pytest.approx(0.2 + 0.5 * (1.0 - 4.0))
 
 
 def test_non_finite_input_raises_without_touching_state() -> None:

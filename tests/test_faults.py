@@ -14,7 +14,7 @@ from swabd.evaluation.fault_injection import ARM_SILENT_KINDS, FAULT_KINDS
 from swabd.evaluation.simulate import run_episodes, summarise_faults
 
 from .conftest import ROOT
-from .test_safety import healthy, healthy_at, settings  # noqa: F401  (fixture)
+from .test_safety import PERIOD_S, healthy, healthy_at, settings  # noqa: F401  (fixture)
 
 CONFIG = load(ROOT / "config.toml")
 
@@ -35,7 +35,7 @@ def test_every_reaction_is_known() -> None:
 def test_an_arm_that_ignores_velocity_commands_faults_after_the_tracking_cycles(
     settings,  # noqa: F811
 ) -> None:
-    supervisor = SafetySupervisor(settings)
+    supervisor = SafetySupervisor(settings, PERIOD_S)
     command = ("velocity", np.array([0.04, 0.0, 0.0]))
     verdicts = [
         supervisor.check(
@@ -58,7 +58,7 @@ def test_a_tracking_fault_does_not_count_against_the_retracts_wider_tolerance(
 ) -> None:
     """The cycles that raised 'not following' were beyond the normal tolerance; a retract that
     lags by less than its own (wider) tolerance goes on (it escalated to a stop at once)."""
-    supervisor = SafetySupervisor(settings)
+    supervisor = SafetySupervisor(settings, PERIOD_S)
     off = settings.tracking_velocity_tolerance_mps * 1.5  # beyond normal, inside retract's
     command = ("velocity", np.array([off, 0.0, 0.0]))
     verdicts = []
@@ -80,7 +80,7 @@ def test_a_tracking_fault_does_not_count_against_the_retracts_wider_tolerance(
 
 
 def test_an_arm_that_follows_its_commands_never_faults(settings) -> None:  # noqa: F811
-    supervisor = SafetySupervisor(settings)
+    supervisor = SafetySupervisor(settings, PERIOD_S)
     tau, delay = settings.arm_velocity_time_constant_s, 1
     v = np.zeros(3)
     history = [np.zeros(3)] * (delay + 1)
@@ -102,7 +102,7 @@ def test_an_arm_that_follows_its_commands_never_faults(settings) -> None:  # noq
 def test_a_new_motion_fault_during_retract_escalates_a_sensing_fault_does_not(
     settings,  # noqa: F811
 ) -> None:
-    supervisor = SafetySupervisor(settings)
+    supervisor = SafetySupervisor(settings, PERIOD_S)
     first = supervisor.check(healthy(invalid_frames=5))
     assert first.code == "frames_invalid" and not first.escalate
     sensing = supervisor.check(healthy(invalid_frames=6, retracting=True))

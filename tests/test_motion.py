@@ -1,4 +1,5 @@
-"""Ruckig smoothing (swabd/control/motion.py): limits, direction, completion, braking on errors."""
+"""Ruckig smoothing (swabd/control/motion.py): limits, direction, completion, braking on errors,
+and the motion object's bumpless switch between its pose and velocity smoothers."""
 
 from __future__ import annotations
 
@@ -9,8 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swabd.control.motion import MotionSettings, PoseSmoother, SmoothedCommand, VelocitySmoother
+from swabd.control.motion import (
+    CommandInterface,
+    Motion,
+    MotionSettings,
+    PoseSmoother,
+    SmoothedCommand,
+    VelocitySmoother,
+)
 from swabd.core.config import parse_section
+from swabd.core.hal import ArmState
 
 CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 DT = 0.008
@@ -137,3 +146,84 @@ def test_bumpless_switch_between_smoothers(settings: MotionSettings) -> None:
     back = [vel.update(ZERO, 0.05) for _ in range(100)]
     assert_within_limits(back, a_max, j_max, mid.velocity_mps)
     assert back[-1].velocity_mps == pytest.approx(ZERO, abs=1e-12)
+
+
+def arm_at(command: SmoothedCommand, rotvec_rad: np.ndarray = ZERO) -> ArmState:
+    """An arm that follows the command exactly."""
+    return ArmState(command.position_m, rotvec_rad, command.velocity_mps, True, 0.0)
+
+
+def test_motion_switches_bumplessly_between_its_smoothers(settings: MotionSettings) -> None:
+    a_max, j_max = settings.max_linear_acceleration_mps2, settings.max_linear_jerk_mps3
+    motion = Motion(settings, DT)
+    assert motion.interface is CommandInterface.VELOCITY and motion.command is None
+    start = ArmState(np.array([0.3, 0.0, 0.2]), ZERO, ZERO, True, 0.0)
+    cmds = [motion.to_velocity(np.array([0.0, 0.0, 0.02]), 0.05, False, start)]
+    assert cmds[0].position_m[2] > 0.2  # integrated from the arm's position
+    cmds += [motion.to_velocity(np.array([0.0, 0.0, 0.02]), 0.05, False, arm_at(cmds[-1]))]
+    for _ in range(3):  # still accelerating
+        cmds.append(motion.to_velocity(np.array([0.0, 0.0, 0.02]), 0.05, False, None))
+    assert np.linalg.norm(cmds[-1].acceleration_mps2) > 0.0
+    assert motion.pose_target_m is None and not motion.finished
+    # to the position interface: from the arm's pose, with the command's velocity
+    goal = cmds[-1].position_m + np.array([0.0, 0.0, 0.01])
+    rotvec = np.array([0.0, 0.0, 0.1])
+    arm = arm_at(cmds[-1], rotvec)
+    pose = motion.to_pose(goal, rotvec, 0.05, arm)
+    assert motion.interface is CommandInterface.POSITION
+    assert motion.pose_target_m == pytest.approx(goal)
+    assert pose.rotvec_rad == pytest.approx(rotvec)  # the arm's orientation, held
+    cmds.append(pose)
+    for _ in range(300):
+        cmds.append(motion.to_pose(goal, rotvec, 0.05, arm_at(cmds[-1], rotvec)))
+    assert_within_limits(cmds, a_max, j_max)
+    assert motion.finished and cmds[-1].position_m == pytest.approx(goal, abs=1e-9)
+    # and back to the velocity interface, mid-move
+    far = goal + np.array([0.0, 0.02, 0.0])
+    moving = [motion.to_pose(far, rotvec, 0.05, None) for _ in range(20)]
+    assert not motion.finished
+    back = [motion.to_velocity(ZERO, 0.05, False, arm_at(moving[-1])) for _ in range(100)]
+    assert motion.interface is CommandInterface.VELOCITY
+    assert motion.pose_target_m is None and not motion.finished
+    assert back[0].position_m == pytest.approx(moving[-1].position_m, abs=1e-3)
+    assert_within_limits(moving + back, a_max, j_max, cmds[-1].velocity_mps)
+    assert back[-1].velocity_mps == pytest.approx(ZERO, abs=1e-12)
+
+
+def test_motion_without_feedback_starts_from_its_last_command(settings: MotionSettings) -> None:
+    motion = Motion(settings, DT)
+    last = [motion.to_velocity(np.array([0.01, 0.0, 0.0]), 0.05, False, None) for _ in range(5)]
+    pose = motion.to_pose(last[-1].position_m, ZERO, 0.05, None)
+    a_max, j_max = settings.max_linear_acceleration_mps2, settings.max_linear_jerk_mps3
+    assert_within_limits([*last, pose], a_max, j_max)  # no step from the last command
+    assert pose.position_m[0] > last[-1].position_m[0]  # still moving on, braking
+
+
+def test_motion_hold_stops_at_the_last_pose_and_resumes_from_rest(
+    settings: MotionSettings,
+) -> None:
+    motion = Motion(settings, DT)
+    start = ArmState(np.array([0.3, 0.0, 0.2]), ZERO, ZERO, True, 0.0)
+    goal = np.array([0.3, 0.0, 0.15])
+    moving = [motion.to_pose(goal, ZERO, 0.05, start) for _ in range(30)]
+    held = motion.hold()
+    assert held.position_m == pytest.approx(moving[-1].position_m)
+    assert held.velocity_mps == pytest.approx(ZERO) and not held.finished
+    assert motion.interface is CommandInterface.POSITION and motion.pose_target_m is None
+    resumed = motion.to_pose(goal, ZERO, 0.05, start)
+    # from rest at the held pose: one jerk-limited step, not the speed the move had
+    assert np.linalg.norm(resumed.velocity_mps) <= settings.max_linear_jerk_mps3 * DT * DT * 2
+    assert resumed.position_m == pytest.approx(held.position_m, abs=1e-6)
+    assert motion.pose_target_m == pytest.approx(goal)
+
+
+def test_motion_reports_a_smoother_error_to_the_supervisor(settings: MotionSettings) -> None:
+    motion = Motion(settings, DT)
+    motion.to_velocity(np.array([0.01, 0.0, 0.0]), 0.05, False, None)
+    assert motion.take_error() == ""
+    motion.to_velocity(np.array([math.nan, 0.0, 0.0]), 0.05, False, None)
+    assert "braking" in motion.take_error()
+    assert motion.take_error() == ""  # taken
+    # a pose target resets the pose smoother: the switch clears the error
+    motion.to_pose(np.array([0.0, 0.0, 0.0]), ZERO, 0.05, None)
+    assert motion.take_error() == ""

@@ -14,6 +14,8 @@ from swabd.control.safety import SafetyInputs, SafetySettings, SafetySupervisor
 from swabd.core.config import ConfigError, parse_section
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the cycle period the supervisor is built for ([cycle] period_s)
+PERIOD_S = tomllib.loads((ROOT / "config.toml").read_text())["cycle"]["period_s"]
 
 
 @pytest.fixture
@@ -60,7 +62,7 @@ def healthy_at(t: float, **change: object) -> SafetyInputs:
 
 
 def test_healthy_inputs_pass(settings: SafetySettings) -> None:
-    verdict = SafetySupervisor(settings).check(healthy())
+    verdict = SafetySupervisor(settings, PERIOD_S).check(healthy())
     assert verdict.fault == "" and not verdict.backoff
 
 
@@ -89,14 +91,14 @@ def test_healthy_inputs_pass(settings: SafetySettings) -> None:
     ],
 )
 def test_each_limit_faults(settings: SafetySettings, change: dict, words: str) -> None:
-    supervisor = SafetySupervisor(settings)
+    supervisor = SafetySupervisor(settings, PERIOD_S)
     verdict = supervisor.check(healthy(**change))
     assert words in verdict.fault
     assert supervisor.latched == verdict.fault
 
 
 def test_fault_latches_first_reason_until_reset(settings: SafetySettings) -> None:
-    supervisor = SafetySupervisor(settings)
+    supervisor = SafetySupervisor(settings, PERIOD_S)
     first = supervisor.check(healthy(gripper_kpa=5.0)).fault
     second = supervisor.check(healthy(sensor_kpa=0.0))
     assert second.fault == ""  # already latched: reported once
@@ -108,7 +110,7 @@ def test_fault_latches_first_reason_until_reset(settings: SafetySettings) -> Non
 
 def test_soft_limit_backs_off_along_the_tip_force(settings: SafetySettings) -> None:
     force = settings.soft_force_limit_n + 0.02
-    verdict = SafetySupervisor(settings).check(
+    verdict = SafetySupervisor(settings, PERIOD_S).check(
         healthy(force_tool_n=np.array([force, 0.0, 0.0]), force_magnitude_n=force)
     )
     assert verdict.fault == ""
@@ -126,16 +128,16 @@ def test_checks_follow_what_is_established(settings: SafetySettings) -> None:
         force_magnitude_n=math.nan,
         tip_insertion_m=None,
     )
-    assert SafetySupervisor(settings).check(before).fault == ""
+    assert SafetySupervisor(settings, PERIOD_S).check(before).fault == ""
 
 
 def test_idle_does_not_fault_on_missing_inputs(settings: SafetySettings) -> None:
     idle = healthy(active=False, arm_time_s=math.nan, pump_time_s=math.nan, prepared=False)
-    assert SafetySupervisor(settings).check(idle).fault == ""
+    assert SafetySupervisor(settings, PERIOD_S).check(idle).fault == ""
 
 
 def test_speed_limit_is_lower_inside_the_mouth(settings: SafetySettings) -> None:
-    supervisor = SafetySupervisor(settings)
+    supervisor = SafetySupervisor(settings, PERIOD_S)
     inside = supervisor.check(healthy()).speed_limit_mps
     outside = supervisor.check(healthy(tip_insertion_m=np.array([0, 0, -0.05]))).speed_limit_mps
     assert inside < outside
@@ -152,7 +154,7 @@ def test_a_fast_rising_force_backs_off_before_the_soft_limit(settings: SafetySet
     """A patient leaning in: the back-off starts one arm response time early."""
 
     def ramp(rate_n_s: float) -> list[bool]:
-        supervisor = SafetySupervisor(settings)
+        supervisor = SafetySupervisor(settings, PERIOD_S)
         out = []
         for i in range(12):
             f = 0.2 + rate_n_s * 0.008 * i

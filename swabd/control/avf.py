@@ -35,6 +35,16 @@ integral term active, when the tactile error has vanished.
 The first steps after :meth:`AvfController.reset` treat the missing history as equal to the
 first error (``e(-1) = e(-2) = e(0)``), so ``z1 = z3 = 0`` on the first step and only the
 integral term acts.
+
+Around the paper's law, three additions of ours, all here so the cycle only plumbs
+(docs/control.md, decisions 4, 7 and 9):
+
+* :meth:`AvfController.error_px`: a dead band on the tactile error before eq. 3-4, and the
+  sequencer's mask of the axes the error acts on;
+* :meth:`AvfController.offset_n`: a feed-forward velocity ``v_ff`` enters the offset as
+  ``f_o + D v_ff`` (the admittance's steady state, eq. 5 with xdd = 0 and no spring);
+* :meth:`AvfController.restart`: a (re)start of admittance begins with the PID part of a
+  positional PID whose integral is empty, ``p = K w1 e``.
 """
 
 from __future__ import annotations
@@ -85,7 +95,7 @@ class AvfSettings:
         "S in eq. 5 (diagonal)", min=0.0, max=10000.0, length=3
     )
     error_deadband_px: tuple[float, ...] = param(
-        "tactile error dead band (x, y, z), applied by the cycle before eq. 3-4", length=3
+        "tactile error dead band (x, y, z), applied before eq. 3-4", length=3
     )
     dt_min_s: float = param("lower clamp of the measured step", min=0.0001, max=0.1)
     dt_max_s: float = param("upper clamp of the measured step", min=0.0001, max=0.1)
@@ -151,6 +161,10 @@ class AvfController:
         self._m = tuple(s.mass_kg)
         self._d = tuple(s.damping_n_s_per_m)
         self._s = tuple(s.stiffness_n_per_m)
+        # The cycle-rate helpers work on numpy 3-vectors (their inputs and outputs are arrays).
+        self._deadband = np.array(s.error_deadband_px)
+        self._damping = np.array(s.damping_n_s_per_m)
+        self._p_gain = np.array(s.gain_n_per_px) * np.array(s.w1_initial)  # K w1(0)
         # State (index: axis x, y, z; weights [i][axis] for w1, w2, w3).
         self._w = [list(row) for row in self._w0]
         self._p = [0.0, 0.0, 0.0]  # PID part of f: f = f_o + p
@@ -164,6 +178,56 @@ class AvfController:
     def virtual_force_n(self) -> np.ndarray:
         """The last virtual force f (a copy)."""
         return np.array(self._f)
+
+    def error_px(
+        self,
+        tactile_px: np.ndarray,
+        desired_tactile_px: np.ndarray,
+        compliant: tuple[bool, bool, bool],
+    ) -> np.ndarray:
+        """The error eq. 3-4 act on: ``e(n) = t_c(n) - t_d(n)`` (as defined with eq. 2), then
+        our dead band and the axis mask.
+
+        The dead band shrinks each component by ``error_deadband_px`` towards zero (zero within
+        it): a free swab's zero blob drifts by a pixel or so, and the integral of the
+        incremental PID would turn that bias into a steady creep of the arm. Axes where
+        ``compliant`` is False get no error (the sequencer slides along them).
+        """
+        error = tactile_px - desired_tactile_px  # e(n), eq. 2
+        magnitude = np.maximum(np.abs(error) - self._deadband, 0.0)
+        return np.copysign(magnitude, error) * compliant
+
+    def offset_n(self, force_offset_n: np.ndarray, feedforward_mps: np.ndarray) -> np.ndarray:
+        """The virtual-force offset with the feed-forward velocity: ``f_o + D v_ff``.
+
+        In the steady state of eq. 1 / eq. 5 without a spring (xdd = 0, x = x_d) ``D xd = f``:
+        the offset ``D v_ff`` makes the admittance run at ``v_ff`` and leaves the spring only
+        the lag.
+        """
+        # f_o(n) + D v_ff: eq. 5 with xdd = 0 and x = x_d, solved for f
+        return force_offset_n + self._damping * feedforward_mps
+
+    def restart(
+        self,
+        position_m: np.ndarray,
+        velocity_mps: np.ndarray,
+        desired_position_m: np.ndarray,
+        f_offset_n: np.ndarray,
+        error_px: np.ndarray,
+    ) -> None:
+        """(Re)start admittance at the current state, as a positional PID would start.
+
+        The PID part starts at ``p = K w1(0) e``, the proportional action of eq. 2 (the
+        positional PID, ``K_P = K w1``) whose integral is empty. The incremental form (eq. 3)
+        only adds changes of the error,
+        so starting from p = 0 would measure the proportional action from the first error
+        instead of from zero error, and the error present at the switch would stay behind as
+        a constant force bias (docs/control.md, decision 4). The commanded velocity starts at
+        ``velocity_mps`` (no step).
+        """
+        # p(0) = K_P e(0): eq. 2 with an empty integral and no derivative yet
+        pid_force_n = self._p_gain * error_px
+        self.reset(position_m, velocity_mps, desired_position_m, f_offset_n, pid_force_n)
 
     def reset(
         self,
@@ -179,8 +243,9 @@ class AvfController:
         current velocity, so the commanded velocity has no step. The PID part p starts at
         ``pid_force_n``; None chooses it so that f = D xd + S (x - x_d), i.e. xdd = 0 at this
         state. Note that in the incremental form p persists until a tactile error changes it,
-        so a non-zero start acts as a constant force bias: the cycle starts from p = 0 and lets
-        the smoother's jerk limit absorb the change of acceleration.
+        so that choice acts as a constant force bias: :meth:`restart` (what the cycle uses)
+        starts from the positional p instead and lets the smoother's jerk limit absorb the
+        change of acceleration.
         """
         self._w = [list(row) for row in self._w0]
         for a in range(3):

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from swabd.control.avf import AvfController, AvfOutput
-from swabd.control.motion import PoseSmoother, SmoothedCommand, VelocitySmoother
+from swabd.control.motion import CommandInterface, Motion, SmoothedCommand
 from swabd.control.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
 from swabd.control.sequencer import (
     Decision,
@@ -108,29 +108,17 @@ class Cycle:
         self.camera, self.arm, self.pumps, self.locator = camera, arm, pumps, locator
         self.perception = Perception(config.tactile, config.force, calibration, camera_settings)
         self.avf = AvfController(config.avf)
-        self.velocity_smoother = VelocitySmoother(config.motion, self.period_s)
-        self.pose_smoother = PoseSmoother(config.motion, self.period_s)
+        self.motion = Motion(config.motion, self.period_s)
         self.safety = SafetySupervisor(config.safety, self.period_s)
         self.sequencer = Sequencer(config.sequencer, calibration.offset_for_force_px, grip)
-        # a feed-forward velocity v becomes the virtual force D ⊙ v (admittance steady state)
-        self._damping = np.array(config.avf.damping_n_s_per_m)
-        self._deadband = np.array(config.avf.error_deadband_px)
-        self._p_gain = np.array(config.avf.gain_n_per_px) * np.array(config.avf.w1_initial)
         self.cycle_index = 0
         self._tip_offset = np.array([0.0, 0.0, config.sequencer.tip_offset_m])
         self._last_time_s = math.nan
-        self._last_mode = Mode.STOP
-        self._pose_target: np.ndarray | None = None
-        self._pose_rotvec: np.ndarray | None = None
-        self._pose_speed = math.nan
-        self._motion_finished = False
-        self._motion_error = ""
         self._retract_wait_s = 0.0  # SAFE_RETRACT held for a lagging arm this long (continuous)
         self._pump_setpoint: tuple[float, float] | None = None
         self._capture = ""
         self._residual = math.inf
         self._avf_stale = True  # the AVF must be (re)initialised before its next step
-        self._command: SmoothedCommand | None = None
         self._rotvec_cache: np.ndarray | None = None
         self._rotation_cache = np.eye(3)
         self.deadline_misses = 0  # consecutive; set by the real-time loop
@@ -308,8 +296,8 @@ class Cycle:
             zero_offset_px=percept.zero_offset_px,
             force_tool_n=percept.force.force_n,
             tip_insertion_m=tip,
-            motion_finished=self._motion_finished,
-            motion_target_m=self._pose_target,
+            motion_finished=self.motion.finished,
+            motion_target_m=self.motion.pose_target_m,
             residual_n=self._residual,
             mouth=mouth,
         )
@@ -336,23 +324,14 @@ class Cycle:
             self._avf_stale = True
             return None, _ZERO3
         assert frame is not None and tip is not None and arm is not None
-        # dead band: a free swab's zero blob drifts by a pixel or so, and the integral of the
-        # incremental PID would turn that bias into a steady creep of the arm
-        error = percept.tactile_px - decision.desired_tactile_px
-        magnitude = np.maximum(np.abs(error) - self._deadband, 0.0)
-        error = np.copysign(magnitude, error) * decision.compliant
-        f_offset = decision.force_offset_n + self._damping * decision.feedforward_mps
+        error = self.avf.error_px(
+            percept.tactile_px, decision.desired_tactile_px, decision.compliant
+        )
+        f_offset = self.avf.offset_n(decision.force_offset_n, decision.feedforward_mps)
         if decision.restart_admittance or self._avf_stale:
-            self._avf_stale = False
-            # Start from the current velocity, with the PID part of a positional PID whose
-            # integral is empty: p = K w1 e. The incremental form only adds changes of the
-            # error, so starting from p = 0 would measure the proportional action from the
-            # first error instead of from zero error, and the error present at the switch
-            # would stay behind as a constant force bias (docs/control.md).
+            self._avf_stale = False  # bumpless: from the arm's velocity (insertion frame)
             velocity_insertion = frame.vector_to_frame(arm.velocity_mps)
-            self.avf.reset(
-                tip, velocity_insertion, decision.anchor_m, f_offset, self._p_gain * error
-            )
+            self.avf.restart(tip, velocity_insertion, decision.anchor_m, f_offset, error)
         out = self.avf.step(
             error,
             f_offset,
@@ -365,39 +344,31 @@ class Cycle:
         self._residual = out.residual
         return out, frame.vector_to_world(out.velocity_mps)
 
-    def _wait_for_lagging_arm(
-        self,
-        decision: Decision,
-        arm: ArmState | None,
-        previous: SmoothedCommand | None,
-        speed_limit: float,
-    ) -> SmoothedCommand | None:
-        """SAFE_RETRACT: hold the way out where it is while the arm lags it (None: go on).
+    def _arm_lags_retract(
+        self, decision: Decision, arm: ArmState | None, speed_limit: float
+    ) -> bool:
+        """SAFE_RETRACT: hold the way out where it is while the arm lags it.
 
         A lagging arm gets its delayed commands in a burst once the link recovers, and its pose
         law then runs to the newest target at up to its top speed: a trajectory that ran on
         ahead made the speed limit stop the retract in the mouth. Held within the lead a steady
         move at the limit has, the catch-up stays below the speed fault.
         """
+        previous = self.motion.command
         if (
             decision.phase is not Phase.SAFE_RETRACT
             or arm is None
             or previous is None
-            or self._last_mode is not Mode.POSITION
+            or self.motion.interface is not CommandInterface.POSITION
         ):
             self._retract_wait_s = 0.0
-            return None
+            return False
         max_lead_m = speed_limit * self.config.safety.pose_lead_max_s
         if float(np.linalg.norm(previous.position_m - arm.position_m)) <= max_lead_m:
             self._retract_wait_s = 0.0
-            return None
+            return False
         self._retract_wait_s += self.period_s
-        # restart from rest at the held pose once the arm closes in (Ruckig-limited from there)
-        self.pose_smoother.reset(previous.position_m, previous.rotvec_rad, _ZERO3, _ZERO3)
-        self._pose_target = None
-        return SmoothedCommand(
-            previous.position_m, previous.rotvec_rad, _ZERO3.copy(), _ZERO3.copy(), False, ""
-        )
+        return True
 
     def _smooth(
         self,
@@ -406,51 +377,19 @@ class Cycle:
         arm: ArmState | None,
         velocity_target: np.ndarray,
         speed_limit: float,
-        urgent: bool = False,
+        urgent: bool,
     ) -> SmoothedCommand:
-        previous = self._command
-        if mode is Mode.POSITION:
-            assert decision.pose_target_m is not None and decision.rotvec_target_rad is not None
-            if self._last_mode is not Mode.POSITION:
-                position = previous.position_m if previous is not None else None
-                if arm is not None:
-                    position = arm.position_m
-                velocity = previous.velocity_mps if previous is not None else _ZERO3
-                acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
-                rotvec = arm.rotvec_rad if arm is not None else decision.rotvec_target_rad
-                assert position is not None
-                self.pose_smoother.reset(position, rotvec, velocity, acceleration)
-                self._pose_target = None
-            if (
-                self._pose_target is None
-                or not np.array_equal(self._pose_target, decision.pose_target_m)
-                or not np.array_equal(self._pose_rotvec, decision.rotvec_target_rad)
-                or self._pose_speed != speed_limit
-            ):
-                self.pose_smoother.set_target(
-                    decision.pose_target_m, decision.rotvec_target_rad, speed_limit
-                )
-                self._pose_target = decision.pose_target_m.copy()
-                self._pose_rotvec = decision.rotvec_target_rad.copy()
-                self._pose_speed = speed_limit
-            waiting = self._wait_for_lagging_arm(decision, arm, previous, speed_limit)
-            command = self.pose_smoother.update() if waiting is None else waiting
-            self._motion_finished = command.finished
-        else:
-            if self._last_mode is Mode.POSITION or previous is None:
-                position = arm.position_m if arm is not None else _ZERO3
-                velocity = previous.velocity_mps if previous is not None else _ZERO3
-                acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
-                self.velocity_smoother.reset(position, velocity, acceleration)
+        """Ruckig-limit the command of the decided mode (the motion object switches bumplessly
+        between its pose and velocity smoothers)."""
+        if mode is not Mode.POSITION:
             target = velocity_target if mode is Mode.ADMITTANCE else _ZERO3
-            command = self.velocity_smoother.update(target, speed_limit, urgent)
-            self._motion_finished = False
-            self._pose_target = None
-        if command.error and not self._motion_error:
-            self._motion_error = command.error
-        self._last_mode = mode
-        self._command = command
-        return command
+            return self.motion.to_velocity(target, speed_limit, urgent, arm)
+        assert decision.pose_target_m is not None and decision.rotvec_target_rad is not None
+        if self._arm_lags_retract(decision, arm, speed_limit):
+            return self.motion.hold()
+        return self.motion.to_pose(
+            decision.pose_target_m, decision.rotvec_target_rad, speed_limit, arm
+        )
 
     def _safety_inputs(
         self,
@@ -486,7 +425,7 @@ class Cycle:
             gripper_kpa=math.nan if pumps is None else pumps.gripper_kpa,
             sensor_kpa=math.nan if pumps is None else pumps.sensor_kpa,
             tip_insertion_m=tip,
-            motion_error=self._take_motion_error(),
+            motion_error=self.motion.take_error(),
             deadline_misses=self.deadline_misses if moving else 0,
             link_fault=link_fault,
             link_code=link_code,
@@ -509,7 +448,3 @@ class Cycle:
             if fault:
                 return code, fault
         return "", ""
-
-    def _take_motion_error(self) -> str:
-        error, self._motion_error = self._motion_error, ""
-        return error

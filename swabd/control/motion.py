@@ -1,6 +1,9 @@
 """Jerk-limited smoothing of every motion command with Ruckig (one update per cycle).
 
-Two smoothers, one per controller mode, each allocating its Ruckig objects at construction:
+:class:`Motion` is what the cycle calls: it owns both smoothers and the switch between them,
+with the interface in use an explicit field (:class:`CommandInterface`, as Ruckig's
+``control_interface``). Two smoothers, one per interface, each allocating its Ruckig objects at
+construction:
 
 * :class:`VelocitySmoother` (admittance mode): Ruckig's velocity interface over x, y, z. The
   caller's target velocity is scaled (direction kept) to the speed limit; Ruckig limits
@@ -17,12 +20,14 @@ reported in ``SmoothedCommand.error``; it never raises in the cycle. The error i
 smoother keeps braking and reporting it until :meth:`reset`, since an invalid command means
 something upstream is broken and the safety supervisor must decide.
 
-Bumpless switching: each smoother can be reset from the other's last command (position,
-velocity, acceleration), so the commanded motion stays continuous up to jerk.
+Bumpless switching: on a switch, :class:`Motion` resets the smoother taking over from the last
+command (velocity, acceleration) and the arm's measured position, so the commanded motion
+stays continuous up to jerk.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 
@@ -37,6 +42,7 @@ from ruckig import (
 )
 
 from swabd.core.config import param
+from swabd.core.hal import ArmState
 
 _OK = (Result.Working, Result.Finished)
 
@@ -134,10 +140,10 @@ class _RuckigSmoother:
 class VelocitySmoother(_RuckigSmoother):
     """Velocity-interface Ruckig over the three linear axes."""
 
-    def __init__(self, settings: MotionSettings, dt_s: float, dofs: int = 3) -> None:
+    def __init__(self, settings: MotionSettings, dt_s: float) -> None:
+        dofs = 3
         super().__init__(dofs, dt_s)
         self.settings = settings
-        self._dofs = dofs
         inp = self._inp
         inp.control_interface = ControlInterface.Velocity
         inp.synchronization = Synchronization.Phase
@@ -326,3 +332,122 @@ class PoseSmoother(_RuckigSmoother):
             finished=finished,
             error=self._error,
         )
+
+
+class CommandInterface(enum.Enum):
+    """How the arm is commanded this cycle, and so which smoother produced the command."""
+
+    POSITION = "position"  # a pose target through the PoseSmoother (the arm streams poses)
+    VELOCITY = "velocity"  # a velocity target through the VelocitySmoother (admittance, stop)
+
+
+_ZERO3 = np.zeros(3)
+
+
+class Motion:
+    """Both smoothers and the bumpless switch between them; one call per cycle.
+
+    :meth:`to_pose` (position interface), :meth:`to_velocity` (velocity interface) or
+    :meth:`hold` each produce this cycle's command; ``interface`` says which one the last
+    command came from. A change of interface resets the smoother taking over from the last
+    command's velocity and acceleration and the arm's measured position, so velocity and
+    acceleration stay continuous.
+    """
+
+    def __init__(self, settings: MotionSettings, period_s: float) -> None:
+        self.pose_smoother = PoseSmoother(settings, period_s)
+        self.velocity_smoother = VelocitySmoother(settings, period_s)
+        #: the interface of the last command (before the first: velocity, at rest)
+        self.interface = CommandInterface.VELOCITY
+        self.command: SmoothedCommand | None = None  # the last command
+        self.finished = False  # the last pose command reached its target
+        #: the pose the pose smoother is aiming at (None: none, or the velocity interface)
+        self.pose_target_m: np.ndarray | None = None
+        self._rotvec_target = _ZERO3
+        self._speed_limit_mps = math.nan
+        self._error = ""
+
+    def to_pose(
+        self,
+        target_m: np.ndarray,
+        rotvec_rad: np.ndarray,
+        speed_limit_mps: float,
+        arm: ArmState | None,
+    ) -> SmoothedCommand:
+        """One cycle towards a pose (position interface); a new target is set only when the
+        target, its orientation or the speed limit changed (Ruckig keeps its trajectory)."""
+        previous = self.command
+        if self.interface is not CommandInterface.POSITION:
+            # bumpless: from the arm's pose (the last command's without feedback), with the last
+            # command's velocity and acceleration; the orientation starts at the arm's
+            position = previous.position_m if previous is not None else None
+            if arm is not None:
+                position = arm.position_m
+            velocity = previous.velocity_mps if previous is not None else _ZERO3
+            acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
+            rotvec = arm.rotvec_rad if arm is not None else rotvec_rad
+            assert position is not None  # a pose target before any feedback or command
+            self.pose_smoother.reset(position, rotvec, velocity, acceleration)
+            self.pose_target_m = None
+        if (
+            self.pose_target_m is None
+            or not np.array_equal(self.pose_target_m, target_m)
+            or not np.array_equal(self._rotvec_target, rotvec_rad)
+            or self._speed_limit_mps != speed_limit_mps
+        ):
+            self.pose_smoother.set_target(target_m, rotvec_rad, speed_limit_mps)
+            self.pose_target_m = target_m.copy()
+            self._rotvec_target = rotvec_rad.copy()
+            self._speed_limit_mps = speed_limit_mps
+        command = self.pose_smoother.update()
+        self.finished = command.finished
+        return self._commanded(CommandInterface.POSITION, command)
+
+    def hold(self) -> SmoothedCommand:
+        """Hold the last pose command, at rest (position interface, after a pose command).
+
+        The pose smoother restarts from rest at the held pose, so the move resumes
+        Ruckig-limited once the caller sets its target again.
+        """
+        previous = self.command
+        assert previous is not None and self.interface is CommandInterface.POSITION
+        self.pose_smoother.reset(previous.position_m, previous.rotvec_rad, _ZERO3, _ZERO3)
+        self.pose_target_m = None
+        self.finished = False
+        held = SmoothedCommand(
+            previous.position_m, previous.rotvec_rad, _ZERO3.copy(), _ZERO3.copy(), False, ""
+        )
+        return self._commanded(CommandInterface.POSITION, held)
+
+    def to_velocity(
+        self,
+        target_mps: np.ndarray,
+        speed_limit_mps: float,
+        urgent: bool,
+        arm: ArmState | None,
+    ) -> SmoothedCommand:
+        """One cycle towards a velocity (velocity interface); ``urgent``: a soft-limit
+        back-off, at the back-off limits (:meth:`VelocitySmoother.update`)."""
+        previous = self.command
+        if self.interface is CommandInterface.POSITION or previous is None:
+            # bumpless: the velocity smoother integrates its position from the arm's
+            position = arm.position_m if arm is not None else _ZERO3
+            velocity = previous.velocity_mps if previous is not None else _ZERO3
+            acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
+            self.velocity_smoother.reset(position, velocity, acceleration)
+        command = self.velocity_smoother.update(target_mps, speed_limit_mps, urgent)
+        self.finished = False
+        self.pose_target_m = None
+        return self._commanded(CommandInterface.VELOCITY, command)
+
+    def take_error(self) -> str:
+        """The first smoother error since the last call ('' none), for the supervisor."""
+        error, self._error = self._error, ""
+        return error
+
+    def _commanded(self, interface: CommandInterface, command: SmoothedCommand) -> SmoothedCommand:
+        if command.error and not self._error:
+            self._error = command.error
+        self.interface = interface
+        self.command = command
+        return command

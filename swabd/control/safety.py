@@ -155,7 +155,7 @@ class SafetyVerdict:
 
 
 class SafetySupervisor:
-    def __init__(self, settings: SafetySettings, period_s: float = 0.008) -> None:
+    def __init__(self, settings: SafetySettings, period_s: float) -> None:
         self.settings = settings
         self.latched = ""  # first fault reason, until reset()
         self.latched_code = ""
@@ -333,7 +333,7 @@ class ArmTracking:
     cycles in a row. Reset on every mode change and whenever nothing moves.
     """
 
-    def __init__(self, settings: SafetySettings, period_s: float = 0.008) -> None:
+    def __init__(self, settings: SafetySettings, period_s: float) -> None:
         self.s = settings
         delay_cycles = round(settings.arm_response_delay_s / period_s)
         self._model = _DelayedLag(delay_cycles)
