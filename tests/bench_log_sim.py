@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from swabd.calibration.files import force_file, load_force
 from swabd.core.config import load
-from swabd.evaluation.simulate import Episode, calibration_file, load_calibration
+from swabd.evaluation.simulate import Episode
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.writer import LogWriter, default_metadata
 
@@ -30,15 +31,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     config = load(ROOT / "config.toml")
-    calibration = load_calibration(config)
+    calibration = load_force(config)
     costs: list[float] = []
     sizes, minutes = 0, 0.0
     with tempfile.TemporaryDirectory() as tmp:
         for index in range(args.episodes):
             path = Path(tmp) / f"e{index}.mcap"
-            meta = default_metadata(
-                config_path=config.path, calibration_path=calibration_file(config)
-            )
+            meta = default_metadata(config_path=config.path, calibration_path=force_file(config))
             writer = LogWriter(path, config.log, meta)
             writer.start()
             limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 
+from swabd.calibration.files import load_force
 from swabd.core.config import load
-from swabd.evaluation.simulate import EpisodeResult, _run_one, load_calibration
+from swabd.evaluation.simulate import EpisodeResult, _run_one
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,7 +18,7 @@ def sim_log_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Episode
     """`swabd sim --seed 5 --log PATH` for one episode: the log and the episode's result."""
     config = load(ROOT / "config.toml")
     path = tmp_path_factory.mktemp("simlog") / "episode.mcap"
-    result = _run_one((config, load_calibration(config), 5, 0, path, ""))
+    result = _run_one((config, load_force(config), 5, 0, path, ""))
     assert result.success, result.fault
     return path, result
 

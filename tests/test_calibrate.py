@@ -14,14 +14,15 @@ import pytest
 
 from hal_sim.renderer import TactileRenderer
 from hal_sim.rig import GripRig
+from swabd.app.calibrate import simulated_force_calibration
 from swabd.app.cli import main
-from swabd.calibration.files import load_daemon_calibrations
-from swabd.calibration.force_fit import COLUMNS, SampleSet, calibrate, write_samples
+from swabd.calibration.files import load_daemon_calibrations, load_force
+from swabd.calibration.force_fit import COLUMNS, SampleSet, write_samples
 from swabd.calibration.grip import NotCentredError, centre_swab
 from swabd.calibration.reference import CalibratedReference, ReferenceCheck
 from swabd.core.config import Config, load
 from swabd.core.hal import TactileFrame
-from swabd.evaluation.simulate import camera_settings, load_calibration
+from swabd.evaluation.simulate import camera_settings
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration
 from swabd.sensing.perception import Perception
 from swabd.sensing.tactile import ReferenceFrame
@@ -54,7 +55,7 @@ def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
 
 # -- force -----------------------------------------------------------------------------------------
 def test_one_shot_sim_calibration_fits_the_rig_within_target(config: Config) -> None:
-    report = calibrate(config, seed=11)
+    report = simulated_force_calibration(config, seed=11)
     assert report.calibration.samples == 160  # as the paper's 160 gauge readings
     assert report.validation_samples > 50
     assert report.validation_mae_n < 0.02  # the design's target (paper: 0.052 N)
@@ -64,9 +65,9 @@ def test_one_shot_sim_calibration_fits_the_rig_within_target(config: Config) -> 
 
 
 def test_shipped_calibration_agrees_with_a_fresh_fit(config: Config) -> None:
-    shipped = load_calibration(config)
+    shipped = load_force(config)
     assert shipped.provenance["tool"] == "swabd calibrate force"
-    fresh = calibrate(config, seed=23).calibration
+    fresh = simulated_force_calibration(config, seed=23).calibration
     assert np.allclose(shipped.image_to_tool, fresh.image_to_tool, atol=0.02)
     for a, b in zip(shipped.axes, fresh.axes, strict=True):
         for t in (5.0, 20.0, 40.0):
@@ -292,7 +293,7 @@ def test_prepare_capture_refused_by_the_check_is_not_used(
     config: Config, check: ReferenceCheck
 ) -> None:
     renderer = TactileRenderer(config.sim.renderer, np.random.default_rng(4))
-    perception = Perception(config.tactile, config.force, load_calibration(config), {})
+    perception = Perception(config.tactile, config.force, load_force(config), {})
     perception.set_reference_check(check)
 
     def frame(i: int, shift_px: int) -> TactileFrame:
@@ -317,7 +318,7 @@ def test_grip_calibration_centres_a_seeded_off_centre_swab(config: Config, seed:
     rig = GripRig(config.sim, np.random.default_rng(seed))
     first = math.hypot(*rig.true_offset_px())
     s = config.calibration.grip
-    image_to_tool = load_calibration(config).image_to_tool
+    image_to_tool = load_force(config).image_to_tool
     a, attempts = centre_swab(rig, config.tactile, s, image_to_tool, lambda _: None)
     assert first > s.tolerance_px  # there was something to correct
     residual = math.hypot(*attempts[-1].offset_px)
@@ -351,7 +352,7 @@ def test_grip_not_centred_in_the_allowed_grips_writes_nothing(
     s = dataclasses.replace(config.calibration.grip, max_attempts=1)
     rig = GripRig(config.sim, np.random.default_rng(3))
     with pytest.raises(NotCentredError, match="off-centre after 1 grips"):
-        centre_swab(rig, config.tactile, s, load_calibration(config).image_to_tool, print)
+        centre_swab(rig, config.tactile, s, load_force(config).image_to_tool, print)
     text = CONFIG.read_text().replace("max_attempts = 5", "max_attempts = 1", 1)
     shipped = ROOT / "calibration" / "force.json"
     text = text.replace('"calibration/force.json"', f'"{shipped}"', 1)

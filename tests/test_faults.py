@@ -150,9 +150,10 @@ def test_unknown_kind_is_refused() -> None:
 
 
 def test_episode_fault_plans_are_seeded() -> None:
-    from swabd.evaluation.simulate import Episode, load_calibration
+    from swabd.calibration.files import load_force
+    from swabd.evaluation.simulate import Episode
 
-    cal = load_calibration(CONFIG)
+    cal = load_force(CONFIG)
     a = Episode(CONFIG, cal, 3, 1, "black_frames").injector.plan
     b = Episode(CONFIG, cal, 3, 1, "black_frames").injector.plan
     c = Episode(CONFIG, cal, 3, 1, "vacuum_loss").injector.plan
@@ -163,9 +164,10 @@ def test_a_lagging_arm_is_taken_all_the_way_out_and_one_that_stands_still_is_sto
     """A CAN lag spike: the safe retract waits for the arm instead of running on ahead (its
     catch-up burst then faulted the speed limit and stopped the swab in the mouth). An arm that
     ignores its commands never closes in, so the held retract stops it."""
-    from swabd.evaluation.simulate import Episode, load_calibration
+    from swabd.calibration.files import load_force
+    from swabd.evaluation.simulate import Episode
 
-    calibration = load_calibration(CONFIG)
+    calibration = load_force(CONFIG)
     lagging = Episode(CONFIG, calibration, 1, 3, "arm_lag_spike")  # stopped before the wait
     result = lagging.run()
     assert result.fault_report["detected"] and result.fault_report["retracted"]
@@ -181,9 +183,10 @@ def test_an_arm_that_stops_following_a_slow_command_is_judged_on_its_true_motion
     """Observability is the arm's true motion leaving the response model, not one noisy
     feedback sample over the tolerance: episode 3's arm stopped during a ~20 mm/s command, the
     noisy error touched the tolerance early, and the latency read 7 cycles."""
-    from swabd.evaluation.simulate import Episode, load_calibration
+    from swabd.calibration.files import load_force
+    from swabd.evaluation.simulate import Episode
 
-    report = Episode(CONFIG, load_calibration(CONFIG), 1, 3, "arm_not_following").run()
+    report = Episode(CONFIG, load_force(CONFIG), 1, 3, "arm_not_following").run()
     report = report.fault_report
     assert report["observable"] and report["detected"]
     assert report["detect_latency_cycles"] <= 2.0, report

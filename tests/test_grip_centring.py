@@ -87,10 +87,11 @@ def test_after_the_last_attempt_the_offset_limit_decides(settings) -> None:  # n
 def test_a_simulated_sampling_centres_its_swab() -> None:
     """The simulated world: the holder keeps the swab while the open gripper moves; the regrip
     seats it shifted by the move (gain and scatter of [sim.rig])."""
-    from swabd.evaluation.simulate import Episode, load_calibration
+    from swabd.calibration.files import load_force
+    from swabd.evaluation.simulate import Episode
 
     config = load(ROOT / "config.toml")
-    episode = Episode(config, load_calibration(config), 1, 2)  # seated 6.9 px off-centre
+    episode = Episode(config, load_force(config), 1, 2)  # seated 6.9 px off-centre
     result = episode.run()
     assert result.success, result.fault
     assert episode.world.regrips >= 1 and episode.cycle.sequencer.regrips >= 1

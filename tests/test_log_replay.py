@@ -92,13 +92,14 @@ def test_cli_replay_reports_identical(sim_log: Path) -> None:
 
 def test_replay_from_pixels_with_lossless_frames(tmp_path: Path) -> None:
     """With lossless frames logged, replay re-runs extraction too: still bit-identical."""
+    from swabd.calibration.files import load_force
     from swabd.core.config import load
-    from swabd.evaluation.simulate import _run_one, load_calibration
+    from swabd.evaluation.simulate import _run_one
 
     config = load(Path(__file__).resolve().parents[1] / "config.toml")
     config = config.replace("log", lossless_frames=True)
     path = tmp_path / "lossless.mcap"
-    assert _run_one((config, load_calibration(config), 6, 0, path, "")).success
+    assert _run_one((config, load_force(config), 6, 0, path, "")).success
     # the first 700 cycles cover the reference capture, the zero blob, approach and insert
     report = replay(str(path), from_pixels=True, max_cycles=700)
     assert report.cycles == 700

@@ -15,9 +15,9 @@ import pytest
 
 from swabd.app.loopback import EXTRAS, _plain, area_strokes, run_loopback, samplings
 from swabd.calibration.common import sha256_file
-from swabd.calibration.files import grip_file, reference_file
+from swabd.calibration.files import grip_file, load_force, reference_file
 from swabd.core.config import load
-from swabd.evaluation.simulate import Episode, load_calibration, summarise
+from swabd.evaluation.simulate import Episode, summarise
 from swabd.log.tools import LogReader
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,7 +52,7 @@ def test_a_full_sampling_in_real_time_through_the_drivers(config) -> None:
     assert result["tip_depth_m"] < 0.0 and not result["stopped_in_place"]  # retracted
     # the same summary as `swabd sim`, every field measured
     summary = result["summary"]
-    sim = summarise([Episode(config, load_calibration(config), seed=3, index=0).run()])
+    sim = summarise([Episode(config, load_force(config), seed=3, index=0).run()])
     assert set(summary) == set(sim)
     assert summary["episodes"] == 1 and summary["successes"] == 1 and summary["faults"] == {}
     for key in ("peak_force_n", "mean_sampling_force_n", "force_estimate_mae_n"):

@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from swabd.calibration.files import load_force
 from swabd.core.config import ConfigError, load
-from swabd.evaluation.simulate import Episode, check_sim_matches_device, load_calibration, summarise
+from swabd.evaluation.simulate import Episode, check_sim_matches_device, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -23,7 +24,7 @@ def config():
 
 @pytest.fixture(scope="module")
 def episode_result(config):
-    return Episode(config, load_calibration(config), seed=1, index=0).run()
+    return Episode(config, load_force(config), seed=1, index=0).run()
 
 
 def test_a_full_sampling_succeeds(config, episode_result) -> None:
@@ -44,7 +45,7 @@ def test_perception_tracks_the_simulator_truth(episode_result) -> None:
 
 
 def test_episodes_are_deterministic(config, episode_result) -> None:
-    again = Episode(config, load_calibration(config), seed=1, index=0).run()
+    again = Episode(config, load_force(config), seed=1, index=0).run()
     assert again.duration_s == episode_result.duration_s
     assert again.peak_force_n == episode_result.peak_force_n
     assert again.force_errors_n == episode_result.force_errors_n
@@ -86,7 +87,7 @@ def test_simulator_must_render_the_configured_sensor(config) -> None:
 
 def test_a_second_sampling_captures_its_own_zero_blob(config) -> None:
     """A daemon runs sampling after sampling: each new swab gets a new zero-force blob."""
-    episode = Episode(config, load_calibration(config), seed=2, index=0)
+    episode = Episode(config, load_force(config), seed=2, index=0)
     result = episode.run()
     assert result.success
     cycle, world = episode.cycle, episode.world

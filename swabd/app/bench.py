@@ -9,15 +9,25 @@ predict are reported separately. Prints numbers; asserts nothing (the machine is
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
+from drivers.camera import OpenCvCamera
+from hal_sim.camera_source import write_tactile_video
+from swabd.calibration.files import load_force
 from swabd.control.cycle import STAGES
+from swabd.control.loop import RealTimeLoop, RunningStats, prepare_process
 from swabd.core.config import Config
-from swabd.evaluation.simulate import Episode, load_calibration
+from swabd.evaluation.simulate import Episode
+from swabd.log.schemas import CYCLE_FIELDS
+from swabd.log.writer import LogWriter
+from swabd.sensing.perception import Perception
 
 
 def _ms(values: list[float]) -> dict[str, float]:
@@ -30,7 +40,7 @@ def _ms(values: list[float]) -> dict[str, float]:
 
 
 def bench_cycle(config: Config, min_cycles: int, seed: int) -> dict[str, object]:
-    calibration = load_calibration(config)
+    calibration = load_force(config)
     with_frame: list[list[int]] = []
     without: list[list[int]] = []
     episode = 0
@@ -67,8 +77,6 @@ class _LoopWork:
     frame (extraction + Kalman) and, with logging, one cycle-sized record and its image."""
 
     def __init__(self, config: Config, camera, writer, perception) -> None:
-        from swabd.log.schemas import CYCLE_FIELDS
-
         self.camera, self.writer, self.perception = camera, writer, perception
         sample = {"number": 0.125, "integer": 1, "boolean": False, "string": ""}
         self.template = {name: sample[kind] for name, kind in CYCLE_FIELDS.items()}
@@ -93,15 +101,6 @@ def _period_ms(stats) -> dict[str, float]:
 
 
 def bench_loop(config: Config, seconds: float) -> dict[str, object]:
-    import dataclasses
-    import tempfile
-    from pathlib import Path
-
-    from drivers.camera import OpenCvCamera
-    from hal_sim.camera_source import write_tactile_video
-    from swabd.control.loop import RealTimeLoop, RunningStats, prepare_process
-    from swabd.log.writer import LogWriter
-
     period = config.cycle.period_s
     cycles = int(seconds / period)
     results: dict[str, object] = {"seconds": seconds, "period_ms": period * 1e3}
@@ -114,10 +113,8 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
         status = prepare_process(config.loop)
         results["realtime"] = status.line()
         with OpenCvCamera(camera_settings) as camera:
-            from swabd.sensing.perception import Perception
-
             perception = Perception(
-                config.tactile, config.force, load_calibration(config), camera.negotiated()
+                config.tactile, config.force, load_force(config), camera.negotiated()
             )
             # the bare-film reference is captured before timing, as PREPARE does before motion
             while perception.reference is None:

@@ -1,18 +1,46 @@
-"""`swabd calibrate reference|force|grip`: the subcommands' arguments and their dispatch."""
+"""`swabd calibrate reference|force|grip`: the subcommands' arguments and the commands.
+
+Each command builds what it measures with (the simulated bench and rigs of ``hal_sim``, or the
+configured drivers), runs the procedure of ``swabd.calibration`` on it, writes the file and
+prints one summary line; the procedures themselves see only the hal Protocols.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from swabd.calibration.common import Progress, config_relative
-from swabd.calibration.force_fit import run as run_force
-from swabd.calibration.grip import run as run_grip
-from swabd.calibration.reference import CaptureError
-from swabd.calibration.reference import run as run_reference
+import numpy as np
+
+from hal_sim.rig import CalibrationRig, GripRig, SensorBench
+from swabd.app.daemon import open_camera, open_pumps, read_devices_file
+from swabd.calibration.common import Progress, config_relative, provenance, write_atomic
+from swabd.calibration.files import force_file, load_force
+from swabd.calibration.force_fit import (
+    LOADS_PER_DIRECTION,
+    CalibrationReport,
+    RigSession,
+    fit_and_validate,
+    print_report,
+    read_samples,
+    refusal,
+    write_samples,
+)
+from swabd.calibration.grip import GripCalibration, NotCentredError, centre_swab
+from swabd.calibration.reference import (
+    CalibratedReference,
+    CaptureError,
+    CaptureReport,
+    WallClock,
+    capture_reference,
+)
 from swabd.core.config import Config
+from swabd.evaluation.simulate import camera_settings
+from swabd.sensing.tactile import ReferenceFrame
 
 
 def add_parser(sub, add_config: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -63,7 +91,7 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
     if command == "force":
         if args.holdout and not args.samples:
             raise ValueError("--holdout needs --samples (--sim judges on its own readings)")
-        return run_force(
+        return calibrate_force(
             config,
             samples=args.samples,
             holdout=args.holdout,
@@ -78,7 +106,7 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
             config, args.out, config.calibration.reference_file, "[calibration] reference_file"
         )
         try:
-            return run_reference(
+            return calibrate_reference(
                 config,
                 sim=args.sim,
                 seed=args.seed,
@@ -90,4 +118,227 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
             print(f"swabd: calibrate reference: {exc}; nothing written", file=sys.stderr)
             return 1
     out = _out(config, args.out, config.calibration.grip_file, "[calibration] grip_file")
-    return run_grip(config, sim=args.sim, seed=args.seed, out=out, progress=progress)
+    return calibrate_grip(config, sim=args.sim, seed=args.seed, out=out, progress=progress)
+
+
+# -- reference -----------------------------------------------------------------------------------
+def calibrate_reference(
+    config: Config,
+    *,
+    sim: bool,
+    seed: int,
+    devices_file: str | None,
+    out: Path,
+    progress: Callable[[str], None],
+) -> int:
+    """`swabd calibrate reference`: the bare film captured once settled, on the simulated
+    sensor bench or the configured camera and pumps, written to ``out``."""
+    if sim:
+        bench = SensorBench(config.sim, np.random.default_rng(seed))
+        image, report = capture_reference(bench.camera, bench.pumps, bench, config, progress)
+        settings = camera_settings(config)
+        source = f"hal_sim sensor bench, seed {seed}"
+    else:
+        image, report, settings, source = _reference_on_device(config, devices_file, progress)
+    made = provenance(
+        config,
+        "swabd calibrate reference",
+        source,
+        settle={
+            "vacuum_settled_s": report.vacuum_settled_s,
+            "lights_settled_s": report.lights_settled_s,
+            "finished_s": report.finished_s,
+            "restarts": report.restarts,
+            "spread_fraction": report.spread_fraction,
+            "sensor_kpa": report.sensor_kpa,
+        },
+        settings={
+            "sensor_vacuum_kpa": config.sequencer.sensor_vacuum_kpa,
+            "reference_frames": config.tactile.reference_frames,
+            "image_size_px": [config.tactile.image_width_px, config.tactile.image_height_px],
+            "sensing_centre_px": list(config.tactile.sensing_centre_px),
+            "sensing_radius_px": config.tactile.sensing_radius_px,
+        },
+    )
+    reference = CalibratedReference(ReferenceFrame(image, dict(settings)), made)
+    reference.save(out)
+    print(
+        f"bare-film reference written to {out} ({source}): vacuum settled after "
+        f"{report.vacuum_settled_s:.2f} s, lights after {report.lights_settled_s:.2f} s, "
+        f"{config.tactile.reference_frames} frames averaged by {report.finished_s:.2f} s "
+        f"(spread {100 * report.spread_fraction:.2f} %, {report.restarts} restarts)"
+    )
+    return 0
+
+
+def _reference_on_device(
+    config: Config, devices_file: str | None, progress: Callable[[str], None]
+) -> tuple[np.ndarray, CaptureReport, dict[str, float | str], str]:
+    """The configured camera and pump drivers, built as the daemon builds them."""
+    devices = read_devices_file(devices_file) if devices_file else {}
+    camera = open_camera(config, devices)
+    try:
+        pumps = open_pumps(config, devices)
+    except Exception:
+        camera.close()
+        raise
+    try:
+        reason = pumps.wait_ready(config.daemon.startup_timeout_s)
+        if reason:
+            raise CaptureError(f"pumps: {reason}")
+        image, report = capture_reference(camera, pumps, WallClock(), config, progress)
+        return image, report, camera.negotiated(), f"camera {camera.settings.source}"
+    finally:
+        pumps.set_pressures(0.0, 0.0)  # release the film's vacuum; the firmware vents too
+        pumps.close()
+        camera.close()
+
+
+# -- force ---------------------------------------------------------------------------------------
+def rig_session(config: Config, seed: int, progress: Callable[[str], None]) -> RigSession:
+    """A swab gripped on the simulated gauge rig (``[sim]``), its reference and zero blob
+    taken."""
+    rng = np.random.default_rng(seed)
+    rig = CalibrationRig(config.sim, rng)
+    return RigSession(config.tactile, rig, rng, config.sim.rig.gripper_kpa, seed, progress)
+
+
+def simulated_force_calibration(
+    config: Config, seed: int, progress: Callable[[str], None] | None = None
+) -> CalibrationReport:
+    """The one-shot simulated calibration (`swabd calibrate force --sim`): 160 evenly spaced
+    rig readings to fit, 160 random ones to judge it."""
+    progress = progress or (lambda _: None)
+    session = rig_session(config, seed, progress)
+    data = session.readings(LOADS_PER_DIRECTION, jitter=False)
+    holdout = session.readings(LOADS_PER_DIRECTION, jitter=True)
+    return fit_and_validate(config, data, holdout, progress)
+
+
+def calibrate_force(
+    config: Config,
+    *,
+    samples: str | None,
+    holdout: str | None,
+    collect_sim: str | None,
+    sim: bool,
+    seed: int,
+    out: str | None,
+    progress: Callable[[str], None],
+) -> int:
+    """`swabd calibrate force`: fit gauge readings (a CSV, or the simulated rig's), judge the
+    fit, write it (to ``out`` or [force] calibration_file) unless refused."""
+    if collect_sim:
+        session = rig_session(config, seed, progress)
+        data = session.readings(LOADS_PER_DIRECTION, jitter=False)
+        path = Path(collect_sim)
+        write_samples(path, data, [f"swabd force calibration samples: {data.source}"])
+        print(f"{len(data.samples)} samples written to {path} ({data.source})")
+        return 0
+    if sim:
+        session = rig_session(config, seed, progress)
+        data = session.readings(LOADS_PER_DIRECTION, jitter=False)
+        held = session.readings(LOADS_PER_DIRECTION, jitter=True)
+        report = fit_and_validate(config, data, held, progress)
+    else:
+        assert samples is not None
+        data = read_samples(samples)
+        held = read_samples(holdout) if holdout else None
+        report = fit_and_validate(config, data, held, progress)
+    range_n = config.calibration.force.validation_range_n
+    print_report(report, range_n)
+    reason = refusal(config, report, data)
+    if reason:
+        print(f"swabd: force calibration refused: {reason}; nothing written", file=sys.stderr)
+        return 2
+    extra = {
+        "samples": data.source,
+        "samples_sha256": data.sha256,
+        "holdout": held.source if held is not None else "",
+        "validation": {
+            "method": report.method,
+            "range_n": list(range_n),
+            "mean_error_n": report.validation_mae_n,
+            "max_error_n": report.validation_max_error_n,
+            "readings": report.validation_samples,
+        },
+        "settings": {
+            "gripper_kpa": data.gripper_kpa,
+            "image_size_px": [config.tactile.image_width_px, config.tactile.image_height_px],
+            "sensing_centre_px": list(config.tactile.sensing_centre_px),
+        },
+    }
+    cal = dataclasses.replace(
+        report.calibration,
+        provenance=provenance(config, "swabd calibrate force", data.source, **extra),
+    )
+    path = Path(out) if out else force_file(config)
+    write_atomic(path, (cal.to_json() + "\n").encode())
+    print(f"force calibration written to {path} ({cal.source})")
+    return 0
+
+
+# -- grip ----------------------------------------------------------------------------------------
+def calibrate_grip(
+    config: Config,
+    *,
+    sim: bool,
+    seed: int,
+    out: Path,
+    progress: Callable[[str], None],
+) -> int:
+    """`swabd calibrate grip --sim`: the swab centred on the simulated grip rig; the result
+    written to ``out``."""
+    if not sim:
+        print(
+            "swabd: calibrate grip: on the device the adjustment moves the arm with the gripper "
+            "open; that runs in the daemon's GRIP phase, not in this tool (docs/calibration.md); "
+            "use --sim",
+            file=sys.stderr,
+        )
+        return 2
+    force = load_force(config)  # the camera mounting (image -> tool), already calibrated
+    rig = GripRig(config.sim, np.random.default_rng(seed))
+    s = config.calibration.grip
+    try:
+        a, attempts = centre_swab(rig, config.tactile, s, force.image_to_tool, progress)
+    except NotCentredError as exc:
+        print(f"swabd: grip calibration failed: {exc}; nothing written", file=sys.stderr)
+        return 2
+    shifts = [x.shift_mm for x in attempts if x.shift_mm is not None]
+    correction = (sum(x[0] for x in shifts), sum(x[1] for x in shifts))
+    source = f"hal_sim grip rig, seed {seed}"
+    calibration = GripCalibration(
+        image_px_per_mm=a,
+        correction_mm=correction,
+        initial_offset_px=attempts[0].offset_px,
+        residual_offset_px=attempts[-1].offset_px,
+        tolerance_px=s.tolerance_px,
+        attempts=len(attempts),
+        centre_px=(
+            float(config.tactile.sensing_centre_px[0]),
+            float(config.tactile.sensing_centre_px[1]),
+        ),
+        provenance=provenance(
+            config,
+            "swabd calibrate grip",
+            source,
+            settings={
+                "gripper_kpa": config.sim.rig.gripper_kpa,
+                "tolerance_px": s.tolerance_px,
+                "max_attempts": s.max_attempts,
+                "nominal_px_per_mm": s.nominal_px_per_mm,
+                "force_calibration": force.source,
+            },
+        ),
+    )
+    calibration.save(out)
+    residual_mm = np.linalg.solve(a, np.array(calibration.residual_offset_px))
+    print(
+        f"grip calibration written to {out} ({source}): first grip "
+        f"{math.hypot(*calibration.initial_offset_px):.2f} px off-centre, centred in "
+        f"{calibration.attempts} grips; residual {calibration.residual_px:.2f} px "
+        f"({float(np.linalg.norm(residual_mm)):.3f} mm; tolerance {s.tolerance_px} px); "
+        f"correction ({correction[0]:+.3f}, {correction[1]:+.3f}) mm"
+    )
+    return 0

@@ -44,10 +44,19 @@ from typing import Any
 
 from swabd.app.ctl import CommandQueue, ControlError, ControlServer
 from swabd.app.notify import Notifier
+from swabd.calibration.files import (
+    force_file,
+    grip_centring,
+    grip_file,
+    load_daemon_calibrations,
+    reference_file,
+)
 from swabd.control.cycle import Cycle
 from swabd.control.loop import LoopStats, RealTimeLoop, RunningStats, prepare_process
 from swabd.control.sequencer import Phase, TaskMode
 from swabd.core.config import Config, ConfigError, param
+from swabd.log.cycle_logger import CycleLogger
+from swabd.log.writer import INFO, WARNING, LogWriter, check_disk_budget, default_metadata
 
 RESTING = (Phase.IDLE, Phase.DONE, Phase.HOLD)  # phases in which nothing moves
 
@@ -240,8 +249,6 @@ class Daemon:
     def build(self) -> None:
         from drivers.piper import PiperArm
         from hal_sim.sim_arm import SimulatedArm
-        from swabd.calibration.files import grip_centring, load_daemon_calibrations
-        from swabd.evaluation.simulate import calibration_file
 
         c, d = self.config, self.devices
         # calibration files first: a bad one is one line before any device is opened
@@ -258,7 +265,7 @@ class Daemon:
         )
         self.locator = _locator(d.get("locator_url", c.daemon.locator_url))
         self.calibration = calibrations.force
-        self.calibration_path = calibration_file(c)
+        self.calibration_path = force_file(c)
         self.grip_calibration = calibrations.grip  # GRIP centres the swab with it
         self.reference_check = calibrations.reference_check  # judges every PREPARE capture
         self.cycle = Cycle(
@@ -294,10 +301,7 @@ class Daemon:
         return f"camera: no frame within {timeout} s ({self.camera.fault() or 'silent'})"
 
     def open_log(self) -> None:
-        from swabd.calibration.files import grip_file, reference_file
         from swabd.evaluation.simulate import recover_unfinished
-        from swabd.log.cycle_logger import CycleLogger
-        from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
 
         log_dir = Path(self.config.daemon.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
@@ -391,8 +395,6 @@ class Daemon:
                 }
             request.reply(reply)
             if request.cmd != "status":  # the operator's commands, in the log's event stream
-                from swabd.log.writer import INFO, WARNING
-
                 why = f" ({request.reason})" if request.reason else ""
                 outcome = "ok" if reply.get("ok") else f"refused: {reply.get('error', '')}"
                 level = INFO if reply.get("ok") else WARNING
@@ -494,8 +496,6 @@ class Daemon:
             self.cycle.sequencer.fault(self._latch)
             self._latest_status = {"ok": True, "phase": "hold", "fault": self._latch}
             print(f"swabd: HOLD: {self._latch}", file=sys.stderr, flush=True)
-            from swabd.log.writer import WARNING
-
             self.writer.event(
                 self.logger.log_time_ns(time.monotonic()), WARNING, f"hold: {self._latch}"
             )

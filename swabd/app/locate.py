@@ -18,9 +18,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
+from hal_sim.face import FaceRenderer, random_scene
+from hal_sim.locator import detection_error
+from swabd.calibration.files import load_force
 from swabd.core.config import Config
+from swabd.evaluation.simulate import Episode
+from swabd.sensing.position.detect import Intrinsics, MouthDetector, Rejection
+from swabd.sensing.position.landmarks import make_provider
 
 FILES = ("rgb.png", "depth.npy", "landmarks.json", "truth.json")
 
@@ -54,9 +61,6 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
     missing = [f"--{n}" for n in ("rgb", "depth", "intrinsics") if not getattr(args, n)]
     if missing:
         raise ValueError(f"locate: {', '.join(missing)} required (or --render-sim OUTDIR)")
-    from swabd.sensing.position.detect import Intrinsics, MouthDetector, Rejection
-    from swabd.sensing.position.landmarks import make_provider
-
     provider_name = args.provider or ("given" if args.landmarks else "dlib")
     if provider_name == "dlib" and args.landmarks:
         raise ValueError("locate: --landmarks is for --provider given")
@@ -106,8 +110,6 @@ def _vec(v: np.ndarray, digits: int = 4) -> str:
 
 
 def _read_rgb(path: Path) -> np.ndarray:
-    import cv2
-
     if not path.is_file():
         raise ValueError(f"{path}: no such image file")
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -134,10 +136,6 @@ def _read_depth(path: Path) -> np.ndarray:
 
 
 def _render(config: Config, out: Path, seed: int) -> int:
-    import cv2
-
-    from hal_sim.face import FaceRenderer, random_scene
-
     p = config.position
     renderer = FaceRenderer(config.sim.face, p.camera_intrinsics_px, p.camera_image_size_px)
     rng = np.random.default_rng(seed)
@@ -172,12 +170,9 @@ def _render(config: Config, out: Path, seed: int) -> int:
 
 def _evaluate(config: Config, episodes: int, seed: int, as_json: bool) -> int:
     """The simulated LOCATE of ``swabd sim`` episodes: detection error against the truth."""
-    from hal_sim.locator import detection_error
-    from swabd.evaluation.simulate import Episode, load_calibration
-
     if episodes < 1:
         raise ValueError(f"locate: --eval-sim {episodes}: must be >= 1")
-    calibration = load_calibration(config)
+    calibration = load_force(config)
     rows = []
     for index in range(episodes):
         locator = Episode(config, calibration, seed, index).locator

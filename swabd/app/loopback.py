@@ -34,8 +34,13 @@ from typing import Any
 
 import numpy as np
 
+from hal_sim.serve import decode_table
+from swabd.app.ctl import ControlClient, ControlError
 from swabd.control.sequencer import Phase
 from swabd.core.config import Config
+from swabd.core.faults import stops_at_once
+from swabd.evaluation.simulate import EpisodeScore, _human_summary, summarise
+from swabd.log.tools import CYCLE, LogReader, _record, info
 
 RESTING = ("done", "hold")
 #: the cycle-record fields the scoring reads (a long log is held as small tuples only)
@@ -202,13 +207,9 @@ class Operator:
     """``swabd ctl`` over the daemon's socket; every failure is a :class:`LoopbackError`."""
 
     def __init__(self, socket: Path, timeout_s: float = 5.0) -> None:
-        from swabd.app.ctl import ControlClient
-
         self._client = ControlClient(str(socket), timeout_s)
 
     def request(self, cmd: str, **args: Any) -> dict[str, Any]:
-        from swabd.app.ctl import ControlError
-
         try:
             return self._client.request(cmd, **args)
         except ControlError as exc:
@@ -265,8 +266,6 @@ class Trace:
 
     @classmethod
     def from_json(cls, trace: dict[str, Any], fps: float) -> Trace:
-        from hal_sim.serve import decode_table
-
         try:
             force, frames = decode_table(trace["force"]), decode_table(trace["frames"])
             t0, rtf = float(trace["t0_monotonic_s"]), float(trace["real_time_factor"])
@@ -326,8 +325,6 @@ class Trace:
 def read_cycles(log_path: str | Path) -> list[tuple[Any, ...]]:
     """The cycle records of a log (finished, recovered or still being written), as tuples
     of :data:`FIELDS` (None where a value is missing)."""
-    from swabd.log.tools import CYCLE, LogReader, _record
-
     reader = LogReader(log_path)
     records = []
     for message in reader.messages([CYCLE]):
@@ -361,8 +358,6 @@ def stopped_in_place(window: list[tuple[Any, ...]]) -> bool:
     """Did the sampling end with a stop where the arm was (a "stop" fault of the fault table,
     or an escalation during SAFE_RETRACT) rather than a retract? Then the swab may be in the
     mouth by design."""
-    from swabd.core.faults import stops_at_once
-
     code, escalation = _I["fault_code"], _I["escalation"]
     return any(bool(rec[escalation]) or stops_at_once(rec[code] or "") for rec in window)
 
@@ -409,8 +404,6 @@ def score_sampling(
 ):
     """One sampling's :class:`~swabd.evaluation.simulate.EpisodeResult` from its cycle records
     and the truth (see docs/daemon.md for each field)."""
-    from swabd.evaluation.simulate import EpisodeScore
-
     score = EpisodeScore(config)
     times = np.array([rec[_I["time_s"]] for rec in window], dtype=float)
     truth_n, truth_tool_n = trace.force_at(times)
@@ -498,9 +491,6 @@ def run_loopback(
     Returns ``summary`` (what ``swabd sim`` reports, for this one sampling), ``result`` (the
     :class:`~swabd.evaluation.simulate.EpisodeResult`) and the loopback's own keys (daemon exit,
     log, loop statistics, truth at the end)."""
-    from swabd.evaluation.simulate import summarise
-    from swabd.log.tools import info
-
     with (
         tempfile.TemporaryDirectory(prefix="swabd-loopback-") as tmp,
         rig(config, seed, Path(tmp), "loopback") as (serve, daemon, operator),
@@ -624,8 +614,6 @@ def _plain(value: object) -> object:
 
 
 def run_cli(config: Config, seed: int, timeout_s: float, as_json: bool) -> int:
-    from swabd.evaluation.simulate import _human_summary
-
     try:
         result = run_loopback(config, seed, timeout_s)
     except (LoopbackError, OSError, ValueError) as exc:

@@ -42,6 +42,7 @@ from swabd.app.loopback import (
     stop_process,
 )
 from swabd.core.config import Config
+from swabd.evaluation.simulate import summarise
 
 SAMPLING_TIMEOUT_S = 90.0  # a sampling longer than this is aborted (and counted as a fault)
 RELEASED_KPA = 0.5  # the next patient is seated once the gripper is below this
@@ -100,8 +101,6 @@ def run_soak(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Samplings until ``minutes`` have passed (or ``max_samplings`` are done, 0: no limit)."""
-    from swabd.evaluation.simulate import summarise
-
     say = progress or (lambda line: None)
     with (
         tempfile.TemporaryDirectory(prefix="swabd-soak-") as tmp,

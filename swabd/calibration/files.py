@@ -2,6 +2,9 @@
 
 A file of the wrong kind, version or shape, or made for other settings, is one ValueError line
 naming the file (the command line prints it and exits 2) before any device is opened.
+:func:`load_force` is the one loader of the force calibration (the daemon, the simulations,
+the grip calibration); it refuses a file made at another gripper pressure than
+``[sequencer] gripper_kpa``, as ``swabd calibrate force`` refuses to fit such samples.
 """
 
 from __future__ import annotations
@@ -24,8 +27,15 @@ class DaemonCalibrations:
     grip: GripCalibration | None  # None: [calibration] grip_file = ""
 
 
+def force_file(config: Config) -> Path:
+    """The force calibration's path ([force] calibration_file, relative to config.toml)."""
+    return config_relative(config, config.force.calibration_file)
+
+
 def load_force(config: Config) -> ForceCalibration:
-    path = config_relative(config, config.force.calibration_file)
+    """The configured force calibration; ValueError naming the file if it cannot be read or
+    was made at another gripper pressure (the force scales with it)."""
+    path = force_file(config)
     force = ForceCalibration.load(path)
     grip = config.sequencer
     if abs(force.gripper_kpa - grip.gripper_kpa) > grip.pressure_tolerance_kpa:

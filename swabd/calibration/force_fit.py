@@ -23,23 +23,29 @@ fit is refused and nothing is written.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import math
 import statistics
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
-from swabd.calibration.common import config_relative, provenance, sha256_file, write_atomic
+from swabd.calibration.common import sha256_file, write_atomic
 from swabd.calibration.settings import ForceFitSettings
 from swabd.core.config import Config
+from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration, fit
-from swabd.sensing.tactile import ContactExtractor, ReferenceBuilder, ZeroBlob, ZeroBlobBuilder
+from swabd.sensing.tactile import (
+    ContactExtractor,
+    ReferenceBuilder,
+    TactileSettings,
+    ZeroBlob,
+    ZeroBlobBuilder,
+)
 
 COLUMNS = ("axis", "force_n", "dx_px", "dy_px", "dr_px", "gripper_kpa")
 #: Loads per direction: x+, x-, y+, y- and z (pushed back) -> 5 x 32 = 160 samples.
@@ -168,21 +174,46 @@ def write_samples(path: Path, data: SampleSet, comments: list[str]) -> None:
 
 
 # -- the simulated rig --------------------------------------------------------------------------
+class GaugeReading(Protocol):
+    """One reading of the rig: the sensor image and the gauge's force on the tip (N)."""
+
+    @property
+    def frame(self) -> TactileFrame: ...
+
+    @property
+    def gauge_force_n(self) -> float: ...
+
+
+class GaugeRig(Protocol):
+    """A gripped swab whose tip a gauge loads along a tool axis (``hal_sim.rig.CalibrationRig``,
+    built by ``swabd calibrate force``)."""
+
+    def bare_film(self) -> TactileFrame: ...
+
+    def apply_force(self, axis: str, force_n: float) -> GaugeReading: ...
+
+
 class RigSession:
     """One gripped swab on the simulated gauge rig: reference, zero blob, then readings.
 
     Only images and gauge readings are used: nothing is read from the simulator's internals.
+    ``rng`` is the one the rig was built with (the random loads continue its stream).
     """
 
-    def __init__(self, config: Config, seed: int, progress: Callable[[str], None]) -> None:
-        from hal_sim.rig import CalibrationRig
-
+    def __init__(
+        self,
+        tactile: TactileSettings,
+        rig: GaugeRig,
+        rng: np.random.Generator,
+        gripper_kpa: float,
+        seed: int,
+        progress: Callable[[str], None],
+    ) -> None:
         self.seed = seed
-        self.rng = np.random.default_rng(seed)
-        self.rig = CalibrationRig(config.sim, self.rng)
-        self.gripper_kpa = config.sim.rig.gripper_kpa
+        self.rng = rng
+        self.rig = rig
+        self.gripper_kpa = gripper_kpa
         self.progress = progress
-        tactile = config.tactile
         builder = ReferenceBuilder(tactile)
         while not builder.add(self.rig.bare_film()):
             pass
@@ -195,7 +226,7 @@ class RigSession:
         self.zero: ZeroBlob = zero_builder.result()
         progress(f"rig seed {seed}: reference and zero blob captured")
 
-    def _measure(self, frame) -> BlobMeasurement:
+    def _measure(self, frame: TactileFrame) -> BlobMeasurement:
         m = self.extractor.extract(frame)
         if m.status is not ContactStatus.CONTACT:
             raise ValueError(f"calibration frame {frame.sequence}: no contact blob ({m.reason})")
@@ -295,19 +326,6 @@ def fit_and_validate(
     )
 
 
-def calibrate(
-    config: Config, seed: int, progress: Callable[[str], None] | None = None
-) -> CalibrationReport:
-    """The one-shot simulated calibration (`swabd calibrate force --sim`): 160 evenly spaced
-    rig readings to fit, 160 random ones to judge it."""
-    progress = progress or (lambda _: None)
-    session = RigSession(config, seed, progress)
-    data = session.readings(LOADS_PER_DIRECTION, jitter=False)
-    holdout = session.readings(LOADS_PER_DIRECTION, jitter=True)
-    return fit_and_validate(config, data, holdout, progress)
-
-
-# -- the command ---------------------------------------------------------------------------------
 def refusal(config: Config, report: CalibrationReport, data: SampleSet) -> str:
     """'' when the fit may be written, else the one-line reason it is refused."""
     s = config.calibration.force
@@ -346,64 +364,3 @@ def print_report(report: CalibrationReport, range_n: tuple[float, ...]) -> None:
         f"max {report.validation_max_error_n:.4f} N ({report.validation_samples} readings; "
         f"mean/max per axis: {axes})"
     )
-
-
-def run(
-    config: Config,
-    *,
-    samples: str | None,
-    holdout: str | None,
-    collect_sim: str | None,
-    sim: bool,
-    seed: int,
-    out: str | None,
-    progress: Callable[[str], None],
-) -> int:
-    if collect_sim:
-        session = RigSession(config, seed, progress)
-        data = session.readings(LOADS_PER_DIRECTION, jitter=False)
-        path = Path(collect_sim)
-        write_samples(path, data, [f"swabd force calibration samples: {data.source}"])
-        print(f"{len(data.samples)} samples written to {path} ({data.source})")
-        return 0
-    if sim:
-        session = RigSession(config, seed, progress)
-        data = session.readings(LOADS_PER_DIRECTION, jitter=False)
-        held = session.readings(LOADS_PER_DIRECTION, jitter=True)
-        report = fit_and_validate(config, data, held, progress)
-    else:
-        assert samples is not None
-        data = read_samples(samples)
-        held = read_samples(holdout) if holdout else None
-        report = fit_and_validate(config, data, held, progress)
-    range_n = config.calibration.force.validation_range_n
-    print_report(report, range_n)
-    reason = refusal(config, report, data)
-    if reason:
-        print(f"swabd: force calibration refused: {reason}; nothing written", file=sys.stderr)
-        return 2
-    extra = {
-        "samples": data.source,
-        "samples_sha256": data.sha256,
-        "holdout": held.source if held is not None else "",
-        "validation": {
-            "method": report.method,
-            "range_n": list(range_n),
-            "mean_error_n": report.validation_mae_n,
-            "max_error_n": report.validation_max_error_n,
-            "readings": report.validation_samples,
-        },
-        "settings": {
-            "gripper_kpa": data.gripper_kpa,
-            "image_size_px": [config.tactile.image_width_px, config.tactile.image_height_px],
-            "sensing_centre_px": list(config.tactile.sensing_centre_px),
-        },
-    }
-    cal = dataclasses.replace(
-        report.calibration,
-        provenance=provenance(config, "swabd calibrate force", data.source, **extra),
-    )
-    path = Path(out) if out else config_relative(config, config.force.calibration_file)
-    write_atomic(path, (cal.to_json() + "\n").encode())
-    print(f"force calibration written to {path} ({cal.source})")
-    return 0

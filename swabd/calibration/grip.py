@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,9 +37,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from swabd.calibration.common import check_provenance, provenance, write_atomic
+from swabd.calibration.common import check_provenance, write_atomic
 from swabd.calibration.settings import GripCalibrationSettings
-from swabd.core.config import Config
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.tactile import (
@@ -268,70 +266,3 @@ def centre_swab(
         station.move_gripper(float(shift[0]) * 1e-3, float(shift[1]) * 1e-3)
         previous = (shift, e)
     raise AssertionError("unreachable")
-
-
-def run(
-    config: Config,
-    *,
-    sim: bool,
-    seed: int,
-    out: Path,
-    progress: Callable[[str], None],
-) -> int:
-    from swabd.evaluation.simulate import load_calibration
-
-    if not sim:
-        print(
-            "swabd: calibrate grip: on the device the adjustment moves the arm with the gripper "
-            "open; that runs in the daemon's GRIP phase, not in this tool (docs/calibration.md); "
-            "use --sim",
-            file=sys.stderr,
-        )
-        return 2
-    from hal_sim.rig import GripRig
-
-    force = load_calibration(config)  # the camera mounting (image -> tool), already calibrated
-    rig = GripRig(config.sim, np.random.default_rng(seed))
-    s = config.calibration.grip
-    try:
-        a, attempts = centre_swab(rig, config.tactile, s, force.image_to_tool, progress)
-    except NotCentredError as exc:
-        print(f"swabd: grip calibration failed: {exc}; nothing written", file=sys.stderr)
-        return 2
-    shifts = [x.shift_mm for x in attempts if x.shift_mm is not None]
-    correction = (sum(x[0] for x in shifts), sum(x[1] for x in shifts))
-    source = f"hal_sim grip rig, seed {seed}"
-    calibration = GripCalibration(
-        image_px_per_mm=a,
-        correction_mm=correction,
-        initial_offset_px=attempts[0].offset_px,
-        residual_offset_px=attempts[-1].offset_px,
-        tolerance_px=s.tolerance_px,
-        attempts=len(attempts),
-        centre_px=(
-            float(config.tactile.sensing_centre_px[0]),
-            float(config.tactile.sensing_centre_px[1]),
-        ),
-        provenance=provenance(
-            config,
-            "swabd calibrate grip",
-            source,
-            settings={
-                "gripper_kpa": config.sim.rig.gripper_kpa,
-                "tolerance_px": s.tolerance_px,
-                "max_attempts": s.max_attempts,
-                "nominal_px_per_mm": s.nominal_px_per_mm,
-                "force_calibration": force.source,
-            },
-        ),
-    )
-    calibration.save(out)
-    residual_mm = np.linalg.solve(a, np.array(calibration.residual_offset_px))
-    print(
-        f"grip calibration written to {out} ({source}): first grip "
-        f"{math.hypot(*calibration.initial_offset_px):.2f} px off-centre, centred in "
-        f"{calibration.attempts} grips; residual {calibration.residual_px:.2f} px "
-        f"({float(np.linalg.norm(residual_mm)):.3f} mm; tolerance {s.tolerance_px} px); "
-        f"correction ({correction[0]:+.3f}, {correction[1]:+.3f}) mm"
-    )
-    return 0

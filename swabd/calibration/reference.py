@@ -37,7 +37,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-from swabd.calibration.common import check_provenance, provenance, sha256_bytes, write_atomic
+from swabd.calibration.common import check_provenance, sha256_bytes, write_atomic
 from swabd.calibration.settings import ReferenceCalibrationSettings
 from swabd.core.config import Config
 from swabd.core.hal import Camera, Pumps
@@ -305,7 +305,7 @@ def _timeout_reason(
     )
 
 
-class _WallClock:
+class WallClock:
     """The device's clock: the drivers stamp frames and telemetry with time.monotonic."""
 
     def now(self) -> float:
@@ -401,79 +401,3 @@ class ReferenceCheck:
                     "calibrated reference (something on the film, or the film damaged)"
                 )
         return ""
-
-
-# -- the command ---------------------------------------------------------------------------------
-def run(
-    config: Config,
-    *,
-    sim: bool,
-    seed: int,
-    devices_file: str | None,
-    out: Path,
-    progress: Callable[[str], None],
-) -> int:
-    if sim:
-        from hal_sim.rig import SensorBench
-        from swabd.evaluation.simulate import camera_settings
-
-        bench = SensorBench(config.sim, np.random.default_rng(seed))
-        image, report = capture_reference(bench.camera, bench.pumps, bench, config, progress)
-        settings = camera_settings(config)
-        source = f"hal_sim sensor bench, seed {seed}"
-    else:
-        image, report, settings, source = _run_device(config, devices_file, progress)
-    made = provenance(
-        config,
-        "swabd calibrate reference",
-        source,
-        settle={
-            "vacuum_settled_s": report.vacuum_settled_s,
-            "lights_settled_s": report.lights_settled_s,
-            "finished_s": report.finished_s,
-            "restarts": report.restarts,
-            "spread_fraction": report.spread_fraction,
-            "sensor_kpa": report.sensor_kpa,
-        },
-        settings={
-            "sensor_vacuum_kpa": config.sequencer.sensor_vacuum_kpa,
-            "reference_frames": config.tactile.reference_frames,
-            "image_size_px": [config.tactile.image_width_px, config.tactile.image_height_px],
-            "sensing_centre_px": list(config.tactile.sensing_centre_px),
-            "sensing_radius_px": config.tactile.sensing_radius_px,
-        },
-    )
-    reference = CalibratedReference(ReferenceFrame(image, dict(settings)), made)
-    reference.save(out)
-    print(
-        f"bare-film reference written to {out} ({source}): vacuum settled after "
-        f"{report.vacuum_settled_s:.2f} s, lights after {report.lights_settled_s:.2f} s, "
-        f"{config.tactile.reference_frames} frames averaged by {report.finished_s:.2f} s "
-        f"(spread {100 * report.spread_fraction:.2f} %, {report.restarts} restarts)"
-    )
-    return 0
-
-
-def _run_device(
-    config: Config, devices_file: str | None, progress: Callable[[str], None]
-) -> tuple[np.ndarray, CaptureReport, dict[str, float | str], str]:
-    """The configured camera and pump drivers, built as the daemon builds them."""
-    from swabd.app.daemon import open_camera, open_pumps, read_devices_file
-
-    devices = read_devices_file(devices_file) if devices_file else {}
-    camera = open_camera(config, devices)
-    try:
-        pumps = open_pumps(config, devices)
-    except Exception:
-        camera.close()
-        raise
-    try:
-        reason = pumps.wait_ready(config.daemon.startup_timeout_s)
-        if reason:
-            raise CaptureError(f"pumps: {reason}")
-        image, report = capture_reference(camera, pumps, _WallClock(), config, progress)
-        return image, report, camera.negotiated(), f"camera {camera.settings.source}"
-    finally:
-        pumps.set_pressures(0.0, 0.0)  # release the film's vacuum; the firmware vents too
-        pumps.close()
-        camera.close()

@@ -20,9 +20,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swabd.calibration.files import load_force
 from swabd.control.sequencer import Phase, TaskMode
 from swabd.core.config import Config
 from swabd.core.transforms import rotvec_to_matrix
+from swabd.evaluation.simulate import Episode
 
 #: The six directions of the paper's Fig. "Force compliance experiment", tool frame.
 DIRECTIONS = {
@@ -63,10 +65,8 @@ class Touch:
 def run_scenario(config: Config, seed: int) -> dict[str, object]:
     """One seeded compliance run: per direction, touches of rising force until one moves the
     arm the right way (then the next direction); the task ends when the script does."""
-    from swabd.evaluation.simulate import Episode, load_calibration
-
     config = config.replace("sequencer", compliance_duration_s=MAX_RUN_S)
-    episode = Episode(config, load_calibration(config), seed, 0, task_mode=TaskMode.COMPLIANCE)
+    episode = Episode(config, load_force(config), seed, 0, task_mode=TaskMode.COMPLIANCE)
     plan = [(name, level) for name in DIRECTIONS for level in TOUCH_LEVELS_N]
     touches: list[Touch] = []
     next_start_s = math.nan

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from protocols import pump as proto
 from swabd.core.hal import ArmState, PumpState, TactileFrame
 
 if TYPE_CHECKING:
@@ -279,12 +280,10 @@ class FaultyPumps:
     """Pump telemetry through the fault: frozen (link loss) or through a corrupted serial line."""
 
     def __init__(self, inner, injector: FaultInjector) -> None:
-        from protocols.pump import FrameDecoder
-
         self._inner = inner
         self._inj = injector
         self.frozen: PumpState | None = None
-        self._decoder = FrameDecoder()
+        self._decoder = proto.FrameDecoder()
         self._state: PumpState | None = None
         self._last_capture = math.nan
         self._sequence = 0
@@ -325,8 +324,6 @@ class FaultyPumps:
 
     def _through_garbage(self, state: PumpState | None) -> PumpState | None:
         """Each new telemetry sample is encoded as a real frame, corrupted, and decoded."""
-        from protocols import pump as proto
-
         if state is None or state.capture_time_s == self._last_capture:
             return self._state
         self._last_capture = state.capture_time_s

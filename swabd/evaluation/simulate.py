@@ -31,9 +31,17 @@ from pathlib import Path
 
 import numpy as np
 
+from hal_sim.devices import make_devices
+from hal_sim.locator import SimMouthLocator
+from hal_sim.patient import random_patient
+from hal_sim.world import SimWorld
+from swabd.calibration.files import force_file, grip_centring, grip_file, load_force, load_grip
 from swabd.control.cycle import Cycle, CycleRecord
 from swabd.control.sequencer import Phase, Step, TaskMode
 from swabd.core.config import Config, ConfigError
+from swabd.evaluation.fault_injection import FAULT_KINDS, FaultInjector, plan_fault
+from swabd.log.cycle_logger import CycleLogger
+from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration
 
@@ -193,15 +201,6 @@ def check_sim_matches_device(config: Config) -> None:
             )
 
 
-def calibration_file(config: Config) -> Path:
-    path = Path(config.force.calibration_file)
-    return path if path.is_absolute() else config.path.resolve().parent / path
-
-
-def load_calibration(config: Config) -> ForceCalibration:
-    return ForceCalibration.load(calibration_file(config))
-
-
 def camera_settings(config: Config) -> dict[str, float | str]:
     r = config.sim.renderer
     return {"source": "hal_sim", "width_px": r.image_width_px, "height_px": r.image_height_px}
@@ -219,12 +218,6 @@ class Episode:
         fault: str = "",
         task_mode: TaskMode = TaskMode.SAMPLING,
     ):
-        from hal_sim.devices import make_devices
-        from hal_sim.locator import SimMouthLocator
-        from hal_sim.patient import random_patient
-        from hal_sim.world import SimWorld
-        from swabd.calibration.files import grip_centring, load_grip
-
         check_sim_matches_device(config)
         self.config = config
         self.seed, self.index = seed, index
@@ -237,8 +230,6 @@ class Episode:
         self.injector = None
         camera, arm, pumps = self.devices.camera, self.devices.arm, self.devices.pumps
         if fault:
-            from swabd.evaluation.fault_injection import FaultInjector, plan_fault
-
             fault_rng = np.random.default_rng([seed, index, zlib.crc32(fault.encode())])
             plan = plan_fault(fault, fault_rng)
             self.injector = FaultInjector(plan, self.world, self.devices, config, fault_rng)
@@ -360,16 +351,12 @@ def _run_one(args: tuple[Config, ForceCalibration, int, int, Path | None, str]) 
     episode = Episode(config, calibration, seed, index, fault)
     if log_path is None:
         return episode.run()
-    from swabd.calibration.files import grip_file
-    from swabd.log.cycle_logger import CycleLogger
-    from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
-
     refusal = check_disk_budget(log_path, config.log)
     if refusal:
         raise ValueError(f"{log_path}: {refusal}; not starting")
     metadata = default_metadata(
         config_path=config.path,
-        calibration_path=calibration_file(config),
+        calibration_path=force_file(config),
         session={"command": "swabd sim", "seed": seed, "episode": index},
         grip_path=grip_file(config),
     )
@@ -441,7 +428,7 @@ def run_episodes(
     faults: tuple[str, ...] = (),
 ) -> list[EpisodeResult]:
     """``faults``: run ``episodes`` episodes for each named fault kind instead (no logs)."""
-    calibration = load_calibration(config)
+    calibration = load_force(config)
     if faults:
         tasks = [(config, calibration, seed, i, None, k) for k in faults for i in range(episodes)]
     else:
@@ -585,8 +572,6 @@ def run_cli(
 def _run_faults_cli(
     config: Config, episodes: int, seed: int, jobs: int, as_json: bool, faults: str
 ) -> int:
-    from swabd.evaluation.fault_injection import FAULT_KINDS
-
     kinds = FAULT_KINDS if faults == "all" else tuple(k.strip() for k in faults.split(","))
     unknown = [k for k in kinds if k not in FAULT_KINDS]
     if unknown:
