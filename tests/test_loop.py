@@ -41,7 +41,7 @@ def test_deadlines_are_absolute_and_met(settings: LoopSettings) -> None:
     loop = RealTimeLoop(0.008, settings, clock, clock.sleep)
     times: list[float] = []
 
-    def body(time_s: float, dt_s: float) -> bool:
+    def body(time_s: float) -> bool:
         times.append(time_s)
         clock.now += 0.0003  # 0.3 ms of work
         return True
@@ -58,11 +58,9 @@ def test_overruns_skip_missed_cycles_and_are_counted(settings: LoopSettings) -> 
     clock = FakeClock()
     loop = RealTimeLoop(0.008, settings, clock, clock.sleep)
     times: list[float] = []
-    dts: list[float] = []
 
-    def body(time_s: float, dt_s: float) -> bool:
+    def body(time_s: float) -> bool:
         times.append(time_s)
-        dts.append(dt_s)
         if len(times) == 10:
             clock.now += 0.030  # one cycle takes 30 ms: deadlines 11..13 are gone
         return True
@@ -70,20 +68,20 @@ def test_overruns_skip_missed_cycles_and_are_counted(settings: LoopSettings) -> 
     stats = loop.run(body, cycles=20)
     assert stats.missed_deadlines == 3
     gap = times[10] - times[9]
-    assert gap == pytest.approx(4 * 0.008, abs=1e-9)  # skipped, never caught up
-    assert max(dts) == settings.dt_max_s  # the integrators see a clamped step
+    # skipped, never caught up: the cycle time moves on by the missed periods (its Δt counts them)
+    assert gap == pytest.approx(4 * 0.008, abs=1e-9)
 
 
 def test_body_can_stop_the_loop(settings: LoopSettings) -> None:
     clock = FakeClock()
     loop = RealTimeLoop(0.008, settings, clock, clock.sleep)
-    stats = loop.run(lambda t, dt: False)
+    stats = loop.run(lambda t: False)
     assert stats.cycles == 1
 
 
 def test_stepped_clock_is_the_same_contract() -> None:
     times: list[float] = []
-    SteppedClock(0.008).run(lambda t, dt: times.append(t) or len(times) < 5)
+    SteppedClock(0.008).run(lambda t: times.append(t) or len(times) < 5)
     assert times == pytest.approx([0.0, 0.008, 0.016, 0.024, 0.032])
 
 
@@ -116,7 +114,7 @@ def test_helpers_pass_the_gate_outside_the_quiet_window_only(settings: LoopSetti
 def test_the_gate_is_open_while_no_loop_runs(settings: LoopSettings) -> None:
     clock = FakeClock()
     loop = RealTimeLoop(0.008, settings, clock, clock.sleep)
-    loop.run(lambda t, dt: False)
+    loop.run(lambda t: False)
     loop.wait_for_slack()  # returns: the deadline is gone once the loop has stopped
 
 
@@ -142,7 +140,7 @@ helper = []
 thread = threading.Thread(target=lambda: helper.append(scheduling()))
 thread.start(); thread.join()
 cycle = []
-RealTimeLoop(0.001, settings).run(lambda t, dt: cycle.append(scheduling()) is None, cycles=2)
+RealTimeLoop(0.001, settings).run(lambda t: cycle.append(scheduling()) is None, cycles=2)
 after = scheduling()  # back at helper_priority: threads started now must not share the cycle's
 want = settings.helper_priority, settings.realtime_priority
 print(status.sched_fifo, *helper[0], *cycle[-1], *want, *after)

@@ -321,10 +321,10 @@ def test_landmark_files_json_and_npy(tmp_path) -> None:
         load_landmarks(tmp_path / "bad.json")
 
 
-def test_dlib_provider_says_what_to_install_when_missing(monkeypatch) -> None:
+def test_dlib_provider_says_what_to_install_when_missing(config, monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "dlib", None)  # as if not installed
     with pytest.raises(ProviderUnavailableError, match="dlib is not installed"):
-        DlibLandmarks()
+        DlibLandmarks(None, config.position.dlib_upsample)
 
 
 def test_dlib_model_is_found_without_importing_its_package() -> None:
@@ -340,7 +340,7 @@ def test_dlib_model_is_found_without_importing_its_package() -> None:
 def test_dlib_finds_the_rendered_face(config, renderer) -> None:
     pytest.importorskip("dlib")
     try:
-        provider = DlibLandmarks()
+        provider = DlibLandmarks(None, config.position.dlib_upsample)
     except ProviderUnavailableError as exc:
         pytest.skip(str(exc))
     frame = frame_for(config, renderer, 1)

@@ -73,7 +73,9 @@ class Sample:
 
 def _untrained(cell_px: int = CELL_PX, size_multiple: int = SIZE_MULTIPLE):
     """A model stand-in with only the input spec: FcnContactExtractor.network_input works."""
-    info = ModelInfo(cell_px, size_multiple, "input", "untrained", {})
+    info = ModelInfo(
+        cell_px, size_multiple, "input", "untrained", {}, threshold_logit=0.0, output_stride=1
+    )
     return types.SimpleNamespace(info=info, run=None)
 
 

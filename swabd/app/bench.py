@@ -82,7 +82,7 @@ class _LoopWork:
         self.template = {name: sample[kind] for name, kind in CYCLE_FIELDS.items()}
         self.sequence = 0
 
-    def __call__(self, time_s: float, dt_s: float) -> bool:
+    def __call__(self, time_s: float) -> bool:
         frame = self.camera.latest()
         self.perception.step(time_s, frame, "")
         if self.writer is not None:
@@ -138,7 +138,7 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
                             int((now - previous) / period) - 1 if now - previous > 2 * period else 0
                         )
                         previous = now
-                        work(now, period)
+                        work(now)
                     results[name] = {
                         "period_error_ms": _period_ms(stats),
                         "missed_deadlines": missed,

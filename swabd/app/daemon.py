@@ -326,7 +326,7 @@ class Daemon:
         self.log_path = path
 
     # -- the loop -------------------------------------------------------------------------
-    def body(self, time_s: float, dt_s: float) -> bool:
+    def body(self, time_s: float) -> bool:
         cycle = self.cycle
         self._serve_operator(time_s)
         if self.stop_requested and cycle.sequencer.phase not in RESTING:

@@ -67,7 +67,7 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
     intrinsics = Intrinsics.parse(args.intrinsics)
     rgb = _read_rgb(Path(args.rgb))
     depth = _read_depth(Path(args.depth))
-    provider = make_provider(provider_name, args.landmarks)
+    provider = make_provider(provider_name, args.landmarks, config.position)
     result = MouthDetector(config.position, intrinsics, provider).detect(rgb, depth)
     if isinstance(result, Rejection):
         if args.json:

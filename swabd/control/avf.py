@@ -23,7 +23,8 @@ first, then force):
    then leave the bound far too early and creep to the target on the integral alone. ``p``
    itself is kept within ``PID_LIMIT`` times the bound.
 4. eq. 5 ``xdd(n) = M^-1 (f(n) - D xd(n) - S (x(n) - x_d))`` and eq. 6
-   ``xd(n+1) = xd(n) + xdd(n) dt`` with the measured dt clamped to the configured range.
+   ``xd(n+1) = xd(n) + xdd(n) dt`` with the measured dt (the step between cycle times: the
+   real-time loop's deadlines, so skipped deadlines count) clamped to the configured range.
 
 Completion residual: the paper's ``||M xdd + D xd + S (x - x_d) - f||`` is identically zero
 when xdd comes from eq. 5 (it is reported as ``paper_residual``, for the record only). The

@@ -176,6 +176,8 @@ class Cycle:
         inputs = self._sequencer_inputs(time_s, arm, pumps, percept, tip)
         decision = self.sequencer.step(inputs)
         self._capture = decision.capture
+        # Δt: the step between cycle times (skipped deadlines count); the AVF clamps it for
+        # eq. 6, the supervisor's rates see it as it is
         dt_s = self.period_s if math.isnan(self._last_time_s) else time_s - self._last_time_s
         self._last_time_s = time_s
         avf, velocity_target = self._decide_velocity(decision, percept, arm, tip, dt_s)

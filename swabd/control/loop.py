@@ -41,8 +41,6 @@ class LoopSettings:
     spin_margin_s: float = param(
         "sleep until this long before a deadline, then spin", min=0.0, max=0.01
     )
-    dt_min_s: float = param("measured cycle interval clamp, lower", min=0.0001, max=0.1)
-    dt_max_s: float = param("measured cycle interval clamp, upper", min=0.0001, max=0.1)
     realtime_priority: int = param(
         "SCHED_FIFO priority of the cycle's thread when permitted", min=2, max=99
     )
@@ -204,11 +202,13 @@ class LoopStats:
 
 
 class RealTimeLoop:
-    """Calls ``body(time_s, dt_s)`` every ``period_s`` on absolute monotonic deadlines.
+    """Calls ``body(time_s)`` every ``period_s`` on absolute monotonic deadlines.
 
-    ``time_s`` is the cycle's deadline on the monotonic clock (the time the cycle is for);
-    ``dt_s`` the measured interval since the previous cycle started, clamped to the settings.
-    ``body`` returns False to stop the loop.
+    ``time_s`` is the cycle's deadline on the monotonic clock (the time the cycle is for): after
+    skipped deadlines it has moved on by as many periods, so the step between cycle times (the
+    cycle's Δt, clamped by the AVF for eq. 6) counts them, while the wake-up jitter stays out
+    of the control (it is the period error, measured here). ``body`` returns False to stop the
+    loop.
     """
 
     def __init__(
@@ -230,7 +230,7 @@ class RealTimeLoop:
         self._in_body = False
         self._body_done = threading.Event()
 
-    def run(self, body: Callable[[float, float], bool], cycles: int = 0) -> LoopStats:
+    def run(self, body: Callable[[float], bool], cycles: int = 0) -> LoopStats:
         """Run ``body`` every period; this thread at ``realtime_priority`` meanwhile (when
         SCHED_FIFO was granted), back at ``helper_priority`` after: threads it starts later
         must not share the cycle's priority."""
@@ -241,10 +241,9 @@ class RealTimeLoop:
             if raised:
                 set_fifo_priority(self.settings.helper_priority)
 
-    def _run(self, body: Callable[[float, float], bool], cycles: int) -> LoopStats:
+    def _run(self, body: Callable[[float], bool], cycles: int) -> LoopStats:
         s, period, clock = self.settings, self.period_s, self.clock
         deadline = clock() + period
-        previous_start = math.nan
         stats = self.stats
         while cycles == 0 or stats.cycles < cycles:
             # sleep until shortly before the deadline, then spin: sleep alone wakes late
@@ -256,12 +255,9 @@ class RealTimeLoop:
             while now < deadline:
                 now = clock()
             stats.period_error_us.add((now - deadline) * 1e6)
-            dt = period if math.isnan(previous_start) else now - previous_start
-            previous_start = now
-            dt = min(max(dt, s.dt_min_s), s.dt_max_s)
             self._in_body = True
             self._body_done.clear()
-            keep_going = body(deadline, dt)
+            keep_going = body(deadline)
             self._in_body = False
             self._body_done.set()
             end = clock()
@@ -308,10 +304,10 @@ class SteppedClock:
         self.period_s = period_s
         self.cycles = 0
 
-    def run(self, body: Callable[[float, float], bool], cycles: int = 0) -> int:
+    def run(self, body: Callable[[float], bool], cycles: int = 0) -> int:
         while cycles == 0 or self.cycles < cycles:
             time_s = self.cycles * self.period_s
             self.cycles += 1
-            if not body(time_s, self.period_s):
+            if not body(time_s):
                 break
         return self.cycles

@@ -76,8 +76,8 @@ class ModelInfo:
     input_name: str
     version: str
     raw: dict[str, Any]
-    threshold_logit: float = 0.0  # a cell is contact above this logit (0: p = 0.5)
-    output_stride: int = 1  # the output is upsampled (bilinear) by this to the input cells
+    threshold_logit: float  # a cell is contact above this logit (0: p = 0.5)
+    output_stride: int  # the output is upsampled (bilinear) by this to the input cells
 
 
 def read_sidecar(model: Path) -> ModelInfo:

@@ -43,6 +43,9 @@ class PositionSettings:
     deepest_percentile: float = param("depth percentile that starts 'deepest'", min=50, max=100)
     min_mouth_depth_mm: float = param("deepest point behind the lips, at least", min=0.0)
     head_jump_limit_mm: float = param("lips' centre move between accepted frames", min=0.1)
+    dlib_upsample: int = param(
+        "dlib provider: times the image is upsampled before face detection", min=0, max=3
+    )
 
     def validate(self) -> None:
         fx, fy, cx, cy = self.camera_intrinsics_px

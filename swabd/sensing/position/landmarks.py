@@ -21,6 +21,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from . import PositionSettings
+
 DLIB_MODEL = "shape_predictor_68_face_landmarks.dat"
 DLIB_MODEL_PACKAGE = "face_recognition_models"
 
@@ -141,7 +143,9 @@ def find_dlib_model() -> Path:
 class DlibLandmarks:
     """dlib's frontal face detector (HOG) and 68-point shape predictor."""
 
-    def __init__(self, model_path: str | Path | None = None, upsample: int = 1) -> None:
+    def __init__(self, model_path: str | Path | None, upsample: int) -> None:
+        """``model_path`` None: the installed model (:func:`find_dlib_model`); ``upsample``:
+        ``[position] dlib_upsample``."""
         try:
             import dlib  # optional extra
         except ImportError:
@@ -165,12 +169,14 @@ class DlibLandmarks:
         return out
 
 
-def make_provider(name: str, landmarks_path: str | Path | None = None) -> LandmarkProvider:
-    """``given`` (needs ``landmarks_path``) or ``dlib``."""
+def make_provider(
+    name: str, landmarks_path: str | Path | None, settings: PositionSettings
+) -> LandmarkProvider:
+    """``given`` (needs ``landmarks_path``) or ``dlib`` (with ``settings.dlib_upsample``)."""
     if name == "given":
         if landmarks_path is None:
             raise ValueError("provider 'given' needs a landmarks file (--landmarks FILE)")
         return GivenLandmarks.from_file(landmarks_path)
     if name == "dlib":
-        return DlibLandmarks()
+        return DlibLandmarks(None, settings.dlib_upsample)
     raise ValueError(f"unknown landmark provider {name!r} (known: given, dlib)")
