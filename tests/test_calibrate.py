@@ -22,7 +22,7 @@ from swabd.calibration.grip import NotCentredError, centre_swab
 from swabd.calibration.reference import CalibratedReference, ReferenceCheck
 from swabd.core.config import Config, load
 from swabd.core.hal import TactileFrame
-from swabd.evaluation.simulate import camera_settings
+from swabd.evaluation.simulate import camera_settings, run_episodes
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration
 from swabd.sensing.perception import Perception
 from swabd.sensing.tactile import ReferenceFrame
@@ -238,8 +238,11 @@ def test_force_calibration_made_at_another_pressure_is_refused(
 ) -> None:
     data = json.loads((ROOT / "calibration" / "force.json").read_text())
     (tmp_path / "f.json").write_text(json.dumps({**data, "gripper_kpa": 15.0}))
+    bad = with_files(config, tmp_path, force="f.json")
     with pytest.raises(ValueError, match=r"made at 15\.0 kPa"):
-        load_daemon_calibrations(with_files(config, tmp_path, force="f.json"))
+        load_daemon_calibrations(bad)
+    with pytest.raises(ValueError, match=r"made at 15\.0 kPa"):  # `swabd sim`: the same loader
+        run_episodes(bad, episodes=1, seed=1, jobs=1)
 
 
 # -- reference -----------------------------------------------------------------------------------
