@@ -25,11 +25,12 @@ import dataclasses
 import math
 from collections import Counter
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from swabd.core.config import Config, ConfigError, param, parse_section
+from swabd.core.config import ConfigError, param, parse_section
 from swabd.core.hal import MouthPose
 from swabd.sensing.position import PositionSettings
 from swabd.sensing.position.detect import (
@@ -60,12 +61,23 @@ class LocatorSettings:
     latency_s: float = param("from the last frame to the detection", min=0.0, max=5.0)
 
 
-def position_settings(config: Config) -> PositionSettings:
+class LocatorConfig(Protocol):
+    """What :meth:`SimMouthLocator.for_config` reads: ``[sim]``, and ``[position]`` from a
+    ``position`` section if the configuration has one, else from the file (``raw``)."""
+
+    @property
+    def path(self) -> Path: ...
+    @property
+    def raw(self) -> dict[str, Any]: ...
+    @property
+    def sim(self) -> SimSettings: ...
+
+
+def position_settings(config: LocatorConfig) -> PositionSettings:
     """``[position]``, also when the caller loaded only some sections (``hal_sim serve``)."""
-    try:
-        return config.position
-    except AttributeError:
-        pass
+    position = getattr(config, "position", None)  # not in LocatorConfig: optional
+    if isinstance(position, PositionSettings):
+        return position
     raw = config.raw.get("position")
     if not isinstance(raw, dict):
         raise ConfigError(f"{config.path}: [position]: missing section (the simulated camera)")
@@ -80,7 +92,7 @@ class SimMouthLocator:
 
     @classmethod
     def for_config(
-        cls, world: SimWorld, config: Config, rng: np.random.Generator
+        cls, world: SimWorld, config: LocatorConfig, rng: np.random.Generator
     ) -> SimMouthLocator:
         return cls(world, config.sim, position_settings(config), rng)
 

@@ -413,14 +413,14 @@ class PumpMcu:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m hal_sim.pump_mcu --config PATH``: print the pty path, serve until killed."""
-    from swabd.core.config import load
+    from .settings import load_sim  # settings imports this module
 
     parser = argparse.ArgumentParser(prog="python -m hal_sim.pump_mcu", description=__doc__)
     parser.add_argument("--config", required=True, help="config.toml")
     parser.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     args = parser.parse_args(argv)
     try:
-        sim = load(args.config, sections=("sim",)).sim
+        sim = load_sim(args.config).sim
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

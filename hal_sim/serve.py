@@ -66,14 +66,15 @@ from typing import Any
 
 import numpy as np
 
-from swabd.core.config import Config, ConfigError, load
+from swabd.core.config import ConfigError
 
 from .camera_source import MjpegStreamServer
-from .locator import SimMouthLocator
+from .locator import LocatorConfig, SimMouthLocator
 from .patient import random_patient
 from .piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
 from .pump_mcu import PumpMcu, open_pty_pair
 from .renderer import TactileRenderer
+from .settings import load_sim
 from .world import SimWorld
 
 HOST = "127.0.0.1"
@@ -342,7 +343,7 @@ class ServeHandle:
     piper: PiperEmulator
     camera: _Camera
     locator: SimMouthLocator
-    config: Config | None = None
+    config: LocatorConfig | None = None
     seed: int = 0
     episode: int = 0
     mouth: dict[str, list[float]] = field(default_factory=dict)
@@ -483,7 +484,7 @@ def mouth_detection(locator: SimMouthLocator) -> dict[str, list[float]]:
     return {"point_m": _floats(pose.point_m), "axis": _floats(pose.axis)}
 
 
-def start_serve(config: Config, seed: int = 0, real_time_factor: float = 1.0) -> ServeHandle:
+def start_serve(config: LocatorConfig, seed: int = 0, real_time_factor: float = 1.0) -> ServeHandle:
     """Start everything (see the module docstring); ``config`` needs its ``sim`` section.
 
     The patient, world, renderer and locator are drawn from ``default_rng([seed, 0])`` in the
@@ -599,7 +600,7 @@ def serve_main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        config = load(args.config, sections=("sim",))
+        config = load_sim(args.config)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -8,8 +8,9 @@ every Monte-Carlo run.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
-from swabd.core.config import param
+from swabd.core.config import Sections, load, param
 
 from .devices import ArmSettings, CameraSettings, PumpSettings
 from .face import FaceSettings
@@ -43,3 +44,17 @@ class SimSettings:
     rig: RigSettings  # force-gauge calibration rig
     locator: LocatorSettings  # simulated mouth detection
     face: FaceSettings  # simulated RGB-D view of the face (mouth detection input)
+
+
+@dataclass(frozen=True, eq=False)
+class SimSections(Sections):
+    """A configuration read for its [sim] section alone (``hal_sim serve``, the pump MCU)."""
+
+    sim: SimSettings
+
+
+def load_sim(path: str | Path) -> SimSections:
+    """[sim] of the config.toml at ``path``. Its other sections are the daemon's and are not
+    checked here: the section registry that names them is the app's, above hal_sim (the daemon
+    reading the same file rejects a stray section)."""
+    return load(path, SimSections, known=None)

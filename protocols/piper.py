@@ -212,7 +212,9 @@ def end_pose_to_raw(pose: EndPose) -> tuple[int, int, int, int, int, int]:
     return pos[0], pos[1], pos[2], ang[0], ang[1], ang[2]
 
 
-def _pack_pose(ids: tuple[int, int, int], pose: EndPose) -> tuple[can.Message, ...]:
+def _pack_pose(
+    ids: tuple[int, int, int], pose: EndPose
+) -> tuple[can.Message, can.Message, can.Message]:
     x, y, z, rx, ry, rz = end_pose_to_raw(pose)
     return (
         _frame(ids[0], struct.pack(">ii", x, y)),
@@ -223,12 +225,12 @@ def _pack_pose(ids: tuple[int, int, int], pose: EndPose) -> tuple[can.Message, .
 
 def pack_end_pose_ctrl(pose: EndPose) -> tuple[can.Message, can.Message, can.Message]:
     """Target pose: 0x152 (X, Y), 0x153 (Z, RX), 0x154 (RY, RZ), each int32 big-endian."""
-    return _pack_pose(END_POSE_CTRL_IDS, pose)  # type: ignore[return-value]
+    return _pack_pose(END_POSE_CTRL_IDS, pose)
 
 
 def pack_end_pose_feedback(pose: EndPose) -> tuple[can.Message, can.Message, can.Message]:
     """Measured pose (emulator side): 0x2A2 (X, Y), 0x2A3 (Z, RX), 0x2A4 (RY, RZ)."""
-    return _pack_pose(END_POSE_FEEDBACK_IDS, pose)  # type: ignore[return-value]
+    return _pack_pose(END_POSE_FEEDBACK_IDS, pose)
 
 
 def unpack_end_pose_part(msg: can.Message, ids: tuple[int, int, int]) -> tuple[int, float, float]:

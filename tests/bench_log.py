@@ -18,16 +18,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from swabd.core.config import load  # noqa: E402
+from swabd.app.registry import load_section  # noqa: E402
 from swabd.log.schemas import CYCLE_FIELDS  # noqa: E402
-from swabd.log.writer import TOPIC_CYCLE, LogWriter  # noqa: E402
+from swabd.log.writer import TOPIC_CYCLE, LogSettings, LogWriter  # noqa: E402
 
 
 def main(n: int = 100_000) -> None:
     if "--switch-interval" in sys.argv:  # e.g. --switch-interval 0.0005, as a real-time process
         sys.setswitchinterval(float(sys.argv[sys.argv.index("--switch-interval") + 1]))
     print(f"sys.getswitchinterval() = {sys.getswitchinterval() * 1e3:.1f} ms")
-    settings = load(ROOT / "config.toml", sections=("log",)).log
+    settings = load_section(ROOT / "config.toml", LogSettings)
     values = {"number": 0.125, "integer": 7, "boolean": True, "string": "sample"}
     base = {k: values[v] for k, v in CYCLE_FIELDS.items()}
     records = [dict(base, cycle=i) for i in range(1000)]  # built outside the timed region

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from swabd.app.registry import load
 from swabd.calibration.files import force_file, load_force
-from swabd.core.config import load
 from swabd.evaluation.simulate import Episode
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.writer import LogWriter, default_metadata

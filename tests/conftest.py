@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from swabd.app.registry import load
 from swabd.calibration.files import load_force
-from swabd.core.config import load
 from swabd.evaluation.simulate import EpisodeResult, _run_one
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -16,11 +16,11 @@ from hal_sim.renderer import TactileRenderer
 from hal_sim.rig import GripRig
 from swabd.app.calibrate import simulated_force_calibration
 from swabd.app.cli import main
+from swabd.app.registry import Config, load
 from swabd.calibration.files import load_daemon_calibrations, load_force
 from swabd.calibration.force_fit import COLUMNS, SampleSet, write_samples
 from swabd.calibration.grip import NotCentredError, centre_swab
 from swabd.calibration.reference import CalibratedReference, ReferenceCheck
-from swabd.core.config import Config, load
 from swabd.core.hal import TactileFrame
 from swabd.evaluation.simulate import camera_settings, run_episodes
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration

@@ -20,7 +20,8 @@ import pytest
 
 from drivers.camera import Backoff, CameraSettings, OpenCvCamera, fourcc_text, source_kind
 from hal_sim.camera_source import MjpegStreamServer, circle_track, write_tactile_video
-from swabd.core.config import ConfigError, load, parse_section
+from swabd.app.registry import load
+from swabd.core.config import ConfigError, parse_section
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.tactile import ContactExtractor, ReferenceBuilder
@@ -33,7 +34,7 @@ WAIT_S = 10.0  # generous: only ever reached when something is broken
 
 @pytest.fixture(scope="module")
 def config():
-    return load(ROOT / "config.toml", sections=("camera", "sim", "tactile"))
+    return load(ROOT / "config.toml")
 
 
 @pytest.fixture(scope="module")

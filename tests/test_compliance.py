@@ -88,7 +88,7 @@ def test_the_daemon_starts_the_compliance_task_over_the_control_socket(tmp_path)
     """End to end: `ctl start --mode compliance` reaches COMPLY through the real drivers
     (loopback), nothing patient-related runs, and an abort holds where the arm is."""
     from swabd.app.loopback import rig
-    from swabd.core.config import load
+    from swabd.app.registry import load
 
     config = load(ROOT / "config.toml")
     config = config.replace("daemon", log_dir=str(tmp_path / "logs"))

@@ -2,15 +2,29 @@
 
 from __future__ import annotations
 
+import pickle
 import subprocess
 import sys
 import tomllib
-from dataclasses import dataclass
+from dataclasses import FrozenInstanceError, dataclass
 from pathlib import Path
 
 import pytest
 
-from swabd.core.config import ConfigError, load, param, parse_section
+from hal_sim.settings import SimSections, load_sim
+from swabd.app.ctl import ControlSettings
+from swabd.app.registry import (
+    SECTION_NAMES,
+    Config,
+    load,
+    load_section,
+    load_sections,
+    loads_sections,
+)
+from swabd.control.safety import SafetySettings
+from swabd.core import config as loader
+from swabd.core.config import ConfigError, Sections, param, parse_section
+from swabd.log.writer import LogSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -86,6 +100,81 @@ def test_unknown_section_and_bad_toml(tmp_path: Path) -> None:
         load(bad)
     with pytest.raises(ConfigError, match="cannot read"):
         load(tmp_path / "absent.toml")
+
+
+@dataclass(frozen=True, eq=False)
+class Part(Sections):
+    """A schema of two of the registry's sections."""
+
+    safety: SafetySettings
+    control: ControlSettings
+
+
+@dataclass(frozen=True, eq=False)
+class Mislabelled(Sections):
+    control: LogSettings  # [control] is not a LogSettings table
+
+
+def test_config_is_typed_and_pickles() -> None:
+    config = load(ROOT / "config.toml")
+    assert isinstance(config.safety, SafetySettings)
+    assert isinstance(config.safety.soft_force_limit_n, float)
+    assert config.path == ROOT / "config.toml" and set(config.raw) == set(SECTION_NAMES)
+    copy = pickle.loads(pickle.dumps(config))  # the episodes of ``swabd sim --jobs``
+    assert type(copy) is Config and copy.safety == config.safety
+    with pytest.raises(FrozenInstanceError):
+        config.safety = config.safety  # type: ignore[misc]  # the assignment under test
+    changed = config.replace("daemon", log_dir="elsewhere")
+    assert changed.daemon.log_dir == "elsewhere" and config.daemon.log_dir != "elsewhere"
+    assert changed.safety is config.safety and type(changed) is Config
+
+
+def test_registry_names_every_section_of_the_shipped_file() -> None:
+    raw = tomllib.loads((ROOT / "config.toml").read_text())
+    assert sorted(raw) == sorted(SECTION_NAMES)
+
+
+def test_part_of_the_sections_still_rejects_unknown_ones(tmp_path: Path) -> None:
+    text = (ROOT / "config.toml").read_text()
+    part = loads_sections(text, "part.toml", Part)
+    assert part.safety == load(ROOT / "config.toml").safety
+    assert not hasattr(part, "avf")
+    with pytest.raises(ConfigError) as info:
+        loads_sections(text + "\n[bogus]\nx = 1\n", "part.toml", Part)
+    assert (
+        str(info.value)
+        == f"part.toml: [bogus]: unknown section (allowed: {', '.join(SECTION_NAMES)})"
+    )
+    with pytest.raises(ConfigError, match=r"^part\.toml: \[safety\]: missing section$"):
+        loads_sections("", "part.toml", Part)  # the schema's sections, in its order
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    assert load_section(path, ControlSettings) == load_sections(path, Part).control
+    with pytest.raises(TypeError, match=r"Mislabelled\.control"):
+        load_sections(path, Mislabelled)
+
+
+def test_the_loader_checks_the_names_its_caller_knows() -> None:
+    text = "[zone]\nx = 1\n"
+    with pytest.raises(
+        ConfigError, match=r"^t\.toml: \[zone\]: unknown section \(allowed: a, b\)$"
+    ):
+        loader.loads(text, "t.toml", Sections, known=("a", "b"))
+    with pytest.raises(
+        ConfigError, match=r"^t\.toml: y: unknown top-level key \(keys belong in a section: a, b\)$"
+    ):
+        loader.loads("y = 1\n" + text, "t.toml", Sections, known=("a", "b"))
+    assert loader.loads(text, "t.toml", Sections, known=None).raw == {"zone": {"x": 1}}
+
+
+def test_hal_sim_reads_its_section_alone(tmp_path: Path) -> None:
+    """hal_sim cannot name the app's sections: the others of the file are not its to check."""
+    path = tmp_path / "c.toml"
+    path.write_text((ROOT / "config.toml").read_text() + "\n[daemon_extra]\nx = 1\n")
+    sim = load_sim(path)
+    assert isinstance(sim, SimSections) and sim.sim == load(ROOT / "config.toml").sim
+    with pytest.raises(ConfigError, match=r"daemon_extra\]: unknown section"):
+        load(path)
 
 
 def test_every_key_is_documented() -> None:

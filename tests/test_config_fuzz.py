@@ -22,7 +22,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from swabd.core.config import SECTIONS, ConfigError, load, loads
+from swabd.app.registry import SECTION_NAMES, load, loads
+from swabd.core.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE_BYTES = (ROOT / "config.toml").read_bytes()
@@ -47,7 +48,7 @@ _LOCATED = re.compile(
     r"^not valid (TOML|UTF-8): .*\(at (end of document, )?line \d+, column \d+\)$"
 )
 #: Otherwise the message starts with the key path (or [section]) it is about.
-_NAMES_KEY = re.compile(r"^\[?(" + "|".join(SECTIONS) + r")(\]|\.|:| =)")
+_NAMES_KEY = re.compile(r"^\[?(" + "|".join(SECTION_NAMES) + r")(\]|\.|:| =)")
 #: ... or it is a key or table that is not a section (bare or quoted, as TOML writes it).
 _UNKNOWN_TOP = re.compile(
     r'^(\[?([A-Za-z0-9_-]+|"([^"\\]|\\.)*")\]?): unknown (section|top-level key) \('
@@ -103,7 +104,7 @@ def _section_of_line(index: int) -> str:
     for i in HEADERS:
         if i > index:
             break
-        section = _HEADER.match(LINES[i]).group(1)  # type: ignore[union-attr]
+        section = _HEADER.match(LINES[i]).group(1)  # type: ignore[union-attr]  # a header line
     return section
 
 
@@ -271,7 +272,7 @@ def test_renamed_key_is_named_as_unknown(entry: Entry, data: st.DataObject) -> N
     value=toml_values,
 )
 def test_unknown_key_is_named(index: int, name: str, value: Any) -> None:
-    section = _HEADER.match(LINES[index]).group(1)  # type: ignore[union-attr]
+    section = _HEADER.match(LINES[index]).group(1)  # type: ignore[union-attr]  # a header
     new = f"{_toml_key(name)} = {toml_literal(value)}\n"
     message = _outcome(lambda: loads(_insert_line(index + 1, new), NAME))
     assert message is not None
@@ -365,7 +366,7 @@ def test_deleted_line_loads_or_names_a_key(index: int) -> None:
 
 @FUZZ
 @given(
-    section=st.sampled_from([*SECTIONS, "sim.renderer"]),
+    section=st.sampled_from([*SECTION_NAMES, "sim.renderer"]),
     value=toml_values.filter(lambda v: not isinstance(v, dict)),
 )
 def test_section_replaced_by_a_value_names_the_section(section: str, value: Any) -> None:

@@ -25,7 +25,8 @@ from swabd.app.ctl import (
     ControlSettings,
     parse_request,
 )
-from swabd.core.config import ConfigError, load
+from swabd.app.registry import load_section
+from swabd.core.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,7 +45,7 @@ def short_dir() -> Iterator[Path]:
 
 @pytest.fixture
 def settings(short_dir: Path) -> ControlSettings:
-    shipped = load(ROOT / "config.toml", sections=("control",)).control
+    shipped = load_section(ROOT / "config.toml", ControlSettings)
     return dataclasses.replace(
         shipped, socket_path=str(short_dir / "control.sock"), client_timeout_s=0.5
     )

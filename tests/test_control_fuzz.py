@@ -33,10 +33,10 @@ from swabd.app.ctl import (
     ControlServer,
     ControlSettings,
 )
-from swabd.core.config import load
+from swabd.app.registry import load_section
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED: ControlSettings = load(ROOT / "config.toml", sections=("control",)).control
+SHIPPED: ControlSettings = load_section(ROOT / "config.toml", ControlSettings)
 CLIENT_TIMEOUT_S = 0.3  # the server's idle limit in these tests (short, so they stay fast)
 FUZZ = settings(
     max_examples=150,

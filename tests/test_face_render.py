@@ -12,7 +12,7 @@ from hal_sim.face import FaceRenderer, FaceScene, MouthGeometry, random_scene
 from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import random_patient
 from hal_sim.world import SimWorld
-from swabd.core.config import load
+from swabd.app.registry import load
 from swabd.sensing.position.detect import OUTER_LIPS, valid_depth
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def config():
-    return load(ROOT / "config.toml", sections=("sim", "position"))
+    return load(ROOT / "config.toml")
 
 
 def renderer_for(config, **changes) -> FaceRenderer:

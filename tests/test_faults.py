@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
+from swabd.app.registry import load
 from swabd.control.safety import SafetySupervisor
-from swabd.core.config import load
 from swabd.core.faults import FAULT_TABLE, markdown_table
 from swabd.evaluation.fault_injection import ARM_SILENT_KINDS, FAULT_KINDS
 from swabd.evaluation.simulate import run_episodes, summarise_faults

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
+from swabd.app.registry import load
 from swabd.control.sequencer import GripCentring, Mode, Phase, Sequencer, TaskMode
-from swabd.core.config import load
 
 from .conftest import ROOT
 from .test_sequencer import Script, settings  # noqa: F401  (fixture)

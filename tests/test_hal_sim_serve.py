@@ -26,7 +26,7 @@ from drivers.locator_http import HttpMouthLocator, parse_mouth
 from drivers.piper import PiperArm
 from drivers.pumps import SerialPumps
 from hal_sim.serve import start_serve
-from swabd.core.config import load
+from swabd.app.registry import load
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.tactile import ContactExtractor, ReferenceBuilder
 
@@ -38,7 +38,7 @@ WAIT_S = 8.0  # generous: only reached when something is broken
 
 @pytest.fixture(scope="module")
 def config():
-    return load(CONFIG_PATH, sections=("sim", "camera", "pumps", "arm", "tactile", "sequencer"))
+    return load(CONFIG_PATH)
 
 
 def wait_for(predicate: Callable[[], object], timeout_s: float = WAIT_S) -> bool:

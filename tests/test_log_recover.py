@@ -36,11 +36,11 @@ CHILD = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from swabd.core.config import load
-    from swabd.log.writer import TOPIC_CYCLE, LogWriter
+    from swabd.app.registry import load_section
+    from swabd.log.writer import TOPIC_CYCLE, LogSettings, LogWriter
     from swabd.log.schemas import CYCLE_FIELDS
 
-    settings = load(sys.argv[3], sections=("log",)).log
+    settings = load_section(sys.argv[3], LogSettings)
     writer = LogWriter(sys.argv[1], settings, {"session": {"command": "test"}})
     writer.start()
     ledger = open(sys.argv[2], "w", buffering=1)

@@ -10,12 +10,13 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from swabd.app.registry import load, loads
 from swabd.log.replay import replay
 from swabd.log.tools import LogError
 
 
 def test_sim_log_replays_bit_identically(sim_log: Path) -> None:
-    report = replay(str(sim_log))
+    report = replay(str(sim_log), loads)
     assert report.cycles > 1000
     assert report.identical, (report.max_difference, report.worst_field, report.mismatches)
     assert report.max_difference == 0.0
@@ -67,7 +68,7 @@ def test_replay_sees_a_changed_controller(sim_log: Path, tmp_path: Path) -> None
 
     changed = tmp_path / "changed.mcap"
     rewrite(sim_log, changed, edit_metadata=softer_gain)
-    report = replay(str(changed))
+    report = replay(str(changed), loads)
     assert not report.identical
     assert report.max_difference > 0.0
 
@@ -76,7 +77,7 @@ def test_log_without_metadata_is_a_clear_error(sim_log: Path, tmp_path: Path) ->
     bare = tmp_path / "bare.mcap"
     rewrite(sim_log, bare, edit_metadata=lambda name, data: {"note": "stripped"})
     with pytest.raises((LogError, ValueError)):
-        replay(str(bare))
+        replay(str(bare), loads)
 
 
 def test_cli_replay_reports_identical(sim_log: Path) -> None:
@@ -93,7 +94,6 @@ def test_cli_replay_reports_identical(sim_log: Path) -> None:
 def test_replay_from_pixels_with_lossless_frames(tmp_path: Path) -> None:
     """With lossless frames logged, replay re-runs extraction too: still bit-identical."""
     from swabd.calibration.files import load_force
-    from swabd.core.config import load
     from swabd.evaluation.simulate import _run_one
 
     config = load(Path(__file__).resolve().parents[1] / "config.toml")
@@ -101,11 +101,11 @@ def test_replay_from_pixels_with_lossless_frames(tmp_path: Path) -> None:
     path = tmp_path / "lossless.mcap"
     assert _run_one((config, load_force(config), 6, 0, path, "")).success
     # the first 700 cycles cover the reference capture, the zero blob, approach and insert
-    report = replay(str(path), from_pixels=True, max_cycles=700)
+    report = replay(str(path), loads, from_pixels=True, max_cycles=700)
     assert report.cycles == 700
     assert report.identical, (report.max_difference, report.worst_field, report.mismatches)
 
 
 def test_from_pixels_needs_lossless_frames(sim_log: Path) -> None:
     with pytest.raises(LogError, match="no lossless frames"):
-        replay(str(sim_log), from_pixels=True)
+        replay(str(sim_log), loads, from_pixels=True)

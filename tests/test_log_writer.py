@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from swabd.core.config import ConfigError, load, parse_section
+from swabd.app.registry import load_section
+from swabd.core.config import ConfigError, parse_section
 from swabd.log import schemas
 from swabd.log.recover import is_complete
 from swabd.log.writer import (
@@ -334,7 +335,7 @@ def test_flat_object_schema() -> None:
 
 
 def test_settings_come_from_config_toml() -> None:
-    settings = load(ROOT / "config.toml", sections=("log",)).log
+    settings = load_section(ROOT / "config.toml", LogSettings)
     assert settings.chunk_size_bytes == 1 << 20
     assert settings.flush_interval_s == 1.0
     raw = dataclasses.asdict(settings)

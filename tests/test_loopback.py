@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 
 from swabd.app.loopback import EXTRAS, _plain, area_strokes, run_loopback, samplings
+from swabd.app.registry import load
 from swabd.calibration.common import sha256_file
 from swabd.calibration.files import grip_file, load_force, reference_file
-from swabd.core.config import load
 from swabd.evaluation.simulate import Episode, summarise
 from swabd.log.tools import LogReader
 

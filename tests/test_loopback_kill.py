@@ -27,7 +27,7 @@ from swabd.app.loopback import (
     start_serve,
     stop_process,
 )
-from swabd.core.config import load
+from swabd.app.registry import load
 from swabd.log.recover import recovered_path
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,14 +20,14 @@ from drivers.piper import PiperArm, PiperSettings
 from hal_sim.devices import ArmSettings
 from hal_sim.piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
 from protocols import piper as pp
-from swabd.core.config import load
+from swabd.app.registry import load
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load(ROOT / "config.toml", sections=("arm", "sim"))
+    return load(ROOT / "config.toml")
 
 
 @pytest.fixture

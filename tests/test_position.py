@@ -16,7 +16,7 @@ from hal_sim.locator import SimMouthLocator, detection_error
 from hal_sim.patient import random_patient
 from hal_sim.world import SimWorld
 from swabd.app import cli
-from swabd.core.config import load
+from swabd.app.registry import load
 from swabd.core.hal import MouthPose
 from swabd.sensing.position.detect import (
     CameraExtrinsics,
@@ -45,7 +45,7 @@ CONFIG_PATH = ROOT / "config.toml"
 
 @pytest.fixture(scope="module")
 def config():
-    return load(CONFIG_PATH, sections=("sim", "position"))
+    return load(CONFIG_PATH)
 
 
 @pytest.fixture(scope="module")

@@ -25,10 +25,10 @@ import pytest
 from drivers.pumps import RESYNC_FRAMES, STALE, PumpLinkSettings, SerialPumps
 from protocols import pump as proto
 from protocols.pump import MsgType
-from swabd.core.config import load
+from swabd.app.registry import load_section
 
 ROOT = Path(__file__).resolve().parents[1]
-LINK: PumpLinkSettings = load(ROOT / "config.toml", sections=("pumps",)).pumps
+LINK: PumpLinkSettings = load_section(ROOT / "config.toml", PumpLinkSettings)
 SEED = 20260505
 CASES = 110_000  # fuzzed frames per run (each case is one mutated or valid frame)
 DEFINED_FLAGS = [int(f) for f in proto.Flags]

@@ -24,10 +24,10 @@ import serial
 from drivers.pumps import PumpLinkSettings, SerialPumps
 from hal_sim.pump_mcu import PumpMcu, open_pty_pair
 from protocols import pump as proto
-from swabd.core.config import load
+from swabd.app.registry import load
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG = load(ROOT / "config.toml", sections=("sim", "pumps"))
+CONFIG = load(ROOT / "config.toml")
 SIM_PUMPS = dataclasses.replace(
     CONFIG.sim.pumps, gripper_time_constant_s=0.05, sensor_time_constant_s=0.06
 )

@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from hal_sim.sim_arm import SimulatedArm
-from swabd.core.config import load
+from swabd.app.registry import load
 
 from .conftest import ROOT
 

@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from swabd.app.registry import load
 from swabd.calibration.files import load_force
-from swabd.core.config import ConfigError, load
+from swabd.core.config import ConfigError
 from swabd.evaluation.simulate import Episode, check_sim_matches_device, summarise
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,8 +7,8 @@ import json
 import os
 from pathlib import Path
 
+from swabd.app.registry import load
 from swabd.app.soak import run_soak, vm_rss_mib
-from swabd.core.config import load
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -78,7 +78,7 @@ def test_the_check_catches_bad_keys(tmp_path: Path) -> None:
 
 def test_unit_settings_the_daemon_relies_on() -> None:
     parser = configparser.ConfigParser(strict=False, interpolation=None)
-    parser.optionxform = str  # type: ignore[assignment, method-assign]
+    parser.optionxform = str  # type: ignore[assignment, method-assign]  # configparser's hook
     parser.read_string(UNIT.read_text())
     service = parser["Service"]
     assert service["Type"] == "notify"

@@ -20,7 +20,8 @@ import pytest
 
 from hal_sim.renderer import BlobTruth, RendererSettings
 from swabd.app.cli import check_config
-from swabd.core.config import ConfigError, loads, parse_section
+from swabd.app.registry import loads
+from swabd.core.config import ConfigError, parse_section
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration
 from swabd.sensing.perception import Perception
@@ -120,6 +121,7 @@ def test_segmentation_accuracy_and_iou_on_held_out_frames(
     samples, devices = held_out(settings, renderer_settings, seed=7, per_kind=5, devices=2)
     metrics = segmentation_metrics(model, samples, devices)
     overall = metrics["all"]
+    # metrics: JSON-ready tables of mixed values (object), indexed as their shape is known
     assert overall["pixel_accuracy"] > 0.995  # type: ignore[index]
     assert overall["film_pixel_accuracy"] > 0.993  # type: ignore[index]
     assert overall["iou"] > 0.8  # type: ignore[index]
@@ -315,7 +317,7 @@ def _raw_force():
 
 def test_bad_model_path_is_one_line_naming_the_key(tmp_path: Path) -> None:
     text = _config_text(extractor='"fcn"', fcn_model_file='"no/such/model.onnx"')
-    config = loads(text, "bad.toml", sections=("tactile",))  # the loader reads no model
+    config = loads(text, "bad.toml")  # the loader reads no model
     with pytest.raises(ConfigError) as info:
         check_config(config)
     message = str(info.value)
@@ -349,7 +351,7 @@ def test_corrupt_model_file_is_a_config_error(tmp_path: Path, settings: TactileS
 
 def test_classical_config_never_loads_a_model() -> None:
     text = _config_text(fcn_model_file='"no/such/model.onnx"')
-    config = loads(text, "ok.toml", sections=("tactile",))
+    config = loads(text, "ok.toml")
     check_config(config)
     assert config.tactile.extractor == "classical"
 

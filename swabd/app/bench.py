@@ -20,10 +20,10 @@ import numpy as np
 
 from drivers.camera import OpenCvCamera
 from hal_sim.camera_source import write_tactile_video
+from swabd.app.registry import Config
 from swabd.calibration.files import load_force
 from swabd.control.cycle import STAGES
 from swabd.control.loop import RealTimeLoop, RunningStats, prepare_process
-from swabd.core.config import Config
 from swabd.evaluation.simulate import Episode
 from swabd.log.schemas import CYCLE_FIELDS
 from swabd.log.writer import LogWriter

@@ -18,6 +18,7 @@ import numpy as np
 
 from hal_sim.rig import CalibrationRig, GripRig, SensorBench
 from swabd.app.daemon import open_camera, open_pumps, read_devices_file
+from swabd.app.registry import Config
 from swabd.calibration.common import Progress, config_relative, provenance, write_atomic
 from swabd.calibration.files import force_file, load_force
 from swabd.calibration.force_fit import (
@@ -38,7 +39,6 @@ from swabd.calibration.reference import (
     WallClock,
     capture_reference,
 )
-from swabd.core.config import Config
 from swabd.evaluation.simulate import camera_settings
 from swabd.sensing.tactile import ReferenceFrame
 

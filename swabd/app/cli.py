@@ -15,14 +15,15 @@ from collections.abc import Sequence
 from swabd.app.bench import run_cli as bench_cli
 from swabd.app.calibrate import add_parser as add_calibrate
 from swabd.app.calibrate import run_cli as calibrate_cli
-from swabd.app.ctl import START_MODES
+from swabd.app.ctl import START_MODES, ControlSettings
 from swabd.app.ctl import run_cli as ctl_cli
 from swabd.app.daemon import run_cli as daemon_cli
 from swabd.app.locate import add_parser as add_locate
 from swabd.app.locate import run_cli as locate_cli
 from swabd.app.loopback import run_cli as loopback_cli
+from swabd.app.registry import Config, load, load_section, loads
 from swabd.app.soak import run_cli as soak_cli
-from swabd.core.config import Config, ConfigError, load
+from swabd.core.config import ConfigError
 from swabd.evaluation.compliance import run_cli as compliance_cli
 from swabd.evaluation.simulate import run_cli as sim_cli
 from swabd.log import recover, replay
@@ -148,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{args.config}: ok")
             return 0
         if args.command == "ctl":
-            settings = load(args.config, sections=("control",)).control
+            settings = load_section(args.config, ControlSettings)  # a client needs no more
             if args.socket:
                 settings = dataclasses.replace(settings, socket_path=args.socket)
             if args.mode is not None and args.cmd != "start":
@@ -195,8 +196,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "log" and args.log_command in ("info", "plot", "export"):
             return log_tools_cli(args)
         if args.command == "log":
-            tool = {"replay": replay, "recover": recover}[args.log_command]
-            return tool.run_cli(args)
+            if args.log_command == "replay":
+                return replay.run_cli(args, loads)
+            return recover.run_cli(args)
     except ConfigError as exc:
         print(f"swabd: {exc}", file=sys.stderr)
         return 2

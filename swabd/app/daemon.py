@@ -38,12 +38,12 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from swabd.app.ctl import CommandQueue, ControlError, ControlServer
 from swabd.app.notify import Notifier
+from swabd.app.registry import Config
 from swabd.calibration.files import (
     force_file,
     grip_centring,
@@ -54,24 +54,11 @@ from swabd.calibration.files import (
 from swabd.control.cycle import Cycle
 from swabd.control.loop import LoopStats, RealTimeLoop, RunningStats, prepare_process
 from swabd.control.sequencer import Phase, TaskMode
-from swabd.core.config import Config, ConfigError, param
+from swabd.core.config import ConfigError
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.writer import INFO, WARNING, LogWriter, check_disk_budget, default_metadata
 
 RESTING = (Phase.IDLE, Phase.DONE, Phase.HOLD)  # phases in which nothing moves
-
-
-@dataclass(frozen=True)
-class DaemonSettings:
-    """[daemon]"""
-
-    log_dir: str = param("directory of the MCAP logs (recovered at start-up)")
-    locator_url: str = param("mouth detection endpoint (empty: none configured)")
-    startup_timeout_s: float = param("each device must deliver data within this", min=0.1)
-    stop_timeout_s: float = param("SIGTERM: longest safe retract before giving up", min=0.1)
-    state_file: str = param(
-        "persistent latch: sampling in progress / latched fault (relative: working directory)"
-    )
 
 
 STATES = ("idle", "active", "fault")

@@ -23,8 +23,8 @@ import numpy as np
 
 from hal_sim.face import FaceRenderer, random_scene
 from hal_sim.locator import detection_error
+from swabd.app.registry import Config
 from swabd.calibration.files import load_force
-from swabd.core.config import Config
 from swabd.evaluation.simulate import Episode
 from swabd.sensing.position.detect import Intrinsics, MouthDetector, Rejection
 from swabd.sensing.position.landmarks import make_provider

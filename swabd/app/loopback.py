@@ -36,8 +36,8 @@ import numpy as np
 
 from hal_sim.serve import decode_table
 from swabd.app.ctl import ControlClient, ControlError
+from swabd.app.registry import Config
 from swabd.control.sequencer import Phase
-from swabd.core.config import Config
 from swabd.core.faults import stops_at_once
 from swabd.evaluation.simulate import EpisodeScore, _human_summary, summarise
 from swabd.log.tools import CYCLE, LogReader, _record, info

@@ -41,7 +41,7 @@ from swabd.app.loopback import (
     score_sampling,
     stop_process,
 )
-from swabd.core.config import Config
+from swabd.app.registry import Config
 from swabd.evaluation.simulate import summarise
 
 SAMPLING_TIMEOUT_S = 90.0  # a sampling longer than this is aborted (and counted as a fault)

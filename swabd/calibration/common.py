@@ -8,12 +8,34 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
-from swabd.core.config import Config
+from hal_sim.settings import SimSettings
+from swabd.calibration.settings import CalibrationSettings
+from swabd.control.sequencer import SequencerSettings
+from swabd.sensing.force import ForceSettings
+from swabd.sensing.tactile import TactileSettings
 
 
-def config_relative(config: Config, path: str | Path) -> Path:
+class CalibrationConfig(Protocol):
+    """The sections the calibration files and procedures read, and the file they came from
+    (calibration paths are relative to it); the app's ``Config`` has them all."""
+
+    @property
+    def path(self) -> Path: ...
+    @property
+    def calibration(self) -> CalibrationSettings: ...
+    @property
+    def tactile(self) -> TactileSettings: ...
+    @property
+    def force(self) -> ForceSettings: ...
+    @property
+    def sequencer(self) -> SequencerSettings: ...
+    @property
+    def sim(self) -> SimSettings: ...  # the simulated rigs of ``--sim``
+
+
+def config_relative(config: CalibrationConfig, path: str | Path) -> Path:
     """A calibration path from config.toml: relative paths are relative to that file."""
     path = Path(path)
     return path if path.is_absolute() else config.path.resolve().parent / path
@@ -27,7 +49,7 @@ def sha256_file(path: str | Path) -> str:
     return sha256_bytes(Path(path).read_bytes())
 
 
-def provenance(config: Config, tool: str, source: str, **extra: Any) -> dict[str, Any]:
+def provenance(config: CalibrationConfig, tool: str, source: str, **extra: Any) -> dict[str, Any]:
     """Who made a calibration file, when, from what, under which configuration."""
     try:
         config_hash = sha256_file(config.path)

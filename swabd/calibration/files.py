@@ -12,11 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from swabd.calibration.common import config_relative
+from swabd.calibration.common import CalibrationConfig, config_relative
 from swabd.calibration.grip import GripCalibration
 from swabd.calibration.reference import CalibratedReference, ReferenceCheck
 from swabd.control.sequencer import GripCentring
-from swabd.core.config import Config
 from swabd.sensing.force import ForceCalibration
 
 
@@ -27,12 +26,12 @@ class DaemonCalibrations:
     grip: GripCalibration | None  # None: [calibration] grip_file = ""
 
 
-def force_file(config: Config) -> Path:
+def force_file(config: CalibrationConfig) -> Path:
     """The force calibration's path ([force] calibration_file, relative to config.toml)."""
     return config_relative(config, config.force.calibration_file)
 
 
-def load_force(config: Config) -> ForceCalibration:
+def load_force(config: CalibrationConfig) -> ForceCalibration:
     """The configured force calibration; ValueError naming the file if it cannot be read or
     was made at another gripper pressure (the force scales with it)."""
     path = force_file(config)
@@ -46,13 +45,13 @@ def load_force(config: Config) -> ForceCalibration:
     return force
 
 
-def reference_file(config: Config) -> Path | None:
+def reference_file(config: CalibrationConfig) -> Path | None:
     """The calibrated bare film's path (None: [calibration] reference_file = "")."""
     c = config.calibration
     return config_relative(config, c.reference_file) if c.reference_file else None
 
 
-def load_reference_check(config: Config) -> ReferenceCheck | None:
+def load_reference_check(config: CalibrationConfig) -> ReferenceCheck | None:
     path = reference_file(config)
     if path is None:
         return None
@@ -64,13 +63,13 @@ def load_reference_check(config: Config) -> ReferenceCheck | None:
         raise ValueError(f"{path}: {exc}") from None
 
 
-def grip_file(config: Config) -> Path | None:
+def grip_file(config: CalibrationConfig) -> Path | None:
     """The grip calibration's path (None: [calibration] grip_file = "")."""
     c = config.calibration
     return config_relative(config, c.grip_file) if c.grip_file else None
 
 
-def load_grip(config: Config) -> GripCalibration | None:
+def load_grip(config: CalibrationConfig) -> GripCalibration | None:
     c = config.calibration
     if not c.grip_file:
         return None
@@ -85,11 +84,11 @@ def load_grip(config: Config) -> GripCalibration | None:
     return grip
 
 
-def load_daemon_calibrations(config: Config) -> DaemonCalibrations:
+def load_daemon_calibrations(config: CalibrationConfig) -> DaemonCalibrations:
     return DaemonCalibrations(load_force(config), load_reference_check(config), load_grip(config))
 
 
-def grip_centring(config: Config, grip: GripCalibration | None) -> GripCentring | None:
+def grip_centring(config: CalibrationConfig, grip: GripCalibration | None) -> GripCentring | None:
     """What the daemon's GRIP phase centres the swab with (None: no grip calibration)."""
     if grip is None:
         return None

@@ -33,9 +33,8 @@ from typing import Protocol
 
 import numpy as np
 
-from swabd.calibration.common import sha256_file, write_atomic
+from swabd.calibration.common import CalibrationConfig, sha256_file, write_atomic
 from swabd.calibration.settings import ForceFitSettings
-from swabd.core.config import Config
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration, fit
@@ -283,7 +282,7 @@ def _check_counts(data: SampleSet, settings: ForceFitSettings) -> None:
 
 
 def fit_and_validate(
-    config: Config,
+    config: CalibrationConfig,
     data: SampleSet,
     holdout: SampleSet | None,
     progress: Callable[[str], None],
@@ -326,7 +325,7 @@ def fit_and_validate(
     )
 
 
-def refusal(config: Config, report: CalibrationReport, data: SampleSet) -> str:
+def refusal(config: CalibrationConfig, report: CalibrationReport, data: SampleSet) -> str:
     """'' when the fit may be written, else the one-line reason it is refused."""
     s = config.calibration.force
     if report.validation_mae_n > s.max_mean_error_n:

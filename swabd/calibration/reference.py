@@ -37,9 +37,8 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-from swabd.calibration.common import check_provenance, sha256_bytes, write_atomic
+from swabd.calibration.common import CalibrationConfig, check_provenance, sha256_bytes, write_atomic
 from swabd.calibration.settings import ReferenceCalibrationSettings
-from swabd.core.config import Config
 from swabd.core.hal import Camera, Pumps
 from swabd.sensing.tactile import ReferenceBuilder, ReferenceFrame, TactileSettings
 
@@ -179,7 +178,7 @@ def capture_reference(
     camera: Camera,
     pumps: Pumps,
     clock: Clock,
-    config: Config,
+    config: CalibrationConfig,
     progress: Callable[[str], None],
 ) -> tuple[np.ndarray, CaptureReport]:
     """The averaged bare-film image once vacuum, lights and camera have settled."""

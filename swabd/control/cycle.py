@@ -11,12 +11,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
-from swabd.control.avf import AvfController, AvfOutput
-from swabd.control.motion import CommandInterface, Motion, SmoothedCommand
-from swabd.control.safety import SafetyInputs, SafetySupervisor, SafetyVerdict
+from swabd.control.avf import AvfController, AvfOutput, AvfSettings
+from swabd.control.motion import CommandInterface, Motion, MotionSettings, SmoothedCommand
+from swabd.control.safety import SafetyInputs, SafetySettings, SafetySupervisor, SafetyVerdict
 from swabd.control.sequencer import (
     Decision,
     GripCentring,
@@ -24,9 +25,10 @@ from swabd.control.sequencer import (
     Phase,
     Sequencer,
     SequencerInputs,
+    SequencerSettings,
     TaskMode,
 )
-from swabd.core.config import Config, param
+from swabd.core.config import param
 from swabd.core.faults import stops_at_once
 from swabd.core.hal import (
     Arm,
@@ -39,9 +41,9 @@ from swabd.core.hal import (
     TactileFrame,
 )
 from swabd.core.transforms import rotvec_to_matrix
-from swabd.sensing.force import ForceCalibration
+from swabd.sensing.force import ForceCalibration, ForceSettings
 from swabd.sensing.perception import Percept, Perception
-from swabd.sensing.tactile import ZeroBlob
+from swabd.sensing.tactile import TactileSettings, ZeroBlob
 
 STAGES = ("sense", "perceive", "decide", "guard", "smooth", "act", "record")
 CONTACT_PHASES = (Phase.INSERT, Phase.SAMPLE)
@@ -66,6 +68,25 @@ _ZERO3 = np.zeros(3)
 @dataclass(frozen=True)
 class CycleSettings:
     period_s: float = param("nominal control period (125 Hz)", min=0.001, max=0.1)
+
+
+class CycleConfig(Protocol):
+    """The sections a :class:`Cycle` reads (the app's ``Config`` has them all)."""
+
+    @property
+    def cycle(self) -> CycleSettings: ...
+    @property
+    def tactile(self) -> TactileSettings: ...
+    @property
+    def force(self) -> ForceSettings: ...
+    @property
+    def avf(self) -> AvfSettings: ...
+    @property
+    def motion(self) -> MotionSettings: ...
+    @property
+    def safety(self) -> SafetySettings: ...
+    @property
+    def sequencer(self) -> SequencerSettings: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,7 +115,7 @@ class CycleRecord:
 class Cycle:
     def __init__(
         self,
-        config: Config,
+        config: CycleConfig,
         camera: Camera,
         arm: Arm,
         pumps: Pumps,

@@ -7,6 +7,10 @@ whose message names the key path, the value and what is allowed, e.g.::
 
     config.toml: avf.mass_kg = -1.0: must be >= 0.001
 
+The loader knows no module: its caller passes a schema (a :class:`Sections` subclass with one
+field per section, typed with that section's dataclass) and the names of every section the
+file may have. The daemon's schema, the section registry, is :mod:`swabd.app.registry`.
+
 There are no defaults in code: config.toml is the one source of truth for every parameter.
 """
 
@@ -14,39 +18,20 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import importlib
 import math
 import re
 import sys
 import tomllib
 import types
 import typing
+from collections.abc import Collection
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, Self, TypeVar
 
-T = TypeVar("T")
+if TYPE_CHECKING:  # typeshed's name for "a dataclass type"; no module at run time
+    from _typeshed import DataclassInstance
 
-#: Top-level sections and the dataclass that owns each (module:Class, resolved on load so a
-#: module is imported only when its section is parsed).
-SECTIONS: dict[str, str] = {
-    "cycle": "swabd.control.cycle:CycleSettings",
-    "loop": "swabd.control.loop:LoopSettings",
-    "daemon": "swabd.app.daemon:DaemonSettings",
-    "tactile": "swabd.sensing.tactile:TactileSettings",
-    "force": "swabd.sensing.force:ForceSettings",
-    "calibration": "swabd.calibration.settings:CalibrationSettings",
-    "avf": "swabd.control.avf:AvfSettings",
-    "motion": "swabd.control.motion:MotionSettings",
-    "sequencer": "swabd.control.sequencer:SequencerSettings",
-    "safety": "swabd.control.safety:SafetySettings",
-    "position": "swabd.sensing.position:PositionSettings",
-    "sim": "hal_sim.settings:SimSettings",
-    "log": "swabd.log.writer:LogSettings",
-    "pumps": "drivers.pumps:PumpLinkSettings",
-    "camera": "drivers.camera:CameraSettings",
-    "arm": "drivers.piper:PiperSettings",
-    "control": "swabd.app.ctl:ControlSettings",
-}
+T = TypeVar("T", bound="DataclassInstance")
 
 
 class ConfigError(ValueError):
@@ -101,7 +86,9 @@ def param(
     )
 
 
-def _check_number(value: Any, kind: type, where: str, meta: dict[str, Any]) -> float | int:
+def _check_number(
+    value: Any, kind: type[int] | type[float], where: str, meta: dict[str, Any]
+) -> float | int:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{where} = {_show(value)}: must be a {kind.__name__}")
     if kind is int and not isinstance(value, int):
@@ -121,7 +108,7 @@ def _check_number(value: Any, kind: type, where: str, meta: dict[str, Any]) -> f
 
 def _convert(value: Any, hint: Any, where: str, meta: dict[str, Any]) -> Any:
     origin = typing.get_origin(hint)
-    if dataclasses.is_dataclass(hint):
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise ConfigError(f"{where} = {_show(value)}: must be a table [{where}]")
         return parse_section(hint, value, where)
@@ -155,7 +142,7 @@ def _convert(value: Any, hint: Any, where: str, meta: dict[str, Any]) -> Any:
 def parse_section(cls: type[T], raw: dict[str, Any], where: str) -> T:
     """Build the frozen dataclass ``cls`` from the TOML table ``raw`` found at ``where``."""
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(raw) - set(fields))
     if unknown:
         close = difflib.get_close_matches(unknown[0], fields, n=1)
@@ -185,40 +172,37 @@ def _describe(hint: Any) -> str:
     return getattr(hint, "__name__", str(hint))
 
 
-def section_class(name: str) -> type:
-    module_name, _, class_name = SECTIONS[name].partition(":")
-    return getattr(importlib.import_module(module_name), class_name)
+@dataclasses.dataclass(frozen=True, eq=False)
+class Sections:
+    """The base of a schema: a frozen dataclass whose own fields are the sections.
 
+    A subclass adds one field per top-level section, typed with that section's settings
+    dataclass (``safety: SafetySettings``), so ``config.safety.soft_force_limit_n`` is typed; the
+    loader fills them in field order. Equality is identity (``eq=False``), as a whole
+    configuration is never compared and ``raw`` (a dict) would make it unhashable.
+    """
 
-class Config:
-    """The whole validated configuration: one attribute per top-level section."""
+    path: Path
+    raw: dict[str, Any]  # the parsed file, kept for logging the configuration as metadata
 
-    def __init__(self, path: Path, raw: dict[str, Any], sections: dict[str, Any]) -> None:
-        self.path = path
-        self.raw = raw  # kept for logging the configuration as metadata
-        self._sections = sections
-
-    def __getattr__(self, name: str) -> Any:
-        try:
-            return self.__dict__["_sections"][name]
-        except KeyError:
-            raise AttributeError(name) from None
-
-    def replace(self, name: str, **changes: Any) -> Config:
+    def replace(self, name: str, **changes: Any) -> Self:
         """A copy with fields of section ``name`` changed (for tests and tools)."""
-        sections = dict(self._sections)
-        sections[name] = dataclasses.replace(sections[name], **changes)
-        return Config(self.path, self.raw, sections)
-
-    def __getstate__(self) -> dict[str, Any]:
-        return self.__dict__
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
+        section = dataclasses.replace(getattr(self, name), **changes)
+        return dataclasses.replace(self, **{name: section})
 
 
-def load(path: str | Path, sections: tuple[str, ...] | None = None) -> Config:
-    """Read and validate ``path``. ``sections`` restricts which sections are parsed."""
+S = TypeVar("S", bound=Sections)
+
+_NOT_SECTIONS = frozenset(f.name for f in dataclasses.fields(Sections))
+
+
+def section_names(schema: type[Sections]) -> tuple[str, ...]:
+    """The sections of ``schema``, in field order (the order they are checked in)."""
+    return tuple(f.name for f in dataclasses.fields(schema) if f.name not in _NOT_SECTIONS)
+
+
+def load(path: str | Path, schema: type[S], known: Collection[str] | None) -> S:
+    """Read and validate ``path`` into ``schema`` (see :func:`loads` for ``known``)."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -231,14 +215,15 @@ def load(path: str | Path, sections: tuple[str, ...] | None = None) -> Config:
             f"{path}: not valid UTF-8: byte 0x{data[exc.start]:02x} "
             f"(at {_coordinates(data, exc.start)})"
         ) from None
-    return loads(text, path, sections)
+    return loads(text, path, schema, known)
 
 
 def _coordinates(text: str | bytes, pos: int) -> str:
     """'line L, column C' (1-based) of offset ``pos``, as tomllib writes them."""
-    newline = "\n" if isinstance(text, str) else b"\n"
-    line = text.count(newline, 0, pos) + 1  # type: ignore[arg-type]
-    start = text.rfind(newline, 0, pos) + 1  # type: ignore[arg-type]
+    if isinstance(text, bytes):
+        line, start = text.count(b"\n", 0, pos) + 1, text.rfind(b"\n", 0, pos) + 1
+    else:
+        line, start = text.count("\n", 0, pos) + 1, text.rfind("\n", 0, pos) + 1
     return f"line {line}, column {pos - start + 1}"
 
 
@@ -270,34 +255,47 @@ def _parse_toml(text: str) -> dict[str, Any]:
     raise ConfigError(f"not valid TOML: {' '.join(message.split())}")
 
 
-def loads(text: str, path: str | Path, sections: tuple[str, ...] | None = None) -> Config:
-    """Validate configuration ``text``; ``path`` names it in errors (e.g. a log's copy)."""
+def loads(text: str, path: str | Path, schema: type[S], known: Collection[str] | None) -> S:
+    """Validate configuration ``text`` into ``schema``; ``path`` names it in errors (e.g. a
+    log's copy).
+
+    ``known`` is every section name the file may have, in the order errors list them: the
+    caller's registry, of which ``schema`` may hold only some sections (those it reads), so a
+    misspelt or stray section is still an error. None: sections outside ``schema`` are not
+    this caller's to check (a program that reads its own sections of a shared file and cannot
+    know the others).
+    """
     path = Path(path)
     prefix = f"{path}: "
     try:
         raw = _parse_toml(text)
     except ConfigError as exc:
         raise ConfigError(f"{prefix}{exc}") from None
-    unknown = sorted(set(raw) - set(SECTIONS))
-    if unknown:
-        name = unknown[0]
-        if not isinstance(raw[name], dict):  # a key above the first [section] header
-            raise ConfigError(
-                f"{prefix}{_key(name)}: unknown top-level key (keys belong in a section: "
-                f"{', '.join(SECTIONS)})"
-            )
-        raise ConfigError(
-            f"{prefix}[{_key(name)}]: unknown section (allowed: {', '.join(SECTIONS)})"
-        )
-    wanted = sections if sections is not None else tuple(SECTIONS)
+    if known is not None:
+        _check_known(raw, tuple(known), prefix)
+    hints = typing.get_type_hints(schema)
     parsed: dict[str, Any] = {}
-    for name in wanted:
+    for name in section_names(schema):
         if name not in raw:
             raise ConfigError(f"{prefix}[{name}]: missing section")
         if not isinstance(raw[name], dict):
             raise ConfigError(f"{prefix}{name} = {_show(raw[name])}: must be a table [{name}]")
         try:
-            parsed[name] = parse_section(section_class(name), raw[name], name)
+            parsed[name] = parse_section(hints[name], raw[name], name)
         except ConfigError as exc:
             raise ConfigError(f"{prefix}{exc}") from None
-    return Config(path, raw, parsed)
+    return schema(path=path, raw=raw, **parsed)
+
+
+def _check_known(raw: dict[str, Any], known: tuple[str, ...], prefix: str) -> None:
+    """A section of the file that ``known`` does not name is an error (the first, sorted)."""
+    unknown = sorted(set(raw) - set(known))
+    if not unknown:
+        return
+    name = unknown[0]
+    if not isinstance(raw[name], dict):  # a key above the first [section] header
+        raise ConfigError(
+            f"{prefix}{_key(name)}: unknown top-level key (keys belong in a section: "
+            f"{', '.join(known)})"
+        )
+    raise ConfigError(f"{prefix}[{_key(name)}]: unknown section (allowed: {', '.join(known)})")

@@ -17,14 +17,14 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 
 from swabd.calibration.files import load_force
 from swabd.control.sequencer import Phase, TaskMode
-from swabd.core.config import Config
 from swabd.core.transforms import rotvec_to_matrix
-from swabd.evaluation.simulate import Episode
+from swabd.evaluation.simulate import Episode, EpisodeConfig
 
 #: The six directions of the paper's Fig. "Force compliance experiment", tool frame.
 DIRECTIONS = {
@@ -62,7 +62,7 @@ class Touch:
         return self.travel_m >= MIN_TRAVEL_M and self.direction_error_deg <= MAX_DIRECTION_ERROR_DEG
 
 
-def run_scenario(config: Config, seed: int) -> dict[str, object]:
+def run_scenario(config: EpisodeConfig, seed: int) -> dict[str, object]:
     """One seeded compliance run: per direction, touches of rising force until one moves the
     arm the right way (then the next direction); the task ends when the script does."""
     config = config.replace("sequencer", compliance_duration_s=MAX_RUN_S)
@@ -148,10 +148,11 @@ def run_scenario(config: Config, seed: int) -> dict[str, object]:
     }
 
 
-def run_cli(config: Config, seed: int, as_json: bool) -> int:
+def run_cli(config: EpisodeConfig, seed: int, as_json: bool) -> int:
     report = run_scenario(config, seed)
     if not as_json:
-        for name, row in report["directions"].items():  # type: ignore[union-attr]
+        directions = cast("dict[str, dict[str, Any]]", report["directions"])  # its shape, above
+        for name, row in directions.items():
             f, e = row["min_force_n"], row["direction_error_deg"]
             shown = f"{f:.4f} N, direction error {e:.1f} deg" if f is not None else "never moved"
             print(f"{name:<8} smallest touch followed: {shown}")

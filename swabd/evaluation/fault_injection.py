@@ -24,8 +24,7 @@ from swabd.core.hal import ArmState, PumpState, TactileFrame
 if TYPE_CHECKING:
     from hal_sim.devices import SimDevices
     from hal_sim.world import SimWorld
-    from swabd.control.cycle import CycleRecord
-    from swabd.core.config import Config
+    from swabd.control.cycle import CycleConfig, CycleRecord
 
 CAMERA_KINDS = (
     "camera_freeze",
@@ -78,7 +77,7 @@ class FaultInjector:
         plan: FaultPlan,
         world: SimWorld,
         devices: SimDevices,
-        config: Config,
+        config: CycleConfig,
         rng: np.random.Generator,
     ) -> None:
         self.plan = plan

@@ -28,20 +28,22 @@ from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, Protocol, Self
 
 import numpy as np
 
 from hal_sim.devices import make_devices
-from hal_sim.locator import SimMouthLocator
+from hal_sim.locator import LocatorConfig, SimMouthLocator
 from hal_sim.patient import random_patient
 from hal_sim.world import SimWorld
+from swabd.calibration.common import CalibrationConfig
 from swabd.calibration.files import force_file, grip_centring, grip_file, load_force, load_grip
-from swabd.control.cycle import Cycle, CycleRecord
+from swabd.control.cycle import Cycle, CycleConfig, CycleRecord
 from swabd.control.sequencer import Phase, Step, TaskMode
-from swabd.core.config import Config, ConfigError
+from swabd.core.config import ConfigError
 from swabd.evaluation.fault_injection import FAULT_KINDS, FaultInjector, plan_fault
 from swabd.log.cycle_logger import CycleLogger
-from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
+from swabd.log.writer import LogSettings, LogWriter, check_disk_budget, default_metadata
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration
 
@@ -49,6 +51,18 @@ FORCE_EVAL_RANGE_N = (0.05, 0.35)
 MAX_EPISODE_S = 60.0
 WARM_UP_S = 0.2  # devices streaming before the start command (the sampling is timed from it)
 AFTERMATH_S = 0.5  # with an injected fault, the world is watched this long after DONE/HOLD
+
+
+class EpisodeConfig(CycleConfig, CalibrationConfig, LocatorConfig, Protocol):
+    """The sections a simulated episode reads (its cycle, calibrations, world, locator and
+    log); the app's ``Config`` has them all, and pickles (the episodes of ``--jobs``)."""
+
+    @property
+    def log(self) -> LogSettings: ...
+
+    def replace(self, name: str, **changes: Any) -> Self:
+        """A copy with fields of section ``name`` changed (the compliance scenario)."""
+        ...
 
 
 @dataclass
@@ -87,7 +101,7 @@ class EpisodeScore:
     stepped simulation (:meth:`Episode.run`) and the loopback (``swabd/app/loopback.py``: the
     daemon's log joined with ``hal_sim serve``'s trace), so both report the same numbers."""
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: CycleConfig) -> None:
         self.config = config
         self.peak_force_n = 0.0
         self.force_errors_n: list[float] = []
@@ -190,7 +204,7 @@ class EpisodeScore:
 SHARED_GEOMETRY = ("image_width_px", "image_height_px", "sensing_centre_px", "sensing_radius_px")
 
 
-def check_sim_matches_device(config: Config) -> None:
+def check_sim_matches_device(config: CalibrationConfig) -> None:
     """The renderer draws the sensor perception expects; a mismatch is a config error."""
     for key in SHARED_GEOMETRY:
         device, rendered = getattr(config.tactile, key), getattr(config.sim.renderer, key)
@@ -201,7 +215,7 @@ def check_sim_matches_device(config: Config) -> None:
             )
 
 
-def camera_settings(config: Config) -> dict[str, float | str]:
+def camera_settings(config: CalibrationConfig) -> dict[str, float | str]:
     r = config.sim.renderer
     return {"source": "hal_sim", "width_px": r.image_width_px, "height_px": r.image_height_px}
 
@@ -211,7 +225,7 @@ class Episode:
 
     def __init__(
         self,
-        config: Config,
+        config: EpisodeConfig,
         calibration: ForceCalibration,
         seed: int,
         index: int,
@@ -345,7 +359,11 @@ def episode_log_path(log: Path, index: int, episodes: int) -> Path:
     return log.with_name(f"{log.stem}-e{index:04d}{log.suffix or '.mcap'}")
 
 
-def _run_one(args: tuple[Config, ForceCalibration, int, int, Path | None, str]) -> EpisodeResult:
+#: One episode's task: config, calibration, seed, index, log path, fault kind (picklable).
+EpisodeTask = tuple[EpisodeConfig, ForceCalibration, int, int, Path | None, str]
+
+
+def _run_one(args: EpisodeTask) -> EpisodeResult:
     """One episode (a picklable task): config, calibration, seed, index, log path, fault kind."""
     config, calibration, seed, index, log_path, fault = args
     episode = Episode(config, calibration, seed, index, fault)
@@ -419,7 +437,7 @@ def summarise(results: list[EpisodeResult]) -> dict[str, object]:
 
 
 def run_episodes(
-    config: Config,
+    config: EpisodeConfig,
     episodes: int,
     seed: int,
     jobs: int,
@@ -429,6 +447,7 @@ def run_episodes(
 ) -> list[EpisodeResult]:
     """``faults``: run ``episodes`` episodes for each named fault kind instead (no logs)."""
     calibration = load_force(config)
+    tasks: list[EpisodeTask]
     if faults:
         tasks = [(config, calibration, seed, i, None, k) for k in faults for i in range(episodes)]
     else:
@@ -531,7 +550,7 @@ def _episode_line(r: EpisodeResult) -> str:
 
 
 def run_cli(
-    config: Config,
+    config: EpisodeConfig,
     episodes: int,
     seed: int,
     jobs: int,
@@ -570,7 +589,7 @@ def run_cli(
 
 
 def _run_faults_cli(
-    config: Config, episodes: int, seed: int, jobs: int, as_json: bool, faults: str
+    config: EpisodeConfig, episodes: int, seed: int, jobs: int, as_json: bool, faults: str
 ) -> int:
     kinds = FAULT_KINDS if faults == "all" else tuple(k.strip() for k in faults.split(","))
     unknown = [k for k in kinds if k not in FAULT_KINDS]

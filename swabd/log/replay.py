@@ -19,15 +19,19 @@ import argparse
 import base64
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
 
-from swabd.control.cycle import Cycle
+from swabd.calibration.common import CalibrationConfig
+from swabd.calibration.files import grip_centring
+from swabd.calibration.grip import GripCalibration
+from swabd.control.cycle import Cycle, CycleConfig
 from swabd.control.sequencer import Phase
-from swabd.core.config import ConfigError, loads
+from swabd.core.config import ConfigError
 from swabd.core.hal import ArmState, MouthPose, PumpState, TactileFrame
 from swabd.log.cycle_record import cycle_message
 from swabd.log.tools import LogError, LogReader
@@ -179,6 +183,14 @@ class ReplayLocator(_Device):
         return self.inputs.mouth()
 
 
+class ReplayConfig(CycleConfig, CalibrationConfig, Protocol):
+    """The sections replay rebuilds the cycle and its grip centring from."""
+
+
+#: Validates a log's copy of config.toml (text, name for errors) as the daemon would: the
+#: caller's registry (``swabd.app.registry.loads``), which this layer cannot import.
+LoadConfig = Callable[[str, str], ReplayConfig]
+
 _REFERENCE_FROM_LOG = object()  # the reference was captured from pixels in the logged run
 
 
@@ -195,7 +207,7 @@ class ReplayPerception(Perception):
         m = self.inputs.m
         self._frame_time_s = _f(m["frame_time_s"])
         if m["reference_ready"] and self.reference is None:
-            self.reference = _REFERENCE_FROM_LOG  # type: ignore[assignment]
+            self.reference = _REFERENCE_FROM_LOG  # type: ignore[assignment]  # a stand-in: only "is None" is read
         return self.inputs.measurement()
 
 
@@ -227,25 +239,25 @@ def _compare(logged: dict, replayed: dict, cycle: int, report: ReplayReport) -> 
             report.mismatches[key] = report.mismatches.get(key, 0) + 1
 
 
-def replay(path: str, from_pixels: bool = False, max_cycles: int = 0) -> ReplayReport:
-    """Replay ``path``; ``from_pixels`` also re-runs the pixel stage from the lossless frames;
-    ``max_cycles`` > 0 stops after that many cycles."""
+def replay(
+    path: str, load_config: LoadConfig, from_pixels: bool = False, max_cycles: int = 0
+) -> ReplayReport:
+    """Replay ``path``, its configuration validated by ``load_config``; ``from_pixels`` also
+    re-runs the pixel stage from the lossless frames; ``max_cycles`` > 0 stops after that many
+    cycles."""
     reader = LogReader(path)
     toml = reader.metadata.get("config", {}).get("toml")
     calibration_json = reader.metadata.get("calibration", {}).get("json")
     if toml is None or calibration_json is None:
         raise LogError(f"{path}: no config/calibration metadata: cannot rebuild the cycle")
     try:
-        config = loads(toml, f"{path} [config metadata]")
+        config = load_config(toml, f"{path} [config metadata]")
     except ConfigError as exc:
         raise LogError(str(exc)) from None
     calibration = ForceCalibration.loads(calibration_json, f"{path} [calibration metadata]")
     grip = None  # GRIP's centring, as the logged run had it (logs before it: none)
     grip_json = reader.metadata.get("grip_calibration", {}).get("json")
     if grip_json is not None:
-        from swabd.calibration.files import grip_centring
-        from swabd.calibration.grip import GripCalibration
-
         where = f"{path} [grip_calibration metadata]"
         grip = grip_centring(config, GripCalibration.loads(grip_json, where))
     inputs = LoggedInputs()
@@ -320,8 +332,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return parser
 
 
-def run_cli(args: argparse.Namespace) -> int:
-    report = replay(args.file, from_pixels=args.from_pixels, max_cycles=args.cycles)
+def run_cli(args: argparse.Namespace, load_config: LoadConfig) -> int:
+    report = replay(args.file, load_config, from_pixels=args.from_pixels, max_cycles=args.cycles)
     result = {
         "cycles": report.cycles,
         "fields_per_cycle": report.fields,
