@@ -47,7 +47,7 @@ format: $(STAMP)
 loopback: $(STAMP)
 	$(BIN)/swabd loopback --config $(CONFIG) --seed 1
 
-# loopback sampling after sampling (one hal_sim serve, one daemon) for MINUTES; last line JSON
+# loopback sampling after sampling (one swabd sim-serve, one daemon) for MINUTES; last line JSON
 MINUTES ?= 10
 soak: $(STAMP)
 	$(BIN)/swabd soak --config $(CONFIG) --minutes $(MINUTES)

@@ -1,4 +1,4 @@
-"""``swabd.core.hal.MouthLocator`` from an HTTP JSON endpoint (``hal_sim serve``'s ``/mouth``).
+"""``swabd.core.hal.MouthLocator`` from an HTTP JSON endpoint (``swabd sim-serve``'s ``/mouth``).
 
 The endpoint answers ``GET`` with ``{"point_m": [x, y, z], "axis": [x, y, z]}`` in the world
 (arm base) frame. A background thread does every fetch; :meth:`locate` only returns the

@@ -43,6 +43,7 @@ import can
 import numpy as np
 
 from protocols import piper as pp
+from protocols.slcan import ChunkedSlcanBus
 from swabd.core.config import ConfigError, param
 from swabd.core.hal import ArmState
 from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
@@ -98,8 +99,6 @@ def open_bus(settings: PiperSettings) -> can.BusABC:
     """The python-can bus named by the settings, filtered to the frames the driver reads."""
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in pp.FEEDBACK_NAMES]
     if settings.interface == "slcan":
-        from protocols.slcan import ChunkedSlcanBus
-
         return ChunkedSlcanBus(
             channel=settings.channel,
             bitrate=settings.bitrate_bps,

@@ -4,7 +4,7 @@
 blob track and writes them as Motion-JPEG in an AVI container (``cv2.VideoWriter``, which the
 headless OpenCV wheel can write and ``drivers.camera.OpenCvCamera`` reads back through FFMPEG).
 The file is a real camera source for the driver (pacing, looping, reconnect) and for
-``hal_sim serve``. It cannot react to the arm: the frames are fixed when the file is written.
+``swabd sim-serve``. It cannot react to the arm: the frames are fixed when the file is written.
 
 ``MjpegStreamServer`` is the live alternative: it serves frames from a callback (e.g. the
 simulated world's renderer) as MJPEG over HTTP on the loopback interface
@@ -31,7 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
+from .renderer import BlobTruth, TactileRenderer
+from .settings import RendererSettings
 
 BlobTrack = Callable[[float], BlobTruth | None] | Sequence[BlobTruth | None]
 

@@ -41,8 +41,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from swabd.core.config import ConfigError, param
 from swabd.core.transforms import rotvec_to_matrix
+
+from .patient import random_patient
+from .settings import FaceSettings, SimSettings
+from .throat import ThroatGeometry
 
 #: RGB colours of the surfaces (appearance only: nothing measures them)
 _SKIN = (222.0, 176.0, 148.0)
@@ -65,35 +68,6 @@ _BG, _SKIN_ID, _LIP_ID, _TEETH_ID, _TONGUE_ID, _PALATE_ID, _CHEEK_ID, _WALL_ID, 
 #: camera <- throat of a face looking straight into the camera (throat x = -camera x,
 #: throat y (up) = -camera y (down), throat z = camera z)
 FACING_CAMERA = np.diag([-1.0, -1.0, 1.0])
-
-
-@dataclass(frozen=True)
-class FaceSettings:
-    """[sim.face]: the simulated RGB-D view of the patient's face."""
-
-    fps_hz: float = param("RGB-D frame rate", min=1.0, max=120.0)
-    lip_margin_mm: float = param("outer lip contour beyond the opening, corners", min=0, max=30)
-    lip_thickness_mm: float = param("outer lip contour beyond the opening, top/bottom", min=0)
-    head_half_width_mm: float = param("face ellipse half-width", min=40.0, max=150.0)
-    head_half_height_mm: float = param("face ellipse half-height", min=60.0, max=200.0)
-    head_centre_height_mm: float = param("face ellipse centre above the lips", min=0, max=100)
-    cheek_half_width_mm: float = param("render-only side walls behind the teeth", min=5, max=60)
-    lip_plane_tilt_std_deg: float = param("lips' plane vs throat axis, per patient", min=0, max=10)
-    depth_noise_at_1m_mm: float = param("depth noise std at 1 m (grows with z^2)", min=0, max=50)
-    max_view_angle_deg: float = param("surfaces seen more obliquely give no depth", min=45, max=90)
-    dropout_fraction: float = param("random invalid depth pixels", min=0.0, max=0.5)
-    hole_count: float = param("mean number of depth holes per frame (Poisson)", min=0, max=100)
-    hole_radius_px: tuple[float, ...] = param("hole radius range", min=0.5, max=200.0, length=2)
-    background_distance_m: float = param("the wall behind the patient", min=0.5, max=20.0)
-    distance_m: tuple[float, ...] = param("stand-alone scenes: camera distance", min=0.1, length=2)
-    view_angle_max_deg: float = param("stand-alone scenes: +- extra view angle", min=0, max=30)
-    opening_scale: tuple[float, ...] = param("stand-alone scenes: mouth opening", min=0.3, length=2)
-
-    def validate(self) -> None:
-        for name in ("hole_radius_px", "distance_m", "opening_scale"):
-            lo, hi = getattr(self, name)
-            if lo > hi:
-                raise ConfigError(f"{name} = [{lo}, {hi}]: lower bound above upper bound")
 
 
 @dataclass(frozen=True)
@@ -132,7 +106,7 @@ class FaceFrame:
     sampling_point_m: np.ndarray  # (3,) the posterior wall on the axis
 
 
-def mouth_from_geometry(geometry) -> MouthGeometry:
+def mouth_from_geometry(geometry: ThroatGeometry) -> MouthGeometry:
     """The renderer's mouth for a :class:`hal_sim.throat.ThroatGeometry`."""
     g = geometry
     return MouthGeometry(
@@ -200,8 +174,8 @@ class FaceRenderer:
     def __init__(
         self,
         settings: FaceSettings,
-        intrinsics: tuple[float, float, float, float],
-        image_size_px: tuple[int, int],
+        intrinsics: tuple[float, ...],
+        image_size_px: tuple[int, ...],
     ) -> None:
         self.settings = settings
         self.fx, self.fy, self.cx, self.cy = (float(v) for v in intrinsics)
@@ -455,12 +429,10 @@ def scene_in_camera(
     )
 
 
-def random_scene(sim_settings, rng: np.random.Generator) -> FaceScene:
+def random_scene(sim_settings: SimSettings, rng: np.random.Generator) -> FaceScene:
     """A stand-alone scene (tests, ``swabd locate --render-sim``): a random patient of
     ``[sim.patient]`` at a random distance, head pose and mouth opening, in front of the
     camera (the camera frame is the world frame)."""
-    from .patient import random_patient
-
     f = sim_settings.face
     patient = random_patient(sim_settings, rng)
     g = patient.throat_geometry(sim_settings)

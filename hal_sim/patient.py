@@ -12,52 +12,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from swabd.core.config import ConfigError, param
-
+from .settings import SimSettings
 from .throat import ThroatGeometry
-
-if TYPE_CHECKING:
-    from .settings import SimSettings
 
 #: world <- throat for an untilted patient (columns: throat x, y, z in world).
 NOMINAL_WORLD_FROM_THROAT = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
-
-@dataclass(frozen=True)
-class PatientSettings:
-    """[sim.patient]: ranges patients are drawn from (uniform unless noted)."""
-
-    mouth_nominal_world_m: tuple[float, ...] = param("nominal lips' centre", length=3)
-    mouth_offset_max_mm: float = param("+- per world axis around nominal", min=0.0, max=100)
-    tilt_max_deg: float = param("+- head tilt about throat x and about throat y", min=0, max=30)
-    throat_depth_mm: tuple[float, ...] = param("posterior wall depth range", min=30, length=2)
-    wall_half_width_mm: tuple[float, ...] = param("pharyngeal wall half-width", min=3, length=2)
-    tongue_height_mm: tuple[float, ...] = param("tongue surface height (< 0)", max=0, length=2)
-    stiffness_factor: tuple[float, ...] = param(
-        "tissue stiffness factor range (log-uniform)", min=0.05, max=20.0, length=2
-    )
-    friction_coefficient: tuple[float, ...] = param("tip/mucosa friction", min=0, length=2)
-    swab_offset_max_mm: float = param("+- swab placement in the gripper (tool x, y)", min=0)
-    sensor_noise_factor: tuple[float, ...] = param("blob jitter scale", min=0, length=2)
-    sensor_drift_factor: tuple[float, ...] = param("blob drift scale", min=0, length=2)
-
-    def validate(self) -> None:
-        for name in (
-            "throat_depth_mm",
-            "wall_half_width_mm",
-            "tongue_height_mm",
-            "stiffness_factor",
-            "friction_coefficient",
-            "sensor_noise_factor",
-            "sensor_drift_factor",
-        ):
-            lo, hi = getattr(self, name)
-            if lo > hi:
-                raise ConfigError(f"{name} = [{lo}, {hi}]: lower bound above upper bound")
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 ``PiperEmulator(arm_settings, bus)`` runs one thread in real time (monotonic clock). It reads
 the control frames the host sends (0x150 emergency stop / resume, 0x151 modes, 0x152-0x154
-end-pose target, 0x471 motor enable), steps an :class:`~hal_sim.devices.ArmModel` in 2 ms
+end-pose target, 0x471 motor enable), steps an :class:`~hal_sim.dynamics.ArmModel` in 2 ms
 substeps, and sends what the real arm sends: end-pose feedback 0x2A2-0x2A4 at
 ``feedback_rate_hz`` of [sim.arm] (three frames back to back from one sample), arm status
 0x2A1 and low-speed driver info 0x261-0x266 (whose bit 6 says "driver enabled") every
@@ -42,7 +42,8 @@ import numpy as np
 
 from protocols import piper as pp
 
-from .devices import ArmModel, ArmSettings
+from .dynamics import ArmModel
+from .settings import ArmSettings
 
 _SUBSTEP_S = 0.002
 

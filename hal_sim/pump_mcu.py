@@ -2,7 +2,7 @@
 
 It speaks the real wire protocol on a file descriptor (the master side of a pseudo-terminal
 from :func:`open_pty_pair`, or a serial device path) and drives the same pneumatics as the
-stepped simulator (``hal_sim.devices.PumpModel``) in real time on the monotonic clock. Like
+stepped simulator (``hal_sim.dynamics.PumpModel``) in real time on the monotonic clock. Like
 the firmware it stands for, it:
 
 - streams TELEMETRY at ``[sim.pumps].telemetry_rate_hz`` (absolute schedule, late slots are
@@ -42,26 +42,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from protocols import pump as proto
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError
 
-from .devices import PumpModel, PumpSettings
-
-
-@dataclass(frozen=True)
-class PumpMcuSettings:
-    """[sim.pump_mcu]: the emulated firmware's watchdog, trip levels and vent valve.
-
-    The setpoint ceilings and the telemetry rate are the firmware's and live in [sim.pumps]
-    (shared with the stepped simulator), not here.
-    """
-
-    host_timeout_s: float = param("no valid host frame for this long: vent, latch", min=0.01, max=5)
-    overpressure_trip_kpa: float = param("measured gripper pressure that trips", min=1, max=300)
-    vacuum_trip_kpa: float = param(
-        "measured vacuum deeper than this trips (< 0)", min=-300, max=-0.1
-    )
-    vent_time_constant_s: float = param("vent valve lag (adds to the pump's)", min=1e-3, max=10)
-    control_period_s: float = param("firmware loop period: checks, model step", min=1e-4, max=0.05)
+from .dynamics import PumpModel
+from .settings import PumpMcuSettings, PumpSettings, load_sim
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,11 +146,6 @@ class PumpMcu:
         }
         for kind in proto.ERROR_KINDS:
             self._counts[f"error_{kind}"] = 0
-
-    @classmethod
-    def from_sim(cls, sim: object, port: int | str, **kwargs: object) -> PumpMcu:
-        """From the whole [sim] settings (``SimSettings``): its pumps and pump_mcu tables."""
-        return cls(sim.pumps, sim.pump_mcu, port, **kwargs)  # type: ignore[attr-defined,arg-type]
 
     # --- lifecycle -----------------------------------------------------------------------
     def start(self) -> PumpMcu:
@@ -413,8 +392,6 @@ class PumpMcu:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m hal_sim.pump_mcu --config PATH``: print the pty path, serve until killed."""
-    from .settings import load_sim  # settings imports this module
-
     parser = argparse.ArgumentParser(prog="python -m hal_sim.pump_mcu", description=__doc__)
     parser.add_argument("--config", required=True, help="config.toml")
     parser.add_argument("--seed", type=int, default=0, help="sensor noise seed")
@@ -428,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
-    with PumpMcu.from_sim(sim, fd, seed=args.seed):
+    with PumpMcu(sim.pumps, sim.pump_mcu, fd, seed=args.seed):
         print(path, flush=True)
         while not done.wait(0.5):
             pass

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from swabd.core.config import ConfigError, param
+from .settings import RendererSettings
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,52 +37,6 @@ class BlobTruth:
     x_px: float  # blob centre, image u (right)
     y_px: float  # blob centre, image v (down)
     r_px: float  # blob radius (50 % coverage contour)
-
-
-@dataclass(frozen=True, slots=True)
-class RendererSettings:
-    """[sim.renderer]: appearance of the simulated tactile image."""
-
-    image_width_px: int = param("image width", min=16, max=4096)
-    image_height_px: int = param("image height", min=16, max=4096)
-    sensing_centre_px: tuple[float, ...] = param("sensing-area centre (u, v)", length=2)
-    sensing_radius_px: float = param("sensing-area radius", min=4.0, max=4096.0)
-    sensing_edge_width_px: float = param("softness of the film/housing edge", min=0.1, max=50.0)
-    housing_bgr: tuple[float, ...] = param(
-        "colour of the housing outside the sensing area", min=0.0, max=255.0, length=3
-    )
-    film_start_bgr: tuple[float, ...] = param(
-        "film colour at the start of the RGB-strip gradient", min=0.0, max=255.0, length=3
-    )
-    film_end_bgr: tuple[float, ...] = param(
-        "film colour at the end of the RGB-strip gradient", min=0.0, max=255.0, length=3
-    )
-    gradient_angle_deg: float = param("direction of the gradient in the image", min=-360, max=360)
-    vignetting_fraction: float = param("brightness lost at the sensing rim", min=0.0, max=0.9)
-    noise_std_levels: float = param("per-pixel sensor noise (std, grey levels)", min=0, max=50)
-    noise_bank_size: int = param("number of precomputed noisy backgrounds", min=2, max=64)
-    drift_gain_amplitude: float = param("lighting gain drift amplitude", min=0.0, max=0.5)
-    drift_gain_period_s: float = param("lighting gain drift period", min=0.1, max=1e6)
-    drift_offset_amplitude_levels: float = param("lighting offset drift", min=0.0, max=50.0)
-    drift_offset_period_s: float = param("lighting offset drift period", min=0.1, max=1e6)
-    blob_darkening_fraction: float = param("film darkening inside the blob", min=-1.0, max=0.95)
-    blob_ring_darkening_fraction: float = param("extra darkening at the rim", min=-1.0, max=0.95)
-    blob_ring_width_px: float = param("rim ring width (capped at 15 % of r)", min=0.1, max=50)
-    blob_edge_width_px: float = param("anti-aliasing width of the blob edge", min=0.2, max=10.0)
-
-    def validate(self) -> None:
-        cu, cv = self.sensing_centre_px
-        if not (0.0 <= cu < self.image_width_px and 0.0 <= cv < self.image_height_px):
-            raise ConfigError(
-                f"sensing_centre_px = {list(self.sensing_centre_px)}: must lie inside the "
-                f"{self.image_width_px}x{self.image_height_px} image"
-            )
-        darkest = self.blob_darkening_fraction + self.blob_ring_darkening_fraction
-        if not -1.0 <= darkest <= 0.95:
-            raise ConfigError(
-                f"blob_darkening_fraction + blob_ring_darkening_fraction = {darkest}: "
-                "must be within [-1, 0.95]"
-            )
 
 
 class TactileRenderer:

@@ -23,41 +23,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-from swabd.core.config import param
 from swabd.core.hal import TactileFrame
 
+from .devices import make_devices
+from .patient import nominal_patient
 from .renderer import BlobTruth, TactileRenderer
+from .settings import SimSettings
 from .swab import SensorOptics, SwabMechanics, SwabPlacement
-
-if TYPE_CHECKING:
-    from .settings import SimSettings
+from .world import SimWorld
 
 AXES = ("x", "y", "z")
-
-
-@dataclass(frozen=True)
-class RigSettings:
-    """[sim.rig]: the calibration rig."""
-
-    gripper_kpa: float = param("gripper pressure during calibration", min=1.0, max=40.0)
-    gauge_noise_n: float = param("force gauge noise (std)", min=0.0, max=0.1)
-    reading_interval_s: float = param("rig time between readings (lighting drifts)", min=0.0)
-    grip_error_max_mm: float = param("grip rig: first grip off-centre by up to +-", min=0.0)
-    regrip_gain_error_fraction: float = param(
-        "grip rig: a commanded shift is realised x(1 +- this), per rig", min=0.0, max=0.9
-    )
-    regrip_noise_mm: float = param("grip rig: placement scatter of one regrip (std)", min=0.0)
-    lights_warmup_fraction: float = param(
-        "sensor bench: image darker by this at switch-on", min=0.0, max=0.9
-    )
-    lights_warmup_time_constant_s: float = param(
-        "sensor bench: time constant of the warm-up", min=1e-3, max=60.0
-    )
 
 
 @dataclass(frozen=True)
@@ -258,10 +237,6 @@ class SensorBench:
     """
 
     def __init__(self, settings: SimSettings, rng: np.random.Generator) -> None:
-        from .devices import make_devices
-        from .patient import nominal_patient
-        from .world import SimWorld
-
         self.world = SimWorld(settings, nominal_patient(settings), rng)
         devices = make_devices(self.world, rng)
         r = settings.rig

@@ -1,4 +1,8 @@
-"""``hal_sim serve``: the simulated patient and hardware in real time, behind the real protocols.
+"""The simulated patient and hardware in real time, behind the real protocols.
+
+:func:`start_serve` starts it in this process; ``swabd sim-serve`` (:mod:`swabd.app.sim_serve`,
+the composition root: it gives the daemon's mouth detection, which hal_sim does not import) runs
+it as a process for the daemon (``swabd loopback``, ``swabd soak``).
 
 One :class:`~hal_sim.world.SimWorld` (a patient drawn from the seed) is advanced in real time
 by its own thread, and every device the daemon talks to is a view of that one world:
@@ -13,9 +17,9 @@ by its own thread, and every device the daemon talks to is a view of that one wo
   rendered by :class:`~hal_sim.renderer.TactileRenderer` from the world's newest capture (the
   blob truth at the camera's capture instants, ``[sim.camera] fps``), one JPEG per capture;
 - mouth detection: ``GET /mouth`` (``locator_url``) ->
-  ``{"point_m": [...], "axis": [...]}`` from :class:`~hal_sim.locator.SimMouthLocator`
-  (swabd's detector on RGB-D frames of the face rendered when the episode starts), world
-  frame; also in the paths JSON;
+  ``{"point_m": [...], "axis": [...]}`` from a :class:`~hal_sim.locator.SimMouthLocator`
+  made by the caller's factory (swabd's detector on RGB-D frames of the face rendered when the
+  episode starts), world frame; also in the paths JSON;
 - truth for evaluation: ``GET /truth`` (``truth_url``) and ``GET /trace`` (``trace_url``, below);
   the daemon must never use either;
 - the next patient: ``POST /episode`` (``episode_url``; optional JSON body ``{"index": i,
@@ -48,33 +52,28 @@ physics is stable at any step), it never slows the world's clock. Loopback only.
 
 from __future__ import annotations
 
-import argparse
 import base64
 import contextlib
 import http.server
 import json
 import math
 import os
-import signal
 import socketserver
-import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from swabd.core.config import ConfigError
-
 from .camera_source import MjpegStreamServer
-from .locator import LocatorConfig, SimMouthLocator
+from .locator import SimMouthLocator
 from .patient import random_patient
 from .piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
 from .pump_mcu import PumpMcu, open_pty_pair
 from .renderer import TactileRenderer
-from .settings import load_sim
+from .settings import SimSettings
 from .world import SimWorld
 
 HOST = "127.0.0.1"
@@ -83,6 +82,10 @@ TRACE_FORCE_ROWS = 1 << 17
 TRACE_FRAME_ROWS = 1 << 14
 FORCE_COLUMNS = ("world_time_s", "wall_monotonic_s", "force_n", "fx_n", "fy_n", "fz_n")
 FRAME_COLUMNS = ("served_monotonic_s", "capture_world_time_s", "sequence", "x_px", "y_px", "r_px")
+
+#: an episode's mouth locator for its world, from the episode's generator (drawn from after the
+#: world): the caller's, since the detection it runs is swabd's (the frame type is the detection's)
+LocatorFactory = Callable[[SimWorld, np.random.Generator], SimMouthLocator[Any]]
 
 
 def _floats(v: Any) -> list[float]:
@@ -333,7 +336,7 @@ class _InfoServer:
 
 @dataclass
 class ServeHandle:
-    """A running ``hal_sim serve``: ``paths`` for the daemon, truth for tests, ``stop()``."""
+    """A running serve: ``paths`` for the daemon, truth for tests, ``stop()``."""
 
     paths: dict[str, Any]
     world: SimWorld
@@ -342,8 +345,9 @@ class ServeHandle:
     mcu: PumpMcu
     piper: PiperEmulator
     camera: _Camera
-    locator: SimMouthLocator
-    config: LocatorConfig | None = None
+    locator: SimMouthLocator[Any]
+    sim: SimSettings
+    make_locator: LocatorFactory
     seed: int = 0
     episode: int = 0
     mouth: dict[str, list[float]] = field(default_factory=dict)
@@ -376,8 +380,7 @@ class ServeHandle:
         the lips and touching nothing: a patient is never swapped around a swab, unless
         ``evacuate`` says the patient has withdrawn from it first (what the operator does after
         a stop with the swab in the mouth, docs/daemon.md)."""
-        assert self.config is not None
-        sim = self.config.sim
+        sim = self.sim
         if index is not None and (isinstance(index, bool) or not isinstance(index, int)):
             raise EpisodeError(f"episode index {index!r}: must be an integer")
         if not isinstance(evacuate, bool):
@@ -401,7 +404,7 @@ class ServeHandle:
             rng = np.random.default_rng([self.seed, index])
             patient = random_patient(sim, rng)
             world = SimWorld(sim, patient, rng)
-            locator = SimMouthLocator.for_config(world, self.config, rng)
+            locator = self.make_locator(world, rng)
             with self.lock:
                 old = self.world
                 old.pumps.step(old.time_s, 0.0)  # apply queued setpoints before the clock resets
@@ -475,7 +478,7 @@ class ServeHandle:
         self.stop()
 
 
-def mouth_detection(locator: SimMouthLocator) -> dict[str, list[float]]:
+def mouth_detection(locator: SimMouthLocator[Any]) -> dict[str, list[float]]:
     """The locator's detection from RGB-D frames rendered at the episode's start (swabd's
     detector on the rendered face, world frame); ``{}`` if it found none."""
     pose = locator.detect_now()
@@ -484,19 +487,24 @@ def mouth_detection(locator: SimMouthLocator) -> dict[str, list[float]]:
     return {"point_m": _floats(pose.point_m), "axis": _floats(pose.axis)}
 
 
-def start_serve(config: LocatorConfig, seed: int = 0, real_time_factor: float = 1.0) -> ServeHandle:
-    """Start everything (see the module docstring); ``config`` needs its ``sim`` section.
+def start_serve(
+    sim: SimSettings,
+    make_locator: LocatorFactory,
+    seed: int = 0,
+    real_time_factor: float = 1.0,
+) -> ServeHandle:
+    """Start everything (see the module docstring); ``make_locator`` makes each episode's
+    mouth locator.
 
     The patient, world, renderer and locator are drawn from ``default_rng([seed, 0])`` in the
-    same order as episode 0 of ``swabd simulate --seed seed``: the same patient."""
+    same order as episode 0 of ``swabd sim --seed seed``: the same patient."""
     if not (math.isfinite(real_time_factor) and real_time_factor > 0.0):
         raise ValueError(f"real_time_factor = {real_time_factor}: must be > 0")
-    sim = config.sim
     rng = np.random.default_rng([seed, 0])
     patient = random_patient(sim, rng)
     world = SimWorld(sim, patient, rng)
     renderer = TactileRenderer(sim.renderer, rng)
-    locator = SimMouthLocator.for_config(world, config, rng)
+    locator = make_locator(world, rng)
     lock = threading.RLock()
     runner = _WorldRunner(world, lock, real_time_factor)
     closers: list[Any] = []
@@ -506,8 +514,14 @@ def start_serve(config: LocatorConfig, seed: int = 0, real_time_factor: float = 
 
     try:
         pump_path, pump_fd = open_pty_pair()
-        mcu = PumpMcu.from_sim(
-            sim, pump_fd, seed=seed, model=world.pumps, lock=lock, model_time=model_time
+        mcu = PumpMcu(
+            sim.pumps,
+            sim.pump_mcu,
+            pump_fd,
+            seed=seed,
+            model=world.pumps,
+            lock=lock,
+            model_time=model_time,
         )
         closers.append(mcu.close)
         slcan = open_slcan_pty()
@@ -532,7 +546,8 @@ def start_serve(config: LocatorConfig, seed: int = 0, real_time_factor: float = 
             piper=piper,
             camera=camera,
             locator=locator,
-            config=config,
+            sim=sim,
+            make_locator=make_locator,
             seed=seed,
             mouth=mouth_detection(locator),
             _closers=closers,
@@ -577,53 +592,3 @@ def start_serve(config: LocatorConfig, seed: int = 0, real_time_factor: float = 
                 close()
         raise
     return handle
-
-
-def write_paths(path: str | Path, paths: dict[str, Any]) -> None:
-    """Write the paths JSON atomically (a reader never sees half a file)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(paths, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
-
-
-def serve_main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m hal_sim serve",
-        description="Simulated patient, pumps, arm, camera and mouth detection in real time.",
-    )
-    parser.add_argument("--config", required=True, help="config.toml (its [sim] section)")
-    parser.add_argument("--seed", type=int, default=0, help="patient and noise seed")
-    parser.add_argument("--paths-file", help="also write the device paths JSON here")
-    parser.add_argument(
-        "--real-time-factor", type=float, default=1.0, help="world seconds per wall second"
-    )
-    args = parser.parse_args(argv)
-    try:
-        config = load_sim(args.config)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    done = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: done.set())
-    try:
-        handle = start_serve(config, args.seed, args.real_time_factor)
-    except (OSError, ValueError, ConfigError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    try:
-        if args.paths_file:
-            write_paths(args.paths_file, handle.paths)
-        print(json.dumps(handle.paths), flush=True)
-        print("ready", flush=True)
-        while not done.wait(0.5):
-            if handle.runner.error or handle.piper.error:
-                print(
-                    f"error: world: {handle.runner.error!r} piper: {handle.piper.error!r}",
-                    file=sys.stderr,
-                )
-                return 1
-    finally:
-        handle.stop()
-    return 0

@@ -1,8 +1,11 @@
-"""[sim]: every setting of the simulator, one nested frozen dataclass per subsection.
+"""[sim]: every setting of the simulator, one frozen dataclass per subsection, in one place.
 
-Each nested class lives in the module that uses it; this module only composes them. There is
-no seed here: seeds come from the caller (an episode's generator), so one configuration serves
-every Monte-Carlo run.
+Each ``[sim.x]`` table is one class here (its fields carry their bounds and descriptions);
+:class:`SimSettings` composes them. This module imports only the config loader, so every
+simulator module can take the table it needs, or the whole ``[sim]``, without an import
+circle (the comment above each group names the module that reads it). There is no seed here:
+seeds come from the caller (an episode's generator), so one configuration serves every
+Monte-Carlo run.
 """
 
 from __future__ import annotations
@@ -10,19 +13,310 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from swabd.core.config import Sections, load, param
-
-from .devices import ArmSettings, CameraSettings, PumpSettings
-from .face import FaceSettings
-from .locator import LocatorSettings
-from .patient import PatientSettings
-from .pump_mcu import PumpMcuSettings
-from .renderer import RendererSettings
-from .rig import RigSettings
-from .swab import FilmSettings, GripperSettings, SensorOpticsSettings, SwabSettings
-from .throat import ThroatSettings
+from swabd.core.config import ConfigError, Sections, load, param
 
 
+# --- renderer.py: the tactile image --------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class RendererSettings:
+    """[sim.renderer]: appearance of the simulated tactile image."""
+
+    image_width_px: int = param("image width", min=16, max=4096)
+    image_height_px: int = param("image height", min=16, max=4096)
+    sensing_centre_px: tuple[float, ...] = param("sensing-area centre (u, v)", length=2)
+    sensing_radius_px: float = param("sensing-area radius", min=4.0, max=4096.0)
+    sensing_edge_width_px: float = param("softness of the film/housing edge", min=0.1, max=50.0)
+    housing_bgr: tuple[float, ...] = param(
+        "colour of the housing outside the sensing area", min=0.0, max=255.0, length=3
+    )
+    film_start_bgr: tuple[float, ...] = param(
+        "film colour at the start of the RGB-strip gradient", min=0.0, max=255.0, length=3
+    )
+    film_end_bgr: tuple[float, ...] = param(
+        "film colour at the end of the RGB-strip gradient", min=0.0, max=255.0, length=3
+    )
+    gradient_angle_deg: float = param("direction of the gradient in the image", min=-360, max=360)
+    vignetting_fraction: float = param("brightness lost at the sensing rim", min=0.0, max=0.9)
+    noise_std_levels: float = param("per-pixel sensor noise (std, grey levels)", min=0, max=50)
+    noise_bank_size: int = param("number of precomputed noisy backgrounds", min=2, max=64)
+    drift_gain_amplitude: float = param("lighting gain drift amplitude", min=0.0, max=0.5)
+    drift_gain_period_s: float = param("lighting gain drift period", min=0.1, max=1e6)
+    drift_offset_amplitude_levels: float = param("lighting offset drift", min=0.0, max=50.0)
+    drift_offset_period_s: float = param("lighting offset drift period", min=0.1, max=1e6)
+    blob_darkening_fraction: float = param("film darkening inside the blob", min=-1.0, max=0.95)
+    blob_ring_darkening_fraction: float = param("extra darkening at the rim", min=-1.0, max=0.95)
+    blob_ring_width_px: float = param("rim ring width (capped at 15 % of r)", min=0.1, max=50)
+    blob_edge_width_px: float = param("anti-aliasing width of the blob edge", min=0.2, max=10.0)
+
+    def validate(self) -> None:
+        cu, cv = self.sensing_centre_px
+        if not (0.0 <= cu < self.image_width_px and 0.0 <= cv < self.image_height_px):
+            raise ConfigError(
+                f"sensing_centre_px = {list(self.sensing_centre_px)}: must lie inside the "
+                f"{self.image_width_px}x{self.image_height_px} image"
+            )
+        darkest = self.blob_darkening_fraction + self.blob_ring_darkening_fraction
+        if not -1.0 <= darkest <= 0.95:
+            raise ConfigError(
+                f"blob_darkening_fraction + blob_ring_darkening_fraction = {darkest}: "
+                "must be within [-1, 0.95]"
+            )
+
+
+# --- swab.py: the swab, the gripper's fingers, the film, the sensor's optics ---------------
+@dataclass(frozen=True)
+class SwabSettings:
+    """[sim.swab]: the swab's geometry."""
+
+    length_mm: float = param("total length of the swab, rear end to tip", min=50.0, max=300.0)
+    rear_lever_mm: float = param("grip point to rear end (on the film), a", min=1.0, max=100.0)
+
+    def validate(self) -> None:
+        if self.rear_lever_mm >= self.length_mm / 2.0:
+            raise ConfigError(f"rear_lever_mm = {self.rear_lever_mm}: must be < length_mm / 2")
+
+    @property
+    def front_lever_m(self) -> float:
+        """b: grip point to tip."""
+        return (self.length_mm - self.rear_lever_mm) * 1e-3
+
+    @property
+    def rear_lever_m(self) -> float:
+        return self.rear_lever_mm * 1e-3
+
+
+@dataclass(frozen=True)
+class GripperSettings:
+    """[sim.gripper]: the two pneumatic fingers holding the swab."""
+
+    reference_pressure_kpa: float = param("pressure of the paper's fit", min=1.0, max=40.0)
+    lateral_k1_n_per_mm: float = param("linear term of F(d) at the reference", min=1e-5, max=1.0)
+    lateral_k2_n_per_mm2: float = param("quadratic term of F(d) at the reference", min=0, max=1)
+    seating_pressure_kpa: float = param("below this the swab is loose", min=0.0, max=30.0)
+    axial_shear_stiffness_n_per_mm: float = param(
+        "finger-pad shear stiffness along the swab at the reference pressure", min=0.0, max=10.0
+    )
+    axial_hold_n_per_kpa: float = param(
+        "axial holding (friction) force per kPa of gripper pressure", min=0.0, max=1.0
+    )
+
+
+@dataclass(frozen=True)
+class FilmSettings:
+    """[sim.film]: the sensor film under the swab's rear end."""
+
+    preload_n: float = param("rear-end force on the film with the tip free", min=0.0, max=0.5)
+    k1_n_per_mm: float = param("linear indentation stiffness", min=1e-3, max=10.0)
+    k2_n_per_mm2: float = param("quadratic (hardening) indentation stiffness", min=0.0, max=10.0)
+    contact_radius0_mm: float = param("contact radius extrapolated to zero indentation", min=0.1)
+    contact_growth_mm: float = param("c in r^2 = r0^2 + c*delta", min=0.0, max=100.0)
+    min_vacuum_kpa: float = param(
+        "vacuum needed to hold the film in shape (no usable blob without it)", min=0.0, max=20.0
+    )
+
+
+@dataclass(frozen=True)
+class SensorOpticsSettings:
+    """[sim.sensor_optics]: rear-end position on the film -> blob in the camera image."""
+
+    px_per_mm: float = param("image scale at the film", min=0.5, max=100.0)
+    mount_rotation_deg: float = param(
+        "camera rotation about the sensor axis (the core calibrates it, never reads it)",
+        min=-360.0,
+        max=360.0,
+    )
+    mirror_v: bool = param("flip the image v axis (v points down, tool y up)")
+    blob_jitter_px: float = param("per-frame blob centre jitter (std) at factor 1", min=0.0)
+    drift_std_px: float = param("stationary std of the slow rest-blob drift at factor 1", min=0)
+    drift_time_constant_s: float = param("correlation time of that drift", min=0.1, max=1e6)
+
+
+# --- throat.py: the tissue -----------------------------------------------------------------
+@dataclass(frozen=True)
+class ThroatSettings:
+    """[sim.throat]: nominal tissue geometry and mechanics (patients scale/randomise some)."""
+
+    lip_depth_mm: float = param("depth of the lips + teeth slab", min=1.0, max=30.0)
+    opening_half_width_mm: float = param("mouth opening half-width", min=5.0, max=50.0)
+    opening_half_height_mm: float = param("mouth opening half-height", min=5.0, max=50.0)
+    palate_height_mm: float = param("palate above the axis", min=2.0, max=40.0)
+    pillar_length_mm: float = param("length of the pharyngeal side walls", min=1.0, max=60.0)
+    tissue_stiffness_n_per_mm: float = param("nominal normal stiffness", min=1e-3, max=10.0)
+    tissue_damping_n_s_per_mm: float = param("normal damping", min=0.0, max=1.0)
+    stick_stiffness_ratio: float = param(
+        "tangential stick stiffness / normal stiffness", min=0.01, max=10.0
+    )
+
+
+# --- patient.py: patient randomisation -----------------------------------------------------
+@dataclass(frozen=True)
+class PatientSettings:
+    """[sim.patient]: ranges patients are drawn from (uniform unless noted)."""
+
+    mouth_nominal_world_m: tuple[float, ...] = param("nominal lips' centre", length=3)
+    mouth_offset_max_mm: float = param("+- per world axis around nominal", min=0.0, max=100)
+    tilt_max_deg: float = param("+- head tilt about throat x and about throat y", min=0, max=30)
+    throat_depth_mm: tuple[float, ...] = param("posterior wall depth range", min=30, length=2)
+    wall_half_width_mm: tuple[float, ...] = param("pharyngeal wall half-width", min=3, length=2)
+    tongue_height_mm: tuple[float, ...] = param("tongue surface height (< 0)", max=0, length=2)
+    stiffness_factor: tuple[float, ...] = param(
+        "tissue stiffness factor range (log-uniform)", min=0.05, max=20.0, length=2
+    )
+    friction_coefficient: tuple[float, ...] = param("tip/mucosa friction", min=0, length=2)
+    swab_offset_max_mm: float = param("+- swab placement in the gripper (tool x, y)", min=0)
+    sensor_noise_factor: tuple[float, ...] = param("blob jitter scale", min=0, length=2)
+    sensor_drift_factor: tuple[float, ...] = param("blob drift scale", min=0, length=2)
+
+    def validate(self) -> None:
+        for name in (
+            "throat_depth_mm",
+            "wall_half_width_mm",
+            "tongue_height_mm",
+            "stiffness_factor",
+            "friction_coefficient",
+            "sensor_noise_factor",
+            "sensor_drift_factor",
+        ):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ConfigError(f"{name} = [{lo}, {hi}]: lower bound above upper bound")
+
+
+# --- dynamics.py: the arm and the pumps; world.py: the camera's capture instants -----------
+@dataclass(frozen=True)
+class ArmSettings:
+    """[sim.arm]: a Cartesian arm with transport delay, first-order lag and limits."""
+
+    home_position_m: tuple[float, ...] = param("TCP at start (world)", length=3)
+    home_rotvec_rad: tuple[float, ...] = param("tool orientation at start (world)", length=3)
+    command_delay_s: float = param("bus + driver transport delay", min=0.0, max=0.1)
+    velocity_time_constant_s: float = param("first-order lag to the command", min=1e-3, max=1)
+    max_speed_mps: float = param("Cartesian speed limit", min=1e-3, max=5.0)
+    max_accel_mps2: float = param("Cartesian acceleration limit", min=1e-2, max=100.0)
+    pose_gain_per_s: float = param("P-law gain of command_pose", min=0.1, max=200.0)
+    command_timeout_s: float = param("velocity commands expire after", min=1e-3, max=10.0)
+    orientation_time_constant_s: float = param("orientation lag", min=1e-3, max=1.0)
+    max_angular_speed_radps: float = param("orientation rate limit", min=1e-3, max=20.0)
+    workspace_min_m: tuple[float, ...] = param("TCP box lower corner (world)", length=3)
+    workspace_max_m: tuple[float, ...] = param("TCP box upper corner (world)", length=3)
+    feedback_rate_hz: float = param("end-pose feedback rate", min=1.0, max=2000.0)
+    feedback_latency_s: float = param("feedback delay after capture", min=0.0, max=0.1)
+    feedback_position_noise_m: float = param("feedback position noise (std)", min=0.0)
+    feedback_velocity_noise_mps: float = param("feedback velocity noise (std)", min=0.0)
+
+    def validate(self) -> None:
+        for i in range(3):
+            lo, hi, home = self.workspace_min_m[i], self.workspace_max_m[i], self.home_position_m[i]
+            if not lo < hi:
+                raise ConfigError(f"workspace_min_m[{i}] = {lo}: must be < workspace_max_m")
+            if not lo <= home <= hi:
+                raise ConfigError(f"home_position_m[{i}] = {home}: must be inside the workspace")
+
+
+@dataclass(frozen=True)
+class PumpSettings:
+    """[sim.pumps]: two pneumatic circuits with first-order pressure dynamics."""
+
+    gripper_time_constant_s: float = param("gripper pressure lag", min=1e-3, max=10.0)
+    sensor_time_constant_s: float = param("sensor vacuum lag", min=1e-3, max=10.0)
+    gripper_ceiling_kpa: float = param("firmware's gripper ceiling", min=1.0, max=100.0)
+    sensor_vacuum_limit_kpa: float = param("firmware's deepest vacuum (< 0)", min=-50, max=-0.1)
+    command_delay_s: float = param("serial transport delay of a setpoint", min=0.0, max=0.5)
+    telemetry_rate_hz: float = param("telemetry rate", min=1.0, max=1000.0)
+    telemetry_latency_s: float = param("telemetry delay after capture", min=0.0, max=0.5)
+    noise_kpa: float = param("pressure sensor noise (std)", min=0.0, max=5.0)
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    """[sim.camera]: the sensor camera's timing (appearance is [sim.renderer])."""
+
+    fps: float = param("frame rate", min=1.0, max=1000.0)
+    capture_latency_s: float = param("exposure end -> frame available", min=0.0, max=0.2)
+    jitter_s: float = param("capture-instant jitter (std)", min=0.0, max=0.01)
+
+
+# --- pump_mcu.py: the pump firmware emulator -----------------------------------------------
+@dataclass(frozen=True)
+class PumpMcuSettings:
+    """[sim.pump_mcu]: the emulated firmware's watchdog, trip levels and vent valve.
+
+    The setpoint ceilings and the telemetry rate are the firmware's and live in [sim.pumps]
+    (shared with the stepped simulator), not here.
+    """
+
+    host_timeout_s: float = param("no valid host frame for this long: vent, latch", min=0.01, max=5)
+    overpressure_trip_kpa: float = param("measured gripper pressure that trips", min=1, max=300)
+    vacuum_trip_kpa: float = param(
+        "measured vacuum deeper than this trips (< 0)", min=-300, max=-0.1
+    )
+    vent_time_constant_s: float = param("vent valve lag (adds to the pump's)", min=1e-3, max=10)
+    control_period_s: float = param("firmware loop period: checks, model step", min=1e-4, max=0.05)
+
+
+# --- rig.py: the calibration rigs ----------------------------------------------------------
+@dataclass(frozen=True)
+class RigSettings:
+    """[sim.rig]: the calibration rig."""
+
+    gripper_kpa: float = param("gripper pressure during calibration", min=1.0, max=40.0)
+    gauge_noise_n: float = param("force gauge noise (std)", min=0.0, max=0.1)
+    reading_interval_s: float = param("rig time between readings (lighting drifts)", min=0.0)
+    grip_error_max_mm: float = param("grip rig: first grip off-centre by up to +-", min=0.0)
+    regrip_gain_error_fraction: float = param(
+        "grip rig: a commanded shift is realised x(1 +- this), per rig", min=0.0, max=0.9
+    )
+    regrip_noise_mm: float = param("grip rig: placement scatter of one regrip (std)", min=0.0)
+    lights_warmup_fraction: float = param(
+        "sensor bench: image darker by this at switch-on", min=0.0, max=0.9
+    )
+    lights_warmup_time_constant_s: float = param(
+        "sensor bench: time constant of the warm-up", min=1e-3, max=60.0
+    )
+
+
+# --- locator.py: the simulated mouth detection ---------------------------------------------
+@dataclass(frozen=True)
+class LocatorSettings:
+    """[sim.locator]: the landmark detector's error and the detection latency."""
+
+    landmark_shift_std_px: float = param("per patient: the whole mouth, per axis", min=0.0)
+    landmark_bias_std_px: float = param("per patient: each landmark, per axis", min=0.0)
+    landmark_noise_std_px: float = param("per frame: each landmark, per axis", min=0.0)
+    latency_s: float = param("from the last frame to the detection", min=0.0, max=5.0)
+
+
+# --- face.py: the RGB-D view of the face ---------------------------------------------------
+@dataclass(frozen=True)
+class FaceSettings:
+    """[sim.face]: the simulated RGB-D view of the patient's face."""
+
+    fps_hz: float = param("RGB-D frame rate", min=1.0, max=120.0)
+    lip_margin_mm: float = param("outer lip contour beyond the opening, corners", min=0, max=30)
+    lip_thickness_mm: float = param("outer lip contour beyond the opening, top/bottom", min=0)
+    head_half_width_mm: float = param("face ellipse half-width", min=40.0, max=150.0)
+    head_half_height_mm: float = param("face ellipse half-height", min=60.0, max=200.0)
+    head_centre_height_mm: float = param("face ellipse centre above the lips", min=0, max=100)
+    cheek_half_width_mm: float = param("render-only side walls behind the teeth", min=5, max=60)
+    lip_plane_tilt_std_deg: float = param("lips' plane vs throat axis, per patient", min=0, max=10)
+    depth_noise_at_1m_mm: float = param("depth noise std at 1 m (grows with z^2)", min=0, max=50)
+    max_view_angle_deg: float = param("surfaces seen more obliquely give no depth", min=45, max=90)
+    dropout_fraction: float = param("random invalid depth pixels", min=0.0, max=0.5)
+    hole_count: float = param("mean number of depth holes per frame (Poisson)", min=0, max=100)
+    hole_radius_px: tuple[float, ...] = param("hole radius range", min=0.5, max=200.0, length=2)
+    background_distance_m: float = param("the wall behind the patient", min=0.5, max=20.0)
+    distance_m: tuple[float, ...] = param("stand-alone scenes: camera distance", min=0.1, length=2)
+    view_angle_max_deg: float = param("stand-alone scenes: +- extra view angle", min=0, max=30)
+    opening_scale: tuple[float, ...] = param("stand-alone scenes: mouth opening", min=0.3, length=2)
+
+    def validate(self) -> None:
+        for name in ("hole_radius_px", "distance_m", "opening_scale"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ConfigError(f"{name} = [{lo}, {hi}]: lower bound above upper bound")
+
+
+# --- the whole [sim] ----------------------------------------------------------------------
 @dataclass(frozen=True)
 class SimSettings:
     """[sim] (nested tables carry no bounds of their own: a plain annotation)."""
@@ -48,7 +342,7 @@ class SimSettings:
 
 @dataclass(frozen=True, eq=False)
 class SimSections(Sections):
-    """A configuration read for its [sim] section alone (``hal_sim serve``, the pump MCU)."""
+    """A configuration read for its [sim] section alone (``python -m hal_sim.pump_mcu``)."""
 
     sim: SimSettings
 

@@ -1,6 +1,6 @@
 """The simulator's arm as a real-time driver (``[arm] driver = "sim"``).
 
-The same :class:`hal_sim.devices.ArmModel` the stepped simulation uses (transport delay,
+The same :class:`hal_sim.dynamics.ArmModel` the stepped simulation uses (transport delay,
 first-order lag, speed/acceleration limits, workspace box; ``[sim.arm]``), integrated on the
 monotonic clock by its own thread at the feedback rate. With it the daemon runs on a robot PC
 whose arm is absent or must not move (bring-up of camera and pumps, a dry run of the whole
@@ -16,8 +16,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from hal_sim.devices import ArmCommands, ArmModel, ArmSettings
 from swabd.core.hal import ArmState
+
+from .dynamics import ArmCommands, ArmModel
+from .settings import ArmSettings
 
 
 class SimulatedArm(ArmCommands):

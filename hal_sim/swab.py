@@ -28,62 +28,10 @@ axial are uncoupled; the film has no lateral friction on the rear end.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
-from swabd.core.config import ConfigError, param
-
-
-@dataclass(frozen=True)
-class SwabSettings:
-    """[sim.swab]: the swab's geometry."""
-
-    length_mm: float = param("total length of the swab, rear end to tip", min=50.0, max=300.0)
-    rear_lever_mm: float = param("grip point to rear end (on the film), a", min=1.0, max=100.0)
-
-    def validate(self) -> None:
-        if self.rear_lever_mm >= self.length_mm / 2.0:
-            raise ConfigError(f"rear_lever_mm = {self.rear_lever_mm}: must be < length_mm / 2")
-
-    @property
-    def front_lever_m(self) -> float:
-        """b: grip point to tip."""
-        return (self.length_mm - self.rear_lever_mm) * 1e-3
-
-    @property
-    def rear_lever_m(self) -> float:
-        return self.rear_lever_mm * 1e-3
-
-
-@dataclass(frozen=True)
-class GripperSettings:
-    """[sim.gripper]: the two pneumatic fingers holding the swab."""
-
-    reference_pressure_kpa: float = param("pressure of the paper's fit", min=1.0, max=40.0)
-    lateral_k1_n_per_mm: float = param("linear term of F(d) at the reference", min=1e-5, max=1.0)
-    lateral_k2_n_per_mm2: float = param("quadratic term of F(d) at the reference", min=0, max=1)
-    seating_pressure_kpa: float = param("below this the swab is loose", min=0.0, max=30.0)
-    axial_shear_stiffness_n_per_mm: float = param(
-        "finger-pad shear stiffness along the swab at the reference pressure", min=0.0, max=10.0
-    )
-    axial_hold_n_per_kpa: float = param(
-        "axial holding (friction) force per kPa of gripper pressure", min=0.0, max=1.0
-    )
-
-
-@dataclass(frozen=True)
-class FilmSettings:
-    """[sim.film]: the sensor film under the swab's rear end."""
-
-    preload_n: float = param("rear-end force on the film with the tip free", min=0.0, max=0.5)
-    k1_n_per_mm: float = param("linear indentation stiffness", min=1e-3, max=10.0)
-    k2_n_per_mm2: float = param("quadratic (hardening) indentation stiffness", min=0.0, max=10.0)
-    contact_radius0_mm: float = param("contact radius extrapolated to zero indentation", min=0.1)
-    contact_growth_mm: float = param("c in r^2 = r0^2 + c*delta", min=0.0, max=100.0)
-    min_vacuum_kpa: float = param(
-        "vacuum needed to hold the film in shape (no usable blob without it)", min=0.0, max=20.0
-    )
+from .settings import FilmSettings, GripperSettings, SensorOpticsSettings, SwabSettings
 
 
 def _quadratic_inverse(k1: float, k2: float, force: float) -> float:
@@ -203,22 +151,6 @@ class SwabMechanics:
         if not self.seated or total <= 0.0:
             return None
         return math.sqrt(self._r0_sq + self._c * total)
-
-
-@dataclass(frozen=True)
-class SensorOpticsSettings:
-    """[sim.sensor_optics]: rear-end position on the film -> blob in the camera image."""
-
-    px_per_mm: float = param("image scale at the film", min=0.5, max=100.0)
-    mount_rotation_deg: float = param(
-        "camera rotation about the sensor axis (the core calibrates it, never reads it)",
-        min=-360.0,
-        max=360.0,
-    )
-    mirror_v: bool = param("flip the image v axis (v points down, tool y up)")
-    blob_jitter_px: float = param("per-frame blob centre jitter (std) at factor 1", min=0.0)
-    drift_std_px: float = param("stationary std of the slow rest-blob drift at factor 1", min=0)
-    drift_time_constant_s: float = param("correlation time of that drift", min=0.1, max=1e6)
 
 
 class SensorOptics:

@@ -26,26 +26,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from swabd.core.config import param
-
 #: index 3 is the wall at x = +w (the patient's right), index 4 the one at x = -w (left)
 SURFACES: tuple[str, ...] = ("teeth", "tongue", "palate", "right", "left", "posterior")
-
-
-@dataclass(frozen=True)
-class ThroatSettings:
-    """[sim.throat]: nominal tissue geometry and mechanics (patients scale/randomise some)."""
-
-    lip_depth_mm: float = param("depth of the lips + teeth slab", min=1.0, max=30.0)
-    opening_half_width_mm: float = param("mouth opening half-width", min=5.0, max=50.0)
-    opening_half_height_mm: float = param("mouth opening half-height", min=5.0, max=50.0)
-    palate_height_mm: float = param("palate above the axis", min=2.0, max=40.0)
-    pillar_length_mm: float = param("length of the pharyngeal side walls", min=1.0, max=60.0)
-    tissue_stiffness_n_per_mm: float = param("nominal normal stiffness", min=1e-3, max=10.0)
-    tissue_damping_n_s_per_mm: float = param("normal damping", min=0.0, max=1.0)
-    stick_stiffness_ratio: float = param(
-        "tangential stick stiffness / normal stiffness", min=0.01, max=10.0
-    )
 
 
 @dataclass(frozen=True, slots=True)

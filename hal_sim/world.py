@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .devices import ArmModel, PumpModel
+from .dynamics import ArmModel, PumpModel
 from .patient import Patient
 from .renderer import BlobTruth
 from .settings import SimSettings

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
+from hal_sim.renderer import BlobTruth, TactileRenderer
+from hal_sim.settings import RendererSettings
 from swabd.core.config import parse_section
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import ContactStatus

@@ -13,6 +13,7 @@ from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import random_patient
 from hal_sim.world import SimWorld
 from swabd.app.registry import load
+from swabd.evaluation.sim_locate import GivenLandmarkDetection
 from swabd.sensing.position.detect import OUTER_LIPS, valid_depth
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,14 +36,15 @@ CLEAN = {"depth_noise_at_1m_mm": 0.0, "dropout_fraction": 0.0, "hole_count": 0.0
 def test_truth_is_the_worlds_mouth_pose_seen_from_the_configured_camera(config) -> None:
     rng = np.random.default_rng([4, 0])
     world = SimWorld(config.sim, random_patient(config.sim, rng), rng)
-    locator = SimMouthLocator.for_config(world, config, rng)
+    p = config.position
+    locator = SimMouthLocator(world, p, GivenLandmarkDetection(p), rng)
     frame = locator.render()
-    e = locator.extrinsics
+    rotation, position_m = locator.camera_rotation, locator.camera_position_m
     truth = world.mouth_pose_world()
-    assert e.rotation @ frame.lips_centre_m + e.position_m == pytest.approx(truth.position_m)
-    assert e.rotation @ frame.insertion_axis == pytest.approx(truth.insertion_axis)
+    assert rotation @ frame.lips_centre_m + position_m == pytest.approx(truth.position_m)
+    assert rotation @ frame.insertion_axis == pytest.approx(truth.insertion_axis)
     wall = truth.position_m + world.geometry.depth_m * truth.insertion_axis
-    assert e.rotation @ frame.sampling_point_m + e.position_m == pytest.approx(wall)
+    assert rotation @ frame.sampling_point_m + position_m == pytest.approx(wall)
     # the image shows the face of that patient: the mouth is inside the image
     lips = frame.landmarks_px[48:68]
     h, w = frame.depth_m.shape

@@ -1,6 +1,6 @@
-"""``hal_sim serve`` against the REAL drivers across a process boundary (ptys, loopback HTTP).
+"""``swabd sim-serve`` against the REAL drivers across a process boundary (ptys, loopback HTTP).
 
-One server subprocess for the module (``python -m hal_sim serve``); every driver connects to
+One server subprocess for the module (``swabd sim-serve``); every driver connects to
 the paths it prints. Behaviour only, generous timeouts (shared, noisy machines).
 """
 
@@ -25,7 +25,10 @@ from drivers.camera import OpenCvCamera
 from drivers.locator_http import HttpMouthLocator, parse_mouth
 from drivers.piper import PiperArm
 from drivers.pumps import SerialPumps
-from hal_sim.serve import start_serve
+from hal_sim.patient import random_patient
+from hal_sim.serve import FORCE_COLUMNS, FRAME_COLUMNS, decode_table
+from swabd.app import sim_serve
+from swabd.app.loopback import post_json, tip_depth
 from swabd.app.registry import load
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.tactile import ContactExtractor, ReferenceBuilder
@@ -52,7 +55,7 @@ def wait_for(predicate: Callable[[], object], timeout_s: float = WAIT_S) -> bool
 
 def start_process(*extra: str) -> tuple[subprocess.Popen, dict]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hal_sim", "serve", "--config", str(CONFIG_PATH), *extra],
+        [sys.executable, "-m", "swabd", "sim-serve", "--config", str(CONFIG_PATH), *extra],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -64,7 +67,7 @@ def start_process(*extra: str) -> tuple[subprocess.Popen, dict]:
     if ready.strip() != "ready":
         proc.kill()
         _, err = proc.communicate(timeout=5)
-        pytest.fail(f"hal_sim serve did not start: {paths_line!r} {ready!r} {err}")
+        pytest.fail(f"swabd sim-serve did not start: {paths_line!r} {ready!r} {err}")
     return proc, json.loads(paths_line)
 
 
@@ -125,7 +128,7 @@ def test_grip_reaches_setpoint_and_the_blob_appears_in_the_stream(server, config
         builder = ReferenceBuilder(tactile)
         fed = [-1]
         assert wait_for(lambda: _feed(builder, camera, fed)), builder.last_reason
-        extractor = ContactExtractor(tactile, builder.result({"source": "hal_sim serve"}))
+        extractor = ContactExtractor(tactile, builder.result({"source": "swabd sim-serve"}))
         assert extractor.extract(camera.latest()).status is not ContactStatus.CONTACT
         # pumps: telemetry, then grip at 19 kPa with the film vacuum
         assert pumps.wait_ready(WAIT_S) == ""
@@ -229,7 +232,7 @@ def test_http_locator_never_blocks_and_reports_an_unreachable_url() -> None:
 
 
 def test_in_process_api_shares_the_worlds_pump_model(config) -> None:
-    handle = start_serve(config, seed=3)
+    handle = sim_serve.start(config.sim, config.position, 3, 1.0)
     try:
         with SerialPumps(config.pumps, handle.paths["pumps_port"]) as pumps:
             assert pumps.wait_ready(WAIT_S) == ""
@@ -255,8 +258,6 @@ def test_signal_stops_the_server_cleanly(sig) -> None:
 
 def test_trace_is_on_the_monotonic_clock_of_this_machine(server) -> None:
     """``/trace``: the world's force rows, joinable with another process's monotonic times."""
-    from hal_sim.serve import FORCE_COLUMNS, FRAME_COLUMNS, decode_table
-
     assert wait_for(lambda: get_json(server["trace_url"])["force"]["rows"] >= 10)
     trace = get_json(server["trace_url"])
     assert trace["episode"] == 0 and trace["seed"] == SEED
@@ -274,11 +275,7 @@ def test_trace_is_on_the_monotonic_clock_of_this_machine(server) -> None:
 
 
 def test_new_episode_seats_the_next_patient_and_keeps_the_hardware(config) -> None:
-    from hal_sim.patient import random_patient
-    from hal_sim.serve import decode_table
-    from swabd.app.loopback import post_json, tip_depth
-
-    handle = start_serve(config, seed=3)
+    handle = sim_serve.start(config.sim, config.position, 3, 1.0)
     try:
         url = handle.paths["episode_url"]
         with SerialPumps(config.pumps, handle.paths["pumps_port"]) as pumps:

@@ -1,8 +1,8 @@
-"""Real time, real drivers, real process boundaries: `hal_sim serve` + `swabd run` (~25 s each).
+"""Real time, real drivers, real process boundaries: `swabd sim-serve` + `swabd run` (~25 s each).
 
 The loopback prints the summary of `swabd sim` (swabd/evaluation/simulate.py's EpisodeScore)
 from the
-daemon's log joined with `hal_sim serve`'s truth trace; behaviour only (no timing thresholds:
+daemon's log joined with `swabd sim-serve`'s truth trace; behaviour only (no timing thresholds:
 this VM is shared and load-sensitive).
 """
 

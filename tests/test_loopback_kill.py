@@ -1,6 +1,6 @@
 """SIGKILL mid-sampling and restart (issue 5): the persistent latch and the killed run's log.
 
-``hal_sim serve`` keeps running across the kill (the emulated hardware does not die with the
+``swabd sim-serve`` keeps running across the kill (the emulated hardware does not die with the
 daemon); a second daemon starts against it with the same log directory and working directory
 (where the relative ``[daemon] state_file`` lives). Behaviour only: the one bound on time is
 the log's flush interval (records older than ~1 s before the kill are on disk), with slack.

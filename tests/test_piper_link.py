@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from drivers.piper import PiperArm, PiperSettings
-from hal_sim.devices import ArmSettings
 from hal_sim.piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
+from hal_sim.settings import ArmSettings
 from protocols import piper as pp
 from swabd.app.registry import load
 

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 
 from hal_sim.face import FACING_CAMERA, FaceRenderer, FaceScene, random_scene
-from hal_sim.locator import SimMouthLocator, detection_error
+from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import random_patient
 from hal_sim.world import SimWorld
 from swabd.app import cli
 from swabd.app.registry import load
 from swabd.core.hal import MouthPose
+from swabd.evaluation.sim_locate import GivenLandmarkDetection, detection_error
 from swabd.sensing.position.detect import (
     CameraExtrinsics,
     FrameDetection,
@@ -249,7 +250,8 @@ def test_extrinsics_map_the_camera_pose_to_the_world(config) -> None:
 def test_sim_locate_goes_through_the_rendered_rgbd_frames(config) -> None:
     rng = np.random.default_rng([1, 0])
     world = SimWorld(config.sim, random_patient(config.sim, rng), rng)
-    locator = SimMouthLocator.for_config(world, config, rng)
+    detection = GivenLandmarkDetection(config.position)
+    locator = SimMouthLocator(world, config.position, detection, rng)
     period = 1.0 / config.sim.face.fps_hz
     n = config.position.frames_averaged
     t, pose = 0.0, None
@@ -260,7 +262,7 @@ def test_sim_locate_goes_through_the_rendered_rgbd_frames(config) -> None:
     # the detection waits for the frames and the latency
     assert t >= (n - 1) * period + config.sim.locator.latency_s
     assert pose.capture_time_s == pytest.approx((n - 1) * period)
-    point_mm, axis_deg, _ = detection_error(locator)
+    point_mm, axis_deg, _ = detection_error(world, detection)
     assert 0.0 < point_mm < 6.0 and 0.0 < axis_deg < 10.0
     # a depth camera that sees nothing: the same code rejects every frame, no detection
     render = FaceRenderer.render
@@ -273,16 +275,19 @@ def test_sim_locate_goes_through_the_rendered_rgbd_frames(config) -> None:
         mp.setattr(FaceRenderer, "render", no_depth)
         rng = np.random.default_rng([1, 0])
         world = SimWorld(config.sim, random_patient(config.sim, rng), rng)
-        blind = SimMouthLocator.for_config(world, config, rng)
+        rejecting = GivenLandmarkDetection(config.position)
+        blind = SimMouthLocator(world, config.position, rejecting, rng)
         assert all(blind.locate(k * 0.008) is None for k in range(100))
-    assert blind.rejections["depth"] == blind.frames_rendered > n
-    assert "valid depth" in blind.last_rejection.reason
+    assert rejecting.rejections["depth"] == blind.frames_rendered > n
+    assert rejecting.last_rejection is not None
+    assert "valid depth" in rejecting.last_rejection.reason
+    assert all(math.isnan(v) for v in detection_error(world, rejecting))  # no target
 
 
 def test_sim_locate_follows_a_moving_head(config) -> None:
     rng = np.random.default_rng([1, 0])
     world = SimWorld(config.sim, random_patient(config.sim, rng), rng)
-    locator = SimMouthLocator.for_config(world, config, rng)
+    locator = SimMouthLocator(world, config.position, GivenLandmarkDetection(config.position), rng)
     prepared = locator.frames_rendered
     world.move_head(np.array([0.05, 0.0, 0.0]))  # 50 mm/s away from the arm
     t, pose = 0.0, None
@@ -303,6 +308,7 @@ def test_sim_episode_constructs_the_rendering_locator(config, monkeypatch) -> No
     episode = simulate.Episode(full, None, seed=1, index=0)
     assert isinstance(episode.locator, SimMouthLocator)
     assert episode.locator.world is episode.world
+    assert episode.locator.detector is episode.mouth_detector  # the daemon's detection
 
 
 # --- landmarks files and providers -------------------------------------------------------

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
+from hal_sim.renderer import BlobTruth, TactileRenderer
+from hal_sim.settings import RendererSettings
 from swabd.core.config import ConfigError, parse_section
 
 ROOT = Path(__file__).resolve().parents[1]

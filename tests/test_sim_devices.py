@@ -9,18 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hal_sim.devices import (
-    SimCamera,
-    make_devices,
-    matrix_to_rotvec,
-    rotvec_to_matrix,
-)
+from hal_sim.devices import SimCamera, make_devices
 from hal_sim.patient import nominal_patient
 from hal_sim.renderer import BlobTruth
 from hal_sim.settings import SimSettings
 from hal_sim.world import SimWorld
 from swabd.core.config import parse_section
 from swabd.core.hal import Arm, Camera, Pumps
+from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 CYCLE_S = 0.008

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hal_sim.renderer import BlobTruth, RendererSettings
+from hal_sim.renderer import BlobTruth
+from hal_sim.settings import RendererSettings
 from swabd.app.cli import check_config
 from swabd.app.registry import loads
 from swabd.core.config import ConfigError, parse_section

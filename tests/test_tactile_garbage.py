@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 import pytest
 
-from hal_sim.renderer import BlobTruth, RendererSettings
+from hal_sim.renderer import BlobTruth
+from hal_sim.settings import RendererSettings
 from swabd.core.config import ConfigError, parse_section
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import ContactStatus

@@ -31,7 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hal_sim.renderer import BlobTruth, RendererSettings, TactileRenderer
+from hal_sim.renderer import BlobTruth, TactileRenderer
+from hal_sim.settings import RendererSettings
 from swabd.core.config import ConfigError, parse_section
 from swabd.core.hal import TactileFrame
 from swabd.sensing.tactile import ReferenceBuilder, ReferenceFrame, TactileSettings

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hal_sim.renderer import RendererSettings
+from hal_sim.settings import RendererSettings
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.tactile import ContactExtractor, TactileSettings

@@ -53,7 +53,7 @@ def add_parser(sub, add_config: Callable[[argparse.ArgumentParser], None]) -> No
     add_config(ref)
     where = ref.add_mutually_exclusive_group()
     where.add_argument("--sim", action="store_true", help="the simulated pumps and camera")
-    where.add_argument("--devices", help="device paths from `hal_sim serve` (JSON file)")
+    where.add_argument("--devices", help="device paths from `swabd sim-serve` (JSON file)")
     ref.add_argument("--seed", type=int, default=1, help="--sim: bench seed (default 1)")
     ref.add_argument("--out", help="output .npz (default: [calibration] reference_file)")
     ref.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

@@ -12,6 +12,7 @@ import json
 import sys
 from collections.abc import Sequence
 
+from swabd.app import sim_serve
 from swabd.app.bench import run_cli as bench_cli
 from swabd.app.calibrate import add_parser as add_calibrate
 from swabd.app.calibrate import run_cli as calibrate_cli
@@ -82,11 +83,13 @@ def _parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="the daemon: real drivers, the 125 Hz loop, the operator")
     _add_config(run)
-    run.add_argument("--devices", help="device paths from `hal_sim serve` (JSON file)")
+    run.add_argument("--devices", help="device paths from `swabd sim-serve` (JSON file)")
     run.add_argument("--control-socket", help="override [control] socket_path")
     run.add_argument("--log-dir", help="override [daemon] log_dir")
 
-    loop = sub.add_parser("loopback", help="one real-time sampling: hal_sim serve + swabd run")
+    sim_serve.add_parser(sub, _add_config)
+
+    loop = sub.add_parser("loopback", help="one real-time sampling: swabd sim-serve + swabd run")
     _add_config(loop)
     loop.add_argument("--seed", type=int, default=1, help="patient seed (default 1)")
     loop.add_argument("--timeout", type=float, default=60.0, help="longest sampling, s")
@@ -175,6 +178,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.log_dir:
                 config = config.replace("daemon", log_dir=args.log_dir)
             return daemon_cli(config, args.devices)
+        if args.command == "sim-serve":
+            return sim_serve.run_cli(args)
         if args.command == "loopback":
             return loopback_cli(_load(args.config), args.seed, args.timeout, args.json)
         if args.command == "soak":

@@ -12,7 +12,7 @@ only while the cycle is healthy (no consecutive deadline misses, fresh inputs); 
 the phase. SIGTERM during a sampling aborts it (SAFE_RETRACT), the loop runs until the arm
 holds outside the mouth, then the log is finished, STOPPING=1, exit 0.
 
-``--devices FILE`` takes the device paths from a ``hal_sim serve`` paths file (loopback).
+``--devices FILE`` takes the device paths from a ``swabd sim-serve`` paths file (loopback).
 
 The persistent latch (``[daemon] state_file``, :class:`StateFile`): ``active`` while a sampling
 runs (from an accepted start until the daemon is back in IDLE after DONE and a reset), ``fault``
@@ -523,7 +523,7 @@ def _stale(record) -> bool:
 
 
 def open_camera(config: Config, devices: dict[str, str]):
-    """The tactile camera as configured (``devices``: overrides from `hal_sim serve`)."""
+    """The tactile camera as configured (``devices``: overrides from `swabd sim-serve`)."""
     from drivers.camera import OpenCvCamera
 
     settings = config.camera
@@ -533,14 +533,14 @@ def open_camera(config: Config, devices: dict[str, str]):
 
 
 def open_pumps(config: Config, devices: dict[str, str]):
-    """The pump link as configured (``devices``: overrides from `hal_sim serve`)."""
+    """The pump link as configured (``devices``: overrides from `swabd sim-serve`)."""
     from drivers.pumps import SerialPumps
 
     return SerialPumps(config.pumps, port=devices.get("pumps_port", config.pumps.port))
 
 
 def read_devices_file(path: str) -> dict[str, str]:
-    """The device paths a `hal_sim serve` wrote (``--devices FILE``)."""
+    """The device paths a `swabd sim-serve` wrote (``--devices FILE``)."""
     try:
         return json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as exc:

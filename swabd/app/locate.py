@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 
 from hal_sim.face import FaceRenderer, random_scene
-from hal_sim.locator import detection_error
 from swabd.app.registry import Config
 from swabd.calibration.files import load_force
+from swabd.evaluation.sim_locate import detection_error
 from swabd.evaluation.simulate import Episode
 from swabd.sensing.position.detect import Intrinsics, MouthDetector, Rejection
 from swabd.sensing.position.landmarks import make_provider
@@ -175,21 +175,28 @@ def _evaluate(config: Config, episodes: int, seed: int, as_json: bool) -> int:
     calibration = load_force(config)
     rows = []
     for index in range(episodes):
-        locator = Episode(config, calibration, seed, index).locator
+        episode = Episode(config, calibration, seed, index)
+        locator, detection = episode.locator, episode.mouth_detector
         t, pose = 0.0, locator.locate(0.0)
         while pose is None and t < config.sequencer.phase_timeout_s:
             t += config.cycle.period_s
             pose = locator.locate(t)
-        error = detection_error(locator)
+        error = detection_error(episode.world, detection)
         rows.append(
-            (pose is not None, t, locator.frames_rendered, sum(locator.rejections.values()), *error)
+            (
+                pose is not None,
+                t,
+                locator.frames_rendered,
+                sum(detection.rejections.values()),
+                *error,
+            )
         )
         if not as_json:
             found = f"{t:.3f} s" if pose is not None else "none"
             print(
                 f"episode {index:4d} detection {found}  point {error[0]:5.2f} mm  axis "
                 f"{error[1]:4.2f} deg  deepest {error[2]:5.1f} mm  frames {locator.frames_rendered}"
-                f"  rejected {dict(locator.rejections) or 0}"
+                f"  rejected {dict(detection.rejections) or 0}"
             )
     ok = [r for r in rows if r[0]]
     point, axis, deepest = (np.array([r[k] for r in ok]) for k in (4, 5, 6))

@@ -1,6 +1,6 @@
 """`swabd loopback` (`make loopback`): one full sampling in real time through the real drivers.
 
-Starts ``hal_sim serve`` (the simulated patient and hardware behind the pump pseudo-terminal,
+Starts ``swabd sim-serve`` (the simulated patient and hardware behind the pump pseudo-terminal,
 the Piper on slcan over a pseudo-terminal, the MJPEG camera stream and the mouth endpoint),
 then ``swabd run --devices`` (the daemon with its real drivers, in its own working directory
 so its relative ``[daemon] state_file`` is the run's own), waits for the start-up preparation
@@ -10,7 +10,7 @@ SIGTERM and the server, and prints the same summary as ``swabd sim``.
 The summary is computed the way :meth:`swabd.evaluation.simulate.Episode.run` computes
 it, with the same :class:`swabd.evaluation.simulate.EpisodeScore`, from two sources joined
 on CLOCK_MONOTONIC (system-wide): the daemon's MCAP log (each cycle record's ``time_s`` is
-its deadline on the monotonic clock) and the ground-truth trace ``hal_sim serve`` records
+its deadline on the monotonic clock) and the ground-truth trace ``swabd sim-serve`` records
 (``GET /trace``: world chunks and rendered frames; evaluation only, the daemon never reads
 it). docs/daemon.md ("The loopback summary") says how each field is measured and which cannot be.
 """
@@ -79,7 +79,7 @@ class LoopbackError(RuntimeError):
 
 @dataclass
 class ServeProcess:
-    """A ``python -m hal_sim serve`` subprocess and the device paths it wrote."""
+    """A ``swabd sim-serve`` subprocess and the device paths it wrote."""
 
     proc: subprocess.Popen
     paths: dict[str, Any]
@@ -117,8 +117,8 @@ def start_serve(config: Config, seed: int, work: Path, timeout_s: float = 30.0) 
         [
             sys.executable,
             "-m",
-            "hal_sim",
-            "serve",
+            "swabd",
+            "sim-serve",
             "--config",
             str(config.path.resolve()),
             "--seed",
@@ -129,7 +129,7 @@ def start_serve(config: Config, seed: int, work: Path, timeout_s: float = 30.0) 
         stdout=subprocess.DEVNULL,
     )
     try:
-        _wait_for(paths_file, proc, timeout_s, "hal_sim serve")
+        _wait_for(paths_file, proc, timeout_s, "swabd sim-serve")
         paths = json.loads(paths_file.read_text())
     except BaseException:
         stop_process(proc)
@@ -145,7 +145,7 @@ def start_daemon(
     cwd: Path,
     timeout_s: float = 30.0,
 ) -> DaemonProcess:
-    """``swabd run`` against ``hal_sim serve``'s devices, in working directory ``cwd`` (where
+    """``swabd run`` against ``swabd sim-serve``'s devices, in working directory ``cwd`` (where
     a relative ``[daemon] state_file`` lives); returns once its control socket exists."""
     cwd.mkdir(parents=True, exist_ok=True)
     out, err = cwd / "daemon.out", cwd / "daemon.err"
@@ -253,7 +253,7 @@ def post_json(url: str, body: dict[str, Any], timeout_s: float = 10.0) -> dict[s
 
 @dataclass
 class Trace:
-    """``hal_sim serve``'s ``/trace`` of one episode, on CLOCK_MONOTONIC."""
+    """``swabd sim-serve``'s ``/trace`` of one episode, on CLOCK_MONOTONIC."""
 
     state_s: np.ndarray  # the instant each world state is for (t0 + world time / rtf)
     world_s: np.ndarray
@@ -459,7 +459,7 @@ def score_sampling(
 def rig(
     config: Config, seed: int, work: Path, log_subdir: str
 ) -> Iterator[tuple[ServeProcess, DaemonProcess, Operator]]:
-    """`hal_sim serve` + `swabd run` against it, the daemon IDLE and ready; both stopped (and
+    """`swabd sim-serve` + `swabd run` against it, the daemon IDLE and ready; both stopped (and
     the daemon's stderr printed) on the way out, whatever happened."""
     log_dir = Path(config.daemon.log_dir).resolve() / log_subdir
     serve = start_serve(config, seed, work)

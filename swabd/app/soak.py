@@ -1,8 +1,8 @@
 """`swabd soak --minutes M [--json]` (`make soak`): loopback sampling after sampling.
 
-One ``hal_sim serve`` and one ``swabd run`` daemon for the whole run (what hours of operation
+One ``swabd sim-serve`` and one ``swabd run`` daemon for the whole run (what hours of operation
 look like to the daemon). Between samplings the daemon goes DONE -> ``ctl reset`` -> IDLE,
-``hal_sim serve`` seats the next seeded patient (``POST /episode``: patient ``i`` is the one of
+``swabd sim-serve`` seats the next seeded patient (``POST /episode``: patient ``i`` is the one of
 ``swabd sim --seed S`` episode ``i``; the arm model restarts at home, motors off) once the
 gripper has released the swab, and after :data:`SEAT_S` the soak sends ``ctl start``. A sampling
 that ended with the swab still in the mouth (a stop in place, e.g. the arm's link lost) is

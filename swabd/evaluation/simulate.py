@@ -33,7 +33,7 @@ from typing import Any, Protocol, Self
 import numpy as np
 
 from hal_sim.devices import make_devices
-from hal_sim.locator import LocatorConfig, SimMouthLocator
+from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import random_patient
 from hal_sim.world import SimWorld
 from swabd.calibration.common import CalibrationConfig
@@ -42,10 +42,12 @@ from swabd.control.cycle import Cycle, CycleConfig, CycleRecord
 from swabd.control.sequencer import Phase, Step, TaskMode
 from swabd.core.config import ConfigError
 from swabd.evaluation.fault_injection import FAULT_KINDS, FaultInjector, plan_fault
+from swabd.evaluation.sim_locate import GivenLandmarkDetection
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.writer import LogSettings, LogWriter, check_disk_budget, default_metadata
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration
+from swabd.sensing.position import PositionSettings
 
 FORCE_EVAL_RANGE_N = (0.05, 0.35)
 MAX_EPISODE_S = 60.0
@@ -53,9 +55,12 @@ WARM_UP_S = 0.2  # devices streaming before the start command (the sampling is t
 AFTERMATH_S = 0.5  # with an injected fault, the world is watched this long after DONE/HOLD
 
 
-class EpisodeConfig(CycleConfig, CalibrationConfig, LocatorConfig, Protocol):
+class EpisodeConfig(CycleConfig, CalibrationConfig, Protocol):
     """The sections a simulated episode reads (its cycle, calibrations, world, locator and
     log); the app's ``Config`` has them all, and pickles (the episodes of ``--jobs``)."""
+
+    @property
+    def position(self) -> PositionSettings: ...  # the simulated RGB-D camera and its detection
 
     @property
     def log(self) -> LogSettings: ...
@@ -99,7 +104,7 @@ def fault_kind(reason: str) -> str:
 class EpisodeScore:
     """The scoring of one sampling, cycle by cycle (the definitions above), shared by the
     stepped simulation (:meth:`Episode.run`) and the loopback (``swabd/app/loopback.py``: the
-    daemon's log joined with ``hal_sim serve``'s trace), so both report the same numbers."""
+    daemon's log joined with ``swabd sim-serve``'s trace), so both report the same numbers."""
 
     def __init__(self, config: CycleConfig) -> None:
         self.config = config
@@ -240,7 +245,8 @@ class Episode:
         self.patient = random_patient(config.sim, rng)
         self.world = SimWorld(config.sim, self.patient, rng)
         self.devices = make_devices(self.world, rng)
-        self.locator = SimMouthLocator.for_config(self.world, config, rng)
+        self.mouth_detector = GivenLandmarkDetection(config.position)
+        self.locator = SimMouthLocator(self.world, config.position, self.mouth_detector, rng)
         self.injector = None
         camera, arm, pumps = self.devices.camera, self.devices.arm, self.devices.pumps
         if fault:
