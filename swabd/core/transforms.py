@@ -11,21 +11,22 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
-WORLD_UP = np.array([0.0, 0.0, 1.0])
+WORLD_UP: NDArray[np.float64] = np.array([0.0, 0.0, 1.0])
 
 
-def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+def rotvec_to_matrix(rotvec: NDArray[np.float64]) -> NDArray[np.float64]:
     """Rodrigues' formula."""
     angle = float(np.linalg.norm(rotvec))
     if angle < 1e-12:
         return np.eye(3)
     k = np.asarray(rotvec, dtype=float) / angle
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=np.float64)
     return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
 
 
-def matrix_to_rotvec(matrix: np.ndarray) -> np.ndarray:
+def matrix_to_rotvec(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
     """Inverse of :func:`rotvec_to_matrix`, robust near 0 and pi."""
     cos_angle = max(-1.0, min(1.0, (float(np.trace(matrix)) - 1.0) / 2.0))
     angle = math.acos(cos_angle)
@@ -47,24 +48,24 @@ def matrix_to_rotvec(matrix: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class InsertionFrame:
-    origin_m: np.ndarray  # world
-    rotation: np.ndarray  # world <- insertion (columns: x, y, z axes in world)
-    rotvec: np.ndarray  # the same rotation as a rotation vector (tool orientation target)
+    origin_m: NDArray[np.float64]  # world
+    rotation: NDArray[np.float64]  # world <- insertion (columns: x, y, z axes in world)
+    rotvec: NDArray[np.float64]  # the same rotation as a rotation vector (tool orientation target)
 
-    def to_world(self, point_m: np.ndarray) -> np.ndarray:
+    def to_world(self, point_m: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.origin_m + self.rotation @ point_m
 
-    def to_frame(self, point_world_m: np.ndarray) -> np.ndarray:
+    def to_frame(self, point_world_m: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.rotation.T @ (point_world_m - self.origin_m)
 
-    def vector_to_world(self, vector: np.ndarray) -> np.ndarray:
+    def vector_to_world(self, vector: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.rotation @ vector
 
-    def vector_to_frame(self, vector_world: np.ndarray) -> np.ndarray:
+    def vector_to_frame(self, vector_world: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.rotation.T @ vector_world
 
 
-def insertion_frame(point_m: np.ndarray, axis: np.ndarray) -> InsertionFrame:
+def insertion_frame(point_m: NDArray[np.float64], axis: NDArray[np.float64]) -> InsertionFrame:
     """The insertion frame for a sampling point and an insertion direction (world)."""
     z = np.asarray(axis, dtype=float)
     norm = float(np.linalg.norm(z))

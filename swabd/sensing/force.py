@@ -25,9 +25,9 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from swabd.core.config import param
 
@@ -74,7 +74,7 @@ class AxisCalibration:
 
 @dataclass(frozen=True)
 class ForceEstimate:
-    force_n: np.ndarray  # (3,) tool frame, force on the swab tip
+    force_n: NDArray[np.float64]  # (3,) tool frame, force on the swab tip
     magnitude_n: float
     over_range: bool
     over_range_axes: str  # e.g. "x" or "xz"; "" when in range
@@ -82,27 +82,28 @@ class ForceEstimate:
 
 @dataclass(frozen=True)
 class ForceCalibration:
-    image_to_tool: np.ndarray  # (2, 2)
+    image_to_tool: NDArray[np.float64]  # (2, 2)
     axes: tuple[AxisCalibration, AxisCalibration, AxisCalibration]
     gripper_kpa: float
     samples: int
     source: str
-    provenance: dict[str, Any] = field(default_factory=dict)  # who, when, from what
+    # who, when, from what: a JSON table the daemon logs and never interprets
+    provenance: dict[str, object] = field(default_factory=dict)
 
     def tactile_offset_px(
         self, x_px: float, y_px: float, r_px: float, zero: tuple[float, float, float]
-    ) -> np.ndarray:
+    ) -> NDArray[np.float64]:
         """The tactile coordinate t (tool frame, px) of a blob relative to the zero blob."""
         return self.tactile_from_offset(x_px - zero[0], y_px - zero[1], r_px - zero[2])
 
-    def tactile_from_offset(self, du_px: float, dv_px: float, dr_px: float) -> np.ndarray:
+    def tactile_from_offset(self, du_px: float, dv_px: float, dr_px: float) -> NDArray[np.float64]:
         """t from the blob's image offset (du, dv) and radius change dr."""
         # Python floats: the same IEEE arithmetic as numpy scalars, at a fraction of the cost
         (m00, m01), (m10, m11) = self.image_to_tool.tolist()
         return np.array([m00 * du_px + m01 * dv_px, m10 * du_px + m11 * dv_px, -dr_px])
 
-    def estimate(self, t_px: np.ndarray, margin_px: float) -> ForceEstimate:
-        values = []
+    def estimate(self, t_px: NDArray[np.float64], margin_px: float) -> ForceEstimate:
+        values: list[float] = []
         bad = ""
         for i, (axis, t) in enumerate(zip(self.axes, np.asarray(t_px).tolist(), strict=True)):
             values.append(axis.force_n(t))
@@ -161,7 +162,7 @@ class ForceCalibration:
             data = json.loads(text)
             if not isinstance(data, dict):
                 raise ValueError("not a JSON object")
-            provenance: dict[str, Any] = {}
+            provenance: dict[str, object] = {}
             if data.get("format") == _LEGACY_FORMAT:
                 if not legacy:
                     raise ValueError(
@@ -175,18 +176,20 @@ class ForceCalibration:
                         f"format_version {version!r} not supported (this swabd reads "
                         f"{FORMAT_VERSION}): re-run `swabd calibrate force`"
                     )
-                provenance = data.get("provenance")
-                if not isinstance(provenance, dict) or not provenance.get("created_utc"):
+                made = data.get("provenance")
+                if not isinstance(made, dict) or not made.get("created_utc"):
                     raise ValueError("provenance missing (who made it, when, from what)")
+                provenance = made
             else:
                 raise ValueError(f"unknown format {data.get('format')!r}")
             matrix = np.array(data["image_to_tool"], dtype=float)
             if matrix.shape != (2, 2) or not np.all(np.isfinite(matrix)):
                 raise ValueError("image_to_tool must be a finite 2x2 matrix")
-            axes = tuple(
+            ax, ay, az = (
                 AxisCalibration(**{k: float(v) for k, v in data["axes"][name].items()})
                 for name in AXES
             )
+            axes = (ax, ay, az)
             for name, axis in zip(AXES, axes, strict=True):
                 if not all(math.isfinite(v) for v in vars(axis).values()):
                     raise ValueError(f"axis {name} has a non-finite coefficient")
@@ -214,20 +217,21 @@ class CalibrationSample:
     offset_px: tuple[float, float, float]  # blob (du, dv, dr) from the zero blob, image px
 
 
-def fit_image_to_tool(samples: list[CalibrationSample]) -> np.ndarray:
+def fit_image_to_tool(samples: list[CalibrationSample]) -> NDArray[np.float64]:
     """Orthogonal Procrustes: the 2x2 map taking image offsets onto the lateral force axes."""
     lateral = [s for s in samples if s.axis in (0, 1) and abs(s.force_n) > 0.0]
     if len(lateral) < 4:
         raise ValueError("need lateral samples on both x and y to fit the image rotation")
-    src = np.array([[s.offset_px[0], s.offset_px[1]] for s in lateral])
+    src = np.array([[s.offset_px[0], s.offset_px[1]] for s in lateral], dtype=np.float64)
     dst = np.zeros_like(src)
     for row, s in zip(dst, lateral, strict=True):
         row[s.axis] = math.copysign(math.hypot(*s.offset_px[:2]), s.force_n)
     u, _, vt = np.linalg.svd(dst.T @ src)
-    return u @ vt
+    rotation: NDArray[np.float64] = u @ vt  # (numpy's svd stubs drop the dtype)
+    return rotation
 
 
-def fit_axis(t_px: np.ndarray, force_n: np.ndarray) -> AxisCalibration:
+def fit_axis(t_px: NDArray[np.float64], force_n: NDArray[np.float64]) -> AxisCalibration:
     """Least-squares odd quadratic through the origin."""
     design = np.column_stack([t_px, t_px * np.abs(t_px)])
     (a1, a2), *_ = np.linalg.lstsq(design, force_n, rcond=None)
@@ -257,7 +261,7 @@ def fit(samples: list[CalibrationSample], gripper_kpa: float, source: str) -> Fo
             t = np.array([-s.offset_px[2] for s in own])
         axes.append(fit_axis(t, np.array([s.force_n for s in own])))
     # the least a file must say about itself; `swabd calibrate force` adds the rest
-    provenance = {
+    provenance: dict[str, object] = {
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "source": source,
     }

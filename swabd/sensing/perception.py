@@ -14,6 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
@@ -30,7 +31,7 @@ from swabd.sensing.tactile import (
 )
 from swabd.sensing.tactile_fcn import extractor_factory
 
-_NAN3 = np.full(3, math.nan)
+_NAN3: NDArray[np.float64] = np.full(3, math.nan)
 NO_FORCE = ForceEstimate(_NAN3, math.nan, False, "")
 
 
@@ -40,7 +41,7 @@ class Percept:
     blob: FilteredBlob
     frame_time_s: float  # capture time of the newest frame seen (NaN: none yet)
     invalid_frames: int  # consecutive INVALID frames
-    tactile_px: np.ndarray  # (3,) t, tool frame (NaN until gripped / when the blob is lost)
+    tactile_px: NDArray[np.float64]  # (3,) t, tool frame (NaN until gripped / blob lost)
     force: ForceEstimate  # NaN until gripped / when the blob is lost
     reference_ready: bool
     zero_ready: bool
@@ -194,7 +195,7 @@ class Perception:
         )
         return self.calibration.estimate(t, self.force_settings.range_margin_px).over_range_axes
 
-    def _force(self, blob: FilteredBlob) -> tuple[np.ndarray, ForceEstimate]:
+    def _force(self, blob: FilteredBlob) -> tuple[NDArray[np.float64], ForceEstimate]:
         zero = self.zero
         if zero is None or not blob.valid:
             return _NAN3, NO_FORCE

@@ -55,6 +55,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from filterpy.kalman import KalmanFilter
+from numpy.typing import NDArray
 
 from swabd.core.config import ConfigError, param
 from swabd.core.hal import TactileFrame
@@ -134,7 +135,7 @@ class TactileSettings:
             )
 
 
-def _format_reason(image: np.ndarray, width: int, height: int) -> str:
+def _format_reason(image: NDArray[np.generic], width: int, height: int) -> str:
     """Why the array cannot be a frame of this camera, or ''."""
     if (
         not isinstance(image, np.ndarray)
@@ -157,7 +158,7 @@ class ReferenceFrame:
     """The bare film (no contact): float32 BGR average of N frames, with the camera settings
     it was taken with, so a reference is never silently reused under other exposure/gain."""
 
-    image: np.ndarray  # float32 H x W x 3
+    image: NDArray[np.float32]  # H x W x 3
     camera_settings: dict[str, float | str]
 
     @property
@@ -208,7 +209,7 @@ class ReferenceBuilder:
         # and averages in ~1 ms (the float64 sum took ~17 ms in the cycle that completed it)
         self._sum = np.zeros((settings.image_height_px, settings.image_width_px, 3), np.float32)
         self._count = 0
-        self._previous: np.ndarray | None = None
+        self._previous: NDArray[np.uint8] | None = None
         self.rejected = 0
         self.last_reason = ""
 
@@ -265,12 +266,12 @@ class FilmGeometry:
     pixel, exactly ``frame[::step, ::step]``): the settings' part of an extractor."""
 
     inner_radius_px: float  # the sensing radius less the mask margin
-    mask: np.ndarray  # float32 H x W: 1 inside the eroded sensing area
-    band: np.ndarray  # uint8 H x W: 1 on the ring between the eroded area and the film's edge
+    mask: NDArray[np.float32]  # H x W: 1 inside the eroded sensing area
+    band: NDArray[np.uint8]  # H x W: 1 on the ring between the eroded area and the film's edge
     coarse_shape: tuple[int, int]
-    mask_c: np.ndarray  # uint8, coarse: 1 inside the eroded area
-    mask_c255: np.ndarray  # the same, 0 / 255
-    gain_idx: np.ndarray  # flat coarse indices of at most ~1000 gain samples over the area
+    mask_c: NDArray[np.uint8]  # coarse: 1 inside the eroded area
+    mask_c255: NDArray[np.uint8]  # the same, 0 / 255
+    gain_idx: NDArray[np.intp]  # flat coarse indices of at most ~1000 gain samples over the area
     mask_count_c: int
     use_resize: bool  # cv2.resize(INTER_NEAREST) samples exactly frame[::step, ::step]
 
@@ -396,7 +397,9 @@ class ContactExtractor:
         self._trusted_gain = gain
         return ""
 
-    def _threshold_coarse(self, ratio: np.ndarray, gain: float) -> tuple[np.ndarray, int, int]:
+    def _threshold_coarse(
+        self, ratio: NDArray[np.float32], gain: float
+    ) -> tuple[NDArray[np.uint8], int, int]:
         """The coarse samples beyond the relative threshold on the polarity's side (the blob:
         a 0/255 map and its count) and the count on the opposite side, inside the sensing
         area. Shared with the fcn extractor (its plausibility check)."""
@@ -406,19 +409,21 @@ class ContactExtractor:
         pressed_cmp, other_cmp = (
             (cv2.CMP_LT, cv2.CMP_GT) if self._sign > 0 else (cv2.CMP_GT, cv2.CMP_LT)
         )
-        cv2.compare(ratio, pressed_limit, pressed_cmp, dst=self._blob_c)
-        blob_c = cv2.bitwise_and(self._blob_c, self._mask_c255, dst=self._blob_c)
-        cv2.compare(ratio, other_limit, other_cmp, dst=self._other_c)
-        other = cv2.countNonZero(cv2.bitwise_and(self._other_c, self._mask_c255, dst=self._other_c))
+        # cv2 writes into the buffers given as dst (and returns them)
+        blob_c, other_c = self._blob_c, self._other_c
+        cv2.compare(ratio, pressed_limit, pressed_cmp, dst=blob_c)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
+        cv2.bitwise_and(blob_c, self._mask_c255, dst=blob_c)
+        cv2.compare(ratio, other_limit, other_cmp, dst=other_c)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
+        other = cv2.countNonZero(cv2.bitwise_and(other_c, self._mask_c255, dst=other_c))
         return blob_c, cv2.countNonZero(blob_c), other
 
-    def _gain(self, ratio: np.ndarray) -> float:
+    def _gain(self, ratio: NDArray[np.float32]) -> float:
         """Global lighting gain: the median ratio over the sensing area (the blob is small)."""
         gains = ratio.ravel()[self._gain_idx]
         mid = gains.size // 2
         return float(np.partition(gains, mid)[mid])
 
-    def _coarse_ratio(self, frame: TactileFrame) -> tuple[str, np.ndarray, float]:
+    def _coarse_ratio(self, frame: TactileFrame) -> tuple[str, NDArray[np.float32], float]:
         """The frame-level checks on the coarse sample, then the frame/reference ratio and the
         global gain: ("", ratio, gain), or (the INVALID reason, ..., NaN). Shared with the fcn
         extractor (swabd/sensing/tactile_fcn.py): the same buffers and the same reasons."""
@@ -446,12 +451,13 @@ class ContactExtractor:
         if cv2.mean(grey, mask=self._mask_c)[0] < s.black_max_mean_level:
             return "black frame", self._ratio_c, math.nan
         if cv2.minMaxLoc(flat)[1] >= 255.0 and (
-            cv2.countNonZero(cv2.compare(flat, 255, cv2.CMP_EQ))
+            cv2.countNonZero(cv2.compare(flat, 255, cv2.CMP_EQ))  # type: ignore[call-overload]  # OpenCV takes a scalar src2
             > s.saturated_max_fraction * sample.size
         ):
             return "saturated frame", self._ratio_c, math.nan
         # -- frame/reference ratio and the global gain
-        ratio = cv2.multiply(grey, self._inv_ref_c, dst=self._ratio_c, dtype=cv2.CV_32F)
+        ratio = self._ratio_c  # cv2 writes into dst (and returns it)
+        cv2.multiply(grey, self._inv_ref_c, dst=ratio, dtype=cv2.CV_32F)
         gain = self._gain(ratio)
         if gain <= 0.0:
             return "black frame", ratio, math.nan
@@ -546,7 +552,7 @@ class ContactExtractor:
         return self._measure_weighted(frame, weight, x0, y0, contrast)
 
     def _measure_weighted(
-        self, frame: TactileFrame, weight: np.ndarray, x0: int, y0: int, contrast: float
+        self, frame: TactileFrame, weight: NDArray[np.float32], x0: int, y0: int, contrast: float
     ) -> BlobMeasurement:
         """The blob from its coverage ``weight`` (a window at (x0, y0) of the image): area,
         size and roundness checks, then the centre and the radius from the moments. Shared
@@ -707,7 +713,7 @@ class BlobFilter:
         self._in_contact = False
         self._x_list: list[float] = []  # kf.x as floats, refreshed when the state changes
 
-    def _reset(self, z: np.ndarray, time_s: float) -> None:
+    def _reset(self, z: NDArray[np.float64], time_s: float) -> None:
         s = self.settings
         kf = self._kf
         kf.x = np.concatenate((z, np.zeros(3))).reshape(6, 1)

@@ -36,10 +36,11 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import cast
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from swabd.core.config import ConfigError
 from swabd.core.hal import TactileFrame
@@ -75,7 +76,7 @@ class ModelInfo:
     size_multiple: int  # input height and width must be multiples of this
     input_name: str
     version: str
-    raw: dict[str, Any]
+    raw: dict[str, object]  # the whole sidecar (for tools and tests)
     threshold_logit: float  # a cell is contact above this logit (0: p = 0.5)
     output_stride: int  # the output is upsampled (bilinear) by this to the input cells
 
@@ -121,6 +122,7 @@ class ContactModel:
         if not path.is_file():
             raise ValueError(f"{path}: no such model file")
         self.info = read_sidecar(path)
+        self.run: Callable[[NDArray[np.float32]], NDArray[np.float32]]
         if backend == "opencv":
             try:
                 self._net = cv2.dnn.readNetFromONNX(str(path))
@@ -151,17 +153,20 @@ class ContactModel:
         else:
             raise ValueError(f"unknown backend {backend!r} (allowed: {', '.join(BACKENDS)})")
 
-    def _upsample(self, logits: np.ndarray, blob: np.ndarray) -> np.ndarray:
+    def _upsample(
+        self, logits: NDArray[np.float32], blob: NDArray[np.float32]
+    ) -> NDArray[np.float32]:
         if self.info.output_stride == 1:
             return logits
         size = (blob.shape[3], blob.shape[2])
-        return cv2.resize(logits, size, interpolation=cv2.INTER_LINEAR)
+        # (cv2's stubs do not carry the dtype: resize keeps float32)
+        return cast("NDArray[np.float32]", cv2.resize(logits, size, interpolation=cv2.INTER_LINEAR))
 
-    def _run_opencv(self, blob: np.ndarray) -> np.ndarray:
+    def _run_opencv(self, blob: NDArray[np.float32]) -> NDArray[np.float32]:
         self._net.setInput(blob)
         return self._upsample(self._net.forward()[0, 0], blob)
 
-    def _run_onnxruntime(self, blob: np.ndarray) -> np.ndarray:
+    def _run_onnxruntime(self, blob: NDArray[np.float32]) -> NDArray[np.float32]:
         return self._upsample(self._session.run(None, {self.info.input_name: blob})[0][0, 0], blob)
 
 
@@ -252,7 +257,7 @@ class InputGrid:
         self.blob = np.zeros((1, 2, nr, nc), np.float32)
         self.blob[0, 1] = cv2.resize(film, (nc, nr), interpolation=cv2.INTER_AREA)
 
-    def fill(self, ratio_c: np.ndarray, gain: float) -> np.ndarray:
+    def fill(self, ratio_c: NDArray[np.float32], gain: float) -> NDArray[np.float32]:
         """The network input for the coarse frame/reference ratio and the global gain."""
         rel, sign = self._rel, self.sign
         # rel = sign * (1 - ratio / gain), as one affine map, written into the padded crop
@@ -291,9 +296,9 @@ class FcnContactExtractor(ContactExtractor):
         self._member_c = np.zeros((nr * p, nc * p), np.uint8)
         self._mask_u8 = np.zeros((nr, nc), np.uint8)
         #: the last frame's network logits (for tools and tests)
-        self.logits: np.ndarray | None = None
+        self.logits: NDArray[np.float32] | None = None
 
-    def network_input(self, image: np.ndarray) -> tuple[np.ndarray, float]:
+    def network_input(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], float]:
         """The network's input for a valid frame and the global gain, computed exactly as in
         :meth:`extract` (for training and tools; no validity checks, no state change)."""
         s = self.settings
@@ -304,7 +309,8 @@ class FcnContactExtractor(ContactExtractor):
         else:
             sample = np.ascontiguousarray(image[::step, ::step])
         grey = cv2.cvtColor(sample, cv2.COLOR_BGR2GRAY)
-        ratio = cv2.multiply(grey, self._inv_ref_c, dtype=cv2.CV_32F)
+        # (cv2's stubs do not carry the dtype: CV_32F)
+        ratio = cast("NDArray[np.float32]", cv2.multiply(grey, self._inv_ref_c, dtype=cv2.CV_32F))
         gain = self._gain(ratio)
         return self.grid.fill(ratio, gain).copy(), gain
 
@@ -317,7 +323,7 @@ class FcnContactExtractor(ContactExtractor):
         # -- segmentation
         logits = self.model.run(self.grid.fill(ratio, gain))
         self.logits = logits
-        cv2.compare(logits, self._threshold, cv2.CMP_GT, dst=self._mask_u8)
+        cv2.compare(logits, self._threshold, cv2.CMP_GT, dst=self._mask_u8)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
         n, labels, stats, centroids = cv2.connectedComponentsWithStats(
             self._mask_u8, connectivity=8, ltype=cv2.CV_16U
         )
@@ -328,9 +334,10 @@ class FcnContactExtractor(ContactExtractor):
         # -- plausibility on the coarse grid: what is not the segmented blob must match
         blob_c, pressed, other = self._threshold_coarse(ratio, gain)
         in_blob = 0
-        member = None
+        member: NDArray[np.uint8] | None = None
         if component is not None:
-            member = cv2.dilate(component, self._kernel)
+            # (cv2's stubs do not carry the dtype: dilate keeps uint8)
+            member = cast("NDArray[np.uint8]", cv2.dilate(component, self._kernel))
             if pressed:
                 p = self.grid.pool
                 cv2.resize(
@@ -364,7 +371,7 @@ class FcnContactExtractor(ContactExtractor):
         self,
         frame: TactileFrame,
         gain: float,
-        member: np.ndarray,
+        member: NDArray[np.uint8],
         box: tuple[int, int, int, int],
         centroid: tuple[float, float],
         area_cells: int,
