@@ -1,8 +1,10 @@
 """The tactile sensor camera through OpenCV ``VideoCapture`` (``swabd.core.hal.Camera``).
 
-One capture thread per camera opens the source, negotiates the format and the fixed image
-controls, then reads frames in a loop and keeps ONLY the newest one (a lock-protected reference
-swap: no queue, nothing can pile up behind a slow consumer). ``latest()`` never blocks on I/O.
+One capture thread per camera (started by ``open()``: the constructor does no I/O) opens the
+source, negotiates the format and the fixed image controls, then reads frames in a loop and
+keeps ONLY the newest one (a lock-protected reference swap: no queue, nothing can pile up
+behind a slow consumer). ``latest()`` never blocks on I/O. The camera has no commands:
+``activate()`` only changes its lifecycle state (``swabd.core.device``).
 
 Sources (``[camera] source``):
 
@@ -16,7 +18,7 @@ Sources (``[camera] source``):
   the end, so a deleted or truncated file is noticed) and its end without looping is a
   disconnect.
 
-What is checked and what is fatal (``fault()`` non-empty while it lasts):
+What is checked and what is fatal (``link_fault()`` non-empty while it lasts):
 
 - fatal: the source cannot be opened or stops delivering (read failure, end of a non-looping
   file); no new frame for more than ``stale_frame_periods`` nominal periods; the granted frame
@@ -52,6 +54,7 @@ import cv2
 import numpy as np
 
 from swabd.core.config import ConfigError, param
+from swabd.core.device import DeviceBase
 from swabd.core.hal import TactileFrame
 
 # V4L2_CID_EXPOSURE_AUTO values (OpenCV's V4L2 backend passes CAP_PROP_AUTO_EXPOSURE through)
@@ -141,12 +144,22 @@ def _close(a: float, b: float) -> bool:
     return abs(a - b) <= max(1.0, 0.02 * abs(b))
 
 
-class OpenCvCamera:
+#: :meth:`OpenCvCamera.stats` keys, written by the capture thread only
+COUNTERS = (
+    "open_attempts",
+    "reconnect_attempts",  # opens after a failure (not the first, not file loops)
+    "reconnects",  # successful opens after a failure
+    "file_loops",
+    "read_failures",
+)
+
+
+class OpenCvCamera(DeviceBase):
     """``swabd.core.hal.Camera`` over ``cv2.VideoCapture`` with a capture thread (see module doc).
 
     ``clock`` stamps frames and judges freshness (the cycle's clock, monotonic seconds);
     ``capture_factory(source, api, params)`` builds the capture (tests inject fakes). The
-    thread starts in ``__init__``; ``close()`` stops it and releases the source.
+    thread starts in ``open()``; ``close()`` stops it and releases the source.
     """
 
     def __init__(
@@ -155,31 +168,37 @@ class OpenCvCamera:
         clock: Callable[[], float] = time.monotonic,
         capture_factory: Callable[..., Any] | None = None,
     ) -> None:
+        super().__init__("camera", COUNTERS)
         self.settings = settings
         self._clock = clock
         self._factory = capture_factory or cv2.VideoCapture
         self._kind = source_kind(settings.source)
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
         self._frame: TactileFrame | None = None
         self._sequence = 0
         self._negotiated: dict[str, float | str] = {}
         self._warnings: list[str] = []
         self._format_fault = ""
-        self._link_fault = "camera: not opened yet"
+        self._capture_fault = "camera: not opened yet"
         self._opened_at: float | None = None
         self._times: collections.deque[float] = collections.deque(maxlen=settings.fps_window_frames)
         self._backoff = Backoff(settings.reconnect_initial_s, settings.reconnect_max_s)
-        #: counters (read by status and tests; written by the capture thread only)
-        self.open_attempts = 0
-        self.reconnect_attempts = 0  # opens after a failure (not the first, not file loops)
-        self.reconnects = 0  # successful opens after a failure
-        self.file_loops = 0
-        self.read_failures = 0
+        #: the reconnect delays used, newest last (read by status and tests)
         self.backoff_delays: collections.deque[float] = collections.deque(maxlen=64)
         self._period_s = 1.0 / settings.fps
-        self._thread = threading.Thread(target=self._run, name="camera-capture", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+
+    # -- lifecycle (swabd.core.device) -----------------------------------------------------------
+    def _open(self) -> None:
+        self._thread = self._spawn(self._run, "camera-capture")
+
+    def _wait_ready(self, timeout_s: float) -> str:
+        if self._wait_for(lambda: self.latest() is not None, timeout_s):
+            return ""
+        return f"no frame within {timeout_s} s ({self.link_fault() or 'silent'})"
+
+    def _close(self) -> None:
+        assert self._thread is not None
+        self._thread.join(timeout=5.0)
 
     # -- hal.Camera ----------------------------------------------------------------------------
 
@@ -214,15 +233,11 @@ class OpenCvCamera:
             return math.inf
         return (self._clock() if now is None else now) - frame.capture_time_s
 
-    def link_fault(self) -> str:
-        """The hal interface's name for :meth:`fault` (checked by the safety supervisor)."""
-        return self.fault()
-
-    def fault(self, now: float | None = None) -> str:
-        """'' while healthy, else a one-line reason."""
+    def _link_fault(self) -> str:
+        """'' while healthy, else a one-line reason (at ``clock()`` now)."""
         with self._lock:
             link, fmt, frame, opened_at = (
-                self._link_fault,
+                self._capture_fault,
                 self._format_fault,
                 self._frame,
                 self._opened_at,
@@ -231,7 +246,7 @@ class OpenCvCamera:
             return link
         if fmt:
             return fmt
-        now = self._clock() if now is None else now
+        now = self._clock()
         limit = self.settings.stale_frame_periods * self._period_s
         since = frame.capture_time_s if frame is not None else opened_at
         if since is None or (frame is None and now - since <= limit):
@@ -244,25 +259,15 @@ class OpenCvCamera:
             )
         return ""
 
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-
-    def __enter__(self) -> OpenCvCamera:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     # -- capture thread ------------------------------------------------------------------------
 
-    def _set_link_fault(self, reason: str) -> None:
+    def _set_capture_fault(self, reason: str) -> None:
         with self._lock:
-            self._link_fault = reason
+            self._capture_fault = reason
 
-    def _open(self) -> Any | None:
+    def _open_capture(self) -> Any | None:
         s = self.settings
-        self.open_attempts += 1
+        self._count("open_attempts")
         timeout_ms = int(s.read_timeout_s * 1000)
         if self._kind == "device":
             target = os.path.realpath(s.source)
@@ -390,35 +395,36 @@ class OpenCvCamera:
         """Back off before the next open; False when asked to stop."""
         delay = self._backoff.next_delay()
         self.backoff_delays.append(delay)
-        self._set_link_fault(f"{failure}; retry {self.reconnect_attempts + 1} in {delay:g} s")
-        return not self._stop.wait(delay)
+        retry = self._counts["reconnect_attempts"] + 1
+        self._set_capture_fault(f"{failure}; retry {retry} in {delay:g} s")
+        return not self._closing.wait(delay)
 
     def _run(self) -> None:
         s = self.settings
         failed = False  # a failure happened since the last good connection
         cap = None
-        while not self._stop.is_set():
+        while not self._closing.is_set():
             if cap is None:
                 if failed:
-                    self.reconnect_attempts += 1
-                cap = self._open()
+                    self._count("reconnect_attempts")
+                cap = self._open_capture()
                 if cap is None:
                     failed = True
                     if not self._wait_reconnect(f"camera: cannot open {s.source}"):
                         break
                     continue
                 if failed:
-                    self.reconnects += 1
-                self._set_link_fault("")
+                    self._count("reconnects")
+                self._set_capture_fault("")
             ok, reason = self._read_loop(cap)
             cap.release()
             cap = None
             if ok:  # end of a looping file: re-open at once (not a failure)
-                self.file_loops += 1
+                self._count("file_loops")
                 continue
-            if self._stop.is_set():
+            if self._closing.is_set():
                 break
-            self.read_failures += 1
+            self._count("read_failures")
             failed = True
             if not self._wait_reconnect(reason):
                 break
@@ -432,11 +438,11 @@ class OpenCvCamera:
         next_due = time.monotonic()
         previous: np.ndarray | None = None
         frames = 0
-        while not self._stop.is_set():
+        while not self._closing.is_set():
             if paced:
                 # absolute schedule at the file's rate; after a stall, restart it (no bursts)
                 delay = next_due - time.monotonic()
-                if delay > 0.0 and self._stop.wait(delay):
+                if delay > 0.0 and self._closing.wait(delay):
                     return False, "camera: stopped"
                 now_wall = time.monotonic()
                 next_due = max(next_due + self._period_s, now_wall)

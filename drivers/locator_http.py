@@ -1,14 +1,15 @@
 """``swabd.core.hal.MouthLocator`` from an HTTP JSON endpoint (``swabd sim-serve``'s ``/mouth``).
 
 The endpoint answers ``GET`` with ``{"point_m": [x, y, z], "axis": [x, y, z]}`` in the world
-(arm base) frame. A background thread does every fetch; :meth:`locate` only returns the
-newest cached :class:`~swabd.core.hal.MouthPose` and never blocks on I/O.
+(arm base) frame. A background thread (started by ``open()``; the constructor does no I/O)
+does every fetch; :meth:`locate` only returns the newest cached
+:class:`~swabd.core.hal.MouthPose` and never blocks on I/O.
 
 Freshness: the pose's ``capture_time_s`` is ``clock()`` when its fetch completed (the clock the
 cycle runs on), and the sequencer drops detections older than ``locate_max_age_s``. So the
 thread keeps fetching every ``refresh_s`` while :meth:`locate` is being called (like a
 detector running while LOCATE asks for it) and goes idle ``idle_s`` after the last call. One
-fetch is made at construction, so a wrong URL shows in :meth:`fault` before any motion.
+fetch is made at ``open()``, so a wrong URL shows in :meth:`link_fault` before any motion.
 
 Limits: no authentication, loopback use only; a failed fetch is retried at the refresh period
 (the last good pose stays cached and ages out through its timestamp).
@@ -17,6 +18,7 @@ Limits: no authentication, loopback use only; a failed fetch is retried at the r
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 import urllib.request
@@ -24,6 +26,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from swabd.core.device import DeviceBase
 from swabd.core.hal import MouthPose
 
 
@@ -50,7 +53,7 @@ def parse_mouth(payload: object) -> tuple[np.ndarray, np.ndarray]:
     return point, axis / norm
 
 
-class HttpMouthLocator:
+class HttpMouthLocator(DeviceBase):
     """The mouth detection served at ``url``; see the module docstring."""
 
     def __init__(
@@ -62,6 +65,7 @@ class HttpMouthLocator:
         refresh_s: float = 0.1,
         idle_s: float = 1.0,
     ) -> None:
+        super().__init__("locator")
         self.url = url
         self._clock = clock
         self._timeout_s = timeout_s
@@ -69,15 +73,32 @@ class HttpMouthLocator:
         self._idle_s = idle_s
         self._pose: MouthPose | None = None
         self._fault = "locator: no detection fetched yet"
-        self._last_request = clock()
+        self._last_request = -math.inf
         self._wake = threading.Event()
-        self._closed = threading.Event()
         self._fetched = threading.Event()
         self.fetches = 0
         self.failures = 0
+        self._thread: threading.Thread | None = None
+
+    # --- lifecycle (swabd.core.device) ------------------------------------------------------
+    def _open(self) -> None:
+        self._last_request = self._clock()  # the first fetch happens at once
         self._wake.set()
-        self._thread = threading.Thread(target=self._run, name="locator-http", daemon=True)
-        self._thread.start()
+        self._thread = self._spawn(self._run, "locator-http")
+
+    def _wait_ready(self, timeout_s: float) -> str:
+        """Wait for the first fetch to finish; '' if it succeeded, else the fault."""
+        self._fetched.wait(timeout_s)
+        return self._fault if self._pose is None or self._fault else ""
+
+    def _close(self) -> None:
+        self._wake.set()
+        assert self._thread is not None
+        self._thread.join(timeout=self._timeout_s + 1.0)
+
+    def _link_fault(self) -> str:
+        """'' when the last fetch succeeded, else why it failed."""
+        return self._fault
 
     # --- hal.MouthLocator ---------------------------------------------------------------
     def locate(self, time_s: float) -> MouthPose | None:
@@ -85,27 +106,6 @@ class HttpMouthLocator:
         if not self._wake.is_set():
             self._wake.set()
         return self._pose
-
-    # --- status -------------------------------------------------------------------------
-    def fault(self) -> str:
-        """'' when the last fetch succeeded, else why it failed."""
-        return self._fault
-
-    def wait_ready(self, timeout_s: float) -> str:
-        """Wait for the first fetch to finish; '' if it succeeded, else the fault."""
-        self._fetched.wait(timeout_s)
-        return self._fault if self._pose is None or self._fault else ""
-
-    def close(self) -> None:
-        self._closed.set()
-        self._wake.set()
-        self._thread.join(timeout=self._timeout_s + 1.0)
-
-    def __enter__(self) -> HttpMouthLocator:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # --- thread -------------------------------------------------------------------------
     def _fetch(self) -> None:
@@ -122,9 +122,9 @@ class HttpMouthLocator:
         self._fault = ""
 
     def _run(self) -> None:
-        while not self._closed.is_set():
+        while not self._closing.is_set():
             self._wake.wait()
-            if self._closed.is_set():
+            if self._closing.is_set():
                 return
             if self._clock() - self._last_request > self._idle_s:
                 self._wake.clear()  # nobody is asking: sleep until locate() is called
@@ -133,5 +133,5 @@ class HttpMouthLocator:
                 continue
             self._fetch()
             self._fetched.set()
-            if self._closed.wait(self._refresh_s):
+            if self._closing.wait(self._refresh_s):
                 return

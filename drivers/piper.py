@@ -2,12 +2,13 @@
 
 docs/piper_can.md has the protocol.
 
-One reader thread owns ``bus.recv(timeout=receive_timeout_s)``; it decodes end-pose feedback
-into a timestamped :class:`~swabd.core.hal.ArmState` held in a latest-value slot, keeps per-frame
-receive rates, counts error frames and malformed frames, and watches ``bus.state``. The
-cycle thread calls the command methods; each sends a few frames with a short send timeout and
-never waits for the arm. Nothing here blocks the caller for longer than a send timeout per
-frame.
+``open()`` opens the bus (unless one was given; the constructor does no I/O) and starts the
+threads. One reader thread owns ``bus.recv(timeout=receive_timeout_s)``; it decodes end-pose
+feedback into a timestamped :class:`~swabd.core.hal.ArmState` held in a latest-value slot, keeps
+per-frame receive rates, counts error frames and malformed frames, and watches ``bus.state``.
+The cycle thread calls the command methods; each sends a few frames with a short send timeout
+and never waits for the arm. Nothing here blocks the caller for longer than a send timeout per
+frame. The commands are refused unless the arm is ACTIVE (``swabd.core.device``).
 
 Pose assembly: the arm sends one measured pose as three frames 0x2A2 (X, Y), 0x2A3 (Z, RX),
 0x2A4 (RY, RZ), in that order, back to back. A pose is accepted only when the three arrive in
@@ -45,6 +46,7 @@ import numpy as np
 from protocols import piper as pp
 from protocols.slcan import ChunkedSlcanBus
 from swabd.core.config import ConfigError, param
+from swabd.core.device import DeviceBase
 from swabd.core.hal import ArmState
 from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
@@ -114,8 +116,23 @@ def open_bus(settings: PiperSettings) -> can.BusABC:
     )
 
 
-class PiperArm:
-    """The Piper as a ``swabd.core.hal.Arm``. ``clock`` timestamps feedback and paces commands."""
+#: :meth:`PiperArm.stats` keys
+COUNTERS = (
+    "frames",
+    "error_frames",
+    "bad_frames",
+    "other_frames",
+    "poses",
+    "poses_dropped",
+    "frames_sent",
+    "send_errors",
+)
+
+
+class PiperArm(DeviceBase):
+    """The Piper as a ``swabd.core.hal.Arm``. ``clock`` timestamps feedback and paces commands;
+    ``bus``: an open python-can bus (not shut down by us), else ``open()`` opens the configured
+    one."""
 
     def __init__(
         self,
@@ -123,11 +140,11 @@ class PiperArm:
         bus: can.BusABC | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        super().__init__("arm", COUNTERS)
         self.s = settings
         self._clock = clock
         self._owns_bus = bus is None
-        self._bus = bus if bus is not None else open_bus(settings)
-        self._lock = threading.Lock()
+        self._bus: can.BusABC | None = bus
         self._state: ArmState | None = None
         self._arm_status: pp.ArmStatus | None = None
         self._drivers_enabled = [False] * 6
@@ -135,24 +152,12 @@ class PiperArm:
             i: deque(maxlen=_RATE_SAMPLES) for i in pp.FEEDBACK_NAMES
         }
         self._pose_times: deque[float] = deque(maxlen=_RATE_SAMPLES)
-        self._counts = {
-            "frames": 0,
-            "error_frames": 0,
-            "bad_frames": 0,
-            "other_frames": 0,
-            "poses": 0,
-            "poses_dropped": 0,
-            "frames_sent": 0,
-            "send_errors": 0,
-        }
         self._consecutive_send_errors = 0
         self._last_send_error = ""
         self._bus_state = can.BusState.ACTIVE
-        self._reader_error = ""
-        now = clock()
-        self._started_s = now
-        self._last_frame_s = now
-        self._last_pose_s = now
+        # feedback deadlines run from open()
+        self._last_frame_s = math.nan
+        self._last_pose_s = math.nan
         # pose assembly
         self._partial: list[float] = []
         self._partial_next = 0
@@ -170,7 +175,6 @@ class PiperArm:
         self._estop_sent = False
         self._lo = np.array(settings.workspace_min_m, dtype=float)
         self._hi = np.array(settings.workspace_max_m, dtype=float)
-        self._running = True
         # Sends go through a sender thread: a CAN (or slcan/pty) write may block, and the
         # control cycle must not. Control frames are kept in order; of the pose targets only
         # the newest matters, so a slow bus never builds a backlog of stale targets.
@@ -178,10 +182,33 @@ class PiperArm:
         self._control_out: deque[can.Message] = deque(maxlen=64)
         self._pose_out: list[can.Message] | None = None
         self._wake = threading.Event()
-        self._thread = threading.Thread(target=self._reader, name="piper-reader", daemon=True)
-        self._thread.start()
-        self._sender = threading.Thread(target=self._send_loop, name="piper-sender", daemon=True)
-        self._sender.start()
+        self._threads: tuple[threading.Thread, ...] = ()
+
+    # --- lifecycle (swabd.core.device) ------------------------------------------------------
+    def _open(self) -> None:
+        if self._bus is None:
+            self._bus = open_bus(self.s)
+        now = self._clock()
+        self._last_frame_s = now
+        self._last_pose_s = now
+        self._threads = (
+            self._spawn(self._reader, "piper-reader"),
+            self._spawn(self._send_loop, "piper-sender"),
+        )
+
+    def _wait_ready(self, timeout_s: float) -> str:
+        if self._wait_for(lambda: self._state is not None, timeout_s):
+            return ""
+        return f"no feedback within {timeout_s} s ({self.link_fault() or 'silent'})"
+
+    def _close(self) -> None:
+        """The sender hands what was queued to the bus first, then both threads stop."""
+        self._wake.set()
+        timeout_s = 1.0 + max(self.s.send_timeout_s, self.s.receive_timeout_s)
+        for thread in self._threads:
+            thread.join(timeout=timeout_s)
+        if self._owns_bus and self._bus is not None:
+            self._bus.shutdown()
 
     # --- hal.Arm ----------------------------------------------------------------------
     def state(self) -> ArmState | None:
@@ -189,6 +216,7 @@ class PiperArm:
 
     def enable(self) -> None:
         """Resume from a latched emergency stop if needed, power the motors, select CAN mode."""
+        self._require_active()
         status = self._arm_status
         if self._estop_sent or (
             status is not None and status.arm_status == pp.ARM_STATUS_EMERGENCY_STOP
@@ -202,6 +230,7 @@ class PiperArm:
     def stop(self) -> None:
         """Hold the newest measured pose (motors stay powered); velocity streaming restarts
         from there."""
+        self._require_active()
         state = self._state
         if state is not None:
             self._target_p = state.position_m.copy()
@@ -212,16 +241,19 @@ class PiperArm:
 
     def emergency_stop(self) -> None:
         """The arm's quick emergency stop (0x150 = 0x01); latched until ``enable()``."""
+        self._require_active()
         self._send(pp.pack_motion_ctrl_1(pp.EMERGENCY_STOP))
         self._estop_sent = True
         self._reset_targets()
 
     def disable(self) -> None:
         """Motor power off (0x471 flag 0x01). The real arm sags: park it first."""
+        self._require_active()
         self._send(pp.pack_motor_enable(False))
         self._reset_targets()
 
     def command_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
+        self._require_active()
         p = np.asarray(position_m, dtype=float)
         r = np.asarray(rotvec_rad, dtype=float)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(r))):
@@ -232,6 +264,7 @@ class PiperArm:
         self._send_pose(self._target_p, self._target_r)
 
     def command_velocity(self, velocity_mps: np.ndarray) -> None:
+        self._require_active()
         v = np.asarray(velocity_mps, dtype=float)
         if not np.all(np.isfinite(v)):
             raise ValueError(f"command_velocity: non-finite velocity {v!r}")
@@ -260,11 +293,11 @@ class PiperArm:
         self._send_pose(target, self._target_r)
 
     # --- diagnostics ------------------------------------------------------------------
-    def link_fault(self) -> str:
+    def _link_fault(self) -> str:
         """'' while the link is healthy, else a one-line reason."""
         now = self._clock()
-        if self._reader_error:
-            return f"arm CAN reader stopped: {self._reader_error}"
+        if self.latched_fault:
+            return self.latched_fault
         if self._bus_state == can.BusState.ERROR:
             return "arm CAN bus is in error state (bus off)"
         quiet = now - self._last_frame_s
@@ -300,31 +333,12 @@ class PiperArm:
                 out[name] = (len(t) - 1) / (t[-1] - t[0]) if t[-1] > t[0] else 0.0
         return out
 
-    def stats(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self._counts)
-
     def arm_status(self) -> pp.ArmStatus | None:
         return self._arm_status
 
     @property
     def bus_state(self) -> can.BusState:
         return self._bus_state
-
-    def close(self) -> None:
-        self.flush(timeout_s=0.5)
-        self._running = False
-        self._wake.set()
-        self._sender.join(timeout=1.0 + self.s.send_timeout_s)
-        self._thread.join(timeout=1.0 + self.s.receive_timeout_s)
-        if self._owns_bus:
-            self._bus.shutdown()
-
-    def __enter__(self) -> PiperArm:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # --- sending ----------------------------------------------------------------------
     def _mode_frame(self) -> can.Message:
@@ -367,23 +381,30 @@ class PiperArm:
     _sending = False
 
     def _send_loop(self) -> None:
-        while self._running:
+        while True:
+            closing = self._closing.is_set()  # read before the drain: what close() found queued
+            self._drain()  # is sent before the thread leaves
+            if closing:
+                return
             self._wake.wait(timeout=0.1)
             self._wake.clear()
-            while True:
-                with self._outbox_lock:
-                    if self._control_out:
-                        batch = [self._control_out.popleft()]
-                    elif self._pose_out is not None:
-                        batch, self._pose_out = self._pose_out, None
-                    else:
-                        self._sending = False
-                        break
-                    self._sending = True
-                for msg in batch:
-                    self._transmit(msg)
+
+    def _drain(self) -> None:
+        while True:
+            with self._outbox_lock:
+                if self._control_out:
+                    batch = [self._control_out.popleft()]
+                elif self._pose_out is not None:
+                    batch, self._pose_out = self._pose_out, None
+                else:
+                    self._sending = False
+                    return
+                self._sending = True
+            for msg in batch:
+                self._transmit(msg)
 
     def _transmit(self, msg: can.Message) -> None:
+        assert self._bus is not None
         try:
             self._bus.send(msg, timeout=self.s.send_timeout_s)
         except (can.CanError, OSError, ValueError) as exc:
@@ -398,23 +419,25 @@ class PiperArm:
 
     # --- reader thread ----------------------------------------------------------------
     def _reader(self) -> None:
+        bus = self._bus
+        assert bus is not None
         next_state_check = 0.0
         try:
-            while self._running:
-                msg = self._bus.recv(timeout=self.s.receive_timeout_s)
+            while not self._closing.is_set():
+                msg = bus.recv(timeout=self.s.receive_timeout_s)
                 now = self._clock()
                 if now >= next_state_check:
                     next_state_check = now + _BUS_STATE_CHECK_S
-                    self._check_bus_state()
+                    self._check_bus_state(bus)
                 if msg is not None:
                     self._on_frame(msg, now)
-        except Exception as exc:
-            self._reader_error = f"{type(exc).__name__}: {exc}"
+        except Exception as exc:  # reported by link_fault(): the supervisor faults on it
+            self._latch_fault(f"arm CAN reader stopped: {type(exc).__name__}: {exc}")
 
-    def _check_bus_state(self) -> None:
+    def _check_bus_state(self, bus: can.BusABC) -> None:
         # an interface without state reporting stays ACTIVE
         with contextlib.suppress(NotImplementedError, can.CanError, OSError):
-            self._bus_state = self._bus.state
+            self._bus_state = bus.state
 
     def _on_frame(self, msg: can.Message, now: float) -> None:
         if msg.is_error_frame:

@@ -2,9 +2,10 @@
 
 The wire protocol is ``docs/pump_protocol.md``.
 
-Two threads own the port: ``pumps-rx`` reads bytes, splits them on 0x00, decodes strictly
-(malformed frames are counted per kind in :meth:`SerialPumps.stats` / :meth:`rejected` and
-skipped), drops frames whose sequence number is not newer than the last accepted one (a
+``open()`` opens the port (the constructor does no I/O), queues RESET_FAULT and starts two
+threads, which own the port from then on: ``pumps-rx`` reads bytes, splits them on 0x00, decodes
+strictly (malformed frames are counted per kind in :meth:`SerialPumps.stats` / :meth:`rejected`
+and skipped), drops frames whose sequence number is not newer than the last accepted one (a
 replayed or reordered frame must never overwrite newer telemetry) and publishes the newest
 telemetry; ``pumps-tx`` is the only writer: commands (one in flight, resent after
 ``ack_timeout_s`` up to ``max_retries`` times), and a HEARTBEAT whenever nothing else was sent
@@ -22,11 +23,14 @@ read that completed the frame returned: it lags the MCU's measurement by the UAR
 frame (~2 ms at 115200 baud) plus OS latency, and is never corrected by the MCU's own clock
 (which is reported in :meth:`telemetry` for diagnosis).
 
+Lifecycle (``swabd.core.device``): telemetry is read from ``open()`` on; the commands
+(:meth:`set_pressures`, :meth:`vent`, :meth:`reset_fault`) only while ACTIVE.
+
 Limits: no reconnect: a port error is reported by :meth:`link_fault` and the driver must be
 rebuilt. On open the driver sends RESET_FAULT (the MCU latches HOST_TIMEOUT whenever no host
 is talking, including at its boot); latched MCU faults after that are reported and cleared only
-by :meth:`reset_fault`. :meth:`close` does not vent: call :meth:`vent` first to release the
-gripper at once, otherwise the MCU vents by itself after its host timeout.
+by :meth:`reset_fault`. Neither :meth:`deactivate` nor :meth:`close` vents: call :meth:`vent`
+first to release the gripper at once, otherwise the MCU vents by itself after its host timeout.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ import serial
 
 from protocols import pump as proto
 from swabd.core.config import param
+from swabd.core.device import DeviceBase
 from swabd.core.hal import PumpState
 
 
@@ -105,10 +110,33 @@ STALE = "stale"
 #: that is 0.16 s, longer than the telemetry staleness limit, so the reboot is still a fault.
 RESYNC_FRAMES = 8
 
+#: :meth:`SerialPumps.stats` keys (besides ``error_<kind>`` and the totals)
+COUNTERS = (
+    "rx_frames",
+    "telemetry",
+    "acks",
+    "nacks",
+    "unexpected_acks",
+    "sequence_gaps",
+    "stale_frames",
+    "stale_telemetry",
+    "sequence_resyncs",
+    "tx_frames",
+    "heartbeats",
+    "commands",
+    "retries",
+    "ack_failures",
+    "superseded",
+    "queue_overflow",
+    "clipped",
+    "write_timeouts",
+)
 
-class SerialPumps:
+
+class SerialPumps(DeviceBase):
     """``swabd.core.hal.Pumps`` over pyserial. ``port``: a device path (default: settings.port) or
-    an already-open serial-like object (``read(n)``, ``write(b)``; not closed by us)."""
+    an already-open serial-like object (``read(n)``, ``write(b)``; not closed by us). The path
+    is opened by ``open()``."""
 
     def __init__(
         self,
@@ -116,26 +144,16 @@ class SerialPumps:
         port: str | Any | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        super().__init__("pumps", (*COUNTERS, *(f"error_{k}" for k in proto.ERROR_KINDS)))
         self.settings = settings
         target = settings.port if port is None else port
-        if isinstance(target, str):
-            if not target:
-                raise ValueError("pumps.port is empty and no port was given")
-            self._ser = serial.Serial(
-                target,
-                settings.baud_rate,
-                timeout=settings.read_timeout_s,
-                write_timeout=settings.ack_timeout_s,
-                exclusive=True,
-            )
-            self._owns_port = True
-        else:
-            self._ser = target
-            self._owns_port = False
+        if isinstance(target, str) and not target:
+            raise ValueError("pumps.port is empty and no port was given")
+        self._target = target
+        self._owns_port = isinstance(target, str)
+        self._ser: Any = None if isinstance(target, str) else target
         self._clock = clock
-        self._lock = threading.Lock()
         self._wake = threading.Event()
-        self._closing = threading.Event()
         self._ready = threading.Event()
         self._decoder = proto.FrameDecoder(accept=proto.MCU_TO_HOST)
         # A random start: a restarted host does not repeat the previous session's sequence.
@@ -149,42 +167,45 @@ class SerialPumps:
         self._last_rx_seq: int | None = None  # sequence of the newest accepted frame
         self._stale_seq: int | None = None  # newest stale frame, and how many consecutive
         self._stale_run = 0  # sequence numbers ended with it (see RESYNC_FRAMES)
-        self._opened_s = clock()
+        self._opened_s = math.nan
         self._last_tx_s = -math.inf
-        self._port_fault = ""
         self._write_fault = ""
         self._ack_fault = ""
         self._nack_fault = ""
-        self._counts: dict[str, int] = dict.fromkeys(
-            (
-                "rx_frames",
-                "telemetry",
-                "acks",
-                "nacks",
-                "unexpected_acks",
-                "sequence_gaps",
-                "stale_frames",
-                "stale_telemetry",
-                "sequence_resyncs",
-                "tx_frames",
-                "heartbeats",
-                "commands",
-                "retries",
-                "ack_failures",
-                "superseded",
-                "queue_overflow",
-                "clipped",
-                "write_timeouts",
-            ),
-            0,
-        )
-        for kind in proto.ERROR_KINDS:
-            self._counts[f"error_{kind}"] = 0
+        self._threads: tuple[threading.Thread, ...] = ()
+
+    # --- lifecycle (swabd.core.device) ------------------------------------------------------
+    def _open(self) -> None:
+        s = self.settings
+        if isinstance(self._target, str):
+            self._ser = serial.Serial(
+                self._target,
+                s.baud_rate,
+                timeout=s.read_timeout_s,
+                write_timeout=s.ack_timeout_s,
+                exclusive=True,
+            )
+        self._opened_s = self._clock()
         self._enqueue(proto.ResetFault())
-        self._rx = threading.Thread(target=self._rx_loop, name="pumps-rx", daemon=True)
-        self._tx = threading.Thread(target=self._tx_loop, name="pumps-tx", daemon=True)
-        self._rx.start()
-        self._tx.start()
+        self._threads = (
+            self._spawn(self._rx_loop, "pumps-rx"),
+            self._spawn(self._tx_loop, "pumps-tx"),
+        )
+
+    def _wait_ready(self, timeout_s: float) -> str:
+        """Telemetry after the MCU has acknowledged the opening RESET_FAULT."""
+        if self._ready.wait(timeout_s):
+            return self.link_fault()
+        return self.link_fault() or f"pump MCU not ready within {timeout_s:.2f} s"
+
+    def _close(self) -> None:
+        """Stop both threads, then close the port if we opened it."""
+        self._wake.set()
+        for thread in self._threads:
+            if thread.is_alive() and thread is not threading.current_thread():
+                thread.join(timeout=2.0)
+        if self._owns_port:
+            self._ser.close()
 
     # --- swabd.core.hal.Pumps -----------------------------------------------------------------
     def state(self) -> PumpState | None:
@@ -193,6 +214,7 @@ class SerialPumps:
     def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:
         """Queue new setpoints, clipped to [0, gripper_ceiling_kpa] and [vacuum_limit_kpa, 0].
         Never blocks; NaN or infinity raise ValueError (a caller bug, never sent)."""
+        self._require_active()
         if not (math.isfinite(gripper_kpa) and math.isfinite(sensor_kpa)):
             raise ValueError(f"pump setpoints must be finite: {gripper_kpa}, {sensor_kpa}")
         s = self.settings
@@ -203,29 +225,24 @@ class SerialPumps:
                 self._counts["clipped"] += 1
         self._enqueue(proto.Setpoint(g, v))
 
+    def reset_fault(self) -> None:
+        """Clear the MCU's latched faults (the operator's reset)."""
+        self._require_active()
+        self._enqueue(proto.ResetFault())
+
     # --- more than the Protocol ----------------------------------------------------------
     def vent(self) -> None:
         """Pumps off and vent valves open now (a later setpoint closes them)."""
+        self._require_active()
         self._enqueue(proto.Vent())
-
-    def reset_fault(self) -> None:
-        """Clear the MCU's latched faults (the operator's reset)."""
-        self._enqueue(proto.ResetFault())
 
     def telemetry(self) -> PumpTelemetry | None:
         return self._telemetry
 
-    def wait_ready(self, timeout_s: float) -> str:
-        """Startup check (blocks; not for the cycle): wait for telemetry after the MCU has
-        acknowledged the opening RESET_FAULT. Returns '' or the reason it is not ready."""
-        if self._ready.wait(timeout_s):
-            return self.link_fault()
-        return self.link_fault() or f"pump MCU not ready within {timeout_s:.2f} s"
-
-    def link_fault(self) -> str:
+    def _link_fault(self) -> str:
         """'' while the link is healthy, else a one-line reason (most fundamental first)."""
-        if self._port_fault:
-            return self._port_fault
+        if self.latched_fault:
+            return self.latched_fault
         timeout = self.settings.telemetry_timeout_s
         now = self._clock()
         tel = self._telemetry
@@ -250,8 +267,7 @@ class SerialPumps:
         because their sequence was not newer than the last accepted one (``stale_telemetry``
         of them telemetry); ``sequence_resyncs`` how often the receiver re-based on a new MCU
         session; ``rejected_total`` is both kinds of drop."""
-        with self._lock:
-            counts = dict(self._counts)
+        counts = super().stats()
         counts["errors_total"] = sum(counts[f"error_{k}"] for k in proto.ERROR_KINDS)
         counts["rejected_total"] = counts["errors_total"] + counts["stale_frames"]
         return counts
@@ -270,22 +286,6 @@ class SerialPumps:
         with self._lock:
             self._paused = paused
         self._wake.set()
-
-    def close(self) -> None:
-        """Stop both threads, then close the port if we opened it. Idempotent."""
-        self._closing.set()
-        self._wake.set()
-        for thread in (self._tx, self._rx):
-            if thread.is_alive() and thread is not threading.current_thread():
-                thread.join(timeout=2.0)
-        if self._owns_port:
-            self._ser.close()
-
-    def __enter__(self) -> SerialPumps:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # --- writer --------------------------------------------------------------------------
     def _enqueue(self, message: proto.Message) -> None:
@@ -313,7 +313,7 @@ class SerialPumps:
             out: list[bytes] = []
             with self._lock:
                 wait = s.heartbeat_interval_s
-                if not self._paused and not self._port_fault:
+                if not self._paused and not self.latched_fault:
                     self._schedule(now, out)
                     wait = s.heartbeat_interval_s - (now - self._last_tx_s)
                     if self._inflight is not None:
@@ -362,11 +362,7 @@ class SerialPumps:
                 self._counts["write_timeouts"] += 1
             self._write_fault = "pump serial write timed out"
         except (serial.SerialException, OSError) as exc:
-            self._set_port_fault(f"pump serial write failed: {exc}")
-
-    def _set_port_fault(self, reason: str) -> None:
-        if not self._closing.is_set() and not self._port_fault:
-            self._port_fault = reason
+            self._latch_fault(f"pump serial write failed: {exc}")
 
     # --- reader --------------------------------------------------------------------------
     def _rx_loop(self) -> None:
@@ -376,7 +372,7 @@ class SerialPumps:
                 data = ser.read(getattr(ser, "in_waiting", 0) or 1)
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 # TypeError/AttributeError: pyserial's fd vanished under a concurrent close.
-                self._set_port_fault(f"pump serial read failed: {exc}")
+                self._latch_fault(f"pump serial read failed: {exc}")
                 return
             if data:
                 self.receive(data, self._clock())

@@ -5,6 +5,8 @@ them in its physics substeps; the devices here are thin facades that queue comma
 transport delay) and hand out the newest sample whose capture time + latency has passed on the
 world's clock. The caller drives time: ``world.advance(t)``, then a control cycle at ``t`` calls
 the devices.
+They have the drivers' lifecycle (``swabd.core.device``: commands only while ACTIVE) with
+nothing to open and nothing to wait for: the world delivers as soon as it is advanced.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swabd.core.device import DeviceBase
 from swabd.core.hal import ArmState, PumpState, TactileFrame
 
 from .dynamics import ArmCommands
@@ -22,12 +25,13 @@ from .world import SimWorld
 
 
 # --- devices (swabd.core.hal Protocols) -------------------------------------------------------
-class SimLink:
-    """A simulated device's link state: healthy unless the fault layer says otherwise."""
+class SimLink(DeviceBase):
+    """A simulated device's lifecycle and link state: healthy unless the fault layer says
+    otherwise."""
 
     link_fault_reason = ""  # set by fault injection (e.g. a CAN bus-off)
 
-    def link_fault(self) -> str:
+    def _link_fault(self) -> str:
         return self.link_fault_reason
 
 
@@ -35,6 +39,7 @@ class SimArm(SimLink, ArmCommands):
     """``swabd.core.hal.Arm`` on the world's arm: commands reach it after the transport delay."""
 
     def __init__(self, world: SimWorld) -> None:
+        super().__init__("arm")
         self._world = world
         self._delay = world.settings.arm.command_delay_s
         self._last_apply_s = -math.inf
@@ -59,6 +64,7 @@ class SimArm(SimLink, ArmCommands):
         return state
 
     def _queue(self, kind: str, payload: object = None) -> None:
+        self._require_active()
         # a transport never reorders: a shorter delay cannot overtake what is in flight
         delay = self._delay + self.extra_delay_s
         self._last_apply_s = max(self._world.time_s + delay, self._last_apply_s)
@@ -69,6 +75,7 @@ class SimPumps(SimLink):
     """``swabd.core.hal.Pumps`` on the world's pump model."""
 
     def __init__(self, world: SimWorld) -> None:
+        super().__init__("pumps")
         self._world = world
         self._delay = world.settings.pumps.command_delay_s
         self._cache: PumpState | None = None
@@ -84,9 +91,14 @@ class SimPumps(SimLink):
         return self._cache
 
     def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:
+        self._require_active()
         self._world.pumps.queue(
             self._world.time_s + self._delay, float(gripper_kpa), float(sensor_kpa)
         )
+
+    def reset_fault(self) -> None:
+        """The simulated firmware latches nothing: only the lifecycle is checked."""
+        self._require_active()
 
 
 class SimCamera(SimLink):
@@ -98,6 +110,7 @@ class SimCamera(SimLink):
     """
 
     def __init__(self, world: SimWorld, renderer: TactileRenderer) -> None:
+        super().__init__("camera")
         self._world = world
         self.renderer = renderer
         self._frame: TactileFrame | None = None
@@ -115,6 +128,11 @@ class SimCamera(SimLink):
             self._frame = TactileFrame(image=image, sequence=sequence, capture_time_s=time_s)
             self._truth = truth
         return self._frame
+
+    def negotiated(self) -> dict[str, float | str]:
+        """The rendered image's size (what a real camera's negotiation reports)."""
+        r = self._world.settings.renderer
+        return {"source": "hal_sim", "width_px": r.image_width_px, "height_px": r.image_height_px}
 
     def latest_truth(self) -> BlobTruth | None:
         """The blob drawn in the newest frame (evaluation only; the core never calls this)."""

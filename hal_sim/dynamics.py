@@ -161,7 +161,7 @@ class PumpModel:
 
 class ArmCommands:
     """The Arm commands as ``ArmModel`` queue entries; a subclass's ``_queue(kind, payload)``
-    decides when each applies (its transport delay)."""
+    decides when each applies (its transport delay) and refuses them unless ACTIVE."""
 
     _queue: Callable[..., None]
 

@@ -25,6 +25,7 @@ from typing import Generic, Protocol, TypeVar
 
 import numpy as np
 
+from swabd.core.device import DeviceBase
 from swabd.core.hal import MouthPose
 from swabd.core.transforms import rotvec_to_matrix
 
@@ -74,8 +75,9 @@ class MouthDetection(Protocol[FrameT]):
         ...
 
 
-class SimMouthLocator(Generic[FrameT]):
-    """The mouth detection of one simulated patient (see the module docstring)."""
+class SimMouthLocator(DeviceBase, Generic[FrameT]):
+    """The mouth detection of one simulated patient (see the module docstring); its lifecycle
+    (``swabd.core.device``) has nothing to open or wait for."""
 
     def __init__(
         self,
@@ -84,6 +86,7 @@ class SimMouthLocator(Generic[FrameT]):
         detector: MouthDetection[FrameT],
         rng: np.random.Generator,
     ) -> None:
+        super().__init__("locator")
         sim = world.settings
         self.world = world
         self.settings = sim.locator

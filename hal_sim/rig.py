@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from swabd.core.hal import TactileFrame
+from swabd.core.device import DeviceWrapper
+from swabd.core.hal import Camera, TactileFrame
 
 from .devices import make_devices
 from .patient import nominal_patient
@@ -206,10 +207,11 @@ class GripRig:
         return u - self._optics.centre_u, v - self._optics.centre_v
 
 
-class _WarmingCamera:
+class _WarmingCamera(DeviceWrapper):
     """``swabd.core.hal.Camera`` over a simulated camera whose light strip warms up from t = 0."""
 
-    def __init__(self, camera, fraction: float, time_constant_s: float) -> None:
+    def __init__(self, camera: Camera, fraction: float, time_constant_s: float) -> None:
+        super().__init__(camera)
         self._camera = camera
         self._fraction = fraction
         self._tau = time_constant_s
@@ -225,15 +227,16 @@ class _WarmingCamera:
             self._frame = TactileFrame(image, frame.sequence, frame.capture_time_s)
         return self._frame
 
-    def link_fault(self) -> str:
-        return self._camera.link_fault()
+    def negotiated(self) -> dict[str, float | str]:
+        return self._camera.negotiated()
 
 
 class SensorBench:
     """The simulated pumps and camera with no swab on the film, on a stepped clock.
 
     ``now()`` and ``wait(dt)`` are the clock the reference capture runs on (simulated time,
-    much faster than real time); ``pumps`` and ``camera`` implement ``swabd.core.hal``.
+    much faster than real time); ``pumps`` and ``camera`` implement ``swabd.core.hal`` (the
+    caller runs their lifecycle, as for the real devices).
     """
 
     def __init__(self, settings: SimSettings, rng: np.random.Generator) -> None:

@@ -5,7 +5,8 @@ first-order lag, speed/acceleration limits, workspace box; ``[sim.arm]``), integ
 monotonic clock by its own thread at the feedback rate. With it the daemon runs on a robot PC
 whose arm is absent or must not move (bring-up of camera and pumps, a dry run of the whole
 task in the air), and in tests that need no CAN bus at all. There is no patient: nothing
-pushes back on the swab.
+pushes back on the swab. The thread starts at ``open()``; commands only while ACTIVE
+(``swabd.core.device``).
 """
 
 from __future__ import annotations
@@ -16,44 +17,53 @@ from collections.abc import Callable
 
 import numpy as np
 
+from swabd.core.device import DeviceBase
 from swabd.core.hal import ArmState
 
 from .dynamics import ArmCommands, ArmModel
 from .settings import ArmSettings
 
 
-class SimulatedArm(ArmCommands):
+class SimulatedArm(DeviceBase, ArmCommands):
     """``swabd.core.hal.Arm``: commands reach the model after its transport delay."""
 
     def __init__(self, settings: ArmSettings, clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__("arm")
         self._settings = settings
         self._clock = clock
         self._model = ArmModel(settings)
         self._period_s = 1.0 / settings.feedback_rate_hz
         self._state: ArmState | None = None  # latest-value slot (one reference swap)
-        self._error = ""
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sim-arm", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+
+    # -- lifecycle (swabd.core.device) -----------------------------------------------------------
+    def _open(self) -> None:
+        self._thread = self._spawn(self._run, "sim-arm")
+
+    def _wait_ready(self, timeout_s: float) -> str:
+        if self._wait_for(lambda: self._state is not None, timeout_s):
+            return ""
+        return f"no feedback within {timeout_s} s ({self.link_fault() or 'silent'})"
+
+    def _close(self) -> None:
+        assert self._thread is not None
+        self._thread.join(timeout=1.0)
 
     # -- swabd.core.hal.Arm ----------------------------------------------------------------------
     def state(self) -> ArmState | None:
         return self._state
 
-    def link_fault(self) -> str:
-        if self._error:
-            return f"simulated arm stopped: {self._error}"
+    def _link_fault(self) -> str:
+        if self.latched_fault:
+            return self.latched_fault
         state = self._state
         if state is not None and self._clock() - state.capture_time_s > 10 * self._period_s:
             return "simulated arm: no state update for 10 feedback periods"
         return ""
 
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-
     # -- internals ----------------------------------------------------------------------------
     def _queue(self, kind: str, payload: object = None) -> None:
+        self._require_active()
         # deque.append is atomic: the model thread pops what is due at each step
         self._model.queue(self._clock() + self._settings.command_delay_s, kind, payload)
 
@@ -61,7 +71,7 @@ class SimulatedArm(ArmCommands):
         model, period = self._model, self._period_s
         last = self._clock()
         try:
-            while not self._stop.wait(period):
+            while not self._closing.wait(period):
                 now = self._clock()
                 model.step(now, min(now - last, 4 * period))  # a stalled thread never jumps
                 last = now
@@ -73,4 +83,4 @@ class SimulatedArm(ArmCommands):
                     capture_time_s=now,
                 )
         except Exception as exc:  # reported by link_fault(): the supervisor faults on it
-            self._error = f"{type(exc).__name__}: {exc}"
+            self._latch_fault(f"simulated arm stopped: {type(exc).__name__}: {exc}")

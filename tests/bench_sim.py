@@ -30,6 +30,9 @@ def main() -> None:
     patient = dataclasses.replace(nominal_patient(settings), stiffness_factor=2.0)
     world = SimWorld(settings, patient, np.random.default_rng(1))
     devices = make_devices(world, np.random.default_rng(2))
+    for device in (devices.arm, devices.pumps, devices.camera):
+        device.open()
+        device.activate()
     devices.arm.enable()
     devices.pumps.set_pressures(19.0, -5.0)
     world.advance(3.0)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from hal_sim.renderer import TactileRenderer
-from hal_sim.rig import GripRig
+from hal_sim.rig import GripRig, SensorBench
 from swabd.app.calibrate import simulated_force_calibration
 from swabd.app.cli import main
 from swabd.app.registry import Config, load
@@ -22,7 +22,7 @@ from swabd.calibration.force_fit import COLUMNS, SampleSet, write_samples
 from swabd.calibration.grip import NotCentredError, centre_swab
 from swabd.calibration.reference import CalibratedReference, ReferenceCheck
 from swabd.core.hal import TactileFrame
-from swabd.evaluation.simulate import camera_settings, run_episodes
+from swabd.evaluation.simulate import run_episodes
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration
 from swabd.sensing.perception import Perception
 from swabd.sensing.tactile import ReferenceFrame
@@ -369,5 +369,6 @@ def test_grip_not_centred_in_the_allowed_grips_writes_nothing(
 
 def test_camera_settings_of_the_sim_reference(config: Config) -> None:
     shipped = CalibratedReference.load(ROOT / "calibration" / "reference.npz")
-    assert shipped.frame.camera_settings == camera_settings(config)
+    bench = SensorBench(config.sim, np.random.default_rng(1))
+    assert shipped.frame.camera_settings == bench.camera.negotiated()
     assert shipped.provenance["tool"] == "swabd calibrate reference"

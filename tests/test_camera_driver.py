@@ -160,7 +160,7 @@ def test_file_frames_fresh_sized_increasing_and_paced(config, video) -> None:
                 seen[frame.sequence] = frame
             time.sleep(0.001)
         assert len(seen) >= 20
-        assert camera.fault() == ""
+        assert camera.link_fault() == ""
         negotiated = camera.negotiated()
         fps = camera.measured_fps()
     frames = [seen[k] for k in sorted(seen)]
@@ -186,9 +186,9 @@ def test_file_loops_with_continuing_sequence(config, tmp_path, video) -> None:
     short = tmp_path / "short.avi"
     write_tactile_video(short, config.sim.renderer, 0.2, FILE_FPS, np.random.default_rng(1))
     with OpenCvCamera(_settings(config, short, loop_file=True)) as camera:
-        _wait(lambda: camera.file_loops >= 2, "two loops")
+        _wait(lambda: camera.stats()["file_loops"] >= 2, "two loops")
         assert _seq(camera) >= 2 * 6
-        assert camera.reconnect_attempts == 0 and camera.read_failures == 0
+        assert camera.stats()["reconnect_attempts"] == 0 and camera.stats()["read_failures"] == 0
 
 
 def test_end_of_file_without_loop_is_a_disconnect(config, tmp_path) -> None:
@@ -196,10 +196,10 @@ def test_end_of_file_without_loop_is_a_disconnect(config, tmp_path) -> None:
     write_tactile_video(short, config.sim.renderer, 0.2, FILE_FPS, np.random.default_rng(1))
     settings = _settings(config, short, loop_file=False, reconnect_initial_s=2.0)
     with OpenCvCamera(settings) as camera:
-        _wait(lambda: camera.read_failures >= 1, "end of file")
-        assert "end of file" in camera.fault()
+        _wait(lambda: camera.stats()["read_failures"] >= 1, "end of file")
+        assert "end of file" in camera.link_fault()
         assert _seq(camera) == 6  # every frame of the file exactly once before the end
-        assert camera.file_loops == 0
+        assert camera.stats()["file_loops"] == 0
 
 
 def test_slow_consumer_sees_gaps_never_a_backlog(config, video) -> None:
@@ -218,26 +218,26 @@ def test_slow_consumer_sees_gaps_never_a_backlog(config, video) -> None:
 def test_size_mismatch_is_a_fault(config, video) -> None:
     path, _ = video
     with OpenCvCamera(_settings(config, path, width_px=320, height_px=240)) as camera:
-        _wait(lambda: "frame size" in camera.fault(), "size fault")
-        assert camera.fault() == "camera: frame size 640x480 != configured 320x240"
+        _wait(lambda: "frame size" in camera.link_fault(), "size fault")
+        assert camera.link_fault() == "camera: frame size 640x480 != configured 320x240"
 
 
 def test_fps_mismatch_is_a_fault(config, video) -> None:
     path, _ = video
     with OpenCvCamera(_settings(config, path, fps=60.0)) as camera:
-        _wait(lambda: "fps" in camera.fault(), "fps fault")
-        assert "30 fps granted, 60 configured" in camera.fault()
+        _wait(lambda: "fps" in camera.link_fault(), "fps fault")
+        assert "30 fps granted, 60 configured" in camera.link_fault()
 
 
 def test_missing_source_faults_and_backs_off(config, tmp_path) -> None:
     missing = tmp_path / "nothing.avi"
     with OpenCvCamera(_settings(config, missing)) as camera:
         _wait(lambda: len(camera.backoff_delays) >= 5, "five failed opens")
-        assert camera.fault().startswith(f"camera: cannot open {missing}; retry")
+        assert camera.link_fault().startswith(f"camera: cannot open {missing}; retry")
         assert camera.latest() is None and camera.frame_age_s() == float("inf")
     assert list(camera.backoff_delays)[:5] == [0.01, 0.02, 0.04, 0.04, 0.04]
-    assert camera.reconnect_attempts == camera.open_attempts - 1 >= 4
-    assert camera.reconnects == 0
+    assert camera.stats()["reconnect_attempts"] == camera.stats()["open_attempts"] - 1 >= 4
+    assert camera.stats()["reconnects"] == 0
 
 
 @pytest.mark.parametrize("damage", ["delete", "truncate"])
@@ -250,20 +250,41 @@ def test_file_lost_mid_run_reconnects(config, video, tmp_path, damage) -> None:
             path.unlink()
         else:
             os.truncate(path, 0)
-        _wait(lambda: camera.reconnect_attempts >= 2, "reconnect attempts")
-        assert camera.fault().startswith("camera: ")
+        _wait(lambda: camera.stats()["reconnect_attempts"] >= 2, "reconnect attempts")
+        assert camera.link_fault().startswith("camera: ")
         before = _seq(camera)
         shutil.copy(video[0], path)  # the source comes back
-        _wait(lambda: camera.reconnects >= 1 and _seq(camera) > before, "reconnected frames")
-        _wait(lambda: camera.fault() == "", "healthy again")
+        _wait(
+            lambda: camera.stats()["reconnects"] >= 1 and _seq(camera) > before,
+            "reconnected frames",
+        )
+        _wait(lambda: camera.link_fault() == "", "healthy again")
     assert camera.backoff_delays[0] == 0.01
 
 
-def test_close_stops_the_thread(config, video) -> None:
-    camera = OpenCvCamera(_settings(config, video[0]))
-    _wait(lambda: camera.latest() is not None, "first frame")
+def test_no_io_before_open_and_close_stops_the_thread(config, video) -> None:
+    opened = []
+    camera = OpenCvCamera(
+        _settings(config, video[0]),
+        capture_factory=lambda *a: opened.append(a) or cv2.VideoCapture(*a),
+    )
+    time.sleep(0.05)
+    assert opened == [] and camera.latest() is None and camera.negotiated() == {}
+    assert camera.link_fault() == "camera: not opened yet"
+    camera.open()
+    assert camera.wait_ready(WAIT_S) == ""
+    assert camera.latest() is not None and len(opened) == 1
     camera.close()
-    assert not camera._thread.is_alive()
+    assert camera._thread is not None and not camera._thread.is_alive()
+    camera.close()  # idempotent
+    assert camera.link_fault() == "camera: closed"
+
+
+def test_wait_ready_names_why_no_frame_came(config, tmp_path) -> None:
+    missing = tmp_path / "nothing.avi"
+    with OpenCvCamera(_settings(config, missing)) as camera:
+        reason = camera.wait_ready(0.2)
+    assert reason.startswith(f"no frame within 0.2 s (camera: cannot open {missing}; retry")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -341,6 +362,7 @@ def _device(config, fake: FakeV4l2, clock=time.monotonic, **changes) -> Iterator
         config.camera, source="/dev/v4l/by-id/usb-fake-video-index0", **changes
     )
     camera = OpenCvCamera(settings, clock=clock, capture_factory=fake)
+    camera.open()
     try:
         yield camera
     finally:
@@ -354,7 +376,7 @@ def test_device_negotiation_sets_and_reads_back_everything(config) -> None:
         _wait(lambda: camera.negotiated() != {}, "negotiation")
         fake.gate.release()
         _wait(lambda: camera.latest() is not None, "first frame")
-        assert camera.fault() == ""
+        assert camera.link_fault() == ""
         negotiated = camera.negotiated()
     assert fake.opened_with == ("/dev/v4l/by-id/usb-fake-video-index0", cv2.CAP_V4L2)
     s = config.camera
@@ -384,11 +406,13 @@ def test_device_auto_exposure_refused_is_a_fault_or_a_warning(config) -> None:
     stuck = {cv2.CAP_PROP_AUTO_EXPOSURE: 3.0}
     with _device(config, FakeV4l2(stuck)) as camera:
         _wait(lambda: camera.negotiated() != {}, "negotiation")
-        assert camera.fault() == "camera: controls not held: auto exposure mode 3 (manual is 1)"
+        assert (
+            camera.link_fault() == "camera: controls not held: auto exposure mode 3 (manual is 1)"
+        )
     with _device(config, FakeV4l2(stuck), require_manual_controls=False) as camera:
         _wait(lambda: camera.negotiated() != {}, "negotiation")
         assert "auto exposure mode 3 (manual is 1)" in camera.warnings()
-        assert camera.fault() == "camera: no frame yet"
+        assert camera.link_fault() == "camera: no frame yet"
 
 
 def test_device_missing_controls_and_fourcc_are_warnings(config) -> None:
@@ -397,7 +421,7 @@ def test_device_missing_controls_and_fourcc_are_warnings(config) -> None:
     with _device(config, fake) as camera:
         fake.gate.release()
         _wait(lambda: camera.latest() is not None, "first frame")
-        assert camera.fault() == ""
+        assert camera.link_fault() == ""
         assert camera.warnings() == [
             "fourcc YUYV granted, MJPG configured",
             "gain control not reported",
@@ -409,7 +433,7 @@ def test_device_wrong_decoded_size_is_a_fault(config) -> None:
     with _device(config, fake) as camera:
         fake.gate.release()
         _wait(lambda: camera.latest() is not None, "first frame")
-        assert camera.fault() == "camera: frame size 320x480 != configured 640x480"
+        assert camera.link_fault() == "camera: frame size 320x480 != configured 640x480"
 
 
 def test_latest_never_blocks_and_stale_frames_fault(config) -> None:
@@ -429,12 +453,13 @@ def test_latest_never_blocks_and_stale_frames_fault(config) -> None:
         period = 1.0 / config.camera.fps
         limit = config.camera.stale_frame_periods * period
         assert camera.frame_age_s(100.0 + 0.5 * limit) == pytest.approx(0.5 * limit)
-        assert camera.fault(100.0 + 0.5 * limit) == ""
-        assert camera.fault(100.0 + 2.0 * limit).startswith("camera: no new frame for ")
+        now[0] = 100.0 + 0.5 * limit
+        assert camera.link_fault() == ""
         now[0] = 100.0 + 2.0 * limit
+        assert camera.link_fault().startswith("camera: no new frame for ")
         fake.gate.release()  # a new frame: fresh again
         _wait(lambda: _seq(camera) == 2, "second frame")
-        assert camera.fault() == ""
+        assert camera.link_fault() == ""
         assert camera.latest().capture_time_s == now[0]
 
 
@@ -451,12 +476,12 @@ def test_live_stream_source_and_server_loss(config) -> None:
     try:
         with OpenCvCamera(settings) as camera:
             _wait(lambda: _seq(camera) >= 10, "stream frames")
-            assert camera.fault() == ""
+            assert camera.link_fault() == ""
             negotiated = camera.negotiated()
             assert negotiated["kind"] == "stream" and negotiated["width_px"] == 640.0
             assert camera.latest().image.shape == (480, 640, 3)
             server.close()
-            _wait(lambda: camera.reconnect_attempts >= 2, "reconnect attempts")
-            assert camera.fault().startswith("camera: ")
+            _wait(lambda: camera.stats()["reconnect_attempts"] >= 2, "reconnect attempts")
+            assert camera.link_fault().startswith("camera: ")
     finally:
         server.close()

@@ -133,6 +133,7 @@ def test_grip_reaches_setpoint_and_the_blob_appears_in_the_stream(server, config
         # pumps: telemetry, then grip at 19 kPa with the film vacuum
         assert pumps.wait_ready(WAIT_S) == ""
         assert wait_for(lambda: pumps.state() is not None)
+        pumps.activate()
         pumps.set_pressures(seq.gripper_kpa, seq.sensor_vacuum_kpa)
         tol = seq.pressure_tolerance_kpa
         assert wait_for(
@@ -176,7 +177,9 @@ def test_arm_feedback_and_command_pose_move_the_worlds_arm(server, config) -> No
     settings = dataclasses.replace(config.arm, interface="slcan", channel=server["arm_channel"])
     arm = PiperArm(settings)
     try:
-        assert wait_for(lambda: arm.state() is not None), "no arm feedback"
+        arm.open()
+        assert arm.wait_ready(WAIT_S) == "", "no arm feedback"
+        arm.activate()
         home = np.array(get_json(server["truth_url"])["tcp_position_world_m"])
         assert arm.state().position_m == pytest.approx(home, abs=1e-3)
         arm.enable()
@@ -228,7 +231,7 @@ def test_http_locator_never_blocks_and_reports_an_unreachable_url() -> None:
         # at once, not after the 0.5 s connect timeout (room for this VM's ~140 ms stalls)
         assert time.monotonic() - t < 0.4
         assert locator.wait_ready(WAIT_S) != ""
-        assert locator.fault().startswith("locator: ")
+        assert locator.link_fault().startswith("locator: ")
 
 
 def test_in_process_api_shares_the_worlds_pump_model(config) -> None:
@@ -236,6 +239,7 @@ def test_in_process_api_shares_the_worlds_pump_model(config) -> None:
     try:
         with SerialPumps(config.pumps, handle.paths["pumps_port"]) as pumps:
             assert pumps.wait_ready(WAIT_S) == ""
+            pumps.activate()
             pumps.set_pressures(12.0, -3.0)
             assert wait_for(lambda: handle.world.pumps.gripper_kpa > 10.0)
             assert handle.world.pumps.gripper_setpoint_kpa == pytest.approx(12.0)
@@ -280,6 +284,7 @@ def test_new_episode_seats_the_next_patient_and_keeps_the_hardware(config) -> No
         url = handle.paths["episode_url"]
         with SerialPumps(config.pumps, handle.paths["pumps_port"]) as pumps:
             assert pumps.wait_ready(WAIT_S) == ""
+            pumps.activate()
             pumps.set_pressures(12.0, -3.0)
             assert wait_for(lambda: handle.world.pumps.gripper_kpa > 10.0)
             old_pumps, old_mouth = handle.world.pumps, get_json(handle.paths["locator_url"])

@@ -21,6 +21,7 @@ from hal_sim.piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pt
 from hal_sim.settings import ArmSettings
 from protocols import piper as pp
 from swabd.app.registry import load
+from swabd.core.hal import LifecycleError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,7 +48,9 @@ def link(cfg, sim_arm) -> Iterator[tuple[PiperArm, PiperEmulator]]:
     emulator = PiperEmulator(sim_arm, emu_bus, seed=3).start()
     arm = PiperArm(virtual_settings(cfg, channel), bus=arm_bus)
     try:
-        wait_for(lambda: arm.state() is not None, 1.0)
+        arm.open()
+        arm.wait_ready(1.0)
+        arm.activate()
         yield arm, emulator
     finally:
         emulator.stop()
@@ -203,6 +206,7 @@ def test_pose_frames_are_assembled_only_in_order_and_never_mixed(cfg):
     rx = can.Bus(interface="virtual", channel=channel)
     arm = PiperArm(virtual_settings(cfg, channel), bus=rx)
     try:
+        arm.open()
         # 0x2A2 and 0x2A3 of sample A, then a new 0x2A2 of sample B: A is dropped
         tx.send(pose_frame(0x2A2, 100_000, 0))
         tx.send(pose_frame(0x2A3, 200_000, 0))
@@ -245,6 +249,8 @@ def test_send_errors_are_counted_and_reported_without_blocking(cfg):
     bus = FailingBus()
     arm = PiperArm(virtual_settings(cfg, "unused"), bus=bus)
     try:
+        arm.open()
+        arm.activate()
         t0 = time.monotonic()
         arm.enable()
         arm.command_pose(np.array([0.3, 0.0, 0.3]), np.zeros(3))
@@ -259,6 +265,41 @@ def test_send_errors_are_counted_and_reported_without_blocking(cfg):
     finally:
         arm.close()
         bus.shutdown()
+
+
+def test_no_bus_before_open_and_commands_only_while_active(cfg, sim_arm):
+    channel = f"swabd-test-{uuid.uuid4().hex}"
+    emu_bus = can.Bus(interface="virtual", channel=channel)
+    emulator = PiperEmulator(sim_arm, emu_bus, seed=3).start()
+    arm = PiperArm(virtual_settings(cfg, channel))  # its own bus, opened by open()
+    try:
+        assert arm._bus is None and arm.link_fault() == "arm: not opened yet"
+        time.sleep(0.05)
+        assert arm.state() is None  # nothing reads before open()
+        arm.open()
+        assert arm.wait_ready(2.0) == ""  # feedback is read while INACTIVE
+        with pytest.raises(LifecycleError, match="arm: command while inactive"):
+            arm.enable()
+        arm.activate()
+        arm.enable()
+        assert wait_for(lambda: arm.state().enabled, 1.0)
+        arm.deactivate()
+        with pytest.raises(LifecycleError):
+            arm.command_velocity(np.zeros(3))
+    finally:
+        arm.close()
+        arm.close()  # idempotent: the bus is shut down once
+        emulator.stop()
+        emu_bus.shutdown()
+    assert emulator.error == ""
+
+
+def test_wait_ready_names_a_silent_bus(cfg):
+    bus = FailingBus()
+    with PiperArm(virtual_settings(cfg, "unused"), bus=bus) as arm:
+        reason = arm.wait_ready(0.1)
+    bus.shutdown()
+    assert reason.startswith("no feedback within 0.1 s (")
 
 
 def test_non_finite_commands_are_refused(link):
@@ -279,9 +320,11 @@ def test_slcan_over_a_pty_round_trip(cfg, sim_arm):
     endpoint = LawicelEndpoint(pty)
     emulator = PiperEmulator(sim_arm, endpoint, seed=4).start()
     settings = dataclasses.replace(cfg.arm, interface="slcan", channel=pty.device)
-    arm = PiperArm(settings)  # opens can.Bus(interface="slcan") itself
+    arm = PiperArm(settings)  # opens can.Bus(interface="slcan") itself, at open()
     try:
-        assert wait_for(lambda: arm.state() is not None, 2.0), "no feedback over slcan"
+        arm.open()
+        assert arm.wait_ready(2.0) == "", "no feedback over slcan"
+        arm.activate()
         assert endpoint.is_open and "S8" in endpoint.commands  # 1 Mbit/s, then O
         time.sleep(0.2)
         assert arm.rates()["pose"] > 0.0  # the rate itself depends on the machine's load

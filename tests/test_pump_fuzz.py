@@ -353,6 +353,7 @@ class SilentPort:
 @pytest.fixture
 def driver() -> Iterator[SerialPumps]:
     pumps = SerialPumps(LINK, SilentPort())
+    pumps.open()
     yield pumps
     pumps.close()
 

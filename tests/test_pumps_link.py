@@ -25,6 +25,7 @@ from drivers.pumps import PumpLinkSettings, SerialPumps
 from hal_sim.pump_mcu import PumpMcu, open_pty_pair
 from protocols import pump as proto
 from swabd.app.registry import load
+from swabd.core.hal import LifecycleError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = load(ROOT / "config.toml")
@@ -53,10 +54,16 @@ def mcu() -> Iterator[tuple[PumpMcu, str]]:
     emulator.close()
 
 
-def connect(path: str, **changes: object) -> SerialPumps:
-    driver = SerialPumps(dataclasses.replace(LINK, **changes), path)
-    assert driver.wait_ready(2.0) == ""
+def start(driver: SerialPumps, timeout_s: float = 2.0) -> SerialPumps:
+    """The daemon's start-up: open, ready, activate."""
+    driver.open()
+    assert driver.wait_ready(timeout_s) == ""
+    driver.activate()
     return driver
+
+
+def connect(path: str, **changes: object) -> SerialPumps:
+    return start(SerialPumps(dataclasses.replace(LINK, **changes), path))
 
 
 @pytest.fixture
@@ -65,6 +72,32 @@ def link(mcu: tuple[PumpMcu, str]) -> Iterator[tuple[PumpMcu, SerialPumps]]:
     driver = connect(path)
     yield emulator, driver
     driver.close()
+
+
+def test_no_port_before_open_and_commands_only_while_active(mcu, tmp_path) -> None:
+    emulator, path = mcu
+    missing = SerialPumps(LINK, str(tmp_path / "ttyNothing"))  # constructing opens nothing
+    assert missing.link_fault() == "pumps: not opened yet"
+    with pytest.raises(serial.SerialException):
+        missing.open()
+    missing.close()
+    driver = SerialPumps(LINK, path)
+    try:
+        driver.open()
+        assert driver.wait_ready(2.0) == ""  # telemetry is read while INACTIVE
+        with pytest.raises(LifecycleError):
+            driver.set_pressures(19.0, -5.0)
+        with pytest.raises(LifecycleError):
+            driver.reset_fault()
+        driver.activate()
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: emulator.status().gripper_setpoint_kpa == 19.0)
+        driver.deactivate()
+        with pytest.raises(LifecycleError):
+            driver.vent()
+    finally:
+        driver.close()
+    driver.close()  # idempotent
 
 
 def test_telemetry_streams_at_its_rate_and_state_is_fresh(link) -> None:
@@ -192,7 +225,7 @@ def test_corrupt_bytes_are_counted_and_the_link_survives(mcu) -> None:
     port = serial.Serial(path, LINK.baud_rate, timeout=LINK.read_timeout_s)
     driver = SerialPumps(LINK, port)  # an open port: the test can write into it as well
     try:
-        assert driver.wait_ready(2.0) == ""
+        start(driver, 2.0)
         good = proto.encode(proto.Telemetry(1, 1.0, -1.0, 0.0, 0.0, F(0)), 9)
         flipped = bytearray(proto.cobs.decode(good[:-1]))
         flipped[7] ^= 0x10
@@ -242,7 +275,7 @@ def test_killed_emulator_process_is_a_link_fault() -> None:
         assert path.startswith("/dev/")
         driver = SerialPumps(LINK, path)
         try:
-            assert driver.wait_ready(3.0) == ""
+            start(driver, 3.0)
             proc.send_signal(signal.SIGKILL)
             proc.wait(5)
             assert wait_for(lambda: driver.link_fault() != "", LINK.telemetry_timeout_s + 1.0)
@@ -297,7 +330,7 @@ def test_unacked_command_is_resent_then_reported() -> None:
     port = ScriptedPort(ack_attempts={1})  # the opening RESET_FAULT only
     driver = SerialPumps(LINK, port)
     try:
-        assert driver.wait_ready(2.0) == ""
+        start(driver, 2.0)
         driver.set_pressures(19.0, -5.0)
         assert wait_for(lambda: "unacknowledged" in driver.link_fault())
         setpoints = [f for f in port.commands if isinstance(f.message, proto.Setpoint)]
@@ -316,7 +349,7 @@ def test_lost_ack_is_recovered_by_a_retry() -> None:
     port = ScriptedPort(ack_attempts={1, 3})  # the first send of the setpoint is lost
     driver = SerialPumps(LINK, port)
     try:
-        assert driver.wait_ready(2.0) == ""
+        start(driver, 2.0)
         driver.set_pressures(19.0, -5.0)
         assert wait_for(lambda: driver.stats()["acks"] == 2)
         assert driver.stats()["retries"] == 1

@@ -5,9 +5,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from hal_sim.sim_arm import SimulatedArm
 from swabd.app.registry import load
+from swabd.core.hal import LifecycleError
 
 from .conftest import ROOT
 
@@ -29,9 +31,17 @@ def _stream(arm: SimulatedArm, velocity: np.ndarray, seconds: float) -> None:
 def test_follows_velocity_commands_only_when_enabled() -> None:
     settings = load(ROOT / "config.toml").sim.arm
     arm = SimulatedArm(settings)
+    assert arm.state() is None  # constructed: no thread yet
+    time.sleep(0.05)
+    assert arm.state() is None
+    arm.open()
     try:
+        assert arm.wait_ready(2.0) == ""
         start = _wait_state(arm)
         assert start is not None and arm.link_fault() == ""
+        with pytest.raises(LifecycleError):
+            arm.command_velocity(np.array([0.02, 0.0, 0.0]))  # not active yet
+        arm.activate()
         assert np.allclose(start.position_m, settings.home_position_m)
         _stream(arm, np.array([0.02, 0.0, 0.0]), 0.15)
         assert np.allclose(arm.state().position_m, start.position_m)  # disabled: holds

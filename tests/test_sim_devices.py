@@ -15,7 +15,7 @@ from hal_sim.renderer import BlobTruth
 from hal_sim.settings import SimSettings
 from hal_sim.world import SimWorld
 from swabd.core.config import parse_section
-from swabd.core.hal import Arm, Camera, Pumps
+from swabd.core.hal import Arm, Camera, Lifecycle, LifecycleError, Pumps
 from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
@@ -29,8 +29,13 @@ def settings() -> SimSettings:
 
 
 def episode(settings: SimSettings, seed: int = 1):
+    """A world and its devices, opened and activated as the cycle gets them."""
     world = SimWorld(settings, nominal_patient(settings), np.random.default_rng(seed))
-    return world, make_devices(world, np.random.default_rng(seed + 100))
+    devices = make_devices(world, np.random.default_rng(seed + 100))
+    for device in (devices.arm, devices.pumps, devices.camera):
+        device.open()
+        device.activate()
+    return world, devices
 
 
 def run_cycles(world: SimWorld, n: int, each=None) -> None:
@@ -46,6 +51,34 @@ def test_devices_implement_the_hal_protocols(settings) -> None:
     pumps: Pumps = d.pumps
     camera: Camera = d.camera
     assert arm.state() is None and pumps.state() is None and camera.latest() is None
+    assert camera.negotiated() == {
+        "source": "hal_sim",
+        "width_px": settings.renderer.image_width_px,
+        "height_px": settings.renderer.image_height_px,
+    }
+
+
+def test_commands_only_while_active_and_nothing_to_wait_for(settings) -> None:
+    world = SimWorld(settings, nominal_patient(settings), np.random.default_rng(1))
+    d = make_devices(world, np.random.default_rng(101))
+    assert d.arm.link_fault() == "arm: not opened yet"
+    with pytest.raises(LifecycleError):
+        d.arm.enable()
+    d.arm.open()
+    d.pumps.open()
+    assert d.arm.wait_ready(0.0) == "" and d.arm.link_fault() == ""
+    with pytest.raises(LifecycleError, match="pumps: command while inactive"):
+        d.pumps.set_pressures(10.0, -2.0)
+    d.pumps.activate()
+    d.pumps.set_pressures(10.0, -2.0)
+    d.pumps.deactivate()
+    with pytest.raises(LifecycleError):
+        d.pumps.reset_fault()
+    d.pumps.close()
+    d.pumps.close()  # idempotent
+    assert d.pumps.lifecycle is Lifecycle.FINALIZED and d.pumps.link_fault() == "pumps: closed"
+    run_cycles(world, 10)
+    assert world.pumps.gripper_setpoint_kpa == 10.0  # the one setpoint sent while active
 
 
 def test_rotvec_round_trip() -> None:

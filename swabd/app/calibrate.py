@@ -1,8 +1,9 @@
 """`swabd calibrate reference|force|grip`: the subcommands' arguments and the commands.
 
 Each command builds what it measures with (the simulated bench and rigs of ``hal_sim``, or the
-configured drivers), runs the procedure of ``swabd.calibration`` on it, writes the file and
-prints one summary line; the procedures themselves see only the hal Protocols.
+configured drivers of :mod:`swabd.app.devices`, run through their lifecycle), runs the procedure
+of ``swabd.calibration`` on it, writes the file and prints one summary line; the procedures
+themselves see only the hal Protocols.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from hal_sim.rig import CalibrationRig, GripRig, SensorBench
-from swabd.app.daemon import open_camera, open_pumps, read_devices_file
+from swabd.app.devices import make_camera, make_pumps, read_devices_file
 from swabd.app.registry import Config
 from swabd.calibration.common import Progress, config_relative, provenance, write_atomic
 from swabd.calibration.files import force_file, load_force
@@ -36,10 +37,11 @@ from swabd.calibration.reference import (
     CalibratedReference,
     CaptureError,
     CaptureReport,
+    Clock,
     WallClock,
     capture_reference,
 )
-from swabd.evaluation.simulate import camera_settings
+from swabd.core.hal import Camera, Lifecycle, Pumps
 from swabd.sensing.tactile import ReferenceFrame
 
 
@@ -133,13 +135,19 @@ def calibrate_reference(
 ) -> int:
     """`swabd calibrate reference`: the bare film captured once settled, on the simulated
     sensor bench or the configured camera and pumps, written to ``out``."""
+    camera: Camera
+    pumps: Pumps
+    clock: Clock
     if sim:
         bench = SensorBench(config.sim, np.random.default_rng(seed))
-        image, report = capture_reference(bench.camera, bench.pumps, bench, config, progress)
-        settings = camera_settings(config)
+        camera, pumps, clock = bench.camera, bench.pumps, bench
         source = f"hal_sim sensor bench, seed {seed}"
     else:
-        image, report, settings, source = _reference_on_device(config, devices_file, progress)
+        paths = read_devices_file(devices_file) if devices_file else {}
+        driver = make_camera(config, paths)  # built as the daemon builds them
+        camera, pumps, clock = driver, make_pumps(config, paths), WallClock()
+        source = f"camera {driver.settings.source}"
+    image, report, settings = _capture(config, camera, pumps, clock, progress)
     made = provenance(
         config,
         "swabd calibrate reference",
@@ -171,25 +179,24 @@ def calibrate_reference(
     return 0
 
 
-def _reference_on_device(
-    config: Config, devices_file: str | None, progress: Callable[[str], None]
-) -> tuple[np.ndarray, CaptureReport, dict[str, float | str], str]:
-    """The configured camera and pump drivers, built as the daemon builds them."""
-    devices = read_devices_file(devices_file) if devices_file else {}
-    camera = open_camera(config, devices)
+def _capture(
+    config: Config, camera: Camera, pumps: Pumps, clock: Clock, progress: Callable[[str], None]
+) -> tuple[np.ndarray, CaptureReport, dict[str, float | str]]:
+    """The devices' lifecycle around the capture: open, pumps ready, activate; at the end the
+    film's vacuum is released (the firmware vents too) and both are closed."""
     try:
-        pumps = open_pumps(config, devices)
-    except Exception:
-        camera.close()
-        raise
-    try:
+        camera.open()
+        pumps.open()
         reason = pumps.wait_ready(config.daemon.startup_timeout_s)
         if reason:
             raise CaptureError(f"pumps: {reason}")
-        image, report = capture_reference(camera, pumps, WallClock(), config, progress)
-        return image, report, camera.negotiated(), f"camera {camera.settings.source}"
+        camera.activate()
+        pumps.activate()
+        image, report = capture_reference(camera, pumps, clock, config, progress)
+        return image, report, camera.negotiated()
     finally:
-        pumps.set_pressures(0.0, 0.0)  # release the film's vacuum; the firmware vents too
+        if pumps.lifecycle is Lifecycle.ACTIVE:
+            pumps.set_pressures(0.0, 0.0)
         pumps.close()
         camera.close()
 

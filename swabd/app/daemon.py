@@ -1,16 +1,19 @@
 """`swabd run`: the daemon. Real drivers, the real-time loop, the log, the operator.
 
-Start-up (nothing moves): build the drivers named in config (``[camera]``, ``[pumps]``,
-``[arm]``, the mouth locator), wait for each to deliver fresh data, recover unfinished logs,
-check the disk budget, prepare the process (gc freeze, SCHED_FIFO/mlockall where permitted,
-one status line), open the log, tell systemd READY=1. Then the 125 Hz loop runs the same
+Start-up (nothing moves): prepare the process (gc freeze, SCHED_FIFO/mlockall where
+permitted, one status line), load the calibration files, construct the drivers named in config
+(``[camera]``, ``[pumps]``, ``[arm]``, the mouth locator: :mod:`swabd.app.devices`), open them,
+wait for the camera, pumps and arm to deliver fresh data, activate them (the device lifecycle of
+``swabd.core.hal``), recover unfinished logs, check the disk budget, open the log, tell systemd
+READY=1. Then the 125 Hz loop runs the same
 :class:`swabd.control.cycle.Cycle` as the simulation, and waits for operator commands (start, abort,
 reset, status) from the control socket; a restart never resumes motion by itself.
 
 Every cycle: operator commands are polled without blocking; the systemd watchdog is pinged
 only while the cycle is healthy (no consecutive deadline misses, fresh inputs); STATUS= follows
 the phase. SIGTERM during a sampling aborts it (SAFE_RETRACT), the loop runs until the arm
-holds outside the mouth, then the log is finished, STOPPING=1, exit 0.
+holds outside the mouth, then the log is finished, STOPPING=1, exit 0. However the daemon
+ends, every device it opened is deactivated and closed.
 
 ``--devices FILE`` takes the device paths from a ``swabd sim-serve`` paths file (loopback).
 
@@ -42,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from swabd.app.ctl import CommandQueue, ControlError, ControlServer
+from swabd.app.devices import DevicePaths, make_devices, read_devices_file
 from swabd.app.notify import Notifier
 from swabd.app.registry import Config
 from swabd.calibration.files import (
@@ -52,9 +56,15 @@ from swabd.calibration.files import (
     reference_file,
 )
 from swabd.control.cycle import Cycle
-from swabd.control.loop import LoopStats, RealTimeLoop, RunningStats, prepare_process
+from swabd.control.loop import (
+    LoopStats,
+    ProcessStatus,
+    RealTimeLoop,
+    RunningStats,
+    prepare_process,
+)
 from swabd.control.sequencer import Phase, TaskMode
-from swabd.core.config import ConfigError
+from swabd.core.hal import Lifecycle
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.writer import INFO, WARNING, LogWriter, check_disk_budget, default_metadata
 
@@ -204,9 +214,9 @@ def _summary_ms(stats: RunningStats) -> dict[str, float]:
 
 
 class Daemon:
-    def __init__(self, config: Config, devices: dict[str, str] | None = None) -> None:
+    def __init__(self, config: Config, paths: DevicePaths | None = None) -> None:
         self.config = config
-        self.devices = devices or {}
+        self.paths = paths or {}  # `swabd sim-serve`'s device paths (--devices)
         self.commands = CommandQueue(config.control, status=self._status)
         self.stop_requested = False
         self.notifier = Notifier.from_env(unset_environment=True)
@@ -234,36 +244,35 @@ class Daemon:
 
     # -- start-up -------------------------------------------------------------------------
     def build(self) -> None:
-        from drivers.piper import PiperArm
-        from hal_sim.sim_arm import SimulatedArm
-
-        c, d = self.config, self.devices
+        """The calibration files, then the devices (constructed: no I/O yet)."""
+        c = self.config
         # calibration files first: a bad one is one line before any device is opened
         calibrations = load_daemon_calibrations(c)
-        arm_settings = c.arm
-        if "arm_channel" in d:
-            arm_settings = _replace(
-                arm_settings, interface=d["arm_interface"], channel=d["arm_channel"]
-            )
-        self.camera = open_camera(c, d)
-        self.pumps = open_pumps(c, d)
-        self.arm = (
-            SimulatedArm(c.sim.arm) if arm_settings.driver == "sim" else PiperArm(arm_settings)
-        )
-        self.locator = _locator(d.get("locator_url", c.daemon.locator_url))
+        self.devices = make_devices(c, self.paths)
+        self.camera, self.pumps = self.devices.camera, self.devices.pumps
+        self.arm, self.locator = self.devices.arm, self.devices.locator
         self.calibration = calibrations.force
         self.calibration_path = force_file(c)
         self.grip_calibration = calibrations.grip  # GRIP centres the swab with it
         self.reference_check = calibrations.reference_check  # judges every PREPARE capture
+        self._grip_centring = grip_centring(c, calibrations.grip)
+
+    def open_devices(self) -> None:
+        """UNCONFIGURED -> INACTIVE, in order; a device that cannot be opened raises (the
+        ones opened before it are closed by :meth:`close_devices`)."""
+        for _, device in self.devices.named():
+            device.open()
+
+    def build_cycle(self) -> None:
         self.cycle = Cycle(
-            c,
+            self.config,
             self.camera,
             self.arm,
             self.pumps,
             self.locator,
             self.calibration,
-            self.camera.negotiated(),
-            grip_centring(c, calibrations.grip),
+            self.camera.negotiated(),  # as far as the camera has negotiated by now
+            self._grip_centring,
         )
         # each PREPARE capture is checked against the calibrated bare film (None: no check)
         self.cycle.perception.set_reference_check(self.reference_check)
@@ -273,19 +282,26 @@ class Daemon:
         return None if path is None or check is None else (path, check.sha256, check.provenance)
 
     def check_devices(self) -> str:
-        """'' when every device delivered fresh data in time, else a one-line reason."""
+        """'' when the pumps, the arm and the camera delivered fresh data in time (each within
+        ``startup_timeout_s``), else a one-line reason. The locator is not waited for: a
+        detection is only needed in LOCATE, whose timeout bounds it."""
         timeout = self.config.daemon.startup_timeout_s
-        reason = self.pumps.wait_ready(timeout)
-        if reason:
-            return f"pumps: {reason}"
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.arm.state() is not None and self.camera.latest() is not None:
-                return ""
-            time.sleep(0.02)
-        if self.arm.state() is None:
-            return f"arm: no feedback within {timeout} s ({self.arm.link_fault() or 'silent'})"
-        return f"camera: no frame within {timeout} s ({self.camera.fault() or 'silent'})"
+        for name, device in (("pumps", self.pumps), ("arm", self.arm), ("camera", self.camera)):
+            reason = device.wait_ready(timeout)
+            if reason:
+                return f"{name}: {reason}"
+        return ""
+
+    def close_devices(self) -> None:
+        """Deactivate what is active, close everything (reverse order); a device that fails
+        to close is one line, the others still close."""
+        for name, device in reversed(self.devices.named()):
+            try:
+                if device.lifecycle is Lifecycle.ACTIVE:
+                    device.deactivate()
+                device.close()
+            except Exception as exc:  # a dead link at exit: one line, the rest still closes
+                print(f"swabd: closing the {name}: {exc}", file=sys.stderr)
 
     def open_log(self) -> None:
         from swabd.evaluation.simulate import recover_unfinished
@@ -300,7 +316,7 @@ class Daemon:
         metadata = default_metadata(
             config_path=self.config.path,
             calibration_path=self.calibration_path,
-            session={"command": "swabd run", "devices": json.dumps(self.devices)},
+            session={"command": "swabd run", "devices": json.dumps(self.paths)},
             grip_path=grip_file(self.config),
             reference=self._reference_metadata(reference_file(self.config)),
         )
@@ -431,7 +447,7 @@ class Daemon:
         for name, fault in (
             ("pumps", self.pumps.link_fault()),
             ("arm", self.arm.link_fault()),
-            ("camera", self.camera.fault()),
+            ("camera", self.camera.link_fault()),
         ):
             if fault:
                 return fault if fault.startswith(f"{name}:") else f"{name}: {fault}"
@@ -443,10 +459,27 @@ class Daemon:
         status = prepare_process(self.config.loop)
         print(status.line(), flush=True)
         self.build()
-        reason = self.check_devices()
-        if reason:
-            print(f"swabd: {reason}", file=sys.stderr)
-            return 1
+        try:
+            self.open_devices()
+            self.build_cycle()
+            reason = self.check_devices()
+            if reason:
+                print(f"swabd: {reason}", file=sys.stderr)
+                return 1
+            for _, device in self.devices.named():
+                device.activate()
+            return self._run_active(status)
+        finally:
+            self.close_devices()
+            # undo gc.freeze()/disable() so extension objects are freed before shutdown
+            gc.unfreeze()
+            gc.enable()
+            if "cycle" in vars(self):  # built once the devices opened
+                del self.cycle
+            gc.collect()
+
+    def _run_active(self, status: ProcessStatus) -> int:
+        """With the devices active: the latch, the log, the socket, then the loop."""
         if self.config.loop.require_realtime and not status.realtime:
             print("swabd: real-time scheduling required by [loop] but not granted", file=sys.stderr)
             return 1
@@ -501,16 +534,6 @@ class Daemon:
             server.close()
             self.state.close()
             self.writer.finish()
-            for name, device in (("arm", self.arm), ("pumps", self.pumps), ("camera", self.camera)):
-                try:
-                    device.close()
-                except Exception as exc:  # a dead link at exit: one line, the rest still closes
-                    print(f"swabd: closing the {name}: {exc}", file=sys.stderr)
-            # undo gc.freeze()/disable() so extension objects are freed before shutdown
-            gc.unfreeze()
-            gc.enable()
-            del self.cycle
-            gc.collect()
         return 0
 
     def _on_sigterm(self, signum: int, frame: object) -> None:
@@ -522,50 +545,6 @@ def _stale(record) -> bool:
     return bool(fault) and ("stale" in fault or "deadline" in fault)
 
 
-def open_camera(config: Config, devices: dict[str, str]):
-    """The tactile camera as configured (``devices``: overrides from `swabd sim-serve`)."""
-    from drivers.camera import OpenCvCamera
-
-    settings = config.camera
-    if "camera_source" in devices:
-        settings = _replace(settings, source=devices["camera_source"])
-    return OpenCvCamera(settings)
-
-
-def open_pumps(config: Config, devices: dict[str, str]):
-    """The pump link as configured (``devices``: overrides from `swabd sim-serve`)."""
-    from drivers.pumps import SerialPumps
-
-    return SerialPumps(config.pumps, port=devices.get("pumps_port", config.pumps.port))
-
-
-def read_devices_file(path: str) -> dict[str, str]:
-    """The device paths a `swabd sim-serve` wrote (``--devices FILE``)."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read device paths: {exc}") from None
-
-
-def _replace(settings: Any, **changes: Any) -> Any:
-    import dataclasses
-
-    return dataclasses.replace(settings, **changes)
-
-
-def _locator(url: str):
-    if not url:
-        return _NoLocator()
-    from drivers.locator_http import HttpMouthLocator
-
-    return HttpMouthLocator(url)
-
-
-class _NoLocator:
-    def locate(self, time_s: float):
-        return None
-
-
 def run_cli(config: Config, devices_file: str | None) -> int:
-    devices = read_devices_file(devices_file) if devices_file else None
-    return Daemon(config, devices).run()
+    paths = read_devices_file(devices_file) if devices_file else None
+    return Daemon(config, paths).run()

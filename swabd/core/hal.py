@@ -8,10 +8,19 @@ the other. Every sample carries the time it was captured on the clock that drive
 Frames: positions are in the arm's base frame ("world"), metres; the tool orientation is a
 rotation vector (axis * angle, radians) whose rotated z axis is the swab axis (pointing from
 the device towards the swab tip), x the device's left and y its up.
+
+Every device has the lifecycle of a ros2_control hardware component (:class:`Device`):
+constructed without I/O (UNCONFIGURED), :meth:`~Device.open` acquires the port, bus or device
+and starts its reader threads (INACTIVE: states can be read, commands are refused),
+:meth:`~Device.wait_ready` checks at start-up that it delivers, :meth:`~Device.activate` makes
+commands available (ACTIVE), :meth:`~Device.deactivate` takes them away again and
+:meth:`~Device.close` releases everything (FINALIZED, from any state, idempotent).
+``swabd.core.device.DeviceBase`` implements the transitions once for every driver.
 """
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -56,23 +65,68 @@ class MouthPose:
     capture_time_s: float
 
 
-class Camera(Protocol):
+class Lifecycle(enum.Enum):
+    """A device's state (ros2_control's primary states)."""
+
+    UNCONFIGURED = "unconfigured"  # constructed, nothing opened
+    INACTIVE = "inactive"  # opened: states can be read, commands are refused
+    ACTIVE = "active"  # commands are accepted
+    FINALIZED = "finalized"  # closed, for good
+
+
+class LifecycleError(RuntimeError):
+    """A transition out of order, or a command to a device that is not ACTIVE: a caller bug."""
+
+
+class Device(Protocol):
+    """The lifecycle every device below shares (module docstring)."""
+
+    @property
+    def lifecycle(self) -> Lifecycle: ...
+
+    def open(self) -> None:
+        """UNCONFIGURED -> INACTIVE: open the port/bus/device, start the reader threads.
+        Raises what the transport raises (OSError, serial/CAN errors) if it cannot."""
+        ...
+
+    def wait_ready(self, timeout_s: float) -> str:
+        """Start-up check (blocks up to ``timeout_s``; never in the cycle): '' once the device
+        delivers, else a one-line reason. Only while INACTIVE or ACTIVE."""
+        ...
+
+    def activate(self) -> None:
+        """INACTIVE -> ACTIVE: commands are accepted from now on."""
+        ...
+
+    def deactivate(self) -> None:
+        """ACTIVE -> INACTIVE: commands are refused again (nothing is sent)."""
+        ...
+
+    def close(self) -> None:
+        """Any state -> FINALIZED: stop the threads, release the transport. Idempotent."""
+        ...
+
+    def link_fault(self) -> str:
+        """'' while the device link is healthy, else a one-line reason (the one fault query)."""
+        ...
+
+
+class Camera(Device, Protocol):
     def latest(self) -> TactileFrame | None:
         """The newest frame, never blocking; None until the first frame arrives."""
         ...
 
-    def link_fault(self) -> str:
-        """'' while the device link is healthy, else a one-line reason naming the device."""
+    def negotiated(self) -> dict[str, float | str]:
+        """What the source granted (flat str/float values: size, fps, controls; the tactile
+        reference's ``camera_settings``); {} before the first open."""
         ...
 
 
-class Arm(Protocol):
+class Arm(Device, Protocol):
+    """Commands (``enable`` ... ``command_pose``) only while ACTIVE (else LifecycleError)."""
+
     def state(self) -> ArmState | None:
         """The newest measured state, never blocking; None before the first feedback."""
-        ...
-
-    def link_fault(self) -> str:
-        """'' while the link is healthy (bus state, feedback, sends), else a one-line reason."""
         ...
 
     def enable(self) -> None: ...
@@ -90,21 +144,23 @@ class Arm(Protocol):
         ...
 
 
-class Pumps(Protocol):
+class Pumps(Device, Protocol):
+    """Commands (``set_pressures``, ``reset_fault``) only while ACTIVE (else LifecycleError)."""
+
     def state(self) -> PumpState | None:
         """The newest telemetry, never blocking; None before the first telemetry."""
-        ...
-
-    def link_fault(self) -> str:
-        """'' while the link is healthy (telemetry, acks, firmware flags), else the reason."""
         ...
 
     def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:
         """Send new setpoints (the pump firmware regulates and enforces its own ceiling)."""
         ...
 
+    def reset_fault(self) -> None:
+        """Clear the firmware's latched faults (part of the operator's reset)."""
+        ...
 
-class MouthLocator(Protocol):
+
+class MouthLocator(Device, Protocol):
     def locate(self, time_s: float) -> MouthPose | None:
         """The newest detection, never blocking; None while nothing has been detected."""
         ...

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from protocols import pump as proto
+from swabd.core.device import DeviceWrapper
 from swabd.core.hal import ArmState, PumpState, TactileFrame
 
 if TYPE_CHECKING:
@@ -215,11 +216,12 @@ class FaultInjector:
         }
 
 
-# --- device wrappers ----------------------------------------------------------------------
-class FaultyCamera:
+# --- device wrappers (the lifecycle is the simulated device's) ------------------------------
+class FaultyCamera(DeviceWrapper):
     """The simulated camera with image faults applied to frames captured after the onset."""
 
     def __init__(self, inner, injector: FaultInjector) -> None:
+        super().__init__(inner)
         self._inner = inner
         self._inj = injector
         self._last: TactileFrame | None = None  # the last frame delivered before the onset
@@ -233,6 +235,9 @@ class FaultyCamera:
     @property
     def rendered_count(self) -> int:
         return self._inner.rendered_count
+
+    def negotiated(self) -> dict[str, float | str]:
+        return self._inner.negotiated()
 
     def link_fault(self) -> str:
         if self._disconnected:
@@ -275,10 +280,11 @@ class FaultyCamera:
         return self._inner.renderer.render(None, frame.capture_time_s)
 
 
-class FaultyPumps:
+class FaultyPumps(DeviceWrapper):
     """Pump telemetry through the fault: frozen (link loss) or through a corrupted serial line."""
 
     def __init__(self, inner, injector: FaultInjector) -> None:
+        super().__init__(inner)
         self._inner = inner
         self._inj = injector
         self.frozen: PumpState | None = None
@@ -296,6 +302,9 @@ class FaultyPumps:
         if kind in ("gripper_leak", "over_pressure", "vacuum_loss"):
             return  # the circuit no longer obeys (the world's setpoint was overridden)
         self._inner.set_pressures(gripper_kpa, sensor_kpa)
+
+    def reset_fault(self) -> None:
+        self._inner.reset_fault()
 
     def state(self) -> PumpState | None:
         inj = self._inj
@@ -358,10 +367,11 @@ class FaultyPumps:
         return self._state
 
 
-class FaultyArm:
+class FaultyArm(DeviceWrapper):
     """The simulated arm with its link, its feedback or its command path broken."""
 
     def __init__(self, inner, injector: FaultInjector) -> None:
+        super().__init__(inner)
         self._inner = inner
         self._inj = injector
         self.frozen: ArmState | None = None

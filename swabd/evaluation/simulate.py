@@ -220,11 +220,6 @@ def check_sim_matches_device(config: CalibrationConfig) -> None:
             )
 
 
-def camera_settings(config: CalibrationConfig) -> dict[str, float | str]:
-    r = config.sim.renderer
-    return {"source": "hal_sim", "width_px": r.image_width_px, "height_px": r.image_height_px}
-
-
 class Episode:
     """One simulated sampling: world, devices, locator and the cycle, on a stepped clock."""
 
@@ -255,6 +250,9 @@ class Episode:
             self.injector = FaultInjector(plan, self.world, self.devices, config, fault_rng)
             camera, arm, pumps = self.injector.camera, self.injector.arm, self.injector.pumps
         self.camera = camera
+        for device in (camera, arm, pumps, self.locator):  # the daemon's lifecycle, no I/O
+            device.open()
+            device.activate()
         self.cycle = Cycle(
             config,
             camera,
@@ -262,7 +260,7 @@ class Episode:
             pumps,
             self.locator,
             calibration,
-            camera_settings(config),
+            camera.negotiated(),
             grip_centring(config, load_grip(config)),
         )
         self.period_s = config.cycle.period_s

@@ -32,6 +32,7 @@ from swabd.calibration.grip import GripCalibration
 from swabd.control.cycle import Cycle, CycleConfig
 from swabd.control.sequencer import Phase
 from swabd.core.config import ConfigError
+from swabd.core.device import DeviceBase
 from swabd.core.hal import ArmState, MouthPose, PumpState, TactileFrame
 from swabd.log.cycle_record import cycle_message
 from swabd.log.tools import LogError, LogReader
@@ -103,21 +104,26 @@ class LoggedInputs:
         )
 
 
-class _Device:
-    """Arm, pumps, camera and locator of a replay: logged samples in, commands ignored."""
+class _Device(DeviceBase):
+    """Arm, pumps, camera and locator of a replay: logged samples in, commands ignored (in any
+    lifecycle state: nothing is sent anywhere)."""
 
-    def __init__(self, inputs: LoggedInputs) -> None:
+    def __init__(self, name: str, inputs: LoggedInputs) -> None:
+        super().__init__(name)
         self.inputs = inputs
 
-    def link_fault(self) -> str:
+    def _link_fault(self) -> str:
         return ""  # the logged link fault is replayed through the arm (one string for all)
 
 
 class ReplayArm(_Device):
+    def __init__(self, inputs: LoggedInputs) -> None:
+        super().__init__("arm", inputs)
+
     def state(self) -> ArmState | None:
         return self.inputs.arm()
 
-    def link_fault(self) -> str:
+    def _link_fault(self) -> str:
         return self.inputs.m["link_fault"]
 
     def enable(self) -> None:
@@ -134,10 +140,16 @@ class ReplayArm(_Device):
 
 
 class ReplayPumps(_Device):
+    def __init__(self, inputs: LoggedInputs) -> None:
+        super().__init__("pumps", inputs)
+
     def state(self) -> PumpState | None:
         return self.inputs.pumps()
 
     def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:
+        pass
+
+    def reset_fault(self) -> None:
         pass
 
 
@@ -145,6 +157,12 @@ class ReplayCamera(_Device):
     """Only the newest frame's time (the start check reads it); no pixels are replayed."""
 
     _no_pixels = np.zeros((0, 0, 3), dtype=np.uint8)
+
+    def __init__(self, inputs: LoggedInputs) -> None:
+        super().__init__("camera", inputs)
+
+    def negotiated(self) -> dict[str, float | str]:
+        return {}  # the logged run's camera settings only matter to the pixel stage
 
     def latest(self) -> TactileFrame | None:
         time_s = self.inputs.m["frame_time_s"]
@@ -155,7 +173,7 @@ class PixelCamera(_Device):
     """The logged lossless frames (``--from-pixels``): the newest one at each cycle, decoded."""
 
     def __init__(self, inputs: LoggedInputs) -> None:
-        super().__init__(inputs)
+        super().__init__("camera", inputs)
         self._frames: dict[float, tuple[int, str]] = {}  # capture time -> (sequence, base64)
         self._current: TactileFrame | None = None
 
@@ -177,8 +195,14 @@ class PixelCamera(_Device):
                 del self._frames[old]
         return self._current
 
+    def negotiated(self) -> dict[str, float | str]:
+        return {}
+
 
 class ReplayLocator(_Device):
+    def __init__(self, inputs: LoggedInputs) -> None:
+        super().__init__("locator", inputs)
+
     def locate(self, time_s: float) -> MouthPose | None:
         return self.inputs.mouth()
 
@@ -264,16 +288,11 @@ def replay(
     camera = PixelCamera(inputs) if from_pixels else ReplayCamera(inputs)
     if from_pixels and not reader.counts.get(TOPIC_FRAME):
         raise LogError(f"{path}: no lossless frames (log with [log] lossless_frames = true)")
-    cycle = Cycle(
-        config,
-        camera,
-        ReplayArm(inputs),
-        ReplayPumps(inputs),
-        ReplayLocator(inputs),
-        calibration,
-        {},
-        grip,
-    )
+    arm, pumps, locator = ReplayArm(inputs), ReplayPumps(inputs), ReplayLocator(inputs)
+    for device in (camera, arm, pumps, locator):  # the cycle's devices are ACTIVE ones
+        device.open()
+        device.activate()
+    cycle = Cycle(config, camera, arm, pumps, locator, calibration, camera.negotiated(), grip)
     if not from_pixels:
         cycle.perception = ReplayPerception(cycle.perception, inputs)
     limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)
