@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import can
 
@@ -169,7 +171,13 @@ def euler_to_matrix(rx: float, ry: float, rz: float) -> list[list[float]]:
     ]
 
 
-def matrix_to_euler(r) -> tuple[float, float, float]:
+class RotationMatrix(Protocol):
+    """A 3x3 rotation indexed ``r[row][col]``: nested lists or a numpy array."""
+
+    def __getitem__(self, row: int, /) -> Sequence[float]: ...
+
+
+def matrix_to_euler(r: RotationMatrix) -> tuple[float, float, float]:
     """Inverse of :func:`euler_to_matrix`: (rx, ry, rz) with ry in [-pi/2, pi/2].
 
     At ry = +-pi/2 (gimbal lock) rz is set to 0 and the remaining rotation goes to rx.

@@ -297,7 +297,8 @@ def raw_frame(
 
 def stuff(raw: bytes) -> bytes:
     """COBS-encode ``raw`` and append the delimiter."""
-    return cobs.encode(raw) + DELIMITER
+    encoded: bytes = cobs.encode(raw)  # (cobs ships no type information)
+    return encoded + DELIMITER
 
 
 def encode(message: Message, sequence: int) -> bytes:
@@ -315,7 +316,7 @@ def decode(encoded: bytes, accept: frozenset[MsgType] | None = None) -> Frame:
     if len(encoded) > MAX_ENCODED_BYTES:
         raise OversizeFrameError(f"{len(encoded)} encoded bytes > {MAX_ENCODED_BYTES}")
     try:
-        data = cobs.decode(encoded)
+        data: bytes = cobs.decode(encoded)  # (cobs ships no type information)
     except cobs.DecodeError as exc:
         raise CobsError(str(exc)) from None
     min_len = HEADER.size + CRC.size

@@ -39,9 +39,10 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
+from numpy.typing import NDArray
 
 from swabd.core.hal import MouthPose
 from swabd.core.transforms import rotvec_to_matrix
@@ -92,7 +93,9 @@ class Intrinsics:
     def from_settings(cls, settings: PositionSettings) -> Intrinsics:
         return cls(*(float(v) for v in settings.camera_intrinsics_px))
 
-    def rays(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    def rays(
+        self, u: NDArray[np.float64] | NDArray[np.intp], v: NDArray[np.float64] | NDArray[np.intp]
+    ) -> NDArray[np.float64]:
         """(N, 3) rays through pixels (u, v) with z = 1 (times depth: the 3-D point)."""
         u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
         return np.column_stack(((u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones(u.size)))
@@ -112,9 +115,9 @@ class FrameDetection:
     """One accepted frame, camera frame."""
 
     time_s: float
-    lips_centre_m: np.ndarray  # (3,)
-    axis: np.ndarray  # (3,) unit, into the mouth (away from the camera)
-    sampling_point_m: np.ndarray  # (3,) the deepest region of the mouth rectangle
+    lips_centre_m: NDArray[np.float64]  # (3,)
+    axis: NDArray[np.float64]  # (3,) unit, into the mouth (away from the camera)
+    sampling_point_m: NDArray[np.float64]  # (3,) the deepest region of the mouth rectangle
     mouth_depth_m: float  # the sampling point behind the lip plane
     face_angle_deg: float  # lip normal vs the line of sight to the lips' centre
     valid_depth_fraction: float  # of the mouth rectangle
@@ -126,9 +129,9 @@ class Target:
     """Frames averaged into one sampling target, camera frame."""
 
     time_s: float  # capture time of the newest frame in it
-    lips_centre_m: np.ndarray
-    axis: np.ndarray
-    sampling_point_m: np.ndarray
+    lips_centre_m: NDArray[np.float64]
+    axis: NDArray[np.float64]
+    sampling_point_m: NDArray[np.float64]
     mouth_depth_m: float
     frames: int
 
@@ -141,8 +144,8 @@ class Target:
 class CameraExtrinsics:
     """The RGB-D camera's pose in the world (arm base): world <- camera."""
 
-    rotation: np.ndarray  # (3, 3)
-    position_m: np.ndarray  # (3,) camera centre
+    rotation: NDArray[np.float64]  # (3, 3)
+    position_m: NDArray[np.float64]  # (3,) camera centre
 
     @classmethod
     def from_settings(cls, settings: PositionSettings) -> CameraExtrinsics:
@@ -159,17 +162,19 @@ class CameraExtrinsics:
         )
 
 
-def valid_depth(depth_m: np.ndarray) -> np.ndarray:
+def valid_depth(depth_m: NDArray[np.float32]) -> NDArray[np.bool_]:
     """Mask of pixels with depth (finite and > 0)."""
     return np.isfinite(depth_m) & (depth_m > 0.0)
 
 
 @lru_cache(maxsize=16)
-def _triples(k: int) -> np.ndarray:
+def _triples(k: int) -> NDArray[np.intp]:
     return np.array(list(itertools.combinations(range(k), 3)), dtype=np.intp).reshape(-1, 3)
 
 
-def fit_plane(points_m: np.ndarray, inlier_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fit_plane(
+    points_m: NDArray[np.float64], inlier_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
     """Robust plane through 3-D points: (unit normal, a point on it, inlier mask).
 
     MSAC over every triple (exhaustive: a handful of landmarks), then least squares (SVD) on
@@ -200,7 +205,12 @@ def fit_plane(points_m: np.ndarray, inlier_m: float) -> tuple[np.ndarray, np.nda
 
 
 def _window_depth(
-    depth: np.ndarray, valid: np.ndarray, u: float, v: float, r: int, percentile: float
+    depth: NDArray[np.float32],
+    valid: NDArray[np.bool_],
+    u: float,
+    v: float,
+    r: int,
+    percentile: float,
 ) -> float:
     """The ``percentile`` of the valid depths within ``r`` px of (u, v); NaN if none."""
     h, w = depth.shape
@@ -212,8 +222,9 @@ def _window_depth(
     return float(np.percentile(win[ok], percentile)) if ok.any() else math.nan
 
 
-def check_images(rgb: np.ndarray, depth_m: np.ndarray) -> None:
-    """ValueError (one line) unless ``rgb`` is HxWx3 and ``depth_m`` a float HxW like it."""
+def check_images(rgb: object, depth_m: object) -> None:
+    """ValueError (one line) unless ``rgb`` is HxWx3 and ``depth_m`` a float HxW like it (the
+    images come from files or another process: anything may arrive)."""
     if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
         shape = getattr(rgb, "shape", None)
         raise ValueError(f"rgb image: expected H x W x 3, got shape {shape}")
@@ -233,8 +244,8 @@ def check_images(rgb: np.ndarray, depth_m: np.ndarray) -> None:
 
 
 def detect_frame(
-    depth_m: np.ndarray,
-    faces: Sequence[np.ndarray],
+    depth_m: NDArray[np.floating[Any]],
+    faces: Sequence[NDArray[np.float64]],
     intrinsics: Intrinsics,
     settings: PositionSettings,
     time_s: float = 0.0,
@@ -338,7 +349,7 @@ class MouthDetector:
         self.provider = provider
 
     def detect(
-        self, rgb: np.ndarray, depth_m: np.ndarray, time_s: float = 0.0
+        self, rgb: NDArray[np.uint8], depth_m: NDArray[np.floating[Any]], time_s: float = 0.0
     ) -> FrameDetection | Rejection:
         check_images(rgb, depth_m)
         faces = self.provider.faces(rgb)
@@ -395,11 +406,17 @@ class TargetAverager:
         )
 
 
+RgbT = TypeVar("RgbT")
+DepthT = TypeVar("DepthT")
+
+
 @dataclass(frozen=True)
-class RgbdPair:
+class RgbdPair(Generic[RgbT, DepthT]):
+    """An RGB image and its depth image, of whatever type the caller pairs."""
+
     time_s: float  # the RGB frame's
-    rgb: Any
-    depth: Any
+    rgb: RgbT
+    depth: DepthT
     offset_s: float  # depth time - RGB time
 
 
@@ -421,12 +438,12 @@ def nearest_by_timestamp(
 
 
 def pair_frames(
-    rgb: Sequence[tuple[float, Any]], depth: Sequence[tuple[float, Any]], tolerance_s: float
-) -> list[RgbdPair | Rejection]:
+    rgb: Sequence[tuple[float, RgbT]], depth: Sequence[tuple[float, DepthT]], tolerance_s: float
+) -> list[RgbdPair[RgbT, DepthT] | Rejection]:
     """Each (time, RGB image) with its nearest (time, depth image), or an ``unpaired``
     Rejection naming the gap."""
     index = nearest_by_timestamp([t for t, _ in rgb], [t for t, _ in depth], tolerance_s)
-    out: list[RgbdPair | Rejection] = []
+    out: list[RgbdPair[RgbT, DepthT] | Rejection] = []
     for (t, image), j in zip(rgb, index, strict=True):
         if j is None:
             gap = min((abs(td - t) for td, _ in depth), default=math.inf)

@@ -15,11 +15,12 @@ from __future__ import annotations
 import importlib.metadata
 import importlib.util
 import json
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from . import PositionSettings
 
@@ -32,16 +33,17 @@ class ProviderUnavailableError(ValueError):
 
 
 class LandmarkProvider(Protocol):
-    def faces(self, rgb: np.ndarray) -> list[np.ndarray]:
+    def faces(self, rgb: NDArray[np.uint8]) -> list[NDArray[np.float64]]:
         """One (68, 2) array of pixel coordinates per face found in ``rgb`` (H x W x 3 RGB)."""
         ...
 
 
-def check_faces(faces: Any, where: str = "landmarks") -> list[np.ndarray]:
-    """Each face as a finite float (68, 2) array; ValueError (one line) otherwise."""
+def check_faces(faces: Iterable[object], where: str = "landmarks") -> list[NDArray[np.float64]]:
+    """Each face as a finite float (68, 2) array; ValueError (one line) otherwise (``faces``
+    as read from a file or handed over: anything iterable, or one face as a 2-D array)."""
     if isinstance(faces, np.ndarray) and faces.ndim == 2:
         faces = [faces]
-    out = []
+    out: list[NDArray[np.float64]] = []
     for i, face in enumerate(faces):
         try:
             arr = np.asarray(face, dtype=float)
@@ -58,13 +60,13 @@ def check_faces(faces: Any, where: str = "landmarks") -> list[np.ndarray]:
 class GivenLandmarks:
     """Landmarks supplied by the caller; the image is not looked at."""
 
-    def __init__(self, faces: Sequence[np.ndarray] | np.ndarray = ()) -> None:
+    def __init__(self, faces: Sequence[NDArray[np.float64]] | NDArray[np.float64] = ()) -> None:
         self.set(faces)
 
-    def set(self, faces: Sequence[np.ndarray] | np.ndarray) -> None:
+    def set(self, faces: Sequence[NDArray[np.float64]] | NDArray[np.float64]) -> None:
         self._faces = check_faces(faces)
 
-    def faces(self, rgb: np.ndarray) -> list[np.ndarray]:
+    def faces(self, rgb: NDArray[np.uint8]) -> list[NDArray[np.float64]]:
         return [f.copy() for f in self._faces]
 
     @classmethod
@@ -72,7 +74,7 @@ class GivenLandmarks:
         return cls(load_landmarks(path))
 
 
-def load_landmarks(path: str | Path) -> list[np.ndarray]:
+def load_landmarks(path: str | Path) -> list[NDArray[np.float64]]:
     """Faces from a ``.npy`` ((68, 2) or (F, 68, 2)) or a JSON file (``{"faces": [face, ...]}``,
     a list of faces, or one face; a face is 68 [x, y] pairs). ValueError (one line) if bad."""
     path = Path(path)
@@ -104,7 +106,7 @@ def load_landmarks(path: str | Path) -> list[np.ndarray]:
     return check_faces(payload, where)
 
 
-def _is_pair(p: Any) -> bool:
+def _is_pair(p: object) -> bool:
     return (
         isinstance(p, list)
         and len(p) == 2
@@ -160,9 +162,9 @@ class DlibLandmarks:
         self.model_path = path
         self.upsample = int(upsample)
 
-    def faces(self, rgb: np.ndarray) -> list[np.ndarray]:
+    def faces(self, rgb: NDArray[np.uint8]) -> list[NDArray[np.float64]]:
         image = np.ascontiguousarray(rgb, dtype=np.uint8)
-        out = []
+        out: list[NDArray[np.float64]] = []
         for rect in self._detector(image, self.upsample):
             shape = self._predictor(image, rect)
             out.append(np.array([(shape.part(i).x, shape.part(i).y) for i in range(68)], float))
