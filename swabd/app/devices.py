@@ -29,7 +29,7 @@ from hal_sim.sim_arm import SimulatedArm
 from swabd.app.registry import Config
 from swabd.core.config import ConfigError
 from swabd.core.device import DeviceBase
-from swabd.core.hal import Arm, Device, MouthLocator, MouthPose
+from swabd.core.hal import Arm, Camera, Device, MouthLocator, MouthPose, Pumps
 
 DevicePaths = dict[str, str]
 
@@ -83,10 +83,11 @@ def make_locator(config: Config, paths: DevicePaths) -> MouthLocator:
 
 @dataclass(frozen=True)
 class Devices:
-    """The daemon's four devices, constructed (UNCONFIGURED)."""
+    """The daemon's four devices, constructed (UNCONFIGURED); typed as the hal Protocols, so
+    the daemon can call nothing a Protocol does not declare."""
 
-    camera: OpenCvCamera
-    pumps: SerialPumps
+    camera: Camera
+    pumps: Pumps
     arm: Arm
     locator: MouthLocator
 
