@@ -54,6 +54,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from swabd.core.config import ConfigError, param
 
@@ -127,14 +128,14 @@ class AvfSettings:
 class AvfOutput:
     """One AVF step; arrays are fresh copies the caller may keep."""
 
-    virtual_force_n: np.ndarray  # (3,) f(n), after the bound
-    acceleration_mps2: np.ndarray  # (3,) xdd(n), eq. 5
-    velocity_mps: np.ndarray  # (3,) xd(n+1), eq. 6: the commanded velocity
+    virtual_force_n: NDArray[np.float64]  # (3,) f(n), after the bound
+    acceleration_mps2: NDArray[np.float64]  # (3,) xdd(n), eq. 5
+    velocity_mps: NDArray[np.float64]  # (3,) xd(n+1), eq. 6: the commanded velocity
     residual: float  # ||f(n) - S (x(n) - x_d)|| (N): completion test, see module doc
     paper_residual: float  # ||M xdd + D xd + S (x - x_d) - f|| as the paper writes it (~0)
-    weights: np.ndarray  # (3, 3) rows w1, w2, w3; columns x, y, z
+    weights: NDArray[np.float64]  # (3, 3) rows w1, w2, w3; columns x, y, z
     weights_clamped: bool  # some weight update left its bounds this step
-    weights_at_bound: np.ndarray  # (3, 3) bool: which weights were clamped this step
+    weights_at_bound: NDArray[np.bool_]  # (3, 3): which weights were clamped this step
     force_saturated: bool  # some axis of f hit force_limit_n this step
     dt_s: float  # the clamped step used in eq. 6
 
@@ -163,9 +164,9 @@ class AvfController:
         self._d = tuple(s.damping_n_s_per_m)
         self._s = tuple(s.stiffness_n_per_m)
         # The cycle-rate helpers work on numpy 3-vectors (their inputs and outputs are arrays).
-        self._deadband = np.array(s.error_deadband_px)
-        self._damping = np.array(s.damping_n_s_per_m)
-        self._p_gain = np.array(s.gain_n_per_px) * np.array(s.w1_initial)  # K w1(0)
+        self._deadband: NDArray[np.float64] = np.array(s.error_deadband_px)
+        self._damping: NDArray[np.float64] = np.array(s.damping_n_s_per_m)
+        self._p_gain: NDArray[np.float64] = np.array(s.gain_n_per_px) * np.array(s.w1_initial)
         # State (index: axis x, y, z; weights [i][axis] for w1, w2, w3).
         self._w = [list(row) for row in self._w0]
         self._p = [0.0, 0.0, 0.0]  # PID part of f: f = f_o + p
@@ -176,16 +177,16 @@ class AvfController:
         self._fresh = True
 
     @property
-    def virtual_force_n(self) -> np.ndarray:
+    def virtual_force_n(self) -> NDArray[np.float64]:
         """The last virtual force f (a copy)."""
         return np.array(self._f)
 
     def error_px(
         self,
-        tactile_px: np.ndarray,
-        desired_tactile_px: np.ndarray,
+        tactile_px: NDArray[np.float64],
+        desired_tactile_px: NDArray[np.float64],
         compliant: tuple[bool, bool, bool],
-    ) -> np.ndarray:
+    ) -> NDArray[np.float64]:
         """The error eq. 3-4 act on: ``e(n) = t_c(n) - t_d(n)`` (as defined with eq. 2), then
         our dead band and the axis mask.
 
@@ -198,7 +199,9 @@ class AvfController:
         magnitude = np.maximum(np.abs(error) - self._deadband, 0.0)
         return np.copysign(magnitude, error) * compliant
 
-    def offset_n(self, force_offset_n: np.ndarray, feedforward_mps: np.ndarray) -> np.ndarray:
+    def offset_n(
+        self, force_offset_n: NDArray[np.float64], feedforward_mps: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         """The virtual-force offset with the feed-forward velocity: ``f_o + D v_ff``.
 
         In the steady state of eq. 1 / eq. 5 without a spring (xdd = 0, x = x_d) ``D xd = f``:
@@ -210,11 +213,11 @@ class AvfController:
 
     def restart(
         self,
-        position_m: np.ndarray,
-        velocity_mps: np.ndarray,
-        desired_position_m: np.ndarray,
-        f_offset_n: np.ndarray,
-        error_px: np.ndarray,
+        position_m: NDArray[np.float64],
+        velocity_mps: NDArray[np.float64],
+        desired_position_m: NDArray[np.float64],
+        f_offset_n: NDArray[np.float64],
+        error_px: NDArray[np.float64],
     ) -> None:
         """(Re)start admittance at the current state, as a positional PID would start.
 
@@ -232,11 +235,11 @@ class AvfController:
 
     def reset(
         self,
-        position_m: np.ndarray,
-        velocity_mps: np.ndarray,
-        desired_position_m: np.ndarray,
-        f_offset_n: np.ndarray,
-        pid_force_n: np.ndarray | None = None,
+        position_m: NDArray[np.float64],
+        velocity_mps: NDArray[np.float64],
+        desired_position_m: NDArray[np.float64],
+        f_offset_n: NDArray[np.float64],
+        pid_force_n: NDArray[np.float64] | None = None,
     ) -> None:
         """Start from the current state (e.g. when leaving the position controller).
 
@@ -261,11 +264,11 @@ class AvfController:
 
     def step(
         self,
-        error_px: np.ndarray,
-        f_offset_n: np.ndarray,
-        desired_output_n: np.ndarray,
-        position_m: np.ndarray,
-        desired_position_m: np.ndarray,
+        error_px: NDArray[np.float64],
+        f_offset_n: NDArray[np.float64],
+        desired_output_n: NDArray[np.float64],
+        position_m: NDArray[np.float64],
+        desired_position_m: NDArray[np.float64],
         dt_s: float,
         integrate: bool = True,
     ) -> AvfOutput:

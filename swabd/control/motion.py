@@ -32,6 +32,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 from ruckig import (
     ControlInterface,
     InputParameter,
@@ -69,10 +70,12 @@ class MotionSettings:
 class SmoothedCommand:
     """The command to send this cycle; arrays are fresh."""
 
-    position_m: np.ndarray  # (3,) smoothed position (velocity smoother: integrated from reset)
-    rotvec_rad: np.ndarray  # (3,) smoothed orientation; NaN from the velocity smoother
-    velocity_mps: np.ndarray  # (3,) linear velocity
-    acceleration_mps2: np.ndarray  # (3,) linear acceleration
+    position_m: NDArray[
+        np.float64
+    ]  # (3,) smoothed position (velocity smoother: integrated from reset)
+    rotvec_rad: NDArray[np.float64]  # (3,) smoothed orientation; NaN from the velocity smoother
+    velocity_mps: NDArray[np.float64]  # (3,) linear velocity
+    acceleration_mps2: NDArray[np.float64]  # (3,) linear acceleration
     finished: bool  # target reached (velocity smoother: target velocity reached)
     error: str  # '' when fine; otherwise why the smoother is braking
 
@@ -117,7 +120,8 @@ class _RuckigSmoother:
             return None
         self._out.pass_to_input(self._inp)
         self._remember()
-        return result == Result.Finished
+        finished: bool = result == Result.Finished  # (ruckig ships no type information)
+        return finished
 
     def _brake_step(self) -> None:
         """Jerk-limited stop from the last good state (velocity interface, target zero); a
@@ -160,11 +164,14 @@ class VelocitySmoother(_RuckigSmoother):
         }
         inp.max_acceleration, inp.max_jerk = self._limits[False]
         self._urgent = False
-        self._rotvec = np.full(3, math.nan)
+        self._rotvec: NDArray[np.float64] = np.full(3, math.nan)
         self.reset(np.zeros(dofs), np.zeros(dofs), np.zeros(dofs))
 
     def reset(
-        self, position_m: np.ndarray, velocity_mps: np.ndarray, acceleration_mps2: np.ndarray
+        self,
+        position_m: NDArray[np.float64],
+        velocity_mps: NDArray[np.float64],
+        acceleration_mps2: NDArray[np.float64],
     ) -> None:
         """Start from a known state (the arm's, or the other smoother's last command)."""
         inp = self._inp
@@ -178,7 +185,7 @@ class VelocitySmoother(_RuckigSmoother):
         self._ruckig.reset()
 
     def update(
-        self, target_velocity_mps: np.ndarray, speed_limit_mps: float, urgent: bool = False
+        self, target_velocity_mps: NDArray[np.float64], speed_limit_mps: float, urgent: bool = False
     ) -> SmoothedCommand:
         """One cycle towards ``target_velocity_mps`` scaled to ``speed_limit_mps``; ``urgent``
         (a soft-limit back-off) uses the back-off acceleration and jerk limits, and keeps them
@@ -258,10 +265,10 @@ class PoseSmoother(_RuckigSmoother):
 
     def reset(
         self,
-        position_m: np.ndarray,
-        rotvec_rad: np.ndarray,
-        velocity_mps: np.ndarray,
-        acceleration_mps2: np.ndarray,
+        position_m: NDArray[np.float64],
+        rotvec_rad: NDArray[np.float64],
+        velocity_mps: NDArray[np.float64],
+        acceleration_mps2: NDArray[np.float64],
     ) -> None:
         """Start from a known state; angular velocity and acceleration are taken as zero.
 
@@ -282,7 +289,10 @@ class PoseSmoother(_RuckigSmoother):
         self._ruckig.reset()
 
     def set_target(
-        self, position_m: np.ndarray, rotvec_rad: np.ndarray, speed_limit_mps: float
+        self,
+        position_m: NDArray[np.float64],
+        rotvec_rad: NDArray[np.float64],
+        speed_limit_mps: float,
     ) -> None:
         """Aim at a pose; the linear speed stays within ``speed_limit_mps`` (and the cap).
 
@@ -362,15 +372,15 @@ class Motion:
         self.command: SmoothedCommand | None = None  # the last command
         self.finished = False  # the last pose command reached its target
         #: the pose the pose smoother is aiming at (None: none, or the velocity interface)
-        self.pose_target_m: np.ndarray | None = None
+        self.pose_target_m: NDArray[np.float64] | None = None
         self._rotvec_target = _ZERO3
         self._speed_limit_mps = math.nan
         self._error = ""
 
     def to_pose(
         self,
-        target_m: np.ndarray,
-        rotvec_rad: np.ndarray,
+        target_m: NDArray[np.float64],
+        rotvec_rad: NDArray[np.float64],
         speed_limit_mps: float,
         arm: ArmState | None,
     ) -> SmoothedCommand:
@@ -421,7 +431,7 @@ class Motion:
 
     def to_velocity(
         self,
-        target_mps: np.ndarray,
+        target_mps: NDArray[np.float64],
         speed_limit_mps: float,
         urgent: bool,
         arm: ArmState | None,
