@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 from typing import Any, Protocol
 
-from hal_sim.settings import SimSettings
 from swabd.calibration.settings import CalibrationSettings
 from swabd.control.sequencer import SequencerSettings
 from swabd.sensing.force import ForceSettings
@@ -31,8 +30,6 @@ class CalibrationConfig(Protocol):
     def force(self) -> ForceSettings: ...
     @property
     def sequencer(self) -> SequencerSettings: ...
-    @property
-    def sim(self) -> SimSettings: ...  # the simulated rigs of ``--sim``
 
 
 def config_relative(config: CalibrationConfig, path: str | Path) -> Path:

@@ -35,6 +35,7 @@ import numpy as np
 from hal_sim.devices import make_devices
 from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import random_patient
+from hal_sim.settings import SimSettings
 from hal_sim.world import SimWorld
 from swabd.calibration.common import CalibrationConfig
 from swabd.calibration.files import force_file, grip_centring, grip_file, load_force, load_grip
@@ -58,6 +59,9 @@ AFTERMATH_S = 0.5  # with an injected fault, the world is watched this long afte
 class EpisodeConfig(CycleConfig, CalibrationConfig, Protocol):
     """The sections a simulated episode reads (its cycle, calibrations, world, locator and
     log); the app's ``Config`` has them all, and pickles (the episodes of ``--jobs``)."""
+
+    @property
+    def sim(self) -> SimSettings: ...  # the simulated world and devices
 
     @property
     def position(self) -> PositionSettings: ...  # the simulated RGB-D camera and its detection
@@ -209,7 +213,7 @@ class EpisodeScore:
 SHARED_GEOMETRY = ("image_width_px", "image_height_px", "sensing_centre_px", "sensing_radius_px")
 
 
-def check_sim_matches_device(config: CalibrationConfig) -> None:
+def check_sim_matches_device(config: EpisodeConfig) -> None:
     """The renderer draws the sensor perception expects; a mismatch is a config error."""
     for key in SHARED_GEOMETRY:
         device, rendered = getattr(config.tactile, key), getattr(config.sim.renderer, key)
