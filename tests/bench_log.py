@@ -20,7 +20,8 @@ sys.path.insert(0, str(ROOT))
 
 from swabd.app.registry import load_section  # noqa: E402
 from swabd.log.schemas import CYCLE_FIELDS  # noqa: E402
-from swabd.log.writer import TOPIC_CYCLE, LogSettings, LogWriter  # noqa: E402
+from swabd.log.topics import TOPIC_CYCLE  # noqa: E402
+from swabd.log.writer import LogSettings, LogWriter  # noqa: E402
 
 
 def main(n: int = 100_000) -> None:

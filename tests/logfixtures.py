@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from swabd.log.tools import PHASES
+from swabd.log.cycle_record import PHASES
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
 
 PERIOD_S = 0.008
 START_NS = 1_700_000_000 * 1_000_000_000
@@ -158,11 +159,6 @@ POSE_SCHEMA = {
     },
 }
 
-CYCLE = "/swabd/cycle"
-IMAGE = "/swabd/tactile_image"
-LOG = "/swabd/log"
-POSE = "/swabd/arm_pose"
-
 
 @dataclass
 class SyntheticLog:
@@ -255,7 +251,7 @@ def write_synthetic_log(
     }[compression]
     segments = FAULTED if fault else NOMINAL
     jpegs = _jpegs()
-    counts = {CYCLE: 0, IMAGE: 0, LOG: 0, POSE: 0}
+    counts = {TOPIC_CYCLE: 0, TOPIC_IMAGE: 0, TOPIC_LOG: 0, TOPIC_POSE: 0}
     forces: list[float] = []
     sample_forces: list[float] = []
     errors: list[str] = []
@@ -267,10 +263,10 @@ def write_synthetic_log(
         writer.start(profile="", library=library)
         channels = {}
         for topic, schema in (
-            (CYCLE, CYCLE_SCHEMA),
-            (IMAGE, IMAGE_SCHEMA),
-            (LOG, LOG_SCHEMA),
-            (POSE, POSE_SCHEMA),
+            (TOPIC_CYCLE, CYCLE_SCHEMA),
+            (TOPIC_IMAGE, IMAGE_SCHEMA),
+            (TOPIC_LOG, LOG_SCHEMA),
+            (TOPIC_POSE, POSE_SCHEMA),
         ):
             sid = writer.register_schema(
                 name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
@@ -305,7 +301,7 @@ def write_synthetic_log(
 
         def log_event(ns: int, seq: int, level: int, message: str) -> None:
             emit(
-                LOG,
+                TOPIC_LOG,
                 ns,
                 seq,
                 {
@@ -425,7 +421,7 @@ def write_synthetic_log(
                     t_total_us=900.0 + (cycle % 7) * 10,
                     dropped_records=dropped,
                 )
-                emit(CYCLE, ns, cycle, rec)
+                emit(TOPIC_CYCLE, ns, cycle, rec)
                 pose = {
                     "timestamp": _stamp(ns),
                     "frame_id": "base",
@@ -434,7 +430,7 @@ def write_synthetic_log(
                         "orientation": _quat(0.0, math.pi, 0.0),
                     },
                 }
-                emit(POSE, ns, cycle, pose)
+                emit(TOPIC_POSE, ns, cycle, pose)
                 if cycle % IMAGE_EVERY == 0:
                     image = {
                         "timestamp": _stamp(ns),
@@ -442,7 +438,7 @@ def write_synthetic_log(
                         "data": jpegs[(cycle // IMAGE_EVERY) % len(jpegs)],
                         "format": "jpeg",
                     }
-                    emit(IMAGE, ns, cycle, image)
+                    emit(TOPIC_IMAGE, ns, cycle, image)
                 cycle += 1
         if finish:
             writer.finish()

@@ -18,17 +18,9 @@ import numpy as np
 import pytest
 
 from swabd.log.recover import recover
-from swabd.log.schemas import CYCLE_FIELDS
-from swabd.log.writer import (
-    ERROR,
-    INFO,
-    TOPIC_CYCLE,
-    TOPIC_IMAGE,
-    TOPIC_LOG,
-    TOPIC_POSE,
-    LogWriter,
-    default_metadata,
-)
+from swabd.log.schemas import CYCLE_FIELDS, ERROR, INFO
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
+from swabd.log.writer import LogWriter, default_metadata
 from tests.test_log_writer import PERIOD_NS, T0_NS, make_settings
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -15,16 +14,16 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from swabd.app.cli import main
 from swabd.log.recover import (
-    add_parser,
     find_unfinished,
     is_complete,
     recover,
     recovered_path,
-    run_cli,
     scan,
 )
-from swabd.log.writer import TOPIC_CYCLE, TOPIC_LOG, TOPIC_POSE, LogWriter
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_LOG, TOPIC_POSE
+from swabd.log.writer import LogWriter
 from tests.test_log_writer import FIELDS, META, PERIOD_NS, T0_NS, make_settings, read_all, record
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,7 +36,8 @@ CHILD = textwrap.dedent(
     import sys, time
     import numpy as np
     from swabd.app.registry import load_section
-    from swabd.log.writer import TOPIC_CYCLE, LogSettings, LogWriter
+    from swabd.log.topics import TOPIC_CYCLE
+    from swabd.log.writer import LogSettings, LogWriter
     from swabd.log.schemas import CYCLE_FIELDS
 
     settings = load_section(sys.argv[3], LogSettings)
@@ -204,11 +204,9 @@ def test_recover_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     write_log(full, n=50)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(full.read_bytes()[:-100])
-    parser = argparse.ArgumentParser()
-    add_parser(parser.add_subparsers(dest="log_command"))
-    assert run_cli(parser.parse_args(["recover", str(cut), "--json"])) == 0
+    assert main(["log", "recover", str(cut), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["complete"] is False and out["output"] == str(recovered_path(cut))
     assert out["messages"] > 0
-    assert run_cli(parser.parse_args(["recover", str(full)])) == 0
+    assert main(["log", "recover", str(full)]) == 0
     assert "nothing to recover" in capsys.readouterr().out

@@ -11,8 +11,9 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from swabd.app.registry import load, loads
+from swabd.log.reader import LogError
 from swabd.log.replay import replay
-from swabd.log.tools import LogError
+from swabd.log.topics import TOPIC_CYCLE
 
 
 def test_sim_log_replays_bit_identically(sim_log: Path) -> None:
@@ -46,7 +47,7 @@ def rewrite(source: Path, target: Path, edit_metadata=None, edit_message=None) -
             writer.add_metadata(record.name, data)
         for _schema, channel, message in reader.iter_messages():
             data = message.data
-            if edit_message is not None and channel.topic == "/swabd/cycle":
+            if edit_message is not None and channel.topic == TOPIC_CYCLE:
                 data = edit_message(message.sequence, data)
             writer.add_message(
                 channels[channel.id],

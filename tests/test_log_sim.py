@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from swabd.log.tools import info
+from swabd.log.info import info
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
 
 NODE_READER = Path(__file__).resolve().parent / "node" / "read.mjs"
 
@@ -20,11 +21,11 @@ def test_info_summarises_the_sampling(sim_log_run) -> None:
     assert warning is None
     assert summary["status"] == "finished" and summary["indexed"]
     topics = {t["topic"]: t for t in summary["topics"]}
-    cycles = topics["/swabd/cycle"]["count"]
+    cycles = topics[TOPIC_CYCLE]["count"]
     assert cycles == pytest.approx(result.sim_time_s / 0.008, abs=2)
-    assert topics["/swabd/cycle"]["rate_hz"] == pytest.approx(125.0, rel=0.01)
-    assert topics["/swabd/tactile_image"]["rate_hz"] == pytest.approx(10.0, rel=0.05)
-    assert topics["/swabd/arm_pose"]["count"] > 0 and topics["/swabd/log"]["count"] > 10
+    assert topics[TOPIC_CYCLE]["rate_hz"] == pytest.approx(125.0, rel=0.01)
+    assert topics[TOPIC_IMAGE]["rate_hz"] == pytest.approx(10.0, rel=0.05)
+    assert topics[TOPIC_POSE]["count"] > 0 and topics[TOPIC_LOG]["count"] > 10
     phases = [p["phase"] for p in summary["phases"]]
     assert phases[0] == "idle" and phases[-1] == "done"
     assert {"prepare", "grip", "approach", "insert", "sample", "retract"} <= set(phases)
@@ -54,7 +55,7 @@ def test_plot_and_export_run_on_the_sampling(sim_log, tmp_path: Path) -> None:
     assert png.stat().st_size > 20_000
     out = tmp_path / "cycle.jsonl"
     done = subprocess.run(
-        [*base, "export", str(sim_log), "--topic", "/swabd/cycle", "--jsonl", "-o", str(out)],
+        [*base, "export", str(sim_log), "--topic", TOPIC_CYCLE, "--jsonl", "-o", str(out)],
         capture_output=True,
     )
     assert done.returncode == 0, done.stderr

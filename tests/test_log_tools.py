@@ -1,4 +1,8 @@
-"""`swabd log info|plot|export` on synthetic logs written with the reference mcap writer."""
+"""`swabd log info|plot|export` on synthetic logs written with the reference mcap writer.
+
+Covers swabd/log/reader.py, info.py, plot.py, export.py and their commands in
+swabd/app/log_commands.py.
+"""
 
 from __future__ import annotations
 
@@ -13,8 +17,12 @@ from pathlib import Path
 import pytest
 
 from swabd.app.cli import main
-from swabd.log import tools
-from tests.logfixtures import CYCLE, IMAGE, LOG, POSE, SyntheticLog, write_synthetic_log
+from swabd.control.sequencer import Phase
+from swabd.log.info import info
+from swabd.log.plot import PHASE_COLOURS
+from swabd.log.reader import LogError
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
+from tests.logfixtures import SyntheticLog, write_synthetic_log
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,9 +64,9 @@ def test_info_nominal(logs: dict[str, SyntheticLog], capsys: pytest.CaptureFixtu
     counts = {t["topic"]: t["count"] for t in r["topics"]}
     assert counts == log.counts
     rates = {t["topic"]: t["rate_hz"] for t in r["topics"]}
-    assert rates[CYCLE] == pytest.approx(125.0, rel=1e-3)
-    assert rates[POSE] == pytest.approx(125.0, rel=1e-3)
-    assert rates[IMAGE] == pytest.approx(5.0, rel=1e-3)
+    assert rates[TOPIC_CYCLE] == pytest.approx(125.0, rel=1e-3)
+    assert rates[TOPIC_POSE] == pytest.approx(125.0, rel=1e-3)
+    assert rates[TOPIC_IMAGE] == pytest.approx(5.0, rel=1e-3)
     assert [(p["phase"], p["cycles"]) for p in r["phases"]] == log.phases
     # durations: cycles x 8 ms, starts: cumulative
     start = 0.0
@@ -86,9 +94,9 @@ def test_info_fault(logs: dict[str, SyntheticLog], capsys: pytest.CaptureFixture
     assert r["final_phase"] == "hold"
     assert r["peak_force_n"] == pytest.approx(0.55)
     reasons = {(f["source"], f["reason"]) for f in r["faults"]}
-    assert (CYCLE, "hard_force_limit") in reasons
-    assert (LOG, log.errors[0]) in reasons
-    fault_time = next(f["time_s"] for f in r["faults"] if f["source"] == CYCLE)
+    assert (TOPIC_CYCLE, "hard_force_limit") in reasons
+    assert (TOPIC_LOG, log.errors[0]) in reasons
+    fault_time = next(f["time_s"] for f in r["faults"] if f["source"] == TOPIC_CYCLE)
     sample = next(p for p in r["phases"] if p["phase"] == "sample")
     assert fault_time == pytest.approx(sample["start_s"] + 80 * 0.008, abs=1e-6)
     assert r["max_deadline_misses"] == 3
@@ -99,14 +107,14 @@ def test_info_human_table(logs: dict[str, SyntheticLog], capsys: pytest.CaptureF
     assert main(["log", "info", str(logs["fault"].path)]) == 0
     out = capsys.readouterr().out
     assert "finished" in out
-    assert "/swabd/cycle" in out and "125.00" in out
+    assert TOPIC_CYCLE in out and "125.00" in out
     assert "safe_retract" in out and "hard_force_limit" in out
     assert "peak 0.550 N" in out
     assert "deadline misses max 3" in out and "dropped records 2" in out
 
 
 def test_info_json_has_no_nan(logs: dict[str, SyntheticLog]) -> None:
-    r, warning = tools.info(logs["nominal"].path)
+    r, warning = info(logs["nominal"].path)
     assert warning is None
     json.dumps(r, allow_nan=False)  # raises on NaN/Infinity
 
@@ -118,10 +126,10 @@ def test_recovered_and_unfinished(
     assert r["status"] == "recovered"
     by_header = logs["recovered"].path.with_name("other.mcap")
     write_synthetic_log(by_header, library="swabd (recovered by swabd)")
-    assert tools.info(by_header)[0]["status"] == "recovered"
+    assert info(by_header)[0]["status"] == "recovered"
     by_name = logs["recovered"].path.with_name("run.recovered.mcap")
     write_synthetic_log(by_name)
-    assert tools.info(by_name)[0]["status"] == "recovered"
+    assert info(by_name)[0]["status"] == "recovered"
     # unfinished: no summary, so the reader streams every record; nothing is lost
     log = logs["unfinished"]
     r, err = _info_json(capsys, log.path)
@@ -144,8 +152,8 @@ def test_streamed_and_indexed_agree(logs: dict[str, SyntheticLog], tmp_path: Pat
     patched = data[: footer_at + 9] + struct.pack("<QQI", 0, 0, 0) + data[-8:]
     nosum = tmp_path / "nosummary.mcap"
     nosum.write_bytes(patched)
-    a, _ = tools.info(src)
-    b, warning = tools.info(nosum)
+    a, _ = info(src)
+    b, warning = info(nosum)
     assert warning is None and b["status"] == "finished" and not b["indexed"]
     for key in ("duration_s", "topics", "phases", "peak_force_n", "mean_sample_force_n"):
         assert a[key] == b[key], key
@@ -171,14 +179,14 @@ def test_truncated_file(
     counts = {t["topic"]: t["count"] for t in r["topics"]}
     total = sum(log.counts.values())
     assert 0.2 * total < n < total  # a good part before the cut, not everything
-    assert counts[CYCLE] > 100
+    assert counts[TOPIC_CYCLE] > 100
     # what was read is a prefix: the phases start as written
     phases = [(p["phase"], p["cycles"]) for p in r["phases"]]
     assert phases[:-1] == log.phases[: len(phases) - 1]
     # export of the truncated file gives the same rows
-    assert main(["log", "export", str(cut), "--topic", CYCLE, "--jsonl"]) == 0
+    assert main(["log", "export", str(cut), "--topic", TOPIC_CYCLE, "--jsonl"]) == 0
     out, err = capsys.readouterr()
-    assert len(out.splitlines()) == counts[CYCLE]
+    assert len(out.splitlines()) == counts[TOPIC_CYCLE]
     assert "truncated after" in err
 
 
@@ -187,8 +195,8 @@ def test_cut_anywhere_never_raises(logs: dict[str, SyntheticLog], tmp_path: Path
     for fraction in (0.0005, 0.01, 0.3, 0.77, 0.999):
         cut = _cut(src, tmp_path / f"cut{fraction}.mcap", fraction)
         try:
-            r, warning = tools.info(cut)
-        except tools.LogError as exc:  # only for files too short to hold anything
+            r, warning = info(cut)
+        except LogError as exc:  # only for files too short to hold anything
             assert "truncated after 0 messages" in str(exc) or "not an MCAP" in str(exc)
             continue
         assert r["status"] == "truncated" and warning is not None
@@ -200,7 +208,7 @@ def test_corrupt_chunk(logs: dict[str, SyntheticLog], tmp_path: Path) -> None:
     data[mid : mid + 64] = b"\x00" * 64
     bad = tmp_path / "corrupt.mcap"
     bad.write_bytes(bytes(data))
-    r, warning = tools.info(bad)
+    r, warning = info(bad)
     assert r["status"] == "truncated" and warning and "truncated after" in warning
 
 
@@ -219,6 +227,12 @@ def test_plot_png(logs: dict[str, SyntheticLog], tmp_path: Path) -> None:
     assert main(["log", "plot", str(logs["nominal"].path), "-o", str(out2), "--width", "800",
                  "--height", "600"]) == 0  # fmt: skip
     assert struct.unpack(">II", out2.read_bytes()[16:24]) == (800, 600)
+
+
+def test_every_phase_has_its_own_colour() -> None:
+    # a phase without a colour would be drawn white, like a record without a phase ("?")
+    assert set(PHASE_COLOURS) == set(Phase)
+    assert len(set(PHASE_COLOURS.values())) == len(Phase)  # the bands tell phases apart
 
 
 def test_plot_without_cycles_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
@@ -240,9 +254,11 @@ def test_plot_without_cycles_is_an_error(tmp_path: Path, capsys: pytest.CaptureF
 def test_export_csv_cycle(logs: dict[str, SyntheticLog], tmp_path: Path) -> None:
     log = logs["nominal"]
     out = tmp_path / "cycle.csv"
-    assert main(["log", "export", str(log.path), "--topic", CYCLE, "--csv", "-o", str(out)]) == 0
+    assert (
+        main(["log", "export", str(log.path), "--topic", TOPIC_CYCLE, "--csv", "-o", str(out)]) == 0
+    )
     rows = list(csv.DictReader(out.open()))
-    assert len(rows) == log.counts[CYCLE]
+    assert len(rows) == log.counts[TOPIC_CYCLE]
     from tests.logfixtures import CYCLE_FIELDS
 
     header = out.open().readline().strip().split(",")
@@ -258,15 +274,15 @@ def test_export_csv_nested_and_images(
     logs: dict[str, SyntheticLog], capsys: pytest.CaptureFixture[str]
 ) -> None:
     log = logs["nominal"]
-    assert main(["log", "export", str(log.path), "--topic", POSE]) == 0  # CSV is the default
+    assert main(["log", "export", str(log.path), "--topic", TOPIC_POSE]) == 0  # CSV is the default
     out = capsys.readouterr().out
     rows = list(csv.DictReader(io.StringIO(out)))
-    assert len(rows) == log.counts[POSE]
+    assert len(rows) == log.counts[TOPIC_POSE]
     assert "pose.position.z" in rows[0] and "pose.orientation.w" in rows[0]
-    assert main(["log", "export", str(log.path), "--topic", IMAGE, "--csv"]) == 0
+    assert main(["log", "export", str(log.path), "--topic", TOPIC_IMAGE, "--csv"]) == 0
     out, err = capsys.readouterr()
     rows = list(csv.DictReader(io.StringIO(out)))
-    assert len(rows) == log.counts[IMAGE]
+    assert len(rows) == log.counts[TOPIC_IMAGE]
     assert rows[0]["data"].endswith("bytes elided>") and rows[0]["format"] == "jpeg"
     assert "elided" in err
 
@@ -274,14 +290,19 @@ def test_export_csv_nested_and_images(
 def test_export_jsonl(logs: dict[str, SyntheticLog], tmp_path: Path) -> None:
     log = logs["fault"]
     out = tmp_path / "log.jsonl"
-    assert main(["log", "export", str(log.path), "--topic", LOG, "--jsonl", "-o", str(out)]) == 0
+    assert (
+        main(["log", "export", str(log.path), "--topic", TOPIC_LOG, "--jsonl", "-o", str(out)]) == 0
+    )
     rows = [json.loads(line) for line in out.read_text().splitlines()]
-    assert len(rows) == log.counts[LOG]
+    assert len(rows) == log.counts[TOPIC_LOG]
     assert all({"log_time_ns", "sequence", "level", "message"} <= set(r) for r in rows)
     assert [r["log_time_ns"] for r in rows] == sorted(r["log_time_ns"] for r in rows)
     assert any(r["level"] == 4 and r["message"] == log.errors[0] for r in rows)
     out = tmp_path / "img.jsonl"
-    assert main(["log", "export", str(log.path), "--topic", IMAGE, "--jsonl", "-o", str(out)]) == 0
+    assert (
+        main(["log", "export", str(log.path), "--topic", TOPIC_IMAGE, "--jsonl", "-o", str(out)])
+        == 0
+    )
     import base64
 
     first = json.loads(out.read_text().splitlines()[0])
@@ -292,7 +313,7 @@ def test_export_unknown_topic(logs: dict[str, SyntheticLog], capsys: pytest.Capt
     for path in (logs["nominal"].path, logs["unfinished"].path):
         assert main(["log", "export", str(path), "--topic", "/nope"]) == 2
         _, err = capsys.readouterr()
-        assert err.count("\n") == 1 and "no topic /nope" in err and "/swabd/cycle" in err
+        assert err.count("\n") == 1 and "no topic /nope" in err and TOPIC_CYCLE in err
 
 
 # -- errors through the CLI ---------------------------------------------------------------------
@@ -332,7 +353,7 @@ def test_unreadable_files(
     for argv in (
         ["log", "info", str(path)],
         ["log", "plot", str(path), "-o", str(tmp_path / "x.png")],
-        ["log", "export", str(path), "--topic", CYCLE],
+        ["log", "export", str(path), "--topic", TOPIC_CYCLE],
     ):
         assert main(argv) == 2
         err = capsys.readouterr().err
@@ -345,7 +366,10 @@ def test_directory_and_unwritable_output(
     assert main(["log", "info", str(tmp_path)]) == 2
     assert "is a directory" in capsys.readouterr().err
     out = tmp_path / "no" / "such" / "dir.csv"
-    assert main(["log", "export", str(logs["nominal"].path), "--topic", CYCLE, "-o", str(out)]) == 2
+    assert (
+        main(["log", "export", str(logs["nominal"].path), "--topic", TOPIC_CYCLE, "-o", str(out)])
+        == 2
+    )
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "cannot write" in err
 
@@ -355,4 +379,7 @@ def test_every_log_subcommand_takes_config(logs: dict[str, SyntheticLog], tmp_pa
     cfg = ["--config", str(tmp_path / "unused.toml")]
     assert main(["log", "info", path, *cfg]) == 0
     assert main(["log", "plot", path, "-o", str(tmp_path / "a.png"), *cfg]) == 0
-    assert main(["log", "export", path, "--topic", LOG, "-o", str(tmp_path / "a.csv"), *cfg]) == 0
+    assert (
+        main(["log", "export", path, "--topic", TOPIC_LOG, "-o", str(tmp_path / "a.csv"), *cfg])
+        == 0
+    )

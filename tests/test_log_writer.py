@@ -20,14 +20,9 @@ from swabd.app.registry import load_section
 from swabd.core.config import ConfigError, parse_section
 from swabd.log import schemas
 from swabd.log.recover import is_complete
+from swabd.log.schemas import ERROR, INFO, WARNING
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
 from swabd.log.writer import (
-    ERROR,
-    INFO,
-    TOPIC_CYCLE,
-    TOPIC_IMAGE,
-    TOPIC_LOG,
-    TOPIC_POSE,
-    WARNING,
     LogSettings,
     LogWriter,
     check_disk_budget,

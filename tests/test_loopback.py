@@ -18,7 +18,7 @@ from swabd.app.registry import load
 from swabd.calibration.common import sha256_file
 from swabd.calibration.files import grip_file, load_force, reference_file
 from swabd.evaluation.simulate import Episode, summarise
-from swabd.log.tools import LogReader
+from swabd.log.reader import LogReader
 
 ROOT = Path(__file__).resolve().parents[1]
 #: what a stall of every thread on this shared VM (~70-120 ms) makes the supervisor fault on

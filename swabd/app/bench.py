@@ -26,6 +26,7 @@ from swabd.control.cycle import STAGES
 from swabd.control.loop import RealTimeLoop, RunningStats, prepare_process
 from swabd.evaluation.simulate import Episode
 from swabd.log.schemas import CYCLE_FIELDS
+from swabd.log.topics import TOPIC_CYCLE
 from swabd.log.writer import LogWriter
 from swabd.sensing.perception import Perception
 
@@ -89,7 +90,7 @@ class _LoopWork:
             self.sequence += 1
             t_ns = time.time_ns()
             message = dict(self.template, cycle=self.sequence, time_s=time_s)
-            self.writer.log("/swabd/cycle", t_ns, self.sequence, message)
+            self.writer.log(TOPIC_CYCLE, t_ns, self.sequence, message)
             if frame is not None:
                 self.writer.image(t_ns, self.sequence, frame.image)
         return True

@@ -12,7 +12,7 @@ import json
 import sys
 from collections.abc import Sequence
 
-from swabd.app import sim_serve
+from swabd.app import log_commands, sim_serve
 from swabd.app.bench import run_cli as bench_cli
 from swabd.app.calibrate import add_parser as add_calibrate
 from swabd.app.calibrate import run_cli as calibrate_cli
@@ -22,14 +22,11 @@ from swabd.app.daemon import run_cli as daemon_cli
 from swabd.app.locate import add_parser as add_locate
 from swabd.app.locate import run_cli as locate_cli
 from swabd.app.loopback import run_cli as loopback_cli
-from swabd.app.registry import Config, load, load_section, loads
+from swabd.app.registry import Config, load, load_section
 from swabd.app.soak import run_cli as soak_cli
 from swabd.core.config import ConfigError
 from swabd.evaluation.compliance import run_cli as compliance_cli
 from swabd.evaluation.simulate import run_cli as sim_cli
-from swabd.log import recover, replay
-from swabd.log.tools import add_parsers as add_log_tools
-from swabd.log.tools import run_cli as log_tools_cli
 from swabd.sensing.tactile_fcn import check_model
 
 
@@ -134,13 +131,7 @@ def _parser() -> argparse.ArgumentParser:
 
     add_locate(sub, _add_config)
 
-    log = sub.add_parser("log", help="read MCAP logs: info, plot, export, replay, recover")
-    log_sub = log.add_subparsers(
-        dest="log_command", required=True, metavar="{info,plot,export,replay,recover}"
-    )
-    add_log_tools(log_sub, _add_config)  # info, plot, export
-    for module in (replay, recover):
-        _add_config(module.add_parser(log_sub))
+    log_commands.add_parser(sub, _add_config)  # swabd log info|plot|export|replay|recover
     return parser
 
 
@@ -198,12 +189,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return calibrate_cli(_load(args.config), args)
         if args.command == "locate":
             return locate_cli(_load(args.config), args)
-        if args.command == "log" and args.log_command in ("info", "plot", "export"):
-            return log_tools_cli(args)
         if args.command == "log":
-            if args.log_command == "replay":
-                return replay.run_cli(args, loads)
-            return recover.run_cli(args)
+            return log_commands.run_cli(args)
     except ConfigError as exc:
         print(f"swabd: {exc}", file=sys.stderr)
         return 2

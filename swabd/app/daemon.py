@@ -66,7 +66,9 @@ from swabd.control.loop import (
 from swabd.control.sequencer import Phase, TaskMode
 from swabd.core.hal import Lifecycle
 from swabd.log.cycle_logger import CycleLogger
-from swabd.log.writer import INFO, WARNING, LogWriter, check_disk_budget, default_metadata
+from swabd.log.recover import recover_unfinished
+from swabd.log.schemas import INFO, WARNING
+from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
 
 RESTING = (Phase.IDLE, Phase.DONE, Phase.HOLD)  # phases in which nothing moves
 
@@ -304,8 +306,6 @@ class Daemon:
                 print(f"swabd: closing the {name}: {exc}", file=sys.stderr)
 
     def open_log(self) -> None:
-        from swabd.evaluation.simulate import recover_unfinished
-
         log_dir = Path(self.config.daemon.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
         recover_unfinished(log_dir)

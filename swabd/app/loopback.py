@@ -40,7 +40,9 @@ from swabd.app.registry import Config
 from swabd.control.sequencer import Phase
 from swabd.core.faults import stops_at_once
 from swabd.evaluation.simulate import EpisodeScore, _human_summary, summarise
-from swabd.log.tools import CYCLE, LogReader, _record, info
+from swabd.log.info import info
+from swabd.log.reader import LogReader, payload_object
+from swabd.log.topics import TOPIC_CYCLE
 
 RESTING = ("done", "hold")
 #: the cycle-record fields the scoring reads (a long log is held as small tuples only)
@@ -327,8 +329,8 @@ def read_cycles(log_path: str | Path) -> list[tuple[Any, ...]]:
     of :data:`FIELDS` (None where a value is missing)."""
     reader = LogReader(log_path)
     records = []
-    for message in reader.messages([CYCLE]):
-        rec = _record(message)
+    for message in reader.messages([TOPIC_CYCLE]):
+        rec = payload_object(message)
         if rec is not None and isinstance(rec.get("time_s"), int | float):
             records.append(tuple(rec.get(name) for name in FIELDS))
     return records

@@ -45,6 +45,7 @@ from swabd.core.config import ConfigError
 from swabd.evaluation.fault_injection import FAULT_KINDS, FaultInjector, plan_fault
 from swabd.evaluation.sim_locate import GivenLandmarkDetection
 from swabd.log.cycle_logger import CycleLogger
+from swabd.log.recover import recover_unfinished
 from swabd.log.writer import LogSettings, LogWriter, check_disk_budget, default_metadata
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration
@@ -527,17 +528,6 @@ def summarise_faults(results: list[EpisodeResult]) -> dict[str, dict[str, object
             worst = row["detect_latency_cycles"]
             row["detect_latency_cycles"] = latency if worst is None else max(worst, latency)  # type: ignore[call-overload]
     return out
-
-
-def recover_unfinished(directory: Path) -> None:
-    """The start-up scan: logs left unfinished (SIGKILL, power loss) become valid files."""
-    from swabd.log.recover import find_unfinished, recover
-
-    for path in find_unfinished(directory):
-        try:
-            print(recover(path).summary(), file=sys.stderr)
-        except ValueError as exc:  # unreadable: say so, keep going
-            print(f"swabd: {exc}", file=sys.stderr)
 
 
 def _exit_on_sigterm(signum: int, frame: object) -> None:

@@ -13,7 +13,9 @@ from functools import partial
 
 from swabd.control.cycle import CycleRecord
 from swabd.log.cycle_record import cycle_message
-from swabd.log.writer import ERROR, INFO, WARNING, LogWriter
+from swabd.log.schemas import ERROR, INFO, WARNING
+from swabd.log.topics import TOPIC_CYCLE
+from swabd.log.writer import LogWriter
 
 
 class CycleLogger:
@@ -32,7 +34,7 @@ class CycleLogger:
         t_ns = self.log_time_ns(r.time_s)
         seq = r.cycle
         # flattened in the writer thread: the record and everything it holds are immutable
-        w.log("/swabd/cycle", t_ns, seq, partial(cycle_message, r, w.dropped, self.limits_n))
+        w.log(TOPIC_CYCLE, t_ns, seq, partial(cycle_message, r, w.dropped, self.limits_n))
         if r.arm is not None:
             w.pose(t_ns, seq, r.arm.position_m, r.arm.rotvec_rad)
         if r.frame is not None:

@@ -8,16 +8,21 @@ complete chunk's schemas, channels and messages, the metadata and attachments.
 a valid indexed file whose header library ends in "(recovered by swabd)" and which carries a
 ``recovery`` metadata record (source, where and why reading stopped). Unreadable input (not
 MCAP, too short) raises a one-line ``ValueError`` naming the file.
+
+:func:`find_unfinished` and :func:`recover_unfinished` are the start-up scan that ``swabd run``
+and ``swabd sim --log`` run before a new log starts. Only *reading* an unfinished file, without
+writing one, is :class:`swabd.log.reader.LogReader`'s job; it also shows the complete records at
+the head of a cut chunk, which this module leaves out so that a recovered file holds only whole,
+CRC-checked chunks.
 """
 
 from __future__ import annotations
 
-import argparse
 import io
-import json
 import mmap
 import os
 import struct
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,9 +41,8 @@ from mcap.records import (
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 
-MAGIC = b"\x89MCAP0\r\n"
-_FOOTER_LENGTH = 8 + 8 + 4
-RECOVERED_SUFFIX = ".recovered.mcap"
+from swabd.log.reader import FOOTER_LENGTH, MAGIC, RECOVERED_SUFFIX
+
 _KNOWN_OPCODES = {int(op) for op in Opcode}
 
 
@@ -84,7 +88,7 @@ class RecoveryReport:
 
 def is_complete(path: str | Path) -> bool:
     """Whether ``path`` ends with a footer record and the closing magic (cheap: 37 bytes)."""
-    tail = _FOOTER_LENGTH + 9 + len(MAGIC)
+    tail = FOOTER_LENGTH + 9 + len(MAGIC)
     try:
         with open(path, "rb") as f:
             f.seek(0, os.SEEK_END)
@@ -96,7 +100,7 @@ def is_complete(path: str | Path) -> bool:
     except OSError:
         return False
     opcode, length = struct.unpack_from("<BQ", data)
-    return data.endswith(MAGIC) and opcode == Opcode.FOOTER and length == _FOOTER_LENGTH
+    return data.endswith(MAGIC) and opcode == Opcode.FOOTER and length == FOOTER_LENGTH
 
 
 def scan(path: str | Path) -> ScanResult:
@@ -297,36 +301,12 @@ def find_unfinished(directory: str | Path) -> list[Path]:
     return found
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """``swabd log recover FILE [-o OUT] [--json]`` (wired into the ``swabd log`` parser)."""
-    parser = subparsers.add_parser(
-        "recover", help="recover an unfinished MCAP file into NAME.recovered.mcap"
-    )
-    parser.add_argument("file", help="the MCAP file (kept unchanged)")
-    parser.add_argument("-o", "--output", help="output file (default: NAME.recovered.mcap)")
-    parser.add_argument("--json", action="store_true", help="print the report as JSON")
-    return parser
-
-
-def run_cli(args: argparse.Namespace) -> int:
-    """Run ``swabd log recover``; a ValueError (unreadable input) is for the caller to print."""
-    report = recover(args.file, args.output)
-    if args.json:
-        print(
-            json.dumps(
-                {
-                    "source": str(report.source),
-                    "output": None if report.output is None else str(report.output),
-                    "complete": report.complete,
-                    "messages": report.messages,
-                    "chunks": report.chunks,
-                    "metadata": report.metadata,
-                    "stopped_at": report.stopped_at,
-                    "size": report.size,
-                    "reason": report.reason,
-                }
-            )
-        )
-    else:
-        print(report.summary())
-    return 0
+def recover_unfinished(directory: Path) -> None:
+    """The start-up scan of ``swabd run`` and ``swabd sim --log``, before a new log starts:
+    every log left unfinished in ``directory`` (SIGKILL, power loss) becomes a valid file; one
+    line each on stderr, and an unreadable file is reported and skipped."""
+    for path in find_unfinished(directory):
+        try:
+            print(recover(path).summary(), file=sys.stderr)
+        except ValueError as exc:
+            print(f"swabd: {exc}", file=sys.stderr)

@@ -1,4 +1,4 @@
-"""`swabd log replay FILE`: run the logged inputs through the cycle code again and compare.
+"""``swabd log replay FILE``: run the logged inputs through the cycle code again and compare.
 
 The cycle record carries every input the cycle consumed from perception's output onward: the
 blob measurement of each new frame, whether the bare-film reference was ready, the arm and
@@ -15,9 +15,7 @@ and are not compared.
 
 from __future__ import annotations
 
-import argparse
 import base64
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,8 +33,8 @@ from swabd.core.config import ConfigError
 from swabd.core.device import DeviceBase
 from swabd.core.hal import ArmState, MouthPose, PumpState, TactileFrame
 from swabd.log.cycle_record import cycle_message
-from swabd.log.tools import LogError, LogReader
-from swabd.log.writer import TOPIC_CYCLE, TOPIC_FRAME
+from swabd.log.reader import LogError, LogReader
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_FRAME
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import ForceCalibration
 from swabd.sensing.perception import Perception
@@ -334,43 +332,3 @@ def replay(
     if reader.warning:
         raise LogError(reader.warning)
     return report
-
-
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    parser = subparsers.add_parser(
-        "replay", help="re-run the logged inputs through the cycle and compare the outputs"
-    )
-    parser.add_argument("file", help="the MCAP log")
-    parser.add_argument("--json", action="store_true", help="last line: one JSON report")
-    parser.add_argument(
-        "--from-pixels",
-        action="store_true",
-        help="also re-run contact extraction on the logged lossless frames",
-    )
-    parser.add_argument("--cycles", type=int, default=0, help="stop after N cycles (0: all)")
-    return parser
-
-
-def run_cli(args: argparse.Namespace, load_config: LoadConfig) -> int:
-    report = replay(args.file, load_config, from_pixels=args.from_pixels, max_cycles=args.cycles)
-    result = {
-        "cycles": report.cycles,
-        "fields_per_cycle": report.fields,
-        "max_difference": report.max_difference,
-        "worst_field": report.worst_field or None,
-        "worst_cycle": report.worst_cycle if report.worst_cycle >= 0 else None,
-        "mismatched_fields": report.mismatches,
-        "identical": report.identical,
-    }
-    if args.json:
-        print(json.dumps(result))
-    else:
-        verdict = "bit-identical" if report.identical else "DIFFERENT"
-        print(f"replayed {report.cycles} cycles x {report.fields} fields: {verdict}")
-        print(f"largest numeric difference {report.max_difference:g}", end="")
-        if report.worst_field:
-            print(f" ({report.worst_field} at cycle {report.worst_cycle})", end="")
-        print()
-        for key, count in sorted(report.mismatches.items()):
-            print(f"  {key}: differs in {count} cycles")
-    return 0 if report.identical else 1

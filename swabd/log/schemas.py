@@ -51,7 +51,16 @@ COMPRESSED_IMAGE: dict[str, Any] = {
     "required": ["timestamp", "frame_id", "data", "format"],
 }
 
-LOG_LEVELS = {"UNKNOWN": 0, "DEBUG": 1, "INFO": 2, "WARNING": 3, "ERROR": 4, "FATAL": 5}
+#: foxglove.LogLevel values, defined once (the writer's events, ``swabd log info``'s faults)
+UNKNOWN, DEBUG, INFO, WARNING, ERROR, FATAL = 0, 1, 2, 3, 4, 5
+LOG_LEVELS = {
+    "UNKNOWN": UNKNOWN,
+    "DEBUG": DEBUG,
+    "INFO": INFO,
+    "WARNING": WARNING,
+    "ERROR": ERROR,
+    "FATAL": FATAL,
+}
 
 LOG: dict[str, Any] = {
     "$schema": JSON_SCHEMA_DIALECT,

@@ -37,6 +37,7 @@ import os
 import platform
 import shutil
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -44,23 +45,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from mcap.writer import CompressionType, IndexType, Writer
 
 from swabd.core.config import ConfigError, param
 from swabd.log import schemas
-
-TOPIC_CYCLE = "/swabd/cycle"
-TOPIC_IMAGE = "/swabd/tactile_image"
-TOPIC_LOG = "/swabd/log"
-TOPIC_POSE = "/swabd/arm_pose"
-TOPIC_FRAME = "/swabd/tactile_frame"  # every frame, lossless (PNG), when lossless_frames is set
+from swabd.log.schemas import ERROR, WARNING
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_FRAME, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
 
 IMAGE_FRAME_ID = "tactile_camera"
 POSE_FRAME_ID = "base"
-
-#: foxglove.Log levels.
-DEBUG, INFO, WARNING, ERROR, FATAL = 1, 2, 3, 4, 5
 
 _POLL_S = 0.01  # how often the writer thread looks at the queue
 _DROP_REPORT_INTERVAL_S = 1.0
@@ -300,7 +295,7 @@ class LogWriter:
         self._enqueue((_POSE, TOPIC_POSE, log_time_ns, sequence, (position_m, rotvec_rad)))
 
     def event(self, log_time_ns: int, level: int, message: str) -> None:
-        """Enqueue a foxglove.Log event (level: INFO=2, WARNING=3, ERROR=4, ...)."""
+        """Enqueue a foxglove.Log event (``level``: :data:`swabd.log.schemas.INFO`, ...)."""
         self._enqueue((_EVENT, TOPIC_LOG, log_time_ns, 0, (level, message)))
 
     def _enqueue(self, record: tuple[Any, ...]) -> None:
@@ -471,8 +466,6 @@ class LogWriter:
             self._rotate()
 
     def _image_message(self, log_time_ns: int, bgr: np.ndarray) -> dict[str, Any]:
-        import cv2
-
         ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.settings.jpeg_quality])
         if not ok:
             raise ValueError(f"JPEG encoding failed for an image of shape {bgr.shape}")
@@ -485,8 +478,6 @@ class LogWriter:
 
     @staticmethod
     def _frame_message(sequence: int, capture_time_s: float, bgr: np.ndarray) -> dict[str, Any]:
-        import cv2
-
         ok, png = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         if not ok:
             raise ValueError(f"PNG encoding failed for an image of shape {bgr.shape}")
@@ -653,10 +644,6 @@ def default_metadata(
     reference: tuple[str | Path, str, dict[str, Any]] | None = None,
 ) -> dict[str, dict[str, str]]:
     """The metadata records of docs/logging.md, from the files and the running software."""
-    import sys
-
-    import cv2
-
     meta: dict[str, dict[str, str]] = {}
     if config_path is not None:
         meta["config"] = {"path": str(config_path), "toml": Path(config_path).read_text()}
