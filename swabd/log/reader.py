@@ -199,9 +199,9 @@ class LogReader:
             self.schemas.setdefault(ch.topic, schema.name if schema else "")
         if s.statistics is not None:
             for cid, n in s.statistics.channel_message_counts.items():
-                ch = s.channels.get(cid)
-                if ch is not None:
-                    self.counts[ch.topic] += n
+                channel = s.channels.get(cid)
+                if channel is not None:
+                    self.counts[channel.topic] += n
             self.messages_read = s.statistics.message_count
             if s.statistics.message_count:
                 self.start_ns = s.statistics.message_start_time
@@ -292,12 +292,15 @@ class LogReader:
         topic_schema: dict[str, str] = {}
         spans: dict[str, tuple[int, int]] = {}
         metadata: dict[str, dict[str, str]] = {}
-        state = {"n": 0, "start": None, "end": None}
+        n = 0
+        start: int | None = None
+        end: int | None = None
         truncated = False
         error = None
         footer = False
 
         def handle(record: Any) -> Iterator[LogMessage]:
+            nonlocal n, start, end
             if isinstance(record, Schema):
                 schemas[record.id] = record
             elif isinstance(record, Channel):
@@ -310,12 +313,12 @@ class LogReader:
                 channel = channels.get(record.channel_id)
                 if channel is None:
                     return
-                state["n"] += 1
+                n += 1
                 counts[channel.topic] += 1
                 t = record.log_time
                 _widen(spans, channel.topic, t)
-                state["start"] = t if state["start"] is None else min(state["start"], t)
-                state["end"] = t if state["end"] is None else max(state["end"], t)
+                start = t if start is None else min(start, t)
+                end = t if end is None else max(end, t)
                 if wanted is None or channel.topic in wanted:
                     schema = schemas.get(channel.schema_id)
                     yield LogMessage(
@@ -365,8 +368,8 @@ class LogReader:
         self.spans = spans
         self.schemas = topic_schema
         self.metadata = metadata
-        self.start_ns, self.end_ns = state["start"], state["end"]
-        self.messages_read = state["n"]
+        self.start_ns, self.end_ns = start, end
+        self.messages_read = n
         self._complete = True
 
     def ensure_complete(self) -> None:

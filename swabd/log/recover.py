@@ -270,11 +270,11 @@ def _write(result: ScanResult, out: Path) -> int:
                 metadata=channel.metadata,
             )
         for message in result.messages:
-            channel = channel_ids.get(message.channel_id)
-            if channel is None:  # a message whose channel never made it to disk
+            channel_id = channel_ids.get(message.channel_id)
+            if channel_id is None:  # a message whose channel never made it to disk
                 continue
             writer.add_message(
-                channel, message.log_time, message.data, message.publish_time, message.sequence
+                channel_id, message.log_time, message.data, message.publish_time, message.sequence
             )
             written += 1
         for att in result.attachments:
