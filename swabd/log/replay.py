@@ -187,6 +187,8 @@ class PixelCamera(_Device):
                 raise LogError(f"no lossless frame captured at {time_s} s in the log")
             sequence, data = self._frames[time_s]
             image = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
+            if image is None:
+                raise LogError(f"the lossless frame captured at {time_s} s does not decode")
             self._current = TactileFrame(image, int(sequence), float(time_s))
             # frames older than the one in use are never asked for again
             for old in [t for t in self._frames if t < time_s]:
@@ -313,7 +315,8 @@ def replay(
     # A cycle's frame is logged at the cycle's own log time: run a cycle once every message of
     # its log time has been read, whatever their order within that time.
     topics = [TOPIC_CYCLE, TOPIC_FRAME] if from_pixels else [TOPIC_CYCLE]
-    group_ns, pending = None, []
+    group_ns: int | None = None
+    pending: list[dict[str, Any]] = []
     for message in reader.messages(topics):
         if max_cycles and report.cycles >= max_cycles:
             pending = []
