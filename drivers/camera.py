@@ -47,13 +47,12 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import cv2
 import numpy as np
 
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 from swabd.core.device import DeviceBase
 from swabd.core.hal import TactileFrame
 
@@ -62,7 +61,7 @@ V4L2_EXPOSURE_MANUAL = 1.0
 V4L2_EXPOSURE_APERTURE_PRIORITY = 3.0
 
 
-@dataclass(frozen=True, slots=True)
+@settings_class(slots=True)
 class CameraSettings:
     """[camera]: the tactile sensor camera (drivers/camera.py, docs/camera.md)."""
 

@@ -38,14 +38,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import can
 import numpy as np
 
 from protocols import piper as pp
 from protocols.slcan import ChunkedSlcanBus
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 from swabd.core.device import DeviceBase
 from swabd.core.hal import ArmState
 from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
@@ -54,7 +53,7 @@ _RATE_SAMPLES = 64  # reception times kept per frame id for rates()
 _BUS_STATE_CHECK_S = 0.2
 
 
-@dataclass(frozen=True)
+@settings_class
 class PiperSettings:
     """[arm]: which arm driver, and the Piper driver's settings."""
 

@@ -48,12 +48,12 @@ from typing import Any
 import serial
 
 from protocols import pump as proto
-from swabd.core.config import param
+from swabd.core.config import param, settings_class
 from swabd.core.device import DeviceBase
 from swabd.core.hal import PumpState
 
 
-@dataclass(frozen=True)
+@settings_class
 class PumpLinkSettings:
     """[pumps]: the serial link to the pump microcontroller."""
 

@@ -13,11 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from swabd.core.config import ConfigError, Sections, load, param
+from swabd.core.config import ConfigError, Sections, load, param, settings_class
 
 
 # --- renderer.py: the tactile image --------------------------------------------------------
-@dataclass(frozen=True, slots=True)
+@settings_class(slots=True)
 class RendererSettings:
     """[sim.renderer]: appearance of the simulated tactile image."""
 
@@ -64,7 +64,7 @@ class RendererSettings:
 
 
 # --- swab.py: the swab, the gripper's fingers, the film, the sensor's optics ---------------
-@dataclass(frozen=True)
+@settings_class
 class SwabSettings:
     """[sim.swab]: the swab's geometry."""
 
@@ -85,7 +85,7 @@ class SwabSettings:
         return self.rear_lever_mm * 1e-3
 
 
-@dataclass(frozen=True)
+@settings_class
 class GripperSettings:
     """[sim.gripper]: the two pneumatic fingers holding the swab."""
 
@@ -101,7 +101,7 @@ class GripperSettings:
     )
 
 
-@dataclass(frozen=True)
+@settings_class
 class FilmSettings:
     """[sim.film]: the sensor film under the swab's rear end."""
 
@@ -115,7 +115,7 @@ class FilmSettings:
     )
 
 
-@dataclass(frozen=True)
+@settings_class
 class SensorOpticsSettings:
     """[sim.sensor_optics]: rear-end position on the film -> blob in the camera image."""
 
@@ -132,7 +132,7 @@ class SensorOpticsSettings:
 
 
 # --- throat.py: the tissue -----------------------------------------------------------------
-@dataclass(frozen=True)
+@settings_class
 class ThroatSettings:
     """[sim.throat]: nominal tissue geometry and mechanics (patients scale/randomise some)."""
 
@@ -149,7 +149,7 @@ class ThroatSettings:
 
 
 # --- patient.py: patient randomisation -----------------------------------------------------
-@dataclass(frozen=True)
+@settings_class
 class PatientSettings:
     """[sim.patient]: ranges patients are drawn from (uniform unless noted)."""
 
@@ -183,7 +183,7 @@ class PatientSettings:
 
 
 # --- dynamics.py: the arm and the pumps; world.py: the camera's capture instants -----------
-@dataclass(frozen=True)
+@settings_class
 class ArmSettings:
     """[sim.arm]: a Cartesian arm with transport delay, first-order lag and limits."""
 
@@ -213,7 +213,7 @@ class ArmSettings:
                 raise ConfigError(f"home_position_m[{i}] = {home}: must be inside the workspace")
 
 
-@dataclass(frozen=True)
+@settings_class
 class PumpSettings:
     """[sim.pumps]: two pneumatic circuits with first-order pressure dynamics."""
 
@@ -227,7 +227,7 @@ class PumpSettings:
     noise_kpa: float = param("pressure sensor noise (std)", min=0.0, max=5.0)
 
 
-@dataclass(frozen=True)
+@settings_class
 class CameraSettings:
     """[sim.camera]: the sensor camera's timing (appearance is [sim.renderer])."""
 
@@ -237,7 +237,7 @@ class CameraSettings:
 
 
 # --- pump_mcu.py: the pump firmware emulator -----------------------------------------------
-@dataclass(frozen=True)
+@settings_class
 class PumpMcuSettings:
     """[sim.pump_mcu]: the emulated firmware's watchdog, trip levels and vent valve.
 
@@ -255,7 +255,7 @@ class PumpMcuSettings:
 
 
 # --- rig.py: the calibration rigs ----------------------------------------------------------
-@dataclass(frozen=True)
+@settings_class
 class RigSettings:
     """[sim.rig]: the calibration rig."""
 
@@ -276,7 +276,7 @@ class RigSettings:
 
 
 # --- locator.py: the simulated mouth detection ---------------------------------------------
-@dataclass(frozen=True)
+@settings_class
 class LocatorSettings:
     """[sim.locator]: the landmark detector's error and the detection latency."""
 
@@ -287,7 +287,7 @@ class LocatorSettings:
 
 
 # --- face.py: the RGB-D view of the face ---------------------------------------------------
-@dataclass(frozen=True)
+@settings_class
 class FaceSettings:
     """[sim.face]: the simulated RGB-D view of the patient's face."""
 
@@ -317,7 +317,7 @@ class FaceSettings:
 
 
 # --- the whole [sim] ----------------------------------------------------------------------
-@dataclass(frozen=True)
+@settings_class
 class SimSettings:
     """[sim] (nested tables carry no bounds of their own: a plain annotation)."""
 

@@ -6,7 +6,7 @@ import pickle
 import subprocess
 import sys
 import tomllib
-from dataclasses import FrozenInstanceError, dataclass
+from dataclasses import FrozenInstanceError, dataclass, fields
 from pathlib import Path
 
 import pytest
@@ -23,24 +23,29 @@ from swabd.app.registry import (
 )
 from swabd.control.safety import SafetySettings
 from swabd.core import config as loader
-from swabd.core.config import ConfigError, Sections, param, parse_section
+from swabd.core.config import ConfigError, Sections, param, parse_section, settings_class
 from swabd.log.writer import LogSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@dataclass(frozen=True)
+@settings_class
 class Inner:
     gain_n: float = param("a gain", min=0.0, max=2.0)
 
 
-@dataclass(frozen=True)
+@settings_class
 class Example:
     count: int = param("a count", min=1, max=10)
     mode: str = param("a mode", choices=("a", "b"))
     limits_kpa: tuple[float, ...] = param("two limits", length=2)
     enabled: bool = param("a flag")
-    inner: Inner = param("a table")  # noqa: RUF009 - a field(), not a shared default
+    inner: Inner = param("a table")
+
+
+@settings_class(slots=True)
+class Slotted:
+    rate_hz: float = param("a rate", min=0.0)
 
 
 GOOD = {"count": 3, "mode": "a", "limits_kpa": [1, 2.5], "enabled": True, "inner": {"gain_n": 1}}
@@ -51,6 +56,17 @@ def test_parses_and_converts_types() -> None:
     assert value.count == 3
     assert value.limits_kpa == (1.0, 2.5)
     assert isinstance(value.inner.gain_n, float)
+
+
+def test_settings_class_is_a_frozen_dataclass_with_the_param_bounds() -> None:
+    value = parse_section(Example, GOOD, "ex")
+    with pytest.raises(FrozenInstanceError):
+        value.count = 4  # type: ignore[misc]  # the assignment under test
+    assert fields(Example)[0].metadata["min"] == 1 and hasattr(value, "__dict__")
+    slotted = parse_section(Slotted, {"rate_hz": 2}, "s")
+    assert Slotted.__slots__ == ("rate_hz",) and not hasattr(slotted, "__dict__")
+    with pytest.raises(FrozenInstanceError):
+        slotted.rate_hz = 1.0  # type: ignore[misc]  # the assignment under test
 
 
 @pytest.mark.parametrize(

@@ -51,10 +51,9 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 
 #: The commands the daemon accepts.
 COMMANDS = ("status", "start", "abort", "reset")
@@ -73,7 +72,7 @@ MAX_SOCKET_PATH_BYTES = 107
 Handler = Callable[[str, dict[str, Any]], dict[str, Any]]
 
 
-@dataclass(frozen=True)
+@settings_class
 class ControlSettings:
     """[control]: the operator control socket."""
 

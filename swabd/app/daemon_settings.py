@@ -4,12 +4,10 @@ without an import circle."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from swabd.core.config import param
+from swabd.core.config import param, settings_class
 
 
-@dataclass(frozen=True)
+@settings_class
 class DaemonSettings:
     """[daemon]"""
 

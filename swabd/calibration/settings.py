@@ -7,12 +7,10 @@ settle and acceptance rules (docs/calibration.md).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 
 
-@dataclass(frozen=True)
+@settings_class
 class ReferenceCalibrationSettings:
     """[calibration.reference]: `swabd calibrate reference` and the daemon's PREPARE check."""
 
@@ -37,7 +35,7 @@ class ReferenceCalibrationSettings:
     )
 
 
-@dataclass(frozen=True)
+@settings_class
 class ForceFitSettings:
     """[calibration.force]: acceptance of `swabd calibrate force`."""
 
@@ -55,7 +53,7 @@ class ForceFitSettings:
             raise ConfigError("max_error_n must be >= max_mean_error_n")
 
 
-@dataclass(frozen=True)
+@settings_class
 class GripCalibrationSettings:
     """[calibration.grip]: `swabd calibrate grip` (the paper's tactile gripping calibration)."""
 
@@ -68,7 +66,7 @@ class GripCalibrationSettings:
     max_no_contact_frames: int = param("frames without a blob after gripping before failing", min=1)
 
 
-@dataclass(frozen=True)
+@settings_class
 class CalibrationSettings:
     """[calibration] (nested tables carry no bounds of their own: a plain annotation)."""
 

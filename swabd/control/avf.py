@@ -56,14 +56,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 
 #: |p| may exceed the force bound by this factor: the proportional action held during saturation
 #: reaches K w1 e for errors of up to ~80 px (a swab moving from one wall to the other)
 PID_LIMIT = 12.0
 
 
-@dataclass(frozen=True, slots=True)
+@settings_class(slots=True)
 class AvfSettings:
     """Gains, adaptive-weight bounds and admittance parameters, per tool-frame axis (x, y, z)."""
 

@@ -31,10 +31,10 @@ from dataclasses import dataclass
 
 import cv2
 
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 
 
-@dataclass(frozen=True)
+@settings_class
 class LoopSettings:
     """[loop]: the real-time scheduler."""
 

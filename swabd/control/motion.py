@@ -42,13 +42,13 @@ from ruckig import (
     Synchronization,
 )
 
-from swabd.core.config import param
+from swabd.core.config import param, settings_class
 from swabd.core.hal import ArmState
 
 _OK = (Result.Working, Result.Finished)
 
 
-@dataclass(frozen=True, slots=True)
+@settings_class(slots=True)
 class MotionSettings:
     """Kinematic limits of the smoothed commands (per DoF)."""
 

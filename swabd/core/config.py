@@ -1,7 +1,8 @@
 """config.toml -> typed, validated, frozen settings.
 
-Each module declares its own section as a frozen dataclass whose fields carry their bounds
-(``param(min=..., max=...)``), in the style of Klipper's typed getters. Loading checks every
+Each module declares its own section as a settings class (:func:`settings_class`: a frozen
+dataclass) whose fields carry their bounds (``param(min=..., max=...)``), in the style of
+Klipper's typed getters. Loading checks every
 value's type and range, rejects unknown and missing keys, and raises :class:`ConfigError`
 whose message names the key path, the value and what is allowed, e.g.::
 
@@ -24,14 +25,15 @@ import sys
 import tomllib
 import types
 import typing
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Self, TypeVar
+from typing import TYPE_CHECKING, Any, Self, TypeVar, overload
 
 if TYPE_CHECKING:  # typeshed's name for "a dataclass type"; no module at run time
     from _typeshed import DataclassInstance
 
 T = TypeVar("T", bound="DataclassInstance")
+C = TypeVar("C")
 
 
 class ConfigError(ValueError):
@@ -84,6 +86,29 @@ def param(
     return dataclasses.field(
         metadata={"doc": doc, "min": min, "max": max, "choices": choices, "length": length}
     )
+
+
+@overload
+def settings_class(cls: type[C], /) -> type[C]: ...
+@overload
+def settings_class(*, slots: bool) -> Callable[[type[C]], type[C]]: ...
+
+
+# dataclass_transform (PEP 681) names `param` a field specifier: a type checker then knows a
+# `param(...)` field has no default (every value comes from config.toml), so a missing
+# constructor argument is an error and plain fields (nested tables) may follow param fields.
+@typing.dataclass_transform(frozen_default=True, field_specifiers=(param,))
+def settings_class(
+    cls: type[C] | None = None, /, *, slots: bool = False
+) -> type[C] | Callable[[type[C]], type[C]]:
+    """Declare a settings class: a frozen dataclass of ``param`` fields and nested settings
+    classes (tables), read by :func:`parse_section`; ``@settings_class(slots=True)`` also gives
+    it ``__slots__``."""
+
+    def make(target: type[C]) -> type[C]:
+        return dataclasses.dataclass(frozen=True, slots=slots)(target)
+
+    return make if cls is None else make(cls)
 
 
 def _check_number(

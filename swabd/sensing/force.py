@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from swabd.core.config import param
+from swabd.core.config import param, settings_class
 
 AXES = ("x", "y", "z")
 FORMAT = "swabd-force-calibration"
@@ -37,7 +37,7 @@ FORMAT_VERSION = 2
 _LEGACY_FORMAT = "swabd-force-calibration/1"  # version 1: no format_version, no provenance
 
 
-@dataclass(frozen=True)
+@settings_class
 class ForceSettings:
     calibration_file: str = param(
         "force calibration JSON (`swabd calibrate force`); relative to config.toml"

@@ -57,7 +57,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus, no_blob
 
@@ -66,7 +66,7 @@ NAN = float("nan")
 BACKENDS = ("opencv", "onnxruntime")
 
 
-@dataclass(frozen=True, slots=True)
+@settings_class(slots=True)
 class TactileSettings:
     """[tactile]: contact extraction, reference frame, zero blob and Kalman filter."""
 

@@ -19,12 +19,10 @@ Modules: :mod:`.detect` (geometry, per-frame detection, averaging, pairing, extr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 
 
-@dataclass(frozen=True)
+@settings_class
 class PositionSettings:
     """[position]"""
 
