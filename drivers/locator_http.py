@@ -27,29 +27,30 @@ from collections.abc import Callable
 import numpy as np
 
 from swabd.core.device import DeviceBase
+from swabd.core.errors import DataError
 from swabd.core.hal import MouthPose
 
 
 def parse_mouth(payload: object) -> tuple[np.ndarray, np.ndarray]:
-    """(point_m, unit axis) from the endpoint's JSON; ValueError if malformed."""
+    """(point_m, unit axis) from the endpoint's JSON; DataError if malformed."""
     if not isinstance(payload, dict):
-        raise ValueError("mouth: not a JSON object")
+        raise DataError("mouth: not a JSON object")
     out = []
     for key in ("point_m", "axis"):
         value = payload.get(key)
         if not isinstance(value, list) or len(value) != 3:
-            raise ValueError(f"mouth: {key!r} must be a list of 3 numbers")
+            raise DataError(f"mouth: {key!r} must be a list of 3 numbers")
         try:
             vec = np.array([float(v) for v in value])
         except (TypeError, ValueError):
-            raise ValueError(f"mouth: {key!r} must be a list of 3 numbers") from None
+            raise DataError(f"mouth: {key!r} must be a list of 3 numbers") from None
         if not np.all(np.isfinite(vec)):
-            raise ValueError(f"mouth: {key!r} is not finite")
+            raise DataError(f"mouth: {key!r} is not finite")
         out.append(vec)
     point, axis = out
     norm = float(np.linalg.norm(axis))
     if not norm > 1e-9:
-        raise ValueError("mouth: 'axis' has zero length")
+        raise DataError("mouth: 'axis' has zero length")
     return point, axis / norm
 
 

@@ -50,6 +50,7 @@ import serial
 from protocols import pump as proto
 from swabd.core.config import param, settings_class
 from swabd.core.device import DeviceBase
+from swabd.core.errors import ConfigError
 from swabd.core.hal import PumpState
 
 
@@ -148,7 +149,7 @@ class SerialPumps(DeviceBase):
         self.settings = settings
         target = settings.port if port is None else port
         if isinstance(target, str) and not target:
-            raise ValueError("pumps.port is empty and no port was given")
+            raise ConfigError("pumps.port is empty and no port was given")
         self._target = target
         self._owns_port = isinstance(target, str)
         self._ser: Any = None if isinstance(target, str) else target

@@ -24,7 +24,7 @@ from swabd.calibration.reference import CalibratedReference, ReferenceCheck
 from swabd.core.hal import TactileFrame
 from swabd.evaluation.simulate import run_episodes
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration
-from swabd.sensing.perception import Perception
+from swabd.sensing.perception import Capture, Perception
 from swabd.sensing.tactile import ReferenceFrame
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -306,12 +306,12 @@ def test_prepare_capture_refused_by_the_check_is_not_used(
         return TactileFrame(image, i, 50.0 + i / 60.0)
 
     for i in range(config.tactile.reference_frames):  # the camera has moved by 6 px
-        percept = perception.step(i * 0.016, frame(i, 6), "reference")
+        percept = perception.step(i * 0.016, frame(i, 6), Capture.REFERENCE)
     assert not percept.reference_ready and "camera moved" in percept.reference_error
-    percept = perception.step(1.0, frame(100, 0), "")
+    percept = perception.step(1.0, frame(100, 0), Capture.NONE)
     assert percept.reference_error == ""  # the error belongs to that capture request
     for i in range(200, 200 + config.tactile.reference_frames):
-        percept = perception.step(i * 0.016, frame(i, 0), "reference")
+        percept = perception.step(i * 0.016, frame(i, 0), Capture.REFERENCE)
     assert percept.reference_ready and percept.reference_error == ""
 
 

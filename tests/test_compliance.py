@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from swabd.control.sequencer import Mode, Phase, TaskMode
+from swabd.core.faults import FaultCode
 
 from .conftest import ROOT
 from .test_grip_centring import gripped
@@ -48,7 +49,7 @@ def test_compliance_ends_after_its_duration_and_a_fault_holds_where_it_is(
     faulted = Script(settings)
     gripped_for_compliance(faulted)
     faulted.run_until(Phase.COMPLY, 1.0)
-    faulted.seq.fault("contact force 0.6 N above hard limit")
+    faulted.seq.fault(FaultCode.FORCE_HARD, "contact force 0.6 N above hard limit")
     faulted.state.update(tip_insertion_m=np.zeros(3))  # at the frame origin: no mouth to leave
     decisions = [faulted.run() for _ in range(3)]
     assert faulted.seq.phase is Phase.HOLD

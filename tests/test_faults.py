@@ -9,7 +9,7 @@ import pytest
 
 from swabd.app.registry import load
 from swabd.control.safety import SafetySupervisor
-from swabd.core.faults import FAULT_TABLE, markdown_table
+from swabd.core.faults import FAULT_TABLE, FaultCode, markdown_table
 from swabd.evaluation.fault_injection import ARM_SILENT_KINDS, FAULT_KINDS
 from swabd.evaluation.simulate import run_episodes, summarise_faults
 
@@ -49,7 +49,7 @@ def test_an_arm_that_ignores_velocity_commands_faults_after_the_tracking_cycles(
         for i in range(40)
     ]
     faults = [v for v in verdicts if v.fault]
-    assert len(faults) == 1 and faults[0].code == "arm_tracking"
+    assert len(faults) == 1 and faults[0].code is FaultCode.ARM_TRACKING
     assert "not following" in faults[0].fault
 
 
@@ -104,11 +104,12 @@ def test_a_new_motion_fault_during_retract_escalates_a_sensing_fault_does_not(
 ) -> None:
     supervisor = SafetySupervisor(settings, PERIOD_S)
     first = supervisor.check(healthy(invalid_frames=5))
-    assert first.code == "frames_invalid" and not first.escalate
+    assert first.code is FaultCode.FRAMES_INVALID and not first.escalate
     sensing = supervisor.check(healthy(invalid_frames=6, retracting=True))
     assert sensing.fault == "" and sensing.escalate == ""
     motion = supervisor.check(healthy(arm_time_s=9.0, retracting=True))
     assert "arm feedback stale" in motion.escalate and motion.fault == ""
+    assert motion.escalate_code is FaultCode.ARM_STALE and motion.code is None
 
 
 #: one kind of each family; the full sweep is `swabd sim --faults all` (docs/safety.md)

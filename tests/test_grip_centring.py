@@ -8,6 +8,7 @@ import numpy as np
 
 from swabd.app.registry import load
 from swabd.control.sequencer import GripCentring, Mode, Phase, Sequencer, TaskMode
+from swabd.sensing.perception import Capture
 
 from .conftest import ROOT
 from .test_sequencer import Script, settings  # noqa: F401  (fixture)
@@ -49,7 +50,7 @@ def test_an_off_centre_swab_is_released_shifted_and_regripped(settings) -> None:
     script.seq = Sequencer(settings, lambda axis, f: 100.0 * f, CENTRING)
     gripped(script, (12.0, -6.0))
     release = script.run()
-    assert release.gripper_kpa == 0.0 and release.capture == "release"
+    assert release.gripper_kpa == 0.0 and release.capture is Capture.RELEASE
     assert release.mode is Mode.STOP and "regrip 1" in release.event
     script.state.update(gripper_kpa=0.5, zero_ready=False)  # let go: no zero blob now
     shift = script.run(30)  # below regrip_release_kpa for settle_s: the open gripper moves
@@ -66,7 +67,7 @@ def test_an_off_centre_swab_is_released_shifted_and_regripped(settings) -> None:
     regrip = script.run()
     assert regrip.gripper_kpa == settings.gripper_kpa and not script.seq.moving
     script.state.update(gripper_kpa=19.0)
-    assert script.run(30).capture == "zero"  # settled again: a new zero blob
+    assert script.run(30).capture is Capture.ZERO  # settled again: a new zero blob
     zero(script, (1.0, 0.5))
     script.run_until(Phase.LOCATE, 0.5)
     assert script.seq.regrips == 1 and script.seq.fault_reason == ""

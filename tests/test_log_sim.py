@@ -9,8 +9,15 @@ from pathlib import Path
 
 import pytest
 
+from swabd.app.loopback import FIELD_INDEX, read_cycles
+from swabd.app.registry import load
+from swabd.calibration.files import load_force
+from swabd.core.faults import FaultCode
+from swabd.evaluation.simulate import _run_one, summarise
 from swabd.log.info import info
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
+
+from .conftest import ROOT
 
 NODE_READER = Path(__file__).resolve().parent / "node" / "read.mjs"
 
@@ -113,3 +120,19 @@ def test_unfinished_logs_are_recovered_at_the_next_start(sim_log, tmp_path: Path
     recovered = tmp_path / "killed.recovered.mcap"
     summary, _ = info(recovered)
     assert summary["status"] == "recovered" and summary["messages"] > 100
+
+
+def test_the_latched_fault_code_travels_to_the_log_and_the_summary(tmp_path: Path) -> None:
+    """A SIGTERM mid-sampling: the sequencer latches the operator's abort (no supervisor
+    fault); its code is in every record from then on, and the summary counts the code."""
+    config = load(ROOT / "config.toml")
+    path = tmp_path / "sigterm.mcap"
+    result = _run_one((config, load_force(config), 1, 0, path, "sigterm"))
+    assert result.fault == "operator abort: SIGTERM" and result.fault_code is FaultCode.OPERATOR
+    assert summarise([result])["faults"] == {"operator": 1}
+    records = read_cycles(path)
+    fault, latched, new = (FIELD_INDEX[k] for k in ("fault", "latched_code", "fault_code"))
+    first = next(k for k, rec in enumerate(records) if rec[fault])
+    assert first > 0 and all(rec[latched] == "" for rec in records[:first])
+    assert all(rec[latched] == "operator" for rec in records[first:])
+    assert all(rec[new] == "" for rec in records)  # not the supervisor's: no new fault code

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from swabd.app.daemon import StateFile
+from swabd.app.daemon import Latch, StateFile
 from swabd.app.loopback import (
     Operator,
     get_json,
@@ -28,6 +28,7 @@ from swabd.app.loopback import (
     stop_process,
 )
 from swabd.app.registry import load
+from swabd.core.faults import FaultCode
 from swabd.log.recover import recovered_path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,20 +42,29 @@ def config():
 # -- the state file on its own ----------------------------------------------------------------
 
 
-def test_state_file_round_trip_and_reasons(tmp_path: Path) -> None:
+def test_state_file_round_trip_reasons_and_codes(tmp_path: Path) -> None:
     state = StateFile(tmp_path / "sub" / "swabd.state")
-    assert state.load() == ""  # never written: a first start
-    state.write_now({"state": "idle", "phase": "idle", "reason": ""})
-    assert state.load() == ""
+    assert state.load() is None  # never written: a first start
+    state.write_now({"state": "idle", "phase": "idle", "reason": "", "code": ""})
+    assert state.load() is None
     state.write_now(
         {"state": "active", "phase": "sample", "reason": "", "started_utc": "T", "log": "L"}
     )
-    reason = state.load()
-    assert reason.startswith("previous run ended during a sampling (phase sample")
-    assert reason.endswith("reset required") and "\n" not in reason
+    latch = state.load()
+    assert latch is not None and latch.code is FaultCode.RESTART
+    assert latch.reason.startswith("previous run ended during a sampling (phase sample")
+    assert latch.reason.endswith("reset required") and "\n" not in latch.reason
+    reason = "arm feedback stale: age 40.0 ms > 30.0 ms"
+    state.write_now({"state": "fault", "phase": "hold", "reason": reason, "code": "arm_stale"})
+    # the fault keeps its code (the watchdog rule reads it), the reason says what it was
+    assert state.load() == Latch(
+        FaultCode.ARM_STALE, f"previous run ended with a latched fault ({reason}): reset required"
+    )
+    # a file written before codes were stored: the reason, and the restart's own code
     state.write_now({"state": "fault", "phase": "hold", "reason": "arm CAN bus dead"})
-    assert state.load() == (
-        "previous run ended with a latched fault (arm CAN bus dead): reset required"
+    assert state.load() == Latch(
+        FaultCode.RESTART,
+        "previous run ended with a latched fault (arm CAN bus dead): reset required",
     )
     assert not list(state.path.parent.glob(".*.tmp"))  # tmp + rename leaves nothing behind
 
@@ -69,14 +79,17 @@ def test_state_file_round_trip_and_reasons(tmp_path: Path) -> None:
         b'{"state": "sleeping"}',
         b'{"state": "fault", "reason": ""}',
         b'{"state": "active", "phase": 3}',
+        b'{"state": "fault", "reason": "x", "code": "gremlins"}',
+        b'{"state": "fault", "reason": "x", "code": 7}',
     ],
 )
 def test_a_corrupt_state_file_means_unknown_reset_required(tmp_path: Path, content) -> None:
     path = tmp_path / "swabd.state"
     path.write_bytes(content)
-    reason = StateFile(path).load()
-    assert "state unknown: reset required" in reason and str(path) in reason
-    assert "\n" not in reason
+    latch = StateFile(path).load()
+    assert latch is not None and latch.code is FaultCode.RESTART
+    assert "state unknown: reset required" in latch.reason and str(path) in latch.reason
+    assert "\n" not in latch.reason
 
 
 def test_state_thread_writes_the_newest_content_and_flushes_on_close(tmp_path: Path) -> None:

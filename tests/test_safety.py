@@ -12,6 +12,7 @@ import pytest
 
 from swabd.control.safety import SafetyInputs, SafetySettings, SafetySupervisor
 from swabd.core.config import ConfigError, parse_section
+from swabd.core.faults import FaultCode
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the cycle period the supervisor is built for ([cycle] period_s)
@@ -45,7 +46,7 @@ def healthy(**change: object) -> SafetyInputs:
         motion_error="",
         deadline_misses=0,
         link_fault="",
-        link_code="",
+        link_code=None,
         moving=True,
         retracting=False,
         arm_position_m=np.array([0.3, 0.0, 0.3]),
@@ -67,34 +68,48 @@ def test_healthy_inputs_pass(settings: SafetySettings) -> None:
 
 
 @pytest.mark.parametrize(
-    ("change", "words"),
+    ("change", "code", "words"),
     [
-        ({"force_magnitude_n": 0.6, "force_tool_n": np.array([0.6, 0, 0])}, "hard limit"),
-        ({"force_over_range": "x"}, "over calibrated range"),
-        ({"force_magnitude_n": math.nan, "force_tool_n": np.full(3, math.nan)}, "unavailable"),
-        ({"frame_time_s": 9.5}, "tactile frame stale"),
-        ({"frame_time_s": math.nan}, "tactile frame stale"),
-        ({"arm_time_s": 9.0}, "arm feedback stale"),
-        ({"pump_time_s": 8.0}, "pump telemetry stale"),
-        ({"gripper_kpa": 5.0}, "gripper pressure"),
-        ({"sensor_kpa": 0.0}, "sensor vacuum"),
-        ({"tip_insertion_m": np.array([0.0, 0.0, 0.2])}, "tip depth"),
-        ({"tip_insertion_m": np.array([0.08, 0.0, 0.05])}, "off axis"),
-        ({"arm_speed_mps": 0.5}, "arm speed"),
-        ({"invalid_frames": 50}, "invalid tactile frames"),
-        ({"motion_error": "ruckig: error"}, "motion"),
-        ({"deadline_misses": 100}, "deadline misses"),
         (
-            {"link_fault": "arm CAN bus is in error state (bus off)", "link_code": "arm_link"},
+            {"force_magnitude_n": 0.6, "force_tool_n": np.array([0.6, 0, 0])},
+            FaultCode.FORCE_HARD,
+            "hard limit",
+        ),
+        ({"force_over_range": "x"}, FaultCode.FORCE_OVER_RANGE, "over calibrated range"),
+        (
+            {"force_magnitude_n": math.nan, "force_tool_n": np.full(3, math.nan)},
+            FaultCode.FORCE_UNAVAILABLE,
+            "unavailable",
+        ),
+        ({"frame_time_s": 9.5}, FaultCode.FRAME_STALE, "tactile frame stale"),
+        ({"frame_time_s": math.nan}, FaultCode.FRAME_STALE, "tactile frame stale"),
+        ({"arm_time_s": 9.0}, FaultCode.ARM_STALE, "arm feedback stale"),
+        ({"pump_time_s": 8.0}, FaultCode.PUMP_STALE, "pump telemetry stale"),
+        ({"gripper_kpa": 5.0}, FaultCode.GRIPPER_PRESSURE, "gripper pressure"),
+        ({"sensor_kpa": 0.0}, FaultCode.SENSOR_VACUUM, "sensor vacuum"),
+        ({"tip_insertion_m": np.array([0.0, 0.0, 0.2])}, FaultCode.WORKSPACE, "tip depth"),
+        ({"tip_insertion_m": np.array([0.08, 0.0, 0.05])}, FaultCode.WORKSPACE, "off axis"),
+        ({"arm_speed_mps": 0.5}, FaultCode.ARM_SPEED, "arm speed"),
+        ({"invalid_frames": 50}, FaultCode.FRAMES_INVALID, "invalid tactile frames"),
+        ({"motion_error": "ruckig: error"}, FaultCode.MOTION, "motion"),
+        ({"deadline_misses": 100}, FaultCode.DEADLINE, "deadline misses"),
+        (
+            {
+                "link_fault": "arm CAN bus is in error state (bus off)",
+                "link_code": FaultCode.ARM_LINK,
+            },
+            FaultCode.ARM_LINK,
             "bus off",
         ),
     ],
 )
-def test_each_limit_faults(settings: SafetySettings, change: dict, words: str) -> None:
+def test_each_limit_faults_with_its_code(
+    settings: SafetySettings, change: dict, code: FaultCode, words: str
+) -> None:
     supervisor = SafetySupervisor(settings, PERIOD_S)
     verdict = supervisor.check(healthy(**change))
-    assert words in verdict.fault
-    assert supervisor.latched == verdict.fault
+    assert verdict.code is code and words in verdict.fault
+    assert supervisor.latched == verdict.fault and supervisor.latched_code is code
 
 
 def test_fault_latches_first_reason_until_reset(settings: SafetySettings) -> None:

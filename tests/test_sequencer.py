@@ -12,7 +12,9 @@ import pytest
 
 from swabd.control.sequencer import Mode, Phase, Sequencer, SequencerInputs, SequencerSettings, Step
 from swabd.core.config import ConfigError, parse_section
+from swabd.core.faults import FaultCode
 from swabd.core.hal import MouthPose
+from swabd.sensing.perception import Capture
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 0.008
@@ -80,15 +82,15 @@ def prepared_gripped_located(script: Script) -> None:
     decision = script.run_until(Phase.PREPARE, 0.1)
     for _ in range(40):
         decision = script.run()
-        if decision.capture == "reference":
+        if decision.capture is Capture.REFERENCE:
             break
-    assert decision.capture == "reference"
+    assert decision.capture is Capture.REFERENCE
     script.state.update(reference_ready=True)
     script.run_until(Phase.GRIP)
     assert script.last.gripper_kpa == pytest.approx(19.0)
     script.state.update(gripper_kpa=19.0)
     for _ in range(40):
-        if script.run().capture == "zero":
+        if script.run().capture is Capture.ZERO:
             break
     script.state.update(zero_ready=True, zero_centre_offset_px=3.0)
     script.state.update(force_tool_n=np.zeros(3))
@@ -123,10 +125,10 @@ def test_prepare_waits_for_vacuum_before_reference(settings: SequencerSettings) 
     script = Script(settings)
     script.seq.start()
     script.state.update(sensor_kpa=-1.0)  # not settled
-    assert all(script.run().capture == "" for _ in range(100))
+    assert all(script.run().capture is Capture.NONE for _ in range(100))
     script.state.update(sensor_kpa=-5.0)
     captures = [script.run().capture for _ in range(int(settings.settle_s / DT) + 3)]
-    assert captures[0] == "" and captures[-1] == "reference"
+    assert captures[0] is Capture.NONE and captures[-1] is Capture.REFERENCE
 
 
 def test_standby_prepares_the_sensor_then_idles_with_the_vacuum_held(
@@ -137,7 +139,7 @@ def test_standby_prepares_the_sensor_then_idles_with_the_vacuum_held(
     assert script.seq.standby()
     script.state.update(sensor_kpa=-5.0)
     decisions = [script.run() for _ in range(int(settings.settle_s / DT) + 3)]
-    assert decisions[-1].capture == "reference"
+    assert decisions[-1].capture is Capture.REFERENCE
     assert all(d.mode is Mode.STOP and d.gripper_kpa == 0.0 for d in decisions)
     script.state.update(reference_ready=True)
     decision = script.run(3)
@@ -164,7 +166,7 @@ def test_reset_after_a_fault_releases_the_held_vacuum(settings: SequencerSetting
     script.seq.standby()
     script.state.update(sensor_kpa=-5.0, reference_ready=True)
     script.run_until(Phase.IDLE, 1.0)
-    script.seq.fault("test")
+    script.seq.fault(FaultCode.TASK, "test")
     script.run_until(Phase.HOLD, 0.1)
     assert script.seq.reset()
     assert script.run().sensor_kpa == 0.0
@@ -245,12 +247,12 @@ def test_fault_retracts_then_holds_until_reset(settings: SequencerSettings) -> N
     script = Script(settings)
     prepared_gripped_located(script)
     script.state.update(tip_insertion_m=np.array([0.0, 0.0, 0.05]))
-    script.seq.fault("test: injected")
+    script.seq.fault(FaultCode.TASK, "test: injected")
     decision = script.run()
     assert script.seq.phase is Phase.SAFE_RETRACT and decision.mode is Mode.POSITION
     assert decision.gripper_kpa == pytest.approx(19.0)  # never drop the swab in the throat
-    script.seq.fault("second")
-    assert script.seq.fault_reason == "test: injected"
+    script.seq.fault(FaultCode.WORKSPACE, "second")
+    assert script.seq.fault_reason == "test: injected" and script.seq.fault_code is FaultCode.TASK
     script.state.update(motion_finished=True, motion_target_m=decision.pose_target_m)
     script.run()
     assert script.seq.phase is Phase.SAFE_RETRACT  # smoother done, but the arm is not there
@@ -300,7 +302,7 @@ def test_safe_retract_from_a_side_wall_returns_to_the_axis_before_leaving(
     prepared_gripped_located(script)
     frame = script.seq.frame
     script.state.update(tip_insertion_m=np.array([0.03, 0.0, 0.07]))
-    script.seq.fault("test: at the wall")
+    script.seq.fault(FaultCode.TASK, "test: at the wall")
     first = script.run()
     assert script.seq.phase is Phase.SAFE_RETRACT and first.mode is Mode.POSITION
     tip = frame.to_frame(first.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
@@ -326,7 +328,7 @@ def test_a_fault_during_retract_leaves_to_the_safe_stand_off(settings: Sequencer
     retract = script.run()
     tip = frame.to_frame(retract.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
     assert np.allclose(tip, [0.0, 0.0, -settings.standoff_m], atol=1e-9)
-    script.seq.fault("test: during retract")
+    script.seq.fault(FaultCode.TASK, "test: during retract")
     safe = script.run()
     assert script.seq.phase is Phase.SAFE_RETRACT
     tip = frame.to_frame(safe.pose_target_m) + np.array([0, 0, settings.tip_offset_m])
@@ -344,3 +346,27 @@ def test_a_refused_reference_faults_prepare_with_its_reason(settings: SequencerS
     script.run()
     assert script.seq.phase is Phase.SAFE_RETRACT or script.seq.phase is Phase.HOLD
     assert script.seq.fault_reason == "PREPARE: reference differs from the calibrated one"
+
+
+def test_every_phase_has_its_handler() -> None:
+    """The explicit phase table (a phase added without a handler fails here, not mid-task)."""
+    from swabd.control.sequencer import PHASE_HANDLERS
+
+    assert set(PHASE_HANDLERS) == set(Phase)
+    assert len(set(PHASE_HANDLERS.values())) == len(Phase)  # no handler serves two phases
+
+
+def test_an_abort_latches_the_operator_code_and_a_phase_failure_the_task_code(
+    settings: SequencerSettings,
+) -> None:
+    script = Script(settings)
+    script.seq.start()
+    script.seq.abort("test")
+    assert script.seq.fault_code is FaultCode.OPERATOR
+    assert script.seq.fault_reason == "operator abort: test"
+    script.run(3)
+    assert script.seq.reset() and script.seq.fault_code is None
+    script.seq.start()
+    script.run(round(settings.phase_timeout_s / DT) + 2)  # the vacuum never settles
+    assert script.seq.fault_code is FaultCode.TASK
+    assert script.seq.fault_reason.startswith("PREPARE timed out")

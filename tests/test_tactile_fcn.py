@@ -25,7 +25,7 @@ from swabd.app.registry import loads
 from swabd.core.config import ConfigError, parse_section
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration
-from swabd.sensing.perception import Perception
+from swabd.sensing.perception import Capture, Perception
 from swabd.sensing.tactile import ContactExtractor, ReferenceFrame, TactileSettings
 from swabd.sensing.tactile_fcn import (
     DEFAULT_MODEL,
@@ -306,7 +306,7 @@ def test_config_selects_the_extractor(
     perception = Perception(tactile, _raw_force(), _calibration(), {})
     perception.set_reference(reference)
     assert type(perception.extractor) is kind
-    m = perception.measure(camera.framed(camera.image(BlobTruth(330.0, 250.0, 18.0))), "")
+    m = perception.measure(camera.framed(camera.image(BlobTruth(330.0, 250.0, 18.0))), Capture.NONE)
     assert m is not None and m.status is ContactStatus.CONTACT
 
 

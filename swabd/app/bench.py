@@ -28,7 +28,7 @@ from swabd.evaluation.simulate import Episode
 from swabd.log.schemas import CYCLE_FIELDS
 from swabd.log.topics import TOPIC_CYCLE
 from swabd.log.writer import LogWriter
-from swabd.sensing.perception import Perception
+from swabd.sensing.perception import Capture, Perception
 
 
 def _ms(values: list[float]) -> dict[str, float]:
@@ -85,7 +85,7 @@ class _LoopWork:
 
     def __call__(self, time_s: float) -> bool:
         frame = self.camera.latest()
-        self.perception.step(time_s, frame, "")
+        self.perception.step(time_s, frame, Capture.NONE)
         if self.writer is not None:
             self.sequence += 1
             t_ns = time.time_ns()
@@ -119,7 +119,7 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
             )
             # the bare-film reference is captured before timing, as PREPARE does before motion
             while perception.reference is None:
-                perception.step(time.monotonic(), camera.latest(), "reference")
+                perception.step(time.monotonic(), camera.latest(), Capture.REFERENCE)
                 time.sleep(0.005)
             for name, logging_on in (("loop", True), ("no_logging", False), ("naive", True)):
                 writer = None

@@ -41,6 +41,7 @@ from swabd.calibration.reference import (
     WallClock,
     capture_reference,
 )
+from swabd.core.errors import DataError
 from swabd.core.hal import Camera, Lifecycle, Pumps
 from swabd.sensing.tactile import ReferenceFrame
 
@@ -83,7 +84,7 @@ def _out(config: Config, given: str | None, configured: str, key: str) -> Path:
     if given:
         return Path(given)
     if not configured:
-        raise ValueError(f"{key} is empty: give --out")
+        raise DataError(f"{key} is empty: give --out")
     return config_relative(config, configured)
 
 
@@ -92,7 +93,7 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
     progress = Progress(f"calibrate {command}", args.quiet)
     if command == "force":
         if args.holdout and not args.samples:
-            raise ValueError("--holdout needs --samples (--sim judges on its own readings)")
+            raise DataError("--holdout needs --samples (--sim judges on its own readings)")
         return calibrate_force(
             config,
             samples=args.samples,

@@ -1,7 +1,10 @@
 """The `swabd` command.
 
 Every subcommand takes ``--config PATH`` (default ``./config.toml``). Bad input never ends in
-a traceback: configuration and data errors print one line naming what is wrong and exit 2.
+a traceback: every :class:`~swabd.core.errors.SwabdError` prints its one line as ``swabd: LINE``
+and exits with its status (:data:`~swabd.core.errors.EXIT_STATUS`: 2 for a configuration, data or
+log error, 1 for a device that failed). Anything else is a bug in swabd and surfaces as one:
+its traceback, exit 1.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from swabd.app.loopback import run_cli as loopback_cli
 from swabd.app.registry import Config, load, load_section
 from swabd.app.soak import run_cli as soak_cli
 from swabd.core.config import ConfigError
+from swabd.core.errors import SwabdError, exit_status
 from swabd.evaluation.compliance import run_cli as compliance_cli
 from swabd.evaluation.simulate import run_cli as sim_cli
 from swabd.sensing.tactile_fcn import check_model
@@ -191,12 +195,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return locate_cli(_load(args.config), args)
         if args.command == "log":
             return log_commands.run_cli(args)
-    except ConfigError as exc:
+    except SwabdError as exc:  # bad input or a failed device: its one line (it names itself)
         print(f"swabd: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:  # data files (calibration, reference) name themselves
-        print(f"swabd: {exc}", file=sys.stderr)
-        return 2
+        return exit_status(exc)
     except KeyboardInterrupt:
         print(json.dumps({"interrupted": True}) if getattr(args, "json", False) else "")
         return 130

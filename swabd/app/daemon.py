@@ -10,21 +10,22 @@ READY=1. Then the 125 Hz loop runs the same
 reset, status) from the control socket; a restart never resumes motion by itself.
 
 Every cycle: operator commands are polled without blocking; the systemd watchdog is pinged
-only while the cycle is healthy (no consecutive deadline misses, fresh inputs); STATUS= follows
-the phase. SIGTERM during a sampling aborts it (SAFE_RETRACT), the loop runs until the arm
-holds outside the mouth, then the log is finished, STOPPING=1, exit 0. However the daemon
-ends, every device it opened is deactivated and closed.
+only while the cycle is healthy (no consecutive deadline misses, no latched fault whose code says
+an input or the loop's timing went stale); STATUS= follows the phase. SIGTERM during a sampling
+aborts it (SAFE_RETRACT), the loop runs until the arm holds outside the mouth, then the log is
+finished, STOPPING=1, exit 0. However the daemon ends, every device it opened is deactivated
+and closed.
 
 ``--devices FILE`` takes the device paths from a ``swabd sim-serve`` paths file (loopback).
 
 The persistent latch (``[daemon] state_file``, :class:`StateFile`): ``active`` while a sampling
 runs (from an accepted start until the daemon is back in IDLE after DONE and a reset), ``fault``
-with the reason once a fault latches, ``idle`` otherwise. A daemon that starts and finds
-``active`` or ``fault`` (the previous run was killed, crashed or lost power mid-sampling, or
-ended with a latched fault), or a file it cannot read, comes up in HOLD with a one-line reason
-and refuses ``start`` until ``swabd ctl reset``. The loop never writes the file itself: it hands
-the newest content to a helper thread, which writes it atomically (tmp, fsync, rename, fsync
-of the directory).
+with the reason and its code once a fault latches, ``idle`` otherwise. A daemon that starts and
+finds ``active`` or ``fault`` (the previous run was killed, crashed or lost power mid-sampling,
+or ended with a latched fault), or a file it cannot read, comes up in HOLD with a one-line
+reason and refuses ``start`` until ``swabd ctl reset``. The loop never writes the file itself:
+it hands the newest content to a helper thread, which writes it atomically (tmp, fsync, rename,
+fsync of the directory).
 
 ``ctl status`` also carries the loop's statistics (``loop``: cycles, missed deadlines, period
 error and compute time percentiles in ms), read from its fixed-size histograms.
@@ -41,6 +42,7 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +66,8 @@ from swabd.control.loop import (
     prepare_process,
 )
 from swabd.control.sequencer import Phase, TaskMode
+from swabd.core.errors import LogError
+from swabd.core.faults import FaultCode, code_of
 from swabd.core.hal import Lifecycle
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.recover import recover_unfinished
@@ -74,12 +78,27 @@ RESTING = (Phase.IDLE, Phase.DONE, Phase.HOLD)  # phases in which nothing moves
 
 
 STATES = ("idle", "active", "fault")
+#: Latched faults during which the watchdog is not pinged: an input or the loop's own timing
+#: went stale (the rule as it stands; issue 12 revisits it).
+WATCHDOG_WITHHELD = frozenset(
+    {FaultCode.ARM_STALE, FaultCode.PUMP_STALE, FaultCode.FRAME_STALE, FaultCode.DEADLINE}
+)
+_CODES = {code.value for code in FaultCode}
+
+
+@dataclass(frozen=True)
+class Latch:
+    """What the previous run left (reset required): the code and the one-line reason."""
+
+    code: FaultCode
+    reason: str
 
 
 class StateFile:
     """The persistent latch (module docstring): one small JSON file.
 
-    :meth:`load` turns what a previous run left into the start-up reason ('' when clear);
+    :meth:`load` turns what a previous run left into the start-up :class:`Latch` (None when
+    clear);
     :meth:`put` hands new content to the helper thread (a latest-value slot and an event: the
     caller never waits for the disk; an older content not yet written is replaced);
     :meth:`write_now` writes synchronously (start-up only). A failed write is kept in
@@ -96,37 +115,46 @@ class StateFile:
         self._closing = False
         self._thread = threading.Thread(target=self._run, name="swabd-state", daemon=True)
 
-    def load(self) -> str:
-        """'' when the previous run left no sampling and no fault, else the one-line reason."""
+    def load(self) -> Latch | None:
+        """None when the previous run left no sampling and no fault, else the latch: a fault
+        it left keeps its code (a file from before codes were stored: RESTART); a sampling in
+        progress or a file that cannot be read is RESTART."""
         unknown = "state unknown: reset required"
         try:
             raw = self.path.read_bytes()
         except FileNotFoundError:
-            return ""
+            return None
         except OSError as exc:
-            return f"state file {self.path} unreadable ({exc.strerror or exc}): {unknown}"
+            reason = f"state file {self.path} unreadable ({exc.strerror or exc}): {unknown}"
+            return Latch(FaultCode.RESTART, reason)
         try:
             state = json.loads(raw.decode("utf-8"))
             if not isinstance(state, dict) or state.get("state") not in STATES:
                 raise ValueError("no valid 'state'")
             kind = state["state"]
             phase, reason = state.get("phase", "?"), state.get("reason", "")
+            code = state.get("code", "")
             if not isinstance(phase, str) or not isinstance(reason, str):
                 raise ValueError("'phase' and 'reason' must be strings")
+            if not isinstance(code, str) or (code and code not in _CODES):
+                raise ValueError(f"'code' {str(code)[:40]!r} is not a fault code")
             if kind == "fault" and not reason:
                 raise ValueError("a fault without a reason")
         except (UnicodeDecodeError, ValueError) as exc:
-            return f"state file {self.path} is corrupt or truncated ({exc}): {unknown}"
+            reason = f"state file {self.path} is corrupt or truncated ({exc}): {unknown}"
+            return Latch(FaultCode.RESTART, reason)
         if kind == "active":
             started = state.get("started_utc") or "?"
             log = state.get("log") or "?"
-            return (
+            return Latch(
+                FaultCode.RESTART,
                 f"previous run ended during a sampling (phase {phase}, started {started}, "
-                f"log {log}): reset required"
+                f"log {log}): reset required",
             )
         if kind == "fault":
-            return f"previous run ended with a latched fault ({reason}): reset required"
-        return ""
+            reason = f"previous run ended with a latched fault ({reason}): reset required"
+            return Latch(code_of(code) or FaultCode.RESTART, reason)
+        return None
 
     def write_now(self, content: dict[str, Any]) -> None:
         """Write synchronously (start-up: proves the file can be written); OSError if not."""
@@ -229,6 +257,7 @@ class Daemon:
         self.loop: RealTimeLoop | None = None
         self.state = StateFile(config.daemon.state_file)
         self._latch = ""  # what the previous run left (reset required), '' when clear
+        self._latch_code = FaultCode.RESTART  # its code (while _latch is set)
         self._sampling = False  # from an accepted start until IDLE again
         self._started_utc = ""
         self._state_key: tuple[Phase, str, bool] | None = None
@@ -312,7 +341,7 @@ class Daemon:
         path = log_dir / time.strftime("swabd-%Y%m%d-%H%M%S.mcap", time.gmtime())
         refusal = check_disk_budget(path, self.config.log)
         if refusal:
-            raise RuntimeError(refusal)
+            raise LogError(refusal)
         metadata = default_metadata(
             config_path=self.config.path,
             calibration_path=self.calibration_path,
@@ -344,7 +373,7 @@ class Daemon:
         record = cycle.step(time_s)
         self.logger.record(record)
         phase = record.decision.phase
-        self._persist(phase, record.fault)
+        self._persist(phase, record.fault, record.fault_code)
         if phase is not self._phase:
             self._phase = phase
             fault = f": {record.fault}" if record.fault else ""
@@ -356,12 +385,12 @@ class Daemon:
                 # sampling after sampling does not grow. Under a millisecond: the start-up heap
                 # is frozen, only this task's objects are scanned.
                 self.collected_objects += gc.collect()
-        if self.loop.stats.consecutive_misses == 0 and not _stale(record):
+        if self.loop.stats.consecutive_misses == 0 and record.fault_code not in WATCHDOG_WITHHELD:
             self.notifier.watchdog_tick(time_s)  # only while the cycle is healthy
         # keep running until a requested stop finds the arm holding outside the mouth
         return not (self.stop_requested and cycle.sequencer.phase in RESTING)
 
-    def _persist(self, phase: Phase, fault: str) -> None:
+    def _persist(self, phase: Phase, fault: str, code: FaultCode | None) -> None:
         """Hand the latch's content to the state thread when it changes (never blocks)."""
         if phase is Phase.IDLE and not fault:
             self._sampling = False
@@ -371,15 +400,16 @@ class Daemon:
         if key == self._state_key:
             return
         self._state_key = key
-        self.state.put(self._state_content(phase, fault))
+        self.state.put(self._state_content(phase, fault, code))
 
-    def _state_content(self, phase: Phase, fault: str) -> dict[str, Any]:
+    def _state_content(self, phase: Phase, fault: str, code: FaultCode | None) -> dict[str, Any]:
         kind = "fault" if fault else "active" if self._sampling else "idle"
         return {
             "version": 1,
             "state": kind,
             "phase": phase.value,
             "reason": fault,
+            "code": "" if code is None else code.value,
             "started_utc": self._started_utc if self._sampling else "",
             "log": str(self.log_path or ""),
             "pid": os.getpid(),
@@ -483,10 +513,12 @@ class Daemon:
         if self.config.loop.require_realtime and not status.realtime:
             print("swabd: real-time scheduling required by [loop] but not granted", file=sys.stderr)
             return 1
-        self._latch = self.state.load()
+        latch = self.state.load()
+        if latch is not None:
+            self._latch, self._latch_code = latch.reason, latch.code
         if not self._latch:
             try:  # proves the latch can be written before anything may move
-                self.state.write_now(self._state_content(Phase.IDLE, ""))
+                self.state.write_now(self._state_content(Phase.IDLE, "", None))
             except OSError as exc:
                 print(
                     f"swabd: state file {self.state.path}: cannot write ({exc.strerror or exc})",
@@ -495,7 +527,7 @@ class Daemon:
                 return 1
         try:
             self.open_log()
-        except (RuntimeError, OSError) as exc:  # disk budget, unwritable log directory
+        except (LogError, OSError) as exc:  # disk budget, unwritable log directory
             print(f"swabd: log: {exc}", file=sys.stderr)
             return 1
         try:
@@ -513,7 +545,7 @@ class Daemon:
         if self._latch:
             # HOLD until the operator resets (the sequencer's fault() in IDLE goes to HOLD);
             # no start-up preparation: after the reset, start() prepares the sensor itself
-            self.cycle.sequencer.fault(self._latch)
+            self.cycle.sequencer.fault(self._latch_code, self._latch)
             self._latest_status = {"ok": True, "phase": "hold", "fault": self._latch}
             print(f"swabd: HOLD: {self._latch}", file=sys.stderr, flush=True)
             self.writer.event(
@@ -538,11 +570,6 @@ class Daemon:
 
     def _on_sigterm(self, signum: int, frame: object) -> None:
         self.stop_requested = True
-
-
-def _stale(record) -> bool:
-    fault = record.fault
-    return bool(fault) and ("stale" in fault or "deadline" in fault)
 
 
 def run_cli(config: Config, devices_file: str | None) -> int:

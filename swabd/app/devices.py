@@ -51,7 +51,7 @@ def make_camera(config: Config, paths: DevicePaths) -> OpenCvCamera:
 
 
 def make_pumps(config: Config, paths: DevicePaths) -> SerialPumps:
-    """ValueError when no port is configured or given."""
+    """ConfigError when no port is configured or given."""
     return SerialPumps(config.pumps, port=paths.get("pumps_port", config.pumps.port))
 
 

@@ -24,6 +24,7 @@ import numpy as np
 from hal_sim.face import FaceRenderer, random_scene
 from swabd.app.registry import Config
 from swabd.calibration.files import load_force
+from swabd.core.errors import DataError
 from swabd.evaluation.sim_locate import detection_error
 from swabd.evaluation.simulate import Episode
 from swabd.sensing.position.detect import Intrinsics, MouthDetector, Rejection
@@ -54,16 +55,16 @@ def add_parser(sub: Any, add_config: Callable[[argparse.ArgumentParser], None]) 
 def run_cli(config: Config, args: argparse.Namespace) -> int:
     if args.render_sim or args.eval_sim is not None:
         if args.rgb or args.depth or args.landmarks or (args.render_sim and args.eval_sim):
-            raise ValueError("locate: --render-sim and --eval-sim take no other input")
+            raise DataError("locate: --render-sim and --eval-sim take no other input")
         if args.render_sim:
             return _render(config, Path(args.render_sim), args.seed)
         return _evaluate(config, args.eval_sim, args.seed, args.json)
     missing = [f"--{n}" for n in ("rgb", "depth", "intrinsics") if not getattr(args, n)]
     if missing:
-        raise ValueError(f"locate: {', '.join(missing)} required (or --render-sim OUTDIR)")
+        raise DataError(f"locate: {', '.join(missing)} required (or --render-sim OUTDIR)")
     provider_name = args.provider or ("given" if args.landmarks else "dlib")
     if provider_name == "dlib" and args.landmarks:
-        raise ValueError("locate: --landmarks is for --provider given")
+        raise DataError("locate: --landmarks is for --provider given")
     intrinsics = Intrinsics.parse(args.intrinsics)
     rgb = _read_rgb(Path(args.rgb))
     depth = _read_depth(Path(args.depth))
@@ -72,7 +73,7 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
     if isinstance(result, Rejection):
         if args.json:
             print(json.dumps({"ok": False, "kind": result.kind, "reason": result.reason}))
-        raise ValueError(f"locate: rejected ({result.kind}): {result.reason}")
+        raise DataError(f"locate: rejected ({result.kind}): {result.reason}")
     out = {
         "ok": True,
         "frame": "camera (x right, y down, z forward)",
@@ -111,10 +112,10 @@ def _vec(v: np.ndarray, digits: int = 4) -> str:
 
 def _read_rgb(path: Path) -> np.ndarray:
     if not path.is_file():
-        raise ValueError(f"{path}: no such image file")
+        raise DataError(f"{path}: no such image file")
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
-        raise ValueError(f"{path}: not an image OpenCV can read")
+        raise DataError(f"{path}: not an image OpenCV can read")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
@@ -122,14 +123,14 @@ def _read_depth(path: Path) -> np.ndarray:
     try:
         depth = np.load(path, allow_pickle=False)
     except FileNotFoundError:
-        raise ValueError(f"{path}: no such depth file") from None
+        raise DataError(f"{path}: no such depth file") from None
     except (OSError, ValueError, EOFError) as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise ValueError(f"{path}: not a .npy depth image: {first}") from None
+        raise DataError(f"{path}: not a .npy depth image: {first}") from None
     if not isinstance(depth, np.ndarray) or depth.ndim != 2:
-        raise ValueError(f"{path}: depth must be a 2-D array (H x W), got shape {depth.shape}")
+        raise DataError(f"{path}: depth must be a 2-D array (H x W), got shape {depth.shape}")
     if depth.dtype.kind != "f":
-        raise ValueError(
+        raise DataError(
             f"{path}: depth must be float metres, got {depth.dtype} (millimetres? divide by 1000)"
         )
     return depth
@@ -158,7 +159,7 @@ def _render(config: Config, out: Path, seed: int) -> int:
         }
         (out / "truth.json").write_text(json.dumps(truth, indent=1) + "\n", encoding="utf-8")
     except OSError as exc:
-        raise ValueError(f"{out}: cannot write the example: {exc.strerror}") from None
+        raise DataError(f"{out}: cannot write the example: {exc.strerror}") from None
     k = ",".join(f"{v:g}" for v in renderer.intrinsics)
     print(f"wrote {', '.join(str(out / f) for f in FILES)}")
     print(
@@ -171,7 +172,7 @@ def _render(config: Config, out: Path, seed: int) -> int:
 def _evaluate(config: Config, episodes: int, seed: int, as_json: bool) -> int:
     """The simulated LOCATE of ``swabd sim`` episodes: detection error against the truth."""
     if episodes < 1:
-        raise ValueError(f"locate: --eval-sim {episodes}: must be >= 1")
+        raise DataError(f"locate: --eval-sim {episodes}: must be >= 1")
     calibration = load_force(config)
     rows = []
     for index in range(episodes):

@@ -38,7 +38,7 @@ from hal_sim.serve import decode_table
 from swabd.app.ctl import ControlClient, ControlError
 from swabd.app.registry import Config
 from swabd.control.sequencer import Phase
-from swabd.core.faults import stops_at_once
+from swabd.core.faults import FaultCode, code_of, stops_at_once
 from swabd.evaluation.simulate import EpisodeScore, _human_summary, summarise
 from swabd.log.info import info
 from swabd.log.reader import LogReader, payload_object
@@ -53,6 +53,7 @@ FIELDS = (
     "area",
     "stroke",
     "fault",
+    "latched_code",
     "force_x_n",
     "force_y_n",
     "force_z_n",
@@ -361,7 +362,7 @@ def stopped_in_place(window: list[tuple[Any, ...]]) -> bool:
     or an escalation during SAFE_RETRACT) rather than a retract? Then the swab may be in the
     mouth by design."""
     code, escalation = _I["fault_code"], _I["escalation"]
-    return any(bool(rec[escalation]) or stops_at_once(rec[code] or "") for rec in window)
+    return any(bool(rec[escalation]) or stops_at_once(code_of(rec[code] or "")) for rec in window)
 
 
 def escalations(window: list[tuple[Any, ...]]) -> list[str]:
@@ -437,8 +438,10 @@ def score_sampling(
     last = window[-1]
     begin_s, end_s = float(times[0]), float(times[-1])
     phase, fault = last[_I["phase"]], last[_I["fault"]] or ""
+    code = code_of(last[_I["latched_code"]] or "")
     if timed_out and phase not in RESTING and not fault:
         fault = f"loopback timeout: still in {phase} after {end_s - begin_s:.1f} s"
+        code = FaultCode.TASK
     counts = area_strokes(window, config.sequencer.strokes_per_area)
     wall_s = end_s - begin_s
     return score.result(
@@ -446,6 +449,7 @@ def score_sampling(
         seed=seed,
         phase=phase,
         fault=fault,
+        fault_code=code,
         area_strokes=counts,
         start_time_s=begin_s,
         end_time_s=end_s,

@@ -42,6 +42,7 @@ from swabd.app.loopback import (
     stop_process,
 )
 from swabd.app.registry import Config
+from swabd.core.errors import LogError
 from swabd.evaluation.simulate import summarise
 
 SAMPLING_TIMEOUT_S = 90.0  # a sampling longer than this is aborted (and counted as a fault)
@@ -235,7 +236,7 @@ def _score(config: Config, log_path: str, traces: list[tuple[int, Trace]], seed:
         return [], 0, "the daemon never said which log it opened"
     try:
         records = read_cycles(log_path)
-    except ValueError as exc:
+    except LogError as exc:  # unreadable log: the report says why
         return [], 0, str(exc)
     results, after_stall = [], 0
     for first, last in samplings(records):

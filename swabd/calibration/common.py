@@ -12,6 +12,7 @@ from typing import Any, Protocol
 
 from swabd.calibration.settings import CalibrationSettings
 from swabd.control.sequencer import SequencerSettings
+from swabd.core.errors import DataError
 from swabd.sensing.force import ForceSettings
 from swabd.sensing.tactile import TactileSettings
 
@@ -64,12 +65,12 @@ def provenance(config: CalibrationConfig, tool: str, source: str, **extra: Any) 
 
 
 def check_provenance(value: Any) -> dict[str, Any]:
-    """A loaded provenance table; ValueError (without the file name) if it is not one."""
+    """A loaded provenance table; DataError (without the file name) if it is not one."""
     if not isinstance(value, dict):
-        raise ValueError("provenance must be a table")
+        raise DataError("provenance must be a table")
     for key in ("created_utc", "tool", "source"):
         if not isinstance(value.get(key), str) or not value[key]:
-            raise ValueError(f"provenance.{key} missing")
+            raise DataError(f"provenance.{key} missing")
     return value
 
 

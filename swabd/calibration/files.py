@@ -1,6 +1,6 @@
 """The calibration files the daemon loads at start-up, each checked against the configuration.
 
-A file of the wrong kind, version or shape, or made for other settings, is one ValueError line
+A file of the wrong kind, version or shape, or made for other settings, is one DataError line
 naming the file (the command line prints it and exits 2) before any device is opened.
 :func:`load_force` is the one loader of the force calibration (the daemon, the simulations,
 the grip calibration); it refuses a file made at another gripper pressure than
@@ -16,6 +16,7 @@ from swabd.calibration.common import CalibrationConfig, config_relative
 from swabd.calibration.grip import GripCalibration
 from swabd.calibration.reference import CalibratedReference, ReferenceCheck
 from swabd.control.sequencer import GripCentring
+from swabd.core.errors import DataError
 from swabd.sensing.force import ForceCalibration
 
 
@@ -38,7 +39,7 @@ def load_force(config: CalibrationConfig) -> ForceCalibration:
     force = ForceCalibration.load(path)
     grip = config.sequencer
     if abs(force.gripper_kpa - grip.gripper_kpa) > grip.pressure_tolerance_kpa:
-        raise ValueError(
+        raise DataError(
             f"{path}: made at {force.gripper_kpa} kPa, but [sequencer] gripper_kpa = "
             f"{grip.gripper_kpa}: the force scales with the pressure; recalibrate"
         )
@@ -59,8 +60,8 @@ def load_reference_check(config: CalibrationConfig) -> ReferenceCheck | None:
     reference = CalibratedReference.load(path)
     try:
         return ReferenceCheck(reference, config.tactile, c.reference)
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    except DataError as exc:
+        raise DataError(f"{path}: {exc}") from None
 
 
 def grip_file(config: CalibrationConfig) -> Path | None:
@@ -77,7 +78,7 @@ def load_grip(config: CalibrationConfig) -> GripCalibration | None:
     grip = GripCalibration.load(path)
     cu, cv = config.tactile.sensing_centre_px
     if abs(grip.centre_px[0] - cu) > 0.5 or abs(grip.centre_px[1] - cv) > 0.5:
-        raise ValueError(
+        raise DataError(
             f"{path}: made for the sensing centre {list(grip.centre_px)}, [tactile] "
             f"sensing_centre_px = {[cu, cv]}: re-run `swabd calibrate grip`"
         )

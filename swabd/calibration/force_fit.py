@@ -35,6 +35,7 @@ import numpy as np
 
 from swabd.calibration.common import CalibrationConfig, sha256_file, write_atomic
 from swabd.calibration.settings import ForceFitSettings
+from swabd.core.errors import DataError
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration, fit
@@ -78,14 +79,14 @@ class CalibrationReport:
 
 # -- CSV ---------------------------------------------------------------------------------------
 def read_samples(path: str | Path) -> SampleSet:
-    """The readings of a samples CSV; ValueError with one line naming the row and column."""
+    """The readings of a samples CSV; DataError with one line naming the row and column."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read samples: {exc.strerror}") from None
+        raise DataError(f"{path}: cannot read samples: {exc.strerror}") from None
     except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+        raise DataError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     header: list[str] | None = None
     header_line = 0
     samples: list[CalibrationSample] = []
@@ -93,7 +94,7 @@ def read_samples(path: str | Path) -> SampleSet:
     try:
         rows = list(csv.reader(io.StringIO(text)))
     except csv.Error as exc:
-        raise ValueError(f"{path}: not CSV: {exc}") from None
+        raise DataError(f"{path}: not CSV: {exc}") from None
     for line, row in enumerate(rows, start=1):
         if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
             continue
@@ -102,27 +103,25 @@ def read_samples(path: str | Path) -> SampleSet:
             header, header_line = cells, line
             for name in header:
                 if name not in COLUMNS:
-                    raise ValueError(
+                    raise DataError(
                         f"{path} line {line}: unknown column {name!r} (columns: "
                         f"{', '.join(COLUMNS)})"
                     )
             for name in COLUMNS:
                 if name not in header:
-                    raise ValueError(f"{path} line {line}: missing column {name!r}")
+                    raise DataError(f"{path} line {line}: missing column {name!r}")
             if len(set(header)) != len(header):
-                raise ValueError(f"{path} line {line}: a column is named twice")
+                raise DataError(f"{path} line {line}: a column is named twice")
             continue
         if len(cells) != len(header):
-            raise ValueError(
+            raise DataError(
                 f"{path} line {line}: {len(cells)} fields, the header (line {header_line}) "
                 f"has {len(header)}"
             )
         values = dict(zip(header, cells, strict=True))
         axis = values["axis"].lower()
         if axis not in AXES:
-            raise ValueError(
-                f"{path} line {line}: column axis: {values['axis']!r} is not x, y or z"
-            )
+            raise DataError(f"{path} line {line}: column axis: {values['axis']!r} is not x, y or z")
         numbers = {name: _number(path, line, name, values[name]) for name in COLUMNS[1:]}
         samples.append(
             CalibrationSample(
@@ -133,13 +132,13 @@ def read_samples(path: str | Path) -> SampleSet:
         )
         pressures.append((numbers["gripper_kpa"], line))
     if header is None:
-        raise ValueError(f"{path}: no header line (expected {','.join(COLUMNS)})")
+        raise DataError(f"{path}: no header line (expected {','.join(COLUMNS)})")
     if not samples:
-        raise ValueError(f"{path}: no samples after the header")
+        raise DataError(f"{path}: no samples after the header")
     first, first_line = pressures[0]
     for kpa, line in pressures:
         if abs(kpa - first) > PRESSURE_SPREAD_KPA:
-            raise ValueError(
+            raise DataError(
                 f"{path} line {line}: column gripper_kpa: {kpa} differs from {first} "
                 f"(line {first_line}): one calibration is made at one gripper pressure"
             )
@@ -151,9 +150,9 @@ def _number(path: Path, line: int, column: str, text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise ValueError(f"{path} line {line}: column {column}: {text!r} is not a number") from None
+        raise DataError(f"{path} line {line}: column {column}: {text!r} is not a number") from None
     if not math.isfinite(value):
-        raise ValueError(f"{path} line {line}: column {column}: {text!r} is not finite")
+        raise DataError(f"{path} line {line}: column {column}: {text!r} is not finite")
     return value
 
 
@@ -221,14 +220,14 @@ class RigSession:
         while not zero_builder.add(self._measure(self.rig.apply_force("x", 0.0).frame)):
             pass
         if zero_builder.unstable_reason():
-            raise ValueError(f"calibration: {zero_builder.unstable_reason()}")
+            raise DataError(f"calibration: {zero_builder.unstable_reason()}")
         self.zero: ZeroBlob = zero_builder.result()
         progress(f"rig seed {seed}: reference and zero blob captured")
 
     def _measure(self, frame: TactileFrame) -> BlobMeasurement:
         m = self.extractor.extract(frame)
         if m.status is not ContactStatus.CONTACT:
-            raise ValueError(f"calibration frame {frame.sequence}: no contact blob ({m.reason})")
+            raise DataError(f"calibration frame {frame.sequence}: no contact blob ({m.reason})")
         return m
 
     def readings(self, per_direction: int, jitter: bool) -> SampleSet:
@@ -275,7 +274,7 @@ def _check_counts(data: SampleSet, settings: ForceFitSettings) -> None:
         f"{AXES[a]} has {counts[a]}" for a in range(3) if counts[a] < settings.min_samples_per_axis
     ]
     if short:
-        raise ValueError(
+        raise DataError(
             f"{data.source}: too few samples: need {settings.min_samples_per_axis} per axis "
             f"([calibration.force] min_samples_per_axis), {', '.join(short)}"
         )
@@ -294,7 +293,7 @@ def fit_and_validate(
     try:
         calibration = fit(data.samples, data.gripper_kpa, data.source)
     except ValueError as exc:
-        raise ValueError(f"{data.source}: cannot fit: {exc}") from None
+        raise DataError(f"{data.source}: cannot fit: {exc}") from None
     if holdout is not None:
         errors = _errors(calibration, holdout.samples, margin, s.validation_range_n)
         method = f"held-out readings ({holdout.source})"
@@ -307,13 +306,13 @@ def fit_and_validate(
             try:
                 partial = fit(train, data.gripper_kpa, data.source)
             except ValueError as exc:
-                raise ValueError(f"{data.source}: fold {fold + 1}/{k} cannot fit: {exc}") from None
+                raise DataError(f"{data.source}: fold {fold + 1}/{k} cannot fit: {exc}") from None
             errors += _errors(partial, test, margin, s.validation_range_n)
             progress(f"cross-validation fold {fold + 1}/{k}")
         method = f"{k}-fold cross-validation"
     lo, hi = s.validation_range_n
     if not errors:
-        raise ValueError(f"no held-out readings within {lo}-{hi} N to judge the fit on")
+        raise DataError(f"no held-out readings within {lo}-{hi} N to judge the fit on")
     values = [e for _, e in errors]
     per_axis = {}
     for a, name in enumerate(AXES):

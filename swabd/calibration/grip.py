@@ -39,6 +39,7 @@ import numpy as np
 
 from swabd.calibration.common import check_provenance, write_atomic
 from swabd.calibration.settings import GripCalibrationSettings
+from swabd.core.errors import DataError, DeviceError
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.tactile import (
@@ -70,7 +71,7 @@ class GripStation(Protocol):
         ...
 
 
-class NotCentredError(RuntimeError):
+class NotCentredError(DeviceError):
     """The swab could not be centred (one line)."""
 
 
@@ -116,14 +117,14 @@ class GripCalibration:
 
     @classmethod
     def load(cls, path: str | Path) -> GripCalibration:
-        """Read a file written by :meth:`save`; anything else: ValueError, one line naming it."""
+        """Read a file written by :meth:`save`; anything else: DataError, one line naming it."""
         try:
             text = Path(path).read_text(encoding="utf-8")
         except FileNotFoundError:
-            raise ValueError(f"{path}: no grip calibration: run `swabd calibrate grip`") from None
+            raise DataError(f"{path}: no grip calibration: run `swabd calibrate grip`") from None
         except (OSError, UnicodeDecodeError) as exc:
             why = getattr(exc, "strerror", None) or exc
-            raise ValueError(f"{path}: cannot read grip calibration: {why}") from None
+            raise DataError(f"{path}: cannot read grip calibration: {why}") from None
         return cls.loads(text, path)
 
     @classmethod
@@ -133,24 +134,24 @@ class GripCalibration:
             data = json.loads(text)
             if not isinstance(data, dict) or data.get("format") != FORMAT:
                 found = data.get("format") if isinstance(data, dict) else None
-                raise ValueError(f"unknown format {found!r} (expected {FORMAT!r})")
+                raise DataError(f"unknown format {found!r} (expected {FORMAT!r})")
             version = data.get("format_version")
             if version != FORMAT_VERSION or isinstance(version, bool):
-                raise ValueError(
+                raise DataError(
                     f"format_version {version!r} not supported (this swabd reads "
                     f"{FORMAT_VERSION}): re-run `swabd calibrate grip`"
                 )
             matrix = np.array(data["image_px_per_mm"], dtype=float)
             if matrix.shape != (2, 2) or not np.all(np.isfinite(matrix)):
-                raise ValueError("image_px_per_mm must be a finite 2x2 matrix")
+                raise DataError("image_px_per_mm must be a finite 2x2 matrix")
             if np.linalg.cond(matrix) > 1e3:
-                raise ValueError("image_px_per_mm is singular")
+                raise DataError("image_px_per_mm is singular")
             attempts = data["attempts"]
             if not isinstance(attempts, int) or isinstance(attempts, bool) or attempts < 1:
-                raise ValueError(f"attempts = {attempts!r}: must be an integer >= 1")
+                raise DataError(f"attempts = {attempts!r}: must be an integer >= 1")
             tolerance = float(data["tolerance_px"])
             if not (math.isfinite(tolerance) and tolerance >= 0.0):
-                raise ValueError(f"tolerance_px = {tolerance}: must be >= 0")
+                raise DataError(f"tolerance_px = {tolerance}: must be >= 0")
             return cls(
                 image_px_per_mm=matrix,
                 correction_mm=_pair(data, "correction_mm"),
@@ -162,16 +163,16 @@ class GripCalibration:
                 provenance=check_provenance(data.get("provenance")),
             )
         except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path}: invalid grip calibration: {exc}") from None
+            raise DataError(f"{path}: invalid grip calibration: {exc}") from None
 
 
 def _pair(data: dict[str, Any], key: str) -> tuple[float, float]:
     value = data[key]
     if not isinstance(value, list) or len(value) != 2:
-        raise ValueError(f"{key} must be a list of 2 numbers")
+        raise DataError(f"{key} must be a list of 2 numbers")
     a, b = float(value[0]), float(value[1])
     if not (math.isfinite(a) and math.isfinite(b)):
-        raise ValueError(f"{key} must be finite")
+        raise DataError(f"{key} must be finite")
     return a, b
 
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from swabd.calibration.common import CalibrationConfig, check_provenance, sha256_bytes, write_atomic
 from swabd.calibration.settings import ReferenceCalibrationSettings
+from swabd.core.errors import ConfigError, DataError, DeviceError
 from swabd.core.hal import Camera, Pumps
 from swabd.sensing.tactile import ReferenceBuilder, ReferenceFrame, TactileSettings
 
@@ -53,7 +54,7 @@ class Clock(Protocol):
     def wait(self, dt_s: float) -> None: ...
 
 
-class CaptureError(RuntimeError):
+class CaptureError(DeviceError):
     """The devices did not settle (one line: which condition, the last value)."""
 
 
@@ -79,21 +80,21 @@ class CalibratedReference:
 
     @classmethod
     def load(cls, path: str | Path) -> CalibratedReference:
-        """Read a file written by :meth:`save`; anything else: ValueError, one line naming it."""
+        """Read a file written by :meth:`save`; anything else: DataError, one line naming it."""
         path = Path(path)
         try:
             raw = path.read_bytes()  # once: parsed, and hashed for the log's metadata
             with np.load(io.BytesIO(raw), allow_pickle=False) as data:
                 kind = str(data["kind"]) if "kind" in data else ""
                 if kind != KIND:
-                    raise ValueError(
+                    raise DataError(
                         f"not a calibrated bare-film reference (kind {kind!r}, expected {KIND!r})"
                     )
                 version = data["format_version"]
                 if version.shape != () or version.dtype.kind not in "iu":
-                    raise ValueError("format_version must be an integer")
+                    raise DataError("format_version must be an integer")
                 if int(version) != FORMAT_VERSION:
-                    raise ValueError(
+                    raise DataError(
                         f"format_version {int(version)} not supported (this swabd reads "
                         f"{FORMAT_VERSION}): re-run `swabd calibrate reference`"
                     )
@@ -101,21 +102,21 @@ class CalibratedReference:
                 settings = json.loads(str(data["camera_settings"]))
                 made = check_provenance(json.loads(str(data["provenance"])))
         except FileNotFoundError:
-            raise ValueError(
+            raise DataError(
                 f"{path}: no calibrated reference: run `swabd calibrate reference`"
             ) from None
         except (OSError, KeyError, EOFError, zipfile.BadZipFile, TypeError) as exc:
-            raise ValueError(f"{path}: not a readable reference file ({exc})") from None
+            raise DataError(f"{path}: not a readable reference file ({exc})") from None
         except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None
+            raise DataError(f"{path}: {exc}") from None
         if image.dtype != np.float32 or image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(
+            raise DataError(
                 f"{path}: reference image must be float32 HxWx3, got {image.dtype} {image.shape}"
             )
         if not np.all(np.isfinite(image)) or image.min() < 0.0 or image.max() > 255.0:
-            raise ValueError(f"{path}: reference image values must be finite grey levels 0-255")
+            raise DataError(f"{path}: reference image values must be finite grey levels 0-255")
         if not isinstance(settings, dict):
-            raise ValueError(f"{path}: camera_settings must be a table")
+            raise DataError(f"{path}: camera_settings must be a table")
         return cls(ReferenceFrame(image=image, camera_settings=settings), made, sha256_bytes(raw))
 
 
@@ -128,7 +129,7 @@ class BlockMeans:
         self._w, self._h = tactile.image_width_px, tactile.image_height_px
         cols, rows = self._w // block_px, self._h // block_px
         if cols < 1 or rows < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"[calibration.reference] block_px = {block_px}: larger than the image"
             )
         cu, cv = tactile.sensing_centre_px
@@ -137,7 +138,7 @@ class BlockMeans:
         dist = np.hypot(u[None, :] - cu, v[:, None] - cv)
         self._inside = dist + block_px * math.sqrt(0.5) <= tactile.sensing_radius_px
         if not self._inside.any():
-            raise ValueError(
+            raise ConfigError(
                 f"[calibration.reference] block_px = {block_px}: no block fits the film"
             )
 
@@ -334,7 +335,7 @@ class ReferenceCheck:
         image = calibrated.frame.image
         h, w = tactile.image_height_px, tactile.image_width_px
         if image.shape[:2] != (h, w):
-            raise ValueError(
+            raise DataError(
                 f"calibrated reference is {image.shape[1]}x{image.shape[0]}, [tactile] expects "
                 f"{w}x{h}: re-run `swabd calibrate reference`"
             )

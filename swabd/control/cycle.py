@@ -29,7 +29,7 @@ from swabd.control.sequencer import (
     TaskMode,
 )
 from swabd.core.config import param
-from swabd.core.faults import stops_at_once
+from swabd.core.faults import FaultCode, stops_at_once
 from swabd.core.hal import (
     Arm,
     ArmState,
@@ -42,7 +42,7 @@ from swabd.core.hal import (
 )
 from swabd.core.transforms import rotvec_to_matrix
 from swabd.sensing.force import ForceCalibration, ForceSettings
-from swabd.sensing.perception import Percept, Perception
+from swabd.sensing.perception import Capture, Percept, Perception
 from swabd.sensing.tactile import TactileSettings, ZeroBlob
 
 STAGES = ("sense", "perceive", "decide", "guard", "smooth", "act", "record")
@@ -103,6 +103,7 @@ class CycleRecord:
     avf: AvfOutput | None
     verdict: SafetyVerdict
     fault: str  # latched fault reason ("" none)
+    fault_code: FaultCode | None  # its code (None: none)
     command: SmoothedCommand
     stage_ns: tuple[int, ...]  # compute time per stage, in STAGES order
     zero: ZeroBlob | None  # the zero-force blob once captured (a replay input)
@@ -137,7 +138,7 @@ class Cycle:
         self._last_time_s = math.nan
         self._retract_wait_s = 0.0  # SAFE_RETRACT held for a lagging arm this long (continuous)
         self._pump_setpoint: tuple[float, float] | None = None
-        self._capture = ""
+        self._capture = Capture.NONE
         self._residual = math.inf
         self._avf_stale = True  # the AVF must be (re)initialised before its next step
         self._rotvec_cache: np.ndarray | None = None
@@ -208,19 +209,20 @@ class Cycle:
             self._safety_inputs(time_s, arm, pumps, percept, tip, link_code, link_fault, dt_s)
         )
         mode = decision.mode
-        if verdict.fault:
-            self.sequencer.fault(verdict.fault, stop=stops_at_once(verdict.code))
+        if verdict.code is not None:  # a new fault (its reason: verdict.fault)
+            self.sequencer.fault(verdict.code, verdict.fault, stop=stops_at_once(verdict.code))
             mode = Mode.STOP  # brake now; SAFE_RETRACT (or HOLD) starts next cycle
-        if verdict.escalate:  # a motion fault while retracting: stop where we are
-            self.sequencer.stop_now(verdict.escalate)
+        if verdict.escalate_code is not None:  # a motion fault while retracting: stop here
+            self.sequencer.stop_now(verdict.escalate_code, verdict.escalate)
             mode = Mode.STOP
         if (
             self._retract_wait_s > self.config.safety.retract_max_wait_s
             and not self.sequencer.escalation
         ):  # the arm does not close in on a held retract: it is not following; stop
             self.sequencer.stop_now(
+                FaultCode.ARM_TRACKING,
                 f"arm not following: the safe retract waited {self._retract_wait_s:.2f} s for it "
-                f"(> {self.config.safety.retract_max_wait_s} s)"
+                f"(> {self.config.safety.retract_max_wait_s} s)",
             )
             mode = Mode.STOP
         if self.sequencer.fault_reason and mode is Mode.ADMITTANCE:
@@ -273,6 +275,7 @@ class Cycle:
             avf=avf,
             verdict=verdict,
             fault=self.sequencer.fault_reason,
+            fault_code=self.sequencer.fault_code,
             command=command,
             stage_ns=(t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, clock() - t6),
             zero=self.perception.zero,
@@ -421,7 +424,7 @@ class Cycle:
         pumps: PumpState | None,
         percept: Percept,
         tip: np.ndarray | None,
-        link_code: str,
+        link_code: FaultCode | None,
         link_fault: str,
         dt_s: float,
     ) -> SafetyInputs:
@@ -460,14 +463,14 @@ class Cycle:
             dt_s=dt_s,
         )
 
-    def _link_fault(self) -> tuple[str, str]:
-        """(code, reason) of the first device link that reports a fault, ("", "") when none."""
+    def _link_fault(self) -> tuple[FaultCode | None, str]:
+        """(code, reason) of the first device link that reports a fault, (None, "") when none."""
         for code, device in (
-            ("arm_link", self.arm),
-            ("pump_link", self.pumps),
-            ("camera_link", self.camera),
+            (FaultCode.ARM_LINK, self.arm),
+            (FaultCode.PUMP_LINK, self.pumps),
+            (FaultCode.CAMERA_LINK, self.camera),
         ):
             fault = device.link_fault()
             if fault:
                 return code, fault
-        return "", ""
+        return None, ""

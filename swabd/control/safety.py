@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from swabd.core.config import ConfigError, param
-from swabd.core.faults import escalates_during_retract
+from swabd.core.faults import FaultCode, escalates_during_retract
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,7 @@ class SafetyInputs:
     motion_error: str
     deadline_misses: int  # consecutive
     link_fault: str  # a device driver's own link fault ("" all healthy)
-    link_code: str  # which link: "arm_link", "pump_link", "camera_link" ("" none)
+    link_code: FaultCode | None  # its link: ARM_LINK, PUMP_LINK, CAMERA_LINK (None: healthy)
     moving: bool  # a phase in which the arm moves (its tracking is checked)
     retracting: bool  # SAFE_RETRACT: a new motion fault escalates to stop
     arm_position_m: np.ndarray | None  # measured TCP position (world)
@@ -147,8 +147,9 @@ class SafetyInputs:
 @dataclass(frozen=True, slots=True)
 class SafetyVerdict:
     fault: str  # "" when none; the one-line reason of this cycle's new fault
-    code: str  # its code in swabd.core.faults.FAULT_TABLE ("" none)
+    code: FaultCode | None  # its code in the fault table (None: none)
     escalate: str  # a new stop-class fault during SAFE_RETRACT: stop now ("" none)
+    escalate_code: FaultCode | None  # its code (None: none)
     backoff: bool
     backoff_direction: np.ndarray  # (3,) unit, tool frame, or zeros
     speed_limit_mps: float
@@ -158,7 +159,7 @@ class SafetySupervisor:
     def __init__(self, settings: SafetySettings, period_s: float) -> None:
         self.settings = settings
         self.latched = ""  # first fault reason, until reset()
-        self.latched_code = ""
+        self.latched_code: FaultCode | None = None
         self.escalated = ""  # the fault that stopped a safe retract
         self.tracking = ArmTracking(settings, period_s)
         self._last_force_n = math.nan
@@ -178,7 +179,8 @@ class SafetySupervisor:
 
     def reset(self) -> None:
         """Operator reset: clear the latch (the sequencer decides what may move next)."""
-        self.latched = self.latched_code = self.escalated = ""
+        self.latched = self.escalated = ""
+        self.latched_code = None
         self.backoff_cycles = 0
 
     def _predicted_force(self, x: SafetyInputs) -> float:
@@ -206,7 +208,7 @@ class SafetySupervisor:
     def check(self, x: SafetyInputs) -> SafetyVerdict:
         limit = self.speed_limit(x.tip_insertion_m)
         code, reason = self._first_fault(x, limit)
-        escalate = ""
+        escalate, escalate_code = "", None
         if reason:
             self.fault_count += 1
             if not self.latched:
@@ -214,6 +216,7 @@ class SafetySupervisor:
             else:
                 if x.retracting and escalates_during_retract(code) and not self.escalated:
                     self.escalated = escalate = reason
+                    escalate_code = code
                 reason = ""  # already latched: report the first one only
         backoff = False
         direction = self._zero3
@@ -223,41 +226,43 @@ class SafetySupervisor:
             direction = x.force_tool_n / x.force_magnitude_n
         if x.gripped and math.isfinite(x.force_magnitude_n):
             self.peak_force_n = max(self.peak_force_n, x.force_magnitude_n)
-        return SafetyVerdict(reason, code if reason else "", escalate, backoff, direction, limit)
+        return SafetyVerdict(
+            reason, code if reason else None, escalate, escalate_code, backoff, direction, limit
+        )
 
-    def _first_fault(self, x: SafetyInputs, speed_limit: float) -> tuple[str, str]:
-        """(code, one-line reason) of the first limit violated, ("", "") when none."""
+    def _first_fault(self, x: SafetyInputs, speed_limit: float) -> tuple[FaultCode | None, str]:
+        """(code, one-line reason) of the first limit violated, (None, "") when none."""
         s = self.settings
         t = x.time_s
         if x.motion_error:
-            return "motion", f"motion: {x.motion_error}"
+            return FaultCode.MOTION, f"motion: {x.motion_error}"
         if not x.active:
             self.tracking.reset()
-            return "", ""  # idle: nothing moves; start() checks the inputs first
-        if x.link_fault:  # the driver knows why (bus off, reader stopped, firmware flag)
+            return None, ""  # idle: nothing moves; start() checks the inputs first
+        if x.link_code is not None:  # the driver knows why (bus off, reader stopped, flag)
             return x.link_code, x.link_fault
         if x.deadline_misses >= s.max_consecutive_deadline_misses:
-            return "deadline", f"{x.deadline_misses} consecutive deadline misses"
+            return FaultCode.DEADLINE, f"{x.deadline_misses} consecutive deadline misses"
         arm_age = t - x.arm_time_s
         if not arm_age <= s.max_arm_age_s:  # also catches NaN (no feedback yet)
             limit_ms = s.max_arm_age_s * 1e3
             return (
-                "arm_stale",
+                FaultCode.ARM_STALE,
                 f"arm feedback stale: age {arm_age * 1e3:.1f} ms > {limit_ms:.1f} ms",
             )
         if x.arm_speed_mps > speed_limit * s.speed_tolerance:
             return (
-                "arm_speed",
+                FaultCode.ARM_SPEED,
                 f"arm speed {x.arm_speed_mps * 1e3:.1f} mm/s above limit {speed_limit * 1e3:.1f}",
             )
         tracking = self.tracking.check(x)
         if tracking:
-            return "arm_tracking", tracking
+            return FaultCode.ARM_TRACKING, tracking
         pump_age = t - x.pump_time_s
         if not pump_age <= s.max_pump_age_s:
             limit_ms = s.max_pump_age_s * 1e3
             return (
-                "pump_stale",
+                FaultCode.PUMP_STALE,
                 f"pump telemetry stale: age {pump_age * 1e3:.0f} ms > {limit_ms:.0f} ms",
             )
         if x.prepared:
@@ -265,43 +270,61 @@ class SafetySupervisor:
             max_age = s.max_frame_age_periods * s.camera_period_s
             if not frame_age <= max_age:
                 age_ms, max_ms = frame_age * 1e3, max_age * 1e3
-                return "frame_stale", f"tactile frame stale: age {age_ms:.1f} ms > {max_ms:.1f} ms"
+                return (
+                    FaultCode.FRAME_STALE,
+                    f"tactile frame stale: age {age_ms:.1f} ms > {max_ms:.1f} ms",
+                )
             lo, hi = s.sensor_band_kpa
             if not lo <= x.sensor_kpa <= hi:
-                return "sensor_vacuum", f"sensor vacuum {x.sensor_kpa:.2f} kPa outside [{lo}, {hi}]"
+                return (
+                    FaultCode.SENSOR_VACUUM,
+                    f"sensor vacuum {x.sensor_kpa:.2f} kPa outside [{lo}, {hi}]",
+                )
         if x.gripped:
             lo, hi = s.gripper_band_kpa
             if not lo <= x.gripper_kpa <= hi:
                 kpa = x.gripper_kpa
-                return "gripper_pressure", f"gripper pressure {kpa:.2f} kPa outside [{lo}, {hi}]"
+                return (
+                    FaultCode.GRIPPER_PRESSURE,
+                    f"gripper pressure {kpa:.2f} kPa outside [{lo}, {hi}]",
+                )
             if not math.isfinite(x.force_magnitude_n):
-                return "force_unavailable", "contact force estimate unavailable: no valid blob"
+                return (
+                    FaultCode.FORCE_UNAVAILABLE,
+                    "contact force estimate unavailable: no valid blob",
+                )
             if x.force_over_range:
                 axes = x.force_over_range
-                return "force_over_range", f"force estimate over calibrated range on axis {axes}"
+                return (
+                    FaultCode.FORCE_OVER_RANGE,
+                    f"force estimate over calibrated range on axis {axes}",
+                )
             if not x.force_magnitude_n <= s.hard_force_limit_n:
-                return "force_hard", (
+                return FaultCode.FORCE_HARD, (
                     f"contact force {x.force_magnitude_n:.3f} N above hard limit "
                     f"{s.hard_force_limit_n} N"
                 )
         if x.gripped and x.invalid_frames > s.max_invalid_frames:
-            return "frames_invalid", f"{x.invalid_frames} consecutive invalid tactile frames"
+            return (
+                FaultCode.FRAMES_INVALID,
+                f"{x.invalid_frames} consecutive invalid tactile frames",
+            )
         if x.tip_insertion_m is not None:
             tip = x.tip_insertion_m
             lateral = math.hypot(float(tip[0]), float(tip[1]))
             if tip[2] > s.max_depth_m:
                 depth_mm, max_mm = tip[2] * 1e3, s.max_depth_m * 1e3
-                return "workspace", f"tip depth {depth_mm:.1f} mm beyond {max_mm:.1f} mm"
+                return FaultCode.WORKSPACE, f"tip depth {depth_mm:.1f} mm beyond {max_mm:.1f} mm"
             if tip[2] > 0.0 and lateral > s.max_lateral_m:
                 off_mm, max_mm = lateral * 1e3, s.max_lateral_m * 1e3
-                return "workspace", f"tip {off_mm:.1f} mm off axis > {max_mm:.1f} mm"
+                return FaultCode.WORKSPACE, f"tip {off_mm:.1f} mm off axis > {max_mm:.1f} mm"
             if tip[2] < s.min_depth_m:
                 depth_mm = tip[2] * 1e3
                 return (
-                    "workspace",
+                    FaultCode.WORKSPACE,
                     f"tip {depth_mm:.1f} mm out of the workspace (min {s.min_depth_m})",
                 )
-        return "", ""
+        return None, ""
 
 
 class _DelayedLag:

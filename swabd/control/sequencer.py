@@ -51,8 +51,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swabd.core.config import ConfigError, param
+from swabd.core.faults import FaultCode
 from swabd.core.hal import MouthPose
 from swabd.core.transforms import InsertionFrame, insertion_frame, rotvec_to_matrix
+from swabd.sensing.perception import Capture
 
 
 class Phase(enum.Enum):
@@ -198,7 +200,7 @@ class Decision:
     mode: Mode
     gripper_kpa: float
     sensor_kpa: float
-    capture: str  # "", "reference" or "zero": what perception should capture now
+    capture: Capture  # what perception should capture (or drop) now
     pose_target_m: np.ndarray | None  # world, position mode
     rotvec_target_rad: np.ndarray | None
     speed_limit_mps: float
@@ -241,13 +243,15 @@ class Sequencer:
         self._offset_for_force = offset_for_force
         self.grip = grip  # None: an off-centre swab is only checked (max_zero_centre_offset_px)
         self.phase = Phase.IDLE
-        self.fault_reason = ""
+        self.fault_reason = ""  # the latched fault's one-line reason ("" none)
+        self.fault_code: FaultCode | None = None  # and its code
         self.frame: InsertionFrame | None = None
         self.results: list[AreaResult] = []
         self._zero3 = np.zeros(3)
         self._standby = False  # PREPARE for the daemon's start-up only (back to IDLE after it)
         self._hold_vacuum = False  # keep the sensor vacuum on in IDLE (the reference is valid)
         self.escalation = ""  # the fault that stopped a SAFE_RETRACT ("" none)
+        self.escalation_code: FaultCode | None = None
         self.task_mode = TaskMode.SAMPLING
         self._clear_task()
 
@@ -279,13 +283,14 @@ class Sequencer:
         return True
 
     def abort(self, reason: str) -> None:
-        self.fault(f"operator abort: {reason}" if reason else "operator abort")
+        text = f"operator abort: {reason}" if reason else "operator abort"
+        self.fault(FaultCode.OPERATOR, text)
 
-    def fault(self, reason: str, stop: bool = False) -> None:
+    def fault(self, code: FaultCode, reason: str, stop: bool = False) -> None:
         """Latch a fault; the next decision retracts (``stop``: holds where it is, because
-        the fault makes moving unsafe). Later faults keep the first reason."""
+        the fault makes moving unsafe). Later faults keep the first code and reason."""
         if not self.fault_reason:
-            self.fault_reason = reason
+            self.fault_reason, self.fault_code = reason, code
         if stop and self.phase is not Phase.HOLD:
             self._pending = Phase.HOLD
         elif self.phase not in (Phase.SAFE_RETRACT, Phase.HOLD, Phase.IDLE, Phase.DONE):
@@ -300,16 +305,17 @@ class Sequencer:
         self._pending = Phase.DONE
         return True
 
-    def stop_now(self, reason: str) -> None:
+    def stop_now(self, code: FaultCode, reason: str) -> None:
         """Escalation: a motion fault during SAFE_RETRACT; hold where the arm is."""
-        self.escalation = reason
-        self.fault(reason, stop=True)
+        self.escalation, self.escalation_code = reason, code
+        self.fault(code, reason, stop=True)
 
     def reset(self) -> bool:
         """Operator reset from HOLD (or DONE): back to IDLE, nothing moves until start()."""
         if self.phase not in (Phase.HOLD, Phase.DONE):
             return False
         self.fault_reason = self.escalation = ""
+        self.fault_code = self.escalation_code = None
         self.phase = Phase.IDLE
         self._standby = self._hold_vacuum = False  # a fault may have been the vacuum itself
         self._clear_task()
@@ -325,8 +331,7 @@ class Sequencer:
         if math.isnan(self._phase_start_s):
             self._phase_start_s = x.time_s
             self._step_start_s = x.time_s
-        handler = getattr(self, f"_do_{self.phase.value}")
-        return handler(x)
+        return PHASE_HANDLERS[self.phase](self, x)
 
     # -- helpers ---------------------------------------------------------------------------
     def _clear_task(self) -> None:
@@ -392,7 +397,7 @@ class Sequencer:
         mode: Mode,
         *,
         gripper_kpa: float = 0.0,
-        capture: str = "",
+        capture: Capture = Capture.NONE,
         pose: tuple[np.ndarray, np.ndarray] | None = None,
         speed_mps: float = 0.0,
         t_d: np.ndarray | None = None,
@@ -431,7 +436,7 @@ class Sequencer:
         )
 
     def _fail(self, x: SequencerInputs, reason: str) -> Decision:
-        self.fault(reason)
+        self.fault(FaultCode.TASK, reason)
         self._enter(Phase.SAFE_RETRACT, x.time_s)
         self._pending = None
         return self._do_safe_retract(x)
@@ -457,7 +462,7 @@ class Sequencer:
         if x.reference_ready:
             self._enter(Phase.GRIP, x.time_s)
             return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
-        return self._decision(Mode.STOP, capture="reference")
+        return self._decision(Mode.STOP, capture=Capture.REFERENCE)
 
     def _do_grip(self, x: SequencerInputs) -> Decision:
         g = self.s.gripper_kpa
@@ -476,7 +481,7 @@ class Sequencer:
         if not self._settled(settled, x.time_s):
             return self._decision(Mode.STOP, gripper_kpa=g)
         if not x.zero_ready:
-            return self._decision(Mode.STOP, gripper_kpa=g, capture="zero")
+            return self._decision(Mode.STOP, gripper_kpa=g, capture=Capture.ZERO)
         c = self.grip
         if (
             c is not None
@@ -517,12 +522,12 @@ class Sequencer:
             f"grip: swab {x.zero_centre_offset_px:.1f} px off-centre; regrip {self.regrips} "
             f"after a shift of ({shift_mm[0]:+.2f}, {shift_mm[1]:+.2f}) mm"
         )
-        return self._decision(Mode.STOP, capture="release")
+        return self._decision(Mode.STOP, capture=Capture.RELEASE)
 
     def _grip_release(self, x: SequencerInputs) -> Decision:
         released = x.gripper_kpa <= self.s.regrip_release_kpa
         if not self._settled(released, x.time_s) or x.arm_position_m is None:
-            return self._decision(Mode.STOP, capture="release")
+            return self._decision(Mode.STOP, capture=Capture.RELEASE)
         assert x.arm_rotvec_rad is not None
         rotation = rotvec_to_matrix(x.arm_rotvec_rad)
         target = x.arm_position_m + rotation @ self._shift_tool_m
@@ -849,6 +854,23 @@ class Sequencer:
     def _do_hold(self, x: SequencerInputs) -> Decision:
         g = self.s.gripper_kpa if x.gripper_kpa > 0.5 * self.s.gripper_kpa else 0.0
         return self._decision(Mode.STOP, gripper_kpa=g)
+
+
+#: Each phase's handler: the phase's decision for this cycle (a test keeps every phase in it).
+PHASE_HANDLERS: dict[Phase, Callable[[Sequencer, SequencerInputs], Decision]] = {
+    Phase.IDLE: Sequencer._do_idle,
+    Phase.PREPARE: Sequencer._do_prepare,
+    Phase.GRIP: Sequencer._do_grip,
+    Phase.LOCATE: Sequencer._do_locate,
+    Phase.APPROACH: Sequencer._do_approach,
+    Phase.INSERT: Sequencer._do_insert,
+    Phase.SAMPLE: Sequencer._do_sample,
+    Phase.RETRACT: Sequencer._do_retract,
+    Phase.DONE: Sequencer._do_done,
+    Phase.SAFE_RETRACT: Sequencer._do_safe_retract,
+    Phase.HOLD: Sequencer._do_hold,
+    Phase.COMPLY: Sequencer._do_comply,
+}
 
 
 class OffsetForForce:

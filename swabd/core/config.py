@@ -29,15 +29,14 @@ from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self, TypeVar, overload
 
+# re-exported: ConfigError was defined here; it lives in the error hierarchy now
+from swabd.core.errors import ConfigError as ConfigError
+
 if TYPE_CHECKING:  # typeshed's name for "a dataclass type"; no module at run time
     from _typeshed import DataclassInstance
 
 T = TypeVar("T", bound="DataclassInstance")
 C = TypeVar("C")
-
-
-class ConfigError(ValueError):
-    """A configuration value is missing, unknown, of the wrong type or out of range."""
 
 
 #: A value longer than this is shortened in messages (an error stays one readable line).

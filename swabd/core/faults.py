@@ -1,7 +1,10 @@
 """The fault table: every fault the supervisor knows, how it is detected and what happens.
 
-One row per fault code. The supervisor (swabd/control/safety.py) and the sequencer report faults by
-these codes; ``docs/safety.md`` embeds :func:`markdown_table` (a test keeps them identical).
+One row per fault code. Every fault source (the supervisor in swabd/control/safety.py, the device
+links, the sequencer, the operator, the daemon's persistent latch) reports a :class:`FaultCode`
+beside its one-line reason; the code travels with the reason to the cycle record, the log, the
+evaluation and the daemon, and nothing decides anything on the reason's words (they are for
+people). ``docs/safety.md`` embeds :func:`markdown_table` (a test keeps them identical).
 
 Reactions:
 
@@ -19,12 +22,39 @@ because leaving the mouth is the remedy for them.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
+
+
+class FaultCode(enum.Enum):
+    """The fault table's codes; the value is the code as logged (``fault_code`` fields)."""
+
+    FORCE_SOFT = "force_soft"
+    FORCE_HARD = "force_hard"
+    FORCE_OVER_RANGE = "force_over_range"
+    FORCE_UNAVAILABLE = "force_unavailable"
+    FRAMES_INVALID = "frames_invalid"
+    FRAME_STALE = "frame_stale"
+    CAMERA_LINK = "camera_link"
+    PUMP_STALE = "pump_stale"
+    PUMP_LINK = "pump_link"
+    GRIPPER_PRESSURE = "gripper_pressure"
+    SENSOR_VACUUM = "sensor_vacuum"
+    ARM_STALE = "arm_stale"
+    ARM_LINK = "arm_link"
+    ARM_TRACKING = "arm_tracking"
+    ARM_SPEED = "arm_speed"
+    WORKSPACE = "workspace"
+    DEADLINE = "deadline"
+    MOTION = "motion"
+    TASK = "task"
+    OPERATOR = "operator"
+    RESTART = "restart"
 
 
 @dataclass(frozen=True)
 class FaultRule:
-    code: str
+    code: FaultCode
     detection: str  # which input, which limit
     reaction: str  # "back off" | "safe retract" | "stop"
     during_retract: str  # "continue" | "stop"
@@ -36,35 +66,35 @@ CONTINUE = "continue"
 
 _RULES = (
     FaultRule(
-        "force_soft",
+        FaultCode.FORCE_SOFT,
         "estimated contact force > [safety] soft_force_limit_n",
         BACK_OFF,
         CONTINUE,
         "none (logged as back-off cycles)",
     ),
     FaultRule(
-        "force_hard",
+        FaultCode.FORCE_HARD,
         "estimated contact force > [safety] hard_force_limit_n",
         SAFE_RETRACT,
         CONTINUE,
         "contact force above the hard limit: check the patient, reset",
     ),
     FaultRule(
-        "force_over_range",
+        FaultCode.FORCE_OVER_RANGE,
         "tactile offset beyond the force calibration's range (+ range_margin_px)",
         SAFE_RETRACT,
         CONTINUE,
         "force outside the calibrated range: recalibrate if it recurs",
     ),
     FaultRule(
-        "force_unavailable",
+        FaultCode.FORCE_UNAVAILABLE,
         "no valid filtered blob while the swab is gripped (NO_CONTACT: swab lost or film)",
         SAFE_RETRACT,
         CONTINUE,
         "tactile blob lost: check the swab in the gripper and the film",
     ),
     FaultRule(
-        "frames_invalid",
+        FaultCode.FRAMES_INVALID,
         "consecutive INVALID frames > [safety] max_invalid_frames while gripped (frozen, "
         "black, saturated, wrong size, not matching the reference)",
         SAFE_RETRACT,
@@ -72,63 +102,63 @@ _RULES = (
         "tactile camera image unusable (reason in the log): check camera and lighting",
     ),
     FaultRule(
-        "frame_stale",
+        FaultCode.FRAME_STALE,
         "newest frame older than [safety] max_frame_age_periods x camera_period_s",
         SAFE_RETRACT,
         CONTINUE,
         "tactile camera stopped delivering frames",
     ),
     FaultRule(
-        "camera_link",
+        FaultCode.CAMERA_LINK,
         "the camera driver's own fault (read failure, format, controls)",
         SAFE_RETRACT,
         CONTINUE,
         "tactile camera link fault: check the USB connection",
     ),
     FaultRule(
-        "pump_stale",
+        FaultCode.PUMP_STALE,
         "pump telemetry older than [safety] max_pump_age_s",
         SAFE_RETRACT,
         CONTINUE,
         "pump controller silent: check its USB/serial link",
     ),
     FaultRule(
-        "pump_link",
+        FaultCode.PUMP_LINK,
         "the pump driver's own fault (corrupt frames, NACKs, firmware flags, port)",
         SAFE_RETRACT,
         CONTINUE,
         "pump link fault (reason in the log)",
     ),
     FaultRule(
-        "gripper_pressure",
+        FaultCode.GRIPPER_PRESSURE,
         "gripper pressure outside [safety] gripper_band_kpa once gripped",
         SAFE_RETRACT,
         CONTINUE,
         "gripper pressure out of band: leak or regulator fault",
     ),
     FaultRule(
-        "sensor_vacuum",
+        FaultCode.SENSOR_VACUUM,
         "sensor vacuum outside [safety] sensor_band_kpa once prepared",
         SAFE_RETRACT,
         CONTINUE,
         "sensor vacuum lost: check the film and the vacuum line",
     ),
     FaultRule(
-        "arm_stale",
+        FaultCode.ARM_STALE,
         "arm feedback older than [safety] max_arm_age_s",
         STOP,
         STOP,
         "arm feedback lost: the arm is stopped where it is; free the patient by hand",
     ),
     FaultRule(
-        "arm_link",
+        FaultCode.ARM_LINK,
         "the arm driver's own fault (CAN bus off, reader stopped, sends failing, arm status)",
         STOP,
         STOP,
         "arm link fault: the arm is stopped where it is; free the patient by hand",
     ),
     FaultRule(
-        "arm_tracking",
+        FaultCode.ARM_TRACKING,
         "measured arm velocity differs from the response model of the commands by more than "
         "[safety] tracking_velocity_tolerance_mps (velocity mode) or the measured position "
         "from the command by tracking_position_tolerance_m (pose mode) in "
@@ -138,60 +168,74 @@ _RULES = (
         "arm not following its commands (lag or refusal)",
     ),
     FaultRule(
-        "arm_speed",
+        FaultCode.ARM_SPEED,
         "measured tool speed > phase speed limit x [safety] speed_tolerance",
         SAFE_RETRACT,
         STOP,
         "arm faster than allowed",
     ),
     FaultRule(
-        "workspace",
+        FaultCode.WORKSPACE,
         "nominal tip beyond [safety] max_depth_m, max_lateral_m or min_depth_m",
         SAFE_RETRACT,
         CONTINUE,
         "tip left its workspace (patient moved?)",
     ),
     FaultRule(
-        "deadline",
+        FaultCode.DEADLINE,
         "consecutive missed cycles >= [safety] max_consecutive_deadline_misses while moving",
         SAFE_RETRACT,
         STOP,
         "the control loop missed its deadlines (machine overloaded)",
     ),
     FaultRule(
-        "motion",
+        FaultCode.MOTION,
         "Ruckig rejected or failed a trajectory",
         SAFE_RETRACT,
         STOP,
         "trajectory generation failed (reason in the log)",
     ),
     FaultRule(
-        "task",
-        "the sequencer: phase timeouts, missing wall, unstable zero blob, no mouth detection",
+        FaultCode.TASK,
+        "the sequencer: phase timeouts, missing wall, unstable zero blob, no mouth detection; "
+        "in evaluation (sim, loopback) also a refused start or an episode that did not end",
         SAFE_RETRACT,
         CONTINUE,
         "the sampling could not proceed (reason in the log)",
     ),
     FaultRule(
-        "operator",
+        FaultCode.OPERATOR,
         "`swabd ctl abort` or SIGTERM",
         SAFE_RETRACT,
         CONTINUE,
         "aborted; reset to continue",
     ),
+    FaultRule(
+        FaultCode.RESTART,
+        "at start-up the state file says the previous run ended during a sampling, or cannot "
+        "be read (a latched fault it left keeps its own code)",
+        STOP,
+        CONTINUE,
+        "the previous run did not end at rest: check the patient and the swab, reset",
+    ),
 )
 
-FAULT_TABLE: dict[str, FaultRule] = {rule.code: rule for rule in _RULES}
+FAULT_TABLE: dict[FaultCode, FaultRule] = {rule.code: rule for rule in _RULES}
 
 
-def escalates_during_retract(code: str) -> bool:
-    rule = FAULT_TABLE.get(code)
-    return rule is not None and rule.during_retract == STOP
+def escalates_during_retract(code: FaultCode | None) -> bool:
+    """A new fault of this code during SAFE_RETRACT stops the retract (None: no fault)."""
+    return code is not None and FAULT_TABLE[code].during_retract == STOP
 
 
-def stops_at_once(code: str) -> bool:
-    rule = FAULT_TABLE.get(code)
-    return rule is not None and rule.reaction == STOP
+def stops_at_once(code: FaultCode | None) -> bool:
+    """This code's reaction is to stop where the arm is (None: no fault)."""
+    return code is not None and FAULT_TABLE[code].reaction == STOP
+
+
+def code_of(value: str) -> FaultCode | None:
+    """The code a log field holds ("" none); ValueError for a value that is not a code."""
+    return FaultCode(value) if value else None
 
 
 def markdown_table() -> str:
@@ -200,7 +244,6 @@ def markdown_table() -> str:
         "| --- | --- | --- | --- | --- |",
     ]
     for r in _RULES:
-        lines.append(
-            f"| `{r.code}` | {r.detection} | {r.reaction} | {r.during_retract} | {r.operator} |"
-        )
+        cells = (f"`{r.code.value}`", r.detection, r.reaction, r.during_retract, r.operator)
+        lines.append(f"| {' | '.join(cells)} |")
     return "\n".join(lines)

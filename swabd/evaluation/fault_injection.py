@@ -133,11 +133,15 @@ class FaultInjector:
             return
         self._judge_tracking(tracking)
         verdict = record.verdict
-        if verdict.fault:
-            self.detected_s, self.detected_by = record.time_s, verdict.code or "fault"
+        if verdict.code is not None:  # the supervisor's fault
+            self.detected_s, self.detected_by = record.time_s, verdict.code.value
         elif verdict.backoff:
             self.detected_s, self.detected_by = record.time_s, "force_soft"
-        elif record.decision.phase.value in ("safe_retract", "hold") and record.fault:
+        elif (
+            record.decision.phase.value in ("safe_retract", "hold")
+            and record.fault_code is not None
+        ):
+            # latched by the sequencer itself (a task fault, or the operator's abort on SIGTERM)
             self.detected_s, self.detected_by = record.time_s, "task"
         if self.kind in TRACKING_KINDS and not math.isnan(self.detected_s):
             self.observe()  # caught on the noisy feedback before the true error crossed: at once

@@ -42,6 +42,8 @@ from swabd.calibration.files import force_file, grip_centring, grip_file, load_f
 from swabd.control.cycle import Cycle, CycleConfig, CycleRecord
 from swabd.control.sequencer import Phase, Step, TaskMode
 from swabd.core.config import ConfigError
+from swabd.core.errors import LogError
+from swabd.core.faults import FaultCode
 from swabd.evaluation.fault_injection import FAULT_KINDS, FaultInjector, plan_fault
 from swabd.evaluation.sim_locate import GivenLandmarkDetection
 from swabd.log.cycle_logger import CycleLogger
@@ -81,8 +83,8 @@ class EpisodeResult:
     seed: int
     success: bool
     phase: str
-    fault: str
-    fault_kind: str
+    fault: str  # the latched fault's one-line reason ("" none)
+    fault_code: FaultCode | None  # its code: what the summary counts
     duration_s: float  # sampling: from leaving the initial pose (APPROACH) to DONE
     task_duration_s: float  # from start, including PREPARE and GRIP
     peak_force_n: float
@@ -95,15 +97,6 @@ class EpisodeResult:
     wall_time_s: float
     cycle_compute_s: list[float] = field(repr=False)
     fault_report: dict[str, object] | None = None  # --faults: what was injected and seen
-
-
-def fault_kind(reason: str) -> str:
-    """A short, stable category of a fault reason, for counting."""
-    if not reason:
-        return ""
-    head = reason.split(":")[0] if ":" in reason else reason
-    words = [w for w in head.replace("-", " ").split() if not any(c.isdigit() for c in w)]
-    return "_".join(words[:4]).lower()
 
 
 class EpisodeScore:
@@ -163,6 +156,7 @@ class EpisodeScore:
         seed: int,
         phase: str,
         fault: str,
+        fault_code: FaultCode | None,
         area_strokes: dict[str, int],
         start_time_s: float,
         end_time_s: float,
@@ -190,7 +184,7 @@ class EpisodeScore:
             success=success,
             phase=phase,
             fault=fault,
-            fault_kind=fault_kind(fault),
+            fault_code=fault_code,
             duration_s=end_time_s - (start_time_s if math.isnan(approach) else approach),
             task_duration_s=end_time_s - start_time_s,
             peak_force_n=self.peak_force_n,
@@ -301,7 +295,7 @@ class Episode:
                 # like the daemon: devices are checked first, then the operator starts
                 refusal = cycle.start(t, self.task_mode)
                 if refusal:
-                    cycle.sequencer.fault(refusal)
+                    cycle.sequencer.fault(FaultCode.TASK, refusal)
                 started = True
                 start_time = t
             if prerender:
@@ -342,12 +336,15 @@ class Episode:
         assert record is not None
         sequencer = cycle.sequencer
         if sequencer.phase not in (Phase.DONE, Phase.HOLD) and not sequencer.fault_reason:
-            sequencer.fault(f"episode timeout: still in {sequencer.phase.value} at {t:.1f} s")
+            sequencer.fault(
+                FaultCode.TASK, f"episode timeout: still in {sequencer.phase.value} at {t:.1f} s"
+            )
         result = score.result(
             episode=self.index,
             seed=self.seed,
             phase=sequencer.phase.value,
             fault=sequencer.fault_reason,
+            fault_code=sequencer.fault_code,
             area_strokes={r.name: r.strokes for r in sequencer.results},
             start_time_s=start_time,
             end_time_s=record.time_s,
@@ -380,7 +377,7 @@ def _run_one(args: EpisodeTask) -> EpisodeResult:
         return episode.run()
     refusal = check_disk_budget(log_path, config.log)
     if refusal:
-        raise ValueError(f"{log_path}: {refusal}; not starting")
+        raise LogError(f"{log_path}: {refusal}; not starting")
     metadata = default_metadata(
         config_path=config.path,
         calibration_path=force_file(config),
@@ -413,7 +410,7 @@ def summarise(results: list[EpisodeResult]) -> dict[str, object]:
     compute = [c for r in results for c in r.cycle_compute_s]
     sampling = [r.mean_sampling_force_n for r in results if math.isfinite(r.mean_sampling_force_n)]
     successes = sum(r.success for r in results)
-    faults = Counter(r.fault_kind for r in results if r.fault_kind)
+    faults = Counter(r.fault_code.value for r in results if r.fault_code is not None)
 
     def clean(x: float) -> float | None:
         return round(x, 6) if math.isfinite(x) else None

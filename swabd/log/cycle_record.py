@@ -16,6 +16,7 @@ import numpy as np
 
 from swabd.control.cycle import STAGES, CycleRecord
 from swabd.control.sequencer import Phase
+from swabd.core.faults import FaultCode
 
 PHASES = tuple(phase.value for phase in Phase)
 AXES = ("x", "y", "z")
@@ -24,6 +25,10 @@ AXES = ("x", "y", "z")
 def _num(value: float) -> float | None:
     value = float(value)
     return value if math.isfinite(value) else None
+
+
+def _code(code: FaultCode | None) -> str:
+    return "" if code is None else code.value
 
 
 def _vec(out: dict[str, Any], names: tuple[str, str, str], values: np.ndarray | None) -> None:
@@ -139,9 +144,11 @@ def cycle_message(r: CycleRecord, dropped_records: int, limits: tuple[float, flo
     v = r.verdict
     out.update(
         fault=r.fault,
+        latched_code=_code(r.fault_code),
         new_fault=v.fault,
-        fault_code=v.code,
+        fault_code=_code(v.code),
         escalation=v.escalate,
+        escalation_code=_code(v.escalate_code),
         backoff=v.backoff,
         speed_limit_mps=_num(v.speed_limit_mps),
         soft_limit_n=limits[0],

@@ -46,6 +46,8 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
+from swabd.core.errors import LogError as LogError  # re-exported (its home is the hierarchy)
+
 #: the 8 bytes an MCAP file starts and ends with
 MAGIC = b"\x89MCAP0\r\n"
 #: a footer record's body: summary_start, summary_offset_start, summary_crc
@@ -53,10 +55,6 @@ FOOTER_LENGTH = 8 + 8 + 4
 _FOOTER_RECORD = 1 + 8 + FOOTER_LENGTH  # opcode, length, body
 #: what :mod:`swabd.log.recover` names its output (``NAME.recovered.mcap``)
 RECOVERED_SUFFIX = ".recovered.mcap"
-
-
-class LogError(ValueError):
-    """The file cannot be used at all; the message names it (the CLI prints it, exit 2)."""
 
 
 @dataclass(frozen=True)

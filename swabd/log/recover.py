@@ -7,7 +7,7 @@ complete chunk's schemas, channels and messages, the metadata and attachments.
 :func:`recover` writes that into ``NAME.recovered.mcap`` next to the original (which is kept),
 a valid indexed file whose header library ends in "(recovered by swabd)" and which carries a
 ``recovery`` metadata record (source, where and why reading stopped). Unreadable input (not
-MCAP, too short) raises a one-line ``ValueError`` naming the file.
+MCAP, too short) raises a one-line ``LogError`` naming the file.
 
 :func:`find_unfinished` and :func:`recover_unfinished` are the start-up scan that ``swabd run``
 and ``swabd sim --log`` run before a new log starts. Only *reading* an unfinished file, without
@@ -41,6 +41,7 @@ from mcap.records import (
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 
+from swabd.core.errors import LogError
 from swabd.log.reader import FOOTER_LENGTH, MAGIC, RECOVERED_SUFFIX
 
 _KNOWN_OPCODES = {int(op) for op in Opcode}
@@ -109,14 +110,14 @@ def scan(path: str | Path) -> ScanResult:
     try:
         f = open(path, "rb")  # noqa: SIM115 - closed below
     except OSError as exc:
-        raise ValueError(f"{path}: cannot open: {exc.strerror}") from None
+        raise LogError(f"{path}: cannot open: {exc.strerror}") from None
     with f:
         size = os.fstat(f.fileno()).st_size
         if size < len(MAGIC):
-            raise ValueError(f"{path}: not an MCAP file (only {size} bytes)")
+            raise LogError(f"{path}: not an MCAP file (only {size} bytes)")
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
             if data[: len(MAGIC)] != MAGIC:
-                raise ValueError(f"{path}: not an MCAP file (bad magic)")
+                raise LogError(f"{path}: not an MCAP file (bad magic)")
             return _scan(path, data, size)
 
 
@@ -308,5 +309,5 @@ def recover_unfinished(directory: Path) -> None:
     for path in find_unfinished(directory):
         try:
             print(recover(path).summary(), file=sys.stderr)
-        except ValueError as exc:
+        except LogError as exc:
             print(f"swabd: {exc}", file=sys.stderr)

@@ -31,13 +31,15 @@ from swabd.control.cycle import Cycle, CycleConfig
 from swabd.control.sequencer import Phase
 from swabd.core.config import ConfigError
 from swabd.core.device import DeviceBase
+from swabd.core.errors import LogError
+from swabd.core.faults import FaultCode
 from swabd.core.hal import ArmState, MouthPose, PumpState, TactileFrame
 from swabd.log.cycle_record import cycle_message
-from swabd.log.reader import LogError, LogReader
+from swabd.log.reader import LogReader
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_FRAME
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import ForceCalibration
-from swabd.sensing.perception import Perception
+from swabd.sensing.perception import Capture, Perception
 
 NOT_COMPARED_PREFIXES = ("t_",)
 NOT_COMPARED = {"dropped_records"}
@@ -227,7 +229,7 @@ class ReplayPerception(Perception):
         )
         self.inputs = inputs
 
-    def measure(self, frame: TactileFrame | None, capture: str) -> BlobMeasurement | None:
+    def measure(self, frame: TactileFrame | None, capture: Capture) -> BlobMeasurement | None:
         m = self.inputs.m
         self._frame_time_s = _f(m["frame_time_s"])
         if m["reference_ready"] and self.reference is None:
@@ -304,7 +306,7 @@ def replay(
         if logged["phase"] != Phase.IDLE.value and cycle.sequencer.phase is Phase.IDLE:
             refusal = cycle.start(time_s)  # the operator's start, as in the logged run
             if refusal:
-                cycle.sequencer.fault(refusal)
+                cycle.sequencer.fault(FaultCode.TASK, refusal)
         cycle.deadline_misses = int(logged["deadline_misses"])
         record = cycle.step(time_s)
         replayed = cycle_message(record, int(logged["dropped_records"]), limits)

@@ -211,9 +211,11 @@ CYCLE_FIELDS: dict[str, str] = {
     **_fields("number", "gripper_setpoint_kpa sensor_setpoint_kpa"),
     # safety
     "fault": "string",
+    "latched_code": "string",
     "new_fault": "string",
     "fault_code": "string",
     "escalation": "string",
+    "escalation_code": "string",
     "backoff": "boolean",
     **_fields("number", "speed_limit_mps soft_limit_n hard_limit_n"),
     # accounting

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swabd.core.config import param, settings_class
+from swabd.core.errors import DataError
 
 AXES = ("x", "y", "z")
 FORMAT = "swabd-force-calibration"
@@ -151,7 +152,7 @@ class ForceCalibration:
             text = Path(path).read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as exc:
             why = getattr(exc, "strerror", None) or exc
-            raise ValueError(f"{path}: cannot read force calibration: {why}") from None
+            raise DataError(f"{path}: cannot read force calibration: {why}") from None
         return cls.loads(text, path, legacy=False)
 
     @classmethod
@@ -161,30 +162,30 @@ class ForceCalibration:
         try:
             data = json.loads(text)
             if not isinstance(data, dict):
-                raise ValueError("not a JSON object")
+                raise DataError("not a JSON object")
             provenance: dict[str, object] = {}
             if data.get("format") == _LEGACY_FORMAT:
                 if not legacy:
-                    raise ValueError(
+                    raise DataError(
                         "format version 1 (no provenance) is not accepted: "
                         "re-run `swabd calibrate force`"
                     )
             elif data.get("format") == FORMAT:
                 version = data.get("format_version")
                 if version != FORMAT_VERSION or isinstance(version, bool):
-                    raise ValueError(
+                    raise DataError(
                         f"format_version {version!r} not supported (this swabd reads "
                         f"{FORMAT_VERSION}): re-run `swabd calibrate force`"
                     )
                 made = data.get("provenance")
                 if not isinstance(made, dict) or not made.get("created_utc"):
-                    raise ValueError("provenance missing (who made it, when, from what)")
+                    raise DataError("provenance missing (who made it, when, from what)")
                 provenance = made
             else:
-                raise ValueError(f"unknown format {data.get('format')!r}")
+                raise DataError(f"unknown format {data.get('format')!r}")
             matrix = np.array(data["image_to_tool"], dtype=float)
             if matrix.shape != (2, 2) or not np.all(np.isfinite(matrix)):
-                raise ValueError("image_to_tool must be a finite 2x2 matrix")
+                raise DataError("image_to_tool must be a finite 2x2 matrix")
             ax, ay, az = (
                 AxisCalibration(**{k: float(v) for k, v in data["axes"][name].items()})
                 for name in AXES
@@ -192,9 +193,9 @@ class ForceCalibration:
             axes = (ax, ay, az)
             for name, axis in zip(AXES, axes, strict=True):
                 if not all(math.isfinite(v) for v in vars(axis).values()):
-                    raise ValueError(f"axis {name} has a non-finite coefficient")
+                    raise DataError(f"axis {name} has a non-finite coefficient")
                 if axis.t_min_px >= axis.t_max_px:
-                    raise ValueError(f"axis {name} has an empty valid range")
+                    raise DataError(f"axis {name} has an empty valid range")
             return cls(
                 matrix,
                 axes,
@@ -204,7 +205,7 @@ class ForceCalibration:
                 provenance,
             )
         except (KeyError, TypeError, ValueError, AttributeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path}: invalid force calibration: {exc}") from None
+            raise DataError(f"{path}: invalid force calibration: {exc}") from None
 
 
 # -- fitting ---------------------------------------------------------------------------------
@@ -221,7 +222,7 @@ def fit_image_to_tool(samples: list[CalibrationSample]) -> NDArray[np.float64]:
     """Orthogonal Procrustes: the 2x2 map taking image offsets onto the lateral force axes."""
     lateral = [s for s in samples if s.axis in (0, 1) and abs(s.force_n) > 0.0]
     if len(lateral) < 4:
-        raise ValueError("need lateral samples on both x and y to fit the image rotation")
+        raise DataError("need lateral samples on both x and y to fit the image rotation")
     src = np.array([[s.offset_px[0], s.offset_px[1]] for s in lateral], dtype=np.float64)
     dst = np.zeros_like(src)
     for row, s in zip(dst, lateral, strict=True):
@@ -237,7 +238,7 @@ def fit_axis(t_px: NDArray[np.float64], force_n: NDArray[np.float64]) -> AxisCal
     (a1, a2), *_ = np.linalg.lstsq(design, force_n, rcond=None)
     residual = design @ np.array([a1, a2]) - force_n
     if a1 <= 0.0 or a1 + 2.0 * a2 * float(np.max(np.abs(t_px))) <= 0.0:
-        raise ValueError("fitted force curve is not increasing over the measured range")
+        raise DataError("fitted force curve is not increasing over the measured range")
     return AxisCalibration(
         float(a1),
         float(a2),
@@ -254,7 +255,7 @@ def fit(samples: list[CalibrationSample], gripper_kpa: float, source: str) -> Fo
     for axis in range(3):
         own = [s for s in samples if s.axis == axis]
         if len(own) < 3:
-            raise ValueError(f"need at least 3 samples along {AXES[axis]}")
+            raise DataError(f"need at least 3 samples along {AXES[axis]}")
         if axis < 2:
             t = np.array([(matrix @ np.array(s.offset_px[:2]))[axis] for s in own])
         else:

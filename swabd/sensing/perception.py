@@ -9,6 +9,7 @@ between frames.
 
 from __future__ import annotations
 
+import enum
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,6 +33,17 @@ from swabd.sensing.tactile import (
 from swabd.sensing.tactile_fcn import extractor_factory
 
 _NAN3: NDArray[np.float64] = np.full(3, math.nan)
+
+
+class Capture(enum.Enum):
+    """What the sequencer asks perception to capture (or drop) this cycle."""
+
+    NONE = "none"
+    REFERENCE = "reference"  # the bare-film reference (PREPARE)
+    ZERO = "zero"  # the zero-force blob (GRIP, swab gripped and settled)
+    RELEASE = "release"  # the swab is let go for a regrip: its zero blob is no more
+
+
 NO_FORCE = ForceEstimate(_NAN3, math.nan, False, "")
 
 
@@ -99,34 +111,36 @@ class Perception:
         self.reference = reference
         self.extractor = self._make_extractor(reference)
 
-    def step(self, time_s: float, frame: TactileFrame | None, capture: str) -> Percept:
+    def step(self, time_s: float, frame: TactileFrame | None, capture: Capture) -> Percept:
         return self.perceive(time_s, self.measure(frame, capture), capture)
 
-    def measure(self, frame: TactileFrame | None, capture: str) -> BlobMeasurement | None:
+    def measure(self, frame: TactileFrame | None, capture: Capture) -> BlobMeasurement | None:
         """Pixels -> blob, for a new frame only; runs the bare-film reference capture.
 
         This is the part ``swabd log replay`` skips: the log holds its output.
         """
-        if capture != "reference":
+        if capture is not Capture.REFERENCE:
             self._reference_error = ""  # the error of a capture request ends with it
         if frame is None or frame.sequence == self._last_sequence:
             return None
         self._last_sequence = frame.sequence
         self._frame_time_s = frame.capture_time_s
-        if capture == "reference" and self.reference is None:
+        if capture is Capture.REFERENCE and self.reference is None:
             self._capture_reference(frame)
             return None
         return None if self.extractor is None else self.extractor.extract(frame)
 
-    def perceive(self, time_s: float, measurement: BlobMeasurement | None, capture: str) -> Percept:
+    def perceive(
+        self, time_s: float, measurement: BlobMeasurement | None, capture: Capture
+    ) -> Percept:
         """Blob -> filtered blob -> tactile offset -> force; runs the zero-blob capture."""
-        if capture == "release":  # the swab is let go for a regrip: its zero blob is no more
+        if capture is Capture.RELEASE:
             self.zero = None
             self._zero_builder = None
         if measurement is not None:
             invalid = measurement.status is ContactStatus.INVALID
             self._invalid_frames = self._invalid_frames + 1 if invalid else 0
-            if capture == "zero" and self.zero is None:
+            if capture is Capture.ZERO and self.zero is None:
                 self._capture_zero(measurement)
             self._over_range = self._measured_over_range(measurement)
         blob = self.blob_filter.step(time_s, measurement)

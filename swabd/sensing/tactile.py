@@ -58,6 +58,7 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from swabd.core.config import ConfigError, param, settings_class
+from swabd.core.errors import DataError
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus, no_blob
 
@@ -180,7 +181,7 @@ class ReferenceFrame:
 
     @classmethod
     def load(cls, path: str | Path) -> ReferenceFrame:
-        """Read a file written by :meth:`save`; anything else raises ValueError naming it."""
+        """Read a file written by :meth:`save`; anything else raises DataError naming it."""
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as data:
@@ -188,15 +189,15 @@ class ReferenceFrame:
                 image = np.array(data["image"])
                 settings = json.loads(str(data["camera_settings"]))
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, TypeError) as exc:
-            raise ValueError(f"{path}: not a readable reference frame file ({exc})") from None
+            raise DataError(f"{path}: not a readable reference frame file ({exc})") from None
         if version != 1:
-            raise ValueError(f"{path}: reference frame format version {version} not supported")
+            raise DataError(f"{path}: reference frame format version {version} not supported")
         if image.dtype != np.float32 or image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(
+            raise DataError(
                 f"{path}: reference image must be float32 HxWx3, got {image.dtype} {image.shape}"
             )
         if not isinstance(settings, dict):
-            raise ValueError(f"{path}: camera_settings must be a table")
+            raise DataError(f"{path}: camera_settings must be a table")
         return cls(image=image, camera_settings=settings)
 
 

@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swabd.core.config import ConfigError
+from swabd.core.errors import DataError
 from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus, no_blob
 from swabd.sensing.tactile import (
@@ -82,17 +83,17 @@ class ModelInfo:
 
 
 def read_sidecar(model: Path) -> ModelInfo:
-    """The sidecar of ``model``; raises ValueError with one line naming the file."""
+    """The sidecar of ``model``; raises DataError with one line naming the file."""
     path = sidecar_path(model)
     try:
         raw = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read the model's sidecar: {exc.strerror}") from None
+        raise DataError(f"{path}: cannot read the model's sidecar: {exc.strerror}") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a JSON model sidecar ({exc})") from None
+        raise DataError(f"{path}: not a JSON model sidecar ({exc})") from None
     try:
         if raw["format_version"] != SIDECAR_FORMAT_VERSION:
-            raise ValueError(
+            raise DataError(
                 f"{path}: sidecar format_version {raw['format_version']!r} not supported"
             )
         info = ModelInfo(
@@ -105,12 +106,17 @@ def read_sidecar(model: Path) -> ModelInfo:
             output_stride=int(raw["output"].get("output_stride", 1)),
         )
     except (KeyError, TypeError, AttributeError) as exc:
-        raise ValueError(f"{path}: model sidecar lacks {exc}") from None
+        raise DataError(f"{path}: model sidecar lacks {exc}") from None
     if not (1 <= info.cell_px <= 64 and 1 <= info.size_multiple <= 64) or (
         info.output_stride not in (1, 2, 4, 8) or info.size_multiple % info.output_stride
     ):
-        raise ValueError(f"{path}: implausible cell_px / size_multiple in the model sidecar")
+        raise DataError(f"{path}: implausible cell_px / size_multiple in the model sidecar")
     return info
+
+
+class MissingBackendError(DataError):
+    """The backend's package is not installed (the configured ``fcn_backend`` is at fault,
+    not the model file)."""
 
 
 class ContactModel:
@@ -120,7 +126,7 @@ class ContactModel:
         self.path = path
         self.backend = backend
         if not path.is_file():
-            raise ValueError(f"{path}: no such model file")
+            raise DataError(f"{path}: no such model file")
         self.info = read_sidecar(path)
         self.run: Callable[[NDArray[np.float32]], NDArray[np.float32]]
         if backend == "opencv":
@@ -128,13 +134,13 @@ class ContactModel:
                 self._net = cv2.dnn.readNetFromONNX(str(path))
             except cv2.error as exc:
                 detail = " ".join(str(exc).split())[-160:]
-                raise ValueError(f"{path}: OpenCV cannot load the ONNX model ({detail})") from None
+                raise DataError(f"{path}: OpenCV cannot load the ONNX model ({detail})") from None
             self.run = self._run_opencv
         elif backend == "onnxruntime":
             try:
                 import onnxruntime
             except ImportError:
-                raise ValueError(
+                raise MissingBackendError(
                     "onnxruntime is not installed (pip install 'swabd[onnx]')"
                 ) from None
             options = onnxruntime.SessionOptions()
@@ -148,10 +154,10 @@ class ContactModel:
                 )
             except Exception as exc:  # onnxruntime raises its own exception types
                 detail = " ".join(str(exc).split())[-160:]
-                raise ValueError(f"{path}: onnxruntime cannot load the model ({detail})") from None
+                raise DataError(f"{path}: onnxruntime cannot load the model ({detail})") from None
             self.run = self._run_onnxruntime
         else:
-            raise ValueError(f"unknown backend {backend!r} (allowed: {', '.join(BACKENDS)})")
+            raise DataError(f"unknown backend {backend!r} (allowed: {', '.join(BACKENDS)})")
 
     def _upsample(
         self, logits: NDArray[np.float32], blob: NDArray[np.float32]
@@ -173,10 +179,10 @@ class ContactModel:
 def _load(settings: TactileSettings, prefix: str) -> ContactModel:
     try:
         return ContactModel(model_path(settings), settings.fcn_backend)
-    except ValueError as exc:
-        key = "fcn_backend" if "onnxruntime is not installed" in str(exc) else "fcn_model_file"
-        value = getattr(settings, key)
-        raise ConfigError(f"{prefix}{key} = {value!r}: {exc}") from None
+    except MissingBackendError as exc:
+        raise ConfigError(f"{prefix}fcn_backend = {settings.fcn_backend!r}: {exc}") from None
+    except DataError as exc:
+        raise ConfigError(f"{prefix}fcn_model_file = {settings.fcn_model_file!r}: {exc}") from None
 
 
 def check_model(settings: TactileSettings) -> None:

@@ -44,6 +44,7 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from swabd.core.errors import DataError
 from swabd.core.hal import MouthPose
 from swabd.core.transforms import rotvec_to_matrix
 
@@ -77,16 +78,16 @@ class Intrinsics:
 
     @classmethod
     def parse(cls, text: str) -> Intrinsics:
-        """``"fx,fy,cx,cy"``; ValueError with one line if malformed."""
+        """``"fx,fy,cx,cy"``; DataError with one line if malformed."""
         parts = text.split(",")
         try:
             values = [float(p) for p in parts]
         except ValueError:
             values = []
         if len(values) != 4 or not all(math.isfinite(v) for v in values):
-            raise ValueError(f"intrinsics {text!r}: expected four numbers fx,fy,cx,cy")
+            raise DataError(f"intrinsics {text!r}: expected four numbers fx,fy,cx,cy")
         if values[0] <= 0.0 or values[1] <= 0.0:
-            raise ValueError(f"intrinsics {text!r}: focal lengths must be > 0")
+            raise DataError(f"intrinsics {text!r}: focal lengths must be > 0")
         return cls(*values)
 
     @classmethod
@@ -223,21 +224,19 @@ def _window_depth(
 
 
 def check_images(rgb: object, depth_m: object) -> None:
-    """ValueError (one line) unless ``rgb`` is HxWx3 and ``depth_m`` a float HxW like it (the
+    """DataError (one line) unless ``rgb`` is HxWx3 and ``depth_m`` a float HxW like it (the
     images come from files or another process: anything may arrive)."""
     if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
         shape = getattr(rgb, "shape", None)
-        raise ValueError(f"rgb image: expected H x W x 3, got shape {shape}")
+        raise DataError(f"rgb image: expected H x W x 3, got shape {shape}")
     if not isinstance(depth_m, np.ndarray) or depth_m.ndim != 2:
-        raise ValueError(
-            f"depth image: expected H x W, got shape {getattr(depth_m, 'shape', None)}"
-        )
+        raise DataError(f"depth image: expected H x W, got shape {getattr(depth_m, 'shape', None)}")
     if depth_m.dtype.kind != "f":
-        raise ValueError(
+        raise DataError(
             f"depth image: expected float metres, got {depth_m.dtype} (millimetres? divide by 1000)"
         )
     if depth_m.shape != rgb.shape[:2]:
-        raise ValueError(
+        raise DataError(
             f"depth image {depth_m.shape[1]}x{depth_m.shape[0]} is not registered to the "
             f"{rgb.shape[1]}x{rgb.shape[0]} rgb image (sizes differ)"
         )

@@ -22,13 +22,15 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from swabd.core.errors import DataError
+
 from . import PositionSettings
 
 DLIB_MODEL = "shape_predictor_68_face_landmarks.dat"
 DLIB_MODEL_PACKAGE = "face_recognition_models"
 
 
-class ProviderUnavailableError(ValueError):
+class ProviderUnavailableError(DataError):
     """A provider's package or model is missing (one line: what to install)."""
 
 
@@ -39,7 +41,7 @@ class LandmarkProvider(Protocol):
 
 
 def check_faces(faces: Iterable[object], where: str = "landmarks") -> list[NDArray[np.float64]]:
-    """Each face as a finite float (68, 2) array; ValueError (one line) otherwise (``faces``
+    """Each face as a finite float (68, 2) array; DataError (one line) otherwise (``faces``
     as read from a file or handed over: anything iterable, or one face as a 2-D array)."""
     if isinstance(faces, np.ndarray) and faces.ndim == 2:
         faces = [faces]
@@ -48,11 +50,11 @@ def check_faces(faces: Iterable[object], where: str = "landmarks") -> list[NDArr
         try:
             arr = np.asarray(face, dtype=float)
         except (TypeError, ValueError):
-            raise ValueError(f"{where}: face {i} is not an array of numbers") from None
+            raise DataError(f"{where}: face {i} is not an array of numbers") from None
         if arr.shape != (68, 2):
-            raise ValueError(f"{where}: face {i} has shape {arr.shape}, expected 68 x 2 (iBUG)")
+            raise DataError(f"{where}: face {i} has shape {arr.shape}, expected 68 x 2 (iBUG)")
         if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{where}: face {i} has a non-finite coordinate")
+            raise DataError(f"{where}: face {i} has a non-finite coordinate")
         out.append(arr)
     return out
 
@@ -76,31 +78,31 @@ class GivenLandmarks:
 
 def load_landmarks(path: str | Path) -> list[NDArray[np.float64]]:
     """Faces from a ``.npy`` ((68, 2) or (F, 68, 2)) or a JSON file (``{"faces": [face, ...]}``,
-    a list of faces, or one face; a face is 68 [x, y] pairs). ValueError (one line) if bad."""
+    a list of faces, or one face; a face is 68 [x, y] pairs). DataError (one line) if bad."""
     path = Path(path)
     where = str(path)
     if path.suffix.lower() == ".npy":
         try:
             data = np.load(path, allow_pickle=False)
         except (OSError, ValueError, EOFError) as exc:
-            raise ValueError(f"{where}: cannot read landmarks: {_first_line(exc)}") from None
+            raise DataError(f"{where}: cannot read landmarks: {_first_line(exc)}") from None
         if data.ndim == 2:
             return check_faces([data], where)
         if data.ndim == 3:
             return check_faces(list(data), where)
-        raise ValueError(f"{where}: shape {data.shape}, expected 68 x 2 or F x 68 x 2")
+        raise DataError(f"{where}: shape {data.shape}, expected 68 x 2 or F x 68 x 2")
     try:
         payload = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise ValueError(f"{where}: cannot read landmarks: {exc.strerror}") from None
+        raise DataError(f"{where}: cannot read landmarks: {exc.strerror}") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{where}: not a JSON landmarks file: {_first_line(exc)}") from None
+        raise DataError(f"{where}: not a JSON landmarks file: {_first_line(exc)}") from None
     if isinstance(payload, dict):
         if "faces" not in payload:
-            raise ValueError(f'{where}: a JSON object needs a "faces" list')
+            raise DataError(f'{where}: a JSON object needs a "faces" list')
         payload = payload["faces"]
     if not isinstance(payload, list):
-        raise ValueError(f"{where}: expected a list of faces")
+        raise DataError(f"{where}: expected a list of faces")
     if len(payload) == 68 and all(_is_pair(p) for p in payload):
         payload = [payload]  # one face
     return check_faces(payload, where)
@@ -177,8 +179,8 @@ def make_provider(
     """``given`` (needs ``landmarks_path``) or ``dlib`` (with ``settings.dlib_upsample``)."""
     if name == "given":
         if landmarks_path is None:
-            raise ValueError("provider 'given' needs a landmarks file (--landmarks FILE)")
+            raise DataError("provider 'given' needs a landmarks file (--landmarks FILE)")
         return GivenLandmarks.from_file(landmarks_path)
     if name == "dlib":
         return DlibLandmarks(None, settings.dlib_upsample)
-    raise ValueError(f"unknown landmark provider {name!r} (known: given, dlib)")
+    raise DataError(f"unknown landmark provider {name!r} (known: given, dlib)")
