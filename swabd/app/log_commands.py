@@ -2,8 +2,8 @@
 
 The argument parsers, the dispatch and the printing live here, in the app layer, beside the
 other commands; :mod:`swabd.log` below stays a library that returns data and raises
-:class:`~swabd.log.reader.LogError` (a ``ValueError``: :mod:`swabd.app.cli` prints it on one
-line, exit 2) and never parses arguments or prints a result.
+:class:`~swabd.core.errors.LogError` (:mod:`swabd.app.cli` prints it on one line, exit 2) and
+never parses arguments or prints a result.
 """
 
 from __future__ import annotations
@@ -78,8 +78,8 @@ def add_parser(sub: Any, add_config: Callable[[argparse.ArgumentParser], None]) 
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """Run ``swabd log <args.log_command>``; bad input raises :class:`LogError` (or, from
-    recover, a ``ValueError``) for the caller to print."""
+    """Run ``swabd log <args.log_command>``; bad input raises :class:`LogError` (replay also
+    a ConfigError or DataError from the log's metadata) for the caller to print."""
     command = args.log_command
     if command == "replay":
         return _replay(args)
