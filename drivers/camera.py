@@ -294,7 +294,7 @@ class OpenCvCamera(DeviceBase):
             # format first (size/fps depend on it), then the automatic controls off, then the
             # manual values (a driver ignores a manual value while its automatic mode is on)
             cap.set(cv2.CAP_PROP_BUFFERSIZE, s.v4l2_buffers)
-            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*s.fourcc))
+            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*s.fourcc))
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, s.width_px)
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, s.height_px)
             cap.set(cv2.CAP_PROP_FPS, s.fps)

@@ -78,8 +78,8 @@ class PiperSettings:
     speed_percent: int = param("the arm's own speed scale (0x151 byte 2)", min=1, max=100)
     max_speed_mps: float = param("command_velocity speed clip", min=1e-3, max=2.0)
     max_target_lead_m: float = param("target never further than this from measured", min=1e-3)
-    workspace_min_m: tuple[float, ...] = param("commanded TCP box, lower corner", length=3)
-    workspace_max_m: tuple[float, ...] = param("commanded TCP box, upper corner", length=3)
+    workspace_min_m: tuple[float, float, float] = param("commanded TCP box, lower corner")
+    workspace_max_m: tuple[float, float, float] = param("commanded TCP box, upper corner")
 
     def validate(self) -> None:
         for i in range(3):

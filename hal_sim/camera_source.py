@@ -85,7 +85,7 @@ def write_tactile_video(
             raise ValueError(f"blob_track has {len(truth)} entries for {count} frames")
     renderer = TactileRenderer(settings, rng)
     size = (settings.image_width_px, settings.image_height_px)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), float(fps), size)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), float(fps), size)
     if not writer.isOpened():
         raise OSError(f"{path}: cv2.VideoWriter cannot write MJPG/AVI here")
     try:

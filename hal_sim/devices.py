@@ -19,7 +19,7 @@ import numpy as np
 from swabd.core.device import DeviceBase
 from swabd.core.hal import ArmState, PumpState, TactileFrame
 
-from .dynamics import ArmCommands
+from .dynamics import ArmCommandKind, ArmCommands, ArmPayload
 from .renderer import BlobTruth, TactileRenderer
 from .world import SimWorld
 
@@ -63,7 +63,7 @@ class SimArm(SimLink, ArmCommands):
         self._cache = (t, state)
         return state
 
-    def _queue(self, kind: str, payload: object = None) -> None:
+    def _queue(self, kind: ArmCommandKind, payload: ArmPayload) -> None:
         self._require_active()
         # a transport never reorders: a shorter delay cannot overtake what is in flight
         delay = self._delay + self.extra_delay_s

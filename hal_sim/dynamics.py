@@ -16,12 +16,21 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
+from typing import Literal, cast
 
 import numpy as np
+from numpy.typing import NDArray
 
 from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 from .settings import ArmSettings, PumpSettings
+
+Vector3 = tuple[float, float, float]
+#: A pose command's payload: the TCP position and the world <- tool rotation matrix.
+PoseTarget = tuple[Vector3, NDArray[np.float64]]
+ArmCommandKind = Literal["enable", "stop", "velocity", "pose"]
+#: None for enable and stop, a velocity for "velocity", a PoseTarget for "pose".
+ArmPayload = Vector3 | PoseTarget | None
 
 
 class ArmModel:
@@ -38,18 +47,18 @@ class ArmModel:
         self.enabled = False
         self._lo = s.workspace_min_m
         self._hi = s.workspace_max_m
-        self._queue: deque[tuple[float, str, object]] = deque()
+        self._queue: deque[tuple[float, ArmCommandKind, ArmPayload]] = deque()
         self._mode = "hold"
-        self._v_cmd = (0.0, 0.0, 0.0)
+        self._v_cmd: Vector3 = (0.0, 0.0, 0.0)
         self._v_cmd_time = -math.inf
-        self._p_target = tuple(self.position)
-        self._r_target: np.ndarray | None = None
+        self._p_target: Vector3 = s.home_position_m
+        self._r_target: NDArray[np.float64] | None = None
         self.workspace_clamped = False
 
-    def queue(self, apply_time_s: float, kind: str, payload: object) -> None:
+    def queue(self, apply_time_s: float, kind: ArmCommandKind, payload: ArmPayload) -> None:
         self._queue.append((apply_time_s, kind, payload))
 
-    def _apply(self, kind: str, payload: object, time_s: float) -> None:
+    def _apply(self, kind: ArmCommandKind, payload: ArmPayload, time_s: float) -> None:
         if kind == "enable":
             self.enabled = True
             self._mode = "hold"
@@ -57,10 +66,10 @@ class ArmModel:
             self._mode = "hold"
         elif kind == "velocity":
             self._mode = "velocity"
-            self._v_cmd = payload  # type: ignore[assignment]
+            self._v_cmd = cast(Vector3, payload)  # ArmPayload: "velocity" carries a Vector3
             self._v_cmd_time = time_s
         elif kind == "pose":
-            position, rotation = payload  # type: ignore[misc]
+            position, rotation = cast(PoseTarget, payload)  # ArmPayload: "pose" carries one
             self._mode = "pose"
             self._p_target = position
             self._r_target = rotation
@@ -111,11 +120,11 @@ class ArmModel:
             p[i] = x
         self.workspace_clamped = clamped
         if self._r_target is not None:
-            self._step_orientation(dt)
+            self._step_orientation(self._r_target, dt)
 
-    def _step_orientation(self, dt: float) -> None:
+    def _step_orientation(self, target: NDArray[np.float64], dt: float) -> None:
         s = self.s
-        err = matrix_to_rotvec(self._r_target @ self.rotation.T)
+        err = matrix_to_rotvec(target @ self.rotation.T)
         angle = float(np.linalg.norm(err))
         if angle < 1e-9:
             self._r_target = None
@@ -163,13 +172,13 @@ class ArmCommands:
     """The Arm commands as ``ArmModel`` queue entries; a subclass's ``_queue(kind, payload)``
     decides when each applies (its transport delay) and refuses them unless ACTIVE."""
 
-    _queue: Callable[..., None]
+    _queue: Callable[[ArmCommandKind, ArmPayload], None]
 
     def enable(self) -> None:
-        self._queue("enable")
+        self._queue("enable", None)
 
     def stop(self) -> None:
-        self._queue("stop")
+        self._queue("stop", None)
 
     def command_velocity(self, velocity_mps: np.ndarray) -> None:
         v = velocity_mps

@@ -273,9 +273,11 @@ class _InfoServer:
     """``GET /mouth``, ``/truth``, ``/trace``, ``/paths`` and ``POST /episode`` as JSON on the
     loopback interface. A POST route takes the request's JSON object (``{}`` when empty)."""
 
-    def __init__(self, routes: dict[str, Any], post_routes: dict[str, Any] | None = None) -> None:
-        post_routes = post_routes or {}
-
+    def __init__(
+        self,
+        routes: dict[str, Callable[[], object]],
+        post_routes: dict[str, Callable[[dict[str, Any]], object]],
+    ) -> None:
         class Handler(http.server.BaseHTTPRequestHandler):
             def do_GET(self) -> None:
                 route = routes.get(self.path.split("?", 1)[0])
@@ -300,7 +302,7 @@ class _InfoServer:
                     return
                 self._answer(lambda: route(request))
 
-            def _answer(self, route: Any) -> None:
+            def _answer(self, route: Callable[[], object]) -> None:
                 try:
                     self._send(200, route())
                 except (EpisodeError, ValueError) as exc:
@@ -308,7 +310,7 @@ class _InfoServer:
                 except Exception as exc:  # pragma: no cover - a bug, reported to the client
                     self.send_error(500, f"{type(exc).__name__}: {exc}")
 
-            def _send(self, code: int, payload: Any) -> None:
+            def _send(self, code: int, payload: object) -> None:
                 body = json.dumps(payload).encode()
                 self.send_response(code)
                 self.send_header("Content-Type", "application/json")

@@ -23,17 +23,17 @@ class RendererSettings:
 
     image_width_px: int = param("image width", min=16, max=4096)
     image_height_px: int = param("image height", min=16, max=4096)
-    sensing_centre_px: tuple[float, ...] = param("sensing-area centre (u, v)", length=2)
+    sensing_centre_px: tuple[float, float] = param("sensing-area centre (u, v)")
     sensing_radius_px: float = param("sensing-area radius", min=4.0, max=4096.0)
     sensing_edge_width_px: float = param("softness of the film/housing edge", min=0.1, max=50.0)
-    housing_bgr: tuple[float, ...] = param(
-        "colour of the housing outside the sensing area", min=0.0, max=255.0, length=3
+    housing_bgr: tuple[float, float, float] = param(
+        "colour of the housing outside the sensing area", min=0.0, max=255.0
     )
-    film_start_bgr: tuple[float, ...] = param(
-        "film colour at the start of the RGB-strip gradient", min=0.0, max=255.0, length=3
+    film_start_bgr: tuple[float, float, float] = param(
+        "film colour at the start of the RGB-strip gradient", min=0.0, max=255.0
     )
-    film_end_bgr: tuple[float, ...] = param(
-        "film colour at the end of the RGB-strip gradient", min=0.0, max=255.0, length=3
+    film_end_bgr: tuple[float, float, float] = param(
+        "film colour at the end of the RGB-strip gradient", min=0.0, max=255.0
     )
     gradient_angle_deg: float = param("direction of the gradient in the image", min=-360, max=360)
     vignetting_fraction: float = param("brightness lost at the sensing rim", min=0.0, max=0.9)
@@ -153,19 +153,19 @@ class ThroatSettings:
 class PatientSettings:
     """[sim.patient]: ranges patients are drawn from (uniform unless noted)."""
 
-    mouth_nominal_world_m: tuple[float, ...] = param("nominal lips' centre", length=3)
+    mouth_nominal_world_m: tuple[float, float, float] = param("nominal lips' centre")
     mouth_offset_max_mm: float = param("+- per world axis around nominal", min=0.0, max=100)
     tilt_max_deg: float = param("+- head tilt about throat x and about throat y", min=0, max=30)
-    throat_depth_mm: tuple[float, ...] = param("posterior wall depth range", min=30, length=2)
-    wall_half_width_mm: tuple[float, ...] = param("pharyngeal wall half-width", min=3, length=2)
-    tongue_height_mm: tuple[float, ...] = param("tongue surface height (< 0)", max=0, length=2)
-    stiffness_factor: tuple[float, ...] = param(
-        "tissue stiffness factor range (log-uniform)", min=0.05, max=20.0, length=2
+    throat_depth_mm: tuple[float, float] = param("posterior wall depth range", min=30)
+    wall_half_width_mm: tuple[float, float] = param("pharyngeal wall half-width", min=3)
+    tongue_height_mm: tuple[float, float] = param("tongue surface height (< 0)", max=0)
+    stiffness_factor: tuple[float, float] = param(
+        "tissue stiffness factor range (log-uniform)", min=0.05, max=20.0
     )
-    friction_coefficient: tuple[float, ...] = param("tip/mucosa friction", min=0, length=2)
+    friction_coefficient: tuple[float, float] = param("tip/mucosa friction", min=0)
     swab_offset_max_mm: float = param("+- swab placement in the gripper (tool x, y)", min=0)
-    sensor_noise_factor: tuple[float, ...] = param("blob jitter scale", min=0, length=2)
-    sensor_drift_factor: tuple[float, ...] = param("blob drift scale", min=0, length=2)
+    sensor_noise_factor: tuple[float, float] = param("blob jitter scale", min=0)
+    sensor_drift_factor: tuple[float, float] = param("blob drift scale", min=0)
 
     def validate(self) -> None:
         for name in (
@@ -187,8 +187,8 @@ class PatientSettings:
 class ArmSettings:
     """[sim.arm]: a Cartesian arm with transport delay, first-order lag and limits."""
 
-    home_position_m: tuple[float, ...] = param("TCP at start (world)", length=3)
-    home_rotvec_rad: tuple[float, ...] = param("tool orientation at start (world)", length=3)
+    home_position_m: tuple[float, float, float] = param("TCP at start (world)")
+    home_rotvec_rad: tuple[float, float, float] = param("tool orientation at start (world)")
     command_delay_s: float = param("bus + driver transport delay", min=0.0, max=0.1)
     velocity_time_constant_s: float = param("first-order lag to the command", min=1e-3, max=1)
     max_speed_mps: float = param("Cartesian speed limit", min=1e-3, max=5.0)
@@ -197,8 +197,8 @@ class ArmSettings:
     command_timeout_s: float = param("velocity commands expire after", min=1e-3, max=10.0)
     orientation_time_constant_s: float = param("orientation lag", min=1e-3, max=1.0)
     max_angular_speed_radps: float = param("orientation rate limit", min=1e-3, max=20.0)
-    workspace_min_m: tuple[float, ...] = param("TCP box lower corner (world)", length=3)
-    workspace_max_m: tuple[float, ...] = param("TCP box upper corner (world)", length=3)
+    workspace_min_m: tuple[float, float, float] = param("TCP box lower corner (world)")
+    workspace_max_m: tuple[float, float, float] = param("TCP box upper corner (world)")
     feedback_rate_hz: float = param("end-pose feedback rate", min=1.0, max=2000.0)
     feedback_latency_s: float = param("feedback delay after capture", min=0.0, max=0.1)
     feedback_position_noise_m: float = param("feedback position noise (std)", min=0.0)
@@ -303,11 +303,11 @@ class FaceSettings:
     max_view_angle_deg: float = param("surfaces seen more obliquely give no depth", min=45, max=90)
     dropout_fraction: float = param("random invalid depth pixels", min=0.0, max=0.5)
     hole_count: float = param("mean number of depth holes per frame (Poisson)", min=0, max=100)
-    hole_radius_px: tuple[float, ...] = param("hole radius range", min=0.5, max=200.0, length=2)
+    hole_radius_px: tuple[float, float] = param("hole radius range", min=0.5, max=200.0)
     background_distance_m: float = param("the wall behind the patient", min=0.5, max=20.0)
-    distance_m: tuple[float, ...] = param("stand-alone scenes: camera distance", min=0.1, length=2)
+    distance_m: tuple[float, float] = param("stand-alone scenes: camera distance", min=0.1)
     view_angle_max_deg: float = param("stand-alone scenes: +- extra view angle", min=0, max=30)
-    opening_scale: tuple[float, ...] = param("stand-alone scenes: mouth opening", min=0.3, length=2)
+    opening_scale: tuple[float, float] = param("stand-alone scenes: mouth opening", min=0.3)
 
     def validate(self) -> None:
         for name in ("hole_radius_px", "distance_m", "opening_scale"):

@@ -20,7 +20,7 @@ import numpy as np
 from swabd.core.device import DeviceBase
 from swabd.core.hal import ArmState
 
-from .dynamics import ArmCommands, ArmModel
+from .dynamics import ArmCommandKind, ArmCommands, ArmModel, ArmPayload
 from .settings import ArmSettings
 
 
@@ -62,7 +62,7 @@ class SimulatedArm(DeviceBase, ArmCommands):
         return ""
 
     # -- internals ----------------------------------------------------------------------------
-    def _queue(self, kind: str, payload: object = None) -> None:
+    def _queue(self, kind: ArmCommandKind, payload: ArmPayload) -> None:
         self._require_active()
         # deque.append is atomic: the model thread pops what is due at each step
         self._model.queue(self._clock() + self._settings.command_delay_s, kind, payload)

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import ArmModel, PumpModel
+from .dynamics import ArmModel, PumpModel, Vector3
 from .patient import Patient
 from .renderer import BlobTruth
 from .settings import SimSettings
@@ -66,6 +66,16 @@ class MouthPose:
     position_m: np.ndarray  # (3,) lips' centre
     insertion_axis: np.ndarray  # (3,) unit, throat z in world
     world_from_throat: np.ndarray  # (3, 3)
+
+
+#: A surface in contact: its index, the penetration (m), its force on the tip (throat frame) and
+#: the stick anchor (None: the tissue does not pull, or the contact slides).
+Contact = tuple[int, float, Vector3, Vector3 | None]
+#: What ``SimWorld._residual`` finds at a deflection: G (3), dG/du (row-major), the contacts,
+#: the lateral deflection (tool x, y), the axial displacement and the tissue force on the tip.
+Residual = tuple[
+    float, float, float, list[float], list[Contact], tuple[float, float], float, Vector3
+]
 
 
 def _solve3(j: list[float], bx: float, by: float, bz: float) -> tuple[float, float, float]:
@@ -134,8 +144,8 @@ class SimWorld:
 
         self._t = 0.0
         self._last_grip_kpa = -1.0
-        self._u = [0.0, 0.0, 0.0]  # tip deflection, throat frame
-        self._p0 = list(self._rigid_tip())
+        self._u: Vector3 = (0.0, 0.0, 0.0)  # tip deflection, throat frame
+        self._p0 = self._rigid_tip()
         self._tip = list(self._p0)
         self._force = (0.0, 0.0, 0.0)  # on the tip, throat frame
         self._surface_force: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)] * 6
@@ -274,7 +284,7 @@ class SimWorld:
 
     # --- contact equilibrium -------------------------------------------------------------
     def _free(self, p0: tuple[float, float, float], u: tuple[float, float, float]) -> None:
-        self._u = list(u)
+        self._u = u
         self._tip = [p0[0] + u[0], p0[1] + u[1], p0[2] + u[2]]
         self._force = (0.0, 0.0, 0.0)
         if self._in_contact:
@@ -304,7 +314,7 @@ class SimWorld:
             self._lat, self._delta = (0.0, 0.0), rd
             self._free(p0, u_rest)
             return
-        u = tuple(self._u) if self._in_contact else u_rest
+        u = self._u if self._in_contact else u_rest
         res = self._residual(p0, u, dt)
         norm = res[0] ** 2 + res[1] ** 2 + res[2] ** 2
         it = 0
@@ -334,7 +344,7 @@ class SimWorld:
                 best = (norm, u, res)
         # commit the converged step
         _, _, _, _, details, lat, delta, force = res
-        self._u = list(u)
+        self._u = u
         self._tip = [p0[0] + u[0], p0[1] + u[1], p0[2] + u[2]]
         self._lat, self._delta = lat, delta
         self._force = force
@@ -351,7 +361,7 @@ class SimWorld:
 
     def _residual(
         self, p0: tuple[float, float, float], u: tuple[float, float, float], dt: float
-    ) -> tuple:
+    ) -> Residual:
         """G = F_tissue(p0 + u) - K_swab(u), dG/du (row-major), and what the commit needs."""
         px, py, pz = p0[0] + u[0], p0[1] + u[1], p0[2] + u[2]
         g = self.geometry
@@ -361,7 +371,7 @@ class SimWorld:
         fx_sum = fy_sum = fz_sum = 0.0
         j00 = j01 = j02 = j11 = j12 = j22 = 0.0  # symmetric part of dF/dp
         a01 = a02 = a10 = a12 = a20 = a21 = 0.0  # asymmetric friction terms
-        details = []
+        details: list[Contact] = []
         for i, pen, n in self.throat.penetrations(px, py, pz):
             fn = k * pen + c * (pen - self._pen[i]) / dt
             if fn <= 0.0:  # withdrawing faster than the tissue recovers: no pull
@@ -638,7 +648,7 @@ class SimWorld:
 
     @property
     def tip_deflection_tool_m(self) -> np.ndarray:
-        return self._to_tool(tuple(self._u))
+        return self._to_tool(self._u)
 
     @property
     def tcp_position_world_m(self) -> np.ndarray:

@@ -84,7 +84,7 @@ def test_source_kind_and_fourcc_text() -> None:
     assert source_kind("/dev/v4l/by-id/usb-x-video-index0") == "device"
     assert source_kind("rtsp://127.0.0.1:8554/cam") == "stream"
     assert source_kind("/tmp/a.avi") == "file"
-    assert fourcc_text(cv2.VideoWriter_fourcc(*"MJPG")) == "MJPG"
+    assert fourcc_text(cv2.VideoWriter.fourcc(*"MJPG")) == "MJPG"
     assert fourcc_text(-1.0) == ""
 
 
@@ -307,7 +307,7 @@ class FakeV4l2:
             cv2.CAP_PROP_FRAME_WIDTH: 1280.0,
             cv2.CAP_PROP_FRAME_HEIGHT: 720.0,
             cv2.CAP_PROP_FPS: 30.0,
-            cv2.CAP_PROP_FOURCC: float(cv2.VideoWriter_fourcc(*"YUYV")),
+            cv2.CAP_PROP_FOURCC: float(cv2.VideoWriter.fourcc(*"YUYV")),
             cv2.CAP_PROP_AUTO_EXPOSURE: 3.0,
             cv2.CAP_PROP_EXPOSURE: 166.0,
             cv2.CAP_PROP_AUTO_WB: 1.0,
@@ -416,7 +416,7 @@ def test_device_auto_exposure_refused_is_a_fault_or_a_warning(config) -> None:
 
 
 def test_device_missing_controls_and_fourcc_are_warnings(config) -> None:
-    stuck = {cv2.CAP_PROP_GAIN: -1.0, cv2.CAP_PROP_FOURCC: float(cv2.VideoWriter_fourcc(*"YUYV"))}
+    stuck = {cv2.CAP_PROP_GAIN: -1.0, cv2.CAP_PROP_FOURCC: float(cv2.VideoWriter.fourcc(*"YUYV"))}
     fake = FakeV4l2(stuck)
     with _device(config, fake) as camera:
         fake.gate.release()

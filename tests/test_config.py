@@ -38,7 +38,7 @@ class Inner:
 class Example:
     count: int = param("a count", min=1, max=10)
     mode: str = param("a mode", choices=("a", "b"))
-    limits_kpa: tuple[float, ...] = param("two limits", length=2)
+    limits_kpa: tuple[float, float] = param("two limits")
     enabled: bool = param("a flag")
     inner: Inner = param("a table")
 
@@ -46,6 +46,18 @@ class Example:
 @settings_class(slots=True)
 class Slotted:
     rate_hz: float = param("a rate", min=0.0)
+
+
+@settings_class
+class Tuples:
+    sizes: tuple[int, ...] = param("any number of sizes")
+    band_n: tuple[float, ...] = param("a band, sized by length=", length=2)
+    pair: tuple[int, str] = param("an int, then a string")
+
+
+@settings_class
+class FixedWithLength:
+    band_n: tuple[float, float] = param("a band", length=2)
 
 
 GOOD = {"count": 3, "mode": "a", "limits_kpa": [1, 2.5], "enabled": True, "inner": {"gain_n": 1}}
@@ -56,6 +68,23 @@ def test_parses_and_converts_types() -> None:
     assert value.count == 3
     assert value.limits_kpa == (1.0, 2.5)
     assert isinstance(value.inner.gain_n, float)
+
+
+def test_tuple_length_is_the_types_or_length_or_free() -> None:
+    good = {"sizes": [], "band_n": [1, 2], "pair": [1, "a"]}
+    assert parse_section(Tuples, good, "t") == Tuples(sizes=(), band_n=(1.0, 2.0), pair=(1, "a"))
+    assert parse_section(Tuples, {**good, "sizes": [1, 2, 3]}, "t").sizes == (1, 2, 3)
+    for change, message in [
+        ({"band_n": [1.0]}, "t.band_n = [1.0]: must have exactly 2 elements"),
+        ({"pair": [1, "a", 2]}, "t.pair = [1, 'a', 2]: must have exactly 2 elements"),
+        ({"pair": ["a", 1]}, "t.pair[0] = 'a': must be a int"),
+        ({"pair": [1, 2]}, "t.pair[1] = 2: must be a string"),
+    ]:
+        with pytest.raises(ConfigError) as info:
+            parse_section(Tuples, {**good, **change}, "t")
+        assert str(info.value) == message
+    with pytest.raises(TypeError, match="fixed-size tuple takes no length="):
+        parse_section(FixedWithLength, {"band_n": [1, 2]}, "f")
 
 
 def test_settings_class_is_a_frozen_dataclass_with_the_param_bounds() -> None:

@@ -39,7 +39,7 @@ class ReferenceCalibrationSettings:
 class ForceFitSettings:
     """[calibration.force]: acceptance of `swabd calibrate force`."""
 
-    validation_range_n: tuple[float, ...] = param("forces the accuracy is judged over", length=2)
+    validation_range_n: tuple[float, float] = param("forces the accuracy is judged over")
     max_mean_error_n: float = param("refuse a fit whose mean held-out error is above", min=0.0)
     max_error_n: float = param("refuse a fit whose largest held-out error is above", min=0.0)
     cv_folds: int = param("cross-validation folds when no held-out file is given", min=2, max=50)

@@ -67,37 +67,34 @@ PID_LIMIT = 12.0
 class AvfSettings:
     """Gains, adaptive-weight bounds and admittance parameters, per tool-frame axis (x, y, z)."""
 
-    gain_n_per_px: tuple[float, ...] = param(
-        "K in eq. 3: virtual force per pixel of weighted error", min=0.0, max=10.0, length=3
+    gain_n_per_px: tuple[float, float, float] = param(
+        "K in eq. 3: virtual force per pixel of weighted error", min=0.0, max=10.0
     )
-    w1_initial: tuple[float, ...] = param(
-        "initial weight of z1 = e(n)-e(n-1) (proportional action)", min=0.0, max=100.0, length=3
+    w1_initial: tuple[float, float, float] = param(
+        "initial weight of z1 = e(n)-e(n-1) (proportional action)", min=0.0, max=100.0
     )
-    w2_initial: tuple[float, ...] = param(
-        "initial weight of z2 = e(n) (integral action)", min=0.0, max=100.0, length=3
+    w2_initial: tuple[float, float, float] = param(
+        "initial weight of z2 = e(n) (integral action)", min=0.0, max=100.0
     )
-    w3_initial: tuple[float, ...] = param(
-        "initial weight of z3 = e(n)-2e(n-1)+e(n-2) (derivative action)",
-        min=0.0,
-        max=100.0,
-        length=3,
+    w3_initial: tuple[float, float, float] = param(
+        "initial weight of z3 = e(n)-2e(n-1)+e(n-2) (derivative action)", min=0.0, max=100.0
     )
-    w1_bounds: tuple[float, ...] = param("[min, max] of w1", min=0.0, max=100.0, length=2)
-    w2_bounds: tuple[float, ...] = param("[min, max] of w2", min=0.0, max=100.0, length=2)
-    w3_bounds: tuple[float, ...] = param("[min, max] of w3", min=0.0, max=100.0, length=2)
-    w1_learning_rate_per_n2_px: tuple[float, ...] = param("v1 in eq. 4", min=0.0, max=1.0, length=3)
-    w2_learning_rate_per_n2_px: tuple[float, ...] = param("v2 in eq. 4", min=0.0, max=1.0, length=3)
-    w3_learning_rate_per_n2_px: tuple[float, ...] = param("v3 in eq. 4", min=0.0, max=1.0, length=3)
-    force_limit_n: tuple[float, ...] = param("bound on |f| per axis", min=0.0, max=20.0, length=3)
-    mass_kg: tuple[float, ...] = param("M in eq. 5 (diagonal)", min=0.001, max=100.0, length=3)
-    damping_n_s_per_m: tuple[float, ...] = param(
-        "D in eq. 5 (diagonal)", min=0.0, max=10000.0, length=3
+    w1_bounds: tuple[float, float] = param("[min, max] of w1", min=0.0, max=100.0)
+    w2_bounds: tuple[float, float] = param("[min, max] of w2", min=0.0, max=100.0)
+    w3_bounds: tuple[float, float] = param("[min, max] of w3", min=0.0, max=100.0)
+    w1_learning_rate_per_n2_px: tuple[float, float, float] = param("v1 in eq. 4", min=0.0, max=1.0)
+    w2_learning_rate_per_n2_px: tuple[float, float, float] = param("v2 in eq. 4", min=0.0, max=1.0)
+    w3_learning_rate_per_n2_px: tuple[float, float, float] = param("v3 in eq. 4", min=0.0, max=1.0)
+    force_limit_n: tuple[float, float, float] = param("bound on |f| per axis", min=0.0, max=20.0)
+    mass_kg: tuple[float, float, float] = param("M in eq. 5 (diagonal)", min=0.001, max=100.0)
+    damping_n_s_per_m: tuple[float, float, float] = param(
+        "D in eq. 5 (diagonal)", min=0.0, max=10000.0
     )
-    stiffness_n_per_m: tuple[float, ...] = param(
-        "S in eq. 5 (diagonal)", min=0.0, max=10000.0, length=3
+    stiffness_n_per_m: tuple[float, float, float] = param(
+        "S in eq. 5 (diagonal)", min=0.0, max=10000.0
     )
-    error_deadband_px: tuple[float, ...] = param(
-        "tactile error dead band (x, y, z), applied before eq. 3-4", length=3
+    error_deadband_px: tuple[float, float, float] = param(
+        "tactile error dead band (x, y, z), applied before eq. 3-4"
     )
     dt_min_s: float = param("lower clamp of the measured step", min=0.0001, max=0.1)
     dt_max_s: float = param("upper clamp of the measured step", min=0.0001, max=0.1)

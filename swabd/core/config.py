@@ -81,7 +81,8 @@ def param(
     choices: tuple[str, ...] | None = None,
     length: int | None = None,
 ) -> Any:
-    """A settings field with its bounds; ``length`` fixes the size of a tuple field."""
+    """A settings field with its bounds; ``length`` fixes the size of a ``tuple[X, ...]`` field
+    (a ``tuple[X, X]`` field's size is its type's)."""
     return dataclasses.field(
         metadata={"doc": doc, "min": min, "max": max, "choices": choices, "length": length}
     )
@@ -137,14 +138,7 @@ def _convert(value: Any, hint: Any, where: str, meta: dict[str, Any]) -> Any:
             raise ConfigError(f"{where} = {_show(value)}: must be a table [{where}]")
         return parse_section(hint, value, where)
     if origin is tuple:
-        args = typing.get_args(hint)
-        item = args[0]
-        if not isinstance(value, list):
-            raise ConfigError(f"{where} = {_show(value)}: must be an array")
-        length = meta.get("length")
-        if length is not None and len(value) != length:
-            raise ConfigError(f"{where} = {_show(value)}: must have exactly {length} elements")
-        return tuple(_convert(v, item, f"{where}[{i}]", meta) for i, v in enumerate(value))
+        return _convert_tuple(value, typing.get_args(hint), where, meta)
     if hint is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{where} = {_show(value)}: must be true or false")
@@ -161,6 +155,26 @@ def _convert(value: Any, hint: Any, where: str, meta: dict[str, Any]) -> Any:
     if isinstance(hint, types.UnionType):
         raise ConfigError(f"{where}: optional values are not supported; set a value")
     raise TypeError(f"unsupported settings type {hint!r} at {where}")
+
+
+def _convert_tuple(
+    value: Any, args: tuple[Any, ...], where: str, meta: dict[str, Any]
+) -> tuple[Any, ...]:
+    """A ``tuple[X, Y]`` field has its type's length (so a type checker knows it too); a
+    ``tuple[X, ...]`` field has any length, or ``param(length=...)``'s."""
+    variable = len(args) == 2 and args[1] is Ellipsis
+    if not variable and meta.get("length") is not None:
+        raise TypeError(f"settings field {where}: a fixed-size tuple takes no length=")
+    if not isinstance(value, list):
+        raise ConfigError(f"{where} = {_show(value)}: must be an array")
+    length = meta.get("length") if variable else len(args)
+    if length is not None and len(value) != length:
+        raise ConfigError(f"{where} = {_show(value)}: must have exactly {length} elements")
+    items = args[:1] * len(value) if variable else args
+    return tuple(
+        _convert(v, item, f"{where}[{i}]", meta)
+        for i, (v, item) in enumerate(zip(value, items, strict=True))
+    )
 
 
 def parse_section(cls: type[T], raw: dict[str, Any], where: str) -> T:

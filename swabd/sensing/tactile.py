@@ -73,7 +73,7 @@ class TactileSettings:
 
     image_width_px: int = param("expected image width", min=16, max=4096)
     image_height_px: int = param("expected image height", min=16, max=4096)
-    sensing_centre_px: tuple[float, ...] = param("sensing-area centre (u, v)", length=2)
+    sensing_centre_px: tuple[float, float] = param("sensing-area centre (u, v)")
     sensing_radius_px: float = param("sensing-area radius", min=4.0, max=4096.0)
     mask_margin_px: float = param("sensing-area erosion before detection", min=0.0, max=200.0)
     coarse_step_px: int = param("subsampling of the coarse detection", min=1, max=16)

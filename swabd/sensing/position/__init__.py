@@ -26,10 +26,12 @@ from swabd.core.config import ConfigError, param, settings_class
 class PositionSettings:
     """[position]"""
 
-    camera_image_size_px: tuple[int, ...] = param("RGB-D image width, height", min=16, length=2)
-    camera_intrinsics_px: tuple[float, ...] = param("fx, fy, cx, cy of the RGB camera", length=4)
-    camera_position_world_m: tuple[float, ...] = param("camera centre in world", length=3)
-    camera_rotvec_rad: tuple[float, ...] = param("world <- camera rotation (OpenCV axes)", length=3)
+    camera_image_size_px: tuple[int, int] = param("RGB-D image width, height", min=16)
+    camera_intrinsics_px: tuple[float, float, float, float] = param(
+        "fx, fy, cx, cy of the RGB camera"
+    )
+    camera_position_world_m: tuple[float, float, float] = param("camera centre in world")
+    camera_rotvec_rad: tuple[float, float, float] = param("world <- camera rotation (OpenCV axes)")
     pairing_tolerance_s: float = param("largest RGB/depth timestamp difference", min=0, max=1)
     frames_averaged: int = param("accepted frames averaged into one target", min=1, max=100)
     min_valid_depth_fraction: float = param("of the mouth rectangle", min=0.0, max=1.0)
