@@ -7,9 +7,10 @@ does every fetch; :meth:`locate` only returns the newest cached
 
 Freshness: the pose's ``capture_time_s`` is ``clock()`` when its fetch completed (the clock the
 cycle runs on), and the sequencer drops detections older than ``locate_max_age_s``. So the
-thread keeps fetching every ``refresh_s`` while :meth:`locate` is being called (like a
-detector running while LOCATE asks for it) and goes idle ``idle_s`` after the last call. One
-fetch is made at ``open()``, so a wrong URL shows in :meth:`link_fault` before any motion.
+thread keeps fetching every ``refresh_interval_s`` while :meth:`locate` is being called (like a
+detector running while LOCATE asks for it) and goes idle ``idle_after_s`` after the last call
+(``[locator]``, :class:`LocatorLinkSettings`). One fetch is made at ``open()``, so a wrong URL
+shows in :meth:`link_fault` before any motion.
 
 Limits: no authentication, loopback use only; a failed fetch is retried at the refresh period
 (the last good pose stays cached and ages out through its timestamp).
@@ -26,9 +27,19 @@ from collections.abc import Callable
 
 import numpy as np
 
+from swabd.core.config import param, settings_class
 from swabd.core.device import DeviceBase
 from swabd.core.errors import DataError
 from swabd.core.hal import MouthPose
+
+
+@settings_class
+class LocatorLinkSettings:
+    """[locator]: the host side of the mouth detection endpoint (its URL: [daemon] locator_url)."""
+
+    request_timeout_s: float = param("a fetch not answered within this fails", min=0.01, max=10.0)
+    refresh_interval_s: float = param("fetch period while LOCATE asks", min=0.005, max=10.0)
+    idle_after_s: float = param("stop fetching this long after the last locate()", min=0.01)
 
 
 def parse_mouth(payload: object) -> tuple[np.ndarray, np.ndarray]:
@@ -60,18 +71,16 @@ class HttpMouthLocator(DeviceBase):
     def __init__(
         self,
         url: str,
+        settings: LocatorLinkSettings,
         *,
         clock: Callable[[], float] = time.monotonic,
-        timeout_s: float = 1.0,
-        refresh_s: float = 0.1,
-        idle_s: float = 1.0,
     ) -> None:
         super().__init__("locator")
         self.url = url
         self._clock = clock
-        self._timeout_s = timeout_s
-        self._refresh_s = refresh_s
-        self._idle_s = idle_s
+        self._timeout_s = settings.request_timeout_s
+        self._refresh_s = settings.refresh_interval_s
+        self._idle_s = settings.idle_after_s
         self._pose: MouthPose | None = None
         self._fault = "locator: no detection fetched yet"
         self._last_request = -math.inf

@@ -203,7 +203,7 @@ def test_arm_feedback_and_command_pose_move_the_worlds_arm(server, config) -> No
 def test_mouth_endpoint_and_http_locator_report_the_patients_mouth(server, config) -> None:
     truth = get_json(server["truth_url"])["mouth_true"]
     served = parse_mouth(get_json(server["locator_url"]))
-    with HttpMouthLocator(server["locator_url"]) as locator:
+    with HttpMouthLocator(server["locator_url"], config.locator) as locator:
         assert locator.wait_ready(WAIT_S) == ""
         t = time.monotonic()
         pose = locator.locate(t)
@@ -224,8 +224,9 @@ def test_mouth_endpoint_and_http_locator_report_the_patients_mouth(server, confi
     assert server["mouth"]["point_m"] == pytest.approx(list(served[0]))
 
 
-def test_http_locator_never_blocks_and_reports_an_unreachable_url() -> None:
-    with HttpMouthLocator("http://127.0.0.1:9/mouth", timeout_s=0.5) as locator:
+def test_http_locator_never_blocks_and_reports_an_unreachable_url(config) -> None:
+    settings = dataclasses.replace(config.locator, request_timeout_s=0.5)
+    with HttpMouthLocator("http://127.0.0.1:9/mouth", settings) as locator:
         t = time.monotonic()
         assert locator.locate(t) is None
         # at once, not after the 0.5 s connect timeout (room for this VM's ~140 ms stalls)

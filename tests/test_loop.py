@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from swabd.control.loop import LoopSettings, RealTimeLoop, RunningStats, SteppedClock
-from swabd.core.config import parse_section
+from swabd.core.config import ConfigError, parse_section
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,6 +97,17 @@ def test_running_stats_are_fixed_size_percentiles() -> None:
     assert stats.max == 5000.0 and stats.count == 1001
 
 
+def test_the_loop_s_histograms_take_their_range_from_loop_settings(settings: LoopSettings) -> None:
+    loop = RealTimeLoop(0.008, settings)
+    for stats in (loop.stats.period_error_us, loop.stats.compute_us):
+        assert stats.bin_us == settings.stats_bin_us
+        assert len(stats.bins) == int(settings.stats_max_us / settings.stats_bin_us) + 1
+    raw = tomllib.loads((ROOT / "config.toml").read_text())["loop"]
+    raw["stats_max_us"], raw["stats_bin_us"] = 100.0, 200.0  # each within its bounds
+    with pytest.raises(ConfigError, match=r"stats_bin_us = 200\.0: must be below stats_max_us"):
+        parse_section(LoopSettings, raw, "loop")
+
+
 def test_helpers_pass_the_gate_outside_the_quiet_window_only(settings: LoopSettings) -> None:
     """wait_for_slack: at once far from a deadline; past the deadline when inside the window."""
     import time
@@ -129,7 +140,7 @@ def test_helpers_are_real_time_below_the_cycle() -> None:
 
     script = f"""
 import os, threading, tomllib
-from swabd.core.config import parse_section
+from swabd.core.config import ConfigError, parse_section
 from swabd.control.loop import LoopSettings, RealTimeLoop, prepare_process
 raw = tomllib.loads(open({str(ROOT / "config.toml")!r}).read())["loop"]
 settings = parse_section(LoopSettings, raw, "loop")
@@ -160,8 +171,6 @@ print(status.sched_fifo, *helper[0], *cycle[-1], *want, *after)
 
 
 def test_helper_priority_must_be_below_the_cycle_s(settings: LoopSettings) -> None:
-    from swabd.core.config import ConfigError
-
     raw = tomllib.loads((ROOT / "config.toml").read_text())["loop"]
     raw["helper_priority"] = raw["realtime_priority"]
     with pytest.raises(ConfigError, match="helper_priority = 80: must be below realtime_priority"):

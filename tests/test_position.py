@@ -100,17 +100,19 @@ def test_rendered_faces_are_located_within_millimetres_and_degrees(
 def test_detector_reads_the_landmarks_from_its_provider(config, renderer, intrinsics) -> None:
     frame = frame_for(config, renderer, 3)
     provider = GivenLandmarks([frame.landmarks_px])
-    result = MouthDetector(config.position, intrinsics, provider).detect(frame.rgb, frame.depth_m)
-    assert isinstance(result, FrameDetection)
+    result = MouthDetector(config.position, intrinsics, provider).detect(
+        frame.rgb, frame.depth_m, 0.5
+    )
+    assert isinstance(result, FrameDetection) and result.time_s == 0.5
     assert np.linalg.norm(result.lips_centre_m - frame.lips_centre_m) < 1e-3
 
 
 def test_no_face_and_several_faces_are_rejected(config, renderer, intrinsics) -> None:
     frame = frame_for(config, renderer, 1)
-    none = detect_frame(frame.depth_m, [], intrinsics, config.position)
-    assert isinstance(none, Rejection) and none.kind == "no_face"
+    none = detect_frame(frame.depth_m, [], intrinsics, config.position, 1.0)
+    assert isinstance(none, Rejection) and none.kind == "no_face" and none.time_s == 1.0
     other = frame.landmarks_px + np.array([180.0, 0.0])
-    two = detect_frame(frame.depth_m, [frame.landmarks_px, other], intrinsics, config.position)
+    two = detect_frame(frame.depth_m, [frame.landmarks_px, other], intrinsics, config.position, 1.0)
     assert isinstance(two, Rejection) and two.kind == "several_faces"
     assert "2 faces" in two.reason
 
@@ -121,14 +123,14 @@ def test_holes_in_the_mouth_rectangle_are_rejected(config, renderer, intrinsics)
     (x0, y0), (x1, y1) = frame.landmarks_px[48:68].min(0), frame.landmarks_px[48:68].max(0)
     rows = np.arange(int(y0), int(y1) + 1)
     depth[rows[: int(0.6 * rows.size)], int(x0) : int(x1) + 1] = np.nan  # 60 % missing
-    result = detect_frame(depth, [frame.landmarks_px], intrinsics, config.position)
+    result = detect_frame(depth, [frame.landmarks_px], intrinsics, config.position, 1.0)
     assert isinstance(result, Rejection) and result.kind == "depth"
     assert "too little valid depth in the mouth rectangle" in result.reason
     # depth missing only around the lips (the inside of the mouth is fine): also rejected
     depth = frame.depth_m.copy()
     for u, v in frame.landmarks_px[48:60]:
         depth[round(v) - 5 : round(v) + 6, round(u) - 5 : round(u) + 6] = 0.0
-    result = detect_frame(depth, [frame.landmarks_px], intrinsics, config.position)
+    result = detect_frame(depth, [frame.landmarks_px], intrinsics, config.position, 1.0)
     assert isinstance(result, Rejection) and result.kind == "depth"
     assert "at the lips" in result.reason
 
@@ -149,7 +151,7 @@ def test_a_face_turned_from_the_camera_is_rejected(config, renderer, intrinsics)
         lips_centre_camera_m=np.array([0.0, 0.0, 0.42]),
     )
     frame = frame_for(config, renderer, 5, scene)
-    result = detect_frame(frame.depth_m, [frame.landmarks_px], intrinsics, config.position)
+    result = detect_frame(frame.depth_m, [frame.landmarks_px], intrinsics, config.position, 1.0)
     assert isinstance(result, Rejection) and result.kind == "turned"
     assert "face turned" in result.reason
 
@@ -162,7 +164,7 @@ def test_a_closed_mouth_is_rejected(config, renderer, intrinsics) -> None:
     (x0, y0), (x1, y1) = frame.landmarks_px[48:68].min(0), frame.landmarks_px[48:68].max(0)
     box = depth[int(y0) : int(y1) + 1, int(x0) : int(x1) + 1]
     box[box > lips_z + 0.002] = lips_z  # nothing to see behind the lips
-    result = detect_frame(depth, [frame.landmarks_px], intrinsics, config.position)
+    result = detect_frame(depth, [frame.landmarks_px], intrinsics, config.position, 1.0)
     assert isinstance(result, Rejection) and result.kind == "mouth_closed"
     assert "mouth not open" in result.reason
 

@@ -128,7 +128,7 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
                     writer.start()
                 work = _LoopWork(config, camera, writer, perception)
                 if name == "naive":
-                    stats = RunningStats()
+                    stats = RunningStats(config.loop.stats_max_us, config.loop.stats_bin_us)
                     previous = time.monotonic()
                     missed = 0
                     for _ in range(cycles):
@@ -169,8 +169,8 @@ def run_cli(
     cycles: int,
     seed: int,
     as_json: bool,
-    seconds: float = 10.0,
-    extractor: str = "",
+    seconds: float,
+    extractor: str,
 ) -> int:
     if extractor:  # --extractor: override [tactile] extractor (the model loads as configured)
         config = config.replace("tactile", extractor=extractor)

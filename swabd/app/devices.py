@@ -4,7 +4,8 @@
 :class:`drivers.pumps.SerialPumps`; ``[arm] driver`` "piper" -> :class:`drivers.piper.PiperArm`
 over CAN, "sim" -> :class:`hal_sim.sim_arm.SimulatedArm` (the simulator's arm model on the
 monotonic clock: bring-up without an arm); ``[daemon] locator_url`` ->
-:class:`drivers.locator_http.HttpMouthLocator`, or :class:`NoLocator` when it is empty.
+:class:`drivers.locator_http.HttpMouthLocator` (with ``[locator]``), or :class:`NoLocator` when
+it is empty.
 
 A ``swabd sim-serve`` paths file (``--devices FILE``, :func:`read_devices_file`) overrides where
 each device is: ``camera_source``, ``pumps_port``, ``arm_interface`` with ``arm_channel``,
@@ -78,7 +79,7 @@ class NoLocator(DeviceBase):
 
 def make_locator(config: Config, paths: DevicePaths) -> MouthLocator:
     url = paths.get("locator_url", config.daemon.locator_url)
-    return HttpMouthLocator(url) if url else NoLocator()
+    return HttpMouthLocator(url, config.locator) if url else NoLocator()
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -69,7 +70,8 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
     rgb = _read_rgb(Path(args.rgb))
     depth = _read_depth(Path(args.depth))
     provider = make_provider(provider_name, args.landmarks, config.position)
-    result = MouthDetector(config.position, intrinsics, provider).detect(rgb, depth)
+    detector = MouthDetector(config.position, intrinsics, provider)
+    result = detector.detect(rgb, depth, math.nan)  # image files: no capture time
     if isinstance(result, Rejection):
         if args.json:
             print(json.dumps({"ok": False, "kind": result.kind, "reason": result.reason}))

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TypeVar, cast
 
 from drivers.camera import CameraSettings
+from drivers.locator_http import LocatorLinkSettings
 from drivers.piper import PiperSettings
 from drivers.pumps import PumpLinkSettings
 from hal_sim.settings import SimSettings
@@ -62,6 +63,7 @@ class Config(Sections):
     pumps: PumpLinkSettings
     camera: CameraSettings
     arm: PiperSettings
+    locator: LocatorLinkSettings
     control: ControlSettings
 
 

@@ -65,6 +65,12 @@ class LoopSettings:
         min=1,
         max=64,
     )
+    stats_max_us: float = param(
+        "timing histograms: top of the binned range (beyond: the last bin), us",
+        min=100.0,
+        max=1e6,
+    )
+    stats_bin_us: float = param("timing histograms: bin width, us", min=0.1, max=1000.0)
 
     def validate(self) -> None:
         if self.helper_priority >= self.realtime_priority:
@@ -72,12 +78,18 @@ class LoopSettings:
                 f"helper_priority = {self.helper_priority}: must be below realtime_priority = "
                 f"{self.realtime_priority} (the cycle preempts its helpers, never the reverse)"
             )
+        if self.stats_bin_us >= self.stats_max_us:
+            raise ConfigError(
+                f"stats_bin_us = {self.stats_bin_us}: must be below stats_max_us = "
+                f"{self.stats_max_us}"
+            )
 
 
 class RunningStats:
-    """Count, mean, max and percentiles from a fixed histogram (microsecond bins)."""
+    """Count, mean, max and percentiles from a fixed histogram of ``bin_us`` bins up to
+    ``max_us`` (``[loop] stats_max_us``, ``stats_bin_us``); larger values count in the last."""
 
-    def __init__(self, max_us: float = 20_000.0, bin_us: float = 5.0) -> None:
+    def __init__(self, max_us: float, bin_us: float) -> None:
         self.bin_us = bin_us
         self.bins = [0] * (int(max_us / bin_us) + 1)
         self.count = 0
@@ -222,7 +234,10 @@ class RealTimeLoop:
         self.settings = settings
         self.clock = clock
         self.sleep = sleep
-        self.stats = LoopStats(RunningStats(), RunningStats())
+        self.stats = LoopStats(
+            RunningStats(settings.stats_max_us, settings.stats_bin_us),
+            RunningStats(settings.stats_max_us, settings.stats_bin_us),
+        )
         # the quiet window helpers keep out of (wait_for_slack): from guard_s before a deadline
         # until the cycle body has finished
         self.guard_s = settings.spin_margin_s + settings.helper_work_s

@@ -49,7 +49,8 @@ class GivenLandmarkDetection:
         self, rgb: np.ndarray, depth_m: np.ndarray, landmarks_px: np.ndarray
     ) -> FrameDetection | Rejection:
         self.provider.set([landmarks_px])
-        return self.detector.detect(rgb, depth_m)
+        # no time yet: the locator renders frames ahead of their capture, add() stamps them
+        return self.detector.detect(rgb, depth_m, math.nan)
 
     def add(self, frame: FrameDetection | Rejection, time_s: float) -> MouthPose | None:
         result: FrameDetection | Target | Rejection | None

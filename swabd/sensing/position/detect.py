@@ -247,9 +247,10 @@ def detect_frame(
     faces: Sequence[NDArray[np.float64]],
     intrinsics: Intrinsics,
     settings: PositionSettings,
-    time_s: float = 0.0,
+    time_s: float,
 ) -> FrameDetection | Rejection:
-    """One frame: the faces' landmarks (each (68, 2), pixels) and the registered depth."""
+    """One frame: the faces' landmarks (each (68, 2), pixels) and the registered depth;
+    ``time_s`` its capture time (NaN for a frame without one), carried into the result."""
     s = settings
     faces = check_faces(faces)
     if not faces:
@@ -348,7 +349,7 @@ class MouthDetector:
         self.provider = provider
 
     def detect(
-        self, rgb: NDArray[np.uint8], depth_m: NDArray[np.floating[Any]], time_s: float = 0.0
+        self, rgb: NDArray[np.uint8], depth_m: NDArray[np.floating[Any]], time_s: float
     ) -> FrameDetection | Rejection:
         check_images(rgb, depth_m)
         faces = self.provider.faces(rgb)
