@@ -20,7 +20,7 @@ from swabd.app.cli import main
 from swabd.control.sequencer import Phase
 from swabd.log.info import info
 from swabd.log.plot import PHASE_COLOURS
-from swabd.log.reader import LogError
+from swabd.log.reader import LogError, LogMessage
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
 from tests.logfixtures import SyntheticLog, write_synthetic_log
 
@@ -227,6 +227,14 @@ def test_plot_png(logs: dict[str, SyntheticLog], tmp_path: Path) -> None:
     assert main(["log", "plot", str(logs["nominal"].path), "-o", str(out2), "--width", "800",
                  "--height", "600"]) == 0  # fmt: skip
     assert struct.unpack(">II", out2.read_bytes()[16:24]) == (800, 600)
+
+
+def test_a_record_that_is_not_json_is_a_log_error() -> None:
+    message = LogMessage("/swabd/cycle", 0, 0, 7, b'{"cycle": 1,', "json", "swabd.Cycle")
+    with pytest.raises(LogError, match=r"^topic /swabd/cycle, sequence 7: not valid JSON"):
+        message.json()
+    with pytest.raises(LogError, match="not valid JSON"):
+        LogMessage("/swabd/cycle", 0, 0, 8, b"\xff\xfe", "json", "swabd.Cycle").json()
 
 
 def test_every_phase_has_its_own_colour() -> None:

@@ -17,6 +17,7 @@ from hal_sim.patient import random_patient
 from hal_sim.world import SimWorld
 from swabd.app import cli
 from swabd.app.registry import load
+from swabd.core.errors import DataError
 from swabd.core.hal import MouthPose
 from swabd.evaluation.sim_locate import GivenLandmarkDetection, detection_error
 from swabd.sensing.position.detect import (
@@ -237,6 +238,10 @@ def test_plane_fit_ignores_outliers_and_is_deterministic() -> None:
     assert np.array_equal(again[0], n) and np.array_equal(again[1], centre)
     with pytest.raises(ValueError):
         fit_plane(pts[:2], 0.003)
+    # measured lips on a line are bad data (the detection rejects the frame), not a bug
+    line = np.outer(np.linspace(0.0, 0.03, 12), [1.0, 0.0, 0.0]) + np.array([0.0, 0.0, 0.4])
+    with pytest.raises(DataError, match="collinear"):
+        fit_plane(line, 0.003)
 
 
 def test_extrinsics_map_the_camera_pose_to_the_world(config) -> None:

@@ -72,7 +72,12 @@ class LogMessage:
     def json(self) -> Any:
         if self.encoding != "json":
             raise LogError(f"topic {self.topic} is encoded as {self.encoding!r}, not json")
-        return json.loads(self.data)
+        try:
+            return json.loads(self.data)
+        except ValueError as exc:  # JSONDecodeError, or bytes that are not UTF-8
+            raise LogError(
+                f"topic {self.topic}, sequence {self.sequence}: not valid JSON: {exc}"
+            ) from None
 
 
 def payload_object(message: LogMessage) -> dict[str, Any] | None:

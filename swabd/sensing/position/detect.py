@@ -188,8 +188,8 @@ def fit_plane(
     normals = np.cross(b - a, c - a)
     length = np.linalg.norm(normals, axis=1)
     ok = length > 1e-12
-    if not np.any(ok):
-        raise ValueError("fit_plane: the points are collinear")
+    if not np.any(ok):  # measured data, not a caller's mistake: the detection rejects it
+        raise DataError("the lip points are collinear: no plane through them")
     normals, a = normals[ok] / length[ok, None], a[ok]
     dist = np.abs(np.einsum("tkj,tj->tk", p[None, :, :] - a[:, None, :], normals))
     cost = (np.minimum(dist, inlier_m) ** 2).sum(axis=1)  # MSAC: outliers cost a constant
@@ -289,7 +289,10 @@ def detect_frame(
             time_s,
         )
     points = rays[have] * z[have, None]
-    normal, centre, inliers = fit_plane(points, s.plane_inlier_mm * 1e-3)
+    try:
+        normal, centre, inliers = fit_plane(points, s.plane_inlier_mm * 1e-3)
+    except DataError as exc:
+        return Rejection("depth", str(exc), time_s)
     if int(inliers.sum()) < s.min_lip_points:
         return Rejection(
             "depth",
