@@ -20,6 +20,7 @@ import pytest
 
 from drivers.camera import Backoff, CameraSettings, OpenCvCamera, fourcc_text, source_kind
 from hal_sim.camera_source import MjpegStreamServer, circle_track, write_tactile_video
+from hal_sim.renderer import BlobTruth, TactileRenderer
 from swabd.app.registry import load
 from swabd.core.config import ConfigError, parse_section
 from swabd.core.hal import TactileFrame
@@ -468,8 +469,6 @@ def test_latest_never_blocks_and_stale_frames_fault(config) -> None:
 
 
 def test_live_stream_source_and_server_loss(config) -> None:
-    from hal_sim.renderer import BlobTruth, TactileRenderer
-
     renderer = TactileRenderer(config.sim.renderer, np.random.default_rng(5))
     server = MjpegStreamServer(lambda: renderer.render(BlobTruth(320, 240, 14), 0.0), 30.0)
     settings = _settings(config, server.url)

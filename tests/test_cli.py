@@ -11,6 +11,7 @@ import pytest
 from swabd.app import cli
 from swabd.calibration.grip import NotCentredError
 from swabd.calibration.reference import CaptureError
+from swabd.core.config import ConfigError as FromConfig
 from swabd.core.errors import (
     ConfigError,
     DataError,
@@ -59,8 +60,6 @@ def test_the_hierarchy_and_its_statuses() -> None:
         assert issubclass(kind, ValueError)
     assert issubclass(NotCentredError, DeviceError) and issubclass(CaptureError, DeviceError)
     assert exit_status(SwabdError("x")) == 1
-    from swabd.core.config import ConfigError as FromConfig
-
     assert FromConfig is ConfigError  # still importable where it was defined
 
 

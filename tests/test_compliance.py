@@ -10,6 +10,8 @@ import sys
 import numpy as np
 import pytest
 
+from swabd.app.loopback import rig
+from swabd.app.registry import load
 from swabd.control.sequencer import Mode, Phase, TaskMode
 from swabd.core.faults import FaultCode
 
@@ -88,9 +90,6 @@ def test_an_untouched_swab_does_not_creep(scenario: dict) -> None:
 def test_the_daemon_starts_the_compliance_task_over_the_control_socket(tmp_path) -> None:
     """End to end: `ctl start --mode compliance` reaches COMPLY through the real drivers
     (loopback), nothing patient-related runs, and an abort holds where the arm is."""
-    from swabd.app.loopback import rig
-    from swabd.app.registry import load
-
     config = load(ROOT / "config.toml")
     config = config.replace("daemon", log_dir=str(tmp_path / "logs"))
     with rig(config, 1, tmp_path, "compliance") as (_serve, _daemon, operator):

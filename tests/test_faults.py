@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from swabd.app.registry import load
+from swabd.calibration.files import load_force
 from swabd.control.safety import SafetySupervisor
 from swabd.core.faults import FAULT_TABLE, FaultCode, markdown_table
-from swabd.evaluation.fault_injection import ARM_SILENT_KINDS, FAULT_KINDS
-from swabd.evaluation.simulate import run_episodes, summarise_faults
+from swabd.evaluation.fault_injection import ARM_SILENT_KINDS, FAULT_KINDS, plan_fault
+from swabd.evaluation.simulate import Episode, run_episodes, summarise_faults
 
 from .conftest import ROOT
 from .test_safety import PERIOD_S, healthy, healthy_at, settings  # noqa: F401  (fixture)
@@ -143,17 +144,12 @@ def test_fault_summary_counts_per_kind(sweep) -> None:
 
 
 def test_unknown_kind_is_refused() -> None:
-    from swabd.evaluation.fault_injection import plan_fault
-
     with pytest.raises(ValueError, match="unknown fault kind"):
         plan_fault("gremlins", np.random.default_rng(0))
     assert len(set(FAULT_KINDS)) == len(FAULT_KINDS)
 
 
 def test_episode_fault_plans_are_seeded() -> None:
-    from swabd.calibration.files import load_force
-    from swabd.evaluation.simulate import Episode
-
     cal = load_force(CONFIG)
     a = Episode(CONFIG, cal, 3, 1, "black_frames").injector.plan
     b = Episode(CONFIG, cal, 3, 1, "black_frames").injector.plan
@@ -165,9 +161,6 @@ def test_a_lagging_arm_is_taken_all_the_way_out_and_one_that_stands_still_is_sto
     """A CAN lag spike: the safe retract waits for the arm instead of running on ahead (its
     catch-up burst then faulted the speed limit and stopped the swab in the mouth). An arm that
     ignores its commands never closes in, so the held retract stops it."""
-    from swabd.calibration.files import load_force
-    from swabd.evaluation.simulate import Episode
-
     calibration = load_force(CONFIG)
     lagging = Episode(CONFIG, calibration, 1, 3, "arm_lag_spike")  # stopped before the wait
     result = lagging.run()
@@ -184,9 +177,6 @@ def test_an_arm_that_stops_following_a_slow_command_is_judged_on_its_true_motion
     """Observability is the arm's true motion leaving the response model, not one noisy
     feedback sample over the tolerance: episode 3's arm stopped during a ~20 mm/s command, the
     noisy error touched the tolerance early, and the latency read 7 cycles."""
-    from swabd.calibration.files import load_force
-    from swabd.evaluation.simulate import Episode
-
     report = Episode(CONFIG, load_force(CONFIG), 1, 3, "arm_not_following").run()
     report = report.fault_report
     assert report["observable"] and report["detected"]

@@ -7,7 +7,9 @@ import math
 import numpy as np
 
 from swabd.app.registry import load
+from swabd.calibration.files import load_force
 from swabd.control.sequencer import GripCentring, Mode, Phase, Sequencer, TaskMode
+from swabd.evaluation.simulate import Episode
 from swabd.sensing.perception import Capture
 
 from .conftest import ROOT
@@ -88,9 +90,6 @@ def test_after_the_last_attempt_the_offset_limit_decides(settings) -> None:  # n
 def test_a_simulated_sampling_centres_its_swab() -> None:
     """The simulated world: the holder keeps the swab while the open gripper moves; the regrip
     seats it shifted by the move (gain and scatter of [sim.rig])."""
-    from swabd.calibration.files import load_force
-    from swabd.evaluation.simulate import Episode
-
     config = load(ROOT / "config.toml")
     episode = Episode(config, load_force(config), 1, 2)  # seated 6.9 px off-centre
     result = episode.run()

@@ -11,6 +11,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from swabd.app.registry import load, loads
+from swabd.calibration.files import load_force
+from swabd.evaluation.simulate import _run_one
 from swabd.log.reader import LogError
 from swabd.log.replay import replay
 from swabd.log.topics import TOPIC_CYCLE
@@ -94,9 +96,6 @@ def test_cli_replay_reports_identical(sim_log: Path) -> None:
 
 def test_replay_from_pixels_with_lossless_frames(tmp_path: Path) -> None:
     """With lossless frames logged, replay re-runs extraction too: still bit-identical."""
-    from swabd.calibration.files import load_force
-    from swabd.evaluation.simulate import _run_one
-
     config = load(Path(__file__).resolve().parents[1] / "config.toml")
     config = config.replace("log", lossless_frames=True)
     path = tmp_path / "lossless.mcap"

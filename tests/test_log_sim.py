@@ -15,7 +15,9 @@ from swabd.calibration.files import load_force
 from swabd.core.faults import FaultCode
 from swabd.evaluation.simulate import _run_one, summarise
 from swabd.log.info import info
+from swabd.log.recover import is_complete
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
+from tests.test_log_node import _skip_reason, read_with_node
 
 from .conftest import ROOT
 
@@ -42,8 +44,6 @@ def test_info_summarises_the_sampling(sim_log_run) -> None:
 
 def test_independent_reader_validates_every_message(sim_log) -> None:
     """The same file through @mcap/core + ajv (tests/node), when Node.js is installed."""
-    from tests.test_log_node import _skip_reason, read_with_node
-
     reason = _skip_reason()
     if reason:
         pytest.skip(reason)
@@ -74,8 +74,6 @@ def test_sigterm_finishes_the_log(tmp_path: Path) -> None:
     """SIGTERM during `swabd sim --log`: the file is finished (footer, index), not left open."""
     import signal
     import time
-
-    from swabd.log.recover import is_complete
 
     path = tmp_path / "term.mcap"
     proc = subprocess.Popen(

@@ -22,7 +22,7 @@ from swabd.log.info import info
 from swabd.log.plot import PHASE_COLOURS
 from swabd.log.reader import LogError, LogMessage
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
-from tests.logfixtures import SyntheticLog, write_synthetic_log
+from tests.logfixtures import CYCLE_FIELDS, SyntheticLog, write_synthetic_log
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -267,8 +267,6 @@ def test_export_csv_cycle(logs: dict[str, SyntheticLog], tmp_path: Path) -> None
     )
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == log.counts[TOPIC_CYCLE]
-    from tests.logfixtures import CYCLE_FIELDS
-
     header = out.open().readline().strip().split(",")
     assert header == ["log_time_ns", "sequence", *CYCLE_FIELDS]
     assert rows[0]["phase"] == "idle" and rows[-1]["phase"] == "done"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from swabd.app.loopback import EXTRAS, _plain, area_strokes, run_loopback, samplings
+from swabd.app.loopback import EXTRAS, FIELDS, _plain, area_strokes, run_loopback, samplings
 from swabd.app.registry import load
 from swabd.calibration.common import sha256_file
 from swabd.calibration.files import grip_file, load_force, reference_file
@@ -110,8 +110,6 @@ def test_sigterm_during_sampling_retracts_and_exits_cleanly(config) -> None:
 
 
 def _record(time_s: float, phase: str, area: str = "", stroke: int = 0, step: str = "") -> tuple:
-    from swabd.app.loopback import FIELDS
-
     values = dict.fromkeys(FIELDS)
     values.update(time_s=time_s, phase=phase, area=area, stroke=stroke, step=step, fault="")
     return tuple(values[name] for name in FIELDS)

@@ -22,6 +22,7 @@ from hal_sim.settings import ArmSettings
 from protocols import piper as pp
 from swabd.app.registry import load
 from swabd.core.hal import LifecycleError
+from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -119,8 +120,6 @@ def test_command_pose_changes_orientation(link):
     wait_for(lambda: arm.state().enabled, 0.5)
     start = arm.state()
     tilt = np.array([0.0, 0.0, 0.15])  # 8.6 deg about world z
-    from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
-
     target_r = matrix_to_rotvec(rotvec_to_matrix(tilt) @ rotvec_to_matrix(start.rotvec_rad))
     stream(arm, 0.4, lambda: arm.command_pose(start.position_m, target_r))
     assert emulator.true_pose()[1] == pytest.approx(target_r, abs=2e-3)

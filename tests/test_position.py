@@ -19,6 +19,7 @@ from swabd.app import cli
 from swabd.app.registry import load
 from swabd.core.errors import DataError
 from swabd.core.hal import MouthPose
+from swabd.evaluation import simulate
 from swabd.evaluation.sim_locate import GivenLandmarkDetection, detection_error
 from swabd.sensing.position.detect import (
     CameraExtrinsics,
@@ -308,8 +309,6 @@ def test_sim_locate_follows_a_moving_head(config) -> None:
 
 
 def test_sim_episode_constructs_the_rendering_locator(config, monkeypatch) -> None:
-    from swabd.evaluation import simulate
-
     full = load(CONFIG_PATH)
     monkeypatch.setattr(simulate, "Cycle", lambda *args, **kwargs: None)  # no calibration
     episode = simulate.Episode(full, None, seed=1, index=0)

@@ -10,7 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swabd.control.sequencer import Mode, Phase, Sequencer, SequencerInputs, SequencerSettings, Step
+from swabd.control.sequencer import (
+    PHASE_HANDLERS,
+    Mode,
+    Phase,
+    Sequencer,
+    SequencerInputs,
+    SequencerSettings,
+    Step,
+)
 from swabd.core.config import ConfigError, parse_section
 from swabd.core.faults import FaultCode
 from swabd.core.hal import MouthPose
@@ -350,8 +358,6 @@ def test_a_refused_reference_faults_prepare_with_its_reason(settings: SequencerS
 
 def test_every_phase_has_its_handler() -> None:
     """The explicit phase table (a phase added without a handler fails here, not mid-task)."""
-    from swabd.control.sequencer import PHASE_HANDLERS
-
     assert set(PHASE_HANDLERS) == set(Phase)
     assert len(set(PHASE_HANDLERS.values())) == len(Phase)  # no handler serves two phases
 

@@ -7,8 +7,9 @@ import json
 import os
 from pathlib import Path
 
+from swabd.app.loopback import FIELD_INDEX, FIELDS
 from swabd.app.registry import load
-from swabd.app.soak import run_soak, vm_rss_mib
+from swabd.app.soak import STALL_WINDOW_S, fault_after_stall, run_soak, vm_rss_mib
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,8 +45,6 @@ def test_vm_rss_reads_this_process() -> None:
 
 def _records(misses: dict[int, int], fault_at: int | None, n: int = 100) -> list[tuple]:
     """n cycle records 8 ms apart; ``misses``: record -> consecutive deadline misses."""
-    from swabd.app.loopback import FIELD_INDEX, FIELDS
-
     records = []
     for k in range(n):
         values = dict.fromkeys(FIELDS)
@@ -58,8 +57,6 @@ def _records(misses: dict[int, int], fault_at: int | None, n: int = 100) -> list
 
 
 def test_a_fault_right_after_a_missed_deadline_is_counted_as_after_a_stall() -> None:
-    from swabd.app.soak import STALL_WINDOW_S, fault_after_stall
-
     within = round(STALL_WINDOW_S / 0.008) - 1  # cycles
     assert fault_after_stall(_records({50: 12}, fault_at=50))  # the cycle after the stall
     assert fault_after_stall(_records({50: 3}, fault_at=50 + within))

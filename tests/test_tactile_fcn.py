@@ -1,6 +1,5 @@
 """swabd/sensing/tactile_fcn.py: the FCN contact extractor, its shipped model, config selection
-and the
-training script (issue 6, "FCN contact extraction").
+and the training script (issue 6, "FCN contact extraction").
 
 Frames come from hal_sim's renderer (noise and drift on) and from training/data.py's hard
 cases, all seeded; the thresholds sit a little below the numbers docs/fcn.md reports.
@@ -9,6 +8,7 @@ cases, all seeded; the thresholds sit a little below the numbers docs/fcn.md rep
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import subprocess
@@ -24,7 +24,7 @@ from swabd.app.cli import check_config
 from swabd.app.registry import loads
 from swabd.core.config import ConfigError, parse_section
 from swabd.sensing.blob import ContactStatus
-from swabd.sensing.force import ForceCalibration
+from swabd.sensing.force import ForceCalibration, ForceSettings
 from swabd.sensing.perception import Capture, Perception
 from swabd.sensing.tactile import ContactExtractor, ReferenceFrame, TactileSettings
 from swabd.sensing.tactile_fcn import (
@@ -39,6 +39,7 @@ from tests.test_tactile_garbage import BLOBLESS, GARBAGE, LIGHTING, MISMATCH, _u
 from tests.test_tactile_garbage import Camera as GarbageCamera
 from training import data
 from training.evaluate import held_out, segmentation_metrics
+from training.train_contact_fcn import main as train_main
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Reasons that say the frame as a whole is wrong (the FCN extractor shares these checks).
@@ -110,8 +111,6 @@ def test_sidecar_describes_the_model() -> None:
     assert raw["file"] == DEFAULT_MODEL.name
     assert raw["training"]["seed"] >= 0 and raw["training"]["train_frames"] > 0
     assert raw["metrics"]["iou"] > 0.8 and raw["metrics"]["pixel_accuracy"] > 0.99
-    import hashlib
-
     assert raw["sha256"] == hashlib.sha256(DEFAULT_MODEL.read_bytes()).hexdigest()
 
 
@@ -122,11 +121,10 @@ def test_segmentation_accuracy_and_iou_on_held_out_frames(
     samples, devices = held_out(settings, renderer_settings, seed=7, per_kind=5, devices=2)
     metrics = segmentation_metrics(model, samples, devices)
     overall = metrics["all"]
-    # metrics: JSON-ready tables of mixed values (object), indexed as their shape is known
-    assert overall["pixel_accuracy"] > 0.995  # type: ignore[index]
-    assert overall["film_pixel_accuracy"] > 0.993  # type: ignore[index]
-    assert overall["iou"] > 0.8  # type: ignore[index]
-    assert metrics["no_contact"]["film_pixel_accuracy"] > 0.999  # type: ignore[index]
+    assert overall["pixel_accuracy"] > 0.995  # type: ignore[index]  # metrics: JSON-ready, dict of object
+    assert overall["film_pixel_accuracy"] > 0.993  # type: ignore[index]  # metrics: JSON-ready, dict of object
+    assert overall["iou"] > 0.8  # type: ignore[index]  # metrics: JSON-ready, dict of object
+    assert metrics["no_contact"]["film_pixel_accuracy"] > 0.999  # type: ignore[index]  # metrics: JSON-ready, dict of object
 
 
 # ---- the extractor ---------------------------------------------------------------------------
@@ -310,9 +308,7 @@ def test_config_selects_the_extractor(
     assert m is not None and m.status is ContactStatus.CONTACT
 
 
-def _raw_force():
-    from swabd.sensing.force import ForceSettings
-
+def _raw_force() -> ForceSettings:
     return parse_section(ForceSettings, _raw()["force"], "force")
 
 
@@ -371,12 +367,30 @@ def test_training_smoke(tmp_path: Path) -> None:
     """One tiny epoch: trains, exports ONNX, writes the sidecar; the result loads with cv2."""
     pytest.importorskip("torch")
     pytest.importorskip("onnx")
-    from training.train_contact_fcn import main
-
     out = tmp_path / "smoke.onnx"
-    assert main(["--smoke", "--out", str(out)]) == 0
+    assert train_main(["--smoke", "--out", str(out)]) == 0
     sidecar = json.loads(out.with_suffix(".json").read_text())
     assert sidecar["training"]["epochs"] == 1 and sidecar["training"]["seed"] == 1
     assert "iou" in sidecar["metrics"]
     logits = ContactModel(out, "opencv").run(np.zeros((1, 2, 56, 56), np.float32))
     assert logits.shape == (56, 56)
+
+
+def test_training_without_torch_says_so_in_one_line(tmp_path: Path) -> None:
+    """The `train` extra missing: exit 2 and one line naming it, before any data is made."""
+    code = (
+        "import sys\n"
+        "class Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] == 'torch':\n"
+        "            raise ImportError(name)\n"
+        "sys.meta_path.insert(0, Block())\n"
+        "from training.train_contact_fcn import main\n"
+        f"sys.exit(main(['--smoke', '--out', {str(tmp_path / 'm.onnx')!r}]))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr == "train_contact_fcn: training needs torch: pip install 'swabd[train]'\n"
+    assert not (tmp_path / "m.onnx").exists()

@@ -72,10 +72,10 @@ class Sample:
     device: int  # index of the film appearance (and reference)
 
 
-def _untrained(cell_px: int = CELL_PX, size_multiple: int = SIZE_MULTIPLE):
+def _untrained():
     """A model stand-in with only the input spec: FcnContactExtractor.network_input works."""
     info = ModelInfo(
-        cell_px, size_multiple, "input", "untrained", {}, threshold_logit=0.0, output_stride=1
+        CELL_PX, SIZE_MULTIPLE, "input", "untrained", {}, threshold_logit=0.0, output_stride=1
     )
     return types.SimpleNamespace(info=info, run=None)
 
@@ -106,7 +106,7 @@ class Device:
         while not builder.add(TactileFrame(base.render(None, t), int(t * 60) + 1, t)):
             t += 1.0 / 60.0
         self.reference: ReferenceFrame = builder.result({"source": "training"})
-        self.extractor = FcnContactExtractor(tactile, self.reference, _untrained())  # type: ignore[arg-type]
+        self.extractor = FcnContactExtractor(tactile, self.reference, _untrained())
 
     def renderer(self, darkening: float) -> TactileRenderer:
         r = self._renderers.get(darkening)

@@ -16,15 +16,31 @@ import hashlib
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from swabd.core.config import ConfigError
-from swabd.sensing.tactile_fcn import DEFAULT_MODEL, SIDECAR_FORMAT_VERSION, sidecar_path
+from swabd.sensing.tactile_fcn import (
+    DEFAULT_MODEL,
+    SIDECAR_FORMAT_VERSION,
+    ContactModel,
+    sidecar_path,
+)
 from training import data
 from training.evaluate import evaluate
+
+# torch is the `train` extra, imported here alone: --evaluate (and the tests) run without it,
+# training says so in one line (main)
+try:
+    import torch
+    from torch import nn
+except ImportError:
+    TORCH_MISSING = "training needs torch: pip install 'swabd[train]'"
+else:
+    TORCH_MISSING = ""
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL_VERSION = "1"
@@ -34,11 +50,8 @@ def _network(widths: tuple[int, int]):
     """The FCN: a stride-2 3x3 convolution, two dilated 3x3 convolutions (dilation 2 and 4:
     receptive field 27 cells, ~220 px, context to tell a disc from a crease), a 1x1 classifier
     and a bilinear x2 upsampling back to the input cells (FCN-style). Four convolutions: in
-    OpenCV's DNN module the per-layer overhead, not the arithmetic, sets the time. Built
-    lazily: torch is a training extra."""
-    import torch
-    from torch import nn
-
+    OpenCV's DNN module the per-layer overhead, not the arithmetic, sets the time. Defined
+    when called: ``nn.Module`` exists only with the training extra."""
     a, b = widths
 
     class ContactFcn(nn.Module):
@@ -73,12 +86,10 @@ def _network(widths: tuple[int, int]):
     return ContactFcn()
 
 
-def _loss(logits, target, pos_weight: float = 1.0):
+def _loss(logits, target, pos_weight: float):
     """Binary cross-entropy on the soft cell coverage (contact cells weighted ``pos_weight``)
     + soft Dice of the contact class (the blob covers ~1 % of the cells; both keep small blobs
     from being ignored)."""
-    import torch
-
     weight = 1.0 + (pos_weight - 1.0) * target
     bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, target, weight=weight)
     p = torch.sigmoid(logits)
@@ -88,8 +99,6 @@ def _loss(logits, target, pos_weight: float = 1.0):
 
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
-    import torch
-
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     tactile, renderer = data.load_settings(args.config)
@@ -163,12 +172,6 @@ def _export(net, example: np.ndarray, out: Path) -> None:
     first convolution) and without the final x2 upsampling (OpenCV's DNN Resize layer cost
     ~20 us, cv2.resize 4 us; ContactModel.run upsamples, sidecar ``output_stride``); checked
     against torch through that same path."""
-    import warnings
-
-    import torch
-
-    from swabd.sensing.tactile_fcn import ContactModel
-
     x = torch.from_numpy(example)
     net.eval()
     with torch.no_grad():
@@ -300,13 +303,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.smoke:
             args.train, args.val, args.epochs, args.devices, args.batch = 32, 8, 1, 1, 16
             args.per_kind, args.eval_devices = 2, 1
-        try:
-            import torch  # noqa: F401
-        except ImportError:
-            print(
-                "train_contact_fcn: training needs torch: pip install 'swabd[train]'",
-                file=sys.stderr,
-            )
+        if TORCH_MISSING:
+            print(f"train_contact_fcn: {TORCH_MISSING}", file=sys.stderr)
             return 2
         training = train(args)
         _sidecar(Path(args.out), training, {})  # the evaluation loads the model with it

@@ -156,9 +156,9 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
                     }
                 if writer is not None:
                     writer.finish()
-                    results[name]["log_dropped"] = writer.dropped  # type: ignore[index]
+                    results[name]["log_dropped"] = writer.dropped  # type: ignore[index]  # results: JSON of object, this a dict
     ours, naive = results["loop"], results["naive"]
-    ratio = naive["period_error_ms"]["p99"] / max(ours["period_error_ms"]["p99"], 1e-6)  # type: ignore[index]
+    ratio = naive["period_error_ms"]["p99"] / max(ours["period_error_ms"]["p99"], 1e-6)  # type: ignore[index]  # JSON of object: dicts
     results["naive_over_ours_p99"] = round(ratio, 1)
     return results
 

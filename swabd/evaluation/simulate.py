@@ -507,23 +507,23 @@ def summarise_faults(results: list[EpisodeResult]) -> dict[str, dict[str, object
                 "detected_by": {},
             },
         )
-        row["episodes"] += 1  # type: ignore[operator]
-        row["peak_force_n"] = round(max(float(row["peak_force_n"]), r.peak_force_n), 4)  # type: ignore[arg-type]
+        row["episodes"] += 1  # type: ignore[operator]  # a JSON row of object: an int
+        row["peak_force_n"] = round(max(float(row["peak_force_n"]), r.peak_force_n), 4)  # type: ignore[arg-type]  # a JSON row of object: a float
         if not report["injected"]:
             continue
-        row["injected"] += 1  # type: ignore[operator]
-        row["observable"] += int(bool(report["observable"]))  # type: ignore[operator]
-        row["retracted"] += int(bool(report["retracted"]))  # type: ignore[operator]
-        row["hold"] += int(bool(report["hold"]))  # type: ignore[operator]
+        row["injected"] += 1  # type: ignore[operator]  # a JSON row of object: an int
+        row["observable"] += int(bool(report["observable"]))  # type: ignore[operator]  # a JSON row of object: an int
+        row["retracted"] += int(bool(report["retracted"]))  # type: ignore[operator]  # a JSON row of object: an int
+        row["hold"] += int(bool(report["hold"]))  # type: ignore[operator]  # a JSON row of object: an int
         if report["detected"]:
-            row["detected"] += 1  # type: ignore[operator]
+            row["detected"] += 1  # type: ignore[operator]  # a JSON row of object: an int
             by = row["detected_by"]
             assert isinstance(by, dict)
             by[report["detected_by"]] = by.get(report["detected_by"], 0) + 1
         latency = report["detect_latency_cycles"]
         if latency is not None:
             worst = row["detect_latency_cycles"]
-            row["detect_latency_cycles"] = latency if worst is None else max(worst, latency)  # type: ignore[call-overload]
+            row["detect_latency_cycles"] = latency if worst is None else max(worst, latency)  # type: ignore[call-overload]  # JSON row: int or None
     return out
 
 
