@@ -266,7 +266,12 @@ class _Camera:
 
 
 class EpisodeError(Exception):
-    """``POST /episode`` while the swab may be in the mouth (HTTP 409, one line)."""
+    """``POST /episode`` refused (HTTP 409, one line)."""
+
+
+class SwabInMouthError(EpisodeError):
+    """Refused because the swab may be in the mouth: the reply says so in a field of its own
+    (``swab_in_mouth``), so a client never reads it from the message."""
 
 
 class _InfoServer:
@@ -306,7 +311,8 @@ class _InfoServer:
                 try:
                     self._send(200, route())
                 except (EpisodeError, ValueError) as exc:
-                    self._send(409, {"ok": False, "error": str(exc)})
+                    in_mouth = isinstance(exc, SwabInMouthError)
+                    self._send(409, {"ok": False, "error": str(exc), "swab_in_mouth": in_mouth})
                 except Exception as exc:  # pragma: no cover - a bug, reported to the client
                     self.send_error(500, f"{type(exc).__name__}: {exc}")
 
@@ -399,7 +405,7 @@ class ServeHandle:
                 )
                 touching = w.in_contact
             if (touching or depth_m > 0.0) and not evacuate:
-                raise EpisodeError(
+                raise SwabInMouthError(
                     f"the swab is in the mouth (tip {depth_m * 1e3:.0f} mm beyond the lips"
                     f"{', in contact' if touching else ''}): retract it first"
                 )

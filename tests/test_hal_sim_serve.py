@@ -316,7 +316,8 @@ def test_new_episode_seats_the_next_patient_and_keeps_the_hardware(config) -> No
                 w.arm.position = list(inside - tip_from_tcp)
             assert wait_for(lambda: tip_depth(get_json(handle.paths["truth_url"])) > 0.005)
             refused = post_json(url, {"index": 5})
-            assert not refused["ok"] and "in the mouth" in refused["error"], refused
+            assert not refused["ok"] and refused["swab_in_mouth"] is True, refused
+            assert "in the mouth" in refused["error"], refused
             assert get_json(handle.paths["truth_url"])["episode"] == 1
             # ... unless the patient has withdrawn from it (the soak, after a stop in place)
             evacuated = post_json(url, {"index": 5, "evacuate": True})

@@ -123,7 +123,7 @@ def run_soak(
                     break
                 url = serve.paths["episode_url"]
                 reply = post_json(url, {"index": index})
-                if not reply.get("ok") and "in the mouth" in reply.get("error", ""):
+                if not reply.get("ok") and reply.get("swab_in_mouth") is True:
                     # a stop left the swab in the mouth: the patient withdraws from it
                     # (the operator's first step, docs/daemon.md), counted
                     ended_in_mouth += 1
