@@ -35,10 +35,12 @@ test: $(STAMP)
 	-@$(MAKE) --no-print-directory node-deps
 	$(BIN)/ruff check swabd protocols drivers hal_sim tests
 	$(BIN)/ruff format --check swabd protocols drivers hal_sim tests
+	$(BIN)/mypy
 	$(BIN)/pytest
 
 lint: $(STAMP)
 	$(BIN)/ruff check swabd protocols drivers hal_sim tests
+	$(BIN)/mypy
 
 format: $(STAMP)
 	$(BIN)/ruff format swabd protocols drivers hal_sim tests

@@ -23,9 +23,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from swabd.core.device import DeviceWrapper
 from swabd.core.hal import Camera, TactileFrame
@@ -223,7 +225,8 @@ class _WarmingCamera(DeviceWrapper):
             return None
         if self._frame is None or self._frame.sequence != frame.sequence:
             gain = 1.0 - self._fraction * math.exp(-frame.capture_time_s / self._tau)
-            image = cv2.convertScaleAbs(frame.image, alpha=gain)
+            # convertScaleAbs saturates to 8 bits (its stub's MatLike has no dtype)
+            image = cast("NDArray[np.uint8]", cv2.convertScaleAbs(frame.image, alpha=gain))
             self._frame = TactileFrame(image, frame.sequence, frame.capture_time_s)
         return self._frame
 

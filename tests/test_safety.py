@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swabd.control.safety import SafetyInputs, SafetySettings, SafetySupervisor
+from swabd.control.safety import ArmTracking, SafetyInputs, SafetySettings, SafetySupervisor
 from swabd.core.config import ConfigError, parse_section
 from swabd.core.faults import FaultCode
 
@@ -163,6 +163,31 @@ def test_inconsistent_limits_are_a_config_error(settings: SafetySettings) -> Non
     raw["hard_force_limit_n"] = raw["soft_force_limit_n"]
     with pytest.raises(ConfigError, match="hard_force_limit_n"):
         parse_section(SafetySettings, raw, "safety")
+
+
+def test_inverted_tracking_step_clamps_are_a_config_error() -> None:
+    raw = tomllib.loads((ROOT / "config.toml").read_text())["safety"]
+    raw["tracking_dt_min_s"] = raw["tracking_dt_max_s"] * 2.0
+    with pytest.raises(ConfigError, match="tracking_dt_min_s"):
+        parse_section(SafetySettings, raw, "safety")
+
+
+def test_the_tracking_model_steps_at_most_tracking_dt_max_s(settings: SafetySettings) -> None:
+    """After a stall the arm's response model advances by tracking_dt_max_s, not the gap."""
+
+    def expected_after(s: SafetySettings, dt_s: float) -> np.ndarray:
+        tracking = ArmTracking(s, PERIOD_S)
+        command = ("velocity", np.array([0.02, 0.0, 0.0]))
+        for _ in range(4):  # past the response delay: the command reaches the lag
+            tracking.check(healthy(last_command=command, arm_velocity_mps=np.zeros(3), dt_s=dt_s))
+        assert tracking.expected is not None
+        return tracking.expected
+
+    clamp_s = settings.tracking_dt_max_s
+    stalled = expected_after(settings, 10.0 * clamp_s)
+    assert np.allclose(stalled, expected_after(settings, clamp_s))
+    wider = dataclasses.replace(settings, tracking_dt_max_s=10.0 * clamp_s)
+    assert not np.allclose(expected_after(wider, 10.0 * clamp_s), stalled)
 
 
 def test_a_fast_rising_force_backs_off_before_the_soft_limit(settings: SafetySettings) -> None:

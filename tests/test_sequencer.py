@@ -122,6 +122,24 @@ def insert_and_touch(script: Script):
     return script.run()
 
 
+def press_until_strokes(script: Script, settings: SequencerSettings):
+    """From SAMPLE's TRANSFER of the left wall: arrive, press at the target force, settle,
+    until STROKES begins; the tool then follows the anchor (no pose target)."""
+    decision = script.last
+    arrive(script, decision.pose_target_m)
+    script.run()  # PRESS
+    force = np.array([settings.target_force_n, 0.0, 0.0])  # on the tip, from the left wall
+    script.state.update(force_tool_n=force, residual_n=0.0)
+    for _ in range(200):
+        decision = script.run()
+        if decision.step == Step.STROKES.value:
+            break
+    assert decision.step == Step.STROKES.value
+    # the tool follows the anchor exactly (admittance: the pose smoother holds no target)
+    script.state.update(motion_finished=False, motion_target_m=None)
+    return decision
+
+
 def test_idle_until_start_and_never_moves(settings: SequencerSettings) -> None:
     script = Script(settings)
     decision = script.run(50)
@@ -221,18 +239,8 @@ def test_insert_touch_then_left_area_press(settings: SequencerSettings) -> None:
 def test_strokes_count_then_the_next_area_begins(settings: SequencerSettings) -> None:
     script = Script(settings)
     prepared_gripped_located(script)
-    decision = insert_and_touch(script)
-    arrive(script, decision.pose_target_m)
-    script.run()  # PRESS
-    force = np.array([settings.target_force_n, 0.0, 0.0])  # on the tip, from the left wall
-    script.state.update(force_tool_n=force, residual_n=0.0)
-    for _ in range(200):
-        decision = script.run()
-        if decision.step == Step.STROKES.value:
-            break
-    assert decision.step == Step.STROKES.value
-    # the tool follows the anchor exactly (admittance: the pose smoother holds no target)
-    script.state.update(motion_finished=False, motion_target_m=None)
+    insert_and_touch(script)
+    decision = press_until_strokes(script, settings)
     strokes_seen = []
     for _ in range(3000):
         tip = decision.anchor_m.copy()
@@ -249,6 +257,33 @@ def test_strokes_count_then_the_next_area_begins(settings: SequencerSettings) ->
     result = script.seq.results[0]
     assert result.strokes == settings.strokes_per_area
     assert result.mean_force_n == pytest.approx(settings.target_force_n)
+
+
+@pytest.mark.parametrize("dt_max_s", [None, 0.1])
+def test_a_late_cycle_advances_the_stroke_anchor_by_at_most_stroke_dt_max_s(
+    settings: SequencerSettings, dt_max_s: float | None
+) -> None:
+    """The anchor steps stroke_speed_mps x the time since the previous cycle, that time
+    clamped to stroke_dt_max_s: after a stall it does not jump by the whole gap."""
+    if dt_max_s is not None:
+        settings = dataclasses.replace(settings, stroke_dt_max_s=dt_max_s)
+    gap_s = 0.2
+    assert settings.stroke_speed_mps * gap_s > settings.stroke_amplitude_m  # unclamped: a jump
+    script = Script(settings)
+    prepared_gripped_located(script)
+    insert_and_touch(script)
+    decision = press_until_strokes(script, settings)
+    for _ in range(2):  # the first STROKES cycle has no previous one: the anchor starts
+        script.state.update(tip_insertion_m=decision.anchor_m.copy())
+        decision = script.run()
+    before = float(decision.anchor_m[1])  # the left wall's strokes slide along y
+    script.t += gap_s - DT  # the next cycle comes gap_s after the last one
+    decision = script.run()
+    assert decision.step == Step.STROKES.value
+    step_m = settings.stroke_speed_mps * settings.stroke_dt_max_s
+    assert float(decision.anchor_m[1]) - before == pytest.approx(step_m)
+    # the admittance runs at the anchor's velocity over the clamped step
+    assert decision.feedforward_mps[1] == pytest.approx(settings.stroke_speed_mps)
 
 
 def test_fault_retracts_then_holds_until_reset(settings: SequencerSettings) -> None:

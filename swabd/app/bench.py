@@ -14,16 +14,20 @@ import json
 import statistics
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import NotRequired, TypedDict
 
 import numpy as np
 
 from drivers.camera import OpenCvCamera
 from hal_sim.camera_source import write_tactile_video
+from hal_sim.world import SimWorld
 from swabd.app.registry import Config
 from swabd.calibration.files import load_force
-from swabd.control.cycle import STAGES
+from swabd.control.cycle import STAGES, CycleRecord
 from swabd.control.loop import RealTimeLoop, RunningStats, prepare_process
+from swabd.core.hal import Camera
 from swabd.evaluation.simulate import Episode
 from swabd.log.schemas import CYCLE_FIELDS
 from swabd.log.topics import TOPIC_CYCLE
@@ -31,7 +35,60 @@ from swabd.log.writer import LogWriter
 from swabd.sensing.perception import Capture, Perception
 
 
-def _ms(values: list[float]) -> dict[str, float]:
+class Spread(TypedDict):
+    """A distribution's median, 99th percentile and maximum, ms."""
+
+    median: float
+    p99: float
+    max: float
+
+
+class StageMedians(TypedDict):
+    frame_median_ms: float
+    no_frame_median_ms: float
+
+
+class CycleBench(TypedDict):
+    """`swabd bench cycle`'s JSON line."""
+
+    extractor: str
+    cycles: int
+    frame_cycles: int
+    episodes: int
+    total_ms: Spread
+    no_frame_ms: Spread
+    stages: dict[str, StageMedians]  # per STAGES name
+
+
+class PeriodSpread(TypedDict):
+    """The loop's period error (or compute time), ms."""
+
+    median: float
+    p99: float
+    p999: float
+    max: float
+
+
+class LoopRun(TypedDict):
+    period_error_ms: PeriodSpread
+    missed_deadlines: int
+    compute_ms: NotRequired[PeriodSpread]  # the real-time loop's (not the naive one's)
+    log_dropped: NotRequired[int]  # with logging
+
+
+class LoopBench(TypedDict):
+    """`swabd bench loop`'s JSON line."""
+
+    seconds: float
+    period_ms: float
+    realtime: str
+    loop: LoopRun
+    no_logging: LoopRun
+    naive: LoopRun
+    naive_over_ours_p99: float
+
+
+def _ms(values: Sequence[float]) -> Spread:
     a = np.array(values) / 1e6
     return {
         "median": round(float(np.median(a)), 4),
@@ -40,14 +97,14 @@ def _ms(values: list[float]) -> dict[str, float]:
     }
 
 
-def bench_cycle(config: Config, min_cycles: int, seed: int) -> dict[str, object]:
+def bench_cycle(config: Config, min_cycles: int, seed: int) -> CycleBench:
     calibration = load_force(config)
     with_frame: list[list[int]] = []
     without: list[list[int]] = []
     episode = 0
     while len(with_frame) + len(without) < min_cycles:
 
-        def on_record(record, _world) -> None:
+        def on_record(record: CycleRecord, _world: SimWorld) -> None:
             target = with_frame if record.percept.measurement is not None else without
             target.append(list(record.stage_ns))
 
@@ -55,7 +112,7 @@ def bench_cycle(config: Config, min_cycles: int, seed: int) -> dict[str, object]
         episode += 1
     frame_totals = [sum(s) for s in with_frame]
     plain_totals = [sum(s) for s in without]
-    stages = {
+    stages: dict[str, StageMedians] = {
         name: {
             "frame_median_ms": round(statistics.median(s[i] for s in with_frame) / 1e6, 4),
             "no_frame_median_ms": round(statistics.median(s[i] for s in without) / 1e6, 4),
@@ -77,7 +134,9 @@ class _LoopWork:
     """One cycle's worth of real work for the loop benchmark: perception on the newest camera
     frame (extraction + Kalman) and, with logging, one cycle-sized record and its image."""
 
-    def __init__(self, config: Config, camera, writer, perception) -> None:
+    def __init__(
+        self, config: Config, camera: Camera, writer: LogWriter | None, perception: Perception
+    ) -> None:
         self.camera, self.writer, self.perception = camera, writer, perception
         sample = {"number": 0.125, "integer": 1, "boolean": False, "string": ""}
         self.template = {name: sample[kind] for name, kind in CYCLE_FIELDS.items()}
@@ -96,15 +155,20 @@ class _LoopWork:
         return True
 
 
-def _period_ms(stats) -> dict[str, float]:
+def _period_ms(stats: RunningStats) -> PeriodSpread:
     s = stats.summary()
-    return {k: round(s[k] / 1e3, 4) for k in ("median", "p99", "p999", "max")}
+    return {
+        "median": round(s["median"] / 1e3, 4),
+        "p99": round(s["p99"] / 1e3, 4),
+        "p999": round(s["p999"] / 1e3, 4),
+        "max": round(s["max"] / 1e3, 4),
+    }
 
 
-def bench_loop(config: Config, seconds: float) -> dict[str, object]:
+def bench_loop(config: Config, seconds: float) -> LoopBench:
     period = config.cycle.period_s
     cycles = int(seconds / period)
-    results: dict[str, object] = {"seconds": seconds, "period_ms": period * 1e3}
+    runs: dict[str, LoopRun] = {}
     with tempfile.TemporaryDirectory() as tmp:
         video = Path(tmp) / "tactile.avi"
         write_tactile_video(
@@ -112,7 +176,7 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
         )
         camera_settings = dataclasses.replace(config.camera, source=str(video), loop_file=True)
         status = prepare_process(config.loop)
-        results["realtime"] = status.line()
+        realtime = status.line()
         with OpenCvCamera(camera_settings) as camera:
             perception = Perception(
                 config.tactile, config.force, load_force(config), camera.negotiated()
@@ -122,7 +186,7 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
                 perception.step(time.monotonic(), camera.latest(), Capture.REFERENCE)
                 time.sleep(0.005)
             for name, logging_on in (("loop", True), ("no_logging", False), ("naive", True)):
-                writer = None
+                writer: LogWriter | None = None
                 if logging_on:
                     writer = LogWriter(Path(tmp) / f"{name}.mcap", config.log, {})
                     writer.start()
@@ -140,7 +204,7 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
                         )
                         previous = now
                         work(now)
-                    results[name] = {
+                    run: LoopRun = {
                         "period_error_ms": _period_ms(stats),
                         "missed_deadlines": missed,
                     }
@@ -149,18 +213,26 @@ def bench_loop(config: Config, seconds: float) -> dict[str, object]:
                     if writer is not None:
                         writer.gate = loop.wait_for_slack  # as the daemon does
                     loop_stats = loop.run(work, cycles=cycles)
-                    results[name] = {
+                    run = {
                         "period_error_ms": _period_ms(loop_stats.period_error_us),
                         "missed_deadlines": loop_stats.missed_deadlines,
                         "compute_ms": _period_ms(loop_stats.compute_us),
                     }
                 if writer is not None:
                     writer.finish()
-                    results[name]["log_dropped"] = writer.dropped  # type: ignore[index]  # results: JSON of object, this a dict
-    ours, naive = results["loop"], results["naive"]
-    ratio = naive["period_error_ms"]["p99"] / max(ours["period_error_ms"]["p99"], 1e-6)  # type: ignore[index]  # JSON of object: dicts
-    results["naive_over_ours_p99"] = round(ratio, 1)
-    return results
+                    run["log_dropped"] = writer.dropped
+                runs[name] = run
+    ours, naive = runs["loop"], runs["naive"]
+    ratio = naive["period_error_ms"]["p99"] / max(ours["period_error_ms"]["p99"], 1e-6)
+    return {
+        "seconds": seconds,
+        "period_ms": period * 1e3,
+        "realtime": realtime,
+        "loop": ours,
+        "no_logging": runs["no_logging"],
+        "naive": naive,
+        "naive_over_ours_p99": round(ratio, 1),
+    }
 
 
 def run_cli(
@@ -175,16 +247,19 @@ def run_cli(
     if extractor:  # --extractor: override [tactile] extractor (the model loads as configured)
         config = config.replace("tactile", extractor=extractor)
     if what == "loop":
-        result = bench_loop(config, seconds)
+        loop = bench_loop(config, seconds)
         if not as_json:
-            for name in ("loop", "no_logging", "naive"):
-                r = result[name]
+            for name, r in (
+                ("loop", loop["loop"]),
+                ("no_logging", loop["no_logging"]),
+                ("naive", loop["naive"]),
+            ):
                 e = r["period_error_ms"]
                 print(
                     f"{name:<11} period error p50 {e['median']} p99 {e['p99']} "
                     f"p99.9 {e['p999']} max {e['max']} ms, missed {r['missed_deadlines']}"
                 )
-        print(json.dumps(result))
+        print(json.dumps(loop))
         return 0
     result = bench_cycle(config, cycles, seed)
     if not as_json:

@@ -26,6 +26,7 @@ from swabd.calibration.force_fit import (
     LOADS_PER_DIRECTION,
     CalibrationReport,
     RigSession,
+    SampleSet,
     fit_and_validate,
     print_report,
     read_samples,
@@ -243,6 +244,7 @@ def calibrate_force(
         write_samples(path, data, [f"swabd force calibration samples: {data.source}"])
         print(f"{len(data.samples)} samples written to {path} ({data.source})")
         return 0
+    held: SampleSet | None  # the hold-out readings the fit is validated on (None: none)
     if sim:
         session = rig_session(config, seed, progress)
         data = session.readings(LOADS_PER_DIRECTION, jitter=False)

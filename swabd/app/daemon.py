@@ -359,7 +359,9 @@ class Daemon:
 
     # -- the loop -------------------------------------------------------------------------
     def body(self, time_s: float) -> bool:
-        cycle = self.cycle
+        cycle, loop = self.cycle, self.loop
+        if loop is None:  # the body is the loop's: only self.loop.run calls it
+            raise RuntimeError("Daemon.body called without the real-time loop")
         self._serve_operator(time_s)
         if self.stop_requested and cycle.sequencer.phase not in RESTING:
             cycle.abort("SIGTERM")
@@ -369,7 +371,7 @@ class Daemon:
                 print("swabd: safe retract did not finish in time: stopping here", file=sys.stderr)
                 self.arm.stop()
                 return False
-        cycle.deadline_misses = self.loop.stats.consecutive_misses
+        cycle.deadline_misses = loop.stats.consecutive_misses
         record = cycle.step(time_s)
         self.logger.record(record)
         phase = record.decision.phase
@@ -385,7 +387,7 @@ class Daemon:
                 # sampling after sampling does not grow. Under a millisecond: the start-up heap
                 # is frozen, only this task's objects are scanned.
                 self.collected_objects += gc.collect()
-        if self.loop.stats.consecutive_misses == 0 and record.fault_code not in WATCHDOG_WITHHELD:
+        if loop.stats.consecutive_misses == 0 and record.fault_code not in WATCHDOG_WITHHELD:
             self.notifier.watchdog_tick(time_s)  # only while the cycle is healthy
         # keep running until a requested stop finds the arm holding outside the mouth
         return not (self.stop_requested and cycle.sequencer.phase in RESTING)

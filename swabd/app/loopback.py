@@ -39,7 +39,7 @@ from swabd.app.ctl import ControlClient, ControlError
 from swabd.app.registry import Config
 from swabd.control.sequencer import Phase
 from swabd.core.faults import FaultCode, code_of, stops_at_once
-from swabd.evaluation.simulate import EpisodeScore, _human_summary, summarise
+from swabd.evaluation.simulate import EpisodeResult, EpisodeScore, _human_summary, summarise
 from swabd.log.info import info
 from swabd.log.reader import LogReader, payload_object
 from swabd.log.topics import TOPIC_CYCLE
@@ -404,7 +404,7 @@ def score_sampling(
     episode: int,
     seed: int,
     timed_out: bool = False,
-):
+) -> EpisodeResult:
     """One sampling's :class:`~swabd.evaluation.simulate.EpisodeResult` from its cycle records
     and the truth (see docs/daemon.md for each field)."""
     score = EpisodeScore(config)

@@ -43,7 +43,7 @@ from swabd.app.loopback import (
 )
 from swabd.app.registry import Config
 from swabd.core.errors import LogError
-from swabd.evaluation.simulate import summarise
+from swabd.evaluation.simulate import EpisodeResult, summarise
 
 SAMPLING_TIMEOUT_S = 90.0  # a sampling longer than this is aborted (and counted as a fault)
 RELEASED_KPA = 0.5  # the next patient is seated once the gripper is below this
@@ -229,7 +229,9 @@ def fault_after_stall(window: list[tuple[Any, ...]]) -> bool:
     )
 
 
-def _score(config: Config, log_path: str, traces: list[tuple[int, Trace]], seed: int):
+def _score(
+    config: Config, log_path: str, traces: list[tuple[int, Trace]], seed: int
+) -> tuple[list[EpisodeResult], int, str]:
     """Every sampling of the log scored against the trace of its episode, and how many of
     their faults came right after a stall."""
     if not log_path:
@@ -238,7 +240,8 @@ def _score(config: Config, log_path: str, traces: list[tuple[int, Trace]], seed:
         records = read_cycles(log_path)
     except LogError as exc:  # unreadable log: the report says why
         return [], 0, str(exc)
-    results, after_stall = [], 0
+    results: list[EpisodeResult] = []
+    after_stall = 0
     for first, last in samplings(records):
         window = records[first : last + 1]
         begin_s = window[0][0]

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from swabd.control.avf import AvfController, AvfOutput, AvfSettings
 from swabd.control.motion import CommandInterface, Motion, MotionSettings, SmoothedCommand
@@ -28,7 +29,7 @@ from swabd.control.sequencer import (
     SequencerSettings,
     TaskMode,
 )
-from swabd.core.config import param
+from swabd.core.config import param, settings_class
 from swabd.core.faults import FaultCode, stops_at_once
 from swabd.core.hal import (
     Arm,
@@ -65,7 +66,7 @@ _NAN3 = np.full(3, math.nan)
 _ZERO3 = np.zeros(3)
 
 
-@dataclass(frozen=True)
+@settings_class
 class CycleSettings:
     period_s: float = param("nominal control period (125 Hz)", min=0.001, max=0.1)
 
@@ -99,7 +100,7 @@ class CycleRecord:
     percept: Percept
     arm: ArmState | None
     pumps: PumpState | None
-    tip_insertion_m: np.ndarray | None
+    tip_insertion_m: NDArray[np.float64] | None
     avf: AvfOutput | None
     verdict: SafetyVerdict
     fault: str  # latched fault reason ("" none)
@@ -141,11 +142,11 @@ class Cycle:
         self._capture = Capture.NONE
         self._residual = math.inf
         self._avf_stale = True  # the AVF must be (re)initialised before its next step
-        self._rotvec_cache: np.ndarray | None = None
+        self._rotvec_cache: NDArray[np.float64] | None = None
         self._rotation_cache = np.eye(3)
         self.deadline_misses = 0  # consecutive; set by the real-time loop
         self._logged_frame = -1
-        self._last_command: tuple[str, np.ndarray] | None = None  # the arm tracking check
+        self._last_command: tuple[str, NDArray[np.float64]] | None = None  # the arm tracking check
 
     # -- operator --------------------------------------------------------------------------
     def start(self, time_s: float, mode: TaskMode = TaskMode.SAMPLING) -> str:
@@ -290,7 +291,7 @@ class Cycle:
         return record
 
     # -- stages ----------------------------------------------------------------------------
-    def _tip_in_insertion_frame(self, arm: ArmState | None) -> np.ndarray | None:
+    def _tip_in_insertion_frame(self, arm: ArmState | None) -> NDArray[np.float64] | None:
         frame = self.sequencer.frame
         if frame is None or arm is None:
             return None
@@ -305,7 +306,7 @@ class Cycle:
         arm: ArmState | None,
         pumps: PumpState | None,
         percept: Percept,
-        tip: np.ndarray | None,
+        tip: NDArray[np.float64] | None,
     ) -> SequencerInputs:
         mouth = self.locator.locate(time_s) if self.sequencer.phase is Phase.LOCATE else None
         return SequencerInputs(
@@ -333,9 +334,9 @@ class Cycle:
         decision: Decision,
         percept: Percept,
         arm: ArmState | None,
-        tip: np.ndarray | None,
+        tip: NDArray[np.float64] | None,
         dt_s: float,
-    ) -> tuple[AvfOutput | None, np.ndarray]:
+    ) -> tuple[AvfOutput | None, NDArray[np.float64]]:
         frame = self.sequencer.frame
         usable = (
             decision.mode is Mode.ADMITTANCE
@@ -401,7 +402,7 @@ class Cycle:
         mode: Mode,
         decision: Decision,
         arm: ArmState | None,
-        velocity_target: np.ndarray,
+        velocity_target: NDArray[np.float64],
         speed_limit: float,
         urgent: bool,
     ) -> SmoothedCommand:
@@ -423,7 +424,7 @@ class Cycle:
         arm: ArmState | None,
         pumps: PumpState | None,
         percept: Percept,
-        tip: np.ndarray | None,
+        tip: NDArray[np.float64] | None,
         link_code: FaultCode | None,
         link_fault: str,
         dt_s: float,

@@ -22,12 +22,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 from swabd.core.faults import FaultCode, escalates_during_retract
 
 
-@dataclass(frozen=True)
+@settings_class
 class SafetySettings:
     soft_force_limit_n: float = param("above this the command backs off the tissue", min=0.05)
     hard_force_limit_n: float = param("above this the sampling aborts and retracts", min=0.05)
@@ -41,11 +42,11 @@ class SafetySettings:
     )
     max_arm_age_s: float = param("arm feedback age limit", min=0.001, max=1.0)
     max_pump_age_s: float = param("pump telemetry age limit", min=0.005, max=2.0)
-    gripper_band_kpa: tuple[float, ...] = param(
-        "allowed gripper pressure once gripped [min, max]", length=2
+    gripper_band_kpa: tuple[float, float] = param(
+        "allowed gripper pressure once gripped [min, max]"
     )
-    sensor_band_kpa: tuple[float, ...] = param(
-        "allowed sensor vacuum once prepared [min, max] (negative gauge)", length=2
+    sensor_band_kpa: tuple[float, float] = param(
+        "allowed sensor vacuum once prepared [min, max] (negative gauge)"
     )
     max_depth_m: float = param("deepest allowed tip position beyond the lips", min=0.0)
     max_lateral_m: float = param("largest allowed tip distance from the insertion axis", min=0.0)
@@ -74,6 +75,14 @@ class SafetySettings:
     tracking_max_cycles: int = param(
         "cycles beyond a tracking tolerance (of the last 2n-1) -> fault", min=1, max=30
     )
+    tracking_dt_min_s: float = param(
+        "the response model's step (the time since the previous check) is at least this",
+        min=0.00001,
+        max=0.1,
+    )
+    tracking_dt_max_s: float = param(
+        "and at most this (a stall does not leap the model)", min=0.001, max=1.0
+    )
     force_prediction_horizon_s: float = param(
         "back off when the force extrapolated this far ahead exceeds the soft limit",
         min=0.0,
@@ -100,6 +109,11 @@ class SafetySettings:
             lo, hi = getattr(self, name)
             if lo >= hi:
                 raise ConfigError(f"{name} = [{lo}, {hi}]: min must be below max")
+        if self.tracking_dt_min_s > self.tracking_dt_max_s:
+            raise ConfigError(
+                f"tracking_dt_min_s = {self.tracking_dt_min_s} must be <= "
+                f"tracking_dt_max_s = {self.tracking_dt_max_s}"
+            )
         if self.speed_limit_inside_mps > self.speed_limit_outside_mps:
             raise ConfigError("speed_limit_inside_mps must not exceed speed_limit_outside_mps")
         steady_lead_s = self.arm_pose_time_constant_s + self.arm_response_delay_s
@@ -123,7 +137,7 @@ class SafetyInputs:
     in_contact_phase: bool  # INSERT / SAMPLE: the tactile channel is the safety channel
     frame_time_s: float  # capture time of the newest frame (NaN: none yet)
     invalid_frames: int  # consecutive invalid tactile frames
-    force_tool_n: np.ndarray  # (3,) estimated force on the tip
+    force_tool_n: NDArray[np.float64]  # (3,) estimated force on the tip
     force_magnitude_n: float
     force_over_range: str  # axes over range, "" when fine
     arm_time_s: float
@@ -131,16 +145,18 @@ class SafetyInputs:
     pump_time_s: float
     gripper_kpa: float
     sensor_kpa: float
-    tip_insertion_m: np.ndarray | None  # nominal tip in the insertion frame, once located
+    tip_insertion_m: NDArray[np.float64] | None  # nominal tip in the insertion frame, once located
     motion_error: str
     deadline_misses: int  # consecutive
     link_fault: str  # a device driver's own link fault ("" all healthy)
     link_code: FaultCode | None  # its link: ARM_LINK, PUMP_LINK, CAMERA_LINK (None: healthy)
     moving: bool  # a phase in which the arm moves (its tracking is checked)
     retracting: bool  # SAFE_RETRACT: a new motion fault escalates to stop
-    arm_position_m: np.ndarray | None  # measured TCP position (world)
-    arm_velocity_mps: np.ndarray | None  # measured TCP velocity (world)
-    last_command: tuple[str, np.ndarray] | None  # previous cycle's ("pose"|"velocity", value)
+    arm_position_m: NDArray[np.float64] | None  # measured TCP position (world)
+    arm_velocity_mps: NDArray[np.float64] | None  # measured TCP velocity (world)
+    last_command: (
+        tuple[str, NDArray[np.float64]] | None
+    )  # previous cycle's ("pose"|"velocity", value)
     dt_s: float  # since the previous check
 
 
@@ -151,7 +167,7 @@ class SafetyVerdict:
     escalate: str  # a new stop-class fault during SAFE_RETRACT: stop now ("" none)
     escalate_code: FaultCode | None  # its code (None: none)
     backoff: bool
-    backoff_direction: np.ndarray  # (3,) unit, tool frame, or zeros
+    backoff_direction: NDArray[np.float64]  # (3,) unit, tool frame, or zeros
     speed_limit_mps: float
 
 
@@ -200,7 +216,7 @@ class SafetySupervisor:
         self._last_force_n = force
         return force + max(self.force_rate_n_s, 0.0) * self.settings.force_prediction_horizon_s
 
-    def speed_limit(self, tip_insertion_m: np.ndarray | None) -> float:
+    def speed_limit(self, tip_insertion_m: NDArray[np.float64] | None) -> float:
         s = self.settings
         inside = tip_insertion_m is not None and float(tip_insertion_m[2]) > 0.0
         return s.speed_limit_inside_mps if inside else s.speed_limit_outside_mps
@@ -335,11 +351,11 @@ class _DelayedLag:
         self._index = 0
         self.y = np.zeros(3)
 
-    def reset(self, value: np.ndarray) -> None:
+    def reset(self, value: NDArray[np.float64]) -> None:
         self._ring[:] = value
         self.y = np.array(value, dtype=float)
 
-    def update(self, u: np.ndarray, dt_s: float, tau_s: float) -> np.ndarray:
+    def update(self, u: NDArray[np.float64], dt_s: float, tau_s: float) -> NDArray[np.float64]:
         delayed = self._ring[self._index].copy()
         self._ring[self._index] = u
         self._index = (self._index + 1) % len(self._ring)
@@ -369,7 +385,9 @@ class ArmTracking:
         self._history = 0  # bit i: beyond the tolerance i cycles ago
         self.error = 0.0  # the last error, m/s or m (logged for tuning)
         self.beyond_tolerance = False
-        self.expected: np.ndarray | None = None  # the model's velocity (m/s) or position (m)
+        self.expected: NDArray[np.float64] | None = (
+            None  # the model's velocity (m/s) or position (m)
+        )
         self.tolerance = math.nan  # the last check's, m/s or m
 
     def check(self, x: SafetyInputs) -> str:
@@ -391,7 +409,7 @@ class ArmTracking:
             # escalated every lagging retract to a stop one cycle after it began
             self._retracting, self._over, self._history = x.retracting, 0, 0
         tau = s.arm_velocity_time_constant_s if mode == "velocity" else s.arm_pose_time_constant_s
-        dt = min(max(x.dt_s, 1e-4), 0.05)
+        dt = min(max(x.dt_s, s.tracking_dt_min_s), s.tracking_dt_max_s)
         model = self._model.update(command, dt, tau)
         self.error = float(np.linalg.norm(measured - model))
         tolerance = (

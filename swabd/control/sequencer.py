@@ -49,8 +49,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 from swabd.core.faults import FaultCode
 from swabd.core.hal import MouthPose
 from swabd.core.transforms import InsertionFrame, insertion_frame, rotvec_to_matrix
@@ -93,6 +94,15 @@ class Step(enum.Enum):
     STROKES = "strokes"
 
 
+#: A pose target: (tool centre point m, rotation vector rad), world frame.
+Pose = tuple[NDArray[np.float64], NDArray[np.float64]]
+
+#: (axis, signed normal force N) -> its tactile offset (px): the force calibration's inverse.
+OffsetForForce = Callable[[int, float], float]
+
+#: the tactile error acts on every axis (x, y, z)
+ALL_AXES = (True, True, True)
+
 #: Sampling areas: contact normal axis in the insertion frame (0 x, 1 y, 2 z), the sign of the
 #: wall's direction along it, and the axis the strokes slide along.
 AREAS = {
@@ -106,7 +116,9 @@ AREAS = {
 class GripCentring:
     """The GRIP phase's centring, from the grip calibration (swabd/calibration/grip.py)."""
 
-    shift_for_offset_mm: Callable[[float, float], np.ndarray]  # blob (du, dv) px -> tool x, y
+    shift_for_offset_mm: Callable[
+        [float, float], NDArray[np.float64]
+    ]  # blob (du, dv) px -> tool x, y
     tolerance_px: float  # centred when the zero blob is this close to the sensing centre
     max_attempts: int  # grips, the first included
     max_shift_mm: float  # largest shift of one adjustment
@@ -120,7 +132,7 @@ class GripStep(enum.Enum):
     SHIFT = "shift"
 
 
-@dataclass(frozen=True)
+@settings_class
 class SequencerSettings:
     sensor_vacuum_kpa: float = param("sensor vacuum setpoint (negative gauge)", max=0.0)
     gripper_kpa: float = param("gripper pressure while holding the swab (paper: 19)", min=0.0)
@@ -145,7 +157,7 @@ class SequencerSettings:
     wall_backoff_m: float = param("side-wall sampling depth: this far in front of the touch")
     middle_backoff_m: float = param("start of middle sampling: this far in front of the touch")
     target_force_n: float = param("contact force to hold while sampling", min=0.0)
-    force_band_n: tuple[float, ...] = param("a stroke counts if its mean force is in", length=2)
+    force_band_n: tuple[float, float] = param("a stroke counts if its mean force is in")
     force_tolerance_n: float = param("PRESS settled when within this of the target", min=0.0)
     residual_epsilon: float = param("Algorithm 1's admittance residual threshold, N", min=0.0)
     direction_force_n: float = param("virtual-force offset f_o towards the wall, N", min=0.0)
@@ -153,6 +165,9 @@ class SequencerSettings:
     stroke_amplitude_m: float = param("strokes slide +- this along the wall", min=0.0)
     stroke_speed_mps: float = param("anchor speed along the wall during strokes", min=0.0)
     stroke_reach_tolerance_m: float = param("a stroke end is reached within this", min=0.0)
+    stroke_dt_max_s: float = param(
+        "the anchor's step: the time since the previous cycle, at most this", min=0.001, max=1.0
+    )
     transfer_speed_mps: float = param("tool speed of position moves inside the mouth", min=0.0)
     phase_timeout_s: float = param("any phase or area step longer than this -> fault", min=0.1)
     locate_max_age_s: float = param("a mouth detection older than this is not used", min=0.0)
@@ -176,8 +191,8 @@ class SequencerSettings:
 @dataclass(frozen=True, slots=True)
 class SequencerInputs:
     time_s: float
-    arm_position_m: np.ndarray | None  # tool centre point, world
-    arm_rotvec_rad: np.ndarray | None
+    arm_position_m: NDArray[np.float64] | None  # tool centre point, world
+    arm_rotvec_rad: NDArray[np.float64] | None
     gripper_kpa: float  # NaN when no telemetry
     sensor_kpa: float
     reference_ready: bool
@@ -186,10 +201,10 @@ class SequencerInputs:
     zero_error: str  # "" or why the zero blob could not be captured
     zero_centre_offset_px: float
     zero_offset_px: tuple[float, float]  # zero blob - sensing centre (u, v); NaN: none yet
-    force_tool_n: np.ndarray  # (3,) estimated force on the tip
-    tip_insertion_m: np.ndarray | None  # nominal tip position in the insertion frame
+    force_tool_n: NDArray[np.float64]  # (3,) estimated force on the tip
+    tip_insertion_m: NDArray[np.float64] | None  # nominal tip position in the insertion frame
     motion_finished: bool  # the pose smoother reached motion_target_m
-    motion_target_m: np.ndarray | None  # the pose smoother's current target (world)
+    motion_target_m: NDArray[np.float64] | None  # the pose smoother's current target (world)
     residual_n: float  # AVF admittance residual (Algorithm 1)
     mouth: MouthPose | None
 
@@ -201,13 +216,15 @@ class Decision:
     gripper_kpa: float
     sensor_kpa: float
     capture: Capture  # what perception should capture (or drop) now
-    pose_target_m: np.ndarray | None  # world, position mode
-    rotvec_target_rad: np.ndarray | None
+    pose_target_m: NDArray[np.float64] | None  # world, position mode
+    rotvec_target_rad: NDArray[np.float64] | None
     speed_limit_mps: float
-    desired_tactile_px: np.ndarray  # t_d, insertion frame
-    force_offset_n: np.ndarray  # f_o
-    feedforward_mps: np.ndarray  # velocity the admittance should run at (the cycle adds D ⊙ it)
-    anchor_m: np.ndarray  # x_d, insertion frame (nominal tip)
+    desired_tactile_px: NDArray[np.float64]  # t_d, insertion frame
+    force_offset_n: NDArray[np.float64]  # f_o
+    feedforward_mps: NDArray[
+        np.float64
+    ]  # velocity the admittance should run at (the cycle adds D ⊙ it)
+    anchor_m: NDArray[np.float64]  # x_d, insertion frame (nominal tip)
     restart_admittance: bool  # bumpless (re)initialisation of the AVF this cycle
     integrate: bool  # the AVF's integral acts (held while travelling towards a wall)
     compliant: tuple[bool, bool, bool]  # axes on which the tactile error acts (x, y, z)
@@ -232,6 +249,15 @@ class AreaResult:
 
 class Sequencer:
     """The sampling task. `offset_for_force` maps a normal force to its tactile offset (px)."""
+
+    # Task state that may be None, (re)set by _clear_task; declared here because the operator
+    # methods above it assign some of it.
+    _pending: Phase | None  # the phase the next step enters (a fault, a finish), None: none
+    _phase_start_s: float  # NaN until the first step of a phase entered without a time
+    _retract_target: NDArray[np.float64] | None  # leaving the mouth: the stand-off (planned)
+    _axis_target: NDArray[np.float64] | None  # leaving: back to the axis first
+    _retract_from_inside: bool | None  # SAFE_RETRACT: was the tip in the mouth (None: unknown)
+    _shift_target: Pose | None  # GRIP's centring shift of the open gripper
 
     def __init__(
         self,
@@ -335,7 +361,7 @@ class Sequencer:
 
     # -- helpers ---------------------------------------------------------------------------
     def _clear_task(self) -> None:
-        self._pending: Phase | None = None
+        self._pending = None
         self._phase_start_s = math.nan
         self._step_start_s = math.nan
         self._settled_since = math.nan
@@ -348,14 +374,14 @@ class Sequencer:
         self._stroke_force_sum = 0.0
         self._stroke_samples = 0
         self._touch_depth_m = math.nan
-        self._retract_target: np.ndarray | None = None
-        self._axis_target: np.ndarray | None = None  # leaving: back to the axis first
-        self._retract_from_inside: bool | None = None  # SAFE_RETRACT: was the tip in the mouth
+        self._retract_target = None
+        self._axis_target = None
+        self._retract_from_inside = None
         self._vacuum_settled = False
         self._grip_step = GripStep.GRIP
         self.regrips = 0  # centring regrips made in this task
         self._shift_tool_m = self._zero3
-        self._shift_target: tuple[np.ndarray, np.ndarray] | None = None
+        self._shift_target = None
         self._last_time_s = math.nan
         self.results = []
 
@@ -370,7 +396,7 @@ class Sequencer:
         if phase is Phase.SAFE_RETRACT:  # plan the way out afresh (a RETRACT's is shallower)
             self._retract_target = self._axis_target = None
 
-    def _reached(self, x: SequencerInputs, target: tuple[np.ndarray, np.ndarray]) -> bool:
+    def _reached(self, x: SequencerInputs, target: Pose) -> bool:
         """The pose smoother has finished *this* target and the arm is there."""
         return (
             x.motion_finished
@@ -392,21 +418,73 @@ class Sequencer:
             self._settled_since = time_s
         return time_s - self._settled_since >= self.s.settle_s
 
+    # A decision is made by one of three constructors, one per mode, each taking everything
+    # its mode commands; what a mode does not command is zero (no pose, no references).
+    def _stop(self, gripper_kpa: float, capture: Capture) -> Decision:
+        """Hold where the arm is (brake)."""
+        zero = self._zero3
+        return self._decision(
+            Mode.STOP, gripper_kpa, capture, None, 0.0, zero, zero, zero, zero, True, ALL_AXES
+        )
+
+    def _move(self, gripper_kpa: float, pose: Pose, speed_mps: float) -> Decision:
+        """Position mode: the pose smoother to ``pose`` (world) at up to ``speed_mps``."""
+        zero = self._zero3
+        return self._decision(
+            Mode.POSITION,
+            gripper_kpa,
+            Capture.NONE,
+            pose,
+            speed_mps,
+            zero,
+            zero,
+            zero,
+            zero,
+            True,
+            ALL_AXES,
+        )
+
+    def _admittance(
+        self,
+        gripper_kpa: float,
+        t_d: NDArray[np.float64],
+        f_o: NDArray[np.float64],
+        anchor: NDArray[np.float64],
+        feedforward: NDArray[np.float64],
+        integrate: bool,
+        compliant: tuple[bool, bool, bool],
+    ) -> Decision:
+        """Admittance mode with the AVF's references (insertion frame); the speed limit is the
+        transfer speed inside the mouth."""
+        return self._decision(
+            Mode.ADMITTANCE,
+            gripper_kpa,
+            Capture.NONE,
+            None,
+            self.s.transfer_speed_mps,
+            t_d,
+            f_o,
+            feedforward,
+            anchor,
+            integrate,
+            compliant,
+        )
+
     def _decision(
         self,
         mode: Mode,
-        *,
-        gripper_kpa: float = 0.0,
-        capture: Capture = Capture.NONE,
-        pose: tuple[np.ndarray, np.ndarray] | None = None,
-        speed_mps: float = 0.0,
-        t_d: np.ndarray | None = None,
-        f_o: np.ndarray | None = None,
-        anchor: np.ndarray | None = None,
-        feedforward: np.ndarray | None = None,
-        integrate: bool = True,
-        compliant: tuple[bool, bool, bool] = (True, True, True),
+        gripper_kpa: float,
+        capture: Capture,
+        pose: Pose | None,
+        speed_mps: float,
+        t_d: NDArray[np.float64],
+        f_o: NDArray[np.float64],
+        feedforward: NDArray[np.float64],
+        anchor: NDArray[np.float64],
+        integrate: bool,
+        compliant: tuple[bool, bool, bool],
     ) -> Decision:
+        """The decision with the sequencer's own state (phase, vacuum, area, event) added."""
         area = self.s.areas[self._area_index] if self.phase is Phase.SAMPLE else ""
         result = self.results[-1] if self.results and self.phase is Phase.SAMPLE else None
         return Decision(
@@ -422,10 +500,10 @@ class Sequencer:
             pose_target_m=None if pose is None else pose[0],
             rotvec_target_rad=None if pose is None else pose[1],
             speed_limit_mps=speed_mps,
-            desired_tactile_px=self._zero3 if t_d is None else t_d,
-            force_offset_n=self._zero3 if f_o is None else f_o,
-            feedforward_mps=self._zero3 if feedforward is None else feedforward,
-            anchor_m=self._zero3 if anchor is None else anchor,
+            desired_tactile_px=t_d,
+            force_offset_n=f_o,
+            feedforward_mps=feedforward,
+            anchor_m=anchor,
             restart_admittance=self._restart,
             integrate=integrate,
             compliant=compliant,
@@ -443,7 +521,7 @@ class Sequencer:
 
     # -- phases ----------------------------------------------------------------------------
     def _do_idle(self, x: SequencerInputs) -> Decision:
-        return self._decision(Mode.STOP)
+        return self._stop(0.0, Capture.NONE)
 
     def _do_prepare(self, x: SequencerInputs) -> Decision:
         if self._timed_out(x):
@@ -451,18 +529,18 @@ class Sequencer:
         if not self._vacuum_settled:
             settled = abs(x.sensor_kpa - self.s.sensor_vacuum_kpa) <= self.s.pressure_tolerance_kpa
             self._vacuum_settled = self._settled(settled, x.time_s)
-            return self._decision(Mode.STOP)
+            return self._stop(0.0, Capture.NONE)
         if x.reference_error:  # e.g. it does not match the calibrated reference
             return self._fail(x, f"PREPARE: {x.reference_error}")
         if x.reference_ready and self._standby:
             self._standby = False
             self._hold_vacuum = True
             self._enter(Phase.IDLE, x.time_s)
-            return self._decision(Mode.STOP)
+            return self._stop(0.0, Capture.NONE)
         if x.reference_ready:
             self._enter(Phase.GRIP, x.time_s)
-            return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
-        return self._decision(Mode.STOP, capture=Capture.REFERENCE)
+            return self._stop(self.s.gripper_kpa, Capture.NONE)
+        return self._stop(0.0, Capture.REFERENCE)
 
     def _do_grip(self, x: SequencerInputs) -> Decision:
         g = self.s.gripper_kpa
@@ -479,9 +557,9 @@ class Sequencer:
             return self._fail(x, f"GRIP: {x.zero_error}")
         settled = abs(x.gripper_kpa - g) <= self.s.pressure_tolerance_kpa
         if not self._settled(settled, x.time_s):
-            return self._decision(Mode.STOP, gripper_kpa=g)
+            return self._stop(g, Capture.NONE)
         if not x.zero_ready:
-            return self._decision(Mode.STOP, gripper_kpa=g, capture=Capture.ZERO)
+            return self._stop(g, Capture.ZERO)
         c = self.grip
         if (
             c is not None
@@ -498,7 +576,7 @@ class Sequencer:
         if self.task_mode is TaskMode.COMPLIANCE:
             return self._begin_compliance(x)
         self._enter(Phase.LOCATE, x.time_s)
-        return self._decision(Mode.STOP, gripper_kpa=g)
+        return self._stop(g, Capture.NONE)
 
     def _next_grip_step(self, step: GripStep, time_s: float) -> None:
         """A GRIP sub-step begins: its own timeout and settling, as SAMPLE's steps."""
@@ -522,12 +600,12 @@ class Sequencer:
             f"grip: swab {x.zero_centre_offset_px:.1f} px off-centre; regrip {self.regrips} "
             f"after a shift of ({shift_mm[0]:+.2f}, {shift_mm[1]:+.2f}) mm"
         )
-        return self._decision(Mode.STOP, capture=Capture.RELEASE)
+        return self._stop(0.0, Capture.RELEASE)
 
     def _grip_release(self, x: SequencerInputs) -> Decision:
         released = x.gripper_kpa <= self.s.regrip_release_kpa
         if not self._settled(released, x.time_s) or x.arm_position_m is None:
-            return self._decision(Mode.STOP, capture=Capture.RELEASE)
+            return self._stop(0.0, Capture.RELEASE)
         assert x.arm_rotvec_rad is not None
         rotation = rotvec_to_matrix(x.arm_rotvec_rad)
         target = x.arm_position_m + rotation @ self._shift_tool_m
@@ -539,10 +617,8 @@ class Sequencer:
         assert self._shift_target is not None
         if self._reached(x, self._shift_target):
             self._next_grip_step(GripStep.GRIP, x.time_s)  # grip again: settle, new zero blob
-            return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
-        return self._decision(
-            Mode.POSITION, pose=self._shift_target, speed_mps=self.s.regrip_speed_mps
-        )
+            return self._stop(self.s.gripper_kpa, Capture.NONE)
+        return self._move(0.0, self._shift_target, self.s.regrip_speed_mps)
 
     @property
     def moving(self) -> bool:
@@ -555,12 +631,12 @@ class Sequencer:
             return self._fail(x, "LOCATE timed out: no mouth detection")
         mouth = x.mouth
         if mouth is None or x.time_s - mouth.capture_time_s > self.s.locate_max_age_s:
-            return self._decision(Mode.STOP, gripper_kpa=g)
+            return self._stop(g, Capture.NONE)
         self.frame = insertion_frame(mouth.point_m, mouth.axis)
         self._enter(Phase.APPROACH, x.time_s)
         return self._do_approach(x)
 
-    def _tool_pose_for_tip(self, tip_insertion_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _tool_pose_for_tip(self, tip_insertion_m: NDArray[np.float64]) -> Pose:
         """World TCP pose that puts the nominal tip at `tip_insertion_m`, tool along the axis."""
         assert self.frame is not None
         tcp = tip_insertion_m - np.array([0.0, 0.0, self.s.tip_offset_m])
@@ -574,9 +650,7 @@ class Sequencer:
         if self._reached(x, target):
             self._enter(Phase.INSERT, x.time_s)
             return self._do_insert(x)
-        return self._decision(
-            Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.approach_speed_mps
-        )
+        return self._move(g, target, self.s.approach_speed_mps)
 
     def _do_insert(self, x: SequencerInputs) -> Decision:
         g = self.s.gripper_kpa
@@ -599,14 +673,8 @@ class Sequencer:
         # fast through the mouth, slow where the posterior wall may be (gentle touch)
         slow = tip[2] >= self.s.insert_slow_depth_m
         speed = self.s.insert_slow_speed_mps if slow else self.s.insert_speed_mps
-        return self._decision(
-            Mode.ADMITTANCE,
-            gripper_kpa=g,
-            speed_mps=self.s.transfer_speed_mps,
-            t_d=self._zero3,
-            anchor=anchor,
-            feedforward=np.array([0.0, 0.0, speed]),
-        )
+        feedforward = np.array([0.0, 0.0, speed])
+        return self._admittance(g, self._zero3, self._zero3, anchor, feedforward, True, ALL_AXES)
 
     # -- SAMPLE ----------------------------------------------------------------------------
     def _begin_area(self, time_s: float) -> None:
@@ -627,7 +695,7 @@ class Sequencer:
         self._settled_since = math.nan
         self.results.append(AreaResult(area))
 
-    def _area_start(self, area: str) -> np.ndarray:
+    def _area_start(self, area: str) -> NDArray[np.float64]:
         depth = self._touch_depth_m - (
             self.s.middle_backoff_m if area == "middle" else self.s.wall_backoff_m
         )
@@ -660,9 +728,7 @@ class Sequencer:
         if self._step is Step.TRANSFER:
             pose = self._tool_pose_for_tip(start)
             if not self._reached(x, pose):
-                return self._decision(
-                    Mode.POSITION, gripper_kpa=g, pose=pose, speed_mps=self.s.transfer_speed_mps
-                )
+                return self._move(g, pose, self.s.transfer_speed_mps)
             self._next_step(Step.PRESS, x.time_s)
 
         t_d = np.zeros(3)
@@ -685,7 +751,7 @@ class Sequencer:
                 self._stroke_samples = 0
             # hold the integral until the wall is felt: no windup during the free travel
             touching = normal_force >= self.s.touch_force_n
-            return self._admittance(g, t_d, f_o, anchor, integrate=touching)
+            return self._admittance(g, t_d, f_o, anchor, self._zero3, touching, ALL_AXES)
 
         # STROKES: the anchor slides towards the current end at stroke speed, the admittance
         # runs at the anchor's velocity (feedforward) and the spring S removes the lag
@@ -720,35 +786,15 @@ class Sequencer:
             self._step_start_s = x.time_s  # each stroke has its own timeout
             if result.strokes >= self.s.strokes_per_area:
                 return self._finish_area(x)
-        return self._admittance(g, t_d, f_o, anchor, feedforward, compliant=compliant)
+        return self._admittance(g, t_d, f_o, anchor, feedforward, True, compliant)
 
     def _dt(self, x: SequencerInputs) -> float:
-        """Time since the previous cycle (0 on the first), bounded like the AVF's Δt."""
+        """Time since the previous cycle (0 on the first), at most ``stroke_dt_max_s``."""
         last = self._last_time_s
         self._last_time_s = x.time_s
-        return 0.0 if math.isnan(last) else max(0.0, min(0.05, x.time_s - last))
-
-    def _admittance(
-        self,
-        g: float,
-        t_d: np.ndarray,
-        f_o: np.ndarray,
-        anchor: np.ndarray,
-        feedforward: np.ndarray | None = None,
-        integrate: bool = True,
-        compliant: tuple[bool, bool, bool] = (True, True, True),
-    ) -> Decision:
-        return self._decision(
-            Mode.ADMITTANCE,
-            gripper_kpa=g,
-            speed_mps=self.s.transfer_speed_mps,
-            t_d=t_d,
-            f_o=f_o,
-            anchor=anchor,
-            feedforward=feedforward,
-            integrate=integrate,
-            compliant=compliant,
-        )
+        if math.isnan(last):
+            return 0.0
+        return max(0.0, min(self.s.stroke_dt_max_s, x.time_s - last))
 
     def _finish_area(self, x: SequencerInputs) -> Decision:
         self._area_index += 1
@@ -761,7 +807,7 @@ class Sequencer:
         return self._do_sample(x)
 
     # -- leaving ---------------------------------------------------------------------------
-    def _out_of_mouth_target(self, x: SequencerInputs) -> tuple[np.ndarray, np.ndarray] | None:
+    def _out_of_mouth_target(self, x: SequencerInputs) -> Pose | None:
         """Where leaving the mouth goes now: back to the insertion axis at the current depth
         when the tip is off it (a straight diagonal out from a side wall would cross the teeth
         with the swab still bent), then straight back along the axis to the stand-off."""
@@ -799,13 +845,11 @@ class Sequencer:
             return self._fail(x, "RETRACT: no arm state")
         if self._reached(x, target):
             self._enter(Phase.DONE, x.time_s)
-            return self._decision(Mode.STOP, gripper_kpa=g)
-        return self._decision(
-            Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.transfer_speed_mps
-        )
+            return self._stop(g, Capture.NONE)
+        return self._move(g, target, self.s.transfer_speed_mps)
 
     def _do_done(self, x: SequencerInputs) -> Decision:
-        return self._decision(Mode.STOP, gripper_kpa=self.s.gripper_kpa)
+        return self._stop(self.s.gripper_kpa, Capture.NONE)
 
     def _do_safe_retract(self, x: SequencerInputs) -> Decision:
         # Keep holding the swab: dropping it in the throat is worse than any fault.
@@ -818,10 +862,8 @@ class Sequencer:
             self._retract_from_inside = inside and self.task_mode is TaskMode.SAMPLING
         if target is None or not self._retract_from_inside or self._reached(x, target):
             self._enter(Phase.HOLD, x.time_s)
-            return self._decision(Mode.STOP, gripper_kpa=g)
-        return self._decision(
-            Mode.POSITION, gripper_kpa=g, pose=target, speed_mps=self.s.transfer_speed_mps
-        )
+            return self._stop(g, Capture.NONE)
+        return self._move(g, target, self.s.transfer_speed_mps)
 
     # -- the force-compliance task ------------------------------------------------------------
     def _begin_compliance(self, x: SequencerInputs) -> Decision:
@@ -839,21 +881,15 @@ class Sequencer:
         g = self.s.gripper_kpa
         if x.time_s - self._phase_start_s >= self.s.compliance_duration_s:
             self._enter(Phase.DONE, x.time_s)
-            return self._decision(Mode.STOP, gripper_kpa=g)
+            return self._stop(g, Capture.NONE)
         # zero blob desired on every axis, anchored where COMPLY began (x_d = 0): the AVF's
         # integral carries the arm along a push and holds it where the push ends
-        return self._decision(
-            Mode.ADMITTANCE,
-            gripper_kpa=g,
-            speed_mps=self.s.transfer_speed_mps,
-            t_d=self._zero3,
-            anchor=self._zero3,
-            compliant=(True, True, True),
-        )
+        zero = self._zero3
+        return self._admittance(g, zero, zero, zero, zero, True, ALL_AXES)
 
     def _do_hold(self, x: SequencerInputs) -> Decision:
         g = self.s.gripper_kpa if x.gripper_kpa > 0.5 * self.s.gripper_kpa else 0.0
-        return self._decision(Mode.STOP, gripper_kpa=g)
+        return self._stop(g, Capture.NONE)
 
 
 #: Each phase's handler: the phase's decision for this cycle (a test keeps every phase in it).
@@ -871,9 +907,3 @@ PHASE_HANDLERS: dict[Phase, Callable[[Sequencer, SequencerInputs], Decision]] = 
     Phase.HOLD: Sequencer._do_hold,
     Phase.COMPLY: Sequencer._do_comply,
 }
-
-
-class OffsetForForce:
-    """Protocol-like callable type: (axis, signed force N) -> tactile offset px."""
-
-    def __call__(self, axis: int, force_n: float) -> float: ...

@@ -25,13 +25,14 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 @dataclass(frozen=True, slots=True)
 class TactileFrame:
     """One camera image of the sensor film (BGR uint8, H x W x 3)."""
 
-    image: np.ndarray
+    image: NDArray[np.uint8]
     sequence: int
     capture_time_s: float
 
@@ -40,9 +41,9 @@ class TactileFrame:
 class ArmState:
     """The arm's measured tool pose and velocity."""
 
-    position_m: np.ndarray  # (3,) tool centre point in world
-    rotvec_rad: np.ndarray  # (3,) tool orientation in world
-    velocity_mps: np.ndarray  # (3,) tool linear velocity in world
+    position_m: NDArray[np.float64]  # (3,) tool centre point in world
+    rotvec_rad: NDArray[np.float64]  # (3,) tool orientation in world
+    velocity_mps: NDArray[np.float64]  # (3,) tool linear velocity in world
     enabled: bool
     capture_time_s: float
 
@@ -60,8 +61,8 @@ class PumpState:
 class MouthPose:
     """A detected sampling point (the lips' centre) and insertion direction, world frame."""
 
-    point_m: np.ndarray  # (3,)
-    axis: np.ndarray  # (3,) unit vector into the mouth
+    point_m: NDArray[np.float64]  # (3,)
+    axis: NDArray[np.float64]  # (3,) unit vector into the mouth
     capture_time_s: float
 
 
@@ -135,11 +136,13 @@ class Arm(Device, Protocol):
         """Stop now: zero velocity, hold position."""
         ...
 
-    def command_velocity(self, velocity_mps: np.ndarray) -> None:
+    def command_velocity(self, velocity_mps: NDArray[np.float64]) -> None:
         """Stream a Cartesian tool velocity (world frame); orientation is held."""
         ...
 
-    def command_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
+    def command_pose(
+        self, position_m: NDArray[np.float64], rotvec_rad: NDArray[np.float64]
+    ) -> None:
         """Stream a tool pose setpoint (already smoothed by the caller)."""
         ...
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import TypedDict
 
 import numpy as np
 
@@ -48,6 +48,32 @@ MIN_TRAVEL_M = 0.5e-3  # travel that counts as moved: ~50x the arm feedback nois
 MAX_DIRECTION_ERROR_DEG = 30.0
 
 
+class TouchReport(TypedDict):
+    force_n: float
+    travel_mm: float
+    direction_error_deg: float
+    moved: bool
+
+
+class DirectionReport(TypedDict):
+    min_force_n: float | None  # the smallest touch the arm followed (None: it never moved)
+    direction_error_deg: float | None  # that touch's
+    touches: list[TouchReport]
+
+
+class ComplianceReport(TypedDict):
+    """The run's JSON line (``swabd sim --scenario compliance``, docs/sampling.md)."""
+
+    scenario: str
+    seed: int
+    phase: str
+    fault: str
+    peak_force_n: float
+    idle_drift_mm: float | None  # None: COMPLY never ran for SETTLE_S
+    worst_min_force_n: float | None  # over the directions (None: one never moved)
+    directions: dict[str, DirectionReport]
+
+
 @dataclass
 class Touch:
     direction: str
@@ -62,7 +88,7 @@ class Touch:
         return self.travel_m >= MIN_TRAVEL_M and self.direction_error_deg <= MAX_DIRECTION_ERROR_DEG
 
 
-def run_scenario(config: EpisodeConfig, seed: int) -> dict[str, object]:
+def run_scenario(config: EpisodeConfig, seed: int) -> ComplianceReport:
     """One seeded compliance run: per direction, touches of rising force until one moves the
     arm the right way (then the next direction); the task ends when the script does."""
     config = config.replace("sequencer", compliance_duration_s=MAX_RUN_S)
@@ -117,7 +143,7 @@ def run_scenario(config: EpisodeConfig, seed: int) -> dict[str, object]:
         still_since_s = math.nan
 
     result = episode.run(on_record, max_time_s=MAX_RUN_S)
-    per_direction: dict[str, dict[str, object]] = {}
+    per_direction: dict[str, DirectionReport] = {}
     for name in DIRECTIONS:
         mine = [t for t in touches if t.direction == name and not math.isnan(t.travel_m)]
         first = next((t for t in mine if t.moved), None)
@@ -135,6 +161,7 @@ def run_scenario(config: EpisodeConfig, seed: int) -> dict[str, object]:
             ],
         }
     found = [d["min_force_n"] for d in per_direction.values()]
+    followed = [f for f in found if f is not None]
     return {
         "scenario": "compliance",
         "seed": seed,
@@ -143,7 +170,7 @@ def run_scenario(config: EpisodeConfig, seed: int) -> dict[str, object]:
         "peak_force_n": round(result.peak_force_n, 4),
         # arm travel over the settle time before the first touch, nothing touching
         "idle_drift_mm": round(idle_drift_m * 1e3, 3) if math.isfinite(idle_drift_m) else None,
-        "worst_min_force_n": None if None in found else max(found),
+        "worst_min_force_n": max(followed) if len(followed) == len(found) else None,
         "directions": per_direction,
     }
 
@@ -151,8 +178,7 @@ def run_scenario(config: EpisodeConfig, seed: int) -> dict[str, object]:
 def run_cli(config: EpisodeConfig, seed: int, as_json: bool) -> int:
     report = run_scenario(config, seed)
     if not as_json:
-        directions = cast("dict[str, dict[str, Any]]", report["directions"])  # its shape, above
-        for name, row in directions.items():
+        for name, row in report["directions"].items():
             f, e = row["min_force_n"], row["direction_error_deg"]
             shown = f"{f:.4f} N, direction error {e:.1f} deg" if f is not None else "never moved"
             print(f"{name:<8} smallest touch followed: {shown}")

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
 
@@ -23,7 +23,8 @@ from swabd.core.device import DeviceWrapper
 from swabd.core.hal import ArmState, PumpState, TactileFrame
 
 if TYPE_CHECKING:
-    from hal_sim.devices import SimDevices
+    from hal_sim.devices import SimArm, SimCamera, SimDevices, SimPumps
+    from hal_sim.renderer import BlobTruth
     from hal_sim.world import SimWorld
     from swabd.control.cycle import CycleConfig, CycleRecord
 
@@ -54,6 +55,20 @@ LAG_SPIKE_FOR_S = 1.0  # for this long
 LIGHTING_GAIN = 1.4
 STALL_CYCLES = 6  # a 48 ms stall of the control process
 OVER_PRESSURE_KPA = 35.0  # a regulator stuck on, below the firmware's ceiling
+
+
+class FaultReport(TypedDict):
+    """One episode's fault: what was injected, whether and how the core saw it, the outcome."""
+
+    kind: str
+    injected: bool  # the onset came before the episode ended
+    onset_s: float | None  # None: not injected
+    observable: bool
+    detected: bool
+    detected_by: str  # the core's first reaction ("" none)
+    detect_latency_cycles: float | None  # from observable to detected (None: not both)
+    retracted: bool  # ended in HOLD with the tip outside the mouth
+    hold: bool  # ended in HOLD
 
 
 @dataclass(frozen=True)
@@ -203,7 +218,7 @@ class FaultInjector:
             self.observe()
 
     # -- report -----------------------------------------------------------------------------
-    def report(self, final_phase: str, tip_outside: bool) -> dict[str, object]:
+    def report(self, final_phase: str, tip_outside: bool) -> FaultReport:
         latency = math.nan
         if not math.isnan(self.detected_s) and not math.isnan(self.observable_s):
             latency = max(0.0, (self.detected_s - self.observable_s) / self.period_s)
@@ -224,7 +239,7 @@ class FaultInjector:
 class FaultyCamera(DeviceWrapper):
     """The simulated camera with image faults applied to frames captured after the onset."""
 
-    def __init__(self, inner, injector: FaultInjector) -> None:
+    def __init__(self, inner: SimCamera, injector: FaultInjector) -> None:
         super().__init__(inner)
         self._inner = inner
         self._inj = injector
@@ -233,7 +248,7 @@ class FaultyCamera(DeviceWrapper):
         self._out: TactileFrame | None = None
         self._disconnected = False
 
-    def latest_truth(self):
+    def latest_truth(self) -> BlobTruth | None:
         return self._inner.latest_truth()
 
     @property
@@ -287,7 +302,7 @@ class FaultyCamera(DeviceWrapper):
 class FaultyPumps(DeviceWrapper):
     """Pump telemetry through the fault: frozen (link loss) or through a corrupted serial line."""
 
-    def __init__(self, inner, injector: FaultInjector) -> None:
+    def __init__(self, inner: SimPumps, injector: FaultInjector) -> None:
         super().__init__(inner)
         self._inner = inner
         self._inj = injector
@@ -374,7 +389,7 @@ class FaultyPumps(DeviceWrapper):
 class FaultyArm(DeviceWrapper):
     """The simulated arm with its link, its feedback or its command path broken."""
 
-    def __init__(self, inner, injector: FaultInjector) -> None:
+    def __init__(self, inner: SimArm, injector: FaultInjector) -> None:
         super().__init__(inner)
         self._inner = inner
         self._inj = injector

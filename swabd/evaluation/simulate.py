@@ -28,13 +28,14 @@ from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, Self
+from typing import Any, Protocol, Self, TypedDict
 
 import numpy as np
 
 from hal_sim.devices import make_devices
 from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import random_patient
+from hal_sim.renderer import BlobTruth
 from hal_sim.settings import SimSettings
 from hal_sim.world import SimWorld
 from swabd.calibration.common import CalibrationConfig
@@ -44,7 +45,8 @@ from swabd.control.sequencer import Phase, Step, TaskMode
 from swabd.core.config import ConfigError
 from swabd.core.errors import LogError
 from swabd.core.faults import FaultCode
-from swabd.evaluation.fault_injection import FAULT_KINDS, FaultInjector, plan_fault
+from swabd.core.hal import Arm, Camera, Pumps
+from swabd.evaluation.fault_injection import FAULT_KINDS, FaultInjector, FaultReport, plan_fault
 from swabd.evaluation.sim_locate import GivenLandmarkDetection
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.recover import recover_unfinished
@@ -77,6 +79,13 @@ class EpisodeConfig(CycleConfig, CalibrationConfig, Protocol):
         ...
 
 
+class ScoredCamera(Camera, Protocol):
+    """The camera an episode drives: a hal camera that also tells the blob it drew (the
+    simulated one, or the fault injector's in front of it), read only to score."""
+
+    def latest_truth(self) -> BlobTruth | None: ...
+
+
 @dataclass
 class EpisodeResult:
     episode: int
@@ -96,7 +105,7 @@ class EpisodeResult:
     sim_time_s: float
     wall_time_s: float
     cycle_compute_s: list[float] = field(repr=False)
-    fault_report: dict[str, object] | None = None  # --faults: what was injected and seen
+    fault_report: FaultReport | None = None  # --faults: what was injected and seen
 
 
 class EpisodeScore:
@@ -242,7 +251,9 @@ class Episode:
         self.mouth_detector = GivenLandmarkDetection(config.position)
         self.locator = SimMouthLocator(self.world, config.position, self.mouth_detector, rng)
         self.injector = None
-        camera, arm, pumps = self.devices.camera, self.devices.arm, self.devices.pumps
+        camera: ScoredCamera = self.devices.camera
+        arm: Arm = self.devices.arm
+        pumps: Pumps = self.devices.pumps
         if fault:
             fault_rng = np.random.default_rng([seed, index, zlib.crc32(fault.encode())])
             plan = plan_fault(fault, fault_rng)
@@ -485,16 +496,29 @@ def run_episodes(
     return results
 
 
-def summarise_faults(results: list[EpisodeResult]) -> dict[str, dict[str, object]]:
+class FaultRow(TypedDict):
+    """One fault kind's row of the ``--faults`` summary: counts over its episodes."""
+
+    episodes: int
+    injected: int
+    observable: int
+    detected: int
+    detect_latency_cycles: float | None  # the worst (None: nothing detected)
+    peak_force_n: float
+    retracted: int
+    hold: int
+    detected_by: dict[str, int]  # episodes per first reaction
+
+
+def summarise_faults(results: list[EpisodeResult]) -> dict[str, FaultRow]:
     """Per fault kind: injected, observable, detected, worst latency and force, outcomes."""
-    out: dict[str, dict[str, object]] = {}
+    out: dict[str, FaultRow] = {}
     for r in results:
         report = r.fault_report
         if report is None:
             continue
-        kind = str(report["kind"])
         row = out.setdefault(
-            kind,
+            report["kind"],
             {
                 "episodes": 0,
                 "injected": 0,
@@ -507,23 +531,22 @@ def summarise_faults(results: list[EpisodeResult]) -> dict[str, dict[str, object
                 "detected_by": {},
             },
         )
-        row["episodes"] += 1  # type: ignore[operator]  # a JSON row of object: an int
-        row["peak_force_n"] = round(max(float(row["peak_force_n"]), r.peak_force_n), 4)  # type: ignore[arg-type]  # a JSON row of object: a float
+        row["episodes"] += 1
+        row["peak_force_n"] = round(max(row["peak_force_n"], r.peak_force_n), 4)
         if not report["injected"]:
             continue
-        row["injected"] += 1  # type: ignore[operator]  # a JSON row of object: an int
-        row["observable"] += int(bool(report["observable"]))  # type: ignore[operator]  # a JSON row of object: an int
-        row["retracted"] += int(bool(report["retracted"]))  # type: ignore[operator]  # a JSON row of object: an int
-        row["hold"] += int(bool(report["hold"]))  # type: ignore[operator]  # a JSON row of object: an int
+        row["injected"] += 1
+        row["observable"] += int(report["observable"])
+        row["retracted"] += int(report["retracted"])
+        row["hold"] += int(report["hold"])
         if report["detected"]:
-            row["detected"] += 1  # type: ignore[operator]  # a JSON row of object: an int
+            row["detected"] += 1
             by = row["detected_by"]
-            assert isinstance(by, dict)
             by[report["detected_by"]] = by.get(report["detected_by"], 0) + 1
         latency = report["detect_latency_cycles"]
         if latency is not None:
             worst = row["detect_latency_cycles"]
-            row["detect_latency_cycles"] = latency if worst is None else max(worst, latency)  # type: ignore[call-overload]  # JSON row: int or None
+            row["detect_latency_cycles"] = latency if worst is None else max(worst, latency)
     return out
 
 

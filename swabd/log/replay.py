@@ -19,10 +19,11 @@ import base64
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from swabd.calibration.common import CalibrationConfig
 from swabd.calibration.files import grip_centring
@@ -191,7 +192,9 @@ class PixelCamera(_Device):
             image = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
             if image is None:
                 raise LogError(f"the lossless frame captured at {time_s} s does not decode")
-            self._current = TactileFrame(image, int(sequence), float(time_s))
+            # IMREAD_COLOR decodes to 8-bit BGR (the stub's MatLike has no dtype)
+            bgr = cast("NDArray[np.uint8]", image)
+            self._current = TactileFrame(bgr, int(sequence), float(time_s))
             # frames older than the one in use are never asked for again
             for old in [t for t in self._frames if t < time_s]:
                 del self._frames[old]

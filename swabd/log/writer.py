@@ -41,7 +41,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +48,7 @@ import cv2
 import numpy as np
 from mcap.writer import CompressionType, IndexType, Writer
 
-from swabd.core.config import ConfigError, param
+from swabd.core.config import ConfigError, param, settings_class
 from swabd.log import schemas
 from swabd.log.schemas import ERROR, WARNING
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_FRAME, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
@@ -65,7 +64,7 @@ _FLUSH_MARGIN_S = 0.05  # flushes start this much before flush_interval_s is up
 _MESSAGE, _IMAGE, _POSE, _EVENT, _FRAME = 0, 1, 2, 3, 4
 
 
-@dataclass(frozen=True)
+@settings_class
 class LogSettings:
     """``[log]``: the MCAP writer (swabd/log/writer.py)."""
 
