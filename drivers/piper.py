@@ -50,7 +50,6 @@ from swabd.core.hal import ArmState
 from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 _RATE_SAMPLES = 64  # reception times kept per frame id for rates()
-_BUS_STATE_CHECK_S = 0.2
 
 
 @settings_class
@@ -65,6 +64,9 @@ class PiperSettings:
     bitrate_bps: int = param("CAN bit rate (the Piper uses 1 Mbit/s)", min=10_000, max=1_000_000)
     slcan_open_delay_s: float = param("wait after opening an slcan adapter", min=0.0, max=5.0)
     receive_timeout_s: float = param("reader thread's recv timeout", min=1e-3, max=0.5)
+    bus_state_interval_s: float = param(
+        "the reader reads the interface's bus state this often", min=1e-3, max=10.0
+    )
     feedback_timeout_s: float = param("no frame / no pose for this long is a fault", min=5e-3)
     send_timeout_s: float = param("per-frame send timeout", min=0.0, max=0.05)
     max_consecutive_send_errors: int = param("failed sends in a row that fault", min=1)
@@ -426,7 +428,7 @@ class PiperArm(DeviceBase):
                 msg = bus.recv(timeout=self.s.receive_timeout_s)
                 now = self._clock()
                 if now >= next_state_check:
-                    next_state_check = now + _BUS_STATE_CHECK_S
+                    next_state_check = now + self.s.bus_state_interval_s
                     self._check_bus_state(bus)
                 if msg is not None:
                     self._on_frame(msg, now)

@@ -45,7 +45,9 @@ def circle_track(
     bare_s: float = 0.5,
 ) -> Callable[[float], BlobTruth | None]:
     """A blob moving on a circle around ``centre_px``; no blob for the first ``bare_s``
-    seconds (so a consumer can take the bare-film reference from the start of the file)."""
+    seconds (so a consumer can take the bare-film reference from the start of the file). The
+    shape of a synthetic test video (driver tests, ``swabd bench loop``), not configuration:
+    no device or patient is modelled by it."""
     cu, cv = centre_px
 
     def track(time_s: float) -> BlobTruth | None:
@@ -98,16 +100,17 @@ def write_tactile_video(
 
 class MjpegStreamServer:
     """Serves ``frame_source()`` images (BGR uint8) as an MJPEG HTTP stream at ``fps``, to any
-    number of clients, on ``host`` (loopback by default; port 0 = any free port). A None from
-    ``frame_source`` skips that tick. ``close()`` stops serving and drops the clients."""
+    number of clients, on ``host`` (loopback unless told: the simulator serves nothing beyond
+    this machine; port 0 = any free port). A None from ``frame_source`` skips that tick.
+    ``close()`` stops serving and drops the clients."""
 
     def __init__(
         self,
         frame_source: Callable[[], np.ndarray | None],
         fps: float,
+        jpeg_quality: int,
         host: str = "127.0.0.1",
         port: int = 0,
-        jpeg_quality: int = 90,
     ) -> None:
         self._stop = threading.Event()
         server = self

@@ -129,7 +129,7 @@ class SimMouthLocator(DeviceBase, Generic[FrameT]):
         return self.detection
 
     # --- for serve and evaluation ------------------------------------------------------------
-    def detect_now(self, max_frames: int = 100) -> MouthPose | None:
+    def detect_now(self, max_frames: int) -> MouthPose | None:
         """Render frames back to back at the world's current state until a target is found
         (``swabd sim-serve`` answers ``/mouth`` from it); None if none within ``max_frames``."""
         t = self.world.time_s

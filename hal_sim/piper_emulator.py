@@ -2,11 +2,11 @@
 
 ``PiperEmulator(arm_settings, bus)`` runs one thread in real time (monotonic clock). It reads
 the control frames the host sends (0x150 emergency stop / resume, 0x151 modes, 0x152-0x154
-end-pose target, 0x471 motor enable), steps an :class:`~hal_sim.dynamics.ArmModel` in 2 ms
-substeps, and sends what the real arm sends: end-pose feedback 0x2A2-0x2A4 at
-``feedback_rate_hz`` of [sim.arm] (three frames back to back from one sample), arm status
-0x2A1 and low-speed driver info 0x261-0x266 (whose bit 6 says "driver enabled") every
-``status_every`` feedback periods. The frame layouts are protocols/piper.py.
+end-pose target, 0x471 motor enable), steps an :class:`~hal_sim.dynamics.ArmModel` in
+``[sim] physics_dt_s`` substeps, and sends what the real arm sends: end-pose feedback
+0x2A2-0x2A4 at ``feedback_rate_hz`` of [sim.arm] (three frames back to back from one sample),
+arm status 0x2A1 and low-speed driver info 0x261-0x266 (whose bit 6 says "driver enabled")
+every ``status_interval_feedbacks`` feedback periods. The frame layouts are protocols/piper.py.
 
 What the arm accepts (as the real one): an end-pose target is applied only when all three
 frames 0x152, 0x153, 0x154 arrived in that order, the motors are enabled, the last 0x151 chose
@@ -45,8 +45,6 @@ from protocols import piper as pp
 from .dynamics import ArmModel
 from .settings import ArmSettings
 
-_SUBSTEP_S = 0.002
-
 
 class PiperEmulator:
     """The Piper's controller on ``bus``; ``start()`` / ``stop()`` the real-time thread."""
@@ -56,8 +54,8 @@ class PiperEmulator:
         settings: ArmSettings,
         bus: can.BusABC,
         *,
-        status_every: int = 10,
-        seed: int = 0,
+        seed: int,
+        physics_dt_s: float,
         model: ArmModel | None = None,
         lock: threading.Lock | threading.RLock | None = None,
         model_time: Callable[[], float] | None = None,
@@ -72,7 +70,8 @@ class PiperEmulator:
         self.bus = bus
         self.model = model if model is not None else ArmModel(settings)
         self._model_time = model_time
-        self._status_every = status_every
+        self._status_every = settings.status_interval_feedbacks
+        self._substep_s = physics_dt_s  # integrating a model of its own (``model`` None)
         self._rng = np.random.default_rng(seed)
         self._period = 1.0 / settings.feedback_rate_hz
         self._lock = lock if lock is not None else threading.Lock()
@@ -153,7 +152,7 @@ class PiperEmulator:
             self._model_t = self._model_time()
             return
         while self._model_t < now:
-            dt = min(_SUBSTEP_S, now - self._model_t)
+            dt = min(self._substep_s, now - self._model_t)
             self._model_t += dt
             self.model.step(self._model_t, dt)
 

@@ -82,7 +82,7 @@ class PumpMcu:
         settings: PumpMcuSettings,
         port: int | str,
         *,
-        seed: int = 0,
+        seed: int,
         clock: Callable[[], float] = time.monotonic,
         model: PumpModel | None = None,
         lock: threading.Lock | threading.RLock | None = None,

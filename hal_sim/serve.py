@@ -40,7 +40,8 @@ first, ``written`` counts all); it is sent as base64 little-endian float64, row-
 
 Time base: the world's clock is ``real_time_factor * (time.monotonic() - t0)`` seconds,
 ``t0`` = when the world thread started (reported as ``t0_monotonic_s`` in ``/truth``). The
-world thread advances it every ``step_s`` (2 ms), at most ``max_chunk_s`` per lock hold.
+world thread advances it every ``[sim.serve] world_step_s``, at most ``max_chunk_s`` per lock
+hold.
 The emulators keep their own protocol timing (telemetry rate, watchdog, feedback rate) on the
 monotonic clock and touch the shared models only under the world's lock; they never integrate
 them. Sensor noise and the MCU's vent / trip logic stay in the emulators.
@@ -73,7 +74,7 @@ from .patient import random_patient
 from .piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
 from .pump_mcu import PumpMcu, open_pty_pair
 from .renderer import TactileRenderer
-from .settings import SimSettings
+from .settings import ServeSettings, SimSettings
 from .world import SimWorld
 
 HOST = "127.0.0.1"
@@ -148,14 +149,13 @@ class _WorldRunner:
         world: SimWorld,
         lock: threading.RLock,
         real_time_factor: float,
-        step_s: float = 0.002,
-        max_chunk_s: float = 0.01,
+        settings: ServeSettings,
     ) -> None:
         self.world = world
         self.lock = lock
         self.rtf = real_time_factor
-        self.step_s = step_s
-        self.max_chunk_s = max_chunk_s
+        self.step_s = settings.world_step_s
+        self.max_chunk_s = settings.max_chunk_s
         self.t0 = time.monotonic()
         self.max_force_n = 0.0
         self.contact_time_s = 0.0
@@ -421,7 +421,7 @@ class ServeHandle:
                 self.runner.begin(world)
                 self.camera.set_world(world)
                 self.world, self.locator, self.episode = world, locator, index
-                self.mouth = mouth_detection(locator)
+                self.mouth = mouth_detection(locator, sim.serve.mouth_max_frames)
                 self.paths["mouth"] = self.mouth
         return {"ok": True, "episode": index, "seed": self.seed, "mouth": self.mouth}
 
@@ -486,10 +486,10 @@ class ServeHandle:
         self.stop()
 
 
-def mouth_detection(locator: SimMouthLocator[Any]) -> dict[str, list[float]]:
+def mouth_detection(locator: SimMouthLocator[Any], max_frames: int) -> dict[str, list[float]]:
     """The locator's detection from RGB-D frames rendered at the episode's start (swabd's
-    detector on the rendered face, world frame); ``{}`` if it found none."""
-    pose = locator.detect_now()
+    detector on the rendered face, world frame); ``{}`` if it found none in ``max_frames``."""
+    pose = locator.detect_now(max_frames)
     if pose is None:
         return {}
     return {"point_m": _floats(pose.point_m), "axis": _floats(pose.axis)}
@@ -498,8 +498,8 @@ def mouth_detection(locator: SimMouthLocator[Any]) -> dict[str, list[float]]:
 def start_serve(
     sim: SimSettings,
     make_locator: LocatorFactory,
-    seed: int = 0,
-    real_time_factor: float = 1.0,
+    seed: int,
+    real_time_factor: float,
 ) -> ServeHandle:
     """Start everything (see the module docstring); ``make_locator`` makes each episode's
     mouth locator.
@@ -514,7 +514,7 @@ def start_serve(
     renderer = TactileRenderer(sim.renderer, rng)
     locator = make_locator(world, rng)
     lock = threading.RLock()
-    runner = _WorldRunner(world, lock, real_time_factor)
+    runner = _WorldRunner(world, lock, real_time_factor, sim.serve)
     closers: list[Any] = []
 
     def model_time() -> float:
@@ -537,13 +537,21 @@ def start_serve(
         endpoint = LawicelEndpoint(slcan)
         closers.append(endpoint.shutdown)
         piper = PiperEmulator(
-            sim.arm, endpoint, seed=seed, model=world.arm, lock=lock, model_time=model_time
+            sim.arm,
+            endpoint,
+            seed=seed,
+            physics_dt_s=sim.physics_dt_s,
+            model=world.arm,
+            lock=lock,
+            model_time=model_time,
         )
         closers.append(piper.stop)
         camera = _Camera(world, lock, renderer)
         # Poll at 4x the camera rate; a poll without a new capture sends nothing, so frames
         # leave within a quarter period of their availability, one per capture.
-        stream = MjpegStreamServer(camera.frame, 4.0 * sim.camera.fps, host=HOST)
+        stream = MjpegStreamServer(
+            camera.frame, 4.0 * sim.camera.fps, sim.serve.stream_jpeg_quality, host=HOST
+        )
         closers.append(stream.close)
         handle = ServeHandle(
             paths={},
@@ -557,7 +565,7 @@ def start_serve(
             sim=sim,
             make_locator=make_locator,
             seed=seed,
-            mouth=mouth_detection(locator),
+            mouth=mouth_detection(locator, sim.serve.mouth_max_frames),
             _closers=closers,
         )
         info = _InfoServer(

@@ -203,6 +203,9 @@ class ArmSettings:
     feedback_latency_s: float = param("feedback delay after capture", min=0.0, max=0.1)
     feedback_position_noise_m: float = param("feedback position noise (std)", min=0.0)
     feedback_velocity_noise_mps: float = param("feedback velocity noise (std)", min=0.0)
+    status_interval_feedbacks: int = param(
+        "emulated Piper: arm status and driver info every this many feedback frames", min=1
+    )
 
     def validate(self) -> None:
         for i in range(3):
@@ -262,6 +265,8 @@ class RigSettings:
     gripper_kpa: float = param("gripper pressure during calibration", min=1.0, max=40.0)
     gauge_noise_n: float = param("force gauge noise (std)", min=0.0, max=0.1)
     reading_interval_s: float = param("rig time between readings (lighting drifts)", min=0.0)
+    loads_per_direction: int = param("gauge rig: loads applied along each direction", min=2)
+    load_range_n: tuple[float, float] = param("gauge rig: [least, largest] load applied")
     grip_error_max_mm: float = param("grip rig: first grip off-centre by up to +-", min=0.0)
     regrip_gain_error_fraction: float = param(
         "grip rig: a commanded shift is realised x(1 +- this), per rig", min=0.0, max=0.9
@@ -273,6 +278,11 @@ class RigSettings:
     lights_warmup_time_constant_s: float = param(
         "sensor bench: time constant of the warm-up", min=1e-3, max=60.0
     )
+
+    def validate(self) -> None:
+        lo, hi = self.load_range_n
+        if not 0.0 <= lo < hi:
+            raise ConfigError(f"load_range_n = [{lo}, {hi}]: need 0 <= least < largest")
 
 
 # --- locator.py: the simulated mouth detection ---------------------------------------------
@@ -316,6 +326,24 @@ class FaceSettings:
                 raise ConfigError(f"{name} = [{lo}, {hi}]: lower bound above upper bound")
 
 
+# --- serve.py: the simulator behind the real drivers, in real time -------------------------
+@settings_class
+class ServeSettings:
+    """[sim.serve]: ``swabd sim-serve``'s real-time world thread, camera stream and /mouth."""
+
+    world_step_s: float = param("the world thread advances the world this often", min=1e-4)
+    max_chunk_s: float = param("most world time advanced per hold of the lock", min=1e-4)
+    stream_jpeg_quality: int = param("JPEG quality of the MJPEG camera stream", min=1, max=100)
+    mouth_max_frames: int = param("/mouth: frames rendered before giving up", min=1)
+
+    def validate(self) -> None:
+        if self.max_chunk_s < self.world_step_s:
+            raise ConfigError(
+                f"max_chunk_s = {self.max_chunk_s}: must be >= world_step_s = "
+                f"{self.world_step_s} (a chunk is at least one step)"
+            )
+
+
 # --- the whole [sim] ----------------------------------------------------------------------
 @settings_class
 class SimSettings:
@@ -324,6 +352,9 @@ class SimSettings:
     physics_dt_s: float = param("physics substep (contact, arm, pumps)", min=1e-4, max=0.01)
     contact_max_iterations: int = param("Newton iterations per substep, at most", min=1, max=50)
     contact_tolerance_n: float = param("force balance accepted as equilibrium", min=1e-9, max=0.01)
+    contact_max_step_m: float = param(
+        "largest Newton step of the tip deflection (trust region)", min=1e-5, max=0.05
+    )
     renderer: RendererSettings  # tactile image appearance
     swab: SwabSettings  # swab geometry
     gripper: GripperSettings  # pneumatic fingers
@@ -338,6 +369,7 @@ class SimSettings:
     rig: RigSettings  # force-gauge calibration rig
     locator: LocatorSettings  # simulated mouth detection
     face: FaceSettings  # simulated RGB-D view of the face (mouth detection input)
+    serve: ServeSettings  # swabd sim-serve: real-time world thread, camera stream, /mouth
 
 
 @dataclass(frozen=True, eq=False)

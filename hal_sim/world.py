@@ -38,16 +38,17 @@ from .settings import SimSettings
 from .swab import SensorOptics, SwabMechanics, SwabPlacement
 from .throat import SURFACES, Throat
 
-#: largest Newton step of the tip deflection per iteration (trust region), m
-_MAX_STEP_M = 0.003
+#: draws per numpy call of a NormalStream: a batch size, not configuration (a stream's values
+#: do not depend on it: each stream has a generator of its own)
+NORMAL_BLOCK = 4096
 
 
 class NormalStream:
     """Standard normal floats from pre-drawn blocks (one numpy call per few thousand draws)."""
 
-    def __init__(self, rng: np.random.Generator, block: int = 4096) -> None:
+    def __init__(self, rng: np.random.Generator) -> None:
         self._rng = rng
-        self._block = block
+        self._block = NORMAL_BLOCK
         self._buf: list[float] = []
         self._i = 0
 
@@ -113,6 +114,7 @@ class SimWorld:
         self._dt = settings.physics_dt_s
         self._max_it = settings.contact_max_iterations
         self._tol_sq = settings.contact_tolerance_n**2
+        self._max_step_m = settings.contact_max_step_m  # the Newton trust region
 
         self._world_from_throat = patient.world_from_throat()
         self._mouth = patient.mouth_position_world_m
@@ -331,7 +333,8 @@ class SimWorld:
             # trust region: the tangential stiffness of a sliding contact is tiny, so a raw
             # Newton step can leap onto another surface; then halve until |G| decreases
             step_sq = du[0] * du[0] + du[1] * du[1] + du[2] * du[2]
-            scale = 1.0 if step_sq <= _MAX_STEP_M**2 else _MAX_STEP_M / math.sqrt(step_sq)
+            max_step = self._max_step_m
+            scale = 1.0 if step_sq <= max_step**2 else max_step / math.sqrt(step_sq)
             for _ in range(10):
                 trial = (u[0] + scale * du[0], u[1] + scale * du[1], u[2] + scale * du[2])
                 res_t = self._residual(p0, trial, dt)

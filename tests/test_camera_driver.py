@@ -470,7 +470,11 @@ def test_latest_never_blocks_and_stale_frames_fault(config) -> None:
 
 def test_live_stream_source_and_server_loss(config) -> None:
     renderer = TactileRenderer(config.sim.renderer, np.random.default_rng(5))
-    server = MjpegStreamServer(lambda: renderer.render(BlobTruth(320, 240, 14), 0.0), 30.0)
+    server = MjpegStreamServer(
+        lambda: renderer.render(BlobTruth(320, 240, 14), 0.0),
+        30.0,
+        config.sim.serve.stream_jpeg_quality,
+    )
     settings = _settings(config, server.url)
     try:
         with OpenCvCamera(settings) as camera:

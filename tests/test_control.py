@@ -183,7 +183,10 @@ def test_malformed_requests_get_an_error_and_serving_goes_on(
     assert "\n" not in replies[0]["error"] and "Traceback" not in replies[0]["error"]
     assert replies[1] == {"ok": True, "cmd": "abort"}
     # and a new connection still works
-    assert ControlClient(settings.socket_path).request("abort") == {"ok": True, "cmd": "abort"}
+    assert ControlClient(settings.socket_path, timeout_s=5.0).request("abort") == {
+        "ok": True,
+        "cmd": "abort",
+    }
     assert handler.calls == [("abort", {}), ("abort", {})]
 
 
@@ -204,7 +207,7 @@ def test_silent_and_half_requests_are_dropped_after_the_timeout(
         assert json.loads(last)["ok"] is False and "timed out" in json.loads(last)["error"]
         assert idle.recv(100) == b""
         assert time.monotonic() - started < 2.0
-    assert ControlClient(settings.socket_path).request("abort")["ok"]
+    assert ControlClient(settings.socket_path, timeout_s=5.0).request("abort")["ok"]
 
 
 def test_peer_closing_early_does_not_stop_the_server(
@@ -214,7 +217,7 @@ def test_peer_closing_early_does_not_stop_the_server(
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
             sock.connect(settings.socket_path)
             sock.sendall(b'{"cmd": "status"}\n')
-    assert ControlClient(settings.socket_path).request("abort")["ok"]
+    assert ControlClient(settings.socket_path, timeout_s=5.0).request("abort")["ok"]
 
 
 def test_client_errors_when_no_daemon(settings: ControlSettings, short_dir: Path) -> None:
@@ -243,10 +246,12 @@ def test_stale_socket_replaced_live_one_and_other_files_refused(
     stale.bind(settings.socket_path)
     stale.close()
     with ControlServer(settings, FakeHandler()):
-        assert ControlClient(settings.socket_path).request("abort")["ok"]
+        assert ControlClient(settings.socket_path, timeout_s=5.0).request("abort")["ok"]
         with pytest.raises(ControlError, match="another swabd is already listening"):
             ControlServer(settings, FakeHandler()).start()
-        assert ControlClient(settings.socket_path).request("abort")["ok"]  # left alone
+        assert ControlClient(settings.socket_path, timeout_s=5.0).request("abort")[
+            "ok"
+        ]  # left alone
     Path(settings.socket_path).write_text("keep me")
     with pytest.raises(ControlError, match="not a socket"):
         ControlServer(settings, FakeHandler()).start()
@@ -348,7 +353,7 @@ def test_queue_behind_the_server_end_to_end(settings: ControlSettings) -> None:
     loop.start()
     try:
         with ControlServer(settings, queue.submit):
-            client = ControlClient.from_settings(settings)
+            client = ControlClient(settings.socket_path, timeout_s=5.0)
             assert client.request("status") == {"ok": True, "phase": "idle"}
             assert client.request("start", reason="x") == {"ok": True, "did": "start"}
             assert client.request("reset") == {"ok": False, "error": "not faulted"}

@@ -46,7 +46,7 @@ def link(cfg, sim_arm) -> Iterator[tuple[PiperArm, PiperEmulator]]:
     channel = f"swabd-test-{uuid.uuid4().hex}"
     emu_bus = can.Bus(interface="virtual", channel=channel)
     arm_bus = can.Bus(interface="virtual", channel=channel)
-    emulator = PiperEmulator(sim_arm, emu_bus, seed=3).start()
+    emulator = PiperEmulator(sim_arm, emu_bus, seed=3, physics_dt_s=cfg.sim.physics_dt_s).start()
     arm = PiperArm(virtual_settings(cfg, channel), bus=arm_bus)
     try:
         arm.open()
@@ -269,7 +269,7 @@ def test_send_errors_are_counted_and_reported_without_blocking(cfg):
 def test_no_bus_before_open_and_commands_only_while_active(cfg, sim_arm):
     channel = f"swabd-test-{uuid.uuid4().hex}"
     emu_bus = can.Bus(interface="virtual", channel=channel)
-    emulator = PiperEmulator(sim_arm, emu_bus, seed=3).start()
+    emulator = PiperEmulator(sim_arm, emu_bus, seed=3, physics_dt_s=cfg.sim.physics_dt_s).start()
     arm = PiperArm(virtual_settings(cfg, channel))  # its own bus, opened by open()
     try:
         assert arm._bus is None and arm.link_fault() == "arm: not opened yet"
@@ -317,7 +317,7 @@ def test_slcan_over_a_pty_round_trip(cfg, sim_arm):
         pytest.skip(f"python-can slcan interface unavailable: {exc}")
     pty = open_slcan_pty()
     endpoint = LawicelEndpoint(pty)
-    emulator = PiperEmulator(sim_arm, endpoint, seed=4).start()
+    emulator = PiperEmulator(sim_arm, endpoint, seed=4, physics_dt_s=cfg.sim.physics_dt_s).start()
     settings = dataclasses.replace(cfg.arm, interface="slcan", channel=pty.device)
     arm = PiperArm(settings)  # opens can.Bus(interface="slcan") itself, at open()
     try:

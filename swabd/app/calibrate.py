@@ -23,7 +23,6 @@ from swabd.app.registry import Config
 from swabd.calibration.common import Progress, config_relative, provenance, write_atomic
 from swabd.calibration.files import force_file, load_force
 from swabd.calibration.force_fit import (
-    LOADS_PER_DIRECTION,
     CalibrationReport,
     RigSession,
     SampleSet,
@@ -212,6 +211,11 @@ def rig_session(config: Config, seed: int, progress: Callable[[str], None]) -> R
     return RigSession(config.tactile, rig, rng, config.sim.rig.gripper_kpa, seed, progress)
 
 
+def _rig_loads(config: Config) -> tuple[int, tuple[float, float]]:
+    """How many loads along each direction, over which range (``[sim.rig]``)."""
+    return config.sim.rig.loads_per_direction, config.sim.rig.load_range_n
+
+
 def simulated_force_calibration(
     config: Config, seed: int, progress: Callable[[str], None] | None = None
 ) -> CalibrationReport:
@@ -219,8 +223,8 @@ def simulated_force_calibration(
     rig readings to fit, 160 random ones to judge it."""
     progress = progress or (lambda _: None)
     session = rig_session(config, seed, progress)
-    data = session.readings(LOADS_PER_DIRECTION, jitter=False)
-    holdout = session.readings(LOADS_PER_DIRECTION, jitter=True)
+    data = session.readings(*_rig_loads(config), jitter=False)
+    holdout = session.readings(*_rig_loads(config), jitter=True)
     return fit_and_validate(config, data, holdout, progress)
 
 
@@ -239,7 +243,7 @@ def calibrate_force(
     fit, write it (to ``out`` or [force] calibration_file) unless refused."""
     if collect_sim:
         session = rig_session(config, seed, progress)
-        data = session.readings(LOADS_PER_DIRECTION, jitter=False)
+        data = session.readings(*_rig_loads(config), jitter=False)
         path = Path(collect_sim)
         write_samples(path, data, [f"swabd force calibration samples: {data.source}"])
         print(f"{len(data.samples)} samples written to {path} ({data.source})")
@@ -247,13 +251,14 @@ def calibrate_force(
     held: SampleSet | None  # the hold-out readings the fit is validated on (None: none)
     if sim:
         session = rig_session(config, seed, progress)
-        data = session.readings(LOADS_PER_DIRECTION, jitter=False)
-        held = session.readings(LOADS_PER_DIRECTION, jitter=True)
+        data = session.readings(*_rig_loads(config), jitter=False)
+        held = session.readings(*_rig_loads(config), jitter=True)
         report = fit_and_validate(config, data, held, progress)
     else:
         assert samples is not None
-        data = read_samples(samples)
-        held = read_samples(holdout) if holdout else None
+        spread_kpa = config.calibration.force.max_pressure_spread_kpa
+        data = read_samples(samples, spread_kpa)
+        held = read_samples(holdout, spread_kpa) if holdout else None
         report = fit_and_validate(config, data, held, progress)
     range_n = config.calibration.force.validation_range_n
     print_report(report, range_n)

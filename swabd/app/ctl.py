@@ -68,6 +68,9 @@ MAX_CONNECTIONS = 16
 MAX_PENDING_REPLY_BYTES = 64 * 1024
 #: sockaddr_un.sun_path is 108 bytes including the terminating NUL.
 MAX_SOCKET_PATH_BYTES = 107
+#: close() waits this long for the server thread, s: it wakes at once (a byte on its wake pipe);
+#: only a wedged thread is left behind (a daemon thread). A bound, not configuration.
+_CLOSE_WAIT_S = 2.0
 
 Handler = Callable[[str, dict[str, Any]], dict[str, Any]]
 
@@ -316,13 +319,13 @@ class ControlServer:
                 os.unlink(self.path)
         self._identity = None
 
-    def close(self, timeout_s: float = 2.0) -> None:
+    def close(self) -> None:
         """Stop the thread, close every connection and remove the socket file."""
         if self._thread is not None:
             self._stop.set()
             with contextlib.suppress(OSError):
                 os.write(self._wake_w, b"x")
-            self._thread.join(timeout_s)
+            self._thread.join(_CLOSE_WAIT_S)
             self._thread = None
         if self._sock is not None:
             self._sock.close()
@@ -691,7 +694,7 @@ class CommandQueue:
 class ControlClient:
     """Talks to a running daemon; every failure is a :class:`ControlError` with one line."""
 
-    def __init__(self, path: str, timeout_s: float = 5.0) -> None:
+    def __init__(self, path: str, timeout_s: float) -> None:
         self.path = path
         self.timeout_s = timeout_s
 

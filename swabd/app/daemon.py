@@ -84,6 +84,9 @@ WATCHDOG_WITHHELD = frozenset(
     {FaultCode.ARM_STALE, FaultCode.PUMP_STALE, FaultCode.FRAME_STALE, FaultCode.DEADLINE}
 )
 _CODES = {code.value for code in FaultCode}
+#: StateFile.close() waits this long for the last write (one small fsync'd file), s: a bound on
+#: a stuck disk at shutdown, not configuration.
+_STATE_CLOSE_WAIT_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -170,12 +173,12 @@ class StateFile:
             self._slot = content
         self._wake.set()
 
-    def close(self, timeout_s: float = 5.0) -> None:
+    def close(self) -> None:
         """Write what is pending, then stop the thread."""
         self._closing = True
         self._wake.set()
         if self._thread.is_alive():
-            self._thread.join(timeout_s)
+            self._thread.join(_STATE_CLOSE_WAIT_S)
 
     def _run(self) -> None:
         while True:

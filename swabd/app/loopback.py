@@ -13,6 +13,9 @@ on CLOCK_MONOTONIC (system-wide): the daemon's MCAP log (each cycle record's ``t
 its deadline on the monotonic clock) and the ground-truth trace ``swabd sim-serve`` records
 (``GET /trace``: world chunks and rendered frames; evaluation only, the daemon never reads
 it). docs/daemon.md ("The loopback summary") says how each field is measured and which cannot be.
+
+The waits here (start-up, HTTP, process exits) are limits of the test harness, not
+configuration: config.toml configures the daemon and the simulator under test.
 """
 
 from __future__ import annotations

@@ -45,6 +45,7 @@ from swabd.app.registry import Config
 from swabd.core.errors import LogError
 from swabd.evaluation.simulate import EpisodeResult, summarise
 
+# Limits of the soak harness, not configuration (config.toml configures what is soaked).
 SAMPLING_TIMEOUT_S = 90.0  # a sampling longer than this is aborted (and counted as a fault)
 RELEASED_KPA = 0.5  # the next patient is seated once the gripper is below this
 #: after seating the next patient, before the start: the arm model was re-homed (a jump in its
@@ -97,8 +98,8 @@ def _reset_to_idle(op: Operator, faults: Counter[str], attempts: int = 3) -> str
 def run_soak(
     config: Config,
     minutes: float,
-    seed: int = 1,
-    max_samplings: int = 0,
+    seed: int,
+    max_samplings: int,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Samplings until ``minutes`` have passed (or ``max_samplings`` are done, 0: no limit)."""

@@ -48,13 +48,8 @@ from swabd.sensing.tactile import (
 )
 
 COLUMNS = ("axis", "force_n", "dx_px", "dy_px", "dr_px", "gripper_kpa")
-#: Loads per direction: x+, x-, y+, y- and z (pushed back) -> 5 x 32 = 160 samples.
-LOADS_PER_DIRECTION = 32
-MAX_LOAD_N = 0.45  # beyond the paper's 0.35 N: the safety limits must lie inside the range
-MIN_LOAD_N = 0.01
+#: The directions loads are applied along: x+, x-, y+, y- and z (pushed back).
 DIRECTIONS = ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0), (2, -1.0))
-#: Readings of one CSV may differ in gripper pressure by this much (the regulator's ripple).
-PRESSURE_SPREAD_KPA = 0.5
 
 
 @dataclass(frozen=True)
@@ -78,8 +73,9 @@ class CalibrationReport:
 
 
 # -- CSV ---------------------------------------------------------------------------------------
-def read_samples(path: str | Path) -> SampleSet:
-    """The readings of a samples CSV; DataError with one line naming the row and column."""
+def read_samples(path: str | Path, max_pressure_spread_kpa: float) -> SampleSet:
+    """The readings of a samples CSV; DataError with one line naming the row and column (also
+    when their gripper pressures spread by more than ``max_pressure_spread_kpa``)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -137,7 +133,7 @@ def read_samples(path: str | Path) -> SampleSet:
         raise DataError(f"{path}: no samples after the header")
     first, first_line = pressures[0]
     for kpa, line in pressures:
-        if abs(kpa - first) > PRESSURE_SPREAD_KPA:
+        if abs(kpa - first) > max_pressure_spread_kpa:
             raise DataError(
                 f"{path} line {line}: column gripper_kpa: {kpa} differs from {first} "
                 f"(line {first_line}): one calibration is made at one gripper pressure"
@@ -230,15 +226,19 @@ class RigSession:
             raise DataError(f"calibration frame {frame.sequence}: no contact blob ({m.reason})")
         return m
 
-    def readings(self, per_direction: int, jitter: bool) -> SampleSet:
-        """``per_direction`` loads along each of DIRECTIONS: evenly spaced, or uniform random."""
+    def readings(
+        self, per_direction: int, load_range_n: tuple[float, float], jitter: bool
+    ) -> SampleSet:
+        """``per_direction`` loads in ``load_range_n`` along each of DIRECTIONS: evenly spaced,
+        or uniform random."""
+        least_n, largest_n = load_range_n
         samples = []
         total = per_direction * len(DIRECTIONS)
         kind = "random" if jitter else "evenly spaced"
         for axis, sign in DIRECTIONS:
-            loads = np.linspace(MIN_LOAD_N, MAX_LOAD_N, per_direction)
+            loads = np.linspace(least_n, largest_n, per_direction)
             if jitter:
-                loads = self.rng.uniform(MIN_LOAD_N, MAX_LOAD_N, per_direction)
+                loads = self.rng.uniform(least_n, largest_n, per_direction)
             for load in loads:
                 reading = self.rig.apply_force(AXES[axis], sign * float(load))
                 m = self._measure(reading.frame)

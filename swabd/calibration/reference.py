@@ -45,7 +45,10 @@ from swabd.sensing.tactile import ReferenceBuilder, ReferenceFrame, TactileSetti
 
 KIND = "swabd-bare-film-reference"
 FORMAT_VERSION = 1
-POLL_S = 0.004  # how often the capture looks for a new frame and new telemetry
+#: how often the capture looks for a new frame and new telemetry, s: a quarter of a 60 fps frame
+#: period, so no frame is missed; a poll interval, not configuration ([calibration.reference]
+#: timeout_s bounds the capture)
+POLL_S = 0.004
 
 
 class Clock(Protocol):

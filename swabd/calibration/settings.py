@@ -44,6 +44,9 @@ class ForceFitSettings:
     max_error_n: float = param("refuse a fit whose largest held-out error is above", min=0.0)
     cv_folds: int = param("cross-validation folds when no held-out file is given", min=2, max=50)
     min_samples_per_axis: int = param("fewest samples along each tool axis", min=3, max=10000)
+    max_pressure_spread_kpa: float = param(
+        "readings of one samples CSV may differ in gripper pressure by this much", min=0.0
+    )
 
     def validate(self) -> None:
         lo, hi = self.validation_range_n

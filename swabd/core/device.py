@@ -29,7 +29,9 @@ from typing import Self
 
 from swabd.core.hal import Device, Lifecycle, LifecycleError
 
-_POLL_S = 0.02  # how often wait_ready looks at a device that has no event to wait on
+#: how often wait_ready looks at a device that has no event to wait on, s: a poll interval, not
+#: configuration (the caller's timeout, e.g. [daemon] startup_timeout_s, bounds the wait)
+_POLL_S = 0.02
 
 
 class DeviceBase:

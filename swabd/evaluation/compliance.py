@@ -35,6 +35,8 @@ DIRECTIONS = {
     "back": (0.0, 0.0, -1.0),
     "forward": (0.0, 0.0, 1.0),
 }
+# The scripted test's conditions, not configuration: fixed so that runs of any configuration
+# compare (config.toml holds what is tested).
 #: Touch forces tried in order, N (the target is 0.02 N; the paper reached 0.05 N).
 TOUCH_LEVELS_N = (0.0025, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05)
 SETTLE_S = 1.0  # COMPLY running before the first touch (blob filter and AVF settled)

@@ -47,6 +47,8 @@ ARM_SILENT_KINDS = ("can_bus_off", "arm_feedback_stop", "arm_not_following")
 #: observable by the supervisor's response model of the arm (ArmTracking)
 TRACKING_KINDS = ("arm_lag_spike", "arm_not_following")
 
+# The injected faults' sizes: the test scenarios, not configuration (fixed so that runs of any
+# configuration compare).
 HEAD_SPEED_MPS = 0.05  # the issue's worst case: 50 mm/s
 HEAD_TRAVEL_S = 0.4  # then the head stops (20 mm)
 STIFFNESS_FACTOR = 2.5

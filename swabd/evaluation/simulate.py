@@ -55,8 +55,10 @@ from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration
 from swabd.sensing.position import PositionSettings
 
-FORCE_EVAL_RANGE_N = (0.05, 0.35)
-MAX_EPISODE_S = 60.0
+# The evaluation's own conditions, not configuration: config.toml holds what is evaluated, these
+# how it is judged, the same for every configuration so that runs compare.
+FORCE_EVAL_RANGE_N = (0.05, 0.35)  # force accuracy is scored over the paper's range
+MAX_EPISODE_S = 60.0  # an episode's time limit (simulated time)
 WARM_UP_S = 0.2  # devices streaming before the start command (the sampling is timed from it)
 AFTERMATH_S = 0.5  # with an injected fault, the world is watched this long after DONE/HOLD
 

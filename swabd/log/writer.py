@@ -56,8 +56,10 @@ from swabd.log.topics import TOPIC_CYCLE, TOPIC_FRAME, TOPIC_IMAGE, TOPIC_LOG, T
 IMAGE_FRAME_ID = "tactile_camera"
 POSE_FRAME_ID = "base"
 
+# The writer thread's own pacing, not configuration: [log] flush_interval_s is the guarantee
+# (everything older is on disk), these only keep it.
 _POLL_S = 0.01  # how often the writer thread looks at the queue
-_DROP_REPORT_INTERVAL_S = 1.0
+_DROP_REPORT_INTERVAL_S = 1.0  # dropped records are reported at most once a second (no flood)
 _FLUSH_MARGIN_S = 0.05  # flushes start this much before flush_interval_s is up
 
 # record kinds in the queue
