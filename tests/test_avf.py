@@ -31,6 +31,7 @@ def settings(**overrides: object) -> AvfSettings:
         "w2_learning_rate_per_n2_px": [0.02, 0.02, 0.02],
         "w3_learning_rate_per_n2_px": [0.03, 0.03, 0.03],
         "force_limit_n": [10.0, 10.0, 10.0],
+        "pid_limit_factor": 12.0,
         "mass_kg": [2.0, 2.0, 2.0],
         "damping_n_s_per_m": [4.0, 4.0, 4.0],
         "stiffness_n_per_m": [1.0, 1.0, 1.0],
@@ -152,6 +153,19 @@ def test_proportional_action_is_kept_through_saturation() -> None:
     # the error halves: a positional P would still be at 1.5 N, so the force stays bounded
     half = ctrl.step(vec(3.0), ZERO, ZERO, ZERO, ZERO, 0.01)
     assert half.virtual_force_n[0] == pytest.approx(0.5)
+
+
+def test_pid_part_is_kept_within_its_limit_through_saturation() -> None:
+    """pid_limit_factor x the bound: p = 3 N is clipped to 2 x 0.5 N, so when the error halves
+    the proportional step (-K w1 3 = -1.5 N) takes the force to the other bound."""
+    ctrl = AvfController(pi_only(w2_initial=[0.0, 0.0, 0.0], pid_limit_factor=2.0))
+    ctrl.reset(ZERO, ZERO, ZERO, ZERO, ZERO)
+    ctrl.step(vec(0.0), ZERO, ZERO, ZERO, ZERO, 0.01)
+    ctrl.step(vec(0.0), ZERO, ZERO, ZERO, ZERO, 0.01)
+    big = ctrl.step(vec(6.0), ZERO, ZERO, ZERO, ZERO, 0.01)
+    assert big.force_saturated and big.virtual_force_n[0] == pytest.approx(0.5)
+    half = ctrl.step(vec(3.0), ZERO, ZERO, ZERO, ZERO, 0.01)
+    assert half.virtual_force_n[0] == pytest.approx(-0.5)
 
 
 def test_dt_is_clamped() -> None:

@@ -52,7 +52,6 @@ from swabd.sensing.tactile import (
 
 FORMAT = "swabd-grip-calibration"
 FORMAT_VERSION = 1
-MAX_REFERENCE_REJECTS = 100  # invalid bare-film frames before the run gives up
 
 
 class GripStation(Protocol):
@@ -220,7 +219,7 @@ def centre_swab(
     station.release()
     builder = ReferenceBuilder(tactile)
     while not builder.add(station.frame()):
-        if builder.rejected > MAX_REFERENCE_REJECTS:
+        if builder.rejected > settings.max_reference_rejects:
             raise NotCentredError(f"no valid bare-film frames ({builder.last_reason})")
     extractor = ContactExtractor(tactile, builder.result({}))
     # image_to_tool points image offsets along the force on the tip; the rear end (the blob)

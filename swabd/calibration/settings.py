@@ -67,6 +67,7 @@ class GripCalibrationSettings:
     )
     max_shift_mm: float = param("largest gripper shift of one adjustment", min=0.01, max=20.0)
     max_no_contact_frames: int = param("frames without a blob after gripping before failing", min=1)
+    max_reference_rejects: int = param("invalid bare-film frames before giving up", min=1)
 
 
 @settings_class

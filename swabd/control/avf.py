@@ -21,7 +21,7 @@ first, then force):
    proportional part: resetting ``p`` to the bound (the textbook velocity-form anti-windup)
    would forget the proportional action accumulated during saturation, and the force would
    then leave the bound far too early and creep to the target on the integral alone. ``p``
-   itself is kept within ``PID_LIMIT`` times the bound.
+   itself is kept within ``pid_limit_factor`` times the bound.
 4. eq. 5 ``xdd(n) = M^-1 (f(n) - D xd(n) - S (x(n) - x_d))`` and eq. 6
    ``xd(n+1) = xd(n) + xdd(n) dt`` with the measured dt (the step between cycle times: the
    real-time loop's deadlines, so skipped deadlines count) clamped to the configured range.
@@ -58,10 +58,6 @@ from numpy.typing import NDArray
 
 from swabd.core.config import ConfigError, param, settings_class
 
-#: |p| may exceed the force bound by this factor: the proportional action held during saturation
-#: reaches K w1 e for errors of up to ~80 px (a swab moving from one wall to the other)
-PID_LIMIT = 12.0
-
 
 @settings_class(slots=True)
 class AvfSettings:
@@ -86,6 +82,9 @@ class AvfSettings:
     w2_learning_rate_per_n2_px: tuple[float, float, float] = param("v2 in eq. 4", min=0.0, max=1.0)
     w3_learning_rate_per_n2_px: tuple[float, float, float] = param("v3 in eq. 4", min=0.0, max=1.0)
     force_limit_n: tuple[float, float, float] = param("bound on |f| per axis", min=0.0, max=20.0)
+    pid_limit_factor: float = param(
+        "|p| (the PID part of f) within this many times force_limit_n", min=1.0, max=1000.0
+    )
     mass_kg: tuple[float, float, float] = param("M in eq. 5 (diagonal)", min=0.001, max=100.0)
     damping_n_s_per_m: tuple[float, float, float] = param(
         "D in eq. 5 (diagonal)", min=0.0, max=10000.0
@@ -157,6 +156,7 @@ class AvfController:
             tuple(s.w3_learning_rate_per_n2_px),
         )
         self._f_max = tuple(s.force_limit_n)
+        self._pid_limit = s.pid_limit_factor
         self._m = tuple(s.mass_kg)
         self._d = tuple(s.damping_n_s_per_m)
         self._s = tuple(s.stiffness_n_per_m)
@@ -326,7 +326,8 @@ class AvfController:
                     # the bound, never wind up beyond it
                     room = sign * (sign * f_max - f_o[a] - p_pd)
                     integral = sign * max(0.0, min(sign * integral, room))
-                p = min(max(p_pd + integral, -PID_LIMIT * f_max), PID_LIMIT * f_max)
+                p_max = self._pid_limit * f_max
+                p = min(max(p_pd + integral, -p_max), p_max)
                 f = min(max(f_o[a] + p, -f_max), f_max)
             # eq. 5: xdd(n) = M^-1 (f(n) - D xd(n) - S (x(n) - x_d))
             xd = self._xd[a]
