@@ -12,7 +12,7 @@ import pytest
 
 from swabd.control.safety import ArmTracking, SafetyInputs, SafetySettings, SafetySupervisor
 from swabd.core.config import ConfigError, parse_section
-from swabd.core.faults import FaultCode
+from swabd.core.faults import FaultCode, escalates_during_retract, stops_at_once
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the cycle period the supervisor is built for ([cycle] period_s)
@@ -210,3 +210,90 @@ def test_a_fast_rising_force_backs_off_before_the_soft_limit(settings: SafetySet
 
     assert any(ramp(4.0))  # 4 N/s: backs off while still below the limit
     assert not any(ramp(0.5))  # a normal press: no back-off below the limit
+
+
+NAN, INF = math.nan, math.inf
+
+
+def _vec(value: float) -> np.ndarray:
+    return np.array([0.0, value, 0.0])
+
+
+#: Every float input of the supervisor made non-finite, with the fault it must latch on that
+#: very cycle: the arm's inputs (and the cycle's own clock, which every age is measured on)
+#: stop the arm where it is; the sensing inputs retract, as when they go stale or out of band.
+#: A NaN time stamp means "none yet" and is stale; an infinite one is not a number either.
+NON_FINITE_CASES = [
+    ({"time_s": NAN}, FaultCode.NON_FINITE),
+    ({"time_s": INF}, FaultCode.NON_FINITE),
+    ({"dt_s": NAN}, FaultCode.NON_FINITE),
+    ({"dt_s": INF}, FaultCode.NON_FINITE),
+    ({"arm_time_s": NAN}, FaultCode.ARM_STALE),
+    ({"arm_time_s": INF}, FaultCode.NON_FINITE),
+    ({"arm_time_s": -INF}, FaultCode.NON_FINITE),
+    ({"arm_speed_mps": NAN}, FaultCode.NON_FINITE),
+    ({"arm_speed_mps": INF}, FaultCode.NON_FINITE),
+    ({"arm_position_m": _vec(NAN)}, FaultCode.NON_FINITE),
+    ({"arm_position_m": _vec(INF)}, FaultCode.NON_FINITE),
+    ({"arm_velocity_mps": _vec(NAN)}, FaultCode.NON_FINITE),
+    ({"arm_velocity_mps": _vec(-INF)}, FaultCode.NON_FINITE),
+    ({"tip_insertion_m": _vec(NAN)}, FaultCode.NON_FINITE),
+    ({"tip_insertion_m": np.array([0.0, 0.0, INF])}, FaultCode.NON_FINITE),
+    ({"tip_insertion_m": np.array([0.0, 0.0, -INF])}, FaultCode.NON_FINITE),
+    ({"last_command": ("velocity", _vec(NAN))}, FaultCode.NON_FINITE),
+    ({"last_command": ("pose", _vec(INF))}, FaultCode.NON_FINITE),
+    ({"pump_time_s": NAN}, FaultCode.PUMP_STALE),
+    ({"pump_time_s": INF}, FaultCode.PUMP_STALE),
+    ({"frame_time_s": INF}, FaultCode.FRAME_STALE),
+    ({"gripper_kpa": NAN}, FaultCode.GRIPPER_PRESSURE),
+    ({"gripper_kpa": INF}, FaultCode.GRIPPER_PRESSURE),
+    ({"sensor_kpa": NAN}, FaultCode.SENSOR_VACUUM),
+    ({"sensor_kpa": -INF}, FaultCode.SENSOR_VACUUM),
+    ({"force_magnitude_n": INF}, FaultCode.FORCE_UNAVAILABLE),
+    ({"force_tool_n": np.array([NAN, 0.0, -0.1])}, FaultCode.FORCE_UNAVAILABLE),
+    ({"force_tool_n": np.array([0.0, INF, -0.1])}, FaultCode.FORCE_UNAVAILABLE),
+]
+
+
+@pytest.mark.parametrize(
+    ("change", "code"), NON_FINITE_CASES, ids=[repr(c) for c, _ in NON_FINITE_CASES]
+)
+def test_a_non_finite_input_latches_its_fault_on_that_cycle(
+    settings: SafetySettings, change: dict, code: FaultCode
+) -> None:
+    """NaN slips through every `>`: a NaN arm speed, tip or position passed for 999 cycles."""
+    supervisor = SafetySupervisor(settings, PERIOD_S)
+    assert supervisor.check(healthy_at(10.0)).fault == ""
+    verdict = supervisor.check(dataclasses.replace(healthy_at(10.008), **change))
+    assert verdict.code is code, verdict
+    assert supervisor.latched == verdict.fault and supervisor.latched_code is code
+    assert not verdict.backoff and np.isfinite(verdict.backoff_direction).all()
+
+
+def test_a_non_finite_arm_input_stops_the_arm_and_escalates_a_retract(
+    settings: SafetySettings,
+) -> None:
+    assert stops_at_once(FaultCode.NON_FINITE) and escalates_during_retract(FaultCode.NON_FINITE)
+    supervisor = SafetySupervisor(settings, PERIOD_S)
+    first = supervisor.check(healthy(gripper_kpa=5.0))
+    assert first.code is FaultCode.GRIPPER_PRESSURE
+    nan = supervisor.check(healthy(arm_speed_mps=NAN, retracting=True))
+    assert nan.escalate_code is FaultCode.NON_FINITE and "arm speed" in nan.escalate
+
+
+def test_a_non_finite_force_vector_never_becomes_a_back_off_direction(
+    settings: SafetySettings,
+) -> None:
+    force = settings.soft_force_limit_n + 0.05
+    verdict = SafetySupervisor(settings, PERIOD_S).check(
+        healthy(force_tool_n=np.array([NAN, 0.0, 0.0]), force_magnitude_n=force)
+    )
+    assert not verdict.backoff and np.isfinite(verdict.backoff_direction).all()
+
+
+def test_a_non_finite_step_does_not_poison_the_force_rate(settings: SafetySettings) -> None:
+    """After a NaN dt the force prediction still backs off a fast rise (it stayed NaN)."""
+    supervisor = SafetySupervisor(settings, PERIOD_S)
+    supervisor.check(healthy_at(10.0, dt_s=NAN))
+    supervisor.reset()
+    assert math.isfinite(supervisor.force_rate_n_s)

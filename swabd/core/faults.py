@@ -44,6 +44,7 @@ class FaultCode(enum.Enum):
     ARM_LINK = "arm_link"
     ARM_TRACKING = "arm_tracking"
     ARM_SPEED = "arm_speed"
+    NON_FINITE = "non_finite"
     WORKSPACE = "workspace"
     DEADLINE = "deadline"
     MOTION = "motion"
@@ -173,6 +174,16 @@ _RULES = (
         SAFE_RETRACT,
         STOP,
         "arm faster than allowed",
+    ),
+    FaultRule(
+        FaultCode.NON_FINITE,
+        "an arm input of the supervisor not a finite number (feedback time, speed, position, "
+        "velocity, the nominal tip from it, the last command sent) or the cycle's own time or "
+        "step: NaN passes every comparison",
+        STOP,
+        STOP,
+        "arm feedback or the cycle clock not a number (which one in the log): the arm is "
+        "stopped where it is; free the patient by hand",
     ),
     FaultRule(
         FaultCode.WORKSPACE,
