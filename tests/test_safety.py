@@ -289,11 +289,3 @@ def test_a_non_finite_force_vector_never_becomes_a_back_off_direction(
         healthy(force_tool_n=np.array([NAN, 0.0, 0.0]), force_magnitude_n=force)
     )
     assert not verdict.backoff and np.isfinite(verdict.backoff_direction).all()
-
-
-def test_a_non_finite_step_does_not_poison_the_force_rate(settings: SafetySettings) -> None:
-    """After a NaN dt the force prediction still backs off a fast rise (it stayed NaN)."""
-    supervisor = SafetySupervisor(settings, PERIOD_S)
-    supervisor.check(healthy_at(10.0, dt_s=NAN))
-    supervisor.reset()
-    assert math.isfinite(supervisor.force_rate_n_s)

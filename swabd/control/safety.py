@@ -237,9 +237,12 @@ class SafetySupervisor:
         backoff = False
         direction = self._zero3
         if x.gripped and self._predicted_force(x) > self.settings.soft_force_limit_n:
-            backoff = True
-            self.backoff_cycles += 1
-            direction = x.force_tool_n / x.force_magnitude_n
+            unit = x.force_tool_n / x.force_magnitude_n
+            # a force that is not a number has no direction (its fault above retracts instead)
+            if math.isfinite(x.force_magnitude_n) and np.isfinite(unit).all():
+                backoff = True
+                self.backoff_cycles += 1
+                direction = unit
         if x.gripped and math.isfinite(x.force_magnitude_n):
             self.peak_force_n = max(self.peak_force_n, x.force_magnitude_n)
         return SafetyVerdict(
@@ -250,6 +253,10 @@ class SafetySupervisor:
         """(code, one-line reason) of the first limit violated, (None, "") when none."""
         s = self.settings
         t = x.time_s
+        if x.active:  # first: NaN passes every comparison below, and these stop the arm
+            not_finite = _non_finite_arm_input(x)
+            if not_finite:
+                return FaultCode.NON_FINITE, f"not a finite number: {not_finite}"
         if x.motion_error:
             return FaultCode.MOTION, f"motion: {x.motion_error}"
         if not x.active:
@@ -274,6 +281,8 @@ class SafetySupervisor:
         tracking = self.tracking.check(x)
         if tracking:
             return FaultCode.ARM_TRACKING, tracking
+        if math.isinf(x.pump_time_s):  # NaN is none yet (stale below); inf is no time
+            return FaultCode.PUMP_STALE, f"pump telemetry time {x.pump_time_s}: not finite"
         pump_age = t - x.pump_time_s
         if not pump_age <= s.max_pump_age_s:
             limit_ms = s.max_pump_age_s * 1e3
@@ -282,6 +291,8 @@ class SafetySupervisor:
                 f"pump telemetry stale: age {pump_age * 1e3:.0f} ms > {limit_ms:.0f} ms",
             )
         if x.prepared:
+            if math.isinf(x.frame_time_s):
+                return FaultCode.FRAME_STALE, f"tactile frame time {x.frame_time_s}: not finite"
             frame_age = t - x.frame_time_s
             max_age = s.max_frame_age_periods * s.camera_period_s
             if not frame_age <= max_age:
@@ -304,10 +315,16 @@ class SafetySupervisor:
                     FaultCode.GRIPPER_PRESSURE,
                     f"gripper pressure {kpa:.2f} kPa outside [{lo}, {hi}]",
                 )
-            if not math.isfinite(x.force_magnitude_n):
+            if math.isnan(x.force_magnitude_n):
                 return (
                     FaultCode.FORCE_UNAVAILABLE,
                     "contact force estimate unavailable: no valid blob",
+                )
+            if not (math.isfinite(x.force_magnitude_n) and np.isfinite(x.force_tool_n).all()):
+                force = x.force_tool_n.tolist()
+                return (
+                    FaultCode.FORCE_UNAVAILABLE,
+                    f"contact force estimate {force} ({x.force_magnitude_n} N) not finite",
                 )
             if x.force_over_range:
                 axes = x.force_over_range
@@ -341,6 +358,32 @@ class SafetySupervisor:
                     f"tip {depth_mm:.1f} mm out of the workspace (min {s.min_depth_m})",
                 )
         return None, ""
+
+
+def _non_finite_arm_input(x: SafetyInputs) -> str:
+    """The first arm input (or the cycle's own time or step, which every age and the arm's
+    response model are measured on) that is not a finite number, named with its value; "" when
+    all are. A NaN arm speed, tip or position faulted nothing for 999 cycles while the pose
+    smoother moved the arm. A NaN feedback time means none yet: the staleness check reports it.
+    """
+    if not math.isfinite(x.time_s):
+        return f"cycle time {x.time_s}"
+    if not math.isfinite(x.dt_s):
+        return f"cycle step {x.dt_s} s"
+    if math.isinf(x.arm_time_s):
+        return f"arm feedback time {x.arm_time_s}"
+    if not math.isfinite(x.arm_speed_mps):
+        return f"arm speed {x.arm_speed_mps} m/s"
+    for name, value in (
+        ("arm position", x.arm_position_m),
+        ("arm velocity", x.arm_velocity_mps),
+        ("nominal tip", x.tip_insertion_m),
+    ):
+        if value is not None and not np.isfinite(value).all():
+            return f"{name} {value.tolist()}"
+    if x.last_command is not None and not np.isfinite(x.last_command[1]).all():
+        return f"last {x.last_command[0]} command {x.last_command[1].tolist()}"
+    return ""
 
 
 class _DelayedLag:
