@@ -538,6 +538,7 @@ def run_loopback(
         "log": log_path,
         "log_status": log_info.get("status"),
         "dropped_records": log_info.get("dropped_records"),
+        "dropped_bytes": log_info.get("dropped_bytes"),
         "max_consecutive_deadline_misses": log_info.get("max_deadline_misses"),
         "missed_deadlines": loop.get("missed_deadlines"),
         "loop_cycles": loop.get("cycles"),
@@ -574,6 +575,7 @@ EXTRAS = (
     "log",
     "log_status",
     "dropped_records",
+    "dropped_bytes",
     "missed_deadlines",
     "max_consecutive_deadline_misses",
     "loop_cycles",
@@ -598,7 +600,7 @@ def extra_lines(result: dict[str, Any]) -> list[str]:
     lines += [
         f"daemon exit         {result['daemon_exit']}",
         f"log                 {result['log']} ({result['log_status']}, "
-        f"{result['dropped_records']} dropped records)",
+        f"{result['dropped_records']} dropped records, {result['dropped_bytes']} bytes of frames)",
         f"deadline misses     {result['missed_deadlines']} over {result['loop_cycles']} cycles "
         f"(max {result['max_consecutive_deadline_misses']} in a row)",
         f"period error        p50 {p.get('p50')} ms, p99 {p.get('p99')} ms, "
