@@ -78,10 +78,19 @@ class PiperSettings:
     command_rate_hz: float = param("rate of command_velocity calls", min=1.0, max=1000.0)
     move_mode: str = param("MOVE mode for end-pose targets", choices=("p", "l", "cpv"))
     speed_percent: int = param("the arm's own speed scale (0x151 byte 2)", min=1, max=100)
-    max_speed_mps: float = param("command_velocity speed clip", min=1e-3, max=2.0)
-    max_target_lead_m: float = param("target never further than this from measured", min=1e-3)
-    workspace_min_m: tuple[float, float, float] = param("commanded TCP box, lower corner")
-    workspace_max_m: tuple[float, float, float] = param("commanded TCP box, upper corner")
+    # the hardware-side clip under the smoother and the supervisor: at most [safety]'s outside
+    # ceiling (ISO 10218-1's 250 mm/s reduced speed)
+    max_speed_mps: float = param("command_velocity speed clip", min=1e-3, max=0.25)
+    max_target_lead_m: float = param(
+        "target never further than this from measured", min=1e-3, max=0.05
+    )
+    # the Piper reaches 0.63 m; its SDK drops feedback beyond 1 m on any axis
+    workspace_min_m: tuple[float, float, float] = param(
+        "commanded TCP box, lower corner", min=-1.0, max=1.0
+    )
+    workspace_max_m: tuple[float, float, float] = param(
+        "commanded TCP box, upper corner", min=-1.0, max=1.0
+    )
 
     def validate(self) -> None:
         for i in range(3):

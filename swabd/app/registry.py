@@ -29,6 +29,7 @@ from swabd.app.daemon_settings import DaemonSettings
 from swabd.calibration.settings import CalibrationSettings
 from swabd.control.avf import AvfSettings
 from swabd.control.cycle import CycleSettings
+from swabd.control.limits import check_limits
 from swabd.control.loop import LoopSettings
 from swabd.control.motion import MotionSettings
 from swabd.control.safety import SafetySettings
@@ -65,6 +66,11 @@ class Config(Sections):
     arm: PiperSettings
     locator: LocatorLinkSettings
     control: ControlSettings
+
+    def validate(self) -> None:
+        """The rules across sections (the control layer's: the sequencer's and the motion
+        smoother's limits within the supervisor's); a part of the sections skips them."""
+        check_limits(self)
 
 
 #: Every section config.toml may have, in the order errors list them.

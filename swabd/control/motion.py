@@ -52,18 +52,23 @@ _OK = (Result.Working, Result.Finished)
 class MotionSettings:
     """Kinematic limits of the smoothed commands (per DoF)."""
 
-    max_linear_velocity_mps: float = param("absolute cap on linear speed", min=0.001, max=1.0)
-    max_linear_acceleration_mps2: float = param("per-axis linear acceleration", min=0.01, max=10.0)
-    max_linear_jerk_mps3: float = param("per-axis linear jerk", min=0.1, max=1000.0)
+    # Ceilings: the outside speed ceiling of [safety] (ISO 10218-1's 250 mm/s reduced speed;
+    # swabd/control/limits.py keeps the cap within the configured limit), and a few times
+    # what a Piper-class arm does ([sim.arm] 0.2 m/s, 1 m/s^2): a smoother planning beyond the
+    # arm makes it lag its commands (tracking faults) instead of moving smoothly.
+    max_linear_velocity_mps: float = param("absolute cap on linear speed", min=0.001, max=0.25)
+    max_linear_acceleration_mps2: float = param("per-axis linear acceleration", min=0.01, max=2.0)
+    max_linear_jerk_mps3: float = param("per-axis linear jerk", min=0.1, max=100.0)
     backoff_linear_acceleration_mps2: float = param(
-        "per-axis acceleration of a soft-limit back-off (urgent)", min=0.01, max=50.0
+        "per-axis acceleration of a soft-limit back-off (urgent)", min=0.01, max=5.0
     )
     backoff_linear_jerk_mps3: float = param(
-        "per-axis jerk of a soft-limit back-off (urgent)", min=0.1, max=5000.0
+        "per-axis jerk of a soft-limit back-off (urgent)", min=0.1, max=1000.0
     )
-    max_angular_velocity_radps: float = param("per-component rotvec rate", min=0.01, max=5.0)
-    max_angular_acceleration_radps2: float = param("rotvec acceleration", min=0.01, max=50.0)
-    max_angular_jerk_radps3: float = param("rotvec jerk", min=0.1, max=1000.0)
+    # [sim.arm] max_angular_speed_radps = 1.5
+    max_angular_velocity_radps: float = param("per-component rotvec rate", min=0.01, max=1.5)
+    max_angular_acceleration_radps2: float = param("rotvec acceleration", min=0.01, max=10.0)
+    max_angular_jerk_radps3: float = param("rotvec jerk", min=0.1, max=100.0)
 
 
 @dataclass(frozen=True, slots=True)

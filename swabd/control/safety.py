@@ -27,36 +27,115 @@ from numpy.typing import NDArray
 from swabd.core.config import ConfigError, param, settings_class
 from swabd.core.faults import FaultCode, escalates_during_retract
 
+#: The largest frame age limit (max_frame_age_periods x camera_period_s), s: the tactile
+#: channel is the safety channel in contact; at the in-mouth speed ceiling (0.1 m/s) 0.1 s is
+#: 10 mm of travel unseen, and the blob filter extrapolates no longer ([tactile]
+#: filter_valid_max_age_s = 0.1).
+MAX_FRAME_AGE_S = 0.1
+
 
 @settings_class
 class SafetySettings:
-    soft_force_limit_n: float = param("above this the command backs off the tissue", min=0.05)
-    hard_force_limit_n: float = param("above this the sampling aborts and retracts", min=0.05)
-    backoff_speed_mps: float = param("back-off speed while above the soft limit", min=0.0)
+    # The bounds below are absolute: no configuration may set a limit a patient could be hurt
+    # within. The swab is in a throat; the paper samples at 0.15-0.3 N and calibrates the force
+    # over 0.05-0.35 N ([calibration.force] validation_range_n); the arm is a Piper-class arm
+    # ([sim.arm] 0.2 m/s, 1 m/s^2). The rules across sections (the sequencer's targets, depths,
+    # speeds and pressures within these; the smoother's cap) are in swabd/control/limits.py.
+    soft_force_limit_n: float = param(
+        # 0.5 N: above the calibrated range (0.35 N) the estimate is an extrapolation
+        "above this the command backs off the tissue",
+        min=0.05,
+        max=0.5,
+    )
+    hard_force_limit_n: float = param(
+        # 1 N: over 3x the paper's largest sampling force and the calibrated range
+        "above this the sampling aborts and retracts",
+        min=0.05,
+        max=1.0,
+    )
+    backoff_speed_mps: float = param(
+        # a back-off that cannot move makes the soft limit no limit; at most the in-mouth ceiling
+        "back-off speed while above the soft limit",
+        min=0.01,
+        max=0.1,
+    )
     max_frame_age_periods: float = param(
         "tactile frame age limit, in nominal camera periods", min=1.0, max=20.0
     )
     camera_period_s: float = param("nominal camera frame period", min=0.001, max=0.1)
     max_invalid_frames: int = param(
-        "consecutive invalid tactile frames tolerated in contact phases", min=0, max=100
+        # 5 frames: ~83 ms at 60 fps, about as long as the blob filter bridges (0.1 s)
+        "consecutive invalid tactile frames tolerated in contact phases",
+        min=0,
+        max=5,
     )
-    max_arm_age_s: float = param("arm feedback age limit", min=0.001, max=1.0)
-    max_pump_age_s: float = param("pump telemetry age limit", min=0.005, max=2.0)
+    max_arm_age_s: float = param(
+        # 50 ms: 10 feedback periods at 200 Hz; 10 mm unseen at the in-mouth ceiling x tolerance
+        "arm feedback age limit",
+        min=0.001,
+        max=0.05,
+    )
+    max_pump_age_s: float = param(
+        # 0.25 s: 12 telemetry periods at 50 Hz; a leaking gripper (tau ~0.3 s) is still holding
+        "pump telemetry age limit",
+        min=0.005,
+        max=0.25,
+    )
     gripper_band_kpa: tuple[float, float] = param(
-        "allowed gripper pressure once gripped [min, max]"
+        # the pump firmware's ceiling: the fingers risk bursting above 40 kPa ([sim.pumps])
+        "allowed gripper pressure once gripped [min, max]",
+        min=0.0,
+        max=40.0,
     )
     sensor_band_kpa: tuple[float, float] = param(
-        "allowed sensor vacuum once prepared [min, max] (negative gauge)"
+        # deeper than -10 kPa pulls the film onto the lens (the firmware's limit); 0: no vacuum
+        "allowed sensor vacuum once prepared [min, max] (negative gauge)",
+        min=-10.0,
+        max=0.0,
     )
-    max_depth_m: float = param("deepest allowed tip position beyond the lips", min=0.0)
-    max_lateral_m: float = param("largest allowed tip distance from the insertion axis", min=0.0)
-    min_depth_m: float = param("tip may not be further out than this (negative: outside)")
-    speed_limit_outside_mps: float = param("tool speed limit with the tip outside the mouth")
-    speed_limit_inside_mps: float = param("tool speed limit with the tip inside the mouth")
+    max_depth_m: float = param(
+        # 0.13 m: past every posterior wall of the patient ranges (75-95 mm beyond the lips);
+        # deeper is down the throat, never a sampling
+        "deepest allowed tip position beyond the lips",
+        min=0.0,
+        max=0.13,
+    )
+    max_lateral_m: float = param(
+        # 0.1 m: the widest wall (20 mm) + detection error + the swab's 45 mm deflection at the
+        # soft limit, rounded up; the mouth itself is ~50 mm wide
+        "largest allowed tip distance from the insertion axis",
+        min=0.0,
+        max=0.1,
+    )
+    min_depth_m: float = param(
+        # <= 0: the approach starts outside the mouth; >= -1 m: a feedback pose beyond 1 m is
+        # implausible for the Piper (0.63 m reach; its SDK drops such poses)
+        "tip may not be further out than this (negative: outside)",
+        min=-1.0,
+        max=0.0,
+    )
+    speed_limit_outside_mps: float = param(
+        # 0.25 m/s: ISO 10218-1's reduced speed for a robot next to a person (the face is near)
+        "tool speed limit with the tip outside the mouth",
+        min=0.001,
+        max=0.25,
+    )
+    speed_limit_inside_mps: float = param(
+        # 0.1 m/s: a swab in a throat; x speed_tolerance and the arm's ~30 ms response that is
+        # ~6 mm before anything reacts
+        "tool speed limit with the tip inside the mouth",
+        min=0.001,
+        max=0.1,
+    )
     speed_tolerance: float = param(
-        "measured speed may exceed the limit by this factor before a fault", min=1.0, max=3.0
+        "measured speed may exceed the limit by this factor before a fault", min=1.0, max=2.0
     )
-    max_consecutive_deadline_misses: int = param("consecutive missed cycles -> fault", min=1)
+    max_consecutive_deadline_misses: int = param(
+        # 10 cycles = 80 ms on the last command: ~16 mm at the in-mouth ceiling x tolerance
+        "consecutive missed cycles -> fault",
+        min=1,
+        max=10,
+    )
     arm_response_delay_s: float = param(
         "arm response model: command -> measured feedback delay", min=0.0, max=0.1
     )
@@ -67,10 +146,16 @@ class SafetySettings:
         "arm response model: lag of the position to a pose command", min=0.001, max=0.5
     )
     tracking_velocity_tolerance_mps: float = param(
-        "measured vs modelled arm velocity, velocity mode", min=0.001, max=0.2
+        # below the in-mouth ceiling: an arm running at it against a still command is caught
+        "measured vs modelled arm velocity, velocity mode",
+        min=0.001,
+        max=0.05,
     )
     tracking_position_tolerance_m: float = param(
-        "measured vs modelled arm position, pose mode", min=0.0005, max=0.05
+        # 20 mm: the largest position error let pass, in pose mode (x4 during the retract)
+        "measured vs modelled arm position, pose mode",
+        min=0.0005,
+        max=0.02,
     )
     tracking_max_cycles: int = param(
         "cycles beyond a tracking tolerance (of the last 2n-1) -> fault", min=1, max=30
@@ -116,6 +201,18 @@ class SafetySettings:
             )
         if self.speed_limit_inside_mps > self.speed_limit_outside_mps:
             raise ConfigError("speed_limit_inside_mps must not exceed speed_limit_outside_mps")
+        if self.backoff_speed_mps > self.speed_limit_inside_mps:
+            # the back-off runs in the mouth: the speed limit would clip it silently
+            raise ConfigError(
+                f"backoff_speed_mps = {self.backoff_speed_mps}: must not exceed "
+                f"speed_limit_inside_mps = {self.speed_limit_inside_mps}"
+            )
+        frame_age_s = self.max_frame_age_periods * self.camera_period_s
+        if frame_age_s > MAX_FRAME_AGE_S:
+            raise ConfigError(
+                f"max_frame_age_periods x camera_period_s = {frame_age_s:.5g} s: "
+                f"must be <= {MAX_FRAME_AGE_S} s"
+            )
         steady_lead_s = self.arm_pose_time_constant_s + self.arm_response_delay_s
         catch_up_lead_s = self.speed_tolerance * self.arm_pose_time_constant_s
         if not steady_lead_s <= self.pose_lead_max_s <= catch_up_lead_s:

@@ -134,41 +134,102 @@ class GripStep(enum.Enum):
 
 @settings_class
 class SequencerSettings:
-    sensor_vacuum_kpa: float = param("sensor vacuum setpoint (negative gauge)", max=0.0)
-    gripper_kpa: float = param("gripper pressure while holding the swab (paper: 19)", min=0.0)
-    pressure_tolerance_kpa: float = param("settled when within this of the setpoint", min=0.0)
+    # The safety-relevant keys have absolute bounds (the reasoning beside each, and at
+    # SafetySettings); swabd/control/limits.py keeps them within the supervisor's limits.
+    sensor_vacuum_kpa: float = param(
+        # the pump firmware's -10 kPa limit (the film would be pulled onto the lens)
+        "sensor vacuum setpoint (negative gauge)",
+        min=-10.0,
+        max=0.0,
+    )
+    gripper_kpa: float = param(
+        # the firmware's 40 kPa ceiling: the fingers risk bursting above it
+        "gripper pressure while holding the swab (paper: 19)",
+        min=0.0,
+        max=40.0,
+    )
+    pressure_tolerance_kpa: float = param(
+        "settled when within this of the setpoint", min=0.0, max=5.0
+    )
     settle_s: float = param("pressures and contact must stay settled this long", min=0.0)
     max_zero_centre_offset_px: float = param(
         "zero-force blob must be this close to the sensing-area centre (swab centred)", min=0.0
     )
-    tip_offset_m: float = param("swab tip ahead of the tool centre point along tool z", min=0.0)
-    standoff_m: float = param("tip distance in front of the lips at the end of APPROACH")
+    tip_offset_m: float = param(
+        # every depth check is on the nominal tip: a swab is ~150 mm long (nominal: 125 mm)
+        "swab tip ahead of the tool centre point along tool z",
+        min=0.05,
+        max=0.2,
+    )
+    standoff_m: float = param(
+        # APPROACH runs at the outside speed: it ends in front of the lips, never at or in them
+        "tip distance in front of the lips at the end of APPROACH",
+        min=0.005,
+        max=0.1,
+    )
     safe_retract_standoff_m: float = param(
         "SAFE_RETRACT leaves the tip this far in front of the detected lips", min=0.0, max=0.3
     )
-    approach_speed_mps: float = param("tool speed for APPROACH and RETRACT", min=0.0)
+    approach_speed_mps: float = param(
+        "tool speed for APPROACH and RETRACT (within [safety]'s outside ceiling)", min=0.0, max=0.25
+    )
     approach_tolerance_m: float = param("APPROACH done when the tool is this close", min=0.0)
-    insert_speed_mps: float = param("admittance speed along the axis during INSERT", min=0.0)
-    insert_slow_depth_m: float = param("from this tip depth INSERT slows down", min=0.0)
-    insert_slow_speed_mps: float = param("INSERT speed where the wall may be", min=0.0)
-    touch_force_n: float = param("axial force that marks the posterior wall", min=0.0)
-    max_insert_depth_m: float = param("no wall by this tip depth -> fault", min=0.0)
+    # the in-mouth speeds, depths: [safety]'s in-mouth speed and depth ceilings
+    insert_speed_mps: float = param(
+        "admittance speed along the axis during INSERT", min=0.0, max=0.1
+    )
+    insert_slow_depth_m: float = param("from this tip depth INSERT slows down", min=0.0, max=0.13)
+    insert_slow_speed_mps: float = param("INSERT speed where the wall may be", min=0.0, max=0.1)
+    touch_force_n: float = param(
+        # the touch only finds the wall: below the paper's smallest sampling force (0.15 N)
+        "axial force that marks the posterior wall",
+        min=0.0,
+        max=0.15,
+    )
+    max_insert_depth_m: float = param("no wall by this tip depth -> fault", min=0.0, max=0.13)
     areas: tuple[str, ...] = param("sampling areas in order (left, right, middle)")
-    wall_backoff_m: float = param("side-wall sampling depth: this far in front of the touch")
-    middle_backoff_m: float = param("start of middle sampling: this far in front of the touch")
-    target_force_n: float = param("contact force to hold while sampling", min=0.0)
-    force_band_n: tuple[float, float] = param("a stroke counts if its mean force is in")
-    force_tolerance_n: float = param("PRESS settled when within this of the target", min=0.0)
+    # in front of the touch, never beyond it: a negative value aims a position move (stiff,
+    # not compliant) into the wall
+    wall_backoff_m: float = param(
+        "side-wall sampling depth: this far in front of the touch", min=0.0, max=0.05
+    )
+    middle_backoff_m: float = param(
+        "start of middle sampling: this far in front of the touch", min=0.0, max=0.05
+    )
+    target_force_n: float = param(
+        # the paper samples at 0.15-0.3 N; 0.35 N is the top of the calibrated range
+        "contact force to hold while sampling",
+        min=0.0,
+        max=0.35,
+    )
+    force_band_n: tuple[float, float] = param(
+        "a stroke counts if its mean force is in", min=0.0, max=0.5
+    )
+    force_tolerance_n: float = param(
+        "PRESS settled when within this of the target", min=0.0, max=0.1
+    )
     residual_epsilon: float = param("Algorithm 1's admittance residual threshold, N", min=0.0)
-    direction_force_n: float = param("virtual-force offset f_o towards the wall, N", min=0.0)
+    direction_force_n: float = param(
+        # a push the admittance turns into speed (0.5 N / 100 N s/m = 5 mm/s towards the wall)
+        "virtual-force offset f_o towards the wall, N",
+        min=0.0,
+        max=0.5,
+    )
     strokes_per_area: int = param("the paper's L: rubbing strokes per area", min=1, max=20)
-    stroke_amplitude_m: float = param("strokes slide +- this along the wall", min=0.0)
-    stroke_speed_mps: float = param("anchor speed along the wall during strokes", min=0.0)
+    stroke_amplitude_m: float = param(
+        # the pharyngeal walls are ~20 mm wide
+        "strokes slide +- this along the wall",
+        min=0.0,
+        max=0.01,
+    )
+    stroke_speed_mps: float = param("anchor speed along the wall during strokes", min=0.0, max=0.1)
     stroke_reach_tolerance_m: float = param("a stroke end is reached within this", min=0.0)
     stroke_dt_max_s: float = param(
         "the anchor's step: the time since the previous cycle, at most this", min=0.001, max=1.0
     )
-    transfer_speed_mps: float = param("tool speed of position moves inside the mouth", min=0.0)
+    transfer_speed_mps: float = param(
+        "tool speed of position moves inside the mouth", min=0.0, max=0.1
+    )
     phase_timeout_s: float = param("any phase or area step longer than this -> fault", min=0.1)
     locate_max_age_s: float = param("a mouth detection older than this is not used", min=0.0)
     compliance_duration_s: float = param(
@@ -177,7 +238,9 @@ class SequencerSettings:
     regrip_release_kpa: float = param(
         "a regrip: the gripper has let go below this pressure", min=0.0
     )
-    regrip_speed_mps: float = param("speed of the open gripper's centring shift", min=0.001)
+    regrip_speed_mps: float = param(
+        "speed of the open gripper's centring shift", min=0.001, max=0.05
+    )
 
     def validate(self) -> None:
         for area in self.areas:
@@ -186,6 +249,11 @@ class SequencerSettings:
         lo, hi = self.force_band_n
         if not lo < self.target_force_n < hi:
             raise ConfigError("target_force_n must lie inside force_band_n")
+        if self.insert_slow_depth_m > self.max_insert_depth_m:
+            raise ConfigError(
+                f"insert_slow_depth_m = {self.insert_slow_depth_m}: must not exceed "
+                f"max_insert_depth_m = {self.max_insert_depth_m}"
+            )
 
 
 @dataclass(frozen=True, slots=True)

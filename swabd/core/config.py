@@ -223,6 +223,10 @@ class Sections:
     path: Path
     raw: dict[str, Any]  # the parsed file, kept for logging the configuration as metadata
 
+    def validate(self) -> None:
+        """The rules across sections, run once every section is parsed (a subclass's; the
+        base has none). Raise ConfigError naming the keys; the loader prefixes the path."""
+
     def replace(self, name: str, **changes: Any) -> Self:
         """A copy with fields of section ``name`` changed (for tests and tools)."""
         section = dataclasses.replace(getattr(self, name), **changes)
@@ -322,7 +326,12 @@ def loads(text: str, path: str | Path, schema: type[S], known: Collection[str] |
             parsed[name] = parse_section(hints[name], raw[name], name)
         except ConfigError as exc:
             raise ConfigError(f"{prefix}{exc}") from None
-    return schema(path=path, raw=raw, **parsed)
+    sections = schema(path=path, raw=raw, **parsed)
+    try:
+        sections.validate()
+    except ConfigError as exc:
+        raise ConfigError(f"{prefix}{exc}") from None
+    return sections
 
 
 def _check_known(raw: dict[str, Any], known: tuple[str, ...], prefix: str) -> None:

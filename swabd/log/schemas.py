@@ -225,7 +225,6 @@ CYCLE_FIELDS: dict[str, str] = {
         " t_total_us",
     ),
     "dropped_records": "integer",
-    "dropped_bytes": "integer",
 }
 
 
