@@ -41,10 +41,9 @@ first, ``written`` counts all); it is sent as base64 little-endian float64, row-
 Time base: the world's clock is ``real_time_factor * (time.monotonic() - t0)`` seconds,
 ``t0`` = when the world thread started (reported as ``t0_monotonic_s`` in ``/truth``). The
 world thread advances it every ``[sim.serve] world_step_s``, at most ``max_chunk_s`` per lock
-hold.
-The emulators keep their own protocol timing (telemetry rate, watchdog, feedback rate) on the
-monotonic clock and touch the shared models only under the world's lock; they never integrate
-them. Sensor noise and the MCU's vent / trip logic stay in the emulators.
+hold. The emulators keep their own protocol timing (telemetry rate, watchdog, feedback rate) on
+the monotonic clock and touch the shared models only under the world's lock; they never
+integrate them. Sensor noise and the MCU's vent / trip logic stay in the emulators.
 
 Limits: one process, Python threads (world, MCU, Piper, one HTTP thread per client): on a
 loaded machine the world thread can lag; it then catches up in ``max_chunk_s`` chunks (the

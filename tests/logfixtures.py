@@ -82,7 +82,7 @@ CYCLE_FIELDS: list[str] = [
     "fault", "new_fault", "fault_code", "escalation", "backoff", "speed_limit_mps",
     "soft_limit_n", "hard_limit_n",
     "t_sense_us", "t_perceive_us", "t_decide_us", "t_guard_us", "t_smooth_us", "t_act_us",
-    "t_record_us", "t_total_us", "dropped_records",
+    "t_record_us", "t_total_us", "dropped_records", "dropped_bytes",
 ]  # fmt: skip
 _BOOL = {
     "frame_new", "reference_ready", "arm_enabled", "blob_valid", "blob_gated", "integrate",
@@ -94,7 +94,7 @@ _STR = {
 }  # fmt: skip
 _INT = {
     "cycle", "phase_index", "stroke", "meas_frame_seq", "deadline_misses", "invalid_frames",
-    "dropped_records",
+    "dropped_records", "dropped_bytes",
 }  # fmt: skip
 
 _TIME_SCHEMA = {
@@ -173,6 +173,7 @@ class SyntheticLog:
     fault: str
     max_deadline_misses: int
     dropped_records: int
+    dropped_bytes: int
     errors: list[str] = field(default_factory=list)  # ERROR log messages
 
 
@@ -257,6 +258,7 @@ def write_synthetic_log(
     errors: list[str] = []
     max_misses = 0
     dropped = 0
+    dropped_bytes = 0
     latched = ""
     with path.open("wb") as stream:
         writer = Writer(stream, chunk_size=chunk_size, compression=comp)
@@ -339,6 +341,7 @@ def write_synthetic_log(
                     misses = cycle - 399
                 if fault and cycle == 350:
                     dropped = 2
+                    dropped_bytes = 2 * 921600  # two records each holding a 640x480 frame
                     log_event(ns, cycle, 3, "writer queue full: dropped 2 records")
                 max_misses = max(max_misses, misses)
                 forces.append(f)
@@ -420,6 +423,7 @@ def write_synthetic_log(
                     hard_limit_n=HARD_LIMIT_N,
                     t_total_us=900.0 + (cycle % 7) * 10,
                     dropped_records=dropped,
+                    dropped_bytes=dropped_bytes,
                 )
                 emit(TOPIC_CYCLE, ns, cycle, rec)
                 pose = {
@@ -455,5 +459,6 @@ def write_synthetic_log(
         fault=FAULT_REASON if fault else "",
         max_deadline_misses=max_misses,
         dropped_records=dropped,
+        dropped_bytes=dropped_bytes,
         errors=errors,
     )

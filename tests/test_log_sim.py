@@ -40,6 +40,7 @@ def test_info_summarises_the_sampling(sim_log_run) -> None:
     assert {"prepare", "grip", "approach", "insert", "sample", "retract"} <= set(phases)
     assert summary["peak_force_n"] <= 0.35
     assert summary["faults"] == [] and summary["dropped_records"] == 0
+    assert summary["dropped_bytes"] == 0
 
 
 def test_independent_reader_validates_every_message(sim_log) -> None:

@@ -82,7 +82,7 @@ def test_info_nominal(logs: dict[str, SyntheticLog], capsys: pytest.CaptureFixtu
     assert r["sample_cycles"] == 150
     assert r["faults"] == []
     assert r["max_deadline_misses"] == 1
-    assert r["dropped_records"] == 0
+    assert r["dropped_records"] == 0 and r["dropped_bytes"] == 0
     assert set(r["metadata"]) >= {"config", "calibration", "software", "host", "session"}
     assert r["session"]["command"] == "sim"
 
@@ -100,7 +100,7 @@ def test_info_fault(logs: dict[str, SyntheticLog], capsys: pytest.CaptureFixture
     sample = next(p for p in r["phases"] if p["phase"] == "sample")
     assert fault_time == pytest.approx(sample["start_s"] + 80 * 0.008, abs=1e-6)
     assert r["max_deadline_misses"] == 3
-    assert r["dropped_records"] == 2
+    assert r["dropped_records"] == 2 and r["dropped_bytes"] == log.dropped_bytes == 1843200
 
 
 def test_info_human_table(logs: dict[str, SyntheticLog], capsys: pytest.CaptureFixture[str]):
@@ -110,7 +110,7 @@ def test_info_human_table(logs: dict[str, SyntheticLog], capsys: pytest.CaptureF
     assert TOPIC_CYCLE in out and "125.00" in out
     assert "safe_retract" in out and "hard_force_limit" in out
     assert "peak 0.550 N" in out
-    assert "deadline misses max 3" in out and "dropped records 2" in out
+    assert "deadline misses max 3" in out and "dropped records 2 (1843200 bytes of frames)" in out
 
 
 def test_info_json_has_no_nan(logs: dict[str, SyntheticLog]) -> None:

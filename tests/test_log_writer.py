@@ -8,7 +8,9 @@ import json
 import math
 import os
 import signal
+import threading
 import time
+import weakref
 from pathlib import Path
 
 import cv2
@@ -21,7 +23,7 @@ from swabd.core.config import ConfigError, parse_section
 from swabd.log import schemas
 from swabd.log.recover import is_complete
 from swabd.log.schemas import ERROR, INFO, WARNING
-from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_FRAME, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
 from swabd.log.writer import (
     LogSettings,
     LogWriter,
@@ -47,6 +49,7 @@ META = {"config": {"path": "config.toml", "toml": "[cycle]\n"}, "host": {"hostna
 def make_settings(**changes: object) -> LogSettings:
     base = LogSettings(
         queue_capacity_records=100_000,
+        queue_capacity_bytes=1 << 34,
         chunk_size_bytes=1 << 20,
         flush_interval_s=1.0,
         image_rate_hz=10.0,
@@ -198,6 +201,58 @@ def test_full_queue_drops_the_oldest_and_counts_it(tmp_path: Path) -> None:
     assert len(warnings) == 1
     assert warnings[0]["level"] == WARNING
     assert "24 records dropped" in warnings[0]["message"]
+
+
+def test_a_stalled_disk_never_pins_more_than_the_byte_bound(tmp_path: Path) -> None:
+    """Issue 12 item 17: with the sink blocked, queued frames stay within queue_capacity_bytes
+    (measured on the frames still alive, the one in the blocked write included) and every
+    dropped record and byte is counted."""
+    frame_bytes = 480 * 640 * 3
+    bound = 3 * frame_bytes + 1000  # the blocked write and two queued frames
+    settings = make_settings(queue_capacity_bytes=bound, lossless_frames=True)
+    path = tmp_path / "stall.mcap"
+    writer = LogWriter(path, settings, {}, cycle_fields=FIELDS)
+    entered, release = threading.Event(), threading.Event()
+
+    def stalled_sink() -> None:
+        entered.set()
+        release.wait(10.0)
+
+    writer.gate = stalled_sink
+    alive: list[weakref.ref[np.ndarray]] = []
+
+    def alive_bytes() -> int:
+        return sum(a.nbytes for ref in alive if (a := ref()) is not None)
+
+    def enqueue(i: int) -> None:
+        image = np.full((480, 640, 3), i, np.uint8)
+        alive.append(weakref.ref(image))
+        writer.frame(T0_NS + i * PERIOD_NS, i, i * 0.008, image)
+
+    writer.start()
+    enqueue(0)
+    assert entered.wait(10.0)  # frame 0 is in the blocked write
+    for i in range(1, 10):
+        enqueue(i)
+        # 8 pose records and a cycle record pinning its frame between them: no bytes counted
+        writer.pose(T0_NS + i * PERIOD_NS, i, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        assert alive_bytes() <= bound and writer.queued_bytes <= bound
+    image = np.zeros((480, 640, 3), np.uint8)
+    alive.append(weakref.ref(image))
+    writer.log(TOPIC_CYCLE, T0_NS + 10 * PERIOD_NS, 10, record(10), pinned_bytes=image.nbytes)
+    del image
+    assert alive_bytes() <= bound and writer.queued_bytes <= bound
+    release.set()
+    writer.finish()
+    # kept: frame 0 (in the write), then frames 9 and the cycle record 10 with their poses;
+    # dropped oldest first: frames 1-8 and the poses 1-7 before frame 8
+    assert writer.dropped == 8 + 7
+    assert writer.dropped_bytes == 8 * frame_bytes
+    messages = read_all(path)
+    frames = [seq for topic, _, seq, _ in messages if topic == TOPIC_FRAME]
+    assert frames == [0, 9]
+    (warning,) = [m for topic, *_, m in messages if topic == TOPIC_LOG]
+    assert "15 records" in warning["message"] and "7.4 MB" in warning["message"]
 
 
 def test_rotation_by_size(tmp_path: Path) -> None:

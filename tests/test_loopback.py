@@ -49,6 +49,7 @@ def test_a_full_sampling_in_real_time_through_the_drivers(config) -> None:
     assert set(result["surfaces_touched"]) == {"left", "right", "posterior"}
     assert result["peak_force_n"] <= config.safety.soft_force_limit_n
     assert result["log_status"] == "finished" and result["dropped_records"] == 0
+    assert result["dropped_bytes"] == 0
     assert result["tip_depth_m"] < 0.0 and not result["stopped_in_place"]  # retracted
     # the same summary as `swabd sim`, every field measured
     summary = result["summary"]

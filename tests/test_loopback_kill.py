@@ -56,7 +56,7 @@ def test_state_file_round_trip_reasons_and_codes(tmp_path: Path) -> None:
     assert latch.reason.endswith("reset required") and "\n" not in latch.reason
     reason = "arm feedback stale: age 40.0 ms > 30.0 ms"
     state.write_now({"state": "fault", "phase": "hold", "reason": reason, "code": "arm_stale"})
-    # the fault keeps its code (the watchdog rule reads it), the reason says what it was
+    # the fault keeps its code (the restart's HOLD carries it), the reason says what it was
     assert state.load() == Latch(
         FaultCode.ARM_STALE, f"previous run ended with a latched fault ({reason}): reset required"
     )

@@ -74,6 +74,7 @@ class LoopRun(TypedDict):
     missed_deadlines: int
     compute_ms: NotRequired[PeriodSpread]  # the real-time loop's (not the naive one's)
     log_dropped: NotRequired[int]  # with logging
+    log_dropped_bytes: NotRequired[int]  # their frame bytes
 
 
 class LoopBench(TypedDict):
@@ -221,6 +222,7 @@ def bench_loop(config: Config, seconds: float) -> LoopBench:
                 if writer is not None:
                     writer.finish()
                     run["log_dropped"] = writer.dropped
+                    run["log_dropped_bytes"] = writer.dropped_bytes
                 runs[name] = run
     ours, naive = runs["loop"], runs["naive"]
     ratio = naive["period_error_ms"]["p99"] / max(ours["period_error_ms"]["p99"], 1e-6)

@@ -10,8 +10,10 @@ READY=1. Then the 125 Hz loop runs the same
 reset, status) from the control socket; a restart never resumes motion by itself.
 
 Every cycle: operator commands are polled without blocking; the systemd watchdog is pinged
-only while the cycle is healthy (no consecutive deadline misses, no latched fault whose code says
-an input or the loop's timing went stale); STATUS= follows the phase. SIGTERM during a sampling
+while the loop runs its cycles on time (the previous cycle met its deadline), whatever the
+phase and whatever fault is latched: a retracting daemon, or one held in HOLD waiting for
+``swabd ctl reset``, must not be killed; only a loop that stalls or overruns stops the pings.
+STATUS= follows the phase. SIGTERM during a sampling
 aborts it (SAFE_RETRACT), the loop runs until the arm holds outside the mouth, then the log is
 finished, STOPPING=1, exit 0. However the daemon ends, every device it opened is deactivated
 and closed.
@@ -78,11 +80,6 @@ RESTING = (Phase.IDLE, Phase.DONE, Phase.HOLD)  # phases in which nothing moves
 
 
 STATES = ("idle", "active", "fault")
-#: Latched faults during which the watchdog is not pinged: an input or the loop's own timing
-#: went stale (the rule as it stands; issue 12 revisits it).
-WATCHDOG_WITHHELD = frozenset(
-    {FaultCode.ARM_STALE, FaultCode.PUMP_STALE, FaultCode.FRAME_STALE, FaultCode.DEADLINE}
-)
 _CODES = {code.value for code in FaultCode}
 #: StateFile.close() waits this long for the last write (one small fsync'd file), s: a bound on
 #: a stuck disk at shutdown, not configuration.
@@ -390,8 +387,11 @@ class Daemon:
                 # sampling after sampling does not grow. Under a millisecond: the start-up heap
                 # is frozen, only this task's objects are scanned.
                 self.collected_objects += gc.collect()
-        if loop.stats.consecutive_misses == 0 and record.fault_code not in WATCHDOG_WITHHELD:
-            self.notifier.watchdog_tick(time_s)  # only while the cycle is healthy
+        if loop.stats.consecutive_misses == 0:
+            # the loop is alive and on time: never gated on the phase or a latched fault (a
+            # watchdog kill mid-retract leaves the swab in the throat; in HOLD it would keep
+            # the operator's reset from ever reaching the daemon)
+            self.notifier.watchdog_tick(time_s)
         # keep running until a requested stop finds the arm holding outside the mouth
         return not (self.stop_requested and cycle.sequencer.phase in RESTING)
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -30,7 +31,7 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -150,9 +151,11 @@ def start_daemon(
     log_dir: Path,
     cwd: Path,
     timeout_s: float = 30.0,
+    env: Mapping[str, str] | None = None,
 ) -> DaemonProcess:
     """``swabd run`` against ``swabd sim-serve``'s devices, in working directory ``cwd`` (where
-    a relative ``[daemon] state_file`` lives); returns once its control socket exists."""
+    a relative ``[daemon] state_file`` lives), with ``env`` added to this process's environment
+    (a test's ``NOTIFY_SOCKET``); returns once its control socket exists."""
     cwd.mkdir(parents=True, exist_ok=True)
     out, err = cwd / "daemon.out", cwd / "daemon.err"
     with out.open("w") as stdout, err.open("w") as stderr:
@@ -174,6 +177,7 @@ def start_daemon(
             stdout=stdout,
             stderr=stderr,
             cwd=cwd,
+            env=None if env is None else {**os.environ, **env},
         )
     daemon = DaemonProcess(proc, socket, cwd, out, err)
     try:
@@ -538,6 +542,7 @@ def run_loopback(
         "log": log_path,
         "log_status": log_info.get("status"),
         "dropped_records": log_info.get("dropped_records"),
+        "dropped_bytes": log_info.get("dropped_bytes"),
         "max_consecutive_deadline_misses": log_info.get("max_deadline_misses"),
         "missed_deadlines": loop.get("missed_deadlines"),
         "loop_cycles": loop.get("cycles"),
@@ -574,6 +579,7 @@ EXTRAS = (
     "log",
     "log_status",
     "dropped_records",
+    "dropped_bytes",
     "missed_deadlines",
     "max_consecutive_deadline_misses",
     "loop_cycles",
@@ -598,7 +604,7 @@ def extra_lines(result: dict[str, Any]) -> list[str]:
     lines += [
         f"daemon exit         {result['daemon_exit']}",
         f"log                 {result['log']} ({result['log_status']}, "
-        f"{result['dropped_records']} dropped records)",
+        f"{result['dropped_records']} dropped records, {result['dropped_bytes']} bytes of frames)",
         f"deadline misses     {result['missed_deadlines']} over {result['loop_cycles']} cycles "
         f"(max {result['max_consecutive_deadline_misses']} in a row)",
         f"period error        p50 {p.get('p50')} ms, p99 {p.get('p99')} ms, "

@@ -17,7 +17,7 @@ The daemon's use (see systemd/swabd.service)::
     notifier = Notifier.from_env()
     ...hardware checked, tactile reference captured...
     notifier.ready("idle: waiting for operator")        # READY=1 + STATUS=
-    every cycle: if healthy: notifier.watchdog_tick(time.monotonic())  # WATCHDOG=1 at 1/2 interval
+    every cycle on time: notifier.watchdog_tick(time.monotonic())  # WATCHDOG=1 at 1/2 interval
     on a phase change: notifier.status("sampling: approach")
     on SIGTERM: notifier.stopping("stopping: retracting")              # STOPPING=1 + STATUS=
 """
@@ -127,12 +127,13 @@ class Notifier:
         return self.notify(f"STATUS={_one_line(text)}")
 
     def watchdog(self) -> bool:
-        """``WATCHDOG=1`` now (only while the cycle is healthy)."""
+        """``WATCHDOG=1`` now (while the loop runs its cycles on time)."""
         return self.notify("WATCHDOG=1")
 
     def watchdog_tick(self, now: float) -> bool:
         """``WATCHDOG=1`` if half the interval has passed since the last ping (``now`` on the
-        monotonic clock, s); call it every healthy cycle. False when not due or no watchdog."""
+        monotonic clock, s); call it every cycle that met its deadline. False when not due or
+        no watchdog."""
         period = self.watchdog_ping_period_s()
         if period is None or self.address is None or now - self._last_ping < period:
             return False

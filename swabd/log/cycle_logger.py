@@ -33,8 +33,11 @@ class CycleLogger:
         w = self.writer
         t_ns = self.log_time_ns(r.time_s)
         seq = r.cycle
-        # flattened in the writer thread: the record and everything it holds are immutable
-        w.log(TOPIC_CYCLE, t_ns, seq, partial(cycle_message, r, w.dropped, self.limits_n))
+        # flattened in the writer thread: the record and everything it holds are immutable;
+        # it keeps the cycle's new frame alive until then (counted against the byte bound)
+        message = partial(cycle_message, r, w.dropped, w.dropped_bytes, self.limits_n)
+        pinned = r.frame.image.nbytes if r.frame is not None else 0
+        w.log(TOPIC_CYCLE, t_ns, seq, message, pinned_bytes=pinned)
         if r.arm is not None:
             w.pose(t_ns, seq, r.arm.position_m, r.arm.rotvec_rad)
         if r.frame is not None:

@@ -45,8 +45,10 @@ def _names(prefix: str, suffix: str, axes: tuple[str, ...] = AXES) -> tuple[str,
     return a, b, c
 
 
-def cycle_message(r: CycleRecord, dropped_records: int, limits: tuple[float, float]) -> dict:
-    """The `swabd.Cycle` payload of one cycle."""
+def cycle_message(
+    r: CycleRecord, dropped_records: int, dropped_bytes: int, limits: tuple[float, float]
+) -> dict:
+    """The `swabd.Cycle` payload of one cycle (the writer's drop counts so far with it)."""
     d, p = r.decision, r.percept
     out: dict[str, Any] = {
         "cycle": r.cycle,
@@ -158,6 +160,7 @@ def cycle_message(r: CycleRecord, dropped_records: int, limits: tuple[float, flo
         out[f"t_{name}_us"] = ns / 1e3
     out["t_total_us"] = sum(r.stage_ns) / 1e3
     out["dropped_records"] = dropped_records
+    out["dropped_bytes"] = dropped_bytes
     return out
 
 

@@ -41,6 +41,7 @@ def info(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str | None]:
     seen_faults: set[str] = set()
     max_misses = None
     dropped = None
+    dropped_bytes = None
     cycle_times: list[int] = []
     for m in reader.messages(wanted):
         if m.topic == TOPIC_CYCLE:
@@ -76,6 +77,9 @@ def info(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str | None]:
             d = finite_number(rec.get("dropped_records"))
             if d is not None:
                 dropped = int(d)
+            d = finite_number(rec.get("dropped_bytes"))
+            if d is not None:
+                dropped_bytes = int(d)
         elif m.topic == TOPIC_LOG:
             try:
                 event = m.json()
@@ -158,6 +162,7 @@ def info(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str | None]:
         "faults": faults,
         "max_deadline_misses": max_misses,
         "dropped_records": dropped,
+        "dropped_bytes": dropped_bytes,
         "truncated": reader.status == "truncated",
         "warning": reader.warning,
     }
@@ -219,6 +224,7 @@ def format_info(r: dict[str, Any]) -> str:
         lines.append("faults    none")
     lines.append(
         f"deadline misses max {_fmt(r['max_deadline_misses'], 'd')}   "
-        f"dropped records {_fmt(r['dropped_records'], 'd')}"
+        f"dropped records {_fmt(r['dropped_records'], 'd')} "
+        f"({_fmt(r['dropped_bytes'], 'd')} bytes of frames)"
     )
     return "\n".join(lines)

@@ -43,7 +43,7 @@ from swabd.sensing.force import ForceCalibration
 from swabd.sensing.perception import Capture, Perception
 
 NOT_COMPARED_PREFIXES = ("t_",)
-NOT_COMPARED = {"dropped_records"}
+NOT_COMPARED = {"dropped_records", "dropped_bytes"}
 
 
 def _f(value: Any) -> float:
@@ -312,7 +312,8 @@ def replay(
                 cycle.sequencer.fault(FaultCode.TASK, refusal)
         cycle.deadline_misses = int(logged["deadline_misses"])
         record = cycle.step(time_s)
-        replayed = cycle_message(record, int(logged["dropped_records"]), limits)
+        dropped_bytes = int(logged.get("dropped_bytes") or 0)  # older logs lack it
+        replayed = cycle_message(record, int(logged["dropped_records"]), dropped_bytes, limits)
         _compare(logged, replayed, report.cycles, report)
         report.cycles += 1
         report.fields = len(logged)

@@ -225,6 +225,7 @@ CYCLE_FIELDS: dict[str, str] = {
         " t_total_us",
     ),
     "dropped_records": "integer",
+    "dropped_bytes": "integer",
 }
 
 

@@ -3,9 +3,16 @@
 The control cycle only calls :meth:`LogWriter.log` (and :meth:`~LogWriter.image`,
 :meth:`~LogWriter.pose`, :meth:`~LogWriter.event`). Each appends a tuple to a
 ``collections.deque`` and returns: no lock, no JSON, no compression, no disk. When the queue
-holds ``queue_capacity_records`` records the oldest one is dropped and counted
-(:attr:`LogWriter.dropped`); the writer thread reports a changed count on ``/swabd/log`` as a
-WARNING, at most once a second.
+holds ``queue_capacity_records`` records, or its records would keep more than
+``queue_capacity_bytes`` of tactile frames alive, the oldest records are dropped and counted
+(:attr:`LogWriter.dropped`, :attr:`LogWriter.dropped_bytes`); the writer thread reports a
+changed count on ``/swabd/log`` as a WARNING, at most once a second.
+
+Byte accounting: each record carries the bytes it keeps alive (the frame's ``nbytes``; a frame
+held by several records is counted in each, so the sum bounds what the queue pins). Each
+counter has one writing thread (the producer: bytes enqueued and dropped when full; the writer
+thread: bytes taken, counted once the record is written, so the one being written still
+counts), so no lock is needed; a stale read only overestimates what is queued.
 
 The writer thread serialises (``json.dumps(..., allow_nan=False)``; non-finite floats become
 ``null``, numpy values Python ones), JPEG-encodes images, writes zstd chunks of
@@ -71,6 +78,9 @@ class LogSettings:
     """``[log]``: the MCAP writer (swabd/log/writer.py)."""
 
     queue_capacity_records: int = param("records the queue holds before it drops", min=16)
+    queue_capacity_bytes: int = param(
+        "frame bytes the queued records may keep alive before it drops", min=8 * 1024 * 1024
+    )
     chunk_size_bytes: int = param("uncompressed chunk size", min=1024, max=64 * 1024 * 1024)
     flush_interval_s: float = param("chunk flush interval", min=0.05, max=10.0)
     image_rate_hz: float = param("tactile image rate, 0 = no images", min=0.0, max=1000.0)
@@ -227,7 +237,15 @@ class LogWriter:
         # RealTimeLoop.wait_for_slack, so the writer never holds the GIL near a deadline.
         self.gate: Callable[[], None] | None = None
         self._capacity = settings.queue_capacity_records
-        self._dropped = 0
+        self._capacity_bytes = settings.queue_capacity_bytes
+        # producer-side counters (the cycle thread)
+        self._enqueued_bytes = 0
+        self._dropped = 0  # records dropped because the queue was full
+        self._dropped_full_bytes = 0
+        # writer-thread counters
+        self._taken_bytes = 0  # bytes of records written or discarded by the writer thread
+        self._dropped_writer = 0  # records discarded by the writer (serialising, disk budget)
+        self._dropped_writer_bytes = 0
         self._closed = False  # no more records accepted
         self._stop = False  # the thread drains and finishes
         self._thread: threading.Thread | None = None
@@ -258,11 +276,14 @@ class LogWriter:
         log_time_ns: int,
         sequence: int,
         message: dict[str, Any] | Callable[[], dict[str, Any]],
+        *,
+        pinned_bytes: int = 0,
     ) -> None:
         """Enqueue ``message`` on ``topic``: a dict (not copied: do not change it afterwards),
         or a zero-argument callable the writer thread calls to build it (over data that must
-        not change afterwards either)."""
-        self._enqueue((_MESSAGE, topic, log_time_ns, sequence, message))
+        not change afterwards either). ``pinned_bytes``: the large buffers it keeps alive
+        (a cycle record's tactile frame), counted against ``queue_capacity_bytes``."""
+        self._enqueue((_MESSAGE, topic, log_time_ns, sequence, message, pinned_bytes))
 
     def image(self, log_time_ns: int, sequence: int, bgr: np.ndarray) -> bool:
         """Enqueue a tactile frame (BGR uint8, not copied) if one is due at ``image_rate_hz``.
@@ -280,7 +301,7 @@ class LogWriter:
         self._image_due_ns = (
             due + period if due is not None and log_time_ns - due < period else log_time_ns + period
         )
-        self._enqueue((_IMAGE, TOPIC_IMAGE, log_time_ns, sequence, bgr))
+        self._enqueue((_IMAGE, TOPIC_IMAGE, log_time_ns, sequence, bgr, bgr.nbytes))
         return True
 
     def frame(
@@ -288,38 +309,67 @@ class LogWriter:
     ) -> None:
         """Enqueue one tactile frame for lossless logging (PNG-encoded in the writer thread):
         every frame, so ``swabd log replay --from-pixels`` can run perception from pixels."""
-        self._enqueue((_FRAME, TOPIC_FRAME, log_time_ns, sequence, (capture_time_s, bgr)))
+        self._enqueue(
+            (_FRAME, TOPIC_FRAME, log_time_ns, sequence, (capture_time_s, bgr), bgr.nbytes)
+        )
 
     def pose(self, log_time_ns: int, sequence: int, position_m: Any, rotvec_rad: Any) -> None:
         """Enqueue the arm's measured tool pose (base frame; orientation as a rotation vector,
         converted to a quaternion in the writer thread). Pass tuples or fresh arrays."""
-        self._enqueue((_POSE, TOPIC_POSE, log_time_ns, sequence, (position_m, rotvec_rad)))
+        self._enqueue((_POSE, TOPIC_POSE, log_time_ns, sequence, (position_m, rotvec_rad), 0))
 
     def event(self, log_time_ns: int, level: int, message: str) -> None:
         """Enqueue a foxglove.Log event (``level``: :data:`swabd.log.schemas.INFO`, ...)."""
-        self._enqueue((_EVENT, TOPIC_LOG, log_time_ns, 0, (level, message)))
+        self._enqueue((_EVENT, TOPIC_LOG, log_time_ns, 0, (level, message), 0))
 
     def _enqueue(self, record: tuple[Any, ...]) -> None:
         if self._closed:
             return
         queue = self._queue
+        size = record[-1]
         if self._block_when_full:
             # stepped simulation: no deadline to keep, so wait for the writer instead of
             # dropping (never in the real-time loop)
-            while len(queue) >= self._capacity and self._thread is not None and not self._stop:
+            while (
+                len(queue) >= self._capacity
+                or (self.queued_bytes > 0 and self.queued_bytes + size > self._capacity_bytes)
+            ) and (self._thread is not None and not self._stop):
                 time.sleep(_POLL_S / 10)
-        if len(queue) >= self._capacity:
+        # drop the oldest until the record fits in both bounds (a record larger than the whole
+        # byte bound is dropped itself)
+        while len(queue) >= self._capacity or (
+            size and self.queued_bytes + size > self._capacity_bytes
+        ):
             try:
-                queue.popleft()
-                self._dropped += 1
+                self._count_full_drop(queue.popleft())
             except IndexError:
-                pass
+                break
+        if size > self._capacity_bytes - self.queued_bytes:
+            self._count_full_drop(record)
+            return
+        self._enqueued_bytes += size
         queue.append(record)
+
+    def _count_full_drop(self, record: tuple[Any, ...]) -> None:
+        """The producer dropped ``record`` (the queue was full): counted on its side."""
+        self._dropped += 1
+        self._dropped_full_bytes += record[-1]
+        self._enqueued_bytes -= record[-1]
 
     @property
     def dropped(self) -> int:
         """Records dropped so far (queue full, or logging stopped by an error)."""
-        return self._dropped
+        return self._dropped + self._dropped_writer
+
+    @property
+    def dropped_bytes(self) -> int:
+        """The frame bytes of the records dropped so far (as counted against the bound)."""
+        return self._dropped_full_bytes + self._dropped_writer_bytes
+
+    @property
+    def queued_bytes(self) -> int:
+        """Frame bytes the queued records (and the one being written) keep alive."""
+        return self._enqueued_bytes - self._taken_bytes
 
     @property
     def error(self) -> str:
@@ -400,23 +450,29 @@ class LogWriter:
             except IndexError:
                 return
             if self._writer is None:  # logging stopped (disk budget): count and discard
-                self._dropped += 1
+                self._count_writer_drop(record)
                 continue
             gate = self.gate
             if gate is not None:
                 gate()
             self._write(record)
+            self._taken_bytes += record[-1]
+
+    def _count_writer_drop(self, record: tuple[Any, ...]) -> None:
+        """The writer thread dropped ``record``: counted on its side."""
+        self._dropped_writer += 1
+        self._dropped_writer_bytes += record[-1]
+        self._taken_bytes += record[-1]
 
     def _discard_queue(self) -> None:
         while self._queue:
             try:
-                self._queue.popleft()
+                self._count_writer_drop(self._queue.popleft())
             except IndexError:
                 break
-            self._dropped += 1
 
     def _write(self, record: tuple[Any, ...]) -> None:
-        kind, topic, log_time_ns, sequence, payload = record
+        kind, topic, log_time_ns, sequence, payload, _ = record
         try:
             if kind == _MESSAGE:
                 # a zero-argument callable is built here, in the writer thread: the cycle
@@ -439,7 +495,8 @@ class LogWriter:
                 level, text = payload
                 data = dumps(self._log_message(log_time_ns, level, text))
         except Exception as exc:  # a record that cannot be built or serialised is dropped
-            self._dropped += 1
+            self._dropped_writer += 1
+            self._dropped_writer_bytes += record[-1]
             if topic not in self._bad_topics:
                 self._bad_topics.add(topic)
                 self._write_event(ERROR, f"log: cannot serialise a {topic} record: {exc}")
@@ -520,14 +577,18 @@ class LogWriter:
         self._add(TOPIC_LOG, self._last_time_ns, 0, data)
 
     def _report_drops(self, now: float, *, force: bool) -> None:
-        dropped = self._dropped
+        dropped = self.dropped
         if dropped == self._reported_dropped:
             return
         if not force and now - self._last_drop_report < _DROP_REPORT_INTERVAL_S:
             return
         self._reported_dropped = dropped
         self._last_drop_report = now
-        self._write_event(WARNING, f"log queue full: {dropped} records dropped so far")
+        self._write_event(
+            WARNING,
+            f"log queue full: {dropped} records dropped so far "
+            f"({self.dropped_bytes / 1e6:.1f} MB of frames)",
+        )
 
     # ---- files --------------------------------------------------------------------------
 
