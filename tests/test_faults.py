@@ -114,7 +114,14 @@ def test_a_new_motion_fault_during_retract_escalates_a_sensing_fault_does_not(
 
 
 #: one kind of each family; the full sweep is `swabd sim --faults all` (docs/safety.md)
-SWEEP = ("camera_freeze", "serial_garbage", "can_bus_off", "arm_not_following", "cpu_stall")
+SWEEP = (
+    "camera_freeze",
+    "ring_replay",
+    "serial_garbage",
+    "can_bus_off",
+    "arm_not_following",
+    "cpu_stall",
+)
 
 
 @pytest.fixture(scope="module")
@@ -129,6 +136,9 @@ def test_injected_fault_is_detected_and_the_swab_leaves_or_stops(sweep, kind: st
     assert report["injected"] and report["observable"]
     assert report["detected"], report
     limit = 5.2 if kind.startswith("camera") else 2.0
+    if kind == "ring_replay":  # INVALID from the replay_min_repeats-th repeat, then the fault
+        frames = CONFIG.tactile.replay_min_repeats + CONFIG.safety.max_invalid_frames + 1
+        limit = frames * CONFIG.safety.camera_period_s / CONFIG.cycle.period_s
     assert report["detect_latency_cycles"] <= limit, report
     assert result.peak_force_n < CONFIG.safety.hard_force_limit_n
     assert result.phase == "hold"

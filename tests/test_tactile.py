@@ -236,6 +236,61 @@ def test_frozen_frame_invalid(
     )
 
 
+def test_a_replayed_ring_of_buffers_is_invalid(
+    settings: TactileSettings, camera: Camera, reference: ReferenceFrame
+) -> None:
+    """Issue 12 item 6: a camera replaying two stale buffers (A, B, A, B ...) passed the frozen
+    check (consecutive frames differ) and read CONTACT 8/8. From its replay_min_repeats-th
+    repeated frame on it is INVALID, for as long as it lasts."""
+    extractor = ContactExtractor(settings, reference)
+    k = settings.replay_min_repeats
+
+    def replay(ring: list[TactileFrame], frames: int) -> list[BlobMeasurement]:
+        first = ring[-1].sequence + 1
+        return [
+            extractor.extract(TactileFrame(ring[i % len(ring)].image, first + i, (first + i) / FPS))
+            for i in range(frames)
+        ]
+
+    a, b = (camera.frame(BlobTruth(320.0, 240.0, 20.0)) for _ in range(2))
+    assert extractor.extract(a).status is ContactStatus.CONTACT
+    assert extractor.extract(b).status is ContactStatus.CONTACT
+    replayed = replay([a, b], k + 8)
+    statuses = [m.status for m in replayed]
+    assert statuses == [ContactStatus.CONTACT] * (k - 1) + [ContactStatus.INVALID] * 9
+    assert replayed[k - 1].reason == (
+        f"replayed frame ({k} in a row equal to the one 2 back: a ring of stale buffers)"
+    )
+    # the camera recovering is measured again
+    assert extractor.extract(camera.frame(BlobTruth(320.0, 240.0, 20.0))).status is (
+        ContactStatus.CONTACT
+    )
+    # a ring as long as replay_ring_frames is caught too
+    n = settings.replay_ring_frames
+    ring = [camera.frame(BlobTruth(320.0, 240.0, 20.0)) for _ in range(n)]
+    assert all(extractor.extract(f).status is ContactStatus.CONTACT for f in ring)
+    last = replay(ring, k + 1)[-2:]
+    assert [m.status for m in last] == [ContactStatus.INVALID] * 2
+    assert f"equal to the one {n} back" in last[-1].reason
+    # a longer ring is beyond this check (replay_ring_frames bounds its memory and cost)
+    ring = [camera.frame(BlobTruth(320.0, 240.0, 20.0)) for _ in range(n + 1)]
+    assert all(m.status is ContactStatus.CONTACT for m in replay(ring, 3 * (n + 1)))
+
+
+def test_the_simulated_camera_at_rest_never_looks_replayed(
+    settings: TactileSettings, renderer_settings: RendererSettings
+) -> None:
+    """The renderer draws its noise from a bank of noise_bank_size patterns: frames repeat a
+    pattern within the ring, and only the lighting drift tells them apart. Over a whole gain
+    drift period at 60 fps (including its turning points, where the drift is slowest) no frame
+    equals a recent one."""
+    cam = Camera(renderer_settings, seed=3)
+    extractor = ContactExtractor(settings, _reference(settings, cam))
+    frames = round(renderer_settings.drift_gain_period_s * FPS)
+    reasons = {extractor.extract(cam.frame(None)).reason for _ in range(frames)}
+    assert not [r for r in reasons if "replayed" in r or "frozen" in r]
+
+
 def test_same_frame_again_returns_cached_measurement(
     settings: TactileSettings, camera: Camera, reference: ReferenceFrame
 ) -> None:

@@ -244,9 +244,10 @@ def test_garbage_is_invalid_with_a_named_reason(
     for draw in range(5):  # several draws of the same kind
         m = extractor.extract(camera.framed(make(rng, camera)))
         assert m.status is ContactStatus.INVALID, (name, m)
-        # a deterministic image drawn again is, first of all, a frozen camera
-        allowed = reasons if draw == 0 else (*reasons, "frozen frame")
-        assert m.reason.startswith(allowed), (name, m.reason)
+        # a deterministic image drawn again (the renderer at one time repeats its noise bank's
+        # patterns) is, first of all, a frozen camera or one replaying stale buffers
+        allowed = reasons if draw == 0 else (*reasons, "frozen frame", "replayed frame")
+        assert m.reason.startswith(allowed), (name, draw, m.reason)
         assert math.isnan(m.x_px) and math.isnan(m.r_px) and m.area_px == 0.0
 
 

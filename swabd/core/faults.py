@@ -97,7 +97,7 @@ _RULES = (
     FaultRule(
         FaultCode.FRAMES_INVALID,
         "consecutive INVALID frames > [safety] max_invalid_frames while gripped (frozen, "
-        "black, saturated, wrong size, not matching the reference)",
+        "replayed, black, saturated, wrong size, not matching the reference)",
         SAFE_RETRACT,
         CONTINUE,
         "tactile camera image unusable (reason in the log): check camera and lighting",

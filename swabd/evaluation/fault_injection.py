@@ -36,6 +36,7 @@ CAMERA_KINDS = (
     "wrong_size_frames",
     "blob_vanish",
     "lighting_jump",
+    "ring_replay",
 )
 PUMP_KINDS = ("serial_garbage", "pump_link_loss", "gripper_leak", "vacuum_loss", "over_pressure")
 ARM_KINDS = ("can_bus_off", "arm_feedback_stop", "arm_lag_spike", "arm_not_following")
@@ -246,6 +247,9 @@ class FaultyCamera(DeviceWrapper):
         self._inner = inner
         self._inj = injector
         self._last: TactileFrame | None = None  # the last frame delivered before the onset
+        self._before_last: TactileFrame | None = None  # and the one before it (ring_replay)
+        self._ring: tuple[np.ndarray, ...] = ()  # ring_replay: the stale buffers replayed
+        self._replayed = 0
         self._frozen_image: np.ndarray | None = None
         self._out: TactileFrame | None = None
         self._disconnected = False
@@ -268,7 +272,10 @@ class FaultyCamera(DeviceWrapper):
     def latest(self) -> TactileFrame | None:
         inj = self._inj
         if not inj.active or inj.kind not in CAMERA_KINDS:
-            self._last = self._inner.latest()
+            frame = self._inner.latest()
+            if frame is not None and (self._last is None or frame.sequence != self._last.sequence):
+                self._before_last = self._last
+            self._last = frame
             return self._last
         frame = self._inner.latest()
         if frame is None or (self._last is not None and frame.sequence == self._last.sequence):
@@ -295,6 +302,12 @@ class FaultyCamera(DeviceWrapper):
             return np.full_like(image, 255)
         if kind == "wrong_size_frames":
             return np.ascontiguousarray(image[::2, ::2])
+        if kind == "ring_replay":  # the driver re-delivers its last two buffers: A, B, A, B ...
+            if not self._ring:
+                older = self._before_last if self._before_last is not None else self._last
+                self._ring = tuple(f.image for f in (older, self._last) if f is not None)
+            self._replayed += 1
+            return self._ring[(self._replayed - 1) % len(self._ring)] if self._ring else image
         if kind == "lighting_jump":
             return np.clip(image.astype(np.float32) * LIGHTING_GAIN, 0, 255).astype(np.uint8)
         # blob_vanish: the film without the swab's blob (the swab left the film)

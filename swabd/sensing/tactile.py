@@ -4,8 +4,13 @@ Pipeline (one call per new camera frame, budget ~0.2 ms at 640x480):
 
 1. **validity** — size and dtype against the reference; black (mean grey too low), saturated
    (too many 255 samples), frozen (bit-identical to the previous frame on the coarse grid:
-   a live camera's noise never repeats exactly). Checks run on a coarse sample, so a frozen
-   stream is caught even if only unsampled pixels change — acceptable, real noise is everywhere.
+   a live camera's noise never repeats exactly), replayed (``replay_min_repeats`` frames in a
+   row each bit-identical to the one P frames back, the same P <= ``replay_ring_frames``: a
+   driver re-delivering a ring of stale buffers, A, B, A, B ..., which the frozen check alone
+   passes; the simulator's renderer, whose noise comes from a small bank, repeats a frame now
+   and then but never periodically for long). Checks run on a coarse sample, so a
+   frozen stream is caught even if only unsampled pixels change — acceptable, real noise is
+   everywhere.
 2. **coarse detection** on every ``coarse_step_px``-th pixel: the frame/reference ratio, a global
    lighting gain from its median over the sensing area (robust to the blob, which covers a few
    percent of it), a relative-change threshold inside the eroded sensing mask, the largest
@@ -77,6 +82,12 @@ class TactileSettings:
     sensing_radius_px: float = param("sensing-area radius", min=4.0, max=4096.0)
     mask_margin_px: float = param("sensing-area erosion before detection", min=0.0, max=200.0)
     coarse_step_px: int = param("subsampling of the coarse detection", min=1, max=16)
+    replay_ring_frames: int = param(
+        "recent frames a new one is compared with (a replayed ring of buffers)", min=1, max=64
+    )
+    replay_min_repeats: int = param(
+        "frames in a row repeating the same ring before they are INVALID", min=1, max=60
+    )
     polarity: str = param("how the film changes where pressed", choices=("darker", "brighter"))
     threshold_fraction: float = param("relative change that counts as contact", min=0.01, max=1)
     dead_zone_fraction: float = param("relative change treated as noise", min=0.0, max=0.5)
@@ -316,9 +327,10 @@ def film_geometry(settings: TactileSettings) -> FilmGeometry:
 class ContactExtractor:
     """Finds the contact blob in a frame, relative to the bare-film reference.
 
-    Keeps per-call buffers and the previous frame's sample (frozen detection): one instance per
-    camera, called from one thread. Whether the reference's ``camera_settings`` still match the
-    camera is the caller's check (a reference under another exposure is wrong everywhere).
+    Keeps per-call buffers and the last ``replay_ring_frames`` frames' samples (frozen and
+    replay detection): one instance per camera, called from one thread. Whether the
+    reference's ``camera_settings`` still match the camera is the caller's check (a reference
+    under another exposure is wrong everywhere).
     """
 
     def __init__(self, settings: TactileSettings, reference: ReferenceFrame) -> None:
@@ -344,10 +356,19 @@ class ContactExtractor:
         self._coarse_shape = ch, cw = g.coarse_shape
         self._mask_c, self._mask_c255, self._gain_idx = g.mask_c, g.mask_c255, g.gain_idx
         self._use_resize, self._mask_count_c = g.use_resize, g.mask_count_c
-        self._sample = [np.empty((ch, cw, 3), np.uint8), np.empty((ch, cw, 3), np.uint8)]
+        # A ring of coarse samples: the slot ``_which`` takes the new frame, the one before it
+        # holds the previous accepted frame, then older ones (replay_ring_frames of them; 1 is
+        # the frozen check alone); with each, its masked grey mean (a free fingerprint: the
+        # black check computes it anyway), so a sample is compared pixel by pixel only with
+        # an earlier one of exactly the same mean.
+        slots = s.replay_ring_frames + 1
+        self._sample = [np.empty((ch, cw, 3), np.uint8) for _ in range(slots)]
         self._sample_flat = [a.reshape(ch, cw * 3) for a in self._sample]  # views
+        self._sample_mean = [math.nan] * slots
         self._which = 0
-        self._have_previous = False
+        self._stored = 0  # accepted samples in the ring, the slot _which aside
+        self._replay_period = 0  # the last frame equalled the one this many back (0: none)
+        self._replay_run = 0  # frames in a row repeating at that period
         self._trusted_gain = math.nan  # the global gain of the last accepted frame
         self._last: BlobMeasurement | None = None
         self._grey_c = np.empty((ch, cw), np.uint8)
@@ -444,12 +465,40 @@ class ContactExtractor:
         # Same answers as np.array_equal / np.count_nonzero(sample == 255), in one pass each
         # without temporaries: the largest absolute difference, and the count only when some
         # sample is saturated at all (the channels as one wide single-channel image).
-        flat, flat_previous = self._sample_flat[self._which], self._sample_flat[1 - self._which]
-        if self._have_previous and cv2.norm(flat, flat_previous, cv2.NORM_INF) == 0.0:
+        which = self._which
+        slots = len(self._sample)
+        flat = self._sample_flat[which]
+        previous = which - 1 if which > 0 else slots - 1
+        if self._stored and cv2.norm(flat, self._sample_flat[previous], cv2.NORM_INF) == 0.0:
             return "frozen frame", self._ratio_c, math.nan
-        self._which = 1 - self._which
-        self._have_previous = True
-        if cv2.mean(grey, mask=self._mask_c)[0] < s.black_max_mean_level:
+        mean = cv2.mean(grey, mask=self._mask_c)[0]
+        means = self._sample_mean
+        period = 0
+        for back in range(2, min(self._stored, s.replay_ring_frames) + 1):
+            slot = which - back if which >= back else which - back + slots
+            if means[slot] == mean and cv2.norm(flat, self._sample_flat[slot], cv2.NORM_INF) == 0:
+                period = back
+                break
+        # a repeated frame is stored like any other, so a ring of P buffers keeps repeating
+        # at lag P for as long as it is replayed
+        means[which] = mean
+        self._which = which + 1 if which + 1 < slots else 0
+        self._stored = min(self._stored + 1, s.replay_ring_frames)
+        if not period:
+            self._replay_run = 0
+        elif period == self._replay_period:
+            self._replay_run += 1
+        else:
+            self._replay_run = 1
+        self._replay_period = period
+        if period and self._replay_run >= s.replay_min_repeats:
+            return (
+                f"replayed frame ({self._replay_run} in a row equal to the one {period} back: "
+                "a ring of stale buffers)",
+                self._ratio_c,
+                math.nan,
+            )
+        if mean < s.black_max_mean_level:
             return "black frame", self._ratio_c, math.nan
         if cv2.minMaxLoc(flat)[1] >= 255.0 and (
             cv2.countNonZero(cv2.compare(flat, 255, cv2.CMP_EQ))  # type: ignore[call-overload]  # OpenCV takes a scalar src2
