@@ -173,6 +173,10 @@ class SerialPumps(DeviceBase):
         self._write_fault = ""
         self._ack_fault = ""
         self._nack_fault = ""
+        # the newest set_pressures: what was sent, its wire counts and the caller's values
+        # (PumpState.setpoint_kpa); None before one and after a vent()
+        self._wanted: tuple[proto.Setpoint, tuple[int, int], tuple[float, float]] | None = None
+        self._reset_acked = False  # RESET_FAULT ACKed, no telemetry sent after it seen yet
         self._threads: tuple[threading.Thread, ...] = ()
 
     # --- lifecycle (swabd.core.device) ------------------------------------------------------
@@ -221,10 +225,13 @@ class SerialPumps(DeviceBase):
         s = self.settings
         g = min(max(float(gripper_kpa), 0.0), s.gripper_ceiling_kpa)
         v = max(min(float(sensor_kpa), 0.0), s.vacuum_limit_kpa)
-        if g != gripper_kpa or v != sensor_kpa:
-            with self._lock:
+        message = proto.Setpoint(g, v)
+        counts = (proto.kpa_to_counts(g), proto.kpa_to_counts(v))
+        with self._lock:
+            if g != gripper_kpa or v != sensor_kpa:
                 self._counts["clipped"] += 1
-        self._enqueue(proto.Setpoint(g, v))
+            self._wanted = (message, counts, (gripper_kpa, sensor_kpa))
+        self._enqueue(message)
 
     def reset_fault(self) -> None:
         """Clear the MCU's latched faults (the operator's reset)."""
@@ -233,8 +240,12 @@ class SerialPumps(DeviceBase):
 
     # --- more than the Protocol ----------------------------------------------------------
     def vent(self) -> None:
-        """Pumps off and vent valves open now (a later setpoint closes them)."""
+        """Pumps off and vent valves open now (a later setpoint closes them). The wanted
+        setpoint is forgotten: ``PumpState.setpoint_kpa`` is None until the next one, so a
+        caller re-sending on a difference does not undo the vent."""
         self._require_active()
+        with self._lock:
+            self._wanted = None
         self._enqueue(proto.Vent())
 
     def telemetry(self) -> PumpTelemetry | None:
@@ -255,7 +266,7 @@ class SerialPumps(DeviceBase):
         age = now - tel.capture_time_s
         if age > timeout:
             return f"pump telemetry stale: age {age * 1e3:.0f} ms > {timeout * 1e3:.0f} ms"
-        if self._started:
+        if self._started and not self._reset_acked:  # (older telemetry predates the reset)
             for flag, reason in _FLAG_REASONS:
                 if tel.flags & flag:
                     return f"{reason} (latched until reset_fault)"
@@ -365,6 +376,23 @@ class SerialPumps(DeviceBase):
         except (serial.SerialException, OSError) as exc:
             self._latch_fault(f"pump serial write failed: {exc}")
 
+    def _in_force(self, msg: proto.Telemetry) -> tuple[float, float] | None:
+        """Under the lock: ``PumpState.setpoint_kpa`` for this telemetry. The caller's values
+        when what was sent for them is in force; None when nothing can be judged: no setpoint
+        wanted (none yet, or vented), it is still queued or in flight (this telemetry may
+        predate its ACK), or the MCU refuses setpoints (a latch, a standing NACK)."""
+        wanted = self._wanted
+        if wanted is None or self._nack_fault or msg.flags & proto.LATCHED:
+            return None
+        sent, counts, asked = wanted
+        p = self._inflight
+        if (p is not None and p.message is sent) or any(m is sent for m in self._queue):
+            return None
+        g, v = msg.gripper_setpoint_kpa, msg.sensor_setpoint_kpa
+        if (proto.kpa_to_counts(g), proto.kpa_to_counts(v)) == counts:
+            return asked
+        return (g, v)
+
     # --- reader --------------------------------------------------------------------------
     def _rx_loop(self) -> None:
         ser = self._ser
@@ -431,7 +459,8 @@ class SerialPumps(DeviceBase):
                     msg.flags,
                     now,
                 )
-                self._state = PumpState(msg.gripper_kpa, msg.sensor_kpa, now)
+                self._reset_acked = False
+                self._state = PumpState(msg.gripper_kpa, msg.sensor_kpa, now, self._in_force(msg))
                 if self._started:
                     self._ready.set()
                 return
@@ -445,8 +474,12 @@ class SerialPumps(DeviceBase):
             self._started = True  # the MCU has processed the opening RESET_FAULT (or lost it)
             if isinstance(msg, proto.Ack):
                 counts["acks"] += 1
-                if isinstance(p.message, proto.Setpoint):
+                if isinstance(p.message, proto.Setpoint | proto.ResetFault):
+                    # the operator's reset clears a standing refusal at once: a start must not
+                    # wait for a setpoint that may not change (one refused again reports again)
                     self._nack_fault = ""
+                if isinstance(p.message, proto.ResetFault):
+                    self._reset_acked = True
             else:
                 counts["nacks"] += 1
                 detail = ""

@@ -86,7 +86,10 @@ class SimPumps(SimLink):
             return None
         if self._cache is None or self._cache.capture_time_s != sample[0]:
             self._cache = PumpState(
-                gripper_kpa=sample[1], sensor_kpa=sample[2], capture_time_s=sample[0]
+                gripper_kpa=sample[1],
+                sensor_kpa=sample[2],
+                capture_time_s=sample[0],
+                setpoint_kpa=None,  # the simulated firmware loses nothing: never re-sent
             )
         return self._cache
 

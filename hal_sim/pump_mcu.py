@@ -7,12 +7,16 @@ the firmware it stands for, it:
 
 - streams TELEMETRY at ``[sim.pumps].telemetry_rate_hz`` (absolute schedule, late slots are
   skipped, never bunched);
-- ACKs or NACKs every command by its sequence number; a repeated sequence (a host retry after
-  a lost ACK) is answered again but not applied twice;
+- boots as the firmware does: vented, HOST_TIMEOUT_VENTED latched (nobody has talked yet), its
+  first frame numbered 0;
+- ACKs or NACKs every command by its sequence number; a repeated frame (a host retry after a
+  lost answer) is answered again but not applied twice; a command whose sequence is not newer
+  than the last one answered (a replay) is NACKed STALE and not applied;
 - rejects setpoints beyond ``[sim.pumps].gripper_ceiling_kpa`` / ``sensor_vacuum_limit_kpa``
   (NACK, the previous setpoint stays in force);
 - trips when a *measured* pressure passes ``[sim.pump_mcu]`` overpressure_trip_kpa /
-  vacuum_trip_kpa: pumps off, vent open, OVERPRESSURE_VENTED latched;
+  vacuum_trip_kpa (strictly, per raw sample): pumps off, vent open, OVERPRESSURE_VENTED
+  latched; a reading the wire cannot carry (a broken sensor) latches FAULT instead;
 - turns the pumps off, opens the vent and latches HOST_TIMEOUT_VENTED when no valid host frame
   arrived for host_timeout_s (corrupt frames are no sign of life);
 - refuses setpoints while a fault is latched until RESET_FAULT.
@@ -21,8 +25,9 @@ Limits: the transport delay and latency of ``[sim.pumps]`` (command_delay_s,
 telemetry_latency_s) are not added: the pseudo-terminal is the transport. A pty has no baud
 rate, so frames arrive faster than on a 115200 baud UART. Writes that the host does not drain
 are dropped and counted (a UART without flow control). Test hooks: :meth:`PumpMcu.inject`
-(a stuck valve or a broken sensor) and :meth:`PumpMcu.stop` without closing the port (a hung
-firmware: no telemetry, the port stays open).
+(a stuck valve or a broken sensor), :meth:`PumpMcu.stop` without closing the port (a hung
+firmware: no telemetry, the port stays open) and :meth:`PumpMcu.detach` (a new ``PumpMcu``
+on the same fd is a reboot).
 """
 
 from __future__ import annotations
@@ -126,10 +131,14 @@ class PumpMcu:
         self._t0 = clock()
         self._last_rx = self._t0
         self._last_step = self._t0
-        self._flags = proto.Flags(0)
-        self._venting = False
-        self._seq = 0
-        self._last_cmd: tuple[int, int] | None = None  # (sequence, type) of the last command
+        # The state after a boot (docs/pump_protocol.md): vented, the host timeout latched
+        # (nobody has talked yet), so no setpoint applies before a RESET_FAULT.
+        self._flags = proto.Flags.HOST_TIMEOUT_VENTED
+        self._venting = True
+        self._seq = 0  # the next frame's sequence: the first frame is 0
+        # (sequence, message) of the last command answered and the answer; None: any
+        # sequence is accepted (after boot and a host timeout: a new host session)
+        self._last_cmd: tuple[int, proto.Message] | None = None
         self._last_reply: proto.Message | None = None
         self._measured = (0.0, 0.0)
         self._stuck: tuple[float | None, float | None] = (None, None)
@@ -141,6 +150,8 @@ class PumpMcu:
             "acks": 0,
             "nacks": 0,
             "duplicates": 0,
+            "stale_commands": 0,
+            "sensor_faults": 0,
             "trips": 0,
             "host_timeouts": 0,
         }
@@ -162,6 +173,15 @@ class PumpMcu:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+
+    def detach(self) -> int:
+        """Stop and hand the port's fd over, not closed (tests: a new ``PumpMcu`` on it is
+        the MCU rebooting on the same line)."""
+        self.stop()
+        fd, self._fd = self._fd, None
+        if fd is None:
+            raise ValueError("PumpMcu.detach: the port is closed")
+        return fd
 
     def close(self) -> None:
         self.stop()
@@ -270,9 +290,19 @@ class PumpMcu:
         noise = self.pumps.noise_kpa
         g = m.gripper_kpa + self._rng.gauss(0.0, noise)
         s = m.sensor_kpa + self._rng.gauss(0.0, noise)
-        self._measured = (g, s)
         ms = self.settings
-        if (g > ms.overpressure_trip_kpa or s < ms.vacuum_trip_kpa) and not (
+        readable = all(proto.PRESSURE_MIN_KPA <= p <= proto.PRESSURE_MAX_KPA for p in (g, s))
+        # a reading the wire cannot carry is a broken sensor, not a pressure: FAULT, the rail
+        self._measured = (
+            proto.clamp_kpa(g) if math.isfinite(g) else proto.PRESSURE_MAX_KPA,
+            proto.clamp_kpa(s) if math.isfinite(s) else proto.PRESSURE_MAX_KPA,
+        )
+        if not readable:
+            if not self._flags & proto.Flags.FAULT:
+                self._flags |= proto.Flags.FAULT
+                self._counts["sensor_faults"] += 1
+                self._vent()
+        elif (g > ms.overpressure_trip_kpa or s < ms.vacuum_trip_kpa) and not (
             self._flags & proto.Flags.OVERPRESSURE_VENTED
         ):
             self._flags |= proto.Flags.OVERPRESSURE_VENTED
@@ -316,16 +346,24 @@ class PumpMcu:
         msg = item.message
         if isinstance(msg, proto.Heartbeat):
             return
-        key = (item.sequence, proto._TYPE_OF[type(msg)])
-        if key == self._last_cmd and self._last_reply is not None:
-            self._counts["duplicates"] += 1
-            reply = self._last_reply
-            if isinstance(reply, proto.Ack):
-                reply = proto.Ack(item.sequence, proto.AckResult.DUPLICATE)
-            self._reply(reply)
-            return
+        last = self._last_cmd
+        if last is not None:
+            if last == (item.sequence, msg) and self._last_reply is not None:
+                # a retry (the same frame): the same answer, not applied again; a NACK is
+                # repeated as it was, not re-evaluated
+                self._counts["duplicates"] += 1
+                reply = self._last_reply
+                if isinstance(reply, proto.Ack):
+                    reply = proto.Ack(item.sequence, proto.AckResult.DUPLICATE)
+                self._reply(reply)
+                return
+            if not proto.sequence_newer(item.sequence, last[0]):
+                # a replay or a reordered frame: never undo a newer command (the memory stays)
+                self._counts["stale_commands"] += 1
+                self._reply(proto.Nack(item.sequence, proto.NackReason.STALE))
+                return
         reply = self._command(msg, item.sequence)
-        self._last_cmd, self._last_reply = key, reply
+        self._last_cmd, self._last_reply = (item.sequence, msg), reply
         self._reply(reply)
 
     def _command(self, msg: proto.Message, seq: int) -> proto.Message:
@@ -364,8 +402,8 @@ class PumpMcu:
         m, (g, s) = self._model, self._measured
         msg = proto.Telemetry(
             mcu_time_ms=int((now - self._t0) * 1000.0),
-            gripper_kpa=proto.clamp_kpa(g),
-            sensor_kpa=proto.clamp_kpa(s),
+            gripper_kpa=g,
+            sensor_kpa=s,
             gripper_setpoint_kpa=m.gripper_setpoint_kpa,
             sensor_setpoint_kpa=m.sensor_setpoint_kpa,
             flags=self._current_flags(),
@@ -374,8 +412,8 @@ class PumpMcu:
         self._send(msg)
 
     def _send(self, msg: proto.Message) -> None:
-        self._seq = (self._seq + 1) & 0xFFFF
-        if self._write(proto.encode(msg, self._seq)):
+        seq, self._seq = self._seq, (self._seq + 1) & 0xFFFF
+        if self._write(proto.encode(msg, seq)):
             self._counts["tx_frames"] += 1
 
     def _write(self, data: bytes) -> bool:

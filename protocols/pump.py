@@ -25,7 +25,8 @@ from dataclasses import dataclass
 
 from cobs import cobs
 
-VERSION = 1
+#: 2: NACK reason 6 STALE (the MCU applies only commands newer than its last one).
+VERSION = 2
 HEADER = struct.Struct("<BBHH")  # version, type, sequence, payload length
 CRC = struct.Struct("<H")
 DELIMITER = b"\x00"
@@ -71,12 +72,13 @@ class NackReason(enum.IntEnum):
     OUT_OF_RANGE = 3  # gripper setpoint < 0 or sensor setpoint > 0 (gauge)
     FAULT_LATCHED = 4  # a latched vent/fault: send RESET_FAULT first
     MALFORMED = 5  # CRC was good but the frame was not a valid host->MCU message
+    STALE = 6  # sequence not newer than the last command answered (a replay): not applied
 
 
 class Flags(enum.IntFlag):
     OVERPRESSURE_VENTED = 0x01  # latched: a measured pressure passed the trip level
     HOST_TIMEOUT_VENTED = 0x02  # latched: no valid host frame for host_timeout_s
-    FAULT = 0x04  # latched: firmware fault (sensor out of range, ...)
+    FAULT = 0x04  # latched: a sensor reading outside its range, a failed self-check
     VENTING = 0x08  # vent valves open now (any reason, including VENT)
     CEILING_HIT = 0x10  # the newest setpoint was rejected for a limit (until one is accepted)
 

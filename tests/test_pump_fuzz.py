@@ -110,7 +110,10 @@ class FuzzedMcu:
 
     def random_bytes(self) -> None:
         n = int(self.np.integers(1, 90))
-        self.add("random", self.np.integers(0, 256, n, dtype=np.uint8).tobytes() + b"\x00")
+        data = self.np.integers(0, 256, n, dtype=np.uint8).tobytes()
+        if not data.strip(b"\x00"):  # only delimiters: that is a delimiter storm, not garbage
+            data = b"\x01" + data
+        self.add("random", data + b"\x00")
 
     def bit_flips(self) -> None:
         data = self.frame().data

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import binascii
 import math
 import random
+import struct
+from pathlib import Path
 
 import pytest
 
@@ -25,6 +28,7 @@ MESSAGES = [
     proto.Ack(0, proto.AckResult.DUPLICATE),
     proto.Nack(1234, proto.NackReason.ABOVE_CEILING),
     proto.Nack(7, proto.NackReason.MALFORMED),
+    proto.Nack(8, proto.NackReason.STALE),
 ]
 
 
@@ -80,7 +84,7 @@ MALFORMED = {
     "bad cobs code": (b"\x09\x01\x01\x01\x00", proto.CobsError),
     "unknown type": (proto.stuff(proto.raw_frame(0x7F, 9, b"")), proto.UnknownTypeError),
     "wrong version": (
-        proto.stuff(proto.raw_frame(MsgType.HEARTBEAT, 9, b"", version=2)),
+        proto.stuff(proto.raw_frame(MsgType.HEARTBEAT, 9, b"", version=proto.VERSION + 1)),
         proto.UnknownVersionError,
     ),
     "payload size wrong for type": (
@@ -181,3 +185,32 @@ def test_random_garbage_never_yields_a_frame() -> None:
             proto.decode(proto.stuff(body)[:-1])
     assert errors == 4000
     assert isinstance(decoder.feed(good(9))[0], proto.Frame)
+
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "pump_protocol.md"
+
+
+def _doc_hex(label: str) -> bytes:
+    """The hex bytes on the doc's line that starts with ``label`` (in the worked example)."""
+    for line in DOC.read_text().splitlines():
+        if line.startswith(label):
+            return bytes.fromhex(line[len(label) :].strip())
+    raise AssertionError(f"{DOC.name}: no line starting {label!r}")
+
+
+def test_the_worked_frame_in_the_doc_is_what_the_codec_sends() -> None:
+    """Issue 12 item 16: the page's example, byte for byte, so the page cannot drift."""
+    raw = proto.raw_frame(MsgType.SETPOINT, 0x1234, struct.pack("<hh", 1900, -500))
+    assert _doc_hex("    decoded ") == raw
+    assert _doc_hex("    crc     ") == raw[-2:]  # low byte first
+    assert _doc_hex("    wire    ") == proto.encode(proto.Setpoint(19.0, -5.0), 0x1234)
+    assert binascii.crc_hqx(b"123456789", 0xFFFF) == int(_doc_hex("    check   ").hex(), 16)
+    assert f"(version {proto.VERSION})" in DOC.read_text().splitlines()[0]
+
+
+def test_version_2_has_the_stale_reason() -> None:
+    """Item 15 added NACK reason 6 (STALE): a wire change, so the version moved to 2."""
+    assert proto.VERSION == 2
+    assert proto.decode(proto.encode(proto.Nack(3, proto.NackReason.STALE), 9)[:-1]).message == (
+        proto.Nack(3, proto.NackReason.STALE)
+    )

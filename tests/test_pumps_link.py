@@ -392,3 +392,193 @@ def test_mcu_answers_a_repeated_sequence_without_applying_it_twice(mcu) -> None:
         assert proto.Nack(104, proto.NackReason.MALFORMED) in replies  # wrong direction
         assert emulator.stats()["duplicates"] == 1
         assert emulator.status().flags & F.VENTING
+
+
+class RawHost:
+    """A host written from the protocol page alone: raw frames over the pty, no driver."""
+
+    def __init__(self, port: serial.Serial) -> None:
+        self.port = port
+        self.decoder = proto.FrameDecoder(accept=proto.MCU_TO_HOST)
+        self.telemetry: list[proto.Frame] = []
+
+    def read(self) -> list[proto.Frame]:
+        frames = [f for f in self.decoder.feed(self.port.read(256)) if isinstance(f, proto.Frame)]
+        self.telemetry += [f for f in frames if isinstance(f.message, proto.Telemetry)]
+        return frames
+
+    def first_telemetry(self) -> proto.Frame:
+        end = time.monotonic() + 2.0
+        while not self.telemetry and time.monotonic() < end:
+            self.read()
+        return self.telemetry[0]
+
+    def send(self, msg: proto.Message, seq: int) -> proto.Message:
+        self.port.write(proto.encode(msg, seq))
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            for f in self.read():
+                if (
+                    isinstance(f.message, proto.Ack | proto.Nack)
+                    and f.message.acked_sequence == seq
+                ):
+                    return f.message
+        raise AssertionError(f"no answer to {msg} seq {seq}")
+
+
+def ack(seq: int, result: proto.AckResult = proto.AckResult.OK) -> proto.Ack:
+    return proto.Ack(seq, result)
+
+
+def nack(seq: int, reason: proto.NackReason) -> proto.Nack:
+    return proto.Nack(seq, reason)
+
+
+def test_mcu_boots_vented_with_the_host_timeout_latched() -> None:
+    """Issue 12 item 13: from its first frame (sequence 0) the MCU is vented and latched, so no
+    host frame applies a setpoint before a RESET_FAULT."""
+    path, fd = open_pty_pair()
+    with serial.Serial(path, LINK.baud_rate, timeout=0.01) as port:
+        emulator = PumpMcu(SIM_PUMPS, MCU, fd, seed=3).start()
+        try:
+            host = RawHost(port)
+            first = host.first_telemetry()
+            assert first.sequence == 0
+            assert isinstance(first.message, proto.Telemetry)
+            assert first.message.flags == F.HOST_TIMEOUT_VENTED | F.VENTING
+            assert host.send(proto.Setpoint(10.0, -2.0), 7) == nack(
+                7, proto.NackReason.FAULT_LATCHED
+            )
+            assert emulator.status().gripper_setpoint_kpa == 0.0
+            assert host.send(proto.ResetFault(), 8) == ack(8)
+            assert emulator.status().flags == F.VENTING  # the vents stay open, setpoints 0
+            assert host.send(proto.Setpoint(10.0, -2.0), 9) == ack(9)
+            assert emulator.status().flags == F(0)
+            assert emulator.status().gripper_setpoint_kpa == 10.0
+        finally:
+            emulator.close()
+
+
+def test_an_mcu_reboot_during_heartbeats_is_seen_by_the_host(mcu) -> None:
+    """Issue 12 item 13: a brown-out reset of the MCU while the host only sends heartbeats
+    (no command the MCU could refuse) is reported by the host, and cleared by the reset."""
+    emulator, path = mcu
+    driver = connect(path)
+    try:
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: emulator.status().gripper_setpoint_kpa == 19.0)
+        assert wait_for(lambda: driver.link_fault() == "")
+        emulator.stop()  # the firmware halts; the port stays open: a new boot on the same line
+        rebooted = PumpMcu(SIM_PUMPS, MCU, emulator.detach(), seed=4).start()
+        try:
+            assert wait_for(lambda: "host timeout" in driver.link_fault())
+            driver.reset_fault()
+            assert wait_for(lambda: driver.link_fault() == "")
+        finally:
+            rebooted.close()
+    finally:
+        driver.close()
+
+
+def test_the_operators_reset_clears_the_latch_without_a_new_setpoint(mcu) -> None:
+    """Issue 12 item 14: after a latch refused a setpoint, the RESET_FAULT's ACK clears the
+    FAULT_LATCHED state; the driver then reports the in-force setpoint as differing from the
+    wanted one (the cycle re-sends it), and equal once re-sent."""
+    emulator, path = mcu
+    driver = connect(path)
+    try:
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: driver.state().setpoint_kpa == (19.0, -5.0))
+        driver.pause_transmit(True)
+        assert wait_for(lambda: emulator.status().flags & F.HOST_TIMEOUT_VENTED, 2.0)
+        driver.pause_transmit(False)
+        assert wait_for(lambda: "host timeout" in driver.link_fault())
+        driver.set_pressures(19.0, -5.0)  # refused: the latch
+        assert wait_for(lambda: driver.stats()["nacks"] == 1)
+        assert driver.state().setpoint_kpa is None  # nothing applies while latched
+        driver.reset_fault()
+        assert wait_for(lambda: driver.link_fault() == "")
+        assert wait_for(lambda: driver.state().setpoint_kpa == (0.0, 0.0))  # vented: differs
+        driver.set_pressures(19.0, -5.0)  # what the cycle does on the difference
+        assert wait_for(lambda: driver.state().setpoint_kpa == (19.0, -5.0))
+        assert emulator.status().gripper_setpoint_kpa == 19.0
+    finally:
+        driver.close()
+
+
+def test_a_vent_is_not_reported_as_a_lost_setpoint(link) -> None:
+    """The re-send rule must not undo a deliberate vent: vent() forgets the wanted setpoint."""
+    emulator, driver = link
+    driver.set_pressures(19.0, -5.0)
+    assert wait_for(lambda: driver.state().setpoint_kpa == (19.0, -5.0))
+    driver.vent()
+    assert wait_for(lambda: emulator.status().flags & F.VENTING)
+    time.sleep(0.05)
+    assert driver.state().setpoint_kpa is None
+
+
+def test_the_mcu_applies_only_newer_sequences(mcu) -> None:
+    """Issue 12 item 15: SETPOINT S, VENT S+1, then S again must not close the vents: the MCU
+    NACKs it STALE. A NACKed command's duplicate gets the same NACK; after a host timeout the
+    MCU re-bases on whatever sequence the next host starts with."""
+    emulator, path = mcu
+    with serial.Serial(path, LINK.baud_rate, timeout=0.01) as port:
+        host = RawHost(port)
+        assert host.send(proto.ResetFault(), 200) == ack(200)
+        assert host.send(proto.Setpoint(19.0, -5.0), 201) == ack(201)
+        assert host.send(proto.Vent(), 202) == ack(202)
+        assert host.send(proto.Setpoint(19.0, -5.0), 201) == nack(201, proto.NackReason.STALE)
+        status = emulator.status()
+        assert status.flags & F.VENTING and status.gripper_setpoint_kpa == 0.0
+        assert host.send(proto.Vent(), 150) == nack(150, proto.NackReason.STALE)
+        port.write(proto.encode(proto.Heartbeat(), 203))  # heartbeats do not move the window
+        assert host.send(proto.Setpoint(-1.0, -2.0), 203) == nack(
+            203, proto.NackReason.OUT_OF_RANGE
+        )
+        assert host.send(proto.Setpoint(-1.0, -2.0), 203) == nack(
+            203, proto.NackReason.OUT_OF_RANGE
+        )
+        # the same sequence with other contents is not a retry
+        assert host.send(proto.Setpoint(19.0, -5.0), 203) == nack(203, proto.NackReason.STALE)
+        assert host.send(proto.Setpoint(19.0, -5.0), 203 + 32768) == nack(
+            203 + 32768,
+            proto.NackReason.STALE,  # half the space ahead counts as behind
+        )
+        assert host.send(proto.Setpoint(19.0, -5.0), 203 + 32767) == ack(203 + 32767)
+        assert host.send(proto.Setpoint(19.0, -5.0), 0xFFFF) == ack(0xFFFF)
+        assert host.send(proto.Vent(), 0) == ack(0)  # 65535 -> 0 is newer
+        # a new host session after the MCU's host timeout may start anywhere
+        assert wait_for(lambda: emulator.status().flags & F.HOST_TIMEOUT_VENTED, 2.0)
+        assert host.send(proto.ResetFault(), 40000) == ack(40000)  # behind 0, but re-based
+        assert host.send(proto.Setpoint(10.0, -2.0), 40001) == ack(40001)
+        assert emulator.status().gripper_setpoint_kpa == 10.0
+        assert emulator.stats()["stale_commands"] == 4
+
+
+def test_the_mcu_follows_the_pages_decisions(mcu) -> None:
+    """Issue 12 item 16, as docs/pump_protocol.md decides it: the order of NACK reasons,
+    CEILING_HIT covers OUT_OF_RANGE, SETPOINT 0/0 closes the vents (not a vent), RESET_FAULT
+    with nothing latched changes nothing, a reading beyond the range is FAULT (not a trip)."""
+    emulator, path = mcu
+    with serial.Serial(path, LINK.baud_rate, timeout=0.01) as port:
+        host = RawHost(port)
+        assert host.send(proto.ResetFault(), 10) == ack(10)
+        assert host.send(proto.Setpoint(50.0, 1.0), 11) == nack(11, proto.NackReason.ABOVE_CEILING)
+        assert host.send(proto.Setpoint(-1.0, -20.0), 12) == nack(
+            12, proto.NackReason.BEYOND_VACUUM_LIMIT
+        )
+        assert host.send(proto.Setpoint(-1.0, 0.0), 13) == nack(13, proto.NackReason.OUT_OF_RANGE)
+        assert emulator.status().flags & F.CEILING_HIT
+        assert host.send(proto.Setpoint(0.0, 0.0), 14) == ack(14)
+        assert emulator.status().flags == F(0)  # 0 / 0: regulated to 0, the vents closed
+        assert host.send(proto.Setpoint(10.0, -2.0), 15) == ack(15)
+        assert host.send(proto.ResetFault(), 16) == ack(16)  # nothing latched: nothing changes
+        status = emulator.status()
+        assert status.flags == F(0) and status.gripper_setpoint_kpa == 10.0
+        emulator.inject(gripper_kpa=proto.PRESSURE_MAX_KPA + 10.0)  # a sensor at its rail
+        assert wait_for(lambda: emulator.status().flags & F.FAULT)
+        time.sleep(0.02)
+        status = emulator.status()
+        assert status.flags == F.FAULT | F.VENTING  # FAULT, not OVERPRESSURE_VENTED
+        assert host.send(proto.Setpoint(10.0, -2.0), 17) == nack(17, proto.NackReason.FAULT_LATCHED)
+        assert emulator.stats()["sensor_faults"] == 1 and emulator.stats()["trips"] == 0

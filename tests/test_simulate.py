@@ -106,3 +106,62 @@ def test_a_second_sampling_captures_its_own_zero_blob(config) -> None:
             break
     assert cycle.perception.zero is not None, record.fault
     assert record.fault == ""
+
+
+class _InForcePumps:
+    """The episode's pumps, reporting an in-force setpoint the test chooses (as the serial
+    driver reports the MCU's) and recording what the cycle sends."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.sent: list[tuple[float, float]] = []
+        self.in_force: tuple[float, float] | None = None
+
+    def state(self):
+        state = self.inner.state()
+        return None if state is None else dataclasses.replace(state, setpoint_kpa=self.in_force)
+
+    def set_pressures(self, gripper_kpa: float, sensor_kpa: float) -> None:
+        self.sent.append((gripper_kpa, sensor_kpa))
+        self.inner.set_pressures(gripper_kpa, sensor_kpa)
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+
+def test_the_cycle_resends_its_setpoint_after_a_reset_and_when_it_is_not_in_force(config):
+    """Issue 12 item 14: the act stage re-sends the wanted setpoint when the telemetry's
+    in-force setpoint differs from it, and after a reset, not only when it changes."""
+    episode = Episode(config, load_force(config), seed=1, index=0)
+    cycle, world = episode.cycle, episode.world
+    pumps = _InForcePumps(cycle.pumps)
+    cycle.pumps = pumps
+    t = 0.0
+
+    def step() -> tuple[float, float]:
+        nonlocal t
+        t += config.cycle.period_s
+        world.advance(t)
+        record = cycle.step(t)
+        return (record.decision.gripper_kpa, record.decision.sensor_kpa)
+
+    cycle.abort("test")  # IDLE -> HOLD: nothing moves, the setpoint stays as in IDLE
+    wanted = step()
+    assert pumps.sent == [wanted]  # the first cycle sends
+    step()
+    assert pumps.sent == [wanted]  # unchanged, not reported: not again
+    pumps.in_force = wanted
+    step()
+    assert pumps.sent == [wanted]  # in force: not again
+    pumps.in_force = (wanted[0] + 5.0, wanted[1])  # e.g. vented by a reset of the MCU
+    step()
+    assert pumps.sent == [wanted, wanted]
+    pumps.in_force = wanted
+    step()
+    assert pumps.sent == [wanted, wanted]
+    assert cycle.reset()  # the daemon's reset: IDLE, standing by with the sensor vacuum held
+    cycle.standby()
+    assert step() == wanted  # the same setpoint, reported in force
+    assert pumps.sent == [wanted] * 3  # after a reset it goes out again all the same
+    step()
+    assert pumps.sent == [wanted] * 3

@@ -179,6 +179,7 @@ class Cycle:
         if not self.sequencer.reset():
             return False
         self.safety.reset()
+        self._pump_setpoint = None  # re-sent next cycle: the reset may have vented the pumps
         return True
 
     # -- the cycle -------------------------------------------------------------------------
@@ -260,7 +261,10 @@ class Cycle:
             self.arm.command_velocity(command.velocity_mps)
             self._last_command = ("velocity", command.velocity_mps)
         setpoint = (decision.gripper_kpa, decision.sensor_kpa)
-        if setpoint != self._pump_setpoint:
+        in_force = None if pumps is None else pumps.setpoint_kpa
+        if setpoint != self._pump_setpoint or (in_force is not None and in_force != setpoint):
+            # on change, and again whenever the firmware reports another one in force (its
+            # reset vented it, it rebooted, a command was lost): the wanted one must hold
             self.pumps.set_pressures(*setpoint)
             self._pump_setpoint = setpoint
         t6 = clock()

@@ -55,6 +55,11 @@ class PumpState:
     gripper_kpa: float  # positive: gripper fingers inflated
     sensor_kpa: float  # negative: vacuum behind the sensor film
     capture_time_s: float
+    # The setpoint in force as the firmware reports it, in the terms of the newest
+    # ``set_pressures`` call (exactly its arguments when what was sent for them is in force);
+    # None when the device does not report one, or while nothing can be judged (a setpoint
+    # still on its way, a latch, a refusal, a vent): the cycle re-sends when it differs.
+    setpoint_kpa: tuple[float, float] | None
 
 
 @dataclass(frozen=True, slots=True)

@@ -76,7 +76,9 @@ class LoggedInputs:
         m = self.m
         if m["pump_time_s"] is None:
             return None
-        return PumpState(_f(m["gripper_kpa"]), _f(m["sensor_kpa"]), float(m["pump_time_s"]))
+        return PumpState(  # the log has no in-force setpoint: a replay re-sends nothing
+            _f(m["gripper_kpa"]), _f(m["sensor_kpa"]), float(m["pump_time_s"]), None
+        )
 
     def mouth(self) -> MouthPose | None:
         m = self.m
