@@ -4,14 +4,23 @@ The cycle is driven by whoever calls :meth:`Cycle.step` with the cycle time: the
 simulation clock or the real-time loop. It never reads a clock for control (only
 ``perf_counter_ns`` to account its own compute time) and never blocks: the hal devices hand
 over their newest samples without waiting.
+
+:meth:`Cycle.step` never raises: an exception in any stage becomes the latched ``internal``
+fault of the fault table (the arm braked, its traceback on stderr and in the record for the
+log, then a safe retract, or a stop in place without valid arm feedback), so the daemon stays
+up in HOLD, reachable for ``swabd ctl reset``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import sys
 import time
+import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,9 +51,10 @@ from swabd.core.hal import (
     TactileFrame,
 )
 from swabd.core.transforms import rotvec_to_matrix
-from swabd.sensing.force import ForceCalibration, ForceSettings
+from swabd.sensing.blob import ContactStatus
+from swabd.sensing.force import ForceCalibration, ForceEstimate, ForceSettings
 from swabd.sensing.perception import Capture, Percept, Perception
-from swabd.sensing.tactile import TactileSettings, ZeroBlob
+from swabd.sensing.tactile import FilteredBlob, TactileSettings, ZeroBlob
 
 STAGES = ("sense", "perceive", "decide", "guard", "smooth", "act", "record")
 CONTACT_PHASES = (Phase.INSERT, Phase.SAMPLE)
@@ -64,6 +74,42 @@ MOVING_PHASES = (
 )
 _NAN3 = np.full(3, math.nan)
 _ZERO3 = np.zeros(3)
+_T = TypeVar("_T")
+
+
+def _blank_percept() -> Percept:
+    """What a cycle that raised perceived: nothing (NaN force, no blob, no reference)."""
+    nan = math.nan
+    blob = FilteredBlob(nan, nan, nan, nan, nan, nan, False, math.inf, False, ContactStatus.INVALID)
+    force = ForceEstimate(_NAN3, nan, False, "")
+    return Percept(None, blob, nan, 0, _NAN3, force, False, False, "", nan)
+
+
+def _stop_decision(phase: Phase, gripper_kpa: float, sensor_kpa: float) -> Decision:
+    """The decision recorded for a cycle that raised: brake, the pumps as they were set."""
+    z = _ZERO3
+    stop, axes = Mode.STOP, (True, True, True)
+    return Decision(
+        phase,
+        stop,
+        gripper_kpa,
+        sensor_kpa,
+        Capture.NONE,
+        None,
+        None,
+        0.0,
+        z,
+        z,
+        z,
+        z,
+        False,
+        True,
+        axes,
+        "",
+        "",
+        0,
+        "",
+    )
 
 
 @settings_class
@@ -112,6 +158,9 @@ class CycleRecord:
     deadline_misses: int  # consecutive, as the real-time loop reported them
     link_fault: str  # a device link's own fault reason this cycle ("" all healthy)
     frame: TactileFrame | None  # the frame that arrived this cycle (for the image log), or None
+    #: the traceback of an exception this cycle raised and turned into the INTERNAL fault, ""
+    #: none (or the same traceback as the cycle before: a repeat is counted, not repeated)
+    internal_error: str = ""
 
 
 class Cycle:
@@ -146,7 +195,12 @@ class Cycle:
         self._rotation_cache = np.eye(3)
         self.deadline_misses = 0  # consecutive; set by the real-time loop
         self._logged_frame = -1
-        self._last_command: tuple[str, NDArray[np.float64]] | None = None  # the arm tracking check
+        self._last_command: tuple[str, NDArray[np.float64]] | None = None
+        self._stage = STAGES[0]  # the stage running (named in an INTERNAL fault's reason)
+        self._failed_cycles = 0  # consecutive cycles that raised
+        self._last_traceback = ""
+        self.internal_errors = 0  # exceptions turned into the INTERNAL fault (repeats too)
+        self._blank_percept = _blank_percept()  # the arm tracking check
 
     # -- operator --------------------------------------------------------------------------
     def start(self, time_s: float, mode: TaskMode = TaskMode.SAMPLING) -> str:
@@ -184,19 +238,29 @@ class Cycle:
 
     # -- the cycle -------------------------------------------------------------------------
     def step(self, time_s: float) -> CycleRecord:
+        """One cycle at ``time_s``; never raises: an exception in any stage becomes the
+        latched INTERNAL fault (:meth:`_internal_fault`), and the loop goes on."""
+        try:
+            record = self._step(time_s)
+        except Exception as exc:  # any stage, any bug: the arm must still be braked
+            return self._internal_fault(time_s, exc)
+        self._failed_cycles = 0
+        return record
+
+    def _step(self, time_s: float) -> CycleRecord:
         clock = time.perf_counter_ns
         t0 = clock()
-        # 1. sense: newest samples, never blocking
+        self._stage = "sense"  # 1. sense: newest samples, never blocking
         frame = self.camera.latest()
         arm = self.arm.state()
         pumps = self.pumps.state()
         link_code, link_fault = self._link_fault()
         t1 = clock()
-        # 2. perceive
+        self._stage = "perceive"  # 2. perceive
         percept = self.perception.step(time_s, frame, self._capture)
         tip = self._tip_in_insertion_frame(arm)
         t2 = clock()
-        # 3. decide: the sequencer, then the AVF controller in admittance mode
+        self._stage = "decide"  # 3. decide: the sequencer, then the AVF in admittance mode
         inputs = self._sequencer_inputs(time_s, arm, pumps, percept, tip)
         decision = self.sequencer.step(inputs)
         self._capture = decision.capture
@@ -206,7 +270,7 @@ class Cycle:
         self._last_time_s = time_s
         avf, velocity_target = self._decide_velocity(decision, percept, arm, tip, dt_s)
         t3 = clock()
-        # 4. guard
+        self._stage = "guard"  # 4. guard
         verdict = self.safety.check(
             self._safety_inputs(time_s, arm, pumps, percept, tip, link_code, link_fault, dt_s)
         )
@@ -250,10 +314,10 @@ class Cycle:
             self._avf_stale = True  # re-initialise the AVF once the limit clears
         speed_limit = min(decision.speed_limit_mps, verdict.speed_limit_mps)
         t4 = clock()
-        # 5. smooth
+        self._stage = "smooth"  # 5. smooth
         command = self._smooth(mode, decision, arm, velocity_target, speed_limit, backing_off)
         t5 = clock()
-        # 6. act
+        self._stage = "act"  # 6. act
         if mode is Mode.POSITION:
             self.arm.command_pose(command.position_m, command.rotvec_rad)
             self._last_command = ("pose", command.position_m)
@@ -268,7 +332,39 @@ class Cycle:
             self.pumps.set_pressures(*setpoint)
             self._pump_setpoint = setpoint
         t6 = clock()
-        # 7. record
+        self._stage = "record"  # 7. record
+        return self._record(
+            time_s,
+            decision,
+            percept,
+            arm,
+            pumps,
+            tip,
+            avf,
+            verdict,
+            command,
+            (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, clock() - t6),
+            inputs.mouth,
+            link_fault,
+            frame,
+        )
+
+    def _record(
+        self,
+        time_s: float,
+        decision: Decision,
+        percept: Percept,
+        arm: ArmState | None,
+        pumps: PumpState | None,
+        tip: NDArray[np.float64] | None,
+        avf: AvfOutput | None,
+        verdict: SafetyVerdict,
+        command: SmoothedCommand,
+        stage_ns: tuple[int, ...],
+        mouth: MouthPose | None,
+        link_fault: str,
+        frame: TactileFrame | None,
+    ) -> CycleRecord:
         record = CycleRecord(
             cycle=self.cycle_index,
             time_s=time_s,
@@ -282,9 +378,9 @@ class Cycle:
             fault=self.sequencer.fault_reason,
             fault_code=self.sequencer.fault_code,
             command=command,
-            stage_ns=(t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, clock() - t6),
+            stage_ns=stage_ns,
             zero=self.perception.zero,
-            mouth=inputs.mouth,
+            mouth=mouth,
             deadline_misses=self.deadline_misses,
             link_fault=link_fault,
             frame=frame if frame is not None and frame.sequence != self._logged_frame else None,
@@ -293,6 +389,117 @@ class Cycle:
             self._logged_frame = frame.sequence
         self.cycle_index += 1
         return record
+
+    # -- an exception in the cycle -----------------------------------------------------------
+    def _internal_fault(self, time_s: float, exc: Exception) -> CycleRecord:
+        """The reaction to an exception in a stage (the fault table's ``internal`` row).
+
+        Latch INTERNAL with the stage and the exception as its reason; brake the arm through
+        the smoother (a direct stop if that raises too); a safe retract follows from the next
+        cycle when the arm's feedback is valid, else (or when this is the second failing cycle
+        in a row: the retract itself cannot run) HOLD now, where the arm is. The pumps keep
+        their setpoint (the swab stays held). Every step here is guarded on its own: a second
+        exception while handling the first never ends the loop.
+        """
+        t0 = time.perf_counter_ns()
+        stage = self._stage
+        self._failed_cycles += 1
+        self.internal_errors += 1
+        message = " ".join(str(exc).split())[:200]
+        reason = f"internal error in {stage}: {type(exc).__name__}: {message}"
+        trace = "".join(traceback.format_exception(exc))
+        internal_error = "" if trace == self._last_traceback else trace
+        self._last_traceback = trace
+        if internal_error:  # a repeat of the same traceback is counted, not printed again
+            print(f"swabd: {reason} (the arm is braked)\n{trace}", file=sys.stderr, flush=True)
+        arm = self._guarded(self.arm.state, None)
+        new = not self.sequencer.fault_reason
+        with contextlib.suppress(Exception):
+            self.safety.latch(FaultCode.INTERNAL, reason)
+        retract = self._failed_cycles == 1 and self._guarded(
+            lambda: self._arm_feedback_valid(time_s, arm), False
+        )
+        try:
+            if retract:
+                self.sequencer.fault(FaultCode.INTERNAL, reason)  # SAFE_RETRACT next cycle
+            else:
+                self.sequencer.hold_now(FaultCode.INTERNAL, reason, time_s)
+        except Exception:  # the sequencer's own state is broken: at least the latch and HOLD
+            if not self.sequencer.fault_reason:
+                self.sequencer.fault_reason = reason
+                self.sequencer.fault_code = FaultCode.INTERNAL
+            self.sequencer.phase = Phase.HOLD
+        command = self._brake(arm)
+        self._avf_stale = True  # re-initialise the AVF before it acts again
+        self._residual = math.inf
+        phase = self.sequencer.phase
+        gripper_kpa, sensor_kpa = self._pump_setpoint or (0.0, 0.0)
+        verdict = SafetyVerdict(
+            reason if new else "",
+            FaultCode.INTERNAL if new else None,
+            "",
+            None,
+            False,
+            _ZERO3,
+            0.0,
+        )
+        decision = _stop_decision(phase, gripper_kpa, sensor_kpa)
+        elapsed_ns = time.perf_counter_ns() - t0
+        stage_ns = tuple(elapsed_ns if name == stage else 0 for name in STAGES)
+        # built here, not by the record stage (which may be what failed)
+        record = CycleRecord(
+            cycle=self.cycle_index,
+            time_s=time_s,
+            decision=decision,
+            percept=self._blank_percept,
+            arm=arm,
+            pumps=self._guarded(self.pumps.state, None),
+            tip_insertion_m=None,
+            avf=None,
+            verdict=verdict,
+            fault=self.sequencer.fault_reason,
+            fault_code=self.sequencer.fault_code,
+            command=command,
+            stage_ns=stage_ns,
+            zero=self.perception.zero,
+            mouth=None,
+            deadline_misses=self.deadline_misses,
+            link_fault=self._guarded(lambda: self._link_fault()[1], ""),
+            frame=None,
+            internal_error=internal_error,
+        )
+        self.cycle_index += 1
+        return record
+
+    def _arm_feedback_valid(self, time_s: float, arm: ArmState | None) -> bool:
+        """Fresh, finite feedback and a healthy link: what a safe retract needs."""
+        if arm is None or self.arm.link_fault():
+            return False
+        finite = all(
+            bool(np.all(np.isfinite(v))) for v in (arm.position_m, arm.rotvec_rad, arm.velocity_mps)
+        )
+        return finite and time_s - arm.capture_time_s <= self.config.safety.max_arm_age_s
+
+    def _brake(self, arm: ArmState | None) -> SmoothedCommand:
+        """Brake through the velocity smoother (Ruckig-limited to rest); if that raises, stop
+        the arm directly. The command sent (or a zero one when even the stop failed)."""
+        try:
+            command = self.motion.to_velocity(_ZERO3, 0.0, False, arm)
+            self.arm.command_velocity(command.velocity_mps)
+            self._last_command = ("velocity", command.velocity_mps)
+            return command
+        except Exception:  # the smoother or the link failed too: the arm's own stop
+            with contextlib.suppress(Exception):
+                self.arm.stop()
+            position = _NAN3 if arm is None else arm.position_m
+            return SmoothedCommand(position, _NAN3, _ZERO3, _ZERO3, True, "braking failed")
+
+    @staticmethod
+    def _guarded(call: Callable[[], _T], fallback: _T) -> _T:
+        try:
+            return call()
+        except Exception:  # handling an exception: a second one must not escape
+            return fallback
 
     # -- stages ----------------------------------------------------------------------------
     def _tip_in_insertion_frame(self, arm: ArmState | None) -> NDArray[np.float64] | None:

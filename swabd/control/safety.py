@@ -290,6 +290,12 @@ class SafetySupervisor:
         self.force_rate_n_s = 0.0
         self.tracking.reset()
 
+    def latch(self, code: FaultCode, reason: str) -> None:
+        """A fault found outside the checks (an exception in the cycle): later faults are then
+        repeats or, during the retract, escalations, as after a fault of the checks."""
+        if not self.latched:
+            self.latched, self.latched_code = reason, code
+
     def reset(self) -> None:
         """Operator reset: clear the latch (the sequencer decides what may move next)."""
         self.latched = self.escalated = ""

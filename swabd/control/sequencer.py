@@ -404,6 +404,17 @@ class Sequencer:
         self.escalation, self.escalation_code = reason, code
         self.fault(code, reason, stop=True)
 
+    def hold_now(self, code: FaultCode, reason: str, time_s: float) -> None:
+        """Latch a stop fault and be in HOLD at once, without a step: the cycle's own stages
+        failed, so the next step may never come (an escalation during SAFE_RETRACT)."""
+        if self.phase is Phase.SAFE_RETRACT:
+            self.stop_now(code, reason)
+        else:
+            self.fault(code, reason, stop=True)
+        if self.phase is not Phase.HOLD:
+            self._enter(Phase.HOLD, time_s)
+        self._pending = None
+
     def reset(self) -> bool:
         """Operator reset from HOLD (or DONE): back to IDLE, nothing moves until start()."""
         if self.phase not in (Phase.HOLD, Phase.DONE):

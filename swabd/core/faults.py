@@ -51,6 +51,7 @@ class FaultCode(enum.Enum):
     TASK = "task"
     OPERATOR = "operator"
     RESTART = "restart"
+    INTERNAL = "internal"
 
 
 @dataclass(frozen=True)
@@ -228,6 +229,16 @@ _RULES = (
         STOP,
         CONTINUE,
         "the previous run did not end at rest: check the patient and the swab, reset",
+    ),
+    FaultRule(
+        FaultCode.INTERNAL,
+        "an exception in a stage of the cycle (sense, perceive, decide, guard, smooth, act, "
+        "record): the arm is braked through the smoother that cycle (a direct stop if that "
+        "raises too); stop in place instead when the arm's feedback is not valid (missing, "
+        "stale, not finite, link fault) or the next cycle raises again",
+        SAFE_RETRACT,
+        CONTINUE,
+        "software fault (the traceback is in the log and on stderr): report it, reset",
     ),
 )
 

@@ -49,6 +49,8 @@ class CycleLogger:
             w.event(t_ns, INFO, f"{d.phase.value}: {d.event}")
         if r.verdict.fault:
             w.event(t_ns, ERROR, f"fault: {r.verdict.fault}")
+        if r.internal_error:  # the INTERNAL fault's traceback (a repeat is not logged again)
+            w.event(t_ns, ERROR, f"internal error: {r.internal_error}")
         if r.verdict.backoff != self._backoff:
             self._backoff = r.verdict.backoff
             state = "above the soft force limit: backing off" if self._backoff else "back in range"

@@ -1,0 +1,220 @@
+"""An exception in any stage of the cycle is the latched INTERNAL fault (issue 12 item 2).
+
+In the stepped simulation, with the swab in the mouth: a stage method is patched to raise
+(once, or on every call from then on). The cycle must never raise: INTERNAL is latched with
+the stage in its reason and the traceback in the record; the arm is braked; with valid arm
+feedback it retracts out of the mouth, without it (or when the failure repeats, so the retract
+itself cannot run) it stops where it is; and the loop keeps running in HOLD.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from swabd.app.registry import load
+from swabd.calibration.files import load_force
+from swabd.control.cycle import Cycle, CycleRecord
+from swabd.control.sequencer import Phase
+from swabd.core.faults import FAULT_TABLE, FaultCode
+from swabd.evaluation.simulate import Episode
+from swabd.log.cycle_logger import CycleLogger
+from swabd.log.reader import LogReader, payload_object
+from swabd.log.topics import TOPIC_LOG
+from swabd.log.writer import LogWriter, default_metadata
+
+ROOT = Path(__file__).resolve().parents[1]
+INSIDE_M = 0.01  # the failure is armed once the tip is this deep in the mouth
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load(ROOT / "config.toml")
+
+
+class InjectedError(RuntimeError):
+    """The exception a patched stage raises."""
+
+
+class Trigger:
+    """Wraps stage methods: pass through until armed, then raise (once, or always)."""
+
+    def __init__(self, always: bool) -> None:
+        self.always, self.armed, self.raised = always, False, 0
+
+    def wrap(self, original: Callable[..., Any]) -> Callable[..., Any]:
+        def patched(*args: Any, **kwargs: Any) -> Any:
+            if self.armed and (self.always or self.raised == 0):
+                self.raised += 1
+                raise InjectedError("injected failure")
+            return original(*args, **kwargs)
+
+        return patched
+
+
+#: each stage and the methods to patch on the cycle (attribute path from the Cycle)
+STAGE_METHODS: dict[str, tuple[str, ...]] = {
+    "sense": ("camera.latest",),
+    "perceive": ("perception.step",),
+    "decide": ("sequencer.step",),
+    "guard": ("safety.check",),
+    "smooth": ("_smooth",),
+    "act": ("arm.command_velocity", "arm.command_pose"),
+    "record": ("_record",),
+}
+
+
+def _patch(monkeypatch: pytest.MonkeyPatch, cycle: Cycle, path: str, trigger: Trigger) -> None:
+    *owners, name = path.split(".")
+    target: Any = cycle
+    for owner in owners:
+        target = getattr(target, owner)
+    monkeypatch.setattr(target, name, trigger.wrap(getattr(target, name)))
+
+
+def _run(
+    episode: Episode, trigger: Trigger, logger: CycleLogger | None = None
+) -> tuple[list[CycleRecord], list[np.ndarray]]:
+    """The episode with the trigger armed once the tip is inside; then 100 more cycles in
+    HOLD (the loop must keep running). The records and the tip's true positions."""
+    records: list[CycleRecord] = []
+    tips: list[np.ndarray] = []
+
+    def on_record(record: CycleRecord, world: Any) -> None:
+        if logger is not None:
+            logger.record(record)
+        records.append(record)
+        tips.append(world.tip_position_throat_m.copy())
+        if record.decision.phase in (Phase.INSERT, Phase.SAMPLE) and tips[-1][2] > INSIDE_M:
+            trigger.armed = True
+
+    result = episode.run(on_record)
+    assert trigger.raised, "the failure was never injected"
+    t = result.sim_time_s
+    for _ in range(100):  # the loop goes on (the daemon's would): nothing raises
+        t += episode.period_s
+        episode.world.advance(t)
+        on_record(episode.cycle.step(t), episode.world)
+    return records, tips
+
+
+def _first_failure(records: list[CycleRecord]) -> int:
+    return next(i for i, r in enumerate(records) if r.internal_error)
+
+
+@pytest.mark.parametrize("stage", list(STAGE_METHODS))
+def test_an_exception_once_in_a_stage_retracts_and_holds(
+    config, monkeypatch: pytest.MonkeyPatch, stage: str
+) -> None:
+    episode = Episode(config, load_force(config), seed=1, index=0)
+    trigger = Trigger(always=False)
+    for path in STAGE_METHODS[stage]:
+        _patch(monkeypatch, episode.cycle, path, trigger)
+    records, tips = _run(episode, trigger)
+    i = _first_failure(records)
+    failed = records[i]
+    assert failed.fault_code is FaultCode.INTERNAL
+    assert failed.fault.startswith(f"internal error in {stage}: InjectedError: injected failure")
+    assert failed.verdict.code is FaultCode.INTERNAL  # logged as this cycle's new fault
+    assert "Traceback" in failed.internal_error and "InjectedError" in failed.internal_error
+    assert failed.command.velocity_mps is not None
+    assert tips[i][2] > INSIDE_M - 1e-3  # it failed inside
+    phases = [r.decision.phase for r in records[i + 1 :]]
+    assert Phase.SAFE_RETRACT in phases  # valid feedback: the safe retract
+    assert records[-1].decision.phase is Phase.HOLD
+    assert records[-1].fault_code is FaultCode.INTERNAL
+    assert tips[-1][2] < 0.0, tips[-1]  # the swab is out of the mouth
+    assert episode.cycle.internal_errors == 1
+    assert not episode.cycle.sequencer.escalation
+
+
+@pytest.mark.parametrize("stage", list(STAGE_METHODS))
+def test_an_exception_in_every_cycle_stops_in_place_and_the_loop_goes_on(
+    config, monkeypatch: pytest.MonkeyPatch, stage: str
+) -> None:
+    episode = Episode(config, load_force(config), seed=1, index=0)
+    trigger = Trigger(always=True)
+    for path in STAGE_METHODS[stage]:
+        _patch(monkeypatch, episode.cycle, path, trigger)
+    records, tips = _run(episode, trigger)
+    i = _first_failure(records)
+    assert records[i].fault_code is FaultCode.INTERNAL
+    # the second failing cycle in a row: HOLD at once, the retract cannot be trusted to run
+    assert all(r.decision.phase is Phase.HOLD for r in records[i + 2 :])
+    assert len(records) - i > 100 and trigger.raised > 1
+    # braked where it was: still in the mouth, moved only while braking
+    assert tips[-1][2] > 0.0
+    assert float(np.linalg.norm(tips[-1] - tips[i])) < 0.01
+    # a repeated traceback is counted, not logged again
+    assert sum(bool(r.internal_error) for r in records) < 5 < episode.cycle.internal_errors
+
+
+def test_without_valid_arm_feedback_it_stops_in_place(
+    config, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The arm's link reports a fault in the cycle a stage raises: no retract, HOLD now."""
+    episode = Episode(config, load_force(config), seed=1, index=0)
+    trigger = Trigger(always=False)
+    cycle = episode.cycle
+    _patch(monkeypatch, cycle, "perception.step", trigger)
+    link_fault = cycle.arm.link_fault
+    monkeypatch.setattr(
+        cycle.arm, "link_fault", lambda: "bus off" if trigger.armed else link_fault()
+    )
+    records, tips = _run(episode, trigger)
+    i = _first_failure(records)
+    assert records[i].fault_code is FaultCode.INTERNAL
+    assert records[i].decision.phase is Phase.HOLD  # at once, not after a retract
+    assert Phase.SAFE_RETRACT not in {r.decision.phase for r in records[i:]}
+    assert tips[-1][2] > 0.0 and float(np.linalg.norm(tips[-1] - tips[i])) < 0.01
+
+
+def test_braking_that_raises_too_stops_the_arm_directly(
+    config, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A second exception while handling the first (the smoother's brake) never escapes."""
+    episode = Episode(config, load_force(config), seed=1, index=0)
+    trigger = Trigger(always=True)
+    cycle = episode.cycle
+    for path in ("_smooth", "motion.to_velocity"):
+        _patch(monkeypatch, cycle, path, trigger)
+    stops: list[bool] = []
+    stop = cycle.arm.stop
+    monkeypatch.setattr(cycle.arm, "stop", lambda: (stops.append(True), stop())[1])
+    records, tips = _run(episode, trigger)
+    i = _first_failure(records)
+    assert records[i].fault_code is FaultCode.INTERNAL and records[i].command.error
+    assert stops  # the arm's own stop
+    assert records[-1].decision.phase is Phase.HOLD and tips[-1][2] > 0.0
+
+
+def test_the_traceback_is_in_the_logs_log_topic(
+    config, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    episode = Episode(config, load_force(config), seed=1, index=0)
+    trigger = Trigger(always=False)
+    _patch(monkeypatch, episode.cycle, "safety.check", trigger)
+    path = tmp_path / "run.mcap"
+    metadata = default_metadata(config_path=config.path, session={"command": "test"})
+    writer = LogWriter(path, config.log, metadata, overwrite=True, block_when_full=True)
+    writer.start()
+    try:
+        _run(episode, trigger, CycleLogger(writer, 0, (1.0, 2.0)))
+    finally:
+        writer.finish()
+    texts = [
+        str((payload_object(m) or {}).get("message", ""))
+        for m in LogReader(path).messages([TOPIC_LOG])
+    ]
+    assert any(t.startswith("fault: internal error in guard: InjectedError") for t in texts)
+    tracebacks = [t for t in texts if t.startswith("internal error: Traceback")]
+    assert len(tracebacks) == 1 and "InjectedError: injected failure" in tracebacks[0]
+
+
+def test_the_fault_table_has_the_internal_row() -> None:
+    rule = FAULT_TABLE[FaultCode.INTERNAL]
+    assert (rule.reaction, rule.during_retract) == ("safe retract", "continue")
