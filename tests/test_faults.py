@@ -191,3 +191,39 @@ def test_an_arm_that_stops_following_a_slow_command_is_judged_on_its_true_motion
     report = report.fault_report
     assert report["observable"] and report["detected"]
     assert report["detect_latency_cycles"] <= 2.0, report
+
+
+def test_nan_arm_feedback_in_a_position_move_stops_the_arm_on_that_cycle() -> None:
+    """The review's case: during APPROACH (the pose smoother moving the arm) the feedback turns
+    NaN; it passed the supervisor for 999 cycles. Now the first such cycle latches non_finite,
+    the arm is braked where it is (stop) with finite commands, and the episode holds. (Only
+    the position: a NaN velocity is caught as the arm speed, tests/test_safety.py.)"""
+    episode = Episode(CONFIG, load_force(CONFIG), 1, 0)
+    arm = episode.cycle.arm
+    real_state = arm.state
+    poisoned = [False]
+
+    def state():
+        measured = real_state()
+        if poisoned[0] and measured is not None:
+            return dataclasses.replace(measured, position_m=np.full(3, np.nan))
+        return measured
+
+    arm.state = state  # type: ignore[method-assign]  # the fault under test
+    seen: list[tuple[bool, object, np.ndarray, float]] = []
+
+    def on_record(record, world) -> None:
+        seen.append((poisoned[0], record, np.array(world.arm.position), record.time_s))
+        if record.decision.phase.value == "approach" and record.time_s > 0.3 + seen[0][3]:
+            poisoned[0] = True  # from the next cycle on
+
+    result = episode.run(on_record=on_record)
+    first = next(i for i, (bad, *_rest) in enumerate(seen) if bad)
+    record = seen[first][1]
+    assert record.verdict.code is FaultCode.NON_FINITE, record.verdict  # that very cycle
+    assert "arm position" in record.verdict.fault
+    assert result.phase == "hold" and result.fault_code is FaultCode.NON_FINITE
+    after = [position for bad, _r, position, _t in seen[first:]]
+    travel_m = float(np.linalg.norm(after[-1] - after[0]))
+    assert travel_m < 0.02, travel_m  # braked from the approach speed where it was
+    assert all(np.isfinite(r.command.velocity_mps).all() for _b, r, _p, _t in seen[first:])
