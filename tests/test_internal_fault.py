@@ -9,6 +9,10 @@ itself cannot run) it stops where it is; and the loop keeps running in HOLD.
 
 from __future__ import annotations
 
+import shutil
+import tempfile
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -16,9 +20,14 @@ from typing import Any
 import numpy as np
 import pytest
 
+from swabd.app import daemon as daemon_module
+from swabd.app.daemon import Daemon
+from swabd.app.devices import read_devices_file
+from swabd.app.loopback import Operator, get_json, start_serve, stop_process, tip_depth
 from swabd.app.registry import load
 from swabd.calibration.files import load_force
 from swabd.control.cycle import Cycle, CycleRecord
+from swabd.control.loop import ProcessStatus
 from swabd.control.sequencer import Phase
 from swabd.core.faults import FAULT_TABLE, FaultCode
 from swabd.evaluation.simulate import Episode
@@ -29,6 +38,7 @@ from swabd.log.writer import LogWriter, default_metadata
 
 ROOT = Path(__file__).resolve().parents[1]
 INSIDE_M = 0.01  # the failure is armed once the tip is this deep in the mouth
+NO_RT = (False, False, False, "test: no real-time set-up")
 
 
 @pytest.fixture(scope="module")
@@ -218,3 +228,69 @@ def test_the_traceback_is_in_the_logs_log_topic(
 def test_the_fault_table_has_the_internal_row() -> None:
     rule = FAULT_TABLE[FaultCode.INTERNAL]
     assert (rule.reaction, rule.during_retract) == ("safe retract", "continue")
+
+
+def test_through_the_daemon_an_exception_retracts_and_the_daemon_stays_up(
+    config, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The daemon in this process (its real drivers, against ``swabd sim-serve``): the guard
+    raises once mid-sampling; the daemon retracts, holds, answers ``status`` and ``reset``."""
+    short = Path(tempfile.mkdtemp(prefix="sif", dir="/tmp"))  # sun_path is 108 bytes
+    socket_path = short / "c.sock"
+    config = config.replace("daemon", log_dir=str(tmp_path / "logs")).replace(
+        "control", socket_path=str(socket_path)
+    )
+    monkeypatch.chdir(tmp_path)  # the relative [daemon] state_file
+    # no process-wide real-time set-up and no signal handlers inside pytest
+    monkeypatch.setattr(daemon_module, "prepare_process", lambda _s: ProcessStatus(*NO_RT))
+    monkeypatch.setattr(daemon_module.signal, "signal", lambda *_a: None)
+    trigger = Trigger(always=False)
+    build_cycle = Daemon.build_cycle
+
+    def build_and_patch(self: Daemon) -> None:
+        build_cycle(self)
+        monkeypatch.setattr(self.cycle.safety, "check", trigger.wrap(self.cycle.safety.check))
+
+    monkeypatch.setattr(Daemon, "build_cycle", build_and_patch)
+    serve = start_serve(config, seed=2, work=tmp_path)
+    daemon = Daemon(config, read_devices_file(str(serve.paths_file)))
+    seen: dict[str, Any] = {}
+
+    def operator() -> None:
+        try:
+            while not socket_path.exists():
+                time.sleep(0.05)
+            op = Operator(socket_path)
+            for _attempt in range(3):  # a stall on this shared VM may end one early
+                op.wait_phase(("idle",), 30.0)
+                seen["start"] = op.request("start")
+                phase = op.wait_phase(("insert", "sample", "hold", "done"), 60.0, 0.02)
+                if phase["phase"] in ("insert", "sample"):
+                    break
+                op.request("reset")
+            trigger.armed = True
+            seen["hold"] = op.wait_phase(("hold",), 30.0)
+            time.sleep(0.5)  # still up, still answering, still holding outside the mouth
+            seen["depth"] = tip_depth(get_json(serve.paths["truth_url"]))
+            seen["status"] = op.request("status")
+            seen["reset"] = op.request("reset")
+        except Exception as exc:  # reported by the test, after the daemon stopped
+            seen["error"] = repr(exc)
+        finally:
+            daemon.stop_requested = True
+
+    thread = threading.Thread(target=operator, daemon=True)
+    thread.start()
+    try:
+        rc = daemon.run()
+    finally:
+        daemon.stop_requested = True
+        thread.join(10.0)
+        stop_process(serve.proc)
+        shutil.rmtree(short, ignore_errors=True)
+    assert "error" not in seen, seen
+    assert rc == 0 and trigger.raised == 1
+    assert seen["hold"]["phase"] == "hold"
+    assert seen["status"]["fault"].startswith("internal error in guard: InjectedError"), seen
+    assert seen["depth"] is not None and seen["depth"] < 0.0, seen  # retracted
+    assert seen["reset"]["ok"], seen
