@@ -53,6 +53,7 @@ def healthy(**change: object) -> SafetyInputs:
         arm_velocity_mps=np.array([0.005, 0.0, 0.0]),
         last_command=("velocity", np.array([0.005, 0.0, 0.0])),
         dt_s=0.008,
+        blob_px=None,
     )
     return dataclasses.replace(base, **change)
 
@@ -289,3 +290,46 @@ def test_a_non_finite_force_vector_never_becomes_a_back_off_direction(
         healthy(force_tool_n=np.array([NAN, 0.0, 0.0]), force_magnitude_n=force)
     )
     assert not verdict.backoff and np.isfinite(verdict.backoff_direction).all()
+
+
+def test_a_blob_repeating_while_the_arm_moves_in_contact_is_a_stale_camera(
+    settings: SafetySettings,
+) -> None:
+    """Issue 12 item 6: a camera replaying a ring longer than the extractor's ring gives blob
+    measurements that repeat bit for bit while the arm moves; a live camera never does."""
+    limit_m = settings.still_blob_max_travel_m
+    a, b = (250.123, 220.456, 20.789), (250.124, 220.455, 20.788)
+
+    def run(blobs: list, step_m: float, force_n: float = 0.1) -> list:
+        supervisor = SafetySupervisor(settings, PERIOD_S)
+        verdicts = []
+        for i, blob in enumerate(blobs):
+            position = np.array([0.3 + i * step_m, 0.0, 0.3])
+            force = np.array([0.0, 0.0, -force_n])
+            verdicts.append(
+                supervisor.check(
+                    healthy(
+                        blob_px=blob,
+                        arm_position_m=position,
+                        force_tool_n=force,
+                        force_magnitude_n=force_n,
+                    )
+                )
+            )
+        return verdicts
+
+    # A, B, A, B ... while the arm moves: the fault when A comes back beyond the travel limit
+    steps = math.ceil(limit_m / 0.0004) + 1
+    replay = run([a, b] * steps, 0.0002)
+    faulted = [i for i, v in enumerate(replay) if v.code is not None]
+    assert faulted, "no fault"
+    first = faulted[0]
+    assert replay[first].code is FaultCode.FRAME_STALE
+    assert "repeats an earlier measurement" in replay[first].fault
+    assert (first - 2) * 0.0002 <= limit_m < first * 0.0002 + 1e-12
+    # the same measurements with the arm still, fresh ones while it moves, a free swab: none
+    assert all(v.code is None for v in run([a, b] * steps, 0.0))
+    fresh = [(250.0 + i * 1e-3, 220.0, 20.0) for i in range(2 * steps)]
+    assert all(v.code is None for v in run(fresh, 0.0002))
+    free = settings.still_blob_min_force_n / 2
+    assert all(v.code is None for v in run([a, b] * steps, 0.0002, force_n=free))

@@ -673,6 +673,7 @@ class Cycle:
             arm_velocity_mps=None if arm is None else arm.velocity_mps,
             last_command=self._last_command,
             dt_s=dt_s,
+            blob_px=_contact_blob(percept),
         )
 
     def _link_fault(self) -> tuple[FaultCode | None, str]:
@@ -686,3 +687,11 @@ class Cycle:
             if fault:
                 return code, fault
         return None, ""
+
+
+def _contact_blob(percept: Percept) -> tuple[float, float, float] | None:
+    """A new frame's blob (x, y, r) when it is a contact, else None (the still-blob check)."""
+    m = percept.measurement
+    if m is None or m.status is not ContactStatus.CONTACT:
+        return None
+    return (m.x_px, m.y_px, m.r_px)

@@ -186,6 +186,21 @@ class SafetySettings:
     retract_max_wait_s: float = param(
         "SAFE_RETRACT waiting this long at once for the arm -> stop", min=0.01, max=5.0
     )
+    still_blob_max_travel_m: float = param(
+        "arm travel in contact while the blob repeats an earlier measurement exactly -> fault",
+        min=0.0001,
+        max=0.02,
+    )
+    still_blob_min_force_n: float = param(
+        "that check applies above this contact force (a free swab's blob is still)",
+        min=0.0,
+        max=0.5,
+    )
+    still_blob_history_frames: int = param(
+        "measurements remembered for that check (the longest replayed ring it catches)",
+        min=2,
+        max=1000,
+    )
 
     def validate(self) -> None:
         if self.hard_force_limit_n <= self.soft_force_limit_n:
@@ -255,6 +270,7 @@ class SafetyInputs:
         tuple[str, NDArray[np.float64]] | None
     )  # previous cycle's ("pose"|"velocity", value)
     dt_s: float  # since the previous check
+    blob_px: tuple[float, float, float] | None  # a new frame's CONTACT blob (x, y, r), else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -281,6 +297,9 @@ class SafetySupervisor:
         self.backoff_cycles = 0
         self.peak_force_n = 0.0
         self._zero3 = np.zeros(3)
+        # the still-blob check: each recent blob measurement -> the arm position it was first
+        # seen at (insertion order: the oldest is forgotten first)
+        self._blob_seen: dict[tuple[float, float, float], NDArray[np.float64]] = {}
 
     def new_task(self) -> None:
         """A new sampling: per-task statistics and the force-rate history start over."""
@@ -289,6 +308,7 @@ class SafetySupervisor:
         self._last_force_n = math.nan
         self.force_rate_n_s = 0.0
         self.tracking.reset()
+        self._blob_seen.clear()
 
     def latch(self, code: FaultCode, reason: str) -> None:
         """A fault found outside the checks (an exception in the cycle): later faults are then
@@ -301,6 +321,7 @@ class SafetySupervisor:
         self.latched = self.escalated = ""
         self.latched_code = None
         self.backoff_cycles = 0
+        self._blob_seen.clear()
 
     def _predicted_force(self, x: SafetyInputs) -> float:
         """The force one arm response time ahead at its current (smoothed) rate of rise: the
@@ -445,6 +466,9 @@ class SafetySupervisor:
                 FaultCode.FRAMES_INVALID,
                 f"{x.invalid_frames} consecutive invalid tactile frames",
             )
+        still = self._still_blob(x)
+        if still:
+            return FaultCode.FRAME_STALE, still
         if x.tip_insertion_m is not None:
             tip = x.tip_insertion_m
             lateral = math.hypot(float(tip[0]), float(tip[1]))
@@ -461,6 +485,41 @@ class SafetySupervisor:
                     f"tip {depth_mm:.1f} mm out of the workspace (min {s.min_depth_m})",
                 )
         return None, ""
+
+    def _still_blob(self, x: SafetyInputs) -> str:
+        """'' unless, in a contact phase with contact force, a new frame's blob repeats an
+        earlier measurement bit for bit while the arm has moved more than
+        still_blob_max_travel_m since: a camera replaying a ring of stale buffers longer than
+        the extractor's (the sub-pixel centre and radius of a live frame never repeat exactly;
+        a free swab's blob may, on a simulator whose noise repeats, hence the force)."""
+        seen = self._blob_seen
+        s = self.settings
+        if not (
+            x.in_contact_phase
+            and x.gripped
+            and x.arm_position_m is not None
+            and x.force_magnitude_n > s.still_blob_min_force_n
+        ):
+            if seen:
+                seen.clear()
+            return ""
+        blob = x.blob_px
+        if blob is None:  # no new frame this cycle
+            return ""
+        then = seen.get(blob)
+        if then is None:
+            if len(seen) >= s.still_blob_history_frames:
+                del seen[next(iter(seen))]
+            seen[blob] = x.arm_position_m.copy()
+            return ""
+        travel_m = float(np.linalg.norm(x.arm_position_m - then))
+        if travel_m <= s.still_blob_max_travel_m:
+            return ""
+        return (
+            f"tactile blob repeats an earlier measurement exactly while the arm moved "
+            f"{travel_m * 1e3:.1f} mm in contact (> {s.still_blob_max_travel_m * 1e3:.1f} mm): "
+            "stale camera frames"
+        )
 
 
 def _non_finite_arm_input(x: SafetyInputs) -> str:

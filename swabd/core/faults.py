@@ -105,10 +105,12 @@ _RULES = (
     ),
     FaultRule(
         FaultCode.FRAME_STALE,
-        "newest frame older than [safety] max_frame_age_periods x camera_period_s",
+        "newest frame older than [safety] max_frame_age_periods x camera_period_s, or in "
+        "contact a blob repeating an earlier measurement exactly while the arm moved more "
+        "than [safety] still_blob_max_travel_m",
         SAFE_RETRACT,
         CONTINUE,
-        "tactile camera stopped delivering frames",
+        "tactile camera stopped delivering new frames",
     ),
     FaultRule(
         FaultCode.CAMERA_LINK,
