@@ -24,9 +24,13 @@ from the measured position, and streams it as an end-pose target (MOVE P by defa
 
 Stop semantics: ``stop()`` holds the current pose - it streams the newest *measured* pose as
 the target (0x151 + 0x152-0x154); the motors stay powered. ``emergency_stop()`` sends the
-arm's quick emergency stop (0x150 byte 0 = 0x01), which latches on the arm until a resume
-(0x150 byte 0 = 0x02, sent by ``enable()``). ``disable()`` (0x471 flag 0x01) cuts motor power:
-the real arm then sags under gravity, so it is for a supported, parked arm only.
+arm's quick emergency stop (0x150 byte 0 = 0x01), which latches on the arm. Clearing it is
+0x150 byte 0 = 0x02, which AgileX documents (``ResetPiper``) as cutting the arm's power: the
+arm falls. So ``enable()`` never sends it; only ``reset_emergency_stop()`` does, called for the
+operator's explicit ``swabd ctl arm-reset`` with the arm parked outside the mouth
+(``swabd.control.cycle.Cycle.arm_reset``). Until then ``link_fault()`` names the stop, and the
+daemon refuses ``start``. ``disable()`` (0x471 flag 0x01) cuts motor power too: the real arm
+then sags under gravity, so it is for a supported, parked arm only.
 """
 
 from __future__ import annotations
@@ -225,14 +229,10 @@ class PiperArm(DeviceBase):
         return self._state
 
     def enable(self) -> None:
-        """Resume from a latched emergency stop if needed, power the motors, select CAN mode."""
+        """Power the motors, select CAN mode. Never clears an emergency stop: that is a power
+        cut (``reset_emergency_stop``); a stopped arm ignores the targets and link_fault() says
+        so."""
         self._require_active()
-        status = self._arm_status
-        if self._estop_sent or (
-            status is not None and status.arm_status == pp.ARM_STATUS_EMERGENCY_STOP
-        ):
-            self._send(pp.pack_motion_ctrl_1(pp.EMERGENCY_RESUME))
-            self._estop_sent = False
         self._send(pp.pack_motor_enable(True))
         self._send(self._mode_frame())
         self._reset_targets()
@@ -254,6 +254,14 @@ class PiperArm(DeviceBase):
         self._require_active()
         self._send(pp.pack_motion_ctrl_1(pp.EMERGENCY_STOP))
         self._estop_sent = True
+        self._reset_targets()
+
+    def reset_emergency_stop(self) -> None:
+        """0x150 = 0x02: clears the emergency stop by CUTTING THE ARM'S POWER (it falls). The
+        operator's explicit command only, the arm parked and supported; enable() afterwards."""
+        self._require_active()
+        self._send(pp.pack_motion_ctrl_1(pp.EMERGENCY_RESUME))
+        self._estop_sent = False
         self._reset_targets()
 
     def disable(self) -> None:
@@ -323,9 +331,14 @@ class PiperArm(DeviceBase):
                 f"({self._last_send_error})"
             )
         status = self._arm_status
+        remedy = "`swabd ctl arm-reset` (cuts the arm's power) with the arm parked"
+        if status is not None and status.arm_status == pp.ARM_STATUS_EMERGENCY_STOP:
+            return f"arm reports emergency stop (err_code 0x{status.err_code:04X}): {remedy}"
         if status is not None and status.arm_status != pp.ARM_STATUS_NORMAL:
             name = pp.ARM_STATUS_NAMES.get(status.arm_status, f"0x{status.arm_status:02X}")
             return f"arm reports {name} (err_code 0x{status.err_code:04X})"
+        if self._estop_sent:  # before the arm's status confirms it
+            return f"arm emergency stop sent: {remedy}"
         return ""
 
     def rates(self) -> dict[str, float]:

@@ -180,6 +180,10 @@ class ArmCommands:
     def stop(self) -> None:
         self._queue("stop", None)
 
+    def reset_emergency_stop(self) -> None:
+        """The model has no emergency stop to clear: it holds where it is."""
+        self._queue("stop", None)
+
     def command_velocity(self, velocity_mps: np.ndarray) -> None:
         v = velocity_mps
         self._queue("velocity", (float(v[0]), float(v[1]), float(v[2])))

@@ -392,6 +392,10 @@ def test_ctl_cli_exit_codes(
     assert "start refused: not idle" in capsys.readouterr().err
     assert main(["ctl", "abort", "--reason", "operator", "--config", config]) == 0
     capsys.readouterr()
+    # issue 12 item 9: the arm's e-stop reset is an explicit command of its own
+    assert main(["ctl", "arm-reset", "--reason", "parked", "--config", config]) == 0
+    assert server[1].calls[-1] == ("arm-reset", {"reason": "parked"})
+    capsys.readouterr()
 
 
 def test_ctl_cli_when_no_daemon_or_bad_usage(

@@ -7,6 +7,7 @@ benchmarks).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 import uuid
 from collections.abc import Iterator
@@ -165,19 +166,29 @@ def test_disabled_arm_does_not_move(link):
     assert emulator.true_pose()[0] == pytest.approx(frozen, abs=1e-6)
 
 
-def test_emergency_stop_latches_until_enable(link):
+def test_enable_never_resets_an_emergency_stop(link):
+    """Issue 12 item 9: 0x150 = 0x02 (the SDK's ResetPiper) cuts the arm's power, so
+    ``enable()`` never sends it; only the operator's explicit reset does."""
     arm, emulator = link
     arm.enable()
     wait_for(lambda: arm.state().enabled, 0.5)
     start = arm.state()
     arm.emergency_stop()
-    assert wait_for(lambda: arm.link_fault() != "", 0.5)
-    assert "emergency stop" in arm.link_fault()
+    assert wait_for(lambda: emulator.estop, 0.5)
+    assert wait_for(lambda: "emergency stop" in arm.link_fault(), 0.5)
+    arm.enable()  # a task start: must not reset the stop
+    assert arm.flush(0.5)
+    time.sleep(0.1)
+    assert emulator.estop, "enable() reset the emergency stop (0x150 = 0x02: a power cut)"
+    assert "emergency stop" in arm.link_fault() and "arm-reset" in arm.link_fault()
     target = start.position_m + np.array([0.015, 0.0, 0.0])
     stream(arm, 0.2, lambda: arm.command_pose(target, start.rotvec_rad))
-    assert emulator.true_pose()[0] == pytest.approx(start.position_m, abs=5e-4)
-    arm.enable()  # resume + enable
+    assert math.dist(emulator.true_pose()[0], start.position_m) < 0.005  # no move to target
+    arm.reset_emergency_stop()  # the operator's command, the arm parked
+    assert wait_for(lambda: not emulator.estop, 0.5)
     assert wait_for(lambda: arm.link_fault() == "", 0.5)
+    arm.enable()
+    assert wait_for(lambda: arm.state().enabled, 0.5)
     stream(arm, 0.8, lambda: arm.command_pose(target, start.rotvec_rad))
     assert emulator.true_pose()[0] == pytest.approx(target, abs=1e-3)
 

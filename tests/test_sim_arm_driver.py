@@ -9,7 +9,11 @@ import pytest
 
 from hal_sim.sim_arm import SimulatedArm
 from swabd.app.registry import load
+from swabd.calibration.files import load_force
+from swabd.control.sequencer import Phase
 from swabd.core.hal import LifecycleError
+from swabd.core.transforms import insertion_frame, rotvec_to_matrix
+from swabd.evaluation.simulate import Episode
 
 from .conftest import ROOT
 
@@ -55,3 +59,34 @@ def test_follows_velocity_commands_only_when_enabled() -> None:
         assert arm.state().capture_time_s > start.capture_time_s
     finally:
         arm.close()
+
+
+def test_arm_reset_only_parked_outside_the_mouth() -> None:
+    """Issue 12 item 9: the arm's emergency-stop reset cuts its power (the arm falls), so the
+    operator's ``arm-reset`` is refused unless the task is over (IDLE, DONE, HOLD) and the tip
+    is outside the mouth by the stand-off; a task start never resets (test_piper_link.py)."""
+    config = load(ROOT / "config.toml")
+    episode = Episode(config, load_force(config), 1, 0)
+    episode.world.advance(0.1)  # the first arm feedback
+    cycle = episode.cycle
+    resets: list[str] = []
+    cycle.arm.reset_emergency_stop = lambda: resets.append("reset")  # type: ignore[method-assign]
+    seq = cycle.sequencer
+    arm = cycle.arm.state()
+    assert arm is not None
+    tip = arm.position_m + rotvec_to_matrix(arm.rotvec_rad) @ np.array(
+        [0.0, 0.0, config.sequencer.tip_offset_m]
+    )
+    axis = np.array([1.0, 0.0, 0.0])
+    assert seq.phase is Phase.IDLE and seq.frame is None  # never near a mouth this run
+    assert cycle.arm_reset() == "" and resets == ["reset"]
+    for phase in (Phase.APPROACH, Phase.INSERT, Phase.SAMPLE, Phase.SAFE_RETRACT):
+        seq.phase = phase
+        refusal = cycle.arm_reset()
+        assert refusal.startswith("cannot reset the arm:") and phase.value in refusal
+    seq.phase = Phase.HOLD
+    seq.frame = insertion_frame(tip - 0.01 * axis, axis)  # the tip 10 mm inside the mouth
+    assert "mouth" in cycle.arm_reset()
+    seq.frame = insertion_frame(tip + (config.sequencer.standoff_m + 0.001) * axis, axis)
+    assert cycle.arm_reset() == ""
+    assert resets == ["reset", "reset"]

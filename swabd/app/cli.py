@@ -19,7 +19,7 @@ from swabd.app import log_commands, sim_serve
 from swabd.app.bench import run_cli as bench_cli
 from swabd.app.calibrate import add_parser as add_calibrate
 from swabd.app.calibrate import run_cli as calibrate_cli
-from swabd.app.ctl import START_MODES, ControlSettings
+from swabd.app.ctl import COMMANDS, START_MODES, ControlSettings
 from swabd.app.ctl import run_cli as ctl_cli
 from swabd.app.daemon import run_cli as daemon_cli
 from swabd.app.locate import add_parser as add_locate
@@ -120,7 +120,7 @@ def _parser() -> argparse.ArgumentParser:
 
     ctl = sub.add_parser("ctl", help="operator commands to the running daemon")
     _add_config(ctl)
-    ctl.add_argument("cmd", choices=("status", "start", "abort", "reset"), help="the command")
+    ctl.add_argument("cmd", choices=COMMANDS, help="the command")
     ctl.add_argument("--reason", help="one line recorded with the command")
     ctl.add_argument(
         "--mode",

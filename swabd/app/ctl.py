@@ -1,4 +1,4 @@
-"""The operator control socket: ``swabd ctl status|start|abort|reset``.
+"""The operator control socket: ``swabd ctl status|start|abort|reset|arm-reset``.
 
 Protocol: a Unix stream socket (``[control] socket_path``, file mode ``socket_mode``, owner and
 group only). A client writes one JSON object per line and reads one JSON object per line back::
@@ -56,7 +56,7 @@ from typing import Any
 from swabd.core.config import ConfigError, param, settings_class
 
 #: The commands the daemon accepts.
-COMMANDS = ("status", "start", "abort", "reset")
+COMMANDS = ("status", "start", "abort", "reset", "arm-reset")
 #: What ``start`` begins (swabd.control.sequencer.TaskMode): a swab sampling (the default) or the
 #: hand-guided force-compliance task.
 START_MODES = ("sampling", "compliance")

@@ -475,6 +475,9 @@ class Daemon:
             return (
                 {"ok": ok} if ok else {"ok": False, "error": f"cannot reset in {seq.phase.value}"}
             )
+        if cmd == "arm-reset":  # the arm's e-stop reset: a power cut, parked arm only
+            refusal = self.cycle.arm_reset()
+            return {"ok": False, "error": refusal} if refusal else {"ok": True}
         return {"ok": False, "error": f"unknown command {cmd!r}"}
 
     def _link_faults(self) -> str:

@@ -222,6 +222,27 @@ class Cycle:
         self.arm.enable()
         return ""
 
+    def arm_reset(self) -> str:
+        """The operator's reset of the arm's emergency stop, which CUTS THE ARM'S POWER (the
+        arm falls; docs/piper_can.md): "" when sent, else why not. Only with the task over
+        (IDLE, DONE, HOLD) and the tip outside the mouth by the stand-off; with no mouth
+        located this run the tip was never in one."""
+        phase = self.sequencer.phase
+        if phase not in (Phase.IDLE, Phase.DONE, Phase.HOLD):
+            return f"cannot reset the arm: sequencer is in {phase.value} (the arm would fall)"
+        arm = self.arm.state()
+        if arm is None:
+            return "cannot reset the arm: no arm feedback (where it is is unknown)"
+        tip = self._tip_in_insertion_frame(arm)
+        if tip is not None and float(tip[2]) > -self.config.sequencer.standoff_m:
+            depth_mm = float(tip[2]) * 1e3
+            return (
+                f"cannot reset the arm: the tip is {depth_mm:+.0f} mm along the insertion axis, "
+                "not outside the mouth (the arm would fall)"
+            )
+        self.arm.reset_emergency_stop()
+        return ""
+
     def standby(self) -> bool:
         """Start-up preparation (sensor vacuum, bare-film reference); nothing moves."""
         return self.sequencer.standby()

@@ -135,7 +135,14 @@ class Arm(Device, Protocol):
         """The newest measured state, never blocking; None before the first feedback."""
         ...
 
-    def enable(self) -> None: ...
+    def enable(self) -> None:
+        """Power the motors; never clears an emergency stop."""
+        ...
+
+    def reset_emergency_stop(self) -> None:
+        """Clear the arm's emergency stop: on the Piper this CUTS ITS POWER (it falls). The
+        operator's explicit command only, the arm parked (swabd.control.cycle.Cycle.arm_reset)."""
+        ...
 
     def stop(self) -> None:
         """Stop now: zero velocity, hold position."""

@@ -436,6 +436,10 @@ class FaultyArm(DeviceWrapper):
         if self._kind() not in ("can_bus_off", "arm_not_following"):
             self._inner.stop()
 
+    def reset_emergency_stop(self) -> None:
+        if self._kind() not in ("can_bus_off", "arm_not_following"):
+            self._inner.reset_emergency_stop()
+
     def command_velocity(self, velocity_mps: np.ndarray) -> None:
         if self._forward():
             self._inner.command_velocity(velocity_mps)

@@ -132,6 +132,9 @@ class ReplayArm(_Device):
     def enable(self) -> None:
         pass
 
+    def reset_emergency_stop(self) -> None:
+        pass
+
     def stop(self) -> None:
         pass
 
