@@ -227,3 +227,26 @@ def test_nan_arm_feedback_in_a_position_move_stops_the_arm_on_that_cycle() -> No
     travel_m = float(np.linalg.norm(after[-1] - after[0]))
     assert travel_m < 0.02, travel_m  # braked from the approach speed where it was
     assert all(np.isfinite(r.command.velocity_mps).all() for _b, r, _p, _t in seen[first:])
+
+
+@pytest.mark.parametrize(
+    "kind", ["mouth_reversed_axis", "mouth_eye_level", "mouth_degenerate_axis"]
+)
+def test_a_bad_mouth_detection_holds_without_moving_toward_it(kind: str) -> None:
+    """Issue 12 item 4: the locator's detection is wrong (axis back at the arm, the eyes, a
+    vertical axis): LOCATE latches a task fault on that detection, no pose target is ever
+    commanded, the arm stays where it was, and the episode holds (no exception)."""
+    episode = Episode(CONFIG, load_force(CONFIG), 1, 0, kind)
+    seen: list[tuple[object, np.ndarray]] = []
+    result = episode.run(on_record=lambda record, world: seen.append((record, world.arm.position)))
+    report = result.fault_report
+    assert report["injected"] and report["observable"] and report["detected"], report
+    assert report["detected_by"] == "task" and report["detect_latency_cycles"] == 0.0
+    assert result.phase == "hold" and result.fault_code is FaultCode.TASK
+    assert "mouth" in result.fault and "\n" not in result.fault
+    locate = next(i for i, (r, _p) in enumerate(seen) if r.decision.phase.value == "locate")
+    first = next(i for i, (r, _p) in enumerate(seen) if r.decision.phase.value == "hold")
+    assert all(r.decision.phase.value in ("locate", "hold") for r, _p in seen[locate:])
+    assert all(r.decision.pose_target_m is None for r, _p in seen[locate:])
+    travel_m = float(np.linalg.norm(np.asarray(seen[-1][1]) - np.asarray(seen[first][1])))
+    assert travel_m < 1e-3, travel_m

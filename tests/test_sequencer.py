@@ -411,3 +411,105 @@ def test_an_abort_latches_the_operator_code_and_a_phase_failure_the_task_code(
     script.run(round(settings.phase_timeout_s / DT) + 2)  # the vacuum never settles
     assert script.seq.fault_code is FaultCode.TASK
     assert script.seq.fault_reason.startswith("PREPARE timed out")
+
+
+# -- the mouth detection is checked in the arm's base frame (issue 12 item 4) -----------------
+def located_with(settings: SequencerSettings, point: np.ndarray, axis: np.ndarray) -> Script:
+    """Runs to LOCATE, then hands it one detection (LOCATE consumes it on that cycle)."""
+    script = Script(settings)
+    script.seq.start()
+    script.state.update(sensor_kpa=-5.0)
+    script.run_until(Phase.PREPARE, 0.1)
+    for _ in range(40):
+        if script.run().capture is Capture.REFERENCE:
+            break
+    script.state.update(reference_ready=True)
+    script.run_until(Phase.GRIP)
+    script.state.update(gripper_kpa=19.0)
+    for _ in range(40):
+        if script.run().capture is Capture.ZERO:
+            break
+    script.state.update(zero_ready=True, zero_centre_offset_px=3.0, force_tool_n=np.zeros(3))
+    script.run_until(Phase.LOCATE)
+    script.state.update(
+        mouth=MouthPose(np.asarray(point, float), np.asarray(axis, float), script.t)
+    )
+    script.run()
+    return script
+
+
+def assert_refused(script: Script, match: str) -> None:
+    """A task fault with a one-line reason, no motion (outside the mouth: HOLD at once)."""
+    assert script.seq.phase is Phase.HOLD, script.seq.phase
+    assert script.seq.fault_code is FaultCode.TASK
+    assert match in script.seq.fault_reason and "\n" not in script.seq.fault_reason
+    assert script.last.pose_target_m is None and script.last.mode is not Mode.POSITION
+
+
+NOMINAL_LIPS = np.array([0.45, 0.0, 0.3])
+
+
+@pytest.mark.parametrize(
+    ("point", "axis", "match"),
+    [
+        (NOMINAL_LIPS, [-1.0, 0.0, 0.0], "axis"),  # pointing back at the arm
+        (NOMINAL_LIPS + np.array([0.0, 0.0, 0.2]), [1.0, 0.0, 0.0], "patient box"),  # eye level
+        (NOMINAL_LIPS, [0.0, 0.0, 1.0], "axis"),  # vertical: no frame (raised before)
+        (NOMINAL_LIPS, [0.0, 0.0, 0.0], "axis"),
+        (NOMINAL_LIPS, [math.nan, 0.0, 0.0], "axis"),
+        (NOMINAL_LIPS, [math.inf, 0.0, 0.0], "axis"),
+        ([math.nan, 0.0, 0.3], [1.0, 0.0, 0.0], "patient box"),
+    ],
+)
+def test_a_bad_mouth_detection_is_a_task_fault_without_motion(
+    settings: SequencerSettings, point, axis, match: str
+) -> None:
+    assert_refused(located_with(settings, np.asarray(point, float), np.asarray(axis, float)), match)
+
+
+def test_the_patient_box_boundary(settings: SequencerSettings) -> None:
+    lo, hi = np.array(settings.patient_box_min_m), np.array(settings.patient_box_max_m)
+    axis = np.array(settings.nominal_insertion_axis)
+    for corner in (lo, hi):
+        inside = corner + 1e-4 * np.sign(NOMINAL_LIPS - corner)
+        assert located_with(settings, inside, axis).seq.phase is Phase.APPROACH
+        outside = corner - 1e-4 * np.sign(NOMINAL_LIPS - corner)
+        assert_refused(located_with(settings, outside, axis), "patient box")
+
+
+def test_the_axis_angle_boundary(settings: SequencerSettings) -> None:
+    limit = math.radians(settings.max_axis_angle_deg)
+    for angle, ok in ((limit - 1e-3, True), (limit + 1e-3, False)):
+        for axis in (
+            [math.cos(angle), math.sin(angle), 0.0],  # turned
+            [math.cos(angle), 0.0, -math.sin(angle)],  # nodded
+        ):
+            script = located_with(settings, NOMINAL_LIPS, np.array(axis))
+            if ok:
+                assert script.seq.phase is Phase.APPROACH
+            else:
+                assert_refused(script, "axis")
+
+
+def test_approach_refuses_a_target_outside_the_patient_box_and_margin(
+    settings: SequencerSettings,
+) -> None:
+    # a stand-off beyond the approach margin puts APPROACH's tip target outside the limits
+    far = dataclasses.replace(settings, standoff_m=settings.approach_margin_m + 0.01)
+    lo = np.array(settings.patient_box_min_m)
+    script = located_with(far, np.array([lo[0] + 1e-3, 0.0, 0.3]), np.array([1.0, 0.0, 0.0]))
+    assert_refused(script, "APPROACH")
+    near = dataclasses.replace(settings, standoff_m=settings.approach_margin_m - 0.001)
+    script = located_with(near, np.array([lo[0] + 1e-3, 0.0, 0.3]), np.array([1.0, 0.0, 0.0]))
+    assert script.seq.phase is Phase.APPROACH and script.last.pose_target_m is not None
+
+
+def test_the_mouth_limits_are_checked_at_load() -> None:
+    raw = tomllib.loads((ROOT / "config.toml").read_text())["sequencer"]
+    for change, match in (
+        ({"patient_box_min_m": raw["patient_box_max_m"]}, "patient_box"),
+        ({"nominal_insertion_axis": [0.0, 0.0, 0.0]}, "nominal_insertion_axis"),
+        ({"nominal_insertion_axis": [0.0, 0.0, 1.0]}, "nominal_insertion_axis"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            parse_section(SequencerSettings, {**raw, **change}, "sequencer")

@@ -18,7 +18,10 @@ Completion rules (each one a testable predicate, documented in docs/sampling.md)
   tolerance off-centre is regripped, as the paper's gripping calibration does: release (the
   swab stays in its holder), move the open gripper by the calibrated correction, grip again,
   a new zero blob; at most ``max_attempts`` grips.
-* APPROACH: the pose smoother reports its target reached and the arm is within tolerance.
+* LOCATE: a fresh mouth detection inside the patient box, its axis near the nominal direction
+  (base frame; anything else is a task fault before the arm moves).
+* APPROACH: the pose smoother reports its target reached and the arm is within tolerance (a
+  tip target outside the patient box + approach margin is a task fault).
 * INSERT: the estimated axial force on the tip reaches ``touch_force_n`` (the posterior wall);
   the tip deeper than ``max_insert_depth_m`` without a touch is a fault.
 * SAMPLE, per area (patient's left, right, middle = posterior wall):
@@ -232,6 +235,27 @@ class SequencerSettings:
     )
     phase_timeout_s: float = param("any phase or area step longer than this -> fault", min=0.1)
     locate_max_age_s: float = param("a mouth detection older than this is not used", min=0.0)
+    # The mouth detection is checked in the arm's base frame before the arm moves to it (a
+    # check in the camera's frame cannot catch a wrong frame): the lips inside the box where a
+    # seated patient's mouth can be, the axis near the direction the patient faces the arm.
+    patient_box_min_m: tuple[float, float, float] = param(
+        "the lips' centre must lie in this box (min corner, arm base frame)", min=-2.0, max=2.0
+    )
+    patient_box_max_m: tuple[float, float, float] = param(
+        "the lips' centre must lie in this box (max corner, arm base frame)", min=-2.0, max=2.0
+    )
+    nominal_insertion_axis: tuple[float, float, float] = param(
+        "the insertion direction of a patient facing the arm (base frame, any length)"
+    )
+    max_axis_angle_deg: float = param(
+        # well short of a right angle: the swab must enter the mouth from in front
+        "the detected insertion axis within this of the nominal direction",
+        min=0.0,
+        max=45.0,
+    )
+    approach_margin_m: float = param(
+        "APPROACH's tip target within the patient box grown by this", min=0.0, max=0.1
+    )
     compliance_duration_s: float = param(
         "the force-compliance task ends (DONE) after this long in COMPLY", min=1.0, max=3600.0
     )
@@ -249,6 +273,20 @@ class SequencerSettings:
         lo, hi = self.force_band_n
         if not lo < self.target_force_n < hi:
             raise ConfigError("target_force_n must lie inside force_band_n")
+        lo, hi = np.array(self.patient_box_min_m), np.array(self.patient_box_max_m)
+        if not bool(np.all(lo < hi)):
+            raise ConfigError(
+                f"patient_box_min_m = {list(self.patient_box_min_m)}: must lie below "
+                f"patient_box_max_m = {list(self.patient_box_max_m)} on every axis"
+            )
+        nominal = np.array(self.nominal_insertion_axis)
+        norm = float(np.linalg.norm(nominal))
+        # a near-vertical nominal direction leaves no "up" for the insertion frame
+        if not norm > 0.0 or abs(float(nominal[2])) / norm > math.cos(math.radians(60.0)):
+            raise ConfigError(
+                f"nominal_insertion_axis = {list(self.nominal_insertion_axis)}: must be a "
+                "direction within 30 deg of horizontal"
+            )
         if self.insert_slow_depth_m > self.max_insert_depth_m:
             raise ConfigError(
                 f"insert_slow_depth_m = {self.insert_slow_depth_m}: must not exceed "
@@ -342,6 +380,12 @@ class Sequencer:
         self.frame: InsertionFrame | None = None
         self.results: list[AreaResult] = []
         self._zero3 = np.zeros(3)
+        # the mouth limits (base frame), prepared once: LOCATE and APPROACH check against them
+        self._box_min_m = np.array(settings.patient_box_min_m, dtype=float)
+        self._box_max_m = np.array(settings.patient_box_max_m, dtype=float)
+        nominal = np.array(settings.nominal_insertion_axis, dtype=float)
+        self._nominal_axis = nominal / np.linalg.norm(nominal)
+        self._min_axis_cos = math.cos(math.radians(settings.max_axis_angle_deg))
         self._standby = False  # PREPARE for the daemon's start-up only (back to IDLE after it)
         self._hold_vacuum = False  # keep the sensor vacuum on in IDLE (the reference is valid)
         self.escalation = ""  # the fault that stopped a SAFE_RETRACT ("" none)
@@ -711,9 +755,44 @@ class Sequencer:
         mouth = x.mouth
         if mouth is None or x.time_s - mouth.capture_time_s > self.s.locate_max_age_s:
             return self._stop(g, Capture.NONE)
-        self.frame = insertion_frame(mouth.point_m, mouth.axis)
+        refusal = self._mouth_refusal(mouth)
+        if refusal:
+            return self._fail(x, refusal)
         self._enter(Phase.APPROACH, x.time_s)
         return self._do_approach(x)
+
+    def _mouth_refusal(self, mouth: MouthPose) -> str:
+        """Why this detection must not be approached ("" none); on "" self.frame is set.
+        A wrong frame, a wrong landmark (the eyes) or an axis back at the arm would send
+        APPROACH's position move into the face: nothing is commanded towards it."""
+        point = np.asarray(mouth.point_m, dtype=float)
+        axis = np.asarray(mouth.axis, dtype=float)
+        if point.shape != (3,) or not bool(
+            np.all((point >= self._box_min_m) & (point <= self._box_max_m))
+        ):  # NaN fails every comparison
+            return f"LOCATE: mouth point {_fmt(point)} m outside the patient box (base frame)"
+        norm = float(np.linalg.norm(axis)) if axis.shape == (3,) else math.nan
+        if not (norm > 0.0 and math.isfinite(norm)):
+            return f"LOCATE: mouth axis {_fmt(axis)} is not a direction"
+        cos = float(self._nominal_axis @ axis) / norm
+        if not cos >= self._min_axis_cos:
+            angle_deg = math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+            return (
+                f"LOCATE: mouth axis {_fmt(axis / norm)} is {angle_deg:.0f} deg from the nominal "
+                f"direction (max {self.s.max_axis_angle_deg:g})"
+            )
+        try:
+            self.frame = insertion_frame(point, axis)
+        except ValueError as e:  # a degenerate frame (no "up"): a config allowing it
+            return f"LOCATE: mouth axis gives no insertion frame: {e}"
+        return ""
+
+    def _in_approach_limits(self, tip_world_m: NDArray[np.float64]) -> bool:
+        """A tip target outside the patient box grown by approach_margin_m is refused."""
+        m = self.s.approach_margin_m
+        return bool(
+            np.all((tip_world_m >= self._box_min_m - m) & (tip_world_m <= self._box_max_m + m))
+        )
 
     def _tool_pose_for_tip(self, tip_insertion_m: NDArray[np.float64]) -> Pose:
         """World TCP pose that puts the nominal tip at `tip_insertion_m`, tool along the axis."""
@@ -725,7 +804,14 @@ class Sequencer:
         g = self.s.gripper_kpa
         if self._timed_out(x):
             return self._fail(x, "APPROACH timed out")
-        target = self._tool_pose_for_tip(np.array([0.0, 0.0, -self.s.standoff_m]))
+        tip = np.array([0.0, 0.0, -self.s.standoff_m])
+        assert self.frame is not None
+        tip_world_m = self.frame.to_world(tip)
+        if not self._in_approach_limits(tip_world_m):
+            return self._fail(
+                x, f"APPROACH target tip {_fmt(tip_world_m)} m outside the patient box + margin"
+            )
+        target = self._tool_pose_for_tip(tip)
         if self._reached(x, target):
             self._enter(Phase.INSERT, x.time_s)
             return self._do_insert(x)
@@ -969,6 +1055,11 @@ class Sequencer:
     def _do_hold(self, x: SequencerInputs) -> Decision:
         g = self.s.gripper_kpa if x.gripper_kpa > 0.5 * self.s.gripper_kpa else 0.0
         return self._stop(g, Capture.NONE)
+
+
+def _fmt(v: NDArray[np.float64]) -> str:
+    """A vector for a one-line message, mm-resolution."""
+    return "[" + ", ".join(f"{float(c):.3f}" for c in np.ravel(v)) + "]"
 
 
 #: Each phase's handler: the phase's decision for this cycle (a test keeps every phase in it).

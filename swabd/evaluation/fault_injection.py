@@ -20,10 +20,11 @@ import numpy as np
 
 from protocols import pump as proto
 from swabd.core.device import DeviceWrapper
-from swabd.core.hal import ArmState, PumpState, TactileFrame
+from swabd.core.hal import ArmState, MouthPose, PumpState, TactileFrame
 
 if TYPE_CHECKING:
     from hal_sim.devices import SimArm, SimCamera, SimDevices, SimPumps
+    from hal_sim.locator import SimMouthLocator
     from hal_sim.renderer import BlobTruth
     from hal_sim.world import SimWorld
     from swabd.control.cycle import CycleConfig, CycleRecord
@@ -42,7 +43,9 @@ PUMP_KINDS = ("serial_garbage", "pump_link_loss", "gripper_leak", "vacuum_loss",
 ARM_KINDS = ("can_bus_off", "arm_feedback_stop", "arm_lag_spike", "arm_not_following")
 PATIENT_KINDS = ("head_toward", "head_away", "stiffness_change")
 PROCESS_KINDS = ("cpu_stall", "sigterm")
-FAULT_KINDS = CAMERA_KINDS + PUMP_KINDS + ARM_KINDS + PATIENT_KINDS + PROCESS_KINDS
+#: a wrong mouth detection, delivered by the locator from LOCATE's first cycle on
+MOUTH_KINDS = ("mouth_reversed_axis", "mouth_eye_level", "mouth_degenerate_axis")
+FAULT_KINDS = CAMERA_KINDS + PUMP_KINDS + ARM_KINDS + PATIENT_KINDS + PROCESS_KINDS + MOUTH_KINDS
 #: the arm no longer answers (or ignores its commands): the reaction is to stop, not retract
 ARM_SILENT_KINDS = ("can_bus_off", "arm_feedback_stop", "arm_not_following")
 #: observable by the supervisor's response model of the arm (ArmTracking)
@@ -58,6 +61,7 @@ LAG_SPIKE_FOR_S = 1.0  # for this long
 LIGHTING_GAIN = 1.4
 STALL_CYCLES = 6  # a 48 ms stall of the control process
 OVER_PRESSURE_KPA = 35.0  # a regulator stuck on, below the firmware's ceiling
+EYE_LEVEL_M = 0.20  # mouth_eye_level: the point this far up (world z)
 
 
 class FaultReport(TypedDict):
@@ -82,9 +86,12 @@ class FaultPlan:
 
 
 def plan_fault(kind: str, rng: np.random.Generator) -> FaultPlan:
-    """Seeded onset: in INSERT (a quarter of episodes) or during SAMPLE."""
+    """Seeded onset: in INSERT (a quarter of episodes) or during SAMPLE; a wrong mouth
+    detection at LOCATE (the only phase that reads it)."""
     if kind not in FAULT_KINDS:
         raise ValueError(f"unknown fault kind {kind!r} (known: {', '.join(FAULT_KINDS)})")
+    if kind in MOUTH_KINDS:
+        return FaultPlan(kind, "locate", 0.0)
     if rng.random() < 0.25:
         return FaultPlan(kind, "insert", float(rng.uniform(0.0, 0.8)))
     return FaultPlan(kind, "sample", float(rng.uniform(0.2, 7.0)))
@@ -96,6 +103,7 @@ class FaultInjector:
         plan: FaultPlan,
         world: SimWorld,
         devices: SimDevices,
+        locator: SimMouthLocator,
         config: CycleConfig,
         rng: np.random.Generator,
     ) -> None:
@@ -107,6 +115,7 @@ class FaultInjector:
         self.camera = FaultyCamera(devices.camera, self)
         self.pumps = FaultyPumps(devices.pumps, self)
         self.arm = FaultyArm(devices.arm, self)
+        self.locator = FaultyLocator(locator, self)
         self.time_s = 0.0
         self.period_s = config.cycle.period_s
         self._trigger_s = math.nan
@@ -455,3 +464,28 @@ class FaultyArm(DeviceWrapper):
         spike = kind == "arm_lag_spike" and self._inj.time_s < self._inj.onset_s + LAG_SPIKE_FOR_S
         self._inner.extra_delay_s = LAG_SPIKE_S if spike else 0.0
         return True
+
+
+class FaultyLocator(DeviceWrapper):
+    """The simulated mouth locator with its detection made wrong: the insertion axis reversed
+    (back at the arm), the point at eye level, or a vertical axis (no insertion frame)."""
+
+    def __init__(self, inner: SimMouthLocator, injector: FaultInjector) -> None:
+        super().__init__(inner)
+        self._inner = inner
+        self._inj = injector
+
+    def locate(self, time_s: float) -> MouthPose | None:
+        pose = self._inner.locate(time_s)
+        inj = self._inj
+        if pose is None or not inj.active or inj.kind not in MOUTH_KINDS:
+            return pose
+        inj.observe()
+        point, axis = np.array(pose.point_m, dtype=float), np.array(pose.axis, dtype=float)
+        if inj.kind == "mouth_reversed_axis":
+            axis = -axis
+        elif inj.kind == "mouth_eye_level":
+            point[2] += EYE_LEVEL_M
+        else:  # mouth_degenerate_axis
+            axis = np.array([0.0, 0.0, 1.0])
+        return MouthPose(point, axis, pose.capture_time_s)

@@ -45,7 +45,7 @@ from swabd.control.sequencer import Phase, Step, TaskMode
 from swabd.core.config import ConfigError
 from swabd.core.errors import LogError
 from swabd.core.faults import FaultCode
-from swabd.core.hal import Arm, Camera, Pumps
+from swabd.core.hal import Arm, Camera, MouthLocator, Pumps
 from swabd.evaluation.fault_injection import FAULT_KINDS, FaultInjector, FaultReport, plan_fault
 from swabd.evaluation.sim_locate import GivenLandmarkDetection
 from swabd.log.cycle_logger import CycleLogger
@@ -256,13 +256,17 @@ class Episode:
         camera: ScoredCamera = self.devices.camera
         arm: Arm = self.devices.arm
         pumps: Pumps = self.devices.pumps
+        locator: MouthLocator = self.locator
         if fault:
             fault_rng = np.random.default_rng([seed, index, zlib.crc32(fault.encode())])
             plan = plan_fault(fault, fault_rng)
-            self.injector = FaultInjector(plan, self.world, self.devices, config, fault_rng)
+            self.injector = FaultInjector(
+                plan, self.world, self.devices, self.locator, config, fault_rng
+            )
             camera, arm, pumps = self.injector.camera, self.injector.arm, self.injector.pumps
+            locator = self.injector.locator
         self.camera = camera
-        for device in (camera, arm, pumps, self.locator):  # the daemon's lifecycle, no I/O
+        for device in (camera, arm, pumps, locator):  # the daemon's lifecycle, no I/O
             device.open()
             device.activate()
         self.cycle = Cycle(
@@ -270,7 +274,7 @@ class Episode:
             camera,
             arm,
             pumps,
-            self.locator,
+            locator,
             calibration,
             camera.negotiated(),
             grip_centring(config, load_grip(config)),
