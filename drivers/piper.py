@@ -74,6 +74,9 @@ class PiperSettings:
     feedback_timeout_s: float = param("no frame / no pose for this long is a fault", min=5e-3)
     send_timeout_s: float = param("per-frame send timeout", min=0.0, max=0.05)
     max_consecutive_send_errors: int = param("failed sends in a row that fault", min=1)
+    enable_timeout_s: float = param(
+        "all six joint drivers report enabled within this after enable()", min=0.01, max=10.0
+    )
     pose_assembly_window_s: float = param("0x2A2 -> 0x2A4 of one pose within", min=1e-4, max=0.05)
     velocity_filter_time_constant_s: float = param("low-pass of the velocity", min=0.0, max=1.0)
     velocity_window_s: float = param(
@@ -187,6 +190,9 @@ class PiperArm(DeviceBase):
         self._target_r: np.ndarray | None = None  # rotvec
         self._last_command_s: float | None = None
         self._estop_sent = False
+        # enable(): 0x471 re-sent until all six drivers report enabled, until this deadline
+        self._enable_deadline_s = math.nan  # nan: no enable under way
+        self._enable_sends = 0
         self._lo = np.array(settings.workspace_min_m, dtype=float)
         self._hi = np.array(settings.workspace_max_m, dtype=float)
         # Sends go through a sender thread: a CAN (or slcan/pty) write may block, and the
@@ -233,6 +239,8 @@ class PiperArm(DeviceBase):
         cut (``reset_emergency_stop``); a stopped arm ignores the targets and link_fault() says
         so."""
         self._require_active()
+        self._enable_sends = 1
+        self._enable_deadline_s = self._clock() + self.s.enable_timeout_s
         self._send(pp.pack_motor_enable(True))
         self._send(self._mode_frame())
         self._reset_targets()
@@ -267,6 +275,7 @@ class PiperArm(DeviceBase):
     def disable(self) -> None:
         """Motor power off (0x471 flag 0x01). The real arm sags: park it first."""
         self._require_active()
+        self._enable_deadline_s = math.nan
         self._send(pp.pack_motor_enable(False))
         self._reset_targets()
 
@@ -339,6 +348,12 @@ class PiperArm(DeviceBase):
             return f"arm reports {name} (err_code 0x{status.err_code:04X})"
         if self._estop_sent:  # before the arm's status confirms it
             return f"arm emergency stop sent: {remedy}"
+        if now > self._enable_deadline_s:  # False while nan: no enable under way
+            off = ", ".join(str(j + 1) for j, on in enumerate(self._drivers_enabled) if not on)
+            return (
+                f"arm drivers not enabled within {self.s.enable_timeout_s} s of enable "
+                f"({self._enable_sends} x 0x471): joints {off}"
+            )
         return ""
 
     def rates(self) -> dict[str, float]:
@@ -484,9 +499,21 @@ class PiperArm(DeviceBase):
             else:
                 d = pp.unpack_driver_low_speed(msg)
                 self._drivers_enabled[d.joint - 1] = d.enabled
+                if d.joint == 6:  # one report of all six: the SDK's enable loop, bounded
+                    self._check_enabling(now)
         except pp.FrameError:
             with self._lock:
                 self._counts["bad_frames"] += 1
+
+    def _check_enabling(self, now: float) -> None:
+        """Enabling: done when all six report enabled, else 0x471 again before the deadline."""
+        if math.isnan(self._enable_deadline_s):
+            return
+        if all(self._drivers_enabled):
+            self._enable_deadline_s = math.nan
+        elif now <= self._enable_deadline_s:
+            self._enable_sends += 1
+            self._send(pp.pack_motor_enable(True))
 
     def _on_pose_part(self, msg: can.Message, now: float) -> None:
         index, a, b = pp.unpack_end_pose_part(msg, pp.END_POSE_FEEDBACK_IDS)

@@ -82,6 +82,9 @@ class PiperEmulator:
         self.ctrl_mode = pp.CTRL_MODE_STANDBY
         self.move_mode = pp.MOVE_P
         self.estop = False
+        # tests: this many 0x471 enables are missed (a driver that did not take the frame:
+        # why the SDK re-sends enable until all six report enabled)
+        self.enables_to_ignore = 0
         self._pose_parts: dict[int, tuple[float, float]] = {}
         self._pose_next = 0
         self._target_position: tuple[float, float, float] | None = None
@@ -206,7 +209,10 @@ class PiperEmulator:
             if fid == pp.ID_MOTOR_ENABLE:
                 motor, enable = pp.unpack_motor_enable(msg)
                 if motor in (pp.MOTOR_ALL, 0xFF):
-                    self._set_enabled(enable)
+                    if enable and self.enables_to_ignore > 0:
+                        self.enables_to_ignore -= 1
+                    else:
+                        self._set_enabled(enable)
             elif fid == pp.ID_MOTION_CTRL_1:
                 e = pp.unpack_motion_ctrl_1(msg)
                 if e == pp.EMERGENCY_STOP:

@@ -402,3 +402,26 @@ def test_bunched_pose_times_do_not_spike_the_measured_velocity(cfg) -> None:
     finally:
         arm.close()
         bus.shutdown()
+
+
+def test_enable_is_resent_until_all_six_drivers_report_enabled(link, cfg):
+    """Issue 12 item 10: one 0x471 may be missed (the SDK re-sends it until all six joint
+    drivers report enabled); the driver re-sends within [arm] enable_timeout_s, and past it
+    link_fault() names the drivers still disabled (the daemon refuses start with it)."""
+    arm, emulator = link
+    emulator.enables_to_ignore = 2  # the first two 0x471 frames are missed
+    arm.enable()
+    assert wait_for(lambda: arm.state().enabled, cfg.arm.enable_timeout_s)
+    assert emulator.enables_to_ignore == 0 and arm.link_fault() == ""
+    arm.disable()
+    assert wait_for(lambda: not arm.state().enabled, 0.5)
+    emulator.enables_to_ignore = 10**6  # drivers that never come up
+    arm.enable()
+    time.sleep(cfg.arm.enable_timeout_s / 2)
+    assert arm.link_fault() == ""  # still within the bound
+    assert wait_for(lambda: "not enabled" in arm.link_fault(), cfg.arm.enable_timeout_s)
+    assert "joints 1, 2, 3, 4, 5, 6" in arm.link_fault()
+    emulator.enables_to_ignore = 0
+    arm.enable()  # a new attempt starts a new bound
+    assert wait_for(lambda: arm.state().enabled, cfg.arm.enable_timeout_s)
+    assert arm.link_fault() == ""
