@@ -17,6 +17,7 @@ from swabd.core.errors import (
     DataError,
     DeviceError,
     LogError,
+    StartupError,
     SwabdError,
     exit_status,
 )
@@ -50,6 +51,21 @@ def test_each_error_is_one_line_and_its_exit_status(
     assert cli.main(["check-config", "--config", "any.toml"]) == status
     out, err = capsys.readouterr()
     assert out == "" and err == f"swabd: {error}\n"
+
+
+def test_a_startup_error_is_one_line_per_device_exit_2(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`swabd run`'s failed devices at start (issue 12 item 3): each its own `swabd:` line."""
+    lines = [
+        "camera.source = '/dev/video9': cannot open: No such file or directory",
+        "pumps.port = '/dev/ttyACM9': cannot open: Permission denied",
+    ]
+    monkeypatch.setattr(cli, "load", _raising(StartupError(lines)))
+    assert cli.main(["check-config", "--config", "any.toml"]) == 2
+    assert isinstance(StartupError(lines), DeviceError)
+    out, err = capsys.readouterr()
+    assert out == "" and err == "".join(f"swabd: {line}\n" for line in lines)
 
 
 def test_the_hierarchy_and_its_statuses() -> None:

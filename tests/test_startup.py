@@ -121,3 +121,17 @@ def test_camera_open_then_pumps_fail_stops_the_camera_thread(tmp_path: Path, vid
     lines = _assert_clean_failure(done, seconds)
     assert len(lines) == 1 and lines[0].startswith(PUMPS_LINE), done.stderr
     assert "closing the" not in done.stderr
+
+
+def test_a_device_that_opens_but_stays_silent_is_one_line_naming_its_key_exit_2(
+    tmp_path: Path, video: Path, tty: str
+) -> None:
+    """Every device opens, the pump MCU never answers on its port: after startup_timeout_s
+    (5 s; the devices are waited for together) one line names the port, exit 2."""
+    done, seconds = _run(tmp_path, {"camera_source": str(video), "pumps_port": tty}, "sim")
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr and "terminate called" not in done.stderr
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1, done.stderr
+    assert lines[0].startswith(f"swabd: pumps.port = {tty!r}: no pump telemetry since"), lines
+    assert seconds < 5.0 + PROMPT_S, seconds

@@ -3,7 +3,8 @@
 Every subcommand takes ``--config PATH`` (default ``./config.toml``). Bad input never ends in
 a traceback: every :class:`~swabd.core.errors.SwabdError` prints its one line as ``swabd: LINE``
 and exits with its status (:data:`~swabd.core.errors.EXIT_STATUS`: 2 for a configuration, data or
-log error, 1 for a device that failed). Anything else is a bug in swabd and surfaces as one:
+log error or a device missing at ``swabd run`` start (a StartupError: one line per device), 1
+for a device that failed). Anything else is a bug in swabd and surfaces as one:
 its traceback, exit 1.
 """
 
@@ -196,7 +197,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "log":
             return log_commands.run_cli(args)
     except SwabdError as exc:  # bad input or a failed device: its one line (it names itself)
-        print(f"swabd: {exc}", file=sys.stderr)
+        for line in str(exc).splitlines() or [""]:  # a StartupError: one line per failed device
+            print(f"swabd: {line}", file=sys.stderr)
         return exit_status(exc)
     except KeyboardInterrupt:
         print(json.dumps({"interrupted": True}) if getattr(args, "json", False) else "")

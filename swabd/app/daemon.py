@@ -3,7 +3,9 @@
 Start-up (nothing moves): prepare the process (gc freeze, SCHED_FIFO/mlockall where
 permitted, one status line), load the calibration files, construct the drivers named in config
 (``[camera]``, ``[pumps]``, ``[arm]``, the mouth locator: :mod:`swabd.app.devices`), open them,
-wait for the camera, pumps and arm to deliver fresh data, activate them (the device lifecycle of
+wait for the camera, pumps and arm to deliver fresh data (every device that fails either is
+one line naming its config key, all at once: a StartupError, exit 2, raised after the opened
+devices are closed), activate them (the device lifecycle of
 ``swabd.core.hal``), recover unfinished logs, check the disk budget, open the log, tell systemd
 READY=1. Then the 125 Hz loop runs the same
 :class:`swabd.control.cycle.Cycle` as the simulation, and waits for operator commands (start, abort,
@@ -44,12 +46,13 @@ import signal
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from swabd.app.ctl import CommandQueue, ControlError, ControlServer
-from swabd.app.devices import DevicePaths, make_devices, read_devices_file
+from swabd.app.devices import DevicePaths, make_devices, open_all, read_devices_file, where
 from swabd.app.notify import Notifier
 from swabd.app.registry import Config
 from swabd.calibration.files import (
@@ -68,7 +71,7 @@ from swabd.control.loop import (
     prepare_process,
 )
 from swabd.control.sequencer import Phase, TaskMode
-from swabd.core.errors import LogError
+from swabd.core.errors import LogError, StartupError
 from swabd.core.faults import FaultCode, code_of
 from swabd.core.hal import Lifecycle
 from swabd.log.cycle_logger import CycleLogger
@@ -289,10 +292,12 @@ class Daemon:
         self._grip_centring = grip_centring(c, calibrations.grip)
 
     def open_devices(self) -> None:
-        """UNCONFIGURED -> INACTIVE, in order; a device that cannot be opened raises (the
-        ones opened before it are closed by :meth:`close_devices`)."""
-        for _, device in self.devices.named():
-            device.open()
+        """UNCONFIGURED -> INACTIVE, in order, every device tried: those that cannot be opened
+        raise together, one line each (StartupError); the ones that did open (their threads
+        running) are closed by :meth:`close_devices` before the process exits."""
+        failures = open_all(self.devices, self.config, self.paths)
+        if failures:
+            raise StartupError(failures)
 
     def build_cycle(self) -> None:
         self.cycle = Cycle(
@@ -312,16 +317,19 @@ class Daemon:
         check = self.reference_check
         return None if path is None or check is None else (path, check.sha256, check.provenance)
 
-    def check_devices(self) -> str:
-        """'' when the pumps, the arm and the camera delivered fresh data in time (each within
-        ``startup_timeout_s``), else a one-line reason. The locator is not waited for: a
-        detection is only needed in LOCATE, whose timeout bounds it."""
-        timeout = self.config.daemon.startup_timeout_s
-        for name, device in (("pumps", self.pumps), ("arm", self.arm), ("camera", self.camera)):
-            reason = device.wait_ready(timeout)
-            if reason:
-                return f"{name}: {reason}"
-        return ""
+    def check_devices(self) -> None:
+        """The pumps, the arm and the camera deliver fresh data within ``startup_timeout_s``
+        (waited for together: each gets the whole timeout, all of them take at most that),
+        else StartupError with one line for each that did not, naming its key. The locator
+        is not waited for: a detection is only needed in LOCATE, whose timeout bounds it."""
+        timeout_s = self.config.daemon.startup_timeout_s
+        keys = where(self.config, self.paths)
+        waited = (("pumps", self.pumps), ("arm", self.arm), ("camera", self.camera))
+        with ThreadPoolExecutor(len(waited), thread_name_prefix="swabd-wait") as pool:
+            reasons = list(pool.map(lambda named: named[1].wait_ready(timeout_s), waited))
+        failures = [f"{keys[n]}: {r}" for (n, _), r in zip(waited, reasons, strict=True) if r]
+        if failures:
+            raise StartupError(failures)
 
     def close_devices(self) -> None:
         """Deactivate what is active, close everything (reverse order); a device that fails
@@ -500,10 +508,7 @@ class Daemon:
         try:
             self.open_devices()
             self.build_cycle()
-            reason = self.check_devices()
-            if reason:
-                print(f"swabd: {reason}", file=sys.stderr)
-                return 1
+            self.check_devices()
             for _, device in self.devices.named():
                 device.activate()
             return self._run_active(status)

@@ -13,16 +13,21 @@ each device is: ``camera_source``, ``pumps_port``, ``arm_interface`` with ``arm_
 
 Constructors do no I/O (``swabd.core.hal``): the callers (the daemon, ``swabd calibrate
 reference``) run the lifecycle: open, wait_ready, activate, ..., deactivate, close.
+:func:`open_all` opens them for the daemon's start-up and names every device that cannot be
+opened by its config key (:func:`where`), all at once, with the OS error.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from drivers.camera import OpenCvCamera
+import can
+
+from drivers.camera import OpenCvCamera, source_kind
 from drivers.locator_http import HttpMouthLocator
 from drivers.piper import PiperArm
 from drivers.pumps import SerialPumps
@@ -109,3 +114,60 @@ def make_devices(config: Config, paths: DevicePaths) -> Devices:
         make_arm(config, paths),
         make_locator(config, paths),
     )
+
+
+def where(config: Config, paths: DevicePaths) -> dict[str, str]:
+    """Each device's config key and value as the drivers get them (``paths`` applied), e.g.
+    ``pumps.port = '/dev/ttyACM0'``: what a start-up failure is reported against."""
+    arm = config.arm
+    interface = paths.get("arm_interface", arm.interface)
+    channel = paths.get("arm_channel", arm.channel)
+    return {
+        "camera": f"camera.source = {paths.get('camera_source', config.camera.source)!r}",
+        "pumps": f"pumps.port = {paths.get('pumps_port', config.pumps.port)!r}",
+        "arm": (
+            f"arm.driver = {arm.driver!r}"
+            if arm.driver == "sim"
+            else f"arm.channel = {channel!r} ({interface})"
+        ),
+        "locator": f"daemon.locator_url = {paths.get('locator_url', config.daemon.locator_url)!r}",
+    }
+
+
+def _os_error(exc: BaseException) -> str:
+    """The OS's words for an open failure ("No such file or directory"), else the message."""
+    if isinstance(exc, OSError) and isinstance(exc.errno, int) and exc.errno > 0:
+        return os.strerror(exc.errno)  # pyserial's message repeats the port twice around it
+    return str(exc)
+
+
+def _source_missing(source: str) -> str:
+    """'' unless the camera's device or file is not there. The driver itself retries a
+    missing source (a camera unplugged in use comes back); at start a source that does not
+    exist is an installation fault, and must not wait for ``startup_timeout_s``."""
+    if source_kind(source) == "stream":
+        return ""
+    try:
+        os.stat(source)  # follows the /dev/v4l/by-id symlink
+    except OSError as exc:
+        return _os_error(exc)
+    return ""
+
+
+def open_all(devices: Devices, config: Config, paths: DevicePaths) -> list[str]:
+    """Open every device (UNCONFIGURED -> INACTIVE), in order, trying all of them; one line
+    per device that could not be opened, naming its key (:func:`where`) and the OS error; []
+    when all opened. The ones that did open stay open: the caller closes them."""
+    keys = where(config, paths)
+    failures: list[str] = []
+    for name, device in devices.named():
+        if name == "camera":
+            missing = _source_missing(paths.get("camera_source", config.camera.source))
+            if missing:
+                failures.append(f"{keys[name]}: cannot open: {missing}")
+                continue
+        try:
+            device.open()
+        except (OSError, can.CanError) as exc:  # serial, socket, python-can: the transport
+            failures.append(f"{keys[name]}: cannot open: {_os_error(exc)}")
+    return failures
