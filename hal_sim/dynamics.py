@@ -28,7 +28,7 @@ from .settings import ArmSettings, PumpSettings
 Vector3 = tuple[float, float, float]
 #: A pose command's payload: the TCP position and the world <- tool rotation matrix.
 PoseTarget = tuple[Vector3, NDArray[np.float64]]
-ArmCommandKind = Literal["enable", "stop", "velocity", "pose"]
+ArmCommandKind = Literal["enable", "stop", "velocity", "pose", "estop_descent", "power_cut"]
 #: None for enable and stop, a velocity for "velocity", a PoseTarget for "pose".
 ArmPayload = Vector3 | PoseTarget | None
 
@@ -54,6 +54,9 @@ class ArmModel:
         self._p_target: Vector3 = s.home_position_m
         self._r_target: NDArray[np.float64] | None = None
         self.workspace_clamped = False
+        # the emulated Piper without holding torque (never in the stepped simulation):
+        # "" holds, "estop_descent" sinks slowly, "power_cut" falls (disabled)
+        self._sag = ""
 
     def queue(self, apply_time_s: float, kind: ArmCommandKind, payload: ArmPayload) -> None:
         self._queue.append((apply_time_s, kind, payload))
@@ -62,6 +65,16 @@ class ArmModel:
         if kind == "enable":
             self.enabled = True
             self._mode = "hold"
+            if self._sag == "power_cut":  # powered again: holds (an e-stop descent goes on)
+                self._sag = ""
+                self.velocity = [0.0, 0.0, 0.0]
+        elif kind in ("estop_descent", "power_cut"):
+            self._sag = kind
+            self._mode = "hold"
+            self._r_target = None
+            self.velocity = [0.0, 0.0, 0.0]
+            if kind == "power_cut":
+                self.enabled = False
         elif kind == "stop":
             self._mode = "hold"
         elif kind == "velocity":
@@ -80,6 +93,9 @@ class ArmModel:
             apply_time, kind, payload = q.popleft()
             self._apply(kind, payload, apply_time)
         v = self.velocity
+        if self._sag:
+            self._step_sag(dt)
+            return
         if not self.enabled:
             v[0] = v[1] = v[2] = 0.0
             return
@@ -121,6 +137,19 @@ class ArmModel:
         self.workspace_clamped = clamped
         if self._r_target is not None:
             self._step_orientation(self._r_target, dt)
+
+    def _step_sag(self, dt: float) -> None:
+        """Straight down in z ([sim.arm]'s e-stop descent or power-cut fall), to the floor."""
+        s, v, p = self.s, self.velocity, self.position
+        v[0] = v[1] = 0.0
+        if self._sag == "estop_descent":
+            v[2] = -s.estop_descent_speed_mps
+        else:
+            v[2] = max(v[2] - s.power_cut_accel_mps2 * dt, -s.power_cut_max_speed_mps)
+        p[2] += v[2] * dt
+        if p[2] <= self._lo[2]:
+            p[2] = self._lo[2]
+            v[2] = 0.0
 
     def _step_orientation(self, target: NDArray[np.float64], dt: float) -> None:
         s = self.s

@@ -3,19 +3,29 @@
 ``PiperEmulator(arm_settings, bus)`` runs one thread in real time (monotonic clock). It reads
 the control frames the host sends (0x150 emergency stop / resume, 0x151 modes, 0x152-0x154
 end-pose target, 0x471 motor enable), steps an :class:`~hal_sim.dynamics.ArmModel` in
-``[sim] physics_dt_s`` substeps, and sends what the real arm sends: end-pose feedback
-0x2A2-0x2A4 at ``feedback_rate_hz`` of [sim.arm] (three frames back to back from one sample),
-arm status 0x2A1 and low-speed driver info 0x261-0x266 (whose bit 6 says "driver enabled")
-every ``status_interval_feedbacks`` feedback periods. The frame layouts are protocols/piper.py.
+``[sim] physics_dt_s`` substeps, and sends the subset of the arm's feedback swabd reads:
+end-pose feedback 0x2A2-0x2A4 at ``feedback_rate_hz`` of [sim.arm] (three frames back to back
+from one sample), arm status 0x2A1 and low-speed driver info 0x261-0x266 (whose bit 6 says
+"driver enabled") every ``status_interval_feedbacks`` feedback periods: about 740 frames/s at
+the shipped 200 Hz / 10. The frame layouts are protocols/piper.py.
+
+What it does NOT send or model (the real arm does; the SDK's Q&A gives about 3040 frames/s for
+one arm): joint feedback 0x2A5-0x2A7, the high-speed driver frames 0x251-0x256, gripper
+feedback, answers to firmware / parameter queries, and the arm's real rates; its motion is the
+Cartesian ArmModel (no joints, no inverse kinematics, no singularities or joint limits).
 
 What the arm accepts (as the real one): an end-pose target is applied only when all three
 frames 0x152, 0x153, 0x154 arrived in that order, the motors are enabled, the last 0x151 chose
 CAN control (0x01) with MOVE P, MOVE L or MOVE CPV, and no emergency stop is latched.
-Emergency stop (0x150 = 0x01) holds the current position and latches (status 0x01) until a
-resume (0x150 = 0x02). Disable (0x471 flag 0x01) freezes the model. Limits of the emulation:
-the real arm's emergency stop is a damped stop and its disable drops the arm; the speed
+Emergency stop (0x150 = 0x01) latches (status 0x01) and is, as on the arm, a damped stop: the
+TCP sinks slowly (``estop_descent_speed_mps``) until the reset. The reset (0x150 = 0x02, the
+SDK's ``ResetPiper``) cuts power: the drivers report disabled and the TCP falls
+(``power_cut_accel_mps2`` up to ``power_cut_max_speed_mps``, down to the workspace floor;
+config.toml gives the reasoning). Disable (0x471 flag 0x01) cuts motor power the same way.
+Limits: the fall is a straight drop of the TCP (a real arm folds about its joints); the speed
 percentage of 0x151 is ignored (the model's own speed limit applies); the transport delay is
-the bus's, so [sim.arm] command_delay_s is not added.
+the bus's, so [sim.arm] command_delay_s is not added. ``enables_to_ignore`` (tests) makes it
+miss that many 0x471 enables.
 
 Transports: any python-can bus, e.g. ``can.Bus(interface="virtual", channel=...)`` in-process.
 Across processes, :func:`open_slcan_pty` makes a pseudo-terminal whose far end
@@ -215,12 +225,14 @@ class PiperEmulator:
                         self._set_enabled(enable)
             elif fid == pp.ID_MOTION_CTRL_1:
                 e = pp.unpack_motion_ctrl_1(msg)
-                if e == pp.EMERGENCY_STOP:
+                if e == pp.EMERGENCY_STOP:  # the arm's quick stop: a slow damped descent
                     self.estop = True
                     self._target_position = None
-                    self.model.queue(self._model_t, "stop", None)
-                elif e == pp.EMERGENCY_RESUME:
+                    self.model.queue(self._model_t, "estop_descent", None)
+                elif e == pp.EMERGENCY_RESUME:  # ResetPiper: power cut, the arm falls
                     self.estop = False
+                    self._target_position = None
+                    self.model.queue(self._model_t, "power_cut", None)
             elif fid == pp.ID_MOTION_CTRL_2:
                 m = pp.unpack_motion_ctrl_2(msg)
                 self.ctrl_mode, self.move_mode = m.ctrl_mode, m.move_mode
@@ -233,10 +245,9 @@ class PiperEmulator:
         self._target_position = None
         if enable:
             self.model.queue(self._model_t, "enable", None)
-        else:
-            self.model.queue(self._model_t, "stop", None)
-            self.model.step(self._model_t, 0.0)  # apply the stop now
-            self.model.enabled = False
+        else:  # motor power cut: the arm falls
+            self.model.queue(self._model_t, "power_cut", None)
+            self.model.step(self._model_t, 0.0)  # disabled now (the fall goes on)
 
     def _on_pose_part(self, msg: can.Message) -> None:
         index, a, b = pp.unpack_end_pose_part(msg, pp.END_POSE_CTRL_IDS)

@@ -203,6 +203,17 @@ class ArmSettings:
     feedback_latency_s: float = param("feedback delay after capture", min=0.0, max=0.1)
     feedback_position_noise_m: float = param("feedback position noise (std)", min=0.0)
     feedback_velocity_noise_mps: float = param("feedback velocity noise (std)", min=0.0)
+    estop_descent_speed_mps: float = param(
+        "emulated Piper: the TCP's slow damped descent in a quick emergency stop (0x150 = 0x01)",
+        min=0.0,
+        max=0.1,
+    )
+    power_cut_accel_mps2: float = param(
+        "emulated Piper: the TCP's downward acceleration with motor power cut", min=0.0, max=9.81
+    )
+    power_cut_max_speed_mps: float = param(
+        "emulated Piper: the TCP's fall speed limit with motor power cut", min=0.0, max=5.0
+    )
     status_interval_feedbacks: int = param(
         "emulated Piper: arm status and driver info every this many feedback frames", min=1
     )

@@ -147,7 +147,7 @@ def test_command_velocity_moves_at_the_commanded_velocity(link):
     assert arm.state().position_m == pytest.approx(held, abs=1e-3)
 
 
-def test_disabled_arm_does_not_move(link):
+def test_disabled_arm_does_not_move_and_disable_drops_it(link, sim_arm):
     arm, emulator = link
     start = arm.state()
     target = start.position_m + np.array([0.05, 0.0, 0.0])
@@ -155,15 +155,39 @@ def test_disabled_arm_does_not_move(link):
     assert emulator.true_pose()[0] == pytest.approx(start.position_m, abs=5e-4)
     assert emulator.counts["rejected"] > 10
     assert arm.state().enabled is False
-    # enabled, moving, then disabled: it stays where it was
+    # enabled, moving, then disabled (issue 12 item 11): motor power is cut, the arm falls
     arm.enable()
     wait_for(lambda: arm.state().enabled, 0.5)
     stream(arm, 0.1, lambda: arm.command_pose(target, start.rotvec_rad))
     arm.disable()
     assert wait_for(lambda: not arm.state().enabled, 0.5)
-    frozen = emulator.true_pose()[0]
+    cut = emulator.true_pose()[0]
     stream(arm, 0.2, lambda: arm.command_pose(target, start.rotvec_rad))
-    assert emulator.true_pose()[0] == pytest.approx(frozen, abs=1e-6)
+    fallen = emulator.true_pose()[0]
+    assert fallen[:2] == pytest.approx(cut[:2], abs=1e-6)  # no target followed
+    assert cut[2] - fallen[2] > 0.05  # ~0.09 m in 0.2 s at sim.arm's fall model
+    assert wait_for(lambda: emulator.true_pose()[0][2] <= sim_arm.workspace_min_m[2] + 1e-9, 1.0)
+
+
+def test_emergency_stop_descends_slowly_and_its_reset_drops_the_arm(link, sim_arm):
+    """Issue 12 item 11: the emulator does what the arm does on 0x150: a quick stop (0x01) is
+    a slow damped descent; the reset (0x02) cuts power (disabled, the arm falls)."""
+    arm, emulator = link
+    arm.enable()
+    assert wait_for(lambda: arm.state().enabled, 0.5)
+    arm.emergency_stop()
+    assert wait_for(lambda: emulator.estop, 0.5)
+    z0 = emulator.true_pose()[0][2]
+    time.sleep(0.4)
+    z1 = emulator.true_pose()[0][2]
+    assert 0.0 < z0 - z1 <= sim_arm.estop_descent_speed_mps * 0.6  # slow, downwards
+    assert emulator.true_pose()[2] is True  # still powered
+    arm.reset_emergency_stop()
+    assert wait_for(lambda: not emulator.estop, 0.5)
+    assert wait_for(lambda: not arm.state().enabled, 0.5)
+    z2 = emulator.true_pose()[0][2]
+    time.sleep(0.1)
+    assert z2 - emulator.true_pose()[0][2] > 0.02  # falling, not descending
 
 
 def test_enable_never_resets_an_emergency_stop(link):
@@ -183,13 +207,14 @@ def test_enable_never_resets_an_emergency_stop(link):
     assert "emergency stop" in arm.link_fault() and "arm-reset" in arm.link_fault()
     target = start.position_m + np.array([0.015, 0.0, 0.0])
     stream(arm, 0.2, lambda: arm.command_pose(target, start.rotvec_rad))
-    assert math.dist(emulator.true_pose()[0], start.position_m) < 0.005  # no move to target
+    moved = emulator.true_pose()[0] - start.position_m
+    assert math.hypot(moved[0], moved[1]) < 5e-4  # no move to the target (it descends)
     arm.reset_emergency_stop()  # the operator's command, the arm parked
     assert wait_for(lambda: not emulator.estop, 0.5)
     assert wait_for(lambda: arm.link_fault() == "", 0.5)
-    arm.enable()
+    arm.enable()  # it fell after the reset: back up from where it lies
     assert wait_for(lambda: arm.state().enabled, 0.5)
-    stream(arm, 0.8, lambda: arm.command_pose(target, start.rotvec_rad))
+    stream(arm, 2.0, lambda: arm.command_pose(target, start.rotvec_rad))
     assert emulator.true_pose()[0] == pytest.approx(target, abs=1e-3)
 
 
