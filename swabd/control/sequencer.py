@@ -273,8 +273,8 @@ class SequencerSettings:
         lo, hi = self.force_band_n
         if not lo < self.target_force_n < hi:
             raise ConfigError("target_force_n must lie inside force_band_n")
-        lo, hi = np.array(self.patient_box_min_m), np.array(self.patient_box_max_m)
-        if not bool(np.all(lo < hi)):
+        box_lo, box_hi = np.array(self.patient_box_min_m), np.array(self.patient_box_max_m)
+        if not bool(np.all(box_lo < box_hi)):
             raise ConfigError(
                 f"patient_box_min_m = {list(self.patient_box_min_m)}: must lie below "
                 f"patient_box_max_m = {list(self.patient_box_max_m)} on every axis"
