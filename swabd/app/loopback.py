@@ -43,7 +43,7 @@ from swabd.app.ctl import ControlClient, ControlError
 from swabd.app.registry import Config
 from swabd.control.sequencer import Phase
 from swabd.core.faults import FaultCode, code_of, stops_at_once
-from swabd.evaluation.simulate import EpisodeResult, EpisodeScore, _human_summary, summarise
+from swabd.evaluation.simulate import EpisodeResult, EpisodeScore, human_summary, summarise
 from swabd.log.info import info
 from swabd.log.reader import LogReader, payload_object
 from swabd.log.topics import TOPIC_CYCLE
@@ -638,7 +638,7 @@ def run_cli(config: Config, seed: int, timeout_s: float, as_json: bool) -> int:
         extras = {key: result[key] for key in EXTRAS}
         print(json.dumps({**result["summary"], **extras}, allow_nan=False, default=_plain))
     else:
-        print(_human_summary(result["summary"]))
+        print(human_summary(result["summary"]))
         print("\n".join(extra_lines(result)))
     return 0 if result["success"] and result["daemon_exit"] == 0 else 1
 

@@ -604,7 +604,7 @@ def run_cli(
     if as_json:
         print(json.dumps(summary, allow_nan=False))
     else:
-        print(_human_summary(summary))
+        print(human_summary(summary))
         if log_path is not None:
             first = episode_log_path(log_path, 0, episodes)
             more = f" (and {episodes - 1} more beside it)" if episodes > 1 else ""
@@ -644,7 +644,8 @@ def _run_faults_cli(
     return 1 if missed else 0
 
 
-def _human_summary(s: dict[str, object]) -> str:
+def human_summary(s: dict[str, object]) -> str:
+    """The summary as the lines `swabd sim` and `swabd loopback` print (the JSON is the data)."""
     d, td, c = s["duration_s"], s["task_duration_s"], s["cycle_compute_ms"]
     assert isinstance(d, dict) and isinstance(td, dict) and isinstance(c, dict)
     lines = [
