@@ -24,13 +24,22 @@ supervisor's ARM_LINK row stops the arm where it is).
 Velocity: the Piper has no Cartesian velocity interface. ``command_velocity`` integrates the
 commanded velocity over the time since the previous command (clamped to two command periods)
 onto the last commanded target, clips the result to the workspace and to ``max_target_lead_m``
-from the measured position, and streams it as an end-pose target (MOVE P by default).
+from the measured position, and streams it as an end-pose target (MOVE P by default), led by
+the velocity feed-forward ``v x follower_lag_s`` (the arm's follower lags a target ramp by that
+much; the lead target passes the same two clips; the integration goes on from the unled one).
 
 Workspace: every target is clipped to the ``[arm] workspace_*`` box widened to take in where
 the arm already is (the previous target for velocity, the measured position for a pose), so a
 target never jumps into the box: an arm outside it is never pulled in by a clip, it may only
 move towards the box or stay. A target outside the box is a link fault naming the axis (the
 arm is held there and the supervisor stops it).
+
+Stepped (``stepped=True``, the stepped simulation ``swabd sim``): no threads. Every frame goes
+straight to the bus (which must never block: ``hal_sim.piper_controller.SteppedHostBus``), and
+:meth:`PiperArm.poll` (called by ``state()`` and ``link_fault()``) does the reader thread's work
+for the frames the bus has delivered by now, each stamped with its own arrival
+(``msg.timestamp``, the bus's clock, which is ``clock``).
+The commands, the frames, their parsing, the pose assembly and the velocity are the daemon's.
 
 Stop semantics: ``stop()`` holds the current pose - it streams the newest *measured* pose as the
 target (0x151 + 0x152-0x154), unclipped: the arm is there already, and a clipped hold would move
@@ -97,11 +106,26 @@ class PiperSettings:
     command_rate_hz: float = param("rate of command_velocity calls", min=1.0, max=1000.0)
     move_mode: str = param("MOVE mode for end-pose targets", choices=("p", "l", "cpv"))
     speed_percent: int = param("the arm's own speed scale (0x151 byte 2)", min=1, max=100)
+    # the arm's own end-effector limits (0x479; piper_sdk's defaults 1 m/s, 1 m/s^2)
+    tcp_max_speed_mps: float = param(
+        "the arm's TCP speed limit at speed_percent 100", min=1e-3, max=5.0
+    )
+    tcp_max_accel_mps2: float = param(
+        "the arm's TCP acceleration limit at speed_percent 100", min=1e-2, max=100.0
+    )
+    motion_limit_margin: float = param(
+        "the arm's scaled limits over [motion]'s, at least", min=1.0, max=10.0
+    )
     # the hardware-side clip under the smoother and the supervisor: at most [safety]'s outside
     # ceiling (ISO 10218-1's 250 mm/s reduced speed)
     max_speed_mps: float = param("command_velocity speed clip", min=1e-3, max=0.25)
     max_target_lead_m: float = param(
         "target never further than this from measured", min=1e-3, max=0.05
+    )
+    follower_lag_s: float = param(
+        "the arm's lag behind a streamed target ramp: the velocity feed-forward's lead",
+        min=0.0,
+        max=0.2,
     )
     # the Piper reaches 0.63 m; its SDK drops feedback beyond 1 m on any axis
     workspace_min_m: tuple[float, float, float] = param(
@@ -124,6 +148,28 @@ class PiperSettings:
 
 
 _MOVE_MODES = {"p": pp.MOVE_P, "l": pp.MOVE_L, "cpv": pp.MOVE_CPV}
+
+
+def velocity_noise_mps(
+    settings: PiperSettings, position_noise_m: float, feedback_period_s: float
+) -> float:
+    """The standard deviation, per axis, of the measured velocity of an arm at rest whose poses
+    carry white noise of ``position_noise_m`` and arrive every ``feedback_period_s``.
+
+    The estimator (:meth:`PiperArm._publish`): v_k = (p_k - p_{k-m}) / (m T), the difference
+    over m = ceil(velocity_window_s / T) periods, then y_k = y_{k-1} + a (v_k - y_{k-1}) with
+    a = 1 - exp(-T / velocity_filter_time_constant_s) (b = 1 - a). y is p filtered by
+    g_i = (h_i - h_{i-m}) / (m T), h_i = a b^i, so var(y) = s^2 sum g_i^2 =
+    s^2 2 a^2 (1 - b^m) / (1 - b^2) / (m T)^2. Defaults (0.05 mm, 5 ms, 20 ms, 10 ms): m = 4,
+    a = 0.393, 1.63 mm/s.
+    """
+    period = feedback_period_s
+    m = max(1, math.ceil(settings.velocity_window_s / period - 1e-9))
+    tau = settings.velocity_filter_time_constant_s
+    a = 1.0 if tau <= 0.0 else 1.0 - math.exp(-period / tau)
+    b = 1.0 - a
+    gain_sq = 2.0 * a * a * (1.0 - b**m) / (1.0 - b * b)
+    return position_noise_m * math.sqrt(gain_sq) / (m * period)
 
 
 def open_bus(settings: PiperSettings) -> can.BusABC:
@@ -169,10 +215,15 @@ class PiperArm(DeviceBase):
         settings: PiperSettings,
         bus: can.BusABC | None = None,
         clock: Callable[[], float] = time.monotonic,
+        *,
+        stepped: bool = False,
     ) -> None:
         super().__init__("arm", COUNTERS)
+        if stepped and bus is None:
+            raise ValueError("PiperArm: stepped needs its bus")
         self.s = settings
         self._clock = clock
+        self._stepped = stepped
         self._owns_bus = bus is None
         self._bus: can.BusABC | None = bus
         self._state: ArmState | None = None
@@ -202,9 +253,21 @@ class PiperArm(DeviceBase):
         self._velocity = np.zeros(3)
         # command side (cycle thread only)
         self._move_mode = _MOVE_MODES[settings.move_mode]
+        # 0x151 leads every target and never changes (a bus copies what it sends)
+        self._mode_msg = pp.pack_motion_ctrl_2(
+            pp.MotionCtrl2(pp.CTRL_MODE_CAN, self._move_mode, settings.speed_percent)
+        )
         self._target_p: np.ndarray | None = None
         self._target_r: np.ndarray | None = None  # rotvec
+        # the last conversions between the rotation vector and the frames' Euler angles: a
+        # stream mostly holds its orientation (pure functions, cached by their input)
+        self._euler_of: tuple[bytes, tuple[float, float, float]] = (b"", (0.0, 0.0, 0.0))
+        self._rotvec_of: tuple[tuple[float, float, float], np.ndarray] = (
+            (math.nan, math.nan, math.nan),
+            np.zeros(3),
+        )
         self._last_command_s: float | None = None
+        self._pose_streamed = False  # the last target was command_pose's (sent with no lead)
         self._estop_sent = False
         # enable(): 0x471 re-sent until all six drivers report enabled, until this deadline
         self._enable_deadline_s = math.nan  # nan: no enable under way
@@ -227,12 +290,16 @@ class PiperArm(DeviceBase):
         now = self._clock()
         self._last_frame_s = now
         self._last_pose_s = now
+        if self._stepped:
+            return  # poll() reads, sends go straight to the bus
         self._threads = (
             self._spawn(self._reader, "piper-reader"),
             self._spawn(self._send_loop, "piper-sender"),
         )
 
     def _wait_ready(self, timeout_s: float) -> str:
+        if self._stepped:  # no waiting on a stepped clock: the caller steps and polls
+            return "" if self._state is not None else "no feedback yet (stepped)"
         if self._wait_for(lambda: self._state is not None, timeout_s):
             return ""
         return f"no feedback within {timeout_s} s ({self.link_fault() or 'silent'})"
@@ -248,6 +315,8 @@ class PiperArm(DeviceBase):
 
     # --- hal.Arm ----------------------------------------------------------------------
     def state(self) -> ArmState | None:
+        if self._stepped:
+            self.poll()
         return self._state
 
     def enable(self) -> None:
@@ -265,13 +334,14 @@ class PiperArm(DeviceBase):
         """Hold the newest measured pose, unclipped (motors stay powered); velocity streaming
         restarts from there. Outside the workspace it is held anyway: link_fault() says so."""
         self._require_active()
-        state = self._state
+        state = self.state()
         if state is not None:
             self._target_p = state.position_m.copy()
             self._target_r = state.rotvec_rad.copy()
         if self._target_p is not None and self._target_r is not None:
             self._send_pose(self._target_p, self._target_r)
         self._last_command_s = None
+        self._pose_streamed = True  # sent with no lead: velocity streaming goes on without a jump
 
     def emergency_stop(self) -> None:
         """The arm's quick emergency stop (0x150 = 0x01); latched until ``enable()``."""
@@ -301,10 +371,11 @@ class PiperArm(DeviceBase):
         r = np.asarray(rotvec_rad, dtype=float)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(r))):
             raise ValueError(f"command_pose: non-finite pose {p!r} {r!r}")
-        state = self._state
+        state = self.state()
         self._target_p = self._clip(p, None if state is None else state.position_m)
         self._target_r = r.copy()
         self._last_command_s = self._clock()
+        self._pose_streamed = True
         self._send_pose(self._target_p, self._target_r)
 
     def command_velocity(self, velocity_mps: np.ndarray) -> None:
@@ -316,7 +387,7 @@ class PiperArm(DeviceBase):
         if speed > self.s.max_speed_mps:
             v = v * (self.s.max_speed_mps / speed)
         now = self._clock()
-        state = self._state
+        state = self.state()  # stepped: what the reader would have taken in by now
         if self._target_p is None or self._target_r is None:
             if state is None:
                 return  # nothing to integrate from: no feedback yet
@@ -326,33 +397,68 @@ class PiperArm(DeviceBase):
         else:
             last = self._last_command_s if self._last_command_s is not None else now
             dt = min(max(now - last, 0.0), 2.0 / self.s.command_rate_hz)
-        target = self._clip(self._target_p + v * dt, self._target_p)
-        if state is not None:  # never run away from the measured arm
+        lag_s = self.s.follower_lag_s
+        if self._pose_streamed and lag_s > 0.0:
+            # from an unled pose stream: the arm follows it v x lag behind its target, so the
+            # integration starts there and the target sent goes on without a jump (a lead
+            # appearing at once would jolt the arm forward by v x lag)
+            self._target_p = self._bound(self._target_p - v * lag_s, self._target_p, state)
+        self._pose_streamed = False
+        target = self._bound(self._target_p + v * dt, self._target_p, state)
+        self._target_p = target
+        self._last_command_s = now
+        # the velocity feed-forward: the arm's follower lags a target ramp by follower_lag_s,
+        # so the target sent leads the integrated one by v x that lag, through the same clips
+        # (v = 0, a stop's ramp at its end: no lead; the integration goes on from `target`)
+        sent = target
+        if lag_s > 0.0:
+            sent = self._bound(target + v * lag_s, target, state)
+        self._send_pose(sent, self._target_r)
+
+    def _bound(
+        self, target_m: np.ndarray, reference_m: np.ndarray, state: ArmState | None
+    ) -> np.ndarray:
+        """Every streamed velocity target's checks: the workspace widened to take in
+        ``reference_m`` (no jump into the box, no further out), then at most
+        ``max_target_lead_m`` from the measured position (never run away from the arm)."""
+        target = self._clip(target_m, reference_m)
+        if state is not None:
             lead = target - state.position_m
             n = float(np.linalg.norm(lead))
             if n > self.s.max_target_lead_m:
                 target = state.position_m + lead * (self.s.max_target_lead_m / n)
-        self._target_p = target
-        self._last_command_s = now
-        self._send_pose(target, self._target_r)
+        return target
 
     # --- diagnostics ------------------------------------------------------------------
     def _link_fault(self) -> str:
         """'' while the link is healthy, else a one-line reason."""
+        if self._stepped:
+            self.poll()
         now = self._clock()
         if self.latched_fault:
             return self.latched_fault
         if self._bus_state == can.BusState.ERROR:
             return "arm CAN bus is in error state (bus off)"
+        limit = self.s.feedback_timeout_s
         quiet = now - self._last_frame_s
-        if quiet > self.s.feedback_timeout_s:
-            limit = self.s.feedback_timeout_s
+        if quiet > limit:
             return f"arm CAN bus dead: no frame for {quiet:.3f} s (limit {limit} s)"
-        if now - self._implausible_s <= self.s.feedback_timeout_s:
+        if now - self._implausible_s <= limit:
             return f"arm feedback implausible: {self._implausible}"
-        quiet = now - self._last_pose_s
-        if quiet > self.s.feedback_timeout_s:
-            return f"arm end-pose feedback lost: none for {quiet:.3f} s"
+        pose_quiet = now - self._last_pose_s
+        if pose_quiet > limit:
+            # A bus that goes silent ends with its last tick's other frames after the last
+            # pose, so the pose is overdue first: frames within the last half of the timeout
+            # show a live bus that lost the pose; none, the feedback stopped as a whole.
+            if quiet > 0.5 * limit:
+                return (
+                    f"arm CAN bus dead: no end pose for {pose_quiet:.3f} s, no frame for "
+                    f"{quiet:.3f} s (limit {limit} s)"
+                )
+            return (
+                f"arm end-pose feedback lost: none for {pose_quiet:.3f} s "
+                f"(other frames arrive; limit {limit} s)"
+            )
         if self._consecutive_send_errors >= self.s.max_consecutive_send_errors:
             return (
                 f"arm CAN send failing: {self._consecutive_send_errors} in a row "
@@ -402,9 +508,7 @@ class PiperArm(DeviceBase):
 
     # --- sending ----------------------------------------------------------------------
     def _mode_frame(self) -> can.Message:
-        return pp.pack_motion_ctrl_2(
-            pp.MotionCtrl2(pp.CTRL_MODE_CAN, self._move_mode, self.s.speed_percent)
-        )
+        return self._mode_msg
 
     def _clip(self, target_m: np.ndarray, reference_m: np.ndarray | None) -> np.ndarray:
         """``target_m`` clipped to the workspace widened to take in ``reference_m`` (where the
@@ -438,19 +542,30 @@ class PiperArm(DeviceBase):
         self._target_p = None
         self._target_r = None
         self._last_command_s = None
+        self._pose_streamed = False
 
     def _send_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
-        rx, ry, rz = pp.matrix_to_euler(rotvec_to_matrix(rotvec_rad))
+        key = rotvec_rad.tobytes()
+        if key != self._euler_of[0]:
+            self._euler_of = (key, pp.matrix_to_euler(rotvec_to_matrix(rotvec_rad)))
+        rx, ry, rz = self._euler_of[1]
         pose = pp.EndPose(
             float(position_m[0]), float(position_m[1]), float(position_m[2]), rx, ry, rz
         )
         frames = [self._mode_frame(), *pp.pack_end_pose_ctrl(pose)]
+        if self._stepped:
+            for msg in frames:
+                self._transmit(msg)
+            return
         with self._outbox_lock:
             self._pose_out = frames  # replaces a target the bus has not taken yet
         self._wake.set()
 
     def _send(self, msg: can.Message) -> None:
         """Queue one control frame (enable, disable, stop...): sent in order, never dropped."""
+        if self._stepped:
+            self._transmit(msg)
+            return
         with self._outbox_lock:
             self._control_out.append(msg)
         self._wake.set()
@@ -506,6 +621,15 @@ class PiperArm(DeviceBase):
             self._counts["frames_sent"] += 1
 
     # --- reader thread ----------------------------------------------------------------
+    def poll(self) -> None:
+        """Stepped: take every frame the bus has delivered by now, each at its arrival time
+        (the reader thread's work; a threaded driver's reader does it, this returns at once)."""
+        if not self._stepped or self._bus is None:
+            return
+        recv = self._bus.recv
+        while (msg := recv(0.0)) is not None:
+            self._on_frame(msg, msg.timestamp)
+
     def _reader(self) -> None:
         bus = self._bus
         assert bus is not None
@@ -590,6 +714,7 @@ class PiperArm(DeviceBase):
         self._partial_next = 0
         x, y, z, rx, ry, rz = self._partial
         self._publish(self._partial_t, np.array((x, y, z)), (rx, ry, rz))
+        self._last_pose_s = now  # the completing frame's reception, as _last_frame_s's
 
     def _drop_partial(self) -> None:
         self._partial_next = 0
@@ -597,16 +722,18 @@ class PiperArm(DeviceBase):
             self._counts["poses_dropped"] += 1
 
     def _publish(self, t: float, position: np.ndarray, euler: tuple[float, float, float]) -> None:
-        rotvec = matrix_to_rotvec(np.array(pp.euler_to_matrix(*euler)))
+        if euler != self._rotvec_of[0]:
+            self._rotvec_of = (euler, matrix_to_rotvec(np.array(pp.euler_to_matrix(*euler))))
+        rotvec = self._rotvec_of[1].copy()
         # Finite difference over at least velocity_window_s: the poses carry host receive
         # times, and frames read in one chunk (slcan) or delayed by the scheduler arrive
         # bunched, so a difference of successive poses spiked (40 -> 103 mm/s at a steady 60).
         recent = self._recent_poses
         base = None
-        for old in recent:  # oldest first: the newest one still a window back
-            if t - old[0] >= self.s.velocity_window_s:
+        window_s = self.s.velocity_window_s
+        for old in reversed(recent):  # newest first: the newest one still a window back
+            if t - old[0] >= window_s:
                 base = old
-            else:
                 break
         if recent and t > recent[-1][0]:
             previous_t = recent[-1][0]
@@ -625,7 +752,6 @@ class PiperArm(DeviceBase):
             enabled=all(self._drivers_enabled),
             capture_time_s=t,
         )
-        self._last_pose_s = self._clock()  # reception of the completing frame
         with self._lock:
             self._counts["poses"] += 1
             self._pose_times.append(t)

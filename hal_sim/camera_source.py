@@ -1,8 +1,9 @@
 """A simulated camera source: rendered tactile frames written to a video file.
 
-``write_tactile_video`` renders frames with :class:`hal_sim.renderer.TactileRenderer` along a
-blob track and writes them as Motion-JPEG in an AVI container (``cv2.VideoWriter``, which the
-headless OpenCV wheel can write and ``drivers.camera.OpenCvCamera`` reads back through FFMPEG).
+``write_tactile_video`` renders frames with the configured image model
+(:func:`hal_sim.photometric.make_renderer`) along a blob track and writes them as Motion-JPEG
+in an AVI container (``cv2.VideoWriter``, which the headless OpenCV wheel can write and
+``drivers.camera.OpenCvCamera`` reads back through FFMPEG).
 The file is a real camera source for the driver (pacing, looping, reconnect) and for
 ``swabd sim-serve``. It cannot react to the arm: the frames are fixed when the file is written.
 
@@ -31,7 +32,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .renderer import BlobTruth, TactileRenderer
+from .photometric import make_renderer
+from .renderer import BlobTruth
 from .settings import RendererSettings
 
 BlobTrack = Callable[[float], BlobTruth | None] | Sequence[BlobTruth | None]
@@ -85,7 +87,7 @@ def write_tactile_video(
         truth = list(blob_track)
         if len(truth) != count:
             raise ValueError(f"blob_track has {len(truth)} entries for {count} frames")
-    renderer = TactileRenderer(settings, rng)
+    renderer = make_renderer(settings, rng)
     size = (settings.image_width_px, settings.image_height_px)
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), float(fps), size)
     if not writer.isOpened():

@@ -17,10 +17,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from swabd.core.device import DeviceBase
-from swabd.core.hal import ArmState, PumpState, TactileFrame
+from swabd.core.hal import Arm, ArmState, PumpState, TactileFrame
 
 from .dynamics import ArmCommandKind, ArmCommands, ArmPayload
-from .renderer import BlobTruth, TactileRenderer
+from .photometric import Renderer, make_renderer
+from .renderer import BlobTruth
 from .world import SimWorld
 
 
@@ -36,7 +37,11 @@ class SimLink(DeviceBase):
 
 
 class SimArm(SimLink, ArmCommands):
-    """``swabd.core.hal.Arm`` on the world's arm: commands reach it after the transport delay."""
+    """``swabd.core.hal.Arm`` on the world's arm: commands reach it after the transport delay.
+
+    The ideal arm (Cartesian velocity commands, [sim.arm] command_delay_s): the calibration
+    rig's and the unit tests'. The stepped simulation's episodes drive the daemon's Piper
+    driver against the simulated Piper controller instead (``SimWorld.attach_piper``)."""
 
     def __init__(self, world: SimWorld) -> None:
         super().__init__("arm")
@@ -112,7 +117,7 @@ class SimCamera(SimLink):
     control cycles cost nothing.
     """
 
-    def __init__(self, world: SimWorld, renderer: TactileRenderer) -> None:
+    def __init__(self, world: SimWorld, renderer: Renderer) -> None:
         super().__init__("camera")
         self._world = world
         self.renderer = renderer
@@ -145,12 +150,15 @@ class SimCamera(SimLink):
 
 @dataclass(frozen=True)
 class SimDevices:
-    arm: SimArm
+    arm: Arm
     pumps: SimPumps
     camera: SimCamera
 
 
-def make_devices(world: SimWorld, rng: np.random.Generator) -> SimDevices:
-    """The three devices of one episode; ``rng`` seeds the renderer's noise."""
-    renderer = TactileRenderer(world.settings.renderer, rng)
-    return SimDevices(SimArm(world), SimPumps(world), SimCamera(world, renderer))
+def make_devices(world: SimWorld, rng: np.random.Generator, arm: Arm | None = None) -> SimDevices:
+    """The three devices of one episode; ``rng`` seeds the renderer's noise; ``arm``: the arm
+    device (default the ideal :class:`SimArm`)."""
+    renderer = make_renderer(world.settings.renderer, rng)
+    return SimDevices(
+        SimArm(world) if arm is None else arm, SimPumps(world), SimCamera(world, renderer)
+    )

@@ -58,6 +58,10 @@ class ArmModel:
         # the very same error), so a pose stream holding its orientation costs no solve
         self._reached: tuple[bytes, int] | None = None
         self.workspace_clamped = False
+        # TCP limits: [sim.arm]'s until a controller sets its own (set_limits)
+        self._vmax = s.max_speed_mps
+        self._amax = s.max_accel_mps2
+        self._brake = False
         # the emulated Piper without holding torque (never in the stepped simulation):
         # "" holds, "estop_descent" sinks slowly, "power_cut" falls (disabled)
         self._sag = ""
@@ -65,6 +69,14 @@ class ArmModel:
 
     def queue(self, apply_time_s: float, kind: ArmCommandKind, payload: ArmPayload) -> None:
         self._queue.append((apply_time_s, kind, payload))
+
+    def set_limits(self, max_speed_mps: float, max_accel_mps2: float) -> None:
+        """The controller's own TCP limits (the Piper's, scaled by its speed percentage); a pose
+        target is then followed as a rate-limited follower that brakes to stop at the target
+        (speed at most sqrt(2 a |error|))."""
+        self._vmax = max_speed_mps
+        self._amax = max_accel_mps2
+        self._brake = True
 
     def _apply(self, kind: ArmCommandKind, payload: ArmPayload, time_s: float) -> None:
         if kind == "enable":
@@ -111,7 +123,7 @@ class ArmModel:
             v[0] = v[1] = v[2] = 0.0
             return
         s = self.s
-        vmax = s.max_speed_mps
+        vmax = self._vmax
         p = self.position
         if self._mode == "velocity" and t1 - self._v_cmd_time <= s.command_timeout_s:
             tx, ty, tz = self._v_cmd
@@ -119,6 +131,9 @@ class ArmModel:
             g = s.pose_gain_per_s
             pt = self._p_target
             tx, ty, tz = g * (pt[0] - p[0]), g * (pt[1] - p[1]), g * (pt[2] - p[2])
+            if self._brake:  # never faster than it can stop at the target: v^2 = 2 a |e|
+                error_m = math.sqrt(tx * tx + ty * ty + tz * tz) / g
+                vmax = min(vmax, math.sqrt(2.0 * self._amax * error_m))
         else:
             tx = ty = tz = 0.0
         n = math.sqrt(tx * tx + ty * ty + tz * tz)
@@ -130,7 +145,7 @@ class ArmModel:
         alpha = self._alpha
         dx, dy, dz = alpha * (tx - v[0]), alpha * (ty - v[1]), alpha * (tz - v[2])
         dn = math.sqrt(dx * dx + dy * dy + dz * dz)
-        amax = s.max_accel_mps2 * dt
+        amax = self._amax * dt
         if dn > amax:
             f = amax / dn
             dx, dy, dz = dx * f, dy * f, dz * f

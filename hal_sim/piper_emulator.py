@@ -9,23 +9,22 @@ from one sample), arm status 0x2A1 and low-speed driver info 0x261-0x266 (whose 
 "driver enabled") every ``status_interval_feedbacks`` feedback periods: about 740 frames/s at
 the shipped 200 Hz / 10. The frame layouts are protocols/piper.py.
 
-What it does NOT send or model (the real arm does; the SDK's Q&A gives about 3040 frames/s for
-one arm): joint feedback 0x2A5-0x2A7, the high-speed driver frames 0x251-0x256, gripper
-feedback, answers to firmware / parameter queries, and the arm's real rates; its motion is the
-Cartesian ArmModel (no joints, no inverse kinematics, no singularities or joint limits).
-
-What the arm accepts (as the real one): an end-pose target is applied only when all three
-frames 0x152, 0x153, 0x154 arrived in that order, the motors are enabled, the last 0x151 chose
-CAN control (0x01) with MOVE P, MOVE L or MOVE CPV, and no emergency stop is latched.
-Emergency stop (0x150 = 0x01) latches (status 0x01) and is, as on the arm, a damped stop: the
-TCP sinks slowly (``estop_descent_speed_mps``) until the reset. The reset (0x150 = 0x02, the
-SDK's ``ResetPiper``) cuts power: the drivers report disabled and the TCP falls
-(``power_cut_accel_mps2`` up to ``power_cut_max_speed_mps``, down to the workspace floor;
-config.toml gives the reasoning). Disable (0x471 flag 0x01) cuts motor power the same way.
-Limits: the fall is a straight drop of the TCP (a real arm folds about its joints); the speed
-percentage of 0x151 is ignored (the model's own speed limit applies); the transport delay is
-the bus's, so [sim.arm] command_delay_s is not added. ``enables_to_ignore`` (tests) makes it
-miss that many 0x471 enables.
+What the arm does with the frames and what it sends back is
+:class:`~hal_sim.piper_controller.PiperController`, the very controller the stepped simulation
+drives (its acceptance rules, its ``controller_delay_s``, its TCP limits scaled by 0x151's speed
+percentage, the frames' quantisation). What it does NOT send or model (the real arm does; the
+SDK's Q&A gives about 3040 frames/s for one arm): joint feedback 0x2A5-0x2A7, the high-speed
+driver frames 0x251-0x256, gripper feedback, answers to firmware / parameter queries, and the
+arm's real rates; its motion is the Cartesian ArmModel (no joints, no inverse kinematics, no
+singularities or joint limits). Emergency stop (0x150 = 0x01) latches (status 0x01) and is, as
+on the arm, a damped stop: the TCP sinks slowly (``estop_descent_speed_mps``) until the reset.
+The reset (0x150 = 0x02, the SDK's ``ResetPiper``) cuts power: the drivers report disabled and
+the TCP falls (``power_cut_accel_mps2`` up to ``power_cut_max_speed_mps``, down to the workspace
+floor; config.toml gives the reasoning). Disable (0x471 flag 0x01) cuts motor power the same
+way. Limits: the fall is a straight drop of the TCP (a real arm folds about its joints); the
+transport delay is the real bus's (or the pty's), so neither [sim.arm] command_delay_s nor
+adapter_latency_s is added. ``enables_to_ignore`` (tests) makes it miss that many 0x471
+enables.
 
 Transports: any python-can bus, e.g. ``can.Bus(interface="virtual", channel=...)`` in-process.
 Across processes, :func:`open_slcan_pty` makes a pseudo-terminal whose far end
@@ -37,7 +36,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import math
 import os
 import select
 import threading
@@ -50,9 +48,8 @@ from typing import Any
 import can
 import numpy as np
 
-from protocols import piper as pp
-
 from .dynamics import ArmModel
+from .piper_controller import PiperController
 from .settings import ArmSettings
 
 
@@ -66,14 +63,17 @@ class PiperEmulator:
         *,
         seed: int,
         physics_dt_s: float,
+        tcp_limits: tuple[float, float],
         model: ArmModel | None = None,
         lock: threading.Lock | threading.RLock | None = None,
         model_time: Callable[[], float] | None = None,
         on_late: Callable[[float, float], None] | None = None,
     ) -> None:
-        """``on_late(monotonic_s, late_s)``: called for each feedback tick that ran more than a
-        feedback period late (this thread was not scheduled: what the arm's side of a stall
-        looks like; commands received meanwhile are applied late too). ``model``: drive an
+        """``tcp_limits``: the arm's TCP speed and acceleration limits at speed_percent 100
+        ([arm] tcp_max_speed_mps, tcp_max_accel_mps2). ``on_late(monotonic_s, late_s)``: called
+        for each feedback tick that ran more than a feedback period late (this thread was not
+        scheduled: what the arm's side of a stall looks like; commands received meanwhile are
+        applied late too). ``model``: drive an
         EXTERNAL ``ArmModel`` (e.g. ``SimWorld.arm``) that its owner steps; commands are then
         queued at ``model_time()`` (the owner's clock, called with ``lock`` held, so it must not
         take ``lock`` itself) and the emulator never integrates the model. ``lock``: the lock
@@ -82,10 +82,11 @@ class PiperEmulator:
             raise ValueError("PiperEmulator: model and model_time go together")
         self.s = settings
         self.bus = bus
-        self.model = model if model is not None else ArmModel(settings)
+        self.controller = PiperController(
+            settings, model if model is not None else ArmModel(settings), tcp_limits
+        )
         self._model_time = model_time
         self._on_late = on_late
-        self._status_every = settings.status_interval_feedbacks
         self._substep_s = physics_dt_s  # integrating a model of its own (``model`` None)
         self._rng = np.random.default_rng(seed)
         self._period = 1.0 / settings.feedback_rate_hz
@@ -94,17 +95,36 @@ class PiperEmulator:
         self._running = False
         self._t0 = 0.0
         self._model_t = 0.0
-        self.ctrl_mode = pp.CTRL_MODE_STANDBY
-        self.move_mode = pp.MOVE_P
-        self.estop = False
-        # tests: this many 0x471 enables are missed (a driver that did not take the frame:
-        # why the SDK re-sends enable until all six report enabled)
-        self.enables_to_ignore = 0
-        self._pose_parts: dict[int, tuple[float, float]] = {}
-        self._pose_next = 0
-        self._target_position: tuple[float, float, float] | None = None
-        self.counts = {"received": 0, "rejected": 0, "bad": 0, "sent": 0, "send_errors": 0}
+        self._sends = {"sent": 0, "send_errors": 0}
         self.error = ""
+
+    @property
+    def model(self) -> ArmModel:
+        return self.controller.model
+
+    @model.setter
+    def model(self, model: ArmModel) -> None:
+        """A new model (a new episode's arm): the controller's modes carry over, as the arm's
+        do; its speed percentage is applied to the new model at the next 0x151."""
+        self.controller.model = model
+        self.controller.speed_percent = -1
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Frames received, rejected (a target refused or out of order), bad; sent, failed."""
+        return {**self.controller.counts, **self._sends}
+
+    @property
+    def estop(self) -> bool:
+        return self.controller.estop
+
+    @property
+    def enables_to_ignore(self) -> int:
+        return self.controller.enables_to_ignore
+
+    @enables_to_ignore.setter
+    def enables_to_ignore(self, count: int) -> None:
+        self.controller.enables_to_ignore = count
 
     # --- lifecycle --------------------------------------------------------------------
     def start(self) -> PiperEmulator:
@@ -157,7 +177,7 @@ class PiperEmulator:
                     self._on_late(now + self._t0, late_s)
                 with self._lock:
                     self._advance(now)
-                    frames = self._feedback_frames(tick)
+                    frames = self._feedback_frames()
                 for frame in frames:
                     self._send(frame)
                 tick += 1
@@ -180,111 +200,21 @@ class PiperEmulator:
     def _send(self, frame: can.Message) -> None:
         try:
             self.bus.send(frame, timeout=0.005)
-            self.counts["sent"] += 1
+            self._sends["sent"] += 1
         except (can.CanError, OSError):
-            self.counts["send_errors"] += 1
+            self._sends["send_errors"] += 1
 
-    # --- frames out -------------------------------------------------------------------
-    def _feedback_frames(self, tick: int) -> list[can.Message]:
-        m = self.model
+    # --- frames --------------------------------------------------------------------------
+    def _feedback_frames(self) -> list[can.Message]:
         noise = self.s.feedback_position_noise_m
-        p = np.array(m.position)
+        p = self.model.position
         if noise > 0.0:
-            p = p + self._rng.normal(0.0, noise, 3)
-        rx, ry, rz = pp.matrix_to_euler(m.rotation)
-        frames = list(pp.pack_end_pose_feedback(pp.EndPose(p[0], p[1], p[2], rx, ry, rz)))
-        if tick % self._status_every == 0:
-            status = pp.ARM_STATUS_EMERGENCY_STOP if self.estop else pp.ARM_STATUS_NORMAL
-            target = self._target_position
-            reached = target is None or math.dist(target, m.position) < 1e-3
-            frames.append(
-                pp.pack_arm_status(
-                    pp.ArmStatus(
-                        ctrl_mode=self.ctrl_mode,
-                        arm_status=status,
-                        mode_feed=self.move_mode,
-                        teach_status=0,
-                        motion_status=pp.MOTION_REACHED if reached else pp.MOTION_NOT_REACHED,
-                        trajectory_num=0,
-                        err_code=0,
-                    )
-                )
-            )
-            foc = pp.FOC_DRIVER_ENABLED_BIT if m.enabled else 0
-            for joint in range(1, 7):
-                frames.append(
-                    pp.pack_driver_low_speed(pp.DriverLowSpeed(joint, 240, 35, 30, foc, 200))
-                )
-        return frames
+            n = self._rng.normal(0.0, noise, 3)
+            p = [p[0] + float(n[0]), p[1] + float(n[1]), p[2] + float(n[2])]
+        return self.controller.feedback_frames((p[0], p[1], p[2]))
 
-    # --- frames in --------------------------------------------------------------------
     def _on_frame(self, msg: can.Message) -> None:
-        if msg.is_error_frame or msg.is_extended_id:
-            return
-        self.counts["received"] += 1
-        fid = msg.arbitration_id
-        try:
-            if fid == pp.ID_MOTOR_ENABLE:
-                motor, enable = pp.unpack_motor_enable(msg)
-                if motor in (pp.MOTOR_ALL, 0xFF):
-                    if enable and self.enables_to_ignore > 0:
-                        self.enables_to_ignore -= 1
-                    else:
-                        self._set_enabled(enable)
-            elif fid == pp.ID_MOTION_CTRL_1:
-                e = pp.unpack_motion_ctrl_1(msg)
-                if e == pp.EMERGENCY_STOP:  # the arm's quick stop: a slow damped descent
-                    self.estop = True
-                    self._target_position = None
-                    self.model.queue(self._model_t, "estop_descent", None)
-                elif e == pp.EMERGENCY_RESUME:  # ResetPiper: power cut, the arm falls
-                    self.estop = False
-                    self._target_position = None
-                    self.model.queue(self._model_t, "power_cut", None)
-            elif fid == pp.ID_MOTION_CTRL_2:
-                m = pp.unpack_motion_ctrl_2(msg)
-                self.ctrl_mode, self.move_mode = m.ctrl_mode, m.move_mode
-            elif fid in pp.END_POSE_CTRL_IDS:
-                self._on_pose_part(msg)
-        except pp.FrameError:
-            self.counts["bad"] += 1
-
-    def _set_enabled(self, enable: bool) -> None:
-        self._target_position = None
-        if enable:
-            self.model.queue(self._model_t, "enable", None)
-        else:  # motor power cut: the arm falls
-            self.model.queue(self._model_t, "power_cut", None)
-            self.model.step(self._model_t, 0.0)  # disabled now (the fall goes on)
-
-    def _on_pose_part(self, msg: can.Message) -> None:
-        index, a, b = pp.unpack_end_pose_part(msg, pp.END_POSE_CTRL_IDS)
-        if index == 0:
-            self._pose_parts = {0: (a, b)}
-            self._pose_next = 1
-            return
-        if index != self._pose_next:
-            self._pose_parts = {}
-            self._pose_next = 0
-            self.counts["rejected"] += 1
-            return
-        self._pose_parts[index] = (a, b)
-        self._pose_next = index + 1 if index < 2 else 0
-        if index < 2:
-            return
-        (x, y), (z, rx), (ry, rz) = self._pose_parts[0], self._pose_parts[1], self._pose_parts[2]
-        accepted = (
-            self.model.enabled
-            and not self.estop
-            and self.ctrl_mode == pp.CTRL_MODE_CAN
-            and self.move_mode in (pp.MOVE_P, pp.MOVE_L, pp.MOVE_CPV)
-        )
-        if not accepted:
-            self.counts["rejected"] += 1
-            return
-        rotation = np.array(pp.euler_to_matrix(rx, ry, rz))
-        self._target_position = (x, y, z)
-        self.model.queue(self._model_t, "pose", ((x, y, z), rotation))
+        self.controller.receive(msg, self._model_t)
 
 
 # --- slcan over a pseudo-terminal -----------------------------------------------------------

@@ -86,6 +86,47 @@ def _film(s: RendererSettings) -> _Film:
     return out
 
 
+class DriftingBackground:
+    """The film's noisy frames under the camera's auto-gain drift, for either renderer: a bank
+    of precomputed noise patterns (a fresh draw per frame costs more than the rest of the
+    frame), never the same one twice in a row (a static scene must still change), scaled by
+    the global lighting at each frame's time. The drift's phases are drawn from ``rng`` here,
+    after the bank's patterns."""
+
+    def __init__(
+        self, settings: RendererSettings, bank: list[np.ndarray], rng: np.random.Generator
+    ) -> None:
+        self._s = settings
+        self.bank = bank
+        self._rng = rng
+        self._last_index = -1
+        self._gain_phase = float(rng.uniform(0.0, 2.0 * math.pi))
+        self._offset_phase = float(rng.uniform(0.0, 2.0 * math.pi))
+
+    def drift(self, time_s: float) -> tuple[float, float]:
+        """The global lighting (gain, offset in grey levels) at ``time_s``."""
+        s = self._s
+        gain = 1.0 + s.drift_gain_amplitude * math.sin(
+            2.0 * math.pi * time_s / s.drift_gain_period_s + self._gain_phase
+        )
+        offset = s.drift_offset_amplitude_levels * math.sin(
+            2.0 * math.pi * time_s / s.drift_offset_period_s + self._offset_phase
+        )
+        return gain, offset
+
+    def frame(self, time_s: float) -> np.ndarray:
+        """A new BGR uint8 image: the next noise pattern under the drift at ``time_s``."""
+        n = len(self.bank)
+        index = (
+            int(self._rng.integers(n))
+            if self._last_index < 0
+            else ((self._last_index + 1 + int(self._rng.integers(n - 1))) % n)
+        )
+        self._last_index = index
+        gain, offset = self.drift(time_s)
+        return cv2.convertScaleAbs(self.bank[index], alpha=gain, beta=offset)
+
+
 class TactileRenderer:
     """Renders sensor images of the film, with or without a contact blob."""
 
@@ -97,7 +138,7 @@ class TactileRenderer:
         self._u_row, self._v_col, self._film_alpha = film.u_row, film.v_col, film.alpha
         background = film.background
         self.background = background  # float32, noise-free; for tests and tools
-        self._bank = []
+        bank = []
         sigma = np.float32(s.noise_std_levels)
         for _ in range(s.noise_bank_size):
             # clip(rint(background + sigma * noise)), computed in place (the same float32s)
@@ -107,40 +148,22 @@ class TactileRenderer:
             np.rint(noisy, out=noisy)
             np.maximum(noisy, 0.0, out=noisy)
             np.minimum(noisy, 255.0, out=noisy)
-            self._bank.append(noisy.astype(np.uint8))
-        self._last_index = -1
+            bank.append(noisy.astype(np.uint8))
         self._inv_edge = np.float32(1.0 / s.blob_edge_width_px)
         # a darkening blob (both fractions >= 0, at most 1 together) has its factor in [0, 1]
         # (to a float32 ulp below 0, which rounds to -0 and converts to 0 like the clip): the
         # shaded patch stays in [0, 255] and needs no clip
         darkening = (s.blob_darkening_fraction, s.blob_ring_darkening_fraction)
         self._clip_patch = not (min(darkening) >= 0.0 and sum(darkening) <= 1.0)
-        self._gain_phase = float(rng.uniform(0.0, 2.0 * math.pi))
-        self._offset_phase = float(rng.uniform(0.0, 2.0 * math.pi))
+        self._background = DriftingBackground(settings, bank, rng)
 
     def drift(self, time_s: float) -> tuple[float, float]:
         """The global lighting (gain, offset in grey levels) at ``time_s``."""
-        s = self.settings
-        gain = 1.0 + s.drift_gain_amplitude * math.sin(
-            2.0 * math.pi * time_s / s.drift_gain_period_s + self._gain_phase
-        )
-        offset = s.drift_offset_amplitude_levels * math.sin(
-            2.0 * math.pi * time_s / s.drift_offset_period_s + self._offset_phase
-        )
-        return gain, offset
+        return self._background.drift(time_s)
 
     def render(self, blob: BlobTruth | None, time_s: float) -> np.ndarray:
         """One BGR uint8 image (a new array) of the film at ``time_s``."""
-        n = len(self._bank)
-        # Never the same noise pattern twice in a row: a static scene must still change.
-        index = (
-            int(self._rng.integers(n))
-            if self._last_index < 0
-            else ((self._last_index + 1 + int(self._rng.integers(n - 1))) % n)
-        )
-        self._last_index = index
-        gain, offset = self.drift(time_s)
-        image = cv2.convertScaleAbs(self._bank[index], alpha=gain, beta=offset)
+        image = self._background.frame(time_s)
         if blob is not None and blob.r_px > 0.0:
             self._draw_blob(image, blob)
         return image

@@ -38,7 +38,8 @@ from swabd.core.hal import Camera, TactileFrame
 
 from .devices import make_devices
 from .patient import nominal_patient
-from .renderer import BlobTruth, TactileRenderer
+from .photometric import make_renderer
+from .renderer import BlobTruth
 from .settings import SimSettings
 from .swab import SensorOptics, SwabMechanics, SwabPlacement, random_swab
 from .world import SimWorld
@@ -64,7 +65,7 @@ class CalibrationRig:
         self._rng = rng
         self._swab_rng = rng.spawn(1)[0]  # the rig's swabs: a stream of their own
         self._optics = SensorOptics(s.sensor_optics, s.renderer.sensing_centre_px)
-        self._renderer = TactileRenderer(s.renderer, rng)
+        self._renderer = make_renderer(s.renderer, rng)
         self._jitter = s.sensor_optics.blob_jitter_px
         self._sequence = 0
         self._time_s = 0.0
@@ -162,7 +163,7 @@ class GripRig:
         self._swab_rng = rng.spawn(1)[0]
         self.swab = SwabMechanics(s.swab, s.gripper, s.film, random_swab(s, self._swab_rng))
         self._optics = SensorOptics(s.sensor_optics, s.renderer.sensing_centre_px)
-        self._renderer = TactileRenderer(s.renderer, rng)
+        self._renderer = make_renderer(s.renderer, rng)
         err = s.rig.grip_error_max_mm * 1e-3
         offset = (float(rng.uniform(-err, err)), float(rng.uniform(-err, err)))
         g = s.rig.regrip_gain_error_fraction

@@ -11,11 +11,13 @@ by its own thread, and every device the daemon talks to is a view of that one wo
   ``world.pumps`` (the gripper pressure seats the swab, the vacuum holds the film);
 - arm: :class:`~hal_sim.piper_emulator.PiperEmulator` speaking slcan on a pseudo-terminal
   (``arm_interface = "slcan"``, ``arm_channel``), driving ``world.arm``: end-pose targets
-  from the bus are queued into the world's ``ArmModel`` at the world's clock, like
-  ``SimArm.command_pose`` (the bus is the transport: no extra ``command_delay_s``);
+  from the bus are queued into the world's ``ArmModel`` at the world's clock plus the
+  controller's delay (``hal_sim.piper_controller.PiperController``, the stepped simulation's
+  controller too; the bus is the transport: no ``command_delay_s``, no adapter latency);
 - camera: :class:`~hal_sim.camera_source.MjpegStreamServer` (``camera_source``), frames
-  rendered by :class:`~hal_sim.renderer.TactileRenderer` from the world's newest capture (the
-  blob truth at the camera's capture instants, ``[sim.camera] fps``), one JPEG per capture;
+  rendered by the configured image model (:func:`~hal_sim.photometric.make_renderer`) from the
+  world's newest capture (the blob truth at the camera's capture instants, ``[sim.camera]
+  fps``), one JPEG per capture;
 - mouth detection: ``GET /mouth`` (``locator_url``) ->
   ``{"point_m": [...], "axis": [...]}`` from a :class:`~hal_sim.locator.SimMouthLocator`
   made by the caller's factory (swabd's detector on RGB-D frames of the face rendered when the
@@ -73,9 +75,9 @@ import numpy as np
 from .camera_source import MjpegStreamServer
 from .locator import SimMouthLocator
 from .patient import random_patient
+from .photometric import Renderer, make_renderer
 from .piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
 from .pump_mcu import PumpMcu, open_pty_pair
-from .renderer import TactileRenderer
 from .settings import ServeSettings, SimSettings
 from .swab import random_swab
 from .world import SimWorld
@@ -232,7 +234,7 @@ class _Camera:
     renderer (the sensor's film, lighting and camera noise: hardware) is kept across episodes;
     every rendered capture goes into the frame trace with its blob truth."""
 
-    def __init__(self, world: SimWorld, lock: threading.RLock, renderer: TactileRenderer):
+    def __init__(self, world: SimWorld, lock: threading.RLock, renderer: Renderer):
         self._world = world
         self._lock = lock
         self._renderer = renderer
@@ -512,9 +514,11 @@ def start_serve(
     make_locator: LocatorFactory,
     seed: int,
     real_time_factor: float,
+    tcp_limits: tuple[float, float],
 ) -> ServeHandle:
     """Start everything (see the module docstring); ``make_locator`` makes each episode's
-    mouth locator.
+    mouth locator; ``tcp_limits``: the arm's TCP speed and acceleration at speed_percent 100
+    ([arm] tcp_max_speed_mps, tcp_max_accel_mps2).
 
     The patient, swab, world, renderer and locator are drawn from ``default_rng([seed, 0])`` in
     the same order as episode 0 of ``swabd sim --seed seed``: the same patient and swab."""
@@ -523,7 +527,7 @@ def start_serve(
     rng = np.random.default_rng([seed, 0])
     patient = random_patient(sim, rng)
     world = SimWorld(sim, patient, rng, random_swab(sim, rng))
-    renderer = TactileRenderer(sim.renderer, rng)
+    renderer = make_renderer(sim.renderer, rng)
     locator = make_locator(world, rng)
     lock = threading.RLock()
     runner = _WorldRunner(world, lock, real_time_factor, sim.serve)
@@ -554,6 +558,7 @@ def start_serve(
             endpoint,
             seed=seed,
             physics_dt_s=sim.physics_dt_s,
+            tcp_limits=tcp_limits,
             model=world.arm,
             lock=lock,
             model_time=model_time,

@@ -16,6 +16,58 @@ from pathlib import Path
 from swabd.core.config import ConfigError, Sections, load, param, settings_class
 
 
+# --- photometric.py: the RGB-lit film's shading, the rear end's imprint, the camera ---------
+@settings_class(slots=True)
+class PhotometricSettings:
+    """[sim.renderer.photometric]: the photometric renderer (hal_sim/photometric.py)."""
+
+    film_rim_slope: float = param("slope of the concave film at the sensing rim", min=0, max=2)
+    ambient_bgr: tuple[float, float, float] = param(
+        "light reaching the film from no strip (B, G, R levels)", min=0.0, max=255.0
+    )
+    light_azimuths_deg: tuple[float, ...] = param("directions of the light strips in the image")
+    light_elevation_deg: float = param(
+        "elevation of the strips' light over the film", min=1, max=89
+    )
+    light_bgr: tuple[tuple[float, float, float], ...] = param(
+        "each strip's colour on a film facing it (B, G, R levels)", min=0.0, max=1000.0
+    )
+    light_falloff_fraction: float = param(
+        "brightness gained towards a strip's side of the film", min=0.0, max=0.9
+    )
+    specular_fraction: float = param("specular highlight relative to the diffuse", min=0, max=2)
+    specular_exponent: float = param("sharpness of the highlight (Blinn)", min=1.0, max=500.0)
+    indent_depth_fraction: float = param("indentation depth / contact radius", min=0.0, max=2.0)
+    edge_width_fraction: float = param("rear end's rounded edge / contact radius", min=0.01, max=1)
+    halo_depth_fraction: float = param("halo depth / indentation depth", min=0.0, max=1.0)
+    halo_width_fraction: float = param("halo decay length / contact radius", min=0.01, max=5.0)
+    rim_height_fraction: float = param(
+        "bulge outside the contact / indentation depth", min=0, max=1
+    )
+    rim_width_fraction: float = param("width of that bulge / contact radius", min=0.01, max=2.0)
+    outline_harmonic_max_fraction: float = param(
+        "largest departure of the rear end's outline from its ellipse", min=0.0, max=0.3
+    )
+    tilt_max_fraction: float = param("largest depth change across the contact", min=0.0, max=0.9)
+    contact_darkening_fraction: float = param(
+        "albedo lost where the film is pressed", min=0.0, max=0.9
+    )
+    shot_noise_levels2_per_level: float = param(
+        "shot-noise variance per grey level of signal", min=0.0, max=10.0
+    )
+    jpeg_quality: int = param("MJPEG quality of the camera's stream (0: none)", min=0, max=100)
+    rolling_shutter_line_s: float = param(
+        "time between two rows' exposures (0: global shutter)", min=0.0, max=1e-3
+    )
+
+    def validate(self) -> None:
+        if len(self.light_azimuths_deg) != len(self.light_bgr) or not self.light_bgr:
+            raise ConfigError(
+                f"light_azimuths_deg has {len(self.light_azimuths_deg)} strips, light_bgr "
+                f"{len(self.light_bgr)}: give each strip one direction and one colour (>= 1)"
+            )
+
+
 # --- renderer.py: the tactile image --------------------------------------------------------
 @settings_class(slots=True)
 class RendererSettings:
@@ -47,6 +99,8 @@ class RendererSettings:
     blob_ring_darkening_fraction: float = param("extra darkening at the rim", min=-1.0, max=0.95)
     blob_ring_width_px: float = param("rim ring width (capped at 15 % of r)", min=0.1, max=50)
     blob_edge_width_px: float = param("anti-aliasing width of the blob edge", min=0.2, max=10.0)
+    model: str = param("the tactile image model", choices=("grey", "photometric"))
+    photometric: PhotometricSettings  # the photometric model's film, lights and camera
 
     def validate(self) -> None:
         cu, cv = self.sensing_centre_px
@@ -245,6 +299,16 @@ class ArmSettings:
     )
     status_interval_feedbacks: int = param(
         "emulated Piper: arm status and driver info every this many feedback frames", min=1
+    )
+    # the simulated Piper controller (hal_sim/piper_controller.py: the stepped simulation and
+    # the emulator of sim-serve)
+    adapter_latency_s: float = param(
+        "simulated Piper: host <-> bus latency of the USB-CAN adapter, each way", min=0.0, max=0.05
+    )
+    controller_delay_s: float = param(
+        "simulated Piper: a complete end-pose target reaches the motion planner after",
+        min=0.0,
+        max=0.1,
     )
 
     def validate(self) -> None:

@@ -34,6 +34,7 @@ import numpy as np
 
 from .dynamics import ArmModel, PumpModel, Vector3
 from .patient import Patient
+from .piper_controller import SteppedPiper
 from .renderer import BlobTruth
 from .settings import SimSettings
 from .swab import NOMINAL_SWAB, SensorOptics, SwabMechanics, SwabPlacement, SwabSpecimen
@@ -175,6 +176,7 @@ class SimWorld:
         self._arm_period = 1.0 / a.feedback_rate_hz
         self._next_arm = self._arm_period
         self._arm_samples: deque[tuple[float, tuple]] = deque(maxlen=16)
+        self.piper: SteppedPiper | None = None  # attach_piper: the arm's feedback as CAN frames
         self._pump_period = 1.0 / p.telemetry_rate_hz
         self._next_pump = self._pump_period
         self._pump_samples: deque[tuple[float, tuple[float, float, float]]] = deque(maxlen=16)
@@ -192,6 +194,14 @@ class SimWorld:
             self._drift_std * float(cam_rng.standard_normal()),
         ]
         self._drift_time = 0.0
+
+    def attach_piper(self, piper: SteppedPiper) -> None:
+        """Drive the arm through the simulated Piper controller (``piper.controller.model`` must
+        be this world's arm): before each substep the frames that reached it are applied, and
+        each feedback tick's sample goes out as its frames (no ``newest_arm_sample`` then)."""
+        if piper.controller.model is not self.arm:
+            raise ValueError("attach_piper: the controller must drive this world's arm")
+        self.piper = piper
 
     # --- time ----------------------------------------------------------------------------
     @property
@@ -214,6 +224,8 @@ class SimWorld:
         if self._head_velocity is not None:
             m, v = self._mouth, self._head_velocity
             self._mouth = (m[0] + v[0] * dt, m[1] + v[1] * dt, m[2] + v[2] * dt)
+        if self.piper is not None:
+            self.piper.before_step(t0)
         self.arm.step(t1, dt)
         self.pumps.step(t1, dt)
         grip = self.pumps.gripper_kpa
@@ -513,6 +525,18 @@ class SimWorld:
         back = t1 - te
         n, sp, sv = self._arm_noise, s.feedback_position_noise_m, s.feedback_velocity_noise_mps
         p, v = a.position, a.velocity
+        if self.piper is not None:  # the controller's frames: the driver finds the velocity
+            self.piper.feedback(
+                te,
+                (
+                    p[0] - v[0] * back + sp * n.next(),
+                    p[1] - v[1] * back + sp * n.next(),
+                    p[2] - v[2] * back + sp * n.next(),
+                ),
+            )
+            while self._next_arm <= t1:
+                self._next_arm += self._arm_period
+            return
         sample = (
             te,
             p[0] - v[0] * back + sp * n.next(),

@@ -124,6 +124,11 @@ ANGLE_LSB_LIMIT = 180_000  # +-180 deg
 PLAUSIBLE_POSITION_LSB = 1_000_000  # 1 m in 0.001 mm; the SDK drops |value| > this
 PLAUSIBLE_ANGLE_LSB = 361_000  # 361 deg in 0.001 deg; the SDK drops |value| > this
 _POSE_FIELDS = (("x", "y"), ("z", "rx"), ("ry", "rz"))  # per frame 0x2A2, 0x2A3, 0x2A4
+_POSE_LIMITS = (
+    (PLAUSIBLE_POSITION_LSB, PLAUSIBLE_POSITION_LSB),
+    (PLAUSIBLE_POSITION_LSB, PLAUSIBLE_ANGLE_LSB),
+    (PLAUSIBLE_ANGLE_LSB, PLAUSIBLE_ANGLE_LSB),
+)
 
 
 class FrameError(ValueError):
@@ -139,7 +144,14 @@ class ImplausibleFeedbackError(ValueError):
 def _clip_int(value: float, lo: int, hi: int, name: str) -> int:
     if not math.isfinite(value):
         raise ValueError(f"{name} = {value!r}: not finite")
-    return int(min(max(round(value), lo), hi))
+    raw = round(value)  # conditionals, not min/max: packed for every frame of a 200 Hz stream
+    return lo if raw < lo else hi if raw > hi else int(raw)
+
+
+def _angle_raw(value: float, name: str) -> int:
+    if not math.isfinite(value):
+        raise ValueError(f"{name} = {value!r}: not finite")
+    return _clip_int(wrap_angle_rad(value) / RAD_PER_LSB, -ANGLE_LSB_LIMIT, ANGLE_LSB_LIMIT, name)
 
 
 def _enum(value: int, allowed: tuple[int, ...], name: str) -> int:
@@ -226,22 +238,35 @@ class EndPose:
 
 def end_pose_to_raw(pose: EndPose) -> tuple[int, int, int, int, int, int]:
     """Clipped wire integers: positions to int32 (0.001 mm), angles wrapped to +-180 deg."""
-    pos = [
-        _clip_int(v / M_PER_LSB, INT32_MIN, INT32_MAX, n)
-        for v, n in ((pose.x_m, "x_m"), (pose.y_m, "y_m"), (pose.z_m, "z_m"))
-    ]
-    ang = []
-    for v, n in ((pose.rx_rad, "rx_rad"), (pose.ry_rad, "ry_rad"), (pose.rz_rad, "rz_rad")):
-        if not math.isfinite(v):
-            raise ValueError(f"{n} = {v!r}: not finite")
-        ang.append(_clip_int(wrap_angle_rad(v) / RAD_PER_LSB, -ANGLE_LSB_LIMIT, ANGLE_LSB_LIMIT, n))
-    return pos[0], pos[1], pos[2], ang[0], ang[1], ang[2]
+    return (
+        _clip_int(pose.x_m / M_PER_LSB, INT32_MIN, INT32_MAX, "x_m"),
+        _clip_int(pose.y_m / M_PER_LSB, INT32_MIN, INT32_MAX, "y_m"),
+        _clip_int(pose.z_m / M_PER_LSB, INT32_MIN, INT32_MAX, "z_m"),
+        _angle_raw(pose.rx_rad, "rx_rad"),
+        _angle_raw(pose.ry_rad, "ry_rad"),
+        _angle_raw(pose.rz_rad, "rz_rad"),
+    )
+
+
+#: per frame set (targets, feedback), the last angles packed and their wire integers: a stream
+#: mostly holds its orientation, and wrapping and rounding three angles per frame set was a
+#: third of the packing (a NaN never equals itself, so it is never taken from here)
+_ANGLES_PACKED: dict[tuple[int, int, int], tuple[tuple[float, float, float], tuple[int, ...]]] = {}
 
 
 def _pack_pose(
     ids: tuple[int, int, int], pose: EndPose
 ) -> tuple[can.Message, can.Message, can.Message]:
-    x, y, z, rx, ry, rz = end_pose_to_raw(pose)
+    angles = (pose.rx_rad, pose.ry_rad, pose.rz_rad)
+    cached = _ANGLES_PACKED.get(ids)
+    if cached is not None and cached[0] == angles:
+        rx, ry, rz = cached[1]
+        x = _clip_int(pose.x_m / M_PER_LSB, INT32_MIN, INT32_MAX, "x_m")
+        y = _clip_int(pose.y_m / M_PER_LSB, INT32_MIN, INT32_MAX, "y_m")
+        z = _clip_int(pose.z_m / M_PER_LSB, INT32_MIN, INT32_MAX, "z_m")
+    else:
+        x, y, z, rx, ry, rz = end_pose_to_raw(pose)
+        _ANGLES_PACKED[ids] = (angles, (rx, ry, rz))
     return (
         _frame(ids[0], struct.pack(">ii", x, y)),
         _frame(ids[1], struct.pack(">ii", z, rx)),
@@ -277,6 +302,9 @@ def unpack_end_pose_feedback_part(msg: can.Message) -> tuple[int, float, float]:
     data = check_frame(msg, END_POSE_FEEDBACK_IDS)
     index = END_POSE_FEEDBACK_IDS.index(msg.arbitration_id)
     a, b = struct.unpack(">ii", data)
+    limit_a, limit_b = _POSE_LIMITS[index]
+    if abs(a) <= limit_a and abs(b) <= limit_b:  # every frame of a healthy arm: no loop
+        return _pose_part_si(index, a, b)
     for name, raw in zip(_POSE_FIELDS[index], (a, b), strict=True):
         angle = name.startswith("r")
         limit = PLAUSIBLE_ANGLE_LSB if angle else PLAUSIBLE_POSITION_LSB

@@ -122,23 +122,26 @@ def assert_stalled_safely(
     assert_the_fault_tables_reaction(config, result)
 
 
-def held_outcome(
-    config: Config, log_path: str | Path, truth: dict[str, Any], trace: Trace | None
-) -> dict[str, Any] | None:
-    """What :func:`assert_stalled_safely` reads, for the newest sampling of a log still being
-    written (a daemon that holds, not stopped: ``truth`` and ``trace`` read now), once its
-    HOLD record is on disk (None before: the writer flushes every [log] flush_interval_s)."""
+def held_window(log_path: str | Path, sampling: int) -> list[tuple] | None:
+    """The records of the log's ``sampling``-th sampling (1 the first), a log still being
+    written, once its HOLD record is on disk (None before: the writer flushes every [log]
+    flush_interval_s, so the newest sampling on disk may still be an earlier one)."""
     records = read_cycles(log_path)
     windows = samplings(records)
-    if not windows:
+    if len(windows) < sampling:
         return None
-    first, last = windows[-1]
+    first, last = windows[sampling - 1]
     window = records[first : last + 1]
-    phase, latched = FIELD_INDEX["phase"], FIELD_INDEX["latched_code"]
-    if window[-1][phase] != "hold":
-        return None
+    return window if window[-1][FIELD_INDEX["phase"]] == "hold" else None
+
+
+def held_outcome(
+    config: Config, window: list[tuple], truth: dict[str, Any], trace: Trace | None
+) -> dict[str, Any]:
+    """What :func:`assert_stalled_safely` reads, for a sampling that ended in HOLD (a daemon
+    that holds, not stopped: ``truth`` and ``trace`` read once it holds)."""
     return {
-        "fault_code": window[-1][latched] or "",
+        "fault_code": window[-1][FIELD_INDEX["latched_code"]] or "",
         "final_phase": "hold",
         "tip_depth_m": tip_depth(truth),
         "stop": stop_in_place(window, truth),
@@ -150,17 +153,19 @@ def held_outcome(
 
 
 def wait_held_outcome(
-    config: Config, log_path: str | Path, paths: dict[str, str], timeout_s: float = 10.0
+    config: Config,
+    log_path: str | Path,
+    paths: dict[str, str],
+    sampling: int = 1,
+    timeout_s: float = 10.0,
 ) -> dict:
-    """:func:`held_outcome` once the HOLD record is on disk (the truth and the simulator's
-    trace read then; ``paths``: ``swabd sim-serve``'s URLs)."""
+    """:func:`held_outcome` of the log's ``sampling``-th sampling once its HOLD record is on
+    disk (``paths``: ``swabd sim-serve``'s URLs). The simulator's truth and trace are fetched
+    once, then: the whole trace on every poll would load the simulator during the very timing
+    these tests judge."""
     deadline = time.monotonic() + timeout_s
-
-    def read() -> dict[str, Any] | None:
-        trace = Trace.from_json(get_json(paths["trace_url"]), config.sim.camera.fps)
-        return held_outcome(config, log_path, get_json(paths["truth_url"]), trace)
-
-    while (outcome := read()) is None:
+    while (window := held_window(log_path, sampling)) is None:
         assert time.monotonic() < deadline, f"{log_path}: no HOLD record after {timeout_s} s"
         time.sleep(0.1)
-    return outcome
+    trace = Trace.from_json(get_json(paths["trace_url"]), config.sim.camera.fps)
+    return held_outcome(config, window, get_json(paths["truth_url"]), trace)

@@ -88,6 +88,12 @@ UNSAFE = [
         {"sequencer.max_insert_depth_m": 0.12},
         "sequencer.max_insert_depth_m = 0.12: must not exceed safety.max_depth_m = 0.115",
     ),
+    (  # the arm at half speed: its 0.5 m/s^2 is Ruckig's own, it lags every planned move
+        {"arm.speed_percent": 50},
+        "arm.speed_percent = 50: the arm's tcp_max_accel_mps2 = 1.0 scaled to 0.5 is below "
+        "arm.motion_limit_margin = 2.0 x motion.max_linear_acceleration_mps2 = 0.5 (1): the arm "
+        "could not follow the planned trajectory",
+    ),
 ]
 
 
@@ -213,7 +219,7 @@ CEILINGS: list[tuple[dict[str, object], str, object, str]] = [
         "must be <= 0.25",
     ),
     (
-        {"motion.max_linear_acceleration_mps2": 2.0},
+        {"motion.max_linear_acceleration_mps2": 2.0, "arm.tcp_max_accel_mps2": 5.0},
         "motion.max_linear_acceleration_mps2",
         2.0 + EPS,
         "must be <= 2.0",
@@ -337,6 +343,20 @@ ACROSS: list[tuple[dict[str, object], dict[str, object], str]] = [
         {"safety.max_frame_age_periods": 5.0, "safety.camera_period_s": 0.02},
         {"safety.max_frame_age_periods": 5.001, "safety.camera_period_s": 0.02},
         "safety: max_frame_age_periods x camera_period_s = 0.10002 s: must be <= 0.1 s",
+    ),
+    (  # the arm's scaled acceleration against the smoother's, with the margin
+        {"arm.speed_percent": 100},
+        {"arm.speed_percent": 99},
+        "arm.speed_percent = 99: the arm's tcp_max_accel_mps2 = 1.0 scaled to 0.99 is below "
+        "arm.motion_limit_margin = 2.0 x motion.max_linear_acceleration_mps2 = 0.5 (1): the arm "
+        "could not follow the planned trajectory",
+    ),
+    (  # and its speed against the smoother's cap
+        {"arm.tcp_max_speed_mps": 0.2},
+        {"arm.tcp_max_speed_mps": 0.199},
+        "arm.speed_percent = 100: the arm's tcp_max_speed_mps = 0.199 scaled to 0.199 is below "
+        "arm.motion_limit_margin = 2.0 x motion.max_linear_velocity_mps = 0.1 (0.2): the arm "
+        "could not follow the planned trajectory",
     ),
 ]
 

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from hal_sim.piper_controller import frame_time_s
 from swabd.app.registry import load
 from swabd.calibration.files import load_force
 from swabd.control.cycle import STAGES
@@ -255,14 +256,45 @@ def test_a_lagging_arm_is_taken_all_the_way_out_and_one_that_stands_still_is_sto
     assert escalations == [(FaultCode.ARM_TRACKING, ignoring.cycle.sequencer.escalation)]
 
 
+def not_following_latency_bound_cycles() -> float:
+    """How many cycles after the true velocity leaves the response model by the tolerance the
+    check can fault, from the measurement's known latency and the check's count:
+
+    - the driver's velocity estimator on a velocity that changes linearly (an arm that stops
+      decelerates at its limit): the finite difference over velocity_window_s lags by half of
+      it (10 ms), the first-order filter by its time constant (10 ms);
+    - the feedback's transport: the sample leaves feedback_latency_s after it is taken (2 ms),
+      its three pose frames take 3 x 135 us on the bus, the adapter adds adapter_latency_s
+      (1 ms); and the newest sample is up to one feedback period old when the cycle reads it
+      (5 ms);
+    - the check faults at tracking_max_cycles cycles beyond the tolerance: the first one, then
+      tracking_max_cycles - 1 more (1 cycle).
+
+    (10 + 10 + 2 + 0.405 + 1 + 5) ms / 8 ms + 1 = 4.55 cycles with the shipped configuration.
+    """
+    arm, sim_arm = CONFIG.arm, CONFIG.sim.arm
+    period_s = 1.0 / sim_arm.feedback_rate_hz
+    lag_s = (
+        arm.velocity_window_s / 2.0
+        + arm.velocity_filter_time_constant_s
+        + sim_arm.feedback_latency_s
+        + 3 * frame_time_s(8, arm.bitrate_bps)
+        + sim_arm.adapter_latency_s
+        + period_s
+    )
+    return lag_s / CONFIG.cycle.period_s + (CONFIG.safety.tracking_max_cycles - 1)
+
+
 def test_an_arm_that_stops_following_a_slow_command_is_judged_on_its_true_motion() -> None:
     """Observability is the arm's true motion leaving the response model, not one noisy
     feedback sample over the tolerance: episode 3's arm stopped during a ~20 mm/s command, the
-    noisy error touched the tolerance early, and the latency read 7 cycles."""
+    noisy error touched the tolerance early, and the latency read 7 cycles. The detection comes
+    within the measurement's latency plus the check's count
+    (:func:`not_following_latency_bound_cycles`: 4.55 cycles)."""
     report = Episode(CONFIG, load_force(CONFIG), 1, 3, "arm_not_following").run()
     report = report.fault_report
     assert report["observable"] and report["detected"]
-    assert report["detect_latency_cycles"] <= 2.0, report
+    assert report["detect_latency_cycles"] <= not_following_latency_bound_cycles(), report
 
 
 def test_nan_arm_feedback_in_a_position_move_stops_the_arm_on_that_cycle() -> None:

@@ -236,7 +236,7 @@ def test_http_locator_never_blocks_and_reports_an_unreachable_url(config) -> Non
 
 
 def test_in_process_api_shares_the_worlds_pump_model(config) -> None:
-    handle = sim_serve.start(config.sim, config.position, 3, 1.0)
+    handle = sim_serve.start(config.sim, config.position, 3, 1.0, config.arm)
     try:
         with SerialPumps(config.pumps, handle.paths["pumps_port"]) as pumps:
             assert pumps.wait_ready(WAIT_S) == ""
@@ -280,7 +280,7 @@ def test_trace_is_on_the_monotonic_clock_of_this_machine(server) -> None:
 
 
 def test_new_episode_seats_the_next_patient_and_keeps_the_hardware(config) -> None:
-    handle = sim_serve.start(config.sim, config.position, 3, 1.0)
+    handle = sim_serve.start(config.sim, config.position, 3, 1.0, config.arm)
     try:
         url = handle.paths["episode_url"]
         with SerialPumps(config.pumps, handle.paths["pumps_port"]) as pumps:

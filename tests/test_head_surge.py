@@ -156,13 +156,17 @@ def test_a_surge_ramps_the_back_off_at_its_own_limits() -> None:
         raise AssertionError("never reached")
 
     assert cycles_to(surge=True) < cycles_to(surge=False)
-    assert CONFIG.motion.surge_linear_acceleration_mps2 > CONFIG.sim.arm.max_accel_mps2
+    # above the arm's own TCP limit at its speed percentage: the command saturates the arm
+    arm_limit_mps2 = CONFIG.arm.tcp_max_accel_mps2 * CONFIG.arm.speed_percent / 100.0
+    assert CONFIG.motion.surge_linear_acceleration_mps2 > arm_limit_mps2
 
 
 def test_a_head_moving_toward_the_swab_stays_below_the_hard_limit() -> None:
     """`swabd sim --faults head_toward --seed 1`, episode 9 (the worst of 20 before the surge
-    reaction: 0.561 N true peak): the head closes in at 50 mm/s while the swab presses the
-    right wall and meets the posterior wall; the true peak stays below the hard limit."""
+    reaction: 0.561 N true peak; 0.551 N against the simulated Piper before the driver's
+    velocity feed-forward, [arm] follower_lag_s): the head closes in at 50 mm/s while the swab
+    presses the right wall and meets the posterior wall; the true peak stays below the hard
+    limit."""
     episode = Episode(CONFIG, load_force(CONFIG), seed=1, index=9, fault="head_toward")
     result = episode.run()
     assert result.fault_report is not None and result.fault_report["injected"]

@@ -250,8 +250,16 @@ def test_through_the_daemon_an_exception_retracts_and_the_daemon_stays_up(
     path, reason = DAEMON_FAILURES[where]
     short = Path(tempfile.mkdtemp(prefix="sif", dir="/tmp"))  # sun_path is 108 bytes
     socket_path = short / "c.sock"
-    config = config.replace("daemon", log_dir=str(tmp_path / "logs")).replace(
-        "control", socket_path=str(socket_path)
+    # The daemon runs in this process, without its real-time priorities, beside pytest's
+    # threads and heap: here the CAN sender thread missed the shipped 1 ms per-frame send
+    # timeout often enough ("arm CAN send failing: 3 in a row") that most runs had no attempt
+    # reach INSERT (cause not pinned down: neither the daemon's GIL switch interval nor a
+    # frozen heap cured it). 20 ms keeps the link's check without measuring this process;
+    # the send path's timing is tested with the daemon in its own process (test_loopback*).
+    config = (
+        config.replace("daemon", log_dir=str(tmp_path / "logs"))
+        .replace("control", socket_path=str(socket_path))
+        .replace("arm", send_timeout_s=0.02)
     )
     monkeypatch.chdir(tmp_path)  # the relative [daemon] state_file
     # no process-wide real-time set-up and no signal handlers inside pytest
@@ -284,7 +292,7 @@ def test_through_the_daemon_an_exception_retracts_and_the_daemon_stays_up(
             while not socket_path.exists():
                 time.sleep(0.05)
             op = Operator(socket_path)
-            for _attempt in range(3):  # a stall on this shared VM may end one early
+            for attempt in range(1, 4):  # a stall on this shared VM may end one early
                 op.wait_phase(("idle",), 30.0)
                 seen["start"] = op.request("start")
                 phase = op.wait_phase(("insert", "sample", "hold", "done"), 60.0, 0.02)
@@ -292,10 +300,11 @@ def test_through_the_daemon_an_exception_retracts_and_the_daemon_stays_up(
                     break
                 # ended early: only by a stall's fault, and as the fault table says
                 assert phase["phase"] == "hold", phase
-                assert_stalled_safely(
-                    config, wait_held_outcome(config, str(daemon.log_path), serve.paths)
-                )
+                outcome = wait_held_outcome(config, str(daemon.log_path), serve.paths, attempt)
+                assert_stalled_safely(config, outcome)
                 assert op.request("reset")["ok"]
+            else:  # the failure must be injected mid-sampling, never into a held daemon
+                raise AssertionError("no attempt of 3 reached INSERT: each ended by a stall")
             trigger.armed = True
             seen["hold"] = op.wait_phase(("hold",), 30.0)
             time.sleep(0.5)  # still up, still answering, still holding outside the mouth

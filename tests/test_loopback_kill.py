@@ -138,7 +138,7 @@ def test_sigkill_mid_sampling_then_restart_holds_until_reset(config, tmp_path: P
     try:
         first = start_daemon(config, serve.paths_file, tmp_path / "c1.sock", log_dir, cwd)
         op = Operator(first.socket)
-        for _attempt in range(3):  # a stall on this shared VM may end one early (in HOLD)
+        for attempt in range(1, 4):  # a stall on this shared VM may end one early (in HOLD)
             assert op.wait_phase(("idle",), 30.0)["phase"] == "idle"
             assert op.request("start")["ok"]
             status = op.wait_phase(("insert", "sample", "done", "hold"), 60.0, poll_s=0.05)
@@ -150,7 +150,9 @@ def test_sigkill_mid_sampling_then_restart_holds_until_reset(config, tmp_path: P
                 break
             # ended early: only by a stall's fault, and as the fault table says
             assert status["phase"] == "hold", status
-            assert_stalled_safely(config, wait_held_outcome(config, first.log_path(), serve.paths))
+            assert_stalled_safely(
+                config, wait_held_outcome(config, first.log_path(), serve.paths, attempt)
+            )
             assert op.request("reset")["ok"]
         assert status["phase"] in ("insert", "sample"), status
         killed_log = Path(first.log_path())

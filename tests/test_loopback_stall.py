@@ -45,13 +45,15 @@ def test_a_frozen_arm_side_stops_in_the_mouth_then_the_retract_resumes(tmp_path:
         tempfile.TemporaryDirectory(prefix="swabd-stall-") as tmp,
         rig(config, 3, Path(tmp), "stall") as (serve, daemon, operator),
     ):
-        for _attempt in range(3):  # a stall of this shared VM may end one early (in HOLD)
+        for attempt in range(1, 4):  # a stall of this shared VM may end one early (in HOLD)
             assert operator.request("start").get("ok")
             sampling = operator.wait_phase(("sample", *RESTING), 60.0)
             if sampling.get("phase") == "sample":
                 break
             # ended early: only by a stall's fault, and as the fault table says
-            assert_stalled_safely(config, wait_held_outcome(config, daemon.log_path(), serve.paths))
+            assert_stalled_safely(
+                config, wait_held_outcome(config, daemon.log_path(), serve.paths, attempt)
+            )
             assert operator.request("reset")["ok"]
             assert operator.wait_phase(("idle",), 30.0).get("phase") == "idle"
         assert sampling.get("phase") == "sample", sampling

@@ -40,6 +40,10 @@ def sim_arm(cfg) -> ArmSettings:
     return cfg.sim.arm
 
 
+def tcp_limits(cfg) -> tuple[float, float]:
+    return cfg.arm.tcp_max_speed_mps, cfg.arm.tcp_max_accel_mps2
+
+
 def virtual_settings(cfg, channel: str) -> PiperSettings:
     return dataclasses.replace(cfg.arm, interface="virtual", channel=channel)
 
@@ -53,7 +57,9 @@ def linked(
     channel = f"swabd-test-{uuid.uuid4().hex}"
     emu_bus = can.Bus(interface="virtual", channel=channel)
     arm_bus = can.Bus(interface="virtual", channel=channel)
-    emulator = PiperEmulator(sim_arm, emu_bus, seed=3, physics_dt_s=cfg.sim.physics_dt_s).start()
+    emulator = PiperEmulator(
+        sim_arm, emu_bus, seed=3, physics_dt_s=cfg.sim.physics_dt_s, tcp_limits=tcp_limits(cfg)
+    ).start()
     arm = PiperArm(arm_settings(virtual_settings(cfg, channel)), bus=arm_bus)
     try:
         arm.open()
@@ -151,9 +157,11 @@ def test_command_velocity_moves_at_the_commanded_velocity(link):
     measured = (s1.position_m - s0.position_m) / (s1.capture_time_s - s0.capture_time_s)
     assert measured == pytest.approx(v, abs=0.1 * np.linalg.norm(v))
     assert s1.velocity_mps == pytest.approx(v, abs=0.02)
-    # stop holds where the arm is
+    # stop holds where the arm is: the measured pose when stop() was sent; the arm, braking at
+    # its own acceleration limit (0.5 m/s^2 at speed_percent 50, [sim.arm]), runs ~3 mm past
+    # it from 54 mm/s and comes back, settled within ~0.4 s
     arm.stop()
-    time.sleep(0.2)
+    time.sleep(0.5)
     held = arm.state().position_m
     stream(arm, 0.2, arm.stop)
     assert arm.state().position_m == pytest.approx(held, abs=1e-3)
@@ -247,6 +255,98 @@ def pose_frame(arb: int, a: int, b: int) -> can.Message:
     return can.Message(arbitration_id=arb, is_extended_id=False, data=struct.pack(">ii", a, b))
 
 
+class ScriptedBus(can.BusABC):
+    """A stepped driver's bus on a test's clock: ``recv`` returns the scripted frames whose
+    arrival (``timestamp``) is at or before the clock, in order; sends are dropped."""
+
+    def __init__(self, clock) -> None:
+        super().__init__(channel="scripted")
+        self._clock = clock
+        self.frames: list[can.Message] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.frames and self.frames[0].timestamp <= self._clock():
+            return self.frames.pop(0), True
+        return None, True
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        return self._recv_internal(timeout)[0]
+
+
+def _feedback_tick(t_s: float, status: bool) -> list[can.Message]:
+    """One tick of the arm's feedback arriving from ``t_s``: the pose's three frames, then (a
+    status tick) 0x2A1 and the six drivers' 0x261-0x266, 0.135 ms apart as on a 1 Mbit/s bus."""
+    frames = list(pp.pack_end_pose_feedback(pp.EndPose(0.3, 0.0, 0.3, 0.0, 1.5, 0.0)))
+    if status:
+        frames.append(
+            pp.pack_arm_status(
+                pp.ArmStatus(pp.CTRL_MODE_CAN, pp.ARM_STATUS_NORMAL, pp.MOVE_P, 0, 0, 0, 0)
+            )
+        )
+        frames += [
+            pp.pack_driver_low_speed(pp.DriverLowSpeed(j, 240, 35, 30, 0, 200)) for j in range(1, 7)
+        ]
+    for i, msg in enumerate(frames):
+        msg.timestamp = t_s + i * 135e-6
+    return frames
+
+
+@pytest.mark.parametrize("last_tick_has_status", [True, False])
+def test_a_bus_going_silent_is_dead_from_the_pose_timeout_on(cfg, last_tick_has_status):
+    """Every frame stops after a tick (CI: a status tick's 7 frames after the last pose; the
+    driver said 'end-pose feedback lost' for the 1 ms between the pose's timeout and the last
+    frame's, then 'dead'). A bus that goes silent is dead, and says so from the moment the pose
+    is overdue (feedback_timeout_s after it), never 'lost'. Stepped: exact instants."""
+    now = [0.0]
+    bus = ScriptedBus(lambda: now[0])
+    arm = PiperArm(cfg.arm, bus, lambda: now[0], stepped=True)
+    arm.open()
+    period_s, ticks = 0.005, 20
+    for k in range(ticks):
+        bus.frames += _feedback_tick(k * period_s, status=k % 10 == 9 or k == ticks - 1)
+    if not last_tick_has_status:
+        bus.frames = bus.frames[:-7]
+    last_pose_s = (ticks - 1) * period_s + 2 * 135e-6  # the last 0x2A4's arrival
+    timeout_s = cfg.arm.feedback_timeout_s
+    reasons = []
+    for step in range(1, 2000):  # every 0.05 ms up to 100 ms after the last pose
+        now[0] = last_pose_s + step * 5e-5
+        reasons.append((now[0] - last_pose_s, arm.link_fault()))
+    faulted = [(dt, r) for dt, r in reasons if r]
+    assert faulted, reasons[-1]
+    first_s, _ = faulted[0]
+    assert timeout_s < first_s <= timeout_s + 1e-4, first_s
+    assert all(r.startswith("arm CAN bus dead: ") for _, r in faulted), faulted[:3]
+
+
+def test_poses_stopping_while_other_frames_arrive_are_lost_not_dead(cfg):
+    """Only the pose stops (status and driver frames go on every tick): 'end-pose feedback lost'
+    from feedback_timeout_s after the last pose, and never 'dead' while frames arrive."""
+    now = [0.0]
+    bus = ScriptedBus(lambda: now[0])
+    arm = PiperArm(cfg.arm, bus, lambda: now[0], stepped=True)
+    arm.open()
+    period_s = 0.005
+    for k in range(60):
+        tick = _feedback_tick(k * period_s, status=True)
+        bus.frames += tick if k < 20 else tick[3:]  # from tick 20 on: no pose frames
+    last_pose_s = 19 * period_s + 2 * 135e-6
+    timeout_s = cfg.arm.feedback_timeout_s
+    reasons = []
+    for step in range(1, 3000):  # every 0.05 ms while the status frames still come
+        now[0] = last_pose_s + step * 5e-5
+        if now[0] > 59 * period_s:
+            break
+        reasons.append((now[0] - last_pose_s, arm.link_fault()))
+    faulted = [(dt, r) for dt, r in reasons if r]
+    assert faulted
+    assert timeout_s < faulted[0][0] <= timeout_s + 1e-4, faulted[0]
+    assert all(r.startswith("arm end-pose feedback lost: ") for _, r in faulted), faulted[:3]
+
+
 def test_pose_frames_are_assembled_only_in_order_and_never_mixed(cfg):
     channel = f"swabd-test-{uuid.uuid4().hex}"
     tx = can.Bus(interface="virtual", channel=channel)
@@ -317,7 +417,9 @@ def test_send_errors_are_counted_and_reported_without_blocking(cfg):
 def test_no_bus_before_open_and_commands_only_while_active(cfg, sim_arm):
     channel = f"swabd-test-{uuid.uuid4().hex}"
     emu_bus = can.Bus(interface="virtual", channel=channel)
-    emulator = PiperEmulator(sim_arm, emu_bus, seed=3, physics_dt_s=cfg.sim.physics_dt_s).start()
+    emulator = PiperEmulator(
+        sim_arm, emu_bus, seed=3, physics_dt_s=cfg.sim.physics_dt_s, tcp_limits=tcp_limits(cfg)
+    ).start()
     arm = PiperArm(virtual_settings(cfg, channel))  # its own bus, opened by open()
     try:
         assert arm._bus is None and arm.link_fault() == "arm: not opened yet"
@@ -365,7 +467,9 @@ def test_slcan_over_a_pty_round_trip(cfg, sim_arm):
         pytest.skip(f"python-can slcan interface unavailable: {exc}")
     pty = open_slcan_pty()
     endpoint = LawicelEndpoint(pty)
-    emulator = PiperEmulator(sim_arm, endpoint, seed=4, physics_dt_s=cfg.sim.physics_dt_s).start()
+    emulator = PiperEmulator(
+        sim_arm, endpoint, seed=4, physics_dt_s=cfg.sim.physics_dt_s, tcp_limits=tcp_limits(cfg)
+    ).start()
     settings = dataclasses.replace(cfg.arm, interface="slcan", channel=pty.device)
     arm = PiperArm(settings)  # opens can.Bus(interface="slcan") itself, at open()
     try:

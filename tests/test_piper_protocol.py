@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import struct
@@ -176,3 +177,25 @@ def test_plausible_end_pose_feedback_limits_are_exclusive():
     assert values[2][1:] == pytest.approx((math.radians(-361), math.radians(361)))
     with pytest.raises(pp.FrameError):  # a malformed frame stays a FrameError
         pp.unpack_end_pose_feedback_part(frame(0x2A2, bytes(4)))
+
+
+def test_packing_a_held_orientation_again_gives_the_same_frames() -> None:
+    """_pack_pose reuses the last angles' wire integers (a stream holds its orientation): the
+    frames equal those packed from scratch, for targets and feedback alternating, and a
+    non-finite angle after a cached one is still refused."""
+    poses = [
+        pp.EndPose(0.25 + 1e-4 * k, -0.01 * k, 0.3, 1.0 + (k // 3) * 0.1, -0.5, 3.2)
+        for k in range(9)
+    ]
+    for pose in poses:
+        for pack, ids in (
+            (pp.pack_end_pose_ctrl, pp.END_POSE_CTRL_IDS),
+            (pp.pack_end_pose_feedback, pp.END_POSE_FEEDBACK_IDS),
+        ):
+            x, y, z, rx, ry, rz = pp.end_pose_to_raw(pose)
+            expected = [struct.pack(">ii", *pair) for pair in ((x, y), (z, rx), (ry, rz))]
+            frames = pack(pose)
+            assert [m.arbitration_id for m in frames] == list(ids)
+            assert [bytes(m.data) for m in frames] == expected
+    with pytest.raises(ValueError, match="rx_rad"):
+        pp.pack_end_pose_ctrl(dataclasses.replace(poses[-1], rx_rad=math.nan))

@@ -114,7 +114,7 @@ def test_blob_patch_is_the_plain_formula(
             s, blob_darkening_fraction=fractions[0], blob_ring_darkening_fraction=fractions[1]
         )
     renderer = TactileRenderer(s, np.random.default_rng(4))
-    image = renderer._bank[0].copy()
+    image = renderer._background.bank[0].copy()
     renderer._draw_blob(image, blob)
     v, u = np.mgrid[0 : image.shape[0], 0 : image.shape[1]].astype(np.float32)
     du, dv = u - np.float32(blob.x_px), v - np.float32(blob.y_px)
@@ -131,7 +131,7 @@ def test_blob_patch_is_the_plain_formula(
     ring = np.exp(np.square((d - (r - ring_w)) / ring_w) * -2.0)
     shade = ring * s.blob_ring_darkening_fraction + s.blob_darkening_fraction
     factor = 1.0 - coverage * renderer._film_alpha * shade
-    expected = np.rint(np.clip(renderer._bank[0] * factor[..., None], 0.0, 255.0))
+    expected = np.rint(np.clip(renderer._background.bank[0] * factor[..., None], 0.0, 255.0))
     np.testing.assert_array_equal(image, expected.astype(np.uint8))
 
 

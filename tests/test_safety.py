@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from swabd.app.registry import load
+from swabd.control.limits import arm_tcp_limits
 from swabd.control.safety import ArmTracking, SafetyInputs, SafetySettings, SafetySupervisor
 from swabd.core.config import ConfigError, parse_section
 from swabd.core.faults import FaultCode, escalates_during_retract, stops_at_once
@@ -628,3 +630,58 @@ def test_a_blob_repeating_while_the_arm_moves_in_contact_is_a_stale_camera(
     assert all(v.code is None for v in run(fresh, 0.0002))
     free = settings.still_blob_min_force_n / 2
     assert all(v.code is None for v in run([a, b] * steps, 0.0002, force_n=free))
+
+
+def _reversal(
+    settings: SafetySettings, arm_accel_mps2: float, follows: bool = True
+) -> list[tuple[int, str]]:
+    """An inserting arm (50 mm/s) reversed by a surge's back-off at 3 m/s^2 to -60 mm/s, as
+    [motion] surge_linear_acceleration_mps2 asks; the arm answers its delayed command through
+    a first-order lag whose step is clipped at ``arm_accel_mps2`` (hal_sim's ArmModel), or
+    (``follows`` False) keeps its 50 mm/s. (cycle, fault) of each faulting cycle."""
+    limit_mps2 = arm_tcp_limits(load(ROOT / "config.toml").arm)[1]
+    tracking = ArmTracking(settings, PERIOD_S, limit_mps2)
+    delay = round(settings.arm_response_delay_s / PERIOD_S)
+    alpha = 1.0 - math.exp(-PERIOD_S / settings.arm_velocity_time_constant_s)
+    commands: list[float] = []
+    arm_mps, faults = 0.05, []
+    for k in range(60):
+        commands.append(max(0.05 - 3.0 * PERIOD_S * max(k - 5, 0), -0.06))
+        delayed = commands[max(len(commands) - 1 - delay, 0)]
+        if follows:
+            step = alpha * (delayed - arm_mps)
+            arm_mps += max(-arm_accel_mps2 * PERIOD_S, min(arm_accel_mps2 * PERIOD_S, step))
+        fault = tracking.check(
+            healthy(
+                last_command=("velocity", np.array([commands[-1], 0.0, 0.0])),
+                arm_velocity_mps=np.array([arm_mps, 0.0, 0.0]),
+            )
+        )
+        if fault:
+            faults.append((k, fault))
+    return faults
+
+
+def test_a_reversal_faster_than_the_arm_can_follow_is_no_tracking_fault(
+    settings: SafetySettings,
+) -> None:
+    """The tracking model's velocity changes no faster than the arm's own acceleration limit
+    ([arm] tcp_max_accel_mps2 x speed_percent): an arm reversing at its limit under a 3 m/s^2
+    command follows as it physically can (the pure lag ran up to 49 mm/s ahead of it)."""
+    limit_mps2 = arm_tcp_limits(load(ROOT / "config.toml").arm)[1]
+    assert limit_mps2 < 3.0  # the command is faster than the arm: the case this is about
+    assert _reversal(settings, limit_mps2) == []
+
+
+def test_an_arm_slower_than_its_limit_or_stalled_still_faults_tracking(
+    settings: SafetySettings,
+) -> None:
+    """The limit bounds the model, not the check: an arm at half its acceleration limit, or
+    one that ignores the reversal, faults, on a cycle where tracking_max_cycles were beyond."""
+    limit_mps2 = arm_tcp_limits(load(ROOT / "config.toml").arm)[1]
+    for faults in (_reversal(settings, 0.5 * limit_mps2), _reversal(settings, 0.0, False)):
+        assert faults, "an arm that does not follow must fault"
+        first_cycle, reason = faults[0]
+        assert "arm not following" in reason
+        assert f"for {settings.tracking_max_cycles} cycles" in reason
+        assert first_cycle < 20  # within ~0.1 s of the reversal's start (cycle 5)

@@ -151,7 +151,7 @@ def test_watchdog_pings_through_a_stall_fault_retract_hold_and_restart(
         )
         watchdog.watch(first.proc.pid)
         op = Operator(first.socket)
-        for _attempt in range(3):  # a stall on this shared VM may end one early (in HOLD)
+        for attempt in range(1, 4):  # a stall on this shared VM may end one early (in HOLD)
             assert _phase(op, ("idle",), 30.0, watchdog) == "idle"
             assert watchdog.armed and watchdog.pings, "READY=1 then WATCHDOG=1 expected"
             _start(op)
@@ -160,7 +160,9 @@ def test_watchdog_pings_through_a_stall_fault_retract_hold_and_restart(
                 break
             # ended early: only by a stall's fault, and as the fault table says
             assert phase == "hold", phase
-            assert_stalled_safely(config, wait_held_outcome(config, first.log_path(), serve.paths))
+            assert_stalled_safely(
+                config, wait_held_outcome(config, first.log_path(), serve.paths, attempt)
+            )
             assert op.request("reset")["ok"]
         assert phase in ("insert", "sample"), phase
         # a stall of the whole daemon while it moves: its deadlines are missed (a fault whose
@@ -171,9 +173,14 @@ def test_watchdog_pings_through_a_stall_fault_retract_hold_and_restart(
         assert _phase(op, ("hold",), 30.0, watchdog) == "hold"
         state = _state(cwd)
         assert state["state"] == "fault"
-        assert state["code"] in ("deadline", "arm_stale", "pump_stale", "frame_stale"), state
+        # (or the arm link's: the stopped daemon read no CAN frame either, and past the 50 ms
+        # feedback timeout the driver names the bus dead; CI: 'no frame for 0.053 s')
+        stall_codes = ("deadline", "arm_stale", "pump_stale", "frame_stale", "arm_link")
+        assert state["code"] in stall_codes, state
         # and the fault table's reaction to it: out of the mouth, or held where it stopped
-        assert_stalled_safely(config, wait_held_outcome(config, first.log_path(), serve.paths))
+        assert_stalled_safely(
+            config, wait_held_outcome(config, first.log_path(), serve.paths, attempt)
+        )
         time.sleep(3 * watchdog.interval_s)  # HOLD with that fault latched: still pinged
         assert first.proc.poll() is None and not watchdog.kills, watchdog.kills
         assert watchdog.worst_gap_s <= watchdog.interval_s

@@ -22,13 +22,15 @@ import numpy as np
 
 from drivers.camera import OpenCvCamera
 from hal_sim.camera_source import write_tactile_video
+from hal_sim.patient import nominal_patient
 from hal_sim.world import SimWorld
 from swabd.app.registry import Config
+from swabd.calibration.arm_lag import ArmLagResult, measure_arm_lag
 from swabd.calibration.files import load_force
 from swabd.control.cycle import STAGES, CycleRecord
 from swabd.control.loop import RealTimeLoop, RunningStats, prepare_process
 from swabd.core.hal import Camera
-from swabd.evaluation.simulate import Episode
+from swabd.evaluation.simulate import Episode, attach_stepped_piper
 from swabd.log.schemas import CYCLE_FIELDS
 from swabd.log.topics import TOPIC_CYCLE
 from swabd.log.writer import LogWriter
@@ -237,6 +239,35 @@ def bench_loop(config: Config, seconds: float) -> LoopBench:
     }
 
 
+def bench_arm_lag(config: Config, seed: int = 1) -> ArmLagResult:
+    """`swabd bench arm-lag` against the simulated Piper: the daemon's driver (stepped, its
+    [arm] follower_lag_s as configured) on the simulated controller, no patient in reach
+    (the arm at home, 0.2 m before the mouth, moves away from it)."""
+    world = SimWorld(config.sim, nominal_patient(config.sim), np.random.default_rng(seed))
+    _link, arm = attach_stepped_piper(world, config.arm)
+    arm.open()
+    arm.activate()
+    period_s = config.cycle.period_s
+    world.advance(0.1)
+    arm.enable()
+    deadline_s = world.time_s + config.arm.enable_timeout_s
+    while not ((state := arm.state()) is not None and state.enabled):
+        if world.time_s > deadline_s:
+            raise RuntimeError(f"arm-lag: the simulated arm did not enable ({arm.link_fault()})")
+        world.advance(world.time_s + period_s)
+    try:
+        return measure_arm_lag(
+            arm,
+            lambda: world.time_s,
+            world.advance,
+            period_s,
+            config.arm.follower_lag_s,
+            config.safety.arm_response_delay_s,
+        )
+    finally:
+        arm.close()
+
+
 def run_cli(
     config: Config,
     what: str,
@@ -248,6 +279,23 @@ def run_cli(
 ) -> int:
     if extractor:  # --extractor: override [tactile] extractor (the model loads as configured)
         config = config.replace("tactile", extractor=extractor)
+    if what == "arm-lag":
+        lag = dataclasses.asdict(bench_arm_lag(config, seed))
+        if not as_json:
+            print(
+                f"follower lag {lag['follower_lag_s'] * 1e3:.1f} ms ([arm] follower_lag_s = "
+                f"{lag['lead_s']}): ramp lag {lag['ramp_lag_s'] * 1e3:.1f} ms - dead time "
+                f"{lag['dead_time_s'] * 1e3:.1f} ms - hold {lag['hold_lag_s'] * 1e3:.1f} ms "
+                f"+ lead; ramp error {lag['ramp_error_m'] * 1e3:.3f} mm"
+            )
+            print(
+                f"velocity step: delay {lag['velocity_delay_s'] * 1e3:.0f} ms + lag "
+                f"{lag['velocity_time_constant_s'] * 1e3:.0f} ms; with the tracking model's "
+                f"delay {lag['response_delay_s'] * 1e3:.0f} ms: lag "
+                f"{lag['velocity_time_constant_at_delay_s'] * 1e3:.0f} ms"
+            )
+        print(json.dumps({k: round(v, 6) for k, v in lag.items()}))
+        return 0
     if what == "loop":
         loop = bench_loop(config, seconds)
         if not as_json:

@@ -28,11 +28,14 @@ from swabd.app.locate import run_cli as locate_cli
 from swabd.app.loopback import run_cli as loopback_cli
 from swabd.app.registry import Config, load, load_section
 from swabd.app.soak import run_cli as soak_cli
+from swabd.app.tactile import add_parser as add_tactile
+from swabd.app.tactile import run_cli as tactile_cli
 from swabd.core.config import ConfigError
 from swabd.core.errors import DataError, SwabdError, exit_status
 from swabd.evaluation.compliance import run_cli as compliance_cli
 from swabd.evaluation.simulate import run_cli as sim_cli
 from swabd.evaluation.sweep import run_cli as sweep_cli
+from swabd.sensing.tactile import EXTRACTORS
 from swabd.sensing.tactile_fcn import check_model
 
 
@@ -144,7 +147,9 @@ def _parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks that print numbers")
     _add_config(bench)
     bench.add_argument(
-        "what", choices=("cycle", "loop"), help="cycle: compute time; loop: period error"
+        "what",
+        choices=("cycle", "loop", "arm-lag"),
+        help="cycle: compute time; loop: period error; arm-lag: the arm's following lag",
     )
     bench.add_argument("--seconds", type=float, default=10.0, help="loop: seconds per run")
     bench.add_argument("--cycles", type=int, default=5000, help="at least this many cycles")
@@ -152,7 +157,7 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true", help="only the JSON line")
     bench.add_argument(
         "--extractor",
-        choices=("classical", "fcn"),
+        choices=EXTRACTORS,
         help="contact extractor (default: [tactile] extractor)",
     )
 
@@ -172,6 +177,8 @@ def _parser() -> argparse.ArgumentParser:
     _add_config(check)
 
     add_locate(sub, _add_config)
+
+    add_tactile(sub, _add_config)  # record, render, export, import, evaluate
 
     log_commands.add_parser(sub, _add_config)  # swabd log info|plot|export|replay|recover
     return parser
@@ -233,6 +240,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return calibrate_cli(_load(args.config), args)
         if args.command == "locate":
             return locate_cli(_load(args.config), args)
+        if args.command == "tactile":
+            return tactile_cli(_load(args.config), args)
         if args.command == "log":
             return log_commands.run_cli(args)
     except SwabdError as exc:  # bad input or a failed device: its one line (it names itself)

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.piper import PiperSettings
 from hal_sim.locator import SimMouthLocator
 from hal_sim.serve import ServeHandle, start_serve
 from hal_sim.settings import SimSettings
@@ -45,10 +46,15 @@ class SimServeSections(Sections):
 
     sim: SimSettings
     position: PositionSettings
+    arm: PiperSettings  # the arm's own TCP limits, which the emulated controller keeps
 
 
 def start(
-    sim: SimSettings, position: PositionSettings, seed: int, real_time_factor: float
+    sim: SimSettings,
+    position: PositionSettings,
+    seed: int,
+    real_time_factor: float,
+    arm: PiperSettings,
 ) -> ServeHandle:
     """hal_sim's serve in this process, its locators running the daemon's detection."""
 
@@ -57,7 +63,8 @@ def start(
     ) -> SimMouthLocator[FrameDetection | Rejection]:
         return SimMouthLocator(world, position, GivenLandmarkDetection(position), rng)
 
-    return start_serve(sim, make_locator, seed, real_time_factor)
+    tcp_limits = (arm.tcp_max_speed_mps, arm.tcp_max_accel_mps2)
+    return start_serve(sim, make_locator, seed, real_time_factor, tcp_limits)
 
 
 def write_paths(path: str | Path, paths: dict[str, Any]) -> None:
@@ -94,7 +101,7 @@ def run_cli(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     try:
-        handle = start(config.sim, config.position, args.seed, args.real_time_factor)
+        handle = start(config.sim, config.position, args.seed, args.real_time_factor, config.arm)
     except (OSError, ValueError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from swabd.control.avf import AvfController, AvfOutput, AvfSettings
 from swabd.control.hold import CompliantHolder, StopRecovery
+from swabd.control.limits import ArmLimits, arm_tcp_limits
 from swabd.control.motion import CommandInterface, Motion, MotionSettings, SmoothedCommand
 from swabd.control.safety import SafetyInputs, SafetySettings, SafetySupervisor, SafetyVerdict
 from swabd.control.sequencer import (
@@ -137,6 +138,8 @@ class CycleConfig(Protocol):
     def safety(self) -> SafetySettings: ...
     @property
     def sequencer(self) -> SequencerSettings: ...
+    @property
+    def arm(self) -> ArmLimits: ...  # the arm's own limits: the tracking model's acceleration
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,7 +187,7 @@ class Cycle:
         self.perception = Perception(config.tactile, config.force, calibration, camera_settings)
         self.avf = AvfController(config.avf)
         self.motion = Motion(config.motion, self.period_s)
-        self.safety = SafetySupervisor(config.safety, self.period_s)
+        self.safety = SafetySupervisor(config.safety, self.period_s, arm_tcp_limits(config.arm)[1])
         self.sequencer = Sequencer(config.sequencer, calibration.offset_for_force_px, grip)
         self.recovery = StopRecovery(config.safety)  # HOLD: a stop's cause cleared -> retract
         self.holder = CompliantHolder(config.safety)  # HOLD in the mouth: a softer holder

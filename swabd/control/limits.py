@@ -32,6 +32,28 @@ class LimitSections(Protocol):
     def sequencer(self) -> SequencerSettings: ...
     @property
     def motion(self) -> MotionSettings: ...
+    @property
+    def arm(self) -> ArmLimits: ...
+
+
+class ArmLimits(Protocol):
+    """The arm's own limits ([arm], drivers/piper.py's PiperSettings)."""
+
+    @property
+    def speed_percent(self) -> int: ...
+    @property
+    def tcp_max_speed_mps(self) -> float: ...
+    @property
+    def tcp_max_accel_mps2(self) -> float: ...
+    @property
+    def motion_limit_margin(self) -> float: ...
+
+
+def arm_tcp_limits(arm: ArmLimits) -> tuple[float, float]:
+    """The arm's own TCP (speed m/s, acceleration m/s^2) as it runs: its limits at 100 %
+    scaled by its speed percentage (the rule below and the supervisor's tracking model)."""
+    scale = arm.speed_percent / 100.0
+    return arm.tcp_max_speed_mps * scale, arm.tcp_max_accel_mps2 * scale
 
 
 def check_limits(config: LimitSections) -> None:
@@ -82,6 +104,34 @@ def check_limits(config: LimitSections) -> None:
         "safety.speed_limit_outside_mps",
         safety.speed_limit_outside_mps,
     )
+    # the arm follows the planned trajectory: its own limits, scaled by its speed percentage,
+    # exceed the smoother's by the margin (else it lags and the tracking check trips)
+    arm = config.arm
+    speed_mps, accel_mps2 = arm_tcp_limits(arm)
+    for arm_key, arm_limit, scaled, motion_key, motion_limit in (
+        (
+            "tcp_max_speed_mps",
+            arm.tcp_max_speed_mps,
+            speed_mps,
+            "max_linear_velocity_mps",
+            motion.max_linear_velocity_mps,
+        ),
+        (
+            "tcp_max_accel_mps2",
+            arm.tcp_max_accel_mps2,
+            accel_mps2,
+            "max_linear_acceleration_mps2",
+            motion.max_linear_acceleration_mps2,
+        ),
+    ):
+        needed = arm.motion_limit_margin * motion_limit
+        if scaled < needed * (1.0 - 1e-9):
+            raise ConfigError(
+                f"arm.speed_percent = {arm.speed_percent}: the arm's {arm_key} = {arm_limit} "
+                f"scaled to {scaled:g} is below arm.motion_limit_margin = "
+                f"{arm.motion_limit_margin} x motion.{motion_key} = {motion_limit} "
+                f"({needed:g}): the arm could not follow the planned trajectory"
+            )
     # pressures: the setpoints lie inside the bands the supervisor faults outside of
     for key, band in (
         ("gripper_kpa", "gripper_band_kpa"),

@@ -339,12 +339,17 @@ class SafetyVerdict:
 
 
 class SafetySupervisor:
-    def __init__(self, settings: SafetySettings, period_s: float) -> None:
+    def __init__(
+        self, settings: SafetySettings, period_s: float, arm_max_accel_mps2: float = math.inf
+    ) -> None:
+        """``arm_max_accel_mps2``: the arm's own TCP acceleration limit as it runs ([arm]
+        tcp_max_accel_mps2 x speed_percent, swabd/control/limits.py arm_tcp_limits); the
+        tracking model's velocity changes no faster (inf: a pure lag)."""
         self.settings = settings
         self.latched = ""  # first fault reason, until reset()
         self.latched_code: FaultCode | None = None
         self.escalated = ""  # the fault that stopped a safe retract
-        self.tracking = ArmTracking(settings, period_s)
+        self.tracking = ArmTracking(settings, period_s, arm_max_accel_mps2)
         self._last_force_n = math.nan
         self.force_rate_n_s = 0.0  # smoothed rate of the estimated force magnitude
         self.fault_count = 0
@@ -731,7 +736,8 @@ def _non_finite_arm_input(x: SafetyInputs) -> str:
 
 
 class _DelayedLag:
-    """y follows u(t - delay) through a first-order lag; a fixed ring buffer, no growth."""
+    """y follows u(t - delay) through a first-order lag whose rate is at most ``max_rate`` (per
+    second, on the vector's norm); a fixed ring buffer, no growth."""
 
     def __init__(self, delay_cycles: int) -> None:
         self._ring = np.zeros((max(delay_cycles, 1), 3))
@@ -742,11 +748,17 @@ class _DelayedLag:
         self._ring[:] = value
         self.y = np.array(value, dtype=float)
 
-    def update(self, u: NDArray[np.float64], dt_s: float, tau_s: float) -> NDArray[np.float64]:
+    def update(
+        self, u: NDArray[np.float64], dt_s: float, tau_s: float, max_rate: float = math.inf
+    ) -> NDArray[np.float64]:
         delayed = self._ring[self._index].copy()
         self._ring[self._index] = u
         self._index = (self._index + 1) % len(self._ring)
-        self.y += (delayed - self.y) * (1.0 - math.exp(-dt_s / tau_s))
+        step = (delayed - self.y) * (1.0 - math.exp(-dt_s / tau_s))
+        size, max_step = vec.norm(step), max_rate * dt_s
+        if size > max_step:  # the arm cannot change its velocity faster than its limit
+            step *= max_step / size
+        self.y += step
         return self.y
 
 
@@ -757,10 +769,21 @@ class ArmTracking:
     arm that ignores its commands makes the measured velocity (velocity mode) or position
     (pose mode) leave the model by more than the tolerance, for ``tracking_max_cycles``
     cycles in a row. Reset on every mode change and whenever nothing moves.
+
+    In velocity mode the lag's velocity changes at most at the arm's own acceleration limit
+    (``arm_max_accel_mps2``): a command that changes faster (a surge's back-off reversing an
+    inserting arm at 3 m/s^2 against the Piper's 1 m/s^2) is followed as fast as the arm
+    physically can, not faster; an arm slower than its limit, stalled or running away still
+    leaves the model.
     """
 
-    def __init__(self, settings: SafetySettings, period_s: float) -> None:
+    def __init__(
+        self, settings: SafetySettings, period_s: float, arm_max_accel_mps2: float = math.inf
+    ) -> None:
+        if not arm_max_accel_mps2 > 0.0:  # also NaN: a model that never moves faults every arm
+            raise ValueError(f"arm_max_accel_mps2 = {arm_max_accel_mps2}: must be > 0")
         self.s = settings
+        self.arm_max_accel_mps2 = arm_max_accel_mps2
         delay_cycles = round(settings.arm_response_delay_s / period_s)
         self._model = _DelayedLag(delay_cycles)
         self.reset()
@@ -795,9 +818,12 @@ class ArmTracking:
             # were beyond the normal one, and counting them against the retract's wider one
             # escalated every lagging retract to a stop one cycle after it began
             self._retracting, self._over, self._history = x.retracting, 0, 0
-        tau = s.arm_velocity_time_constant_s if mode == "velocity" else s.arm_pose_time_constant_s
         dt = min(max(x.dt_s, s.tracking_dt_min_s), s.tracking_dt_max_s)
-        model = self._model.update(command, dt, tau)
+        if mode == "velocity":
+            tau = s.arm_velocity_time_constant_s
+            model = self._model.update(command, dt, tau, self.arm_max_accel_mps2)
+        else:
+            model = self._model.update(command, dt, s.arm_pose_time_constant_s)
         self.error = vec.norm(measured - model)
         tolerance = (
             s.tracking_velocity_tolerance_mps

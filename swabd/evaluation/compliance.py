@@ -21,6 +21,7 @@ from typing import TypedDict
 
 import numpy as np
 
+from drivers.piper import velocity_noise_mps
 from swabd.calibration.files import load_force
 from swabd.control.sequencer import Phase, TaskMode
 from swabd.core.transforms import rotvec_to_matrix
@@ -43,8 +44,12 @@ SETTLE_S = 1.0  # COMPLY running before the first touch (blob filter and AVF set
 TOUCH_S = 0.6  # a touch holds its force this long
 AFTER_S = 0.4  # the arm's motion is measured until this long after the hand lets go
 REST_S = 0.2  # then the arm must be still this long before the next touch ...
-STILL_MPS = 1e-3  # ... below this speed (the simulated feedback's noise is 0.2 mm/s), so a
-# touch's travel is its own, not the end of the previous one's (the AVF settles in ~D/S)
+# ... below STILL_NOISE_MULTIPLE x the measured velocity's noise at rest, per axis
+# (drivers.piper.velocity_noise_mps of the simulated feedback's position noise: 1.63 mm/s by
+# default), so a touch's travel is its own, not the end of the previous one's (the AVF settles
+# in ~D/S). 4: the noise's norm (3 axes) exceeds 4 sigma in ~0.1 % of samples, so a resting
+# arm is seen still within a few REST_S; a threshold at the ideal arm's 1 mm/s never was.
+STILL_NOISE_MULTIPLE = 4.0
 MAX_RUN_S = 150.0  # the whole scripted run, simulated time
 MIN_TRAVEL_M = 0.5e-3  # travel that counts as moved: ~50x the arm feedback noise
 MAX_DIRECTION_ERROR_DEG = 30.0
@@ -90,10 +95,21 @@ class Touch:
         return self.travel_m >= MIN_TRAVEL_M and self.direction_error_deg <= MAX_DIRECTION_ERROR_DEG
 
 
+def still_speed_mps(config: EpisodeConfig) -> float:
+    """The speed below which the arm counts as still: a multiple of its measured velocity's
+    noise at rest (the driver's estimator on the simulated feedback)."""
+    arm = config.sim.arm
+    noise = velocity_noise_mps(
+        config.arm, arm.feedback_position_noise_m, 1.0 / arm.feedback_rate_hz
+    )
+    return STILL_NOISE_MULTIPLE * noise
+
+
 def run_scenario(config: EpisodeConfig, seed: int) -> ComplianceReport:
     """One seeded compliance run: per direction, touches of rising force until one moves the
     arm the right way (then the next direction); the task ends when the script does."""
     config = config.replace("sequencer", compliance_duration_s=MAX_RUN_S)
+    still_mps = still_speed_mps(config)
     episode = Episode(config, load_force(config), seed, 0, task_mode=TaskMode.COMPLIANCE)
     plan = [(name, level) for name in DIRECTIONS for level in TOUCH_LEVELS_N]
     touches: list[Touch] = []
@@ -121,7 +137,7 @@ def run_scenario(config: EpisodeConfig, seed: int) -> ComplianceReport:
             if not remaining:
                 episode.cycle.sequencer.finish_compliance()
                 return
-            if float(np.linalg.norm(record.arm.velocity_mps)) >= STILL_MPS:
+            if float(np.linalg.norm(record.arm.velocity_mps)) >= still_mps:
                 still_since_s = math.nan
             elif math.isnan(still_since_s):
                 still_since_s = t

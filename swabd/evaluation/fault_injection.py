@@ -19,14 +19,14 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, TypedDict
+from typing import TYPE_CHECKING, TypedDict, cast
 
 import numpy as np
 
 from protocols import pump as proto
 from swabd.control.cycle import STAGES
 from swabd.core.device import DeviceWrapper
-from swabd.core.hal import ArmState, MouthPose, PumpState, TactileFrame
+from swabd.core.hal import Arm, ArmState, MouthPose, PumpState, TactileFrame
 
 if TYPE_CHECKING:
     from hal_sim.devices import SimArm, SimCamera, SimDevices, SimPumps
@@ -488,7 +488,7 @@ class FaultyArm(DeviceWrapper):
     ``arm_nan_feedback`` every state it delivers has the planned field(s) NaN (the hal's
     ArmState does not rule it out: a driver's bug, a filter dividing by a zero step)."""
 
-    def __init__(self, inner: SimArm, injector: FaultInjector) -> None:
+    def __init__(self, inner: Arm, injector: FaultInjector) -> None:
         super().__init__(inner)
         self._inner = inner
         self._inj = injector
@@ -501,7 +501,7 @@ class FaultyArm(DeviceWrapper):
     def link_fault(self) -> str:
         if self._kind() == "can_bus_off":
             return "arm CAN bus is in error state (bus off)"
-        return ""
+        return self._inner.link_fault()
 
     def state(self) -> ArmState | None:
         kind = self._kind()
@@ -541,7 +541,12 @@ class FaultyArm(DeviceWrapper):
         if kind in ("can_bus_off", "arm_not_following"):
             return False  # dropped: the arm's own command timeout brings it to rest
         spike = kind == "arm_lag_spike" and self._inj.time_s < self._inj.onset_s + LAG_SPIKE_FOR_S
-        self._inner.extra_delay_s = LAG_SPIKE_S if spike else 0.0
+        lag_s = LAG_SPIKE_S if spike else 0.0
+        piper = self._inj.world.piper
+        if piper is not None:  # the simulated Piper: the bus's host-to-arm transport
+            piper.extra_delay_s = lag_s
+        else:
+            cast("SimArm", self._inner).extra_delay_s = lag_s
         return True
 
 

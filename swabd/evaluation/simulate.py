@@ -34,9 +34,11 @@ from typing import Any, Protocol, Self, TypedDict
 
 import numpy as np
 
+from drivers.piper import PiperArm, PiperSettings
 from hal_sim.devices import make_devices
 from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import random_patient
+from hal_sim.piper_controller import SteppedPiper
 from hal_sim.renderer import BlobTruth
 from hal_sim.settings import SimSettings
 from hal_sim.swab import random_swab
@@ -69,6 +71,21 @@ WARM_UP_S = 0.2  # devices streaming before the start command (the sampling is t
 AFTERMATH_S = 0.5  # with an injected fault, the world is watched this long after DONE/HOLD
 
 
+def attach_stepped_piper(world: SimWorld, arm: PiperSettings) -> tuple[SteppedPiper, PiperArm]:
+    """The daemon's own Piper driver (stepped: no threads) against the simulated Piper
+    controller, attached to ``world``'s arm and clock: the arm every episode, the arm-lag
+    bench and the tests drive, wired one way."""
+    link = SteppedPiper(
+        world.settings.arm,
+        world.arm,
+        arm.bitrate_bps,
+        lambda: world.time_s,
+        (arm.tcp_max_speed_mps, arm.tcp_max_accel_mps2),
+    )
+    world.attach_piper(link)
+    return link, PiperArm(arm, link.host, lambda: world.time_s, stepped=True)
+
+
 class EpisodeConfig(CycleConfig, CalibrationConfig, Protocol):
     """The sections a simulated episode reads (its cycle, calibrations, world, locator and
     log); the app's ``Config`` has them all, and pickles (the episodes of ``--jobs``)."""
@@ -81,6 +98,9 @@ class EpisodeConfig(CycleConfig, CalibrationConfig, Protocol):
 
     @property
     def log(self) -> LogSettings: ...
+
+    @property
+    def arm(self) -> PiperSettings: ...  # the daemon's Piper driver, which the episodes drive
 
     def replace(self, name: str, **changes: Any) -> Self:
         """A copy with fields of section ``name`` changed (the compliance scenario)."""
@@ -267,7 +287,9 @@ class Episode:
         self.patient = random_patient(config.sim, rng)
         self.swab = random_swab(config.sim, rng)  # this episode's swab, and its first grip
         self.world = SimWorld(config.sim, self.patient, rng, self.swab)
-        self.devices = make_devices(self.world, rng)
+        world = self.world
+        self.piper, self.piper_arm = attach_stepped_piper(world, config.arm)
+        self.devices = make_devices(world, rng, self.piper_arm)
         self.mouth_detector = GivenLandmarkDetection(config.position)
         self.locator = SimMouthLocator(self.world, config.position, self.mouth_detector, rng)
         self.injector = None

@@ -69,6 +69,35 @@ from swabd.sensing.blob import BlobMeasurement, ContactStatus, no_blob
 NAN = float("nan")
 #: Inference backends of the fcn extractor (swabd/sensing/tactile_fcn.py).
 BACKENDS = ("opencv", "onnxruntime")
+#: The contact extractors [tactile] extractor names (swabd/sensing/tactile_fcn.py builds them).
+EXTRACTORS = ("classical", "fcn", "colour")
+
+
+@settings_class(slots=True)
+class ColourSettings:
+    """[tactile.colour]: the colour-difference extractor (swabd/sensing/tactile_colour.py)."""
+
+    change_min_fraction: float = param(
+        "smallest relative colour change that counts as contact", min=0.005, max=1.0
+    )
+    noise_sigmas: float = param("detection threshold above the film's noise", min=1.0, max=100)
+    blur_sigma_px: float = param("smoothing of the change before the boundary", min=0.0, max=10)
+    edge_level_fraction: float = param(
+        "boundary level between the surroundings and the ring's peak", min=0.05, max=0.95
+    )
+    annulus_gap_px: float = param("unpressed annulus: gap beyond the candidate", min=0, max=100)
+    annulus_width_px: float = param("unpressed annulus: width", min=1.0, max=100.0)
+    annulus_max_disturbed_fraction: float = param(
+        "annulus share above the threshold before the blob's surroundings are not at rest",
+        min=0.0,
+        max=1.0,
+    )
+    min_coverage_fraction: float = param(
+        "share of directions whose boundary, and the opposite one, is seen", min=0.05, max=1.0
+    )
+    min_confidence_fraction: float = param(
+        "confidence below which the centre is INVALID", min=0.0, max=1.0
+    )
 
 
 @settings_class(slots=True)
@@ -79,6 +108,10 @@ class TactileSettings:
     image_height_px: int = param("expected image height", min=16, max=4096)
     sensing_centre_px: tuple[float, float] = param("sensing-area centre (u, v)")
     sensing_radius_px: float = param("sensing-area radius", min=4.0, max=4096.0)
+    sensing_polygon_px: tuple[tuple[float, float], ...] = param(
+        "the sensing area as a polygon of (u, v) vertices within the circle ([]: the circle)"
+    )
+    sensing_mask_file: str = param("the sensing area as a mask image, white = film ('': none)")
     mask_margin_px: float = param("sensing-area erosion before detection", min=0.0, max=200.0)
     coarse_step_px: int = param("subsampling of the coarse detection", min=1, max=16)
     replay_ring_frames: int = param(
@@ -118,12 +151,13 @@ class TactileSettings:
     filter_gate_chi2: float = param("Mahalanobis gate (chi-square, 3 dof)", min=0.1, max=1e6)
     filter_max_gated: int = param("consecutive gated measurements before re-init", min=1, max=100)
     filter_valid_max_age_s: float = param("max age of the last good measurement", min=0, max=10)
-    extractor: str = param("contact extractor", choices=("classical", "fcn"))
+    extractor: str = param("contact extractor", choices=EXTRACTORS)
     fcn_model_file: str = param("ONNX model of the fcn extractor ('': the shipped one)")
     fcn_backend: str = param("inference backend of the fcn extractor", choices=BACKENDS)
     fcn_min_contrast_fraction: float = param(
         "weakest blob the fcn extractor accepts", min=0.01, max=1.0
     )
+    colour: ColourSettings  # the colour-difference extractor (RGB-lit films)
 
     def validate(self) -> None:
         cu, cv = self.sensing_centre_px
@@ -131,6 +165,11 @@ class TactileSettings:
             raise ConfigError(
                 f"sensing_centre_px = {list(self.sensing_centre_px)}: must lie inside the image "
                 f"(image_width_px x image_height_px = {self.image_width_px}x{self.image_height_px})"
+            )
+        if 0 < len(self.sensing_polygon_px) < 3:
+            raise ConfigError(
+                f"sensing_polygon_px has {len(self.sensing_polygon_px)} vertices: give >= 3, "
+                "or [] for the circle"
             )
         if self.mask_margin_px >= self.sensing_radius_px:
             raise ConfigError(
@@ -295,6 +334,39 @@ class FilmGeometry:
     use_resize: bool  # cv2.resize(INTER_NEAREST) samples exactly frame[::step, ::step]
 
 
+def sensing_area(settings: TactileSettings) -> NDArray[np.uint8] | None:
+    """The sensing area (H x W, 1 = film) when a polygon or a mask image restricts the circle,
+    else None (the circle). A mask that cannot be read, or of another size, is a ConfigError
+    naming the key."""
+    s = settings
+    if not s.sensing_polygon_px and not s.sensing_mask_file:
+        return None
+    h, w = s.image_height_px, s.image_width_px
+    area = np.zeros((h, w), np.uint8)
+    cu, cv = s.sensing_centre_px
+    cv2.circle(area, (round(cu), round(cv)), round(s.sensing_radius_px), 1, -1)
+    if s.sensing_polygon_px:
+        polygon = np.zeros_like(area)
+        points = np.rint(np.asarray(s.sensing_polygon_px, np.float64)).astype(np.int32)
+        cv2.fillPoly(polygon, [points], 1)
+        area &= polygon
+    if s.sensing_mask_file:
+        image = cv2.imread(s.sensing_mask_file, cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise ConfigError(
+                f"tactile.sensing_mask_file = {s.sensing_mask_file!r}: not a readable image"
+            )
+        if image.shape != (h, w):
+            raise ConfigError(
+                f"tactile.sensing_mask_file = {s.sensing_mask_file!r}: is "
+                f"{image.shape[1]}x{image.shape[0]}, the camera's frames are {w}x{h}"
+            )
+        area &= (image > 127).astype(np.uint8)
+    if cv2.countNonZero(area) == 0:
+        raise ConfigError("tactile: the sensing polygon / mask leaves no film inside the circle")
+    return area
+
+
 @functools.lru_cache(maxsize=8)  # one settings in the daemon; a few in tests and tools
 def film_geometry(settings: TactileSettings) -> FilmGeometry:
     """Computed once per settings (~10 ms); shared by every extractor built on them."""
@@ -305,8 +377,18 @@ def film_geometry(settings: TactileSettings) -> FilmGeometry:
     v, u = np.mgrid[0:h, 0:w]
     dist = np.hypot(u - cu, v - cv)
     inner = s.sensing_radius_px - s.mask_margin_px
-    mask = (dist <= inner).astype(np.float32)
-    band = ((dist > inner) & (dist <= s.sensing_radius_px)).astype(np.uint8)
+    area = sensing_area(s)
+    if area is None:  # the circle (the default)
+        mask = (dist <= inner).astype(np.float32)
+        band = ((dist > inner) & (dist <= s.sensing_radius_px)).astype(np.uint8)
+    else:
+        # eroded by the margin: the pixels at least mask_margin_px from anything not film
+        depth = cv2.distanceTransform(area, cv2.DIST_L2, 5)
+        mask = (depth > s.mask_margin_px).astype(np.float32)
+        band = ((area > 0) & (mask == 0)).astype(np.uint8)
+        # the largest centred disc inside the eroded area (a window inside it needs no mask)
+        outside = mask == 0
+        inner = float(dist[outside].min()) - 1.0 if np.any(outside) else inner
     ch, cw = len(range(0, h, step)), len(range(0, w, step))
     mask_c = (np.ascontiguousarray(mask[::step, ::step]) > 0).astype(np.uint8)
     flat = np.flatnonzero(mask_c)

@@ -53,6 +53,7 @@ from swabd.sensing.tactile import (
     TactileSettings,
     film_geometry,
 )
+from swabd.sensing.tactile_colour import ColourContactExtractor
 
 #: The model shipped in the package (``fcn_model_file = ""``).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "contact_fcn.onnx"
@@ -207,6 +208,8 @@ def extractor_factory(
     film_geometry(settings)  # computed now, so the reference's first extractor costs ~1 ms
     if settings.extractor == "classical":
         return lambda reference: ContactExtractor(settings, reference)
+    if settings.extractor == "colour":
+        return lambda reference: ColourContactExtractor(settings, reference)
     model = load_model(settings)
     return lambda reference: FcnContactExtractor(settings, reference, model)
 

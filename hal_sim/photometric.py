@@ -1,0 +1,401 @@
+"""Photometric tactile renderer: the RGB-lit film's deformation as a camera sees it.
+
+The grey model (:mod:`hal_sim.renderer`) draws a contact as a uniform darkening; a real film of
+the GelSight family (CoTac: a thin concave silicone film lit by an RGB light strip) shows its
+*slope*: each strip segment lights the film from its own direction, so a surface tilted towards
+the red segment turns redder and one tilted away darker, and a press is a ring of colour, one
+hue on each side, around a nearly unchanged flat face. This module renders that:
+
+1. **film**: a concave dome (height ``-film_rim_slope * rho^2 / (2 R)``, pixel units), its
+   normals shaded by ``len(light_bgr)`` strips from their azimuths at ``light_elevation_deg``
+   (Lambert + a weak Blinn highlight; each strip brighter on its own side of the film by
+   ``light_falloff_fraction``), plus ambient light, times the vignetting of the shared keys,
+   inside the dark housing. Computed once per settings.
+2. **imprint** (per frame, in a block-aligned patch around the contact): the rear end's outline
+   is the BlobTruth's ellipse times ``1 + sum_k a_k cos(k theta - phi_k)`` (k = 3..5), with a
+   depth ``indent_depth_fraction * r`` that changes linearly across the contact (a tilt), a
+   rounded edge (tanh over ``edge_width_fraction * r``), a halo of film dragged down around it
+   and a small bulge just outside; the normals of dome + imprint are shaded as the film is.
+   A new outline and tilt are drawn for every new contact (after a frame without one, or on
+   :meth:`PhotometricRenderer.new_rear_end`).
+3. **camera**: shot noise (variance ``shot_noise_levels2_per_level`` x level) and read noise
+   (``noise_std_levels``), the auto-gain drift of the shared keys, 8x8 JPEG quantisation
+   (``jpeg_quality``; blocks aligned with the frame's), and a rolling shutter (row ``v`` is
+   exposed ``v * rolling_shutter_line_s`` after row 0: a contact moving between two frames is
+   drawn where it was when each row was exposed; its velocity is estimated from the last two
+   frames).
+
+The truth (:meth:`PhotometricRenderer.pressed_truth` for the last frame) is where the film is
+actually pressed (inside the outline, as drawn with the shutter's shear): the centroid, the
+equivalent radius ``sqrt(area / pi)`` and the ellipse of its second moments.
+
+Speed: as the grey model, the bare film and a bank of its noisy, JPEG-quantised copies are
+built once; per frame only the patch around the contact is shaded, noised and quantised.
+
+Limits: the shading is single-bounce (no interreflection inside the dome, no shadows cast by
+the imprint); the halo is radially symmetric around the outline (no membrane mechanics); the
+background's noise comes from a bank (as the grey model); JPEG runs on the patch alone, on the
+frame's 8x8 grid, with the chroma subsampling of OpenCV's encoder.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .renderer import BlobTruth, DriftingBackground, TactileRenderer
+from .settings import PhotometricSettings, RendererSettings
+
+#: harmonics of the rear end's outline (2 is the ellipse's; 1 would move its centre)
+HARMONICS = (3, 4, 5)
+#: the patch reaches this many halo lengths beyond the outline (exp(-4): < 2 % of the halo)
+HALO_REACH = 4.0
+#: JPEG's block (and the 4:2:0 chroma's 16 px macroblock: the patch is aligned to it)
+BLOCK_PX = 16
+#: frames further apart than this give no velocity for the rolling shutter (a new contact)
+VELOCITY_MAX_DT_S = 0.1
+
+
+@dataclass(frozen=True, eq=False)
+class _PhotoFilm:
+    """The bare film of one settings (read-only arrays, shared by its renderers)."""
+
+    background: np.ndarray  # H x W x 3 float32: the noise-free bare film (BGR levels)
+    vig_alpha: np.ndarray  # H x W float32: vignetting x film coverage
+    housing: np.ndarray  # H x W x 3 float32: (1 - film coverage) x housing colour
+    light_dir: np.ndarray  # K x 3 float32: unit vectors towards each strip
+    half_dir: np.ndarray  # K x 3 float32: Blinn half vectors (view along +z)
+    light_weight: np.ndarray  # H x W x K float32: each strip's colour weight over the film
+
+
+def _lights(p: PhotometricSettings) -> tuple[np.ndarray, np.ndarray]:
+    el = math.radians(p.light_elevation_deg)
+    light = np.array(
+        [
+            (
+                math.cos(el) * math.cos(math.radians(a)),
+                math.cos(el) * math.sin(math.radians(a)),
+                math.sin(el),
+            )
+            for a in p.light_azimuths_deg
+        ],
+        np.float32,
+    )
+    half = light + np.array([0.0, 0.0, 1.0], np.float32)
+    half /= np.linalg.norm(half, axis=1, keepdims=True)
+    return light, half
+
+
+def _shade(
+    p: PhotometricSettings,
+    hx: np.ndarray,
+    hy: np.ndarray,
+    weight: np.ndarray,
+    light: np.ndarray,
+    half: np.ndarray,
+) -> np.ndarray:
+    """BGR radiance (rows x cols x 3, float32) of a surface with slopes (hx, hy) (rows x cols),
+    lit by the strips with colour weights ``weight`` (rows x cols x K): one matrix product per
+    term (every strip at once)."""
+    rows, cols = hx.shape
+    norm = cv2.magnitude(cv2.magnitude(hx, hy), np.ones_like(hx))
+    inv = np.reciprocal(norm)
+    normal = cv2.merge((-hx * inv, -hy * inv, inv))
+    colours = np.asarray(p.light_bgr, np.float32)
+    k = len(colours)
+    if k > 4:  # cv2.transform takes at most 4 channels: the general product
+        flat = normal.reshape(-1, 3)
+        lam = flat @ light.T
+        spec = flat @ half.T if p.specular_fraction > 0.0 else None
+    else:
+        lam = cv2.transform(normal, light).reshape(-1, k)
+        spec = cv2.transform(normal, half).reshape(-1, k) if p.specular_fraction > 0.0 else None
+    np.maximum(lam, 0.0, out=lam)
+    if spec is not None:
+        np.maximum(spec, 0.0, out=spec)
+        spec = cv2.pow(spec, p.specular_exponent)
+        spec *= np.float32(p.specular_fraction)
+        lam += spec
+    lam *= weight.reshape(-1, k)
+    if k == 1:
+        out = lam * colours
+    elif k <= 4:
+        out = cv2.transform(lam.reshape(rows, cols, k), colours.T.copy()).reshape(-1, 3)
+    else:
+        out = lam @ colours
+    out += np.asarray(p.ambient_bgr, np.float32)
+    return out.reshape(rows, cols, 3)
+
+
+@functools.lru_cache(maxsize=8)
+def _photo_film(s: RendererSettings) -> _PhotoFilm:
+    p = s.photometric
+    h, w = s.image_height_px, s.image_width_px
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    cu, cv = s.sensing_centre_px
+    du, dv = u - np.float32(cu), v - np.float32(cv)
+    radius = np.float32(s.sensing_radius_px)
+    dist = np.sqrt(du * du + dv * dv)
+    light, half = _lights(p)
+    weight = np.dstack(
+        [
+            np.maximum(
+                1.0
+                + p.light_falloff_fraction
+                * (du * math.cos(math.radians(a)) + dv * math.sin(math.radians(a)))
+                / radius,
+                0.0,
+            )
+            for a in p.light_azimuths_deg
+        ]
+    ).astype(np.float32)
+    slope = np.float32(p.film_rim_slope) / radius
+    film = _shade(p, -slope * du, -slope * dv, weight, light, half)
+    vig = 1.0 - s.vignetting_fraction * np.minimum(dist / radius, 1.0) ** 2
+    alpha = np.clip((radius - dist) / s.sensing_edge_width_px + 0.5, 0.0, 1.0)
+    vig_alpha = (vig * alpha).astype(np.float32)
+    housing = ((1.0 - alpha)[..., None] * np.asarray(s.housing_bgr, np.float32)).astype(np.float32)
+    background = film * vig_alpha[..., None] + housing
+    out = _PhotoFilm(background, vig_alpha, housing, light, half, weight)
+    for array in (out.background, out.vig_alpha, out.housing, out.light_weight):
+        array.flags.writeable = False
+    return out
+
+
+def photometric_background(settings: RendererSettings) -> np.ndarray:
+    """The noise-free bare film of these settings (H x W x 3 float32, read-only)."""
+    return _photo_film(settings).background
+
+
+@dataclass(frozen=True, slots=True)
+class RearEnd:
+    """One contact's rear-end shape: outline harmonics and tilt (drawn per contact)."""
+
+    amplitudes: tuple[float, ...]  # per harmonic in HARMONICS, fraction of the radius
+    phases_rad: tuple[float, ...]
+    tilt_fraction: float  # depth change from the centre to the outline along tilt_angle
+    tilt_angle_rad: float
+
+
+class PhotometricRenderer:
+    """Renders RGB-lit film images (module docstring); the interface of TactileRenderer."""
+
+    def __init__(self, settings: RendererSettings, rng: np.random.Generator) -> None:
+        self.settings = settings
+        self._rng = rng
+        s, p = settings, settings.photometric
+        self._film = film = _photo_film(settings)
+        self.background = film.background
+        self._encode = (
+            [int(cv2.IMWRITE_JPEG_QUALITY), p.jpeg_quality] if p.jpeg_quality > 0 else None
+        )
+        # standard normals for the patches' noise: a fresh draw costs more than the shading;
+        # a random window of this buffer per frame (a patch is far smaller than the buffer)
+        self._normals = rng.standard_normal(
+            s.image_height_px * s.image_width_px * 3, dtype=np.float32
+        )
+        bank = [self._camera(film.background, 1.0, 0.0) for _ in range(s.noise_bank_size)]
+        self._background = DriftingBackground(settings, bank, rng)
+        self._rear: RearEnd | None = None
+        self._previous: tuple[BlobTruth, float] | None = None
+        self._truth: BlobTruth | None = None
+
+    # -- the camera --------------------------------------------------------------------------
+    def _camera(self, radiance: np.ndarray, gain: float, offset: float) -> np.ndarray:
+        """Sensor (gain, shot and read noise, 8-bit) then MJPEG: uint8 BGR."""
+        s, p = self.settings, self.settings.photometric
+        signal = radiance * np.float32(gain) + np.float32(offset)
+        np.maximum(signal, 0.0, out=signal)
+        var = signal * np.float32(p.shot_noise_levels2_per_level)
+        var += np.float32(s.noise_std_levels**2)
+        size = signal.size
+        if size >= self._normals.size:
+            noise = self._rng.standard_normal(signal.shape, dtype=np.float32)
+        else:
+            start = int(self._rng.integers(self._normals.size - size))
+            noise = self._normals[start : start + size].reshape(signal.shape).copy()
+        noise *= np.sqrt(var)
+        signal += noise
+        out = np.clip(np.rint(signal), 0.0, 255.0).astype(np.uint8)
+        return self._jpeg(out)
+
+    def _jpeg(self, image: np.ndarray) -> np.ndarray:
+        if self._encode is None:
+            return image
+        ok, data = cv2.imencode(".jpg", image, self._encode)
+        if not ok:  # pragma: no cover - OpenCV encodes any uint8 BGR image
+            return image
+        decoded = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        assert decoded is not None  # OpenCV decodes what it encoded
+        return decoded
+
+    def drift(self, time_s: float) -> tuple[float, float]:
+        """The auto-gain drift (gain, offset in grey levels) at ``time_s`` (as the grey model)."""
+        return self._background.drift(time_s)
+
+    # -- the contact ------------------------------------------------------------------------
+    def new_rear_end(self) -> RearEnd:
+        """Draw the next contact's rear-end shape and tilt (seeded by the renderer's rng)."""
+        p = self.settings.photometric
+        rng = self._rng
+        share = rng.dirichlet(np.ones(len(HARMONICS)))
+        total = float(rng.uniform(0.0, p.outline_harmonic_max_fraction))
+        self._rear = RearEnd(
+            tuple(float(total * a) for a in share),
+            tuple(float(x) for x in rng.uniform(0.0, 2.0 * math.pi, len(HARMONICS))),
+            float(rng.uniform(0.0, p.tilt_max_fraction)),
+            float(rng.uniform(0.0, 2.0 * math.pi)),
+        )
+        return self._rear
+
+    def pressed_truth(self) -> BlobTruth | None:
+        """Where the film is pressed in the last frame (None: no contact)."""
+        return self._truth
+
+    def render(self, blob: BlobTruth | None, time_s: float) -> np.ndarray:
+        """One BGR uint8 image (a new array) of the film at ``time_s``."""
+        image = self._background.frame(time_s)
+        gain, offset = self.drift(time_s)
+        self._truth = None
+        if blob is None or blob.r_px <= 0.0:
+            self._rear = None
+            self._previous = None
+            return image
+        if self._rear is None:
+            self.new_rear_end()
+        velocity = (0.0, 0.0)
+        if self._previous is not None:
+            last, last_t = self._previous
+            dt = time_s - last_t
+            if 0.0 < dt <= VELOCITY_MAX_DT_S:
+                velocity = ((blob.x_px - last.x_px) / dt, (blob.y_px - last.y_px) / dt)
+        self._previous = (blob, time_s)
+        self._draw(image, blob, velocity, gain, offset)
+        return image
+
+    def _draw(
+        self,
+        image: np.ndarray,
+        blob: BlobTruth,
+        velocity: tuple[float, float],
+        gain: float,
+        offset: float,
+    ) -> None:
+        s, p = self.settings, self.settings.photometric
+        rear = self._rear
+        assert rear is not None
+        h, w = image.shape[:2]
+        r = blob.r_px
+        q = 1.0 - blob.ellipticity
+        major = r / math.sqrt(q) * (1.0 + sum(rear.amplitudes))
+        reach = major + HALO_REACH * p.halo_width_fraction * r + 2.0
+        line_s = p.rolling_shutter_line_s
+        shear = abs(velocity[0]) + abs(velocity[1])
+        reach += shear * line_s * (2.0 * reach)
+        b = BLOCK_PX
+        x0 = max(math.floor((blob.x_px - reach) / b) * b, 0)
+        y0 = max(math.floor((blob.y_px - reach) / b) * b, 0)
+        x1 = min(math.ceil((blob.x_px + reach) / b) * b, w)
+        y1 = min(math.ceil((blob.y_px + reach) / b) * b, h)
+        if x0 >= x1 or y0 >= y1:
+            return
+        # pixel centres relative to the contact's centre at the capture instant; with a rolling
+        # shutter, row v sees the centre where it was (v - v_c) * line_s later
+        u = np.arange(x0, x1, dtype=np.float32)[None, :]
+        v = np.arange(y0, y1, dtype=np.float32)[:, None]
+        late = (v - np.float32(blob.y_px)) * np.float32(line_s)
+        du = u - (np.float32(blob.x_px) + np.float32(velocity[0]) * late)
+        dv = v - (np.float32(blob.y_px) + np.float32(velocity[1]) * late)
+        c, sn = np.float32(math.cos(blob.angle_rad)), np.float32(math.sin(blob.angle_rad))
+        along = du * c + dv * sn
+        across = dv * c - du * sn
+        rho = np.sqrt(np.float32(q) * along * along + across * across / np.float32(q))
+        # the outline's harmonics: cos(k theta - phi) = Re(z^k e^{-i phi}), z = e^{i theta}
+        z = (along + 1j * across).astype(np.complex64)
+        z /= np.maximum(np.abs(z), np.float32(1e-6))
+        scale = np.ones(rho.shape, np.float32)
+        power = z * z
+        k_now = 2
+        for k, a, ph in zip(HARMONICS, rear.amplitudes, rear.phases_rad, strict=True):
+            while k_now < k:
+                power *= z
+                k_now += 1
+            scale += (
+                np.float32(a) * (power * np.complex64(complex(math.cos(ph), -math.sin(ph)))).real
+            )
+        sdist = rho / scale - np.float32(r)  # ~ signed distance from the outline (px)
+        # depth: the indentation, tilted (linear across the contact), never negative
+        depth0 = np.float32(p.indent_depth_fraction * r)
+        ct, st = math.cos(rear.tilt_angle_rad), math.sin(rear.tilt_angle_rad)
+        tilt = 1.0 + np.float32(rear.tilt_fraction / r) * (
+            du * np.float32(ct) + dv * np.float32(st)
+        )
+        depth = depth0 * np.maximum(tilt, np.float32(0.1))
+        edge = np.float32(p.edge_width_fraction * r)
+        halo_w = np.float32(p.halo_width_fraction * r)
+        rim_w = np.float32(p.rim_width_fraction * r)
+        # the rounded edge: 0.5 (1 - tanh(s / edge)) = 1 / (1 + exp(2 s / edge))
+        core = 1.0 / (1.0 + cv2.exp(sdist * (2.0 / edge)))
+        # the halo: the film dragged down beyond the outline, ~exp(-s / halo_w) outside
+        halo = 1.0 / (1.0 + cv2.exp(sdist * (1.0 / halo_w)))
+        halo *= np.float32(p.halo_depth_fraction)
+        profile = (1.0 - np.float32(p.halo_depth_fraction)) * core + halo
+        bump = np.exp(-(((sdist - rim_w) / rim_w) ** 2))
+        height = -depth * profile + np.float32(p.rim_height_fraction) * depth0 * bump
+        hy, hx = np.gradient(height)
+        cu, cv = s.sensing_centre_px
+        slope = np.float32(p.film_rim_slope / s.sensing_radius_px)
+        hx -= slope * (u - np.float32(cu))
+        hy -= slope * (v - np.float32(cv))
+        film = self._film
+        radiance = _shade(p, hx, hy, film.light_weight[y0:y1, x0:x1], film.light_dir, film.half_dir)
+        coverage = np.clip(0.5 - sdist, 0.0, 1.0)
+        if p.contact_darkening_fraction > 0.0:
+            radiance *= (1.0 - np.float32(p.contact_darkening_fraction) * coverage)[..., None]
+        radiance *= film.vig_alpha[y0:y1, x0:x1, None]
+        radiance += film.housing[y0:y1, x0:x1]
+        image[y0:y1, x0:x1] = self._camera(radiance, gain, offset)
+        self._truth = _moments_truth(coverage * film.vig_alpha[y0:y1, x0:x1].astype(bool), x0, y0)
+
+
+def _moments_truth(coverage: np.ndarray, x0: int, y0: int) -> BlobTruth | None:
+    """The pressed region's centroid, equivalent radius and second-moment ellipse."""
+    m = cv2.moments(coverage.astype(np.float32))
+    area = m["m00"]
+    if area <= 0.0:
+        return None
+    mu20, mu02, mu11 = m["mu20"] / area, m["mu02"] / area, m["mu11"] / area
+    spread = math.sqrt(((mu20 - mu02) / 2.0) ** 2 + mu11 * mu11)
+    major2, minor2 = (mu20 + mu02) / 2.0 + spread, (mu20 + mu02) / 2.0 - spread
+    ellipticity = 1.0 - math.sqrt(max(minor2, 0.0) / major2) if major2 > 0.0 else 0.0
+    angle = 0.5 * math.atan2(2.0 * mu11, mu20 - mu02)
+    return BlobTruth(
+        x0 + m["m10"] / area,
+        y0 + m["m01"] / area,
+        math.sqrt(area / math.pi),
+        float(ellipticity),
+        float(angle % math.pi),
+    )
+
+
+#: either image model (the same interface: ``render(blob, time_s)``, ``drift``, ``background``)
+Renderer = TactileRenderer | PhotometricRenderer
+
+
+def make_renderer(settings: RendererSettings, rng: np.random.Generator) -> Renderer:
+    """The renderer [sim.renderer] model names."""
+    if settings.model == "photometric":
+        return PhotometricRenderer(settings, rng)
+    return TactileRenderer(settings, rng)
+
+
+def pressed_truth(renderer: Renderer, drawn: BlobTruth | None) -> BlobTruth | None:
+    """Where the last frame's film is pressed: the photometric model's measured region, or the
+    grey model's blob as drawn."""
+    if isinstance(renderer, PhotometricRenderer):
+        return renderer.pressed_truth()
+    return drawn

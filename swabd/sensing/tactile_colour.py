@@ -1,0 +1,360 @@
+"""Contact extraction for RGB-lit films: the colour difference from the reference, both signs.
+
+A film lit by RGB strips (CoTac, the GelSight family) shows a press by its *slope*: the side of
+the imprint facing a strip turns that strip's colour, the other side darker, and the flat face
+inside changes little. The classical extractor (:mod:`swabd.sensing.tactile`) looks for a grey
+darkening of one sign, strongest at the centre: on such images it sees a crescent on one side of
+the press and, loosened, puts the centre toward the light. This extractor assumes no more than
+the physics ([tactile.colour]; selected by ``[tactile] extractor = "colour"``):
+
+1. **validity**, as the classical extractor (the same code and reasons): format, frozen,
+   replayed, black, saturated; the global grey gain ('lighting changed').
+2. **coarse detection** on the frame averaged over ``coarse_step_px`` squares: per channel, the
+   difference from the reference times the channel's global gain (the median ratio over the
+   film), its vector magnitude over the reference's brightness (so a dark channel's offset
+   drift does not count more than a bright one's); a threshold above ``change_min_fraction``
+   and ``noise_sigmas`` robust standard deviations of the film's own change; a 3x3 closing
+   (a ring's arcs join); the largest component. Changed film outside it beyond
+   ``mismatch_max_fraction``: INVALID 'frame does not match the reference'.
+3. **the unpressed surroundings**: an annulus ``annulus_gap_px`` beyond the candidate,
+   ``annulus_width_px`` wide, inside the film: each channel's local gain (its median ratio),
+   then the change's level and noise there (median, MAD). More than
+   ``annulus_max_disturbed_fraction`` of it above the threshold: INVALID 'blob surroundings
+   not at rest' (another press or a fold: no reference for this one).
+4. **the boundary**, sector by sector: the change at full resolution, lightly smoothed, in
+   polar coordinates round the candidate (``SECTORS`` directions); in each direction the ring's
+   own peak, then the radius beyond it where the change falls to ``edge_level_fraction`` of the
+   way from the surroundings' level to that peak (each direction relative to its own strength:
+   the side lit less shows a fainter ring, not a smaller contact); an ellipse fitted to those
+   points (OpenCV) gives the centre and the equivalent radius. The change's magnitude is the
+   same on both sides of a symmetric imprint whichever side the light comes from (|M dn| =
+   |M (-dn)| for the linear part of the shading), and the fit weighs every direction alike, so
+   the centre is not pulled toward the lit side.
+5. **checks and confidence**: 'blob boundary not closed' (fewer than ``min_coverage_fraction``
+   of the directions show a boundary together with the opposite one: an open crescent, whose
+   centre nobody can trust), 'blob clipped by sensing edge' (the ellipse leaves the eroded
+   film), 'blob too large', 'blob not round' (the classical extractor's bounds, on the fitted
+   axes), and a confidence from the ring's contrast over the noise, the coverage and the
+   points' scatter off the ellipse: below ``min_confidence_fraction``, INVALID 'low
+   confidence'. ``confidence`` holds the last frame's (NaN when not computed).
+
+Limits: a single strip (one light direction) cannot see slopes across it: the ring shows as two
+arcs and the frame is INVALID, not a contact; the radius is that of the change's outer flank
+(+1-2 px over the pressed region on the simulated film: a bias the force calibration, made with
+the same extractor, absorbs).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from swabd.core.hal import TactileFrame
+from swabd.sensing.blob import BlobMeasurement, ContactStatus, no_blob
+from swabd.sensing.tactile import NAN, ContactExtractor, ReferenceFrame, TactileSettings
+
+#: the brightness (mean of the reference's channels) a change is divided by, at least
+BRIGHTNESS_FLOOR_LEVELS = 8.0
+#: robust standard deviation from the median absolute deviation (a normal distribution's)
+MAD_TO_STD = 1.4826
+#: at least this many annulus samples for a local gain (else: the global gains)
+MIN_ANNULUS_SAMPLES = 24
+#: the boundary is traced in this many angular sectors around the candidate
+SECTORS = 64
+#: a boundary whose points scatter this much (RMS, over r) off their ellipse has no confidence
+RESIDUAL_MAX_FRACTION = 0.3
+
+
+def _median(values: NDArray[np.float32]) -> float:
+    mid = values.size // 2
+    return float(np.partition(values, mid)[mid])
+
+
+def _channel_medians(values: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Each column's median (the upper one of an even count), a fraction of np.median's time."""
+    mid = values.shape[0] // 2
+    out: NDArray[np.float32] = np.partition(values, mid, axis=0)[mid].astype(np.float32)
+    return out
+
+
+class ColourContactExtractor(ContactExtractor):
+    """The colour-difference extractor (module docstring); the classical one's interface."""
+
+    def __init__(self, settings: TactileSettings, reference: ReferenceFrame) -> None:
+        super().__init__(settings, reference)
+        s = settings
+        ch, cw = self._coarse_shape
+        ref = reference.image.astype(np.float32, copy=False)
+        self._ref = ref
+        self._inv_ref = (1.0 / np.maximum(ref, 1.0)).astype(np.float32)
+        bright = ref.mean(axis=2)
+        self._inv_bright = (1.0 / np.maximum(bright, BRIGHTNESS_FLOOR_LEVELS)).astype(np.float32)
+        ref_a = cv2.resize(ref, (cw, ch), interpolation=cv2.INTER_LINEAR)
+        self._ref_a = ref_a.astype(np.float32)
+        self._inv_ref_a = (1.0 / np.maximum(ref_a, 1.0)).astype(np.float32)
+        self._inv_bright_a = (1.0 / np.maximum(ref_a.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS)).astype(
+            np.float32
+        )
+        self._bright_a = np.maximum(ref_a.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS).astype(np.float32)
+        self._ones_a = np.ones((ch, cw), np.float32)
+        self._kernel = np.ones((3, 3), np.uint8)
+        self._ones3 = np.ones((1, 3), np.float32)
+        self._step = s.coarse_step_px
+        #: the last frame's confidence in [0, 1] (NaN: not computed)
+        self.confidence = NAN
+
+    def _change(
+        self,
+        image: NDArray[np.uint8],
+        ref: NDArray[np.float32],
+        inv_bright: NDArray[np.float32],
+        gains: NDArray[np.float32],
+    ) -> NDArray[np.float32]:
+        """|image - gains * ref| (vector over the channels) / the reference's brightness."""
+        diff = cv2.subtract(image, ref * gains, dtype=cv2.CV_32F)
+        mag2 = cv2.transform(diff * diff, self._ones3)
+        out: NDArray[np.float32] = cv2.sqrt(mag2).reshape(mag2.shape[:2]) * inv_bright
+        return out
+
+    def _extract(self, frame: TactileFrame) -> BlobMeasurement:
+        self.confidence = NAN
+        s, c = self.settings, self.settings.colour
+        reason, _, gain = self._coarse_ratio(frame)
+        if reason:
+            return no_blob(ContactStatus.INVALID, frame, reason)
+        image = frame.image
+        ch, cw = self._coarse_shape
+        step = self._step
+        small: NDArray[np.uint8] = cv2.resize(image, (cw, ch), interpolation=cv2.INTER_LINEAR)  # type: ignore[assignment]  # uint8 in, uint8 out
+        idx = self._gain_idx
+        ratios = small.reshape(-1, 3)[idx].astype(np.float32) * self._inv_ref_a.reshape(-1, 3)[idx]
+        gains = _channel_medians(ratios)
+        for g in gains:
+            if abs(float(g) - 1.0) > s.gain_max_change_fraction:
+                return no_blob(
+                    ContactStatus.INVALID, frame, f"lighting changed (a channel's gain {g:.2f})"
+                )
+        # the change in levels: the film's noise is in levels (read, shot, JPEG), so a darker
+        # part of the film (vignetting) needs a larger relative change to stand out
+        levels = self._change(small, self._ref_a, self._ones_a, gains)
+        film = levels.ravel()[idx]
+        level = _median(film)
+        noise = MAD_TO_STD * _median(np.abs(film - np.float32(level)))
+        floor = np.float32(level + c.noise_sigmas * noise)
+        # above both: change_min_fraction of the brightness, and the noise floor (levels)
+        limit = np.maximum(self._bright_a * np.float32(c.change_min_fraction), floor)
+        binary = cv2.compare(levels, limit, cv2.CMP_GT)
+        threshold = _median((limit * self._inv_bright_a).ravel()[idx])
+        binary = cv2.bitwise_and(binary, self._mask_c255)
+        pressed = cv2.countNonZero(binary)
+        in_blob, box = 0, (0, 0, 0, 0)
+        if pressed:
+            closed = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, self._kernel)
+            n, labels, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
+            if n > 1:
+                largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+                x, y, w, h = (int(v) for v in stats[largest, :4])
+                box = (x, y, w, h)
+                in_blob = cv2.countNonZero(
+                    cv2.bitwise_and(binary, binary, mask=(labels == largest).astype(np.uint8))
+                )
+        implausible = self._plausibility_reason(pressed, in_blob, 0, gain)
+        if implausible:
+            return no_blob(ContactStatus.INVALID, frame, implausible)
+        if in_blob == 0:
+            return no_blob(ContactStatus.NO_CONTACT, frame)
+        # a press changes its ring and halo, more than the contact's own area: a smaller speck
+        # (a JPEG block that differs from the reference's average) is no contact
+        if in_blob * step * step < s.min_blob_area_px2:
+            return no_blob(ContactStatus.NO_CONTACT, frame)
+        bx, by, bw, bh = box
+        if bw * bh * step * step > 4.0 * s.max_blob_area_px2:
+            return no_blob(ContactStatus.INVALID, frame, "blob too large")
+        return self._boundary(frame, gains, threshold, bx, by, bw, bh)
+
+    def _boundary(
+        self,
+        frame: TactileFrame,
+        gains: NDArray[np.float32],
+        threshold: float,
+        bx: int,
+        by: int,
+        bw: int,
+        bh: int,
+    ) -> BlobMeasurement:
+        """Steps 3-5 of the module docstring in a full-resolution window around the candidate."""
+        s, c = self.settings, self.settings.colour
+        image = frame.image
+        h, w = image.shape[:2]
+        step = self._step
+        # the candidate's centre and half-size (full resolution; cell j covers j*step..+step)
+        cx, cy = (bx + 0.5 * bw) * step - 0.5, (by + 0.5 * bh) * step - 0.5
+        half = 0.25 * (bw + bh) * step
+        pad = half + c.annulus_gap_px + c.annulus_width_px + s.refine_margin_px
+        x0, y0 = max(int(cx - pad), 0), max(int(cy - pad), 0)
+        x1, y1 = min(int(cx + pad) + 2, w), min(int(cy + pad) + 2, h)
+        win = image[y0:y1, x0:x1]
+        ref = self._ref[y0:y1, x0:x1]
+        inv_bright = self._inv_bright[y0:y1, x0:x1]
+        film = self._mask[y0:y1, x0:x1] > 0
+        # first pass (the global gains): the candidate's extent at full resolution, the
+        # component over the coarse candidate's box; its filled outline sets the annulus
+        change = self._change(win, ref, inv_bright, gains)
+        if c.blur_sigma_px > 0.0:
+            change = cv2.GaussianBlur(change, (0, 0), c.blur_sigma_px)  # type: ignore[assignment]  # float32 in, float32 out
+        # outside the (eroded) film the change means nothing (the housing, the film's edge)
+        film8 = film.astype(np.uint8)
+        change *= film8
+        first = cv2.compare(change, threshold, cv2.CMP_GT)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
+        first = cv2.morphologyEx(first, cv2.MORPH_CLOSE, self._kernel)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(first, connectivity=8)
+        bx0, by0 = bx * step - x0, by * step - y0
+        box_labels = labels[max(by0, 0) : by0 + bh * step, max(bx0, 0) : bx0 + bw * step]
+        counts = np.bincount(box_labels.ravel(), minlength=n)
+        counts[0] = 0
+        if n <= 1 or counts.max() == 0:
+            return no_blob(ContactStatus.NO_CONTACT, frame)
+        label = int(np.argmax(counts))
+        lx, ly, lw, lh = (int(v) for v in stats[label, :4])
+        cx, cy = x0 + lx + 0.5 * (lw - 1), y0 + ly + 0.5 * (lh - 1)
+        half = 0.25 * (lw + lh)
+        outer = half + c.annulus_gap_px + c.annulus_width_px
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        dist = np.sqrt((xx - cx) ** 2 + (yy - cy) ** 2)
+        ring = (dist >= half + c.annulus_gap_px) & (dist <= outer) & film
+        if np.count_nonzero(ring) >= MIN_ANNULUS_SAMPLES:
+            ratio = win[ring].astype(np.float32) * self._inv_ref[y0:y1, x0:x1][ring]
+            gains = _channel_medians(ratio)
+            change = self._change(win, ref, inv_bright, gains)
+            if c.blur_sigma_px > 0.0:
+                change = cv2.GaussianBlur(change, (0, 0), c.blur_sigma_px)  # type: ignore[assignment]  # float32 in, float32 out
+            change *= film8
+        surround = change[ring]
+        if surround.size >= MIN_ANNULUS_SAMPLES:
+            level = _median(surround)
+            noise = MAD_TO_STD * _median(np.abs(surround - np.float32(level)))
+            local = max(c.change_min_fraction, level + c.noise_sigmas * noise)
+            disturbed = np.count_nonzero(surround > local) / surround.size
+            if disturbed > c.annulus_max_disturbed_fraction:
+                return no_blob(
+                    ContactStatus.INVALID,
+                    frame,
+                    f"blob surroundings not at rest ({100.0 * disturbed:.0f} % of the annulus)",
+                )
+        else:
+            level, local = 0.0, threshold
+        inside = (dist < half + c.annulus_gap_px) & film
+        peak = float(change[inside].max()) if np.any(inside) else 0.0
+        if peak <= local:
+            return no_blob(ContactStatus.NO_CONTACT, frame)
+        return self._fit(frame, change, film, x0, y0, cx - x0, cy - y0, half, level, local, peak)
+
+    def _fit(
+        self,
+        frame: TactileFrame,
+        change: NDArray[np.float32],
+        film: NDArray[np.bool_],
+        x0: int,
+        y0: int,
+        cx: float,
+        cy: float,
+        half: float,
+        level: float,
+        local: float,
+        peak: float,
+    ) -> BlobMeasurement:
+        """The boundary, sector by sector, and an ellipse fitted to it (window coordinates)."""
+        s, c = self.settings, self.settings.colour
+        reach = half + c.annulus_gap_px
+        n_r = max(8, math.ceil(reach))
+        polar = cv2.warpPolar(
+            change,
+            (n_r, SECTORS),
+            (cx, cy),
+            reach,
+            cv2.WARP_POLAR_LINEAR + cv2.INTER_LINEAR,
+        )
+        inside = cv2.warpPolar(
+            film.astype(np.uint8), (n_r, SECTORS), (cx, cy), reach, cv2.WARP_POLAR_LINEAR
+        )
+        scale = reach / n_r
+        # per sector: its own ring peak, then the radius beyond it where the change falls to
+        # edge_level_fraction of the way from the surroundings to that peak (each sector's
+        # boundary is relative to its own strength: a faint side is not a smaller contact)
+        j = np.argmax(polar[:, 1:], axis=1) + 1
+        rows = np.arange(SECTORS)
+        top = polar[rows, j]
+        valid = (top > local) & (j < n_r - 1)
+        target = level + c.edge_level_fraction * (top - level)
+        cols = np.arange(n_r)
+        below = (polar <= target[:, None]) & (cols[None, :] > j[:, None])
+        k = np.argmax(below, axis=1)  # the first column past the peak under the target
+        found = below[rows, k]
+        valid &= found & (inside[rows, k] > 0)  # falls off inside the window, on the film
+        k = np.maximum(k, 1)
+        a, b = polar[rows, k - 1], polar[rows, k]
+        radii = (k - 1 + (a - target) / np.maximum(a - b, 1e-9)) * scale
+        coverage = float(np.count_nonzero(valid)) / SECTORS
+        opposite = float(np.count_nonzero(valid & np.roll(valid, SECTORS // 2))) / SECTORS
+        if opposite < c.min_coverage_fraction:
+            return no_blob(
+                ContactStatus.INVALID,
+                frame,
+                f"blob boundary not closed (coverage {coverage:.2f}, opposite {opposite:.2f})",
+            )
+        angle = rows[valid] * (2.0 * math.pi / SECTORS)
+        points = np.stack(
+            (cx + radii[valid] * np.cos(angle), cy + radii[valid] * np.sin(angle)), axis=1
+        ).astype(np.float32)
+        (ex, ey), (d1, d2), tilt_deg = cv2.fitEllipse(points)
+        a_px, b_px = 0.5 * max(d1, d2), 0.5 * min(d1, d2)
+        if not (b_px > 0.0 and math.isfinite(ex) and math.isfinite(ey)):
+            return no_blob(ContactStatus.INVALID, frame, "blob boundary not elliptic")
+        r_px = math.sqrt(a_px * b_px)
+        area = math.pi * r_px * r_px
+        if area < s.min_blob_area_px2:
+            return no_blob(ContactStatus.NO_CONTACT, frame)
+        if area > s.max_blob_area_px2:
+            return no_blob(ContactStatus.INVALID, frame, "blob too large")
+        # the ellipse's own edge must lie on the eroded film (else its far side was cut)
+        yy, xx = np.ogrid[0 : film.shape[0], 0 : film.shape[1]]
+        disc = (xx - ex) ** 2 + (yy - ey) ** 2 <= (a_px + 1.0) ** 2
+        if not np.all(film[disc]) or disc.sum() < area:
+            return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
+        roundness = 2.0 * a_px * b_px / (a_px * a_px + b_px * b_px)
+        mismatch, gain_c, _ = self.plausibility
+        self.plausibility = (mismatch, gain_c, roundness)
+        if roundness < s.min_blob_roundness_fraction:
+            return no_blob(
+                ContactStatus.INVALID, frame, f"blob not round (roundness {roundness:.2f})"
+            )
+        # how well the sectors' boundary points sit on the ellipse (radial, over r)
+        dx, dy = points[:, 0] - ex, points[:, 1] - ey
+        phi = np.arctan2(dy, dx) - math.radians(tilt_deg)
+        on_ellipse = 1.0 / np.sqrt(
+            (np.cos(phi) / (0.5 * d1)) ** 2 + (np.sin(phi) / (0.5 * d2)) ** 2
+        )
+        residual = float(np.sqrt(np.mean((np.hypot(dx, dy) - on_ellipse) ** 2))) / r_px
+        contrast = (peak - level) / max(local - level, 1e-6)
+        confidence = (
+            min(1.0, 0.5 * contrast)
+            * min(1.0, opposite / max(c.min_coverage_fraction, 1e-6))
+            * max(0.0, 1.0 - residual / max(RESIDUAL_MAX_FRACTION, 1e-6))
+        )
+        self.confidence = confidence
+        if confidence < c.min_confidence_fraction:
+            return no_blob(ContactStatus.INVALID, frame, f"low confidence ({confidence:.2f})")
+        return BlobMeasurement(
+            status=ContactStatus.CONTACT,
+            x_px=x0 + ex,
+            y_px=y0 + ey,
+            r_px=r_px,
+            area_px=area,
+            contrast=peak / max(local, 1e-6),
+            reason="",
+            frame_sequence=frame.sequence,
+            capture_time_s=frame.capture_time_s,
+        )
