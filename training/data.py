@@ -1,53 +1,72 @@
-"""Rendered, seeded training and evaluation data for the contact FCN (docs/fcn.md).
+"""Training data for the contact FCN (docs/fcn.md): rendered frames with augmentation, or the
+labelled frames of a dataset folder (fine-tuning on a real device).
 
-Frames come from hal_sim's tactile renderer (the simulator's own images), with the blob's
-truth known exactly; the truth mask is the renderer's blob coverage (anti-aliased disc, 50 %
-at the truth radius) times its film alpha, averaged over each network cell. On top of the
-renderer's own noise and slow drift, the hard cases a real sensor shows are added here (the
-renderer's default output is untouched):
+**Rendered** (seeded): hal_sim's renderers, mostly the photometric one (the RGB-lit film,
+``[sim.renderer] model = "photometric"``) and a share of the grey one, each "look" a film
+appearance drawn around the configured one the way ``swabd tactile render --lighting varied``
+draws them (the strips turned anywhere, their colours, elevation, the film's curvature, the
+imprint, the JPEG quality, ...), with its reference averaged from bare-film frames as PREPARE
+takes it. Contacts: radii log-uniform in ``RADIUS_RANGE_PX``, discs and ellipses (up to
+``ELLIPTICITY_MAX``), the photometric rear end's outline harmonics and tilt new for every
+frame, some reaching the sensing edge; ``NO_CONTACT_SHARE`` bare-film frames. The label is
+where the film is pressed (the renderer's truth).
 
-- ``lighting``: global gain and offset change and a linear lighting gradient across the film;
-- ``fold``: creases in the film, thin dark lines with a bright flank, also across the blob;
-- ``low_contrast``: blobs that darken the film by 8-12 % (the classical threshold is 12 %);
-- ``noise``: extra sensor noise; ``jpeg``: MJPG-like compression artefacts;
-- ``edge``: blobs reaching the sensing edge (partly outside the film);
-- ``no_contact``: bare film, with the other variations.
+**Augmentation**, on top of the renderer's own camera (noise, MJPEG, drift), so the network
+does not learn one camera: auto-gain drift (global gain and offset, each channel's gain), a
+lighting gradient across the film, extra sensor noise, another MJPEG pass at a random quality.
 
-Film appearances (RGB-strip colours, gradient direction, vignetting, noise) are drawn per
-"device" around the configured one; each device gets its own bare-film reference, averaged
-from rendered frames as PREPARE does. Everything is a function of the seed.
+**A dataset** (``swabd tactile record`` + labels through ``swabd tactile import``, COCO): its
+labelled frames against their references, each used ``copies`` times with fresh augmentation.
+
+Every frame gives the network input over the whole film and, for a contact, a tracking window
+round it (the extractor's region of interest, at the sizes it uses); windows without a contact
+are drawn too (a contact that was tracked and is gone). Targets are on the output cells:
+the contact fraction of each cell, and each cell's vote for the centre and the radius.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import tomllib
 import types
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
-from hal_sim.renderer import BlobTruth, TactileRenderer
+from hal_sim.photometric import PhotometricRenderer, make_renderer, pressed_truth
+from hal_sim.renderer import BlobTruth
 from hal_sim.settings import RendererSettings
 from swabd.core.config import ConfigError, parse_section
 from swabd.core.hal import TactileFrame
+from swabd.evaluation.tactile_dataset import ContactLabel, load_dataset
+from swabd.evaluation.tactile_render import _label, _varied
 from swabd.sensing.tactile import ReferenceBuilder, ReferenceFrame, TactileSettings
-from swabd.sensing.tactile_fcn import FcnContactExtractor, ModelInfo
+from swabd.sensing.tactile_fcn import (
+    ROI_MARGIN_PX,
+    ROI_REACH,
+    FcnContactExtractor,
+    ModelInfo,
+    Window,
+)
 
-#: The network's input scale: full-resolution pixels per cell, and the size multiple its
-#: stride-2 encoder needs. Part of the model (written to the sidecar).
+#: The network's scale: full-resolution pixels per input cell, the size multiple of its
+#: stride-2 encoder, and the output stride. Part of the model (written to the sidecar).
 CELL_PX = 8
 SIZE_MULTIPLE = 2
-
-KINDS = ("plain", "lighting", "fold", "low_contrast", "noise", "jpeg", "edge", "no_contact")
-#: Blob darkening levels (the renderer's default is 0.35; below 0.12 the classical
-#: threshold misses the blob).
-CONTRASTS = (0.08, 0.10, 0.12, 0.18, 0.25, 0.35, 0.5)
-LOW_CONTRASTS = (0.08, 0.10, 0.12)
+STRIDE = 2
+RADIUS_RANGE_PX = (5.0, 50.0)
+ELLIPTICITY_MAX = 0.35
+NO_CONTACT_SHARE = 0.2
+#: share of contacts placed so they reach the sensing edge (the extractor must refuse them)
+EDGE_SHARE = 0.08
+#: share of looks rendered by the grey model (the default simulator's images)
+GREY_SHARE = 0.2
+FPS = 60.0
+TIME_RANGE_S = (0.0, 100.0)
 
 
 def load_settings(config_path: str | Path) -> tuple[TactileSettings, RendererSettings]:
@@ -67,266 +86,235 @@ def load_settings(config_path: str | Path) -> tuple[TactileSettings, RendererSet
 @dataclass(frozen=True)
 class Sample:
     image: np.ndarray  # uint8 BGR, full resolution
-    truth: BlobTruth | None  # the blob drawn (None: no contact)
-    kind: str  # the hard case it was made for (one of KINDS)
-    device: int  # index of the film appearance (and reference)
+    label: ContactLabel | None  # where the film is pressed (None: no contact)
+    look: int  # index of its reference (film appearance / dataset reference)
 
 
-def _untrained():
+def untrained() -> Any:
     """A model stand-in with only the input spec: FcnContactExtractor.network_input works."""
     info = ModelInfo(
-        CELL_PX, SIZE_MULTIPLE, "input", "untrained", {}, threshold_logit=0.0, output_stride=1
+        CELL_PX,
+        SIZE_MULTIPLE,
+        "input",
+        "untrained",
+        {},
+        threshold_logit=0.0,
+        output_stride=STRIDE,
+        vote_spread_max_fraction=1.0,
     )
     return types.SimpleNamespace(info=info, run=None)
 
 
-class Device:
-    """One film appearance: renderers per blob contrast, its reference, its input pipeline."""
-
-    def __init__(
-        self, tactile: TactileSettings, renderer: RendererSettings, seed: int, vary: bool
-    ) -> None:
-        rng = np.random.default_rng([seed, 17])
-        if vary:  # another film, strip and camera around the configured one
-            jitter = lambda c: tuple(float(np.clip(x + rng.uniform(-35, 35), 30, 235)) for x in c)  # noqa: E731
-            renderer = dataclasses.replace(
-                renderer,
-                film_start_bgr=jitter(renderer.film_start_bgr),
-                film_end_bgr=jitter(renderer.film_end_bgr),
-                gradient_angle_deg=float(rng.uniform(-180, 180)),
-                vignetting_fraction=float(rng.uniform(0.2, 0.45)),
-                noise_std_levels=float(rng.uniform(1.2, 3.0)),
-            )
-        self.renderer_settings = renderer
-        self._rng = rng
-        self._renderers: dict[float, TactileRenderer] = {}
-        base = self.renderer(renderer.blob_darkening_fraction)
-        builder = ReferenceBuilder(tactile)
-        t = 0.0
-        while not builder.add(TactileFrame(base.render(None, t), int(t * 60) + 1, t)):
-            t += 1.0 / 60.0
-        self.reference: ReferenceFrame = builder.result({"source": "training"})
-        self.extractor = FcnContactExtractor(tactile, self.reference, _untrained())
-
-    def renderer(self, darkening: float) -> TactileRenderer:
-        r = self._renderers.get(darkening)
-        if r is None:
-            s = dataclasses.replace(
-                self.renderer_settings,
-                blob_darkening_fraction=darkening,
-                blob_ring_darkening_fraction=0.43 * darkening,
-                noise_bank_size=3,
-            )
-            r = self._renderers[darkening] = TactileRenderer(s, np.random.default_rng(self._rng))
-        return r
+def extractor(tactile: TactileSettings, reference: ReferenceFrame) -> FcnContactExtractor:
+    return FcnContactExtractor(tactile, reference, untrained())
 
 
-def film_alpha(renderer: RendererSettings, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """The renderer's film/housing blend at pixel centres (u, v)."""
-    cu, cv = renderer.sensing_centre_px
-    dist = np.hypot(u - cu, v - cv)
-    return np.clip((renderer.sensing_radius_px - dist) / renderer.sensing_edge_width_px + 0.5, 0, 1)
+def _reference(tactile: TactileSettings, look: Any) -> ReferenceFrame:
+    builder = ReferenceBuilder(tactile)
+    t, sequence = 0.0, 0
+    while not builder.add(TactileFrame(look.render(None, t), sequence, t)):
+        sequence += 1
+        t = sequence / FPS
+        if sequence > 100 * tactile.reference_frames:
+            raise ValueError("the renderer's frames never made a reference")
+    return builder.result({"source": "training"})
 
 
-def truth_cells(
-    extractor: FcnContactExtractor, renderer: RendererSettings, truth: BlobTruth | None
-) -> np.ndarray:
-    """Contact fraction of each network cell (float32, the grid's shape)."""
-    grid = extractor.grid
-    nr, nc = grid.shape
-    out = np.zeros((nr, nc), np.float32)
-    if truth is None:
-        return out
-    cell = grid.cell_px
-    u0, v0 = grid.origin_px
-    reach = truth.r_px + 2.0 * renderer.blob_edge_width_px + 1.0
-    j0 = max(int((truth.x_px - reach - u0) // cell), 0)
-    j1 = min(int((truth.x_px + reach - u0) // cell) + 1, nc)
-    i0 = max(int((truth.y_px - reach - v0) // cell), 0)
-    i1 = min(int((truth.y_px + reach - v0) // cell) + 1, nr)
-    if j0 >= j1 or i0 >= i1:
-        return out
-    u = (u0 + np.arange(j0 * cell, j1 * cell)).astype(np.float32)[None, :]
-    v = (v0 + np.arange(i0 * cell, i1 * cell)).astype(np.float32)[:, None]
-    d = np.hypot(u - truth.x_px, v - truth.y_px)
-    coverage = np.clip((truth.r_px - d) / renderer.blob_edge_width_px + 0.5, 0.0, 1.0)
-    full = (coverage * film_alpha(renderer, u, v)).astype(np.float32)
-    out[i0:i1, j0:j1] = cv2.resize(full, (j1 - j0, i1 - i0), interpolation=cv2.INTER_AREA)
-    return out
+# ---- augmentation ---------------------------------------------------------------------------
 
 
-def target_cells(
-    extractor: FcnContactExtractor, renderer: RendererSettings, truth: BlobTruth | None
-) -> np.ndarray:
-    """The training target: :func:`truth_cells`, with the cell holding the blob's centre set
-    to 1 when it is on the film, so that a blob smaller than a cell (r < ~8 px, at most ~30 %
-    of any cell) still has a positive cell to learn (without it the network ignored them)."""
-    out = truth_cells(extractor, renderer, truth)
-    if truth is None:
-        return out
-    u0, v0 = extractor.grid.origin_px
-    cell = extractor.grid.cell_px
-    j, i = int((truth.x_px - u0) // cell), int((truth.y_px - v0) // cell)
-    cu, cv = renderer.sensing_centre_px
-    on_film = math.hypot(truth.x_px - cu, truth.y_px - cv) < renderer.sensing_radius_px
-    if on_film and 0 <= i < out.shape[0] and 0 <= j < out.shape[1]:
-        out[i, j] = 1.0
-    return out
-
-
-# ---- hard cases -----------------------------------------------------------------------------
-
-
-@functools.lru_cache(maxsize=4)
-def _geometry(renderer: RendererSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixel coordinates u, v relative to the sensing centre, and the film alpha (cached)."""
-    h, w = renderer.image_height_px, renderer.image_width_px
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    alpha = film_alpha(renderer, u, v).astype(np.float32)
-    cu, cv = renderer.sensing_centre_px
-    return u - np.float32(cu), v - np.float32(cv), alpha
-
-
-def _lighting(rng: np.random.Generator, image: np.ndarray, renderer: RendererSettings) -> None:
-    """Gain/offset change and a linear lighting gradient, in place (float32 image)."""
-    du, dv, _ = _geometry(renderer)
-    angle = rng.uniform(0, 2 * math.pi)
-    slope = rng.uniform(-0.06, 0.06) / renderer.sensing_radius_px
-    factor = du * np.float32(slope * math.cos(angle)) + dv * np.float32(slope * math.sin(angle))
-    factor += 1.0
-    factor *= np.float32(rng.uniform(0.85, 1.15))
-    image *= factor[..., None]
-    image += rng.uniform(-6.0, 6.0)
-
-
-def _creases(
-    rng: np.random.Generator,
-    image: np.ndarray,
-    renderer: RendererSettings,
-    near: BlobTruth | None,
-) -> None:
-    """1-3 creases (dark line, often with a bright flank), in place; one may cross ``near``."""
-    h, w = image.shape[:2]
-    cu, cv = renderer.sensing_centre_px
-    radius = renderer.sensing_radius_px
-    canvas = np.zeros((h, w), np.float32)
-    for k in range(int(rng.integers(1, 4))):
-        if k == 0 and near is not None and rng.random() < 0.6:
-            # through or just beside the blob
-            off = rng.uniform(-1.5, 1.5) * near.r_px
-            a = rng.uniform(0, 2 * math.pi)
-            mid = np.array([near.x_px - off * math.sin(a), near.y_px + off * math.cos(a)])
-        else:
-            rho, phi = radius * math.sqrt(rng.random()), rng.uniform(0, 2 * math.pi)
-            mid = np.array([cu + rho * math.cos(phi), cv + rho * math.sin(phi)])
-            a = rng.uniform(0, 2 * math.pi)
-        half = rng.uniform(20, 150)
-        direction = np.array([math.cos(a), math.sin(a)])
-        bend = rng.uniform(-0.3, 0.3) * half * np.array([-direction[1], direction[0]])
-        t = np.linspace(-1.0, 1.0, 40)[:, None]
-        points = mid + t * half * direction + (1.0 - t * t) * bend
-        strength = rng.uniform(0.06, 0.3)
-        width = int(rng.integers(1, 4))
-        pts = np.rint(points * 16).astype(np.int32)  # 4 fractional bits
-        cv2.polylines(canvas, [pts], False, strength, width, cv2.LINE_AA, shift=4)
-        if rng.random() < 0.6:
-            flank = pts + np.rint(16 * (width + 1.5) * np.array([-direction[1], direction[0]]))
-            cv2.polylines(
-                canvas, [flank.astype(np.int32)], False, -0.5 * strength, width, cv2.LINE_AA, 4
-            )
-    canvas = cv2.GaussianBlur(canvas, (0, 0), 0.8)
-    canvas *= _geometry(renderer)[2]
-    image *= (1.0 - canvas)[..., None]
-
-
-def _jpeg(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
-    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 96))])
-    assert ok
-    return cv2.imdecode(data, cv2.IMREAD_COLOR)
-
-
-# ---- samples --------------------------------------------------------------------------------
-
-
-def _blob(
-    rng: np.random.Generator, tactile: TactileSettings, renderer: RendererSettings, edge: bool
-) -> BlobTruth:
-    cu, cv = renderer.sensing_centre_px
-    radius = renderer.sensing_radius_px
-    r = float(math.exp(rng.uniform(math.log(5.0), math.log(55.0))))
-    inner = tactile.sensing_radius_px - tactile.mask_margin_px
-    if edge:  # the blob reaches into the edge band or beyond the film
-        rho = rng.uniform(inner - r, radius + 0.3 * r)
-    else:
-        rho = (inner - r - 2.0) * math.sqrt(rng.random())
-    phi = rng.uniform(0, 2 * math.pi)
-    return BlobTruth(cu + rho * math.cos(phi), cv + rho * math.sin(phi), r)
-
-
-def make_sample(
-    rng: np.random.Generator,
-    tactile: TactileSettings,
-    devices: list[Device],
-    kind: str | None = None,
-) -> Sample:
-    """One frame. ``kind`` None: a random mix of every hard case (training); else a frame made
-    for that case alone (evaluation subsets; 'plain' has only the renderer's noise/drift)."""
-    index = int(rng.integers(len(devices)))
-    device = devices[index]
-    rs = device.renderer_settings
-    mixed = kind is None
-    contact = rng.random() < 0.8 if mixed else kind != "no_contact"
-    edge = contact and (rng.random() < 0.12 if mixed else kind == "edge")
-    truth = _blob(rng, tactile, rs, edge) if contact else None
-    if kind == "low_contrast" or (mixed and rng.random() < 0.25):
-        darkening = float(rng.choice(LOW_CONTRASTS))
-    elif mixed:
-        darkening = float(rng.choice(CONTRASTS))
-    else:
-        darkening = rs.blob_darkening_fraction
-    image = device.renderer(darkening).render(truth, float(rng.uniform(0, 100)))
+def augment(rng: np.random.Generator, image: np.ndarray, tactile: TactileSettings) -> np.ndarray:
+    """Gain drift, a lighting gradient, noise and another MJPEG pass (each sometimes)."""
     work = image.astype(np.float32)
-    if kind == "lighting" or (mixed and rng.random() < 0.4):
-        _lighting(rng, work, rs)
-    if kind == "fold" or (mixed and rng.random() < 0.4):
-        _creases(rng, work, rs, truth)
-    if kind == "noise" or (mixed and rng.random() < 0.3):
+    h, w = work.shape[:2]
+    if rng.random() < 0.6:  # auto-gain / LED drift: global, then per channel
+        work *= np.float32(rng.uniform(0.88, 1.12))
+        work *= rng.uniform(0.96, 1.04, 3).astype(np.float32)
+        work += np.float32(rng.uniform(-6.0, 6.0))
+    if rng.random() < 0.4:  # a lighting gradient across the film (+-6 % at its rim)
+        cu, cv = tactile.sensing_centre_px
+        angle = rng.uniform(0.0, 2.0 * math.pi)
+        slope = rng.uniform(-0.06, 0.06) / tactile.sensing_radius_px
+        u = (np.arange(w, dtype=np.float32) - np.float32(cu)) * np.float32(slope * math.cos(angle))
+        v = (np.arange(h, dtype=np.float32) - np.float32(cv)) * np.float32(slope * math.sin(angle))
+        work *= (1.0 + u[None, :] + v[:, None])[..., None]
+    if rng.random() < 0.35:  # more sensor noise (a noisier camera, higher gain)
         noise = np.empty_like(work)
-        cv2.setRNGSeed(int(rng.integers(2**31)))  # cv2.randn: 10x faster than numpy's
-        cv2.randn(noise, 0.0, float(rng.uniform(1.0, 5.0)))
+        cv2.setRNGSeed(int(rng.integers(2**31)))
+        cv2.randn(noise, 0.0, float(rng.uniform(1.0, 4.0)))
         work += noise
-    image = np.clip(np.rint(work), 0, 255).astype(np.uint8)
-    if kind == "jpeg" or (mixed and rng.random() < 0.35):
-        image = _jpeg(rng, image)
-    return Sample(image, truth, kind or "mixed", index)
+    out = np.clip(np.rint(work), 0, 255).astype(np.uint8)
+    if rng.random() < 0.4:  # another MJPEG pass
+        quality = int(rng.integers(50, 96))
+        ok, data = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        assert ok
+        out = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    return out
 
 
-def make_devices(
-    tactile: TactileSettings, renderer: RendererSettings, seed: int, count: int
-) -> list[Device]:
-    """The configured film (device 0) and ``count - 1`` varied ones."""
-    return [Device(tactile, renderer, seed * 1000 + i, vary=i > 0) for i in range(count)]
+# ---- rendered samples -----------------------------------------------------------------------
 
 
-def arrays(samples: list[Sample], devices: list[Device]) -> tuple[np.ndarray, np.ndarray]:
-    """Network inputs (N, 2, H, W) and training targets (N, 1, H, W), float32."""
-    x, y = [], []
-    for s in samples:
-        device = devices[s.device]
-        x.append(device.extractor.network_input(s.image)[0][0])
-        y.append(target_cells(device.extractor, device.renderer_settings, s.truth)[None])
-    return np.stack(x), np.stack(y)
+def _truth(rng: np.random.Generator, tactile: TactileSettings, edge: bool) -> BlobTruth:
+    lo, hi = RADIUS_RANGE_PX
+    r = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+    ellipse = rng.random() < 0.6
+    ellipticity = float(rng.uniform(0.0, ELLIPTICITY_MAX)) if ellipse else 0.0
+    angle = float(rng.uniform(0.0, math.pi)) if ellipse else 0.0
+    major = r / math.sqrt(1.0 - ellipticity)
+    inner = tactile.sensing_radius_px - tactile.mask_margin_px
+    if edge:
+        rho = float(rng.uniform(inner - major, tactile.sensing_radius_px + 0.3 * r))
+    else:
+        rho = max(inner - major - 2.0, 0.0) * math.sqrt(float(rng.random()))
+    phi = float(rng.uniform(0.0, 2.0 * math.pi))
+    cu, cv = tactile.sensing_centre_px
+    return BlobTruth(cu + rho * math.cos(phi), cv + rho * math.sin(phi), r, ellipticity, angle)
 
 
-def dataset(
+def rendered(
     tactile: TactileSettings,
     renderer: RendererSettings,
     seed: int,
     count: int,
-    devices: int,
-    kind: str | None = None,
-) -> tuple[list[Sample], list[Device]]:
-    """``count`` seeded samples over ``devices`` film appearances."""
-    devs = make_devices(tactile, renderer, seed, devices)
-    rng = np.random.default_rng([seed, 1])
-    return [make_sample(rng, tactile, devs, kind) for _ in range(count)], devs
+    looks: int,
+) -> tuple[list[Sample], list[ReferenceFrame]]:
+    """``count`` augmented frames over ``looks`` film appearances (the first the configured
+    photometric film; a ``GREY_SHARE`` of the rest grey-model films)."""
+    rng = np.random.default_rng([seed, 41])
+    base = dataclasses.replace(renderer, model="photometric")
+    renderers, references = [], []
+    for k in range(looks):
+        grey = k > 0 and rng.random() < GREY_SHARE
+        start = dataclasses.replace(base, model="grey") if grey else base
+        settings = start if k == 0 else _varied(start, rng)[0]
+        look = make_renderer(settings, np.random.default_rng([seed, 41, k]))
+        renderers.append(look)
+        references.append(_reference(tactile, look))
+    samples = []
+    for _ in range(count):
+        k = int(rng.integers(looks))
+        look = renderers[k]
+        time_s = float(rng.uniform(*TIME_RANGE_S))
+        label = None
+        if rng.random() >= NO_CONTACT_SHARE:
+            truth = _truth(rng, tactile, rng.random() < EDGE_SHARE)
+            if isinstance(look, PhotometricRenderer):
+                look.new_rear_end()
+            image = look.render(truth, time_s)
+            pressed = pressed_truth(look, truth)
+            label = _label(pressed) if pressed is not None else None
+        else:
+            image = look.render(None, time_s)
+        samples.append(Sample(augment(rng, image, tactile), label, k))
+    return samples, references
+
+
+def from_dataset(
+    path: str | Path, tactile: TactileSettings, seed: int, copies: int
+) -> tuple[list[Sample], list[ReferenceFrame]]:
+    """A labelled dataset folder's frames (``copies`` each: the first as recorded, the rest
+    augmented) against their references."""
+    dataset = load_dataset(path)
+    if not dataset.labelled:
+        raise ValueError(f"{dataset.root}: not labelled yet (swabd tactile import)")
+    names = sorted(dataset.references)
+    references = [dataset.load_reference(name) for name in names]
+    index = {name: i for i, name in enumerate(names)}
+    rng = np.random.default_rng([seed, 43])
+    samples = []
+    for image in dataset.images:
+        pixels = dataset.load_image(image)
+        for copy in range(copies):
+            frame = pixels if copy == 0 else augment(rng, pixels, tactile)
+            samples.append(Sample(frame, image.label, index[image.reference]))
+    return samples, references
+
+
+# ---- inputs and targets ---------------------------------------------------------------------
+
+
+def targets(grid: Any, win: Window, label: ContactLabel | None) -> np.ndarray:
+    """(5, rows, cols) on the window's output cells: contact fraction, votes (centre offset u,
+    v and radius, in output cells) and the votes' weight (the contact fraction, 1 at the cell
+    holding the centre)."""
+    uc, vc = grid.out_centres(win)
+    rows, cols = len(vc), len(uc)
+    out = np.zeros((5, rows, cols), np.float32)
+    if label is None:
+        return out
+    cell = grid.out_px
+    half = (cell - 1) / 2.0
+    ex, ey = label.half_extent_px()
+    b0 = max(int((label.x_px - ex - uc[0] + half) // cell) - 1, 0)
+    b1 = min(int((label.x_px + ex - uc[0] + half) // cell) + 2, cols)
+    a0 = max(int((label.y_px - ey - vc[0] + half) // cell) - 1, 0)
+    a1 = min(int((label.y_px + ey - vc[0] + half) // cell) + 2, rows)
+    if b0 < b1 and a0 < a1:
+        # the ellipse at 4 x 4 points per pixel over those cells, averaged per cell
+        sub = 4
+        n_u, n_v = (b1 - b0) * cell * sub, (a1 - a0) * cell * sub
+        u = uc[b0] - half - 0.5 + (np.arange(n_u, dtype=np.float32) + 0.5) / sub
+        v = vc[a0] - half - 0.5 + (np.arange(n_v, dtype=np.float32) + 0.5) / sub
+        c, s = (
+            math.cos(math.radians(label.rotation_deg)),
+            math.sin(math.radians(label.rotation_deg)),
+        )
+        du, dv = u[None, :] - label.x_px, v[:, None] - label.y_px
+        along, across = du * c + dv * s, dv * c - du * s
+        inside = ((along / label.rx_px) ** 2 + (across / label.ry_px) ** 2 <= 1.0).astype(
+            np.float32
+        )
+        k = cell * sub
+        fraction = inside.reshape(a1 - a0, k, b1 - b0, k).mean(axis=(1, 3))
+        out[0, a0:a1, b0:b1] = fraction
+    out[1] = (label.x_px - uc[None, :]) / cell
+    out[2] = (label.y_px - vc[:, None]) / cell
+    out[3] = label.r_px / cell
+    out[4] = out[0]
+    b = round(float(label.x_px - uc[0]) / cell)
+    a = round(float(label.y_px - vc[0]) / cell)
+    if 0 <= a < rows and 0 <= b < cols:  # a blob smaller than a cell still has its cell
+        out[0, a, b] = out[4, a, b] = 1.0
+    return out
+
+
+def roi_window(grid: Any, rng: np.random.Generator, label: ContactLabel | None) -> Window:
+    """A tracking window as the extractor would take it: round the last blob (a few px from
+    this frame's), or anywhere for a frame without a contact."""
+    if label is not None:
+        last_r = label.r_px * float(rng.uniform(0.85, 1.15))
+        x = label.x_px + float(rng.normal(0.0, 4.0))
+        y = label.y_px + float(rng.normal(0.0, 4.0))
+    else:
+        last_r = float(math.exp(rng.uniform(math.log(5.0), math.log(40.0))))
+        u0, v0 = grid.origin_px
+        nr, nc = grid.shape
+        x = u0 + float(rng.uniform(0, nc * grid.cell_px))
+        y = v0 + float(rng.uniform(0, nr * grid.cell_px))
+    return grid.window_around(x, y, ROI_REACH * last_r + ROI_MARGIN_PX)
+
+
+def arrays(
+    samples: list[Sample],
+    references: list[ReferenceFrame],
+    tactile: TactileSettings,
+    seed: int,
+    windows: bool,
+) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+    """Inputs (N, 3, rows, cols) and targets (N, 5, rows / 2, cols / 2) by window size: every
+    frame over the whole film, and with ``windows`` a tracking window per frame too."""
+    extractors = [extractor(tactile, r) for r in references]
+    rng = np.random.default_rng([seed, 47])
+    groups: dict[tuple[int, int], tuple[list[np.ndarray], list[np.ndarray]]] = {}
+    for s in samples:
+        ex = extractors[s.look]
+        wins = [ex.grid.full]
+        if windows:
+            wins.append(roi_window(ex.grid, rng, s.label))
+        for win in wins:
+            key = (win.i1 - win.i0, win.j1 - win.j0)
+            xs, ys = groups.setdefault(key, ([], []))
+            xs.append(ex.network_input(s.image, win)[0])
+            ys.append(targets(ex.grid, win, s.label))
+    return {k: (np.stack(x), np.stack(y)) for k, (x, y) in groups.items()}

@@ -1,28 +1,35 @@
 """Contact extraction with a small fully convolutional network (paper: "Tactile Information
 Extraction Algorithm"), an alternative to the classical
-:class:`swabd.sensing.tactile.ContactExtractor`
-with the same interface and output. Selected by ``[tactile] extractor = "fcn"``.
+:class:`swabd.sensing.tactile.ContactExtractor` with the same interface and statuses. Selected
+by ``[tactile] extractor = "fcn"``; docs/fcn.md has the network, its training and the numbers.
 
-Per new frame (docs/fcn.md has the numbers):
+Per new frame:
 
-1. **validity**, as the classical extractor: format, frozen, black, saturated, on the coarse
-   sample (every ``coarse_step_px``-th pixel), then the frame/reference ratio and the global
-   gain ('lighting changed').
-2. **segmentation**: the relative change ``rel = s (1 - ratio / gain)`` (``s`` the polarity,
-   so the network always sees a press as positive), cropped to the sensing circle, averaged to
-   cells of ``cell_px`` full-resolution pixels (the model's scale, from its JSON sidecar), 0
-   outside the film, plus the film fraction of each cell as a second channel. The network
-   returns a contact logit per cell; the largest connected region with logit > 0 is the blob.
-3. **plausibility**, as the classical extractor: the coarse samples *outside* the segmented
-   blob (dilated by the refinement margin) must still match the reference ('frame does not
-   match the reference'); then 'blob too large'.
-4. **refinement** at full resolution inside the segmented region only (so a crease or a fold
-   next to the blob is not counted in its moments): local gain from the window's border, the
-   blob's contrast from its centre, a soft coverage ``clip((rel - d) / (c - 2 d), 0, 1)`` whose
-   moments give the sub-pixel centre and the radius ``sqrt(area / pi)``; 'blob clipped by
-   sensing edge' and 'blob not round' as the classical extractor. Unlike it, a blob is accepted
-   down to ``fcn_min_contrast_fraction`` (below the classical threshold): the network, not a
-   fixed threshold, decides what is a contact.
+1. **validity**, as the classical extractor (the same code and reasons): format, frozen,
+   replayed, black, saturated, on the coarse sample (every ``coarse_step_px``-th pixel); the
+   global grey gain and each channel's gain ('lighting changed').
+2. **the network's input**, on cells of ``cell_px`` full-resolution pixels (the model's scale,
+   from its JSON sidecar) over the sensing circle's bounding square: the colour difference
+   magnitude from the reference (every channel, both signs: an RGB-lit film shows a press by
+   its slope, one hue on each side), the signed grey change (the grey renderer's and a
+   mono-lit film's darkening), and the film fraction of each cell.
+3. **the network** returns per output cell (``output_stride`` input cells) a contact logit and
+   the cell's vote for the contact's centre (an offset) and radius. The blob is the connected
+   region of logit > ``threshold_logit`` with the largest probability mass; its centre and
+   radius are the probability-weighted mean of its cells' votes (every cell round the contact
+   votes alike, so the lit side does not pull the centre). The votes' spread over the radius
+   is the confidence: above the sidecar's ``vote_spread_max_fraction`` the frame is INVALID
+   'low confidence' (the cells disagree: a centre nobody can trust).
+4. **plausibility**, as the classical extractor: the coarse samples beyond the grey threshold
+   outside a box round the blob (``PLAUSIBILITY_REACH`` radii: the halo) must stay under
+   ``mismatch_max_fraction`` ('frame does not match the reference'); 'blob clipped by sensing
+   edge' (the circle leaves the eroded sensing area), 'blob too large', too small (NO_CONTACT).
+
+**Region of interest.** Once a blob is tracked (the last new frame gave CONTACT), steps 2-3
+run on a window of ``ROI_REACH`` radii + ``ROI_MARGIN_PX`` round that blob only (the network
+is fully convolutional and was trained on such windows as well as on the whole film); the
+frame checks of steps 1 and 4 still see the whole coarse frame. A window whose blob touches
+its border, or finds none, is re-acquired on the whole film in the same call.
 
 The model is loaded once (:class:`ContactModel`, at start-up); the extractor for a reference
 is built from it without touching the disk. Backends: OpenCV's DNN module (the default, no
@@ -57,7 +64,29 @@ from swabd.sensing.tactile_colour import ColourContactExtractor
 
 #: The model shipped in the package (``fcn_model_file = ""``).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "contact_fcn.onnx"
-SIDECAR_FORMAT_VERSION = 1
+#: 2: colour input (3 channels), votes in the output (4 channels); 1 (grey input, mask only)
+#: is no longer read
+SIDECAR_FORMAT_VERSION = 2
+#: input channels and output channels of a version-2 model
+INPUT_CHANNELS = 3
+OUTPUT_CHANNELS = 4  # logit, centre offset u, v (output cells), radius (output cells)
+#: the brightness a colour difference is divided by (mean of the reference's channels), at
+#: least this (levels): a dark pixel's noise must not count for more than a bright one's
+BRIGHTNESS_FLOOR_LEVELS = 8.0
+#: input clipping: the difference magnitude and the grey change (relative)
+MAGNITUDE_MAX = 2.0
+#: tracking window: this many blob radii + this margin round the last blob (px); a blob moves
+#: a few px between frames (<= ~1 px at the sampling's 5 mm/s and 6 px/mm at 30 fps), the
+#: halo reaches ~1.4 radii beyond the outline; the margin also covers a contact's onset
+ROI_REACH = 2.5
+ROI_MARGIN_PX = 24.0
+#: tracking windows are squares of a multiple of this many input cells
+ROI_SIDE_QUANTUM = 4
+#: plausibility: the coarse samples within this many radii (+ the refinement margin) of the
+#: blob are its own (ring, halo), not a mismatch
+PLAUSIBILITY_REACH = 2.5
+#: points on the blob's circle checked against the eroded sensing area ('clipped')
+EDGE_POINTS = 16
 
 
 def model_path(settings: TactileSettings) -> Path:
@@ -80,7 +109,8 @@ class ModelInfo:
     version: str
     raw: dict[str, object]  # the whole sidecar (for tools and tests)
     threshold_logit: float  # a cell is contact above this logit (0: p = 0.5)
-    output_stride: int  # the output is upsampled (bilinear) by this to the input cells
+    output_stride: int  # input cells per output cell (each way)
+    vote_spread_max_fraction: float  # the votes' RMS spread / radius above which: INVALID
 
 
 def read_sidecar(model: Path) -> ModelInfo:
@@ -95,7 +125,8 @@ def read_sidecar(model: Path) -> ModelInfo:
     try:
         if raw["format_version"] != SIDECAR_FORMAT_VERSION:
             raise DataError(
-                f"{path}: sidecar format_version {raw['format_version']!r} not supported"
+                f"{path}: sidecar format_version {raw['format_version']!r} not supported "
+                f"(this swabd reads {SIDECAR_FORMAT_VERSION}: retrain or take the shipped model)"
             )
         info = ModelInfo(
             cell_px=int(raw["input"]["cell_px"]),
@@ -103,15 +134,18 @@ def read_sidecar(model: Path) -> ModelInfo:
             input_name=str(raw["input"]["name"]),
             version=str(raw["model_version"]),
             raw=raw,
-            threshold_logit=float(raw["output"].get("threshold_logit", 0.0)),
-            output_stride=int(raw["output"].get("output_stride", 1)),
+            threshold_logit=float(raw["output"]["threshold_logit"]),
+            output_stride=int(raw["output"]["output_stride"]),
+            vote_spread_max_fraction=float(raw["output"]["vote_spread_max_fraction"]),
         )
-    except (KeyError, TypeError, AttributeError) as exc:
+    except (KeyError, TypeError, AttributeError, ValueError) as exc:
         raise DataError(f"{path}: model sidecar lacks {exc}") from None
     if not (1 <= info.cell_px <= 64 and 1 <= info.size_multiple <= 64) or (
         info.output_stride not in (1, 2, 4, 8) or info.size_multiple % info.output_stride
     ):
         raise DataError(f"{path}: implausible cell_px / size_multiple in the model sidecar")
+    if not 0.0 < info.vote_spread_max_fraction <= 10.0:
+        raise DataError(f"{path}: implausible vote_spread_max_fraction in the model sidecar")
     return info
 
 
@@ -121,7 +155,8 @@ class MissingBackendError(DataError):
 
 
 class ContactModel:
-    """The network and its sidecar, loaded once; ``run`` maps an input blob to logits."""
+    """The network and its sidecar, loaded once; ``run`` maps an input blob (1 x 3 x H x W) to
+    the output (4 x H / stride x W / stride)."""
 
     def __init__(self, path: Path, backend: str) -> None:
         self.path = path
@@ -159,22 +194,28 @@ class ContactModel:
             self.run = self._run_onnxruntime
         else:
             raise DataError(f"unknown backend {backend!r} (allowed: {', '.join(BACKENDS)})")
-
-    def _upsample(
-        self, logits: NDArray[np.float32], blob: NDArray[np.float32]
-    ) -> NDArray[np.float32]:
-        if self.info.output_stride == 1:
-            return logits
-        size = (blob.shape[3], blob.shape[2])
-        # (cv2's stubs do not carry the dtype: resize keeps float32)
-        return cast("NDArray[np.float32]", cv2.resize(logits, size, interpolation=cv2.INTER_LINEAR))
+        side = 4 * self.info.size_multiple
+        try:
+            out = self.run(np.zeros((1, INPUT_CHANNELS, side, side), np.float32))
+        except Exception as exc:  # either backend's own error types
+            detail = " ".join(str(exc).split())[-160:]
+            raise DataError(
+                f"{path}: the model does not run on a {INPUT_CHANNELS}-channel input ({detail})"
+            ) from None
+        if out.ndim != 3 or out.shape[0] != OUTPUT_CHANNELS:
+            raise DataError(
+                f"{path}: the model's output is {tuple(out.shape)}, expected "
+                f"{OUTPUT_CHANNELS} channels (logit, centre u, v, radius)"
+            )
 
     def _run_opencv(self, blob: NDArray[np.float32]) -> NDArray[np.float32]:
         self._net.setInput(blob)
-        return self._upsample(self._net.forward()[0, 0], blob)
+        return cast("NDArray[np.float32]", self._net.forward()[0])
 
     def _run_onnxruntime(self, blob: NDArray[np.float32]) -> NDArray[np.float32]:
-        return self._upsample(self._session.run(None, {self.info.input_name: blob})[0][0, 0], blob)
+        return cast(
+            "NDArray[np.float32]", self._session.run(None, {self.info.input_name: blob})[0][0]
+        )
 
 
 def _load(settings: TactileSettings, prefix: str) -> ContactModel:
@@ -218,17 +259,30 @@ def extractor_factory(
 # The network's input grid
 
 
+@dataclass(frozen=True, slots=True)
+class Window:
+    """A window of the grid, in input cells: rows [i0, i1), columns [j0, j1); starts and sizes
+    are multiples of the model's size_multiple (so its output cells are the grid's)."""
+
+    i0: int
+    i1: int
+    j0: int
+    j1: int
+
+
 class InputGrid:
     """Coarse grid <-> network cells: the sensing circle's bounding square, on the coarse grid,
     padded to whole cells (``pool`` coarse samples a side) and to ``size_multiple`` cells.
 
-    Cell (i, j) covers the full-resolution pixels ``u0 + j * cell_px ... + cell_px`` (and the
-    same in v), ``u0 = c0 * step - step // 2``: the coarse samples it averages are the centres
-    of those pixel squares. Training (``training/data.py``) builds its truth on the same cells.
+    Input cell (i, j) covers the full-resolution pixels ``u0 + j * cell_px ... + cell_px - 1``
+    (and the same in v), ``u0 = c0 * step - step // 2``: the coarse samples it averages are the
+    centres of those pixel squares. Output cell (a, b) covers input cells ``stride`` a ...,
+    ``stride`` b ...; its centre is :meth:`out_centres`. Training (``training/data.py``) builds
+    its targets on the same cells.
     """
 
     def __init__(
-        self, settings: TactileSettings, cell_px: int, size_multiple: int, sign: float
+        self, settings: TactileSettings, cell_px: int, size_multiple: int, stride: int
     ) -> None:
         s = settings
         step = s.coarse_step_px
@@ -237,46 +291,95 @@ class InputGrid:
                 f"tactile.coarse_step_px = {step}: must divide the FCN model's input cell "
                 f"of {cell_px} px"
             )
-        self.step, self.cell_px, self.sign = step, cell_px, sign
+        self.step, self.cell_px, self.multiple, self.stride = step, cell_px, size_multiple, stride
+        self.out_px = cell_px * stride
         self.pool = pool = cell_px // step
         h, w = s.image_height_px, s.image_width_px
-        ch, cw = len(range(0, h, step)), len(range(0, w, step))
+        self.coarse_shape = (len(range(0, h, step)), len(range(0, w, step)))
         cu, cv = s.sensing_centre_px
         radius = s.sensing_radius_px
         c0, r0 = math.floor((cu - radius) / step), math.floor((cv - radius) / step)
         c1, r1 = math.ceil((cu + radius) / step) + 1, math.ceil((cv + radius) / step) + 1
+        self.c0, self.r0 = c0, r0
 
         def cells(n_samples: int) -> int:
             n = -(-n_samples // pool)
             return -(-n // size_multiple) * size_multiple
 
-        self.shape = (cells(r1 - r0), cells(c1 - c0))  # network input (rows, cols)
+        self.shape = (cells(r1 - r0), cells(c1 - c0))  # network input (rows, cols) in cells
         nr, nc = self.shape
         self.origin_px = (c0 * step - step // 2, r0 * step - step // 2)  # (u0, v0)
-        # overlap of the padded crop [r0, r0 + nr*pool) x [c0, ...) with the coarse grid
-        ys, xs = max(r0, 0), max(c0, 0)
-        ye, xe = min(r0 + nr * pool, ch), min(c0 + nc * pool, cw)
-        self.src = (slice(ys, ye), slice(xs, xe))  # in the coarse grid
-        self.dst = (slice(ys - r0, ye - r0), slice(xs - c0, xe - c0))  # in the padded crop
+        # the padded crop (coarse samples) and its planes: rewritten inside each window, zero
+        # outside the image for good
+        self._planes = np.zeros((2, nr * pool, nc * pool), np.float32)
         # the film (the whole sensing circle: the network sees the shaded rim band too)
         v, u = np.mgrid[r0 : r0 + nr * pool, c0 : c0 + nc * pool].astype(np.float32) * step
-        film = (np.hypot(u - cu, v - cv) <= radius).astype(np.float32)
-        self._film = film
-        self._rel = np.zeros((nr * pool, nc * pool), np.float32)
-        self.blob = np.zeros((1, 2, nr, nc), np.float32)
-        self.blob[0, 1] = cv2.resize(film, (nc, nr), interpolation=cv2.INTER_AREA)
+        self.film_c = (np.hypot(u - cu, v - cv) <= radius).astype(np.float32)
+        self.film_cells = cv2.resize(self.film_c, (nc, nr), interpolation=cv2.INTER_AREA)
+        self.full = Window(0, nr, 0, nc)
 
-    def fill(self, ratio_c: NDArray[np.float32], gain: float) -> NDArray[np.float32]:
-        """The network input for the coarse frame/reference ratio and the global gain."""
-        rel, sign = self._rel, self.sign
-        # rel = sign * (1 - ratio / gain), as one affine map, written into the padded crop
-        np.multiply(ratio_c[self.src], np.float32(-sign / gain), out=rel[self.dst])
-        rel[self.dst] += np.float32(sign)
-        np.clip(rel, -1.0, 1.0, out=rel)
-        rel *= self._film
+    def window_around(self, x_px: float, y_px: float, half_px: float) -> Window:
+        """A square window of ``ROI_SIDE_QUANTUM`` cells' multiples (a few sizes only: the
+        network was trained on these) holding the square of half-side ``half_px`` round
+        (x, y), shifted into the grid (the whole grid if it does not fit)."""
+        u0, v0 = self.origin_px
+        cell, q = self.cell_px, ROI_SIDE_QUANTUM
         nr, nc = self.shape
-        cv2.resize(rel, (nc, nr), dst=self.blob[0, 0], interpolation=cv2.INTER_AREA)
-        return self.blob
+        side = math.ceil((2.0 * half_px / cell + 1.0) / q) * q
+        if side >= min(nr, nc):
+            return self.full
+        m = self.multiple
+
+        def start(centre_px: float, origin_px: float, n: int) -> int:
+            first = round(((centre_px - origin_px) / cell - side / 2.0) / m) * m
+            return min(max(first, 0), n - side)
+
+        i0, j0 = start(y_px, v0, nr), start(x_px, u0, nc)
+        return Window(i0, i0 + side, j0, j0 + side)
+
+    def coarse_slices(self, win: Window) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
+        """The window's part of the coarse grid, and where it lies in the padded crop."""
+        p = self.pool
+        ch, cw = self.coarse_shape
+        ys, ye = self.r0 + win.i0 * p, self.r0 + win.i1 * p
+        xs, xe = self.c0 + win.j0 * p, self.c0 + win.j1 * p
+        ys_c, xs_c, ye_c, xe_c = max(ys, 0), max(xs, 0), min(ye, ch), min(xe, cw)
+        src = (slice(ys_c, max(ye_c, ys_c)), slice(xs_c, max(xe_c, xs_c)))
+        dst = (
+            slice(ys_c - self.r0, max(ye_c, ys_c) - self.r0),
+            slice(xs_c - self.c0, max(xe_c, xs_c) - self.c0),
+        )
+        return src, dst
+
+    def fill(
+        self,
+        win: Window,
+        magnitude_c: NDArray[np.float32],
+        grey_c: NDArray[np.float32],
+    ) -> NDArray[np.float32]:
+        """The network input (1 x 3 x rows x cols) of the window from the coarse planes
+        (magnitude and signed grey change, the window's part of the coarse grid)."""
+        p = self.pool
+        rows, cols = win.i1 - win.i0, win.j1 - win.j0
+        _, dst = self.coarse_slices(win)
+        ys, xs = win.i0 * p, win.j0 * p
+        blob = np.empty((1, INPUT_CHANNELS, rows, cols), np.float32)
+        for k, plane in enumerate((magnitude_c, grey_c)):
+            crop = self._planes[k, ys : ys + rows * p, xs : xs + cols * p]
+            crop[dst[0].start - ys : dst[0].stop - ys, dst[1].start - xs : dst[1].stop - xs] = plane
+            crop *= self.film_c[ys : ys + rows * p, xs : xs + cols * p]
+            cv2.resize(crop, (cols, rows), dst=blob[0, k], interpolation=cv2.INTER_AREA)
+        blob[0, 2] = self.film_cells[win.i0 : win.i1, win.j0 : win.j1]
+        return blob
+
+    def out_centres(self, win: Window) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Pixel centres (u of each column, v of each row) of the window's output cells."""
+        u0, v0 = self.origin_px
+        s, cell = self.stride, self.cell_px
+        half = (self.out_px - 1) / 2.0
+        b = np.arange(win.j0 // s, win.j1 // s, dtype=np.float32)
+        a = np.arange(win.i0 // s, win.i1 // s, dtype=np.float32)
+        return u0 + b * (s * cell) + half, v0 + a * (s * cell) + half
 
 
 # ---------------------------------------------------------------------------------------------
@@ -284,9 +387,9 @@ class InputGrid:
 
 
 class FcnContactExtractor(ContactExtractor):
-    """:class:`ContactExtractor`'s interface and statuses, with the contact region from the
-    network. Reuses the classical extractor's reference and coarse-grid buffers (built once in
-    its ``__init__``); one instance per camera, called from one thread."""
+    """:class:`ContactExtractor`'s interface and statuses, with the contact from the network
+    (module docstring). Reuses the classical extractor's validity checks and coarse buffers;
+    one instance per camera, called from one thread."""
 
     def __init__(
         self, settings: TactileSettings, reference: ReferenceFrame, model: ContactModel
@@ -294,160 +397,214 @@ class FcnContactExtractor(ContactExtractor):
         super().__init__(settings, reference)
         self.model = model
         info = model.info
-        self.grid = InputGrid(settings, info.cell_px, info.size_multiple, self._sign)
-        self._threshold = info.threshold_logit
-        # dilation of the segmented region: the refinement margin, in whole cells (>= 1)
-        self._margin_cells = max(1, math.ceil(settings.refine_margin_px / info.cell_px))
-        k = 2 * self._margin_cells + 1
-        self._kernel = np.ones((k, k), np.uint8)
-        nr, nc = self.grid.shape
-        p = self.grid.pool
-        self._member_c = np.zeros((nr * p, nc * p), np.uint8)
-        self._mask_u8 = np.zeros((nr, nc), np.uint8)
-        #: the last frame's network logits (for tools and tests)
-        self.logits: NDArray[np.float32] | None = None
+        self.grid = InputGrid(settings, info.cell_px, info.size_multiple, info.output_stride)
+        step = settings.coarse_step_px
+        ref = reference.image.astype(np.float32, copy=False)
+        ref_c = np.ascontiguousarray(ref[::step, ::step])
+        self._ref_c = ref_c
+        self._inv_ref_c3 = (1.0 / np.maximum(ref_c, 1.0)).astype(np.float32)
+        self._inv_bright_c = (1.0 / np.maximum(ref_c.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS)).astype(
+            np.float32
+        )
+        self._ones3 = np.ones((1, 3), np.float32)
+        self._roi_enabled = True
+        #: the last frame's network output (4 x rows x cols), its window and whether the window
+        #: was a tracking one (for tools and tests)
+        self.output: NDArray[np.float32] | None = None
+        self.window: Window | None = None
+        self.tracked = False
+        #: the last CONTACT's votes' RMS spread / radius (NaN: none)
+        self.vote_spread = math.nan
 
-    def network_input(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], float]:
-        """The network's input for a valid frame and the global gain, computed exactly as in
-        :meth:`extract` (for training and tools; no validity checks, no state change)."""
-        s = self.settings
-        step = s.coarse_step_px
-        ch, cw = self._coarse_shape
-        if self._use_resize:
-            sample = cv2.resize(image, (cw, ch), interpolation=cv2.INTER_NEAREST)
-        else:
-            sample = np.ascontiguousarray(image[::step, ::step])
+    def set_roi(self, enabled: bool) -> None:
+        """Tracking windows on (the default) or off (every frame on the whole film)."""
+        self._roi_enabled = enabled
+
+    # -- the input ----------------------------------------------------------------------------
+    def _gains(self, sample: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """Each channel's global gain: the median frame/reference ratio over the film."""
+        idx = self._gain_idx
+        ratios = (
+            sample.reshape(-1, 3)[idx].astype(np.float32) * self._inv_ref_c3.reshape(-1, 3)[idx]
+        )
+        mid = ratios.shape[0] // 2
+        return np.partition(ratios, mid, axis=0)[mid].astype(np.float32)
+
+    def _planes(
+        self,
+        sample: NDArray[np.uint8],
+        ratio: NDArray[np.float32],
+        gain: float,
+        gains: NDArray[np.float32],
+        src: tuple[slice, slice],
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Magnitude and signed grey change on the coarse samples ``src``."""
+        diff = cv2.subtract(sample[src], self._ref_c[src] * gains, dtype=cv2.CV_32F)
+        mag2 = cv2.transform(diff * diff, self._ones3)
+        rows, cols = mag2.shape[:2]
+        magnitude = cv2.sqrt(mag2).reshape(rows, cols) * self._inv_bright_c[src]
+        np.minimum(magnitude, MAGNITUDE_MAX, out=magnitude)
+        sign = self._sign
+        grey = ratio[src] * np.float32(-sign / gain)
+        grey += np.float32(sign)
+        np.clip(grey, -1.0, 1.0, out=grey)
+        return magnitude, grey
+
+    def network_input(
+        self, image: NDArray[np.uint8], win: Window | None = None
+    ) -> NDArray[np.float32]:
+        """The network's input for a valid frame (the whole grid, or ``win``), computed exactly
+        as in :meth:`extract` (for training and tools; no validity checks, no state change)."""
+        step = self.settings.coarse_step_px
+        sample = np.ascontiguousarray(image[::step, ::step])
         grey = cv2.cvtColor(sample, cv2.COLOR_BGR2GRAY)
-        # (cv2's stubs do not carry the dtype: CV_32F)
         ratio = cast("NDArray[np.float32]", cv2.multiply(grey, self._inv_ref_c, dtype=cv2.CV_32F))
         gain = self._gain(ratio)
-        return self.grid.fill(ratio, gain).copy(), gain
+        gains = self._gains(sample)
+        win = win or self.grid.full
+        src, _ = self.grid.coarse_slices(win)
+        magnitude, grey_change = self._planes(sample, ratio, gain, gains, src)
+        return self.grid.fill(win, magnitude, grey_change).copy()
 
+    # -- extraction ---------------------------------------------------------------------------
     def _extract(self, frame: TactileFrame) -> BlobMeasurement:
         s = self.settings
-        # -- validity, ratio and gain: the classical extractor's checks, same buffers
+        self.vote_spread = math.nan
+        last = self._last
         reason, ratio, gain = self._coarse_ratio(frame)
         if reason:
             return no_blob(ContactStatus.INVALID, frame, reason)
-        # -- segmentation
-        logits = self.model.run(self.grid.fill(ratio, gain))
-        self.logits = logits
-        cv2.compare(logits, self._threshold, cv2.CMP_GT, dst=self._mask_u8)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
-        n, labels, stats, centroids = cv2.connectedComponentsWithStats(
-            self._mask_u8, connectivity=8, ltype=cv2.CV_16U
-        )
-        component = None
-        if n > 1:
-            largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-            component = (labels == largest).astype(np.uint8)
-        # -- plausibility on the coarse grid: what is not the segmented blob must match
-        blob_c, pressed, other = self._threshold_coarse(ratio, gain)
-        in_blob = 0
-        member: NDArray[np.uint8] | None = None
-        if component is not None:
-            # (cv2's stubs do not carry the dtype: dilate keeps uint8)
-            member = cast("NDArray[np.uint8]", cv2.dilate(component, self._kernel))
-            if pressed:
-                p = self.grid.pool
-                cv2.resize(
-                    member,
-                    None,
-                    dst=self._member_c,
-                    fx=p,
-                    fy=p,
-                    interpolation=cv2.INTER_NEAREST,
+        sample = self._sample[self._which - 1]  # the coarse sample _coarse_ratio just took
+        gains = self._gains(sample)
+        for g in gains:
+            if abs(float(g) - 1.0) > s.gain_max_change_fraction:
+                return no_blob(
+                    ContactStatus.INVALID, frame, f"lighting changed (a channel's gain {g:.2f})"
                 )
-                src, dst = self.grid.src, self.grid.dst
-                in_blob = cv2.countNonZero(cv2.bitwise_and(blob_c[src], self._member_c[dst]))
-        implausible = self._plausibility_reason(pressed, in_blob, other, gain)
+        found = None
+        if self._roi_enabled and last is not None and last.status is ContactStatus.CONTACT:
+            half = ROI_REACH * last.r_px + ROI_MARGIN_PX
+            win = self.grid.window_around(last.x_px, last.y_px, half)
+            found = self._segment(sample, ratio, gain, gains, win, tracking=True)
+            self.tracked = found is not None
+        if found is None:
+            self.tracked = False
+            found = self._segment(sample, ratio, gain, gains, self.grid.full, tracking=False)
+        # -- plausibility on the coarse grid: what is not the blob must match the reference
+        _, pressed, other = self._threshold_coarse(ratio, gain)
+        in_blob = other_in = 0
+        if found and found[0] is not None:
+            x, y, r = found[0][:3]
+            reach = PLAUSIBILITY_REACH * r + s.refine_margin_px
+            step = s.coarse_step_px
+            ch, cw = self._coarse_shape
+            ys, ye = (
+                max(math.floor((y - reach) / step), 0),
+                min(math.ceil((y + reach) / step) + 1, ch),
+            )
+            xs, xe = (
+                max(math.floor((x - reach) / step), 0),
+                min(math.ceil((x + reach) / step) + 1, cw),
+            )
+            if ys < ye and xs < xe:
+                in_blob = cv2.countNonZero(self._blob_c[ys:ye, xs:xe])
+                other_in = cv2.countNonZero(self._other_c[ys:ye, xs:xe])
+        implausible = self._plausibility_reason(pressed, in_blob, other - other_in, gain)
         if implausible:
             return no_blob(ContactStatus.INVALID, frame, implausible)
-        if component is None or member is None:
+        if not found or found[0] is None:
             return no_blob(ContactStatus.NO_CONTACT, frame)
-        cell = self.grid.cell_px
-        area_cells = int(stats[largest, cv2.CC_STAT_AREA])
-        coarse_area = area_cells * cell * cell
-        if coarse_area < 0.25 * s.min_blob_area_px2:
+        x, y, r, spread, contrast = found[0]
+        area = math.pi * r * r
+        if area < s.min_blob_area_px2:
             return no_blob(ContactStatus.NO_CONTACT, frame)
-        if coarse_area > 2.0 * s.max_blob_area_px2:
+        if area > s.max_blob_area_px2:
             return no_blob(ContactStatus.INVALID, frame, "blob too large")
-        bx, by = int(stats[largest, cv2.CC_STAT_LEFT]), int(stats[largest, cv2.CC_STAT_TOP])
-        bw, bh = int(stats[largest, cv2.CC_STAT_WIDTH]), int(stats[largest, cv2.CC_STAT_HEIGHT])
-        cx, cy = centroids[largest]
-        return self._refine_fcn(frame, gain, member, (bx, by, bw, bh), (cx, cy), area_cells)
+        if self._clipped(x, y, r):
+            return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
+        self.vote_spread = spread
+        if spread > self.model.info.vote_spread_max_fraction:
+            return no_blob(
+                ContactStatus.INVALID, frame, f"low confidence (votes spread {spread:.2f} r)"
+            )
+        return BlobMeasurement(
+            status=ContactStatus.CONTACT,
+            x_px=x,
+            y_px=y,
+            r_px=r,
+            area_px=area,
+            contrast=contrast / s.threshold_fraction,
+            reason="",
+            frame_sequence=frame.sequence,
+            capture_time_s=frame.capture_time_s,
+        )
 
-    def _refine_fcn(
+    def _segment(
         self,
-        frame: TactileFrame,
+        sample: NDArray[np.uint8],
+        ratio: NDArray[np.float32],
         gain: float,
-        member: NDArray[np.uint8],
-        box: tuple[int, int, int, int],
-        centroid: tuple[float, float],
-        area_cells: int,
-    ) -> BlobMeasurement:
-        """Sub-pixel centre and radius at full resolution, inside the segmented region."""
+        gains: NDArray[np.float32],
+        win: Window,
+        tracking: bool,
+    ) -> tuple[tuple[float, float, float, float, float] | None] | None:
+        """The network on ``win``: ((x, y, r, spread / r, contrast) or None,) — or None when a
+        tracking window must give way to the whole film (no blob in it, or the blob touches
+        its border)."""
+        grid = self.grid
+        src, _ = grid.coarse_slices(win)
+        magnitude, grey = self._planes(sample, ratio, gain, gains, src)
+        blob = grid.fill(win, magnitude, grey)
+        out = self.model.run(blob)
+        self.output, self.window = out, win
+        logit = out[0]
+        mask = (logit > self.model.info.threshold_logit).astype(np.uint8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        if n <= 1:
+            return None if tracking else (None,)
+        p = 1.0 / (1.0 + np.exp(-logit))
+        masses = np.bincount(labels.ravel(), weights=p.ravel(), minlength=n)
+        best = 1 + int(np.argmax(masses[1:]))
+        bx, by, bw, bh = (int(v) for v in stats[best, :4])
+        rows, cols = logit.shape
+        if tracking and (
+            (bx == 0 and win.j0 > 0)
+            or (by == 0 and win.i0 > 0)
+            or (bx + bw == cols and win.j1 < grid.shape[1])
+            or (by + bh == rows and win.i1 < grid.shape[0])
+        ):
+            return None
+        weight = np.where(labels == best, p, 0.0).astype(np.float32)
+        total = float(weight.sum())
+        uc, vc = grid.out_centres(win)
+        cell = np.float32(grid.out_px)
+        vote_u = uc[None, :] + out[1] * cell
+        vote_v = vc[:, None] + out[2] * cell
+        vote_r = out[3] * cell
+        x = float((weight * vote_u).sum()) / total
+        y = float((weight * vote_v).sum()) / total
+        r = float((weight * vote_r).sum()) / total
+        if not r > 0.0:
+            return (None,)
+        spread2 = float((weight * ((vote_u - x) ** 2 + (vote_v - y) ** 2)).sum()) / total
+        # the blob's contrast: the largest difference magnitude among its input cells
+        s = grid.stride
+        member = cv2.resize(
+            (labels == best).astype(np.uint8), None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST
+        )
+        contrast = float(blob[0, 0][member > 0].max()) if member.any() else 0.0
+        return ((x, y, r, math.sqrt(spread2) / r, contrast),)
+
+    def _clipped(self, x: float, y: float, r: float) -> bool:
+        """The blob's circle leaves the eroded sensing area."""
         s = self.settings
-        image = frame.image
-        h, w = image.shape[:2]
-        grid, cell, m = self.grid, self.grid.cell_px, self._margin_cells
-        nr, nc = grid.shape
-        u0, v0 = grid.origin_px
-        bx, by, bw, bh = box
-        # the window: the dilated region's box, in whole cells, clipped to the image
-        j0, j1 = max(bx - m, 0), min(bx + bw + m, nc)
-        i0, i1 = max(by - m, 0), min(by + bh + m, nr)
-        x0, x1 = u0 + j0 * cell, u0 + j1 * cell
-        y0, y1 = v0 + i0 * cell, v0 + i1 * cell
-        ox, oy = max(-x0, 0), max(-y0, 0)
-        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-        if x1 - x0 < 3 or y1 - y0 < 3:
-            return no_blob(ContactStatus.NO_CONTACT, frame)
-        member_full = cv2.resize(
-            member[i0:i1, j0:j1], None, fx=cell, fy=cell, interpolation=cv2.INTER_NEAREST
-        )[oy : oy + y1 - y0, ox : ox + x1 - x0]
-        grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
-        ratio = cv2.multiply(grey, self._inv_ref[y0:y1, x0:x1], dtype=cv2.CV_32F)
         cu, cv = s.sensing_centre_px
-        far_u, far_v = max(abs(x0 - cu), abs(x1 - 1 - cu)), max(abs(y0 - cv), abs(y1 - 1 - cv))
-        inside = math.hypot(far_u, far_v) <= self._inner_radius_px
-        mask = None if inside else self._mask[y0:y1, x0:x1]
-        # local gain from the window's border (film, at least a margin away from the blob)
-        border = np.concatenate((ratio[0], ratio[-1], ratio[1:-1, 0], ratio[1:-1, -1]))
-        if mask is not None:
-            ok = np.concatenate((mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1])) > 0
-            border = border[ok]
-        if border.size >= 16:
-            gain = float(np.partition(border, border.size // 2)[border.size // 2])
-        # contrast: median relative change in a square ~0.35 r around the segment's centroid
-        sign = self._sign
-        radius_est = math.sqrt(area_cells / math.pi) * cell
-        half = max(1, int(0.35 * radius_est))
-        cxp = math.floor(u0 + (centroid[0] + 0.5) * cell) - x0  # the centre pixel
-        cyp = math.floor(v0 + (centroid[1] + 0.5) * cell) - y0
-        core = ratio[max(cyp - half, 0) : cyp + half + 1, max(cxp - half, 0) : cxp + half + 1]
-        if core.size == 0:
-            return no_blob(ContactStatus.NO_CONTACT, frame)
-        core = core.ravel()
-        contrast = sign * (1.0 - float(np.partition(core, core.size // 2)[core.size // 2]) / gain)
-        if contrast < s.fcn_min_contrast_fraction:
-            return no_blob(ContactStatus.NO_CONTACT, frame)
-        if mask is not None:
-            # a blob reaching the removed edge band would be biased: refuse it
-            edge = self._band[y0:y1, x0:x1]
-            level = min(s.threshold_fraction, 0.5 * contrast)
-            limit = gain * (1.0 - sign * level)
-            pressed = ratio < limit if sign > 0 else ratio > limit
-            if np.any(pressed & (edge > 0) & (member_full > 0)):
-                return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
-        # soft coverage, as the classical refinement, restricted to the segmented region; the
-        # dead zone shrinks for weak blobs (it must stay below c / 2)
-        dead = min(s.dead_zone_fraction, 0.25 * contrast)
-        span = contrast - 2.0 * dead
-        weight = ratio * np.float32(-sign / (gain * span))
-        weight += np.float32((sign - dead) / span)
-        np.maximum(weight, 0.0, out=weight)
-        np.minimum(weight, 1.0, out=weight)
-        weight *= member_full
-        if mask is not None:
-            weight *= mask
-        return self._measure_weighted(frame, weight, x0, y0, contrast)
+        if math.hypot(x - cu, y - cv) + r <= self._inner_radius_px:
+            return False
+        h, w = self._mask.shape
+        for k in range(EDGE_POINTS):
+            a = 2.0 * math.pi * k / EDGE_POINTS
+            u, v = round(x + r * math.cos(a)), round(y + r * math.sin(a))
+            if not (0 <= u < w and 0 <= v < h) or self._mask[v, u] == 0:
+                return True
+        return False
