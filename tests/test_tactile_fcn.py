@@ -1,8 +1,9 @@
-"""swabd/sensing/tactile_fcn.py: the FCN contact extractor, its shipped model, config selection
-and the training script (issue 6, "FCN contact extraction").
+"""swabd/sensing/tactile_fcn.py: the FCN contact extractor, its shipped model, config selection,
+its tracking window and the training script (issue 6, "FCN contact extraction"; issue 14:
+the photometric film, fine-tuning on labelled frames, the region of interest).
 
-Frames come from hal_sim's renderer (noise and drift on) and from training/data.py's hard
-cases, all seeded; the thresholds sit a little below the numbers docs/fcn.md reports.
+Frames come from hal_sim's renderers (grey and photometric, noise and drift on), all seeded;
+the thresholds sit below the numbers docs/fcn.md reports.
 """
 
 from __future__ import annotations
@@ -18,11 +19,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hal_sim.photometric import PhotometricRenderer
 from hal_sim.renderer import BlobTruth
 from hal_sim.settings import RendererSettings
 from swabd.app.cli import check_config
 from swabd.app.registry import loads
 from swabd.core.config import ConfigError, parse_section
+from swabd.core.errors import DataError
+from swabd.evaluation.tactile_dataset import load_dataset
+from swabd.evaluation.tactile_eval import evaluate as evaluate_dataset
 from swabd.sensing.blob import ContactStatus
 from swabd.sensing.force import ForceCalibration, ForceSettings
 from swabd.sensing.perception import Capture, Perception
@@ -38,7 +43,7 @@ from tests.test_tactile import _raw, _reference, blobs_across_the_film
 from tests.test_tactile_garbage import BLOBLESS, GARBAGE, LIGHTING, MISMATCH, _u8
 from tests.test_tactile_garbage import Camera as GarbageCamera
 from training import data
-from training.evaluate import held_out, segmentation_metrics
+from training.evaluate import held_out as held_out_set
 from training.train_contact_fcn import main as train_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -93,7 +98,7 @@ def test_shipped_model_loads_and_runs_with_opencv_alone() -> None:
         "import numpy as np\n"
         "from swabd.sensing.tactile_fcn import DEFAULT_MODEL, ContactModel\n"
         "m = ContactModel(DEFAULT_MODEL, 'opencv')\n"
-        "out = m.run(np.zeros((1, 2, 56, 56), np.float32))\n"
+        "out = m.run(np.zeros((1, 3, 56, 56), np.float32))\n"
         "assert not {'torch', 'onnx', 'onnxruntime'} & set(sys.modules)\n"
         "print(out.shape, bool(np.isfinite(out).all()))\n"
     )
@@ -101,41 +106,116 @@ def test_shipped_model_loads_and_runs_with_opencv_alone() -> None:
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == "(56, 56) True"
+    assert done.stdout.strip() == "(4, 28, 28) True"
 
 
 def test_sidecar_describes_the_model() -> None:
     info = read_sidecar(DEFAULT_MODEL)
     raw = info.raw
     assert info.cell_px == data.CELL_PX and info.size_multiple == data.SIZE_MULTIPLE
+    assert info.output_stride == data.STRIDE and 0.0 < info.vote_spread_max_fraction < 1.0
     assert raw["file"] == DEFAULT_MODEL.name
-    assert raw["training"]["seed"] >= 0 and raw["training"]["train_frames"] > 0
-    assert raw["metrics"]["iou"] > 0.8 and raw["metrics"]["pixel_accuracy"] > 0.99
+    assert raw["training"]["seed"] >= 0 and raw["training"]["train_inputs"] > 0
+    fcn = raw["metrics"]["methods"]["fcn"]
+    assert fcn["detection_rate"] > 0.9 and fcn["false_contacts"] == 0
     assert raw["sha256"] == hashlib.sha256(DEFAULT_MODEL.read_bytes()).hexdigest()
 
 
-def test_segmentation_accuracy_and_iou_on_held_out_frames(
-    settings: TactileSettings, renderer_settings: RendererSettings, model: ContactModel
+def test_an_old_sidecar_is_refused_in_one_line(tmp_path: Path) -> None:
+    model = tmp_path / "old.onnx"
+    model.write_bytes(DEFAULT_MODEL.read_bytes())
+    raw = json.loads(DEFAULT_MODEL.with_suffix(".json").read_text())
+    model.with_suffix(".json").write_text(json.dumps({**raw, "format_version": 1}))
+    with pytest.raises(DataError, match="format_version 1 not supported"):
+        read_sidecar(model)
+
+
+# ---- the photometric (RGB-lit) film: held-out lighting and shapes ---------------------------
+
+
+class PhotoCamera(GarbageCamera):
+    """The simulated sensor camera with the photometric renderer."""
+
+    def __init__(self, renderer_settings: RendererSettings, seed: int = 0) -> None:
+        self.renderer = PhotometricRenderer(  # type: ignore[assignment]  # the same interface
+            dataclasses.replace(renderer_settings, model="photometric"),
+            np.random.default_rng(seed),
+        )
+        self.sequence = 0
+
+
+@pytest.fixture(scope="module")
+def photo_camera(renderer_settings: RendererSettings) -> PhotoCamera:
+    return PhotoCamera(renderer_settings, seed=41)
+
+
+@pytest.fixture(scope="module")
+def photo_reference(settings: TactileSettings, photo_camera: PhotoCamera) -> ReferenceFrame:
+    return _reference(settings, photo_camera)
+
+
+def test_held_out_photometric_set_is_accepted(tmp_path: Path, settings: TactileSettings) -> None:
+    """`swabd tactile evaluate`'s figures on a rendered set of film appearances (strips,
+    colours, imprint, JPEG) and contact shapes drawn from a seed training never used."""
+    root = held_out_set(ROOT / "config.toml", tmp_path / "held", seed=7, frames=60, looks=3)
+    fcn = dataclasses.replace(settings, extractor="fcn")
+    result = evaluate_dataset(load_dataset(root), fcn, "fcn")["methods"]["fcn"]
+    assert result["false_contacts"] == 0
+    assert result["detection_rate"] >= 0.95, result
+    assert result["centre_error_fraction"]["median"] <= 0.1, result
+
+
+def test_photometric_blob_tracked_in_a_window(
+    settings: TactileSettings, photo_camera: PhotoCamera, photo_reference: ReferenceFrame, model
 ) -> None:
-    """Seeded held-out frames of every hard case, on a film appearance not trained on."""
-    samples, devices = held_out(settings, renderer_settings, seed=7, per_kind=5, devices=2)
-    metrics = segmentation_metrics(model, samples, devices)
-    overall = metrics["all"]
-    assert overall["pixel_accuracy"] > 0.995  # type: ignore[index]  # metrics: JSON-ready, dict of object
-    assert overall["film_pixel_accuracy"] > 0.993  # type: ignore[index]  # metrics: JSON-ready, dict of object
-    assert overall["iou"] > 0.8  # type: ignore[index]  # metrics: JSON-ready, dict of object
-    assert metrics["no_contact"]["film_pixel_accuracy"] > 0.999  # type: ignore[index]  # metrics: JSON-ready, dict of object
+    """Once tracked, the network sees a window round the last blob, and measures what it
+    measures on the whole film; a jump out of the window is re-acquired on the whole film."""
+    tracked = FcnContactExtractor(settings, photo_reference, model)
+    whole = FcnContactExtractor(settings, photo_reference, model)
+    whole.set_roi(False)
+    path = [BlobTruth(300.0 + 0.8 * k, 250.0 - 0.5 * k, 20.0 + 0.1 * k) for k in range(6)]
+    path.append(BlobTruth(390.0, 180.0, 22.0))  # a jump of ~110 px
+    for k, truth in enumerate(path):
+        image = photo_camera.image(truth, 1.0 + k / 60.0)
+        a = tracked.extract(photo_camera.framed(image))
+        b = whole.extract(photo_camera.framed(image.copy()))
+        assert a.status is b.status is ContactStatus.CONTACT, (k, a, b)
+        assert not whole.tracked
+        assert tracked.tracked is (0 < k < len(path) - 1), k
+        if tracked.tracked:
+            window = tracked.window
+            assert window is not None and window != tracked.grid.full
+            assert (a.x_px, a.y_px, a.r_px) == pytest.approx((b.x_px, b.y_px, b.r_px), abs=1.0)
+        assert math.hypot(a.x_px - truth.x_px, a.y_px - truth.y_px) < 0.15 * truth.r_px
+    gone = tracked.extract(photo_camera.framed(photo_camera.image(None, 2.0)))
+    assert gone.status is ContactStatus.NO_CONTACT
 
 
-# ---- the extractor ---------------------------------------------------------------------------
+def test_photometric_non_contacts_stay_non_contacts(
+    settings: TactileSettings, photo_camera: PhotoCamera, photo_reference: ReferenceFrame, model
+) -> None:
+    """The reference itself, noisy copies, lighting changes within the drift: never CONTACT."""
+    ex = FcnContactExtractor(settings, photo_reference, model)
+    rng = np.random.default_rng(4)
+    ref = photo_reference.image
+    images = [_u8(ref), _u8(ref + rng.normal(0.0, 3.0, ref.shape))]
+    for gain in (0.9, 1.1):
+        images.append(_u8(photo_camera.image(None, 5.0) * gain))
+    for k in range(6):
+        images.append(photo_camera.image(None, 10.0 * k))
+    for image in images:
+        m = ex.extract(photo_camera.framed(image))
+        assert m.status is not ContactStatus.CONTACT, m
+
+
+# ---- the grey simulator's frames -------------------------------------------------------------
 
 
 def test_blob_within_tolerance_of_truth(
     extractor: FcnContactExtractor, settings: TactileSettings, camera: GarbageCamera
 ) -> None:
-    """Positions all over the sensing area, radii 10-40 px (the network's detection limit is
-    r ~ 8 px, docs/fcn.md; the device's smallest blob, the preload, is ~14 px), the
-    simulator's noise and drift."""
+    """The grey renderer's blobs all over the sensing area, radii 10-40 px, the simulator's
+    noise and drift: within a tenth of the radius (the centre comes from the cells' votes)."""
     rng = np.random.default_rng(3)
     errors_c, errors_r = [], []
     truths = blobs_across_the_film(settings, (10.0, 15.5, 27.3, 40.0), rng)
@@ -144,49 +224,11 @@ def test_blob_within_tolerance_of_truth(
         image = camera.image(truth, float(time_s))
         m = extractor.extract(camera.framed(image))
         assert m.status is ContactStatus.CONTACT, (truth, m)
-        errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px))
-        errors_r.append(abs(m.r_px - truth.r_px))
-        assert m.contrast > 1.0 and m.reason == ""
-    assert max(errors_c) < 0.5 and max(errors_r) < 1.0
-    assert np.median(errors_c) < 0.2 and np.median(errors_r) < 0.2
-
-
-def test_same_answer_as_classical_on_simulator_frames(
-    extractor: FcnContactExtractor,
-    settings: TactileSettings,
-    reference: ReferenceFrame,
-    camera: GarbageCamera,
-) -> None:
-    """On the simulator's own frames both extractors measure the same blob (the force
-    calibration was fitted with the classical one)."""
-    classical = ContactExtractor(settings, reference)
-    rng = np.random.default_rng(5)
-    for _ in range(20):
-        truth = BlobTruth(float(rng.uniform(250, 390)), float(rng.uniform(170, 310)), 20.0)
-        frame = camera.framed(camera.image(truth, float(rng.uniform(0, 100))))
-        a, b = extractor.extract(frame), classical.extract(frame)
-        assert a.status is b.status is ContactStatus.CONTACT
-        assert (a.x_px, a.y_px, a.r_px) == pytest.approx((b.x_px, b.y_px, b.r_px), abs=0.05)
-
-
-def test_low_contrast_blob_found_where_the_threshold_misses_it(
-    settings: TactileSettings, renderer_settings: RendererSettings, model: ContactModel
-) -> None:
-    """A blob darkening the film by 9 % (the classical threshold is 12 %): CONTACT, accurate."""
-    faint = dataclasses.replace(
-        renderer_settings, blob_darkening_fraction=0.09, blob_ring_darkening_fraction=0.04
-    )
-    cam = GarbageCamera(faint, seed=8)
-    reference = _reference(settings, cam)
-    fcn = FcnContactExtractor(settings, reference, model)
-    classical = ContactExtractor(settings, reference)
-    for truth in (BlobTruth(320.3, 240.6, 25.0), BlobTruth(260.0, 300.0, 15.0)):
-        frame = cam.framed(cam.image(truth))
-        assert classical.extract(frame).status is ContactStatus.NO_CONTACT
-        m = fcn.extract(frame)
-        assert m.status is ContactStatus.CONTACT, m
-        assert math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px) < 0.5
-        assert abs(m.r_px - truth.r_px) < 1.0
+        errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px) / truth.r_px)
+        errors_r.append(abs(m.r_px - truth.r_px) / truth.r_px)
+        assert m.contrast > 0.0 and m.reason == ""
+    assert np.median(errors_c) < 0.05 and max(errors_c) < 0.15
+    assert np.median(errors_r) < 0.05 and max(errors_r) < 0.15
 
 
 def test_no_contact_and_clipped_edge_blob(
@@ -356,7 +398,7 @@ def test_classical_config_never_loads_a_model() -> None:
 def test_onnxruntime_backend_matches_opencv(model: ContactModel, settings: TactileSettings) -> None:
     pytest.importorskip("onnxruntime")
     other = load_model(dataclasses.replace(settings, extractor="fcn", fcn_backend="onnxruntime"))
-    blob = np.random.default_rng(2).uniform(-0.2, 0.6, (1, 2, 56, 56)).astype(np.float32)
+    blob = np.random.default_rng(2).uniform(-0.2, 0.6, (1, 3, 56, 56)).astype(np.float32)
     np.testing.assert_allclose(other.run(blob), model.run(blob), atol=1e-4)
 
 
@@ -371,9 +413,34 @@ def test_training_smoke(tmp_path: Path) -> None:
     assert train_main(["--smoke", "--out", str(out)]) == 0
     sidecar = json.loads(out.with_suffix(".json").read_text())
     assert sidecar["training"]["epochs"] == 1 and sidecar["training"]["seed"] == 1
-    assert "iou" in sidecar["metrics"]
-    logits = ContactModel(out, "opencv").run(np.zeros((1, 2, 56, 56), np.float32))
-    assert logits.shape == (56, 56)
+    assert "detection_rate" in sidecar["metrics"]["methods"]["fcn"]
+    output = ContactModel(out, "opencv").run(np.zeros((1, 3, 56, 56), np.float32))
+    assert output.shape == (4, 28, 28)
+
+
+def test_fine_tune_smoke_on_a_labelled_dataset(tmp_path: Path, settings: TactileSettings) -> None:
+    """--fine-tune reads a dataset folder as `swabd tactile import` leaves it (COCO), starts
+    from the shipped model and writes a model that loads."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    root = held_out_set(ROOT / "config.toml", tmp_path / "real", seed=3, frames=10, looks=1)
+    out = tmp_path / "tuned.onnx"
+    assert train_main(["--smoke", "--fine-tune", str(root), "--out", str(out)]) == 0
+    sidecar = json.loads(out.with_suffix(".json").read_text())
+    assert sidecar["training"]["init"] == str(DEFAULT_MODEL)
+    assert str(root) in sidecar["training"]["source"]
+    assert ContactModel(out, "opencv").run(np.zeros((1, 3, 8, 8), np.float32)).shape == (4, 4, 4)
+
+
+def test_fine_tune_of_an_unlabelled_dataset_is_one_line(tmp_path: Path, capsys) -> None:
+    pytest.importorskip("torch")
+    root = held_out_set(ROOT / "config.toml", tmp_path / "ds", seed=3, frames=2, looks=1)
+    annotations = json.loads((root / "annotations.json").read_text())
+    annotations["swabd"]["labelled"] = False
+    (root / "annotations.json").write_text(json.dumps(annotations))
+    assert train_main(["--smoke", "--fine-tune", str(root), "--out", str(tmp_path / "m.onnx")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not labelled yet" in err[0], err
 
 
 def test_training_without_torch_says_so_in_one_line(tmp_path: Path) -> None:

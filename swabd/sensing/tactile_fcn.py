@@ -23,7 +23,8 @@ Per new frame:
 4. **plausibility**, as the classical extractor: the coarse samples beyond the grey threshold
    outside a box round the blob (``PLAUSIBILITY_REACH`` radii: the halo) must stay under
    ``mismatch_max_fraction`` ('frame does not match the reference'); 'blob clipped by sensing
-   edge' (the circle leaves the eroded sensing area), 'blob too large', too small (NO_CONTACT).
+   edge' (the circle leaves the eroded sensing area), 'blob too large', too small or weaker
+   than ``fcn_min_contrast_fraction`` (its largest cell's difference magnitude): NO_CONTACT.
 
 **Region of interest.** Once a blob is tracked (the last new frame gave CONTACT), steps 2-3
 run on a window of ``ROI_REACH`` radii + ``ROI_MARGIN_PX`` round that blob only (the network
@@ -87,6 +88,20 @@ ROI_SIDE_QUANTUM = 4
 PLAUSIBILITY_REACH = 2.5
 #: points on the blob's circle checked against the eroded sensing area ('clipped')
 EDGE_POINTS = 16
+#: centre refinement: the full-resolution window reaches this many radii (+ the refinement
+#: margin) round the voted blob: past its ring and most of its halo (the imprint's halo decays
+#: over ~0.35 r), and the border's level counts this many robust sigmas as noise
+REFINE_REACH = 1.6
+REFINE_NOISE_SIGMAS = 6.0
+REFINE_PEAK_FRACTION = 0.2
+REFINE_PASSES = 2
+REFINE_BINARY = True
+MAD_TO_STD = 1.4826
+#: the refined centre and the votes' centre more than this apart (a fraction of the radius +
+#: px): the change is not the symmetric ring of one press (a crescent, a fold, a second
+#: press beside it): INVALID 'low confidence', never a centre either of them could be wrong by
+AGREE_MAX_FRACTION = 0.3
+AGREE_MARGIN_PX = 2.0
 
 
 def model_path(settings: TactileSettings) -> Path:
@@ -407,7 +422,13 @@ class FcnContactExtractor(ContactExtractor):
             np.float32
         )
         self._ones3 = np.ones((1, 3), np.float32)
+        self._ref = ref
+        self._inv_bright = (1.0 / np.maximum(ref.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS)).astype(
+            np.float32
+        )
         self._roi_enabled = True
+        #: the last refined CONTACT's distance between the votes' and the refined centre (px)
+        self.disagreement_px = math.nan
         #: the last frame's network output (4 x rows x cols), its window and whether the window
         #: was a tracking one (for tools and tests)
         self.output: NDArray[np.float32] | None = None
@@ -428,7 +449,8 @@ class FcnContactExtractor(ContactExtractor):
             sample.reshape(-1, 3)[idx].astype(np.float32) * self._inv_ref_c3.reshape(-1, 3)[idx]
         )
         mid = ratios.shape[0] // 2
-        return np.partition(ratios, mid, axis=0)[mid].astype(np.float32)
+        out: NDArray[np.float32] = np.partition(ratios, mid, axis=0)[mid].astype(np.float32)
+        return out
 
     def _planes(
         self,
@@ -515,6 +537,8 @@ class FcnContactExtractor(ContactExtractor):
         if not found or found[0] is None:
             return no_blob(ContactStatus.NO_CONTACT, frame)
         x, y, r, spread, contrast = found[0]
+        if contrast < s.fcn_min_contrast_fraction:  # no change a measurement could rest on
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         area = math.pi * r * r
         if area < s.min_blob_area_px2:
             return no_blob(ContactStatus.NO_CONTACT, frame)
@@ -527,6 +551,19 @@ class FcnContactExtractor(ContactExtractor):
             return no_blob(
                 ContactStatus.INVALID, frame, f"low confidence (votes spread {spread:.2f} r)"
             )
+        refined = self._refine_centre(frame, gains, x, y, r)
+        if refined is None:
+            return no_blob(ContactStatus.INVALID, frame, "low confidence (no change to refine)")
+        xr, yr = refined
+        apart = math.hypot(xr - x, yr - y)
+        self.disagreement_px = apart
+        if apart > AGREE_MAX_FRACTION * r + AGREE_MARGIN_PX:
+            return no_blob(
+                ContactStatus.INVALID,
+                frame,
+                f"low confidence (votes and change {apart:.1f} px apart)",
+            )
+        x, y = xr, yr
         return BlobMeasurement(
             status=ContactStatus.CONTACT,
             x_px=x,
@@ -594,6 +631,49 @@ class FcnContactExtractor(ContactExtractor):
         )
         contrast = float(blob[0, 0][member > 0].max()) if member.any() else 0.0
         return ((x, y, r, math.sqrt(spread2) / r, contrast),)
+
+    def _refine_centre(
+        self, frame: TactileFrame, gains: NDArray[np.float32], x: float, y: float, r: float
+    ) -> tuple[float, float] | None:
+        """The centre of the colour difference magnitude at full resolution round the voted
+        blob: its moments above the window border's level (+ ``REFINE_NOISE_SIGMAS`` robust
+        sigmas). The magnitude of a press's ring is the same on both sides whichever side the
+        light comes from (the colour extractor's argument), and a grey darkening is a filled
+        disc of it: either way its centroid is the contact's centre. None: nothing above."""
+        s = self.settings
+        h, w = frame.image.shape[:2]
+        half = REFINE_REACH * r + s.refine_margin_px
+        centre: tuple[float, float] | None = None
+        for _ in range(REFINE_PASSES):  # a window off-centre cuts the halo unevenly: recentre
+            x0, x1 = max(math.floor(x - half), 0), min(math.ceil(x + half) + 1, w)
+            y0, y1 = max(math.floor(y - half), 0), min(math.ceil(y + half) + 1, h)
+            if x1 - x0 < 4 or y1 - y0 < 4:
+                return None
+            crop = frame.image[y0:y1, x0:x1]
+            diff = cv2.subtract(crop, self._ref[y0:y1, x0:x1] * gains, dtype=cv2.CV_32F)
+            mag2 = cv2.transform(diff * diff, self._ones3)
+            mag = cv2.sqrt(mag2).reshape(y1 - y0, x1 - x0) * self._inv_bright[y0:y1, x0:x1]
+            film = self._mask[y0:y1, x0:x1]
+            mag *= film
+            border = np.concatenate((mag[0], mag[-1], mag[1:-1, 0], mag[1:-1, -1]))
+            inside = np.concatenate((film[0], film[-1], film[1:-1, 0], film[1:-1, -1])) > 0
+            border = border[inside]
+            if border.size < 16:
+                return None
+            level = float(np.median(border))
+            noise = MAD_TO_STD * float(np.median(np.abs(border - np.float32(level))))
+            peak = float(mag.max())
+            floor = level + max(REFINE_NOISE_SIGMAS * noise, REFINE_PEAK_FRACTION * (peak - level))
+            weight = mag - np.float32(floor)
+            np.maximum(weight, 0.0, out=weight)
+            if REFINE_BINARY:
+                weight = (weight > 0).astype(np.float32)
+            m = cv2.moments(weight)
+            if m["m00"] <= 0.0:
+                return None
+            x, y = x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]
+            centre = (x, y)
+        return centre
 
     def _clipped(self, x: float, y: float, r: float) -> bool:
         """The blob's circle leaves the eroded sensing area."""
