@@ -233,7 +233,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     example = next(iter(groups.values()))[0][:1]
-    _export(net, example, out, args.vote_spread_max)
+    _export(net, example, out, args.vote_spread_max, args.threshold_logit)
     return {
         "seed": args.seed,
         "source": f"fine-tuned on {args.fine_tune} (+ {args.mix} rendered)"
@@ -260,7 +260,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def _export(net, example: np.ndarray, out: Path, vote_spread_max: float) -> None:
+def _export(
+    net, example: np.ndarray, out: Path, vote_spread_max: float, threshold_logit: float
+) -> None:
     """ONNX (opset 13, height and width dynamic) with the input scale folded into the first
     convolution; checked against torch through ContactModel (OpenCV's DNN module)."""
     x = torch.from_numpy(example)
@@ -280,7 +282,9 @@ def _export(net, example: np.ndarray, out: Path, vote_spread_max: float) -> None
             opset_version=13,
             dynamo=False,
         )
-    _sidecar(out, {}, {}, vote_spread_max)  # provisional, so that ContactModel can load it
+    _sidecar(
+        out, {}, {}, vote_spread_max, threshold_logit
+    )  # provisional, so that ContactModel can load it
     got = ContactModel(out, "opencv").run(example)
     difference = float(np.abs(got - expected[0]).max())
     if difference > 1e-4:
@@ -288,7 +292,11 @@ def _export(net, example: np.ndarray, out: Path, vote_spread_max: float) -> None
 
 
 def _sidecar(
-    out: Path, training: dict[str, Any], metrics: dict[str, Any], vote_spread_max: float
+    out: Path,
+    training: dict[str, Any],
+    metrics: dict[str, Any],
+    vote_spread_max: float,
+    threshold_logit: float,
 ) -> None:
     digest = hashlib.sha256(out.read_bytes()).hexdigest()
     sidecar = {
@@ -325,7 +333,7 @@ def _sidecar(
                 "the same for v",
                 "the cell's vote for the contact's equivalent radius, in output cells",
             ],
-            "threshold_logit": 0.0,
+            "threshold_logit": threshold_logit,
             "vote_spread_max_fraction": vote_spread_max,
         },
         "architecture": (
@@ -356,8 +364,21 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--vote-spread-max",
         type=float,
-        default=0.25,
+        default=0.5,
         help="sidecar: votes' RMS spread / radius above which a blob is INVALID 'low confidence'",
+    )
+    p.add_argument(
+        "--threshold-logit",
+        type=float,
+        default=-1.0,
+        help="sidecar: a cell is contact above this logit (-1: p = 0.27; the blob must still "
+        "pass the contrast floor, the plausibility and the votes' agreement)",
+    )
+    p.add_argument(
+        "--update-sidecar",
+        action="store_true",
+        help="--evaluate: write the figures (and --threshold-logit, --vote-spread-max) into "
+        "the model's sidecar",
     )
     p.add_argument(
         "--fine-tune",
@@ -411,7 +432,20 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.evaluate:
-            print(json.dumps(_eval(args, Path(args.model), args.backend), sort_keys=True))
+            model = Path(args.model)
+            if args.update_sidecar:
+                raw = json.loads(sidecar_path(model).read_text(encoding="utf-8"))
+                _sidecar(model, raw["training"], {}, args.vote_spread_max, args.threshold_logit)
+            result = _eval(args, model, args.backend)
+            if args.update_sidecar:
+                _sidecar(
+                    model,
+                    raw["training"],
+                    _summary(result),
+                    args.vote_spread_max,
+                    args.threshold_logit,
+                )
+            print(json.dumps(result, sort_keys=True))
             return 0
         if args.smoke:
             args.train, args.val, args.epochs, args.looks, args.batch = 24, 8, 1, 2, 16
@@ -423,9 +457,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         training = train(args)
         out = Path(args.out)
-        _sidecar(out, training, {}, args.vote_spread_max)  # the evaluation loads it
+        spread, threshold = args.vote_spread_max, args.threshold_logit
+        _sidecar(out, training, {}, spread, threshold)  # the evaluation loads it
         result = _eval(args, out, "opencv")
-        _sidecar(out, training, _summary(result), args.vote_spread_max)
+        _sidecar(out, training, _summary(result), spread, threshold)
         fcn = result["methods"]["fcn"]
         print(json.dumps({"out": args.out, "training": training, "fcn": fcn}))
         return 0

@@ -94,7 +94,7 @@ EDGE_POINTS = 16
 REFINE_REACH = 1.6
 REFINE_NOISE_SIGMAS = 6.0
 REFINE_PEAK_FRACTION = 0.2
-REFINE_PASSES = 2
+REFINE_PASSES = 1
 REFINE_BINARY = True
 MAD_TO_STD = 1.4826
 #: the refined centre and the votes' centre more than this apart (a fraction of the radius +
@@ -102,6 +102,12 @@ MAD_TO_STD = 1.4826
 #: press beside it): INVALID 'low confidence', never a centre either of them could be wrong by
 AGREE_MAX_FRACTION = 0.3
 AGREE_MARGIN_PX = 2.0
+
+
+def _median(values: NDArray[np.float32]) -> float:
+    """The (upper) median, by partition: a fraction of np.median's time."""
+    mid = values.size // 2
+    return float(np.partition(values, mid)[mid])
 
 
 def model_path(settings: TactileSettings) -> Path:
@@ -592,6 +598,10 @@ class FcnContactExtractor(ContactExtractor):
         src, _ = grid.coarse_slices(win)
         magnitude, grey = self._planes(sample, ratio, gain, gains, src)
         blob = grid.fill(win, magnitude, grey)
+        if float(blob[0, 0].max()) < self.settings.fcn_min_contrast_fraction:
+            # no cell changed enough for a blob to pass the contrast floor: no network needed
+            self.output, self.window = None, win
+            return None if tracking else (None,)
         out = self.model.run(blob)
         self.output, self.window = out, win
         logit = out[0]
@@ -660,8 +670,8 @@ class FcnContactExtractor(ContactExtractor):
             border = border[inside]
             if border.size < 16:
                 return None
-            level = float(np.median(border))
-            noise = MAD_TO_STD * float(np.median(np.abs(border - np.float32(level))))
+            level = _median(border)
+            noise = MAD_TO_STD * _median(np.abs(border - np.float32(level)))
             peak = float(mag.max())
             floor = level + max(REFINE_NOISE_SIGMAS * noise, REFINE_PEAK_FRACTION * (peak - level))
             weight = mag - np.float32(floor)
