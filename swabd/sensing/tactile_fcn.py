@@ -93,9 +93,6 @@ EDGE_POINTS = 16
 #: over ~0.35 r), and the border's level counts this many robust sigmas as noise
 REFINE_REACH = 1.6
 REFINE_NOISE_SIGMAS = 6.0
-REFINE_PEAK_FRACTION = 0.2
-REFINE_PASSES = 1
-REFINE_BINARY = True
 MAD_TO_STD = 1.4826
 #: the refined centre and the votes' centre more than this apart (a fraction of the radius +
 #: px): the change is not the symmetric ring of one press (a crescent, a fold, a second
@@ -504,11 +501,6 @@ class FcnContactExtractor(ContactExtractor):
             return no_blob(ContactStatus.INVALID, frame, reason)
         sample = self._sample[self._which - 1]  # the coarse sample _coarse_ratio just took
         gains = self._gains(sample)
-        for g in gains:
-            if abs(float(g) - 1.0) > s.gain_max_change_fraction:
-                return no_blob(
-                    ContactStatus.INVALID, frame, f"lighting changed (a channel's gain {g:.2f})"
-                )
         found = None
         if self._roi_enabled and last is not None and last.status is ContactStatus.CONTACT:
             half = ROI_REACH * last.r_px + ROI_MARGIN_PX
@@ -521,7 +513,8 @@ class FcnContactExtractor(ContactExtractor):
         # -- plausibility on the coarse grid: what is not the blob must match the reference
         _, pressed, other = self._threshold_coarse(ratio, gain)
         in_blob = other_in = 0
-        if found and found[0] is not None:
+        # a blob beyond the largest plausible one excuses nothing (noise voted a huge blob)
+        if found and found[0] is not None and math.pi * found[0][2] ** 2 <= s.max_blob_area_px2:
             x, y, r = found[0][:3]
             reach = PLAUSIBILITY_REACH * r + s.refine_margin_px
             step = s.coarse_step_px
@@ -540,6 +533,11 @@ class FcnContactExtractor(ContactExtractor):
         implausible = self._plausibility_reason(pressed, in_blob, other - other_in, gain)
         if implausible:
             return no_blob(ContactStatus.INVALID, frame, implausible)
+        for g in gains:  # after the frame-level reasons: garbage is named as such first
+            if abs(float(g) - 1.0) > s.gain_max_change_fraction:
+                return no_blob(
+                    ContactStatus.INVALID, frame, f"lighting changed (a channel's gain {g:.2f})"
+                )
         if not found or found[0] is None:
             return no_blob(ContactStatus.NO_CONTACT, frame)
         x, y, r, spread, contrast = found[0]
@@ -550,8 +548,6 @@ class FcnContactExtractor(ContactExtractor):
             return no_blob(ContactStatus.NO_CONTACT, frame)
         if area > s.max_blob_area_px2:
             return no_blob(ContactStatus.INVALID, frame, "blob too large")
-        if self._clipped(x, y, r):
-            return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
         self.vote_spread = spread
         if spread > self.model.info.vote_spread_max_fraction:
             return no_blob(
@@ -560,7 +556,19 @@ class FcnContactExtractor(ContactExtractor):
         refined = self._refine_centre(frame, gains, x, y, r)
         if refined is None:
             return no_blob(ContactStatus.INVALID, frame, "low confidence (no change to refine)")
-        xr, yr = refined
+        xr, yr, support_px, roundness = refined
+        mismatch, gain_c, _ = self.plausibility
+        self.plausibility = (mismatch, gain_c, roundness)
+        if support_px > s.max_blob_area_px2:
+            return no_blob(ContactStatus.INVALID, frame, "blob too large")
+        if roundness < s.min_blob_roundness_fraction:
+            return no_blob(
+                ContactStatus.INVALID, frame, f"blob not round (roundness {roundness:.2f})"
+            )
+        # the edge, at the refined centre: the votes' radius runs ~1 px large, the support's
+        # exceeds the pressed region by the halo on an RGB-lit film: the smaller of the two
+        if self._clipped(xr, yr, min(r, math.sqrt(support_px / math.pi))):
+            return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
         apart = math.hypot(xr - x, yr - y)
         self.disagreement_px = apart
         if apart > AGREE_MAX_FRACTION * r + AGREE_MARGIN_PX:
@@ -644,46 +652,48 @@ class FcnContactExtractor(ContactExtractor):
 
     def _refine_centre(
         self, frame: TactileFrame, gains: NDArray[np.float32], x: float, y: float, r: float
-    ) -> tuple[float, float] | None:
-        """The centre of the colour difference magnitude at full resolution round the voted
-        blob: its moments above the window border's level (+ ``REFINE_NOISE_SIGMAS`` robust
-        sigmas). The magnitude of a press's ring is the same on both sides whichever side the
-        light comes from (the colour extractor's argument), and a grey darkening is a filled
-        disc of it: either way its centroid is the contact's centre. None: nothing above."""
+    ) -> tuple[float, float, float, float] | None:
+        """The press's changed support at full resolution round the voted blob: the pixels
+        whose colour difference magnitude exceeds the window border's level by
+        ``REFINE_NOISE_SIGMAS`` robust sigmas, holes filled (a ring encloses the press's flat
+        face). Returns its centroid, area and roundness (the classical extractor's measure),
+        None when nothing is above. A press's ring changes the film all round it whichever
+        side the light comes from: its *extent* is symmetric where its strength is not, and a
+        grey darkening is a filled disc of it."""
         s = self.settings
         h, w = frame.image.shape[:2]
         half = REFINE_REACH * r + s.refine_margin_px
-        centre: tuple[float, float] | None = None
-        for _ in range(REFINE_PASSES):  # a window off-centre cuts the halo unevenly: recentre
-            x0, x1 = max(math.floor(x - half), 0), min(math.ceil(x + half) + 1, w)
-            y0, y1 = max(math.floor(y - half), 0), min(math.ceil(y + half) + 1, h)
-            if x1 - x0 < 4 or y1 - y0 < 4:
-                return None
-            crop = frame.image[y0:y1, x0:x1]
-            diff = cv2.subtract(crop, self._ref[y0:y1, x0:x1] * gains, dtype=cv2.CV_32F)
-            mag2 = cv2.transform(diff * diff, self._ones3)
-            mag = cv2.sqrt(mag2).reshape(y1 - y0, x1 - x0) * self._inv_bright[y0:y1, x0:x1]
-            film = self._mask[y0:y1, x0:x1]
-            mag *= film
-            border = np.concatenate((mag[0], mag[-1], mag[1:-1, 0], mag[1:-1, -1]))
-            inside = np.concatenate((film[0], film[-1], film[1:-1, 0], film[1:-1, -1])) > 0
-            border = border[inside]
-            if border.size < 16:
-                return None
-            level = _median(border)
-            noise = MAD_TO_STD * _median(np.abs(border - np.float32(level)))
-            peak = float(mag.max())
-            floor = level + max(REFINE_NOISE_SIGMAS * noise, REFINE_PEAK_FRACTION * (peak - level))
-            weight = mag - np.float32(floor)
-            np.maximum(weight, 0.0, out=weight)
-            if REFINE_BINARY:
-                weight = (weight > 0).astype(np.float32)
-            m = cv2.moments(weight)
-            if m["m00"] <= 0.0:
-                return None
-            x, y = x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]
-            centre = (x, y)
-        return centre
+        x0, x1 = max(math.floor(x - half), 0), min(math.ceil(x + half) + 1, w)
+        y0, y1 = max(math.floor(y - half), 0), min(math.ceil(y + half) + 1, h)
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return None
+        crop = frame.image[y0:y1, x0:x1]
+        diff = cv2.subtract(crop, self._ref[y0:y1, x0:x1] * gains, dtype=cv2.CV_32F)
+        mag2 = cv2.transform(diff * diff, self._ones3)
+        mag = cv2.sqrt(mag2).reshape(y1 - y0, x1 - x0) * self._inv_bright[y0:y1, x0:x1]
+        film = self._mask[y0:y1, x0:x1]
+        border = np.concatenate((mag[0], mag[-1], mag[1:-1, 0], mag[1:-1, -1]))
+        inside = np.concatenate((film[0], film[-1], film[1:-1, 0], film[1:-1, -1])) > 0
+        border = border[inside]
+        if border.size < 16:
+            return None
+        level = _median(border)
+        noise = MAD_TO_STD * _median(np.abs(border - np.float32(level)))
+        floor = level + REFINE_NOISE_SIGMAS * noise
+        support = cv2.compare(mag, floor, cv2.CMP_GT)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
+        support &= (film > 0).astype(np.uint8) * np.uint8(255)
+        contours, _ = cv2.findContours(support, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        if not contours:
+            return None
+        filled = np.zeros_like(support)
+        cv2.drawContours(filled, contours, -1, 1, cv2.FILLED)
+        m = cv2.moments(filled, binaryImage=True)
+        n = m["m00"]
+        if n <= 0.0:
+            return None
+        spread = m["mu20"] + m["mu02"] + n / 6.0
+        roundness = n * n / (2.0 * math.pi * spread)
+        return x0 + m["m10"] / n, y0 + m["m01"] / n, n, roundness
 
     def _clipped(self, x: float, y: float, r: float) -> bool:
         """The blob's circle leaves the eroded sensing area."""
