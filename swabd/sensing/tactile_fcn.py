@@ -76,6 +76,8 @@ OUTPUT_CHANNELS = 4  # logit, centre offset u, v (output cells), radius (output 
 BRIGHTNESS_FLOOR_LEVELS = 8.0
 #: input clipping: the difference magnitude and the grey change (relative)
 MAGNITUDE_MAX = 2.0
+#: each channel's gain from every this-th of the grey gain's samples
+CHANNEL_GAIN_EVERY = 4
 #: tracking window: this many blob radii + this margin round the last blob (px); a blob moves
 #: a few px between frames (<= ~1 px at the sampling's 5 mm/s and 6 px/mm at 30 fps), the
 #: halo reaches ~1.4 radii beyond the outline; the margin also covers a contact's onset
@@ -425,10 +427,13 @@ class FcnContactExtractor(ContactExtractor):
             np.float32
         )
         self._ones3 = np.ones((1, 3), np.float32)
+        # each channel's gain from every CHANNEL_GAIN_EVERY-th of the grey gain's ~1000
+        # samples: ~250, a median within ~0.1 % (the noise is ~1 % a sample), a quarter the time
+        self._channel_idx = np.ascontiguousarray(self._gain_idx[::CHANNEL_GAIN_EVERY])
         self._ref = ref
-        self._inv_bright = (1.0 / np.maximum(ref.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS)).astype(
-            np.float32
-        )
+        inv_bright = 1.0 / np.maximum(ref.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS)
+        self._inv_bright2 = (inv_bright * inv_bright).astype(np.float32)
+        self._mask255 = (self._mask > 0).astype(np.uint8) * np.uint8(255)
         self._roi_enabled = True
         #: the last refined CONTACT's distance between the votes' and the refined centre (px)
         self.disagreement_px = math.nan
@@ -447,7 +452,7 @@ class FcnContactExtractor(ContactExtractor):
     # -- the input ----------------------------------------------------------------------------
     def _gains(self, sample: NDArray[np.uint8]) -> NDArray[np.float32]:
         """Each channel's global gain: the median frame/reference ratio over the film."""
-        idx = self._gain_idx
+        idx = self._channel_idx
         ratios = (
             sample.reshape(-1, 3)[idx].astype(np.float32) * self._inv_ref_c3.reshape(-1, 3)[idx]
         )
@@ -669,19 +674,20 @@ class FcnContactExtractor(ContactExtractor):
             return None
         crop = frame.image[y0:y1, x0:x1]
         diff = cv2.subtract(crop, self._ref[y0:y1, x0:x1] * gains, dtype=cv2.CV_32F)
-        mag2 = cv2.transform(diff * diff, self._ones3)
-        mag = cv2.sqrt(mag2).reshape(y1 - y0, x1 - x0) * self._inv_bright[y0:y1, x0:x1]
+        # the squared relative magnitude: compared with the squared floor (no sqrt per pixel)
+        rel2 = cv2.transform(cv2.multiply(diff, diff), self._ones3).reshape(y1 - y0, x1 - x0)
+        cv2.multiply(rel2, self._inv_bright2[y0:y1, x0:x1], dst=rel2)
         film = self._mask[y0:y1, x0:x1]
-        border = np.concatenate((mag[0], mag[-1], mag[1:-1, 0], mag[1:-1, -1]))
+        border = np.concatenate((rel2[0], rel2[-1], rel2[1:-1, 0], rel2[1:-1, -1]))
         inside = np.concatenate((film[0], film[-1], film[1:-1, 0], film[1:-1, -1])) > 0
-        border = border[inside]
+        border = np.sqrt(border[inside])
         if border.size < 16:
             return None
         level = _median(border)
         noise = MAD_TO_STD * _median(np.abs(border - np.float32(level)))
         floor = level + REFINE_NOISE_SIGMAS * noise
-        support = cv2.compare(mag, floor, cv2.CMP_GT)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
-        support &= (film > 0).astype(np.uint8) * np.uint8(255)
+        support = cv2.compare(rel2, floor * floor, cv2.CMP_GT)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
+        cv2.bitwise_and(support, self._mask255[y0:y1, x0:x1], dst=support)
         contours, _ = cv2.findContours(support, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         if not contours:
             return None
