@@ -95,6 +95,8 @@ EDGE_POINTS = 16
 #: over ~0.35 r), and the border's level counts this many robust sigmas as noise
 REFINE_REACH = 1.6
 REFINE_NOISE_SIGMAS = 6.0
+#: an open support (a ring faint on one side) is closed over gaps up to this many radii
+CLOSE_FRACTION = 0.5
 MAD_TO_STD = 1.4826
 #: the refined centre and the votes' centre more than this apart (a fraction of the radius +
 #: px): the change is not the symmetric ring of one press (a crescent, a fold, a second
@@ -107,6 +109,25 @@ def _median(values: NDArray[np.float32]) -> float:
     """The (upper) median, by partition: a fraction of np.median's time."""
     mid = values.size // 2
     return float(np.partition(values, mid)[mid])
+
+
+def _filled(support: NDArray[np.uint8]) -> NDArray[np.uint8] | None:
+    """The support with the holes of its outer contours filled (1 inside), None if empty."""
+    contours, _ = cv2.findContours(support, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    filled = np.zeros_like(support)
+    cv2.drawContours(filled, contours, -1, 1, cv2.FILLED)
+    return filled
+
+
+def _shape(filled: NDArray[np.uint8]) -> tuple[float, float, float, float]:
+    """Centroid, area and roundness (the classical extractor's: area over the area of the disc
+    of the same second moments, each pixel a unit square) of a 0/1 image."""
+    m = cv2.moments(filled, binaryImage=True)
+    n = m["m00"]
+    spread = m["mu20"] + m["mu02"] + n / 6.0
+    return m["m10"] / n, m["m01"] / n, n, n * n / (2.0 * math.pi * spread)
 
 
 def model_path(settings: TactileSettings) -> Path:
@@ -688,18 +709,19 @@ class FcnContactExtractor(ContactExtractor):
         floor = level + REFINE_NOISE_SIGMAS * noise
         support = cv2.compare(rel2, floor * floor, cv2.CMP_GT)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
         cv2.bitwise_and(support, self._mask255[y0:y1, x0:x1], dst=support)
-        contours, _ = cv2.findContours(support, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        if not contours:
+        filled = _filled(support)
+        if filled is None:
             return None
-        filled = np.zeros_like(support)
-        cv2.drawContours(filled, contours, -1, 1, cv2.FILLED)
-        m = cv2.moments(filled, binaryImage=True)
-        n = m["m00"]
-        if n <= 0.0:
-            return None
-        spread = m["mu20"] + m["mu02"] + n / 6.0
-        roundness = n * n / (2.0 * math.pi * spread)
-        return x0 + m["m10"] / n, y0 + m["m01"] / n, n, roundness
+        x_c, y_c, n, roundness = _shape(filled)
+        if roundness < s.min_blob_roundness_fraction:
+            # a ring faint on one side is an open C: close its gap (up to half a radius; a
+            # cross's arms stay a cross) and judge again
+            k = max(3, 2 * round(CLOSE_FRACTION * r / 2.0) + 1)
+            kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+            closed = _filled(cv2.morphologyEx(support, cv2.MORPH_CLOSE, kernel))
+            if closed is not None:
+                x_c, y_c, n, roundness = _shape(closed)
+        return x0 + x_c, y0 + y_c, n, roundness
 
     def _clipped(self, x: float, y: float, r: float) -> bool:
         """The blob's circle leaves the eroded sensing area."""
