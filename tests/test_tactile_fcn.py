@@ -441,7 +441,8 @@ def test_fine_tune_of_an_unlabelled_dataset_is_one_line(tmp_path: Path, capsys) 
     pytest.importorskip("torch")
     root = held_out_set(ROOT / "config.toml", tmp_path / "ds", seed=3, frames=2, looks=1)
     annotations = json.loads((root / "annotations.json").read_text())
-    annotations["swabd"]["labelled"] = False
+    annotations["swabd"]["labelled"] = False  # as `swabd tactile record` leaves it
+    annotations["annotations"] = []
     (root / "annotations.json").write_text(json.dumps(annotations))
     assert train_main(["--smoke", "--fine-tune", str(root), "--out", str(tmp_path / "m.onnx")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
