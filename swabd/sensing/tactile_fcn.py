@@ -718,7 +718,8 @@ class FcnContactExtractor(ContactExtractor):
             # cross's arms stay a cross) and judge again
             k = max(3, 2 * round(CLOSE_FRACTION * r / 2.0) + 1)
             kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-            closed = _filled(cv2.morphologyEx(support, cv2.MORPH_CLOSE, kernel))
+            bridged: NDArray[np.uint8] = cv2.morphologyEx(support, cv2.MORPH_CLOSE, kernel)  # type: ignore[assignment]  # uint8 in, uint8 out
+            closed = _filled(bridged)
             if closed is not None:
                 x_c, y_c, n, roundness = _shape(closed)
         return x0 + x_c, y0 + y_c, n, roundness
