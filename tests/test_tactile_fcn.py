@@ -218,7 +218,7 @@ def test_blob_within_tolerance_of_truth(
     extractor: FcnContactExtractor, settings: TactileSettings, camera: GarbageCamera
 ) -> None:
     """The grey renderer's blobs all over the sensing area, radii 10-40 px, the simulator's
-    noise and drift: the centre within a few percent of the radius."""
+    noise and drift."""
     rng = np.random.default_rng(3)
     errors_c, errors_r = [], []
     truths = blobs_across_the_film(settings, (10.0, 15.5, 27.3, 40.0), rng)
@@ -227,13 +227,30 @@ def test_blob_within_tolerance_of_truth(
         image = camera.image(truth, float(time_s))
         m = extractor.extract(camera.framed(image))
         assert m.status is ContactStatus.CONTACT, (truth, m)
-        errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px) / truth.r_px)
-        errors_r.append(abs(m.r_px - truth.r_px) / truth.r_px)
-        assert m.contrast > 0.0 and m.reason == ""
-    assert np.median(errors_c) < 0.05 and max(errors_c) < 0.15
-    # the radius is the votes' (16 px cells): ~5 % of r median, up to ~1/3 at r = 10 px
-    # (the classical extractor: 0.3 %)
-    assert np.median(errors_r) < 0.1 and max(errors_r) < 0.4, (np.median(errors_r), max(errors_r))
+        errors_c.append(math.hypot(m.x_px - truth.x_px, m.y_px - truth.y_px))
+        errors_r.append(abs(m.r_px - truth.r_px))
+        assert m.contrast > 1.0 and m.reason == ""
+    # a darkening blob is measured by the classical soft coverage inside the refined support
+    assert max(errors_c) < 0.5 and max(errors_r) < 1.0
+    assert np.median(errors_c) < 0.2 and np.median(errors_r) < 0.2
+
+
+def test_same_answer_as_classical_on_simulator_frames(
+    extractor: FcnContactExtractor,
+    settings: TactileSettings,
+    reference: ReferenceFrame,
+    camera: GarbageCamera,
+) -> None:
+    """On the grey simulator's frames both extractors measure the same blob (the force
+    calibration was fitted with the classical one)."""
+    classical = ContactExtractor(settings, reference)
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        truth = BlobTruth(float(rng.uniform(250, 390)), float(rng.uniform(170, 310)), 20.0)
+        frame = camera.framed(camera.image(truth, float(rng.uniform(0, 100))))
+        a, b = extractor.extract(frame), classical.extract(frame)
+        assert a.status is b.status is ContactStatus.CONTACT
+        assert (a.x_px, a.y_px, a.r_px) == pytest.approx((b.x_px, b.y_px, b.r_px), abs=0.05)
 
 
 def test_no_contact_and_clipped_edge_blob(

@@ -455,6 +455,9 @@ class FcnContactExtractor(ContactExtractor):
         inv_bright = 1.0 / np.maximum(ref.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS)
         self._inv_bright2 = (inv_bright * inv_bright).astype(np.float32)
         self._mask255 = (self._mask > 0).astype(np.uint8) * np.uint8(255)
+        # the support grown by the blob edge's anti-aliasing before the darkening's coverage
+        self._grow = np.ones((5, 5), np.uint8)
+        self._support: tuple[NDArray[np.uint8], int, int] = (np.zeros((1, 1), np.uint8), 0, 0)
         self._roi_enabled = True
         #: the last refined CONTACT's distance between the votes' and the refined centre (px)
         self.disagreement_px = math.nan
@@ -604,6 +607,10 @@ class FcnContactExtractor(ContactExtractor):
                 f"low confidence (votes and change {apart:.1f} px apart)",
             )
         x, y = xr, yr
+        dark = self._darkening(frame)
+        if dark is not None:  # a darkening blob: the classical measure, sub-pixel
+            x, y, r = dark
+            area = math.pi * r * r
         return BlobMeasurement(
             status=ContactStatus.CONTACT,
             x_px=x,
@@ -721,8 +728,46 @@ class FcnContactExtractor(ContactExtractor):
             bridged: NDArray[np.uint8] = cv2.morphologyEx(support, cv2.MORPH_CLOSE, kernel)  # type: ignore[assignment]  # uint8 in, uint8 out
             closed = _filled(bridged)
             if closed is not None:
+                filled = closed
                 x_c, y_c, n, roundness = _shape(closed)
+        self._support = (filled, x0, y0)
         return x0 + x_c, y0 + y_c, n, roundness
+
+    def _darkening(self, frame: TactileFrame) -> tuple[float, float, float] | None:
+        """On a film that darkens (or brightens, by ``polarity``) where pressed, by more than
+        the classical threshold over the whole refined support (a mono-lit film, the grey
+        renderer): the classical soft coverage inside the support (local gain from the
+        window's border), its moments' centre and equivalent radius. None on any other film
+        (an RGB-lit film's support is a ring of both signs round a flat face)."""
+        s = self.settings
+        filled, x0, y0 = self._support
+        h, w = filled.shape
+        grey = cv2.cvtColor(frame.image[y0 : y0 + h, x0 : x0 + w], cv2.COLOR_BGR2GRAY)
+        ratio = cv2.multiply(grey, self._inv_ref[y0 : y0 + h, x0 : x0 + w], dtype=cv2.CV_32F)
+        film = self._mask[y0 : y0 + h, x0 : x0 + w]
+        border = np.concatenate((ratio[0], ratio[-1], ratio[1:-1, 0], ratio[1:-1, -1]))
+        inside = np.concatenate((film[0], film[-1], film[1:-1, 0], film[1:-1, -1])) > 0
+        border = border[inside]
+        if border.size < 16:
+            return None
+        gain = _median(border)
+        sign = self._sign
+        rel = ratio * np.float32(-sign / gain)
+        rel += np.float32(sign)
+        core = rel[filled > 0]
+        contrast = _median(core) if core.size else 0.0
+        if contrast < s.threshold_fraction:
+            return None
+        dead = min(s.dead_zone_fraction, 0.25 * contrast)
+        span = contrast - 2.0 * dead
+        weight = (rel - np.float32(dead)) * np.float32(1.0 / span)
+        np.clip(weight, 0.0, 1.0, out=weight)
+        weight *= cv2.dilate(filled, self._grow).astype(np.float32)
+        weight *= film
+        m = cv2.moments(weight)
+        if m["m00"] <= 0.0:
+            return None
+        return x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"], math.sqrt(m["m00"] / math.pi)
 
     def _clipped(self, x: float, y: float, r: float) -> bool:
         """The blob's circle leaves the eroded sensing area."""
