@@ -129,11 +129,12 @@ class SimCamera(SimLink):
         capture = self._world.newest_capture()
         if capture is None:
             return None
-        sequence, time_s, truth = capture
+        sequence, time_s, truth, arrival_s = capture
         if self._frame is None or self._frame.sequence != sequence:
             image = self.renderer.render(truth, time_s)
             self.rendered_count += 1
-            self._frame = TactileFrame(image=image, sequence=sequence, capture_time_s=time_s)
+            # stamped as a real driver stamps it: when the frame arrived, not when it was seen
+            self._frame = TactileFrame(image=image, sequence=sequence, capture_time_s=arrival_s)
             self._truth = truth
         return self._frame
 

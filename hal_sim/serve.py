@@ -258,7 +258,7 @@ class _Camera:
             epoch = self._epoch
         if capture is None:
             return None
-        seq, time_s, truth = capture
+        seq, time_s, truth, _ = capture
         key = (epoch, seq)
         if getattr(self._local, "key", None) == key:
             return None

@@ -339,7 +339,13 @@ class CameraSettings:
     """[sim.camera]: the sensor camera's timing (appearance is [sim.renderer])."""
 
     fps: float = param("frame rate", min=1.0, max=1000.0)
-    capture_latency_s: float = param("exposure end -> frame available", min=0.0, max=0.2)
+    capture_latency_s: float = param("mid-exposure -> frame at the driver (least)", min=0, max=0.2)
+    latency_jitter_s: float = param(
+        "latency spread above the least (half-normal std)", min=0, max=0.05
+    )
+    late_fraction: float = param("frames a whole period later still", min=0.0, max=0.5)
+    drop_fraction: float = param("frames never delivered", min=0.0, max=0.5)
+    exposure_s: float = param("exposure time (motion blur)", min=0.0, max=0.05)
     jitter_s: float = param("capture-instant jitter (std)", min=0.0, max=0.01)
 
 

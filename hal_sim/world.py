@@ -185,6 +185,8 @@ class SimWorld:
         self._cam_index = 0
         self._next_cam = self._cam_phase
         self._captures: deque[tuple[float, int, float, BlobTruth | None]] = deque(maxlen=16)
+        self._cam_drops = np.random.default_rng([int(seeds[2]), 1])  # drops and late frames
+        self._last_arrival = 0.0
         o = settings.sensor_optics
         self._drift_std = o.drift_std_px * patient.sensor_drift_factor
         self._drift_tau = o.drift_time_constant_s
@@ -596,8 +598,50 @@ class SimWorld:
                     truth.ellipticity,
                     truth.angle_rad,
                 )
-        self._captures.append(
-            (tc + self.settings.camera.capture_latency_s, self._cam_index, tc, truth)
+        c = self.settings.camera
+        if self._cam_drops.random() < c.drop_fraction:
+            return  # lost on the bus or by the driver: the daemon never sees this frame
+        latency = c.capture_latency_s + c.latency_jitter_s * abs(self._cam_noise.next())
+        if self._cam_drops.random() < c.late_fraction:
+            latency += self._cam_period  # a late frame (USB scheduling, a busy decoder)
+        # frames leave a UVC camera in order: a frame is never available before the one before
+        arrival = max(tc + latency, self._last_arrival)
+        self._last_arrival = arrival
+        if truth is not None and c.exposure_s > 0.0:
+            truth = self._smeared(truth, t0, dt)
+        self._captures.append((arrival, self._cam_index, tc, truth))
+
+    def _smeared(self, truth: BlobTruth, t0: float, dt: float) -> BlobTruth:
+        """The blob as a frame exposed for [sim.camera] exposure_s draws it while it moves:
+        its centre at mid-exposure (the capture instant), its patch smeared along the motion.
+        The smear of length L adds L^2/12 to the second moment along the motion (a disc of
+        radius r has r^2/4 per axis); the drawn ellipse has the summed moments."""
+        a, b = self._blob_prev, self._blob_now
+        pa, pb = self._blob(a[0], a[1], a[2]), self._blob(b[0], b[1], b[2])
+        if pa is None or pb is None or dt <= 0.0:
+            return truth
+        scale = self.settings.camera.exposure_s / dt
+        du, dv = (pb.x_px - pa.x_px) * scale, (pb.y_px - pa.y_px) * scale
+        smear_sq = du * du + dv * dv
+        if smear_sq < 1e-6:
+            return truth
+        # the patch's own moments (semi-axes A >= B along angle) plus the smear's
+        r, e, th = truth.r_px, truth.ellipticity, truth.angle_rad
+        ratio = 1.0 - e  # minor / major
+        major, minor = r / math.sqrt(ratio), r * math.sqrt(ratio)
+        c, s = math.cos(th), math.sin(th)
+        k = 1.0 / 12.0  # a uniform smear of length L: L^2 / 12 along it
+        m_uu = (major * major * c * c + minor * minor * s * s) / 4.0 + k * du * du
+        m_vv = (major * major * s * s + minor * minor * c * c) / 4.0 + k * dv * dv
+        m_uv = (major * major - minor * minor) * c * s / 4.0 + k * du * dv
+        mean, half = (m_uu + m_vv) / 2.0, math.hypot((m_uu - m_vv) / 2.0, m_uv)
+        big, small = 2.0 * math.sqrt(mean + half), 2.0 * math.sqrt(max(mean - half, 1e-12))
+        return BlobTruth(
+            truth.x_px,
+            truth.y_px,
+            math.sqrt(big * small),
+            1.0 - small / big,
+            0.5 * math.atan2(2.0 * m_uv, m_uu - m_vv),
         )
 
     def _blob(self, lat_x: float, lat_y: float, delta: float) -> BlobTruth | None:
@@ -625,11 +669,12 @@ class SimWorld:
                 return sample
         return None
 
-    def newest_capture(self) -> tuple[int, float, BlobTruth | None] | None:
-        """(sequence, capture_time_s, blob truth) of the newest frame available now."""
+    def newest_capture(self) -> tuple[int, float, BlobTruth | None, float] | None:
+        """(sequence, capture_time_s, blob truth, arrival_time_s) of the newest frame
+        available now: captured at mid-exposure, available to the driver at its arrival."""
         for available, seq, tc, truth in reversed(self._captures):
             if available <= self._t + 1e-12:
-                return seq, tc, truth
+                return seq, tc, truth, available
         return None
 
     # --- truth (evaluation only) ---------------------------------------------------------

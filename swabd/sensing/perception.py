@@ -52,7 +52,7 @@ NO_FORCE = ForceEstimate(_NAN3, math.nan, False, "")
 class Percept:
     measurement: BlobMeasurement | None  # extracted this cycle (new frame), else None
     blob: FilteredBlob
-    frame_time_s: float  # capture time of the newest frame seen (NaN: none yet)
+    frame_time_s: float  # the driver's (arrival) stamp of the newest frame seen (NaN: none)
     invalid_frames: int  # consecutive INVALID frames
     tactile_px: NDArray[np.float64]  # (3,) t, tool frame (NaN until gripped / blob lost)
     force: ForceEstimate  # NaN until gripped / when the blob is lost
@@ -129,7 +129,11 @@ class Perception:
         if frame is None or frame.sequence == self._last_sequence:
             return None
         self._last_sequence = frame.sequence
-        self._frame_time_s = frame.capture_time_s
+        self._frame_time_s = frame.capture_time_s  # the driver's stamp: the link's freshness
+        latency_s = self.tactile_settings.camera_latency_s
+        if latency_s > 0.0:
+            # the driver stamps arrival; the blob (and the filter) is dated to the exposure
+            frame = TactileFrame(frame.image, frame.sequence, frame.capture_time_s - latency_s)
         if capture is Capture.REFERENCE and self.reference is None:
             self._capture_reference(frame)
             return None

@@ -151,6 +151,7 @@ class TactileSettings:
     filter_gate_chi2: float = param("Mahalanobis gate (chi-square, 3 dof)", min=0.1, max=1e6)
     filter_max_gated: int = param("consecutive gated measurements before re-init", min=1, max=100)
     filter_valid_max_age_s: float = param("max age of the last good measurement", min=0, max=10)
+    camera_latency_s: float = param("glass-to-frame latency (exposure -> driver)", min=0, max=0.2)
     extractor: str = param("contact extractor", choices=EXTRACTORS)
     fcn_model_file: str = param("ONNX model of the fcn extractor ('': the shipped one)")
     fcn_backend: str = param("inference backend of the fcn extractor", choices=BACKENDS)
