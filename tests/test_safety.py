@@ -82,7 +82,28 @@ def past(value: float, direction: float = UP) -> float:
 
 
 def _force(force_n: float) -> dict:
-    return {"force_magnitude_n": force_n, "force_tool_n": np.array([0.0, 0.0, -force_n])}
+    """A new frame measured ``force_n`` and the filtered estimate is the same."""
+    force = np.array([0.0, 0.0, -force_n])
+    return {
+        "force_magnitude_n": force_n,
+        "force_tool_n": force,
+        "measured_force_n": force,
+        "measured_time_s": 9.99,
+    }
+
+
+def test_the_hard_limit_is_judged_on_what_the_camera_saw(settings: SafetySettings) -> None:
+    """A filtered estimate extrapolated past the hard limit over the camera's latency, while
+    the newest frame measured less, backs off (a prediction) but latches no fault; the frame
+    that measures the same force does."""
+    s = settings
+    over = past(s.hard_force_limit_n)
+    predicted_only = {**_force(over), "measured_force_n": np.array([0.0, 0.0, -0.3])}
+    supervisor = SafetySupervisor(s, PERIOD_S)
+    verdict = supervisor.check(healthy(**predicted_only))
+    assert verdict.code is None and verdict.backoff, verdict
+    verdict = supervisor.check(healthy(time_s=10.008, **{**_force(over), "measured_time_s": 10.0}))
+    assert verdict.code is FaultCode.FORCE_HARD, verdict
 
 
 def _tip(x_m: float, z_m: float) -> dict:

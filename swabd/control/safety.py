@@ -553,10 +553,14 @@ class SafetySupervisor:
                     FaultCode.FORCE_OVER_RANGE,
                     f"force estimate over calibrated range on axis {axes}",
                 )
-            if not x.force_magnitude_n <= s.hard_force_limit_n:
+            measured_n = _magnitude(x.measured_force_n)
+            if measured_n > s.hard_force_limit_n:
+                # judged on what the camera saw: the filtered estimate between and after frames
+                # is an extrapolation over the camera's latency (40 ms: it ran 0.2 N past a fast
+                # onset whose frames peaked at 0.30 N); a rise the frames have not shown yet is
+                # the surge guard's to answer (SurgeGuard), by backing off, not a latched fault
                 return FaultCode.FORCE_HARD, (
-                    f"contact force {x.force_magnitude_n:.3f} N above hard limit "
-                    f"{s.hard_force_limit_n} N"
+                    f"contact force {measured_n:.3f} N above hard limit {s.hard_force_limit_n} N"
                 )
         if x.gripped and x.invalid_frames > s.max_invalid_frames:
             return (
@@ -692,11 +696,9 @@ class SurgeGuard:
     def _measure(self, x: SafetyInputs) -> None:
         """The newest measured frame's force and the rate since the frame before (0 across a
         gap longer than the frame age limit: no rate over frames the filter bridged)."""
-        m = x.measured_force_n
         force = math.nan
-        if m is not None and x.measured_time_s > self._measured_time_s:
-            fx, fy, fz = m.tolist()
-            force = math.sqrt(fx * fx + fy * fy + fz * fz)  # NaN or inf if any part is
+        if x.measured_time_s > self._measured_time_s:
+            force = _magnitude(x.measured_force_n)
         if not math.isfinite(force):
             if not x.time_s - self._measured_time_s <= self.max_gap_s:
                 self._measured_n, self.measured_rate_n_s = math.nan, 0.0
@@ -707,6 +709,14 @@ class SurgeGuard:
         else:
             self.measured_rate_n_s = 0.0
         self._measured_n, self._measured_time_s = force, x.measured_time_s
+
+
+def _magnitude(force_n: NDArray[np.float64] | None) -> float:
+    """|force| of a measured frame's force, NaN without one (NaN or inf if any part is)."""
+    if force_n is None:
+        return math.nan
+    fx, fy, fz = force_n.tolist()
+    return math.sqrt(fx * fx + fy * fy + fz * fz)
 
 
 def _non_finite_arm_input(x: SafetyInputs) -> str:
