@@ -227,3 +227,32 @@ def test_motion_reports_a_smoother_error_to_the_supervisor(settings: MotionSetti
     # a pose target resets the pose smoother: the switch clears the error
     motion.to_pose(np.array([0.0, 0.0, 0.0]), ZERO, 0.05, None)
     assert motion.take_error() == ""
+
+
+def test_a_pose_move_after_a_surge_back_off_stays_within_its_limits(
+    settings: MotionSettings,
+) -> None:
+    """A surge's back-off ramps at 3 m/s^2; the pose move that takes over (a transfer) starts
+    from its velocity but not from an acceleration beyond its own limit: carried over, the
+    pose smoother's 10 m/s^3 jerk took ~0.25 s to unwind it and the command raced to
+    281 mm/s in the mouth (issue 13, a 40 ms camera)."""
+    motion = Motion(settings, DT)
+    arm = ArmState(np.array([0.3, 0.0, 0.2]), ZERO, ZERO, True, 0.0)
+    pressing = [motion.to_velocity(np.array([0.02, 0.0, 0.0]), 0.06, False, arm)]
+    for _ in range(100):  # pressing at 20 mm/s ...
+        pressing.append(motion.to_velocity(np.array([0.02, 0.0, 0.0]), 0.06, False, None))
+    backoff = [  # ... reversed by a surge, mid-ramp
+        motion.to_velocity(np.array([-0.06, 0.0, 0.0]), 0.06, True, None, surge=True)
+        for _ in range(2)
+    ]
+    assert abs(backoff[-1].acceleration_mps2[0]) > settings.max_linear_acceleration_mps2
+    goal = backoff[-1].position_m + np.array([0.0, 0.02, 0.0])
+    moves = [motion.to_pose(goal, ZERO, 0.06, arm_at(backoff[-1]))]
+    for _ in range(400):
+        moves.append(motion.to_pose(goal, ZERO, 0.06, arm_at(moves[-1])))
+    speeds = [float(np.linalg.norm(c.velocity_mps)) for c in moves]
+    start_speed = float(np.linalg.norm(backoff[-1].velocity_mps))
+    assert max(speeds) <= max(start_speed, 0.06) * (1 + 1e-6)
+    a_max = settings.max_linear_acceleration_mps2
+    assert all(np.all(np.abs(c.acceleration_mps2) <= a_max * (1 + 1e-6)) for c in moves)
+    assert motion.finished and moves[-1].position_m == pytest.approx(goal, abs=1e-9)

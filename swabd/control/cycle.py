@@ -84,7 +84,8 @@ _T = TypeVar("_T")
 def _blank_percept() -> Percept:
     """What a cycle that raised perceived: nothing (NaN force, no blob, no reference)."""
     nan = math.nan
-    blob = FilteredBlob(nan, nan, nan, nan, nan, nan, False, math.inf, False, ContactStatus.INVALID)
+    invalid = ContactStatus.INVALID
+    blob = FilteredBlob(nan, nan, nan, nan, nan, nan, False, math.inf, nan, False, invalid)
     force = ForceEstimate(_NAN3, nan, False, "")
     return Percept(None, blob, nan, 0, _NAN3, force, False, False, "", nan)
 
@@ -290,6 +291,7 @@ class Cycle:
         link_code, link_fault = self._link_fault()
         t1 = clock()
         self._stage = "perceive"  # 2. perceive
+        self.perception.observe_arm(arm)
         percept = self.perception.step(time_s, frame, self._capture)
         tip = self._tip_in_insertion_frame(arm)
         t2 = clock()

@@ -417,6 +417,11 @@ class Motion:
                 position = arm.position_m
             velocity = previous.velocity_mps if previous is not None else _ZERO3
             acceleration = previous.acceleration_mps2 if previous is not None else _ZERO3
+            # ... but not an acceleration beyond the pose smoother's own: after a back-off's
+            # ramp (1-3 m/s^2) its jerk limit (10 m/s^3) took ~0.25 s to unwind it, and the
+            # command raced to 281 mm/s in the mouth (a transfer after a surge, 40 ms camera)
+            a_max = self.pose_smoother.settings.max_linear_acceleration_mps2
+            acceleration = np.clip(acceleration, -a_max, a_max)
             rotvec = arm.rotvec_rad if arm is not None else rotvec_rad
             assert position is not None  # a pose target before any feedback or command
             self.pose_smoother.reset(position, rotvec, velocity, acceleration)

@@ -18,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from swabd.core.hal import TactileFrame
+from swabd.core.hal import ArmState, TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import ForceCalibration, ForceEstimate, ForceSettings
+from swabd.sensing.latency import ArmMotionPredictor
 from swabd.sensing.tactile import (
     BlobFilter,
     ContactExtractor,
@@ -81,6 +82,11 @@ class Perception:
         self.calibration = calibration
         self.camera_settings = camera_settings
         self.blob_filter = BlobFilter(tactile)
+        self.predictor: ArmMotionPredictor | None = None
+        if tactile.latency_predictor == "arm":
+            self.predictor = ArmMotionPredictor(
+                tactile.predictor_px_per_mm, tactile.predictor_contact_px
+            )
         # [tactile] extractor: classical or fcn (whose model loads here, once, at start-up)
         self._make_extractor = extractor_factory(tactile)
         self.reference: ReferenceFrame | None = None
@@ -115,6 +121,11 @@ class Perception:
     def set_reference(self, reference: ReferenceFrame) -> None:
         self.reference = reference
         self.extractor = self._make_extractor(reference)
+
+    def observe_arm(self, arm: ArmState | None) -> None:
+        """This cycle's arm sample: the motion that carries a frame's state to the cycle."""
+        if self.predictor is not None:
+            self.predictor.observe(arm)
 
     def step(self, time_s: float, frame: TactileFrame | None, capture: Capture) -> Percept:
         return self.perceive(time_s, self.measure(frame, capture), capture)
@@ -229,6 +240,8 @@ class Perception:
         t = self.calibration.tactile_offset_px(
             blob.x_px, blob.y_px, blob.r_px, (zero.x_px, zero.y_px, zero.r_px)
         )
+        if self.predictor is not None:
+            t = self.predictor.predict(t, blob.state_time_s)
         estimate = self.calibration.estimate(t, self.force_settings.range_margin_px)
         over = self._over_range
         return t, ForceEstimate(estimate.force_n, estimate.magnitude_n, bool(over), over)

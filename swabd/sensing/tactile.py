@@ -71,6 +71,10 @@ NAN = float("nan")
 BACKENDS = ("opencv", "onnxruntime")
 #: The contact extractors [tactile] extractor names (swabd/sensing/tactile_fcn.py builds them).
 EXTRACTORS = ("classical", "fcn", "colour")
+#: [tactile] latency_predictor: "arm" (the state at the frame's exposure, carried forward by the
+#: arm's measured motion: swabd/sensing/latency.py) or "blob" (the filter's own constant-velocity
+#: extrapolation)
+LATENCY_PREDICTORS = ("arm", "blob")
 
 
 @settings_class(slots=True)
@@ -152,6 +156,13 @@ class TactileSettings:
     filter_max_gated: int = param("consecutive gated measurements before re-init", min=1, max=100)
     filter_valid_max_age_s: float = param("max age of the last good measurement", min=0, max=10)
     camera_latency_s: float = param("glass-to-frame latency (exposure -> driver)", min=0, max=0.2)
+    latency_predictor: str = param(
+        "what carries the frame's state to the cycle", choices=LATENCY_PREDICTORS
+    )
+    predictor_px_per_mm: tuple[float, float, float] = param(
+        "tactile offset per mm of tool motion in contact (x, y, z)", min=0.0, max=20.0
+    )
+    predictor_contact_px: float = param("|t| from which an axis is in contact", min=0, max=50)
     extractor: str = param("contact extractor", choices=EXTRACTORS)
     fcn_model_file: str = param("ONNX model of the fcn extractor ('': the shipped one)")
     fcn_backend: str = param("inference backend of the fcn extractor", choices=BACKENDS)
@@ -832,6 +843,7 @@ class FilteredBlob:
     vr_px_s: float
     valid: bool
     measurement_age_s: float  # time since the last accepted measurement's capture (inf: none)
+    state_time_s: float  # the time x, y, r are at: the cycle's, or the exposure's (no horizon)
     gated: bool  # the last CONTACT measurement was rejected as an outlier
     status: ContactStatus  # of the last measurement (INVALID before any)
 
@@ -860,6 +872,7 @@ class BlobFilter:
     def __init__(self, settings: TactileSettings) -> None:
         self.settings = settings
         s = settings
+        self._extrapolate = s.latency_predictor == "blob"
         self._r_meas = (s.filter_meas_std_xy_px**2,) * 2 + (s.filter_meas_std_r_px**2,)
         self._psd = (s.filter_accel_psd_xy_px2_s3,) * 2 + (s.filter_accel_psd_r_px2_s3,)
         self._initialised = False
@@ -953,13 +966,17 @@ class BlobFilter:
                 self._in_contact = False
         if not self._initialised:
             return FilteredBlob(
-                NAN, NAN, NAN, 0.0, 0.0, 0.0, False, math.inf, self._gated, self._status
+                NAN, NAN, NAN, 0.0, 0.0, 0.0, False, math.inf, NAN, self._gated, self._status
             )
         age = time_s - self._accepted_time_s
         max_age = self.settings.filter_valid_max_age_s
         valid = self._in_contact and age <= max_age
-        # Extrapolate from the state's time, but never beyond the validity age.
-        horizon = min(max(time_s - self._state_time_s, 0.0), max_age)
+        if self._extrapolate:
+            # Extrapolate from the state's time, but never beyond the validity age.
+            horizon = min(max(time_s - self._state_time_s, 0.0), max_age)
+            at_s = time_s
+        else:  # the state at the exposure: the arm's motion carries it on (Perception)
+            horizon, at_s = 0.0, self._state_time_s
         # Python floats (the same IEEE doubles as numpy's scalars, without their overhead)
         x = self._x_list
         return FilteredBlob(
@@ -971,6 +988,7 @@ class BlobFilter:
             vr_px_s=x[5],
             valid=valid,
             measurement_age_s=age,
+            state_time_s=at_s,
             gated=self._gated,
             status=self._status,
         )
