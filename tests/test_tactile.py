@@ -552,8 +552,9 @@ def test_filter_equals_filterpy(settings: TactileSettings) -> None:
 
 def test_filter_predicts_moving_blob_between_frames(smoothing: TactileSettings) -> None:
     """Camera at 30 fps, 25 ms latency, blob moving 20 px/s: the filtered value at the cycle
-    time is closer to the truth than the last measurement held."""
-    settings = smoothing
+    time is closer to the truth than the last measurement held (the filter's own
+    extrapolation, [tactile] latency_predictor = "blob")."""
+    settings = dataclasses.replace(smoothing, latency_predictor="blob")
     kf = BlobFilter(settings)
     rng = np.random.default_rng(3)
     speed, latency, period = 20.0, 0.025, 1.0 / 30.0
@@ -664,3 +665,18 @@ def test_filter_on_rendered_frames(
             truth = truth_at(t)
             errors.append(math.hypot(out.x_px - truth.x_px, out.y_px - truth.y_px))
     assert out.valid and np.median(errors) < 0.5
+
+
+def test_with_the_arm_predictor_the_filter_reports_its_state_at_the_exposure(
+    smoothing: TactileSettings,
+) -> None:
+    """[tactile] latency_predictor = "arm": the filter does not extrapolate; its blob is the
+    state at the last frame's exposure (state_time_s), which the arm's motion carries on."""
+    kf = BlobFilter(dataclasses.replace(smoothing, latency_predictor="arm"))
+    for seq in range(1, 6):
+        exposure = seq / 60.0
+        out = kf.step(exposure + 0.04, _contact(200.0 + seq, 240.0, 20.0, seq, exposure))
+    assert out.state_time_s == pytest.approx(5 / 60.0)
+    later = kf.step(5 / 60.0 + 0.06, None)
+    assert later.x_px == out.x_px and later.state_time_s == out.state_time_s
+    assert later.vx_px_s > 0.0  # the rate is still estimated (the AVF and the log read it)
