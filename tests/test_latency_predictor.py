@@ -21,7 +21,7 @@ def arm(t_s: float, x_m: float, rotvec: np.ndarray = ZERO) -> ArmState:
 
 def moving(predictor: ArmMotionPredictor, speed_mps: float, until_s: float) -> None:
     """The arm moving along world x at ``speed_mps``, sampled every 8 ms up to ``until_s``."""
-    for k in range(int(round(until_s / 0.008)) + 1):
+    for k in range(round(until_s / 0.008) + 1):
         t = k * 0.008
         predictor.observe(arm(t, 0.1 + speed_mps * t))
 

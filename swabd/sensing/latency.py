@@ -65,31 +65,42 @@ class ArmMotionPredictor:
         self._count = min(self._count + 1, HISTORY)
         self._rotation = rotvec_to_matrix(arm.rotvec_rad)
 
-    def displacement_tool_m(self, since_s: float) -> NDArray[np.float64] | None:
-        """The TCP's displacement from ``since_s`` to its newest sample, in the newest tool
-        frame (m); None without two samples spanning it (then nothing is predicted)."""
-        if self._count < 2 or not math.isfinite(since_s):
+    def displacement_tool_m(
+        self, since_s: float, until_s: float = math.inf
+    ) -> NDArray[np.float64] | None:
+        """The TCP's displacement from ``since_s`` to ``until_s`` (its newest sample when
+        later), in the newest tool frame (m); None without samples spanning ``since_s``."""
+        if self._count < 2 or not (math.isfinite(since_s) and since_s <= until_s):
             return None
-        newest = (self._next - 1) % HISTORY
         oldest = (self._next - self._count) % HISTORY
         if not self._times[oldest] <= since_s:
             return None  # older than the history: no prediction rather than a guess
-        if since_s >= self._times[newest]:
-            return np.zeros(3)
-        # the two samples around since_s, newest first (a short walk: since_s is ~50 ms back)
-        k = newest
-        while self._times[(k - 1) % HISTORY] > since_s:
-            k = (k - 1) % HISTORY
-        before, after = (k - 1) % HISTORY, k
-        t0, t1 = self._times[before], self._times[after]
-        w = (since_s - t0) / (t1 - t0)
-        then = self._positions[before] * (1.0 - w) + self._positions[after] * w
-        result: NDArray[np.float64] = self._rotation.T @ (self._positions[newest] - then)
+        result: NDArray[np.float64] = self._rotation.T @ (
+            self._position_at(until_s) - self._position_at(since_s)
+        )
         return result
 
-    def predict(self, tactile_px: NDArray[np.float64], since_s: float) -> NDArray[np.float64]:
-        """t carried forward from ``since_s`` (the frame's exposure) by the arm's motion."""
-        moved = self.displacement_tool_m(since_s)
+    def _position_at(self, time_s: float) -> NDArray[np.float64]:
+        """The TCP position at ``time_s`` (within the history), linearly interpolated."""
+        k = (self._next - 1) % HISTORY
+        if time_s >= self._times[k]:
+            newest: NDArray[np.float64] = self._positions[k]
+            return newest
+        # walk back to the two samples around it (a short walk: ~50 ms back)
+        while self._times[(k - 1) % HISTORY] > time_s:
+            k = (k - 1) % HISTORY
+        before = (k - 1) % HISTORY
+        t0, t1 = self._times[before], self._times[k]
+        w = (time_s - t0) / (t1 - t0)
+        result: NDArray[np.float64] = self._positions[before] * (1.0 - w) + self._positions[k] * w
+        return result
+
+    def predict(
+        self, tactile_px: NDArray[np.float64], since_s: float, until_s: float = math.inf
+    ) -> NDArray[np.float64]:
+        """t carried forward from ``since_s`` (a frame's exposure) to ``until_s`` (default:
+        the newest arm sample) by the arm's motion."""
+        moved = self.displacement_tool_m(since_s, until_s)
         if moved is None:
             return tactile_px
         out = tactile_px.copy()
