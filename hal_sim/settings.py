@@ -267,6 +267,32 @@ class PatientSettings:
 
 # --- dynamics.py: the arm and the pumps; world.py: the camera's capture instants -----------
 @settings_class
+class PatientMotionSettings:
+    """[sim.patient_motion]: the patient's head moving (hal_sim/patient_motion.py)."""
+
+    sway_amplitude_mm: float = param("head sway amplitude per axis (peak)", min=0, max=20)
+    sway_frequency_hz: tuple[float, float] = param("range of the sway's frequencies")
+    sway_components: int = param("sinusoids summed per axis", min=0, max=10)
+    breathing_amplitude_mm: float = param("breathing motion along the axis (peak)", min=0, max=10)
+    breaths_per_min: tuple[float, float] = param("range of the breathing rate")
+    swallows_per_min: float = param("swallowing rate", min=0, max=30)
+    swallow_depth_mm: float = param("the wall's forward travel in a swallow", min=0, max=20)
+    swallow_duration_s: float = param("a swallow's duration", min=0.05, max=5)
+    head_events_per_min: float = param("sudden head motions per minute", min=0, max=30)
+    head_event_speed_mps: tuple[float, float] = param("range of a head motion's speed")
+    head_event_travel_mm: tuple[float, float] = param("range of a head motion's travel")
+
+    def validate(self) -> None:
+        for name in ("sway_frequency_hz", "breaths_per_min", "head_event_speed_mps"):
+            lo, hi = getattr(self, name)
+            if not 0.0 < lo <= hi:
+                raise ConfigError(f"sim.patient_motion.{name} = [{lo}, {hi}]: need 0 < lo <= hi")
+        lo, hi = self.head_event_travel_mm
+        if not 0.0 <= lo <= hi:
+            raise ConfigError(f"sim.patient_motion.head_event_travel_mm = [{lo}, {hi}]")
+
+
+@settings_class
 class ArmSettings:
     """[sim.arm]: a Cartesian arm with transport delay, first-order lag and limits."""
 
@@ -482,6 +508,7 @@ class SimSettings:
     sensor_optics: SensorOpticsSettings  # film -> image mapping
     throat: ThroatSettings  # tissue geometry and contact
     patient: PatientSettings  # patient randomisation ranges
+    patient_motion: PatientMotionSettings  # the head moving: sway, breathing, events
     arm: ArmSettings  # simulated arm
     pumps: PumpSettings  # simulated pumps
     pump_mcu: PumpMcuSettings  # pump firmware emulator (serial protocol side)

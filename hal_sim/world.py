@@ -34,6 +34,7 @@ import numpy as np
 
 from .dynamics import ArmModel, PumpModel, Vector3
 from .patient import Patient
+from .patient_motion import PatientMotion
 from .piper_controller import SteppedPiper
 from .renderer import BlobTruth
 from .settings import SimSettings
@@ -129,6 +130,22 @@ class SimWorld:
 
         self._world_from_throat = patient.world_from_throat()
         self._mouth = patient.mouth_position_world_m
+        self._mouth_base = self._mouth  # without the patient's own motion (fault shifts it)
+        pm = settings.patient_motion
+        moves = (
+            pm.sway_amplitude_mm > 0.0 and pm.sway_components > 0,
+            pm.breathing_amplitude_mm > 0.0,
+            pm.swallows_per_min > 0.0 and pm.swallow_depth_mm > 0.0,
+            pm.head_events_per_min > 0.0,
+        )
+        # its own random stream: turning the motion on or off changes nothing else
+        self.patient_motion = (
+            PatientMotion(
+                pm, self._world_from_throat[:, 2], np.random.default_rng([int(seeds[0]), 2])
+            )
+            if any(moves)
+            else None
+        )
         self._head_velocity: tuple[float, float, float] | None = None  # fault injection
         self._hand_force_tool: tuple[float, float, float] | None = None  # a hand on the tip
         m = self._world_from_throat.T
@@ -224,8 +241,11 @@ class SimWorld:
         t0 = self._t
         t1 = t0 + dt
         if self._head_velocity is not None:
-            m, v = self._mouth, self._head_velocity
-            self._mouth = (m[0] + v[0] * dt, m[1] + v[1] * dt, m[2] + v[2] * dt)
+            m, v = self._mouth_base, self._head_velocity
+            self._mouth = self._mouth_base = (m[0] + v[0] * dt, m[1] + v[1] * dt, m[2] + v[2] * dt)
+        if self.patient_motion is not None:
+            (bx, by, bz), (ox, oy, oz) = self._mouth_base, self.patient_motion.offset_world_m(t1)
+            self._mouth = (bx + ox, by + oy, bz + oz)
         if self.piper is not None:
             self.piper.before_step(t0)
         self.arm.step(t1, dt)
