@@ -365,7 +365,7 @@ class CameraSettings:
     """[sim.camera]: the sensor camera's timing (appearance is [sim.renderer])."""
 
     fps: float = param("frame rate", min=1.0, max=1000.0)
-    capture_latency_s: float = param("mid-exposure -> frame at the driver (least)", min=0, max=0.2)
+    capture_latency_s: float = param("mid-exposure -> frame at the driver", min=0.0, max=0.2)
     latency_jitter_s: float = param(
         "latency spread above the least (half-normal std)", min=0, max=0.05
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from pathlib import Path
@@ -254,7 +255,16 @@ def camera_log(settings: SimSettings, cycle_s: float, duration_s: float, seed: i
     return frames, d.camera
 
 
+def _ideal_camera(settings: SimSettings) -> SimSettings:
+    """No spread, no late and no lost frames: the capture instants alone."""
+    camera = dataclasses.replace(
+        settings.camera, latency_jitter_s=0.0, late_fraction=0.0, drop_fraction=0.0
+    )
+    return dataclasses.replace(settings, camera=camera)
+
+
 def test_camera_frames_at_its_fps_independent_of_the_cycle(settings) -> None:
+    settings = _ideal_camera(settings)
     fps = settings.camera.fps
     fast, _ = camera_log(settings, 0.008, 2.0)
     seqs = sorted(fast)
@@ -269,6 +279,51 @@ def test_camera_frames_at_its_fps_independent_of_the_cycle(settings) -> None:
     for s in set(slow) & set(fast):  # same instants whatever the reader's rate
         assert slow[s].capture_time_s == fast[s].capture_time_s
     assert camera.rendered_count == len(slow)  # skipped frames were never rendered
+
+
+def _frames_seen(settings: SimSettings, **camera: float) -> tuple[SimWorld, dict]:
+    """(world, {sequence: (capture time, arrival)}) of 20 s read at 125 Hz."""
+    settings = dataclasses.replace(settings, camera=dataclasses.replace(settings.camera, **camera))
+    world = SimWorld(settings, nominal_patient(settings), np.random.default_rng(5))
+    seen: dict[int, tuple[float, float]] = {}
+    for k in range(1, 2501):
+        world.advance(k * CYCLE_S)
+        newest = world.newest_capture()
+        if newest is not None:
+            seq, tc, _truth, arrival = newest
+            assert arrival <= world.time_s + 1e-12  # available only once it has arrived
+            seen[seq] = (tc, arrival)
+    return world, seen
+
+
+def test_the_camera_loses_delays_and_stamps_frames_on_arrival(settings) -> None:
+    """A UVC camera's timing ([sim.camera]): latency with a half-normal spread, late frames a
+    period later, lost frames, in order, and the driver's stamp is the arrival."""
+    timing = {"capture_latency_s": 0.035, "latency_jitter_s": 0.005}
+    _, lossy = _frames_seen(settings, **timing, late_fraction=0.0, drop_fraction=0.1)
+    seqs = sorted(lossy)
+    missing = (seqs[-1] - seqs[0] + 1 - len(seqs)) / (seqs[-1] - seqs[0] + 1)
+    assert 0.06 < missing < 0.14  # one in ten lost; the 125 Hz reader sees all the others
+    world, late = _frames_seen(settings, **timing, late_fraction=0.2, drop_fraction=0.0)
+    seqs = sorted(late)
+    arrivals = np.array([late[q][1] for q in seqs])
+    assert np.all(np.diff(arrivals) >= 0.0)  # in order: a frame never overtakes the one before
+    latency = np.array([late[q][1] - late[q][0] for q in seqs])
+    assert latency.min() >= 0.035 - 1e-12
+    period = 1.0 / settings.camera.fps
+    # a late frame is a period later (the spread reaches a period only at 3.3 sigma); most
+    # arrive with the next frame and the reader, taking the newest, skips them: ~8 % are seen
+    assert 0.04 < np.mean(latency >= 0.035 + period) < 0.15
+    on_time = np.array([v[1] - v[0] for v in lossy.values()])
+    assert np.mean(on_time >= 0.035 + period) < 0.005
+    d = make_devices(world, np.random.default_rng(6))
+    for device in (d.camera, d.arm, d.pumps):
+        device.open()
+        device.activate()
+    world.advance(world.time_s + 0.05)
+    frame = d.camera.latest()
+    assert frame is not None
+    assert frame.capture_time_s == world.newest_capture()[3]  # the driver's stamp: arrival
 
 
 def test_camera_renders_lazily_and_once_per_frame(settings) -> None:

@@ -85,7 +85,9 @@ _RULES = (
     ),
     FaultRule(
         FaultCode.FORCE_HARD,
-        "estimated contact force > [safety] hard_force_limit_n",
+        "a tactile frame's measured contact force > [safety] hard_force_limit_n (not the "
+        "filter's extrapolation over the camera latency; a rise the frames have not shown yet is "
+        "the surge guard's)",
         SAFE_RETRACT,
         CONTINUE,
         "contact force above the hard limit: check the patient, reset",
