@@ -26,6 +26,13 @@ frame (~2 ms at 115200 baud) plus OS latency, and is never corrected by the MCU'
 Lifecycle (``swabd.core.device``): telemetry is read from ``open()`` on; the commands
 (:meth:`set_pressures`, :meth:`vent`, :meth:`reset_fault`) only while ACTIVE.
 
+Identity: ``open()`` also sends IDENTIFY (resent like a command, not sequence-checked by the
+MCU) and the MCU's IDENTITY is checked against this host (:func:`identity_mismatch`): the
+protocol minor version, and the limits the MCU enforces against the host's own (a firmware
+ceiling below the host's clip would NACK the host's setpoints). A mismatch latches one line
+naming what differs; no answer after the retries is a link fault. :meth:`identity` returns it
+(firmware version, build id, reset cause) for the log.
+
 Limits: no reconnect: a port error is reported by :meth:`link_fault` and the driver must be
 rebuilt. On open the driver sends RESET_FAULT (the MCU latches HOST_TIMEOUT whenever no host
 is talking, including at its boot); latched MCU faults after that are reported and cleared only
@@ -97,6 +104,7 @@ _FLAG_REASONS = (
     (proto.Flags.OVERPRESSURE_VENTED, "MCU vented: measured pressure above its trip level"),
     (proto.Flags.HOST_TIMEOUT_VENTED, "MCU vented: host timeout"),
     (proto.Flags.FAULT, "MCU fault"),
+    (proto.Flags.MAX_TIME_VENTED, "MCU vented: setpoint held longer than its maximum time"),
 )
 
 
@@ -131,7 +139,43 @@ COUNTERS = (
     "queue_overflow",
     "clipped",
     "write_timeouts",
+    "identifies",
 )
+
+
+def identity_mismatch(identity: proto.Identity, settings: PumpLinkSettings) -> str:
+    """'' when the MCU's identity fits this host, else one line naming every difference."""
+    s, i, diffs = settings, identity, []
+    if i.protocol_minor != proto.PROTOCOL_MINOR:
+        diffs.append(
+            f"protocol {proto.VERSION}.{i.protocol_minor} (host {proto.VERSION}."
+            f"{proto.PROTOCOL_MINOR})"
+        )
+    if i.gripper_ceiling_kpa < s.gripper_ceiling_kpa:
+        diffs.append(
+            f"gripper ceiling {i.gripper_ceiling_kpa:.2f} kPa < pumps.gripper_ceiling_kpa "
+            f"{s.gripper_ceiling_kpa:.2f}"
+        )
+    if i.vacuum_limit_kpa > s.vacuum_limit_kpa:
+        diffs.append(
+            f"vacuum limit {i.vacuum_limit_kpa:.2f} kPa > pumps.vacuum_limit_kpa "
+            f"{s.vacuum_limit_kpa:.2f}"
+        )
+    if i.host_timeout_ms < 2.0 * s.heartbeat_interval_s * 1e3:
+        diffs.append(
+            f"host timeout {i.host_timeout_ms} ms < 2 x pumps.heartbeat_interval_s "
+            f"({s.heartbeat_interval_s * 1e3:.0f} ms)"
+        )
+    if i.telemetry_period_ms * 1e-3 >= s.telemetry_timeout_s:
+        diffs.append(
+            f"telemetry period {i.telemetry_period_ms} ms >= pumps.telemetry_timeout_s "
+            f"({s.telemetry_timeout_s * 1e3:.0f} ms)"
+        )
+    if not diffs:
+        return ""
+    return f"pump MCU firmware {i.firmware} (build {i.build_id:08x}) does not fit: " + "; ".join(
+        diffs
+    )
 
 
 class SerialPumps(DeviceBase):
@@ -177,6 +221,10 @@ class SerialPumps(DeviceBase):
         # (PumpState.setpoint_kpa); None before one and after a vent()
         self._wanted: tuple[proto.Setpoint, tuple[int, int], tuple[float, float]] | None = None
         self._reset_acked = False  # RESET_FAULT ACKed, no telemetry sent after it seen yet
+        self._identity: proto.Identity | None = None
+        self._identify_due_s = -math.inf  # next IDENTIFY send; inf once answered or given up
+        self._identify_sent = 0
+        self._identify_fault = ""
         self._threads: tuple[threading.Thread, ...] = ()
 
     # --- lifecycle (swabd.core.device) ------------------------------------------------------
@@ -191,6 +239,7 @@ class SerialPumps(DeviceBase):
                 exclusive=True,
             )
         self._opened_s = self._clock()
+        self._identify_due_s = self._opened_s
         self._enqueue(proto.ResetFault())
         self._threads = (
             self._spawn(self._rx_loop, "pumps-rx"),
@@ -198,7 +247,8 @@ class SerialPumps(DeviceBase):
         )
 
     def _wait_ready(self, timeout_s: float) -> str:
-        """Telemetry after the MCU has acknowledged the opening RESET_FAULT."""
+        """Telemetry after the MCU has acknowledged the opening RESET_FAULT and identified
+        itself (or the identity's mismatch, or its absence, at once)."""
         if self._ready.wait(timeout_s):
             return self.link_fault()
         return self.link_fault() or f"pump MCU not ready within {timeout_s:.2f} s"
@@ -251,6 +301,10 @@ class SerialPumps(DeviceBase):
     def telemetry(self) -> PumpTelemetry | None:
         return self._telemetry
 
+    def identity(self) -> proto.Identity | None:
+        """The MCU's IDENTITY (None until it answered)."""
+        return self._identity
+
     def _link_fault(self) -> str:
         """'' while the link is healthy, else a one-line reason (most fundamental first)."""
         if self.latched_fault:
@@ -270,6 +324,8 @@ class SerialPumps(DeviceBase):
             for flag, reason in _FLAG_REASONS:
                 if tel.flags & flag:
                     return f"{reason} (latched until reset_fault)"
+        if self._identity is None and self._identify_fault:
+            return self._identify_fault
         return self._ack_fault or self._nack_fault or self._write_fault
 
     def stats(self) -> dict[str, int]:
@@ -338,6 +394,19 @@ class SerialPumps(DeviceBase):
     def _schedule(self, now: float, out: list[bytes]) -> None:
         """Under the lock: what to send now (retry, next command, heartbeat)."""
         s, p = self.settings, self._inflight
+        if self._identity is None and now >= self._identify_due_s:
+            if self._identify_sent <= s.max_retries:
+                self._identify_sent += 1
+                self._identify_due_s = now + s.ack_timeout_s
+                out.append(proto.encode(proto.Identify(), self._next_seq()))
+                self._counts["identifies"] += 1
+            else:
+                self._identify_fault = (
+                    f"pump MCU did not answer IDENTIFY ({s.max_retries} retries): firmware "
+                    f"older than protocol {proto.VERSION}.{proto.PROTOCOL_MINOR}?"
+                )
+                self._identify_due_s = math.inf
+                self._ready.set()  # wait_ready reports it now
         if p is not None and now >= p.deadline_s:
             if p.attempts <= s.max_retries:
                 p.attempts += 1
@@ -461,8 +530,17 @@ class SerialPumps(DeviceBase):
                 )
                 self._reset_acked = False
                 self._state = PumpState(msg.gripper_kpa, msg.sensor_kpa, now, self._in_force(msg))
-                if self._started:
+                if self._started and self._identity is not None:
                     self._ready.set()
+                return
+            if isinstance(msg, proto.Identity):
+                if self._identity is None:
+                    self._identity = msg
+                    self._identify_due_s = math.inf
+                    mismatch = identity_mismatch(msg, self.settings)
+                    if mismatch:
+                        self._latch_fault(mismatch)
+                        self._ready.set()
                 return
             assert isinstance(msg, proto.Ack | proto.Nack)
             p = self._inflight

@@ -65,6 +65,32 @@ class McuStatus:
     host_silent_s: float
 
 
+#: The emulator's IDENTITY: firmware version 0.0 and build 0 say "not a firmware".
+EMULATOR_FIRMWARE_VERSION = 0
+EMULATOR_BUILD_ID = 0
+#: The emulator has no time-at-pressure limit of its own; it reports the firmware's default.
+MAX_PRESSURE_TIME_S = 600
+
+
+def emulator_identity(pumps: PumpSettings, settings: PumpMcuSettings) -> proto.Identity:
+    """What the emulator answers IDENTIFY with: the limits of [sim.pumps] and [sim.pump_mcu]
+    it enforces (it boots once: reset cause power-on; its limits are configuration)."""
+    return proto.Identity(
+        protocol_minor=proto.PROTOCOL_MINOR,
+        reset_cause=proto.ResetCause.POWER_ON,
+        firmware_version=EMULATOR_FIRMWARE_VERSION,
+        build_id=EMULATOR_BUILD_ID,
+        gripper_ceiling_kpa=pumps.gripper_ceiling_kpa,
+        vacuum_limit_kpa=pumps.sensor_vacuum_limit_kpa,
+        overpressure_trip_kpa=settings.overpressure_trip_kpa,
+        vacuum_trip_kpa=settings.vacuum_trip_kpa,
+        host_timeout_ms=round(settings.host_timeout_s * 1e3),
+        max_pressure_time_s=MAX_PRESSURE_TIME_S,
+        telemetry_period_ms=round(1e3 / pumps.telemetry_rate_hz),
+        limits_default=False,
+    )
+
+
 def open_pty_pair() -> tuple[str, int]:
     """A pseudo-terminal in raw mode: (path the host opens with pyserial, MCU-side fd).
 
@@ -345,6 +371,9 @@ class PumpMcu:
         self._last_rx = now
         msg = item.message
         if isinstance(msg, proto.Heartbeat):
+            return
+        if isinstance(msg, proto.Identify):  # no state: not sequence-checked
+            self._send(emulator_identity(self.pumps, self.settings))
             return
         last = self._last_cmd
         if last is not None:

@@ -27,6 +27,9 @@ from cobs import cobs
 
 #: 2: NACK reason 6 STALE (the MCU applies only commands newer than its last one).
 VERSION = 2
+#: The minor version the IDENTITY message carries (a peer of the same VERSION and an older
+#: minor answers IDENTIFY with NACK MALFORMED). 1: IDENTIFY / IDENTITY, flag MAX_TIME_VENTED.
+PROTOCOL_MINOR = 1
 HEADER = struct.Struct("<BBHH")  # version, type, sequence, payload length
 CRC = struct.Struct("<H")
 DELIMITER = b"\x00"
@@ -49,14 +52,18 @@ class MsgType(enum.IntEnum):
     HEARTBEAT = 0x02
     VENT = 0x03
     RESET_FAULT = 0x04
+    IDENTIFY = 0x05
     # MCU -> host
     TELEMETRY = 0x81
     ACK = 0x82
     NACK = 0x83
+    IDENTITY = 0x84
 
 
-HOST_TO_MCU = frozenset({MsgType.SETPOINT, MsgType.HEARTBEAT, MsgType.VENT, MsgType.RESET_FAULT})
-MCU_TO_HOST = frozenset({MsgType.TELEMETRY, MsgType.ACK, MsgType.NACK})
+HOST_TO_MCU = frozenset(
+    {MsgType.SETPOINT, MsgType.HEARTBEAT, MsgType.VENT, MsgType.RESET_FAULT, MsgType.IDENTIFY}
+)
+MCU_TO_HOST = frozenset({MsgType.TELEMETRY, MsgType.ACK, MsgType.NACK, MsgType.IDENTITY})
 #: Commands the MCU answers with ACK or NACK (HEARTBEAT is answered by telemetry only).
 COMMANDS = frozenset({MsgType.SETPOINT, MsgType.VENT, MsgType.RESET_FAULT})
 
@@ -81,15 +88,24 @@ class Flags(enum.IntFlag):
     FAULT = 0x04  # latched: a sensor reading outside its range, a failed self-check
     VENTING = 0x08  # vent valves open now (any reason, including VENT)
     CEILING_HIT = 0x10  # the newest setpoint was rejected for a limit (until one is accepted)
+    MAX_TIME_VENTED = 0x20  # latched: a non-zero setpoint held longer than the firmware allows
 
 
-LATCHED = Flags.OVERPRESSURE_VENTED | Flags.HOST_TIMEOUT_VENTED | Flags.FAULT
-_ALL_FLAGS = int(
-    Flags.OVERPRESSURE_VENTED
-    | Flags.HOST_TIMEOUT_VENTED
-    | Flags.FAULT
-    | Flags.VENTING
-    | Flags.CEILING_HIT
+class ResetCause(enum.IntFlag):
+    """Why the MCU last started (the ATmega328P's MCUSR bits, IDENTITY)."""
+
+    POWER_ON = 0x01
+    EXTERNAL = 0x02
+    BROWN_OUT = 0x04
+    WATCHDOG = 0x08
+
+
+LATCHED = (
+    Flags.OVERPRESSURE_VENTED | Flags.HOST_TIMEOUT_VENTED | Flags.FAULT | Flags.MAX_TIME_VENTED
+)
+_ALL_FLAGS = int(LATCHED | Flags.VENTING | Flags.CEILING_HIT)
+_ALL_CAUSES = int(
+    ResetCause.POWER_ON | ResetCause.EXTERNAL | ResetCause.BROWN_OUT | ResetCause.WATCHDOG
 )
 
 
@@ -116,6 +132,33 @@ class ResetFault:
 
 
 @dataclass(frozen=True, slots=True)
+class Identify:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class Identity:
+    """The MCU's answer to IDENTIFY: what it runs and the limits it enforces."""
+
+    protocol_minor: int
+    reset_cause: ResetCause
+    firmware_version: int  # major << 8 | minor
+    build_id: int  # the firmware source's commit, first 32 bits
+    gripper_ceiling_kpa: float
+    vacuum_limit_kpa: float
+    overpressure_trip_kpa: float
+    vacuum_trip_kpa: float
+    host_timeout_ms: int
+    max_pressure_time_s: int  # longest hold of a non-zero setpoint without a new SETPOINT
+    telemetry_period_ms: int
+    limits_default: bool  # the stored limits were invalid (CRC): the defaults are in force
+
+    @property
+    def firmware(self) -> str:
+        return f"{self.firmware_version >> 8}.{self.firmware_version & 0xFF}"
+
+
+@dataclass(frozen=True, slots=True)
 class Telemetry:
     mcu_time_ms: int  # MCU clock at the measurement, wraps at 2**32
     gripper_kpa: float
@@ -137,7 +180,7 @@ class Nack:
     reason: NackReason
 
 
-Message = Setpoint | Heartbeat | Vent | ResetFault | Telemetry | Ack | Nack
+Message = Setpoint | Heartbeat | Vent | ResetFault | Identify | Telemetry | Ack | Nack | Identity
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,21 +194,26 @@ _TYPE_OF: dict[type, MsgType] = {
     Heartbeat: MsgType.HEARTBEAT,
     Vent: MsgType.VENT,
     ResetFault: MsgType.RESET_FAULT,
+    Identify: MsgType.IDENTIFY,
     Telemetry: MsgType.TELEMETRY,
     Ack: MsgType.ACK,
     Nack: MsgType.NACK,
+    Identity: MsgType.IDENTITY,
 }
 _SETPOINT = struct.Struct("<hh")
 _TELEMETRY = struct.Struct("<IhhhhH")
 _ACK = struct.Struct("<HB")
+_IDENTITY = struct.Struct("<BBHIhhhhHHHB")
 PAYLOAD_SIZE: dict[MsgType, int] = {
     MsgType.SETPOINT: _SETPOINT.size,
     MsgType.HEARTBEAT: 0,
     MsgType.VENT: 0,
     MsgType.RESET_FAULT: 0,
+    MsgType.IDENTIFY: 0,
     MsgType.TELEMETRY: _TELEMETRY.size,
     MsgType.ACK: _ACK.size,
     MsgType.NACK: _ACK.size,
+    MsgType.IDENTITY: _IDENTITY.size,
 }
 
 
@@ -279,6 +327,24 @@ def _payload(message: Message) -> bytes:
         return _ACK.pack(message.acked_sequence & 0xFFFF, int(AckResult(message.result)))
     if isinstance(message, Nack):
         return _ACK.pack(message.acked_sequence & 0xFFFF, int(NackReason(message.reason)))
+    if isinstance(message, Identity):
+        if int(message.reset_cause) & ~_ALL_CAUSES:
+            raise ValueError(f"undefined reset cause bits {int(message.reset_cause):#x}")
+        m = message
+        return _IDENTITY.pack(
+            m.protocol_minor,
+            int(m.reset_cause),
+            m.firmware_version,
+            m.build_id,
+            kpa_to_counts(m.gripper_ceiling_kpa),
+            kpa_to_counts(m.vacuum_limit_kpa),
+            kpa_to_counts(m.overpressure_trip_kpa),
+            kpa_to_counts(m.vacuum_trip_kpa),
+            m.host_timeout_ms,
+            m.max_pressure_time_s,
+            m.telemetry_period_ms,
+            int(m.limits_default),
+        )
     return b""
 
 
@@ -361,6 +427,26 @@ def _message(kind: MsgType, payload: bytes, sequence: int) -> Message:
         return Vent()
     if kind is MsgType.RESET_FAULT:
         return ResetFault()
+    if kind is MsgType.IDENTIFY:
+        return Identify()
+    if kind is MsgType.IDENTITY:
+        minor, cause, fw, build, gc, vl, ot, vt, hto, mpt, tp, dflt = _IDENTITY.unpack(payload)
+        if cause & ~_ALL_CAUSES or dflt > 1:
+            raise FieldError(f"IDENTITY cause {cause:#04x} / source {dflt}", sequence, kind)
+        return Identity(
+            minor,
+            ResetCause(cause),
+            fw,
+            build,
+            counts_to_kpa(gc),
+            counts_to_kpa(vl),
+            counts_to_kpa(ot),
+            counts_to_kpa(vt),
+            hto,
+            mpt,
+            tp,
+            bool(dflt),
+        )
     if kind is MsgType.TELEMETRY:
         t, g, s, gs, ss, flags = _TELEMETRY.unpack(payload)
         if flags & ~_ALL_FLAGS:

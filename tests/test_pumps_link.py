@@ -7,6 +7,7 @@ The pump time constants are shortened so convergence takes a fraction of a secon
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import replace
 import itertools
 import os
 import signal
@@ -21,8 +22,8 @@ from pathlib import Path
 import pytest
 import serial
 
-from drivers.pumps import PumpLinkSettings, SerialPumps
-from hal_sim.pump_mcu import PumpMcu, open_pty_pair
+from drivers.pumps import PumpLinkSettings, SerialPumps, identity_mismatch
+from hal_sim.pump_mcu import PumpMcu, emulator_identity, open_pty_pair
 from protocols import pump as proto
 from swabd.app.registry import load
 from swabd.core.hal import LifecycleError
@@ -162,17 +163,18 @@ def test_host_clips_setpoints_to_its_own_limits(link) -> None:
         driver.set_pressures(float("nan"), 0.0)
 
 
-def test_setpoint_above_the_mcu_ceiling_is_nacked_and_reported(mcu) -> None:
-    emulator, path = mcu
-    driver = connect(path, gripper_ceiling_kpa=60.0)  # a host misconfigured above firmware
+def test_a_host_configured_above_the_mcu_ceiling_is_refused_at_start(mcu) -> None:
+    """The MCU would NACK the host's setpoints (ABOVE_CEILING): its IDENTITY says so first."""
+    _emulator, path = mcu
+    driver = SerialPumps(replace(LINK, port=path, gripper_ceiling_kpa=60.0))
     try:
-        driver.set_pressures(50.0, -5.0)
-        assert wait_for(lambda: driver.stats()["nacks"] == 1)
-        assert "ABOVE_CEILING" in driver.link_fault()
-        assert wait_for(lambda: driver.telemetry().flags & F.CEILING_HIT)
-        assert emulator.status().gripper_setpoint_kpa == 0.0  # the previous setpoint stays
-        driver.set_pressures(19.0, -5.0)
-        assert wait_for(lambda: driver.link_fault() == "" and not driver.telemetry().flags)
+        driver.open()
+        fault = driver.wait_ready(2.0)
+        assert fault == (
+            "pump MCU firmware 0.0 (build 00000000) does not fit: gripper ceiling 40.00 kPa "
+            "< pumps.gripper_ceiling_kpa 60.00"
+        )
+        assert driver.identity() is not None and driver.link_fault() == fault
     finally:
         driver.close()
 
@@ -305,6 +307,10 @@ class ScriptedPort:
         for frame in self._decoder.feed(data):
             assert isinstance(frame, proto.Frame)
             if isinstance(frame.message, proto.Heartbeat):
+                continue
+            if isinstance(frame.message, proto.Identify):
+                with self._lock:
+                    self._replies.append(self._frame(emulator_identity(SIM_PUMPS, MCU)))
                 continue
             with self._lock:
                 self.commands.append(frame)
@@ -582,3 +588,61 @@ def test_the_mcu_follows_the_pages_decisions(mcu) -> None:
         assert status.flags == F.FAULT | F.VENTING  # FAULT, not OVERPRESSURE_VENTED
         assert host.send(proto.Setpoint(10.0, -2.0), 17) == nack(17, proto.NackReason.FAULT_LATCHED)
         assert emulator.stats()["sensor_faults"] == 1 and emulator.stats()["trips"] == 0
+
+
+class OldFirmwarePort(ScriptedPort):
+    """An MCU of protocol 2.0: IDENTIFY is an unknown type (NACK MALFORMED)."""
+
+    def write(self, data: bytes) -> int:
+        for frame in self._decoder.feed(data):
+            assert isinstance(frame, proto.FrameError | proto.Frame)
+            if isinstance(frame, proto.Frame) and isinstance(frame.message, proto.Identify):
+                with self._lock:
+                    nack = proto.Nack(frame.sequence, proto.NackReason.MALFORMED)
+                    self._replies.append(self._frame(nack))
+            elif isinstance(frame, proto.Frame) and not isinstance(frame.message, proto.Heartbeat):
+                with self._lock:
+                    self._replies.append(self._frame(proto.Ack(frame.sequence, proto.AckResult.OK)))
+        return len(data)
+
+
+def test_an_mcu_that_does_not_identify_is_a_link_fault() -> None:
+    driver = SerialPumps(LINK, OldFirmwarePort(set()))
+    try:
+        driver.open()
+        fault = driver.wait_ready(2.0)
+        assert fault.startswith("pump MCU did not answer IDENTIFY (3 retries)")
+        assert driver.stats()["identifies"] == 1 + LINK.max_retries
+    finally:
+        driver.close()
+
+
+class WrongIdentityPort(ScriptedPort):
+    def __init__(self, identity: proto.Identity) -> None:
+        super().__init__({1})
+        self.identity = identity
+
+    def write(self, data: bytes) -> int:
+        for frame in self._decoder.feed(data):
+            if isinstance(frame, proto.Frame) and isinstance(frame.message, proto.Identify):
+                with self._lock:
+                    self._replies.append(self._frame(self.identity))
+            elif isinstance(frame, proto.Frame) and not isinstance(frame.message, proto.Heartbeat):
+                with self._lock:
+                    self._replies.append(self._frame(proto.Ack(frame.sequence, proto.AckResult.OK)))
+        return len(data)
+
+
+def test_an_identity_mismatch_names_every_difference() -> None:
+    good = emulator_identity(SIM_PUMPS, MCU)
+    bad = replace(good, protocol_minor=0, vacuum_limit_kpa=-5.0, firmware_version=0x0102)
+    driver = SerialPumps(LINK, WrongIdentityPort(bad))
+    try:
+        driver.open()
+        assert driver.wait_ready(2.0) == (
+            "pump MCU firmware 1.2 (build 00000000) does not fit: protocol 2.0 (host 2.1); "
+            "vacuum limit -5.00 kPa > pumps.vacuum_limit_kpa -10.00"
+        )
+    finally:
+        driver.close()
+    assert identity_mismatch(good, LINK) == ""
