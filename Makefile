@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CONFIG ?= config.toml
 
-.PHONY: sim test lint format bench loopback soak clean node-deps
+.PHONY: sim test lint format bench loopback soak clean node-deps firmware firmware-toolchain
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,7 +31,23 @@ $(NODE_STAMP): tests/node/package.json
 
 node-deps: $(NODE_STAMP)
 
-test: $(STAMP)
+# The pump board's firmware (firmware/, docs/pump_firmware.md): avr-gcc + avr-libc for the ELF,
+# simavr for its tests and the hal_sim `firmware` backend. Debian's packages are installed with
+# apt-get when a tool is missing (CI runs as root; elsewhere through sudo when there is one).
+FIRMWARE_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev pkg-config
+firmware-toolchain:
+	@if ! command -v avr-gcc >/dev/null 2>&1 || ! command -v avr-size >/dev/null 2>&1 \
+		|| ! test -f /usr/include/simavr/sim_avr.h || ! pkg-config --exists libelf; then \
+		SUDO=; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+		echo "installing the firmware toolchain: $(FIRMWARE_PACKAGES)"; \
+		$$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
+			--no-install-recommends $(FIRMWARE_PACKAGES); \
+	fi
+
+firmware: firmware-toolchain
+	$(MAKE) --no-print-directory -C firmware all
+
+test: $(STAMP) firmware
 	-@$(MAKE) --no-print-directory node-deps
 	$(BIN)/ruff check swabd protocols drivers hal_sim tests
 	$(BIN)/ruff format --check swabd protocols drivers hal_sim tests
@@ -59,3 +75,4 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
+	$(MAKE) -C firmware clean

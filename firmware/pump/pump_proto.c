@@ -115,6 +115,9 @@ static enum pp_result check_fields(const pp_frame *f) {
 enum pp_result pp_decode(const uint8_t *enc, size_t n, enum pp_side side, pp_frame *f) {
     uint8_t raw[PP_MAX_ENCODED_BYTES];
     size_t len = 0;
+    f->type = 0;
+    f->sequence = 0;
+    f->length = 0;
     if (n > PP_MAX_ENCODED_BYTES) {
         return PP_ERR_OVERSIZE;
     }
