@@ -1,8 +1,8 @@
 # The pump board's firmware (ATmega328P), its native test library and the simavr harness.
 # Built into firmware/build/. `make firmware` at the top level installs the toolchain first.
 BUILD := build
-CORE := pump/pump_proto.c pump/pump_core.c
-BOARD := pump/main.c pump/pump_board.c pump/pump_limits.c
+CORE := pump/pump_proto.c pump/pump_core.c pump/pump_ctrl.c pump/pump_limits.c
+BOARD := pump/main.c
 HEADERS := $(wildcard pump/*.h)
 MCU := atmega328p
 F_CPU := 16000000UL
@@ -42,11 +42,11 @@ $(BUILD)/pump_test.elf: $(CORE) $(BOARD) $(HEADERS) | $(BUILD)
 	avr-gcc $(AVR_CFLAGS) -DPUMP_TEST_HOOKS=1 $(AVR_LDFLAGS) -o $@ $(CORE) $(BOARD)
 
 $(BUILD)/pump.hex: $(BUILD)/pump.elf
-	avr-objcopy -O ihex -R .eeprom $< $@
+	avr-objcopy -O ihex -R .eeprom -R .fuse $< $@
 
-$(BUILD)/pumpsim: harness/pumpsim.c harness/pneumatics.c harness/pneumatics.h | $(BUILD)
+$(BUILD)/pumpsim: harness/pumpsim.c harness/pneumatics.c harness/pneumatics.h pump/pump_proto.c pump/pump_proto.h | $(BUILD)
 	$(CC) -std=gnu99 -O2 -Wall -Wextra -Werror $(SIMAVR_CFLAGS) -o $@ harness/pumpsim.c \
-		harness/pneumatics.c $(SIMAVR_LIBS) -lutil -lm
+		harness/pneumatics.c pump/pump_proto.c $(SIMAVR_LIBS) -lelf -lutil -lm
 
 clean:
 	rm -rf $(BUILD)
