@@ -77,12 +77,15 @@ from .locator import SimMouthLocator
 from .patient import random_patient
 from .photometric import Renderer, make_renderer
 from .piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
+from .pump_firmware import FirmwarePumps, HarnessPumpModel
 from .pump_mcu import PumpMcu, open_pty_pair
 from .settings import ServeSettings, SimSettings
 from .swab import random_swab
 from .world import SimWorld
 
 HOST = "127.0.0.1"
+#: ``start_serve(pumps=...)``: the Python emulator, or the real firmware in simavr
+PUMP_BACKENDS = ("emulator", "firmware")
 #: ~4.5 min of world chunks at ~2 ms (6 columns: 6.3 MB) and of 60 fps frames (6 columns)
 TRACE_FORCE_ROWS = 1 << 17
 TRACE_FRAME_ROWS = 1 << 14
@@ -358,7 +361,7 @@ class ServeHandle:
     world: SimWorld
     lock: threading.RLock
     runner: _WorldRunner
-    mcu: PumpMcu
+    mcu: PumpMcu | FirmwarePumps
     piper: PiperEmulator
     camera: _Camera
     arm_late: _Ring  # the emulator's late feedback ticks (monotonic), for /trace
@@ -515,15 +518,23 @@ def start_serve(
     seed: int,
     real_time_factor: float,
     tcp_limits: tuple[float, float],
+    pumps: str = "emulator",
 ) -> ServeHandle:
     """Start everything (see the module docstring); ``make_locator`` makes each episode's
     mouth locator; ``tcp_limits``: the arm's TCP speed and acceleration at speed_percent 100
-    ([arm] tcp_max_speed_mps, tcp_max_accel_mps2).
+    ([arm] tcp_max_speed_mps, tcp_max_accel_mps2). ``pumps``: ``"emulator"`` (the Python
+    emulator drives ``world.pumps``) or ``"firmware"`` (the real firmware in simavr,
+    :mod:`hal_sim.pump_firmware`: its pneumatic model's pressures are written into
+    ``world.pumps``, which then never integrates itself).
 
     The patient, swab, world, renderer and locator are drawn from ``default_rng([seed, 0])`` in
     the same order as episode 0 of ``swabd sim --seed seed``: the same patient and swab."""
     if not (math.isfinite(real_time_factor) and real_time_factor > 0.0):
         raise ValueError(f"real_time_factor = {real_time_factor}: must be > 0")
+    if pumps not in PUMP_BACKENDS:
+        raise ValueError(f"pumps = {pumps!r}: one of {', '.join(PUMP_BACKENDS)}")
+    if pumps == "firmware" and real_time_factor != 1.0:
+        raise ValueError("pumps = 'firmware' runs the MCU in real time: real_time_factor must be 1")
     rng = np.random.default_rng([seed, 0])
     patient = random_patient(sim, rng)
     world = SimWorld(sim, patient, rng, random_swab(sim, rng))
@@ -537,16 +548,24 @@ def start_serve(
         return runner.world.time_s  # the current episode's world (new_episode swaps it)
 
     try:
-        pump_path, pump_fd = open_pty_pair()
-        mcu = PumpMcu(
-            sim.pumps,
-            sim.pump_mcu,
-            pump_fd,
-            seed=seed,
-            model=world.pumps,
-            lock=lock,
-            model_time=model_time,
-        )
+        mcu: PumpMcu | FirmwarePumps
+        if pumps == "firmware":
+            world.pumps = HarnessPumpModel(sim.pumps)
+            mcu = FirmwarePumps(
+                sim.pumps, sim.pump_mcu, sim.pump_firmware, seed=seed, model=world.pumps, lock=lock
+            )
+            pump_path = mcu.path
+        else:
+            pump_path, pump_fd = open_pty_pair()
+            mcu = PumpMcu(
+                sim.pumps,
+                sim.pump_mcu,
+                pump_fd,
+                seed=seed,
+                model=world.pumps,
+                lock=lock,
+                model_time=model_time,
+            )
         closers.append(mcu.close)
         slcan = open_slcan_pty()
         closers.append(slcan.close)
@@ -605,6 +624,7 @@ def start_serve(
         handle.paths.update(
             {
                 "pumps_port": pump_path,
+                "pumps_backend": pumps,
                 "arm_interface": "slcan",
                 "arm_channel": slcan.device,
                 "camera_source": stream.url,

@@ -393,6 +393,28 @@ class PumpMcuSettings:
     control_period_s: float = param("firmware loop period: checks, model step", min=1e-4, max=0.05)
 
 
+# --- pump_firmware.py: the real firmware in simavr, closed through a pneumatic model --------
+@settings_class
+class PumpFirmwareSettings:
+    """[sim.pump_firmware]: the plant the simavr harness (firmware/harness/pumpsim.c) closes
+    around the real firmware: per circuit, pump flow against its head, a leak, the vent valve
+    (its time constant is [sim.pump_mcu] vent_time_constant_s, the sensor noise [sim.pumps]
+    noise_kpa)."""
+
+    gripper_pump_rate_kpa_s: float = param(
+        "gripper pump's pressure rise at full duty from 0 kPa", min=1, max=2000
+    )
+    gripper_stall_kpa: float = param("gripper pump's dead-head pressure", min=1, max=300)
+    gripper_leak_time_constant_s: float = param("closed gripper circuit's leak", min=0.1, max=1e4)
+    sensor_pump_rate_kpa_s: float = param(
+        "vacuum pump's pressure fall at full duty from 0 kPa (magnitude)", min=1, max=2000
+    )
+    sensor_stall_kpa: float = param("vacuum pump's deepest vacuum (magnitude)", min=1, max=100)
+    sensor_leak_time_constant_s: float = param("closed sensor circuit's leak", min=0.1, max=1e4)
+    pump_motor_time_constant_s: float = param("pump motor spin-up", min=1e-3, max=1)
+    status_period_s: float = param("harness status lines (simulated time)", min=1e-3, max=0.1)
+
+
 # --- rig.py: the calibration rigs ----------------------------------------------------------
 @settings_class
 class RigSettings:
@@ -512,6 +534,7 @@ class SimSettings:
     arm: ArmSettings  # simulated arm
     pumps: PumpSettings  # simulated pumps
     pump_mcu: PumpMcuSettings  # pump firmware emulator (serial protocol side)
+    pump_firmware: PumpFirmwareSettings  # the real firmware in simavr: its pneumatic model
     camera: CameraSettings  # simulated sensor camera timing
     rig: RigSettings  # force-gauge calibration rig
     locator: LocatorSettings  # simulated mouth detection

@@ -12,6 +12,7 @@
 #include <avr/eeprom.h>
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/sleep.h>
 #include <avr/wdt.h>
 #include <util/atomic.h>
 
@@ -66,6 +67,9 @@ static volatile uint8_t rx_head, rx_tail;
 static volatile uint8_t tx_buf[128];
 static volatile uint8_t tx_head, tx_tail;
 static uint16_t zero[2];
+/* the tick's conversions, run by the ADC interrupt while the CPU idles */
+static volatile uint16_t adc_acc[2];
+static volatile uint8_t adc_count, adc_busy, adc_done;
 static uint16_t tx_dropped;
 
 ISR(TIMER0_COMPA_vect) { ms_now++; }
@@ -86,6 +90,29 @@ ISR(USART_UDRE_vect) {
     }
     UDR0 = tx_buf[tx_tail];
     tx_tail = (uint8_t)((tx_tail + 1u) % sizeof tx_buf);
+}
+
+/* OVERSAMPLE conversions of channel 0, then of channel 1; then adc_done. */
+ISR(ADC_vect) {
+    uint8_t ch = (uint8_t)(adc_count / OVERSAMPLE);
+    adc_acc[ch] += ADC;
+    adc_count++;
+    if (adc_count >= 2u * OVERSAMPLE) {
+        adc_busy = 0;
+        adc_done = 1;
+        return;
+    }
+    ADMUX = (uint8_t)((1u << REFS0) | (adc_count / OVERSAMPLE));
+    ADCSRA |= (1u << ADSC);
+}
+
+static void adc_start(void) {
+    adc_acc[0] = adc_acc[1] = 0;
+    adc_count = 0;
+    adc_done = 0;
+    adc_busy = 1;
+    ADMUX = (uint8_t)(1u << REFS0);
+    ADCSRA |= (1u << ADIE) | (1u << ADSC);
 }
 
 static uint32_t millis(void) {
@@ -225,13 +252,14 @@ static uint8_t zero_sensors(void) {
     return ok;
 }
 
-static void control_tick(uint32_t now) {
+/* sums: the tick's conversions per channel, 0xFFFF when the ADC did not finish them */
+static void control_tick(uint32_t now, const uint16_t sums[2]) {
     int16_t raw[2];
     int16_t filtered[2];
     enum pc_sensor verdict = PC_SENSOR_OK;
     pctl_out out[2];
     for (uint8_t c = 0; c < 2; c++) {
-        uint16_t s = adc_sum(c);
+        uint16_t s = sums[c];
         if (s == 0xFFFFu || s < CODE_MIN || s > CODE_MAX) {
             verdict = PC_SENSOR_FAULT; /* no conversion, or a rail: not a pressure */
             s = s == 0xFFFFu || s > CODE_MAX ? 0x3FFu * OVERSAMPLE : 0;
@@ -291,8 +319,17 @@ int main(void) {
 #endif
         service_uart();
         now = millis();
+        if (adc_done) { /* the conversions started at the tick: control on them */
+            adc_done = 0;
+            uint16_t sums[2] = {adc_acc[0], adc_acc[1]};
+            control_tick(now, sums);
+        }
         if ((int32_t)(now - next_tick) >= 0) {
-            control_tick(now);
+            if (adc_busy) { /* the previous tick's conversions never finished: the ADC stopped */
+                static const uint16_t stopped[2] = {0xFFFFu, 0xFFFFu};
+                control_tick(now, stopped);
+            }
+            adc_start();
             next_tick += TICK_MS;
             if ((int32_t)(now - next_tick) >= 0) { /* fell behind: skip, never bunch */
                 next_tick = now + TICK_MS;
@@ -305,5 +342,15 @@ int main(void) {
                 next_telemetry = now + TELEMETRY_MS;
             }
         }
+        /* idle until the next interrupt (the 1 kHz tick at the latest): nothing to do before */
+        set_sleep_mode(SLEEP_MODE_IDLE);
+        cli();
+        if (rx_head == rx_tail && !adc_done) {
+            sleep_enable();
+            sei();
+            sleep_cpu();
+            sleep_disable();
+        }
+        sei();
     }
 }

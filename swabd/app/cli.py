@@ -136,6 +136,12 @@ def _parser() -> argparse.ArgumentParser:
     loop.add_argument("--seed", type=int, default=1, help="patient seed (default 1)")
     loop.add_argument("--timeout", type=float, default=60.0, help="longest sampling, s")
     loop.add_argument("--json", action="store_true", help="print the result as JSON")
+    loop.add_argument(
+        "--pumps",
+        choices=("emulator", "firmware"),
+        default="emulator",
+        help="pump MCU behind the link: the Python emulator or the real firmware in simavr",
+    )
 
     soak = sub.add_parser("soak", help="loopback sampling after sampling for M minutes")
     _add_config(soak)
@@ -223,7 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "sim-serve":
             return sim_serve.run_cli(args)
         if args.command == "loopback":
-            return loopback_cli(_load(args.config), args.seed, args.timeout, args.json)
+            return loopback_cli(_load(args.config), args.seed, args.timeout, args.json, args.pumps)
         if args.command == "soak":
             return soak_cli(_load(args.config), args.minutes, args.seed, args.samplings, args.json)
         if args.command == "bench":

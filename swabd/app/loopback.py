@@ -96,7 +96,10 @@ class DaemonProcess:
         return []
 
 
-def start_serve(config: Config, seed: int, work: Path, timeout_s: float = 30.0) -> ServeProcess:
+def start_serve(
+    config: Config, seed: int, work: Path, timeout_s: float = 30.0, pumps: str = "emulator"
+) -> ServeProcess:
+    """``swabd sim-serve`` for patient ``seed``; ``pumps``: its pump backend (``--pumps``)."""
     paths_file = work / "paths.json"
     proc = subprocess.Popen(
         [
@@ -110,6 +113,8 @@ def start_serve(config: Config, seed: int, work: Path, timeout_s: float = 30.0) 
             str(seed),
             "--paths-file",
             str(paths_file),
+            "--pumps",
+            pumps,
         ],
         stdout=subprocess.DEVNULL,
     )
@@ -538,12 +543,12 @@ def score_sampling(
 
 @contextlib.contextmanager
 def rig(
-    config: Config, seed: int, work: Path, log_subdir: str
+    config: Config, seed: int, work: Path, log_subdir: str, pumps: str = "emulator"
 ) -> Iterator[tuple[ServeProcess, DaemonProcess, Operator]]:
     """`swabd sim-serve` + `swabd run` against it, the daemon IDLE and ready; both stopped (and
     the daemon's stderr printed) on the way out, whatever happened."""
     log_dir = Path(config.daemon.log_dir).resolve() / log_subdir
-    serve = start_serve(config, seed, work)
+    serve = start_serve(config, seed, work, pumps=pumps)
     daemon = None
     try:
         daemon = start_daemon(
@@ -565,7 +570,7 @@ def rig(
 
 
 def run_loopback(
-    config: Config, seed: int, timeout_s: float, sigterm_in: str = ""
+    config: Config, seed: int, timeout_s: float, sigterm_in: str = "", pumps: str = "emulator"
 ) -> dict[str, Any]:
     """One sampling; ``sigterm_in`` names a phase in which the daemon gets SIGTERM instead.
 
@@ -574,7 +579,7 @@ def run_loopback(
     log, loop statistics, truth at the end)."""
     with (
         tempfile.TemporaryDirectory(prefix="swabd-loopback-") as tmp,
-        rig(config, seed, Path(tmp), "loopback") as (serve, daemon, operator),
+        rig(config, seed, Path(tmp), "loopback", pumps) as (serve, daemon, operator),
     ):
         reply = operator.request("start")
         if not reply.get("ok"):
@@ -723,9 +728,11 @@ def _plain(value: object) -> object:
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
-def run_cli(config: Config, seed: int, timeout_s: float, as_json: bool) -> int:
+def run_cli(
+    config: Config, seed: int, timeout_s: float, as_json: bool, pumps: str = "emulator"
+) -> int:
     try:
-        result = run_loopback(config, seed, timeout_s)
+        result = run_loopback(config, seed, timeout_s, pumps=pumps)
     except (LoopbackError, OSError, ValueError) as exc:
         print(f"swabd: loopback: {exc}", file=sys.stderr)
         return 1

@@ -30,7 +30,8 @@ import numpy as np
 
 from drivers.piper import PiperSettings
 from hal_sim.locator import SimMouthLocator
-from hal_sim.serve import ServeHandle, start_serve
+from hal_sim.pump_firmware import FirmwareError
+from hal_sim.serve import PUMP_BACKENDS, ServeHandle, start_serve
 from hal_sim.settings import SimSettings
 from hal_sim.world import SimWorld
 from swabd.app.registry import load_sections
@@ -55,6 +56,7 @@ def start(
     seed: int,
     real_time_factor: float,
     arm: PiperSettings,
+    pumps: str = "emulator",
 ) -> ServeHandle:
     """hal_sim's serve in this process, its locators running the daemon's detection."""
 
@@ -64,7 +66,7 @@ def start(
         return SimMouthLocator(world, position, GivenLandmarkDetection(position), rng)
 
     tcp_limits = (arm.tcp_max_speed_mps, arm.tcp_max_accel_mps2)
-    return start_serve(sim, make_locator, seed, real_time_factor, tcp_limits)
+    return start_serve(sim, make_locator, seed, real_time_factor, tcp_limits, pumps)
 
 
 def write_paths(path: str | Path, paths: dict[str, Any]) -> None:
@@ -89,6 +91,12 @@ def add_parser(
     parser.add_argument(
         "--real-time-factor", type=float, default=1.0, help="world seconds per wall second"
     )
+    parser.add_argument(
+        "--pumps",
+        choices=PUMP_BACKENDS,
+        default="emulator",
+        help="pump MCU: the Python emulator or the real firmware in simavr (make firmware)",
+    )
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -101,8 +109,10 @@ def run_cli(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     try:
-        handle = start(config.sim, config.position, args.seed, args.real_time_factor, config.arm)
-    except (OSError, ValueError, ConfigError) as exc:
+        handle = start(
+            config.sim, config.position, args.seed, args.real_time_factor, config.arm, args.pumps
+        )
+    except (OSError, ValueError, ConfigError, FirmwareError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     try:
