@@ -26,9 +26,9 @@ frame (~2 ms at 115200 baud) plus OS latency, and is never corrected by the MCU'
 Lifecycle (``swabd.core.device``): telemetry is read from ``open()`` on; the commands
 (:meth:`set_pressures`, :meth:`vent`, :meth:`reset_fault`) only while ACTIVE.
 
-Identity: ``open()`` also sends IDENTIFY (resent like a command, not sequence-checked by the
-MCU) and the MCU's IDENTITY is checked against this host (:func:`identity_mismatch`): the
-protocol minor version, and the limits the MCU enforces against the host's own (a firmware
+Identity: ``open()`` also sends IDENTIFY (resent like a command, the retries counted from the
+MCU's first telemetry; not sequence-checked by the MCU) and the MCU's IDENTITY is checked
+against this host (:func:`identity_mismatch`): the protocol minor version, and the limits the MCU enforces against the host's own (a firmware
 ceiling below the host's clip would NACK the host's setpoints). A mismatch latches one line
 naming what differs; no answer after the retries is a link fault. :meth:`identity` returns it
 (firmware version, build id, reset cause) for the log.
@@ -396,7 +396,10 @@ class SerialPumps(DeviceBase):
         s, p = self.settings, self._inflight
         if self._identity is None and now >= self._identify_due_s:
             if self._identify_sent <= s.max_retries:
-                self._identify_sent += 1
+                # the retries count from the MCU's first telemetry: a board still booting
+                # (the firmware zeroes its sensors first) is not one that cannot identify
+                if self._telemetry is not None:
+                    self._identify_sent += 1
                 self._identify_due_s = now + s.ack_timeout_s
                 out.append(proto.encode(proto.Identify(), self._next_seq()))
                 self._counts["identifies"] += 1

@@ -20,7 +20,7 @@ FLASH_BYTES := 32256
 RAM_BYTES := 2048
 MARGIN_PERCENT := 25
 
-.PHONY: all native avr harness clean
+.PHONY: all native avr harness clean FORCE
 all: native avr harness
 
 native: $(BUILD)/libpumpcore.so
@@ -33,12 +33,16 @@ $(BUILD):
 $(BUILD)/libpumpcore.so: $(CORE) pump/native_shim.c $(HEADERS) | $(BUILD)
 	$(CC) $(NATIVE_CFLAGS) -shared -o $@ $(CORE) pump/native_shim.c
 
-$(BUILD)/pump.elf: $(CORE) $(BOARD) $(HEADERS) | $(BUILD)
+# rebuilt when the commit changes (the build id is in the ELF)
+$(BUILD)/build_id: FORCE | $(BUILD)
+	@echo $(BUILD_ID) | cmp -s - $@ || echo $(BUILD_ID) > $@
+
+$(BUILD)/pump.elf: $(CORE) $(BOARD) $(HEADERS) $(BUILD)/build_id | $(BUILD)
 	avr-gcc $(AVR_CFLAGS) $(AVR_LDFLAGS) -o $@ $(CORE) $(BOARD)
 	@./size_check.sh $@ $(FLASH_BYTES) $(RAM_BYTES) $(MARGIN_PERCENT)
 
 # The test build: PD2 pulled low hangs the main loop (the watchdog test), nothing else differs.
-$(BUILD)/pump_test.elf: $(CORE) $(BOARD) $(HEADERS) | $(BUILD)
+$(BUILD)/pump_test.elf: $(CORE) $(BOARD) $(HEADERS) $(BUILD)/build_id | $(BUILD)
 	avr-gcc $(AVR_CFLAGS) -DPUMP_TEST_HOOKS=1 $(AVR_LDFLAGS) -o $@ $(CORE) $(BOARD)
 
 $(BUILD)/pump.hex: $(BUILD)/pump.elf

@@ -21,8 +21,10 @@ pin edges; the valve and LED pins are read as levels.
 
 from __future__ import annotations
 
+import binascii
 import collections
 import contextlib
+import struct
 import subprocess
 import tempfile
 import threading
@@ -39,6 +41,48 @@ TEST_ELF = BUILD / "pump_test.elf"
 HARNESS = BUILD / "pumpsim"
 #: status lines kept (at 10 ms: 60 s)
 HISTORY = 6000
+
+
+#: firmware/pump/pump_limits.h: 'P' 'L', layout 1, four i16 (0.01 kPa), two u16, CRC u16
+LIMITS_LAYOUT = 1
+_LIMITS = struct.Struct("<2sBhhhhHH")
+
+
+@dataclass(frozen=True, slots=True)
+class FirmwareLimits:
+    """The limits record the firmware reads from its EEPROM at boot."""
+
+    gripper_ceiling_kpa: float = 40.0
+    vacuum_limit_kpa: float = -10.0
+    overpressure_trip_kpa: float = 45.0
+    vacuum_trip_kpa: float = -12.0
+    host_timeout_ms: int = 250
+    max_pressure_time_s: int = 600
+
+    def record(self) -> bytes:
+        """The EEPROM bytes (at address 0) for these limits, CRC included."""
+        body = _LIMITS.pack(
+            b"PL",
+            LIMITS_LAYOUT,
+            round(self.gripper_ceiling_kpa * 100),
+            round(self.vacuum_limit_kpa * 100),
+            round(self.overpressure_trip_kpa * 100),
+            round(self.vacuum_trip_kpa * 100),
+            self.host_timeout_ms,
+            self.max_pressure_time_s,
+        )
+        return body + struct.pack("<H", binascii.crc_hqx(body, 0xFFFF))
+
+
+def intel_hex(data: bytes, address: int = 0) -> str:
+    """``data`` as Intel HEX (what ``avrdude -U eeprom:w:FILE:i`` writes)."""
+    lines = []
+    for i in range(0, len(data), 16):
+        chunk = data[i : i + 16]
+        a = address + i
+        rec = bytes([len(chunk), (a >> 8) & 0xFF, a & 0xFF, 0]) + chunk
+        lines.append(f":{rec.hex().upper()}{(-sum(rec)) & 0xFF:02X}")
+    return "\n".join([*lines, ":00000001FF"]) + "\n"
 
 
 class FirmwareError(RuntimeError):
@@ -61,6 +105,7 @@ class FirmwareSample:
     flags: int  # the newest telemetry's flags
     resets: int  # MCU resets so far (the watchdog)
     lag_ms: float  # the largest lag of simulated time behind the wall so far
+    fault_cause: int  # why FAULT latched (firmware/pump/main.c, GPIOR0), 0: none
 
 
 class HarnessPumpModel(PumpModel):
@@ -105,7 +150,8 @@ def harness_args(
 
 
 class FirmwarePumps:
-    """The firmware in simavr behind a pseudo-terminal; started at construction."""
+    """The firmware in simavr behind a pseudo-terminal; started at construction, which returns
+    once it has booted (its first telemetry: the sensors zeroed, ~0.23 s)."""
 
     def __init__(
         self,
@@ -119,9 +165,11 @@ class FirmwarePumps:
         model: PumpModel | None = None,
         lock: threading.Lock | threading.RLock | None = None,
         start_timeout_s: float = 10.0,
+        wait_booted: bool = True,
     ) -> None:
         """``eeprom``: the EEPROM's contents (the limits record, firmware/pump/pump_limits.h;
-        None: erased, the defaults apply)."""
+        None: erased, the defaults apply). ``wait_booted=False``: return as soon as the
+        pseudo-terminal exists (a test that watches the boot itself)."""
         for path in (HARNESS, elf):
             if not path.exists():
                 raise FirmwareError(f"{path} missing: run `make firmware` first")
@@ -147,6 +195,20 @@ class FirmwarePumps:
         self.path = self._first_line(start_timeout_s)
         self._reader = threading.Thread(target=self._read, name="pumpsim-status", daemon=True)
         self._reader.start()
+        if not wait_booted:
+            return
+        with self._cond:  # booted: the firmware zeroes its sensors, then talks (telemetry)
+            booted = self._cond.wait_for(
+                lambda: (
+                    (bool(self._history) and self._history[-1].flags != 0)
+                    or self._proc.poll() is not None
+                ),
+                start_timeout_s,
+            )
+        if not booted or self._proc.poll() is not None:
+            error = self.stderr()
+            self.close()
+            raise FirmwareError(f"the firmware did not boot in pumpsim: {error}")
 
     def _first_line(self, timeout_s: float) -> str:
         out: list[str] = []
@@ -166,7 +228,7 @@ class FirmwarePumps:
         assert stdout is not None
         for line in stdout:
             f = line.split()
-            if len(f) != 13 or f[0] != "s":
+            if len(f) != 14 or f[0] != "s":
                 continue
             s = FirmwareSample(
                 float(f[1]) * 1e-3,
@@ -181,6 +243,7 @@ class FirmwarePumps:
                 int(f[10]),
                 int(f[11]),
                 float(f[12]),
+                int(f[13]),
             )
             m = self._model
             if m is not None:

@@ -7,7 +7,6 @@ The pump time constants are shortened so convergence takes a fraction of a secon
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import replace
 import itertools
 import os
 import signal
@@ -17,6 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import pytest

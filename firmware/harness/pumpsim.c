@@ -6,9 +6,10 @@
  *
  * stdout, one line each: "pty PATH" once, then every --status-ms of simulated time
  *   "s T_MS GRIPPER_KPA SENSOR_KPA GRIPPER_SP_KPA SENSOR_SP_KPA DUTY_G DUTY_S VALVE_G VALVE_S
- *    FLAGS RESETS LAG_MS"
+ *    FLAGS RESETS LAG_MS FAULT_CAUSE"
  * (true pressures; the setpoints and flags of the newest TELEMETRY the firmware sent; the
- * valves 1 = open; resets: MCU resets so far; lag: how far simulated time is behind the wall).
+ * valves 1 = open; resets: MCU resets so far; lag: how far simulated time is behind the wall;
+ * the firmware's FAULT cause, GPIOR0, see main.c).
  * stdin, one command a line: "hang 1|0" (PD2 low: the test build hangs its main loop),
  * "inflow g|s KPA_PER_S" (an external source into a circuit), "sensor g|s ok|open|short"
  * (the sensor's output wire), "quit". Exits when stdin closes.
@@ -49,6 +50,7 @@
 #define A_PORTD 0x2B
 #define A_DDRB 0x24
 #define A_MCUSR 0x54
+#define A_GPIOR0 0x3E
 #define A_TCCR1A 0x80
 #define A_ICR1L 0x86
 #define A_OCR1AL 0x88
@@ -338,12 +340,14 @@ int main(int argc, char **argv) {
                 fprintf(stderr, "pumpsim: the MCU stopped (state %d)\n", state);
                 return 1;
             }
+            if (avr->pc == 0) { /* the reset vector: only a reset (the watchdog) runs it */
+                resets++;
+                set_pd2(); /* the reset cleared the port: the wire's level again */
+            }
         }
         uint64_t c = avr->cycle;
-        if (c < last_cycle) { /* avr_reset (the watchdog) restarts the cycle count */
-            resets++;
+        if (c < last_cycle) { /* a simavr whose avr_reset restarts the cycle count */
             last_cycle = 0;
-            set_pd2();
         }
         sim_cycles += c - last_cycle;
         last_cycle = c;
@@ -367,10 +371,10 @@ int main(int argc, char **argv) {
         }
         if (sim_cycles >= next_status) {
             next_status += status_cycles;
-            fprintf(out, "s %.1f %.4f %.4f %.2f %.2f %.3f %.3f %d %d %u %u %.1f\n",
+            fprintf(out, "s %.1f %.4f %.4f %.2f %.2f %.3f %.3f %d %d %u %u %.1f %u\n",
                    sim_cycles / 16000.0, circuit[0].x_kpa, -circuit[1].x_kpa, sp_kpa[0],
                    sp_kpa[1], circuit[0].u, circuit[1].u, valve_open(6), valve_open(7), flags,
-                   resets, lag_s * 1e3);
+                   resets, lag_s * 1e3, avr->data[A_GPIOR0]);
             fflush(out);
         }
     }

@@ -29,6 +29,7 @@
 #define PWM_TOP 799u          /* Timer1 fast PWM at 16 MHz / 800 = 20 kHz (inaudible) */
 #define TICK_MS 2u            /* control period */
 #define TELEMETRY_MS 20u      /* 50 Hz */
+#define ADC_PRESCALER ((1u << ADPS2) | (1u << ADPS1) | (1u << ADPS0)) /* 125 kHz */
 #define OVERSAMPLE 4u         /* ADC conversions per channel per tick, summed */
 #define ADC_TIMEOUT 4000u     /* polls of ADSC before the ADC counts as stopped (~1 ms) */
 /* XGZP6847A: 0.5..4.5 V over its range at 5 V, ratiometric: a code outside 0.2..4.8 V is an
@@ -71,6 +72,15 @@ static uint16_t zero[2];
 static volatile uint16_t adc_acc[2];
 static volatile uint8_t adc_count, adc_busy, adc_done;
 static uint16_t tx_dropped;
+/* Why FAULT latched, kept in GPIOR0 (a debugger or the simavr harness reads it; 0: none):
+ * 1/2 gripper/sensor reading outside its span, 3 the ADC stopped, 4/5 gripper/sensor stuck,
+ * 6 the boot zero outside its tolerance */
+enum fault_cause {
+    CAUSE_RANGE = 1,
+    CAUSE_ADC_STOPPED = 3,
+    CAUSE_STUCK = 4,
+    CAUSE_ZERO = 6,
+};
 
 ISR(TIMER0_COMPA_vect) { ms_now++; }
 
@@ -94,6 +104,9 @@ ISR(USART_UDRE_vect) {
 
 /* OVERSAMPLE conversions of channel 0, then of channel 1; then adc_done. */
 ISR(ADC_vect) {
+    if (!adc_busy || adc_count >= 2u * OVERSAMPLE) {
+        return; /* a conversion nobody started for this tick: never written past adc_acc */
+    }
     uint8_t ch = (uint8_t)(adc_count / OVERSAMPLE);
     adc_acc[ch] += ADC;
     adc_count++;
@@ -103,16 +116,19 @@ ISR(ADC_vect) {
         return;
     }
     ADMUX = (uint8_t)((1u << REFS0) | (adc_count / OVERSAMPLE));
-    ADCSRA |= (1u << ADSC);
+    ADCSRA = (uint8_t)((1u << ADEN) | (1u << ADIE) | (1u << ADSC) | ADC_PRESCALER);
 }
 
 static void adc_start(void) {
+    /* ADIF is cleared by writing it 1, with the interrupt still off: a flag left by the
+     * boot's polled conversions would otherwise fire at once and shift the sequence */
+    ADCSRA = (uint8_t)((1u << ADEN) | (1u << ADIF) | ADC_PRESCALER);
     adc_acc[0] = adc_acc[1] = 0;
     adc_count = 0;
     adc_done = 0;
     adc_busy = 1;
     ADMUX = (uint8_t)(1u << REFS0);
-    ADCSRA |= (1u << ADIE) | (1u << ADSC);
+    ADCSRA = (uint8_t)((1u << ADEN) | (1u << ADIE) | (1u << ADSC) | ADC_PRESCALER);
 }
 
 static uint32_t millis(void) {
@@ -159,7 +175,7 @@ static void board_init(void) {
     UCSR0C = (1u << UCSZ01) | (1u << UCSZ00);
     UCSR0B = (1u << RXEN0) | (1u << TXEN0) | (1u << RXCIE0);
     /* ADC: AVCC reference (ratiometric with the sensors' 5 V), 125 kHz clock */
-    ADCSRA = (1u << ADEN) | (1u << ADPS2) | (1u << ADPS1) | (1u << ADPS0);
+    ADCSRA = (uint8_t)((1u << ADEN) | ADC_PRESCALER);
     DIDR0 = (1u << ADC0D) | (1u << ADC1D);
 }
 
@@ -168,7 +184,7 @@ static uint16_t adc_sum(uint8_t ch) {
     uint16_t sum = 0;
     ADMUX = (uint8_t)((1u << REFS0) | ch);
     for (uint8_t i = 0; i < OVERSAMPLE; i++) {
-        ADCSRA |= (1u << ADSC);
+        ADCSRA = (uint8_t)((1u << ADEN) | (1u << ADIF) | (1u << ADSC) | ADC_PRESCALER);
         uint16_t polls = 0;
         while (ADCSRA & (1u << ADSC)) {
             if (++polls > ADC_TIMEOUT) {
@@ -262,6 +278,9 @@ static void control_tick(uint32_t now, const uint16_t sums[2]) {
         uint16_t s = sums[c];
         if (s == 0xFFFFu || s < CODE_MIN || s > CODE_MAX) {
             verdict = PC_SENSOR_FAULT; /* no conversion, or a rail: not a pressure */
+            if (!GPIOR0) {
+                GPIOR0 = s == 0xFFFFu ? CAUSE_ADC_STOPPED : (uint8_t)(CAUSE_RANGE + c);
+            }
             s = s == 0xFFFFu || s > CODE_MAX ? 0x3FFu * OVERSAMPLE : 0;
         }
         raw[c] = to_counts(s, zero[c]);
@@ -271,6 +290,9 @@ static void control_tick(uint32_t now, const uint16_t sums[2]) {
         float sp = (float)core.setpoint[c] * sign;
         if (pctl_step(&channels[c], sp, (float)raw[c] * sign, core.venting, &out[c])) {
             pc_fault(&core); /* stuck: a sensor that does not follow its pump */
+            if (!GPIOR0) {
+                GPIOR0 = (uint8_t)(CAUSE_STUCK + c);
+            }
         }
         float f = channels[c].filtered_kpa / sign;
         filtered[c] = (int16_t)(f > 32767.0f ? 32767 : (f < -32768.0f ? -32768 : f));
@@ -301,14 +323,16 @@ int main(void) {
                       (uint8_t)!stored};
     uint32_t now = millis();
     pc_init(&core, &lim, &id, now, uart_write, 0);
+    GPIOR0 = 0;
     if (!zeroed) {
         pc_fault(&core);
+        GPIOR0 = CAUSE_ZERO;
     }
     for (uint8_t c = 0; c < 2; c++) {
         channels[c].filtered_kpa = 0.0f;
         pctl_reset(&channels[c]);
     }
-    uint32_t next_tick = now, next_telemetry = now;
+    uint32_t next_tick = now, next_telemetry = now, adc_started = now;
     for (;;) {
         wdt_reset();
 #ifdef PUMP_TEST_HOOKS
@@ -325,11 +349,16 @@ int main(void) {
             control_tick(now, sums);
         }
         if ((int32_t)(now - next_tick) >= 0) {
-            if (adc_busy) { /* the previous tick's conversions never finished: the ADC stopped */
+            if (!adc_busy) {
+                adc_start();
+                adc_started = now;
+            } else if (now - adc_started >= 2u * TICK_MS) {
+                /* conversions started two ticks ago never finished: the ADC stopped */
                 static const uint16_t stopped[2] = {0xFFFFu, 0xFFFFu};
                 control_tick(now, stopped);
-            }
-            adc_start();
+                adc_start();
+                adc_started = now;
+            } /* else: a late tick's conversions are still running; this slot is skipped */
             next_tick += TICK_MS;
             if ((int32_t)(now - next_tick) >= 0) { /* fell behind: skip, never bunch */
                 next_tick = now + TICK_MS;
