@@ -28,10 +28,11 @@ Lifecycle (``swabd.core.device``): telemetry is read from ``open()`` on; the com
 
 Identity: ``open()`` also sends IDENTIFY (resent like a command, the retries counted from the
 MCU's first telemetry; not sequence-checked by the MCU) and the MCU's IDENTITY is checked
-against this host (:func:`identity_mismatch`): the protocol minor version, and the limits the MCU enforces against the host's own (a firmware
-ceiling below the host's clip would NACK the host's setpoints). A mismatch latches one line
-naming what differs; no answer after the retries is a link fault. :meth:`identity` returns it
-(firmware version, build id, reset cause) for the log.
+against this host (:func:`identity_mismatch`): the protocol minor version, and the limits the
+MCU enforces against the host's own (a firmware ceiling below the host's clip would NACK the
+host's setpoints). A mismatch latches one line naming what differs; no answer after the
+retries is a link fault. :meth:`identity` returns it (firmware version, build id, reset
+cause) for the log.
 
 Limits: no reconnect: a port error is reported by :meth:`link_fault` and the driver must be
 rebuilt. On open the driver sends RESET_FAULT (the MCU latches HOST_TIMEOUT whenever no host
