@@ -31,6 +31,10 @@ FIELDS = (
     "arm_time_s",
     "tip_z_m",
     "pump_time_s",
+    "gripper_kpa",
+    "sensor_kpa",
+    "gripper_setpoint_kpa",
+    "sensor_setpoint_kpa",
 )
 #: a field's position in a record of :func:`read_cycles`
 FIELD_INDEX = {name: i for i, name in enumerate(FIELDS)}

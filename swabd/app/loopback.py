@@ -634,7 +634,62 @@ def run_loopback(
         "stop": stop_in_place(window, truth),
         # what stalled right before the first fault ("" when nothing did, or no fault)
         "after_stall": fault_after_stall(window, trace, stale_limits(config)),
+        "pumps": pumps,
+        "pressures": pressure_figures(window),
+        "pump_mcu": truth.get("mcu", {}),
     }
+
+
+#: the steady error is taken from this long after a setpoint step on
+STEADY_AFTER_S = 1.0
+
+
+def pressure_figures(window: list[tuple[Any, ...]]) -> dict[str, dict[str, float | None]]:
+    """Per pump channel, as the daemon measured it (telemetry in the cycle records): its first
+    step to a non-zero setpoint in the sampling (the setpoint, the 10-90 % rise time, the
+    overshoot) and the mean |error| over every cycle at least STEADY_AFTER_S after the
+    setpoint last changed (a setpoint in force when the sampling began counts as settled);
+    None where the sampling gives no such span."""
+    t_i = _I["time_s"]
+    out: dict[str, dict[str, float | None]] = {}
+    for name in ("gripper", "sensor"):
+        p_i, sp_i = _I[f"{name}_kpa"], _I[f"{name}_setpoint_kpa"]
+        rows = [r for r in window if r[p_i] is not None and r[sp_i] is not None]
+        figures: dict[str, float | None] = dict.fromkeys(
+            ("setpoint_kpa", "rise_s", "overshoot_kpa", "steady_error_kpa", "settled_s")
+        )
+        changed_s = -math.inf
+        steady: list[float] = []
+        for k, r in enumerate(rows):
+            if k and r[sp_i] != rows[k - 1][sp_i]:
+                changed_s = r[t_i]
+            if r[sp_i] != 0.0 and r[t_i] >= changed_s + STEADY_AFTER_S:
+                steady.append(abs(r[p_i] - r[sp_i]))
+        if steady:
+            figures["steady_error_kpa"] = round(sum(steady) / len(steady), 4)
+            figures["settled_s"] = round(len(steady) / max(len(rows), 1), 3)
+        step = next(
+            (
+                k
+                for k in range(1, len(rows))
+                if rows[k][sp_i] != rows[k - 1][sp_i]
+                and rows[k][sp_i] != 0.0
+                and abs(rows[k][sp_i] - rows[k - 1][p_i]) >= 0.5
+            ),
+            None,
+        )
+        if step is not None:
+            sp, p0 = rows[step][sp_i], rows[step - 1][p_i]
+            held = rows[step:]
+            held = held[: next((k for k, r in enumerate(held) if r[sp_i] != sp), len(held))]
+            fracs = [(r[t_i], (r[p_i] - p0) / (sp - p0)) for r in held]
+            t10 = next((t for t, f in fracs if f >= 0.1), None)
+            t90 = next((t for t, f in fracs if f >= 0.9), None)
+            figures["setpoint_kpa"] = sp
+            figures["rise_s"] = None if t10 is None or t90 is None else round(t90 - t10, 4)
+            figures["overshoot_kpa"] = round(max((f - 1.0) * abs(sp - p0) for _, f in fracs), 3)
+        out[name] = figures
+    return out
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -674,6 +729,9 @@ EXTRAS = (
     "escalation_codes",
     "stop",
     "after_stall",
+    "pumps",
+    "pressures",
+    "pump_mcu",
 )
 
 
@@ -715,6 +773,18 @@ def extra_lines(result: dict[str, Any]) -> list[str]:
             f"stop                {stop['code']} in {stop['phase']}: the arm moved "
             f"{stop['travel_m'] * 1e3:.1f} mm after it (feedback {stop['arm_age_s'] * 1e3:.0f} ms "
             "old then)"
+        )
+    lines.append(f"pump backend        {result['pumps']}")
+    for name, f in result["pressures"].items():
+        step = (
+            f"step to {f['setpoint_kpa']} kPa: rise {f['rise_s']} s (10-90 %), overshoot "
+            f"{f['overshoot_kpa']} kPa; "
+            if f["setpoint_kpa"] is not None
+            else ""
+        )
+        lines.append(
+            f"{name + ' pressure':<20}{step}steady error {f['steady_error_kpa']} kPa (measured, "
+            f"{STEADY_AFTER_S} s after a change; {f['settled_s']} of the sampling)"
         )
     if not result["trace_complete"]:
         lines.append("truth trace         incomplete: fields it could not cover are null")
