@@ -8,7 +8,9 @@ the MCU's own clock is what the firmware's timing is specified in."""
 from __future__ import annotations
 
 import dataclasses
+import signal
 import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
 
@@ -16,8 +18,10 @@ import pytest
 import serial
 
 from drivers.pumps import SerialPumps
-from hal_sim.pump_firmware import FirmwareLimits, FirmwarePumps, FirmwareSample
+from hal_sim.pump_firmware import FirmwareLimits, FirmwarePumps, FirmwareSample, HarnessPumpModel
 from protocols import pump as proto
+from swabd.app import sim_serve
+from swabd.app.registry import load
 from tests.firmware_build import ROOT, firmware
 from tests.test_pumps_link import CONFIG, LINK, RawHost, ack, nack
 
@@ -354,3 +358,59 @@ def test_a_replayed_setpoint_is_refused(mcu: FirmwarePumps) -> None:
         s = mcu.status()
         assert s is not None and s.flags & F.VENTING and s.gripper_setpoint_kpa == 0.0
         assert s.gripper_vent_open and s.sensor_vent_open
+
+
+# --- the backend in the simulated device ----------------------------------------------------
+def test_the_world_feels_the_firmwares_pneumatics() -> None:
+    """``swabd sim-serve --pumps firmware`` in process: the world's pump model is the harness's
+    truth, so the swab seats on the firmware's pressure."""
+    firmware()
+    config = load(ROOT / "config.toml")
+    handle = sim_serve.start(config.sim, config.position, 3, 1.0, config.arm, "firmware")
+    try:
+        assert handle.paths["pumps_backend"] == "firmware"
+        assert isinstance(handle.world.pumps, HarnessPumpModel)
+        driver = start_driver(handle.paths["pumps_port"])
+        try:
+            driver.set_pressures(19.0, -5.0)
+            assert wait_for(lambda: abs(handle.world.pumps.gripper_kpa - 19.0) < 0.5)
+            with handle.lock:
+                assert handle.world.pumps.gripper_setpoint_kpa == 19.0
+                assert handle.world.swab_seated  # the world's physics sees the firmware's
+            truth = handle.truth()
+            assert truth["mcu"]["backend"] == 1.0 and truth["mcu"]["resets"] == 0.0
+        finally:
+            driver.close()
+    finally:
+        handle.stop()
+
+
+def test_python_m_hal_sim_serve_pumps_firmware() -> None:
+    firmware()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hal_sim",
+            "serve",
+            "--config",
+            str(ROOT / "config.toml"),
+            "--pumps",
+            "firmware",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        assert proc.stdout is not None
+        path = proc.stdout.readline().strip()
+        driver = start_driver(path)
+        try:
+            ident = driver.identity()
+            assert ident is not None and ident.firmware == "1.0"  # the real firmware
+        finally:
+            driver.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
