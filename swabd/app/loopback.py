@@ -658,7 +658,10 @@ def pressure_figures(window: list[tuple[Any, ...]]) -> dict[str, dict[str, float
         figures: dict[str, float | None] = dict.fromkeys(
             ("setpoint_kpa", "rise_s", "overshoot_kpa", "steady_error_kpa", "settled_s")
         )
+        # settled since before the sampling, unless its first cycle is far from its setpoint
         changed_s = -math.inf
+        if rows and abs(rows[0][sp_i] - rows[0][p_i]) >= 0.5:
+            changed_s = rows[0][t_i]
         steady: list[float] = []
         for k, r in enumerate(rows):
             if k and r[sp_i] != rows[k - 1][sp_i]:
@@ -668,18 +671,20 @@ def pressure_figures(window: list[tuple[Any, ...]]) -> dict[str, dict[str, float
         if steady:
             figures["steady_error_kpa"] = round(sum(steady) / len(steady), 4)
             figures["settled_s"] = round(len(steady) / max(len(rows), 1), 3)
+        # the first cycle counts as a step when its setpoint is far from its pressure (the
+        # grip's setpoint is set in the cycle that starts the sampling)
         step = next(
             (
                 k
-                for k in range(1, len(rows))
-                if rows[k][sp_i] != rows[k - 1][sp_i]
+                for k in range(len(rows))
+                if (k == 0 or rows[k][sp_i] != rows[k - 1][sp_i])
                 and rows[k][sp_i] != 0.0
-                and abs(rows[k][sp_i] - rows[k - 1][p_i]) >= 0.5
+                and abs(rows[k][sp_i] - rows[max(k - 1, 0)][p_i]) >= 0.5
             ),
             None,
         )
         if step is not None:
-            sp, p0 = rows[step][sp_i], rows[step - 1][p_i]
+            sp, p0 = rows[step][sp_i], rows[max(step - 1, 0)][p_i]
             held = rows[step:]
             held = held[: next((k for k, r in enumerate(held) if r[sp_i] != sp), len(held))]
             fracs = [(r[t_i], (r[p_i] - p0) / (sp - p0)) for r in held]
