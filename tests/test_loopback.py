@@ -18,6 +18,7 @@ from swabd.app.loopback import (
     FIELDS,
     _plain,
     area_strokes,
+    pressure_figures,
     run_loopback,
     samplings,
     stop_in_place,
@@ -228,3 +229,31 @@ def test_a_stall_attempt_must_end_as_the_fault_table_says(config) -> None:
     for outcome in bad:
         with pytest.raises(AssertionError):
             assert_stalled_safely(config, outcome)
+
+
+def _pressure_record(time_s: float, gripper: float, setpoint: float) -> tuple:
+    values = dict.fromkeys(FIELDS)
+    values.update(
+        time_s=time_s,
+        phase="grip",
+        gripper_kpa=gripper,
+        gripper_setpoint_kpa=setpoint,
+        sensor_kpa=-5.0,
+        sensor_setpoint_kpa=-5.0,
+    )
+    return tuple(values[name] for name in FIELDS)
+
+
+def test_pressure_figures_time_the_first_step_and_the_settled_error() -> None:
+    """A step set in the sampling's first cycle: rise 10 -> 90 % between the cycles that reach
+    them, the overshoot above the setpoint, the error only from 1 s after the step."""
+    trace = [0.0, 2.0, 10.0, 18.0, 21.0, 20.0] + [20.5] * 200
+    window = [_pressure_record(0.01 * k, p, 20.0) for k, p in enumerate(trace)]
+    figures = pressure_figures(window)
+    g = figures["gripper"]
+    assert g["setpoint_kpa"] == 20.0 and g["rise_s"] == pytest.approx(0.02)
+    assert g["overshoot_kpa"] == pytest.approx(1.0)
+    assert g["steady_error_kpa"] == pytest.approx(0.5)  # the rise itself is not counted
+    assert g["settled_s"] == pytest.approx(106 / 206, abs=1e-3)
+    s = figures["sensor"]  # held since before the sampling: settled, no step
+    assert s["setpoint_kpa"] is None and s["steady_error_kpa"] == 0.0

@@ -21,8 +21,10 @@ from drivers.pumps import SerialPumps
 from hal_sim.pump_firmware import FirmwareLimits, FirmwarePumps, FirmwareSample, HarnessPumpModel
 from protocols import pump as proto
 from swabd.app import sim_serve
+from swabd.app.loopback import run_loopback
 from swabd.app.registry import load
 from tests.firmware_build import ROOT, firmware
+from tests.loopback_checks import assert_stalled_safely
 from tests.test_pumps_link import CONFIG, LINK, RawHost, ack, nack
 
 SIM = CONFIG.sim
@@ -414,3 +416,23 @@ def test_python_m_hal_sim_serve_pumps_firmware() -> None:
     finally:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
+
+
+def test_a_full_sampling_with_the_firmware_in_the_loop(tmp_path) -> None:
+    """``swabd loopback --pumps firmware --seed 1``: the daemon, its real pump driver and the
+    real firmware in simavr. Up to three attempts, as tests/test_loopback.py: this shared VM
+    can stall every thread, and the supervisor must then fault as its table says."""
+    firmware()
+    config = load(ROOT / "config.toml").replace("daemon", log_dir=str(tmp_path / "logs"))
+    for _attempt in range(3):
+        result = run_loopback(config, seed=1, timeout_s=60.0, pumps="firmware")
+        if result["success"]:
+            break
+        assert_stalled_safely(config, result)
+    assert result["success"], result
+    assert result["pumps"] == "firmware" and result["pump_mcu"]["backend"] == 1.0
+    assert result["pump_mcu"]["resets"] == 0.0  # no watchdog reset in a sampling
+    assert result["daemon_exit"] == 0 and result["tip_depth_m"] < 0.0
+    g = result["pressures"]["gripper"]
+    assert g["setpoint_kpa"] == config.sequencer.gripper_kpa and g["rise_s"] is not None
+    assert g["overshoot_kpa"] < config.pumps.gripper_ceiling_kpa - g["setpoint_kpa"]
