@@ -13,7 +13,7 @@ AVR_CFLAGS := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DBUILD_ID=0x$(BUILD_ID)UL -Os -std=
 AVR_LDFLAGS := -Wl,--gc-sections
 NATIVE_CFLAGS := -std=c99 -O2 -Wall -Wextra -Werror -fPIC -Ipump
 SIMAVR_CFLAGS := $(shell pkg-config --cflags simavr 2>/dev/null || echo -I/usr/include/simavr)
-SIMAVR_LIBS := $(shell pkg-config --libs --static simavr 2>/dev/null || echo -lsimavr -lelf)
+SIMAVR_LIBS := $(shell pkg-config --libs simavr libelf 2>/dev/null || echo -lsimavr -lelf)
 # ATmega328P: 32 KiB flash (0.5 KiB of it the Optiboot bootloader), 2 KiB RAM. The build
 # fails unless the firmware leaves this much of each free.
 FLASH_BYTES := 32256

@@ -332,6 +332,7 @@ int main(int argc, char **argv) {
     drive_adc();
     double t0 = wall_s(), lag_s = 0.0;
     uint64_t sim_cycles = 0, last_cycle = 0, next_step = STEP_CYCLES;
+    unsigned io_steps = 0;
     uint64_t status_cycles = (uint64_t)status_ms * 16000u, next_status = status_cycles;
     for (;;) {
         for (int i = 0; i < 64; i++) {
@@ -357,9 +358,11 @@ int main(int argc, char **argv) {
             pn_step(&circuit[0], pwm_duty(A_OCR1AL, 7, 1), valve_open(6), dt);
             pn_step(&circuit[1], pwm_duty(A_OCR1BL, 5, 2), valve_open(7), dt);
             drive_adc();
-            feed_uart();
-            read_stdin();
-            if (!fast) {
+            if (++io_steps % 4u == 0) { /* the host and stdin every 1 ms: fewer syscalls */
+                feed_uart();
+                read_stdin();
+            }
+            if (!fast && io_steps % 4u == 0) {
                 double ahead = sim_cycles / F_CPU - (wall_s() - t0);
                 if (ahead > 0.001) {
                     struct timespec t = {0, (long)(ahead * 1e9)};
