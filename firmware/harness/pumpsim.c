@@ -219,6 +219,14 @@ static void read_stdin(void) {
     }
 }
 
+/* simavr's own sleep (while the MCU idles) would pace the simulation in relative steps that a
+ * loaded machine stretches without ever catching up: the harness keeps real time itself,
+ * against an absolute schedule (below). */
+static void no_sleep(avr_t *a, avr_cycle_count_t how_long) {
+    (void)a;
+    (void)how_long;
+}
+
 static double wall_s(void) {
     struct timespec t;
     clock_gettime(CLOCK_MONOTONIC, &t);
@@ -288,6 +296,7 @@ int main(int argc, char **argv) {
     }
     avr_init(avr);
     avr->log = LOG_NONE;
+    avr->sleep = no_sleep;
     avr_load_firmware(avr, &fw);
     avr->frequency = (uint32_t)F_CPU;
     avr->vcc = avr->avcc = avr->aref = 5000;
@@ -364,7 +373,7 @@ int main(int argc, char **argv) {
             }
             if (!fast && io_steps % 4u == 0) {
                 double ahead = sim_cycles / F_CPU - (wall_s() - t0);
-                if (ahead > 0.001) {
+                if (ahead > 0.002) { /* at most 2 ms ahead of the wall: ~500 sleeps a second */
                     struct timespec t = {0, (long)(ahead * 1e9)};
                     nanosleep(&t, 0);
                 } else if (-ahead > lag_s) {
