@@ -13,8 +13,10 @@ firmware's own telemetry, decoded by the harness) are written into that ``PumpMo
 ``lock``, so the simulated world's swab and film feel the firmware's pneumatics; the model is
 then a :class:`HarnessPumpModel`, which never integrates itself.
 
-Limits: real time is kept by sleeping; a loaded machine can make simulated time lag the wall
-clock (``stats()["lag_ms"]``, the largest lag so far), which the host sees as late telemetry.
+Limits: real time is kept by sleeping against an absolute schedule; when a loaded machine
+stalls the harness for more than 20 ms, the MCU's time stops for the stall (it is not caught
+up: that would compress the host's heartbeats into a host timeout), which the host sees as a
+gap in the telemetry; ``stats()["lag_ms"]`` adds up those stalls.
 The harness reads the PWM duty from the timer's registers (OCR1x / ICR1) rather than timing
 pin edges; the valve and LED pins are read as levels.
 """
@@ -104,7 +106,7 @@ class FirmwareSample:
     sensor_vent_open: bool
     flags: int  # the newest telemetry's flags
     resets: int  # MCU resets so far (the watchdog)
-    lag_ms: float  # the largest lag of simulated time behind the wall so far
+    lag_ms: float  # wall time the harness was stalled for, in all (simulated time stopped)
     fault_cause: int  # why FAULT latched (firmware/pump/main.c, GPIOR0), 0: none
 
 

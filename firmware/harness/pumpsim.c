@@ -8,7 +8,8 @@
  *   "s T_MS GRIPPER_KPA SENSOR_KPA GRIPPER_SP_KPA SENSOR_SP_KPA DUTY_G DUTY_S VALVE_G VALVE_S
  *    FLAGS RESETS LAG_MS FAULT_CAUSE"
  * (true pressures; the setpoints and flags of the newest TELEMETRY the firmware sent; the
- * valves 1 = open; resets: MCU resets so far; lag: how far simulated time is behind the wall;
+ * valves 1 = open; resets: MCU resets so far; lag: the wall time this process was stalled
+ * for beyond 20 ms at a time, in all (simulated time stopped for it: it is not caught up);
  * the firmware's FAULT cause, GPIOR0, see main.c).
  * stdin, one command a line: "hang 1|0" (PD2 low: the test build hangs its main loop),
  * "inflow g|s KPA_PER_S" (an external source into a circuit), "sensor g|s ok|open|short"
@@ -44,6 +45,7 @@
 
 #define F_CPU 16000000.0
 #define STEP_CYCLES 4000u /* model step: 0.25 ms */
+#define MAX_BEHIND_S 0.02 /* simulated time catches up with the wall by at most this */
 /* ATmega328P data-space addresses */
 #define A_PIND 0x29
 #define A_DDRD 0x2A
@@ -376,8 +378,12 @@ int main(int argc, char **argv) {
                 if (ahead > 0.002) { /* at most 2 ms ahead of the wall: ~500 sleeps a second */
                     struct timespec t = {0, (long)(ahead * 1e9)};
                     nanosleep(&t, 0);
-                } else if (-ahead > lag_s) {
-                    lag_s = -ahead;
+                } else if (-ahead > MAX_BEHIND_S) {
+                    /* this process was stalled: the MCU's time stops with it (a gap in its
+                     * telemetry) rather than racing to catch up, which would compress the
+                     * host's heartbeats into a host timeout */
+                    t0 += -ahead - MAX_BEHIND_S;
+                    lag_s += -ahead - MAX_BEHIND_S;
                 }
             }
         }
