@@ -38,6 +38,7 @@ error and compute time percentiles in ms), read from its fixed-size histograms.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import gc
 import json
 import math
@@ -51,6 +52,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.pumps import SerialPumps
 from swabd.app.ctl import CommandQueue, ControlError, ControlServer
 from swabd.app.devices import DevicePaths, make_devices, open_all, read_devices_file, where
 from swabd.app.notify import Notifier
@@ -324,6 +326,15 @@ class Daemon:
         # each PREPARE capture is checked against the calibrated bare film (None: no check)
         self.cycle.perception.set_reference_check(self.reference_check)
 
+    def _pump_identity(self) -> str:
+        """The pump MCU's IDENTITY as JSON ('' for pumps without one: the simulated ones)."""
+        ident = self.pumps.identity() if isinstance(self.pumps, SerialPumps) else None
+        if ident is None:
+            return ""
+        fields = dataclasses.asdict(ident)
+        fields["reset_cause"] = int(ident.reset_cause)
+        return json.dumps({"firmware": ident.firmware, **fields}, sort_keys=True)
+
     def _reference_metadata(self, path: Path | None) -> tuple[Path, str, dict[str, Any]] | None:
         check = self.reference_check
         return None if path is None or check is None else (path, check.sha256, check.provenance)
@@ -364,7 +375,11 @@ class Daemon:
         metadata = default_metadata(
             config_path=self.config.path,
             calibration_path=self.calibration_path,
-            session={"command": "swabd run", "devices": json.dumps(self.paths)},
+            session={
+                "command": "swabd run",
+                "devices": json.dumps(self.paths),
+                "pump_mcu": self._pump_identity(),
+            },
             grip_path=grip_file(self.config),
             reference=self._reference_metadata(reference_file(self.config)),
         )
