@@ -96,6 +96,7 @@ def build_id() -> int:
 
 
 def test_make_firmware_prints_flash_and_ram_with_margin() -> None:
+    firmware()  # the toolchain (installed when missing)
     out = subprocess.run(
         ["make", "--no-print-directory", "-C", str(ROOT / "firmware"), "-B", "build/pump.elf"],
         capture_output=True,
