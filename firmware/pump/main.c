@@ -162,7 +162,7 @@ static void board_init(void) {
     OCR1A = 0;
     OCR1B = 0;
     ICR1 = PWM_TOP;
-    TCCR1A = (1u << COM1A1) | (1u << COM1B1) | (1u << WGM11);
+    TCCR1A = (1u << WGM11); /* the pins join the timer when a pump runs (outputs()) */
     TCCR1B = (1u << WGM13) | (1u << WGM12) | (1u << CS10);
     /* Timer0: CTC at 1 kHz (16 MHz / 64 / 250) */
     TCCR0A = (1u << WGM01);
@@ -197,8 +197,20 @@ static uint16_t adc_sum(uint8_t ch) {
 }
 
 static void outputs(const pctl_out out[2]) {
-    OCR1A = (uint16_t)(out[0].duty * (float)PWM_TOP + 0.5f);
-    OCR1B = (uint16_t)(out[1].duty * (float)PWM_TOP + 0.5f);
+    uint16_t a = (uint16_t)(out[0].duty * (float)PWM_TOP + 0.5f);
+    uint16_t b = (uint16_t)(out[1].duty * (float)PWM_TOP + 0.5f);
+    OCR1A = a;
+    OCR1B = b;
+    /* fast PWM still pulses for one timer clock at OCR = 0: an off pump is disconnected from
+     * the timer, its pin held low by PORTB */
+    uint8_t com = 0;
+    if (a) {
+        com |= (1u << COM1A1);
+    }
+    if (b) {
+        com |= (1u << COM1B1);
+    }
+    TCCR1A = (uint8_t)(com | (1u << WGM11));
     uint8_t d = PORTD & (uint8_t)~((1u << PD6) | (1u << PD7));
     if (!out[0].valve) {
         d |= (1u << PD6); /* energised: closed */
