@@ -3,7 +3,7 @@
  * tests. It owns everything docs/pump_protocol.md specifies on the MCU side: the receive
  * buffer, ACK/NACK and their reasons in order, the repeat and newer-sequence rules,
  * heartbeats, the host timeout, the trips, the latches and the telemetry frame. It decides;
- * the board code (pump_board.c) actuates what pc_outputs() says. */
+ * the board code (main.c) actuates the state it leaves (venting, setpoints). */
 #ifndef PUMP_CORE_H
 #define PUMP_CORE_H
 

@@ -1,7 +1,8 @@
 /* The limits record in EEPROM (portable: the board reads the bytes, this checks them).
  * Layout (little-endian): 'P' 'L', layout 1, i16 gripper_ceiling, i16 vacuum_limit,
  * i16 overpressure_trip, i16 vacuum_trip (0.01 kPa), u16 host_timeout_ms, u16 max_pressure_s,
- * u16 CRC-16/CCITT-FALSE over the 15 bytes before it. firmware/tools/limits_hex.py writes it. */
+ * u16 CRC-16/CCITT-FALSE over the 15 bytes before it. `python -m hal_sim limits` writes it
+ * (hal_sim.pump_firmware.FirmwareLimits). */
 #ifndef PUMP_LIMITS_H
 #define PUMP_LIMITS_H
 
