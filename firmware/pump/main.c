@@ -56,7 +56,8 @@ void early_init(void) {
 
 FUSES = {
     .low = 0xFF,      /* external crystal, slow rising power */
-    .high = 0xDE,     /* SPIEN, 512-byte boot section (Optiboot), BOOTRST */
+    .high = 0xD6,     /* SPIEN, EESAVE (the limits survive a re-flash), 512-byte boot
+                         section (Optiboot), BOOTRST */
     .extended = 0xFC, /* brown-out detection at 4.3 V (a 5 V board) */
 };
 
