@@ -303,6 +303,24 @@ def test_an_open_sensor_is_a_fault_not_a_trip(mcu: FirmwarePumps) -> None:
         driver.close()
 
 
+def test_a_line_off_its_pump_is_a_stuck_fault(mcu: FirmwarePumps) -> None:
+    """The pump runs flat out and the pressure does not move (a line off, a dead pump, a
+    sensor that does not follow): FAULT after 2 s, cause 4 (gripper stuck) in GPIOR0."""
+    driver = start_driver(mcu.path)
+    try:
+        mcu.inflow("gripper", -5000.0)  # everything the pump delivers escapes
+        driver.set_pressures(19.0, -5.0)
+        assert wait_for(lambda: mcu.status().gripper_setpoint_kpa == 19.0)  # type: ignore[union-attr]
+        t = mcu.status().time_s  # type: ignore[union-attr]
+        assert wait_for(lambda: mcu.status().flags & F.FAULT)  # type: ignore[union-attr]
+        faulted = next(s for s in mcu.history() if s.flags & F.FAULT)
+        assert faulted.fault_cause == 4
+        assert 1.95 <= faulted.time_s - t <= 2.2  # the stuck time (telemetry: 20 ms steps)
+        assert faulted.gripper_vent_open and faulted.sensor_vent_open
+    finally:
+        driver.close()
+
+
 def test_a_setpoint_is_not_held_beyond_the_maximum_time() -> None:
     with board(eeprom=FirmwareLimits(max_pressure_time_s=1).record()) as b:
         driver = start_driver(b.path)
