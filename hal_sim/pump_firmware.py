@@ -108,6 +108,7 @@ class FirmwareSample:
     resets: int  # MCU resets so far (the watchdog)
     lag_ms: float  # wall time the harness was stalled for, in all (simulated time stopped)
     fault_cause: int  # why FAULT latched (firmware/pump/main.c, GPIOR0), 0: none
+    hang: bool  # the test hook's pin (PD2) held low now
 
 
 class HarnessPumpModel(PumpModel):
@@ -230,7 +231,7 @@ class FirmwarePumps:
         assert stdout is not None
         for line in stdout:
             f = line.split()
-            if len(f) != 14 or f[0] != "s":
+            if len(f) != 15 or f[0] != "s":
                 continue
             s = FirmwareSample(
                 float(f[1]) * 1e-3,
@@ -246,6 +247,7 @@ class FirmwarePumps:
                 int(f[11]),
                 float(f[12]),
                 int(f[13]),
+                f[14] == "1",
             )
             m = self._model
             if m is not None:

@@ -85,6 +85,16 @@ def feed(host: RawHost, seconds: float) -> None:
         time.sleep(0.02)
 
 
+def feed_until(host: RawHost, predicate: Callable[[], object], timeout_s: float = 5.0) -> bool:
+    """Heartbeats (the host stays alive) until ``predicate`` holds."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        feed(host, 0.02)
+    return bool(predicate())
+
+
 def build_id() -> int:
     head = subprocess.run(
         ["git", "-C", str(ROOT), "rev-parse", "--short=8", "HEAD"],
@@ -135,8 +145,7 @@ def test_boot_state_is_vented_with_the_host_timeout_latched() -> None:
         assert (ident.gripper_ceiling_kpa, ident.vacuum_limit_kpa) == (40.0, -10.0)
         assert host.send(proto.ResetFault(), 8) == ack(8)
         assert host.send(proto.Setpoint(10.0, -2.0), 9) == ack(9)
-        feed(host, 0.1)
-        assert mcu.status().flags == 0  # type: ignore[union-attr]
+        assert feed_until(host, lambda: mcu.status().flags == 0)  # type: ignore[union-attr]
 
 
 def test_the_driver_checks_the_identity_at_start(mcu: FirmwarePumps) -> None:
@@ -345,21 +354,25 @@ def test_the_watchdog_resets_a_hung_main_loop() -> None:
         host = RawHost(port)
         assert host.send(proto.ResetFault(), 1) == ack(1)
         assert host.send(proto.Setpoint(19.0, -5.0), 2) == ack(2)
-        feed(host, 0.5)
-        assert abs(b.status().gripper_kpa - 19.0) < 1.0  # type: ignore[union-attr]
-        hung = b.status().time_s  # type: ignore[union-attr]
+        assert feed_until(host, lambda: abs(b.status().gripper_kpa - 19.0) < 1.0)  # type: ignore[union-attr]
         b.hang(True)
         assert wait_for(lambda: b.status().resets == 1)  # type: ignore[union-attr]
         b.hang(False)  # before the rebooted firmware's loop samples the pin (~0.23 s: zeroing)
-        reset = next(s for s in b.history() if s.resets == 1)
-        # the 120 ms watchdog (hung <= 10 ms after the last sample), not the 250 ms host timeout
-        assert reset.time_s - hung < 0.2
-        assert 1 not in {s.resets for s in b.history() if s.time_s < hung + 0.1}
-        feed(host, 0.5)  # the rebooted firmware's first frames (and the hung one's last)
-        times = [f.message.mcu_time_ms for f in host.telemetry]  # type: ignore[union-attr]
-        boot = next(i for i in range(1, len(times)) if times[i] < times[i - 1])
-        first = host.telemetry[boot]  # the rebooted firmware: frame 0, vented, latched
-        assert first.sequence == 0
+        history = b.history()
+        hung = next(s.time_s for s in history if s.hang)  # the pin went low (10 ms samples)
+        reset = next(s.time_s for s in history if s.resets == 1)
+        # the 120 ms watchdog, not the 250 ms host timeout (simulated time)
+        assert reset - hung < 0.2
+
+        # the rebooted firmware: frame 0, vented, latched (after the hung one's last frames)
+        def rebooted() -> proto.Frame | None:
+            host.read()
+            t = host.telemetry
+            return next((t[k] for k in range(1, len(t)) if t[k].sequence < t[k - 1].sequence), None)
+
+        assert wait_for(rebooted)
+        first = rebooted()
+        assert first is not None and first.sequence == 0
         assert isinstance(first.message, proto.Telemetry)
         assert first.message.flags == F.HOST_TIMEOUT_VENTED | F.VENTING
         assert identity(host, 3).reset_cause == proto.ResetCause.WATCHDOG

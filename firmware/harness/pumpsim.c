@@ -6,11 +6,11 @@
  *
  * stdout, one line each: "pty PATH" once, then every --status-ms of simulated time
  *   "s T_MS GRIPPER_KPA SENSOR_KPA GRIPPER_SP_KPA SENSOR_SP_KPA DUTY_G DUTY_S VALVE_G VALVE_S
- *    FLAGS RESETS LAG_MS FAULT_CAUSE"
+ *    FLAGS RESETS LAG_MS FAULT_CAUSE HANG""
  * (true pressures; the setpoints and flags of the newest TELEMETRY the firmware sent; the
  * valves 1 = open; resets: MCU resets so far; lag: the wall time this process was stalled
  * for beyond 20 ms at a time, in all (simulated time stopped for it: it is not caught up);
- * the firmware's FAULT cause, GPIOR0, see main.c).
+ * the firmware's FAULT cause, GPIOR0, see main.c; hang: PD2 held low now).
  * stdin, one command a line: "hang 1|0" (PD2 low: the test build hangs its main loop),
  * "inflow g|s KPA_PER_S" (an external source into a circuit), "sensor g|s ok|open|short"
  * (the sensor's output wire), "quit". Exits when stdin closes.
@@ -389,10 +389,10 @@ int main(int argc, char **argv) {
         }
         if (sim_cycles >= next_status) {
             next_status += status_cycles;
-            fprintf(out, "s %.1f %.4f %.4f %.2f %.2f %.3f %.3f %d %d %u %u %.1f %u\n",
+            fprintf(out, "s %.1f %.4f %.4f %.2f %.2f %.3f %.3f %d %d %u %u %.1f %u %d\n",
                    sim_cycles / 16000.0, circuit[0].x_kpa, -circuit[1].x_kpa, sp_kpa[0],
                    sp_kpa[1], circuit[0].u, circuit[1].u, valve_open(6), valve_open(7), flags,
-                   resets, lag_s * 1e3, avr->data[A_GPIOR0]);
+                   resets, lag_s * 1e3, avr->data[A_GPIOR0], hang);
             fflush(out);
         }
     }
