@@ -234,7 +234,8 @@ static void vent_outputs(void) {
 
 /* 0.01 kPa from a sum of codes: 4 x 819.2 codes per 100 kPa on both sensors */
 static int16_t to_counts(uint16_t sum, uint16_t zero_sum) {
-    int32_t p = ((int32_t)sum - (int32_t)zero_sum) * 100000L / 32768L;
+    /* x 100000 / 32768 as a shift (floor): a 32-bit division is ~700 cycles on the AVR */
+    int32_t p = (((int32_t)sum - (int32_t)zero_sum) * 100000L) >> 15;
     return (int16_t)(p > 32767 ? 32767 : (p < -32768 ? -32768 : p));
 }
 
@@ -307,7 +308,7 @@ static void control_tick(uint32_t now, const uint16_t sums[2]) {
                 GPIOR0 = (uint8_t)(CAUSE_STUCK + c);
             }
         }
-        float f = channels[c].filtered_kpa / sign;
+        float f = channels[c].filtered_kpa * (c == 0 ? 100.0f : -100.0f); /* kPa -> counts */
         filtered[c] = (int16_t)(f > 32767.0f ? 32767 : (f < -32768.0f ? -32768 : f));
     }
     if (verdict != PC_SENSOR_OK) { /* telemetry reports the rail, saturated */
