@@ -6,7 +6,7 @@
  *
  * stdout, one line each: "pty PATH" once, then every --status-ms of simulated time
  *   "s T_MS GRIPPER_KPA SENSOR_KPA GRIPPER_SP_KPA SENSOR_SP_KPA DUTY_G DUTY_S VALVE_G VALVE_S
- *    FLAGS RESETS LAG_MS FAULT_CAUSE HANG""
+ *    FLAGS RESETS LAG_MS FAULT_CAUSE HANG"
  * (true pressures; the setpoints and flags of the newest TELEMETRY the firmware sent; the
  * valves 1 = open; resets: MCU resets so far; lag: the wall time this process was stalled
  * for beyond 20 ms at a time, in all (simulated time stopped for it: it is not caught up);
