@@ -44,12 +44,12 @@ from swabd.core.hal import TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import AXES, CalibrationSample, ForceCalibration, fit
 from swabd.sensing.tactile import (
-    ContactExtractor,
     ReferenceBuilder,
     TactileSettings,
     ZeroBlob,
     ZeroBlobBuilder,
 )
+from swabd.sensing.tactile_fcn import extractor_factory
 
 COLUMNS = ("axis", "force_n", "dx_px", "dy_px", "dr_px", "gripper_kpa")
 #: columns a samples CSV may have besides COLUMNS
@@ -228,7 +228,8 @@ class RigSession:
         while not builder.add(self.rig.bare_film()):
             pass
         self.tactile = tactile
-        self.extractor = ContactExtractor(tactile, builder.result({"source": "hal_sim rig"}))
+        # the configured extractor ([tactile] extractor): the calibration maps *its* blobs
+        self.extractor = extractor_factory(tactile)(builder.result({"source": "hal_sim rig"}))
         self.swab = 1  # the swab the rig holds
         self._used = False  # whether it has been read (then the next readings take a new one)
         self.zero: ZeroBlob = self._zero()

@@ -49,6 +49,7 @@ from swabd.sensing.tactile import (
     ZeroBlob,
     ZeroBlobBuilder,
 )
+from swabd.sensing.tactile_fcn import extractor_factory
 
 FORMAT = "swabd-grip-calibration"
 FORMAT_VERSION = 1
@@ -221,7 +222,7 @@ def centre_swab(
     while not builder.add(station.frame()):
         if builder.rejected > settings.max_reference_rejects:
             raise NotCentredError(f"no valid bare-film frames ({builder.last_reason})")
-    extractor = ContactExtractor(tactile, builder.result({}))
+    extractor = extractor_factory(tactile)(builder.result({}))  # the configured extractor
     # image_to_tool points image offsets along the force on the tip; the rear end (the blob)
     # moves against the tip's deflection, so placement -> image is -image_to_tool^T (scaled)
     a0 = -settings.nominal_px_per_mm * np.asarray(image_to_tool, dtype=float).T
