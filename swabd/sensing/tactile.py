@@ -129,6 +129,9 @@ class TactileSettings:
     dead_zone_fraction: float = param("relative change treated as noise", min=0.0, max=0.5)
     min_blob_area_px2: float = param("smallest blob accepted as contact", min=1.0, max=1e6)
     refine_margin_px: int = param("refinement window beyond the coarse blob", min=1, max=100)
+    track_margin_px: float = param(
+        "tracked blob: its window beyond the predicted radius", min=1.0, max=200.0
+    )
     black_max_mean_level: float = param("mean grey below which a frame is black", min=0, max=255)
     saturated_max_fraction: float = param("fraction of 255 samples allowed", min=0.0, max=1.0)
     mismatch_max_fraction: float = param(
@@ -472,6 +475,14 @@ class ContactExtractor:
         self._replay_run = 0  # frames in a row repeating at that period
         self._trusted_gain = math.nan  # the global gain of the last accepted frame
         self._last: BlobMeasurement | None = None
+        # Tracking (the region of interest): the last CONTACT measurement and the one before
+        # it when the last was tracked, as (x, y, r, capture time); none after any other
+        # status (the next frame is acquired on the whole frame)
+        self._track: tuple[float, float, float, float] | None = None
+        self._track_before: tuple[float, float, float, float] | None = None
+        #: the last frame was measured in the tracked window (False: on the whole frame)
+        self.tracked = False
+        self._frame_sample = self._sample[0]  # the current frame's coarse sample
         self._grey_c = np.empty((ch, cw), np.uint8)
         self._masked_c = np.empty((ch, cw), np.uint8)
         self._ratio_c = np.empty((ch, cw), np.float32)
@@ -494,14 +505,55 @@ class ContactExtractor:
             and last.capture_time_s == frame.capture_time_s
         ):
             return last
+        self.tracked = False
         self._last = m = self._extract(frame)
+        if m.status is ContactStatus.CONTACT:
+            # a velocity only from two frames of one track (an acquisition may be a jump)
+            self._track_before = self._track if self.tracked else None
+            self._track = (m.x_px, m.y_px, m.r_px, m.capture_time_s)
+        else:
+            self._track = self._track_before = None
         return m
+
+    def _track_box(self, capture_time_s: float, pad_px: float) -> tuple[int, int, int, int] | None:
+        """The coarse box (x, y, w, h) around the blob predicted at ``capture_time_s`` from
+        the last two CONTACT frames (constant velocity, as the Kalman filter), its radius plus
+        ``track_margin_px`` plus ``pad_px``; None when there is no track (acquire on the whole
+        frame): no contact before, or the last one older than ``filter_valid_max_age_s``."""
+        s = self.settings
+        last = self._track
+        if last is None:
+            return None
+        x, y, r, t = last
+        dt = capture_time_s - t
+        if not 0.0 < dt <= s.filter_valid_max_age_s:
+            return None
+        before = self._track_before
+        if before is not None and 0.0 < t - before[3] <= s.filter_valid_max_age_s:
+            k = dt / (t - before[3])
+            x, y, r = (
+                x + k * (x - before[0]),
+                y + k * (y - before[1]),
+                max(r + k * (r - before[2]), r),
+            )
+        half = r + s.track_margin_px + pad_px
+        step = s.coarse_step_px
+        ch, cw = self._coarse_shape
+        x0, y0 = max(int((x - half) / step), 0), max(int((y - half) / step), 0)
+        x1, y1 = min(int((x + half) / step) + 2, cw), min(int((y + half) / step) + 2, ch)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return (x0, y0, x1 - x0, y1 - y0)
 
     def _plausibility_reason(self, pressed: int, in_blob: int, other: int, gain: float) -> str:
         """'' when the film outside the blob still matches the reference and the lighting is
         plausible (records ``plausibility``); else the INVALID reason. Shared with the fcn
         extractor, whose blob is the segmented region."""
-        mismatch = (pressed - in_blob + other) / self._mask_count_c
+        return self._mismatch_reason((pressed - in_blob + other) / self._mask_count_c, gain)
+
+    def _mismatch_reason(self, mismatch: float, gain: float) -> str:
+        """:meth:`_plausibility_reason` for a mismatch fraction measured otherwise (the colour
+        extractor's tracked frames, on a sample of the film)."""
         self.plausibility = (mismatch, gain, NAN)
         if mismatch > self.settings.mismatch_max_fraction:
             return f"frame does not match the reference ({100.0 * mismatch:.0f} % of the film)"
@@ -558,7 +610,7 @@ class ContactExtractor:
             return reason, self._ratio_c, math.nan
         step = s.coarse_step_px
         # -- validity on the coarse sample (two buffers: this frame's and the previous one)
-        sample = self._sample[self._which]
+        self._frame_sample = sample = self._sample[self._which]
         if self._use_resize:
             cv2.resize(image, sample.shape[1::-1], dst=sample, interpolation=cv2.INTER_NEAREST)
         else:
@@ -625,13 +677,58 @@ class ContactExtractor:
         return "", ratio, gain
 
     def _extract(self, frame: TactileFrame) -> BlobMeasurement:
-        s = self.settings
         reason, ratio, gain = self._coarse_ratio(frame)
         if reason:
             return no_blob(ContactStatus.INVALID, frame, reason)
-        step = s.coarse_step_px
-        # -- coarse detection: relative threshold against the gain
+        # -- coarse detection: relative threshold against the gain (the whole coarse grid: the
+        # plausibility check needs it)
         blob_c, pressed, other = self._threshold_coarse(ratio, gain)
+        window = self._track_box(frame.capture_time_s, 0.0)
+        if window is not None:
+            tracked = self._extract_tracked(frame, gain, blob_c, pressed, other, window)
+            if tracked is not None:
+                self.tracked = True
+                return tracked
+        return self._acquire(frame, gain, blob_c, pressed, other)
+
+    def _extract_tracked(
+        self,
+        frame: TactileFrame,
+        gain: float,
+        blob_c: NDArray[np.uint8],
+        pressed: int,
+        other: int,
+        window: tuple[int, int, int, int],
+    ) -> BlobMeasurement | None:
+        """The blob in the window around its prediction (no connected components over the
+        pressed samples): its pressed samples are the blob, the rest the mismatch. None when
+        the window does not hold it whole (it moved further, it left, or it grew past the
+        window): the whole frame decides, in the same frame."""
+        s = self.settings
+        wx, wy, ww, wh = window
+        inner = blob_c[wy : wy + wh, wx : wx + ww]
+        in_blob = cv2.countNonZero(inner)
+        if in_blob == 0:
+            return None
+        x, y, w, h = cv2.boundingRect(inner)
+        if x == 0 or y == 0 or x + w == ww or y + h == wh:
+            return None  # touches the window's edge: maybe cut
+        implausible = self._plausibility_reason(pressed, in_blob, other, gain)
+        if implausible:
+            return no_blob(ContactStatus.INVALID, frame, implausible)
+        coarse_area = in_blob * s.coarse_step_px**2
+        if not 0.25 * s.min_blob_area_px2 <= coarse_area <= 2.0 * s.max_blob_area_px2:
+            return None
+        m = self._refine(frame, gain, wx + x, wy + y, w, h)
+        return m if m.status is ContactStatus.CONTACT else None
+
+    def _acquire(
+        self, frame: TactileFrame, gain: float, blob_c: NDArray[np.uint8], pressed: int, other: int
+    ) -> BlobMeasurement:
+        """The blob on the whole (coarse) frame: the largest component of the pressed
+        samples, then the refinement around it."""
+        s = self.settings
+        step = s.coarse_step_px
         in_blob, box = pressed, (0, 0, 0, 0)
         if pressed:
             # Every component lies inside the pressed samples' bounding box: label only that

@@ -103,6 +103,21 @@ class ColourContactExtractor(ContactExtractor):
         self._kernel = np.ones((3, 3), np.uint8)
         self._ones3 = np.ones((1, 3), np.float32)
         self._step = s.coarse_step_px
+        h, w = ref.shape[:2]
+        self._u = np.arange(w, dtype=np.float32)  # pixel coordinates (distances in windows)
+        self._v = np.arange(h, dtype=np.float32)
+        self._opposite = (np.arange(SECTORS) + SECTORS // 2) % SECTORS
+        # the tracked frames' film statistics on the frame checks' coarse sample, at the
+        # global gain's samples (~1000 of the film): the reference there, and where they are
+        idx = self._gain_idx
+        ref_n = np.ascontiguousarray(ref[:: self._step, :: self._step]).reshape(-1, 3)[idx]
+        self._ref_n = ref_n.astype(np.float32)
+        self._inv_ref_n = (1.0 / np.maximum(ref_n, 1.0)).astype(np.float32)
+        self._bright_n = np.maximum(ref_n.mean(axis=1), BRIGHTNESS_FLOOR_LEVELS).astype(np.float32)
+        self._idx_u, self._idx_v = (idx % cw).astype(np.int32), (idx // cw).astype(np.int32)
+        #: the relative threshold of the full-resolution first pass, from the last acquisition
+        #: (the film's noise floor: it changes slowly; measured again at every acquisition)
+        self._threshold = NAN
         #: the last frame's confidence in [0, 1] (NaN: not computed)
         self.confidence = NAN
 
@@ -114,17 +129,67 @@ class ColourContactExtractor(ContactExtractor):
         gains: NDArray[np.float32],
     ) -> NDArray[np.float32]:
         """|image - gains * ref| (vector over the channels) / the reference's brightness."""
-        diff = cv2.subtract(image, ref * gains, dtype=cv2.CV_32F)
-        mag2 = cv2.transform(diff * diff, self._ones3)
-        out: NDArray[np.float32] = cv2.sqrt(mag2).reshape(mag2.shape[:2]) * inv_bright
+        # OpenCV's per-channel scalar and in-place ops: half numpy's time on a small window
+        g = (float(gains[0]), float(gains[1]), float(gains[2]), 0.0)
+        diff = cv2.subtract(image, cv2.multiply(ref, g), dtype=cv2.CV_32F)
+        mag = cv2.transform(cv2.multiply(diff, diff), self._ones3)
+        cv2.sqrt(mag, mag)
+        out: NDArray[np.float32] = cv2.multiply(mag.reshape(mag.shape[:2]), inv_bright)  # type: ignore[assignment]  # float32 in, float32 out
         return out
 
     def _extract(self, frame: TactileFrame) -> BlobMeasurement:
         self.confidence = NAN
-        s, c = self.settings, self.settings.colour
         reason, _, gain = self._coarse_ratio(frame)
         if reason:
             return no_blob(ContactStatus.INVALID, frame, reason)
+        window = self._track_box(frame.capture_time_s, 0.0)
+        if window is not None and not math.isnan(self._threshold):
+            tracked = self._colour_tracked(frame, gain, window)
+            if tracked is not None:
+                self.tracked = True
+                return tracked
+        return self._acquire_colour(frame, gain)
+
+    def _colour_tracked(
+        self, frame: TactileFrame, gain: float, window: tuple[int, int, int, int]
+    ) -> BlobMeasurement | None:
+        """The tracked frame: the channels' gains, the lighting check and the mismatch (the
+        film outside the window) on the frame checks' coarse sample at ~1000 points of the
+        film, instead of the whole averaged frame; then steps 3-5 in the window around the
+        prediction. None when the window does not hold the blob (not found, or its extent
+        reaches the window's edge): the whole frame decides, in the same frame."""
+        s, c = self.settings, self.settings.colour
+        sample = self._frame_sample.reshape(-1, 3)[self._gain_idx].astype(np.float32)
+        gains = _channel_medians(sample * self._inv_ref_n)
+        for g in gains:
+            if abs(float(g) - 1.0) > s.gain_max_change_fraction:
+                return no_blob(
+                    ContactStatus.INVALID, frame, f"lighting changed (a channel's gain {g:.2f})"
+                )
+        diff = sample - self._ref_n * gains
+        levels = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        level = _median(levels)
+        noise = MAD_TO_STD * _median(np.abs(levels - np.float32(level)))
+        limit = np.maximum(
+            self._bright_n * np.float32(c.change_min_fraction),
+            np.float32(level + c.noise_sigmas * noise),
+        )
+        # outside the window and the blob's annulus and halo round it
+        wx, wy, ww, wh = window
+        cells = math.ceil((c.annulus_gap_px + c.annulus_width_px) / self._step)
+        u, v = self._idx_u, self._idx_v
+        outside = (u < wx - cells) | (u >= wx + ww + cells) | (v < wy - cells)
+        outside |= v >= wy + wh + cells
+        changed = np.count_nonzero((levels > limit) & outside)
+        implausible = self._mismatch_reason(changed / levels.size, gain)
+        if implausible:
+            return no_blob(ContactStatus.INVALID, frame, implausible)
+        m = self._boundary(frame, gains, self._threshold, wx, wy, ww, wh, tracked=True)
+        return m if m is not None and m.status is ContactStatus.CONTACT else None
+
+    def _acquire_colour(self, frame: TactileFrame, gain: float) -> BlobMeasurement:
+        """Steps 2-5 on the whole frame (module docstring)."""
+        s, c = self.settings, self.settings.colour
         image = frame.image
         ch, cw = self._coarse_shape
         step = self._step
@@ -147,7 +212,7 @@ class ColourContactExtractor(ContactExtractor):
         # above both: change_min_fraction of the brightness, and the noise floor (levels)
         limit = np.maximum(self._bright_a * np.float32(c.change_min_fraction), floor)
         binary = cv2.compare(levels, limit, cv2.CMP_GT)
-        threshold = _median((limit * self._inv_bright_a).ravel()[idx])
+        self._threshold = threshold = _median((limit * self._inv_bright_a).ravel()[idx])
         binary = cv2.bitwise_and(binary, self._mask_c255)
         pressed = cv2.countNonZero(binary)
         in_blob, box = 0, (0, 0, 0, 0)
@@ -173,7 +238,9 @@ class ColourContactExtractor(ContactExtractor):
         bx, by, bw, bh = box
         if bw * bh * step * step > 4.0 * s.max_blob_area_px2:
             return no_blob(ContactStatus.INVALID, frame, "blob too large")
-        return self._boundary(frame, gains, threshold, bx, by, bw, bh)
+        m = self._boundary(frame, gains, threshold, bx, by, bw, bh)
+        assert m is not None  # only a tracked window is refused
+        return m
 
     def _boundary(
         self,
@@ -184,8 +251,11 @@ class ColourContactExtractor(ContactExtractor):
         by: int,
         bw: int,
         bh: int,
-    ) -> BlobMeasurement:
-        """Steps 3-5 of the module docstring in a full-resolution window around the candidate."""
+        tracked: bool = False,
+    ) -> BlobMeasurement | None:
+        """Steps 3-5 of the module docstring in a full-resolution window around the candidate
+        (coarse box bx, by, bw, bh). ``tracked``: the box is the prediction's window; None
+        when the candidate reaches the full-resolution window's edge (cut: acquire)."""
         s, c = self.settings, self.settings.colour
         image = frame.image
         h, w = image.shape[:2]
@@ -193,7 +263,8 @@ class ColourContactExtractor(ContactExtractor):
         # the candidate's centre and half-size (full resolution; cell j covers j*step..+step)
         cx, cy = (bx + 0.5 * bw) * step - 0.5, (by + 0.5 * bh) * step - 0.5
         half = 0.25 * (bw + bh) * step
-        pad = half + c.annulus_gap_px + c.annulus_width_px + s.refine_margin_px
+        # (the tracked box already has track_margin_px round the blob)
+        pad = half + c.annulus_gap_px + c.annulus_width_px + (0 if tracked else s.refine_margin_px)
         x0, y0 = max(int(cx - pad), 0), max(int(cy - pad), 0)
         x1, y1 = min(int(cx + pad) + 2, w), min(int(cy + pad) + 2, h)
         win = image[y0:y1, x0:x1]
@@ -219,12 +290,17 @@ class ColourContactExtractor(ContactExtractor):
             return no_blob(ContactStatus.NO_CONTACT, frame)
         label = int(np.argmax(counts))
         lx, ly, lw, lh = (int(v) for v in stats[label, :4])
+        if tracked and (lx == 0 or ly == 0 or lx + lw == x1 - x0 or ly + lh == y1 - y0):
+            return None
         cx, cy = x0 + lx + 0.5 * (lw - 1), y0 + ly + 0.5 * (lh - 1)
         half = 0.25 * (lw + lh)
         outer = half + c.annulus_gap_px + c.annulus_width_px
-        yy, xx = np.ogrid[y0:y1, x0:x1]
-        dist = np.sqrt((xx - cx) ** 2 + (yy - cy) ** 2)
-        ring = (dist >= half + c.annulus_gap_px) & (dist <= outer) & film
+        # squared distances from the candidate's centre (float32: the window is small)
+        dist2 = np.square(self._v[y0:y1, None] - np.float32(cy)) + np.square(
+            self._u[None, x0:x1] - np.float32(cx)
+        )
+        near2 = (half + c.annulus_gap_px) ** 2
+        ring = (dist2 >= near2) & (dist2 <= outer * outer) & film
         if np.count_nonzero(ring) >= MIN_ANNULUS_SAMPLES:
             ratio = win[ring].astype(np.float32) * self._inv_ref[y0:y1, x0:x1][ring]
             gains = _channel_medians(ratio)
@@ -246,7 +322,7 @@ class ColourContactExtractor(ContactExtractor):
                 )
         else:
             level, local = 0.0, threshold
-        inside = (dist < half + c.annulus_gap_px) & film
+        inside = (dist2 < near2) & film
         peak = float(change[inside].max()) if np.any(inside) else 0.0
         if peak <= local:
             return no_blob(ContactStatus.NO_CONTACT, frame)
@@ -298,7 +374,7 @@ class ColourContactExtractor(ContactExtractor):
         a, b = polar[rows, k - 1], polar[rows, k]
         radii = (k - 1 + (a - target) / np.maximum(a - b, 1e-9)) * scale
         coverage = float(np.count_nonzero(valid)) / SECTORS
-        opposite = float(np.count_nonzero(valid & np.roll(valid, SECTORS // 2))) / SECTORS
+        opposite = float(np.count_nonzero(valid & valid[self._opposite])) / SECTORS
         if opposite < c.min_coverage_fraction:
             return no_blob(
                 ContactStatus.INVALID,
@@ -309,7 +385,8 @@ class ColourContactExtractor(ContactExtractor):
         points = np.stack(
             (cx + radii[valid] * np.cos(angle), cy + radii[valid] * np.sin(angle)), axis=1
         ).astype(np.float32)
-        (ex, ey), (d1, d2), tilt_deg = cv2.fitEllipse(points)
+        # the direct least-squares fit (Fitzgibbon's, as fitEllipse's), a third of its time
+        (ex, ey), (d1, d2), tilt_deg = cv2.fitEllipseDirect(points)
         a_px, b_px = 0.5 * max(d1, d2), 0.5 * min(d1, d2)
         if not (b_px > 0.0 and math.isfinite(ex) and math.isfinite(ey)):
             return no_blob(ContactStatus.INVALID, frame, "blob boundary not elliptic")
@@ -320,8 +397,10 @@ class ColourContactExtractor(ContactExtractor):
         if area > s.max_blob_area_px2:
             return no_blob(ContactStatus.INVALID, frame, "blob too large")
         # the ellipse's own edge must lie on the eroded film (else its far side was cut)
-        yy, xx = np.ogrid[0 : film.shape[0], 0 : film.shape[1]]
-        disc = (xx - ex) ** 2 + (yy - ey) ** 2 <= (a_px + 1.0) ** 2
+        hh, ww = film.shape
+        disc = np.square(self._v[:hh, None] - np.float32(ey)) + np.square(
+            self._u[None, :ww] - np.float32(ex)
+        ) <= np.float32((a_px + 1.0) ** 2)
         if not np.all(film[disc]) or disc.sum() < area:
             return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
         roundness = 2.0 * a_px * b_px / (a_px * a_px + b_px * b_px)
