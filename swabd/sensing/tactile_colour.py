@@ -94,12 +94,12 @@ class ColourContactExtractor(ContactExtractor):
         self._inv_bright = (1.0 / np.maximum(bright, BRIGHTNESS_FLOOR_LEVELS)).astype(np.float32)
         ref_a = cv2.resize(ref, (cw, ch), interpolation=cv2.INTER_LINEAR)
         self._ref_a = ref_a.astype(np.float32)
-        self._inv_ref_a = (1.0 / np.maximum(ref_a, 1.0)).astype(np.float32)
+        inv_ref_a = (1.0 / np.maximum(ref_a, 1.0)).astype(np.float32)
+        self._inv_ref_a_idx = inv_ref_a.reshape(-1, 3)[self._gain_idx]  # the gains' samples
         self._inv_bright_a = (1.0 / np.maximum(ref_a.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS)).astype(
             np.float32
         )
         self._bright_a = np.maximum(ref_a.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS).astype(np.float32)
-        self._ones_a = np.ones((ch, cw), np.float32)
         self._kernel = np.ones((3, 3), np.uint8)
         self._ones3 = np.ones((1, 3), np.float32)
         self._step = s.coarse_step_px
@@ -125,16 +125,18 @@ class ColourContactExtractor(ContactExtractor):
         self,
         image: NDArray[np.uint8],
         ref: NDArray[np.float32],
-        inv_bright: NDArray[np.float32],
+        inv_bright: NDArray[np.float32] | None,
         gains: NDArray[np.float32],
     ) -> NDArray[np.float32]:
-        """|image - gains * ref| (vector over the channels) / the reference's brightness."""
+        """|image - gains * ref| (vector over the channels) / the reference's brightness
+        (``inv_bright`` None: in levels)."""
         # OpenCV's per-channel scalar and in-place ops: half numpy's time on a small window
         g = (float(gains[0]), float(gains[1]), float(gains[2]), 0.0)
         diff = cv2.subtract(image, cv2.multiply(ref, g), dtype=cv2.CV_32F)
         mag = cv2.transform(cv2.multiply(diff, diff), self._ones3)
         cv2.sqrt(mag, mag)
-        out: NDArray[np.float32] = cv2.multiply(mag.reshape(mag.shape[:2]), inv_bright)  # type: ignore[assignment]  # float32 in, float32 out
+        mag = mag.reshape(mag.shape[:2])
+        out: NDArray[np.float32] = mag if inv_bright is None else cv2.multiply(mag, inv_bright)  # type: ignore[assignment]  # float32 in, float32 out
         return out
 
     def _extract(self, frame: TactileFrame) -> BlobMeasurement:
@@ -195,7 +197,7 @@ class ColourContactExtractor(ContactExtractor):
         step = self._step
         small: NDArray[np.uint8] = cv2.resize(image, (cw, ch), interpolation=cv2.INTER_LINEAR)  # type: ignore[assignment]  # uint8 in, uint8 out
         idx = self._gain_idx
-        ratios = small.reshape(-1, 3)[idx].astype(np.float32) * self._inv_ref_a.reshape(-1, 3)[idx]
+        ratios = small.reshape(-1, 3)[idx].astype(np.float32) * self._inv_ref_a_idx
         gains = _channel_medians(ratios)
         for g in gains:
             if abs(float(g) - 1.0) > s.gain_max_change_fraction:
@@ -204,7 +206,7 @@ class ColourContactExtractor(ContactExtractor):
                 )
         # the change in levels: the film's noise is in levels (read, shot, JPEG), so a darker
         # part of the film (vignetting) needs a larger relative change to stand out
-        levels = self._change(small, self._ref_a, self._ones_a, gains)
+        levels = self._change(small, self._ref_a, None, gains)
         film = levels.ravel()[idx]
         level = _median(film)
         noise = MAD_TO_STD * _median(np.abs(film - np.float32(level)))
@@ -217,14 +219,20 @@ class ColourContactExtractor(ContactExtractor):
         pressed = cv2.countNonZero(binary)
         in_blob, box = 0, (0, 0, 0, 0)
         if pressed:
-            closed = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, self._kernel)
+            # only the pressed samples' bounding box and 2 cells round it (the 3x3 closing
+            # reaches 1 cell out and is undone 2 cells out: the same components, a fraction
+            # of the whole grid's cost)
+            x, y, w, h = cv2.boundingRect(binary)
+            ox, oy = max(x - 2, 0), max(y - 2, 0)
+            part = binary[oy : min(y + h + 2, ch), ox : min(x + w + 2, cw)]
+            closed = cv2.morphologyEx(part, cv2.MORPH_CLOSE, self._kernel)
             n, labels, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
             if n > 1:
                 largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
                 x, y, w, h = (int(v) for v in stats[largest, :4])
-                box = (x, y, w, h)
+                box = (ox + x, oy + y, w, h)
                 in_blob = cv2.countNonZero(
-                    cv2.bitwise_and(binary, binary, mask=(labels == largest).astype(np.uint8))
+                    cv2.bitwise_and(part, part, mask=(labels == largest).astype(np.uint8))
                 )
         implausible = self._plausibility_reason(pressed, in_blob, 0, gain)
         if implausible:
