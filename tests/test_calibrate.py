@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hal_sim.renderer import TactileRenderer
+from hal_sim.photometric import make_renderer
 from hal_sim.rig import GripRig, SensorBench
 from swabd.app.calibrate import simulated_force_calibration
 from swabd.app.cli import main
@@ -281,7 +281,7 @@ def test_reference_on_the_sim_waits_for_the_lights_and_writes_a_loadable_file(
 
 
 def average_bare_film(config: Config, seed: int, time_s: float) -> np.ndarray:
-    renderer = TactileRenderer(config.sim.renderer, np.random.default_rng(seed))
+    renderer = make_renderer(config.sim.renderer, np.random.default_rng(seed))
     frames = [renderer.render(None, time_s + i / 60.0) for i in range(30)]
     return np.mean(frames, axis=0).astype(np.float32)
 
@@ -297,7 +297,8 @@ def test_reference_check_names_what_changed(config: Config, check: ReferenceChec
     assert check(ReferenceFrame(image, {})) == ""
     moved = cv2.warpAffine(image, np.float32([[1, 0, 6], [0, 1, 0]]), (640, 480))
     assert "camera moved" in check(ReferenceFrame(moved, {}))
-    assert "lighting differs" in check(ReferenceFrame(np.clip(image * 1.4, 0, 255), {}))
+    # (darker: the photometric film's brightest channel is near 255, brighter would clip it)
+    assert "lighting differs" in check(ReferenceFrame(image * 0.6, {}))
     pressed = image.copy()
     cv2.circle(pressed, (300, 250), 14, (0.0, 0.0, 0.0), -1)
     pressed = (0.65 * pressed + 0.35 * image).astype(np.float32)  # the blob darkens by 35 %
@@ -307,7 +308,7 @@ def test_reference_check_names_what_changed(config: Config, check: ReferenceChec
 def test_prepare_capture_refused_by_the_check_is_not_used(
     config: Config, check: ReferenceCheck
 ) -> None:
-    renderer = TactileRenderer(config.sim.renderer, np.random.default_rng(4))
+    renderer = make_renderer(config.sim.renderer, np.random.default_rng(4))
     perception = Perception(config.tactile, config.force, load_force(config), {})
     perception.set_reference_check(check)
 

@@ -41,9 +41,9 @@ def config():
 @pytest.fixture(scope="module")
 def video(config, tmp_path_factory) -> tuple[Path, list]:
     path = tmp_path_factory.mktemp("camera") / "tactile.avi"
-    truth = write_tactile_video(
-        path, config.sim.renderer, FILE_SECONDS, FILE_FPS, np.random.default_rng(3)
-    )
+    # the grey model: the decoded blob is checked with the classical extractor, built for it
+    grey = dataclasses.replace(config.sim.renderer, model="grey")
+    truth = write_tactile_video(path, grey, FILE_SECONDS, FILE_FPS, np.random.default_rng(3))
     return path, truth
 
 

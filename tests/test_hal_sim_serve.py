@@ -31,7 +31,8 @@ from swabd.app import sim_serve
 from swabd.app.loopback import post_json, tip_depth
 from swabd.app.registry import load
 from swabd.sensing.blob import ContactStatus
-from swabd.sensing.tactile import ContactExtractor, ReferenceBuilder
+from swabd.sensing.tactile import ReferenceBuilder
+from swabd.sensing.tactile_fcn import extractor_factory
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_PATH = ROOT / "config.toml"
@@ -128,7 +129,8 @@ def test_grip_reaches_setpoint_and_the_blob_appears_in_the_stream(server, config
         builder = ReferenceBuilder(tactile)
         fed = [-1]
         assert wait_for(lambda: _feed(builder, camera, fed)), builder.last_reason
-        extractor = ContactExtractor(tactile, builder.result({"source": "swabd sim-serve"}))
+        # the configured extractor, for the configured renderer's frames
+        extractor = extractor_factory(tactile)(builder.result({"source": "swabd sim-serve"}))
         assert extractor.extract(camera.latest()).status is not ContactStatus.CONTACT
         # pumps: telemetry, then grip at 19 kPa with the film vacuum
         assert pumps.wait_ready(WAIT_S) == ""

@@ -48,11 +48,14 @@ def _clean(s: RendererSettings, **photometric) -> RendererSettings:
     )
 
 
-def test_the_config_keeps_the_grey_model_by_default() -> None:
+def test_the_config_ships_the_photometric_model_and_grey_stays_selectable() -> None:
+    """The device's film is RGB-lit: the shipped simulator draws it so; "grey" still works."""
     raw = _raw()
-    assert parse_section(RendererSettings, raw, "sim.renderer").model == "grey"
     s = parse_section(RendererSettings, raw, "sim.renderer")
-    assert isinstance(make_renderer(s, np.random.default_rng(0)), TactileRenderer)
+    assert s.model == "photometric"
+    assert isinstance(make_renderer(s, np.random.default_rng(0)), PhotometricRenderer)
+    grey = dataclasses.replace(s, model="grey")
+    assert isinstance(make_renderer(grey, np.random.default_rng(0)), TactileRenderer)
 
 
 def test_make_renderer_selects_the_photometric_model(settings: RendererSettings) -> None:

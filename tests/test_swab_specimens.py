@@ -322,6 +322,13 @@ def test_the_rig_swabs_are_not_the_episodes(sim: SimSettings) -> None:
 
 
 def test_the_calibration_validation_shows_the_swab_to_swab_error(config: Config) -> None:
+    # the grey model and the classical extractor: the swabs' variation against the blob's
+    # least noisy measurement (the colour extractor's own scatter hides part of it)
+    grey = dataclasses.replace(config.sim.renderer, model="grey")
+    config = dataclasses.replace(
+        config.replace("tactile", extractor="classical"),
+        sim=dataclasses.replace(config.sim, renderer=grey),
+    )
     flat = dataclasses.replace(config, sim=without_variation(config.sim))
     for seed in (7, 11):
         varied = simulated_force_calibration(config, seed)

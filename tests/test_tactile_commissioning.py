@@ -41,7 +41,7 @@ from swabd.evaluation.tactile_eval import (
     evaluate,
     figures,
 )
-from swabd.evaluation.tactile_render import render_dataset
+from swabd.evaluation.tactile_render import NOT_CONTACTS, render_dataset
 from swabd.log.writer import LogWriter
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 
@@ -69,7 +69,8 @@ def _render(config, out: Path, **changes) -> TactileDataset:
         devices=2,
     )
     options.update(changes)
-    renderer = dataclasses.replace(config.sim.renderer, noise_bank_size=3)
+    # the grey model: these tests run the classical extractor, which is built for it
+    renderer = dataclasses.replace(config.sim.renderer, model="grey", noise_bank_size=3)
     return render_dataset(out, config.tactile, renderer, **options)
 
 
@@ -429,3 +430,31 @@ def test_record_with_the_pumps_holds_the_vacuum(config, tmp_path: Path) -> None:
     target = config.sequencer.sensor_vacuum_kpa
     assert kpa and all(abs(k - target) <= config.sequencer.pressure_tolerance_kpa for k in kpa)
     assert pumps.lifecycle.value == "finalized" and camera.lifecycle.value == "finalized"
+
+
+def test_rendered_not_contacts_stay_not_contacts(config, tmp_path: Path) -> None:
+    """`swabd tactile render --not-contacts` on the shipped (photometric) film: the reference,
+    its noisy copies and the lighting changes, each labelled no contact; the shipped (colour)
+    extractor reports none of them CONTACT, and the lighting jump beyond
+    gain_max_change_fraction INVALID."""
+    renderer = dataclasses.replace(config.sim.renderer, noise_bank_size=2)
+    frames = len(NOT_CONTACTS)
+    dataset = render_dataset(
+        tmp_path / "nc",
+        config.tactile,
+        renderer,
+        frames=frames,
+        seed=3,
+        no_contact_fraction=0.0,
+        lighting="configured",
+        shape="disc",
+        devices=1,
+        not_contacts=True,
+    )
+    kinds = [image.source["not_contact"] for image in dataset.images]
+    assert all(image.label is None for image in dataset.images)
+    assert kinds[0] == "reference" and "lighting gain 0.6" in kinds and len(set(kinds)) == frames
+    result = evaluate(dataset, config.tactile, "")
+    colour = result["methods"]["colour"]
+    assert colour["false_contacts"] == 0
+    assert colour["invalid_reasons"].get("lighting changed", 0) >= 1

@@ -411,7 +411,7 @@ def test_corrupt_model_file_is_a_config_error(tmp_path: Path, settings: TactileS
 
 
 def test_classical_config_never_loads_a_model() -> None:
-    text = _config_text(fcn_model_file='"no/such/model.onnx"')
+    text = _config_text(extractor='"classical"', fcn_model_file='"no/such/model.onnx"')
     config = loads(text, "ok.toml")
     check_config(config)
     assert config.tactile.extractor == "classical"

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NotRequired, TypedDict
 
+import cv2
 import numpy as np
 
 from drivers.camera import OpenCvCamera
@@ -101,6 +102,10 @@ def _ms(values: Sequence[float]) -> Spread:
 
 
 def bench_cycle(config: Config, min_cycles: int, seed: int) -> CycleBench:
+    # OpenCV's worker threads as the daemon sets them (prepare_process): 1 = the cycle's
+    # thread alone; without it a split image operation waits on a worker the shared machine
+    # has not scheduled (colour extractor, load ~12: perceive median 0.8 -> 8 ms)
+    cv2.setNumThreads(config.loop.opencv_threads)
     calibration = load_force(config)
     with_frame: list[list[int]] = []
     without: list[list[int]] = []

@@ -106,6 +106,11 @@ def add_parser(sub: Any, add_config: Callable[[argparse.ArgumentParser], None]) 
         choices=MODELS,
         help="image model (default: [sim.renderer] model): grey or photometric (RGB-lit film)",
     )
+    p.add_argument(
+        "--not-contacts",
+        action="store_true",
+        help="only frames that are no contact: the reference, noisy copies, lighting changes",
+    )
 
     p = tools.add_parser("export", help="a dataset's frames and labels for a labelling tool")
     add_config(p)
@@ -174,6 +179,7 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
             lighting=args.lighting,
             shape=args.shape,
             devices=args.looks,
+            not_contacts=args.not_contacts,
         )
         contact, bare = label_counts(dataset.images)
         print(f"{dataset.root}: {contact} contact and {bare} bare-film frames rendered, labelled")
@@ -199,6 +205,9 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
         print(f"{dataset.root}: {contact} contacts and {bare} bare-film frames from {args.labels}")
         return 0
     rows: list[dict[str, Any]] = []
+    # every method on OpenCV's threads as the daemon's cycle has them ([loop] opencv_threads):
+    # the time per frame is the cycle's, and a shared machine's idle core is not the device's
+    cv2.setNumThreads(config.loop.opencv_threads)
     result = evaluate(load_dataset(args.dataset), config.tactile, args.extractor or "", rows)
     if args.frames_csv:
         _write_csv(Path(args.frames_csv), rows)

@@ -57,6 +57,45 @@ TIME_RANGE_S = (0.0, 100.0)
 FPS = 60.0
 #: varied photometric films: the bare film's brightest channel is exposed to at most this level
 EXPOSURE_MAX_LEVEL = 235.0
+#: ``not_contacts``: frames that must never be a contact (issue 14), cycled through: the
+#: reference itself; copies of it with Gaussian noise (std, levels: the camera's 1-3 and far
+#: beyond); bare frames under a global lighting gain (the drift's range and a jump beyond
+#: [tactile] gain_max_change_fraction) or one channel's (a strip's colour drifting), or a
+#: level offset (black level)
+NOT_CONTACT_NOISE_LEVELS = (2.0, 4.0, 8.0)
+NOT_CONTACT_GAINS = (0.8, 1.12, 0.6)
+NOT_CONTACT_CHANNEL_GAIN = 1.1
+NOT_CONTACT_OFFSET_LEVELS = 8.0
+#: the kinds, cycled through: ("reference" | "noise" | "gain" | "channel" | "offset", value)
+NOT_CONTACTS: tuple[tuple[str, float], ...] = (
+    ("reference", 0.0),
+    *(("noise", n) for n in NOT_CONTACT_NOISE_LEVELS),
+    *(("gain", g) for g in NOT_CONTACT_GAINS),
+    *(("channel", float(c)) for c in range(3)),
+    ("offset", NOT_CONTACT_OFFSET_LEVELS),
+)
+
+
+def _not_contact(
+    index: int, reference: np.ndarray, bare: np.ndarray, rng: np.random.Generator
+) -> tuple[str, np.ndarray]:
+    """The ``index``-th kind of :data:`NOT_CONTACTS` (its name and its uint8 frame), from the
+    look's reference and a bare frame of it."""
+    kind, value = NOT_CONTACTS[index % len(NOT_CONTACTS)]
+    if kind == "reference":
+        image, name = reference, "reference"
+    elif kind == "noise":
+        image = reference + rng.normal(0.0, value, reference.shape)
+        name = f"reference + noise {value:g} levels"
+    elif kind == "gain":
+        image, name = bare * value, f"lighting gain {value:g}"
+    elif kind == "channel":
+        image = bare.astype(np.float64)
+        image[..., int(value)] *= NOT_CONTACT_CHANNEL_GAIN
+        name = f"channel {'BGR'[int(value)]} gain {NOT_CONTACT_CHANNEL_GAIN:g}"
+    else:
+        image, name = bare + value, f"offset {value:+g} levels"
+    return name, np.clip(np.rint(image), 0, 255).astype(np.uint8)
 
 
 def _varied(base: RendererSettings, rng: np.random.Generator) -> tuple[RendererSettings, dict]:
@@ -173,8 +212,11 @@ def render_dataset(
     lighting: str,
     shape: str,
     devices: int,
+    not_contacts: bool = False,
 ) -> TactileDataset:
-    """Render ``frames`` labelled frames into the dataset folder ``out``."""
+    """Render ``frames`` labelled frames into the dataset folder ``out``; ``not_contacts``:
+    every frame one of :data:`NOT_CONTACTS` of a look, labelled no contact (issue 14: the
+    reference, noisy copies and lighting changes stay no contact)."""
     if frames < 1:
         raise DataError(f"--frames {frames}: must be >= 1")
     if not 0.0 <= no_contact_fraction <= 1.0:
@@ -192,6 +234,7 @@ def render_dataset(
     rng = np.random.default_rng([seed, 14])
     writer = DatasetWriter(out)
     looks: list[tuple[TactileRenderer | PhotometricRenderer, str]] = []
+    references: list[np.ndarray] = []
     varied: list[dict[str, Any]] = []
     for device in range(count):
         settings, draws = (renderer, {}) if lighting == "configured" else _varied(renderer, rng)
@@ -205,7 +248,9 @@ def render_dataset(
             if sequence > 100 * tactile.reference_frames:
                 raise DataError(f"device {device}: the renderer's frames never made a reference")
         settings_of: dict[str, float | str] = {"source": "hal_sim renderer", "device": device}
-        looks.append((look, writer.add_reference(builder.result(settings_of))))
+        reference_frame = builder.result(settings_of)
+        references.append(reference_frame.image)
+        looks.append((look, writer.add_reference(reference_frame)))
     n_bare = round(no_contact_fraction * frames)
     bare = np.zeros(frames, bool)
     bare[rng.permutation(frames)[:n_bare]] = True
@@ -213,6 +258,11 @@ def render_dataset(
         device = int(rng.integers(count))
         look, reference = looks[device]
         time_s = float(rng.uniform(*TIME_RANGE_S))
+        if not_contacts:
+            kind, image = _not_contact(index, references[device], look.render(None, time_s), rng)
+            what = {"renderer_time_s": time_s, "device": device, "not_contact": kind}
+            writer.add_frame(image, reference, None, what)
+            continue
         truth, label = (None, None) if bare[index] else _truth(rng, tactile, shape)
         if truth is not None and isinstance(look, PhotometricRenderer):
             look.new_rear_end()  # every frame another contact: another rear end
@@ -237,5 +287,6 @@ def render_dataset(
         "devices": count,
         "varied": varied,
         "model": renderer.model,
+        "not_contacts": not_contacts,
     }
     return writer.finish(labelled=True, info=info)
