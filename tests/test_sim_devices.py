@@ -327,6 +327,10 @@ def test_the_camera_loses_delays_and_stamps_frames_on_arrival(settings) -> None:
 
 
 def test_camera_renders_lazily_and_once_per_frame(settings) -> None:
+    # the grey model: its blob is a darkening this test reads directly
+    settings = dataclasses.replace(
+        settings, renderer=dataclasses.replace(settings.renderer, model="grey")
+    )
     world, d = episode(settings)
     d.pumps.set_pressures(19.0, -5.0)
     camera: SimCamera = d.camera

@@ -373,6 +373,10 @@ def test_rig_gauge_reads_the_applied_force_within_its_noise(settings) -> None:
 
 
 def test_rig_images_show_the_blob_moving_with_lateral_force(settings) -> None:
+    # the grey model: its blob is a darkening this test reads directly
+    settings = dataclasses.replace(
+        settings, renderer=dataclasses.replace(settings.renderer, model="grey")
+    )
     rig = CalibrationRig(settings, np.random.default_rng(6))
     background = TactileRenderer(settings.renderer, np.random.default_rng(0)).background
     u0, v0 = blob_centroid(rig.apply_force("x", 0.0).frame.image, background, settings)

@@ -125,7 +125,7 @@ def test_a_bad_sweep_is_one_line_exit_2(text: str, message: str, capsys) -> None
         ),
         (
             ["--sweep", "tactile.extractor=1"],
-            f"--sweep tactile.extractor: {CONFIG} has 'classical' there, not a number",
+            f"--sweep tactile.extractor: {CONFIG} has 'colour' there, not a number",
         ),
         (["--plot", "map.png"], "--plot draws a sweep: give --sweep KEY=START:STOP:STEP too"),
         (
