@@ -1,6 +1,8 @@
 """The `swabd` command.
 
-Every subcommand takes ``--config PATH`` (default ``./config.toml``). Bad input never ends in
+Every subcommand takes ``--config PATH``; without it the configuration is ``$SWABD_CONFIG``, else
+``./config.toml``, else the installed ``/etc/swabd/config.toml``
+(:func:`swabd.app.install_paths.find_config`). Bad input never ends in
 a traceback: every :class:`~swabd.core.errors.SwabdError` prints its one line as ``swabd: LINE``
 and exits with its status (:data:`~swabd.core.errors.EXIT_STATUS`: 2 for a configuration, data or
 log error or a device missing at ``swabd run`` start (a StartupError: one line per device), 1
@@ -16,11 +18,12 @@ import json
 import sys
 from collections.abc import Sequence
 
-from swabd.app import log_commands, sim_serve
+from swabd.app import install_paths, log_commands, sim_serve
 from swabd.app.bench import run_cli as bench_cli
 from swabd.app.calibrate import add_parser as add_calibrate
 from swabd.app.calibrate import run_cli as calibrate_cli
-from swabd.app.ctl import COMMANDS, START_MODES, ControlSettings
+from swabd.app.ctl import COMMANDS, START_MODES, ControlClient, ControlSettings, NO_CONFIG_TIMEOUT_S
+from swabd.app.check_config import run_cli as check_config_cli
 from swabd.app.ctl import run_cli as ctl_cli
 from swabd.app.daemon import run_cli as daemon_cli
 from swabd.app.locate import add_parser as add_locate
@@ -40,7 +43,11 @@ from swabd.sensing.tactile_fcn import check_model
 
 
 def _add_config(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="config.toml", help="configuration file (TOML)")
+    parser.add_argument(
+        "--config",
+        help="configuration file (TOML); default $SWABD_CONFIG, ./config.toml, "
+        f"{install_paths.CONFIG_PATH}",
+    )
 
 
 def check_config(config: Config) -> None:
@@ -177,10 +184,24 @@ def _parser() -> argparse.ArgumentParser:
         help="start: sampling (default) or compliance (a hand guides the swab; no patient)",
     )
     ctl.add_argument("--json", action="store_true", help="print the reply as JSON")
-    ctl.add_argument("--socket", help="override [control] socket_path")
+    ctl.add_argument(
+        "--socket", help="the daemon's control socket (no configuration is read without --config)"
+    )
+    ctl.add_argument(
+        "--yes", action="store_true", help="reset: clear a latched fault without asking"
+    )
 
-    check = sub.add_parser("check-config", help="validate the configuration and exit")
+    check = sub.add_parser(
+        "check-config",
+        help="validate the configuration and every file and device it names, one line each",
+    )
     _add_config(check)
+    check.add_argument("--devices", help="device paths from `swabd sim-serve` (as `swabd run`)")
+    check.add_argument(
+        "--skip-devices",
+        action="store_true",
+        help="check the files only (an install before the devices are plugged in)",
+    )
 
     add_locate(sub, _add_config)
 
@@ -190,21 +211,31 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _ctl_client(args: argparse.Namespace) -> ControlClient:
+    """The client ``swabd ctl`` talks through: ``--socket`` alone reads no configuration;
+    else the ``[control]`` section of the configuration found (:func:`find_config`), or, with
+    none installed, the unit's socket."""
+    config = args.config if args.socket else install_paths.find_config(args.config)
+    if config is None:
+        return ControlClient(args.socket or install_paths.SOCKET_PATH, NO_CONFIG_TIMEOUT_S)
+    settings = load_section(config, ControlSettings)  # a client needs no more
+    if args.socket:
+        settings = dataclasses.replace(settings, socket_path=args.socket)
+    return ControlClient.from_settings(settings)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        if args.command == "check-config":
-            _load(args.config)
-            print(f"{args.config}: ok")
-            return 0
         if args.command == "ctl":
-            settings = load_section(args.config, ControlSettings)  # a client needs no more
-            if args.socket:
-                settings = dataclasses.replace(settings, socket_path=args.socket)
             if args.mode is not None and args.cmd != "start":
                 print("swabd: ctl: --mode is only for start", file=sys.stderr)
                 return 2
-            return ctl_cli(settings, args.cmd, args.reason, args.json, args.mode)
+            return ctl_cli(_ctl_client(args), args.cmd, args.reason, args.json, args.mode, args.yes)
+        if args.command != "log":  # the log commands read the configuration inside the log
+            args.config = install_paths.require_config(args.config)
+        if args.command == "check-config":
+            return check_config_cli(_load(args.config), args.devices, args.skip_devices)
         if args.command == "sim" and (args.sweep or args.plot):
             return _sweep(args)
         if args.command == "sim" and args.scenario == "compliance":
