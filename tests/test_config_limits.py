@@ -47,8 +47,12 @@ def edited(changes: dict[str, object]) -> str:
 def check_config(tmp_path: Path, changes: dict[str, object], capsys) -> tuple[int, str]:
     path = tmp_path / "edited.toml"
     path.write_text(edited(changes))
+    calibration = tmp_path / "calibration"  # the calibration files check-config opens
+    if not calibration.exists():
+        calibration.symlink_to(ROOT / "calibration")
     capsys.readouterr()
-    status = main(["check-config", "--config", str(path)])
+    # the robot's devices are not on this machine: their checks are tests/test_check_config.py's
+    status = main(["check-config", "--config", str(path), "--skip-devices"])
     captured = capsys.readouterr()
     return status, captured.err.replace(f"swabd: {path}: ", "", 1)
 
@@ -122,7 +126,7 @@ def test_check_config_refuses_it_from_the_command_line(tmp_path: Path) -> None:
 
 
 def test_the_shipped_configuration_passes(capsys) -> None:
-    assert main(["check-config", "--config", str(ROOT / "config.toml")]) == 0
+    assert main(["check-config", "--config", str(ROOT / "config.toml"), "--skip-devices"]) == 0
     assert capsys.readouterr().err == ""
 
 
@@ -371,5 +375,11 @@ def test_each_rule_across_sections_names_both_keys(
     past: dict[str, object],
     message: str,
 ) -> None:
-    assert check_config(tmp_path, inside, capsys) == (0, "")
+    status, err = check_config(tmp_path, inside, capsys)
+    if inside.get("sequencer.gripper_kpa", 19.0) != 19.0:
+        # the configuration is within its rules; the shipped force calibration, made at 19 kPa,
+        # is not for it, and check-config opens it (issue 15): that one line and nothing else
+        assert status == 2 and err.count("\n") == 1 and "made at 19.0 kPa" in err, err
+    else:
+        assert (status, err) == (0, "")
     assert check_config(tmp_path, past, capsys) == (2, message + "\n")

@@ -22,6 +22,7 @@ Exit status 0 and ``PATH: ok (...)`` when nothing is wrong, else each problem as
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from collections.abc import Callable
@@ -59,13 +60,14 @@ def file_problems(config: Config) -> tuple[list[str], list[str]]:
     line = _problem(lambda: load_force(config))
     if line:
         problems.append(f"force.calibration_file: {line}")
-    for key, path, loader in (
+    optional: tuple[tuple[str, Path | None, Callable[[Config], object]], ...] = (
         ("calibration.reference_file", reference_file(config), load_reference_check),
         ("calibration.grip_file", grip_file(config), load_grip),
-    ):
+    )
+    for key, path, loader in optional:
         if path is not None:
             checked.append(str(path))
-            line = _problem(lambda loader=loader: loader(config))
+            line = _problem(functools.partial(loader, config))
             if line:
                 problems.append(f"{key}: {line}")
     t = config.tactile
@@ -109,8 +111,7 @@ def device_problems(config: Config, paths: DevicePaths) -> list[str]:
     port = paths.get("pumps_port", config.pumps.port)
     if not port:
         problems.append(
-            "pumps.port is empty: set the pump controller's serial port "
-            "(/dev/serial/by-id/usb-...)"
+            "pumps.port is empty: set the pump controller's serial port (/dev/serial/by-id/usb-...)"
         )
     else:
         problems.append(_node("pumps.port", port, "serial port"))

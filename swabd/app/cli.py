@@ -22,8 +22,14 @@ from swabd.app import install_paths, log_commands, sim_serve
 from swabd.app.bench import run_cli as bench_cli
 from swabd.app.calibrate import add_parser as add_calibrate
 from swabd.app.calibrate import run_cli as calibrate_cli
-from swabd.app.ctl import COMMANDS, START_MODES, ControlClient, ControlSettings, NO_CONFIG_TIMEOUT_S
 from swabd.app.check_config import run_cli as check_config_cli
+from swabd.app.ctl import (
+    COMMANDS,
+    NO_CONFIG_TIMEOUT_S,
+    START_MODES,
+    ControlClient,
+    ControlSettings,
+)
 from swabd.app.ctl import run_cli as ctl_cli
 from swabd.app.daemon import run_cli as daemon_cli
 from swabd.app.locate import add_parser as add_locate
@@ -231,7 +237,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.mode is not None and args.cmd != "start":
                 print("swabd: ctl: --mode is only for start", file=sys.stderr)
                 return 2
-            return ctl_cli(_ctl_client(args), args.cmd, args.reason, args.json, args.mode, args.yes)
+            ask = input if sys.stdin.isatty() and not args.json else None
+            return ctl_cli(
+                _ctl_client(args), args.cmd, args.reason, args.json, args.mode, args.yes, ask
+            )
         if args.command != "log":  # the log commands read the configuration inside the log
             args.config = install_paths.require_config(args.config)
         if args.command == "check-config":

@@ -748,9 +748,7 @@ class ControlClient:
         except FileNotFoundError:
             raise ControlError(f"swabd is not running (no control socket at {self.path})") from None
         except ConnectionRefusedError:
-            raise ControlError(
-                f"swabd is not running ({self.path} refuses connections: a stale socket)"
-            ) from None
+            raise ControlError(self._refused()) from None
         except PermissionError:
             raise ControlError(
                 f"{self.path}: permission denied (run as the swabd user or group)"
@@ -761,6 +759,27 @@ class ControlClient:
             raise
         except OSError as exc:
             raise ControlError(f"{self.path}: cannot connect: {exc.strerror or exc}") from None
+
+    def _refused(self) -> str:
+        """Why a connect was refused: a socket file nobody listens on (a stale one, left by a
+        daemon that died), or a path that is no socket at all (Linux refuses those alike)."""
+        try:
+            mode = os.stat(self.path).st_mode
+        except OSError:
+            mode = stat.S_IFSOCK  # gone since: it was a socket nobody listened on
+        if not stat.S_ISSOCK(mode):
+            kind = (
+                "a directory"
+                if stat.S_ISDIR(mode)
+                else "a regular file"
+                if stat.S_ISREG(mode)
+                else "not a socket"
+            )
+            return (
+                f"{self.path} is {kind}, not a control socket (the daemon's is [control] "
+                "socket_path, /run/swabd/control.sock when installed)"
+            )
+        return f"swabd is not running ({self.path} refuses connections: a stale socket)"
 
     def _exchange(self, sock: socket.socket, line: bytes) -> dict[str, Any]:
         deadline = time.monotonic() + self.timeout_s
@@ -815,21 +834,66 @@ def format_reply(cmd: str, reply: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+#: The client's wait with ``--socket`` and no configuration (``[control] reply_timeout_s`` and
+#: ``client_timeout_s`` unknown): a bound for an operator at a terminal, not daemon configuration.
+NO_CONFIG_TIMEOUT_S = 10.0
+
+#: What an operator answers to confirm a reset.
+_YES = ("y", "yes")
+
+
+def confirm_reset(
+    client: ControlClient,
+    ask: Callable[[str], str] | None,
+    out: Callable[[str], None],
+) -> str:
+    """Show what a reset would clear and ask: '' to send the reset, else why not (one line).
+
+    The latched fault (``status``'s ``fault``, e.g. what a previous run left after watchdog
+    restarts) is printed first; with nothing latched there is nothing to confirm. ``ask`` is
+    None without a terminal: the reset then needs ``--yes``."""
+    status = client.request("status")
+    fault = status.get("fault") or ""
+    if not fault:
+        return ""
+    out(f"swabd ctl: the daemon is in {status.get('phase', '?')}, latched: {fault}")
+    if ask is None:
+        return "reset not sent: confirm with --yes (no terminal to ask at)"
+    try:
+        answer = ask("clear it (nothing moves until the next start)? [y/N] ")
+    except EOFError:
+        answer = ""
+    if answer.strip().lower() not in _YES:
+        return "reset not sent (not confirmed)"
+    return ""
+
+
 def run_cli(
-    settings: ControlSettings,
+    client: ControlClient,
     cmd: str,
     reason: str | None,
     as_json: bool,
     mode: str | None = None,
+    yes: bool = False,
+    ask: Callable[[str], str] | None = None,
 ) -> int:
-    """``swabd ctl``: 0 when the daemon answered ok, 1 when it refused, 2 when unreachable."""
+    """``swabd ctl``: 0 when the daemon answered ok, 1 when it refused (or a reset was not
+    confirmed), 2 when unreachable. ``reset`` shows the latched fault and asks first unless
+    ``yes`` (``ask``: the prompt, None without a terminal)."""
     import sys
 
     args = {} if reason is None else {"reason": reason}
     if mode is not None:
         args["mode"] = mode
     try:
-        reply = ControlClient.from_settings(settings).request(cmd, **args)
+        if cmd == "reset" and not yes:
+            refusal = confirm_reset(client, ask, lambda line: print(line, file=sys.stderr))
+            if refusal:
+                print(f"swabd ctl: {refusal}", file=sys.stderr)
+                if as_json:
+                    print(json.dumps({"ok": False, "error": refusal}))
+                return 1
+        reply = client.request(cmd, **args)
     except ControlError as exc:
         print(f"swabd ctl: {exc}", file=sys.stderr)
         if as_json:

@@ -515,8 +515,10 @@ class Daemon:
                 self._started_utc = _utc_now()
             return {"ok": True}
         if cmd == "abort":
+            # the abort takes effect at the next step: the reply names where it goes from where
+            aborted_in = seq.phase.value
             self.cycle.abort(reason)
-            return {"ok": True, "phase": seq.phase.value}
+            return {"ok": True, "phase": seq.next_phase.value, "aborted_in": aborted_in}
         if cmd == "reset":
             if self.cycle.recovery.waiting:
                 window_s = self.cycle.config.safety.stop_resume_window_s
@@ -525,6 +527,7 @@ class Daemon:
                     "error": "cannot reset yet: the arm stopped in the mouth and its retract "
                     f"resumes if the cause clears within {window_s:g} s; wait for HOLD",
                 }
+            cleared = seq.fault_reason  # shown to the operator: what this reset clears
             self.pumps.reset_fault()  # a latched pump-firmware fault is part of the reset
             ok = self.cycle.reset()
             if ok:
@@ -534,9 +537,9 @@ class Daemon:
                 # released it; a start would then find it out of its band) and the bare-film
                 # reference is kept or captured; nothing moves, a start continues it
                 self.cycle.standby()
-            return (
-                {"ok": ok} if ok else {"ok": False, "error": f"cannot reset in {seq.phase.value}"}
-            )
+            if not ok:
+                return {"ok": False, "error": f"cannot reset in {seq.phase.value}"}
+            return {"ok": True, "cleared": cleared or "nothing latched", "phase": seq.phase.value}
         if cmd == "arm-reset":  # the arm's e-stop reset: a power cut, parked arm only
             refusal = self.cycle.arm_reset()
             return {"ok": False, "error": refusal} if refusal else {"ok": True}

@@ -70,5 +70,7 @@ def require_config(given: str | None) -> str:
     path = find_config(given)
     if path is None:
         where = ", ".join(f"./{p}" if not Path(p).is_absolute() else p for p in CONFIG_SEARCH)
-        raise ConfigError(f"no configuration found (looked for ${CONFIG_ENV}, {where}): give --config PATH")
+        raise ConfigError(
+            f"no configuration found (looked for ${CONFIG_ENV}, {where}): give --config PATH"
+        )
     return path

@@ -226,7 +226,7 @@ class Cycle:
         if frame is None or not time_s - frame.capture_time_s <= frame_limit_s:
             return "cannot start: no fresh tactile frame"
         if not self.sequencer.start(mode):
-            return f"cannot start: sequencer is in {self.sequencer.phase.value}"
+            return self.sequencer.start_refusal()
         self.perception.new_task()
         self.safety.new_task()
         self.recovery.new_task()

@@ -410,6 +410,21 @@ class Sequencer:
         self._enter(Phase.PREPARE, math.nan)
         return True
 
+    def start_refusal(self) -> str:
+        """Why :meth:`start` refused, one line saying what the operator does next."""
+        phase = self.phase.value
+        if self.phase is Phase.HOLD:
+            latched = f" (latched: {self.fault_reason})" if self.fault_reason else ""
+            return f"cannot start: in hold{latched}: `swabd ctl reset` first"
+        if self.phase is Phase.DONE:
+            return "cannot start: the last task is done: `swabd ctl reset` first"
+        return f"cannot start: a task is running (phase {phase}): wait for it or abort it"
+
+    @property
+    def next_phase(self) -> Phase:
+        """The phase the next step enters (an abort or fault this cycle), else the current."""
+        return self._pending or self.phase
+
     @property
     def standing_by(self) -> bool:
         """The start-up preparation runs (PREPARE without a task: nothing moves)."""
