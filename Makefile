@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CONFIG ?= config.toml
 
-.PHONY: sim test lint format bench loopback soak clean node-deps firmware firmware-toolchain
+.PHONY: sim test lint format bench loopback soak clean node-deps firmware firmware-toolchain install-check
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -69,6 +69,12 @@ loopback: $(STAMP)
 MINUTES ?= 10
 soak: $(STAMP)
 	$(BIN)/swabd soak --config $(CONFIG) --minutes $(MINUTES)
+
+# systemd/README.md's install steps (systemd/install.sh) into a staged root under /tmp, then one
+# sampling through the installed daemon started as its unit starts it (tests/install_check.py).
+# As root (it creates the swabd system user); KEEP=1 keeps the staged root.
+install-check: $(STAMP)
+	$(BIN)/python -m tests.install_check $(if $(KEEP),--keep)
 
 bench: $(STAMP)
 	$(BIN)/swabd sim --config $(CONFIG) --episodes 200 --seed 1 --json

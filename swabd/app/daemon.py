@@ -272,10 +272,12 @@ class Daemon:
     def _status_of(self, seq_fault: str) -> dict[str, Any]:
         """The status reply's own part: the phase, the latched fault and whether a stop held
         in the mouth may still resume its retract (HOLD is then not yet at rest)."""
+        seq = self.cycle.sequencer
         return {
             "ok": True,
             "phase": self.cycle.sequencer.phase.value,
             "fault": seq_fault,
+            "fault_code": "" if seq.fault_code is None else seq.fault_code.value,
             "resume_pending": self.cycle.recovery.waiting,
         }
 

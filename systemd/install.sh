@@ -1,0 +1,109 @@
+#!/usr/bin/env bash
+# Install swabd as a systemd service (systemd/README.md, "Steps"). Run as root from the checkout
+# (/opt/swabd on the robot):
+#
+#   /opt/swabd/systemd/install.sh [--root DIR] [--python PYTHON] [--no-systemctl]
+#
+# --root DIR   a staged install: every path below is prefixed by DIR (the system user is
+#              still created system-wide); the robot configuration then names DIR's
+#              directories, so the daemon can run from there (make install-check)
+# --python PY  the interpreter the venv is made from (default /usr/bin/python3.11): a system
+#              one; one under /root or /home is refused (the swabd user cannot read it, and
+#              ProtectHome=yes hides it from the service)
+# --no-systemctl  do not run `systemctl daemon-reload` (implied by --root)
+#
+# Steps, each repeatable (a second run keeps the robot's configuration and calibration files):
+#  1. the system user and group swabd
+#  2. the venv /opt/swabd/.venv with swabd installed from this checkout; swabd on PATH
+#     (/usr/local/bin/swabd)
+#  3. the directories: /etc/swabd (root:swabd 0750), /var/lib/swabd and its calibration/,
+#     /var/log/swabd, /run/swabd (swabd:swabd 0750; on the robot systemd creates the last
+#     three again at every start: StateDirectory=, LogsDirectory=, RuntimeDirectory=)
+#  4. /etc/swabd/config.toml from config.toml with the installed paths (swabd.app.robot_config)
+#  5. the calibration files config.toml names, into /var/lib/swabd/calibration
+#  6. `swabd check-config --skip-devices`: every file the configuration names opens and is valid
+#  7. the unit /etc/systemd/system/swabd.service, systemctl daemon-reload
+set -euo pipefail
+
+ROOT=""
+PYTHON=/usr/bin/python3.11
+SYSTEMCTL=1
+while [[ $# -gt 0 ]]; do
+    case "$1" in
+        --root) ROOT="$(realpath -m "$2")"; [[ "$ROOT" == / ]] && ROOT=""; shift 2 ;;
+        --python) PYTHON="$2"; shift 2 ;;
+        --no-systemctl) SYSTEMCTL=0; shift ;;
+        *) echo "install.sh: unknown option $1 (see the head of this file)" >&2; exit 2 ;;
+    esac
+done
+[[ -n "$ROOT" ]] && SYSTEMCTL=0
+SRC="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd /  # the swabd user runs commands below; it may not enter the caller's directory
+
+say() { echo "install.sh: $*"; }
+die() { echo "install.sh: $*" >&2; exit 1; }
+
+[[ "$(id -u)" == 0 ]] || die "run as root (it creates the swabd user and root-owned directories)"
+
+# 1. user and group
+if ! getent passwd swabd >/dev/null; then
+    useradd --system --home-dir /var/lib/swabd --shell /usr/sbin/nologin --user-group swabd
+    say "1. created the system user swabd"
+else
+    say "1. the user swabd exists"
+fi
+
+# 2. interpreter, venv, swabd on PATH
+real_python="$(readlink -f "$(command -v "$PYTHON" || true)")"
+[[ -x "$real_python" ]] || die "2. $PYTHON: no such interpreter (apt-get install python3.11-venv)"
+case "$real_python" in
+    /root/* | /home/*)
+        die "2. $PYTHON is $real_python: the service runs as swabd with ProtectHome=yes and cannot use an interpreter under /root or /home; give a system one (--python /usr/bin/python3.11)" ;;
+esac
+runuser -u swabd -- "$real_python" -c "" 2>/dev/null \
+    || die "2. $real_python: the swabd user cannot run it (Permission denied on a directory above it?)"
+VENV="$ROOT/opt/swabd/.venv"
+"$real_python" -m venv "$VENV"
+"$VENV/bin/pip" install --quiet --disable-pip-version-check "$SRC"
+install -d -m 0755 "$ROOT/usr/local/bin"
+ln -sfn "$VENV/bin/swabd" "$ROOT/usr/local/bin/swabd"
+say "2. $VENV from $real_python; $ROOT/usr/local/bin/swabd"
+
+# 3. directories
+install -d -m 0750 -o root -g swabd "$ROOT/etc/swabd"
+for dir in /var/lib/swabd /var/lib/swabd/calibration /var/log/swabd /run/swabd; do
+    install -d -m 0750 -o swabd -g swabd "$ROOT$dir"
+done
+say "3. $ROOT/etc/swabd, $ROOT/var/lib/swabd, $ROOT/var/log/swabd, $ROOT/run/swabd"
+
+# 4. the robot's configuration (kept if it exists: it holds the robot's device paths)
+CONFIG="$ROOT/etc/swabd/config.toml"
+if [[ ! -e "$CONFIG" ]]; then
+    "$VENV/bin/python" -m swabd.app.robot_config "$SRC/config.toml" "$CONFIG" --root "$ROOT" >/dev/null
+    chown root:swabd "$CONFIG"
+    chmod 0640 "$CONFIG"
+    say "4. $CONFIG written (edit its device paths: [camera] source, [pumps] port, [arm] channel)"
+else
+    say "4. $CONFIG kept"
+fi
+
+# 5. calibration files (kept if they exist: `swabd calibrate` on the robot replaces them)
+for name in force.json reference.npz grip.json; do
+    target="$ROOT/var/lib/swabd/calibration/$name"
+    if [[ ! -e "$target" ]]; then
+        install -m 0640 -o swabd -g swabd "$SRC/calibration/$name" "$target"
+    fi
+done
+say "5. calibration in $ROOT/var/lib/swabd/calibration"
+
+# 6. every file the configuration names opens (the devices are checked once they are set)
+runuser -u swabd -- "$VENV/bin/swabd" check-config --config "$CONFIG" --skip-devices
+
+# 7. the unit
+install -d -m 0755 "$ROOT/etc/systemd/system"
+install -m 0644 "$SRC/systemd/swabd.service" "$ROOT/etc/systemd/system/swabd.service"
+if [[ "$SYSTEMCTL" == 1 ]]; then
+    systemctl daemon-reload
+fi
+say "7. $ROOT/etc/systemd/system/swabd.service installed; next: edit the devices in $CONFIG, then"
+say "   swabd check-config && systemctl enable --now swabd"
