@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import errno
 import math
 import threading
 import time
@@ -205,6 +206,24 @@ COUNTERS = (
 )
 
 
+#: errno values of a serial device that is gone: EIO (a pseudo-terminal whose other end
+#: closed), ENXIO and ENODEV (a USB adapter unplugged), EBADF (already closed).
+_GONE_ERRNOS = frozenset({errno.EIO, errno.ENXIO, errno.ENODEV, errno.EBADF})
+
+
+def device_gone(exc: BaseException) -> bool:
+    """True if ``exc`` (python-can's error, raised from pyserial's, raised while an OSError was
+    handled) comes from a serial device that no longer exists."""
+    seen: set[int] = set()
+    cause: BaseException | None = exc
+    while cause is not None and id(cause) not in seen:
+        seen.add(id(cause))
+        if isinstance(cause, OSError) and cause.errno in _GONE_ERRNOS:
+            return True
+        cause = cause.__cause__ or cause.__context__
+    return False
+
+
 class PiperArm(DeviceBase):
     """The Piper as a ``swabd.core.hal.Arm``. ``clock`` timestamps feedback and paces commands;
     ``bus``: an open python-can bus (not shut down by us), else ``open()`` opens the configured
@@ -311,7 +330,18 @@ class PiperArm(DeviceBase):
         for thread in self._threads:
             thread.join(timeout=timeout_s)
         if self._owns_bus and self._bus is not None:
-            self._bus.shutdown()
+            try:
+                self._bus.shutdown()
+            except can.CanOperationError as exc:
+                if not device_gone(exc):
+                    raise
+                # the adapter (or the emulator's pseudo-terminal) went away before us, e.g. one
+                # Ctrl-C stopped `swabd sim-serve` and the daemon together: slcan's closing "C"
+                # has nowhere to go and nothing is left to close but our end of the port
+                port = getattr(self._bus, "serialPortOrig", None)
+                with contextlib.suppress(Exception):
+                    if port is not None:
+                        port.close()
 
     # --- hal.Arm ----------------------------------------------------------------------
     def state(self) -> ArmState | None:

@@ -208,6 +208,7 @@ class NotifySocket:
             self._last_ping = now  # systemd arms the watchdog at READY=1
         elif line == "STOPPING=1" and seen.stopping_s is None:
             seen.stopping_s = now
+            self._last_ping = None  # deactivating: systemd's stop timeout applies, not the dog
         elif line == "WATCHDOG=1" and self._last_ping is not None:
             seen.pings += 1
             seen.max_gap_s = max(seen.max_gap_s, now - self._last_ping)

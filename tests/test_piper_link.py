@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import math
 import time
 import uuid
@@ -18,7 +19,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.piper import PiperArm, PiperSettings
+from drivers.piper import PiperArm, PiperSettings, device_gone
 from hal_sim.piper_emulator import LawicelEndpoint, PiperEmulator, open_slcan_pty
 from hal_sim.settings import ArmSettings
 from protocols import piper as pp
@@ -494,6 +495,36 @@ def test_slcan_over_a_pty_round_trip(cfg, sim_arm):
         endpoint.shutdown()
         pty.close()
     assert emulator.error == ""
+
+
+def test_closing_after_the_emulator_is_gone_is_quiet(cfg, sim_arm):
+    """Issue 15: every stop against the emulator printed `closing the arm: Could not write to
+    serial device` when `swabd sim-serve` ended first (one Ctrl-C stops both): slcan's closing
+    command then has no pty to go to. The driver closes without an error; an error that is not
+    a vanished device still raises."""
+    pty = open_slcan_pty()
+    endpoint = LawicelEndpoint(pty)
+    emulator = PiperEmulator(
+        sim_arm, endpoint, seed=4, physics_dt_s=cfg.sim.physics_dt_s, tcp_limits=tcp_limits(cfg)
+    ).start()
+    arm = PiperArm(dataclasses.replace(cfg.arm, interface="slcan", channel=pty.device))
+    arm.open()
+    try:
+        assert arm.wait_ready(2.0) == ""
+        arm.activate()
+    finally:
+        emulator.stop()
+        endpoint.shutdown()
+        pty.close()  # the emulator's end is gone before the driver closes
+    arm.deactivate()
+    arm.close()  # no exception
+    gone = can.CanOperationError("Could not write to serial device")
+    try:
+        raise OSError(errno.EIO, "Input/output error")
+    except OSError as io_error:
+        gone.__context__ = io_error
+    assert device_gone(gone)
+    assert not device_gone(can.CanOperationError("Could not write to serial device"))
 
 
 def test_lawicel_endpoint_answers_what_python_can_sends():

@@ -15,9 +15,9 @@ Every cycle: operator commands are polled without blocking; the systemd watchdog
 while the loop runs its cycles on time (the previous cycle met its deadline), whatever the
 phase and whatever fault is latched: a retracting daemon, or one held in HOLD waiting for
 ``swabd ctl reset``, must not be killed; only a loop that stalls or overruns stops the pings.
-STATUS= follows the phase. SIGTERM during a sampling
+STATUS= follows the phase. SIGTERM: STOPPING=1 at the next cycle; during a sampling it
 aborts it (SAFE_RETRACT), the loop runs until the arm holds outside the mouth, then the log is
-finished, STOPPING=1, exit 0. However the daemon ends, every device it opened is deactivated
+finished, exit 0. However the daemon ends, every device it opened is deactivated
 and closed.
 
 ``--devices FILE`` takes the device paths from a ``swabd sim-serve`` paths file (loopback).
@@ -254,6 +254,7 @@ class Daemon:
         self.paths = paths or {}  # `swabd sim-serve`'s device paths (--devices)
         self.commands = CommandQueue(config.control, status=self._status)
         self.stop_requested = False
+        self._stopping_sent = False  # STOPPING=1 sent (at the first cycle after SIGTERM)
         self.notifier = Notifier.from_env(unset_environment=True)
         self._phase: Phase | None = None
         self.collected_objects = 0  # by the collections after each task (DONE/HOLD)
@@ -402,6 +403,13 @@ class Daemon:
             self._serve_operator(time_s)
         except Exception as exc:  # the daemon's own work is part of the cycle: INTERNAL
             self._owner_fault(time_s, "the daemon's operator commands", exc)
+        if self.stop_requested and not self._stopping_sent:
+            # STOPPING=1 when SIGTERM arrives (the first cycle after it), not once the retract
+            # is over: systemd then shows "deactivating" and applies TimeoutStopSec=. Sent from
+            # the loop, not the signal handler: the notifier belongs to this thread.
+            self._stopping_sent = True
+            moving = cycle.sequencer.phase not in RESTING
+            self.notifier.stopping("stopping: SIGTERM" + (", retracting" if moving else ""))
         if self.stop_requested and cycle.sequencer.phase not in RESTING:
             cycle.abort("SIGTERM")
             if math.isnan(self._stop_since):
@@ -634,7 +642,8 @@ class Daemon:
         try:
             self.loop.run(self.body)
         finally:
-            self.notifier.stopping("stopping")
+            if not self._stopping_sent:  # the loop ended for another reason than SIGTERM
+                self.notifier.stopping("stopping")
             server.close()
             self.state.close()
             self.writer.finish()

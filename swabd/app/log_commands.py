@@ -48,7 +48,9 @@ def add_parser(sub: Any, add_config: Callable[[argparse.ArgumentParser], None]) 
     p = log_sub.add_parser("export", help="one topic as CSV or JSON lines")
     add_config(p)
     p.add_argument("file", help="MCAP log")
-    p.add_argument("--topic", required=True, help=f"topic, e.g. {TOPIC_CYCLE}")
+    p.add_argument(
+        "--topic", default=TOPIC_CYCLE, help=f"topic (default {TOPIC_CYCLE}: one row per cycle)"
+    )
     fmt = p.add_mutually_exclusive_group()
     fmt.add_argument("--csv", dest="fmt", action="store_const", const="csv", help="CSV (default)")
     fmt.add_argument("--jsonl", dest="fmt", action="store_const", const="jsonl", help="JSON lines")

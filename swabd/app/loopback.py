@@ -744,6 +744,13 @@ def _shown(value: float | None, digits: int = 6) -> float | None:
     return None if value is None else round(value, digits)
 
 
+def _stall(period_error_ms: dict[str, Any]) -> str:
+    """The longest stall the loop saw: its largest period error (how late one cycle started;
+    the misses in a row are that lateness in periods)."""
+    late_ms = period_error_ms.get("max")
+    return "" if late_ms is None else f"; longest stall {late_ms} ms: the latest cycle start"
+
+
 def extra_lines(result: dict[str, Any]) -> list[str]:
     """The loopback's own lines, in the summary's layout."""
     p = result.get("period_error_ms") or {}
@@ -758,7 +765,7 @@ def extra_lines(result: dict[str, Any]) -> list[str]:
         f"log                 {result['log']} ({result['log_status']}, "
         f"{result['dropped_records']} dropped records, {result['dropped_bytes']} bytes of frames)",
         f"deadline misses     {result['missed_deadlines']} over {result['loop_cycles']} cycles "
-        f"(max {result['max_consecutive_deadline_misses']} in a row)",
+        f"(max {result['max_consecutive_deadline_misses']} in a row{_stall(p)})",
         f"period error        p50 {p.get('p50')} ms, p99 {p.get('p99')} ms, "
         f"p99.9 {p.get('p999')} ms, max {p.get('max')} ms",
         f"true peak force     {_shown(result['peak_force_world_n'])} N (any world step, not only "

@@ -484,7 +484,12 @@ def summarise(results: list[EpisodeResult]) -> dict[str, object]:
     def clean(x: float) -> float | None:
         return round(x, 6) if math.isfinite(x) else None
 
+    # what the durations span: APPROACH (the start where APPROACH was never reached) to the
+    # phase each scored episode ended in (DONE for successes)
+    begins = {"APPROACH" if r.duration_s < r.task_duration_s else "start" for r in scored}
+    ends = sorted({r.phase.upper() for r in scored})
     return {
+        "duration_span": f"{' or '.join(sorted(begins))} to {' or '.join(ends)}",
         "episodes": len(results),
         "successes": successes,
         "success_rate": clean(successes / len(results)),
@@ -711,6 +716,19 @@ def _run_faults_cli(
     return 1 if missed else 0
 
 
+def _shown(value: object, unit: str) -> str:
+    """A summary value with its unit; '-' for none (no such cycle in any episode)."""
+    return "-" if value is None else f"{value} {unit}"
+
+
+def _mean_sampling_line(mean_n: object) -> str:
+    """The mean true contact force over the rubbing strokes (SAMPLE, step STROKES), averaged per
+    episode; '-' when no episode reached a stroke (not 'None N')."""
+    if mean_n is None:
+        return "mean sampling force -  (no episode reached a stroke)"
+    return f"mean sampling force {mean_n} N (true force during the strokes)"
+
+
 def human_summary(s: dict[str, object]) -> str:
     """The summary as the lines `swabd sim` and `swabd loopback` print (the JSON is the data)."""
     d, td, c = s["duration_s"], s["task_duration_s"], s["cycle_compute_ms"]
@@ -718,14 +736,15 @@ def human_summary(s: dict[str, object]) -> str:
     lines = [
         f"episodes            {s['episodes']}  (successes {s['successes']}, "
         f"rate {s['success_rate']})",
-        f"peak contact force  {s['peak_force_n']} N",
-        f"mean sampling force {s['mean_sampling_force_n']} N",
-        f"sampling duration   median {d['median']} s, max {d['max']} s (APPROACH to DONE)",
+        f"peak contact force  {_shown(s['peak_force_n'], 'N')}",
+        _mean_sampling_line(s["mean_sampling_force_n"]),
+        f"sampling duration   median {d['median']} s, max {d['max']} s "
+        f"({s.get('duration_span', 'APPROACH to DONE')})",
         f"task duration       median {td['median']} s, max {td['max']} s (from start)",
-        f"force estimate MAE  {s['force_estimate_mae_n']} N",
-        f"force tracking RMS  {s['force_tracking_rms_n']} N (PRESS and STROKES: true - target), "
-        f"{s['stroke_tracking_rms_n']} N (STROKES)",
-        f"blob centre error   {s['blob_centre_error_px']} px (median)",
+        f"force estimate MAE  {_shown(s['force_estimate_mae_n'], 'N')}",
+        f"force tracking RMS  {_shown(s['force_tracking_rms_n'], 'N')} (PRESS and STROKES: "
+        f"true - target), {_shown(s['stroke_tracking_rms_n'], 'N')} (STROKES)",
+        f"blob centre error   {_shown(s['blob_centre_error_px'], 'px')} (median)",
         f"cycle compute       median {c['median']} ms, p99 {c['p99']} ms",
         f"real-time factor    {s['realtime_factor']}x",
         f"faults              {s['faults'] or 'none'}",

@@ -211,8 +211,10 @@ def format_info(r: dict[str, Any]) -> str:
     if r["peak_force_n"] is not None:
         lines.append(
             f"force     peak {r['peak_force_n']:.3f} N at {r['peak_force_time_s']:.3f} s "
-            f"({r['peak_force_phase']})   mean in sample "
-            f"{_fmt(r['mean_sample_force_n'], '.3f')} N ({r['sample_cycles']} cycles)"
+            f"({r['peak_force_phase']})   mean estimate in SAMPLE "
+            f"{_fmt(r['mean_sample_force_n'], '.3f')} N ({r['sample_cycles']} cycles: the "
+            "estimated force_n over every SAMPLE cycle, press and transfers too; `swabd sim`'s "
+            "mean sampling force is the true force during the strokes)"
         )
     else:
         lines.append("force     -")
