@@ -543,6 +543,17 @@ def install_check(root: Path, seed: int = 1) -> list[str]:
         log, summary = check_log(root, unit, config)
         report.append(f"log: {log} (owner {unit.user}:{unit.group})")
         report += summary.rstrip().splitlines()
+    except InstallCheckError as exc:
+        if daemon is not None and daemon.notify.seen.watchdog_killed:  # the cause, not the effect
+            raise InstallCheckError(
+                f"watchdog: {daemon.notify.seen.watchdog_killed} (SIGABRT, as systemd would; "
+                f"then {exc})"
+            ) from None
+        if daemon is not None and daemon.proc.poll() is not None:
+            raise InstallCheckError(
+                f"{exc} (the daemon exited {daemon.proc.returncode}: {_last_lines(daemon.err)})"
+            ) from None
+        raise
     finally:
         if daemon is not None and daemon.proc.poll() is None:
             daemon.proc.kill()
