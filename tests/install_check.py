@@ -51,6 +51,7 @@ import shutil
 import signal
 import socket
 import stat
+import struct
 import subprocess
 import sys
 import tempfile
@@ -161,7 +162,7 @@ def staged(root: Path, path: str) -> str:
 
 @dataclass
 class Notifications:
-    """What the daemon sent on NOTIFY_SOCKET, with CLOCK_MONOTONIC arrival times."""
+    """What the daemon sent on NOTIFY_SOCKET, with the kernel's arrival times (Unix time)."""
 
     messages: list[tuple[float, str]] = field(default_factory=list)
     ready_s: float | None = None
@@ -169,6 +170,10 @@ class Notifications:
     pings: int = 0
     max_gap_s: float = 0.0
     watchdog_killed: str = ""
+
+
+#: socket.h's SO_TIMESTAMPNS (Python has no name for it): receive times in nanoseconds.
+SO_TIMESTAMPNS = 35
 
 
 class NotifySocket:
@@ -190,15 +195,22 @@ class NotifySocket:
         self._thread.start()
 
     def _run(self) -> None:
+        # arrival times are the kernel's (SO_TIMESTAMPNS, CLOCK_REALTIME), not this thread's
+        # wake-up: a checker descheduled on a loaded machine must not see late pings
+        self._sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         while not self._stop.is_set():
             try:
-                data = self._sock.recv(4096)
+                data, ancillary, _, _ = self._sock.recvmsg(4096, 64)
             except TimeoutError:
-                data = b""
-            now = time.monotonic()
+                self._enforce(time.time())  # the queue is empty: nothing sent since
+                continue
+            arrived = time.time()
+            for level, kind, value in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
+                    seconds, nanoseconds = struct.unpack("qq", value[:16])
+                    arrived = seconds + nanoseconds * 1e-9
             for line in data.decode("utf-8", "replace").splitlines():
-                self._note(now, line)
-            self._enforce(now)
+                self._note(arrived, line)
 
     def _note(self, now: float, line: str) -> None:
         seen = self.seen
@@ -437,7 +449,7 @@ def wait_ready(daemon: Daemon, unit: Unit) -> None:
 
 def stop_daemon(daemon: Daemon, unit: Unit) -> tuple[int, float | None]:
     """SIGTERM as systemd's stop; (exit status, STOPPING=1 delay after it, s)."""
-    sent = time.monotonic()
+    sent = time.time()  # the notifications carry Unix times
     daemon.proc.send_signal(signal.SIGTERM)
     try:
         code = daemon.proc.wait(unit.stop_timeout_s)

@@ -83,3 +83,27 @@ def test_install_sh_refuses_an_interpreter_under_root(tmp_path: Path) -> None:
     assert done.returncode == 1
     assert done.stderr.count("\n") == 1 and "ProtectHome=yes" in done.stderr, done.stderr
     assert not (tmp_path / "root" / "opt").exists()
+
+
+def test_the_readme_steps_are_the_ones_checked() -> None:
+    """systemd/README.md's steps run install.sh (what the install check runs, with --root),
+    then check-config and the unit; the paths it names are install_paths'."""
+    text = (install_check.ROOT_DIR / "systemd" / "README.md").read_text()
+    steps = text.split("## Steps (as root)", 1)[1].split("```sh", 1)[1].split("```", 1)[0]
+    commands = [line.split("#")[0].strip() for line in steps.splitlines()]
+    commands = [c for c in commands if c]
+    assert "/opt/swabd/systemd/install.sh" in commands
+    assert commands.index("/opt/swabd/systemd/install.sh") < commands.index("swabd check-config")
+    assert commands[-3:] == [
+        "systemctl enable --now swabd",
+        "systemctl status swabd",
+        "journalctl -u swabd -f",
+    ]
+    for path in (
+        install_paths.CONFIG_PATH,
+        install_paths.SOCKET_PATH,
+        install_paths.LOG_DIR,
+        install_paths.CALIBRATION_DIR,
+        install_paths.VENV_DIR,
+    ):
+        assert f"`{path}" in text, path
