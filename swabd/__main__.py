@@ -1,5 +1,5 @@
-"""``python -m swabd``: the command line (swabd.app.cli)."""
+"""``python -m swabd``: the command line (swabd.app.entry: ``ctl`` first, then swabd.app.cli)."""
 
-from swabd.app.cli import main
+from swabd.app.entry import main
 
 raise SystemExit(main())

@@ -5,6 +5,8 @@ such, and ``reset`` shows the latched fault and asks before it clears it."""
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -148,3 +150,20 @@ def test_reset_without_a_terminal_needs_yes(
     assert "cleared: previous run ended with a latched fault (watchdog restart)" in out
     assert main(["ctl", "status", "--socket", settings.socket_path]) == 0
     assert "phase: idle" in capsys.readouterr().out
+
+
+def test_the_operators_command_does_not_load_the_whole_program() -> None:
+    """`swabd ctl` is started again and again by an operator (and polled by scripts) on the
+    daemon's own 2-core PC: it must not import the drivers, OpenCV and the simulator (~1 s of
+    CPU each time) as the rest of `swabd` does."""
+    program = (
+        "import sys\n"
+        "from swabd.app.entry import main\n"
+        "status = main(['ctl', 'status', '--socket', '/nonexistent/control.sock'])\n"
+        "print(status, 'swabd.app.cli' in sys.modules, 'cv2' in sys.modules)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, check=False
+    )
+    assert done.stdout.split() == ["2", "False", "False"], done.stdout + done.stderr
+    assert "no control socket at /nonexistent/control.sock" in done.stderr

@@ -172,11 +172,17 @@ def test_each_layer_imports_only_layers_below_it() -> None:
     assert not wrong, "imports of a higher or forbidden layer:\n" + "\n".join(sorted(set(wrong)))
 
 
+#: The one place an import below module level is the point: the ``swabd`` program's entry
+#: imports either the operator's small command line or the whole one (with every driver and the
+#: simulator, ~1 s of CPU), not both. These imports are still in the layer graph above.
+DEFERRED = {("swabd.app.entry", "swabd.app.ctl_cli"), ("swabd.app.entry", "swabd.app.cli")}
+
+
 def test_no_project_import_inside_a_function_or_class() -> None:
     hidden = [
         f"{MODULES[i.importer].relative_to(ROOT)}:{i.line}: {i.imported}"
         for i in IMPORTS
-        if not i.top_level
+        if not i.top_level and (i.importer, i.imported) not in DEFERRED
     ]
     assert not hidden, "project imports below module level:\n" + "\n".join(sorted(set(hidden)))
 

@@ -13,29 +13,20 @@ its traceback, exit 1.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Sequence
 
-from swabd.app import install_paths, log_commands, sim_serve
+from swabd.app import ctl_cli, install_paths, log_commands, sim_serve
 from swabd.app.bench import run_cli as bench_cli
 from swabd.app.calibrate import add_parser as add_calibrate
 from swabd.app.calibrate import run_cli as calibrate_cli
 from swabd.app.check_config import run_cli as check_config_cli
-from swabd.app.ctl import (
-    COMMANDS,
-    NO_CONFIG_TIMEOUT_S,
-    START_MODES,
-    ControlClient,
-    ControlSettings,
-)
-from swabd.app.ctl import run_cli as ctl_cli
 from swabd.app.daemon import run_cli as daemon_cli
 from swabd.app.locate import add_parser as add_locate
 from swabd.app.locate import run_cli as locate_cli
 from swabd.app.loopback import run_cli as loopback_cli
-from swabd.app.registry import Config, load, load_section
+from swabd.app.registry import Config, load
 from swabd.app.soak import run_cli as soak_cli
 from swabd.app.tactile import add_parser as add_tactile
 from swabd.app.tactile import run_cli as tactile_cli
@@ -181,21 +172,7 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     ctl = sub.add_parser("ctl", help="operator commands to the running daemon")
-    _add_config(ctl)
-    ctl.add_argument("cmd", choices=COMMANDS, help="the command")
-    ctl.add_argument("--reason", help="one line recorded with the command")
-    ctl.add_argument(
-        "--mode",
-        choices=START_MODES,
-        help="start: sampling (default) or compliance (a hand guides the swab; no patient)",
-    )
-    ctl.add_argument("--json", action="store_true", help="print the reply as JSON")
-    ctl.add_argument(
-        "--socket", help="the daemon's control socket (no configuration is read without --config)"
-    )
-    ctl.add_argument(
-        "--yes", action="store_true", help="reset: clear a latched fault without asking"
-    )
+    ctl_cli.add_arguments(ctl)
 
     check = sub.add_parser(
         "check-config",
@@ -217,30 +194,11 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _ctl_client(args: argparse.Namespace) -> ControlClient:
-    """The client ``swabd ctl`` talks through: ``--socket`` alone reads no configuration;
-    else the ``[control]`` section of the configuration found (:func:`find_config`), or, with
-    none installed, the unit's socket."""
-    config = args.config if args.socket else install_paths.find_config(args.config)
-    if config is None:
-        return ControlClient(args.socket or install_paths.SOCKET_PATH, NO_CONFIG_TIMEOUT_S)
-    settings = load_section(config, ControlSettings)  # a client needs no more
-    if args.socket:
-        settings = dataclasses.replace(settings, socket_path=args.socket)
-    return ControlClient.from_settings(settings)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "ctl":
-            if args.mode is not None and args.cmd != "start":
-                print("swabd: ctl: --mode is only for start", file=sys.stderr)
-                return 2
-            ask = input if sys.stdin.isatty() and not args.json else None
-            return ctl_cli(
-                _ctl_client(args), args.cmd, args.reason, args.json, args.mode, args.yes, ask
-            )
+            return ctl_cli.run(args)
         if args.command != "log":  # the log commands read the configuration inside the log
             args.config = install_paths.require_config(args.config)
         if args.command == "check-config":
