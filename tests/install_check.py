@@ -61,8 +61,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from swabd.app.ctl import ControlClient, ControlError, ControlSettings
-from swabd.app.registry import load_section
 from swabd.app.robot_config import rewrite
 
 from . import loopback_checks
@@ -333,21 +331,14 @@ def as_operator(root: Path, config: Path, args: list[str], what: str) -> str:
     return run(cmd, what, 60.0, env=operator_env(root, config), cwd="/")
 
 
-def wait_phase(socket_path: str, phases: tuple[str, ...], timeout_s: float) -> dict[str, Any]:
-    """Poll ``status`` on the socket until the phase is one of ``phases``. In this process:
-    each ``swabd ctl`` run costs a second of CPU (it starts the whole command line), which
-    polled would starve the daemon on a 2-core machine; the operator's commands themselves go
-    through ``swabd ctl``."""
-    client = ControlClient(socket_path, 5.0)
+def wait_phase(root: Path, config: Path, phases: tuple[str, ...], timeout_s: float) -> dict:
+    """``swabd ctl status --json`` as the operator until the phase is one of ``phases``."""
     deadline = time.monotonic() + timeout_s
     while True:
-        try:
-            status = client.request("status")
-        except ControlError as exc:
-            raise InstallCheckError(f"status: {exc}") from None
+        status = json.loads(as_operator(root, config, ["ctl", "status", "--json"], "ctl status"))
         if status.get("phase") in phases or time.monotonic() > deadline:
             return status
-        time.sleep(0.25)
+        time.sleep(0.5)
 
 
 @dataclass
@@ -486,9 +477,10 @@ def check_log(root: Path, unit: Unit, config: Path) -> tuple[Path, str]:
     return log, summary
 
 
-def install_check(root: Path, seed: int = 1) -> list[str]:
-    """Every step; the lines of the report. InstallCheckError (one line) at the first failure."""
-    report: list[str] = []
+def install_check(root: Path, seed: int = 1, report: list[str] | None = None) -> list[str]:
+    """Every step; the lines of the report (appended to ``report`` as they come, so a caller
+    has them after a failure too). InstallCheckError (one line) at the first failure."""
+    report = [] if report is None else report
     install(root, report)
     unit = read_unit(root / UNIT)
     config = Path(staged(root, unit.exec_start[unit.exec_start.index("--config") + 1]))
@@ -512,9 +504,7 @@ def install_check(root: Path, seed: int = 1) -> list[str]:
         )
         daemon = start_daemon(root, unit, report)
         wait_ready(daemon, unit)
-        socket_path = load_section(config, ControlSettings).socket_path
-        wait_phase(socket_path, ("idle", "hold"), 30.0)
-        idle = json.loads(as_operator(root, config, ["ctl", "status", "--json"], "ctl status"))
+        idle = wait_phase(root, config, ("idle", "hold"), 30.0)
         if idle.get("phase") != "idle":
             raise InstallCheckError(
                 f"daemon not idle after start-up: {idle.get('phase')} {idle.get('fault')}"
@@ -522,8 +512,7 @@ def install_check(root: Path, seed: int = 1) -> list[str]:
         for attempt in range(1, ATTEMPTS + 1):
             start = ["ctl", "start", "--reason", f"install check {attempt}"]
             report.append(as_operator(root, config, start, "ctl start").strip())
-            wait_phase(socket_path, ("done", "hold"), SAMPLING_TIMEOUT_S)
-            end = json.loads(as_operator(root, config, ["ctl", "status", "--json"], "ctl status"))
+            end = wait_phase(root, config, ("done", "hold"), SAMPLING_TIMEOUT_S)
             if end.get("phase") == "done":
                 break
             report.append(f"sampling {attempt}: {end.get('phase')}: {end.get('fault')}")
@@ -598,15 +587,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"install-check: cannot run here: {why}", file=sys.stderr)
         return 2
     root = make_root()
+    report: list[str] = []
     try:
-        for line in install_check(root, args.seed):
-            print(line)
+        install_check(root, args.seed, report)
     except (InstallCheckError, subprocess.TimeoutExpired, OSError) as exc:
+        print("\n".join(report))
         print(f"install-check: FAILED: {exc} (staged root {root})", file=sys.stderr)
         return 1
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
+    print("\n".join(report))
     print(f"install-check: ok{f' (staged root {root})' if args.keep else ''}")
     return 0
 

@@ -29,10 +29,11 @@ WHY = install_check.missing_prerequisite()
 @pytest.mark.skipif(bool(WHY), reason=WHY or "runs")
 def test_install_as_written_then_a_sampling_under_the_units_settings() -> None:
     root = install_check.make_root()
+    report: list[str] = []
     try:
-        report = install_check.install_check(root)
+        install_check.install_check(root, 1, report)
     except install_check.InstallCheckError as exc:
-        pytest.fail(f"install check: {exc}")
+        pytest.fail(f"install check: {exc}\n" + "\n".join(report))
     finally:
         shutil.rmtree(root, ignore_errors=True)
     text = "\n".join(report)
