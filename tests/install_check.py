@@ -117,6 +117,8 @@ class Unit:
     rtprio: str
     memlock: str
     no_new_privileges: bool
+    restart_s: float
+    start_limit_burst: int
 
 
 def _seconds(text: str) -> float:
@@ -147,6 +149,10 @@ def read_unit(path: Path) -> Unit:
         rtprio=s.get("LimitRTPRIO", ""),
         memlock=s.get("LimitMEMLOCK", ""),
         no_new_privileges=s.get("NoNewPrivileges", "no") == "yes",
+        restart_s=_seconds(s.get("RestartSec", "100ms"))
+        if s.get("Restart") == "on-failure"
+        else -1,
+        start_limit_burst=int(parser["Unit"].get("StartLimitBurst", "5")),
     )
 
 
@@ -383,10 +389,11 @@ def limit_options(unit: Unit, notes: list[str]) -> list[str]:
     return options
 
 
-def start_daemon(root: Path, unit: Unit, notes: list[str]) -> Daemon:
+def start_daemon(root: Path, unit: Unit, notes: list[str], number: int = 1) -> Daemon:
+    """The ``number``-th start of the unit (a restart gets its own notify socket, journal)."""
     run_dir = root / "run" / "systemd"
-    run_dir.mkdir(mode=0o755, parents=True)
-    notify = NotifySocket(run_dir / "notify", unit.watchdog_s)
+    run_dir.mkdir(mode=0o755, parents=True, exist_ok=True)
+    notify = NotifySocket(run_dir / f"notify{number}", unit.watchdog_s)
     user = pwd.getpwnam(unit.user)
     env = {
         "PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
@@ -399,12 +406,12 @@ def start_daemon(root: Path, unit: Unit, notes: list[str]) -> Daemon:
         "NOTIFY_SOCKET": str(notify.path),
         "WATCHDOG_USEC": str(round(unit.watchdog_s * 1e6)),
     }
-    limits = ["prlimit", *limit_options(unit, notes)]
+    limits = ["prlimit", *limit_options(unit, notes if number == 1 else [])]
     drop = credentials(unit)
     exec_start = [staged(root, arg) for arg in unit.exec_start]
     journal = root / "journal"
-    journal.mkdir(mode=0o700)
-    out, err = journal / "swabd.out", journal / "swabd.err"
+    journal.mkdir(mode=0o700, exist_ok=True)
+    out, err = journal / f"swabd{number}.out", journal / f"swabd{number}.err"
     with out.open("wb") as stdout, err.open("wb") as stderr:
         proc = subprocess.Popen(
             [*limits, "--", *drop, "--", *exec_start],
@@ -456,25 +463,62 @@ def stop_daemon(daemon: Daemon, unit: Unit) -> tuple[int, float | None]:
     return code, None if stopping is None else stopping - sent
 
 
-def check_log(root: Path, unit: Unit, config: Path) -> tuple[Path, str]:
-    logs = sorted((root / "var" / "log" / "swabd").glob("*.mcap"))
-    if len(logs) != 1:
-        raise InstallCheckError(f"{root}/var/log/swabd: {len(logs)} MCAP logs, expected 1")
-    log = logs[0]
-    st = log.stat()
-    if (
-        pwd.getpwuid(st.st_uid).pw_name != unit.user
-        or grp.getgrgid(st.st_gid).gr_name != unit.group
-    ):
-        raise InstallCheckError(
-            f"{log}: owned by {st.st_uid}:{st.st_gid}, not {unit.user}:{unit.group}"
-        )
-    if st.st_mode & ~unit.umask & 0o777 != st.st_mode & 0o777:
-        raise InstallCheckError(
-            f"{log}: mode {stat.S_IMODE(st.st_mode):o} not within UMask={unit.umask:04o}"
-        )
+def check_log(root: Path, unit: Unit, config: Path, daemon: Daemon) -> tuple[Path, str]:
+    """The last run's log (its ``ready; log PATH`` line) is in the log directory and finished;
+    every log there (a killed run's recovered one too) is the unit user's, within its umask.
+    The summary ``swabd log info`` prints for it, run by the operator."""
+    log_dir = root / "var" / "log" / "swabd"
+    named = ""
+    with contextlib.suppress(OSError):
+        for line in daemon.out.read_text().splitlines():
+            if line.startswith("ready; log "):
+                named = line.split("ready; log ", 1)[1].strip()
+    log = Path(named)
+    if not named or log.parent != log_dir or not log.is_file():
+        raise InstallCheckError(f"the daemon's log {named!r} is not a file in {log_dir}")
+    for path in sorted(log_dir.iterdir()):
+        st = path.stat()
+        owner = (pwd.getpwuid(st.st_uid).pw_name, grp.getgrgid(st.st_gid).gr_name)
+        if owner != (unit.user, unit.group):
+            raise InstallCheckError(f"{path}: owned by {owner}, not {unit.user}:{unit.group}")
+        if st.st_mode & unit.umask & 0o777:
+            raise InstallCheckError(
+                f"{path}: mode {stat.S_IMODE(st.st_mode):o} not within UMask={unit.umask:04o}"
+            )
+    facts = json.loads(
+        as_operator(root, config, ["log", "info", "--json", str(log)], "log info").splitlines()[-1]
+    )
+    if facts.get("status") != "finished":
+        raise InstallCheckError(f"{log}: {facts.get('status')}, not finished")
     summary = as_operator(root, config, ["log", "info", str(log)], "swabd log info")
     return log, summary
+
+
+def sample(root: Path, config: Path, report: list[str]) -> dict[str, Any]:
+    """One sampling to DONE through ``swabd ctl`` as the operator; its last status. A latch
+    the previous run left (a restart after a watchdog kill) and a sampling a stall of this
+    shared machine ended in HOLD (a stall's fault code only) are cleared with ``swabd ctl
+    reset`` and the sampling is tried again, at most :data:`ATTEMPTS` times."""
+    status = wait_phase(root, config, ("idle", "hold"), 30.0)
+    for attempt in range(1, ATTEMPTS + 1):
+        if status.get("phase") == "hold":
+            report.append(f"hold: {status.get('fault')}")
+            restart = status.get("fault_code") == "restart"
+            if not restart and status.get("fault_code") not in STALL_CODES:
+                raise InstallCheckError(f"hold: {status.get('fault')}")
+            reason = "after a restart" if restart else "after a stall of this machine"
+            reset = ["ctl", "reset", "--yes", "--reason", f"install check: {reason}"]
+            report += as_operator(root, config, reset, "ctl reset").strip().splitlines()
+            status = wait_phase(root, config, ("idle",), 30.0)
+        if status.get("phase") != "idle":
+            raise InstallCheckError(f"not idle: {status.get('phase')} {status.get('fault')}")
+        start = ["ctl", "start", "--reason", f"install check {attempt}"]
+        report.append(as_operator(root, config, start, "ctl start").strip())
+        status = wait_phase(root, config, ("done", "hold"), SAMPLING_TIMEOUT_S)
+        if status.get("phase") == "done":
+            return status
+        report.append(f"sampling {attempt}: {status.get('phase')}: {status.get('fault')}")
+    raise InstallCheckError(f"the sampling ended in {status.get('phase')}: {status.get('fault')}")
 
 
 def install_check(root: Path, seed: int = 1, report: list[str] | None = None) -> list[str]:
@@ -502,27 +546,33 @@ def install_check(root: Path, seed: int = 1, report: list[str] | None = None) ->
                 cwd="/",
             ).strip()
         )
-        daemon = start_daemon(root, unit, report)
-        wait_ready(daemon, unit)
-        idle = wait_phase(root, config, ("idle", "hold"), 30.0)
-        if idle.get("phase") != "idle":
-            raise InstallCheckError(
-                f"daemon not idle after start-up: {idle.get('phase')} {idle.get('fault')}"
-            )
-        for attempt in range(1, ATTEMPTS + 1):
-            start = ["ctl", "start", "--reason", f"install check {attempt}"]
-            report.append(as_operator(root, config, start, "ctl start").strip())
-            end = wait_phase(root, config, ("done", "hold"), SAMPLING_TIMEOUT_S)
-            if end.get("phase") == "done":
+        end: dict[str, Any] = {}
+        for start_number in range(1, unit.start_limit_burst + 1):
+            daemon = start_daemon(root, unit, report, start_number)
+            try:
+                wait_ready(daemon, unit)
+                end = sample(root, config, report)
                 break
-            report.append(f"sampling {attempt}: {end.get('phase')}: {end.get('fault')}")
-            if end.get("fault_code") not in STALL_CODES or attempt == ATTEMPTS:
-                raise InstallCheckError(
-                    f"the sampling ended in {end.get('phase')}: {end.get('fault')}"
+            except InstallCheckError as exc:
+                killed = daemon.notify.seen.watchdog_killed
+                if killed:  # SIGABRT was sent: let it die before looking at it
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        daemon.proc.wait(10.0)
+                daemon.notify.close()
+                if daemon.proc.poll() is None or unit.restart_s < 0:
+                    raise
+                why = f"killed by the watchdog ({killed})" if killed else "exited"
+                report.append(
+                    f"start {start_number}: the daemon {why}, exit {daemon.proc.returncode} "
+                    f"({exc}); Restart=on-failure: started again after RestartSec="
+                    f"{unit.restart_s:g}s"
                 )
-            # this shared machine stalled and the supervisor reacted: the operator's reset
-            reset = ["ctl", "reset", "--yes", "--reason", "install check: after a stall"]
-            report += as_operator(root, config, reset, "ctl reset").strip().splitlines()
+                if start_number == unit.start_limit_burst:
+                    raise InstallCheckError(
+                        f"StartLimitBurst={unit.start_limit_burst} reached: {report[-1]}"
+                    ) from None
+                time.sleep(unit.restart_s)
+        assert daemon is not None
         loop = end.get("loop") or {}
         report.append(
             f"sampling: done; {loop.get('cycles')} cycles, {loop.get('missed_deadlines')} "
@@ -541,7 +591,7 @@ def install_check(root: Path, seed: int = 1, report: list[str] | None = None) ->
             f"WatchdogSec={unit.watchdog_s:g}s), STOPPING=1 {stopping_s * 1e3:.0f} ms after "
             f"SIGTERM, exit {code}"
         )
-        log, summary = check_log(root, unit, config)
+        log, summary = check_log(root, unit, config, daemon)
         report.append(f"log: {log} (owner {unit.user}:{unit.group})")
         report += summary.rstrip().splitlines()
     except InstallCheckError as exc:
