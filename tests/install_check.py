@@ -61,7 +61,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from swabd.app.ctl import ControlClient, ControlError
+from swabd.app.ctl_cli import ClientSections
 from swabd.app.robot_config import rewrite
+from swabd.core.config import load
 
 from . import loopback_checks
 
@@ -338,13 +341,21 @@ def as_operator(root: Path, config: Path, args: list[str], what: str) -> str:
 
 
 def wait_phase(root: Path, config: Path, phases: tuple[str, ...], timeout_s: float) -> dict:
-    """``swabd ctl status --json`` as the operator until the phase is one of ``phases``."""
+    """Poll the daemon's status until the phase is one of ``phases``, then ``swabd ctl status
+    --json`` as the operator: its reply is returned. The polls go through the socket from this
+    process (root): even at 0.17 s of CPU a ``swabd ctl`` run, polling with it would take a
+    third of a core from the daemon under test on a loaded 2-core machine."""
+    client = ControlClient(load(config, ClientSections, None).control.socket_path, 5.0)
     deadline = time.monotonic() + timeout_s
-    while True:
-        status = json.loads(as_operator(root, config, ["ctl", "status", "--json"], "ctl status"))
-        if status.get("phase") in phases or time.monotonic() > deadline:
-            return status
-        time.sleep(0.5)
+    while time.monotonic() < deadline:
+        try:
+            phase = client.request("status").get("phase")
+        except ControlError as exc:
+            raise InstallCheckError(f"status: {exc}") from None
+        if phase in phases:
+            break
+        time.sleep(0.25)
+    return json.loads(as_operator(root, config, ["ctl", "status", "--json"], "ctl status"))
 
 
 @dataclass
@@ -502,7 +513,8 @@ def sample(root: Path, config: Path, report: list[str]) -> dict[str, Any]:
     status = wait_phase(root, config, ("idle", "hold"), 30.0)
     for attempt in range(1, ATTEMPTS + 1):
         if status.get("phase") == "hold":
-            report.append(f"hold: {status.get('fault')}")
+            if attempt == 1:  # the latch a previous run left (else: reported below)
+                report.append(f"hold at start-up: {status.get('fault')}")
             restart = status.get("fault_code") == "restart"
             if not restart and status.get("fault_code") not in STALL_CODES:
                 raise InstallCheckError(f"hold: {status.get('fault')}")
