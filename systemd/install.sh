@@ -20,7 +20,7 @@
 #     /var/log/swabd, /run/swabd (swabd:swabd 0750; on the robot systemd creates the last
 #     three again at every start: StateDirectory=, LogsDirectory=, RuntimeDirectory=)
 #  4. /etc/swabd/config.toml from config.toml with the installed paths (swabd.app.robot_config)
-#  5. the calibration files config.toml names, into /var/lib/swabd/calibration
+#  5. the calibration files the configuration names (/var/lib/swabd/calibration/...)
 #  6. `swabd check-config --skip-devices`: every file the configuration names opens and is valid
 #  7. the unit /etc/systemd/system/swabd.service, systemctl daemon-reload
 set -euo pipefail
@@ -87,14 +87,17 @@ else
     say "4. $CONFIG kept"
 fi
 
-# 5. calibration files (kept if they exist: `swabd calibrate` on the robot replaces them)
-for name in force.json reference.npz grip.json; do
-    target="$ROOT/var/lib/swabd/calibration/$name"
+# 5. calibration files where the configuration names them (kept if they exist: `swabd
+#    calibrate` on the robot replaces them); the repository's file of the same name
+targets="$("$VENV/bin/python" -m swabd.app.robot_config calibration-files "$CONFIG")"
+while read -r target; do
+    [[ -n "$target" ]] || continue
     if [[ ! -e "$target" ]]; then
-        install -m 0640 -o swabd -g swabd "$SRC/calibration/$name" "$target"
+        install -d -m 0750 -o swabd -g swabd "$(dirname "$target")"
+        install -m 0640 -o swabd -g swabd "$SRC/calibration/$(basename "$target")" "$target"
     fi
-done
-say "5. calibration in $ROOT/var/lib/swabd/calibration"
+done <<< "$targets"
+say "5. calibration: $(echo $targets)"
 
 # 6. every file the configuration names opens (the devices are checked once they are set)
 runuser -u swabd -- "$VENV/bin/swabd" check-config --config "$CONFIG" --skip-devices

@@ -11,6 +11,9 @@ an integrator edits in step 5; the install check points them at ``swabd sim-serv
 Only ``key = "string"`` lines are rewritten, inside their own ``[section]``; a key that is not
 there exactly once is one line naming it (exit 2). DEST is then loaded like any configuration
 and each rewritten key read back, so a file this writes always loads.
+
+``python -m swabd.app.robot_config calibration-files CONFIG`` prints the calibration files
+CONFIG names, one per line, absolute: where ``install.sh`` puts the repository's.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from pathlib import Path
 
 from swabd.app.install_paths import ROBOT_PATHS
 from swabd.app.registry import load
+from swabd.calibration.files import force_file, grip_file, reference_file
 from swabd.core.config import ConfigError
 
 _SECTION = re.compile(r"^\s*\[([^\[\]]+)\]\s*(#.*)?$")
@@ -108,13 +112,36 @@ def write_robot_config(src: str | Path, dest: str | Path, values: Mapping[str, s
         tmp.unlink(missing_ok=True)
 
 
+def calibration_files(config_path: str | Path) -> list[Path]:
+    """The calibration files the configuration at ``config_path`` names (force, then the
+    bare-film reference and the grip calibration where configured), where the daemon will
+    look for them: what ``install.sh`` fills from the repository's calibration/."""
+    config = load(config_path)
+    named = (force_file(config), reference_file(config), grip_file(config))
+    return [path for path in named if path is not None]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    if args_in[:1] == ["calibration-files"]:  # install.sh: where to put the calibration
+        if len(args_in) != 2:
+            print(
+                "usage: python -m swabd.app.robot_config calibration-files CONFIG", file=sys.stderr
+            )
+            return 2
+        try:
+            paths = calibration_files(args_in[1])
+        except ConfigError as exc:
+            print(f"swabd: {exc}", file=sys.stderr)
+            return 2
+        print("\n".join(str(path) for path in paths))
+        return 0
     parser = argparse.ArgumentParser(prog="python -m swabd.app.robot_config", description=__doc__)
     parser.add_argument("src", help="the repository's config.toml")
     parser.add_argument("dest", help="the robot's configuration to write")
     parser.add_argument("--root", default="", help="prefix of a staged install (default: none)")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    args = parser.parse_args(argv)
+    args = parser.parse_args(args_in)
     try:
         write_robot_config(args.src, args.dest, robot_values(args.root, _assignments(args.set)))
     except ConfigError as exc:
