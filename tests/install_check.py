@@ -207,17 +207,30 @@ class NotifySocket:
         self._sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         while not self._stop.is_set():
             try:
-                data, ancillary, _, _ = self._sock.recvmsg(4096, 64)
+                self._receive(self._sock.recvmsg(4096, 64))
             except TimeoutError:
-                self._enforce(time.time())  # the queue is empty: nothing sent since
-                continue
-            arrived = time.time()
-            for level, kind, value in ancillary:
-                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
-                    seconds, nanoseconds = struct.unpack("qq", value[:16])
-                    arrived = seconds + nanoseconds * 1e-9
-            for line in data.decode("utf-8", "replace").splitlines():
-                self._note(arrived, line)
+                # the time of the check first, then whatever arrived before it (this thread
+                # may have been descheduled since the timeout): only then is a gap a gap
+                now = time.time()
+                self._drain()
+                self._enforce(now)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                self._receive(self._sock.recvmsg(4096, 64, socket.MSG_DONTWAIT))
+            except (BlockingIOError, TimeoutError):
+                return
+
+    def _receive(self, message: tuple[bytes, list[tuple[int, int, bytes]], int, Any]) -> None:
+        data, ancillary, _, _ = message
+        arrived = time.time()
+        for level, kind, value in ancillary:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
+                seconds, nanoseconds = struct.unpack("qq", value[:16])
+                arrived = seconds + nanoseconds * 1e-9
+        for line in data.decode("utf-8", "replace").splitlines():
+            self._note(arrived, line)
 
     def _note(self, now: float, line: str) -> None:
         seen = self.seen
