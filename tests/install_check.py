@@ -538,7 +538,15 @@ def sample(root: Path, config: Path, report: list[str]) -> dict[str, Any]:
         if status.get("phase") != "idle":
             raise InstallCheckError(f"not idle: {status.get('phase')} {status.get('fault')}")
         start = ["ctl", "start", "--reason", f"install check {attempt}"]
-        report.append(as_operator(root, config, start, "ctl start").strip())
+        try:
+            report.append(as_operator(root, config, start, "ctl start").strip())
+        except InstallCheckError as exc:  # refused: e.g. a link a stall made stale just now
+            report.append(f"sampling {attempt}: {exc}")
+            if "exit 1" not in str(exc) or attempt == ATTEMPTS:
+                raise
+            time.sleep(1.0)
+            status = wait_phase(root, config, ("idle", "hold"), 30.0)
+            continue
         status = wait_phase(root, config, ("done", "hold"), SAMPLING_TIMEOUT_S)
         if status.get("phase") == "done":
             return status
