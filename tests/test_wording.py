@@ -89,6 +89,8 @@ def test_deadline_misses_name_the_longest_stall() -> None:
         "resumed_retracts": 0,
         "stop": None,
         "trace_complete": True,
+        "pumps": "emulator",
+        "pressures": {},
     }
     line = next(x for x in extra_lines(result) if x.startswith("deadline misses"))
     assert line.endswith("(max 3 in a row; longest stall 31.2 ms: the latest cycle start)")
