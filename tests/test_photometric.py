@@ -48,16 +48,14 @@ def _clean(s: RendererSettings, **photometric) -> RendererSettings:
     )
 
 
-def test_the_config_selects_either_model() -> None:
-    """The shipped grey model and the photometric one (the device's RGB-lit film) both build
-    from the shipped [sim.renderer] (grey stays the default until the loopback sampling holds on
-    the photometric film: docs/calibration.md)."""
+def test_the_config_ships_the_photometric_model_and_grey_stays_selectable() -> None:
+    """The device's film is RGB-lit: the shipped simulator draws it so; "grey" still works."""
     raw = _raw()
     s = parse_section(RendererSettings, raw, "sim.renderer")
-    assert s.model == "grey"
-    assert isinstance(make_renderer(s, np.random.default_rng(0)), TactileRenderer)
-    photometric = dataclasses.replace(s, model="photometric")
-    assert isinstance(make_renderer(photometric, np.random.default_rng(0)), PhotometricRenderer)
+    assert s.model == "photometric"
+    assert isinstance(make_renderer(s, np.random.default_rng(0)), PhotometricRenderer)
+    grey = dataclasses.replace(s, model="grey")
+    assert isinstance(make_renderer(grey, np.random.default_rng(0)), TactileRenderer)
 
 
 def test_make_renderer_selects_the_photometric_model(settings: RendererSettings) -> None:

@@ -433,16 +433,15 @@ def test_record_with_the_pumps_holds_the_vacuum(config, tmp_path: Path) -> None:
 
 
 def test_rendered_not_contacts_stay_not_contacts(config, tmp_path: Path) -> None:
-    """`swabd tactile render --not-contacts` on the photometric (RGB-lit) film: the reference,
-    its noisy copies and the lighting changes, each labelled no contact; the colour extractor
-    reports none of them CONTACT, and the lighting jump beyond gain_max_change_fraction
-    INVALID."""
-    renderer = dataclasses.replace(config.sim.renderer, model="photometric", noise_bank_size=2)
-    tactile = dataclasses.replace(config.tactile, extractor="colour")
+    """`swabd tactile render --not-contacts` on the shipped (photometric) film: the reference,
+    its noisy copies and the lighting changes, each labelled no contact; the shipped (colour)
+    extractor reports none of them CONTACT, and the lighting jump beyond
+    gain_max_change_fraction INVALID."""
+    renderer = dataclasses.replace(config.sim.renderer, noise_bank_size=2)
     frames = len(NOT_CONTACTS)
     dataset = render_dataset(
         tmp_path / "nc",
-        tactile,
+        config.tactile,
         renderer,
         frames=frames,
         seed=3,
@@ -455,7 +454,7 @@ def test_rendered_not_contacts_stay_not_contacts(config, tmp_path: Path) -> None
     kinds = [image.source["not_contact"] for image in dataset.images]
     assert all(image.label is None for image in dataset.images)
     assert kinds[0] == "reference" and "lighting gain 0.6" in kinds and len(set(kinds)) == frames
-    result = evaluate(dataset, tactile, "")
+    result = evaluate(dataset, config.tactile, "")
     colour = result["methods"]["colour"]
     assert colour["false_contacts"] == 0
     assert colour["invalid_reasons"].get("lighting changed", 0) >= 1
