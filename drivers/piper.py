@@ -68,6 +68,7 @@ from collections.abc import Callable
 import can
 import numpy as np
 
+from drivers.feedback_clock import FeedbackClock
 from protocols import piper as pp
 from protocols.slcan import ChunkedSlcanBus
 from swabd.core.config import ConfigError, param, settings_class
@@ -103,6 +104,12 @@ class PiperSettings:
     velocity_filter_time_constant_s: float = param("low-pass of the velocity", min=0.0, max=1.0)
     velocity_window_s: float = param(
         "the velocity's finite difference spans at least this", min=0.0, max=0.05
+    )
+    feedback_period_s: float = param(
+        "the arm samples its end pose every this (its own clock)", min=1e-3, max=0.1
+    )
+    feedback_clock_gain: float = param(
+        "the pose clock's step toward a late reception", min=1e-3, max=1.0
     )
     command_rate_hz: float = param("rate of command_velocity calls", min=1.0, max=1000.0)
     move_mode: str = param("MOVE mode for end-pose targets", choices=("p", "l", "cpv"))
@@ -270,6 +277,11 @@ class PiperArm(DeviceBase):
             maxlen=16
         )
         self._velocity = np.zeros(3)
+        # the poses' sample times, recovered from their receptions (drivers/feedback_clock.py):
+        # the velocity's differences use them; a gap beyond the feedback timeout is a gap
+        self._pose_clock = FeedbackClock(
+            settings.feedback_period_s, settings.feedback_clock_gain, settings.feedback_timeout_s
+        )
         # command side (cycle thread only)
         self._move_mode = _MOVE_MODES[settings.move_mode]
         # 0x151 leads every target and never changes (a bus copies what it sends)
@@ -748,6 +760,7 @@ class PiperArm(DeviceBase):
 
     def _drop_partial(self) -> None:
         self._partial_next = 0
+        self._pose_clock.skip()
         with self._lock:
             self._counts["poses_dropped"] += 1
 
@@ -755,26 +768,29 @@ class PiperArm(DeviceBase):
         if euler != self._rotvec_of[0]:
             self._rotvec_of = (euler, matrix_to_rotvec(np.array(pp.euler_to_matrix(*euler))))
         rotvec = self._rotvec_of[1].copy()
-        # Finite difference over at least velocity_window_s: the poses carry host receive
-        # times, and frames read in one chunk (slcan) or delayed by the scheduler arrive
-        # bunched, so a difference of successive poses spiked (40 -> 103 mm/s at a steady 60).
+        # Finite difference over at least velocity_window_s of the poses' recovered sample
+        # times: frames read in one chunk (slcan) or delayed by the scheduler or the GIL
+        # arrive bunched, so a difference of successive receptions spiked (40 -> 103 mm/s at a
+        # steady 60) and one over the window still swung 49-81 mm/s at a steady 59.
+        # (The state keeps the reception as its capture time: freshness counts from it.)
+        sample_s = self._pose_clock.sample_time(t)
         recent = self._recent_poses
         base = None
         window_s = self.s.velocity_window_s
         for old in reversed(recent):  # newest first: the newest one still a window back
-            if t - old[0] >= window_s:
+            if sample_s - old[0] >= window_s:
                 base = old
                 break
-        if recent and t > recent[-1][0]:
-            previous_t = recent[-1][0]
+        if recent and sample_s > recent[-1][0]:
+            previous_s = recent[-1][0]
             if base is not None:
-                raw = (position - base[1]) / (t - base[0])
+                raw = (position - base[1]) / (sample_s - base[0])
                 tau = self.s.velocity_filter_time_constant_s
-                dt = t - previous_t
+                dt = sample_s - previous_s
                 alpha = 1.0 if tau <= 0.0 else 1.0 - math.exp(-dt / tau)
                 self._velocity = self._velocity + alpha * (raw - self._velocity)
-        if not recent or t > recent[-1][0]:
-            recent.append((t, position))
+        if not recent or sample_s > recent[-1][0]:
+            recent.append((sample_s, position))
         self._state = ArmState(
             position_m=position,
             rotvec_rad=rotvec,

@@ -52,6 +52,10 @@ from .dynamics import ArmModel
 from .piper_controller import PiperController
 from .settings import ArmSettings
 
+#: a feedback tick's pose is extrapolated from the model's by at most this, s (5 periods: the
+#: thread skips ticks beyond that, see ``_run``)
+_MAX_EXTRAPOLATION_S = 0.025
+
 
 class PiperEmulator:
     """The Piper's controller on ``bus``; ``start()`` / ``stop()`` the real-time thread."""
@@ -68,6 +72,7 @@ class PiperEmulator:
         lock: threading.Lock | threading.RLock | None = None,
         model_time: Callable[[], float] | None = None,
         on_late: Callable[[float, float], None] | None = None,
+        world_clock: Callable[[float], float] | None = None,
     ) -> None:
         """``tcp_limits``: the arm's TCP speed and acceleration limits at speed_percent 100
         ([arm] tcp_max_speed_mps, tcp_max_accel_mps2). ``on_late(monotonic_s, late_s)``: called
@@ -77,7 +82,10 @@ class PiperEmulator:
         EXTERNAL ``ArmModel`` (e.g. ``SimWorld.arm``) that its owner steps; commands are then
         queued at ``model_time()`` (the owner's clock, called with ``lock`` held, so it must not
         take ``lock`` itself) and the emulator never integrates the model. ``lock``: the lock
-        the owner holds while stepping the model."""
+        the owner holds while stepping the model. ``world_clock(monotonic_s)``: the owner's
+        time at a monotonic time; with it a feedback tick reports the pose at its scheduled
+        time (extrapolated from the model's by the model's velocity), as the Piper samples
+        on its own clock, however late this thread or the owner's stepping ran."""
         if (model is None) != (model_time is None):
             raise ValueError("PiperEmulator: model and model_time go together")
         self.s = settings
@@ -86,6 +94,7 @@ class PiperEmulator:
             settings, model if model is not None else ArmModel(settings), tcp_limits
         )
         self._model_time = model_time
+        self._world_clock = world_clock
         self._on_late = on_late
         self._substep_s = physics_dt_s  # integrating a model of its own (``model`` None)
         self._rng = np.random.default_rng(seed)
@@ -177,7 +186,7 @@ class PiperEmulator:
                     self._on_late(now + self._t0, late_s)
                 with self._lock:
                     self._advance(now)
-                    frames = self._feedback_frames()
+                    frames = self._feedback_frames(next_feedback + self._t0)
                 for frame in frames:
                     self._send(frame)
                 tick += 1
@@ -205,9 +214,18 @@ class PiperEmulator:
             self._sends["send_errors"] += 1
 
     # --- frames --------------------------------------------------------------------------
-    def _feedback_frames(self) -> list[can.Message]:
+    def _feedback_frames(self, tick_monotonic_s: float) -> list[can.Message]:
         noise = self.s.feedback_position_noise_m
-        p = self.model.position
+        p = list(self.model.position)
+        if self._world_clock is not None and self._model_time is not None:
+            # The pose at the tick's scheduled time, not wherever the owner's stepping (every
+            # [sim.serve] world_step_s, later under load) or this thread's lateness left it:
+            # the Piper samples on its own clock. Extrapolated by at most _MAX_EXTRAPOLATION_S
+            # (the error is ~accel * dt^2 / 2: 12 um at 1 m/s^2 and 5 ms).
+            dt = self._world_clock(tick_monotonic_s) - self._model_time()
+            dt = min(max(dt, -_MAX_EXTRAPOLATION_S), _MAX_EXTRAPOLATION_S)
+            v = self.model.velocity
+            p = [p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt]
         if noise > 0.0:
             n = self._rng.normal(0.0, noise, 3)
             p = [p[0] + float(n[0]), p[1] + float(n[1]), p[2] + float(n[2])]

@@ -582,6 +582,7 @@ def start_serve(
             lock=lock,
             model_time=model_time,
             on_late=arm_late.append,
+            world_clock=runner.world_time,
         )
         closers.append(piper.stop)
         camera = _Camera(world, lock, renderer)
