@@ -70,6 +70,30 @@ class _PhotoFilm:
     light_dir: np.ndarray  # K x 3 float32: unit vectors towards each strip
     half_dir: np.ndarray  # K x 3 float32: Blinn half vectors (view along +z)
     light_weight: np.ndarray  # H x W x K float32: each strip's colour weight over the film
+    vig_alpha3: np.ndarray  # H x W x 3 float32: vig_alpha in every channel (no broadcast)
+    on_film: np.ndarray  # H x W float32: 1 where vig_alpha != 0, else 0
+    u_row: np.ndarray  # 1 x W float32: pixel u coordinates
+    v_col: np.ndarray  # H x 1 float32: pixel v coordinates
+
+
+@dataclass(frozen=True, eq=False)
+class _Patch:
+    """The film's constants over one patch box (contiguous copies: the box stays the same for
+    many frames, as the contact moves less than a block, and small arrays stay in cache)."""
+
+    u: np.ndarray  # 1 x cols float32 pixel u
+    v: np.ndarray  # rows x 1 float32 pixel v
+    slope_u: np.ndarray  # 1 x cols: film_rim_slope / R (u - u_c), the dome's slope along u
+    slope_v: np.ndarray  # rows x 1: the same along v
+    light_weight: np.ndarray  # rows x cols x K
+    vig_alpha3: np.ndarray  # rows x cols x 3
+    housing: np.ndarray  # rows x cols x 3
+    on_film: np.ndarray  # rows x cols
+    ambient: np.ndarray  # rows x cols x 3: ambient_bgr in every pixel
+
+
+#: patch boxes whose constants a renderer keeps (the contact's box and its neighbours)
+PATCH_CACHE_SIZE = 16
 
 
 def _lights(p: PhotometricSettings) -> tuple[np.ndarray, np.ndarray]:
@@ -97,10 +121,12 @@ def _shade(
     weight: np.ndarray,
     light: np.ndarray,
     half: np.ndarray,
+    ambient: np.ndarray | None = None,
 ) -> np.ndarray:
     """BGR radiance (rows x cols x 3, float32) of a surface with slopes (hx, hy) (rows x cols),
     lit by the strips with colour weights ``weight`` (rows x cols x K): one matrix product per
-    term (every strip at once)."""
+    term (every strip at once). ``ambient``: ``ambient_bgr`` already spread over rows x cols x 3
+    (the same sums as the broadcast, without numpy's slow 3-element inner loop)."""
     rows, cols = hx.shape
     norm = cv2.magnitude(cv2.magnitude(hx, hy), np.ones_like(hx))
     inv = np.reciprocal(norm)
@@ -114,21 +140,26 @@ def _shade(
     else:
         lam = cv2.transform(normal, light).reshape(-1, k)
         spec = cv2.transform(normal, half).reshape(-1, k) if p.specular_fraction > 0.0 else None
-    np.maximum(lam, 0.0, out=lam)
+    # max(x, 0): OpenCV's is ~5x faster than numpy's here and the same (no NaN in a frame)
+    cv2.max(lam, 0.0, dst=lam)
     if spec is not None:
-        np.maximum(spec, 0.0, out=spec)
+        cv2.max(spec, 0.0, dst=spec)
         spec = cv2.pow(spec, p.specular_exponent)
         spec *= np.float32(p.specular_fraction)
         lam += spec
-    lam *= weight.reshape(-1, k)
+    lam = lam.reshape(rows, cols, k)
+    lam *= weight
     if k == 1:
         out = lam * colours
     elif k <= 4:
-        out = cv2.transform(lam.reshape(rows, cols, k), colours.T.copy()).reshape(-1, 3)
+        out = cv2.transform(lam, colours.T.copy())
     else:
-        out = lam @ colours
-    out += np.asarray(p.ambient_bgr, np.float32)
-    return out.reshape(rows, cols, 3)
+        out = (lam.reshape(-1, k) @ colours).reshape(rows, cols, 3)
+    if ambient is None:
+        out += np.asarray(p.ambient_bgr, np.float32)
+    else:
+        out += ambient
+    return out
 
 
 @functools.lru_cache(maxsize=8)
@@ -160,8 +191,28 @@ def _photo_film(s: RendererSettings) -> _PhotoFilm:
     vig_alpha = (vig * alpha).astype(np.float32)
     housing = ((1.0 - alpha)[..., None] * np.asarray(s.housing_bgr, np.float32)).astype(np.float32)
     background = film * vig_alpha[..., None] + housing
-    out = _PhotoFilm(background, vig_alpha, housing, light, half, weight)
-    for array in (out.background, out.vig_alpha, out.housing, out.light_weight):
+    out = _PhotoFilm(
+        background,
+        vig_alpha,
+        housing,
+        light,
+        half,
+        weight,
+        cv2.merge((vig_alpha, vig_alpha, vig_alpha)),
+        (vig_alpha != 0.0).astype(np.float32),
+        u[:1].copy(),
+        v[:, :1].copy(),
+    )
+    for array in (
+        out.background,
+        out.vig_alpha,
+        out.housing,
+        out.light_weight,
+        out.vig_alpha3,
+        out.on_film,
+        out.u_row,
+        out.v_col,
+    ):
         array.flags.writeable = False
     return out
 
@@ -200,28 +251,40 @@ class PhotometricRenderer:
         )
         bank = [self._camera(film.background, 1.0, 0.0) for _ in range(s.noise_bank_size)]
         self._background = DriftingBackground(settings, bank, rng)
+        self._patches: dict[tuple[int, int, int, int], _Patch] = {}
         self._rear: RearEnd | None = None
         self._previous: tuple[BlobTruth, float] | None = None
         self._truth: BlobTruth | None = None
 
     # -- the camera --------------------------------------------------------------------------
-    def _camera(self, radiance: np.ndarray, gain: float, offset: float) -> np.ndarray:
-        """Sensor (gain, shot and read noise, 8-bit) then MJPEG: uint8 BGR."""
+    def _camera(
+        self, radiance: np.ndarray, gain: float, offset: float, in_place: bool = False
+    ) -> np.ndarray:
+        """Sensor (gain, shot and read noise, 8-bit) then MJPEG: uint8 BGR. ``in_place``: the
+        radiance array is the caller's scratch and is overwritten."""
         s, p = self.settings, self.settings.photometric
-        signal = radiance * np.float32(gain) + np.float32(offset)
-        np.maximum(signal, 0.0, out=signal)
-        var = signal * np.float32(p.shot_noise_levels2_per_level)
-        var += np.float32(s.noise_std_levels**2)
+        f32 = np.float32
+        # signal = max(radiance gain + offset, 0)
+        signal = np.multiply(radiance, f32(gain), out=radiance if in_place else None)
+        signal += f32(offset)
+        cv2.max(signal, 0.0, dst=signal)  # (a scalar is (x, 0, 0, 0): 0 is 0 in every channel)
+        # noise = N(0, 1) sqrt(signal shot + read^2)
+        var = signal * f32(p.shot_noise_levels2_per_level)
+        var += f32(s.noise_std_levels**2)
+        np.sqrt(var, out=var)
         size = signal.size
         if size >= self._normals.size:
             noise = self._rng.standard_normal(signal.shape, dtype=np.float32)
+            noise *= var
         else:
             start = int(self._rng.integers(self._normals.size - size))
-            noise = self._normals[start : start + size].reshape(signal.shape).copy()
-        noise *= np.sqrt(var)
+            window = self._normals[start : start + size].reshape(signal.shape)
+            noise = np.multiply(window, var, out=var)
+        # clip(rint(signal + noise), 0, 255) as uint8
         signal += noise
-        out = np.clip(np.rint(signal), 0.0, 255.0).astype(np.uint8)
-        return self._jpeg(out)
+        np.rint(signal, out=signal)
+        np.clip(signal, f32(0.0), f32(255.0), out=signal)
+        return self._jpeg(signal.astype(np.uint8))
 
     def _jpeg(self, image: np.ndarray) -> np.ndarray:
         if self._encode is None:
@@ -232,6 +295,36 @@ class PhotometricRenderer:
         decoded = cv2.imdecode(data, cv2.IMREAD_COLOR)
         assert decoded is not None  # OpenCV decodes what it encoded
         return decoded
+
+    def _patch(self, x0: int, y0: int, x1: int, y1: int) -> _Patch:
+        """The film's constants over this box (kept for the last PATCH_CACHE_SIZE boxes)."""
+        key = (x0, y0, x1, y1)
+        patch = self._patches.get(key)
+        if patch is not None:
+            return patch
+        s, film = self.settings, self._film
+        f32 = np.float32
+        cu, cv = s.sensing_centre_px
+        slope = f32(s.photometric.film_rim_slope / s.sensing_radius_px)
+        u = film.u_row[:, x0:x1].copy()
+        v = film.v_col[y0:y1].copy()
+        ambient = np.empty((y1 - y0, x1 - x0, 3), np.float32)
+        ambient[...] = np.asarray(s.photometric.ambient_bgr, np.float32)
+        patch = _Patch(
+            u,
+            v,
+            slope * (u - f32(cu)),
+            slope * (v - f32(cv)),
+            film.light_weight[y0:y1, x0:x1].copy(),
+            film.vig_alpha3[y0:y1, x0:x1].copy(),
+            film.housing[y0:y1, x0:x1].copy(),
+            film.on_film[y0:y1, x0:x1].copy(),
+            ambient,
+        )
+        if len(self._patches) >= PATCH_CACHE_SIZE:
+            del self._patches[next(iter(self._patches))]  # the oldest box
+        self._patches[key] = patch
+        return patch
 
     def drift(self, time_s: float) -> tuple[float, float]:
         """The auto-gain drift (gain, offset in grey levels) at ``time_s`` (as the grey model)."""
@@ -285,7 +378,12 @@ class PhotometricRenderer:
         gain: float,
         offset: float,
     ) -> None:
-        s, p = self.settings, self.settings.photometric
+        # The formulas are float32 throughout, each written once in a comment; the code
+        # computes the same float32 operations in the same order (so the pixels are
+        # bit-identical to the plain formulas: tests/test_photometric.py), but with fewer
+        # temporaries and without numpy's slow broadcasts over the colour channels: the patch
+        # is small, so the calls, not the arithmetic, are the cost.
+        p = self.settings.photometric
         rear = self._rear
         assert rear is not None
         h, w = image.shape[:2]
@@ -303,63 +401,134 @@ class PhotometricRenderer:
         y1 = min(math.ceil((blob.y_px + reach) / b) * b, h)
         if x0 >= x1 or y0 >= y1:
             return
+        f32 = np.float32
+        patch = self._patch(x0, y0, x1, y1)
+        film = self._film
         # pixel centres relative to the contact's centre at the capture instant; with a rolling
         # shutter, row v sees the centre where it was (v - v_c) * line_s later
-        u = np.arange(x0, x1, dtype=np.float32)[None, :]
-        v = np.arange(y0, y1, dtype=np.float32)[:, None]
-        late = (v - np.float32(blob.y_px)) * np.float32(line_s)
-        du = u - (np.float32(blob.x_px) + np.float32(velocity[0]) * late)
-        dv = v - (np.float32(blob.y_px) + np.float32(velocity[1]) * late)
-        c, sn = np.float32(math.cos(blob.angle_rad)), np.float32(math.sin(blob.angle_rad))
-        along = du * c + dv * sn
-        across = dv * c - du * sn
-        rho = np.sqrt(np.float32(q) * along * along + across * across / np.float32(q))
-        # the outline's harmonics: cos(k theta - phi) = Re(z^k e^{-i phi}), z = e^{i theta}
-        z = (along + 1j * across).astype(np.complex64)
-        z /= np.maximum(np.abs(z), np.float32(1e-6))
-        scale = np.ones(rho.shape, np.float32)
+        u, v = patch.u, patch.v  # (1, cols), (rows, 1)
+        # late = (v - y_c) line_s; du = u - (x_c + vx late); dv = v - (y_c + vy late)
+        late = v - f32(blob.y_px)
+        late *= f32(line_s)
+        du = u - (f32(blob.x_px) + f32(velocity[0]) * late)
+        dv = v - (f32(blob.y_px) + f32(velocity[1]) * late)  # (rows, 1)
+        c, sn = f32(math.cos(blob.angle_rad)), f32(math.sin(blob.angle_rad))
+        # along = du c + dv sn; across = dv c - du sn
+        along = du * c
+        along += dv * sn
+        across = np.subtract(dv * c, du * sn)
+        # rho = sqrt(q along^2 + across^2 / q)
+        rho = along * f32(q)
+        rho *= along
+        t = across * across
+        t /= f32(q)
+        rho += t
+        np.sqrt(rho, out=rho)
+        # the outline's harmonics: cos(k theta - phi) = Re(z^k e^{-i phi}), z = e^{i theta}:
+        # z = (along + i across) / max(|z|, 1e-6) (a complex divided by a real: each part
+        # times the reciprocal, as numpy's complex division does)
+        z = np.empty(rho.shape, np.complex64)
+        z.real = along
+        z.imag = across
+        norm = np.abs(z)
+        cv2.max(norm, 1e-6, dst=norm)
+        np.reciprocal(norm, out=norm)
+        z.real *= norm
+        z.imag *= norm
+        # scale = 1 + sum_k a_k Re(z^k e^{-i phi_k})
+        scale: np.ndarray | None = None
         power = z * z
         k_now = 2
         for k, a, ph in zip(HARMONICS, rear.amplitudes, rear.phases_rad, strict=True):
             while k_now < k:
                 power *= z
                 k_now += 1
-            scale += (
-                np.float32(a) * (power * np.complex64(complex(math.cos(ph), -math.sin(ph)))).real
-            )
-        sdist = rho / scale - np.float32(r)  # ~ signed distance from the outline (px)
-        # depth: the indentation, tilted (linear across the contact), never negative
-        depth0 = np.float32(p.indent_depth_fraction * r)
+            term = (power * np.complex64(complex(math.cos(ph), -math.sin(ph)))).real * f32(a)
+            if scale is None:
+                scale = np.add(f32(1.0), term, out=term)
+            else:
+                scale += term
+        assert scale is not None
+        # sdist = rho / scale - r: ~ the signed distance from the outline (px)
+        sdist = rho
+        sdist /= scale
+        sdist -= f32(r)
+        # depth = depth0 max(1 + tilt_fraction / r (du cos + dv sin), 0.1): the indentation,
+        # tilted (linear across the contact), never negative
+        depth0 = f32(p.indent_depth_fraction * r)
         ct, st = math.cos(rear.tilt_angle_rad), math.sin(rear.tilt_angle_rad)
-        tilt = 1.0 + np.float32(rear.tilt_fraction / r) * (
-            du * np.float32(ct) + dv * np.float32(st)
+        tilt = du * f32(ct)
+        tilt += dv * f32(st)
+        tilt *= f32(rear.tilt_fraction / r)
+        tilt += f32(1.0)
+        cv2.max(tilt, 0.1, dst=tilt)
+        depth = np.multiply(depth0, tilt, out=tilt)
+        edge = f32(p.edge_width_fraction * r)
+        halo_w = f32(p.halo_width_fraction * r)
+        rim_w = f32(p.rim_width_fraction * r)
+        hd = f32(p.halo_depth_fraction)
+        # the rounded edge: core = 0.5 (1 - tanh(s / edge)) = 1 / (1 + exp(2 s / edge))
+        core = cv2.exp(sdist * (2.0 / edge))
+        core += f32(1.0)
+        np.divide(f32(1.0), core, out=core)
+        # the halo: the film dragged down beyond the outline, hd / (1 + exp(s / halo_w))
+        halo = cv2.exp(sdist * (1.0 / halo_w))
+        halo += f32(1.0)
+        np.divide(f32(1.0), halo, out=halo)
+        halo *= hd
+        # profile = (1 - hd) core + halo
+        profile = np.multiply(f32(1.0) - hd, core, out=core)
+        profile += halo
+        # bump = exp(-((s - rim_w) / rim_w)^2)
+        bump = sdist - rim_w
+        bump /= rim_w
+        np.square(bump, out=bump)
+        np.negative(bump, out=bump)
+        np.exp(bump, out=bump)
+        # height = -depth profile + rim_height depth0 bump
+        height = np.negative(depth, out=depth)
+        height *= profile
+        bump *= f32(p.rim_height_fraction) * depth0
+        height += bump
+        # (hy, hx) = np.gradient(height): central differences / 2 inside, one-sided at the rims
+        hx = np.empty_like(height)
+        hy = np.empty_like(height)
+        _gradient(height, hx, hy)
+        # the dome's own slope: hx -= slope (u - u_c), hy -= slope (v - v_c)
+        hx -= patch.slope_u
+        hy -= patch.slope_v
+        radiance = _shade(
+            p, hx, hy, patch.light_weight, film.light_dir, film.half_dir, patch.ambient
         )
-        depth = depth0 * np.maximum(tilt, np.float32(0.1))
-        edge = np.float32(p.edge_width_fraction * r)
-        halo_w = np.float32(p.halo_width_fraction * r)
-        rim_w = np.float32(p.rim_width_fraction * r)
-        # the rounded edge: 0.5 (1 - tanh(s / edge)) = 1 / (1 + exp(2 s / edge))
-        core = 1.0 / (1.0 + cv2.exp(sdist * (2.0 / edge)))
-        # the halo: the film dragged down beyond the outline, ~exp(-s / halo_w) outside
-        halo = 1.0 / (1.0 + cv2.exp(sdist * (1.0 / halo_w)))
-        halo *= np.float32(p.halo_depth_fraction)
-        profile = (1.0 - np.float32(p.halo_depth_fraction)) * core + halo
-        bump = np.exp(-(((sdist - rim_w) / rim_w) ** 2))
-        height = -depth * profile + np.float32(p.rim_height_fraction) * depth0 * bump
-        hy, hx = np.gradient(height)
-        cu, cv = s.sensing_centre_px
-        slope = np.float32(p.film_rim_slope / s.sensing_radius_px)
-        hx -= slope * (u - np.float32(cu))
-        hy -= slope * (v - np.float32(cv))
-        film = self._film
-        radiance = _shade(p, hx, hy, film.light_weight[y0:y1, x0:x1], film.light_dir, film.half_dir)
-        coverage = np.clip(0.5 - sdist, 0.0, 1.0)
+        # coverage = clip(0.5 - sdist, 0, 1)
+        coverage = np.subtract(f32(0.5), sdist, out=sdist)
+        np.clip(coverage, f32(0.0), f32(1.0), out=coverage)
         if p.contact_darkening_fraction > 0.0:
-            radiance *= (1.0 - np.float32(p.contact_darkening_fraction) * coverage)[..., None]
-        radiance *= film.vig_alpha[y0:y1, x0:x1, None]
-        radiance += film.housing[y0:y1, x0:x1]
-        image[y0:y1, x0:x1] = self._camera(radiance, gain, offset)
-        self._truth = _moments_truth(coverage * film.vig_alpha[y0:y1, x0:x1].astype(bool), x0, y0)
+            # radiance *= (1 - darkening coverage) per channel
+            dark = coverage * f32(p.contact_darkening_fraction)
+            np.subtract(f32(1.0), dark, out=dark)
+            radiance *= cv2.merge((dark, dark, dark))
+        # radiance = radiance vig_alpha + housing
+        radiance *= patch.vig_alpha3
+        radiance += patch.housing
+        image[y0:y1, x0:x1] = self._camera(radiance, gain, offset, in_place=True)
+        # the pressed region: coverage where the film is (vig_alpha != 0)
+        coverage *= patch.on_film
+        self._truth = _moments_truth(coverage, x0, y0)
+
+
+def _gradient(f: np.ndarray, d_col: np.ndarray, d_row: np.ndarray) -> None:
+    """np.gradient(f) of a 2-D array (unit spacing, edge order 1) into (d_row, d_col)
+    preallocated: (f[i+1] - f[i-1]) / 2 inside, f[1] - f[0] and f[-1] - f[-2] at the rims (the
+    same float operations; a patch is at least one 16 px block)."""
+    np.subtract(f[2:], f[:-2], out=d_row[1:-1])
+    d_row[1:-1] /= 2.0
+    np.subtract(f[1], f[0], out=d_row[0])
+    np.subtract(f[-1], f[-2], out=d_row[-1])
+    np.subtract(f[:, 2:], f[:, :-2], out=d_col[:, 1:-1])
+    d_col[:, 1:-1] /= 2.0
+    np.subtract(f[:, 1], f[:, 0], out=d_col[:, 0])
+    np.subtract(f[:, -1], f[:, -2], out=d_col[:, -1])
 
 
 def _moments_truth(coverage: np.ndarray, x0: int, y0: int) -> BlobTruth | None:

@@ -32,7 +32,8 @@ import swabd.control.cycle as cycle_module
 from hal_sim.devices import make_devices
 from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import nominal_patient
-from hal_sim.renderer import TactileRenderer
+from hal_sim.photometric import PhotometricRenderer
+from hal_sim.renderer import DriftingBackground, TactileRenderer
 from hal_sim.settings import SimSettings
 from hal_sim.world import SimWorld
 from swabd.app.registry import load
@@ -40,6 +41,7 @@ from swabd.calibration.files import load_force
 from swabd.core.config import parse_section
 from swabd.evaluation.simulate import Episode, EpisodeScore
 from swabd.sensing.tactile import ContactExtractor
+from swabd.sensing.tactile_colour import ColourContactExtractor
 
 CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 
@@ -141,12 +143,16 @@ def closed_loop(episodes: int) -> None:
         (Episode, "run", "episode"),
         (Episode, "__init__", "setup"),
         (TactileRenderer, "__init__", "setup: renderer noise bank"),
+        (PhotometricRenderer, "__init__", "setup: renderer noise bank"),
         (SimMouthLocator, "__init__", "setup: mouth locator"),
         (SimWorld, "advance", "world physics"),
         (TactileRenderer, "render", "renderer"),
-        (cv2, "convertScaleAbs", "renderer: lighting drift"),
+        (PhotometricRenderer, "render", "renderer"),
+        (DriftingBackground, "frame", "renderer: lighting drift"),
         (TactileRenderer, "_draw_blob", "renderer: blob"),
+        (PhotometricRenderer, "_draw", "renderer: blob"),
         (ContactExtractor, "_extract", "extractor"),
+        (ColourContactExtractor, "_extract", "extractor"),
         (EpisodeScore, "add_cycle", "scoring"),
     ]
     try:

@@ -172,3 +172,54 @@ def test_deterministic_per_seed_and_never_frozen(settings: RendererSettings) -> 
     assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert not np.array_equal(a[1], c[1])
     assert all(not np.array_equal(x, y) for x, y in itertools.pairwise(a))
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [
+        {},
+        {"light_azimuths_deg": (90.0,), "light_bgr": ((18.0, 36.0, 234.0),)},
+        {
+            "light_azimuths_deg": (0.0, 180.0),
+            "light_bgr": ((200.0, 40.0, 30.0), (20.0, 60.0, 210.0)),
+        },
+        {"contact_darkening_fraction": 0.0, "specular_fraction": 0.0, "jpeg_quality": 0},
+        {"rolling_shutter_line_s": 0.0, "tilt_max_fraction": 0.0},
+    ],
+    ids=["shipped", "one strip", "two strips", "no darkening, gloss or jpeg", "global shutter"],
+)
+def test_the_fast_patch_draws_the_plain_formulas_bytes(
+    settings: RendererSettings, variant: dict
+) -> None:
+    """Issue 13 item 5: the patch is computed in place, from cached constants, with OpenCV's
+    max and np.clip, but the same float32 operations in the same order as the plain formulas
+    (tests/photometric_reference.py, the code before): the same seed draws byte-identical
+    frames and the same pressed truth, for contacts anywhere (clipped at the image's border),
+    of any size and shape, moving (the rolling shutter) and lifting off (new rear ends)."""
+    from tests.photometric_reference import draw_reference
+
+    s = dataclasses.replace(
+        settings, photometric=dataclasses.replace(settings.photometric, **variant)
+    )
+    fast = PhotometricRenderer(s, np.random.default_rng(3))
+    plain = PhotometricRenderer(s, np.random.default_rng(3))
+    plain._draw = lambda *a: draw_reference(plain, *a)  # type: ignore[method-assign]
+    rng = np.random.default_rng(11)
+    x, y = 320.0, 240.0
+    for k in range(60):
+        if k % 17 == 16:
+            blob = None  # lift-off: the next contact draws a new rear end
+        else:
+            x = float(np.clip(x + rng.normal(0.0, 40.0), -10.0, 650.0))
+            y = float(np.clip(y + rng.normal(0.0, 40.0), -10.0, 490.0))
+            blob = BlobTruth(
+                x,
+                y,
+                float(rng.uniform(4.0, 40.0)),
+                float(rng.uniform(0.0, 0.12)),
+                float(rng.uniform(-math.pi, math.pi)),
+            )
+        t = k / 60.0
+        a, b = fast.render(blob, t), plain.render(blob, t)
+        assert a.tobytes() == b.tobytes(), f"frame {k}: {blob}"
+        assert fast.pressed_truth() == plain.pressed_truth(), f"frame {k}"
