@@ -284,7 +284,7 @@ def test_one_key_json_has_the_grid_and_the_figures(one_key, config: Config) -> N
 def test_the_same_seeds_at_every_point(one_key, two_keys) -> None:
     """Both sweeps' first point is the shipped configuration (5 ms, 6 ms): the same episode,
     figure for figure (only the wall-clock ones differ)."""
-    wall = {"realtime_factor", "cycle_compute_ms", "values"}
+    wall = {"realtime_factor", "realtime_factor_cpu", "cycle_compute_ms", "values"}
     a, b = one_key[0]["points"][0], two_keys[0]["points"][0]
     assert {k: v for k, v in a.items() if k not in wall} == {
         k: v for k, v in b.items() if k not in wall
@@ -295,7 +295,7 @@ def test_a_point_at_the_shipped_values_is_swabd_sim(one_key, config: Config) -> 
     """The sweep's point at the shipped latency is `swabd sim --episodes 1 --seed 1`'s run."""
     assert config.sim.camera.capture_latency_s == one_key[0]["points"][0]["values"][LATENCY]
     sim = summarise(run_episodes(config, 1, 1, 1))
-    wall = {"realtime_factor", "cycle_compute_ms"}
+    wall = {"realtime_factor", "realtime_factor_cpu", "cycle_compute_ms"}
     point = one_key[0]["points"][0]
     assert {k: v for k, v in sim.items() if k not in wall} == {
         k: point[k] for k in sim if k not in wall

@@ -137,6 +137,9 @@ class EpisodeResult:
     wall_time_s: float
     cycle_compute_s: list[float] = field(repr=False)
     fault_report: FaultReport | None = None  # --faults: what was injected and seen
+    #: the process's CPU time over the same span as wall_time_s (NaN: not measured, the
+    #: loopback); on a machine shared with other work it measures the code, the wall the load
+    cpu_time_s: float = math.nan
 
 
 class EpisodeScore:
@@ -330,7 +333,7 @@ class Episode:
         the cycle's own compute time can be measured without the simulator's rendering."""
         world, cycle = self.world, self.cycle
         score = EpisodeScore(self.config)
-        wall0 = time.perf_counter()
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         t = 0.0
         record: CycleRecord | None = None
         started = False
@@ -395,7 +398,7 @@ class Episode:
                 end_s = math.inf
             if t >= end_s:
                 break
-        wall = time.perf_counter() - wall0
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         assert record is not None
         sequencer = cycle.sequencer
         if sequencer.phase not in (Phase.DONE, Phase.HOLD) and not sequencer.fault_reason:
@@ -414,6 +417,7 @@ class Episode:
             sim_time_s=record.time_s,
             wall_time_s=wall,
         )
+        result.cpu_time_s = cpu
         if injector is not None:
             result.fault_report = injector.report(
                 sequencer.phase.value, bool(world.tip_position_throat_m[2] < 0.0)
@@ -509,6 +513,11 @@ def summarise(results: list[EpisodeResult]) -> dict[str, object]:
         "blob_centre_error_px": clean(_percentile(blob_errors, 50)),
         "realtime_factor": clean(
             sum(r.sim_time_s for r in results) / sum(r.wall_time_s for r in results)
+        ),
+        # simulated time per second of the process's CPU time (each episode's own process
+        # with --jobs): what the code costs, whatever else the machine's cores are running
+        "realtime_factor_cpu": clean(
+            sum(r.sim_time_s for r in results) / sum(r.cpu_time_s for r in results)
         ),
         "cycle_compute_ms": {
             "median": clean(_percentile(compute, 50) * 1e3),
@@ -746,7 +755,8 @@ def human_summary(s: dict[str, object]) -> str:
         f"true - target), {_shown(s['stroke_tracking_rms_n'], 'N')} (STROKES)",
         f"blob centre error   {_shown(s['blob_centre_error_px'], 'px')} (median)",
         f"cycle compute       median {c['median']} ms, p99 {c['p99']} ms",
-        f"real-time factor    {s['realtime_factor']}x",
+        f"real-time factor    {s['realtime_factor']}x (wall), "
+        f"{_shown(s.get('realtime_factor_cpu'), 'x')} (CPU time)",
         f"faults              {s['faults'] or 'none'}",
     ]
     return "\n".join(lines)
