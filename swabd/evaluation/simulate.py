@@ -741,6 +741,8 @@ def _mean_sampling_line(mean_n: object) -> str:
 def human_summary(s: dict[str, object]) -> str:
     """The summary as the lines `swabd sim` and `swabd loopback` print (the JSON is the data)."""
     d, td, c = s["duration_s"], s["task_duration_s"], s["cycle_compute_ms"]
+    cpu_factor = s.get("realtime_factor_cpu")
+    cpu = "-" if cpu_factor is None else f"{cpu_factor}x"  # None: not measured (the loopback)
     assert isinstance(d, dict) and isinstance(td, dict) and isinstance(c, dict)
     lines = [
         f"episodes            {s['episodes']}  (successes {s['successes']}, "
@@ -755,8 +757,7 @@ def human_summary(s: dict[str, object]) -> str:
         f"true - target), {_shown(s['stroke_tracking_rms_n'], 'N')} (STROKES)",
         f"blob centre error   {_shown(s['blob_centre_error_px'], 'px')} (median)",
         f"cycle compute       median {c['median']} ms, p99 {c['p99']} ms",
-        f"real-time factor    {s['realtime_factor']}x (wall), "
-        f"{_shown(s.get('realtime_factor_cpu'), 'x')} (CPU time)",
+        f"real-time factor    {s['realtime_factor']}x (wall), {cpu} (CPU time)",
         f"faults              {s['faults'] or 'none'}",
     ]
     return "\n".join(lines)
