@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CONFIG ?= config.toml
 
-.PHONY: sim test lint format bench loopback soak clean node-deps firmware firmware-toolchain install-check
+.PHONY: sim test lint format bench loopback soak clean node-deps firmware firmware-toolchain install-check realsense-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,10 +44,19 @@ firmware-toolchain:
 			--no-install-recommends $(FIRMWARE_PACKAGES); \
 	fi
 
+# pyrealsense2 (the locator's camera driver and its software_device tests) loads libusb-1.0.
+realsense-deps:
+	@if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
+		SUDO=; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+		echo "installing libusb-1.0-0 (pyrealsense2)"; \
+		$$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
+			--no-install-recommends libusb-1.0-0; \
+	fi
+
 firmware: firmware-toolchain
 	$(MAKE) --no-print-directory -C firmware all
 
-test: $(STAMP) firmware
+test: $(STAMP) firmware realsense-deps
 	-@$(MAKE) --no-print-directory node-deps
 	$(BIN)/ruff check swabd protocols drivers hal_sim tests
 	$(BIN)/ruff format --check swabd protocols drivers hal_sim tests

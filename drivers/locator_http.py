@@ -40,6 +40,9 @@ class LocatorLinkSettings:
     request_timeout_s: float = param("a fetch not answered within this fails", min=0.01, max=10.0)
     refresh_interval_s: float = param("fetch period while LOCATE asks", min=0.005, max=10.0)
     idle_after_s: float = param("stop fetching this long after the last locate()", min=0.01)
+    silence_limit_s: float = param(
+        "Unix-socket locator: no message for this long is a link fault", min=0.05, max=10.0
+    )
 
 
 def parse_mouth(payload: object) -> tuple[np.ndarray, np.ndarray]:

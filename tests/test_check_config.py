@@ -85,7 +85,9 @@ def test_each_device_problem_is_one_line(
     assert lines[0].startswith("camera.source: camera device '/dev/v4l/by-id/")
     assert lines[1].startswith("pumps.port is empty")
     assert lines[2].startswith("arm.channel = 'can0' (socketcan): no such network interface")
-    assert lines[3] == "daemon.locator_url is empty: LOCATE can never find the mouth"
+    assert lines[3] == (
+        "daemon.locator_socket and daemon.locator_url are empty: LOCATE can never find the mouth"
+    )
     assert _run(path, capsys, "--skip-devices")[:2] == (
         0,
         f"{path}: ok (3 files: "

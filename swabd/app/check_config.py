@@ -12,7 +12,8 @@ stop at once says so now, all at once, one line per problem:
 - the devices, unless skipped: the camera's device node or file (a stream URL is not probed),
   the pump controller's serial port (empty means none configured), the arm's CAN interface
   (socketcan: ``/sys/class/net/<channel>``; slcan: its serial device), the mouth locator
-  (``[daemon] locator_url``: empty means LOCATE can never find the mouth). A device is only
+  (``[daemon] locator_socket``: a Unix socket the locator process made; else
+  ``locator_url``; both empty means LOCATE can never find the mouth). A device is only
   looked at (it exists, this user may read and write it); nothing is opened, the daemon may
   be running. ``--devices FILE`` applies a ``swabd sim-serve`` paths file as ``swabd run`` does.
 
@@ -126,8 +127,19 @@ def device_problems(config: Config, paths: DevicePaths) -> list[str]:
             )
         elif interface == "slcan":
             problems.append(_node("arm.channel", channel, "slcan serial device"))
-    if not paths.get("locator_url", config.daemon.locator_url):
-        problems.append("daemon.locator_url is empty: LOCATE can never find the mouth")
+    socket_path = paths.get("locator_socket", config.daemon.locator_socket)
+    if socket_path:
+        if not Path(socket_path).is_socket():
+            what = "not a socket" if Path(socket_path).exists() else "no such socket"
+            problems.append(
+                f"daemon.locator_socket = {socket_path!r}: {what} "
+                "(the locator process makes it: systemctl start swabd-locator)"
+            )
+    elif not paths.get("locator_url", config.daemon.locator_url):
+        problems.append(
+            "daemon.locator_socket and daemon.locator_url are empty: "
+            "LOCATE can never find the mouth"
+        )
     return [line for line in problems if line]
 
 

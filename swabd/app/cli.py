@@ -25,6 +25,8 @@ from swabd.app.check_config import run_cli as check_config_cli
 from swabd.app.daemon import run_cli as daemon_cli
 from swabd.app.locate import add_parser as add_locate
 from swabd.app.locate import run_cli as locate_cli
+from swabd.app.locator_service import add_parser as add_locator
+from swabd.app.locator_service import run_cli as locator_cli
 from swabd.app.loopback import run_cli as loopback_cli
 from swabd.app.registry import Config, load
 from swabd.app.soak import run_cli as soak_cli
@@ -187,6 +189,7 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     add_locate(sub, _add_config)
+    add_locator(sub, _add_config)
 
     add_tactile(sub, _add_config)  # record, render, export, import, evaluate
 
@@ -244,6 +247,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return calibrate_cli(_load(args.config), args)
         if args.command == "locate":
             return locate_cli(_load(args.config), args)
+        if args.command == "locator":
+            return locator_cli(_load(args.config), args)
         if args.command == "tactile":
             return tactile_cli(_load(args.config), args)
         if args.command == "log":

@@ -561,6 +561,7 @@ class Daemon:
             ("pumps", self.pumps.link_fault()),
             ("arm", self.arm.link_fault()),
             ("camera", self.camera.link_fault()),
+            ("locator", self.locator.link_fault()),  # LOCATE would only time out
         ):
             if fault:
                 return fault if fault.startswith(f"{name}:") else f"{name}: {fault}"

@@ -13,6 +13,7 @@ class DaemonSettings:
 
     log_dir: str = param("directory of the MCAP logs (recovered at start-up)")
     locator_url: str = param("mouth detection endpoint (empty: none configured)")
+    locator_socket: str = param("Unix socket of `swabd locator` (empty: none configured)")
     startup_timeout_s: float = param("each device must deliver data within this", min=0.1)
     stop_timeout_s: float = param("SIGTERM: longest safe retract before giving up", min=0.1)
     state_file: str = param(

@@ -3,9 +3,10 @@
 ``[camera]`` -> :class:`drivers.camera.OpenCvCamera`; ``[pumps]`` ->
 :class:`drivers.pumps.SerialPumps`; ``[arm] driver`` "piper" -> :class:`drivers.piper.PiperArm`
 over CAN, "sim" -> :class:`hal_sim.sim_arm.SimulatedArm` (the simulator's arm model on the
-monotonic clock: bring-up without an arm); ``[daemon] locator_url`` ->
-:class:`drivers.locator_http.HttpMouthLocator` (with ``[locator]``), or :class:`NoLocator` when
-it is empty.
+monotonic clock: bring-up without an arm); ``[daemon] locator_socket`` ->
+:class:`drivers.locator_unix.UnixMouthLocator` (the locator process), else ``locator_url`` ->
+:class:`drivers.locator_http.HttpMouthLocator` (both with ``[locator]``), or
+:class:`NoLocator` when both are empty.
 
 A ``swabd sim-serve`` paths file (``--devices FILE``, :func:`read_devices_file`) overrides where
 each device is: ``camera_source``, ``pumps_port``, ``arm_interface`` with ``arm_channel``,
@@ -29,6 +30,7 @@ import can
 
 from drivers.camera import OpenCvCamera, source_kind
 from drivers.locator_http import HttpMouthLocator
+from drivers.locator_unix import UnixMouthLocator
 from drivers.piper import PiperArm
 from drivers.pumps import SerialPumps
 from hal_sim.sim_arm import SimulatedArm
@@ -81,10 +83,25 @@ class NoLocator(DeviceBase):
     def locate(self, time_s: float) -> MouthPose | None:
         return None
 
+    def _link_fault(self) -> str:
+        return "locator: none configured (daemon.locator_socket and daemon.locator_url are empty)"
+
 
 def make_locator(config: Config, paths: DevicePaths) -> MouthLocator:
+    """The socket wins over the URL (a robot runs the locator process; a loopback serves HTTP)."""
+    path = paths.get("locator_socket", config.daemon.locator_socket)
+    if path:
+        return UnixMouthLocator(path, config.locator)
     url = paths.get("locator_url", config.daemon.locator_url)
     return HttpMouthLocator(url, config.locator) if url else NoLocator()
+
+
+def locator_key(config: Config, paths: DevicePaths) -> str:
+    """The config key and value the locator is built from (what a failure names)."""
+    path = paths.get("locator_socket", config.daemon.locator_socket)
+    if path:
+        return f"daemon.locator_socket = {path!r}"
+    return f"daemon.locator_url = {paths.get('locator_url', config.daemon.locator_url)!r}"
 
 
 @dataclass(frozen=True)
@@ -130,7 +147,7 @@ def where(config: Config, paths: DevicePaths) -> dict[str, str]:
             if arm.driver == "sim"
             else f"arm.channel = {channel!r} ({interface})"
         ),
-        "locator": f"daemon.locator_url = {paths.get('locator_url', config.daemon.locator_url)!r}",
+        "locator": locator_key(config, paths),
     }
 
 

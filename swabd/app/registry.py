@@ -23,6 +23,7 @@ from drivers.camera import CameraSettings
 from drivers.locator_http import LocatorLinkSettings
 from drivers.piper import PiperSettings
 from drivers.pumps import PumpLinkSettings
+from drivers.realsense import RealSenseSettings
 from hal_sim.settings import SimSettings
 from swabd.app.ctl import ControlSettings
 from swabd.app.daemon_settings import DaemonSettings
@@ -65,6 +66,7 @@ class Config(Sections):
     camera: CameraSettings
     arm: PiperSettings
     locator: LocatorLinkSettings
+    realsense: RealSenseSettings
     control: ControlSettings
 
     def validate(self) -> None:

@@ -617,7 +617,10 @@ class Cycle:
         percept: Percept,
         tip: NDArray[np.float64] | None,
     ) -> SequencerInputs:
-        mouth = self.locator.locate(time_s) if self.sequencer.phase is Phase.LOCATE else None
+        locating = self.sequencer.phase is Phase.LOCATE
+        mouth = self.locator.locate(time_s) if locating else None
+        # why the locator has none (its link, its camera): named by LOCATE's timeout
+        locator_fault = self.locator.link_fault() if locating else ""
         return SequencerInputs(
             time_s=time_s,
             arm_position_m=None if arm is None else arm.position_m,
@@ -636,6 +639,7 @@ class Cycle:
             motion_target_m=self.motion.pose_target_m,
             residual_n=self._residual,
             mouth=mouth,
+            locator_fault=locator_fault,
         )
 
     def _decide_velocity(

@@ -313,6 +313,8 @@ class SequencerInputs:
     motion_target_m: NDArray[np.float64] | None  # the pose smoother's current target (world)
     residual_n: float  # AVF admittance residual (Algorithm 1)
     mouth: MouthPose | None
+    #: in LOCATE, the locator's own word on why there is no detection ("" none: it works)
+    locator_fault: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -787,9 +789,18 @@ class Sequencer:
 
     def _do_locate(self, x: SequencerInputs) -> Decision:
         g = self.s.gripper_kpa
-        if self._timed_out(x):
-            return self._fail(x, "LOCATE timed out: no mouth detection")
         mouth = x.mouth
+        if self._timed_out(x):
+            if mouth is not None:  # the newest detection, too old: the locator stalled
+                why = (
+                    f"the newest mouth detection is {x.time_s - mouth.capture_time_s:.1f} s old "
+                    f"(max {self.s.locate_max_age_s:g} s)"
+                )
+            else:
+                why = "no mouth detection"
+            if x.locator_fault:
+                why += f"; {x.locator_fault}"
+            return self._fail(x, f"LOCATE timed out: {why}")
         if mouth is None or x.time_s - mouth.capture_time_s > self.s.locate_max_age_s:
             return self._stop(g, Capture.NONE)
         refusal = self._mouth_refusal(mouth)

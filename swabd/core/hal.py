@@ -71,6 +71,23 @@ class MouthPose:
     capture_time_s: float
 
 
+@dataclass(frozen=True, slots=True)
+class RgbdFrame:
+    """One colour image and the depth image aligned to it (the face camera, not the film's).
+
+    ``depth_m``: one depth per colour pixel, float32 metres, 0 where there is none;
+    ``intrinsics_px``: fx, fy, cx, cy of the colour camera (the depth shares them once
+    aligned), as the device reports them; ``capture_time_s``: the colour frame's capture on
+    the monotonic clock (the daemon's cycle clock, one per host: a locator process and the
+    daemon compare ages directly)."""
+
+    rgb: NDArray[np.uint8]  # (H, W, 3), RGB order
+    depth_m: NDArray[np.float32]  # (H, W)
+    intrinsics_px: tuple[float, float, float, float]
+    capture_time_s: float
+    frame_number: int
+
+
 class Lifecycle(enum.Enum):
     """A device's state (ros2_control's primary states)."""
 
@@ -178,4 +195,14 @@ class Pumps(Device, Protocol):
 class MouthLocator(Device, Protocol):
     def locate(self, time_s: float) -> MouthPose | None:
         """The newest detection, never blocking; None while nothing has been detected."""
+        ...
+
+
+class RgbdCamera(Device, Protocol):
+    """An RGB-D camera for the mouth detection, read by the locator process (not the cycle:
+    it may block up to ``timeout_s``)."""
+
+    def wait_frame(self, timeout_s: float) -> RgbdFrame | None:
+        """The next aligned frame, or None when none arrived within ``timeout_s`` (then
+        :meth:`link_fault` says why)."""
         ...

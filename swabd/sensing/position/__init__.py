@@ -46,6 +46,7 @@ class PositionSettings:
     dlib_upsample: int = param(
         "dlib provider: times the image is upsampled before face detection", min=0, max=3
     )
+    landmark_provider: str = param("the locator process's provider", choices=("dlib",))
 
     def validate(self) -> None:
         fx, fy, cx, cy = self.camera_intrinsics_px
