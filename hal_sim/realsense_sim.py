@@ -34,8 +34,11 @@ SERIAL_NUMBER = "swabd-sim-0001"
 #: depth units of the software device, m: 0.1 mm (a D4xx can be set to it), finer than the
 #: renderer's depth noise at the face (0.4 mm), so the z16 encoding adds no visible error
 DEPTH_UNITS_M = 1e-4
-#: how many frames' landmarks are kept (a reader more than this far behind finds none)
-_KEPT_FRAMES = 64
+#: how many frames' landmarks are kept (a reader more than this far behind finds none; the
+#: driver's syncer queue holds 4 framesets)
+_KEPT_FRAMES = 16
+#: how many rendered frames are kept with their push time (:attr:`SimFaceFeed.pushed`, tests)
+_KEPT_RENDERED = 8
 
 
 class SoftwareRealSense:
@@ -114,6 +117,8 @@ class SimFaceFeed:
         )
         self.truth: FaceFrame = self.renderer.render(self.scene, self._rng)
         self._landmarks: OrderedDict[int, np.ndarray] = OrderedDict()
+        #: frame number -> (the rendered frame, monotonic time of its push), the newest few
+        self.pushed: OrderedDict[int, tuple[FaceFrame, float]] = OrderedDict()
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -128,8 +133,17 @@ class SimFaceFeed:
             self._landmarks[number] = frame.landmarks_px + self._landmark_error_px + jitter
             while len(self._landmarks) > _KEPT_FRAMES:
                 self._landmarks.popitem(last=False)
+            self.pushed[number] = (frame, time.monotonic())
+            while len(self.pushed) > _KEPT_RENDERED:
+                self.pushed.popitem(last=False)
         self.camera.push(frame.rgb, frame.depth_m, time.time() * 1e3, number)
         self.frames_pushed = number
+
+    def rendered(self, frame_number: int) -> tuple[FaceFrame, float] | None:
+        """Frame ``frame_number`` as rendered and the monotonic time it was pushed (None once
+        it is older than the newest few)."""
+        with self._lock:
+            return self.pushed.get(frame_number)
 
     def landmarks(self, frame_number: int) -> list[np.ndarray]:
         """The faces "found" in frame ``frame_number``: its landmarks ([] if unknown)."""

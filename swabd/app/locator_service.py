@@ -45,6 +45,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from drivers.realsense import RealSenseCamera, RealSenseUnavailableError
+from hal_sim.realsense_sim import SimFaceFeed
 from swabd.app.registry import Config
 from swabd.core.errors import DataError
 from swabd.core.hal import RgbdCamera, RgbdFrame
@@ -267,8 +269,6 @@ def add_parser(sub: Any, add_config: Callable[[argparse.ArgumentParser], None]) 
 
 
 def run_cli(config: Config, args: argparse.Namespace) -> int:
-    from drivers.realsense import RealSenseCamera, RealSenseUnavailableError
-
     path = args.socket or config.daemon.locator_socket
     if not path:
         raise DataError("locator: daemon.locator_socket is empty (or give --socket PATH)")
@@ -276,8 +276,6 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
     feed = None
     try:
         if args.sim:
-            from hal_sim.realsense_sim import SimFaceFeed
-
             feed = SimFaceFeed(
                 config.sim, p.camera_intrinsics_px, p.camera_image_size_px, args.seed
             )
@@ -325,7 +323,7 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
 class _FeedLandmarks:
     """The simulated patient's landmarks of the frame the SDK delivered (by frame number)."""
 
-    def __init__(self, feed: Any) -> None:
+    def __init__(self, feed: SimFaceFeed) -> None:
         self.feed = feed
 
     def faces(self, frame: RgbdFrame) -> list[np.ndarray]:
