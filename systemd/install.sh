@@ -22,7 +22,9 @@
 #  4. /etc/swabd/config.toml from config.toml with the installed paths (swabd.app.robot_config)
 #  5. the calibration files the configuration names (/var/lib/swabd/calibration/...)
 #  6. `swabd check-config --skip-devices`: every file the configuration names opens and is valid
-#  7. the unit /etc/systemd/system/swabd.service, systemctl daemon-reload
+#  7. the units /etc/systemd/system/swabd.service and swabd-locator.service (the mouth
+#     locator: its own process, its own socket /run/swabd-locator/locator.sock),
+#     systemctl daemon-reload
 set -euo pipefail
 
 ROOT=""
@@ -64,7 +66,9 @@ runuser -u swabd -- "$real_python" -c "" 2>/dev/null \
     || die "2. $real_python: the swabd user cannot run it (Permission denied on a directory above it?)"
 VENV="$ROOT/opt/swabd/.venv"
 "$real_python" -m venv "$VENV"
-"$VENV/bin/pip" install --quiet --disable-pip-version-check "$SRC"
+# with the face camera's driver (pyrealsense2) for the locator; the landmark model (dlib) is the
+# integrator's step: systemd/README.md, "The mouth locator"
+"$VENV/bin/pip" install --quiet --disable-pip-version-check "$SRC[realsense]"
 install -d -m 0755 "$ROOT/usr/local/bin"
 ln -sfn "$VENV/bin/swabd" "$ROOT/usr/local/bin/swabd"
 say "2. $VENV from $real_python; $ROOT/usr/local/bin/swabd"
@@ -104,9 +108,11 @@ runuser -u swabd -- "$VENV/bin/swabd" check-config --config "$CONFIG" --skip-dev
 
 # 7. the unit
 install -d -m 0755 "$ROOT/etc/systemd/system"
-install -m 0644 "$SRC/systemd/swabd.service" "$ROOT/etc/systemd/system/swabd.service"
+for unit in swabd.service swabd-locator.service; do
+    install -m 0644 "$SRC/systemd/$unit" "$ROOT/etc/systemd/system/$unit"
+done
 if [[ "$SYSTEMCTL" == 1 ]]; then
     systemctl daemon-reload
 fi
-say "7. $ROOT/etc/systemd/system/swabd.service installed; next: edit the devices in $CONFIG, then"
-say "   swabd check-config && systemctl enable --now swabd"
+say "7. $ROOT/etc/systemd/system/swabd.service and swabd-locator.service installed; next: edit"
+say "   the devices in $CONFIG, then systemctl enable --now swabd-locator swabd && swabd check-config"

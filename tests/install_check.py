@@ -332,6 +332,7 @@ def set_devices(config: Path, paths: dict[str, Any]) -> None:
         "arm.interface": paths["arm_interface"],
         "arm.channel": paths["arm_channel"],
         "daemon.locator_url": paths["locator_url"],
+        "daemon.locator_socket": "",  # sim-serve's HTTP locator instead of the locator process
     }
     mode, owner = config.stat().st_mode, config.stat()
     config.write_text(rewrite(config.read_text(), values))

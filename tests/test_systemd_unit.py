@@ -17,6 +17,9 @@ from pathlib import Path
 
 import pytest
 
+
+from swabd.app.install_paths import LOCATOR_SOCKET_PATH, ROBOT_PATHS
+
 ROOT = Path(__file__).resolve().parents[1]
 UNIT = ROOT / "systemd" / "swabd.service"
 EXEC_START = "ExecStart=/opt/swabd/.venv/bin/swabd run --config /etc/swabd/config.toml"
@@ -95,3 +98,30 @@ def test_unit_settings_the_daemon_relies_on() -> None:
     assert int(service["LimitRTPRIO"]) >= 80  # config.toml [loop] realtime_priority
     assert "CPUSchedulingPolicy" not in service
     assert parser["Unit"]["StartLimitBurst"] and parser["Unit"]["StartLimitIntervalSec"]
+
+
+LOCATOR_UNIT = ROOT / "systemd" / "swabd-locator.service"
+LOCATOR_EXEC = "ExecStart=/opt/swabd/.venv/bin/swabd locator --config /etc/swabd/config.toml"
+
+
+def test_locator_unit_verifies_without_warnings(tmp_path: Path) -> None:
+    text = LOCATOR_UNIT.read_text()
+    assert text.count(LOCATOR_EXEC + "\n") == 1
+    copy = tmp_path / LOCATOR_UNIT.name
+    copy.write_text(text.replace(LOCATOR_EXEC, f"ExecStart={shutil.which('true') or '/bin/true'}"))
+    code, lines = _verify(copy)
+    assert lines == [], "\n".join(lines)
+    assert code == 0
+
+
+def test_locator_unit_serves_the_configured_socket_without_ip() -> None:
+    keys = dict(
+        line.split("=", 1) for line in LOCATOR_UNIT.read_text().splitlines() if "=" in line
+    )
+    assert keys["IPAddressDeny"] == "any"
+    assert keys["RestrictAddressFamilies"].split() == ["AF_UNIX", "AF_NETLINK"]
+    assert f"/run/{keys['RuntimeDirectory']}/locator.sock" == LOCATOR_SOCKET_PATH
+    assert ROBOT_PATHS["daemon.locator_socket"] == LOCATOR_SOCKET_PATH
+    assert keys["User"] == "swabd"  # the daemon (user swabd) may connect to its 0660 socket
+    daemon = UNIT.read_text()
+    assert "Wants=swabd-locator.service\n" in daemon and "IPAddressDeny=any\n" in daemon

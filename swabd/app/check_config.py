@@ -30,7 +30,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from drivers.camera import source_kind
-from swabd.app.devices import DevicePaths, read_devices_file, where
+from swabd.app.devices import DevicePaths, locator_socket, read_devices_file, where
 from swabd.app.registry import Config
 from swabd.calibration.files import (
     force_file,
@@ -127,7 +127,7 @@ def device_problems(config: Config, paths: DevicePaths) -> list[str]:
             )
         elif interface == "slcan":
             problems.append(_node("arm.channel", channel, "slcan serial device"))
-    socket_path = paths.get("locator_socket", config.daemon.locator_socket)
+    socket_path = locator_socket(config, paths)
     if socket_path:
         if not Path(socket_path).is_socket():
             what = "not a socket" if Path(socket_path).exists() else "no such socket"

@@ -4,7 +4,7 @@ without an import circle."""
 
 from __future__ import annotations
 
-from swabd.core.config import param, settings_class
+from swabd.core.config import ConfigError, param, settings_class
 
 
 @settings_class
@@ -19,3 +19,10 @@ class DaemonSettings:
     state_file: str = param(
         "persistent latch: sampling in progress / latched fault (relative: working directory)"
     )
+
+    def validate(self) -> None:
+        if self.locator_url and self.locator_socket:
+            raise ConfigError(
+                "locator_url and locator_socket are both set: LOCATE reads one mouth "
+                "detection (empty the other)"
+            )

@@ -87,9 +87,18 @@ class NoLocator(DeviceBase):
         return "locator: none configured (daemon.locator_socket and daemon.locator_url are empty)"
 
 
+def locator_socket(config: Config, paths: DevicePaths) -> str:
+    """The socket to read ('' none): a paths file's ``locator_url`` (a ``swabd sim-serve``)
+    replaces the configured socket, as its other paths replace the configured devices."""
+    if "locator_url" in paths and "locator_socket" not in paths:
+        return ""
+    return paths.get("locator_socket", config.daemon.locator_socket)
+
+
 def make_locator(config: Config, paths: DevicePaths) -> MouthLocator:
-    """The socket wins over the URL (a robot runs the locator process; a loopback serves HTTP)."""
-    path = paths.get("locator_socket", config.daemon.locator_socket)
+    """The Unix socket of the locator process, else the HTTP endpoint, else none (the
+    configuration never sets both)."""
+    path = locator_socket(config, paths)
     if path:
         return UnixMouthLocator(path, config.locator)
     url = paths.get("locator_url", config.daemon.locator_url)
@@ -98,7 +107,7 @@ def make_locator(config: Config, paths: DevicePaths) -> MouthLocator:
 
 def locator_key(config: Config, paths: DevicePaths) -> str:
     """The config key and value the locator is built from (what a failure names)."""
-    path = paths.get("locator_socket", config.daemon.locator_socket)
+    path = locator_socket(config, paths)
     if path:
         return f"daemon.locator_socket = {path!r}"
     return f"daemon.locator_url = {paths.get('locator_url', config.daemon.locator_url)!r}"

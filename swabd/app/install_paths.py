@@ -22,6 +22,9 @@ SOCKET_PATH = "/run/swabd/control.sock"
 STATE_DIR = "/var/lib/swabd"  # StateDirectory=swabd: the latch, the calibration files
 LOG_DIR = "/var/log/swabd"  # LogsDirectory=swabd: the MCAP logs
 CALIBRATION_DIR = f"{STATE_DIR}/calibration"
+#: The locator process's socket (``[daemon] locator_socket``; systemd/swabd-locator.service's
+#: RuntimeDirectory=swabd-locator: its own, so neither unit's stop removes the other's socket).
+LOCATOR_SOCKET_PATH = "/run/swabd-locator/locator.sock"
 #: The virtual environment the unit runs (``ExecStart=``), made from a system interpreter.
 VENV_DIR = "/opt/swabd/.venv"
 
@@ -30,6 +33,7 @@ ROBOT_PATHS: dict[str, str] = {
     "daemon.log_dir": LOG_DIR,
     "daemon.state_file": f"{STATE_DIR}/swabd.state",
     "control.socket_path": SOCKET_PATH,
+    "daemon.locator_socket": LOCATOR_SOCKET_PATH,
     "force.calibration_file": f"{CALIBRATION_DIR}/force.json",
     "calibration.reference_file": f"{CALIBRATION_DIR}/reference.npz",
     "calibration.grip_file": f"{CALIBRATION_DIR}/grip.json",
