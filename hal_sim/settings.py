@@ -462,6 +462,7 @@ class LocatorSettings:
     landmark_bias_std_px: float = param("per patient: each landmark, per axis", min=0.0)
     landmark_noise_std_px: float = param("per frame: each landmark, per axis", min=0.0)
     latency_s: float = param("from the last frame to the detection", min=0.0, max=5.0)
+    through_sdk: bool = param("frames through pyrealsense2's software_device and the driver")
 
 
 # --- face.py: the RGB-D view of the face ---------------------------------------------------

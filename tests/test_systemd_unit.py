@@ -17,7 +17,6 @@ from pathlib import Path
 
 import pytest
 
-
 from swabd.app.install_paths import LOCATOR_SOCKET_PATH, ROBOT_PATHS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,9 +114,7 @@ def test_locator_unit_verifies_without_warnings(tmp_path: Path) -> None:
 
 
 def test_locator_unit_serves_the_configured_socket_without_ip() -> None:
-    keys = dict(
-        line.split("=", 1) for line in LOCATOR_UNIT.read_text().splitlines() if "=" in line
-    )
+    keys = dict(line.split("=", 1) for line in LOCATOR_UNIT.read_text().splitlines() if "=" in line)
     assert keys["IPAddressDeny"] == "any"
     assert keys["RestrictAddressFamilies"].split() == ["AF_UNIX", "AF_NETLINK"]
     assert f"/run/{keys['RuntimeDirectory']}/locator.sock" == LOCATOR_SOCKET_PATH

@@ -17,6 +17,9 @@ from collections import Counter
 
 import numpy as np
 
+from drivers.realsense import RealSenseCamera, RealSenseSettings
+from hal_sim.realsense_sim import SoftwareRealSense
+from hal_sim.settings import SimSettings
 from hal_sim.world import SimWorld
 from swabd.core.hal import MouthPose
 from swabd.sensing.position import PositionSettings
@@ -64,6 +67,67 @@ class GivenLandmarkDetection:
             self.target = result
             return self.extrinsics.pose_to_world(result.pose())
         return None
+
+
+class SdkRgbdDetection(GivenLandmarkDetection):
+    """:class:`GivenLandmarkDetection` on the frames as the RealSense driver delivers them:
+    each rendered frame is injected into pyrealsense2's ``software_device`` and read back by
+    :class:`drivers.realsense.RealSenseCamera` (``[sim.locator] through_sdk``), so the
+    detection sees the SDK's alignment, the z16 depth encoding and the device's intrinsics.
+
+    The SDK's syncer hands a frame pair over when the next frame of the stream arrives, so
+    each frame is followed by a copy of itself one period later, and the frame is read back
+    by its frame number (the copies are dropped)."""
+
+    def __init__(self, settings: PositionSettings, camera: RealSenseSettings, fps: int) -> None:
+        super().__init__(settings)
+        self.sdk = SoftwareRealSense(
+            settings.camera_intrinsics_px, settings.camera_image_size_px, fps
+        )
+        self.camera = RealSenseCamera(
+            dataclasses.replace(camera, fps=fps),
+            settings.camera_image_size_px,
+            device=self.sdk.device,
+        )
+        self.camera.open()
+        self._period_ms = 1e3 / fps
+        # the syncer locks on with its first frame (handed over alone): two blank frames first
+        h, w = settings.camera_image_size_px[1], settings.camera_image_size_px[0]
+        self._number = 2
+        for k in (1, 2):
+            blank_rgb, blank_depth = np.zeros((h, w, 3), np.uint8), np.zeros((h, w), np.float32)
+            self.sdk.push(blank_rgb, blank_depth, k * self._period_ms, k)
+        self.frames_through_sdk = 0
+
+    def detect(
+        self, rgb: np.ndarray, depth_m: np.ndarray, landmarks_px: np.ndarray
+    ) -> FrameDetection | Rejection:
+        n = self._number + 1
+        self._number += 2
+        for k in (n, n + 1):  # the frame, then its copy that releases it
+            self.sdk.push(rgb, depth_m, k * self._period_ms, k)
+        while True:
+            frame = self.camera.wait_frame(5.0)
+            if frame is None:
+                raise RuntimeError(f"software_device: frame {n} not delivered by the SDK")
+            if frame.frame_number == n:
+                break
+        self.frames_through_sdk += 1
+        self.detector.intrinsics = Intrinsics(*frame.intrinsics_px)  # as the device says
+        self.provider.set([landmarks_px])
+        return self.detector.detect(frame.rgb, frame.depth_m, math.nan)
+
+    def close(self) -> None:
+        self.camera.close()
+
+
+def make_detection(
+    settings: PositionSettings, sim: SimSettings, camera: RealSenseSettings
+) -> GivenLandmarkDetection:
+    """The simulation's detection: through the RealSense SDK if ``[sim.locator] through_sdk``."""
+    if sim.locator.through_sdk:
+        return SdkRgbdDetection(settings, camera, round(sim.face.fps_hz))
+    return GivenLandmarkDetection(settings)
 
 
 def detection_error(

@@ -35,6 +35,7 @@ from typing import Any, Protocol, Self, TypedDict
 import numpy as np
 
 from drivers.piper import PiperArm, PiperSettings
+from drivers.realsense import RealSenseSettings
 from hal_sim.devices import make_devices
 from hal_sim.locator import SimMouthLocator
 from hal_sim.patient import random_patient
@@ -53,7 +54,7 @@ from swabd.core.errors import LogError
 from swabd.core.faults import FaultCode
 from swabd.core.hal import Arm, Camera, MouthLocator, Pumps
 from swabd.evaluation.fault_injection import FAULT_KINDS, FaultInjector, FaultReport, plan_fault
-from swabd.evaluation.sim_locate import GivenLandmarkDetection
+from swabd.evaluation.sim_locate import make_detection
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.recover import recover_unfinished
 from swabd.log.writer import LogSettings, LogWriter, check_disk_budget, default_metadata
@@ -95,6 +96,9 @@ class EpisodeConfig(CycleConfig, CalibrationConfig, Protocol):
 
     @property
     def position(self) -> PositionSettings: ...  # the simulated RGB-D camera and its detection
+
+    @property
+    def realsense(self) -> RealSenseSettings: ...  # the face camera ([sim.locator] through_sdk)
 
     @property
     def log(self) -> LogSettings: ...
@@ -293,7 +297,7 @@ class Episode:
         world = self.world
         self.piper, self.piper_arm = attach_stepped_piper(world, config.arm)
         self.devices = make_devices(world, rng, self.piper_arm)
-        self.mouth_detector = GivenLandmarkDetection(config.position)
+        self.mouth_detector = make_detection(config.position, config.sim, config.realsense)
         self.locator = SimMouthLocator(self.world, config.position, self.mouth_detector, rng)
         self.injector = None
         camera: ScoredCamera = self.devices.camera
