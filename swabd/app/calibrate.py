@@ -12,16 +12,19 @@ import argparse
 import dataclasses
 import math
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from drivers.gauge import SerialGauge, compile_pattern, parse_gauge_line
 from hal_sim.rig import CalibrationRig, GripRig, SensorBench
 from swabd.app.devices import make_camera, make_pumps, read_devices_file
 from swabd.app.registry import Config
 from swabd.calibration.common import Progress, config_relative, provenance, write_atomic
 from swabd.calibration.files import force_file, load_force
+from swabd.calibration.force_collect import Collection, Gauge, Step
 from swabd.calibration.force_fit import (
     CalibrationReport,
     RigSession,
@@ -42,7 +45,8 @@ from swabd.calibration.reference import (
     capture_reference,
 )
 from swabd.core.errors import DataError
-from swabd.core.hal import Camera, Lifecycle, Pumps
+from swabd.core.hal import Camera, Lifecycle, Pumps, TactileFrame
+from swabd.sensing.force import AXES
 from swabd.sensing.tactile import ReferenceFrame
 
 
@@ -67,6 +71,18 @@ def add_parser(sub, add_config: Callable[[argparse.ArgumentParser], None]) -> No
     what.add_argument("--samples", metavar="CSV", help="fit these gauge readings")
     what.add_argument("--collect-sim", metavar="CSV", help="write 160 simulated rig readings")
     what.add_argument("--sim", action="store_true", help="collect on the simulated rig and fit")
+    what.add_argument(
+        "--collect",
+        metavar="CSV",
+        help="guide the gauge procedure on the device, write the readings to CSV, then fit",
+    )
+    force.add_argument(
+        "--rig",
+        choices=("device", "sim"),
+        default="device",
+        help="--collect: the configured camera and pumps (default), or the simulated rig",
+    )
+    force.add_argument("--devices", help="--collect: device paths from `swabd sim-serve`")
     force.add_argument("--holdout", metavar="CSV", help="judge the fit on these (else k-fold)")
     force.add_argument("--seed", type=int, default=7, help="simulated rig seed (default 7)")
     force.add_argument("--out", help="output JSON (default: [force] calibration_file)")
@@ -94,6 +110,8 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
     if command == "force":
         if args.holdout and not args.samples:
             raise DataError("--holdout needs --samples (--sim judges on its own readings)")
+        if args.collect:
+            return collect_force(config, args, progress)
         return calibrate_force(
             config,
             samples=args.samples,
@@ -242,9 +260,11 @@ def calibrate_force(
     seed: int,
     out: str | None,
     progress: Callable[[str], None],
+    collected: SampleSet | None = None,
 ) -> int:
-    """`swabd calibrate force`: fit gauge readings (a CSV, or the simulated rig's), judge the
-    fit, write it (to ``out`` or [force] calibration_file) unless refused."""
+    """`swabd calibrate force`: fit gauge readings (a CSV, the simulated rig's, or
+    ``collected`` on the device), judge the fit, write it (to ``out`` or [force]
+    calibration_file) unless refused."""
     if collect_sim:
         session = rig_session(config, seed, progress)
         data = _rig_readings(config, session, jitter=False)
@@ -253,7 +273,10 @@ def calibrate_force(
         print(f"{len(data.samples)} samples written to {path} ({data.source})")
         return 0
     held: SampleSet | None  # the hold-out readings the fit is validated on (None: none)
-    if sim:
+    if collected is not None:  # judged leave-one-swab-out, as a CSV of several swabs is
+        data, held = collected, None
+        report = fit_and_validate(config, data, held, progress)
+    elif sim:
         session = rig_session(config, seed, progress)
         data = _rig_readings(config, session, jitter=False)
         held = _rig_readings(config, session, jitter=True)
@@ -299,6 +322,206 @@ def calibrate_force(
     write_atomic(path, (cal.to_json() + "\n").encode())
     print(f"force calibration written to {path} ({cal.source})")
     return 0
+
+
+class DeviceFrames:
+    """``force_collect.Frames`` from a hal camera: the next frame after the call."""
+
+    def __init__(self, camera: Camera, timeout_s: float) -> None:
+        self.camera, self.timeout_s = camera, timeout_s
+
+    def next_frame(self) -> TactileFrame:
+        before = self.camera.latest()
+        seen = -1 if before is None else before.sequence
+        end = time.monotonic() + self.timeout_s
+        while time.monotonic() < end:
+            frame = self.camera.latest()
+            if frame is not None and frame.sequence != seen:
+                return frame
+            time.sleep(0.005)
+        raise DataError(
+            f"camera: no new frame within {self.timeout_s:g} s ({self.camera.link_fault()})"
+        )
+
+
+class TerminalTechnician:
+    """``force_collect.Technician`` at the terminal: each step printed, Enter when done."""
+
+    def __init__(self, ask: Callable[[str], str] = input) -> None:
+        self.ask = ask
+
+    def do(self, step: Step) -> None:
+        answer = self.ask(f"{step.text}; Enter when steady (q: stop) ")
+        if answer.strip().lower() == "q":
+            raise DataError("calibrate force --collect: stopped by the technician")
+
+
+class TypedGauge:
+    """``force_collect.Gauge``: the technician types the gauge's reading (no gauge port)."""
+
+    name = "typed in"
+
+    def __init__(self, ask: Callable[[str], str] = input) -> None:
+        self.ask = ask
+
+    def read_n(self) -> float:
+        while True:
+            text = self.ask("  the gauge's reading, N: ").strip()
+            try:
+                value = abs(float(text))
+            except ValueError:
+                value = math.nan
+            if math.isfinite(value):
+                return value
+            print(f"  {text!r} is not a number of newtons; again", file=sys.stderr)
+
+
+class SimRigStation:
+    """The simulated gauge rig ([sim.rig]) as the technician, the camera and the gauge of
+    ``force_collect``: a step is carried out exactly (the load pressed is the asked one), each
+    frame is a new photograph of the film under it, and the gauge's reading is sent as a line
+    in the configured format and parsed as the serial gauge parses it."""
+
+    name = "hal_sim rig gauge"
+
+    def __init__(self, config: Config, seed: int) -> None:
+        self.rig = CalibrationRig(config.sim, np.random.default_rng(seed))
+        s = config.calibration.force_collect
+        self._pattern, self._unit_n = compile_pattern(s.gauge_line_pattern), s.gauge_unit_n
+        self._bare = True
+        self._axis, self._force_n = "x", 0.0
+        self._gauge_n = math.nan
+        self.seed = seed
+
+    def do(self, step: Step) -> None:
+        if step.kind == "bare":
+            self._bare = True
+            return
+        if step.kind == "swab":
+            if step.swab > self.rig.swabs:
+                self.rig.new_swab()
+            self._bare, self._axis, self._force_n = False, "x", 0.0
+            return
+        self._axis, self._force_n = AXES[step.axis], step.sign * step.load_n
+
+    def next_frame(self) -> TactileFrame:
+        if self._bare:
+            return self.rig.bare_film()
+        reading = self.rig.apply_force(self._axis, self._force_n)
+        self._gauge_n = reading.gauge_force_n
+        return reading.frame
+
+    def read_n(self) -> float:
+        line = f"{self._gauge_n / self._unit_n:+.4f} N\r\n"  # what a gauge prints
+        value = parse_gauge_line(line, self._pattern, self._unit_n)
+        assert value is not None, line  # the configured pattern must read the line
+        return value
+
+
+def collect_force(config: Config, args: argparse.Namespace, progress: Callable[[str], None]) -> int:
+    """`swabd calibrate force --collect CSV`: the procedure of ``swabd.calibration.
+    force_collect`` on the device (or ``--rig sim``), the readings written to CSV, then the
+    fit as ``--samples CSV`` does it."""
+    s = config.calibration.force_collect
+    path = Path(args.collect)
+    if args.rig == "sim":
+        station = SimRigStation(config, args.seed)
+        collection = Collection(
+            config.tactile,
+            s,
+            station,
+            station,
+            station,
+            lambda kpa: None,  # the rig's gripper holds [sim.rig] gripper_kpa
+            config.sim.rig.gripper_kpa,
+            progress,
+        )
+        data = collection.run(f"hal_sim rig, seed {args.seed}")
+    else:
+        data = _collect_on_device(config, args.devices, progress)
+    write_samples(path, data, [f"swabd calibrate force --collect: {data.source}"])
+    print(f"{len(data.samples)} readings written to {path} ({data.source})")
+    reread = read_samples(path, config.calibration.force.max_pressure_spread_kpa)
+    return calibrate_force(
+        config,
+        samples=None,
+        holdout=None,
+        collect_sim=None,
+        sim=False,
+        seed=args.seed,
+        out=args.out,
+        progress=progress,
+        collected=reread,
+    )
+
+
+def _collect_on_device(
+    config: Config, devices_file: str | None, progress: Callable[[str], None]
+) -> SampleSet:
+    s = config.calibration.force_collect
+    paths = read_devices_file(devices_file) if devices_file else {}
+    camera, pumps = make_camera(config, paths), make_pumps(config, paths)
+    try:
+        gauge: Gauge = (
+            SerialGauge(
+                s.gauge_port, s.gauge_baud, s.gauge_line_pattern, s.gauge_unit_n, s.gauge_timeout_s
+            )
+            if s.gauge_port
+            else TypedGauge()
+        )
+    except (OSError, ValueError) as exc:
+        raise DataError(f"calibration.force_collect.gauge_port = {s.gauge_port!r}: {exc}") from None
+    vacuum_kpa = config.sequencer.sensor_vacuum_kpa
+    tolerance = config.sequencer.pressure_tolerance_kpa
+    timeout_s = config.daemon.startup_timeout_s
+
+    def set_gripper(kpa: float) -> None:
+        """Gripper to ``kpa`` with the film's vacuum held; back once both are within the
+        sequencer's tolerance."""
+        pumps.set_pressures(kpa, vacuum_kpa)
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            state = pumps.state()
+            if (
+                state is not None
+                and abs(state.gripper_kpa - kpa) <= tolerance
+                and abs(state.sensor_kpa - vacuum_kpa) <= tolerance
+            ):
+                return
+            time.sleep(0.02)
+        raise DataError(
+            f"pumps: gripper {kpa:g} kPa / film {vacuum_kpa:g} kPa not reached in {timeout_s:g} s"
+        )
+
+    try:
+        camera.open()
+        pumps.open()
+        for name, device in (("pumps", pumps), ("camera", camera)):
+            reason = device.wait_ready(timeout_s)
+            if reason:
+                raise DataError(f"{name}: {reason}")
+        camera.activate()
+        pumps.activate()
+        collection = Collection(
+            config.tactile,
+            s,
+            DeviceFrames(camera, s.frame_timeout_s),
+            TerminalTechnician(),
+            gauge,
+            set_gripper,
+            config.sequencer.gripper_kpa,
+            progress,
+        )
+        return collection.run(f"device: camera {camera.settings.source}")
+    except (OSError, ValueError) as exc:  # a serial link, a gauge line
+        raise DataError(str(exc)) from None
+    finally:
+        if pumps.lifecycle is Lifecycle.ACTIVE:
+            pumps.set_pressures(0.0, 0.0)
+        pumps.close()
+        camera.close()
+        if isinstance(gauge, SerialGauge):
+            gauge.close()
 
 
 # -- grip ----------------------------------------------------------------------------------------

@@ -57,6 +57,32 @@ class ForceFitSettings:
 
 
 @settings_class
+class ForceCollectSettings:
+    """[calibration.force_collect]: `swabd calibrate force --collect` on the device."""
+
+    loads_per_direction: int = param("loads along each of x+, x-, y+, y-, z", min=2, max=200)
+    load_range_n: tuple[float, float] = param("smallest and largest load, N")
+    swabs: int = param("the readings are spread over this many swabs", min=1, max=50)
+    frames_per_reading: int = param("frames whose blob is averaged per reading", min=1, max=100)
+    frame_timeout_s: float = param("a new camera frame within this, or fail", min=0.05)
+    gauge_port: str = param("the force gauge's serial port (empty: typed in)")
+    gauge_baud: int = param("its baud rate", min=300, max=1000000)
+    gauge_line_pattern: str = param("regex of a reading line; group 'force' is the number")
+    gauge_unit_n: float = param("N per unit of the gauge's number", min=1e-9)
+    gauge_timeout_s: float = param("a reading line within this after asking, or fail", min=0.05)
+
+    def validate(self) -> None:
+        lo, hi = self.load_range_n
+        if not 0.0 < lo < hi:
+            raise ConfigError(f"load_range_n = [{lo}, {hi}]: need 0 < low < high")
+        if self.swabs > self.loads_per_direction:
+            raise ConfigError(
+                f"swabs = {self.swabs}: must be <= loads_per_direction = "
+                f"{self.loads_per_direction} (each swab takes loads along every direction)"
+            )
+
+
+@settings_class
 class GripCalibrationSettings:
     """[calibration.grip]: `swabd calibrate grip` (the paper's tactile gripping calibration)."""
 
@@ -78,4 +104,5 @@ class CalibrationSettings:
     grip_file: str = param("grip calibration (empty: none)")
     reference: ReferenceCalibrationSettings
     force: ForceFitSettings
+    force_collect: ForceCollectSettings
     grip: GripCalibrationSettings
