@@ -40,6 +40,7 @@ class RealSenseSettings:
     """[realsense]: the face camera (its image size: [position] camera_image_size_px)."""
 
     serial_number: str = param("camera to open (empty: the only one connected)")
+    playback_file: str = param("a recording (.db3/.bag) to play instead (empty: the camera)")
     fps: int = param("depth and colour frame rate", min=6, max=90)
     frame_timeout_s: float = param("no frameset for this long: a link fault", min=0.05, max=10)
 
@@ -131,11 +132,16 @@ class RealSenseCamera(DeviceBase):
     # -- lifecycle ---------------------------------------------------------------------------
     def _open(self) -> None:
         rs = self._rs = import_pyrealsense()
-        device = (
-            self._device
-            if self._device is not None
-            else find_device(rs, self.settings.serial_number)
-        )
+        device = self._device
+        if device is None and self.settings.playback_file:
+            try:  # the SDK's own playback device: the same sensors, syncer and align path
+                device = rs.context().load_device(self.settings.playback_file)
+            except RuntimeError as exc:
+                raise RealSenseUnavailableError(
+                    f"realsense.playback_file = {self.settings.playback_file!r}: {exc}"
+                ) from None
+        elif device is None:
+            device = find_device(rs, self.settings.serial_number)
         depth_profile, depth_sensor = self._profile(rs, device, rs.stream.depth, rs.format.z16)
         colour_profile, colour_sensor = self._profile(rs, device, rs.stream.color, rs.format.rgb8)
         if not depth_sensor.supports(rs.option.depth_units):

@@ -97,6 +97,41 @@ def test_realsense_driver_delivers_the_injected_frames_aligned(config: Config) -
     assert camera.stats()["framesets"] >= 5
 
 
+def test_a_recording_played_back_by_the_sdk_reads_like_the_camera(
+    config: Config, tmp_path: Path
+) -> None:
+    """Frames recorded with the SDK's recorder (librealsense 2.59 writes ROS 2 bags, .db3)
+    from the software device through the driver, then played back by the SDK through it."""
+    feed = _feed(config)
+    p = config.position
+    bag = str(tmp_path / "face.db3")
+    recorder = rs.recorder(bag, feed.camera.device)
+    camera = RealSenseCamera(config.realsense, p.camera_image_size_px, device=recorder)
+    recorded: dict[int, np.ndarray] = {}
+    with camera:
+        feed.start()
+        try:
+            end = time.monotonic() + WAIT_S
+            while len(recorded) < 8 and time.monotonic() < end:
+                frame = camera.wait_frame(1.0)
+                if frame is not None:
+                    recorded[frame.frame_number] = frame.rgb
+        finally:
+            feed.stop()
+    del recorder, camera  # the recorder finishes the file when released
+    settings = dataclasses.replace(config.realsense, playback_file=bag)  # as configured
+    camera = RealSenseCamera(settings, p.camera_image_size_px)
+    played: dict[int, np.ndarray] = {}
+    with camera:
+        assert camera.intrinsics_px == pytest.approx(p.camera_intrinsics_px)
+        while (frame := camera.wait_frame(2.0)) is not None:
+            played[frame.frame_number] = frame.rgb
+    common = sorted(set(recorded) & set(played))
+    assert len(common) >= 5, (sorted(recorded), sorted(played))
+    for number in common:
+        assert np.array_equal(played[number], recorded[number])
+
+
 def test_a_hardware_clock_stamp_is_the_reception_time() -> None:
     assert to_monotonic(rs, 12345.0, rs.timestamp_domain.hardware_clock, 50.0, 1e9) == 50.0
     # a wall-clock stamp 20 ms old
