@@ -4,12 +4,18 @@
 from __future__ import annotations
 
 import shutil
+import socket
 from pathlib import Path
 
 import pytest
 
+from drivers.locator_http import HttpMouthLocator
+from drivers.locator_unix import UnixMouthLocator
 from swabd.app.cli import main
+from swabd.app.devices import NoLocator, make_locator, where
+from swabd.app.registry import load
 from swabd.app.robot_config import write_robot_config
+from swabd.core.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -105,3 +111,54 @@ def test_a_device_without_permission_is_named(
     status, _, err = _run(path, capsys)
     assert status == 2 and err.count("\n") == 1
     assert err.startswith(f"pumps.port: serial port {devices['pumps.port']!r}: no read/write")
+
+
+def test_the_locator_socket_must_be_there(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    devices = _devices(tmp_path)
+    devices["daemon.locator_url"] = ""
+    devices["daemon.locator_socket"] = str(tmp_path / "locator.sock")
+    path = _config(tmp_path, **devices)
+    status, _, err = _run(path, capsys)
+    assert status == 2
+    assert err.strip() == (
+        f"daemon.locator_socket = '{tmp_path / 'locator.sock'}': no such socket "
+        "(the locator process makes it: systemctl start swabd-locator)"
+    )
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(tmp_path / "locator.sock"))
+    try:
+        assert _run(path, capsys)[:3:2] == (0, "")
+    finally:
+        listener.close()
+
+
+def test_a_url_and_a_socket_together_are_refused(tmp_path: Path) -> None:
+
+    path = tmp_path / "config.toml"
+    text = (ROOT / "config.toml").read_text()
+    text = text.replace('locator_url = ""', 'locator_url = "http://127.0.0.1:9/mouth"', 1)
+    text = text.replace('locator_socket = ""', 'locator_socket = "/run/x.sock"', 1)
+    path.write_text(text)
+    with pytest.raises(ConfigError, match="locator_url and locator_socket are both set"):
+        load(path)
+
+
+def test_the_locator_the_daemon_builds() -> None:
+
+    config = load(ROOT / "config.toml")
+    none = make_locator(config, {})
+    assert isinstance(none, NoLocator)
+    with none:
+        assert none.link_fault() == (
+            "locator: none configured (daemon.locator_socket and daemon.locator_url are empty)"
+        )
+    robot = config.replace("daemon", locator_socket="/run/swabd-locator/locator.sock")
+    assert isinstance(make_locator(robot, {}), UnixMouthLocator)
+    assert (
+        where(robot, {})["locator"] == "daemon.locator_socket = '/run/swabd-locator/locator.sock'"
+    )
+    # a sim-serve paths file's URL replaces the configured socket, as its devices do
+    served = make_locator(robot, {"locator_url": "http://127.0.0.1:9/mouth"})
+    assert isinstance(served, HttpMouthLocator)
