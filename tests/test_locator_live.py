@@ -29,10 +29,12 @@ from swabd.app.registry import Config, load
 from swabd.control.sequencer import Phase, Sequencer
 from swabd.core.errors import DataError
 from swabd.core.hal import MouthPose
-from swabd.sensing.position.detect import CameraExtrinsics
+from swabd.sensing.position.detect import CameraExtrinsics, FrameDetection
 
 rs = pytest.importorskip("pyrealsense2", reason="pyrealsense2 (swabd[realsense]) not installed")
+from hal_sim.face import FaceRenderer, random_scene  # noqa: E402
 from hal_sim.realsense_sim import DEPTH_UNITS_M, SimFaceFeed  # noqa: E402
+from swabd.evaluation.sim_locate import GivenLandmarkDetection, SdkRgbdDetection  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 #: waiting bounds, s (not pass/fail thresholds: a slow machine only waits longer)
@@ -406,3 +408,27 @@ def test_a_detection_outside_the_patient_box_is_refused(config: Config) -> None:
     assert seq.fault_reason.startswith("LOCATE: mouth point [") and seq.fault_reason.endswith(
         "m outside the patient box (base frame)"
     )
+
+
+def test_the_simulations_detection_through_the_sdk_matches_the_direct_one(
+    config: Config,
+) -> None:
+    """[sim.locator] through_sdk: a rendered frame injected into the software device and read
+    back by the driver is detected as the rendered arrays are (the SDK's alignment pinholes
+    and z16 rounding move the result by less than the detector's own error)."""
+    p = config.position
+    renderer = FaceRenderer(config.sim.face, p.camera_intrinsics_px, p.camera_image_size_px)
+    rng = np.random.default_rng(5)
+    through = SdkRgbdDetection(p, config.realsense, round(config.sim.face.fps_hz))
+    direct = GivenLandmarkDetection(p)
+    try:
+        for _ in range(3):
+            frame = renderer.render(random_scene(config.sim, rng), rng)
+            a = direct.detect(frame.rgb, frame.depth_m, frame.landmarks_px)
+            b = through.detect(frame.rgb, frame.depth_m, frame.landmarks_px)
+            assert isinstance(a, FrameDetection) and isinstance(b, FrameDetection)
+            assert float(np.linalg.norm(a.lips_centre_m - b.lips_centre_m)) < 0.5e-3
+            assert math.degrees(math.acos(min(1.0, float(a.axis @ b.axis)))) < 0.5
+    finally:
+        through.close()
+    assert through.frames_through_sdk == 3
