@@ -115,4 +115,5 @@ if [[ "$SYSTEMCTL" == 1 ]]; then
     systemctl daemon-reload
 fi
 say "7. $ROOT/etc/systemd/system/swabd.service and swabd-locator.service installed; next: edit"
-say "   the devices in $CONFIG, then systemctl enable --now swabd-locator swabd && swabd check-config"
+say "   the devices in $CONFIG, then: systemctl enable --now swabd-locator; swabd check-config;"
+say "   systemctl enable --now swabd"
