@@ -37,6 +37,7 @@ error and compute time percentiles in ms), read from its fixed-size histograms.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import gc
@@ -410,6 +411,8 @@ class Daemon:
             self._stopping_sent = True
             moving = cycle.sequencer.phase not in RESTING
             self.notifier.stopping("stopping: SIGTERM" + (", retracting" if moving else ""))
+            # from here every cycle that finds a task running aborts it (below): one input
+            self.logger.input(cycle.cycle_index, time_s, "sigterm")
         if self.stop_requested and cycle.sequencer.phase not in RESTING:
             cycle.abort("SIGTERM")
             if math.isnan(self._stop_since):
@@ -433,6 +436,9 @@ class Daemon:
         """An exception in the daemon's work around the cycle: latched INTERNAL like one in a
         stage (the arm retracts or stops), its traceback on stderr once; the loop goes on."""
         trace = self.cycle.owner_fault(time_s, where, exc)
+        with contextlib.suppress(Exception):  # the log may be what failed
+            reason = self.cycle.owner_fault_reason
+            self.logger.input(self.cycle.cycle_index, time_s, "owner_fault", reason=reason)
         if trace:
             print(
                 f"swabd: internal error in {where} (latched)\n{trace}", file=sys.stderr, flush=True
@@ -442,7 +448,7 @@ class Daemon:
         """The daemon's work after a cycle: log it, hand the latch to the state thread, update
         the status and notifications, ping the watchdog."""
         cycle = self.cycle
-        self.logger.record(record)
+        self.logger.record(record, (loop.late_s, loop.last_body_s))
         phase = record.decision.phase
         self._persist(phase, record.fault, record.fault_code)
         resume_pending = cycle.recovery.waiting  # HOLD that may still resume its retract
@@ -518,6 +524,16 @@ class Daemon:
             if refusal:
                 return {"ok": False, "error": f"cannot start: {refusal}"}
             refusal = self.cycle.start(time_s, TaskMode(mode))  # mode checked by the parser
+            arm_s, pump_s, frame_s = self.cycle.start_check_s
+            self._input(
+                time_s,
+                "start",
+                mode=mode,
+                result=refusal,
+                arm_time_s=arm_s,
+                pump_time_s=pump_s,
+                frame_time_s=frame_s,
+            )
             if refusal:
                 return {"ok": False, "error": refusal}
             if not self._sampling:
@@ -528,6 +544,7 @@ class Daemon:
             # the abort takes effect at the next step: the reply names where it goes from where
             aborted_in = seq.phase.value
             self.cycle.abort(reason)
+            self._input(time_s, "abort", reason=reason)
             return {"ok": True, "phase": seq.next_phase.value, "aborted_in": aborted_in}
         if cmd == "reset":
             if self.cycle.recovery.waiting:
@@ -540,6 +557,7 @@ class Daemon:
             cleared = seq.fault_reason  # shown to the operator: what this reset clears
             self.pumps.reset_fault()  # a latched pump-firmware fault is part of the reset
             ok = self.cycle.reset()
+            self._input(time_s, "reset", reason=cleared, result="" if ok else "refused")
             if ok:
                 self._latch = ""  # the operator has seen it: the file is cleared now
                 self._sampling = False
@@ -547,13 +565,19 @@ class Daemon:
                 # released it; a start would then find it out of its band) and the bare-film
                 # reference is kept or captured; nothing moves, a start continues it
                 self.cycle.standby()
+                self._input(time_s, "standby")
             if not ok:
                 return {"ok": False, "error": f"cannot reset in {seq.phase.value}"}
             return {"ok": True, "cleared": cleared or "nothing latched", "phase": seq.phase.value}
         if cmd == "arm-reset":  # the arm's e-stop reset: a power cut, parked arm only
             refusal = self.cycle.arm_reset()
+            self._input(time_s, "arm_reset", result=refusal)
             return {"ok": False, "error": refusal} if refusal else {"ok": True}
         return {"ok": False, "error": f"unknown command {cmd!r}"}
+
+    def _input(self, time_s: float, call: str, **fields: Any) -> None:
+        """Log a call made on the cycle before its next step (replay makes it again)."""
+        self.logger.input(self.cycle.cycle_index, time_s, call, **fields)
 
     def _link_faults(self) -> str:
         """A device link's own fault ('' when all are healthy): checked before motion starts."""
@@ -627,6 +651,9 @@ class Daemon:
             # HOLD until the operator resets (the sequencer's fault() in IDLE goes to HOLD);
             # no start-up preparation: after the reset, start() prepares the sensor itself
             self.cycle.sequencer.fault(self._latch_code, self._latch)
+            self.logger.input(  # before the first cycle, on the cycle's clock
+                0, time.monotonic(), "latch", code=self._latch_code.value, reason=self._latch
+            )
             self._latest_status = self._status_of(self.cycle.sequencer.fault_reason)
             print(f"swabd: HOLD: {self._latch}", file=sys.stderr, flush=True)
             self.writer.event(
@@ -637,6 +664,7 @@ class Daemon:
             # the bare-film reference is captured now (sensor vacuum on, gripper off, nothing
             # moves), so a start only checks it; a start during this preparation continues it
             self.cycle.standby()
+            self.logger.input(0, time.monotonic(), "standby")  # before the first cycle
             self._latest_status = self._status_of(self.cycle.sequencer.fault_reason)
             self.notifier.ready(f"preparing the sensor; log {self.log_path}")
         print(f"ready; log {self.log_path}", flush=True)

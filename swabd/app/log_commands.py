@@ -139,30 +139,57 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    """Exit 0 when the replay is bit-identical, 1 when any field differs; the logged
-    configuration is validated by the registry's :func:`~swabd.app.registry.loads`."""
+    """Exit 0 when the replay is bit-identical, 1 when any field differs (the first divergent
+    cycle, its fields and the class of the cause printed); the logged configuration is
+    validated by the registry's :func:`~swabd.app.registry.loads`."""
     report = replay(args.file, loads, from_pixels=args.from_pixels, max_cycles=args.cycles)
+    first = report.first
     result = {
         "cycles": report.cycles,
         "fields_per_cycle": report.fields,
+        "inputs": report.inputs,
         "max_difference": report.max_difference,
         "worst_field": report.worst_field or None,
         "worst_cycle": report.worst_cycle if report.worst_cycle >= 0 else None,
         "mismatched_fields": report.mismatches,
         "identical": report.identical,
+        "first_divergence": None
+        if first is None
+        else {
+            "cycle": first.cycle,
+            "time_s": first.time_s,
+            "fields": [{"field": k, "recorded": a, "replayed": b} for k, a, b in first.fields],
+            "cause": first.cause,
+            "expected": first.expected,
+            "detail": first.detail,
+        },
     }
     if args.json:
-        print(json.dumps(result))
-    else:
-        verdict = "bit-identical" if report.identical else "DIFFERENT"
-        print(f"replayed {report.cycles} cycles x {report.fields} fields: {verdict}")
-        print(f"largest numeric difference {report.max_difference:g}", end="")
+        print(json.dumps(result, default=str))
+        return 0 if report.identical else 1
+    verdict = "bit-identical" if report.identical else "DIFFERENT"
+    inputs = f", {report.inputs} daemon inputs replayed" if report.inputs else ""
+    print(f"replayed {report.cycles} cycles x {report.fields} fields{inputs}: {verdict}")
+    if first is not None:
+        kind = "an expected difference" if first.expected else "a REGRESSION"
+        print(f"first divergence at cycle {first.cycle} (time_s {first.time_s:.3f}): {kind}")
+        print(f"  cause {first.cause}: {first.detail}")
+        for key, recorded, replayed in first.fields[:_SHOWN_FIELDS]:
+            print(f"  {key}: recorded {recorded!r}, replayed {replayed!r}")
+        if len(first.fields) > _SHOWN_FIELDS:
+            print(f"  ... and {len(first.fields) - _SHOWN_FIELDS} more fields (--json: all)")
+    if not report.identical:
+        print(f"from there on: largest numeric difference {report.max_difference:g}", end="")
         if report.worst_field:
             print(f" ({report.worst_field} at cycle {report.worst_cycle})", end="")
         print()
         for key, count in sorted(report.mismatches.items()):
             print(f"  {key}: differs in {count} cycles")
     return 0 if report.identical else 1
+
+
+#: the first divergent cycle's fields printed (all of them with --json)
+_SHOWN_FIELDS = 12
 
 
 def _recover(args: argparse.Namespace) -> int:

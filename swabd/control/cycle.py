@@ -168,6 +168,7 @@ class CycleRecord:
     #: the traceback of an exception this cycle raised and turned into the INTERNAL fault, ""
     #: none (or the same traceback as the cycle before: a repeat is counted, not repeated)
     internal_error: str = ""
+    link_code: FaultCode | None = None  # the fault code of ``link_fault``'s device (a replay input)
 
 
 class Cycle:
@@ -210,6 +211,10 @@ class Cycle:
         self._failed_cycles = 0  # consecutive cycles that raised
         self._last_traceback = ""
         self.internal_errors = 0  # exceptions turned into the INTERNAL fault (repeats too)
+        #: the capture times (arm, pumps, frame; NaN: no sample) the last start() judged
+        #: freshness by: the daemon logs them, so a replay judges the same samples
+        self.start_check_s: tuple[float, ...] = (math.nan, math.nan, math.nan)
+        self.owner_fault_reason = ""  # the last owner_fault()'s one-line reason
         self._blank_percept = _blank_percept()  # the arm tracking check
 
     # -- operator --------------------------------------------------------------------------
@@ -218,6 +223,9 @@ class Cycle:
         cannot start (inputs missing or stale)."""
         s = self.config.safety
         arm, pumps, frame = self.arm.state(), self.pumps.state(), self.camera.latest()
+        self.start_check_s = tuple(
+            math.nan if x is None else x.capture_time_s for x in (arm, pumps, frame)
+        )
         if arm is None or not time_s - arm.capture_time_s <= s.max_arm_age_s:
             return "cannot start: no fresh arm feedback"
         if pumps is None or not time_s - pumps.capture_time_s <= s.max_pump_age_s:
@@ -389,6 +397,7 @@ class Cycle:
             inputs.mouth,
             link_fault,
             frame,
+            link_code,
         )
 
     def _record(
@@ -406,6 +415,7 @@ class Cycle:
         mouth: MouthPose | None,
         link_fault: str,
         frame: TactileFrame | None,
+        link_code: FaultCode | None,
     ) -> CycleRecord:
         record = CycleRecord(
             cycle=self.cycle_index,
@@ -426,6 +436,7 @@ class Cycle:
             deadline_misses=self.deadline_misses,
             link_fault=link_fault,
             frame=frame if frame is not None and frame.sequence != self._logged_frame else None,
+            link_code=link_code,
         )
         if frame is not None:
             self._logged_frame = frame.sequence
@@ -501,6 +512,7 @@ class Cycle:
             0.0,
         )
         decision = _stop_decision(phase, gripper_kpa, sensor_kpa)
+        link = self._guarded(self._link_fault, (None, ""))
         elapsed_ns = time.perf_counter_ns() - t0
         stage_ns = tuple(elapsed_ns if name == stage else 0 for name in STAGES)
         # built here, not by the record stage (which may be what failed)
@@ -521,9 +533,10 @@ class Cycle:
             zero=self.perception.zero,
             mouth=None,
             deadline_misses=self.deadline_misses,
-            link_fault=self._guarded(lambda: self._link_fault()[1], ""),
+            link_fault=link[1],
             frame=None,
             internal_error=internal_error,
+            link_code=link[0],
         )
         self.cycle_index += 1
         return record
@@ -557,8 +570,15 @@ class Cycle:
         still works), else HOLD now. Never raises; returns the traceback ("" when it repeats
         the last one: counted, not repeated)."""
         reason, trace = self._count_internal(where, exc)
+        self.owner_fault_reason = reason  # the daemon logs it: a replay latches the same
         self._latch_internal(time_s, reason, may_retract=True)
         return trace
+
+    def replay_owner_fault(self, time_s: float, reason: str) -> None:
+        """:meth:`owner_fault` again, as ``swabd log replay`` makes it from the logged reason
+        (the exception itself is not in the log)."""
+        self.internal_errors += 1
+        self._latch_internal(time_s, reason, may_retract=True)
 
     def _count_internal(self, where: str, exc: Exception) -> tuple[str, str]:
         """Count an exception turned into INTERNAL: its one-line reason, and its traceback

@@ -244,6 +244,10 @@ class RealTimeLoop:
         self._deadline = math.inf
         self._in_body = False
         self._body_done = threading.Event()
+        # the cycle's own timing, for the body to log: how late this cycle woke after its
+        # deadline, and how long the previous body took (NaN before the first)
+        self.late_s = math.nan
+        self.last_body_s = math.nan
 
     def run(self, body: Callable[[float], bool], cycles: int = 0) -> LoopStats:
         """Run ``body`` every period; this thread at ``realtime_priority`` meanwhile (when
@@ -270,6 +274,7 @@ class RealTimeLoop:
             while now < deadline:
                 now = clock()
             stats.period_error_us.add((now - deadline) * 1e6)
+            self.late_s = now - deadline
             self._in_body = True
             self._body_done.clear()
             keep_going = body(deadline)
@@ -277,6 +282,7 @@ class RealTimeLoop:
             self._body_done.set()
             end = clock()
             stats.compute_us.add((end - now) * 1e6)
+            self.last_body_s = end - now
             stats.cycles += 1
             deadline += period
             if end > deadline:  # overran: skip the deadlines already missed, never catch up

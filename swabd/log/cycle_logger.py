@@ -9,12 +9,14 @@ disk.
 
 from __future__ import annotations
 
+import math
 from functools import partial
+from typing import Any
 
 from swabd.control.cycle import CycleRecord
-from swabd.log.cycle_record import cycle_message
+from swabd.log.cycle_record import NO_TIMING, cycle_message
 from swabd.log.schemas import ERROR, INFO, WARNING
-from swabd.log.topics import TOPIC_CYCLE
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_INPUT
 from swabd.log.writer import LogWriter
 
 
@@ -29,13 +31,14 @@ class CycleLogger:
     def log_time_ns(self, time_s: float) -> int:
         return self.start_epoch_ns + round(time_s * 1e9)
 
-    def record(self, r: CycleRecord) -> None:
+    def record(self, r: CycleRecord, timing: tuple[float, float] = NO_TIMING) -> None:
+        """Log cycle ``r``; ``timing``: the real-time loop's (:func:`cycle_message`)."""
         w = self.writer
         t_ns = self.log_time_ns(r.time_s)
         seq = r.cycle
         # flattened in the writer thread: the record and everything it holds are immutable;
         # it keeps the cycle's new frame alive until then (counted against the byte bound)
-        message = partial(cycle_message, r, w.dropped, w.dropped_bytes, self.limits_n)
+        message = partial(cycle_message, r, w.dropped, w.dropped_bytes, self.limits_n, timing)
         pinned = r.frame.image.nbytes if r.frame is not None else 0
         w.log(TOPIC_CYCLE, t_ns, seq, message, pinned_bytes=pinned)
         if r.arm is not None:
@@ -60,3 +63,25 @@ class CycleLogger:
             else:
                 state = "above the soft force limit: backing off"
             w.event(t_ns, WARNING, f"contact force {state} ({r.percept.force.magnitude_n:.3f} N)")
+
+    def input(self, cycle: int, time_s: float, call: str, **fields: Any) -> None:
+        """Log one call the daemon made on the cycle outside its step (``swabd.Input``,
+        docs/logging.md) at ``time_s`` on the cycle's clock: replay makes it again before cycle
+        ``cycle``. Never blocks."""
+        message = {
+            "cycle": cycle,
+            "time_s": _finite(time_s),
+            "call": call,
+            "mode": str(fields.get("mode", "")),
+            "reason": str(fields.get("reason", "")),
+            "code": str(fields.get("code", "")),
+            "result": str(fields.get("result", "")),
+        }
+        for key in ("arm_time_s", "pump_time_s", "frame_time_s"):
+            message[key] = _finite(fields.get(key, math.nan))
+        self.writer.log(TOPIC_INPUT, self.log_time_ns(time_s), cycle, message)
+
+
+def _finite(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None

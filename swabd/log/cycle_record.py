@@ -45,10 +45,20 @@ def _names(prefix: str, suffix: str, axes: tuple[str, ...] = AXES) -> tuple[str,
     return a, b, c
 
 
+#: the loop timing of a cycle that no real-time loop ran (the stepped simulation, a replay)
+NO_TIMING = (math.nan, math.nan)
+
+
 def cycle_message(
-    r: CycleRecord, dropped_records: int, dropped_bytes: int, limits: tuple[float, float]
+    r: CycleRecord,
+    dropped_records: int,
+    dropped_bytes: int,
+    limits: tuple[float, float],
+    timing: tuple[float, float] = NO_TIMING,
 ) -> dict:
-    """The `swabd.Cycle` payload of one cycle (the writer's drop counts so far with it)."""
+    """The `swabd.Cycle` payload of one cycle (the writer's drop counts so far with it);
+    ``timing``: the real-time loop's (this cycle's wake-up after its deadline, the previous
+    cycle's whole body), s."""
     d, p = r.decision, r.percept
     out: dict[str, Any] = {
         "cycle": r.cycle,
@@ -97,6 +107,8 @@ def cycle_message(
     out["mouth_time_s"] = mouth.capture_time_s if mouth is not None else None
     out["deadline_misses"] = r.deadline_misses
     out["link_fault"] = r.link_fault
+    out["link_code"] = _code(r.link_code)
+    out["reference_error"] = p.reference_error
 
     b = p.blob
     out.update(
@@ -159,6 +171,8 @@ def cycle_message(
     for name, ns in zip(STAGES, r.stage_ns, strict=True):
         out[f"t_{name}_us"] = ns / 1e3
     out["t_total_us"] = sum(r.stage_ns) / 1e3
+    out["t_late_us"] = _num(timing[0] * 1e6)
+    out["t_prev_cycle_us"] = _num(timing[1] * 1e6)
     out["dropped_records"] = dropped_records
     out["dropped_bytes"] = dropped_bytes
     return out

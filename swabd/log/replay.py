@@ -1,15 +1,27 @@
 """``swabd log replay FILE``: run the logged inputs through the cycle code again and compare.
 
 The cycle record carries every input the cycle consumed from perception's output onward: the
-blob measurement of each new frame, whether the bare-film reference was ready, the arm and
-pump samples, the mouth detection, the clock and the deadline-miss count. Replay rebuilds the
-configuration and the force calibration from the log's own metadata, feeds those inputs to a
-:class:`swabd.control.cycle.Cycle` (the same code, with replay devices behind the hal interfaces and
-the pixel stage of perception replaced by the logged measurements), and compares every field
-of every cycle record it produces with the logged one. For a ``swabd sim`` log the largest
-difference must be exactly zero: a log then doubles as a regression test.
+blob measurement of each new frame, whether the bare-film reference was ready (and why a
+capture was refused), the arm and pump samples, the mouth detection, the clock (its step is
+the cycle's Δt), the deadline-miss count and a device link's fault with its code. A daemon log
+also carries, on ``/swabd/input``, every call the daemon made on the cycle between its steps:
+the start-up preparation or latch, the operator's start (with the sample times its freshness
+check judged), abort, reset, SIGTERM, an error in the daemon's own work. Replay rebuilds the
+configuration and the calibrations from the log's own metadata, makes those calls before the
+same cycles, feeds the inputs to a :class:`swabd.control.cycle.Cycle` (the same code, with
+replay devices behind the hal interfaces and the pixel stage of perception replaced by the
+logged measurements), and compares every field of every cycle record it produces with the
+logged one. A ``swabd sim`` and a ``swabd run`` (loopback, soak, service) log replay
+bit-identically: a log doubles as a regression test.
 
-Compute timings (``t_*_us``) and the writer's drop count are not outputs of the control law
+When a cycle differs the report names the first one, its differing fields with the recorded
+and the replayed values, and the class of the cause (:data:`CAUSES`): an input the log does
+not hold (records the writer dropped, a daemon log from before ``/swabd/input``, a start whose
+check the replay judged otherwise, an error in the daemon's work) is an expected difference;
+anything else is the cycle code or configuration behaving otherwise than in the logged run,
+a regression.
+
+Compute timings (``t_*_us``) and the writer's drop counts are not outputs of the control law
 and are not compared.
 """
 
@@ -29,7 +41,7 @@ from swabd.calibration.common import CalibrationConfig
 from swabd.calibration.files import grip_centring
 from swabd.calibration.grip import GripCalibration
 from swabd.control.cycle import Cycle, CycleConfig
-from swabd.control.sequencer import Phase
+from swabd.control.sequencer import Phase, TaskMode
 from swabd.core.config import ConfigError
 from swabd.core.device import DeviceBase
 from swabd.core.errors import LogError
@@ -37,13 +49,35 @@ from swabd.core.faults import FaultCode
 from swabd.core.hal import ArmState, MouthPose, PumpState, TactileFrame
 from swabd.log.cycle_record import cycle_message
 from swabd.log.reader import LogReader
-from swabd.log.topics import TOPIC_CYCLE, TOPIC_FRAME
+from swabd.log.topics import TOPIC_CYCLE, TOPIC_FRAME, TOPIC_INPUT
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import ForceCalibration
 from swabd.sensing.perception import Capture, Perception
 
 NOT_COMPARED_PREFIXES = ("t_",)
 NOT_COMPARED = {"dropped_records", "dropped_bytes"}
+#: the phases in which the daemon's SIGTERM no longer aborts (swabd.app.daemon.RESTING)
+_RESTING = (Phase.IDLE, Phase.DONE, Phase.HOLD)
+#: a logged link fault's code -> the replay device that reports it
+_LINK_CODES = {
+    FaultCode.ARM_LINK.value: "arm",
+    FaultCode.PUMP_LINK.value: "pumps",
+    FaultCode.CAMERA_LINK.value: "camera",
+}
+
+#: the classes of the cause of a first divergence, and what each means
+CAUSES: dict[str, str] = {
+    "regression": "no logged input explains it: the cycle code or its configuration behaves "
+    "otherwise than in the logged run",
+    "dropped_records": "the writer dropped cycle records here (the real-time loop never waits "
+    "for the disk): the cycle's state across the gap is not in the log",
+    "unrecorded_inputs": "a daemon log from before /swabd/input: the operator's commands and "
+    "the start-up preparation are inferred from the phases, not replayed",
+    "start_check": "the replayed start judged its freshness check otherwise than the daemon "
+    "did (a log from before the start's sample times were recorded)",
+    "owner_fault": "an error in the daemon's own work latched INTERNAL here: replayed from its "
+    "logged reason, its retract-or-hold judged on the next cycle's arm sample",
+}
 
 
 def _f(value: Any) -> float:
@@ -59,9 +93,16 @@ class LoggedInputs:
 
     def __init__(self) -> None:
         self.m: dict[str, Any] = {}
+        #: while a logged start is replayed: the capture times its check judged (arm, pumps,
+        #: frame; None: no sample), which the devices then report instead of the cycle's
+        self.start_check: tuple[float | None, float | None, float | None] | None = None
 
     def arm(self) -> ArmState | None:
         m = self.m
+        if self.start_check is not None:
+            t = self.start_check[0]
+            z = np.zeros(3)
+            return None if t is None else ArmState(z, z, z, False, t)
         if m["arm_time_s"] is None:
             return None
         return ArmState(
@@ -74,6 +115,9 @@ class LoggedInputs:
 
     def pumps(self) -> PumpState | None:
         m = self.m
+        if self.start_check is not None:
+            t = self.start_check[1]
+            return None if t is None else PumpState(math.nan, math.nan, t, None)
         if m["pump_time_s"] is None:
             return None
         return PumpState(  # the log has no in-force setpoint: a replay re-sends nothing
@@ -116,7 +160,11 @@ class _Device(DeviceBase):
         self.inputs = inputs
 
     def _link_fault(self) -> str:
-        return ""  # the logged link fault is replayed through the arm (one string for all)
+        """The logged link fault, from the device its code names (logs without the code: the
+        arm's)."""
+        m = self.inputs.m
+        device = _LINK_CODES.get(m.get("link_code") or "", "arm")
+        return m["link_fault"] if device == self.name else ""
 
 
 class ReplayArm(_Device):
@@ -125,9 +173,6 @@ class ReplayArm(_Device):
 
     def state(self) -> ArmState | None:
         return self.inputs.arm()
-
-    def _link_fault(self) -> str:
-        return self.inputs.m["link_fault"]
 
     def enable(self) -> None:
         pass
@@ -162,8 +207,6 @@ class ReplayPumps(_Device):
 class ReplayCamera(_Device):
     """Only the newest frame's time (the start check reads it); no pixels are replayed."""
 
-    _no_pixels = np.zeros((0, 0, 3), dtype=np.uint8)
-
     def __init__(self, inputs: LoggedInputs) -> None:
         super().__init__("camera", inputs)
 
@@ -171,8 +214,23 @@ class ReplayCamera(_Device):
         return {}  # the logged run's camera settings only matter to the pixel stage
 
     def latest(self) -> TactileFrame | None:
+        checked = _start_check_frame(self.inputs)
+        if checked is not None:
+            return checked[0]
         time_s = self.inputs.m["frame_time_s"]
-        return None if time_s is None else TactileFrame(self._no_pixels, -1, float(time_s))
+        return None if time_s is None else TactileFrame(_NO_PIXELS, -1, float(time_s))
+
+
+_NO_PIXELS = np.zeros((0, 0, 3), dtype=np.uint8)
+
+
+def _start_check_frame(inputs: LoggedInputs) -> tuple[TactileFrame | None] | None:
+    """While a logged start is replayed, the frame its check judged (in a 1-tuple: it may be
+    None), else None."""
+    if inputs.start_check is None:
+        return None
+    t = inputs.start_check[2]
+    return (None if t is None else TactileFrame(_NO_PIXELS, -1, t),)
 
 
 class PixelCamera(_Device):
@@ -187,6 +245,9 @@ class PixelCamera(_Device):
         self._frames[float(message["capture_time_s"])] = (message["sequence"], message["data"])
 
     def latest(self) -> TactileFrame | None:
+        checked = _start_check_frame(self.inputs)
+        if checked is not None:
+            return checked[0]
         time_s = self.inputs.m["frame_time_s"]
         if time_s is None:
             return None
@@ -242,7 +303,35 @@ class ReplayPerception(Perception):
         self._frame_time_s = _f(m["frame_time_s"])
         if m["reference_ready"] and self.reference is None:
             self.reference = _REFERENCE_FROM_LOG  # type: ignore[assignment]  # a stand-in: only "is None" is read
+        self._reference_error = m.get("reference_error") or ""  # older logs lack it
         return self.inputs.measurement()
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """The first cycle whose replay differs from the log: the differing fields as (name,
+    recorded, replayed), and the class of the cause (:data:`CAUSES`) with the detail."""
+
+    cycle: int
+    time_s: float
+    fields: tuple[tuple[str, Any, Any], ...]
+    cause: str
+    detail: str
+
+    @property
+    def expected(self) -> bool:
+        """Explained by an input the log does not hold (not a regression)."""
+        return self.cause != "regression"
+
+    def line(self) -> str:
+        """One line: where, what, why."""
+        name, recorded, replayed = self.fields[0] if self.fields else ("", None, None)
+        more = f" (+{len(self.fields) - 1} more fields)" if len(self.fields) > 1 else ""
+        return (
+            f"first divergence at cycle {self.cycle} (time_s {self.time_s:.3f}): {name} "
+            f"recorded {recorded!r}, replayed {replayed!r}{more}; cause {self.cause}: "
+            f"{self.detail}"
+        )
 
 
 @dataclass
@@ -253,13 +342,18 @@ class ReplayReport:
     worst_field: str
     worst_cycle: int
     mismatches: dict[str, int] = field(default_factory=dict)  # non-numeric fields that differ
+    first: Divergence | None = None
+    inputs: int = 0  # the daemon's logged calls replayed (/swabd/input)
 
     @property
     def identical(self) -> bool:
-        return self.max_difference == 0.0 and not self.mismatches
+        return self.first is None and self.max_difference == 0.0 and not self.mismatches
 
 
-def _compare(logged: dict, replayed: dict, cycle: int, report: ReplayReport) -> None:
+def _differences(logged: dict, replayed: dict, cycle: int, report: ReplayReport) -> list:
+    """Fold one cycle's comparison into ``report``; the fields that differ, as (name,
+    recorded, replayed)."""
+    differing: list[tuple[str, Any, Any]] = []
     for key, a in logged.items():
         if key in NOT_COMPARED or key.startswith(NOT_COMPARED_PREFIXES):
             continue
@@ -269,8 +363,25 @@ def _compare(logged: dict, replayed: dict, cycle: int, report: ReplayReport) -> 
             diff = abs(float(a) - float(b))
             if diff > report.max_difference:
                 report.max_difference, report.worst_field, report.worst_cycle = diff, key, cycle
+            if diff > 0.0:
+                differing.append((key, a, b))
         elif a != b:
             report.mismatches[key] = report.mismatches.get(key, 0) + 1
+            differing.append((key, a, b))
+    return differing
+
+
+def _read_inputs(reader: LogReader) -> dict[int, list[dict[str, Any]]]:
+    """The daemon's logged calls by the cycle they precede, in the order it made them."""
+    by_cycle: dict[int, list[dict[str, Any]]] = {}
+    for message in reader.messages([TOPIC_INPUT]):
+        m = message.json()
+        by_cycle.setdefault(int(m["cycle"]), []).append(m)
+    return by_cycle
+
+
+def _opt(value: Any) -> float | None:
+    return None if value is None else float(value)
 
 
 def replay(
@@ -307,19 +418,92 @@ def replay(
         cycle.perception = ReplayPerception(cycle.perception, inputs)
     limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)
     report = ReplayReport(0, 0, 0.0, "", -1)
+    daemon_inputs = _read_inputs(reader) if reader.counts.get(TOPIC_INPUT) else None
+    daemon_log = reader.metadata.get("session", {}).get("command") == "swabd run"
+    # causes noted as the replay goes (cycle, class, detail): the latest one at or before the
+    # first divergence explains it
+    notes: list[tuple[int, str, str]] = []
+    if daemon_log and daemon_inputs is None:
+        notes.append((0, "unrecorded_inputs", CAUSES["unrecorded_inputs"]))
+    sigterm = False
+    stopped = False
+
+    def apply(logged_input: dict[str, Any], index: int) -> None:
+        nonlocal sigterm
+        call = logged_input["call"]
+        time_s = _f(logged_input["time_s"])
+        report.inputs += 1
+        if call == "standby":
+            cycle.standby()
+        elif call == "latch":
+            code = FaultCode(logged_input["code"])
+            cycle.sequencer.fault(code, logged_input["reason"])
+        elif call == "start":
+            check = tuple(
+                _opt(logged_input[k]) for k in ("arm_time_s", "pump_time_s", "frame_time_s")
+            )
+            inputs.start_check = check  # type: ignore[assignment]  # three entries
+            try:
+                refusal = cycle.start(time_s, TaskMode(logged_input["mode"] or "sampling"))
+            finally:
+                inputs.start_check = None
+            if refusal != logged_input["result"]:
+                detail = (
+                    f"{CAUSES['start_check']}: logged {logged_input['result'] or 'accepted'!r}, "
+                    f"replayed {refusal or 'accepted'!r}"
+                )
+                notes.append((index, "start_check", detail))
+        elif call == "abort":
+            cycle.abort(logged_input["reason"])
+        elif call == "reset":
+            if cycle.reset() != (logged_input["result"] == ""):
+                notes.append((index, "regression", "the logged reset was judged otherwise"))
+        elif call == "sigterm":
+            sigterm = True
+        elif call == "owner_fault":
+            cycle.replay_owner_fault(time_s, logged_input["reason"])
+            notes.append(
+                (index, "owner_fault", f"{CAUSES['owner_fault']} ({logged_input['reason']})")
+            )
+        # arm_reset: the arm's e-stop reset changes nothing in the cycle (logged for people)
 
     def run(logged: dict[str, Any]) -> None:
+        nonlocal stopped
+        if stopped:
+            return
         inputs.m = logged
         time_s = float(logged["time_s"])
-        if logged["phase"] != Phase.IDLE.value and cycle.sequencer.phase is Phase.IDLE:
-            refusal = cycle.start(time_s)  # the operator's start, as in the logged run
+        index = int(logged["cycle"])
+        if index != cycle.cycle_index:
+            gap = index - cycle.cycle_index
+            detail = (
+                f"{CAUSES['dropped_records']} (cycles {cycle.cycle_index}..{index - 1}, "
+                f"{gap} records, are missing)"
+            )
+            if report.first is None:
+                report.first = Divergence(index, time_s, (), "dropped_records", detail)
+            stopped = True  # the replayed state cannot be carried across the gap
+            return
+        if daemon_inputs is not None:
+            for logged_input in daemon_inputs.get(index, ()):
+                apply(logged_input, index)
+            if sigterm and cycle.sequencer.phase not in _RESTING:
+                cycle.abort("SIGTERM")  # as the daemon does in every cycle after SIGTERM
+        elif logged["phase"] != Phase.IDLE.value and cycle.sequencer.phase is Phase.IDLE:
+            refusal = cycle.start(time_s)  # the start, as the logged run had it (a simulation)
             if refusal:
                 cycle.sequencer.fault(FaultCode.TASK, refusal)
         cycle.deadline_misses = int(logged["deadline_misses"])
         record = cycle.step(time_s)
         dropped_bytes = int(logged.get("dropped_bytes") or 0)  # older logs lack it
         replayed = cycle_message(record, int(logged["dropped_records"]), dropped_bytes, limits)
-        _compare(logged, replayed, report.cycles, report)
+        differing = _differences(logged, replayed, index, report)
+        if differing and report.first is None:
+            cause, detail = "regression", CAUSES["regression"]
+            if notes:
+                cause, detail = notes[-1][1], notes[-1][2]
+            fields = tuple((k, a, b) for k, a, b in differing)
+            report.first = Divergence(index, time_s, fields, cause, detail)
         report.cycles += 1
         report.fields = len(logged)
 
@@ -343,6 +527,10 @@ def replay(
             pending.append(message.json())
     for logged in pending:
         run(logged)
-    if reader.warning:
-        raise LogError(reader.warning)
+    if reader.warning:  # a cut file: what it held is not a whole run
+        cut = reader.warning.removeprefix("swabd: ").removesuffix("; showing what could be read")
+        raise LogError(
+            f"{cut}: replay needs a complete log (`swabd log recover {path}` keeps its whole "
+            "chunks, then replay that)"
+        )
     return report

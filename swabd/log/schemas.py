@@ -176,6 +176,8 @@ CYCLE_FIELDS: dict[str, str] = {
     **_fields("number", _xyz("mouth_{}_m") + " " + _xyz("mouth_a{}") + " mouth_time_s"),
     "deadline_misses": "integer",
     "link_fault": "string",
+    "link_code": "string",
+    "reference_error": "string",
     # perception
     **_fields("number", "blob_x_px blob_y_px blob_r_px blob_vx_px_s blob_vy_px_s blob_vr_px_s"),
     "blob_valid": "boolean",
@@ -222,7 +224,7 @@ CYCLE_FIELDS: dict[str, str] = {
     **_fields(
         "number",
         "t_sense_us t_perceive_us t_decide_us t_guard_us t_smooth_us t_act_us t_record_us"
-        " t_total_us",
+        " t_total_us t_late_us t_prev_cycle_us",
     ),
     "dropped_records": "integer",
     "dropped_bytes": "integer",
@@ -249,3 +251,23 @@ TACTILE_FRAME: dict[str, Any] = {
     "required": ["sequence", "capture_time_s", "format", "data"],
     "additionalProperties": False,
 }
+
+
+#: ``swabd.Input`` (``/swabd/input``): one call the daemon made on the cycle outside its step,
+#: logged so ``swabd log replay`` makes the same call before the same cycle. ``cycle``: the
+#: index of the cycle it precedes; ``call``: standby, latch, start, abort, reset, sigterm,
+#: owner_fault, arm_reset; ``result``: "" accepted, else the refusal; for a start, the capture
+#: times of the samples its freshness check read (null: none).
+INPUT_FIELDS: dict[str, str] = {
+    "cycle": "integer",
+    "time_s": "number",
+    "call": "string",
+    "mode": "string",
+    "reason": "string",
+    "code": "string",
+    "result": "string",
+    "arm_time_s": "number",
+    "pump_time_s": "number",
+    "frame_time_s": "number",
+}
+INPUT = flat_object_schema("swabd.Input", INPUT_FIELDS)

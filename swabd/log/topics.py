@@ -13,3 +13,6 @@ TOPIC_IMAGE: Final = "/swabd/tactile_image"  # foxglove.CompressedImage at [log]
 TOPIC_LOG: Final = "/swabd/log"  # foxglove.Log: transitions, faults, back-offs, drops
 TOPIC_POSE: Final = "/swabd/arm_pose"  # foxglove.PoseInFrame, every cycle
 TOPIC_FRAME: Final = "/swabd/tactile_frame"  # every frame, lossless (PNG), with lossless_frames
+#: swabd.Input: what the daemon did to the cycle between its steps (operator commands, the
+#: start-up preparation and latch, SIGTERM, an error in its own work): replay applies them
+TOPIC_INPUT: Final = "/swabd/input"

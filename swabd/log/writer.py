@@ -58,7 +58,14 @@ from mcap.writer import CompressionType, IndexType, Writer
 from swabd.core.config import ConfigError, param, settings_class
 from swabd.log import schemas
 from swabd.log.schemas import ERROR, WARNING
-from swabd.log.topics import TOPIC_CYCLE, TOPIC_FRAME, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
+from swabd.log.topics import (
+    TOPIC_CYCLE,
+    TOPIC_FRAME,
+    TOPIC_IMAGE,
+    TOPIC_INPUT,
+    TOPIC_LOG,
+    TOPIC_POSE,
+)
 
 IMAGE_FRAME_ID = "tactile_camera"
 POSE_FRAME_ID = "base"
@@ -71,6 +78,11 @@ _FLUSH_MARGIN_S = 0.05  # flushes start this much before flush_interval_s is up
 
 # record kinds in the queue
 _MESSAGE, _IMAGE, _POSE, _EVENT, _FRAME = 0, 1, 2, 3, 4
+#: topics registered with their first message, not when a file opens: only the daemon has
+#: inputs outside the cycle, so a simulation log does not carry an empty channel
+_ON_FIRST_MESSAGE = frozenset({TOPIC_INPUT})
+#: flat swabd records (their schema allows no other field): no foxglove ``timestamp`` added
+_FLAT_TOPICS = frozenset({TOPIC_CYCLE, TOPIC_INPUT})
 
 
 @settings_class
@@ -229,6 +241,7 @@ class LogWriter:
             TOPIC_IMAGE: ("foxglove.CompressedImage", schemas.COMPRESSED_IMAGE),
             TOPIC_LOG: ("foxglove.Log", schemas.LOG),
             TOPIC_POSE: ("foxglove.PoseInFrame", schemas.POSE_IN_FRAME),
+            TOPIC_INPUT: ("swabd.Input", schemas.INPUT),
         }
         if settings.lossless_frames:
             self._topics[TOPIC_FRAME] = ("swabd.TactileFrame", schemas.TACTILE_FRAME)
@@ -479,7 +492,7 @@ class LogWriter:
                 # hands over its immutable record instead of flattening it itself
                 message = payload() if callable(payload) else payload
                 if (
-                    topic != TOPIC_CYCLE
+                    topic not in _FLAT_TOPICS
                     and isinstance(message, dict)
                     and "timestamp" not in message
                 ):
@@ -617,7 +630,8 @@ class LogWriter:
         self._writer, self._stream = writer, stream
         self._channels = {}
         for topic in self._topics:
-            self._register(topic)
+            if topic not in _ON_FIRST_MESSAGE:
+                self._register(topic)
         stream.flush()
         self._paths.append(path)
 
