@@ -19,10 +19,18 @@ import pytest
 from swabd.app.cli import main
 from swabd.control.sequencer import Phase
 from swabd.log.info import info
-from swabd.log.plot import PHASE_COLOURS
-from swabd.log.reader import LogError, LogMessage
+from swabd.log.plot import PHASE_COLOURS, plot_data
+from swabd.log.reader import LogError, LogMessage, LogReader
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
-from tests.logfixtures import CYCLE_FIELDS, SyntheticLog, write_synthetic_log
+from tests.logfixtures import (
+    CYCLE_FIELDS,
+    FAULT_AT_SAMPLE_CYCLE,
+    FAULT_REASON,
+    NOMINAL,
+    PERIOD_S,
+    SyntheticLog,
+    write_synthetic_log,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -227,6 +235,26 @@ def test_plot_png(logs: dict[str, SyntheticLog], tmp_path: Path) -> None:
     assert main(["log", "plot", str(logs["nominal"].path), "-o", str(out2), "--width", "800",
                  "--height", "600"]) == 0  # fmt: skip
     assert struct.unpack(">II", out2.read_bytes()[16:24]) == (800, 600)
+
+
+def test_plot_marks_the_fault_labels_its_bands_and_the_deadline_misses(
+    logs: dict[str, SyntheticLog],
+) -> None:
+    """The fault log: one fault mark with its code and reason where the spike latched it; the
+    SAFE_RETRACT and HOLD bands after it say why; the late cycles are two runs (one miss at
+    cycle 300, then 1, 2, 3 in a row from cycle 400)."""
+    data = plot_data(LogReader(logs["fault"].path))
+    label = f"force_hard: {FAULT_REASON}"
+    assert [(m.kind, m.label) for m in data.marks] == [("fault", label)]
+    spike_cycle = sum(n for _, n in NOMINAL[:6]) + FAULT_AT_SAMPLE_CYCLE  # up to SAMPLE
+    assert data.marks[0].t_s == pytest.approx(spike_cycle * PERIOD_S)
+    fault_bands = [b for b in data.bands if b.phase in ("safe_retract", "hold")]
+    assert [b.phase for b in fault_bands] == ["safe_retract", "hold"]
+    assert all(b.why == label for b in fault_bands)
+    assert all(b.why == "" for b in data.bands if b not in fault_bands)
+    assert [(round(m.t_s / PERIOD_S), m.misses) for m in data.misses] == [(300, 1), (400, 3)]
+    nominal = plot_data(LogReader(logs["nominal"].path))
+    assert nominal.marks == [] and all(b.why == "" for b in nominal.bands)
 
 
 def test_a_record_that_is_not_json_is_a_log_error() -> None:

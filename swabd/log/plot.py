@@ -82,7 +82,7 @@ class AreaSpan:
 
 @dataclass(frozen=True)
 class DeadlineMiss:
-    """A cycle after a missed deadline: ``misses`` consecutive ones then."""
+    """A run of cycles after missed deadlines from ``t_s``: at most ``misses`` in a row."""
 
     t_s: float
     misses: int
@@ -119,7 +119,7 @@ def cycle_series(reader: LogReader) -> dict[str, Any]:
     marks: list[tuple[int, str, str]] = []
     cols: dict[str, list[float]] = {k: [] for k in _PLOT_FIELDS}
     nan = float("nan")
-    last_latch = ""
+    last_latch = last_code = ""
     for m in reader.messages([TOPIC_CYCLE, TOPIC_LOG]):
         rec = payload_object(m)
         if rec is None:
@@ -133,18 +133,22 @@ def cycle_series(reader: LogReader) -> dict[str, Any]:
         phase = rec.get("phase")
         phases.append(phase if isinstance(phase, str) and phase else "?")
         areas.append(_text(rec, "area"))
-        latch = _fault_label(_text(rec, "latched_code"), _text(rec, "fault"))
+        reason, new_fault = _text(rec, "fault"), _text(rec, "new_fault")
+        code = _text(rec, "latched_code")
+        if not code and reason:  # logs before latched_code: the code it latched with
+            code = _text(rec, "fault_code") if reason == new_fault else last_code
+        last_code = code
+        latch = _fault_label(code, reason)
         latched.append(latch)
-        if latch and latch != last_latch:
-            code = _text(rec, "latched_code")
+        new_latch = bool(latch) and latch != last_latch
+        if new_latch:
             # latched in the first cycle: before the loop ran (the previous run's latch)
             kind = "abort" if code == "operator" else "latch" if len(times) == 1 else "fault"
             marks.append((m.log_time_ns, kind, latch))
-        new_fault = _text(rec, "new_fault")
         if new_fault:
             faults.append((m.log_time_ns, new_fault))
-            label = _fault_label(_text(rec, "fault_code"), new_fault)
-            if label != latch or latch == last_latch:  # one not shown by the latch above
+            if not (new_latch and new_fault == reason):  # one the latch mark does not show
+                label = _fault_label(_text(rec, "fault_code"), new_fault)
                 marks.append((m.log_time_ns, "fault", label))
         escalation = _text(rec, "escalation")
         if escalation:
@@ -176,7 +180,7 @@ def plot_data(reader: LogReader) -> PlotData:
     period = float(_median_step(t))
     n = len(t)
 
-    def runs(values: list[str]) -> list[tuple[int, int]]:
+    def runs(values: list[Any]) -> list[tuple[int, int]]:
         """(first, end) index ranges of equal consecutive values."""
         out, start = [], 0
         for i in range(1, n + 1):
@@ -198,11 +202,11 @@ def plot_data(reader: LogReader) -> PlotData:
         for phase, area in zip(s["phase"], s["area"], strict=True)
     ]
     areas = [AreaSpan(sampling[a], float(t[a]), end_s(b)) for a, b in runs(sampling) if sampling[a]]
-    misses_col = s["deadline_misses"]
-    misses = [
-        DeadlineMiss(float(t[i]), int(misses_col[i]))
-        for i in range(n)
-        if misses_col[i] > 0 and (i == 0 or not misses_col[i - 1] > 0)
+    missed = [str(int(m)) if m > 0 else "" for m in s["deadline_misses"]]
+    misses = [  # each run of late cycles, with its longest count of consecutive misses
+        DeadlineMiss(float(t[a]), int(np.nanmax(s["deadline_misses"][a:b])))
+        for a, b in runs([bool(m) for m in missed])
+        if missed[a]
     ]
     return PlotData(s, bands, list(s["marks"]), areas, misses, period)
 
