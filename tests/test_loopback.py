@@ -23,12 +23,13 @@ from swabd.app.loopback import (
     samplings,
     stop_in_place,
 )
-from swabd.app.registry import load
+from swabd.app.registry import load, loads
 from swabd.calibration.common import sha256_file
 from swabd.calibration.files import grip_file, load_force, reference_file
 from swabd.core.faults import FaultCode
 from swabd.evaluation.simulate import Episode, summarise
 from swabd.log.reader import LogReader
+from swabd.log.replay import replay
 
 from .loopback_checks import (
     assert_stalled_safely,
@@ -64,6 +65,10 @@ def test_a_full_sampling_in_real_time_through_the_drivers(config) -> None:
     assert result["log_status"] == "finished" and result["dropped_records"] == 0
     assert result["dropped_bytes"] == 0
     assert result["tip_depth_m"] < 0.0 and not result["stopped_in_place"]  # retracted
+    # the daemon's log replays bit-identically: its inputs, the operator's start and SIGTERM too
+    report = replay(result["log"], loads)
+    assert report.identical, report.first
+    assert report.inputs >= 3  # the start-up preparation, the start, SIGTERM
     # the same summary as `swabd sim`, every field measured
     summary = result["summary"]
     sim = summarise([Episode(config, load_force(config), seed=3, index=0).run()])
@@ -112,6 +117,10 @@ def test_sigterm_during_sampling_retracts_and_exits_cleanly(config) -> None:
     assert result["fault_code"] == FaultCode.OPERATOR.value, result
     assert not result["escalation_codes"] and result["stop"] is None, result
     assert result["tip_depth_m"] < 0.0 and not result["stopped_in_place"]  # retracted
+    # the daemon's log replays bit-identically: its inputs, the operator's start and SIGTERM too
+    report = replay(result["log"], loads)
+    assert report.identical, report.first
+    assert report.inputs >= 3  # the start-up preparation, the start, SIGTERM
 
 
 # -- the log side of the scoring, on synthetic records -----------------------------------------

@@ -512,7 +512,8 @@ class Cycle:
             0.0,
         )
         decision = _stop_decision(phase, gripper_kpa, sensor_kpa)
-        link = self._guarded(self._link_fault, (None, ""))
+        no_link: tuple[FaultCode | None, str] = (None, "")
+        link = self._guarded(self._link_fault, no_link)
         elapsed_ns = time.perf_counter_ns() - t0
         stage_ns = tuple(elapsed_ns if name == stage else 0 for name in STAGES)
         # built here, not by the record stage (which may be what failed)

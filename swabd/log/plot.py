@@ -386,7 +386,8 @@ def plot(
             )
     timing_ax.axhline(period * 1e3, color="grey", ls="--", lw=0.8, label="period")
     for ax in axes:
-        ax.legend(loc="upper right", fontsize="x-small", ncol=4, framealpha=0.8)
+        if ax.get_legend_handles_labels()[0]:  # a panel with no data (e.g. loop timing in a
+            ax.legend(loc="upper right", fontsize="x-small", ncol=4, framealpha=0.8)  # sim)
     axes[-1].set_xlabel("time since start of log, s")
     axes[-1].set_xlim(float(t[0]), float(t[-1]) + period)
     seen = list(dict.fromkeys(band.phase for band in data.bands))

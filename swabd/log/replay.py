@@ -391,6 +391,8 @@ def replay(
     re-runs the pixel stage from the lossless frames; ``max_cycles`` > 0 stops after that many
     cycles."""
     reader = LogReader(path)
+    reader.ensure_complete()  # a file without a summary: one pass finds its metadata and end
+    _refuse_cut(reader, path)
     toml = reader.metadata.get("config", {}).get("toml")
     calibration_json = reader.metadata.get("calibration", {}).get("json")
     if toml is None or calibration_json is None:
@@ -527,10 +529,15 @@ def replay(
             pending.append(message.json())
     for logged in pending:
         run(logged)
-    if reader.warning:  # a cut file: what it held is not a whole run
+    _refuse_cut(reader, path)
+    return report
+
+
+def _refuse_cut(reader: LogReader, path: str) -> None:
+    """A cut or unfinished file is one line: what it holds is not a whole run."""
+    if reader.warning:
         cut = reader.warning.removeprefix("swabd: ").removesuffix("; showing what could be read")
         raise LogError(
             f"{cut}: replay needs a complete log (`swabd log recover {path}` keeps its whole "
             "chunks, then replay that)"
         )
-    return report
