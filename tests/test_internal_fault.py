@@ -24,7 +24,7 @@ from swabd.app import daemon as daemon_module
 from swabd.app.daemon import Daemon
 from swabd.app.devices import read_devices_file
 from swabd.app.loopback import Operator, get_json, start_serve, stop_process, tip_depth
-from swabd.app.registry import load
+from swabd.app.registry import load, loads
 from swabd.calibration.files import load_force
 from swabd.control.cycle import Cycle, CycleRecord
 from swabd.control.loop import ProcessStatus
@@ -33,6 +33,7 @@ from swabd.core.faults import FAULT_TABLE, FaultCode
 from swabd.evaluation.simulate import Episode
 from swabd.log.cycle_logger import CycleLogger
 from swabd.log.reader import LogReader, payload_object
+from swabd.log.replay import replay
 from swabd.log.topics import TOPIC_LOG
 from swabd.log.writer import LogWriter, default_metadata
 
@@ -331,3 +332,8 @@ def test_through_the_daemon_an_exception_retracts_and_the_daemon_stays_up(
     assert seen["status"]["fault"].startswith(reason), (path, seen)
     assert seen["depth"] is not None and seen["depth"] < 0.0, seen  # retracted
     assert seen["reset"]["ok"], seen
+    # the replay of its log tells the injected failure from a regression: an exception the
+    # replayed cycle does not raise, or the daemon's lost record with its logged owner fault
+    first = replay(str(daemon.log_path), loads).first
+    assert first is not None and first.expected, first
+    assert first.cause == ("internal_error" if where == "guard" else "owner_fault"), first

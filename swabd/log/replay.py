@@ -77,6 +77,9 @@ CAUSES: dict[str, str] = {
     "did (a log from before the start's sample times were recorded)",
     "owner_fault": "an error in the daemon's own work latched INTERNAL here: replayed from its "
     "logged reason, its retract-or-hold judged on the next cycle's arm sample",
+    "internal_error": "the logged cycle raised (the INTERNAL fault; its traceback is in "
+    "/swabd/log) and the replayed one did not: the exception depended on something outside "
+    "the logged inputs, or the code has changed since",
 }
 
 
@@ -478,12 +481,18 @@ def replay(
         index = int(logged["cycle"])
         if index != cycle.cycle_index:
             gap = index - cycle.cycle_index
-            detail = (
-                f"{CAUSES['dropped_records']} (cycles {cycle.cycle_index}..{index - 1}, "
-                f"{gap} records, are missing)"
-            )
+            missing = f"cycles {cycle.cycle_index}..{index - 1}, {gap} records, are missing"
+            cause, detail = "dropped_records", f"{CAUSES['dropped_records']} ({missing})"
+            lost = range(cycle.cycle_index + 1, index + 1)  # an owner fault logged after them
+            if daemon_inputs is not None and any(
+                m["call"] == "owner_fault" for i in lost for m in daemon_inputs.get(i, ())
+            ):
+                cause = "owner_fault"
+                detail = (
+                    f"the daemon's work around the cycle failed and its record was lost ({missing})"
+                )
             if report.first is None:
-                report.first = Divergence(index, time_s, (), "dropped_records", detail)
+                report.first = Divergence(index, time_s, (), cause, detail)
             stopped = True  # the replayed state cannot be carried across the gap
             return
         if daemon_inputs is not None:
@@ -504,6 +513,9 @@ def replay(
             cause, detail = "regression", CAUSES["regression"]
             if notes:
                 cause, detail = notes[-1][1], notes[-1][2]
+            raised = logged.get("latched_code") == FaultCode.INTERNAL.value
+            if raised and replayed["latched_code"] != FaultCode.INTERNAL.value:
+                cause, detail = "internal_error", f"{CAUSES['internal_error']} ({logged['fault']})"
             fields = tuple((k, a, b) for k, a, b in differing)
             report.first = Divergence(index, time_s, fields, cause, detail)
         report.cycles += 1
