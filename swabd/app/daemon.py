@@ -31,6 +31,12 @@ reason and refuses ``start`` until ``swabd ctl reset``. The loop never writes th
 it hands the newest content to a helper thread, which writes it atomically (tmp, fsync, rename,
 fsync of the directory).
 
+Every call the daemon makes on the cycle between its steps (the start-up preparation or latch,
+the operator's start, abort, reset and arm reset, SIGTERM, an error in its own work) is logged
+on ``/swabd/input`` with the index of the cycle it precedes, and each cycle record carries the
+loop's timing (its wake-up after the deadline, the previous cycle's whole body): ``swabd log
+replay`` makes the same calls and a daemon log replays bit-identically (docs/logging.md).
+
 ``ctl status`` also carries the loop's statistics (``loop``: cycles, missed deadlines, period
 error and compute time percentiles in ms), read from its fixed-size histograms.
 """
