@@ -425,8 +425,7 @@ def replay(
     report = ReplayReport(0, 0, 0.0, "", -1)
     daemon_inputs = _read_inputs(reader) if reader.counts.get(TOPIC_INPUT) else None
     daemon_log = reader.metadata.get("session", {}).get("command") == "swabd run"
-    # causes noted as the replay goes (cycle, class, detail): the latest one at or before the
-    # first divergence explains it
+    # causes noted as the replay goes (cycle, class, detail)
     notes: list[tuple[int, str, str]] = []
     if daemon_log and daemon_inputs is None:
         notes.append((0, "unrecorded_inputs", CAUSES["unrecorded_inputs"]))
@@ -511,8 +510,12 @@ def replay(
         differing = _differences(logged, replayed, index, report)
         if differing and report.first is None:
             cause, detail = "regression", CAUSES["regression"]
-            if notes:
-                cause, detail = notes[-1][1], notes[-1][2]
+            # an input replayed before this very step explains it (its effect shows in the
+            # step it precedes: one replayed without a difference then was replayed right);
+            # a log without recorded inputs, anywhere
+            explaining = [n for n in notes if n[0] == index or n[1] == "unrecorded_inputs"]
+            if explaining:
+                cause, detail = explaining[-1][1], explaining[-1][2]
             raised = logged.get("latched_code") == FaultCode.INTERNAL.value
             if raised and replayed["latched_code"] != FaultCode.INTERNAL.value:
                 cause, detail = "internal_error", f"{CAUSES['internal_error']} ({logged['fault']})"
