@@ -34,8 +34,10 @@ def run_service_session(config: Config, work: Path, seed: int = 3) -> Path:
         operator = Operator(daemon.socket)
         operator.wait_phase(("hold",), 30.0)
         for aborted_in, reason in (("insert", "patient coughed"), ("grip", "wrong swab")):
-            operator.request("reset")
-            operator.wait_phase(("idle",), 30.0)
+            for _attempt in range(3):  # a stall in the sensor's preparation holds it again
+                operator.request("reset")
+                if operator.wait_phase(("idle", "hold"), 30.0).get("phase") == "idle":
+                    break
             operator.request("start")
             operator.wait_phase((aborted_in, "hold"), 60.0)
             operator.request("abort", reason=reason)
