@@ -355,13 +355,13 @@ def plot(
             color="#1b5e20",
         )
         force_ax.axvline(area.start_s, color="#1b5e20", lw=0.8, ls=":")
-    why_ax, shown = axes[1], ""
+    why_ax, shown, k = axes[1], "", 0
     for band in data.bands:  # a fault band's cause, once per latch (HOLD after SAFE_RETRACT)
         if band.why and band.why != shown:
-            shown = band.why
+            shown, k = band.why, k + 1
             why_ax.annotate(
                 f"{band.phase}: {band.why}",
-                (band.start_s, 0.04),
+                (band.start_s, 0.04 + 0.1 * (k % 3)),  # staggered: neighbours stay legible
                 xycoords=("data", "axes fraction"),
                 ha=_side(band.start_s, t, period),
                 fontsize="x-small",
@@ -385,9 +385,10 @@ def plot(
                 fontsize="x-small",
             )
     timing_ax.axhline(period * 1e3, color="grey", ls="--", lw=0.8, label="period")
-    for ax in axes:
+    for ax in axes[1:]:
         if ax.get_legend_handles_labels()[0]:  # a panel with no data (e.g. loop timing in a
             ax.legend(loc="upper right", fontsize="x-small", ncol=4, framealpha=0.8)  # sim)
+    force_ax.legend(loc="center right", fontsize="x-small", framealpha=0.8)  # under the marks
     axes[-1].set_xlabel("time since start of log, s")
     axes[-1].set_xlim(float(t[0]), float(t[-1]) + period)
     seen = list(dict.fromkeys(band.phase for band in data.bands))
