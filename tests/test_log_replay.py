@@ -18,7 +18,8 @@ from mcap.writer import Writer
 from swabd.app.registry import load, loads
 from swabd.calibration.files import load_force
 from swabd.evaluation.simulate import _run_one
-from swabd.log.reader import LogError
+from swabd.log.plot import plot_data
+from swabd.log.reader import LogError, LogReader
 from swabd.log.replay import replay
 from swabd.log.topics import TOPIC_CYCLE
 
@@ -204,3 +205,16 @@ def test_a_dropped_record_is_an_expected_difference_where_it_is_missing(
     assert first.cause == "dropped_records" and first.expected
     assert "cycles 900..901, 2 records" in first.detail
     assert report.cycles == 900  # compared up to the gap, none after it
+
+
+def test_the_plot_labels_each_sampling_area(sim_log: Path) -> None:
+    """A full simulated sampling: one labelled span per area, in the configured order, inside
+    SAMPLE, with no fault marked."""
+    config = load(Path(__file__).resolve().parents[1] / "config.toml")
+    data = plot_data(LogReader(sim_log))
+    assert [a.area for a in data.areas] == list(config.sequencer.areas)
+    sample = [b for b in data.bands if b.phase == "sample"]
+    assert len(sample) == 1
+    for area in data.areas:
+        assert sample[0].start_s <= area.start_s < area.end_s <= sample[0].end_s
+    assert data.marks == [] and data.misses == []
