@@ -25,7 +25,7 @@ from swabd.app.daemon import Daemon
 from swabd.app.devices import read_devices_file
 from swabd.app.loopback import Operator, get_json, start_serve, stop_process, tip_depth
 from swabd.app.registry import load, loads
-from swabd.calibration.files import load_force
+from swabd.calibration.files import force_file, grip_file, load_force
 from swabd.control.cycle import Cycle, CycleRecord
 from swabd.control.loop import ProcessStatus
 from swabd.control.sequencer import Phase
@@ -212,11 +212,17 @@ def test_the_traceback_is_in_the_logs_log_topic(
     trigger = Trigger(always=False)
     _patch(monkeypatch, episode.cycle, "safety.check", trigger)
     path = tmp_path / "run.mcap"
-    metadata = default_metadata(config_path=config.path, session={"command": "test"})
+    metadata = default_metadata(  # what replay rebuilds the cycle from, as `swabd sim` logs it
+        config_path=config.path,
+        calibration_path=force_file(config),
+        session={"command": "test"},
+        grip_path=grip_file(config),
+    )
     writer = LogWriter(path, config.log, metadata, overwrite=True, block_when_full=True)
     writer.start()
+    limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)
     try:
-        _run(episode, trigger, CycleLogger(writer, 0, (1.0, 2.0)))
+        records, _ = _run(episode, trigger, CycleLogger(writer, 0, limits))
     finally:
         writer.finish()
     texts = [
@@ -226,6 +232,11 @@ def test_the_traceback_is_in_the_logs_log_topic(
     assert any(t.startswith("fault: internal error in guard: InjectedError") for t in texts)
     tracebacks = [t for t in texts if t.startswith("internal error: Traceback")]
     assert len(tracebacks) == 1 and "InjectedError: injected failure" in tracebacks[0]
+    # its replay runs the same code without the injected exception: identical up to the cycle
+    # that raised, and that cycle is told apart from a regression
+    first = replay(str(path), loads).first
+    assert first is not None and first.cycle == _first_failure(records), first
+    assert first.cause == "internal_error" and first.expected, first
 
 
 def test_the_fault_table_has_the_internal_row() -> None:
