@@ -134,6 +134,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--devices", help="device paths from `swabd sim-serve` (JSON file)")
     run.add_argument("--control-socket", help="override [control] socket_path")
     run.add_argument("--log-dir", help="override [daemon] log_dir")
+    run.add_argument("--live-socket", help="override [live] socket_path (the live feed)")
 
     sim_serve.add_parser(sub, _add_config)
 
@@ -224,6 +225,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             config = _load(args.config)
             if args.control_socket:
                 config = config.replace("control", socket_path=args.control_socket)
+            if args.live_socket:
+                config = config.replace("live", socket_path=args.live_socket)
             if args.log_dir:
                 config = config.replace("daemon", log_dir=args.log_dir)
             return daemon_cli(config, args.devices)

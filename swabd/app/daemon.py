@@ -11,6 +11,9 @@ READY=1. Then the 125 Hz loop runs the same
 :class:`swabd.control.cycle.Cycle` as the simulation, and waits for operator commands (start, abort,
 reset, status) from the control socket; a restart never resumes motion by itself.
 
+``[live] socket_path`` (off when empty): the live feed beside the log's hand-off
+(:mod:`swabd.log.live`), served by its own thread for ``swabd console`` and Foxglove.
+
 Every cycle: operator commands are polled without blocking; the systemd watchdog is pinged
 while the loop runs its cycles on time (the previous cycle met its deadline), whatever the
 phase and whatever fault is latched: a retracting daemon, or one held in HOLD waiting for
@@ -84,6 +87,7 @@ from swabd.core.errors import LogError, StartupError
 from swabd.core.faults import FaultCode, code_of
 from swabd.core.hal import Lifecycle
 from swabd.log.cycle_logger import CycleLogger
+from swabd.log.live import LiveError, LiveFeed
 from swabd.log.recover import recover_unfinished
 from swabd.log.schemas import INFO, WARNING
 from swabd.log.writer import LogWriter, check_disk_budget, default_metadata
@@ -276,6 +280,7 @@ class Daemon:
         self._started_utc = ""
         self._state_key: tuple[Phase, str, bool] | None = None
         self.log_path: Path | None = None
+        self.feed: LiveFeed | None = None  # [live]: the live feed beside the log (None: off)
 
     def _status_of(self, seq_fault: str) -> dict[str, Any]:
         """The status reply's own part: the phase, the latched fault and whether a stop held
@@ -400,6 +405,9 @@ class Daemon:
         offset_ns = time.time_ns() - round(time.monotonic() * 1e9)
         self.logger = CycleLogger(self.writer, offset_ns, limits)
         self.log_path = path
+        if self.config.live.socket_path:  # off unless configured
+            self.feed = LiveFeed(self.config.live)
+            self.logger.feed = self.feed
 
     # -- the loop -------------------------------------------------------------------------
     def body(self, time_s: float) -> bool:
@@ -513,7 +521,7 @@ class Daemon:
                 why = f" ({request.reason})" if request.reason else ""
                 outcome = "ok" if reply.get("ok") else f"refused: {reply.get('error', '')}"
                 level = INFO if reply.get("ok") else WARNING
-                self.writer.event(
+                self.logger.event(
                     self.logger.log_time_ns(time_s),
                     level,
                     f"operator {request.cmd}{why}: {outcome}",
@@ -648,10 +656,20 @@ class Daemon:
             print(f"swabd: {exc}", file=sys.stderr)
             self.writer.finish()
             return 2
+        if self.feed is not None:
+            try:
+                self.feed.start()
+            except LiveError as exc:
+                print(f"swabd: {exc}", file=sys.stderr)
+                server.close()
+                self.writer.finish()
+                return 2
         signal.signal(signal.SIGTERM, self._on_sigterm)
         signal.signal(signal.SIGINT, self._on_sigterm)
         self.loop = RealTimeLoop(self.config.cycle.period_s, self.config.loop)
         self.writer.gate = self.loop.wait_for_slack  # the writer keeps off the deadlines
+        if self.feed is not None:
+            self.feed.gate = self.loop.wait_for_slack  # and so does the live feed
         self.state.start()
         if self._latch:
             # HOLD until the operator resets (the sequencer's fault() in IDLE goes to HOLD);
@@ -662,7 +680,7 @@ class Daemon:
             )
             self._latest_status = self._status_of(self.cycle.sequencer.fault_reason)
             print(f"swabd: HOLD: {self._latch}", file=sys.stderr, flush=True)
-            self.writer.event(
+            self.logger.event(
                 self.logger.log_time_ns(time.monotonic()), WARNING, f"hold: {self._latch}"
             )
             self.notifier.ready(f"HOLD: {self._latch}")
@@ -680,6 +698,8 @@ class Daemon:
             if not self._stopping_sent:  # the loop ended for another reason than SIGTERM
                 self.notifier.stopping("stopping")
             server.close()
+            if self.feed is not None:
+                self.feed.close()
             self.state.close()
             self.writer.finish()
         return 0

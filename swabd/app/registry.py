@@ -25,6 +25,7 @@ from drivers.piper import PiperSettings
 from drivers.pumps import PumpLinkSettings
 from drivers.realsense import RealSenseSettings
 from hal_sim.settings import SimSettings
+from swabd.app.console_settings import ConsoleSettings
 from swabd.app.ctl import ControlSettings
 from swabd.app.daemon_settings import DaemonSettings
 from swabd.calibration.settings import CalibrationSettings
@@ -37,6 +38,7 @@ from swabd.control.safety import SafetySettings
 from swabd.control.sequencer import SequencerSettings
 from swabd.core import config as loader
 from swabd.core.config import Sections
+from swabd.log.live import LiveSettings
 from swabd.log.writer import LogSettings
 from swabd.sensing.force import ForceSettings
 from swabd.sensing.position import PositionSettings
@@ -68,6 +70,8 @@ class Config(Sections):
     locator: LocatorLinkSettings
     realsense: RealSenseSettings
     control: ControlSettings
+    live: LiveSettings
+    console: ConsoleSettings
 
     def validate(self) -> None:
         """The rules across sections (the control layer's: the sequencer's and the motion

@@ -5,6 +5,10 @@ arrived (the writer rate-limits and encodes it in its own thread), and ``foxglov
 events for phase transitions, faults and soft-limit back-offs. The flat dict is built by the
 writer thread from the (immutable) record; nothing here serialises, compresses or touches
 disk.
+
+With a live feed attached (:attr:`CycleLogger.feed`, the daemon's ``[live]``), the same
+record, the same message builder and the same events are handed to it too (a deque append each:
+:mod:`swabd.log.live`).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from typing import Any
 
 from swabd.control.cycle import CycleRecord
 from swabd.log.cycle_record import NO_TIMING, cycle_message
+from swabd.log.live import LiveFeed
 from swabd.log.schemas import ERROR, INFO, WARNING
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_INPUT
 from swabd.log.writer import LogWriter
@@ -27,6 +32,7 @@ class CycleLogger:
         self.limits_n = limits_n
         self.lossless_frames = writer.settings.lossless_frames
         self._backoff = False
+        self.feed: LiveFeed | None = None  # the live feed beside the log (None: off)
 
     def log_time_ns(self, time_s: float) -> int:
         return self.start_epoch_ns + round(time_s * 1e9)
@@ -43,17 +49,21 @@ class CycleLogger:
         w.log(TOPIC_CYCLE, t_ns, seq, message, pinned_bytes=pinned)
         if r.arm is not None:
             w.pose(t_ns, seq, r.arm.position_m, r.arm.rotvec_rad)
+        feed = self.feed
+        if feed is not None:
+            pose = None if r.arm is None else (r.arm.position_m, r.arm.rotvec_rad)
+            feed.offer(t_ns, seq, message, None if r.frame is None else r.frame.image, pose)
         if r.frame is not None:
             w.image(t_ns, seq, r.frame.image)
             if self.lossless_frames:
                 w.frame(t_ns, r.frame.sequence, r.frame.capture_time_s, r.frame.image)
         d = r.decision
         if d.event:
-            w.event(t_ns, INFO, f"{d.phase.value}: {d.event}")
+            self.event(t_ns, INFO, f"{d.phase.value}: {d.event}")
         if r.verdict.fault:
-            w.event(t_ns, ERROR, f"fault: {r.verdict.fault}")
+            self.event(t_ns, ERROR, f"fault: {r.verdict.fault}")
         if r.internal_error:  # the INTERNAL fault's traceback (a repeat is not logged again)
-            w.event(t_ns, ERROR, f"internal error: {r.internal_error}")
+            self.event(t_ns, ERROR, f"internal error: {r.internal_error}")
         if r.verdict.backoff != self._backoff:
             self._backoff = r.verdict.backoff
             if not self._backoff:
@@ -62,7 +72,15 @@ class CycleLogger:
                 state = "rising fast towards the hard limit: backing off along the axis"
             else:
                 state = "above the soft force limit: backing off"
-            w.event(t_ns, WARNING, f"contact force {state} ({r.percept.force.magnitude_n:.3f} N)")
+            self.event(
+                t_ns, WARNING, f"contact force {state} ({r.percept.force.magnitude_n:.3f} N)"
+            )
+
+    def event(self, log_time_ns: int, level: int, text: str) -> None:
+        """A ``foxglove.Log`` event: to the log, and to the live feed when one is attached."""
+        self.writer.event(log_time_ns, level, text)
+        if self.feed is not None:
+            self.feed.event(log_time_ns, level, text)
 
     def input(self, cycle: int, time_s: float, call: str, **fields: Any) -> None:
         """Log one call the daemon made on the cycle outside its step (``swabd.Input``,
