@@ -22,13 +22,15 @@ from swabd.app.bench import run_cli as bench_cli
 from swabd.app.calibrate import add_parser as add_calibrate
 from swabd.app.calibrate import run_cli as calibrate_cli
 from swabd.app.check_config import run_cli as check_config_cli
+from swabd.app.console import ConsoleConfig
+from swabd.app.console import run_cli as console_cli
 from swabd.app.daemon import run_cli as daemon_cli
 from swabd.app.locate import add_parser as add_locate
 from swabd.app.locate import run_cli as locate_cli
 from swabd.app.locator_service import add_parser as add_locator
 from swabd.app.locator_service import run_cli as locator_cli
 from swabd.app.loopback import run_cli as loopback_cli
-from swabd.app.registry import Config, load
+from swabd.app.registry import Config, load, load_sections
 from swabd.app.soak import run_cli as soak_cli
 from swabd.app.tactile import add_parser as add_tactile
 from swabd.app.tactile import run_cli as tactile_cli
@@ -64,6 +66,20 @@ def _load(path: str) -> Config:
     config = load(path)
     check_config(config)
     return config
+
+
+def _console(args: argparse.Namespace) -> int:
+    """``swabd console``: its sections of the configuration, with the command line's overrides."""
+    config = load_sections(args.config, ConsoleConfig)
+    if args.control_socket:
+        config = config.replace("control", socket_path=args.control_socket)
+    if args.live_socket:
+        config = config.replace("live", socket_path=args.live_socket)
+    if args.port is not None:
+        config = config.replace("console", port=args.port)
+    if args.foxglove_port is not None:
+        config = config.replace("console", foxglove=True, foxglove_port=args.foxglove_port)
+    return console_cli(config, args.hash_token)
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -135,6 +151,18 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--control-socket", help="override [control] socket_path")
     run.add_argument("--log-dir", help="override [daemon] log_dir")
     run.add_argument("--live-socket", help="override [live] socket_path (the live feed)")
+
+    con = sub.add_parser("console", help="the operator console (web page) beside the daemon")
+    _add_config(con)
+    con.add_argument("--control-socket", help="override [control] socket_path")
+    con.add_argument("--live-socket", help="override [live] socket_path")
+    con.add_argument("--port", type=int, help="override [console] port")
+    con.add_argument("--foxglove-port", type=int, help="serve Foxglove on this port (0: any)")
+    con.add_argument(
+        "--hash-token",
+        action="store_true",
+        help="print the [console] token_hash of the token read from stdin, then exit",
+    )
 
     sim_serve.add_parser(sub, _add_config)
 
@@ -230,6 +258,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.log_dir:
                 config = config.replace("daemon", log_dir=args.log_dir)
             return daemon_cli(config, args.devices)
+        if args.command == "console":
+            return _console(args)
         if args.command == "sim-serve":
             return sim_serve.run_cli(args)
         if args.command == "loopback":

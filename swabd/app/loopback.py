@@ -32,7 +32,7 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -135,10 +135,12 @@ def start_daemon(
     cwd: Path,
     timeout_s: float = 30.0,
     env: Mapping[str, str] | None = None,
+    extra_args: Sequence[str] = (),
 ) -> DaemonProcess:
     """``swabd run`` against ``swabd sim-serve``'s devices, in working directory ``cwd`` (where
     a relative ``[daemon] state_file`` lives), with ``env`` added to this process's environment
-    (a test's ``NOTIFY_SOCKET``); returns once its control socket exists."""
+    (a test's ``NOTIFY_SOCKET``) and ``extra_args`` on its command line (``--live-socket``);
+    returns once its control socket exists."""
     cwd.mkdir(parents=True, exist_ok=True)
     out, err = cwd / "daemon.out", cwd / "daemon.err"
     with out.open("w") as stdout, err.open("w") as stderr:
@@ -156,6 +158,7 @@ def start_daemon(
                 str(socket.resolve()),
                 "--log-dir",
                 str(log_dir.resolve()),
+                *extra_args,
             ],
             stdout=stdout,
             stderr=stderr,
@@ -543,16 +546,27 @@ def score_sampling(
 
 @contextlib.contextmanager
 def rig(
-    config: Config, seed: int, work: Path, log_subdir: str, pumps: str = "emulator"
+    config: Config,
+    seed: int,
+    work: Path,
+    log_subdir: str,
+    pumps: str = "emulator",
+    daemon_args: Sequence[str] = (),
 ) -> Iterator[tuple[ServeProcess, DaemonProcess, Operator]]:
-    """`swabd sim-serve` + `swabd run` against it, the daemon IDLE and ready; both stopped (and
-    the daemon's stderr printed) on the way out, whatever happened."""
+    """`swabd sim-serve` + `swabd run` against it (``daemon_args`` added to its command
+    line), the daemon IDLE and ready; both stopped (and the daemon's stderr printed) on the
+    way out, whatever happened."""
     log_dir = Path(config.daemon.log_dir).resolve() / log_subdir
     serve = start_serve(config, seed, work, pumps=pumps)
     daemon = None
     try:
         daemon = start_daemon(
-            config, serve.paths_file, work / "control.sock", log_dir, work / "daemon"
+            config,
+            serve.paths_file,
+            work / "control.sock",
+            log_dir,
+            work / "daemon",
+            extra_args=daemon_args,
         )
         operator = Operator(daemon.socket)
         ready = operator.wait_phase(("idle", "hold"), 30.0)
