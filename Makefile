@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CONFIG ?= config.toml
 
-.PHONY: sim test lint format bench loopback soak clean node-deps firmware firmware-toolchain install-check realsense-deps
+.PHONY: sim test lint format bench loopback soak clean node-deps firmware firmware-toolchain browser console-test install-check realsense-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -56,7 +56,23 @@ realsense-deps:
 firmware: firmware-toolchain
 	$(MAKE) --no-print-directory -C firmware all
 
-test: $(STAMP) firmware realsense-deps
+# The console's browser tests (tests/test_console_browser.py, docs/console.md): Debian's
+# Chromium and its chromedriver, driven by Selenium; installed with apt-get when missing, as
+# the firmware toolchain.
+BROWSER_PACKAGES := chromium chromium-driver
+browser:
+	@if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then \
+		SUDO=; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+		echo "installing the browser for the console tests: $(BROWSER_PACKAGES)"; \
+		$$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
+			--no-install-recommends $(BROWSER_PACKAGES); \
+	fi
+
+# the console's tests alone; screenshots in tests/artifacts/console/
+console-test: $(STAMP) browser
+	$(BIN)/pytest tests/test_live.py tests/test_console.py tests/test_console_browser.py
+
+test: $(STAMP) firmware realsense-deps browser
 	-@$(MAKE) --no-print-directory node-deps
 	$(BIN)/ruff check swabd protocols drivers hal_sim tests
 	$(BIN)/ruff format --check swabd protocols drivers hal_sim tests

@@ -221,6 +221,7 @@ class Console:
         self.access = Access(s.token_hash)
         self.client = ControlClient.from_settings(config.control)
         self._stop = threading.Event()
+        self._serving = threading.Event()
         self.page = resources.files("swabd.app").joinpath("console.html").read_bytes()
         self.foxglove: FoxgloveLive | None = None
         if s.foxglove:
@@ -240,11 +241,13 @@ class Console:
     def serve_forever(self) -> None:
         for thread in self._threads:
             thread.start()
+        self._serving.set()
         self.httpd.serve_forever(poll_interval=0.2)
 
     def close(self) -> None:
         self._stop.set()
-        self.httpd.shutdown()
+        if self._serving.is_set():  # shutdown() waits for serve_forever, which must have begun
+            self.httpd.shutdown()
         self.httpd.server_close()
         if self.foxglove is not None:
             self.foxglove.stop()

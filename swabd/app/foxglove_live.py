@@ -1,7 +1,8 @@
 """Live Foxglove for ``swabd console`` (docs/console.md): foxglove-sdk's WebSocket server
-(subprotocol ``foxglove.websocket.v1``) with one channel per live-feed topic, named and typed
-as in the log (the feed's channel table: the log's topics and JSON Schemas), so a layout made
-for a recorded MCAP log shows the live daemon too.
+(subprotocol ``foxglove.sdk.v1`` in SDK 0.30, the successor of ``foxglove.websocket.v1``: the
+same advertise/subscribe operations and binary message frames) with one channel per live-feed
+topic, named and typed as in the log (the feed's channel table: the log's topics and JSON
+Schemas), so a layout made for a recorded MCAP log shows the live daemon too.
 
 Its own :class:`foxglove.Context`: nothing else in the process logs to it. The SDK serves the
 clients from its own (Rust) threads; :meth:`FoxgloveLive.publish` only hands it a message.
