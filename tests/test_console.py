@@ -156,7 +156,9 @@ def test_the_history_has_one_row_per_sampling_newest_first(tmp_path: Path) -> No
         _cycle("hold", 4.0, fault="arm feedback stale", latched_code="arm_stale"),
         _cycle("safe_retract", 5.0),  # the stop's retract resumes: the same sampling
         _cycle("hold", 6.0, fault="arm feedback stale", latched_code="arm_stale"),
+        _cycle("prepare", 8.0),  # the reset's sensor preparation: not a sampling
         _cycle("idle", 9.0),
+        _cycle("prepare", 9.5),
         _cycle("grip", 10.0),
         _cycle("sample", 12.0, 0.2, area="posterior"),
         _cycle("done", 20.0),

@@ -43,6 +43,7 @@ from swabd.log.live import LiveClient, LiveSettings
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG
 
 RESTING = ("idle", "done", "hold")
+_NOT_SAMPLING = (*RESTING, "prepare")  # no row of the history opens in these
 _COMMANDS = ("start", "abort", "reset")
 _TOKEN_HEADER = "X-Swabd-Token"
 #: The longest request body the console reads, bytes (a command is ~30 bytes).
@@ -89,17 +90,18 @@ class ConsoleState:
             self.live_link = link
 
     def on_cycle(self, message: dict[str, Any]) -> None:
-        """The newest cycle. A sampling opens when the phase leaves IDLE and closes at DONE
-        or HOLD; a retract that resumes after HOLD reopens it (the live feed's 25 Hz sees
-        every phase that lasts longer than 40 ms)."""
+        """The newest cycle. A sampling opens at the first phase after IDLE and PREPARE (the
+        sensor's preparation also runs alone, after start-up and every reset) and closes at
+        DONE or HOLD; a safe retract that resumes after HOLD reopens it (the live feed's 25 Hz
+        sees every phase that lasts longer than 40 ms)."""
         with self._lock:
             self.cycle = message
             phase = str(message.get("phase", ""))
-            if self._open is None and phase not in RESTING:
+            if self._open is None and phase not in _NOT_SAMPLING:
                 last = self.history[0] if self.history else None
-                if self._phase == "hold" and last is not None and last["end"] == "hold":
+                if phase == "safe_retract" and self._phase == "hold" and last is not None:
                     self._open, last["end"] = last, ""  # a stop's retract resumed
-                elif self._phase in ("", "idle"):
+                elif self._phase in ("", "idle", "prepare"):
                     self._open = {
                         "started_utc": time.strftime("%H:%M:%S", time.gmtime()),
                         "areas": [],
