@@ -11,12 +11,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NotRequired, TypedDict
+from typing import Any, NotRequired, TypedDict
 
 import cv2
 import numpy as np
@@ -32,6 +35,7 @@ from swabd.control.cycle import STAGES, CycleRecord
 from swabd.control.loop import RealTimeLoop, RunningStats, prepare_process
 from swabd.core.hal import Camera
 from swabd.evaluation.simulate import Episode, attach_stepped_piper
+from swabd.log.live import LiveFeed
 from swabd.log.schemas import CYCLE_FIELDS
 from swabd.log.topics import TOPIC_CYCLE
 from swabd.log.writer import LogWriter
@@ -78,6 +82,10 @@ class LoopRun(TypedDict):
     compute_ms: NotRequired[PeriodSpread]  # the real-time loop's (not the naive one's)
     log_dropped: NotRequired[int]  # with logging
     log_dropped_bytes: NotRequired[int]  # their frame bytes
+    live_sent_lines: NotRequired[int]  # --live: what the feed sent, and to whom
+    live_superseded: NotRequired[int]
+    live_clients: NotRequired[int]
+    probe: NotRequired[dict[str, int]]  # what the console viewer and Foxglove client received
 
 
 class LoopBench(TypedDict):
@@ -90,6 +98,8 @@ class LoopBench(TypedDict):
     no_logging: LoopRun
     naive: LoopRun
     naive_over_ours_p99: float
+    live: NotRequired[LoopRun]  # --live: "loop" with the feed, a console and a Foxglove client
+    live_over_loop_p99: NotRequired[float]
 
 
 def _ms(values: Sequence[float]) -> Spread:
@@ -143,9 +153,15 @@ class _LoopWork:
     frame (extraction + Kalman) and, with logging, one cycle-sized record and its image."""
 
     def __init__(
-        self, config: Config, camera: Camera, writer: LogWriter | None, perception: Perception
+        self,
+        config: Config,
+        camera: Camera,
+        writer: LogWriter | None,
+        perception: Perception,
+        feed: LiveFeed | None = None,
     ) -> None:
         self.camera, self.writer, self.perception = camera, writer, perception
+        self.feed = feed
         sample = {"number": 0.125, "integer": 1, "boolean": False, "string": ""}
         self.template = {name: sample[kind] for name, kind in CYCLE_FIELDS.items()}
         self.sequence = 0
@@ -160,7 +176,49 @@ class _LoopWork:
             self.writer.log(TOPIC_CYCLE, t_ns, self.sequence, message)
             if frame is not None:
                 self.writer.image(t_ns, self.sequence, frame.image)
+            if self.feed is not None:  # as CycleLogger hands the daemon's record to it
+                image = None if frame is None else frame.image
+                self.feed.offer(t_ns, self.sequence, message, image, _POSE)
         return True
+
+
+_POSE = ((0.0, 0.0, 0.2), (0.0, 0.0, 0.0))  # the bench's arm pose for the live feed
+
+
+def _start_clients(config: Config, feed_path: Path, tmp: Path) -> list[Any]:
+    """``swabd console`` (with Foxglove) on the feed, and a probe process that loads it as a
+    page and a Foxglove client do; returns once both are connected."""
+    console = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "swabd",
+            "console",
+            "--config",
+            str(config.path.resolve()),
+            "--control-socket",
+            str(tmp / "no-daemon.sock"),  # no daemon: the page shows it unreachable
+            "--live-socket",
+            str(feed_path),
+            "--port",
+            "0",
+            "--foxglove-port",
+            "0",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert console.stdout is not None
+    url = console.stdout.readline().split()[-1]
+    foxglove_url = console.stdout.readline().split()[-1]
+    probe = subprocess.Popen(
+        [sys.executable, "-m", "swabd.app.console_probe", url, foxglove_url],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert probe.stdout is not None
+    probe.stdout.readline()  # "connected"
+    return [console, probe]
 
 
 def _period_ms(stats: RunningStats) -> PeriodSpread:
@@ -173,7 +231,10 @@ def _period_ms(stats: RunningStats) -> PeriodSpread:
     }
 
 
-def bench_loop(config: Config, seconds: float) -> LoopBench:
+def bench_loop(config: Config, seconds: float, live: bool = False) -> LoopBench:
+    """The loop's period error: ours with logging, without, a naive sleep loop; with
+    ``live`` also ours with logging and the live feed, a console and a Foxglove client
+    connected (docs/console.md)."""
     period = config.cycle.period_s
     cycles = int(seconds / period)
     runs: dict[str, LoopRun] = {}
@@ -193,12 +254,25 @@ def bench_loop(config: Config, seconds: float) -> LoopBench:
             while perception.reference is None:
                 perception.step(time.monotonic(), camera.latest(), Capture.REFERENCE)
                 time.sleep(0.005)
-            for name, logging_on in (("loop", True), ("no_logging", False), ("naive", True)):
+            names = [("loop", True), ("no_logging", False), ("naive", True)]
+            if live:
+                names.insert(1, ("live", True))  # beside "loop", under the same load
+            for name, logging_on in names:
                 writer: LogWriter | None = None
                 if logging_on:
                     writer = LogWriter(Path(tmp) / f"{name}.mcap", config.log, {})
                     writer.start()
-                work = _LoopWork(config, camera, writer, perception)
+                feed: LiveFeed | None = None
+                clients: list[Any] = []
+                if name == "live":
+                    live_settings = dataclasses.replace(
+                        config.live, socket_path=str(Path(tmp) / "live.sock")
+                    )
+                    feed = LiveFeed(live_settings)
+                    feed.start()
+                    feed_path = Path(live_settings.socket_path)
+                    clients = _start_clients(config, feed_path, Path(tmp))
+                work = _LoopWork(config, camera, writer, perception, feed)
                 if name == "naive":
                     stats = RunningStats(config.loop.stats_max_us, config.loop.stats_bin_us)
                     previous = time.monotonic()
@@ -220,6 +294,8 @@ def bench_loop(config: Config, seconds: float) -> LoopBench:
                     loop = RealTimeLoop(period, config.loop)
                     if writer is not None:
                         writer.gate = loop.wait_for_slack  # as the daemon does
+                    if feed is not None:
+                        feed.gate = loop.wait_for_slack
                     loop_stats = loop.run(work, cycles=cycles)
                     run = {
                         "period_error_ms": _period_ms(loop_stats.period_error_us),
@@ -230,10 +306,21 @@ def bench_loop(config: Config, seconds: float) -> LoopBench:
                     writer.finish()
                     run["log_dropped"] = writer.dropped
                     run["log_dropped_bytes"] = writer.dropped_bytes
+                if feed is not None:
+                    run["live_clients"] = feed.clients
+                    run["live_sent_lines"] = feed.sent_lines
+                    run["live_superseded"] = feed.superseded
+                    console, probe = clients
+                    probe.send_signal(signal.SIGTERM)  # it prints its counts and ends
+                    out, _ = probe.communicate(timeout=30.0)
+                    run["probe"] = json.loads(out.strip().splitlines()[-1])
+                    console.terminate()
+                    console.wait(30.0)
+                    feed.close()
                 runs[name] = run
     ours, naive = runs["loop"], runs["naive"]
     ratio = naive["period_error_ms"]["p99"] / max(ours["period_error_ms"]["p99"], 1e-6)
-    return {
+    result: LoopBench = {
         "seconds": seconds,
         "period_ms": period * 1e3,
         "realtime": realtime,
@@ -242,6 +329,12 @@ def bench_loop(config: Config, seconds: float) -> LoopBench:
         "naive": naive,
         "naive_over_ours_p99": round(ratio, 1),
     }
+    if live:
+        with_live = runs["live"]
+        result["live"] = with_live
+        p99 = with_live["period_error_ms"]["p99"] / max(ours["period_error_ms"]["p99"], 1e-6)
+        result["live_over_loop_p99"] = round(p99, 2)
+    return result
 
 
 def bench_arm_lag(config: Config, seed: int = 1) -> ArmLagResult:
@@ -281,6 +374,7 @@ def run_cli(
     as_json: bool,
     seconds: float,
     extractor: str,
+    live: bool = False,
 ) -> int:
     if extractor:  # --extractor: override [tactile] extractor (the model loads as configured)
         config = config.replace("tactile", extractor=extractor)
@@ -302,13 +396,13 @@ def run_cli(
         print(json.dumps({k: round(v, 6) for k, v in lag.items()}))
         return 0
     if what == "loop":
-        loop = bench_loop(config, seconds)
+        loop = bench_loop(config, seconds, live)
         if not as_json:
-            for name, r in (
-                ("loop", loop["loop"]),
-                ("no_logging", loop["no_logging"]),
-                ("naive", loop["naive"]),
-            ):
+            shown = [("loop", loop["loop"])]
+            if "live" in loop:
+                shown.append(("live", loop["live"]))
+            shown += [("no_logging", loop["no_logging"]), ("naive", loop["naive"])]
+            for name, r in shown:
                 e = r["period_error_ms"]
                 print(
                     f"{name:<11} period error p50 {e['median']} p99 {e['p99']} "

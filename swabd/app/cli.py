@@ -197,6 +197,11 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
     bench.add_argument("--json", action="store_true", help="only the JSON line")
     bench.add_argument(
+        "--live",
+        action="store_true",
+        help="loop: also a run with the live feed, a console and a Foxglove client connected",
+    )
+    bench.add_argument(
         "--extractor",
         choices=EXTRACTORS,
         help="contact extractor (default: [tactile] extractor)",
@@ -275,6 +280,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.json,
                 args.seconds,
                 args.extractor or "",
+                args.live,
             )
         if args.command == "calibrate":
             return calibrate_cli(_load(args.config), args)
