@@ -100,6 +100,7 @@ class LoopBench(TypedDict):
     naive_over_ours_p99: float
     live: NotRequired[LoopRun]  # --live: "loop" with the feed, a console and a Foxglove client
     live_over_loop_p99: NotRequired[float]
+    live_minus_loop_p99_ms: NotRequired[float]
 
 
 def _ms(values: Sequence[float]) -> Spread:
@@ -334,6 +335,8 @@ def bench_loop(config: Config, seconds: float, live: bool = False) -> LoopBench:
         result["live"] = with_live
         p99 = with_live["period_error_ms"]["p99"] / max(ours["period_error_ms"]["p99"], 1e-6)
         result["live_over_loop_p99"] = round(p99, 2)
+        difference = with_live["period_error_ms"]["p99"] - ours["period_error_ms"]["p99"]
+        result["live_minus_loop_p99_ms"] = round(difference, 4)  # a ratio of µs can mislead
     return result
 
 
