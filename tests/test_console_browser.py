@@ -135,6 +135,7 @@ def test_the_console_in_a_browser(tmp_path: Path, shots) -> None:
             _wait(operator, PAGE_S, lambda d: _text(d, "phase") == "IDLE", "phase IDLE")
             _wait(operator, PAGE_S, lambda d: _text(d, "live-link") == "live: connected", "live")
             assert _text(operator, "daemon-link") == "daemon: connected"
+            assert op.request("status")["live"]["clients"] == 1  # the console, on the feed
             image = operator.find_element(By.ID, "tactile-image")
             _wait(operator, PAGE_S, lambda d: image.get_attribute("href"), "a tactile image")
             assert _text(operator, "access") == "read-only"

@@ -302,6 +302,12 @@ class Daemon:
             status["loop"] = loop_summary(self.loop.stats)
         if self.state.error:
             status["state_error"] = self.state.error
+        if self.feed is not None:  # the live feed's consumers and what they did not get
+            status["live"] = {
+                "clients": self.feed.clients,
+                "superseded": self.feed.superseded,
+                "events_dropped": self.feed.events_dropped,
+            }
         return status
 
     # -- start-up -------------------------------------------------------------------------
