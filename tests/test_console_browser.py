@@ -23,6 +23,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from selenium import webdriver
+from selenium.common.exceptions import TimeoutException
+from selenium.webdriver.chrome.options import Options
+from selenium.webdriver.chrome.service import Service
+from selenium.webdriver.common.by import By
+from selenium.webdriver.support.ui import WebDriverWait
 
 from swabd.app.console_settings import hash_token
 from swabd.app.loopback import rig, stop_process
@@ -30,12 +36,6 @@ from swabd.app.registry import load
 from swabd.core.faults import FAULT_TABLE, code_of
 
 from .conftest import ROOT
-
-webdriver = pytest.importorskip("selenium.webdriver")
-from selenium.webdriver.chrome.options import Options  # noqa: E402
-from selenium.webdriver.chrome.service import Service  # noqa: E402
-from selenium.webdriver.common.by import By  # noqa: E402
-from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
 pytestmark = pytest.mark.skipif(
@@ -69,7 +69,13 @@ def _text(driver: Any, element_id: str) -> str:
 
 
 def _wait(driver: Any, timeout_s: float, until: Callable[[Any], Any], what: str) -> Any:
-    return WebDriverWait(driver, timeout_s, poll_frequency=0.2).until(until, what)
+    """``until`` true within ``timeout_s``, else a failure that says what the page showed."""
+    try:
+        return WebDriverWait(driver, timeout_s, poll_frequency=0.2).until(until)
+    except TimeoutException:
+        shown = {i: _text(driver, i) for i in ("phase", "message", "fault-message", "events")}
+        driver.save_screenshot(str(ARTIFACTS / "failed.png"))
+        raise AssertionError(f"no {what} within {timeout_s:g} s; the page showed {shown}") from None
 
 
 @pytest.fixture

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import base64
 import collections
+import contextlib
 import hashlib
 import http.server
 import json
@@ -328,7 +329,9 @@ def _handler(console: Console) -> type[http.server.BaseHTTPRequestHandler]:
             self.send_header("Content-Length", str(len(body)))
             self.send_header("Cache-Control", "no-store")
             self.end_headers()
-            self.wfile.write(body)
+            # the browser may give up on a reply (a newer image was asked for): not an error
+            with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                self.wfile.write(body)
 
         def _json(self, code: int, value: Any) -> None:
             self._send(code, json.dumps(value).encode(), "application/json")
