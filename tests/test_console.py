@@ -18,6 +18,7 @@ from typing import Any
 import pytest
 from websockets.sync.client import connect
 
+from swabd.app import console as module
 from swabd.app.console import Console, ConsoleConfig, ConsoleState, fault_help
 from swabd.app.console_settings import hash_token, is_loopback, token_matches
 from swabd.app.ctl import ControlServer
@@ -240,3 +241,14 @@ def test_the_page_is_served(tmp_path: Path) -> None:
     finally:
         console.close()
     assert 'id="btn-abort"' in page and 'id="phase"' in page
+
+
+def test_a_token_is_hashed_once_right_or_wrong(monkeypatch: pytest.MonkeyPatch) -> None:
+    checks: list[str] = []
+    real = module.token_matches
+    monkeypatch.setattr(module, "token_matches", lambda t, h: checks.append(t) or real(t, h))
+    access = module.Access(hash_token(TOKEN, iterations=1000))
+    assert [access.allows(TOKEN) for _ in range(3)] == [True] * 3
+    assert [access.allows("wrong") for _ in range(3)] == [False] * 3
+    assert not access.allows(None) and not access.allows("")
+    assert checks == [TOKEN, "wrong"]

@@ -49,6 +49,8 @@ _COMMANDS = ("start", "abort", "reset")
 _TOKEN_HEADER = "X-Swabd-Token"
 #: The longest request body the console reads, bytes (a command is ~30 bytes).
 _MAX_BODY_BYTES = 1024
+#: Wrong tokens remembered (their SHA-256), so a page left polling with one is cheap.
+_BAD_TOKENS_KEPT = 64
 _LEVELS = {0: "UNKNOWN", 1: "DEBUG", 2: "INFO", 3: "WARNING", 4: "ERROR", 5: "FATAL"}
 
 
@@ -187,12 +189,14 @@ def fault_help(reason: str, code: str) -> dict[str, str] | None:
 
 
 class Access:
-    """The token check; verified tokens are remembered by their SHA-256 (PBKDF2 is slow on
-    purpose) and only one PBKDF2 runs at a time (a guesser gets one core, never both)."""
+    """The token check; verified tokens, and the last wrong ones, are remembered by their
+    SHA-256 (PBKDF2 is slow on purpose) and only one PBKDF2 runs at a time (a guesser gets one
+    core, never both)."""
 
     def __init__(self, token_hash: str) -> None:
         self.token_hash = token_hash
         self._good: set[bytes] = set()
+        self._bad: collections.deque[bytes] = collections.deque(maxlen=_BAD_TOKENS_KEPT)
         self._lock = threading.Lock()
 
     @property
@@ -207,10 +211,14 @@ class Access:
         key = hashlib.sha256(token.encode()).digest()
         if key in self._good:
             return True
+        if key in self._bad:  # a page polling with a wrong token costs no PBKDF2 each time
+            return False
         with self._lock:
             ok = token_matches(token, self.token_hash)
         if ok:
             self._good.add(key)
+        else:
+            self._bad.append(key)
         return ok
 
 
