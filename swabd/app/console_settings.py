@@ -27,7 +27,9 @@ def _parts(stored: str) -> tuple[int, bytes, bytes]:
     """The hash string's iterations, salt and digest; ValueError naming what is wrong."""
     fields = stored.split("$")
     if len(fields) != 4 or fields[0] != _SCHEME:
-        raise ValueError(f"must be '{_SCHEME}$ITERATIONS$SALT_HEX$HASH_HEX' (swabd console hash)")
+        raise ValueError(
+            f"must be '{_SCHEME}$ITERATIONS$SALT_HEX$HASH_HEX' (swabd console --hash-token)"
+        )
     iterations = int(fields[1])
     if iterations < 1:
         raise ValueError("iterations must be >= 1")
@@ -81,5 +83,5 @@ class ConsoleSettings:
         elif not is_loopback(self.listen_host):
             raise ConfigError(
                 f"listen_host = {self.listen_host!r} is not loopback: a token_hash is required "
-                "(swabd console hash)"
+                "(swabd console --hash-token)"
             )
