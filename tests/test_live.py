@@ -8,14 +8,20 @@ import json
 import os
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
-from swabd.app.registry import load_section
+from swabd.app.registry import load, load_section
+from swabd.calibration.files import load_force
+from swabd.evaluation.simulate import Episode
+from swabd.log.cycle_logger import CycleLogger
 from swabd.log.live import LiveClient, LiveError, LiveFeed, LiveSettings, channel_table
+from swabd.log.reader import LogReader
 from swabd.log.schemas import INFO
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
+from swabd.log.writer import LogWriter, dumps
 
 from .conftest import ROOT
 
@@ -152,3 +158,41 @@ def test_a_path_that_is_not_a_socket_is_one_line(tmp_path: Path) -> None:
     Path(settings.socket_path).write_text("not a socket")
     with pytest.raises(LiveError, match="exists and is not a socket"):
         LiveFeed(settings).start()
+
+
+def test_the_feed_carries_the_logs_messages_from_the_cycle_logger(tmp_path: Path) -> None:
+    """A simulated sampling through CycleLogger with a feed attached: the feed's newest cycle
+    message is the log's last one, and its events are the log's last events."""
+    config = load(ROOT / "config.toml")
+    settings = _settings(tmp_path)
+    feed = LiveFeed(settings)  # not started: the hand-off keeps the newest entries
+    log_path = tmp_path / "sim.mcap"
+    writer = LogWriter(log_path, config.log, {}, block_when_full=True)
+    writer.start()
+    limits = (config.safety.soft_force_limit_n, config.safety.hard_force_limit_n)
+    logger = CycleLogger(writer, 10**18, limits)
+    logger.feed = feed
+    cycles = []
+
+    def on_record(record: Any, _world: Any) -> None:
+        logger.record(record)
+        cycles.append(record.cycle)
+
+    try:
+        Episode(config, load_force(config), seed=1, index=0).run(on_record)
+    finally:
+        writer.finish()
+    assert feed.superseded == len(cycles) - settings.queue_records  # the oldest fell out
+    newest = None
+    while feed._records:
+        newest = feed._records.popleft()
+    assert newest is not None
+    t_ns, sequence, message, _, pose = newest
+    reader = LogReader(log_path)
+    last = list(reader.messages([TOPIC_CYCLE]))[-1]
+    events = [m.json()["message"] for m in reader.messages([TOPIC_LOG])]
+    assert sequence == cycles[-1] and pose is not None
+    assert json.loads(dumps(message())) == last.json()  # the same builder, the same record
+    assert t_ns == last.log_time_ns
+    fed = [text for _, _, text in feed._events]
+    assert fed and fed == events[-len(fed) :]
