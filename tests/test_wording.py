@@ -141,6 +141,13 @@ def test_the_abort_reply_names_the_phase_it_goes_to() -> None:
     seq = _sequencer()
     seq.phase = Phase.INSERT  # a task running (as the step would have it)
     daemon = Daemon.__new__(Daemon)
-    daemon.cycle = SimpleNamespace(sequencer=seq, abort=seq.abort)  # type: ignore[assignment]
+    daemon.cycle = SimpleNamespace(  # type: ignore[assignment]
+        sequencer=seq, abort=seq.abort, cycle_index=0
+    )
+    inputs: list[tuple[object, ...]] = []  # the abort is logged as an input (log replay)
+    daemon.logger = SimpleNamespace(  # type: ignore[assignment]
+        input=lambda *args, **fields: inputs.append((*args, fields))
+    )
     reply = daemon.command("abort", "patient coughed", 0.0)
     assert reply == {"ok": True, "phase": "safe_retract", "aborted_in": "insert"}
+    assert inputs == [(0, 0.0, "abort", {"reason": "patient coughed"})]
