@@ -107,6 +107,17 @@ class ColourContactExtractor(ContactExtractor):
         self._u = np.arange(w, dtype=np.float32)  # pixel coordinates (distances in windows)
         self._v = np.arange(h, dtype=np.float32)
         self._opposite = (np.arange(SECTORS) + SECTORS // 2) % SECTORS
+        # the eroded film as 0/1 bytes (viewed as bool where a mask is indexed), the frame and
+        # the reference's inverse as flat (pixel, channel) views: the annulus's pixels are
+        # gathered by their flat index (np.take), a fraction of a boolean index's time
+        self._film8 = (self._mask > 0).astype(np.uint8)
+        self._inv_ref_flat = self._inv_ref.reshape(-1, 3)
+        self._sector_rows = np.arange(SECTORS)
+        self._sector_angle = self._sector_rows * (2.0 * math.pi / SECTORS)
+        self._sector_cos, self._sector_sin = np.cos(self._sector_angle), np.sin(self._sector_angle)
+        self._polar_cols = np.arange(4096)
+        self._polar_inside = np.ones((SECTORS, 4096), np.uint8)  # the polar film, all film
+        self._width = w
         # the tracked frames' film statistics on the frame checks' coarse sample, at the
         # global gain's samples (~1000 of the film): the reference there, and where they are
         idx = self._gain_idx
@@ -130,13 +141,18 @@ class ColourContactExtractor(ContactExtractor):
     ) -> NDArray[np.float32]:
         """|image - gains * ref| (vector over the channels) / the reference's brightness
         (``inv_bright`` None: in levels)."""
-        # OpenCV's per-channel scalar and in-place ops: half numpy's time on a small window
+        # OpenCV's per-channel scalar and in-place ops: a fraction of numpy's time on a small
+        # window (numpy's broadcast over a strided window of the reference is ~10x slower);
+        # the frame converted first: a float - float subtract is half the mixed-type one's time
         g = (float(gains[0]), float(gains[1]), float(gains[2]), 0.0)
-        diff = cv2.subtract(image, cv2.multiply(ref, g), dtype=cv2.CV_32F)
-        mag = cv2.transform(cv2.multiply(diff, diff), self._ones3)
+        diff = cv2.subtract(image.astype(np.float32), cv2.multiply(ref, g))
+        cv2.multiply(diff, diff, dst=diff)
+        mag = cv2.transform(diff, self._ones3)
         cv2.sqrt(mag, mag)
         mag = mag.reshape(mag.shape[:2])
-        out: NDArray[np.float32] = mag if inv_bright is None else cv2.multiply(mag, inv_bright)  # type: ignore[assignment]  # float32 in, float32 out
+        if inv_bright is not None:
+            cv2.multiply(mag, inv_bright, dst=mag)
+        out: NDArray[np.float32] = mag  # type: ignore[assignment]  # float32 in, float32 out
         return out
 
     def _extract(self, frame: TactileFrame) -> BlobMeasurement:
@@ -278,26 +294,33 @@ class ColourContactExtractor(ContactExtractor):
         win = image[y0:y1, x0:x1]
         ref = self._ref[y0:y1, x0:x1]
         inv_bright = self._inv_bright[y0:y1, x0:x1]
-        film = self._mask[y0:y1, x0:x1] > 0
+        # a window wholly inside the eroded film (the common case) needs no film mask
+        cu, cv = s.sensing_centre_px
+        far_u, far_v = max(abs(x0 - cu), abs(x1 - 1 - cu)), max(abs(y0 - cv), abs(y1 - 1 - cv))
+        on_film = math.hypot(far_u, far_v) <= self._inner_radius_px
+        film8 = self._film8[y0:y1, x0:x1]
+        film = film8.view(np.bool_)
         # first pass (the global gains): the candidate's extent at full resolution, the
         # component over the coarse candidate's box; its filled outline sets the annulus
         change = self._change(win, ref, inv_bright, gains)
         if c.blur_sigma_px > 0.0:
             change = cv2.GaussianBlur(change, (0, 0), c.blur_sigma_px)  # type: ignore[assignment]  # float32 in, float32 out
         # outside the (eroded) film the change means nothing (the housing, the film's edge)
-        film8 = film.astype(np.uint8)
-        change *= film8
+        if not on_film:
+            change *= film8
         first = cv2.compare(change, threshold, cv2.CMP_GT)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
         first = cv2.morphologyEx(first, cv2.MORPH_CLOSE, self._kernel)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(first, connectivity=8)
+        if n <= 1:
+            return no_blob(ContactStatus.NO_CONTACT, frame)
         bx0, by0 = bx * step - x0, by * step - y0
         box_labels = labels[max(by0, 0) : by0 + bh * step, max(bx0, 0) : bx0 + bw * step]
         counts = np.bincount(box_labels.ravel(), minlength=n)
         counts[0] = 0
-        if n <= 1 or counts.max() == 0:
+        label = int(counts.argmax())
+        if counts[label] == 0:
             return no_blob(ContactStatus.NO_CONTACT, frame)
-        label = int(np.argmax(counts))
-        lx, ly, lw, lh = (int(v) for v in stats[label, :4])
+        lx, ly, lw, lh = stats[label, :4].tolist()
         if tracked and (lx == 0 or ly == 0 or lx + lw == x1 - x0 or ly + lh == y1 - y0):
             return None
         cx, cy = x0 + lx + 0.5 * (lw - 1), y0 + ly + 0.5 * (lh - 1)
@@ -308,15 +331,23 @@ class ColourContactExtractor(ContactExtractor):
             self._u[None, x0:x1] - np.float32(cx)
         )
         near2 = (half + c.annulus_gap_px) ** 2
-        ring = (dist2 >= near2) & (dist2 <= outer * outer) & film
-        if np.count_nonzero(ring) >= MIN_ANNULUS_SAMPLES:
-            ratio = win[ring].astype(np.float32) * self._inv_ref[y0:y1, x0:x1][ring]
+        ring = (dist2 >= near2) & (dist2 <= outer * outer)
+        if not on_film:
+            ring &= film
+        # the annulus's pixels by their flat index in the window and in the frame
+        at = np.flatnonzero(ring)
+        if at.size >= MIN_ANNULUS_SAMPLES:
+            ww = x1 - x0
+            full = (at // ww + y0) * self._width + (at % ww + x0)
+            ratio = np.take(image.reshape(-1, 3), full, axis=0).astype(np.float32)
+            ratio *= np.take(self._inv_ref_flat, full, axis=0)
             gains = _channel_medians(ratio)
             change = self._change(win, ref, inv_bright, gains)
             if c.blur_sigma_px > 0.0:
                 change = cv2.GaussianBlur(change, (0, 0), c.blur_sigma_px)  # type: ignore[assignment]  # float32 in, float32 out
-            change *= film8
-        surround = change[ring]
+            if not on_film:
+                change *= film8
+        surround = np.take(change, at)
         if surround.size >= MIN_ANNULUS_SAMPLES:
             level = _median(surround)
             noise = MAD_TO_STD * _median(np.abs(surround - np.float32(level)))
@@ -330,17 +361,31 @@ class ColourContactExtractor(ContactExtractor):
                 )
         else:
             level, local = 0.0, threshold
-        inside = (dist2 < near2) & film
-        peak = float(change[inside].max()) if np.any(inside) else 0.0
+        inside = dist2 < near2
+        if not on_film:
+            inside &= film
+        peak = float(cv2.minMaxLoc(change, inside.view(np.uint8))[1]) if inside.any() else 0.0
         if peak <= local:
             return no_blob(ContactStatus.NO_CONTACT, frame)
-        return self._fit(frame, change, film, x0, y0, cx - x0, cy - y0, half, level, local, peak)
+        return self._fit(
+            frame,
+            change,
+            None if on_film else film,
+            x0,
+            y0,
+            cx - x0,
+            cy - y0,
+            half,
+            level,
+            local,
+            peak,
+        )
 
     def _fit(
         self,
         frame: TactileFrame,
         change: NDArray[np.float32],
-        film: NDArray[np.bool_],
+        film: NDArray[np.bool_] | None,
         x0: int,
         y0: int,
         cx: float,
@@ -350,7 +395,8 @@ class ColourContactExtractor(ContactExtractor):
         local: float,
         peak: float,
     ) -> BlobMeasurement:
-        """The boundary, sector by sector, and an ellipse fitted to it (window coordinates)."""
+        """The boundary, sector by sector, and an ellipse fitted to it (window coordinates;
+        ``film`` None: the whole window is on the eroded film)."""
         s, c = self.settings, self.settings.colour
         reach = half + c.annulus_gap_px
         n_r = max(8, math.ceil(reach))
@@ -361,27 +407,29 @@ class ColourContactExtractor(ContactExtractor):
             reach,
             cv2.WARP_POLAR_LINEAR + cv2.INTER_LINEAR,
         )
-        inside = cv2.warpPolar(
-            film.astype(np.uint8), (n_r, SECTORS), (cx, cy), reach, cv2.WARP_POLAR_LINEAR
-        )
+        inside: NDArray[np.uint8] = self._polar_inside
+        if film is not None:
+            inside = cv2.warpPolar(  # type: ignore[assignment]  # uint8 in, uint8 out
+                film.view(np.uint8), (n_r, SECTORS), (cx, cy), reach, cv2.WARP_POLAR_LINEAR
+            )
         scale = reach / n_r
         # per sector: its own ring peak, then the radius beyond it where the change falls to
         # edge_level_fraction of the way from the surroundings to that peak (each sector's
         # boundary is relative to its own strength: a faint side is not a smaller contact)
-        j = np.argmax(polar[:, 1:], axis=1) + 1
-        rows = np.arange(SECTORS)
+        j = polar[:, 1:].argmax(axis=1) + 1
+        rows = self._sector_rows
         top = polar[rows, j]
         valid = (top > local) & (j < n_r - 1)
         target = level + c.edge_level_fraction * (top - level)
-        cols = np.arange(n_r)
-        below = (polar <= target[:, None]) & (cols[None, :] > j[:, None])
-        k = np.argmax(below, axis=1)  # the first column past the peak under the target
+        below = (polar <= target[:, None]) & (self._polar_cols[None, :n_r] > j[:, None])
+        k = below.argmax(axis=1)  # the first column past the peak under the target
         found = below[rows, k]
         valid &= found & (inside[rows, k] > 0)  # falls off inside the window, on the film
         k = np.maximum(k, 1)
         a, b = polar[rows, k - 1], polar[rows, k]
         radii = (k - 1 + (a - target) / np.maximum(a - b, 1e-9)) * scale
-        coverage = float(np.count_nonzero(valid)) / SECTORS
+        count = int(np.count_nonzero(valid))
+        coverage = count / SECTORS
         opposite = float(np.count_nonzero(valid & valid[self._opposite])) / SECTORS
         if opposite < c.min_coverage_fraction:
             return no_blob(
@@ -389,10 +437,10 @@ class ColourContactExtractor(ContactExtractor):
                 frame,
                 f"blob boundary not closed (coverage {coverage:.2f}, opposite {opposite:.2f})",
             )
-        angle = rows[valid] * (2.0 * math.pi / SECTORS)
-        points = np.stack(
-            (cx + radii[valid] * np.cos(angle), cy + radii[valid] * np.sin(angle)), axis=1
-        ).astype(np.float32)
+        seen = radii[valid]
+        points = np.empty((count, 2), np.float32)
+        points[:, 0] = cx + seen * self._sector_cos[valid]
+        points[:, 1] = cy + seen * self._sector_sin[valid]
         # the direct least-squares fit (Fitzgibbon's, as fitEllipse's), a third of its time
         (ex, ey), (d1, d2), tilt_deg = cv2.fitEllipseDirect(points)
         a_px, b_px = 0.5 * max(d1, d2), 0.5 * min(d1, d2)
@@ -404,13 +452,23 @@ class ColourContactExtractor(ContactExtractor):
             return no_blob(ContactStatus.NO_CONTACT, frame)
         if area > s.max_blob_area_px2:
             return no_blob(ContactStatus.INVALID, frame, "blob too large")
-        # the ellipse's own edge must lie on the eroded film (else its far side was cut)
-        hh, ww = film.shape
-        disc = np.square(self._v[:hh, None] - np.float32(ey)) + np.square(
-            self._u[None, :ww] - np.float32(ex)
-        ) <= np.float32((a_px + 1.0) ** 2)
-        if not np.all(film[disc]) or disc.sum() < area:
-            return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
+        # the ellipse's own edge must lie on the eroded film (else its far side was cut), and
+        # in the window: on a window wholly on the film, a disc inside the window is (its
+        # pixel count, ~pi (a + 1)^2, exceeds the area pi a b)
+        hh, ww = change.shape
+        reach_px = a_px + 1.0
+        in_window = (
+            ex - reach_px >= 0.0
+            and ey - reach_px >= 0.0
+            and ex + reach_px <= ww - 1
+            and ey + reach_px <= hh - 1
+        )
+        if film is not None or not in_window:
+            disc = np.square(self._v[:hh, None] - np.float32(ey)) + np.square(
+                self._u[None, :ww] - np.float32(ex)
+            ) <= np.float32(reach_px**2)
+            if (film is not None and not np.all(film[disc])) or disc.sum() < area:
+                return no_blob(ContactStatus.INVALID, frame, "blob clipped by sensing edge")
         roundness = 2.0 * a_px * b_px / (a_px * a_px + b_px * b_px)
         mismatch, gain_c, _ = self.plausibility
         self.plausibility = (mismatch, gain_c, roundness)
@@ -424,7 +482,8 @@ class ColourContactExtractor(ContactExtractor):
         on_ellipse = 1.0 / np.sqrt(
             (np.cos(phi) / (0.5 * d1)) ** 2 + (np.sin(phi) / (0.5 * d2)) ** 2
         )
-        residual = float(np.sqrt(np.mean((np.hypot(dx, dy) - on_ellipse) ** 2))) / r_px
+        off = np.hypot(dx, dy) - on_ellipse
+        residual = math.sqrt(float(np.dot(off, off)) / count) / r_px
         contrast = (peak - level) / max(local - level, 1e-6)
         confidence = (
             min(1.0, 0.5 * contrast)
