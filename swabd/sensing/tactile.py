@@ -515,11 +515,11 @@ class ContactExtractor:
             self._track = self._track_before = None
         return m
 
-    def _track_box(self, capture_time_s: float, pad_px: float) -> tuple[int, int, int, int] | None:
-        """The coarse box (x, y, w, h) around the blob predicted at ``capture_time_s`` from
-        the last two CONTACT frames (constant velocity, as the Kalman filter), its radius plus
-        ``track_margin_px`` plus ``pad_px``; None when there is no track (acquire on the whole
-        frame): no contact before, or the last one older than ``filter_valid_max_age_s``."""
+    def _predicted(self, capture_time_s: float) -> tuple[float, float, float] | None:
+        """The blob (x, y, r) predicted at ``capture_time_s`` from the last two CONTACT frames
+        (constant velocity, as the Kalman filter; the last one's alone after an acquisition);
+        None when there is no track: no contact before, or the last one older than
+        ``filter_valid_max_age_s``."""
         s = self.settings
         last = self._track
         if last is None:
@@ -531,11 +531,20 @@ class ContactExtractor:
         before = self._track_before
         if before is not None and 0.0 < t - before[3] <= s.filter_valid_max_age_s:
             k = dt / (t - before[3])
-            x, y, r = (
-                x + k * (x - before[0]),
-                y + k * (y - before[1]),
-                max(r + k * (r - before[2]), r),
-            )
+            x, y, r = x + k * (x - before[0]), y + k * (y - before[1]), r + k * (r - before[2])
+        return (x, y, r)
+
+    def _track_box(self, capture_time_s: float, pad_px: float) -> tuple[int, int, int, int] | None:
+        """The coarse box (x, y, w, h) around the blob predicted at ``capture_time_s``
+        (:meth:`_predicted`; the radius never predicted smaller than the last one), its radius
+        plus ``track_margin_px`` plus ``pad_px``; None when there is no track (acquire on the
+        whole frame)."""
+        s = self.settings
+        predicted = self._predicted(capture_time_s)
+        if predicted is None or self._track is None:
+            return None
+        x, y, r = predicted
+        r = max(r, self._track[2])
         half = r + s.track_margin_px + pad_px
         step = s.coarse_step_px
         ch, cw = self._coarse_shape

@@ -64,6 +64,12 @@ MAD_TO_STD = 1.4826
 MIN_ANNULUS_SAMPLES = 24
 #: the boundary is traced in this many angular sectors around the candidate
 SECTORS = 64
+#: a tracked frame's candidate (centre, half-size) may differ this much from the one its
+#: annulus was placed by before it is placed again: its pixel extent jitters by ~1 px from
+#: frame to frame (1 px placed 23 % of the tracked frames twice, 2 px 7 %), and the annulus
+#: starts annulus_gap_px (6) beyond it; measured on `swabd bench cycle`'s first episode, the
+#: centres moved by <= 0.04 px against the acquisition's geometry (median 0.005 px)
+GEOMETRY_TOLERANCE_PX = 2.0
 #: a boundary whose points scatter this much (RMS, over r) off their ellipse has no confidence
 RESIDUAL_MAX_FRACTION = 0.3
 
@@ -129,6 +135,11 @@ class ColourContactExtractor(ContactExtractor):
         #: the relative threshold of the full-resolution first pass, from the last acquisition
         #: (the film's noise floor: it changes slowly; measured again at every acquisition)
         self._threshold = NAN
+        #: the last CONTACT's candidate (centre x, y and half-size, full resolution: its
+        #: annulus and boundary reach) and its fit (x, y, r): a tracked frame's start
+        self._geometry: tuple[float, float, float, float, float, float] | None = None
+        #: how far the smoothing reaches (the kernel OpenCV picks for blur_sigma_px: 4 sigma)
+        self._blur_reach_px = math.ceil(4.0 * s.colour.blur_sigma_px) + 1
         #: the last frame's confidence in [0, 1] (NaN: not computed)
         self.confidence = NAN
 
@@ -202,8 +213,7 @@ class ColourContactExtractor(ContactExtractor):
         implausible = self._mismatch_reason(changed / levels.size, gain)
         if implausible:
             return no_blob(ContactStatus.INVALID, frame, implausible)
-        m = self._boundary(frame, gains, self._threshold, wx, wy, ww, wh, tracked=True)
-        return m if m is not None and m.status is ContactStatus.CONTACT else None
+        return self._boundary_tracked(frame, gains, self._threshold)
 
     def _acquire_colour(self, frame: TactileFrame, gain: float) -> BlobMeasurement:
         """Steps 2-5 on the whole frame (module docstring)."""
@@ -262,9 +272,7 @@ class ColourContactExtractor(ContactExtractor):
         bx, by, bw, bh = box
         if bw * bh * step * step > 4.0 * s.max_blob_area_px2:
             return no_blob(ContactStatus.INVALID, frame, "blob too large")
-        m = self._boundary(frame, gains, threshold, bx, by, bw, bh)
-        assert m is not None  # only a tracked window is refused
-        return m
+        return self._boundary(frame, gains, threshold, bx, by, bw, bh)
 
     def _boundary(
         self,
@@ -275,11 +283,9 @@ class ColourContactExtractor(ContactExtractor):
         by: int,
         bw: int,
         bh: int,
-        tracked: bool = False,
-    ) -> BlobMeasurement | None:
+    ) -> BlobMeasurement:
         """Steps 3-5 of the module docstring in a full-resolution window around the candidate
-        (coarse box bx, by, bw, bh). ``tracked``: the box is the prediction's window; None
-        when the candidate reaches the full-resolution window's edge (cut: acquire)."""
+        (coarse box bx, by, bw, bh), on the whole frame (an acquisition)."""
         s, c = self.settings, self.settings.colour
         image = frame.image
         h, w = image.shape[:2]
@@ -287,27 +293,13 @@ class ColourContactExtractor(ContactExtractor):
         # the candidate's centre and half-size (full resolution; cell j covers j*step..+step)
         cx, cy = (bx + 0.5 * bw) * step - 0.5, (by + 0.5 * bh) * step - 0.5
         half = 0.25 * (bw + bh) * step
-        # (the tracked box already has track_margin_px round the blob)
-        pad = half + c.annulus_gap_px + c.annulus_width_px + (0 if tracked else s.refine_margin_px)
+        pad = half + c.annulus_gap_px + c.annulus_width_px + s.refine_margin_px
         x0, y0 = max(int(cx - pad), 0), max(int(cy - pad), 0)
         x1, y1 = min(int(cx + pad) + 2, w), min(int(cy + pad) + 2, h)
-        win = image[y0:y1, x0:x1]
-        ref = self._ref[y0:y1, x0:x1]
-        inv_bright = self._inv_bright[y0:y1, x0:x1]
-        # a window wholly inside the eroded film (the common case) needs no film mask
-        cu, cv = s.sensing_centre_px
-        far_u, far_v = max(abs(x0 - cu), abs(x1 - 1 - cu)), max(abs(y0 - cv), abs(y1 - 1 - cv))
-        on_film = math.hypot(far_u, far_v) <= self._inner_radius_px
-        film8 = self._film8[y0:y1, x0:x1]
-        film = film8.view(np.bool_)
+        on_film = self._on_film(x0, y0, x1, y1)
         # first pass (the global gains): the candidate's extent at full resolution, the
         # component over the coarse candidate's box; its filled outline sets the annulus
-        change = self._change(win, ref, inv_bright, gains)
-        if c.blur_sigma_px > 0.0:
-            change = cv2.GaussianBlur(change, (0, 0), c.blur_sigma_px)  # type: ignore[assignment]  # float32 in, float32 out
-        # outside the (eroded) film the change means nothing (the housing, the film's edge)
-        if not on_film:
-            change *= film8
+        change = self._smoothed_change(frame, gains, x0, y0, x1, y1, on_film)
         first = cv2.compare(change, threshold, cv2.CMP_GT)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
         first = cv2.morphologyEx(first, cv2.MORPH_CLOSE, self._kernel)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(first, connectivity=8)
@@ -321,10 +313,111 @@ class ColourContactExtractor(ContactExtractor):
         if counts[label] == 0:
             return no_blob(ContactStatus.NO_CONTACT, frame)
         lx, ly, lw, lh = stats[label, :4].tolist()
-        if tracked and (lx == 0 or ly == 0 or lx + lw == x1 - x0 or ly + lh == y1 - y0):
-            return None
         cx, cy = x0 + lx + 0.5 * (lw - 1), y0 + ly + 0.5 * (lh - 1)
         half = 0.25 * (lw + lh)
+        m, _, _ = self._local(frame, gains, threshold, x0, y0, x1, y1, on_film, cx, cy, half)
+        if m.status is ContactStatus.CONTACT:
+            self._geometry = (cx, cy, half, m.x_px, m.y_px, m.r_px)
+        return m
+
+    def _boundary_tracked(
+        self, frame: TactileFrame, gains: NDArray[np.float32], threshold: float
+    ) -> BlobMeasurement | None:
+        """Steps 3-5 of a tracked frame in one pass: the annulus and the boundary's reach of
+        the last frame (its candidate's centre and extent), moved as the blob is predicted to
+        move; the candidate's extent measured again on this frame's change (its pixels above
+        the threshold inside the annulus). The same figures as an acquisition's when that
+        extent agrees with the one used within 1 px; else once more with the measured one,
+        and None (acquire) if it still does not, or the blob is not a CONTACT here."""
+        c = self.settings.colour
+        predicted, geometry = self._predicted(frame.capture_time_s), self._geometry
+        if predicted is None or geometry is None:
+            return None
+        gcx, gcy, ghalf, lx, ly, lr = geometry
+        px, py, pr = predicted
+        cx, cy, half = gcx + (px - lx), gcy + (py - ly), max(ghalf + (pr - lr), 1.0)
+        h, w = frame.image.shape[:2]
+        for _ in range(2):
+            # the annulus's outer edge, and the blur's reach beyond it (its values as on the
+            # whole frame)
+            pad = half + c.annulus_gap_px + c.annulus_width_px + self._blur_reach_px
+            x0, y0 = max(int(cx - pad), 0), max(int(cy - pad), 0)
+            x1, y1 = min(int(cx + pad) + 2, w), min(int(cy + pad) + 2, h)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                return None
+            on_film = self._on_film(x0, y0, x1, y1)
+            m, change, inner = self._local(
+                frame, gains, threshold, x0, y0, x1, y1, on_film, cx, cy, half
+            )
+            if m.status is not ContactStatus.CONTACT or inner is None:
+                return None
+            pressed = cv2.compare(change, threshold, cv2.CMP_GT)  # type: ignore[call-overload]  # OpenCV takes a scalar src2
+            cv2.bitwise_and(pressed, inner, dst=pressed)
+            bx, by, bw, bh = cv2.boundingRect(pressed)
+            if bw == 0:
+                return None
+            mx, my = x0 + bx + 0.5 * (bw - 1), y0 + by + 0.5 * (bh - 1)
+            measured = 0.25 * (bw + bh)
+            tol = GEOMETRY_TOLERANCE_PX
+            if abs(mx - cx) <= tol and abs(my - cy) <= tol and abs(measured - half) <= tol:
+                self._geometry = (mx, my, measured, m.x_px, m.y_px, m.r_px)
+                return m
+            cx, cy, half = mx, my, measured
+        return None
+
+    def _on_film(self, x0: int, y0: int, x1: int, y1: int) -> bool:
+        """The window lies wholly inside the eroded film (the common case: no film mask)."""
+        cu, cv = self.settings.sensing_centre_px
+        far_u, far_v = max(abs(x0 - cu), abs(x1 - 1 - cu)), max(abs(y0 - cv), abs(y1 - 1 - cv))
+        return math.hypot(far_u, far_v) <= self._inner_radius_px
+
+    def _smoothed_change(
+        self,
+        frame: TactileFrame,
+        gains: NDArray[np.float32],
+        x0: int,
+        y0: int,
+        x1: int,
+        y1: int,
+        on_film: bool,
+    ) -> NDArray[np.float32]:
+        """The relative change in the window under ``gains``, lightly smoothed, 0 off the film
+        (there it means nothing: the housing, the film's edge)."""
+        c = self.settings.colour
+        change = self._change(
+            frame.image[y0:y1, x0:x1],
+            self._ref[y0:y1, x0:x1],
+            self._inv_bright[y0:y1, x0:x1],
+            gains,
+        )
+        if c.blur_sigma_px > 0.0:
+            change = cv2.GaussianBlur(change, (0, 0), c.blur_sigma_px)  # type: ignore[assignment]  # float32 in, float32 out
+        if not on_film:
+            change *= self._film8[y0:y1, x0:x1]
+        return change
+
+    def _local(
+        self,
+        frame: TactileFrame,
+        gains: NDArray[np.float32],
+        threshold: float,
+        x0: int,
+        y0: int,
+        x1: int,
+        y1: int,
+        on_film: bool,
+        cx: float,
+        cy: float,
+        half: float,
+    ) -> tuple[BlobMeasurement, NDArray[np.float32], NDArray[np.uint8] | None]:
+        """Steps 3-5 round the candidate (centre cx, cy, half-size ``half``, full resolution)
+        in the window x0:x1, y0:y1: the annulus's gains, the change under them, the
+        surroundings' level and noise, the boundary's fit. Also the change and the disc inside
+        the annulus (0 / 255; None when the measurement stopped before)."""
+        c = self.settings.colour
+        image = frame.image
+        film8 = self._film8[y0:y1, x0:x1]
+        film = film8.view(np.bool_)
         outer = half + c.annulus_gap_px + c.annulus_width_px
         # squared distances from the candidate's centre (float32: the window is small)
         dist2 = np.square(self._v[y0:y1, None] - np.float32(cy)) + np.square(
@@ -342,11 +435,7 @@ class ColourContactExtractor(ContactExtractor):
             ratio = np.take(image.reshape(-1, 3), full, axis=0).astype(np.float32)
             ratio *= np.take(self._inv_ref_flat, full, axis=0)
             gains = _channel_medians(ratio)
-            change = self._change(win, ref, inv_bright, gains)
-            if c.blur_sigma_px > 0.0:
-                change = cv2.GaussianBlur(change, (0, 0), c.blur_sigma_px)  # type: ignore[assignment]  # float32 in, float32 out
-            if not on_film:
-                change *= film8
+        change = self._smoothed_change(frame, gains, x0, y0, x1, y1, on_film)
         surround = np.take(change, at)
         if surround.size >= MIN_ANNULUS_SAMPLES:
             level = _median(surround)
@@ -354,20 +443,25 @@ class ColourContactExtractor(ContactExtractor):
             local = max(c.change_min_fraction, level + c.noise_sigmas * noise)
             disturbed = np.count_nonzero(surround > local) / surround.size
             if disturbed > c.annulus_max_disturbed_fraction:
-                return no_blob(
-                    ContactStatus.INVALID,
-                    frame,
-                    f"blob surroundings not at rest ({100.0 * disturbed:.0f} % of the annulus)",
+                return (
+                    no_blob(
+                        ContactStatus.INVALID,
+                        frame,
+                        f"blob surroundings not at rest ({100.0 * disturbed:.0f} % of the annulus)",
+                    ),
+                    change,
+                    None,
                 )
         else:
             level, local = 0.0, threshold
         inside = dist2 < near2
         if not on_film:
             inside &= film
-        peak = float(cv2.minMaxLoc(change, inside.view(np.uint8))[1]) if inside.any() else 0.0
+        inner = inside.view(np.uint8)
+        peak = float(cv2.minMaxLoc(change, inner)[1]) if inside.any() else 0.0
         if peak <= local:
-            return no_blob(ContactStatus.NO_CONTACT, frame)
-        return self._fit(
+            return no_blob(ContactStatus.NO_CONTACT, frame), change, None
+        m = self._fit(
             frame,
             change,
             None if on_film else film,
@@ -380,6 +474,7 @@ class ColourContactExtractor(ContactExtractor):
             local,
             peak,
         )
+        return m, change, inner * np.uint8(255)
 
     def _fit(
         self,
