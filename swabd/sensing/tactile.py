@@ -604,7 +604,7 @@ class ContactExtractor:
 
     def _gain(self, ratio: NDArray[np.float32]) -> float:
         """Global lighting gain: the median ratio over the sensing area (the blob is small)."""
-        gains = ratio.ravel()[self._gain_idx]
+        gains = np.take(ratio, self._gain_idx)  # (np.take: a fraction of fancy indexing's time)
         mid = gains.size // 2
         return float(np.partition(gains, mid)[mid])
 

@@ -96,7 +96,8 @@ class ColourContactExtractor(ContactExtractor):
         ref = reference.image.astype(np.float32, copy=False)
         self._ref = ref
         self._inv_ref = (1.0 / np.maximum(ref, 1.0)).astype(np.float32)
-        bright = ref.mean(axis=2)
+        # the channels' mean (cv2.transform: a fraction of numpy's mean over the last axis)
+        bright = cv2.transform(ref, np.full((1, 3), 1.0 / 3.0, np.float32))
         self._inv_bright = (1.0 / np.maximum(bright, BRIGHTNESS_FLOOR_LEVELS)).astype(np.float32)
         ref_a = cv2.resize(ref, (cw, ch), interpolation=cv2.INTER_LINEAR)
         self._ref_a = ref_a.astype(np.float32)
@@ -122,7 +123,6 @@ class ColourContactExtractor(ContactExtractor):
         self._sector_angle = self._sector_rows * (2.0 * math.pi / SECTORS)
         self._sector_cos, self._sector_sin = np.cos(self._sector_angle), np.sin(self._sector_angle)
         self._polar_cols = np.arange(4096)
-        self._polar_inside = np.ones((SECTORS, 4096), np.uint8)  # the polar film, all film
         self._width = w
         # the tracked frames' film statistics on the frame checks' coarse sample, at the
         # global gain's samples (~1000 of the film): the reference there, and where they are
@@ -188,7 +188,8 @@ class ColourContactExtractor(ContactExtractor):
         prediction. None when the window does not hold the blob (not found, or its extent
         reaches the window's edge): the whole frame decides, in the same frame."""
         s, c = self.settings, self.settings.colour
-        sample = self._frame_sample.reshape(-1, 3)[self._gain_idx].astype(np.float32)
+        sample = np.take(self._frame_sample.reshape(-1, 3), self._gain_idx, axis=0)
+        sample = sample.astype(np.float32)
         gains = _channel_medians(sample * self._inv_ref_n)
         for g in gains:
             if abs(float(g) - 1.0) > s.gain_max_change_fraction:
@@ -196,20 +197,25 @@ class ColourContactExtractor(ContactExtractor):
                     ContactStatus.INVALID, frame, f"lighting changed (a channel's gain {g:.2f})"
                 )
         diff = sample - self._ref_n * gains
-        levels = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        diff *= diff
+        levels = np.sqrt(diff.sum(axis=1))
         level = _median(levels)
         noise = MAD_TO_STD * _median(np.abs(levels - np.float32(level)))
         limit = np.maximum(
             self._bright_n * np.float32(c.change_min_fraction),
             np.float32(level + c.noise_sigmas * noise),
         )
-        # outside the window and the blob's annulus and halo round it
-        wx, wy, ww, wh = window
-        cells = math.ceil((c.annulus_gap_px + c.annulus_width_px) / self._step)
-        u, v = self._idx_u, self._idx_v
-        outside = (u < wx - cells) | (u >= wx + ww + cells) | (v < wy - cells)
-        outside |= v >= wy + wh + cells
-        changed = np.count_nonzero((levels > limit) & outside)
+        # outside the window and the blob's annulus and halo round it: the changed samples
+        # (few) are looked at, not every sample's place
+        changed_at = np.flatnonzero(levels > limit)
+        changed = 0
+        if changed_at.size:
+            wx, wy, ww, wh = window
+            cells = math.ceil((c.annulus_gap_px + c.annulus_width_px) / self._step)
+            u, v = self._idx_u[changed_at], self._idx_v[changed_at]
+            inside = (u >= wx - cells) & (u < wx + ww + cells) & (v >= wy - cells)
+            inside &= v < wy + wh + cells
+            changed = changed_at.size - int(np.count_nonzero(inside))
         implausible = self._mismatch_reason(changed / levels.size, gain)
         if implausible:
             return no_blob(ContactStatus.INVALID, frame, implausible)
@@ -502,7 +508,7 @@ class ColourContactExtractor(ContactExtractor):
             reach,
             cv2.WARP_POLAR_LINEAR + cv2.INTER_LINEAR,
         )
-        inside: NDArray[np.uint8] = self._polar_inside
+        inside: NDArray[np.uint8] | None = None  # the polar film (None: all film)
         if film is not None:
             inside = cv2.warpPolar(  # type: ignore[assignment]  # uint8 in, uint8 out
                 film.view(np.uint8), (n_r, SECTORS), (cx, cy), reach, cv2.WARP_POLAR_LINEAR
@@ -519,7 +525,9 @@ class ColourContactExtractor(ContactExtractor):
         below = (polar <= target[:, None]) & (self._polar_cols[None, :n_r] > j[:, None])
         k = below.argmax(axis=1)  # the first column past the peak under the target
         found = below[rows, k]
-        valid &= found & (inside[rows, k] > 0)  # falls off inside the window, on the film
+        valid &= found  # falls off inside the window
+        if inside is not None:
+            valid &= inside[rows, k] > 0  # and on the film
         k = np.maximum(k, 1)
         a, b = polar[rows, k - 1], polar[rows, k]
         radii = (k - 1 + (a - target) / np.maximum(a - b, 1e-9)) * scale
