@@ -460,6 +460,7 @@ class ContactExtractor:
         self._coarse_shape = ch, cw = g.coarse_shape
         self._mask_c, self._mask_c255, self._gain_idx = g.mask_c, g.mask_c255, g.gain_idx
         self._use_resize, self._mask_count_c = g.use_resize, g.mask_count_c
+        self._inv_ref_gain = np.take(self._inv_ref_c, self._gain_idx)  # at the gain's samples
         # A ring of coarse samples: the slot ``_which`` takes the new frame, the one before it
         # holds the previous accepted frame, then older ones (replay_ring_frames of them; 1 is
         # the frozen check alone); with each, its masked grey mean (a free fingerprint: the
@@ -608,10 +609,13 @@ class ContactExtractor:
         mid = gains.size // 2
         return float(np.partition(gains, mid)[mid])
 
-    def _coarse_ratio(self, frame: TactileFrame) -> tuple[str, NDArray[np.float32], float]:
+    def _coarse_ratio(
+        self, frame: TactileFrame, whole: bool = True
+    ) -> tuple[str, NDArray[np.float32], float]:
         """The frame-level checks on the coarse sample, then the frame/reference ratio and the
         global gain: ("", ratio, gain), or (the INVALID reason, ..., NaN). Shared with the fcn
-        extractor (swabd/sensing/tactile_fcn.py): the same buffers and the same reasons."""
+        extractor (swabd/sensing/tactile_fcn.py): the same buffers and the same reasons.
+        ``whole`` False: the gain alone, from its samples (the ratio buffer is not written)."""
         s = self.settings
         image = frame.image
         reason = _format_reason(image, s.image_width_px, s.image_height_px)
@@ -679,8 +683,13 @@ class ContactExtractor:
             return "saturated frame", self._ratio_c, math.nan
         # -- frame/reference ratio and the global gain
         ratio = self._ratio_c  # cv2 writes into dst (and returns it)
-        cv2.multiply(grey, self._inv_ref_c, dst=ratio, dtype=cv2.CV_32F)
-        gain = self._gain(ratio)
+        if whole:
+            cv2.multiply(grey, self._inv_ref_c, dst=ratio, dtype=cv2.CV_32F)
+            gain = self._gain(ratio)
+        else:  # the same samples' ratios, the same median
+            gains = np.take(grey, self._gain_idx) * self._inv_ref_gain
+            mid = gains.size // 2
+            gain = float(np.partition(gains, mid)[mid])
         if gain <= 0.0:
             return "black frame", ratio, math.nan
         return "", ratio, gain

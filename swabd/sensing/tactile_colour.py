@@ -168,7 +168,7 @@ class ColourContactExtractor(ContactExtractor):
 
     def _extract(self, frame: TactileFrame) -> BlobMeasurement:
         self.confidence = NAN
-        reason, _, gain = self._coarse_ratio(frame)
+        reason, _, gain = self._coarse_ratio(frame, whole=False)
         if reason:
             return no_blob(ContactStatus.INVALID, frame, reason)
         window = self._track_box(frame.capture_time_s, 0.0)
