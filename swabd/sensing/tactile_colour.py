@@ -580,12 +580,15 @@ class ColourContactExtractor(ContactExtractor):
                 ContactStatus.INVALID, frame, f"blob not round (roundness {roundness:.2f})"
             )
         # how well the sectors' boundary points sit on the ellipse (radial, over r)
+        # (in the ellipse's axes: a point at distance rho lies q = |(u / A, v / B)| times as
+        # far out as the ellipse in its direction, so it is off by rho (1 - 1 / q))
         dx, dy = points[:, 0] - ex, points[:, 1] - ey
-        phi = np.arctan2(dy, dx) - math.radians(tilt_deg)
-        on_ellipse = 1.0 / np.sqrt(
-            (np.cos(phi) / (0.5 * d1)) ** 2 + (np.sin(phi) / (0.5 * d2)) ** 2
-        )
-        off = np.hypot(dx, dy) - on_ellipse
+        tilt = math.radians(tilt_deg)
+        cos_t, sin_t = math.cos(tilt), math.sin(tilt)
+        along = (dx * cos_t + dy * sin_t) * (2.0 / d1)
+        across = (dy * cos_t - dx * sin_t) * (2.0 / d2)
+        q = np.maximum(np.sqrt(along * along + across * across), 1e-9)
+        off = np.sqrt(dx * dx + dy * dy) * (1.0 - 1.0 / q)
         residual = math.sqrt(float(np.dot(off, off)) / count) / r_px
         contrast = (peak - level) / max(local - level, 1e-6)
         confidence = (
