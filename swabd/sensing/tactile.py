@@ -450,7 +450,7 @@ class ContactExtractor:
         self._sign = 1.0 if s.polarity == "darker" else -1.0
         # Full resolution: the reference in grey (same weights as the frames' cvtColor) and its
         # inverse, floored at 1 level so a dark reference pixel cannot blow the ratio up.
-        ref_grey = cv2.cvtColor(reference.image.astype(np.float32), cv2.COLOR_BGR2GRAY)
+        ref_grey = cv2.cvtColor(reference.image.astype(np.float32, copy=False), cv2.COLOR_BGR2GRAY)
         self._inv_ref = (1.0 / np.maximum(ref_grey, 1.0)).astype(np.float32)
         self._inv_ref_c = np.ascontiguousarray(self._inv_ref[::step, ::step])
         # What depends on the settings only is computed once (start-up), not per reference.

@@ -95,10 +95,12 @@ class ColourContactExtractor(ContactExtractor):
         ch, cw = self._coarse_shape
         ref = reference.image.astype(np.float32, copy=False)
         self._ref = ref
-        self._inv_ref = (1.0 / np.maximum(ref, 1.0)).astype(np.float32)
+        self._inv_ref = (1.0 / np.maximum(ref, 1.0)).astype(np.float32, copy=False)
         # the channels' mean (cv2.transform: a fraction of numpy's mean over the last axis)
         bright = cv2.transform(ref, np.full((1, 3), 1.0 / 3.0, np.float32))
-        self._inv_bright = (1.0 / np.maximum(bright, BRIGHTNESS_FLOOR_LEVELS)).astype(np.float32)
+        self._inv_bright = (1.0 / np.maximum(bright, BRIGHTNESS_FLOOR_LEVELS)).astype(
+            np.float32, copy=False
+        )
         ref_a = cv2.resize(ref, (cw, ch), interpolation=cv2.INTER_LINEAR)
         self._ref_a = ref_a.astype(np.float32)
         inv_ref_a = (1.0 / np.maximum(ref_a, 1.0)).astype(np.float32)
@@ -107,6 +109,10 @@ class ColourContactExtractor(ContactExtractor):
             np.float32
         )
         self._bright_a = np.maximum(ref_a.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS).astype(np.float32)
+        # change_min_fraction of the brightness (levels), and the inverse brightness at the
+        # gains' samples: the acquisition's threshold
+        self._change_floor_a = self._bright_a * np.float32(s.colour.change_min_fraction)
+        self._inv_bright_a_idx = np.take(self._inv_bright_a, self._gain_idx)
         self._kernel = np.ones((3, 3), np.uint8)
         self._ones3 = np.ones((1, 3), np.float32)
         self._step = s.coarse_step_px
@@ -229,7 +235,8 @@ class ColourContactExtractor(ContactExtractor):
         step = self._step
         small: NDArray[np.uint8] = cv2.resize(image, (cw, ch), interpolation=cv2.INTER_LINEAR)  # type: ignore[assignment]  # uint8 in, uint8 out
         idx = self._gain_idx
-        ratios = small.reshape(-1, 3)[idx].astype(np.float32) * self._inv_ref_a_idx
+        ratios = np.take(small.reshape(-1, 3), idx, axis=0).astype(np.float32)
+        ratios *= self._inv_ref_a_idx
         gains = _channel_medians(ratios)
         for g in gains:
             if abs(float(g) - 1.0) > s.gain_max_change_fraction:
@@ -239,14 +246,14 @@ class ColourContactExtractor(ContactExtractor):
         # the change in levels: the film's noise is in levels (read, shot, JPEG), so a darker
         # part of the film (vignetting) needs a larger relative change to stand out
         levels = self._change(small, self._ref_a, None, gains)
-        film = levels.ravel()[idx]
+        film = np.take(levels, idx)
         level = _median(film)
         noise = MAD_TO_STD * _median(np.abs(film - np.float32(level)))
         floor = np.float32(level + c.noise_sigmas * noise)
         # above both: change_min_fraction of the brightness, and the noise floor (levels)
-        limit = np.maximum(self._bright_a * np.float32(c.change_min_fraction), floor)
+        limit = np.maximum(self._change_floor_a, floor)
         binary = cv2.compare(levels, limit, cv2.CMP_GT)
-        self._threshold = threshold = _median((limit * self._inv_bright_a).ravel()[idx])
+        self._threshold = threshold = _median(np.take(limit, idx) * self._inv_bright_a_idx)
         binary = cv2.bitwise_and(binary, self._mask_c255)
         pressed = cv2.countNonZero(binary)
         in_blob, box = 0, (0, 0, 0, 0)
