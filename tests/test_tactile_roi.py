@@ -80,6 +80,23 @@ def test_a_tracked_blob_is_measured_as_on_the_whole_frame(setup) -> None:
     assert tracked == 29  # every frame after the first
 
 
+def test_a_fast_growing_blob_is_measured_as_on_the_whole_frame(setup) -> None:
+    """A press whose radius grows 3 px a frame and then stops (its extent outruns the last
+    frame's annulus at the stop): still what the whole frame measures, in the window or on the
+    whole frame."""
+    tactile, renderer, reference = setup
+    tracking = extractor_factory(tactile)(reference)
+    for i in range(10):
+        blob = BlobTruth(300.0, 240.0, min(7.0 + 3.0 * i, 22.0), 0.1, 0.4)
+        frame = _frame(renderer, blob, i)
+        m = tracking.extract(frame)
+        whole = extractor_factory(tactile)(reference).extract(frame)
+        assert m.status is whole.status is ContactStatus.CONTACT, (m.reason, whole.reason)
+        assert (m.x_px, m.y_px, m.r_px) == pytest.approx(
+            (whole.x_px, whole.y_px, whole.r_px), abs=0.05
+        )
+
+
 def test_a_jump_out_of_the_window_is_found_on_the_whole_frame(setup) -> None:
     tactile, renderer, reference = setup
     extractor = extractor_factory(tactile)(reference)

@@ -38,6 +38,16 @@ the physics ([tactile.colour]; selected by ``[tactile] extractor = "colour"``):
    points' scatter off the ellipse: below ``min_confidence_fraction``, INVALID 'low
    confidence'. ``confidence`` holds the last frame's (NaN when not computed).
 
+**Tracked frames** (the previous frame a CONTACT, :meth:`ContactExtractor._predicted`): the
+channels' gains, the lighting check and the mismatch outside the window on ~1000 samples of the
+frame checks' coarse sample, not the whole averaged frame; then steps 3-5 in *one* pass: the
+last frame's candidate (centre, extent) moved as the blob is predicted to move places the
+annulus and the boundary's reach (an acquisition first finds it in a pass under the global
+gains), and the candidate's extent is measured again on this frame's change (its pixels above
+the threshold inside the annulus) for the next frame. When it differs from the one used by more
+than ``GEOMETRY_TOLERANCE_PX`` the pass runs once more with the measured one; when it still
+does, or the window's result is not a CONTACT, the frame is acquired on the whole frame.
+
 Limits: a single strip (one light direction) cannot see slopes across it: the ring shows as two
 arcs and the frame is INVALID, not a contact; the radius is that of the change's outer flank
 (+1-2 px over the pressed region on the simulated film: a bias the force calibration, made with
