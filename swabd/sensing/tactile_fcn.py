@@ -451,6 +451,7 @@ class FcnContactExtractor(ContactExtractor):
         # each channel's gain from every CHANNEL_GAIN_EVERY-th of the grey gain's ~1000
         # samples: ~250, a median within ~0.1 % (the noise is ~1 % a sample), a quarter the time
         self._channel_idx = np.ascontiguousarray(self._gain_idx[::CHANNEL_GAIN_EVERY])
+        self._inv_ref_c3_idx = np.take(self._inv_ref_c3.reshape(-1, 3), self._channel_idx, axis=0)
         self._ref = ref
         inv_bright = 1.0 / np.maximum(ref.mean(axis=2), BRIGHTNESS_FLOOR_LEVELS)
         self._inv_bright2 = (inv_bright * inv_bright).astype(np.float32)
@@ -477,9 +478,8 @@ class FcnContactExtractor(ContactExtractor):
     def _gains(self, sample: NDArray[np.uint8]) -> NDArray[np.float32]:
         """Each channel's global gain: the median frame/reference ratio over the film."""
         idx = self._channel_idx
-        ratios = (
-            sample.reshape(-1, 3)[idx].astype(np.float32) * self._inv_ref_c3.reshape(-1, 3)[idx]
-        )
+        ratios = np.take(sample.reshape(-1, 3), idx, axis=0).astype(np.float32)
+        ratios *= self._inv_ref_c3_idx
         mid = ratios.shape[0] // 2
         out: NDArray[np.float32] = np.partition(ratios, mid, axis=0)[mid].astype(np.float32)
         return out
@@ -493,7 +493,8 @@ class FcnContactExtractor(ContactExtractor):
         src: tuple[slice, slice],
     ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """Magnitude and signed grey change on the coarse samples ``src``."""
-        diff = cv2.subtract(sample[src], self._ref_c[src] * gains, dtype=cv2.CV_32F)
+        g = (float(gains[0]), float(gains[1]), float(gains[2]), 0.0)  # as _refine_centre
+        diff = cv2.subtract(sample[src].astype(np.float32), cv2.multiply(self._ref_c[src], g))
         mag2 = cv2.transform(diff * diff, self._ones3)
         rows, cols = mag2.shape[:2]
         magnitude = cv2.sqrt(mag2).reshape(rows, cols) * self._inv_bright_c[src]
@@ -701,7 +702,10 @@ class FcnContactExtractor(ContactExtractor):
         if x1 - x0 < 4 or y1 - y0 < 4:
             return None
         crop = frame.image[y0:y1, x0:x1]
-        diff = cv2.subtract(crop, self._ref[y0:y1, x0:x1] * gains, dtype=cv2.CV_32F)
+        # OpenCV's per-channel scalar product: numpy's broadcast over a strided window of the
+        # reference took ~10x its time; float - float: half the mixed-type subtract's time
+        g = (float(gains[0]), float(gains[1]), float(gains[2]), 0.0)
+        diff = cv2.subtract(crop.astype(np.float32), cv2.multiply(self._ref[y0:y1, x0:x1], g))
         # the squared relative magnitude: compared with the squared floor (no sqrt per pixel)
         rel2 = cv2.transform(cv2.multiply(diff, diff), self._ones3).reshape(y1 - y0, x1 - x0)
         cv2.multiply(rel2, self._inv_bright2[y0:y1, x0:x1], dst=rel2)
