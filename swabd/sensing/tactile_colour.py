@@ -349,9 +349,9 @@ class ColourContactExtractor(ContactExtractor):
         """Steps 3-5 of a tracked frame in one pass: the annulus and the boundary's reach of
         the last frame (its candidate's centre and extent), moved as the blob is predicted to
         move; the candidate's extent measured again on this frame's change (its pixels above
-        the threshold inside the annulus). The same figures as an acquisition's when that
-        extent agrees with the one used within 1 px; else once more with the measured one,
-        and None (acquire) if it still does not, or the blob is not a CONTACT here."""
+        the threshold inside the annulus). Accepted when that extent agrees with the one used
+        within ``GEOMETRY_TOLERANCE_PX``; else once more with the measured one, and None
+        (acquire) if it still does not, or the blob is not a CONTACT here."""
         c = self.settings.colour
         predicted, geometry = self._predicted(frame.capture_time_s), self._geometry
         if predicted is None or geometry is None:
