@@ -551,8 +551,9 @@ class SimSettings:
             raise ConfigError(
                 f"sim.gripper.axial_seating_max_mm = {self.gripper.axial_seating_max_mm}: must "
                 f"be < the nominal preload indentation {nominal_mm:.4f} mm (sim.film.preload_n "
-                f"= {f.preload_n} through the film's law), or a shallow seating lifts the rear "
-                "end off the film"
+                f"= {f.preload_n} through the film's law: sim.film.k1_n_per_mm = {k1}, "
+                f"sim.film.k2_n_per_mm2 = {k2}), or a shallow seating lifts the rear end off "
+                "the film"
             )
         if self.gripper.pivot_scatter_max_mm >= self.swab.rear_lever_mm:
             raise ConfigError(

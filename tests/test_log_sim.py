@@ -84,8 +84,13 @@ def test_sigterm_finishes_the_log(tmp_path: Path) -> None:
         cwd=Path(__file__).resolve().parents[1],
     )
     deadline = time.monotonic() + 30.0
-    while not (path.exists() and path.stat().st_size > 100_000):  # logging is under way
+    # logging is under way: 100 kB of records past the header and metadata (the config's text
+    # alone is ~100 kB, so a fixed size was reached before the first cycle)
+    start_size = None
+    while start_size is None or path.stat().st_size < start_size + 100_000:
         assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+        if start_size is None and path.exists() and path.stat().st_size > 0:
+            start_size = path.stat().st_size
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=30) == 128 + signal.SIGTERM
