@@ -71,12 +71,37 @@ import numpy as np
 from drivers.feedback_clock import FeedbackClock
 from protocols import piper as pp
 from protocols.slcan import ChunkedSlcanBus
+from swabd.core import vec
 from swabd.core.config import ConfigError, param, settings_class
 from swabd.core.device import DeviceBase
 from swabd.core.hal import ArmState
 from swabd.core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 _RATE_SAMPLES = 64  # reception times kept per frame id for rates()
+
+
+Vec3 = tuple[float, float, float]
+
+
+def _vec3(values: list[float]) -> Vec3:
+    x, y, z = values
+    return x, y, z
+
+
+def _min1(a: float, b: float) -> float:
+    """``np.minimum`` of two floats: NaN propagates, a tie gives ``b``."""
+    return a if a < b or a != a else b
+
+
+def _max1(a: float, b: float) -> float:
+    """``np.maximum`` of two floats: NaN propagates, a tie gives ``b``."""
+    return a if a > b or a != a else b
+
+
+def _clip1(x: float, lo: float, hi: float) -> float:
+    """``np.clip(x, lo, hi)`` of floats: ``min(max(x, lo), hi)`` with NaN propagating."""
+    m = x if x > lo or x != x else lo
+    return m if m < hi or m != m else hi
 
 
 @settings_class
@@ -273,10 +298,10 @@ class PiperArm(DeviceBase):
         self._implausible = ""
         self._implausible_s = -math.inf
         # recent (time, position) for the velocity's finite difference (fixed size)
-        self._recent_poses: collections.deque[tuple[float, np.ndarray]] = collections.deque(
-            maxlen=16
-        )
-        self._velocity = np.zeros(3)
+        self._recent_poses: collections.deque[tuple[float, Vec3]] = collections.deque(maxlen=16)
+        # plain floats: a 3-vector's numpy operations cost a microsecond each, ~1.6 poses a
+        # cycle (elementwise float math gives numpy's very answers)
+        self._velocity: Vec3 = (0.0, 0.0, 0.0)
         # the poses' sample times, recovered from their receptions (drivers/feedback_clock.py):
         # the velocity's differences use them; a gap beyond the feedback timeout is a gap
         self._pose_clock = FeedbackClock(
@@ -305,6 +330,8 @@ class PiperArm(DeviceBase):
         self._enable_sends = 0
         self._lo = np.array(settings.workspace_min_m, dtype=float)
         self._hi = np.array(settings.workspace_max_m, dtype=float)
+        self._lo3: Vec3 = _vec3(self._lo.tolist())  # the clips' floats (every command)
+        self._hi3: Vec3 = _vec3(self._hi.tolist())
         # Sends go through a sender thread: a CAN (or slcan/pty) write may block, and the
         # control cycle must not. Control frames are kept in order; of the pose targets only
         # the newest matters, so a slow bus never builds a backlog of stale targets.
@@ -411,10 +438,13 @@ class PiperArm(DeviceBase):
         self._require_active()
         p = np.asarray(position_m, dtype=float)
         r = np.asarray(rotvec_rad, dtype=float)
+        if p.shape != (3,) or r.shape != (3,):
+            raise ValueError(f"command_pose: pose of shapes {p.shape} {r.shape}, expected (3,)")
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(r))):
             raise ValueError(f"command_pose: non-finite pose {p!r} {r!r}")
         state = self.state()
-        self._target_p = self._clip(p, None if state is None else state.position_m)
+        reference = None if state is None else _vec3(state.position_m.tolist())
+        self._target_p = np.array(self._clip(_vec3(p.tolist()), reference))
         self._target_r = r.copy()
         self._last_command_s = self._clock()
         self._pose_streamed = True
@@ -423,11 +453,17 @@ class PiperArm(DeviceBase):
     def command_velocity(self, velocity_mps: np.ndarray) -> None:
         self._require_active()
         v = np.asarray(velocity_mps, dtype=float)
-        if not np.all(np.isfinite(v)):
+        if v.shape != (3,):
+            raise ValueError(f"command_velocity: velocity of shape {v.shape}, expected (3,)")
+        # the integration in plain floats, elementwise as numpy did it (the same answers at a
+        # fraction of the cost: every cycle of a velocity stream comes through here)
+        vx, vy, vz = v.tolist()
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
             raise ValueError(f"command_velocity: non-finite velocity {v!r}")
-        speed = float(np.linalg.norm(v))
+        speed = vec.norm3(vx, vy, vz)
         if speed > self.s.max_speed_mps:
-            v = v * (self.s.max_speed_mps / speed)
+            scale = self.s.max_speed_mps / speed
+            vx, vy, vz = vx * scale, vy * scale, vz * scale
         now = self._clock()
         state = self.state()  # stepped: what the reader would have taken in by now
         if self._target_p is None or self._target_r is None:
@@ -439,36 +475,43 @@ class PiperArm(DeviceBase):
         else:
             last = self._last_command_s if self._last_command_s is not None else now
             dt = min(max(now - last, 0.0), 2.0 / self.s.command_rate_hz)
+        measured = None if state is None else _vec3(state.position_m.tolist())
+        px, py, pz = _vec3(self._target_p.tolist())
         lag_s = self.s.follower_lag_s
         if self._pose_streamed and lag_s > 0.0:
             # from an unled pose stream: the arm follows it v x lag behind its target, so the
             # integration starts there and the target sent goes on without a jump (a lead
             # appearing at once would jolt the arm forward by v x lag)
-            self._target_p = self._bound(self._target_p - v * lag_s, self._target_p, state)
+            back = (px - vx * lag_s, py - vy * lag_s, pz - vz * lag_s)
+            px, py, pz = self._bound(back, (px, py, pz), measured)
         self._pose_streamed = False
-        target = self._bound(self._target_p + v * dt, self._target_p, state)
-        self._target_p = target
+        held = (px, py, pz)
+        target = self._bound((px + vx * dt, py + vy * dt, pz + vz * dt), held, measured)
+        self._target_p = np.array(target)
         self._last_command_s = now
         # the velocity feed-forward: the arm's follower lags a target ramp by follower_lag_s,
         # so the target sent leads the integrated one by v x that lag, through the same clips
         # (v = 0, a stop's ramp at its end: no lead; the integration goes on from `target`)
         sent = target
         if lag_s > 0.0:
-            sent = self._bound(target + v * lag_s, target, state)
+            tx, ty, tz = target
+            sent = self._bound(
+                (tx + vx * lag_s, ty + vy * lag_s, tz + vz * lag_s), target, measured
+            )
         self._send_pose(sent, self._target_r)
 
-    def _bound(
-        self, target_m: np.ndarray, reference_m: np.ndarray, state: ArmState | None
-    ) -> np.ndarray:
+    def _bound(self, target_m: Vec3, reference_m: Vec3, measured_m: Vec3 | None) -> Vec3:
         """Every streamed velocity target's checks: the workspace widened to take in
         ``reference_m`` (no jump into the box, no further out), then at most
         ``max_target_lead_m`` from the measured position (never run away from the arm)."""
         target = self._clip(target_m, reference_m)
-        if state is not None:
-            lead = target - state.position_m
-            n = float(np.linalg.norm(lead))
+        if measured_m is not None:
+            mx, my, mz = measured_m
+            lx, ly, lz = target[0] - mx, target[1] - my, target[2] - mz
+            n = vec.norm3(lx, ly, lz)
             if n > self.s.max_target_lead_m:
-                target = state.position_m + lead * (self.s.max_target_lead_m / n)
+                k = self.s.max_target_lead_m / n
+                target = (mx + lx * k, my + ly * k, mz + lz * k)
         return target
 
     # --- diagnostics ------------------------------------------------------------------
@@ -552,13 +595,21 @@ class PiperArm(DeviceBase):
     def _mode_frame(self) -> can.Message:
         return self._mode_msg
 
-    def _clip(self, target_m: np.ndarray, reference_m: np.ndarray | None) -> np.ndarray:
+    def _clip(self, target_m: Vec3, reference_m: Vec3 | None) -> Vec3:
         """``target_m`` clipped to the workspace widened to take in ``reference_m`` (where the
-        arm is or is held): a target never jumps into the box, nor goes further out."""
+        arm is or is held): a target never jumps into the box, nor goes further out. Floats,
+        with numpy's ``clip``/``minimum``/``maximum`` semantics (ties, NaN) exactly."""
+        lo, hi = self._lo3, self._hi3
         if reference_m is None:
-            return np.clip(target_m, self._lo, self._hi)
-        return np.clip(
-            target_m, np.minimum(self._lo, reference_m), np.maximum(self._hi, reference_m)
+            return (
+                _clip1(target_m[0], lo[0], hi[0]),
+                _clip1(target_m[1], lo[1], hi[1]),
+                _clip1(target_m[2], lo[2], hi[2]),
+            )
+        return (
+            _clip1(target_m[0], _min1(lo[0], reference_m[0]), _max1(hi[0], reference_m[0])),
+            _clip1(target_m[1], _min1(lo[1], reference_m[1]), _max1(hi[1], reference_m[1])),
+            _clip1(target_m[2], _min1(lo[2], reference_m[2]), _max1(hi[2], reference_m[2])),
         )
 
     def _outside_workspace(self) -> str:
@@ -586,7 +637,7 @@ class PiperArm(DeviceBase):
         self._last_command_s = None
         self._pose_streamed = False
 
-    def _send_pose(self, position_m: np.ndarray, rotvec_rad: np.ndarray) -> None:
+    def _send_pose(self, position_m: np.ndarray | Vec3, rotvec_rad: np.ndarray) -> None:
         key = rotvec_rad.tobytes()
         if key != self._euler_of[0]:
             self._euler_of = (key, pp.matrix_to_euler(rotvec_to_matrix(rotvec_rad)))
@@ -755,7 +806,7 @@ class PiperArm(DeviceBase):
             return
         self._partial_next = 0
         x, y, z, rx, ry, rz = self._partial
-        self._publish(self._partial_t, np.array((x, y, z)), (rx, ry, rz))
+        self._publish(self._partial_t, (x, y, z), (rx, ry, rz))
         self._last_pose_s = now  # the completing frame's reception, as _last_frame_s's
 
     def _drop_partial(self) -> None:
@@ -764,7 +815,7 @@ class PiperArm(DeviceBase):
         with self._lock:
             self._counts["poses_dropped"] += 1
 
-    def _publish(self, t: float, position: np.ndarray, euler: tuple[float, float, float]) -> None:
+    def _publish(self, t: float, position: Vec3, euler: tuple[float, float, float]) -> None:
         if euler != self._rotvec_of[0]:
             self._rotvec_of = (euler, matrix_to_rotvec(np.array(pp.euler_to_matrix(*euler))))
         rotvec = self._rotvec_of[1].copy()
@@ -784,17 +835,24 @@ class PiperArm(DeviceBase):
         if recent and sample_s > recent[-1][0]:
             previous_s = recent[-1][0]
             if base is not None:
-                raw = (position - base[1]) / (sample_s - base[0])
+                span_s = sample_s - base[0]
+                (x, y, z), (bx, by, bz) = position, base[1]
+                raw = ((x - bx) / span_s, (y - by) / span_s, (z - bz) / span_s)
                 tau = self.s.velocity_filter_time_constant_s
                 dt = sample_s - previous_s
                 alpha = 1.0 if tau <= 0.0 else 1.0 - math.exp(-dt / tau)
-                self._velocity = self._velocity + alpha * (raw - self._velocity)
+                vx, vy, vz = self._velocity
+                self._velocity = (
+                    vx + alpha * (raw[0] - vx),
+                    vy + alpha * (raw[1] - vy),
+                    vz + alpha * (raw[2] - vz),
+                )
         if not recent or sample_s > recent[-1][0]:
             recent.append((sample_s, position))
         self._state = ArmState(
-            position_m=position,
+            position_m=np.array(position),
             rotvec_rad=rotvec,
-            velocity_mps=self._velocity.copy(),
+            velocity_mps=np.array(self._velocity),
             enabled=all(self._drivers_enabled),
             capture_time_s=t,
         )

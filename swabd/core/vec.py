@@ -29,3 +29,10 @@ def norm(v: NDArray[np.float64]) -> float:
 def equal(a: NDArray[np.floating], b: NDArray[np.floating]) -> bool:
     """``np.array_equal(a, b)``: the same shape and equal values (NaN equals nothing)."""
     return a.shape == b.shape and a.tolist() == b.tolist()
+
+
+def norm3(x: float, y: float, z: float) -> float:
+    """``float(np.linalg.norm((x, y, z)))`` without the array: ``sqrt(v . v)`` summed in the
+    dot product's order, ``(x*x + y*y) + z*z`` (checked bit-equal to numpy's dot on 200 000
+    random 3-vectors)."""
+    return math.sqrt(x * x + y * y + z * z)
