@@ -440,7 +440,7 @@ class PiperArm(DeviceBase):
         r = np.asarray(rotvec_rad, dtype=float)
         if p.shape != (3,) or r.shape != (3,):
             raise ValueError(f"command_pose: pose of shapes {p.shape} {r.shape}, expected (3,)")
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(r))):
+        if not (vec.all_finite(p) and vec.all_finite(r)):
             raise ValueError(f"command_pose: non-finite pose {p!r} {r!r}")
         state = self.state()
         reference = None if state is None else _vec3(state.position_m.tolist())
@@ -614,11 +614,15 @@ class PiperArm(DeviceBase):
 
     def _outside_workspace(self) -> str:
         """'' unless the held target is outside the workspace (only where the arm was measured)."""
-        target = self._target_p
-        if target is None:
+        if self._target_p is None:
             return ""
+        target = self._target_p.tolist()  # every cycle (link_fault): floats, not array items
+        lo3, hi3 = self._lo3, self._hi3
+        x, y, z = target
+        if lo3[0] <= x <= hi3[0] and lo3[1] <= y <= hi3[1] and lo3[2] <= z <= hi3[2]:
+            return ""  # inside (NaN falls through to the loop, which reports nothing either)
         for i, axis in enumerate("xyz"):
-            lo, hi = float(self._lo[i]), float(self._hi[i])
+            lo, hi = lo3[i], hi3[i]
             if target[i] < lo:
                 edge = f"< workspace_min_m[{i}] = {lo:g}"
             elif target[i] > hi:

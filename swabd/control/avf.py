@@ -171,6 +171,7 @@ class AvfController:
         self._s = tuple(s.stiffness_n_per_m)
         # The cycle-rate helpers work on numpy 3-vectors (their inputs and outputs are arrays).
         self._deadband: NDArray[np.float64] = np.array(s.error_deadband_px)
+        self._deadband3: tuple[float, ...] = tuple(self._deadband.tolist())
         self._damping: NDArray[np.float64] = np.array(s.damping_n_s_per_m)
         self._p_gain: NDArray[np.float64] = np.array(s.gain_n_per_px) * np.array(s.w1_initial)
         # State (index: axis x, y, z; weights [i][axis] for w1, w2, w3).
@@ -201,9 +202,21 @@ class AvfController:
         incremental PID would turn that bias into a steady creep of the arm. Axes where
         ``compliant`` is False get no error (the sequencer slides along them).
         """
-        error = tactile_px - desired_tactile_px  # e(n), eq. 2
-        magnitude = np.maximum(np.abs(error) - self._deadband, 0.0)
-        return np.copysign(magnitude, error) * compliant
+        # plain floats, elementwise as numpy's subtract, abs, maximum, copysign and the mask's
+        # multiply (NaN and signed zeros alike): a tenth of the cost of five array operations
+        out = []
+        for t, t_d, band, on in zip(
+            tactile_px.tolist(),
+            desired_tactile_px.tolist(),
+            self._deadband3,
+            compliant,
+            strict=True,
+        ):
+            error = t - t_d  # e(n), eq. 2
+            magnitude = abs(error) - band
+            magnitude = magnitude if magnitude > 0.0 or magnitude != magnitude else 0.0
+            out.append(math.copysign(magnitude, error) * (1.0 if on else 0.0))
+        return np.array(out)
 
     def offset_n(
         self, force_offset_n: NDArray[np.float64], feedforward_mps: NDArray[np.float64]

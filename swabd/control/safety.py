@@ -357,6 +357,7 @@ class SafetySupervisor:
         self.peak_force_n = 0.0
         self.surge = SurgeGuard(settings)
         self._zero3 = np.zeros(3)
+        self._finite_judged: tuple[SafetyInputs, str] | None = None
         # the still-blob check: each recent blob measurement -> the arm position it was first
         # seen at (insertion order: the oldest is forgotten first)
         self._blob_seen: dict[tuple[float, float, float], NDArray[np.float64]] = {}
@@ -389,12 +390,22 @@ class SafetySupervisor:
         s = self.settings
         return (
             x.arm_position_m is not None
-            and not _non_finite_arm_input(x)
+            and not self._non_finite(x)
             and x.link_code is not FaultCode.ARM_LINK
             and x.time_s - x.arm_time_s <= s.max_arm_age_s
             and x.arm_speed_mps <= s.speed_limit_inside_mps
             and not x.motion_error
         )
+
+    def _non_finite(self, x: SafetyInputs) -> str:
+        """:func:`_non_finite_arm_input` of ``x``, judged once per inputs object: the cycle's
+        check and its graded hold's :meth:`arm_path_clear` ask it of the same frozen inputs."""
+        judged = self._finite_judged
+        if judged is not None and judged[0] is x:
+            return judged[1]
+        reason = _non_finite_arm_input(x)
+        self._finite_judged = (x, reason)  # holds x: its id is not reused while cached
+        return reason
 
     def reset(self) -> None:
         """Operator reset: clear the latch (the sequencer decides what may move next)."""
@@ -475,7 +486,7 @@ class SafetySupervisor:
         s = self.settings
         t = x.time_s
         if x.active:  # first: NaN passes every comparison below, and these stop the arm
-            not_finite = _non_finite_arm_input(x)
+            not_finite = self._non_finite(x)
             if not_finite:
                 return FaultCode.NON_FINITE, f"not a finite number: {not_finite}"
         if x.motion_error:
@@ -747,28 +758,38 @@ def _non_finite_arm_input(x: SafetyInputs) -> str:
 
 class _DelayedLag:
     """y follows u(t - delay) through a first-order lag whose rate is at most ``max_rate`` (per
-    second, on the vector's norm); a fixed ring buffer, no growth."""
+    second, on the vector's norm); a fixed ring buffer, no growth. Plain floats inside (every
+    moving cycle; elementwise, numpy's very answers); ``y`` is a fresh array per update."""
 
     def __init__(self, delay_cycles: int) -> None:
-        self._ring = np.zeros((max(delay_cycles, 1), 3))
+        zero = (0.0, 0.0, 0.0)
+        self._ring: list[tuple[float, float, float]] = [zero] * max(delay_cycles, 1)
         self._index = 0
+        self._y = zero
         self.y = np.zeros(3)
 
     def reset(self, value: NDArray[np.float64]) -> None:
-        self._ring[:] = value
-        self.y = np.array(value, dtype=float)
+        x, y, z = np.asarray(value, dtype=float).tolist()
+        self._ring = [(x, y, z)] * len(self._ring)
+        self._y = (x, y, z)
+        self.y = np.array(self._y)
 
     def update(
         self, u: NDArray[np.float64], dt_s: float, tau_s: float, max_rate: float = math.inf
     ) -> NDArray[np.float64]:
-        delayed = self._ring[self._index].copy()
-        self._ring[self._index] = u
+        dx, dy, dz = self._ring[self._index]  # u(t - delay)
+        ux, uy, uz = u.tolist()
+        self._ring[self._index] = (ux, uy, uz)
         self._index = (self._index + 1) % len(self._ring)
-        step = (delayed - self.y) * (1.0 - math.exp(-dt_s / tau_s))
-        size, max_step = vec.norm(step), max_rate * dt_s
+        k = 1.0 - math.exp(-dt_s / tau_s)
+        yx, yy, yz = self._y
+        sx, sy, sz = (dx - yx) * k, (dy - yy) * k, (dz - yz) * k
+        size, max_step = vec.norm3(sx, sy, sz), max_rate * dt_s
         if size > max_step:  # the arm cannot change its velocity faster than its limit
-            step *= max_step / size
-        self.y += step
+            scale = max_step / size
+            sx, sy, sz = sx * scale, sy * scale, sz * scale
+        self._y = (yx + sx, yy + sy, yz + sz)
+        self.y = np.array(self._y)
         return self.y
 
 
