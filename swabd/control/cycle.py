@@ -203,7 +203,7 @@ class Cycle:
         self._residual = math.inf
         self._avf_stale = True  # the AVF must be (re)initialised before its next step
         self._rotvec_cache: NDArray[np.float64] | None = None
-        self._rotation_cache = np.eye(3)
+        self._lever_cache = self._tip_offset  # R(rotvec_cache) @ tip offset: the tip's lever
         self.deadline_misses = 0  # consecutive; set by the real-time loop
         self._logged_frame = -1
         self._last_command: tuple[str, NDArray[np.float64]] | None = None
@@ -627,8 +627,8 @@ class Cycle:
             return None
         if self._rotvec_cache is None or not vec.equal(self._rotvec_cache, arm.rotvec_rad):
             self._rotvec_cache = arm.rotvec_rad.copy()
-            self._rotation_cache = rotvec_to_matrix(arm.rotvec_rad)
-        return frame.to_frame(arm.position_m + self._rotation_cache @ self._tip_offset)
+            self._lever_cache = rotvec_to_matrix(arm.rotvec_rad) @ self._tip_offset
+        return frame.to_frame(arm.position_m + self._lever_cache)
 
     def _sequencer_inputs(
         self,

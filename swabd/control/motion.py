@@ -235,7 +235,8 @@ class VelocitySmoother(_RuckigSmoother):
                 inp.target_velocity = target
                 finished = self._step()
                 if not self._error:
-                    return self._command(finished)
+                    # the state the step just remembered is the input's (not read back again)
+                    return self._command(finished, self._good)
         return self._brake()
 
     def _settled(self) -> bool:
@@ -254,13 +255,21 @@ class VelocitySmoother(_RuckigSmoother):
         self._brake_step()
         return self._command(False)
 
-    def _command(self, finished: bool) -> SmoothedCommand:
-        inp = self._inp
+    def _command(
+        self,
+        finished: bool,
+        state: tuple[list[float], list[float], list[float]] | None = None,
+    ) -> SmoothedCommand:
+        """The command from ``state`` (position, velocity, acceleration: the input's as the
+        last step left it), read from the input when None."""
+        if state is None:
+            inp = self._inp
+            state = (inp.current_position, inp.current_velocity, inp.current_acceleration)
         return SmoothedCommand(
-            position_m=np.array(inp.current_position),
+            position_m=np.array(state[0]),
             rotvec_rad=self._rotvec.copy(),
-            velocity_mps=np.array(inp.current_velocity),
-            acceleration_mps2=np.array(inp.current_acceleration),
+            velocity_mps=np.array(state[1]),
+            acceleration_mps2=np.array(state[2]),
             finished=finished,
             error=self._error,
         )
