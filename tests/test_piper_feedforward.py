@@ -5,11 +5,13 @@ the measured pose without a lead, and the bench finds the controller's lag from 
 
 from __future__ import annotations
 
+import math
+
 import can
 import numpy as np
 import pytest
 
-from drivers.piper import PiperArm
+from drivers.piper import PiperArm, _clip1, _max1, _min1
 from hal_sim.patient import nominal_patient
 from hal_sim.world import SimWorld
 from protocols import piper as pp
@@ -150,3 +152,22 @@ def test_the_bench_finds_the_controllers_lag_and_the_lead_cuts_the_ramp_error() 
     assert on.lead_s == LAG_S
     assert 0.0 < on.ramp_error_m < off.ramp_error_m / 3.0, (on.ramp_error_m, off.ramp_error_m)
     assert off.ramp_lag_s - on.ramp_lag_s == pytest.approx(LAG_S, abs=0.002)
+
+
+def test_the_float_clips_give_numpys_answers_ties_and_nan_included() -> None:
+    """The streamed targets are clipped in plain floats: numpy's clip/minimum/maximum exactly
+    (which of two equal zeros, NaN propagating), so a target is the one numpy computed."""
+    values = (0.0, -0.0, 0.25, -0.25, 1.0, math.nan, math.inf, -math.inf)
+
+    def same(a: float, b: float) -> bool:
+        return (math.isnan(a) and math.isnan(b)) or (
+            a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
+        )
+
+    for a in values:
+        for b in values:
+            assert same(_min1(a, b), float(np.minimum(np.array([a]), np.array([b]))[0]))
+            assert same(_max1(a, b), float(np.maximum(np.array([a]), np.array([b]))[0]))
+            for c in values:
+                expected = float(np.clip(np.array([a]), np.array([b]), np.array([c]))[0])
+                assert same(_clip1(a, b, c), expected), (a, b, c)

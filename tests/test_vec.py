@@ -54,3 +54,13 @@ def test_norm_is_numpys_bit_for_bit() -> None:
 def test_equal_is_array_equal(a: np.ndarray, b: np.ndarray) -> None:
     assert vec.equal(a, b) is bool(np.array_equal(a, b))
     assert vec.equal(a, a) is bool(np.array_equal(a, a))
+
+
+def test_norm3_is_numpys_bit_for_bit() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(20000):
+        v = rng.normal(0.0, 10.0 ** rng.uniform(-8, 8), 3)
+        assert vec.norm3(*v.tolist()) == float(np.linalg.norm(v))
+    for v in (np.array([NAN, 1.0, 0.0]), np.array([INF, 1.0, 0.0]), np.array([-0.0, 0.0, 0.0])):
+        a, b = vec.norm3(*v.tolist()), float(np.linalg.norm(v))
+        assert a == b or (math.isnan(a) and math.isnan(b))
