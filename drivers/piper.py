@@ -645,11 +645,8 @@ class PiperArm(DeviceBase):
         key = rotvec_rad.tobytes()
         if key != self._euler_of[0]:
             self._euler_of = (key, pp.matrix_to_euler(rotvec_to_matrix(rotvec_rad)))
-        rx, ry, rz = self._euler_of[1]
-        pose = pp.EndPose(
-            float(position_m[0]), float(position_m[1]), float(position_m[2]), rx, ry, rz
-        )
-        frames = [self._mode_frame(), *pp.pack_end_pose_ctrl(pose)]
+        x, y, z = float(position_m[0]), float(position_m[1]), float(position_m[2])
+        frames = [self._mode_msg, *pp.pack_end_pose_ctrl_values(x, y, z, self._euler_of[1])]
         if self._stepped:
             for msg in frames:
                 self._transmit(msg)

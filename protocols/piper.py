@@ -257,15 +257,26 @@ _ANGLES_PACKED: dict[tuple[int, int, int], tuple[tuple[float, float, float], tup
 def _pack_pose(
     ids: tuple[int, int, int], pose: EndPose
 ) -> tuple[can.Message, can.Message, can.Message]:
-    angles = (pose.rx_rad, pose.ry_rad, pose.rz_rad)
+    return _pack_pose_values(
+        ids, pose.x_m, pose.y_m, pose.z_m, (pose.rx_rad, pose.ry_rad, pose.rz_rad)
+    )
+
+
+def _pack_pose_values(
+    ids: tuple[int, int, int],
+    x_m: float,
+    y_m: float,
+    z_m: float,
+    angles: tuple[float, float, float],
+) -> tuple[can.Message, can.Message, can.Message]:
     cached = _ANGLES_PACKED.get(ids)
     if cached is not None and cached[0] == angles:
         rx, ry, rz = cached[1]
-        x = _clip_int(pose.x_m / M_PER_LSB, INT32_MIN, INT32_MAX, "x_m")
-        y = _clip_int(pose.y_m / M_PER_LSB, INT32_MIN, INT32_MAX, "y_m")
-        z = _clip_int(pose.z_m / M_PER_LSB, INT32_MIN, INT32_MAX, "z_m")
+        x = _clip_int(x_m / M_PER_LSB, INT32_MIN, INT32_MAX, "x_m")
+        y = _clip_int(y_m / M_PER_LSB, INT32_MIN, INT32_MAX, "y_m")
+        z = _clip_int(z_m / M_PER_LSB, INT32_MIN, INT32_MAX, "z_m")
     else:
-        x, y, z, rx, ry, rz = end_pose_to_raw(pose)
+        x, y, z, rx, ry, rz = end_pose_to_raw(EndPose(x_m, y_m, z_m, *angles))
         _ANGLES_PACKED[ids] = (angles, (rx, ry, rz))
     return (
         _frame(ids[0], struct.pack(">ii", x, y)),
@@ -277,6 +288,14 @@ def _pack_pose(
 def pack_end_pose_ctrl(pose: EndPose) -> tuple[can.Message, can.Message, can.Message]:
     """Target pose: 0x152 (X, Y), 0x153 (Z, RX), 0x154 (RY, RZ), each int32 big-endian."""
     return _pack_pose(END_POSE_CTRL_IDS, pose)
+
+
+def pack_end_pose_ctrl_values(
+    x_m: float, y_m: float, z_m: float, angles_rad: tuple[float, float, float]
+) -> tuple[can.Message, can.Message, can.Message]:
+    """:func:`pack_end_pose_ctrl` of ``EndPose(x_m, y_m, z_m, *angles_rad)``, the same frames
+    without the pose object (the driver's stream: every cycle)."""
+    return _pack_pose_values(END_POSE_CTRL_IDS, x_m, y_m, z_m, angles_rad)
 
 
 def pack_end_pose_feedback(pose: EndPose) -> tuple[can.Message, can.Message, can.Message]:

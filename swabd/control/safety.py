@@ -582,16 +582,16 @@ class SafetySupervisor:
         if still:
             return FaultCode.FRAME_STALE, still
         if x.tip_insertion_m is not None:
-            tip = x.tip_insertion_m
-            lateral = math.hypot(float(tip[0]), float(tip[1]))
-            if tip[2] > s.max_depth_m:
-                depth_mm, max_mm = tip[2] * 1e3, s.max_depth_m * 1e3
+            tip_x, tip_y, depth = x.tip_insertion_m.tolist()  # floats: no array item reads
+            lateral = math.hypot(tip_x, tip_y)
+            if depth > s.max_depth_m:
+                depth_mm, max_mm = depth * 1e3, s.max_depth_m * 1e3
                 return FaultCode.WORKSPACE, f"tip depth {depth_mm:.1f} mm beyond {max_mm:.1f} mm"
-            if tip[2] > 0.0 and lateral > s.max_lateral_m:
+            if depth > 0.0 and lateral > s.max_lateral_m:
                 off_mm, max_mm = lateral * 1e3, s.max_lateral_m * 1e3
                 return FaultCode.WORKSPACE, f"tip {off_mm:.1f} mm off axis > {max_mm:.1f} mm"
-            if tip[2] < s.min_depth_m:
-                depth_mm = tip[2] * 1e3
+            if depth < s.min_depth_m:
+                depth_mm = depth * 1e3
                 return (
                     FaultCode.WORKSPACE,
                     f"tip {depth_mm:.1f} mm out of the workspace (min {s.min_depth_m})",
