@@ -186,7 +186,13 @@ class Cycle:
         self.config = config
         self.period_s = config.cycle.period_s
         self.camera, self.arm, self.pumps, self.locator = camera, arm, pumps, locator
-        self.perception = Perception(config.tactile, config.force, calibration, camera_settings)
+        self.perception = Perception(
+            config.tactile,
+            config.force,
+            calibration,
+            camera_settings,
+            config.safety.camera_period_s,
+        )
         self.avf = AvfController(config.avf)
         self.motion = Motion(config.motion, self.period_s)
         self.safety = SafetySupervisor(config.safety, self.period_s, arm_tcp_limits(config.arm)[1])

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from swabd.core.hal import ArmState, TactileFrame
 from swabd.sensing.blob import BlobMeasurement, ContactStatus
 from swabd.sensing.force import ForceCalibration, ForceEstimate, ForceSettings
+from swabd.sensing.frame_clock import FrameClock
 from swabd.sensing.latency import ArmMotionPredictor
 from swabd.sensing.tactile import (
     BlobFilter,
@@ -76,7 +77,10 @@ class Perception:
         force: ForceSettings,
         calibration: ForceCalibration,
         camera_settings: dict[str, float | str],
+        camera_period_s: float = math.nan,
     ) -> None:
+        """``camera_period_s``: the camera's nominal frame period ([safety] camera_period_s),
+        for the frame clock ([tactile] frame_clock_frames; NaN: frames dated by arrival)."""
         self.tactile_settings = tactile
         self.force_settings = force
         self.calibration = calibration
@@ -97,6 +101,9 @@ class Perception:
         self._zero_error = ""
         self._last_sequence = -1
         self._frame_time_s = math.nan
+        self.frame_clock: FrameClock | None = None
+        if tactile.frame_clock_frames > 0 and math.isfinite(camera_period_s):
+            self.frame_clock = FrameClock(camera_period_s, tactile.frame_clock_frames)
         self._invalid_frames = 0
         self._over_range = ""
         self._reference_check: Callable[[ReferenceFrame], str] | None = None
@@ -141,10 +148,14 @@ class Perception:
             return None
         self._last_sequence = frame.sequence
         self._frame_time_s = frame.capture_time_s  # the driver's stamp: the link's freshness
-        latency_s = self.tactile_settings.camera_latency_s
-        if latency_s > 0.0:
-            # the driver stamps arrival; the blob (and the filter) is dated to the exposure
-            frame = TactileFrame(frame.image, frame.sequence, frame.capture_time_s - latency_s)
+        # the driver stamps arrival; the blob (and the filter) is dated to the exposure: the
+        # frame clock takes out the path's spread and late frames, the latency the rest
+        exposure_s = frame.capture_time_s - self.tactile_settings.camera_latency_s
+        if self.frame_clock is not None:
+            exposure_s = self.frame_clock.stamp(frame.sequence, frame.capture_time_s)
+            exposure_s -= self.tactile_settings.camera_latency_s
+        if exposure_s != frame.capture_time_s:
+            frame = TactileFrame(frame.image, frame.sequence, exposure_s)
         if capture is Capture.REFERENCE and self.reference is None:
             self._capture_reference(frame)
             return None

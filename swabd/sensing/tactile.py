@@ -159,6 +159,11 @@ class TactileSettings:
     filter_max_gated: int = param("consecutive gated measurements before re-init", min=1, max=100)
     filter_valid_max_age_s: float = param("max age of the last good measurement", min=0, max=10)
     camera_latency_s: float = param("glass-to-frame latency (exposure -> driver)", min=0, max=0.2)
+    frame_clock_frames: int = param(
+        "frames whose arrivals date a frame on the camera's clock (0: by its arrival)",
+        min=0,
+        max=120,
+    )
     latency_predictor: str = param(
         "what carries the frame's state to the cycle", choices=LATENCY_PREDICTORS
     )
