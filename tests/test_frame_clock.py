@@ -72,3 +72,16 @@ def test_a_camera_slower_than_nominal_is_followed() -> None:
 def test_bad_settings_are_refused(period: float, frames: int) -> None:
     with pytest.raises(ValueError, match="frame clock"):
         FrameClock(period, frames)
+
+
+def test_a_loss_the_sequence_does_not_count_is_followed_after_three_frames() -> None:
+    """OpenCV numbers the frames it retrieves: a lost frame looks like every later one late."""
+    clock = FrameClock(PERIOD_S, 12)
+    for k in range(20):
+        clock.stamp(k, k * PERIOD_S + LATENCY_S)
+    errors = []
+    for k in range(20, 40):  # exposed one slot later than their number says (one frame lost)
+        arrival = (k + 1) * PERIOD_S + LATENCY_S
+        errors.append(arrival - clock.stamp(k, arrival))
+    assert errors[0] == pytest.approx(PERIOD_S)  # the first could be a late frame
+    assert max(abs(e) for e in errors[2:]) < 1e-9  # from the third on, on the new phase

@@ -17,6 +17,9 @@ to the least of ``frames`` draws. The caller subtracts that fastest latency ([ta
 camera_latency_s). The window follows a camera clock a little off the nominal rate (an error of
 ``frames`` x the rate error x T: 0.2 ms at 0.1 % over 12 frames) and forgets a restart or a
 silence (a sequence that goes back, or no frame for ``_SILENCE_PERIODS`` periods: a new phase).
+A driver whose sequence does not count the frames lost before it (OpenCV's, drivers/camera.py,
+numbers the frames it retrieves) sees a loss as every later frame arriving a period late: after
+``_SLIP_FRAMES`` such frames in a row (a late frame is a single one) the clock keeps only them.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ import math
 
 #: no frame for this many nominal periods: the stream may have restarted on a new phase
 _SILENCE_PERIODS = 4.0
+#: this many frames in a row half a period or more later than the clock: the clock slipped
+_SLIP_FRAMES = 3
 
 
 class FrameClock:
@@ -38,9 +43,11 @@ class FrameClock:
             raise ValueError(f"frame clock: window of {frames!r} frames: must be at least 1")
         self.period_s = period_s
         self._recent: collections.deque[tuple[int, float]] = collections.deque(maxlen=frames)
+        self._late = 0  # frames in a row half a period or more later than the clock
 
     def reset(self) -> None:
         self._recent.clear()
+        self._late = 0
 
     def stamp(self, sequence: int, arrival_s: float) -> float:
         """The arrival ``sequence`` would have had on the fastest path (<= ``arrival_s``)."""
@@ -49,7 +56,14 @@ class FrameClock:
             last_sequence, last_arrival = recent[-1]
             silent = arrival_s - last_arrival > _SILENCE_PERIODS * self.period_s
             if sequence <= last_sequence or silent or not math.isfinite(arrival_s):
-                recent.clear()
+                self.reset()
         recent.append((sequence, arrival_s))
         period = self.period_s
-        return min(a + (sequence - n) * period for n, a in recent)
+        stamp = min(a + (sequence - n) * period for n, a in recent)
+        self._late = self._late + 1 if arrival_s - stamp >= 0.5 * period else 0
+        if self._late >= _SLIP_FRAMES:
+            kept = list(recent)[-_SLIP_FRAMES:]
+            self.reset()
+            recent.extend(kept)
+            stamp = min(a + (sequence - n) * period for n, a in recent)
+        return stamp
