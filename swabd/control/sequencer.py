@@ -233,6 +233,9 @@ class SequencerSettings:
     transfer_speed_mps: float = param(
         "tool speed of position moves inside the mouth", min=0.0, max=0.1
     )
+    press_axial_speed_mps: float = param(
+        "PRESS speed limit against the posterior wall (along the stiff axis)", min=0.001, max=0.1
+    )
     phase_timeout_s: float = param("any phase or area step longer than this -> fault", min=0.1)
     locate_max_age_s: float = param("a mouth detection older than this is not used", min=0.0)
     # The mouth detection is checked in the arm's base frame before the arm moves to it (a
@@ -614,15 +617,16 @@ class Sequencer:
         feedforward: NDArray[np.float64],
         integrate: bool,
         compliant: tuple[bool, bool, bool],
+        speed_mps: float = math.nan,
     ) -> Decision:
-        """Admittance mode with the AVF's references (insertion frame); the speed limit is the
-        transfer speed inside the mouth."""
+        """Admittance mode with the AVF's references (insertion frame); the speed limit is
+        ``speed_mps``, by default (NaN) the transfer speed inside the mouth."""
         return self._decision(
             Mode.ADMITTANCE,
             gripper_kpa,
             Capture.NONE,
             None,
-            self.s.transfer_speed_mps,
+            self.s.transfer_speed_mps if math.isnan(speed_mps) else speed_mps,
             t_d,
             f_o,
             feedforward,
@@ -964,7 +968,10 @@ class Sequencer:
                 self._stroke_samples = 0
             # hold the integral until the wall is felt: no windup during the free travel
             touching = normal_force >= self.s.touch_force_n
-            return self._admittance(g, t_d, f_o, anchor, self._zero3, touching, ALL_AXES)
+            # along the stiff axis the closing speed is the force's rate (film and tissue in
+            # series): slow enough that the camera's latency does not read it as a surge
+            speed = self.s.press_axial_speed_mps if normal == 2 else self.s.transfer_speed_mps
+            return self._admittance(g, t_d, f_o, anchor, self._zero3, touching, ALL_AXES, speed)
 
         # STROKES: the anchor slides towards the current end at stroke speed, the admittance
         # runs at the anchor's velocity (feedforward) and the spring S removes the lag
