@@ -234,6 +234,23 @@ def test_insert_touch_then_left_area_press(settings: SequencerSettings) -> None:
     # the left wall is at -x: push towards -x, desired force on the tip towards +x
     assert decision.force_offset_n[0] < 0
     assert decision.desired_tactile_px[0] == pytest.approx(100.0 * settings.target_force_n)
+    assert decision.speed_limit_mps == settings.transfer_speed_mps  # laterally compliant
+
+
+def test_the_posterior_wall_is_pressed_at_the_axial_closing_speed(
+    settings: SequencerSettings,
+) -> None:
+    """Along the stiff axis the closing speed is the force's rate: PRESS is slower there."""
+    settings = dataclasses.replace(settings, areas=("middle",))
+    assert settings.press_axial_speed_mps < settings.transfer_speed_mps
+    script = Script(settings)
+    prepared_gripped_located(script)
+    decision = insert_and_touch(script)
+    assert decision.area == "middle" and decision.step == Step.TRANSFER.value
+    arrive(script, decision.pose_target_m)
+    decision = script.run()
+    assert decision.step == Step.PRESS.value and decision.mode is Mode.ADMITTANCE
+    assert decision.speed_limit_mps == settings.press_axial_speed_mps
 
 
 def test_strokes_count_then_the_next_area_begins(settings: SequencerSettings) -> None:
