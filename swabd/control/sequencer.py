@@ -970,7 +970,12 @@ class Sequencer:
             touching = normal_force >= self.s.touch_force_n
             # along the stiff axis the closing speed is the force's rate (film and tissue in
             # series): slow enough that the camera's latency does not read it as a surge
-            speed = self.s.press_axial_speed_mps if normal == 2 else self.s.transfer_speed_mps
+            speed = self.s.transfer_speed_mps
+            if normal == 2:
+                speed = self.s.press_axial_speed_mps
+                # the capped rise is the integral's windup (the proportional action alone
+                # settles past the target by f_o / (K w1)): integrate near the target only
+                touching = normal_force >= self.s.target_force_n - self.s.force_tolerance_n
             return self._admittance(g, t_d, f_o, anchor, self._zero3, touching, ALL_AXES, speed)
 
         # STROKES: the anchor slides towards the current end at stroke speed, the admittance
