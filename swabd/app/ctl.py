@@ -54,6 +54,7 @@ from collections.abc import Callable
 from typing import Any
 
 from swabd.core.config import ConfigError, param, settings_class
+from swabd.core.socket_settings import check_socket_path, socket_file_mode
 
 #: The commands the daemon accepts.
 COMMANDS = ("status", "start", "abort", "reset", "arm-reset")
@@ -69,7 +70,6 @@ _BACKLOG_RETRY_S = 0.01
 #: Unread replies a connection may accumulate before it is no longer read (back-pressure).
 MAX_PENDING_REPLY_BYTES = 64 * 1024
 #: sockaddr_un.sun_path is 108 bytes including the terminating NUL.
-MAX_SOCKET_PATH_BYTES = 107
 #: close() waits this long for the server thread, s: it wakes at once (a byte on its wake pipe);
 #: only a wedged thread is left behind (a daemon thread). A bound, not configuration.
 _CLOSE_WAIT_S = 2.0
@@ -95,23 +95,12 @@ class ControlSettings:
     def validate(self) -> None:
         if not self.socket_path:
             raise ConfigError("socket_path = '': must name the socket file")
-        if len(os.fsencode(self.socket_path)) > MAX_SOCKET_PATH_BYTES:
-            raise ConfigError(
-                f"socket_path = {self.socket_path!r}: longer than {MAX_SOCKET_PATH_BYTES} bytes"
-            )
+        check_socket_path(self.socket_path)
         self.mode()
 
     def mode(self) -> int:
         """``socket_mode`` as an integer; owner read/write required, nothing for others."""
-        text = self.socket_mode
-        if not (3 <= len(text) <= 4 and all(c in "01234567" for c in text)):
-            raise ConfigError(f"socket_mode = {text!r}: must be an octal mode such as '0660'")
-        mode = int(text, 8)
-        if mode > 0o777 or (mode & 0o007) or (mode & 0o600) != 0o600:
-            raise ConfigError(
-                f"socket_mode = {text!r}: owner needs read+write, others nothing (e.g. '0660')"
-            )
-        return mode
+        return socket_file_mode(self.socket_mode)
 
 
 class ControlError(RuntimeError):

@@ -41,7 +41,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from swabd.core.config import ConfigError, param, settings_class
+from swabd.core.config import param, settings_class
+from swabd.core.socket_settings import check_socket_path, socket_file_mode
 from swabd.log import schemas
 from swabd.log.topics import TOPIC_CYCLE, TOPIC_IMAGE, TOPIC_LOG, TOPIC_POSE
 from swabd.log.writer import IMAGE_FRAME_ID, LogWriter, dumps
@@ -50,7 +51,6 @@ from swabd.log.writer import IMAGE_FRAME_ID, LogWriter, dumps
 #: bridge need two), the longest wait for the thread at close, s.
 MAX_CLIENTS = 8
 _CLOSE_WAIT_S = 2.0
-_MAX_SOCKET_PATH_BYTES = 107  # sun_path
 
 
 @settings_class
@@ -69,23 +69,12 @@ class LiveSettings:
     )
 
     def validate(self) -> None:
-        if len(os.fsencode(self.socket_path)) > _MAX_SOCKET_PATH_BYTES:
-            raise ConfigError(
-                f"socket_path = {self.socket_path!r}: longer than {_MAX_SOCKET_PATH_BYTES} bytes"
-            )
+        check_socket_path(self.socket_path)
         self.mode()
 
     def mode(self) -> int:
         """``socket_mode`` as an integer; owner read/write required, nothing for others."""
-        text = self.socket_mode
-        if not (3 <= len(text) <= 4 and all(c in "01234567" for c in text)):
-            raise ConfigError(f"socket_mode = {text!r}: must be an octal mode such as '0660'")
-        mode = int(text, 8)
-        if mode > 0o777 or (mode & 0o007) or (mode & 0o600) != 0o600:
-            raise ConfigError(
-                f"socket_mode = {text!r}: owner must read and write, others nothing (e.g. 0660)"
-            )
-        return mode
+        return socket_file_mode(self.socket_mode)
 
 
 class LiveError(RuntimeError):
