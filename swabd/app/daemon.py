@@ -420,11 +420,15 @@ class Daemon:
         cycle, loop = self.cycle, self.loop
         if loop is None:  # the body is the loop's: only self.loop.run calls it
             raise RuntimeError("Daemon.body called without the real-time loop")
+        # SIGTERM read once per cycle: one arriving mid-body is acted on from the next cycle, so
+        # the cycle that ends the loop has always logged it as an input (replay makes it again;
+        # read three times, a signal between the reads ended the loop unlogged)
+        stop_requested = self.stop_requested
         try:
             self._serve_operator(time_s)
         except Exception as exc:  # the daemon's own work is part of the cycle: INTERNAL
             self._owner_fault(time_s, "the daemon's operator commands", exc)
-        if self.stop_requested and not self._stopping_sent:
+        if stop_requested and not self._stopping_sent:
             # STOPPING=1 when SIGTERM arrives (the first cycle after it), not once the retract
             # is over: systemd then shows "deactivating" and applies TimeoutStopSec=. Sent from
             # the loop, not the signal handler: the notifier belongs to this thread.
@@ -433,7 +437,7 @@ class Daemon:
             self.notifier.stopping("stopping: SIGTERM" + (", retracting" if moving else ""))
             # from here every cycle that finds a task running aborts it (below): one input
             self.logger.input(cycle.cycle_index, time_s, "sigterm")
-        if self.stop_requested and cycle.sequencer.phase not in RESTING:
+        if stop_requested and cycle.sequencer.phase not in RESTING:
             cycle.abort("SIGTERM")
             if math.isnan(self._stop_since):
                 self._stop_since = time_s
@@ -450,7 +454,7 @@ class Daemon:
         # keep running until a requested stop finds the arm holding outside the mouth (a stop
         # in the mouth whose cause may still clear is not at rest: its retract may resume)
         at_rest = cycle.sequencer.phase in RESTING and not cycle.recovery.waiting
-        return not (self.stop_requested and at_rest)
+        return not (stop_requested and at_rest)
 
     def _owner_fault(self, time_s: float, where: str, exc: Exception) -> None:
         """An exception in the daemon's work around the cycle: latched INTERNAL like one in a
