@@ -9,8 +9,8 @@ the code changes:
 - there is no import circle among the project's modules (type-checking-only imports included:
   a circle that only the type checker sees is still a circle);
 - every project import is at module level: none is hidden inside a function or a class, where
-  it would hide a circle (the optional extras dlib, onnxruntime and torch are not project
-  modules and may be imported where they are needed).
+  it would hide a circle (the optional extras dlib, mediapipe, onnxruntime and torch are not
+  project modules and may be imported where they are needed).
 """
 
 from __future__ import annotations

@@ -35,12 +35,16 @@ from swabd.sensing.position.detect import (
     pair_frames,
 )
 from swabd.sensing.position.landmarks import (
+    MEDIAPIPE_TO_IBUG68,
     DlibLandmarks,
     GivenLandmarks,
+    MediaPipeLandmarks,
     ProviderUnavailableError,
     find_dlib_model,
     load_landmarks,
+    make_provider,
 )
+from tests import face_photos
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_PATH = ROOT / "config.toml"
@@ -360,6 +364,64 @@ def test_dlib_finds_the_rendered_face(config, renderer) -> None:
     assert len(faces) == 1
     error = np.linalg.norm(faces[0][48:68] - frame.landmarks_px[48:68], axis=1)
     assert float(np.median(error)) < 25.0  # a cartoon face: coarse, but the right mouth
+
+
+def test_mediapipe_provider_says_what_to_install_when_missing(config, monkeypatch) -> None:
+    monkeypatch.setitem(sys.modules, "mediapipe", None)  # as if not installed
+    monkeypatch.setitem(sys.modules, "mediapipe.python.solutions", None)
+    with pytest.raises(ProviderUnavailableError, match=r"pip install 'swabd\[mediapipe\]'"):
+        make_provider("mediapipe", None, config.position)
+
+
+def test_mediapipe_mesh_points_stand_for_68_distinct_ibug_points() -> None:
+    index = np.array(MEDIAPIPE_TO_IBUG68)
+    assert index.shape == (68,) and len(set(index.tolist())) == 68
+    assert index.min() >= 0 and index.max() < 468  # the face mesh without the iris points
+    # the mouth's corners and midlines (the detector's points)
+    assert (index[48], index[54], index[51], index[57], index[62], index[66]) == (
+        61,
+        291,
+        0,
+        17,
+        13,
+        14,
+    )
+
+
+@pytest.fixture(scope="module")
+def mediapipe_provider(config) -> MediaPipeLandmarks:
+    pytest.importorskip("mediapipe")
+    provider = make_provider("mediapipe", None, config.position)
+    assert isinstance(provider, MediaPipeLandmarks)
+    return provider
+
+
+def test_mediapipe_finds_the_mouth_on_rendered_faces(
+    config, renderer, intrinsics, mediapipe_provider
+) -> None:
+    for seed in (1, 2):
+        frame = frame_for(config, renderer, seed)
+        faces = mediapipe_provider.faces(frame.rgb)
+        assert len(faces) == 1
+        error = np.linalg.norm(faces[0][48:68] - frame.landmarks_px[48:68], axis=1)
+        assert float(np.median(error)) < 10.0  # measured 3-7 px (docs/position.md)
+        result = detect_frame(frame.depth_m, faces, intrinsics, config.position, 0.0)
+        assert isinstance(result, FrameDetection), result
+        assert np.linalg.norm(result.lips_centre_m - frame.lips_centre_m) < 5e-3
+        assert axis_error_deg(result.axis, frame.insertion_axis) < 3.0
+
+
+def test_mediapipe_finds_the_mouth_on_a_real_photograph(mediapipe_provider) -> None:
+    rgb = face_photos.load_photo("grace_hopper")  # ships with matplotlib
+    assert rgb is not None
+    faces = mediapipe_provider.faces(rgb)
+    assert len(faces) == 1
+    truth = face_photos.marks("grace_hopper")
+    got = faces[0][list(face_photos.MARKED_IBUG)]
+    assert np.all(np.linalg.norm(got - truth, axis=1) < 10.0)  # measured 2-5 px
+    centre = face_photos.mouth_centre(got) - face_photos.mouth_centre(truth)
+    assert float(np.linalg.norm(centre)) < 6.0  # measured 3.2 px
+    assert mediapipe_provider.faces(np.zeros_like(rgb)) == []  # no face: none made up
 
 
 # --- swabd locate ------------------------------------------------------------------------

@@ -1,8 +1,8 @@
 """``swabd locate``: the sampling point and insertion direction of one RGB-D frame.
 
 ``swabd locate --rgb IMG --depth DEPTH.npy --intrinsics fx,fy,cx,cy [--landmarks FILE]
-[--provider given|dlib] [--json]`` prints the lips' centre, the insertion direction and the
-deepest point (camera frame, metres) or the rejection reason (exit 2). One frame, so no
+[--provider given|dlib|mediapipe] [--json]`` prints the lips' centre, the insertion direction
+and the deepest point (camera frame, metres) or the rejection reason (exit 2). One frame, so no
 averaging; the ``[position]`` thresholds apply. ``swabd locate --render-sim OUTDIR --seed S``
 writes a rendered example (``rgb.png``, ``depth.npy``, ``landmarks.json``, ``truth.json``)
 and prints the command that locates it. ``swabd locate --eval-sim N --seed S [--json]`` runs
@@ -41,7 +41,11 @@ def add_parser(sub: Any, add_config: Callable[[argparse.ArgumentParser], None]) 
     p.add_argument("--depth", help="registered depth, .npy float metres (0/NaN: none)")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy of the RGB camera, px")
     p.add_argument("--landmarks", help="68-point landmarks, .json or .npy (provider 'given')")
-    p.add_argument("--provider", choices=("given", "dlib"), help="default: given if --landmarks")
+    p.add_argument(
+        "--provider",
+        choices=("given", "dlib", "mediapipe"),
+        help="default: given if --landmarks, else [position] landmark_provider",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--render-sim", metavar="OUTDIR", help="write a rendered example frame")
     p.add_argument(
@@ -63,8 +67,10 @@ def run_cli(config: Config, args: argparse.Namespace) -> int:
     missing = [f"--{n}" for n in ("rgb", "depth", "intrinsics") if not getattr(args, n)]
     if missing:
         raise DataError(f"locate: {', '.join(missing)} required (or --render-sim OUTDIR)")
-    provider_name = args.provider or ("given" if args.landmarks else "dlib")
-    if provider_name == "dlib" and args.landmarks:
+    provider_name = args.provider or (
+        "given" if args.landmarks else config.position.landmark_provider
+    )
+    if provider_name != "given" and args.landmarks:
         raise DataError("locate: --landmarks is for --provider given")
     intrinsics = Intrinsics.parse(args.intrinsics)
     rgb = _read_rgb(Path(args.rgb))

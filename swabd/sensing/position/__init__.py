@@ -46,7 +46,11 @@ class PositionSettings:
     dlib_upsample: int = param(
         "dlib provider: times the image is upsampled before face detection", min=0, max=3
     )
-    landmark_provider: str = param("the locator process's provider", choices=("dlib",))
+    mediapipe_max_faces: int = param("mediapipe provider: faces looked for", min=1, max=10)
+    mediapipe_min_confidence: float = param(
+        "mediapipe provider: the face detector's score, at least", min=0.0, max=1.0
+    )
+    landmark_provider: str = param("the locator process's provider", choices=("dlib", "mediapipe"))
 
     def validate(self) -> None:
         fx, fy, cx, cy = self.camera_intrinsics_px

@@ -8,6 +8,10 @@
   ``face_recognition_models`` (its ``__init__`` needs ``pkg_resources``, gone from recent
   setuptools). Licence: the package is MIT/CC0, but the 68-point model was trained on the
   iBUG 300-W data set, whose licence excludes commercial use (docs/position.md).
+- :class:`MediaPipeLandmarks`: MediaPipe's face mesh (a BlazeFace detector and the 468-point
+  face landmark network, both ``.tflite`` files inside the ``mediapipe`` wheel), with the
+  mesh's points that correspond to the iBUG 68 picked out (:data:`MEDIAPIPE_TO_IBUG68`).
+  An optional extra (``pip install 'swabd[mediapipe]'``); Apache-2.0 code and models.
 """
 
 from __future__ import annotations
@@ -173,14 +177,73 @@ class DlibLandmarks:
         return out
 
 
+#: For each iBUG 68 point, the MediaPipe face mesh vertex at the same place (the canonical
+#: mesh's topology). The mouth (48-67) is exact in kind: corners, the philtrum and chin
+#: midlines of the outer and inner lip contours, and the points between; the jaw, brows, nose
+#: and eyes are the nearest mesh vertices (the detector reads only 48-67).
+MEDIAPIPE_TO_IBUG68: tuple[int, ...] = (
+    # 0-16 jaw, image left to right (the subject's right to left), 8 the chin
+    127, 234, 93, 132, 58, 172, 136, 150, 152, 379, 365, 397, 288, 361, 323, 454, 356,
+    # 17-21 and 22-26 brows
+    70, 63, 105, 66, 107, 336, 296, 334, 293, 300,
+    # 27-30 nose bridge to tip, 31-35 the nostrils' lower edge
+    168, 6, 197, 4, 98, 97, 2, 326, 327,
+    # 36-41 and 42-47 eyes
+    33, 160, 158, 133, 153, 144, 362, 385, 387, 263, 373, 380,
+    # 48-59 outer lips: left corner, upper lip to the right corner, lower lip back
+    61, 40, 37, 0, 267, 270, 291, 321, 314, 17, 84, 91,
+    # 60-67 inner lips
+    78, 81, 13, 311, 308, 402, 14, 178,
+)  # fmt: skip
+
+
+class MediaPipeLandmarks:
+    """MediaPipe's face mesh on each image on its own (no tracking between frames: the result
+    of a frame does not depend on the frames before it), as iBUG 68 points."""
+
+    def __init__(self, max_faces: int, min_confidence: float) -> None:
+        """``max_faces``, ``min_confidence``: ``[position] mediapipe_max_faces`` and
+        ``mediapipe_min_confidence`` (the face detector's score)."""
+        try:
+            from mediapipe.python.solutions import face_mesh  # optional extra
+        except ImportError:
+            raise ProviderUnavailableError(
+                "mediapipe provider: mediapipe is not installed (pip install 'swabd[mediapipe]')"
+            ) from None
+        self._mesh = face_mesh.FaceMesh(
+            static_image_mode=True,
+            max_num_faces=int(max_faces),
+            refine_landmarks=False,
+            min_detection_confidence=float(min_confidence),
+        )
+        self._index = np.asarray(MEDIAPIPE_TO_IBUG68, dtype=np.intp)
+
+    def faces(self, rgb: NDArray[np.uint8]) -> list[NDArray[np.float64]]:
+        image = np.ascontiguousarray(rgb, dtype=np.uint8)
+        h, w = image.shape[:2]
+        result = self._mesh.process(image)
+        out: list[NDArray[np.float64]] = []
+        for face in result.multi_face_landmarks or ():
+            # normalised image coordinates; x right, y down, as the iBUG points
+            xy = np.array([(p.x * w, p.y * h) for p in face.landmark], dtype=float)
+            out.append(xy[self._index])
+        return out
+
+    def close(self) -> None:
+        self._mesh.close()
+
+
 def make_provider(
     name: str, landmarks_path: str | Path | None, settings: PositionSettings
 ) -> LandmarkProvider:
-    """``given`` (needs ``landmarks_path``) or ``dlib`` (with ``settings.dlib_upsample``)."""
+    """``given`` (needs ``landmarks_path``), ``dlib`` (with ``settings.dlib_upsample``) or
+    ``mediapipe`` (with ``settings.mediapipe_*``)."""
     if name == "given":
         if landmarks_path is None:
             raise DataError("provider 'given' needs a landmarks file (--landmarks FILE)")
         return GivenLandmarks.from_file(landmarks_path)
     if name == "dlib":
         return DlibLandmarks(None, settings.dlib_upsample)
-    raise DataError(f"unknown landmark provider {name!r} (known: given, dlib)")
+    if name == "mediapipe":
+        return MediaPipeLandmarks(settings.mediapipe_max_faces, settings.mediapipe_min_confidence)
+    raise DataError(f"unknown landmark provider {name!r} (known: given, dlib, mediapipe)")
