@@ -5,12 +5,20 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CONFIG ?= config.toml
 
+# The locator's landmark provider (docs/position.md) for its tests: the wheel, which holds the
+# face mesh's models, and the two packages its face mesh imports (numpy, OpenCV and matplotlib
+# are the project's). Its other declared dependencies are not imported by the face mesh and are
+# left out: jax and jaxlib (~380 MB) and opencv-contrib-python, a second cv2 package over
+# opencv-python-headless. systemd/install.sh installs the same.
+MEDIAPIPE_WHEEL := 'mediapipe==0.10.14' 'protobuf>=4.25.3,<5' 'attrs>=19.1'
+
 .PHONY: sim test lint format bench loopback soak clean node-deps firmware firmware-toolchain browser console-test install-check realsense-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet --no-deps $(MEDIAPIPE_WHEEL)
 	touch $(STAMP)
 
 sim: $(STAMP)

@@ -66,9 +66,13 @@ runuser -u swabd -- "$real_python" -c "" 2>/dev/null \
     || die "2. $real_python: the swabd user cannot run it (Permission denied on a directory above it?)"
 VENV="$ROOT/opt/swabd/.venv"
 "$real_python" -m venv "$VENV"
-# with the face camera's driver (pyrealsense2) for the locator; the landmark model (dlib) is the
-# integrator's step: systemd/README.md, "The mouth locator"
+# with the face camera's driver (pyrealsense2) for the locator, and its landmark provider:
+# mediapipe's wheel (the face mesh's models inside) and the two packages the face mesh imports,
+# without mediapipe's other declared dependencies (jax, jaxlib, a second OpenCV), as the
+# Makefile does (docs/position.md); dlib is the integrator's choice: systemd/README.md
 "$VENV/bin/pip" install --quiet --disable-pip-version-check "$SRC[realsense]"
+"$VENV/bin/pip" install --quiet --disable-pip-version-check --no-deps \
+    'mediapipe==0.10.14' 'protobuf>=4.25.3,<5' 'attrs>=19.1'
 install -d -m 0755 "$ROOT/usr/local/bin"
 ln -sfn "$VENV/bin/swabd" "$ROOT/usr/local/bin/swabd"
 say "2. $VENV from $real_python; $ROOT/usr/local/bin/swabd"
