@@ -455,6 +455,18 @@ def test_locate_cli_prints_the_point_and_direction(example, capsys) -> None:
     assert axis_error_deg(np.array(result["direction"]), np.array(truth["direction"])) < 8.0
 
 
+def test_locate_cli_finds_the_landmarks_with_the_configured_provider(example, capsys) -> None:
+    pytest.importorskip("mediapipe")  # [position] landmark_provider
+    truth = json.loads((example / "truth.json").read_text())
+    k = ",".join(f"{v:g}" for v in truth["intrinsics_px"])
+    files = ("--rgb", str(example / "rgb.png"), "--depth", str(example / "depth.npy"))
+    code, out, _ = run(capsys, *files, "--intrinsics", k, "--json")  # no --landmarks
+    assert code == 0, out
+    result = json.loads(out.strip().splitlines()[-1])
+    assert np.linalg.norm(np.subtract(result["lips_centre_m"], truth["lips_centre_m"])) < 5e-3
+    assert axis_error_deg(np.array(result["direction"]), np.array(truth["direction"])) < 8.0
+
+
 def test_render_sim_writes_the_example_files(example) -> None:
     for name in ("rgb.png", "depth.npy", "landmarks.json", "truth.json"):
         assert (example / name).is_file()
