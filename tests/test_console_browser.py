@@ -163,11 +163,17 @@ def test_the_console_in_a_browser(tmp_path: Path, shots) -> None:
             seen: list[str] = []
 
             def contact_or_rest(d: Any) -> bool:
+                """SAMPLE with the blob shown and a force on the wall (the swab touching the
+                tissue, not only the film), or the sampling at rest (a stall's fault)."""
                 phase = _text(d, "phase").lower()
                 if not seen or seen[-1] != phase:
                     seen.append(phase)
                 blob = d.find_element(By.ID, "blob").get_attribute("visibility") == "visible"
-                touching = phase in ("insert", "sample") and blob
+                try:
+                    force_n = float(_text(d, "force-value"))
+                except ValueError:  # "–": no force estimate
+                    force_n = 0.0
+                touching = phase == "sample" and blob and force_n > 0.0
                 return touching or phase in ("hold", "done")
 
             operator.find_element(By.ID, "btn-start").click()
