@@ -105,8 +105,10 @@ def test_paths_name_every_device(server) -> None:
     assert os.path.exists(server["pumps_port"]) and os.path.exists(server["arm_channel"])
     for key in ("camera_source", "locator_url", "truth_url"):
         assert server[key].startswith("http://127.0.0.1:"), key
-    truth = get_json(server["truth_url"])
-    assert truth["time_s"] > 0.0 and truth["world_error"] == ""
+    # the world's clock runs: its thread takes its first step world_step_s after "ready"
+    # (read at once, /truth could still say 0.0: a race CI hit once in four runs)
+    assert wait_for(lambda: get_json(server["truth_url"])["time_s"] > 0.0)
+    assert get_json(server["truth_url"])["world_error"] == ""
 
 
 def test_grip_reaches_setpoint_and_the_blob_appears_in_the_stream(server, config) -> None:
